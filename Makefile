@@ -1,0 +1,37 @@
+# reachjax: two commands on a fresh machine: `make multivehicle` and `make test`.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+PRESET ?= quick
+
+.PHONY: install test multivehicle rocket rocket-nogo dubins3d bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[dev,plots,groundtruth]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q -n 2 --dist loadfile tests
+
+multivehicle: $(STAMP)
+	$(PY) -m experiments.multivehicle --preset $(PRESET)
+
+rocket: $(STAMP)
+	$(PY) -m experiments.rocket_landing --preset $(PRESET)
+
+rocket-nogo: $(STAMP)
+	$(PY) -m experiments.rocket_landing_nogo --preset $(PRESET)
+
+dubins3d: $(STAMP)
+	$(PY) -m experiments.dubins3d --preset $(PRESET)
+
+bench: $(STAMP)
+	$(PY) -m benchmarks.run_all
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

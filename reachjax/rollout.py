@@ -1,0 +1,177 @@
+"""Closed-loop rollouts under the learned policy: forward Euler (diffrax), costs, chunking.
+
+SPEC section 4: ``K = T / dt`` Euler steps from time-to-go ``T`` down to ``0``; at
+step ``k`` the policy queries ``V`` at time-to-go ``T - k dt``; angles are wrapped
+after every step. Costs: avoid and reach ``J = min_k l(x_k)``; reach-avoid
+``J = min_k max(l(x_k), max_{j <= k} -g(x_j))``; all ``K + 1`` states count.
+
+The diffrax Euler step runs on a unit step-index clock (``t0 = k``, ``t1 = k + 1``)
+with the vector field pre-multiplied by ``dt``, so each update is exactly
+``x + dt * f`` in float32 as in the reference simulator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from reachjax.systems.base import register_static_pytree
+from reachjax.value import ValueModel
+
+
+@register_static_pytree
+@dataclasses.dataclass(frozen=True)
+class RolloutSettings:
+    """Integration settings; hashes by value.
+
+    Attributes:
+        dt: Euler step, seconds (> 0, must divide the horizon).
+        horizon: seconds of time-to-go to integrate; ``None`` uses the system's ``t_max``.
+        chunk_size: trajectories per compiled batch (bounds memory).
+    """
+
+    dt: float = 0.0025
+    horizon: float | None = None
+    chunk_size: int = 1024
+
+    def __post_init__(self):
+        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a positive number of seconds; got dt={self.dt!r}")
+        if self.horizon is not None and not (math.isfinite(self.horizon) and self.horizon > 0):
+            raise ValueError(f"horizon must be a positive number of seconds; got {self.horizon!r}")
+        if not (isinstance(self.chunk_size, int) and self.chunk_size > 0):
+            raise ValueError(f"chunk_size must be a positive integer; got {self.chunk_size!r}")
+        if self.horizon is not None:
+            self.num_steps(self.horizon)
+
+    def resolve_horizon(self, t_max: float) -> float:
+        return float(t_max if self.horizon is None else self.horizon)
+
+    def num_steps(self, horizon: float) -> int:
+        """``K = horizon / dt``; raises unless ``dt`` divides ``horizon``."""
+        ratio = horizon / self.dt
+        k = round(ratio)
+        if k < 1 or abs(ratio - k) > 1e-9 * max(1.0, ratio):
+            raise ValueError(
+                f"dt={self.dt} does not divide the horizon {horizon} "
+                f"(horizon / dt = {ratio:.6g} is not an integer)")
+        return k
+
+
+def time_to_go_schedule(horizon: float, dt: float, num_steps: int) -> np.ndarray:
+    """``(K,)`` float32 time-to-go ``T - k dt`` at the start of each step (float64 on host)."""
+    return (horizon - dt * np.arange(num_steps, dtype=np.float64)).astype(np.float32)
+
+
+def _running_cost_init(system, x):
+    """Initial ``(cost, worst_avoid)`` of the cost functional at the first state."""
+    l0 = system.target(x)
+    if system.mode == "reach_avoid":
+        worst = -system.avoid_set(x)
+        return jnp.maximum(l0, worst), worst
+    return l0, jnp.zeros_like(l0)
+
+
+def _running_cost_update(system, cost, worst, x):
+    if system.mode == "reach_avoid":
+        worst = jnp.maximum(worst, -system.avoid_set(x))
+        return jnp.minimum(cost, jnp.maximum(system.target(x), worst)), worst
+    return jnp.minimum(cost, system.target(x)), worst
+
+
+def rollout_one(model: ValueModel, params, x0, times, dt: float):
+    """Roll one state out; returns ``(cost, final_state)``.
+
+    Args:
+        model: value model whose policy drives the system.
+        params: network parameters.
+        x0: ``(state_dim,)`` initial state (wrapped).
+        times: ``(K,)`` time-to-go at each step (see ``time_to_go_schedule``).
+        dt: Euler step, seconds.
+    """
+    system = model.system
+    solver = diffrax.Euler()
+    term = diffrax.ODETerm(
+        lambda _, x, t_go: dt * model.closed_loop_dynamics(params, t_go, x))
+
+    def step(carry, inputs):
+        x, cost, worst = carry
+        k, t_go = inputs
+        x_next, _, _, _, _ = solver.step(term, k, k + 1.0, x, t_go, None, made_jump=False)
+        x_next = system.wrap(x_next)
+        cost, worst = _running_cost_update(system, cost, worst, x_next)
+        return (x_next, cost, worst), None
+
+    cost0, worst0 = _running_cost_init(system, x0)
+    steps = jnp.arange(times.shape[0], dtype=x0.dtype)
+    (x_final, cost, _), _ = jax.lax.scan(step, (x0, cost0, worst0), (steps, times))
+    return cost, x_final
+
+
+@jax.jit
+def _rollout_chunk(model, params, states, times, dt, horizon):
+    values = jax.vmap(model.value, in_axes=(None, None, 0))(params, horizon, states)
+    costs, _ = jax.vmap(rollout_one, in_axes=(None, None, 0, None, None))(
+        model, params, states, times, dt)
+    return values, costs
+
+
+def validate_states(states, state_dim: int, name: str = "states") -> np.ndarray:
+    """Return ``states`` as a float32 ``(n, state_dim)`` array or raise a clear ValueError."""
+    arr = np.asarray(states)
+    if arr.ndim != 2 or arr.shape[1] != state_dim:
+        raise ValueError(
+            f"{name} must have shape (n, {state_dim}) for this system; got shape {arr.shape}")
+    if not np.issubdtype(arr.dtype, np.number):
+        raise ValueError(f"{name} must be numeric; got dtype {arr.dtype}")
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        rows = np.flatnonzero(bad)[:5].tolist()
+        raise ValueError(f"{name} holds NaN or inf in {int(bad.sum())} rows (first: {rows})")
+    return arr.astype(np.float32, copy=False)
+
+
+def rollout(model: ValueModel, params, states, settings: RolloutSettings = RolloutSettings(),
+            *, progress: bool = False):
+    """Values at ``t = horizon`` and rollout costs of many states, in fixed-size chunks.
+
+    Args:
+        model: value model (system + architecture).
+        params: network parameters (flax tree).
+        states: ``(n, state_dim)`` initial states; angles are wrapped first.
+        settings: step, horizon and chunk size.
+        progress: show a tqdm progress bar over chunks.
+
+    Returns:
+        dict of numpy arrays ``values`` (n,), ``costs`` (n,), ``unsafe`` (n,) bool.
+    """
+    system = model.system
+    states = validate_states(states, system.state_dim)
+    horizon = settings.resolve_horizon(system.t_max)
+    num_steps = settings.num_steps(horizon)
+    times = jnp.asarray(time_to_go_schedule(horizon, settings.dt, num_steps))
+    wrap = jax.jit(jax.vmap(system.wrap))
+    n, chunk = states.shape[0], settings.chunk_size
+    values = np.empty((n,), np.float32)
+    costs = np.empty((n,), np.float32)
+    starts = range(0, n, chunk)
+    if progress:
+        from tqdm.auto import tqdm
+        starts = tqdm(starts, total=math.ceil(n / chunk), desc=f"rollouts ({system.name})",
+                      unit="chunk")
+    with jax.default_matmul_precision("highest"):
+        for start in starts:
+            block = states[start:start + chunk]
+            m = block.shape[0]
+            if m < chunk:  # pad the last chunk so every call has the same shape
+                block = np.concatenate([block, np.repeat(block[-1:], chunk - m, 0)])
+            v, c = _rollout_chunk(model, params, wrap(jnp.asarray(block)), times,
+                                  np.float32(settings.dt), np.float32(horizon))
+            values[start:start + m] = np.asarray(v)[:m]
+            costs[start:start + m] = np.asarray(c)[:m]
+    return {"values": values, "costs": costs, "unsafe": np.asarray(system.violation(costs))}

@@ -1,0 +1,170 @@
+"""Base class for reachability systems: one unbatched state at a time.
+
+A system is a frozen dataclass whose fields are all static (floats, ints, strings,
+tuples). It hashes and compares by value and is registered as a pytree with no
+leaves, so it can be passed to ``jax.jit`` either as a plain argument or as a
+static one, and an equal but newly constructed system reuses the compiled code.
+
+Subclasses define, for one state ``x`` of shape ``(state_dim,)``:
+``dynamics(x, u, d)``, ``target(x)`` (``l``), ``hamiltonian(x, p)``,
+``optimal_control(x, p)``, ``optimal_disturbance(x, p)`` and, for reach-avoid
+problems, ``avoid_set(x)`` (``g``). Everything else (ranges, normalisation, value
+scaling, angle coordinates) is data.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+MODES = ("avoid", "reach", "reach_avoid")
+
+
+def wrap_angle(a):
+    """Floor-mod wrap to ``[-pi, pi)``: ``mod(a + pi, 2 pi) - pi``."""
+    return jnp.mod(a + jnp.pi, 2 * jnp.pi) - jnp.pi
+
+
+def smooth_norm(v):
+    """Euclidean norm over the last axis whose gradient is finite (zero) at the origin.
+
+    Double-``where`` trick: ``grad`` never sees ``0 / 0``; the value is exact.
+    """
+    sq = jnp.sum(jnp.square(v), axis=-1)
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def register_static_pytree(cls):
+    """Register ``cls`` as a pytree with no leaves whose aux data is the instance itself."""
+    jax.tree_util.register_pytree_node(cls, lambda s: ((), s), lambda aux, _: aux)
+    return cls
+
+
+@dataclasses.dataclass(frozen=True)
+class System:
+    """Common data and derived quantities of a reachability problem.
+
+    Attributes (set by subclasses as dataclass fields or class variables):
+        name: registry name, e.g. ``"dubins3d"``.
+        mode: ``"avoid"``, ``"reach"`` or ``"reach_avoid"``.
+        t_max: horizon ``T`` (time-to-go of the initial-time tube), seconds.
+        angle_alpha_factor: angles are normalised by ``alpha * pi``.
+    """
+
+    name: ClassVar[str] = "system"
+    state_dim: ClassVar[int] = 0
+    control_dim: ClassVar[int] = 0
+    disturbance_dim: ClassVar[int] = 0
+    #: indices of angle coordinates (wrapped after every step).
+    angle_dims: ClassVar[tuple[int, ...]] = ()
+    #: constant-zero network inputs appended after the state (DeepReach rocket).
+    extra_inputs: ClassVar[int] = 0
+    #: human-readable coordinate names, for plots and errors.
+    state_names: ClassVar[tuple[str, ...]] = ()
+    modes: ClassVar[tuple[str, ...]] = ("avoid",)
+
+    # ---- data every subclass overrides -------------------------------------
+    @property
+    def state_test_range(self) -> tuple[tuple[float, float], ...]:
+        raise NotImplementedError
+
+    @property
+    def state_mean(self) -> tuple[float, ...]:
+        raise NotImplementedError
+
+    @property
+    def state_var(self) -> tuple[float, ...]:
+        raise NotImplementedError
+
+    value_mean: ClassVar[float] = 0.25
+    value_var: ClassVar[float] = 0.5
+    value_normto: ClassVar[float] = 0.02
+    diff_model: ClassVar[bool] = False
+
+    # ---- dynamics interface (one unbatched state) --------------------------
+    def dynamics(self, x, u, d):
+        """``dx/dt`` for state ``x`` (state_dim,), control ``u``, disturbance ``d``."""
+        raise NotImplementedError
+
+    def target(self, x):
+        """Target function ``l(x)`` (scalar); the target set is ``{l <= 0}``."""
+        raise NotImplementedError
+
+    def avoid_set(self, x):
+        """Avoid function ``g(x)`` (scalar) of reach-avoid problems; no-go set ``{g <= 0}``."""
+        raise NotImplementedError(f"{self.name} has no avoid function g (mode {self.mode!r})")
+
+    def hamiltonian(self, x, p):
+        """``H(x, p)`` with optimal control (and disturbance), ``p = grad_x V``."""
+        raise NotImplementedError
+
+    def optimal_control(self, x, p):
+        raise NotImplementedError
+
+    def optimal_disturbance(self, x, p):
+        return jnp.zeros((self.disturbance_dim,), dtype=jnp.result_type(x))
+
+    def control_samples(self, num: int, seed: int = 0) -> np.ndarray:
+        """``(num, control_dim)`` admissible controls densely covering the set (for tests)."""
+        raise NotImplementedError
+
+    def disturbance_samples(self, num: int, seed: int = 0) -> np.ndarray:
+        return np.zeros((num, self.disturbance_dim))
+
+    # ---- derived -------------------------------------------------------------
+    def __post_init__(self):
+        if self.mode not in self.modes:
+            raise ValueError(
+                f"{self.name} supports mode in {self.modes}; got mode={self.mode!r}"
+            )
+        if not (self.t_max > 0):
+            raise ValueError(f"t_max must be a positive number of seconds; got {self.t_max!r}")
+
+    @property
+    def input_dim(self) -> int:
+        """Network input size: time + state + constant extra inputs."""
+        return 1 + self.state_dim + self.extra_inputs
+
+    def boundary_value(self, x):
+        """``b(x)`` added to the scaled output by ``diff_model``: ``l`` or ``max(l, -g)``."""
+        if self.mode == "reach_avoid":
+            return jnp.maximum(self.target(x), -self.avoid_set(x))
+        return self.target(x)
+
+    def wrap(self, x):
+        """Wrap the angle coordinates of one state."""
+        if not self.angle_dims:
+            return x
+        idx = jnp.asarray(self.angle_dims)
+        return x.at[idx].set(wrap_angle(x[idx]))
+
+    def normalise(self, x):
+        """Network input for the state: ``(x - state_mean) / state_var``."""
+        return (x - jnp.asarray(self.state_mean, x.dtype)) / jnp.asarray(self.state_var, x.dtype)
+
+    def sample_test_box(self, key, num: int, dtype=jnp.float32):
+        """``(num, state_dim)`` uniform samples of the test box (angles in ``[-pi, pi)``)."""
+        lo, hi = (np.asarray(r, dtype=np.float64) for r in zip(*self.state_test_range))
+        u = jax.random.uniform(key, (num, self.state_dim), dtype=dtype)
+        x = jnp.asarray(lo, dtype) + u * jnp.asarray(hi - lo, dtype)
+        return jax.vmap(self.wrap)(x)
+
+    def test_box_volume(self) -> float:
+        return float(np.prod([hi - lo for lo, hi in self.state_test_range]))
+
+    @property
+    def is_avoid(self) -> bool:
+        return self.mode == "avoid"
+
+    def violation(self, cost):
+        """Empirically unsafe: avoid ``J <= 0``; reach and reach-avoid ``J >= 0``."""
+        return cost <= 0 if self.mode == "avoid" else cost >= 0
+
+
+def angle_var(alpha: float) -> float:
+    return float(alpha * np.pi)

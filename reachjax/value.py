@@ -1,0 +1,96 @@
+"""Value function ``V(t, x)`` in real units from a SIREN, its gradient and the induced policy.
+
+SPEC section 1: the network sees ``(t, (x - mean) / var, 0...)`` with ``t`` the raw
+time-to-go; ``V = o * value_var / value_normto + value_mean`` (or ``+ b(x)`` with
+``diff_model``). ``boundary="exact"`` (beyond DeepReach) uses
+``V = b(x) + t * o * value_var / value_normto`` so that ``V(0, x) = b(x)`` holds
+by construction. Every function works on one ``(t, x)``; ``vmap`` to batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from reachjax.networks import Siren
+from reachjax.systems.base import System, register_static_pytree
+
+BOUNDARIES = ("soft", "exact")
+
+
+@register_static_pytree
+@dataclasses.dataclass(frozen=True)
+class ValueModel:
+    """A system plus the SIREN architecture that represents its value; hashes by value.
+
+    Attributes:
+        system: the reachability problem (defines normalisation and scaling).
+        hidden_features: SIREN width (512 in DeepReach).
+        num_hidden_layers: hidden ``hidden x hidden`` layers (3 in DeepReach).
+        boundary: ``"soft"`` (DeepReach, boundary loss) or ``"exact"``.
+    """
+
+    system: System
+    hidden_features: int = 512
+    num_hidden_layers: int = 3
+    boundary: str = "soft"
+
+    def __post_init__(self):
+        if self.boundary not in BOUNDARIES:
+            raise ValueError(f"boundary must be one of {BOUNDARIES}; got {self.boundary!r}")
+
+    @property
+    def network(self) -> Siren:
+        return Siren(self.hidden_features, self.num_hidden_layers)
+
+    @property
+    def in_features(self) -> int:
+        return self.system.input_dim
+
+    def init(self, key):
+        """Fresh DeepReach-initialised parameters."""
+        return self.network.init(key, jnp.zeros((self.in_features,), jnp.float32))
+
+    def network_input(self, t, x):
+        """``(in_features,)`` network input for time-to-go ``t`` (scalar) and state ``x``."""
+        s = self.system
+        parts = [jnp.reshape(t, (1,)).astype(x.dtype), s.normalise(x)]
+        if s.extra_inputs:
+            parts.append(jnp.zeros((s.extra_inputs,), x.dtype))
+        return jnp.concatenate(parts)
+
+    def value_from_output(self, t, x, output):
+        """Real-units value from the raw network output ``output`` (scalar)."""
+        s = self.system
+        scaled = output * (s.value_var / s.value_normto)
+        if self.boundary == "exact":
+            return s.boundary_value(x) + t * scaled
+        offset = s.boundary_value(x) if s.diff_model else s.value_mean
+        return scaled + offset
+
+    def value(self, params, t, x):
+        """``V(t, x)``, scalar, real units."""
+        output = self.network.apply(params, self.network_input(t, x))[0]
+        return self.value_from_output(t, x, output)
+
+    def value_and_grad(self, params, t, x):
+        """``(V, grad_x V)`` at one ``(t, x)``; the gradient has shape ``(state_dim,)``."""
+        return jax.value_and_grad(self.value, argnums=2)(params, t, x)
+
+    def policy(self, params, t, x):
+        """Optimal control and disturbance ``(u*, d*)`` from ``grad_x V`` at ``(t, x)``."""
+        _, p = self.value_and_grad(params, t, x)
+        s = self.system
+        return s.optimal_control(x, p), s.optimal_disturbance(x, p)
+
+    def closed_loop_dynamics(self, params, t, x):
+        """``dx/dt`` under the learned policy at time-to-go ``t``."""
+        u, d = self.policy(params, t, x)
+        return self.system.dynamics(x, u, d)
+
+
+def batched_values(model: ValueModel, params, t, states):
+    """``(n,)`` values of ``(n, state_dim)`` states at one time-to-go ``t``."""
+    return jax.vmap(model.value, in_axes=(None, None, 0))(params, t, states)
