@@ -23,5 +23,23 @@ def make_system(name: str, mode: str | None = None, **params) -> System:
     return cls(**params)
 
 
-__all__ = ["SYSTEMS", "System", "make_system", "smooth_norm", "wrap_angle",
+def system_to_dict(system: System) -> dict:
+    """JSON-ready description: ``{"name": ..., **fields}``; inverse of ``system_from_dict``."""
+    import dataclasses
+
+    fields = {f.name: getattr(system, f.name) for f in dataclasses.fields(system)}
+    return {"name": system.name, **{k: list(v) if isinstance(v, tuple) else v
+                                    for k, v in fields.items()}}
+
+
+def system_from_dict(data: dict) -> System:
+    """Rebuild a system from ``system_to_dict`` output."""
+    data = dict(data)
+    name = data.pop("name", None)
+    if name is None:
+        raise ValueError("system description needs a 'name' key")
+    return make_system(name, **{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+__all__ = ["SYSTEMS", "System", "make_system", "system_from_dict", "system_to_dict", "smooth_norm", "wrap_angle",
            "Air3D", "Dubins3D", "MultiVehicle", "RocketLanding", "RocketLandingNoGo"]
