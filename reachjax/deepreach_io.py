@@ -265,3 +265,21 @@ def load_deepreach_params(path, *, in_features: int | None = None) -> dict:
         return siren_params_from_state_dict(state_dict, in_features=in_features)
     except CheckpointError as e:
         raise CheckpointError(f"{path}: {e}") from None
+
+
+def load_deepreach_model(path, system):
+    """``(ValueModel, params)`` for a DeepReach ``.pth`` interpreted with ``system``.
+
+    The SIREN width and depth are read off the checkpoint; the first layer must take
+    ``system.input_dim`` inputs.
+    """
+    import jax.numpy as jnp
+
+    from reachjax.networks import siren_shape
+    from reachjax.value import ValueModel
+
+    params = load_deepreach_params(path, in_features=system.input_dim)
+    _, hidden, num_hidden = siren_shape(params)
+    params = {"params": {name: {k: jnp.asarray(v) for k, v in layer.items()}
+                         for name, layer in params["params"].items()}}
+    return ValueModel(system, hidden, num_hidden), params

@@ -15,6 +15,7 @@ scaling, angle coordinates) is data.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import ClassVar
 
 import jax
@@ -149,10 +150,7 @@ class System:
 
     def sample_test_box(self, key, num: int, dtype=jnp.float32):
         """``(num, state_dim)`` uniform samples of the test box (angles in ``[-pi, pi)``)."""
-        lo, hi = (np.asarray(r, dtype=np.float64) for r in zip(*self.state_test_range))
-        u = jax.random.uniform(key, (num, self.state_dim), dtype=dtype)
-        x = jnp.asarray(lo, dtype) + u * jnp.asarray(hi - lo, dtype)
-        return jax.vmap(self.wrap)(x)
+        return _sample_box(self, key, num, jnp.dtype(dtype))
 
     def test_box_volume(self) -> float:
         return float(np.prod([hi - lo for lo, hi in self.state_test_range]))
@@ -164,6 +162,14 @@ class System:
     def violation(self, cost):
         """Empirically unsafe: avoid ``J <= 0``; reach and reach-avoid ``J >= 0``."""
         return cost <= 0 if self.mode == "avoid" else cost >= 0
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _sample_box(system: System, key, num: int, dtype):
+    lo, hi = (np.asarray(r, dtype=np.float64) for r in zip(*system.state_test_range))
+    u = jax.random.uniform(key, (num, system.state_dim), dtype=dtype)
+    x = jnp.asarray(lo, dtype) + u * jnp.asarray(hi - lo, dtype)
+    return jax.vmap(system.wrap)(x)
 
 
 def angle_var(alpha: float) -> float:

@@ -1,0 +1,5 @@
+import sys
+
+from reachjax.cli import main
+
+sys.exit(main())

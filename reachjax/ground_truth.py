@@ -1,0 +1,526 @@
+"""Grid ground truth of reachable tubes with ``hj_reachability``, and metrics of learned tubes against it.
+
+The solver is StanfordASL's ``hj_reachability`` (an optional dependency, imported only
+here and only when a grid is solved). Our systems already give ``H(x, p)`` with the
+optimal control and disturbance folded in; ``SystemDynamics`` hands that Hamiltonian to
+the solver unchanged.
+
+Sign convention (checked in ``tests/test_ground_truth.py``). ``hj_reachability`` solves
+``V_s + H_hj(x, grad V) = 0`` in real time ``s`` from ``s = 0`` back to ``s = -T`` with
+``H_hj(x, p) = p . f(x, u*, d*)`` (control ``max`` or ``min`` as the game requires).
+With time-to-go ``t = -s`` this reads ``V_t = H_hj``, which is DeepReach's ``dV/dt - H = 0``
+(SPEC section 3) when ``H_hj`` is our ``System.hamiltonian``: avoid (control maximises,
+disturbance minimises) and reach (control minimises) alike. So no sign flips: the solver's
+``time`` argument is ``-t`` and its Hamiltonian is ours. The tube is the value
+postprocessor ``V <- min(V, l)`` after every Runge-Kutta step, which gives
+``V(x, t) = min over s in [0, t] of l(x(s))`` under optimal play: the BRT ``{V <= 0}``
+is the unsafe set for avoid and the set that reaches the target within ``t`` for reach.
+
+Lax-Friedrichs dissipation needs ``|dH/dp_i| <= max |f_i(x, u, d)|`` over admissible
+``(u, d)``; ``SystemDynamics`` takes that maximum over ``system.control_samples(3) x
+system.disturbance_samples(3)``. That is exact for dynamics affine in ``(u, d)`` with
+interval control sets whose samples include the endpoints (dubins3d, air3d: for dubins3d
+it gives ``(|v cos th|, |v sin th|, w)``).
+
+Compatibility: ``hj_reachability`` 0.7.0 runs unchanged on jax 0.10.2 (no shim needed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import itertools
+import json
+import math
+import os
+import tempfile
+import time as _time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from reachjax.systems import System, make_system, system_from_dict, system_to_dict
+from reachjax.value import ValueModel, batched_values
+
+__all__ = ["GroundTruth", "SystemDynamics", "add_compare_arguments", "add_ground_truth_arguments",
+           "brt_metrics", "cell_weights", "compare", "grid_states", "load_ground_truth",
+           "run_compare_command", "run_ground_truth_command", "save_ground_truth",
+           "solve_ground_truth", "solve_tube"]
+
+ACCURACIES = ("low", "medium", "high", "very_high")
+#: Grids beyond this many points are refused (a 101^3 grid has 1.03e6).
+MAX_GRID_POINTS = 50_000_000
+
+
+try:  # optional dependency: the rest of reachjax works without it
+    import hj_reachability as _hj_module
+    _DynamicsBase = _hj_module.Dynamics
+except ImportError as _e:  # pragma: no cover - depends on the environment
+    _hj_module, _HJ_IMPORT_ERROR, _DynamicsBase = None, _e, object
+
+
+def _hj():
+    if _hj_module is None:  # pragma: no cover
+        raise ImportError("grid ground truth needs the optional 'hj-reachability' package "
+                          "(pip install hj-reachability)") from _HJ_IMPORT_ERROR
+    return _hj_module
+
+
+# ---- lattice --------------------------------------------------------------------------------
+
+def _resolution_tuple(system: System, resolution) -> tuple[int, ...]:
+    if isinstance(resolution, (int, np.integer)) and not isinstance(resolution, bool):
+        shape = (int(resolution),) * system.state_dim
+    else:
+        shape = tuple(int(n) for n in resolution)
+    if len(shape) != system.state_dim:
+        raise ValueError(f"resolution needs one entry per state dimension of {system.name} "
+                         f"({system.state_dim}); got {resolution!r}")
+    if any(n < 5 for n in shape):
+        raise ValueError(f"every resolution entry must be >= 5 (WENO stencils); got {shape}")
+    if math.prod(shape) > MAX_GRID_POINTS:
+        raise ValueError(f"grid of shape {shape} has {math.prod(shape)} points, more than {MAX_GRID_POINTS}")
+    return shape
+
+
+def _hj_grid(system: System, shape: tuple[int, ...]):
+    """``hj.Grid`` over the test box; angle dims periodic (``[-pi, pi)``, no endpoint)."""
+    hj = _hj()
+    lo, hi = (np.asarray(r, dtype=np.float64) for r in zip(*system.state_test_range))
+    return hj.Grid.from_lattice_parameters_and_boundary_conditions(
+        hj.sets.Box(lo, hi), shape, periodic_dims=tuple(system.angle_dims))
+
+
+def grid_states(system: System, resolution) -> np.ndarray:
+    """``(*shape, state_dim)`` grid points of the test box used by ``solve_tube``."""
+    return np.asarray(_hj_grid(system, _resolution_tuple(system, resolution)).states)
+
+
+def cell_weights(system: System, shape: tuple[int, ...]) -> np.ndarray:
+    """``shape`` volume weights of the grid points (trapezoid rule), summing to 1.
+
+    Non-periodic dims include both box faces, whose points stand for half cells;
+    periodic (angle) dims are uniform.
+    """
+    weights = []
+    for i, n in enumerate(shape):
+        w = np.ones(n)
+        if i not in system.angle_dims:
+            w[0] = w[-1] = 0.5
+        weights.append(w / w.sum())
+    return functools.reduce(np.multiply.outer, weights)
+
+
+# ---- hj_reachability adapter ------------------------------------------------------------------
+
+class SystemDynamics(_DynamicsBase):
+    """``hj.Dynamics`` that delegates the Hamiltonian and optimal inputs to a reachjax ``System``.
+
+    Equal systems give equal (and equally hashed) adapters, so ``hj.solve`` (which takes
+    the dynamics as a static jit argument) reuses its compiled code.
+    """
+
+    def __init__(self, system: System, num_bound_samples: int = 3):
+        hj = _hj()
+        if system.mode not in ("avoid", "reach"):
+            raise ValueError(f"grid ground truth supports avoid and reach tubes; "
+                             f"{system.name} has mode {system.mode!r}")
+        self.system = system
+        self.num_bound_samples = int(num_bound_samples)
+        controls = np.asarray(system.control_samples(self.num_bound_samples), dtype=np.float64)
+        if system.disturbance_dim:
+            disturbances = np.asarray(system.disturbance_samples(self.num_bound_samples), dtype=np.float64)
+        else:
+            disturbances = np.zeros((1, 0))
+        pairs = list(itertools.product(range(len(controls)), range(len(disturbances))))
+        self._bound_controls = controls[[i for i, _ in pairs]]
+        self._bound_disturbances = disturbances[[j for _, j in pairs]]
+        control_mode = "max" if system.mode == "avoid" else "min"
+        disturbance_mode = "min" if control_mode == "max" else "max"
+        super().__init__(control_mode, disturbance_mode,
+                         hj.sets.Box(controls.min(0), controls.max(0)),
+                         hj.sets.Box(disturbances.min(0, initial=0.0), disturbances.max(0, initial=0.0)))
+
+    def __eq__(self, other):
+        return (type(other) is type(self) and other.system == self.system
+                and other.num_bound_samples == self.num_bound_samples)
+
+    def __hash__(self):
+        return hash((type(self).__name__, self.system, self.num_bound_samples))
+
+    def __repr__(self):
+        return f"SystemDynamics({self.system!r})"
+
+    def __call__(self, state, control, disturbance, time):
+        return self.system.dynamics(state, control, disturbance)
+
+    def optimal_control_and_disturbance(self, state, time, grad_value):
+        return (self.system.optimal_control(state, grad_value),
+                self.system.optimal_disturbance(state, grad_value))
+
+    def hamiltonian(self, state, time, value, grad_value):
+        # hj's H is ours: V_s + H = 0 in real time s = -(time-to-go); see the module docstring.
+        del time, value
+        return self.system.hamiltonian(state, grad_value)
+
+    def partial_max_magnitudes(self, state, time, value, grad_value_box):
+        """``max |f_i(x, u, d)|`` over the bound samples: a bound on ``|dH/dp_i|``."""
+        del time, value, grad_value_box
+        u = jnp.asarray(self._bound_controls, state.dtype)
+        d = jnp.asarray(self._bound_disturbances, state.dtype)
+        f = jax.vmap(lambda ui, di: self.system.dynamics(state, ui, di))(u, d)
+        return jnp.max(jnp.abs(f), axis=0)
+
+
+@dataclasses.dataclass(frozen=True)
+class _MinWithTarget:
+    """Value postprocessor ``v -> min(v, l)`` on the grid; hashes by value (no recompiles)."""
+
+    system: System
+    shape: tuple[int, ...]
+
+    def __call__(self, t, v):
+        del t
+        states = _hj_grid(self.system, self.shape).states.astype(v.dtype)
+        flat = states.reshape(-1, self.system.state_dim)
+        target = jax.vmap(self.system.target)(flat).reshape(self.shape)
+        return jnp.minimum(v, target)
+
+
+# ---- solving ----------------------------------------------------------------------------------
+
+def solve_tube(system: System, resolution, times, *, accuracy: str = "very_high"):
+    """Tube values on the test-box grid at each time-to-go in ``times``.
+
+    Args:
+        system: an avoid or reach system (dubins3d, air3d, ...).
+        resolution: points per dimension, an int for all dims or one per dim.
+        times: increasing times-to-go ``>= 0`` (a leading 0 is added if missing).
+        accuracy: ``hj.SolverSettings.with_accuracy`` preset.
+
+    Returns:
+        ``(states, values)``: ``(*shape, d)`` grid states and ``(len(times), *shape)``
+        values ``V(x, t)`` (``V(x, 0) = l(x)``), numpy float32 (float64 under x64).
+    """
+    hj = _hj()
+    if accuracy not in ACCURACIES:
+        raise ValueError(f"accuracy must be one of {ACCURACIES}; got {accuracy!r}")
+    shape = _resolution_tuple(system, resolution)
+    times = np.asarray(times, dtype=np.float64).reshape(-1)
+    if times.size == 0 or np.any(times < 0) or np.any(np.diff(times) <= 0):
+        raise ValueError(f"times must be increasing times-to-go >= 0; got {times}")
+    prepend = times[0] > 0
+    hj_times = -np.concatenate([[0.0], times]) if prepend else -times
+    grid = _hj_grid(system, shape)
+    dynamics = SystemDynamics(system)
+    postprocessor = _MinWithTarget(system, shape)
+    initial = postprocessor(0.0, jnp.full(shape, jnp.inf, grid.states.dtype))
+    settings = hj.SolverSettings.with_accuracy(accuracy, value_postprocessor=postprocessor)
+    values = hj.solve(settings, dynamics, grid, jnp.asarray(hj_times, grid.states.dtype), initial,
+                      progress_bar=False)
+    values = np.asarray(values)
+    if prepend:
+        values = values[1:]
+    if not np.all(np.isfinite(values)):
+        raise FloatingPointError(f"grid solution of {system.name} holds non-finite values")
+    return np.asarray(grid.states), values
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class GroundTruth:
+    """Grid solution of a tube at time-to-go ``T = system.t_max``.
+
+    Attributes:
+        states: ``(*shape, state_dim)`` grid points of the test box.
+        values: ``shape`` values ``V(x, T)``; the BRT is ``{values <= 0}``.
+        system: the problem that was solved (horizon ``system.t_max``).
+        accuracy: solver preset; ``solve_seconds``: wall time of the solve (nan if unknown).
+    """
+
+    states: np.ndarray
+    values: np.ndarray
+    system: System
+    accuracy: str = "very_high"
+    solve_seconds: float = float("nan")
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(self.values.shape)
+
+    @property
+    def resolution(self) -> tuple[int, ...]:
+        return self.shape
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Volume weights of the grid points (``cell_weights``)."""
+        return cell_weights(self.system, self.shape)
+
+    @property
+    def brt_fraction(self) -> float:
+        """Volume fraction of the test box inside the grid BRT ``{V <= 0}``."""
+        return float(np.sum(self.weights * (self.values <= 0)))
+
+
+def solve_ground_truth(system: System, resolution, *, accuracy: str = "very_high") -> GroundTruth:
+    """Grid tube of ``system`` at ``T = system.t_max`` over its test box (see ``solve_tube``)."""
+    start = _time.perf_counter()
+    states, values = solve_tube(system, resolution, [system.t_max], accuracy=accuracy)
+    return GroundTruth(states=states, values=values[-1], system=system, accuracy=accuracy,
+                       solve_seconds=_time.perf_counter() - start)
+
+
+def save_ground_truth(gt: GroundTruth, path) -> Path:
+    """Write ``states``, ``values``, ``system`` (JSON) and ``resolution`` to an npz, atomically."""
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise ValueError(f"ground-truth file must end in .npz; got {path}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, states=np.asarray(gt.states), values=np.asarray(gt.values),
+                     system=np.asarray(json.dumps(system_to_dict(gt.system), sort_keys=True)),
+                     resolution=np.asarray(gt.shape, dtype=np.int64),
+                     accuracy=np.asarray(gt.accuracy), solve_seconds=np.asarray(gt.solve_seconds))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_ground_truth(path) -> GroundTruth:
+    """Inverse of ``save_ground_truth``; checks shapes against the stored resolution."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"ground-truth file not found: {path}")
+    with np.load(path, allow_pickle=False) as data:
+        missing = {"states", "values", "system", "resolution"} - set(data.files)
+        if missing:
+            raise ValueError(f"{path}: not a ground-truth file (missing {sorted(missing)})")
+        states, values = data["states"], data["values"]
+        system = system_from_dict(json.loads(str(data["system"])))
+        resolution = tuple(int(n) for n in data["resolution"])
+        accuracy = str(data["accuracy"]) if "accuracy" in data.files else "unknown"
+        seconds = float(data["solve_seconds"]) if "solve_seconds" in data.files else float("nan")
+    if values.shape != resolution or states.shape != (*resolution, system.state_dim):
+        raise ValueError(f"{path}: values {values.shape} / states {states.shape} do not match "
+                         f"resolution {resolution} of {system.name}")
+    return GroundTruth(states=states, values=values, system=system, accuracy=accuracy, solve_seconds=seconds)
+
+
+# ---- metrics ------------------------------------------------------------------------------------
+
+def _ratio(num: float, den: float) -> float:
+    return float(num / den) if den > 0 else float("nan")
+
+
+def brt_metrics(learned_values, gt_values, mode: str, *, weights=None) -> dict:
+    """Compare a learned tube with the grid one on the same points; all sets are ``{V <= 0}``.
+
+    Args:
+        learned_values, gt_values: values at the same points (any equal shapes).
+        mode: ``"avoid"`` (the BRT is unsafe) or ``"reach"`` (the BRT is the set we want).
+        weights: optional volume weight of each point (default uniform); normalised to sum 1.
+
+    Returns a dict of floats (``nan`` where a denominator is empty):
+        ``iou``: ``|L & G| / |L | G|`` of the learned and grid BRTs;
+        ``learned_brt_fraction``, ``grid_brt_fraction``: BRT volumes as fractions of the box;
+        ``volume_error``: ``learned_brt_fraction - grid_brt_fraction``;
+        ``false_safe_fraction_of_box``: volume the learned tube wrongly calls safe, as a
+        fraction of the box. Avoid: grid-unsafe (``G``) states outside ``L``; reach: states
+        in ``L`` (claimed reachable) outside ``G``;
+        ``false_safe_fraction_of_grid_brt``: the same volume over ``|G|`` (avoid: the share
+        of the true unsafe set the learned tube misses);
+        ``false_safe_fraction_of_learned_safe_set``: the same volume over the set the
+        learned tube certifies (avoid: ``not L``; reach: ``L``), the rate a scenario
+        verification of ``{V >= 0}`` / ``{V <= 0}`` estimates;
+        ``conservative_fraction_of_box``: the opposite error (learned unsafe / unreachable
+        though the grid says safe / reachable);
+        ``num_points``.
+    """
+    if mode not in ("avoid", "reach"):
+        raise ValueError(f"mode must be 'avoid' or 'reach'; got {mode!r}")
+    learned = np.asarray(learned_values)
+    grid = np.asarray(gt_values)
+    if learned.shape != grid.shape:
+        raise ValueError(f"learned values {learned.shape} and ground truth {grid.shape} differ in shape")
+    if np.isnan(learned).any() or np.isnan(grid).any():
+        raise ValueError("values hold NaN")
+    w = np.ones(grid.shape) if weights is None else np.broadcast_to(np.asarray(weights, np.float64), grid.shape)
+    if np.any(w < 0) or not w.sum() > 0:
+        raise ValueError("weights must be non-negative with a positive sum")
+    w = w / w.sum()
+    in_l, in_g = learned <= 0, grid <= 0
+    vol = lambda mask: float(np.sum(w[mask]))
+    inter, union = vol(in_l & in_g), vol(in_l | in_g)
+    lf, gf = vol(in_l), vol(in_g)
+    if mode == "avoid":
+        false_safe, conservative, certified = vol(in_g & ~in_l), vol(in_l & ~in_g), 1.0 - lf
+    else:
+        false_safe, conservative, certified = vol(in_l & ~in_g), vol(in_g & ~in_l), lf
+    return {
+        "mode": mode,
+        "iou": _ratio(inter, union),
+        "learned_brt_fraction": lf,
+        "grid_brt_fraction": gf,
+        "volume_error": lf - gf,
+        "false_safe_fraction_of_box": false_safe,
+        "false_safe_fraction_of_grid_brt": _ratio(false_safe, gf),
+        "false_safe_fraction_of_learned_safe_set": _ratio(false_safe, certified),
+        "conservative_fraction_of_box": conservative,
+        "num_points": int(grid.size),
+    }
+
+
+def _check_compatible(model_system: System, gt_system: System):
+    for attr in ("name", "mode", "t_max"):
+        if getattr(model_system, attr) != getattr(gt_system, attr):
+            raise ValueError(f"model system {attr}={getattr(model_system, attr)!r} differs from the ground "
+                             f"truth's {getattr(gt_system, attr)!r}")
+
+
+def learned_values_on_grid(model: ValueModel, params, gt: GroundTruth, *, chunk_size: int = 65536) -> np.ndarray:
+    """``V(x, T)`` of the model at the ground-truth grid states, float32, in fixed-size chunks."""
+    flat = np.asarray(gt.states, dtype=np.float32).reshape(-1, gt.system.state_dim)
+    chunk_size = max(1, min(int(chunk_size), flat.shape[0]))
+    fn = jax.jit(lambda p, x: batched_values(model, p, jnp.float32(gt.system.t_max), x))
+    out = np.empty(flat.shape[0], np.float32)
+    for start in range(0, flat.shape[0], chunk_size):
+        chunk = flat[start:start + chunk_size]
+        n = chunk.shape[0]
+        if n < chunk_size:  # pad so that every call has the same shape (one compilation)
+            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], chunk_size - n, axis=0)])
+        out[start:start + n] = np.asarray(fn(params, jnp.asarray(chunk)))[:n]
+    return out.reshape(gt.shape)
+
+
+def compare(model: ValueModel, params, gt: GroundTruth, *, chunk_size: int = 65536) -> dict:
+    """``brt_metrics`` of the model's tube at ``t = T`` against the grid (volume-weighted)."""
+    _check_compatible(model.system, gt.system)
+    learned = learned_values_on_grid(model, params, gt, chunk_size=chunk_size)
+    if not np.all(np.isfinite(learned)):
+        raise FloatingPointError("learned values on the grid are not finite")
+    metrics = brt_metrics(learned, gt.values, gt.system.mode, weights=gt.weights)
+    metrics["resolution"] = list(gt.shape)
+    return metrics
+
+
+# ---- command line ------------------------------------------------------------------------------
+
+def _parse_resolution(text: str):
+    parts = [p for p in text.replace("x", ",").split(",") if p.strip()]
+    try:
+        values = [int(p) for p in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"resolution must be an int or comma-separated ints; got {text!r}")
+    if not values:
+        raise argparse.ArgumentTypeError("empty resolution")
+    return values[0] if len(values) == 1 else tuple(values)
+
+
+def add_ground_truth_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Options of ``python -m reachjax ground-truth``."""
+    parser.add_argument("--system", required=True, help="registry name, e.g. dubins3d or air3d")
+    parser.add_argument("--mode", default=None, help="avoid or reach (default: the system's)")
+    parser.add_argument("--angle-alpha-factor", type=float, default=None,
+                        help="network angle normalisation recorded with the system (does not change the grid)")
+    parser.add_argument("--t-max", type=float, default=None, help="horizon T (default: the system's)")
+    parser.add_argument("--resolution", type=_parse_resolution, required=True,
+                        help="points per dimension: an int, or one per dimension as 51,51,41")
+    parser.add_argument("--accuracy", choices=ACCURACIES, default="very_high")
+    parser.add_argument("--out", required=True, help="output .npz file")
+    return parser
+
+
+def _system_from_args(args) -> System:
+    params = {}
+    if getattr(args, "angle_alpha_factor", None) is not None:
+        params["angle_alpha_factor"] = args.angle_alpha_factor
+    if getattr(args, "t_max", None) is not None:
+        params["t_max"] = args.t_max
+    return make_system(args.system, args.mode, **params)
+
+
+def run_ground_truth_command(args) -> dict:
+    """Solve, save ``args.out`` and print a JSON summary (also returned)."""
+    system = _system_from_args(args)
+    gt = solve_ground_truth(system, args.resolution, accuracy=args.accuracy)
+    path = save_ground_truth(gt, args.out)
+    summary = {"out": str(path), "system": system_to_dict(system), "resolution": list(gt.shape),
+               "accuracy": gt.accuracy, "grid_brt_fraction": gt.brt_fraction,
+               "solve_seconds": round(gt.solve_seconds, 3)}
+    print(json.dumps(summary, indent=2))
+    return summary
+
+
+def add_compare_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Options of ``python -m reachjax compare``."""
+    parser.add_argument("--checkpoint", required=True, help="DeepReach .pth file or a reachjax run directory")
+    parser.add_argument("--ground-truth", required=True, help="npz written by 'ground-truth'")
+    parser.add_argument("--angle-alpha-factor", type=float, default=None,
+                        help="angle normalisation of a .pth network (e.g. 1.0 for the 'poor' Dubins model); "
+                             "default: the ground-truth system's")
+    parser.add_argument("--chunk-size", type=int, default=65536)
+    return parser
+
+
+def _load_pth_model(path, system: System):
+    """Fallback loader: DeepReach ``.pth`` -> ``(ValueModel, params)`` with the given system."""
+    from reachjax.deepreach_io import load_deepreach_params
+    from reachjax.networks import siren_shape
+
+    params = load_deepreach_params(path, in_features=system.input_dim)
+    _, hidden, layers = siren_shape(params)
+    return ValueModel(system, hidden_features=hidden, num_hidden_layers=layers), params
+
+
+def load_model_for(path, system: System):
+    """``(ValueModel, params)`` of a checkpoint, interpreted with ``system`` for ``.pth`` files.
+
+    Uses ``reachjax.training.load_value_model`` when available, else reads ``.pth`` only.
+    """
+    path = Path(path)
+    is_pth = path.is_file() and path.suffix == ".pth"
+    try:
+        from reachjax.training import load_value_model
+    except ImportError:
+        load_value_model = None
+    if load_value_model is not None:
+        return load_value_model(path, system=system) if is_pth else load_value_model(path)
+    if not is_pth:
+        raise ValueError(f"{path}: only DeepReach .pth files can be read here "
+                         "(reachjax.training.load_value_model is not available)")
+    return _load_pth_model(path, system)
+
+
+def _json_ready(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_ready(v) for v in obj]
+    return obj
+
+
+def run_compare_command(args) -> dict:
+    """Load the ground truth and the checkpoint, print ``compare`` metrics as JSON (also returned)."""
+    gt = load_ground_truth(args.ground_truth)
+    system = gt.system
+    if args.angle_alpha_factor is not None:
+        if not hasattr(system, "angle_alpha_factor"):
+            raise ValueError(f"{system.name} has no angle_alpha_factor")
+        system = dataclasses.replace(system, angle_alpha_factor=args.angle_alpha_factor)
+    model, params = load_model_for(args.checkpoint, system)
+    metrics = compare(model, params, gt, chunk_size=args.chunk_size)
+    out = _json_ready({"checkpoint": str(args.checkpoint), "ground_truth": str(args.ground_truth),
+                       "system": system_to_dict(model.system), **metrics})
+    print(json.dumps(out, indent=2))
+    return out

@@ -1,0 +1,65 @@
+"""Atomic file writes and input loading shared by the command line and experiments."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def _atomic_write(path, write) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_save_npz(path, **arrays) -> Path:
+    """Write ``arrays`` to ``path`` (npz) via a temporary file and ``os.replace``."""
+    return _atomic_write(path, lambda f: np.savez(f, **arrays))
+
+
+def atomic_write_json(path, data) -> Path:
+    """Write ``data`` as indented JSON to ``path`` atomically."""
+    text = json.dumps(data, indent=2, default=_json_default) + "\n"
+    return _atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"cannot serialise {type(obj).__name__} to JSON")
+
+
+def load_states(path, state_dim: int) -> np.ndarray:
+    """``(n, state_dim)`` float32 states from the ``states`` entry of an npz file."""
+    from reachjax.rollout import validate_states
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"--states file {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if "states" not in data.files:
+                raise ValueError(f"{path} has no 'states' array (found {data.files})")
+            states = data["states"]
+    except (OSError, ValueError) as err:
+        if "states" in str(err):
+            raise
+        raise ValueError(f"{path} is not a readable npz file: {err}") from None
+    return validate_states(states, state_dim, name=f"'states' in {path}")

@@ -1,0 +1,216 @@
+"""DeepReach losses: HJB-VI and reach-avoid residuals, boundary loss, adaptive boundary weight.
+
+SPEC section 3, with ``t`` the time-to-go and ``V`` in real units:
+
+- avoid / reach ("minWith target"): ``r = max(dV/dt - H(x, grad_x V), V - l(x))``;
+- reach-avoid (BRAT): ``r = min(max(dV/dt - H, V - l), V + g)``;
+- ``L_pde = sum |r|`` over the batch, ``L_bc = sum over t == 0 rows of |V - b(x)|``
+  with ``b = system.boundary_value`` (``l``, or ``max(l, -g)`` for reach-avoid);
+- ``adj_rel_grads``: ``w <- 0.9 w + 0.1 mean|grad L_pde| / mean|grad L_bc|`` when ``L_pde > 0.01``.
+
+Every formula is written for one ``(t, x)`` and ``vmap``ped. A value is either a
+callable ``value_fn(t, x) -> V`` or a ``(ValueModel, params)`` pair; ``dV/dt`` and
+``grad_x V`` come from autodiff of the real-units value (``value_and_derivatives``).
+
+Speed (see ``benchmarks/training_throughput.py``): XLA's CPU ``sin``/``cos`` cost
+about 50 ns an element, more than the matrix products of a 128-wide SIREN, so the
+``(ValueModel, params)`` path evaluates the network with ``fast_sin`` (Cody-Waite
+reduction and Cephes polynomials, exact to 1e-7 absolute, with exact ``cos`` /
+``-sin`` derivatives). Input derivatives default to reverse mode: one extra
+backward pass per point costs 2 matrix products per hidden layer against
+``2 (1 + state_dim)`` for forward mode, and the parameter gradient doubles either;
+``mode="forward"`` (a ``vmap``ped ``jvp`` sharing the primal) is kept for checks.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from reachjax.networks import OMEGA_0
+from reachjax.systems.base import System
+from reachjax.value import ValueModel
+
+__all__ = [
+    "DERIVATIVE_MODES", "Derivatives", "as_value_fn", "boundary_loss", "fast_sin", "fast_sincos",
+    "hjb_residual", "pde_loss", "pointwise_residual", "siren_output", "update_boundary_weight",
+    "value_and_derivatives",
+]
+
+#: How ``value_and_derivatives`` differentiates with respect to ``(t, x)``.
+DERIVATIVE_MODES = ("reverse", "forward")
+
+ValueLike = Callable | tuple  # value_fn(t, x) -> V, or (ValueModel, params)
+
+# ---------------------------------------------------------------------------- fast sine
+
+# pi/2 split so that k * _PIO2_1 is exact for |k| < 2**16 (Cephes sinf).
+_TWO_OVER_PI = 0.636619772367581343
+_PIO2_1, _PIO2_2, _PIO2_3 = 1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8
+
+
+def fast_sincos(x):
+    """``(sin x, cos x)`` elementwise, vectorisable; absolute error < 1e-7 for ``|x| < 1e4``.
+
+    Reduce ``x = k pi/2 + r`` with ``|r| <= pi/4`` (three-part Cody-Waite), evaluate
+    the Cephes ``sinf``/``cosf`` polynomials on ``r`` and rotate by the quadrant ``k mod 4``.
+    """
+    k = jnp.round(x * _TWO_OVER_PI)
+    r = ((x - k * _PIO2_1) - k * _PIO2_2) - k * _PIO2_3
+    z = r * r
+    s = ((-1.9515295891e-4 * z + 8.3321608736e-3) * z - 1.6666654611e-1) * z * r + r
+    c = ((2.443315711809948e-5 * z - 1.388731625493765e-3) * z + 4.166664568298827e-2) * z * z - 0.5 * z + 1.0
+    q = k - 4.0 * jnp.floor(k * 0.25)  # quadrant in {0, 1, 2, 3}
+    odd = (q == 1.0) | (q == 3.0)
+    sin = jnp.where(odd, c, s)
+    cos = jnp.where(odd, s, c)
+    return jnp.where(q >= 2.0, -sin, sin), jnp.where((q == 1.0) | (q == 2.0), -cos, cos)
+
+
+@jax.custom_jvp
+def fast_sin(x):
+    """``sin`` via ``fast_sincos``; its derivative is ``fast_cos`` (not the polynomial's)."""
+    return fast_sincos(x)[0]
+
+
+@jax.custom_jvp
+def fast_cos(x):
+    return fast_sincos(x)[1]
+
+
+@fast_sin.defjvp
+def _fast_sin_jvp(primals, tangents):
+    s, c = fast_sincos(primals[0])
+    return s, c * tangents[0]
+
+
+@fast_cos.defjvp
+def _fast_cos_jvp(primals, tangents):
+    s, c = fast_sincos(primals[0])
+    return c, -s * tangents[0]
+
+
+def siren_output(params, inputs):
+    """Raw SIREN output (scalar) for one input vector; ``networks.Siren`` with ``fast_sin``."""
+    layers = params["params"]
+    n = len(layers)
+    z = inputs
+    for i in range(n):
+        layer = layers[f"dense_{i}"]
+        z = jnp.dot(z, layer["kernel"], precision=jax.lax.Precision.HIGHEST) + layer["bias"]
+        if i < n - 1:
+            z = fast_sin(OMEGA_0 * z)
+    return z[0]
+
+
+# ---------------------------------------------------------------------------- values
+
+
+def as_value_fn(value: ValueLike) -> Callable:
+    """``value_fn(t, x) -> V`` from a callable or a ``(ValueModel, params)`` pair.
+
+    The pair evaluates ``model.value_from_output`` on ``siren_output`` (fast sine), so it
+    equals ``model.value(params, t, x)`` to float32 rounding.
+    """
+    if callable(value):
+        return value
+    if isinstance(value, tuple) and len(value) == 2 and isinstance(value[0], ValueModel):
+        model, params = value
+
+        def value_fn(t, x):
+            return model.value_from_output(t, x, siren_output(params, model.network_input(t, x)))
+
+        return value_fn
+    raise TypeError(f"value must be a callable value_fn(t, x) or a (ValueModel, params) pair; got {type(value)}")
+
+
+class Derivatives(NamedTuple):
+    """``V``, ``dV/dt`` (time-to-go) and ``grad_x V`` (state_dim,) at one ``(t, x)``."""
+
+    value: Any
+    dvdt: Any
+    dvdx: Any
+
+
+def value_and_derivatives(value: ValueLike, t, x, *, mode: str = "reverse") -> Derivatives:
+    """``V(t, x)`` with its time and state derivatives at one point, sharing the forward pass.
+
+    Args:
+        value: ``value_fn(t, x)`` or ``(ValueModel, params)``.
+        t: scalar time-to-go.
+        x: ``(state_dim,)`` state.
+        mode: ``"reverse"`` (one backward pass, the default and fastest) or
+            ``"forward"`` (``1 + state_dim`` tangents pushed together by a ``vmap``ped ``jvp``).
+    """
+    fn = as_value_fn(value)
+    t = jnp.asarray(t, x.dtype)
+    if mode == "reverse":
+        v, (dvdt, dvdx) = jax.value_and_grad(fn, argnums=(0, 1))(t, x)
+        return Derivatives(v, dvdt, dvdx)
+    if mode == "forward":
+        tx = jnp.concatenate([t[None], x])
+
+        def push(direction):
+            return jax.jvp(lambda z: fn(z[0], z[1:]), (tx,), (direction,))
+
+        v, jac = jax.vmap(push, out_axes=(None, 0))(jnp.eye(tx.shape[0], dtype=x.dtype))
+        return Derivatives(v, jac[0], jac[1:])
+    raise ValueError(f"mode must be one of {DERIVATIVE_MODES}; got {mode!r}")
+
+
+# ---------------------------------------------------------------------------- residuals
+
+
+def hjb_residual(system: System, d: Derivatives, x):
+    """Pointwise HJB-VI residual (signed) from the value and its derivatives at state ``x``.
+
+    avoid / reach: ``max(dV/dt - H, V - l)``; reach-avoid: ``min(max(dV/dt - H, V - l), V + g)``.
+    """
+    r = jnp.maximum(d.dvdt - system.hamiltonian(x, d.dvdx), d.value - system.target(x))
+    if system.mode == "reach_avoid":
+        r = jnp.minimum(r, d.value + system.avoid_set(x))
+    return r
+
+
+def pointwise_residual(system: System, value: ValueLike, t, x, *, mode: str = "reverse"):
+    """``hjb_residual`` of ``value`` at one ``(t, x)``."""
+    return hjb_residual(system, value_and_derivatives(value, t, x, mode=mode), x)
+
+
+def pde_loss(system: System, value: ValueLike, t, x, *, mode: str = "reverse"):
+    """``L_pde = sum_i |r(t_i, x_i)|`` over a batch: ``t`` (n,), ``x`` (n, state_dim)."""
+    r = jax.vmap(lambda ti, xi: pointwise_residual(system, value, ti, xi, mode=mode))(t, x)
+    return jnp.sum(jnp.abs(r))
+
+
+def boundary_loss(system: System, value: ValueLike, t, x):
+    """``L_bc = sum over rows with t == 0 of |V(0, x) - b(x)|``; ``t`` (n,), ``x`` (n, state_dim)."""
+    fn = as_value_fn(value)
+    err = jax.vmap(lambda ti, xi: fn(ti, xi) - system.boundary_value(xi))(t, x)
+    return jnp.sum(jnp.where(t == 0, jnp.abs(err), 0.0))
+
+
+# ---------------------------------------------------------------------------- weighting
+
+
+def _mean_abs(tree):
+    leaves = jax.tree_util.tree_leaves(tree)
+    total = sum(jnp.sum(jnp.abs(leaf)) for leaf in leaves)
+    return total / sum(int(np.prod(leaf.shape)) for leaf in leaves)
+
+
+def update_boundary_weight(weight, grads_pde, grads_bc, loss_pde, *, threshold: float = 0.01,
+                           momentum: float = 0.9):
+    """DeepReach's ``adj_rel_grads`` step for the boundary weight (functional; starts at 1).
+
+    ``w <- momentum w + (1 - momentum) mean|grads_pde| / mean|grads_bc|`` where the means run
+    over every parameter entry, applied only when ``loss_pde > threshold`` (and the boundary
+    gradient is not identically zero); otherwise ``w`` is returned unchanged.
+    """
+    den = _mean_abs(grads_bc)
+    ratio = _mean_abs(grads_pde) / jnp.where(den > 0, den, 1.0)
+    new = momentum * weight + (1.0 - momentum) * ratio
+    return jnp.where((loss_pde > threshold) & (den > 0), new, weight)

@@ -1,0 +1,174 @@
+"""Rollouts: fidelity to the original simulator, cost functionals, chunking, recompilation, errors."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from reachjax import rollout as rollout_mod
+from reachjax.cli import main as cli_main
+from reachjax.deepreach_io import load_deepreach_model
+from reachjax.rollout import RolloutSettings, rollout
+from reachjax.systems import make_system
+from reachjax.value import ValueModel
+
+# reference file -> (checkpoint, system, mode, alpha, states checked)
+REFERENCE = {
+    "dubins3d_expert_avoid": ("dubins3d_expert_avoid", "dubins3d", "avoid", 1.2, 1024),
+    "dubins3d_expert_reach": ("dubins3d_expert_reach", "dubins3d", "reach", 1.2, 1024),
+    "dubins3d_poor_avoid": ("dubins3d_poor_avoid", "dubins3d", "avoid", 1.0, 1024),
+    "multivehicle": ("multivehicle_avoid", "multivehicle", "avoid", 1.2, 512),
+}
+
+
+@pytest.mark.parametrize("reference", sorted(REFERENCE))
+def test_fidelity_against_original_simulator(reference, shared):
+    checkpoint, name, mode, alpha, n = REFERENCE[reference]
+    data = np.load(shared("reference", f"{reference}_rollouts.npz"))
+    system = make_system(name, mode, angle_alpha_factor=alpha)
+    model, params = load_deepreach_model(shared("deepreach_checkpoints", f"{checkpoint}.pth"), system)
+    assert float(data["dt"]) == 0.0025 and float(data["t"]) == 1.0
+    out = rollout(model, params, data["states"][:n], RolloutSettings(chunk_size=256))
+    ref_costs, ref_values = data["costs"][:n], data["values"][:n]
+    assert np.all(np.abs(out["values"] - ref_values) <= 1e-5)
+    assert np.mean(np.abs(out["costs"] - ref_costs) <= 1e-4) >= 0.99
+    assert np.mean(out["unsafe"] == np.asarray(system.violation(ref_costs))) >= 0.999
+
+
+def _numpy_rollout(model, params, x0, dt, steps):
+    """Independent loop: explicit Euler with jax.grad for the policy, numpy for the rest."""
+    system = model.system
+    grad = jax.jit(jax.grad(model.value, argnums=2))
+    x = np.asarray(system.wrap(jnp.asarray(x0)), np.float32)
+    ls, gs = [float(system.target(x))], [float(system.avoid_set(x))] if system.mode == "reach_avoid" else []
+    for k in range(steps):
+        t = np.float32(model.system.t_max - k * dt)
+        p = grad(params, t, x)
+        u, d = system.optimal_control(x, p), system.optimal_disturbance(x, p)
+        x = np.asarray(system.wrap(x + np.float32(dt) * system.dynamics(x, u, d)), np.float32)
+        ls.append(float(system.target(x)))
+        if system.mode == "reach_avoid":
+            gs.append(float(system.avoid_set(x)))
+    if system.mode == "reach_avoid":
+        worst = np.maximum.accumulate(-np.asarray(gs))
+        return np.min(np.maximum(ls, worst))
+    return np.min(ls)
+
+
+@pytest.mark.parametrize("name,mode", [("air3d", "avoid"), ("rocket_landing", "reach"),
+                                       ("rocket_landing_nogo", "reach_avoid"),
+                                       ("dubins3d", "reach")])
+def test_cost_functional_matches_independent_loop(name, mode):
+    system = make_system(name, mode, t_max=0.1)
+    model = ValueModel(system, hidden_features=16, num_hidden_layers=1)
+    params = model.init(jax.random.PRNGKey(0))
+    states = system.sample_test_box(jax.random.PRNGKey(1), 4)
+    dt, steps = 0.01, 10
+    out = rollout(model, params, states, RolloutSettings(dt=dt, chunk_size=4))
+    expected = [_numpy_rollout(model, params, x, dt, steps) for x in np.asarray(states)]
+    np.testing.assert_allclose(out["costs"], expected, rtol=1e-4, atol=1e-5)
+    assert np.array_equal(out["unsafe"], np.asarray(system.violation(np.asarray(expected))))
+
+
+def test_reach_avoid_cost_counts_no_go_before_target():
+    """A cost is positive if the trajectory hit the wall, even if it lands afterwards."""
+    from reachjax.rollout import _running_cost_init, _running_cost_update
+
+    system = make_system("rocket_landing_nogo")
+
+    def cost_of(points):
+        path = [jnp.array(p + [0.0] * 4) for p in points]
+        cost, worst = _running_cost_init(system, path[0])
+        for x in path[1:]:
+            cost, worst = _running_cost_update(system, cost, worst, x)
+        return float(cost)
+
+    start, wall, pad = [-40.0, 50.0], [-25.0, 50.0], [0.0, 15.0]
+    # l(start) = 30/150; in the wall g = -5; on the pad l = -5/10
+    assert cost_of([start, pad]) == pytest.approx(-0.5)
+    assert cost_of([start, wall, pad]) == pytest.approx(0.2)  # min(0.2, max(0.2, 5), max(-0.5, 5))
+    assert bool(system.violation(cost_of([start, wall, pad])))
+    assert not bool(system.violation(cost_of([start, pad])))
+
+
+def test_chunk_size_does_not_change_results():
+    system = make_system("dubins3d", "avoid", t_max=0.05)
+    model = ValueModel(system, hidden_features=16, num_hidden_layers=1)
+    params = model.init(jax.random.PRNGKey(2))
+    states = np.asarray(system.sample_test_box(jax.random.PRNGKey(3), 23))
+    a = rollout(model, params, states, RolloutSettings(dt=0.01, chunk_size=5))
+    b = rollout(model, params, states, RolloutSettings(dt=0.01, chunk_size=64))
+    # different batch shapes may round matmuls differently (float32 ulps), nothing more
+    np.testing.assert_allclose(a["values"], b["values"], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(a["costs"], b["costs"], rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(a["unsafe"], b["unsafe"])
+    # the same chunk shape gives bitwise the same numbers wherever a state sits in the queue
+    c = rollout(model, params, states[::-1], RolloutSettings(dt=0.01, chunk_size=5))
+    np.testing.assert_array_equal(c["costs"][::-1][:20], a["costs"][:20])
+
+
+def test_equal_new_system_does_not_recompile():
+    def run():
+        system = make_system("dubins3d", "reach", velocity=0.6, t_max=0.05)
+        model = ValueModel(system, hidden_features=8, num_hidden_layers=1)
+        params = model.init(jax.random.PRNGKey(0))
+        states = np.zeros((3, 3), np.float32) + 0.5
+        return rollout(model, params, states, RolloutSettings(dt=0.01, chunk_size=4))
+
+    run()
+    size = rollout_mod._rollout_chunk._cache_size()
+    run()
+    assert rollout_mod._rollout_chunk._cache_size() == size
+
+
+def test_bad_rollout_inputs():
+    system = make_system("dubins3d")
+    model = ValueModel(system, hidden_features=8, num_hidden_layers=1)
+    params = model.init(jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match=r"shape \(n, 3\).*\(5, 4\)"):
+        rollout(model, params, np.zeros((5, 4)))
+    with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
+        rollout(model, params, np.zeros(3))
+    bad = np.zeros((4, 3))
+    bad[2, 1] = np.nan
+    with pytest.raises(ValueError, match=r"NaN or inf in 1 rows \(first: \[2\]\)"):
+        rollout(model, params, bad)
+    bad[2, 1] = np.inf
+    with pytest.raises(ValueError, match="NaN or inf"):
+        rollout(model, params, bad)
+    with pytest.raises(ValueError, match="does not divide the horizon"):
+        rollout(model, params, np.zeros((2, 3)), RolloutSettings(dt=0.003))
+    with pytest.raises(ValueError, match="does not divide the horizon"):
+        RolloutSettings(dt=0.3, horizon=1.0)
+    for dt in (0.0, -0.01, float("nan")):
+        with pytest.raises(ValueError, match="dt must be a positive number"):
+            RolloutSettings(dt=dt)
+
+
+def test_cli_rollout_roundtrip_and_errors(tmp_path, shared, capsys):
+    ref = np.load(shared("reference", "dubins3d_expert_avoid_rollouts.npz"))
+    np.savez(tmp_path / "in.npz", states=ref["states"][:8])
+    ckpt = str(shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth"))
+    base = ["rollout", "--system", "dubins3d", "--mode", "avoid", "--angle-alpha-factor", "1.2",
+            "--checkpoint", ckpt, "--no-progress", "--chunk-size", "8"]
+    args = base + ["--states", str(tmp_path / "in.npz"), "--out", str(tmp_path / "out.npz")]
+    assert cli_main(args) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    out = np.load(tmp_path / "out.npz")
+    assert set(out.files) == {"states", "values", "costs", "unsafe"}
+    assert out["unsafe"].dtype == bool and summary["n"] == 8
+    np.testing.assert_allclose(out["values"], ref["values"][:8], atol=1e-5)
+    # wrong dimension: multivehicle states into dubins3d
+    np.savez(tmp_path / "bad.npz", states=np.zeros((4, 9)))
+    assert cli_main(base + ["--states", str(tmp_path / "bad.npz"), "--out",
+                            str(tmp_path / "o.npz")]) == 2
+    assert "shape (n, 3)" in capsys.readouterr().err
+    # a checkpoint whose layer shapes do not fit the system
+    mv = str(shared("deepreach_checkpoints", "multivehicle_avoid.pth"))
+    bad_ckpt = [a if a != ckpt else mv for a in args]
+    assert cli_main(bad_ckpt) == 2
+    assert "expects 10 inputs" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli_main(args + ["--dt", "-1"])
