@@ -12,6 +12,52 @@ import jax.numpy as jnp
 OMEGA_0 = 30.0
 
 
+# Cody-Waite split of pi/2 for float32 range reduction (exact products with |q| < 2**12).
+_PIO2_HI = 1.5703125
+_PIO2_MID = 4.837512969970703125e-4
+_PIO2_LO = 7.54978995489188216e-8
+
+
+def sincos(x):
+    """``(sin x, cos x)`` in float32 from one range reduction and two short polynomials.
+
+    Vectorises under XLA (``jnp.sin``/``jnp.cos`` lower to scalar libm calls on CPU and
+    cost about 13x more). Max error about 1e-7 for ``|x| < 6000`` (checked in tests).
+    """
+    dtype = x.dtype
+    c = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    q = jnp.round(x * c(2 / jnp.pi))
+    r = ((x - q * c(_PIO2_HI)) - q * c(_PIO2_MID)) - q * c(_PIO2_LO)
+    r2 = r * r
+    sin_r = r + r * r2 * (c(-1.6666654611e-1) + r2 * (c(8.3321608736e-3) + r2 * c(-1.9515295891e-4)))
+    cos_r = c(1) - c(0.5) * r2 + r2 * r2 * (
+        c(4.166664568298827e-2) + r2 * (c(-1.388731625493765e-3) + r2 * c(2.443315711809948e-5)))
+    quadrant = q.astype(jnp.int32) & 3
+    odd = (quadrant & 1) == 1
+    sin_x = jnp.where(odd, cos_r, sin_r)
+    cos_x = jnp.where(odd, sin_r, cos_r)
+    sin_x = jnp.where(quadrant >= 2, -sin_x, sin_x)
+    cos_x = jnp.where((quadrant == 1) | (quadrant == 2), -cos_x, cos_x)
+    return sin_x, cos_x
+
+
+def fast_sin(x):
+    """``sin x`` via ``sincos`` (see there), with the matching derivative ``cos x``."""
+    return _fast_sin(x)
+
+
+@jax.custom_jvp
+def _fast_sin(x):
+    return sincos(x)[0]
+
+
+@_fast_sin.defjvp
+def _fast_sin_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    s, c = sincos(x)
+    return s, c * dx
+
+
 def _uniform(limit_fn):
     def init(key, shape, dtype=jnp.float32):
         limit = limit_fn(shape[0])  # flax kernels are (fan_in, fan_out)
@@ -61,8 +107,39 @@ class Siren(nn.Module):
                 name=f"dense_{i}",
             )(z)
             if not last:
-                z = jnp.sin(OMEGA_0 * z)
+                z = fast_sin(OMEGA_0 * z)
         return z
+
+
+def siren_value_and_input_grad(params, inputs, precision=jax.lax.Precision.HIGHEST):
+    """SIREN output and its gradient with respect to the inputs, sharing one pass.
+
+    The forward pass keeps ``30 cos(30 z)`` of every sine layer (from the same range
+    reduction as the sine); the backward pass is one matrix-vector product per
+    layer. Written for one input; ``vmap`` turns the products into matmuls.
+
+    Args:
+        params: SIREN parameter tree (``{"params": {"dense_i": ...}}``).
+        inputs: ``(in_features,)``.
+    Returns:
+        ``(output (), input_grad (in_features,))``.
+    """
+    layers = params["params"]
+    num_layers = len(layers)
+    a, slopes = inputs, []
+    for i in range(num_layers - 1):
+        layer = layers[f"dense_{i}"]
+        z = jnp.dot(a, layer["kernel"], precision=precision) + layer["bias"]
+        a, cos_z = sincos(OMEGA_0 * z)
+        slopes.append(OMEGA_0 * cos_z)
+    last = layers[f"dense_{num_layers - 1}"]
+    out = jnp.dot(a, last["kernel"][:, 0], precision=precision) + last["bias"][0]
+    g = last["kernel"][:, 0] * slopes[-1]
+    for i in range(num_layers - 2, -1, -1):
+        g = jnp.dot(layers[f"dense_{i}"]["kernel"], g, precision=precision)
+        if i > 0:
+            g = g * slopes[i - 1]
+    return out, g
 
 
 def siren_shape(params) -> tuple[int, int, int]:

@@ -14,7 +14,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from reachjax.networks import Siren
+from reachjax.networks import Siren, siren_value_and_input_grad
 from reachjax.systems.base import System, register_static_pytree
 
 BOUNDARIES = ("soft", "exact")
@@ -61,14 +61,22 @@ class ValueModel:
             parts.append(jnp.zeros((s.extra_inputs,), x.dtype))
         return jnp.concatenate(parts)
 
+    def output_scale(self, t):
+        """``dV/do``: the factor from raw network output to real units at time-to-go ``t``."""
+        s = self.system
+        scale = s.value_var / s.value_normto
+        return t * scale if self.boundary == "exact" else scale
+
+    def value_offset(self, x):
+        """The part of ``V`` that does not pass through the network."""
+        s = self.system
+        if self.boundary == "exact" or s.diff_model:
+            return s.boundary_value(x)
+        return jnp.asarray(s.value_mean, x.dtype)
+
     def value_from_output(self, t, x, output):
         """Real-units value from the raw network output ``output`` (scalar)."""
-        s = self.system
-        scaled = output * (s.value_var / s.value_normto)
-        if self.boundary == "exact":
-            return s.boundary_value(x) + t * scaled
-        offset = s.boundary_value(x) if s.diff_model else s.value_mean
-        return scaled + offset
+        return output * self.output_scale(t) + self.value_offset(x)
 
     def value(self, params, t, x):
         """``V(t, x)``, scalar, real units."""
@@ -76,8 +84,17 @@ class ValueModel:
         return self.value_from_output(t, x, output)
 
     def value_and_grad(self, params, t, x):
-        """``(V, grad_x V)`` at one ``(t, x)``; the gradient has shape ``(state_dim,)``."""
-        return jax.value_and_grad(self.value, argnums=2)(params, t, x)
+        """``(V, grad_x V)`` at one ``(t, x)``; the gradient has shape ``(state_dim,)``.
+
+        One shared forward/backward pass through the SIREN (see
+        ``siren_value_and_input_grad``); equal to ``jax.value_and_grad(self.value)``.
+        """
+        s = self.system
+        output, input_grad = siren_value_and_input_grad(params, self.network_input(t, x))
+        scale = self.output_scale(t)
+        offset, offset_grad = jax.value_and_grad(self.value_offset)(x)
+        state_grad = input_grad[1:1 + s.state_dim] / jnp.asarray(s.state_var, x.dtype)
+        return output * scale + offset, state_grad * scale + offset_grad
 
     def policy(self, params, t, x):
         """Optimal control and disturbance ``(u*, d*)`` from ``grad_x V`` at ``(t, x)``."""
