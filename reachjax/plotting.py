@@ -1,0 +1,171 @@
+"""Figures of the paper (SPEC 8) from computed data; matplotlib is imported only here.
+
+Each function takes plain arrays/dicts (what ``results.json`` holds), writes one PNG
+atomically and returns its path. Colours follow the paper: baseline grey,
+outlier-adjusted blue.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+BASELINE_COLOR = "0.45"
+ADJUSTED_COLOR = "tab:blue"
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        fig.get_figure().clf()
+        _pyplot().close(fig)
+    return path
+
+
+def plot_sweep(sweep, path, *, epsilon_target=None, baseline=None, title=""):
+    """Fig. 1: ``k`` and ``epsilon`` against safe volume for one ``N``.
+
+    Args:
+        sweep: dict of equal-length lists ``volume``, ``k``, ``epsilon``.
+        baseline: optional dict with ``volume`` and ``epsilon`` of the iterative method.
+    """
+    plt = _pyplot()
+    fig, ax_k = plt.subplots(figsize=(6, 4))
+    vol, k, eps = (np.asarray(sweep[key], float) for key in ("volume", "k", "epsilon"))
+    ax_k.plot(vol, k, color=BASELINE_COLOR, label="violations k")
+    ax_k.set_xlabel("safe volume (fraction of the test box)")
+    ax_k.set_ylabel("violations k")
+    ax_e = ax_k.twinx()
+    ax_e.semilogy(vol, eps, color=ADJUSTED_COLOR, label="epsilon (per level)")
+    ax_e.set_ylabel("epsilon (bound on unsafe fraction)")
+    handles = ax_k.get_lines() + ax_e.get_lines()
+    if epsilon_target is not None:
+        handles.append(ax_e.axhline(epsilon_target, color="k", ls=":", label="target epsilon"))
+    if baseline is not None and baseline.get("epsilon") is not None:
+        handles.append(ax_e.scatter([baseline["volume"]], [baseline["epsilon"]], marker="*", s=140,
+                                    color="tab:red", zorder=5, label="iterative baseline"))
+    ax_k.legend(handles, [h.get_label() for h in handles], loc="upper left", fontsize=8)
+    ax_k.set_title(title or "Level sweep: violations and epsilon against volume")
+    return _save(fig, path)
+
+
+def plot_sample_sizes(curves, best, path, *, epsilon_target):
+    """Fig. 2: epsilon against volume for several ``N``; best volume at the target against ``N``.
+
+    Args:
+        curves: ``{N: {"volume": [...], "epsilon": [...]}}``.
+        best: dict of lists ``n`` and ``volume`` (largest volume with epsilon <= target).
+    """
+    plt = _pyplot()
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    cmap = plt.get_cmap("viridis")
+    for i, (n, c) in enumerate(sorted(curves.items(), key=lambda kv: int(kv[0]))):
+        ax1.semilogy(c["volume"], c["epsilon"], color=cmap(i / max(1, len(curves) - 1)),
+                     label=f"N = {int(n):,}")
+    ax1.axhline(epsilon_target, color="k", ls=":", label="target epsilon")
+    ax1.set_xlabel("safe volume (fraction of the test box)")
+    ax1.set_ylabel("epsilon")
+    ax1.legend(fontsize=8)
+    ax2.semilogx(best["n"], best["volume"], "o-", color=ADJUSTED_COLOR,
+                 label=f"largest volume with epsilon <= {epsilon_target:g}")
+    ax2.set_xlabel("number of rollouts N")
+    ax2.set_ylabel("safe volume")
+    ax2.legend(fontsize=8)
+    fig.suptitle("Effect of the sample size")
+    return _save(fig, path)
+
+
+def plot_beta_density(n, k, beta, path):
+    """Fig. 3: density of the safe fraction ``Beta(n - k, k + 1)`` with the beta-quantile shaded."""
+    from scipy import stats
+
+    from reachjax.certificates import scenario_epsilon
+
+    plt = _pyplot()
+    a, b = n - k, k + 1
+    dist = stats.beta(a, b)
+    lo_q, hi_q = dist.ppf(1e-6), dist.isf(1e-9)
+    quantile = 1.0 - float(scenario_epsilon(k, n, beta))
+    lo = min(lo_q, quantile - 0.2 * (hi_q - lo_q))
+    x = np.linspace(lo, hi_q, 800)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(x, dist.pdf(x), color=ADJUSTED_COLOR, label=f"Beta({a:,}, {b:,})")
+    mask = x <= quantile
+    ax.fill_between(x[mask], dist.pdf(x[mask]), color=BASELINE_COLOR, alpha=0.5,
+                    label=f"mass beta = {beta:g} below {quantile:.6f}")
+    ax.axvline(quantile, color="k", ls=":")
+    ax.set_xlabel("safe fraction of the candidate set")
+    ax.set_ylabel("density")
+    ax.legend(fontsize=8)
+    ax.set_title(f"Conformal distribution of the safe fraction (N = {n:,}, k = {k:,})")
+    return _save(fig, path)
+
+
+def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path, *, levels,
+                   labels=("x", "y"), title="", target_values=None):
+    """Figs. 4-6: the certified safe set boundary in one 2D slice, baseline against adjusted.
+
+    Args:
+        x_grid, y_grid: 1D axes of the slice.
+        baseline_values, adjusted_values: ``(len(y), len(x))`` values on the slice
+            (``adjusted_values`` may be ``None``).
+        levels: ``(baseline_level, adjusted_level)`` contour levels of the certified sets.
+        target_values: optional ``l`` on the slice; its zero contour is drawn dashed.
+    """
+    plt = _pyplot()
+    from matplotlib.lines import Line2D
+
+    fig, ax = plt.subplots(figsize=(5, 5))
+    handles = []
+    ax.contourf(x_grid, y_grid, baseline_values, levels=[levels[0], np.inf],
+                colors=[BASELINE_COLOR], alpha=0.25)
+    ax.contour(x_grid, y_grid, baseline_values, levels=[levels[0]], colors=[BASELINE_COLOR])
+    handles.append(Line2D([], [], color=BASELINE_COLOR, label=f"baseline (level {levels[0]:.3g})"))
+    if adjusted_values is not None:
+        ax.contour(x_grid, y_grid, adjusted_values, levels=[levels[1]], colors=[ADJUSTED_COLOR])
+        handles.append(Line2D([], [], color=ADJUSTED_COLOR,
+                              label=f"outlier-adjusted (level {levels[1]:.3g})"))
+    if target_values is not None:
+        ax.contour(x_grid, y_grid, target_values, levels=[0.0], colors="k", linestyles="--")
+        handles.append(Line2D([], [], color="k", ls="--", label="target boundary l = 0"))
+    ax.set_xlabel(labels[0])
+    ax.set_ylabel(labels[1])
+    ax.set_aspect("auto")
+    ax.legend(handles=handles, fontsize=8, loc="lower right")
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def plot_volume_bars(volumes, path, *, title=""):
+    """Certified safe volumes as bars: ``{"baseline": v0, "outlier-adjusted": v1, ...}``."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(4, 4))
+    names = list(volumes)
+    colors = [ADJUSTED_COLOR if "adjust" in n else BASELINE_COLOR for n in names]
+    bars = ax.bar(names, [volumes[n] for n in names], color=colors)
+    for bar, name in zip(bars, names):
+        ax.annotate(f"{volumes[name]:.3f}", (bar.get_x() + bar.get_width() / 2, bar.get_height()),
+                    ha="center", va="bottom", fontsize=9)
+    ax.set_ylabel("certified safe volume")
+    ax.set_title(title or "Certified safe volume")
+    return _save(fig, path)
