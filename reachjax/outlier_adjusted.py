@@ -1,0 +1,189 @@
+"""Outlier-adjusted verification (SPEC 7): retrain ``V(., T)`` on rollout cost labels.
+
+The labelled data are uniform test-box states with the rollout cost ``J`` under the
+current policy. The value at ``t = T`` is refit with a weighted MSE that barely
+penalises conservative errors (``w = 1e-3`` when ``V < J`` for avoid, ``V > J`` for
+reach), so the few states whose learned value is badly optimistic ("outliers")
+dominate. Checkpoints are selected on a validation proxy for recoverable volume.
+The rollouts that certify the new set still use the ORIGINAL policy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from reachjax.io import atomic_save_npz, atomic_write_json
+from reachjax.rollout import RolloutSettings, rollout
+from reachjax.value import ValueModel, batched_values
+
+
+@dataclasses.dataclass(frozen=True)
+class RetrainSettings:
+    """Settings of the weighted-MSE refit.
+
+    Attributes:
+        num_labels: labelled states in total (train + validation).
+        validation_fraction: share of them held out for checkpoint selection.
+        conservative_weight: ``w`` on conservative errors (SPEC 7: 1e-3).
+        lr: Adam learning rate.
+        num_steps: Adam steps; ``batch_size`` labels per step.
+        eval_every: steps between validation evaluations (and candidate checkpoints).
+        seed: labels and minibatch order derive from it.
+    """
+
+    num_labels: int = 20_000
+    validation_fraction: float = 0.2
+    conservative_weight: float = 1e-3
+    lr: float = 2e-5
+    num_steps: int = 2_000
+    batch_size: int = 4_096
+    eval_every: int = 100
+    seed: int = 0
+
+    def __post_init__(self):
+        if not (isinstance(self.num_labels, int) and self.num_labels >= 10):
+            raise ValueError(f"num_labels must be an integer >= 10; got {self.num_labels!r}")
+        if not 0 < self.validation_fraction < 1:
+            raise ValueError(f"validation_fraction must be in (0, 1); got {self.validation_fraction}")
+        if not 0 < self.conservative_weight <= 1:
+            raise ValueError(f"conservative_weight must be in (0, 1]; got {self.conservative_weight}")
+        for name in ("num_steps", "batch_size", "eval_every"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value > 0):
+                raise ValueError(f"{name} must be a positive integer; got {value!r}")
+
+
+def cost_labels(model: ValueModel, params, settings: RetrainSettings, path,
+                rollout_settings: RolloutSettings = RolloutSettings(), *, progress=False) -> dict:
+    """Uniform states and their rollout costs, cached in ``path`` (npz) across reruns.
+
+    Returns dict with ``train_states, train_costs, val_states, val_costs``. A cached
+    file made with other settings is refused rather than silently reused.
+    """
+    path = Path(path)
+    meta = {"num_labels": settings.num_labels, "validation_fraction": settings.validation_fraction,
+            "seed": settings.seed, "dt": rollout_settings.dt, "horizon": rollout_settings.horizon,
+            "system": model.system.name, "mode": model.system.mode}
+    if path.exists():
+        with np.load(path, allow_pickle=False) as data:
+            stored = json.loads(str(data["meta"]))
+            if stored != meta:
+                raise ValueError(f"{path} holds labels made with {stored}, not {meta}; "
+                                 "remove it or use another output directory")
+            return {k: data[k] for k in data.files if k != "meta"}
+    key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 7)
+    states = np.asarray(model.system.sample_test_box(key, settings.num_labels))
+    costs = rollout(model, params, states, rollout_settings, progress=progress)["costs"]
+    n_val = max(1, int(round(settings.validation_fraction * settings.num_labels)))
+    data = {"train_states": states[n_val:], "train_costs": costs[n_val:],
+            "val_states": states[:n_val], "val_costs": costs[:n_val]}
+    atomic_save_npz(path, meta=np.asarray(json.dumps(meta)), **data)
+    return data
+
+
+def error_weights(values, costs, mode: str, conservative_weight: float):
+    """``w_i``: ``conservative_weight`` where ``V`` errs on the safe side, else 1."""
+    conservative = values < costs if mode == "avoid" else values > costs
+    return jnp.where(conservative, conservative_weight, 1.0)
+
+
+def weighted_mse(model: ValueModel, params, states, costs, conservative_weight: float):
+    """``(1/n) sum_i w_i (V(x_i, T) - J(x_i))^2`` (SPEC 7)."""
+    values = batched_values(model, params, model.system.t_max, states)
+    w = jax.lax.stop_gradient(error_weights(values, costs, model.system.mode, conservative_weight))
+    return jnp.mean(w * jnp.square(values - costs))
+
+
+def validation_score(values, costs, mode: str) -> float:
+    """Score to MINIMISE: avoid ``max {V : J <= 0}``; reach ``-min {V : J >= 0}``.
+
+    It is the level beyond which no empirically unsafe validation state lies, a
+    proxy for the recoverable volume. ``-inf`` when no validation state is unsafe.
+    """
+    values, costs = np.asarray(values), np.asarray(costs)
+    if mode == "avoid":
+        unsafe = costs <= 0
+        return float(values[unsafe].max()) if unsafe.any() else -np.inf
+    unsafe = costs >= 0
+    return float(-values[unsafe].min()) if unsafe.any() else -np.inf
+
+
+def make_retrain_step(model: ValueModel, optimizer, conservative_weight: float):
+    """Jitted ``(params, opt_state, states, costs) -> (params, opt_state, loss)``."""
+
+    @jax.jit
+    def step(params, opt_state, states, costs):
+        loss, grads = jax.value_and_grad(
+            lambda p: weighted_mse(model, p, states, costs, conservative_weight))(params)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss
+
+    return step
+
+
+def retrain(model: ValueModel, params, labels: dict, settings: RetrainSettings, out_dir,
+            *, progress=False):
+    """Refit ``V(., T)`` from ``params``; returns ``(best_params, history)``.
+
+    Resumable: orbax checkpoints of the optimiser state and of the best parameters
+    so far are written every ``eval_every`` steps under ``out_dir``; rerunning the
+    same call continues from the last one and ends with the same parameters.
+    """
+    from reachjax.checkpoints import CheckpointStore
+
+    optimizer = optax.adam(settings.lr)
+    step_fn = make_retrain_step(model, optimizer, settings.conservative_weight)
+    t_max = model.system.t_max
+    val_x, val_j = jnp.asarray(labels["val_states"]), np.asarray(labels["val_costs"])
+    train_x, train_j = jnp.asarray(labels["train_states"]), jnp.asarray(labels["train_costs"])
+    values_fn = jax.jit(lambda p, x: batched_values(model, p, t_max, x))
+    n_train = train_x.shape[0]
+    batch = min(settings.batch_size, n_train)
+
+    def score(p):
+        return validation_score(values_fn(p, val_x), val_j, model.system.mode)
+
+    state = {"params": params, "opt_state": optimizer.init(params), "best_params": params,
+             "best_score": jnp.asarray(score(params), jnp.float32), "step": jnp.asarray(0)}
+    ckpt = CheckpointStore(Path(out_dir) / "checkpoints", max_to_keep=2)
+    if ckpt.latest_step() is not None:
+        state = ckpt.restore(ckpt.latest_step(), state)
+    history = _read_history(Path(out_dir) / "history.json", int(state["step"]))
+    base_key = jax.random.PRNGKey(settings.seed + 1)
+    steps = range(int(state["step"]), settings.num_steps)
+    if progress:
+        from tqdm.auto import tqdm
+
+        steps = tqdm(steps, initial=int(state["step"]), total=settings.num_steps, desc="retrain")
+    p, opt_state = state["params"], state["opt_state"]
+    best_params, best = state["best_params"], float(state["best_score"])
+    for i in steps:
+        idx = jax.random.choice(jax.random.fold_in(base_key, i), n_train, (batch,), replace=False)
+        p, opt_state, loss = step_fn(p, opt_state, train_x[idx], train_j[idx])
+        if not np.isfinite(float(loss)):
+            raise FloatingPointError(f"retraining loss is {float(loss)} at step {i}; "
+                                     f"the last good checkpoint in {out_dir} is kept")
+        if (i + 1) % settings.eval_every == 0 or i + 1 == settings.num_steps:
+            s = score(p)
+            history.append({"step": i + 1, "loss": float(loss), "validation_score": s})
+            if s < best:
+                best, best_params = s, p
+            ckpt.save(i + 1, {"params": p, "opt_state": opt_state, "best_params": best_params,
+                              "best_score": jnp.asarray(best, jnp.float32), "step": jnp.asarray(i + 1)})
+            ckpt.wait()  # the history below must never run ahead of the checkpoint
+            atomic_write_json(Path(out_dir) / "history.json", history)
+    ckpt.close()
+    return best_params, history
+
+
+def _read_history(path: Path, step: int) -> list:
+    if not path.exists():
+        return []
+    return [row for row in json.loads(path.read_text()) if row["step"] <= step]

@@ -1,0 +1,82 @@
+"""Outlier-adjusted retraining: weights, validation proxy, label caching, resumable refit."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from reachjax import outlier_adjusted as oa
+from reachjax.rollout import RolloutSettings
+from reachjax.systems import make_system
+from reachjax.value import ValueModel
+
+
+def test_error_weights_mirror_for_reach():
+    v = jnp.array([0.0, 1.0, 2.0])
+    j = jnp.array([1.0, 1.0, 1.0])
+    # avoid: V < J is conservative (claims less safety than the rollout shows)
+    np.testing.assert_allclose(oa.error_weights(v, j, "avoid", 1e-3), [1e-3, 1.0, 1.0])
+    np.testing.assert_allclose(oa.error_weights(v, j, "reach", 1e-3), [1.0, 1.0, 1e-3])
+
+
+def test_weighted_mse_by_hand():
+    system = make_system("dubins3d", "avoid")
+    model = ValueModel(system, hidden_features=8, num_hidden_layers=1)
+    params = model.init(jax.random.PRNGKey(0))
+    x = system.sample_test_box(jax.random.PRNGKey(1), 6)
+    v = jax.vmap(model.value, in_axes=(None, None, 0))(params, 1.0, x)
+    j = v + jnp.array([0.1, -0.2, 0.3, -0.4, 0.0, 0.5])
+    w = np.where(np.asarray(v) < np.asarray(j), 1e-3, 1.0)
+    expected = np.mean(w * (np.asarray(v) - np.asarray(j)) ** 2)
+    np.testing.assert_allclose(oa.weighted_mse(model, params, x, j, 1e-3), expected, rtol=1e-5)
+
+
+def test_validation_score():
+    values = np.array([0.5, 0.2, -0.1, 0.9])
+    costs = np.array([-1.0, 0.3, -0.5, 0.2])
+    assert oa.validation_score(values, costs, "avoid") == 0.5  # max V over J <= 0
+    assert oa.validation_score(values, costs, "reach") == pytest.approx(-0.2)  # -min V over J >= 0
+    assert oa.validation_score(values, np.ones(4), "avoid") == -np.inf
+
+
+def test_settings_errors():
+    with pytest.raises(ValueError, match="conservative_weight"):
+        oa.RetrainSettings(conservative_weight=0.0)
+    with pytest.raises(ValueError, match="num_steps"):
+        oa.RetrainSettings(num_steps=0)
+
+
+def _setup(tmp_path):
+    system = make_system("dubins3d", "avoid", t_max=0.05)
+    model = ValueModel(system, hidden_features=16, num_hidden_layers=1)
+    params = model.init(jax.random.PRNGKey(0))
+    settings = oa.RetrainSettings(num_labels=120, num_steps=20, batch_size=32, eval_every=5, lr=1e-3)
+    labels = oa.cost_labels(model, params, settings, tmp_path / "labels.npz", RolloutSettings(dt=0.01))
+    return model, params, settings, labels
+
+
+def test_labels_cached_and_refused_when_settings_differ(tmp_path):
+    model, params, settings, labels = _setup(tmp_path)
+    assert labels["train_states"].shape == (96, 3) and labels["val_costs"].shape == (24,)
+    again = oa.cost_labels(model, None, settings, tmp_path / "labels.npz", RolloutSettings(dt=0.01))
+    np.testing.assert_array_equal(again["train_costs"], labels["train_costs"])  # no recompute
+    with pytest.raises(ValueError, match="holds labels made with"):
+        oa.cost_labels(model, params, oa.RetrainSettings(num_labels=130), tmp_path / "labels.npz",
+                       RolloutSettings(dt=0.01))
+
+
+def test_retrain_improves_score_and_resumes_identically(tmp_path):
+    model, params, settings, labels = _setup(tmp_path)
+    full, history = oa.retrain(model, params, labels, settings, tmp_path / "a")
+    assert [h["step"] for h in history] == [5, 10, 15, 20]
+    start = oa.validation_score(
+        jax.vmap(model.value, in_axes=(None, None, 0))(params, model.system.t_max, labels["val_states"]),
+        labels["val_costs"], "avoid")
+    assert min(h["validation_score"] for h in history) <= start
+    # interrupted after 10 steps, then rerun with the same call: same result
+    half = oa.RetrainSettings(**{**settings.__dict__, "num_steps": 10})
+    oa.retrain(model, params, labels, half, tmp_path / "b")
+    resumed, history_b = oa.retrain(model, params, labels, settings, tmp_path / "b")
+    assert history_b == history
+    for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(resumed)):
+        np.testing.assert_array_equal(a, b)
