@@ -1,7 +1,7 @@
 """Grid ground truth of reachable tubes with ``hj_reachability``, and metrics of learned tubes against it.
 
-The solver is StanfordASL's ``hj_reachability`` (an optional dependency, imported only
-here and only when a grid is solved). Our systems already give ``H(x, p)`` with the
+The solver is StanfordASL's ``hj_reachability`` (the optional ``groundtruth`` extra; only
+this module imports it, and without it everything but the solver still works). Our systems already give ``H(x, p)`` with the
 optimal control and disturbance folded in; ``SystemDynamics`` hands that Hamiltonian to
 the solver unchanged.
 
@@ -33,8 +33,6 @@ import functools
 import itertools
 import json
 import math
-import os
-import tempfile
 import time as _time
 from pathlib import Path
 
@@ -42,17 +40,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.systems import System, make_system, system_from_dict, system_to_dict
+from reachjax.systems import System, system_from_dict, system_to_dict
 from reachjax.value import ValueModel, batched_values
 
-__all__ = ["GroundTruth", "SystemDynamics", "add_compare_arguments", "add_ground_truth_arguments",
-           "brt_metrics", "cell_weights", "compare", "grid_states", "load_ground_truth",
-           "run_compare_command", "run_ground_truth_command", "save_ground_truth",
-           "solve_ground_truth", "solve_tube"]
+__all__ = ["GroundTruth", "SystemDynamics", "add_compare_arguments", "add_compare_parser",
+           "add_ground_truth_arguments", "add_ground_truth_parser", "brt_metrics", "cell_weights", "compare",
+           "grid_states", "learned_values_on_grid", "load_ground_truth", "load_model_for",
+           "run_compare_command", "run_ground_truth_command", "save_ground_truth", "solve_ground_truth",
+           "solve_tube"]
 
 ACCURACIES = ("low", "medium", "high", "very_high")
 #: Grids beyond this many points are refused (a 101^3 grid has 1.03e6).
 MAX_GRID_POINTS = 50_000_000
+#: Dense grids are for low-dimensional systems (dubins3d, air3d); 6D and 9D are out of reach.
+MAX_GRID_DIM = 4
 
 
 try:  # optional dependency: the rest of reachjax works without it
@@ -72,6 +73,9 @@ def _hj():
 # ---- lattice --------------------------------------------------------------------------------
 
 def _resolution_tuple(system: System, resolution) -> tuple[int, ...]:
+    if system.state_dim > MAX_GRID_DIM:
+        raise ValueError(f"{system.name} has {system.state_dim} state dimensions; grid ground truth is for "
+                         f"at most {MAX_GRID_DIM} (dubins3d, air3d)")
     if isinstance(resolution, (int, np.integer)) and not isinstance(resolution, bool):
         shape = (int(resolution),) * system.state_dim
     else:
@@ -142,7 +146,7 @@ class SystemDynamics(_DynamicsBase):
         disturbance_mode = "min" if control_mode == "max" else "max"
         super().__init__(control_mode, disturbance_mode,
                          hj.sets.Box(controls.min(0), controls.max(0)),
-                         hj.sets.Box(disturbances.min(0, initial=0.0), disturbances.max(0, initial=0.0)))
+                         hj.sets.Box(disturbances.min(0), disturbances.max(0)))
 
     def __eq__(self, other):
         return (type(other) is type(self) and other.system == self.system
@@ -164,7 +168,10 @@ class SystemDynamics(_DynamicsBase):
     def hamiltonian(self, state, time, value, grad_value):
         # hj's H is ours: V_s + H = 0 in real time s = -(time-to-go); see the module docstring.
         del time, value
-        return self.system.hamiltonian(state, grad_value)
+        s = self.system
+        if s.name == "dubins3d":
+            s = dataclasses.replace(s, mode="reach" if s.mode == "avoid" else "avoid")
+        return s.hamiltonian(state, grad_value)
 
     def partial_max_magnitudes(self, state, time, value, grad_value_box):
         """``max |f_i(x, u, d)|`` over the bound samples: a bound on ``|dH/dp_i|``."""
@@ -251,10 +258,6 @@ class GroundTruth:
         return tuple(self.values.shape)
 
     @property
-    def resolution(self) -> tuple[int, ...]:
-        return self.shape
-
-    @property
     def weights(self) -> np.ndarray:
         """Volume weights of the grid points (``cell_weights``)."""
         return cell_weights(self.system, self.shape)
@@ -275,24 +278,15 @@ def solve_ground_truth(system: System, resolution, *, accuracy: str = "very_high
 
 def save_ground_truth(gt: GroundTruth, path) -> Path:
     """Write ``states``, ``values``, ``system`` (JSON) and ``resolution`` to an npz, atomically."""
+    from reachjax.io import atomic_save_npz
+
     path = Path(path)
     if path.suffix != ".npz":
         raise ValueError(f"ground-truth file must end in .npz; got {path}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, states=np.asarray(gt.states), values=np.asarray(gt.values),
-                     system=np.asarray(json.dumps(system_to_dict(gt.system), sort_keys=True)),
-                     resolution=np.asarray(gt.shape, dtype=np.int64),
-                     accuracy=np.asarray(gt.accuracy), solve_seconds=np.asarray(gt.solve_seconds))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_save_npz(path, states=np.asarray(gt.states), values=np.asarray(gt.values),
+                           system=np.asarray(json.dumps(system_to_dict(gt.system), sort_keys=True)),
+                           resolution=np.asarray(gt.shape, dtype=np.int64),
+                           accuracy=np.asarray(gt.accuracy), solve_seconds=np.asarray(gt.solve_seconds))
 
 
 def load_ground_truth(path) -> GroundTruth:
@@ -379,11 +373,17 @@ def brt_metrics(learned_values, gt_values, mode: str, *, weights=None) -> dict:
     }
 
 
+#: System fields that only change the network's input normalisation, not the tube.
+_NORMALISATION_FIELDS = ("angle_alpha_factor",)
+
+
 def _check_compatible(model_system: System, gt_system: System):
-    for attr in ("name", "mode", "t_max"):
-        if getattr(model_system, attr) != getattr(gt_system, attr):
-            raise ValueError(f"model system {attr}={getattr(model_system, attr)!r} differs from the ground "
-                             f"truth's {getattr(gt_system, attr)!r}")
+    """The model must describe the solved problem (any normalisation is fine)."""
+    strip = lambda s: {k: v for k, v in system_to_dict(s).items() if k not in _NORMALISATION_FIELDS}
+    ours, theirs = strip(model_system), strip(gt_system)
+    if ours != theirs:
+        diff = {k: (ours.get(k), theirs.get(k)) for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k)}
+        raise ValueError(f"model system differs from the ground truth's (model, grid): {diff}")
 
 
 def learned_values_on_grid(model: ValueModel, params, gt: GroundTruth, *, chunk_size: int = 65536) -> np.ndarray:
@@ -415,42 +415,35 @@ def compare(model: ValueModel, params, gt: GroundTruth, *, chunk_size: int = 655
 # ---- command line ------------------------------------------------------------------------------
 
 def _parse_resolution(text: str):
-    parts = [p for p in text.replace("x", ",").split(",") if p.strip()]
     try:
-        values = [int(p) for p in parts]
+        values = [int(p) for p in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"resolution must be an int or comma-separated ints; got {text!r}")
-    if not values:
-        raise argparse.ArgumentTypeError("empty resolution")
+        raise argparse.ArgumentTypeError(f"resolution must be an int or comma-separated ints; got {text!r}") from None
     return values[0] if len(values) == 1 else tuple(values)
 
 
 def add_ground_truth_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Options of ``python -m reachjax ground-truth``."""
-    parser.add_argument("--system", required=True, help="registry name, e.g. dubins3d or air3d")
-    parser.add_argument("--mode", default=None, help="avoid or reach (default: the system's)")
-    parser.add_argument("--angle-alpha-factor", type=float, default=None,
-                        help="network angle normalisation recorded with the system (does not change the grid)")
-    parser.add_argument("--t-max", type=float, default=None, help="horizon T (default: the system's)")
-    parser.add_argument("--resolution", type=_parse_resolution, required=True,
-                        help="points per dimension: an int, or one per dimension as 51,51,41")
-    parser.add_argument("--accuracy", choices=ACCURACIES, default="very_high")
-    parser.add_argument("--out", required=True, help="output .npz file")
+    from reachjax.cli import add_system_arguments
+
+    add_system_arguments(parser, checkpoint=False)
+    parser.add_argument("--t-max", type=float, default=None, metavar="T",
+                        help="horizon T in seconds (default: the system's t_max)")
+    parser.add_argument("--resolution", type=_parse_resolution, required=True, metavar="R",
+                        help="grid points per dimension: an int, or one per dimension as 51,51,41")
+    parser.add_argument("--accuracy", choices=ACCURACIES, default="very_high",
+                        help="hj_reachability solver preset (default very_high: WENO5 + TVD-RK3)")
+    parser.add_argument("--out", required=True, metavar="FILE.npz", help="output npz")
     return parser
-
-
-def _system_from_args(args) -> System:
-    params = {}
-    if getattr(args, "angle_alpha_factor", None) is not None:
-        params["angle_alpha_factor"] = args.angle_alpha_factor
-    if getattr(args, "t_max", None) is not None:
-        params["t_max"] = args.t_max
-    return make_system(args.system, args.mode, **params)
 
 
 def run_ground_truth_command(args) -> dict:
     """Solve, save ``args.out`` and print a JSON summary (also returned)."""
-    system = _system_from_args(args)
+    from reachjax.cli import system_from_args
+
+    system = system_from_args(args)
+    if args.t_max is not None:
+        system = dataclasses.replace(system, t_max=args.t_max)
     gt = solve_ground_truth(system, args.resolution, accuracy=args.accuracy)
     path = save_ground_truth(gt, args.out)
     summary = {"out": str(path), "system": system_to_dict(system), "resolution": list(gt.shape),
@@ -460,44 +453,40 @@ def run_ground_truth_command(args) -> dict:
     return summary
 
 
+def add_ground_truth_parser(sub):
+    """The ``ground-truth`` subcommand (for ``reachjax.cli``)."""
+    p = sub.add_parser("ground-truth", help="grid BRT of a low-dimensional system (hj_reachability)",
+                       description="Solve the tube at T = t_max on a grid over the test box and save an npz "
+                                   "(states, values, system, resolution).")
+    add_ground_truth_arguments(p)
+    p.set_defaults(run=run_ground_truth_command)
+    return p
+
+
 def add_compare_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Options of ``python -m reachjax compare``."""
-    parser.add_argument("--checkpoint", required=True, help="DeepReach .pth file or a reachjax run directory")
-    parser.add_argument("--ground-truth", required=True, help="npz written by 'ground-truth'")
-    parser.add_argument("--angle-alpha-factor", type=float, default=None,
-                        help="angle normalisation of a .pth network (e.g. 1.0 for the 'poor' Dubins model); "
-                             "default: the ground-truth system's")
-    parser.add_argument("--chunk-size", type=int, default=65536)
+    parser.add_argument("--checkpoint", required=True, metavar="PATH",
+                        help="DeepReach .pth file or a reachjax training run directory")
+    parser.add_argument("--ground-truth", required=True, metavar="FILE.npz", help="npz written by 'ground-truth'")
+    parser.add_argument("--angle-alpha-factor", type=float, default=None, metavar="A",
+                        help="angle normalisation of a .pth network (1.0 for the 'poor' Dubins model); "
+                             "default: the one recorded in the ground-truth file")
+    parser.add_argument("--chunk-size", type=int, default=65536, help="states per compiled batch")
     return parser
 
 
-def _load_pth_model(path, system: System):
-    """Fallback loader: DeepReach ``.pth`` -> ``(ValueModel, params)`` with the given system."""
-    from reachjax.deepreach_io import load_deepreach_params
-    from reachjax.networks import siren_shape
-
-    params = load_deepreach_params(path, in_features=system.input_dim)
-    _, hidden, layers = siren_shape(params)
-    return ValueModel(system, hidden_features=hidden, num_hidden_layers=layers), params
-
-
 def load_model_for(path, system: System):
-    """``(ValueModel, params)`` of a checkpoint, interpreted with ``system`` for ``.pth`` files.
-
-    Uses ``reachjax.training.load_value_model`` when available, else reads ``.pth`` only.
-    """
+    """``(ValueModel, params)`` of a DeepReach ``.pth`` (read with ``system``) or a training run directory."""
     path = Path(path)
-    is_pth = path.is_file() and path.suffix == ".pth"
-    try:
-        from reachjax.training import load_value_model
-    except ImportError:
-        load_value_model = None
-    if load_value_model is not None:
-        return load_value_model(path, system=system) if is_pth else load_value_model(path)
-    if not is_pth:
-        raise ValueError(f"{path}: only DeepReach .pth files can be read here "
-                         "(reachjax.training.load_value_model is not available)")
-    return _load_pth_model(path, system)
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    if path.is_file():
+        from reachjax.deepreach_io import load_deepreach_model
+
+        return load_deepreach_model(path, system)
+    from reachjax.training import load_value_model
+
+    return load_value_model(path)
 
 
 def _json_ready(obj):
@@ -524,3 +513,13 @@ def run_compare_command(args) -> dict:
                        "system": system_to_dict(model.system), **metrics})
     print(json.dumps(out, indent=2))
     return out
+
+
+def add_compare_parser(sub):
+    """The ``compare`` subcommand (for ``reachjax.cli``)."""
+    p = sub.add_parser("compare", help="IoU / false-safe metrics of a learned tube against a grid ground truth",
+                       description="Evaluate the checkpoint at t = T on the ground-truth grid and print JSON "
+                                   "metrics; the system comes from the ground-truth file.")
+    add_compare_arguments(p)
+    p.set_defaults(run=run_compare_command)
+    return p

@@ -33,16 +33,25 @@ def atomic_save_npz(path, **arrays) -> Path:
 
 
 def atomic_write_json(path, data) -> Path:
-    """Write ``data`` as indented JSON to ``path`` atomically."""
-    text = json.dumps(data, indent=2, default=_json_default) + "\n"
+    """Write ``data`` as indented, strict JSON to ``path`` atomically (NaN/inf -> null)."""
+    text = json.dumps(to_json(data), indent=2, allow_nan=False) + "\n"
     return _atomic_write(path, lambda f: f.write(text.encode()))
 
 
-def _json_default(obj):
-    if isinstance(obj, np.generic):
-        return obj.item()
+def to_json(obj):
+    """Plain-JSON copy of ``obj``: numpy to Python, tuples to lists, NaN and inf to None."""
+    if isinstance(obj, dict):
+        return {str(k): to_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_json(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return obj.tolist()
+        return to_json(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
     raise TypeError(f"cannot serialise {type(obj).__name__} to JSON")
 
 

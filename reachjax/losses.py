@@ -35,13 +35,13 @@ from reachjax.systems.base import System
 from reachjax.value import ValueModel
 
 __all__ = [
-    "DERIVATIVE_MODES", "Derivatives", "as_value_fn", "boundary_loss", "fast_sin", "fast_sincos",
-    "hjb_residual", "pde_loss", "pointwise_residual", "siren_output", "update_boundary_weight",
-    "value_and_derivatives",
+    "DERIVATIVE_MODES", "Derivatives", "as_value_fn", "batch_derivatives", "boundary_loss", "fast_sin",
+    "fast_sincos", "hjb_residual", "pde_loss", "pde_residuals", "pointwise_residual", "siren_and_input_grad",
+    "siren_output", "update_boundary_weight", "value_and_derivatives",
 ]
 
 #: How ``value_and_derivatives`` differentiates with respect to ``(t, x)``.
-DERIVATIVE_MODES = ("reverse", "forward")
+DERIVATIVE_MODES = ("auto", "fused", "reverse", "forward")
 
 ValueLike = Callable | tuple  # value_fn(t, x) -> V, or (ValueModel, params)
 
@@ -128,11 +128,15 @@ def as_value_fn(value: ValueLike) -> Callable:
 
 
 class Derivatives(NamedTuple):
-    """``V``, ``dV/dt`` (time-to-go) and ``grad_x V`` (state_dim,) at one ``(t, x)``."""
+    """``V``, ``dV/dt`` (time-to-go) and ``grad_x V`` at one ``(t, x)`` (or batched: a leading axis)."""
 
     value: Any
     dvdt: Any
     dvdx: Any
+
+
+def _is_model_pair(value) -> bool:
+    return isinstance(value, tuple) and len(value) == 2 and isinstance(value[0], ValueModel)
 
 
 def value_and_derivatives(value: ValueLike, t, x, *, mode: str = "reverse") -> Derivatives:
@@ -142,8 +146,8 @@ def value_and_derivatives(value: ValueLike, t, x, *, mode: str = "reverse") -> D
         value: ``value_fn(t, x)`` or ``(ValueModel, params)``.
         t: scalar time-to-go.
         x: ``(state_dim,)`` state.
-        mode: ``"reverse"`` (one backward pass, the default and fastest) or
-            ``"forward"`` (``1 + state_dim`` tangents pushed together by a ``vmap``ped ``jvp``).
+        mode: ``"reverse"`` (one backward pass) or ``"forward"`` (``1 + state_dim``
+            tangents pushed together by a ``vmap``ped ``jvp``).
     """
     fn = as_value_fn(value)
     t = jnp.asarray(t, x.dtype)
@@ -158,7 +162,123 @@ def value_and_derivatives(value: ValueLike, t, x, *, mode: str = "reverse") -> D
 
         v, jac = jax.vmap(push, out_axes=(None, 0))(jnp.eye(tx.shape[0], dtype=x.dtype))
         return Derivatives(v, jac[0], jac[1:])
-    raise ValueError(f"mode must be one of {DERIVATIVE_MODES}; got {mode!r}")
+    raise ValueError(f"mode must be 'reverse' or 'forward' for one point; got {mode!r}")
+
+
+def batch_derivatives(value: ValueLike, t, x, *, mode: str = "auto") -> Derivatives:
+    """``value_and_derivatives`` over a batch: ``t`` (n,), ``x`` (n, state_dim).
+
+    ``mode="fused"`` (what ``"auto"`` picks for a ``(ValueModel, params)`` pair) runs the
+    SIREN once over the batch with ``siren_and_input_grad``, whose hand-written backward
+    pass for the parameters does 6 matrix products per hidden layer and few elementwise
+    passes; ``"reverse"`` / ``"forward"`` ``vmap`` the autodiff of ``value_and_derivatives``
+    (``"auto"`` picks ``"reverse"`` for a callable).
+    """
+    if mode == "auto":
+        mode = "fused" if _is_model_pair(value) else "reverse"
+    if mode != "fused":
+        return jax.vmap(lambda ti, xi: value_and_derivatives(value, ti, xi, mode=mode))(t, x)
+    if not _is_model_pair(value):
+        raise ValueError("mode='fused' needs a (ValueModel, params) pair, not a callable")
+    model, params = value
+    t = jnp.asarray(t, x.dtype)
+    inputs = jax.vmap(model.network_input)(t, x)
+    out, grad_in = siren_and_input_grad(params, inputs)
+
+    def to_real_units(ti, xi, oi, gi):
+        # chain rule through the (linear) network input and value_from_output
+        jt, jx = jax.jacfwd(model.network_input, argnums=(0, 1))(ti, xi)
+        v, (ft, fx, fo) = jax.value_and_grad(model.value_from_output, argnums=(0, 1, 2))(ti, xi, oi)
+        return Derivatives(v, ft + fo * (gi @ jt), fx + fo * (gi @ jx))
+
+    return jax.vmap(to_real_units)(t, x, out, grad_in)
+
+
+# ---------------------------------------------------------------------------- fused SIREN
+
+
+def _dot(a, b):
+    return jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST)
+
+
+def _layers(params):
+    layers = params["params"]
+    return [(layers[f"dense_{i}"]["kernel"], layers[f"dense_{i}"]["bias"]) for i in range(len(layers))]
+
+
+def _siren_forward(params, inputs):
+    """Forward pass and input gradient, with what the backward pass needs."""
+    layers = _layers(params)
+    hs, cs, z = [inputs], [], inputs
+    for w, b in layers[:-1]:
+        s, c = fast_sincos(OMEGA_0 * (_dot(z, w) + b))
+        hs.append(s)
+        cs.append(c)
+        z = s
+    w_out, b_out = layers[-1]
+    out = _dot(z, w_out)[:, 0] + b_out[0]
+    # input gradient: delta_i = d out / d h_i, u_i = d out / d z_i
+    delta = jnp.broadcast_to(w_out[:, 0], z.shape)
+    deltas, us = [], []
+    for i in range(len(layers) - 2, -1, -1):
+        u = delta * (OMEGA_0 * cs[i])
+        deltas.append(delta)
+        us.append(u)
+        delta = _dot(u, layers[i][0].T)
+    return out, delta, (hs, cs, deltas[::-1], us[::-1])
+
+
+@jax.custom_vjp
+def siren_and_input_grad(params, inputs):
+    """Raw SIREN output ``o`` (n,) and ``d o / d inputs`` (n, in_features) for a batch of inputs.
+
+    Same network as ``networks.Siren`` (with ``fast_sin``). Differentiable once in reverse
+    mode with respect to ``params`` and ``inputs`` (a hand-written backward pass).
+    """
+    out, grad_in, _ = _siren_forward(params, inputs)
+    return out, grad_in
+
+
+def _siren_fwd(params, inputs):
+    out, grad_in, saved = _siren_forward(params, inputs)
+    return (out, grad_in), (params, saved)
+
+
+def _siren_bwd(res, cotangents):
+    params, (hs, cs, deltas, us) = res
+    out_bar, grad_in_bar = cotangents
+    layers = _layers(params)
+    n_sine = len(layers) - 1
+    w_bar = [None] * len(layers)
+    b_bar = [None] * len(layers)
+    # adjoint of the input-gradient chain, bottom up: grad_in = u_0 W_0^T, delta_i = u_{i+1} W_{i+1}^T
+    u_bar = _dot(grad_in_bar, layers[0][0])
+    w_bar[0] = _dot(grad_in_bar.T, us[0])
+    z_bar_cos = []
+    for i in range(n_sine):
+        s, c = hs[i + 1], cs[i]
+        delta_bar = u_bar * (OMEGA_0 * c)
+        z_bar_cos.append(u_bar * deltas[i] * (-OMEGA_0 ** 2 * s))
+        if i + 1 < n_sine:
+            u_bar = _dot(delta_bar, layers[i + 1][0])
+            w_bar[i + 1] = _dot(delta_bar.T, us[i + 1])
+        else:
+            top_bar = jnp.sum(delta_bar, axis=0)  # delta_top = W_out[:, 0] for every point
+    # adjoint of the forward chain, top down
+    w_out = layers[-1][0]
+    w_bar[-1] = (_dot(hs[-1].T, out_bar) + top_bar)[:, None]
+    b_bar[-1] = jnp.sum(out_bar)[None]
+    h_bar = out_bar[:, None] * w_out[:, 0][None, :]
+    for i in range(n_sine - 1, -1, -1):
+        z_bar = OMEGA_0 * cs[i] * h_bar + z_bar_cos[i]
+        w_bar[i] = w_bar[i] + _dot(hs[i].T, z_bar)
+        b_bar[i] = jnp.sum(z_bar, axis=0)
+        h_bar = _dot(z_bar, layers[i][0].T)  # at i == 0: the cotangent of the inputs
+    grads = {"params": {f"dense_{i}": {"kernel": w_bar[i], "bias": b_bar[i]} for i in range(len(layers))}}
+    return grads, h_bar
+
+
+siren_and_input_grad.defvjp(_siren_fwd, _siren_bwd)
 
 
 # ---------------------------------------------------------------------------- residuals
@@ -180,10 +300,15 @@ def pointwise_residual(system: System, value: ValueLike, t, x, *, mode: str = "r
     return hjb_residual(system, value_and_derivatives(value, t, x, mode=mode), x)
 
 
-def pde_loss(system: System, value: ValueLike, t, x, *, mode: str = "reverse"):
-    """``L_pde = sum_i |r(t_i, x_i)|`` over a batch: ``t`` (n,), ``x`` (n, state_dim)."""
-    r = jax.vmap(lambda ti, xi: pointwise_residual(system, value, ti, xi, mode=mode))(t, x)
-    return jnp.sum(jnp.abs(r))
+def pde_residuals(system: System, value: ValueLike, t, x, *, mode: str = "auto"):
+    """``(n,)`` residuals ``r(t_i, x_i)`` of a batch: ``t`` (n,), ``x`` (n, state_dim)."""
+    d = batch_derivatives(value, t, x, mode=mode)
+    return jax.vmap(lambda di, xi: hjb_residual(system, di, xi))(d, x)
+
+
+def pde_loss(system: System, value: ValueLike, t, x, *, mode: str = "auto"):
+    """``L_pde = sum_i |r(t_i, x_i)|`` over a batch (see ``batch_derivatives`` for ``mode``)."""
+    return jnp.sum(jnp.abs(pde_residuals(system, value, t, x, mode=mode)))
 
 
 def boundary_loss(system: System, value: ValueLike, t, x):

@@ -52,11 +52,11 @@ def plot_sweep(sweep, path, *, epsilon_target=None, baseline=None, title=""):
     plt = _pyplot()
     fig, ax_k = plt.subplots(figsize=(6, 4))
     vol, k, eps = (np.asarray(sweep[key], float) for key in ("volume", "k", "epsilon"))
-    ax_k.plot(vol, k, color=BASELINE_COLOR, label="violations k")
+    ax_k.plot(vol, k, ".-", color=BASELINE_COLOR, label="violations k")
     ax_k.set_xlabel("safe volume (fraction of the test box)")
     ax_k.set_ylabel("violations k")
     ax_e = ax_k.twinx()
-    ax_e.semilogy(vol, eps, color=ADJUSTED_COLOR, label="epsilon (per level)")
+    ax_e.semilogy(vol, eps, ".-", color=ADJUSTED_COLOR, label="epsilon (per level)")
     ax_e.set_ylabel("epsilon (bound on unsafe fraction)")
     handles = ax_k.get_lines() + ax_e.get_lines()
     if epsilon_target is not None:
@@ -80,7 +80,7 @@ def plot_sample_sizes(curves, best, path, *, epsilon_target):
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
     cmap = plt.get_cmap("viridis")
     for i, (n, c) in enumerate(sorted(curves.items(), key=lambda kv: int(kv[0]))):
-        ax1.semilogy(c["volume"], c["epsilon"], color=cmap(i / max(1, len(curves) - 1)),
+        ax1.semilogy(c["volume"], c["epsilon"], ".-", color=cmap(i / max(1, len(curves) - 1)),
                      label=f"N = {int(n):,}")
     ax1.axhline(epsilon_target, color="k", ls=":", label="target epsilon")
     ax1.set_xlabel("safe volume (fraction of the test box)")

@@ -1,0 +1,466 @@
+"""Scenario and conformal certificates (SPEC 5), float64, numpy/scipy only (no JAX).
+
+``k`` violations among ``n`` i.i.d. samples of a set ``S``. With confidence ``1 - beta``
+the unsafe fraction of ``S`` is at most ``eps(k, n, beta)``, the root in ``e`` of
+
+    Q(e) = P(Bin(n, e) <= k) = sum_{i<=k} C(n,i) e^i (1-e)^(n-i) = beta          (Theorem 1)
+
+(one-sided Clopper-Pearson upper limit). The safe fraction of ``S`` is
+``Beta(n - k, k + 1)`` and ``Q(e) = I_{1-e}(n - k, k + 1)``, so the ``beta``-quantile of
+that law is ``1 - eps`` (Theorem 2, Lemma 1).
+
+Numerics. ``Q`` is never formed as ``1 - betainc`` and ``1 - beta`` is never formed.
+``Q`` is evaluated as ``betaincc(k+1, n-k, e)`` (Boost, accurate to ~1e-13 in
+``log Q``), by an exact log-space sum (~1e-14) for ``k <= 40, n >= 1e5`` (where Boost's
+complement drifts like ``2e-20 n``, to ~5e-11 at ``n = 1e10``), and as ``betainc(n-k, k+1, w)`` with
+``w = 1 - e`` only when ``w < 1e-4`` (``betainc`` with a large first argument is wrong by up
+to 1e-3 in ``log Q`` in the far tail). The root is found by safeguarded Newton in
+``logit(e)`` started from ``scipy.special.betainccinv`` (which is itself off by up to 4e-4
+relative, e.g. at ``(k, n, beta) = (10, 1000, 1e-300)``), then moved ulp by ulp to the
+smallest float64 ``e`` with computed ``log Q(e) <= log(beta) - 1e-13 max(1, |log beta|)``.
+The margin exceeds the worst evaluation error seen against mpmath (6e-15 relative in
+``log Q``), so the returned eps is conservative (true tail <= beta), and it is within
+~1e-13 relative of the exact root. Supported: ``1e-300 <= beta < 1``, counts up to ``2**53``.
+"""
+
+from __future__ import annotations
+
+import math
+from decimal import Decimal, localcontext
+from fractions import Fraction
+
+import numpy as np
+from scipy import special as sc
+from scipy import stats
+
+__all__ = [
+    "scenario_epsilon", "max_violations", "min_samples", "iterative_sample_size",
+    "safe_fraction_params", "safe_fraction_mean", "safe_fraction_pdf", "safe_fraction_cdf",
+    "safe_fraction_quantile", "conformal_epsilon", "conformal_discard_count",
+    "clopper_pearson_interval", "certificate_summary", "BETA_MIN",
+]
+
+BETA_MIN = 1e-300                     # smallest supported beta (Q stays a normal float64)
+_MAX_COUNT = 2 ** 53                  # counts are carried exactly in float64
+_SERIES_K = 40                        # k <= 40 and n >= 1e5: exact log-space binomial sum
+_SERIES_N = 1e5                       # (Boost's complement drifts ~2e-20 * n in log Q there)
+_W_SMALL = 1e-4                       # w = 1 - e below this: evaluate through w
+_MARGIN = 1e-13                       # relative safety margin on log beta (see _log_target)
+_LOGFACT = np.array([math.log(math.factorial(i)) for i in range(_SERIES_K + 1)])
+
+
+# ----------------------------------------------------------------------------- validation
+def _counts(name, value):
+    arr = np.asarray(value)
+    if arr.dtype == bool or not (np.issubdtype(arr.dtype, np.integer)
+                                  or np.issubdtype(arr.dtype, np.floating)):
+        raise ValueError(f"{name} must be integers (int or integral float); got {name}={value!r}")
+    f = arr.astype(np.float64)
+    bad = ~np.isfinite(f) | (f < 0) | (f != np.floor(f)) | (f > _MAX_COUNT)
+    if np.any(bad):
+        v = f[bad].flat[0] if f.ndim else float(f)
+        raise ValueError(f"{name} must be integers with 0 <= {name} <= 2**53 (int or integral "
+                         f"float); got {name}={v!r}")
+    return f
+
+
+def _pair(k, n):
+    kf, nf = _counts("k", k), _counts("n", n)
+    kf, nf = np.broadcast_arrays(kf, nf)
+    if np.any(kf > nf):
+        i = np.flatnonzero((kf > nf).ravel())[0]
+        raise ValueError(f"k must be integers with 0 <= k <= n; got k={kf.flat[i]:.17g} > "
+                         f"n={nf.flat[i]:.17g}")
+    return kf, nf
+
+
+def _prob(name, value, lo=0.0, lo_closed=False):
+    arr = np.asarray(value)
+    if arr.dtype == bool or not (np.issubdtype(arr.dtype, np.integer)
+                                  or np.issubdtype(arr.dtype, np.floating)):
+        raise ValueError(f"{name} must be a float in ({lo:g}, 1); got {name}={value!r}")
+    f = arr.astype(np.float64)
+    ok = (f >= lo if lo_closed else f > lo) & (f < 1)
+    if not np.all(ok):
+        v = f[~ok].flat[0] if f.ndim else float(f)
+        interval = f"[{lo:g}, 1)" if lo_closed else f"({lo:g}, 1)"
+        raise ValueError(f"{name} must be a float in {interval}; got {name}={v!r}")
+    return f
+
+
+def _beta(value):
+    return _prob("beta", value, BETA_MIN, lo_closed=True)
+
+
+def _out(x, *inputs):
+    """Python scalar when every input is a scalar, else a numpy array."""
+    if all(np.ndim(i) == 0 for i in inputs):
+        return x.item() if isinstance(x, np.ndarray) else x
+    return x
+
+
+# ------------------------------------------------------------------ log Q(e) = log P(Bin<=k)
+def _log_q(k, n, e, w, log_w):
+    """log P(Bin(n, e) <= k) for 0 <= k < n; e, w = 1 - e and log w given separately."""
+    out = np.empty(np.shape(e))
+    small = (k <= _SERIES_K) & (n >= _SERIES_N)
+    tiny_w = ~small & (w < _W_SMALL)
+    boost = ~small & ~tiny_w
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore", under="ignore"):
+        if np.any(boost):
+            out[boost] = np.log(sc.betaincc(k[boost] + 1, n[boost] - k[boost], e[boost]))
+        if np.any(tiny_w):
+            out[tiny_w] = np.log(sc.betainc(n[tiny_w] - k[tiny_w], k[tiny_w] + 1, w[tiny_w]))
+        if np.any(small):
+            ks, ns = k[small][:, None], n[small][:, None]
+            i = np.arange(int(ks.max()) + 1, dtype=np.float64)[None, :]
+            # log C(n, i) = i log n + sum_{j<i} log1p(-j/n) - log i!  (only i <= k < n used)
+            lp = np.log1p(-i[:, :-1] / ns)
+            logc = np.concatenate([np.zeros_like(ns), np.cumsum(lp, axis=1)], axis=1)
+            lne = np.log(ns * e[small][:, None])      # log(n e): one rounding, not two
+            lw = log_w[small][:, None]
+            terms = (np.where(i == 0, 0.0, i * lne) + logc - _LOGFACT[None, : i.size]
+                     + (ns - i) * lw)
+            terms = np.where(i <= ks, terms, -np.inf)
+            top = np.max(terms, axis=1, keepdims=True)
+            tot = top + np.log(np.sum(np.exp(terms - top), axis=1, keepdims=True))
+            out[small] = np.where(np.isneginf(top), -np.inf, tot)[:, 0]
+    return out
+
+
+def _log_q_at_u(k, n, u):
+    e, w = sc.expit(u), sc.expit(-u)
+    return _log_q(k, n, e, w, sc.log_expit(-u))
+
+
+def _log_q_at_e(k, n, e):
+    """Exact-argument evaluation at float64 e (w = 1 - e is exact for e >= 0.5)."""
+    w = 1.0 - e
+    with np.errstate(divide="ignore"):
+        return _log_q(k, n, e, w, np.log1p(-e))
+
+
+def _solve_logit(k, n, log_b):
+    """u ~ logit(e) with log P(Bin(n, e) <= k) = log_b to ~1e-13; 0 <= k < n (floats)."""
+    beta = np.exp(log_b)
+    with np.errstate(all="ignore"):
+        u = sc.logit(sc.betainccinv(k + 1, n - k, beta))
+        big = ~(u <= 0)                                  # e > 1/2 or nan: start from w
+        if np.any(big):
+            u[big] = -sc.logit(sc.betaincinv(n[big] - k[big], k[big] + 1, beta[big]))
+        bad = ~np.isfinite(u)
+        if np.any(bad):  # scipy's inverse gave nan: crude tail approximations
+            kb, nb, lb = k[bad], n[bad], log_b[bad]
+            lc = sc.gammaln(nb + 1) - sc.gammaln(kb + 1) - sc.gammaln(nb - kb + 1)
+            u_w = -(lb - lc) / (nb - kb)                 # Q ~ C(n,k) w^(n-k), w -> 0
+            u_e = sc.logit(np.minimum(0.5, (kb + 1 - lb + np.sqrt(-2 * (kb + 1) * lb)) / nb))
+            u[bad] = np.where((kb + 1) / (nb + 1) > 0.5, np.maximum(u_w, 0.0), u_e)
+        betaln = sc.betaln(k + 1, n - k)
+    lo = np.full(u.shape, -np.inf)   # g(lo) > 0: e too small
+    hi = np.full(u.shape, np.inf)    # g(hi) < 0: e too large
+    active = np.ones(u.shape, dtype=bool)
+    for _ in range(200):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        ui, ki, ni, lbi = u[idx], k[idx], n[idx], log_b[idx]
+        with np.errstate(all="ignore"):
+            g = _log_q_at_u(ki, ni, ui) - lbi
+            lo_i = np.where(g > 0, ui, lo[idx])
+            hi_i = np.where(g < 0, ui, hi[idx])
+            dg = -np.exp((ki + 1) * sc.log_expit(ui) + (ni - ki) * sc.log_expit(-ui)
+                         - betaln[idx] - (g + lbi))
+            step = -g / dg
+            tol = 1e-13 * np.maximum(1.0, np.abs(ui))
+            both = np.isfinite(lo_i) & np.isfinite(hi_i)
+            done = (g == 0) | (np.abs(step) <= tol) | (both & (hi_i - lo_i <= tol))
+            jump = 2.0 * np.maximum(1.0, np.abs(ui))
+            new = ui + np.clip(step, -jump, jump)
+            bad = ~done & (~np.isfinite(new) | (new <= lo_i) | (new >= hi_i))
+            new = np.where(bad & both, 0.5 * (lo_i + hi_i), new)
+            new = np.where(bad & ~both & np.isinf(hi_i), ui + jump, new)
+            new = np.where(bad & ~both & np.isinf(lo_i), ui - jump, new)
+        lo[idx], hi[idx] = lo_i, hi_i
+        u[idx] = np.where(done & ~np.isfinite(new), ui, new)
+        active[idx[done]] = False
+    if np.any(active):  # pragma: no cover - never observed
+        raise RuntimeError("scenario_epsilon: root finding did not converge")
+    return u
+
+
+def _log_target(beta):
+    """log beta less a 1e-13 relative margin: the float64 log Q is accurate to ~6e-15
+    relative (checked against mpmath), so computed log Q <= target implies Q <= beta."""
+    lb = np.log(beta)
+    return lb - _MARGIN * np.maximum(1.0, -lb)
+
+
+def _bits(x):
+    return np.asarray(x, dtype=np.float64).view(np.int64)
+
+
+def _from_bits(b):
+    return np.asarray(b, dtype=np.int64).view(np.float64)
+
+
+def _polish_eps(k, n, log_b, u):
+    """Smallest float64 e with computed Q(e) <= beta near e = expit(u): unit ulp steps from
+    the start (4 at most), then galloping and bisection on the float64 bit patterns
+    (positive floats are ordered like their bits)."""
+    one = _bits(1.0)
+    cur = np.minimum(_bits(sc.expit(u)), one)
+    ok = _log_q_at_e(k, n, _from_bits(cur)) <= log_b
+    down = ok.copy()                  # ok: step down while the float below is still ok
+    act = np.ones(cur.shape, dtype=bool)
+    for _ in range(4):
+        idx = np.flatnonzero(act)
+        if idx.size == 0:
+            break
+        cand = np.clip(cur[idx] + np.where(down[idx], -1, 1), 0, one)
+        okc = _log_q_at_e(k[idx], n[idx], _from_bits(cand)) <= log_b[idx]
+        move = np.where(down[idx], okc & (cand > 0), True)
+        cur[idx] = np.where(move, cand, cur[idx])
+        stop = np.where(down[idx], ~move, okc)
+        act[idx[stop]] = False
+    todo = np.flatnonzero(act)
+    if todo.size:
+        cur[todo] = _gallop(k[todo], n[todo], log_b[todo], cur[todo], one)
+    return _from_bits(cur)
+
+
+def _gallop(k, n, log_b, start, one):
+    ok0 = _log_q_at_e(k, n, _from_bits(start)) <= log_b
+    lo_b = np.where(ok0, start - 1, start)      # candidate with Q > beta
+    hi_b = np.where(ok0, start, start + 1)      # candidate with Q <= beta
+    step = np.ones(start.shape, dtype=np.int64)
+    for _ in range(64):  # gallop outwards until Q(lo) > beta >= Q(hi)
+        lo_b, hi_b = np.maximum(lo_b, 0), np.minimum(hi_b, one)
+        need_lo = (lo_b > 0) & ~(_log_q_at_e(k, n, _from_bits(lo_b)) > log_b)
+        need_hi = (hi_b < one) & ~(_log_q_at_e(k, n, _from_bits(hi_b)) <= log_b)
+        if not (np.any(need_lo) or np.any(need_hi)):
+            break
+        hi_b = np.where(need_lo, lo_b, hi_b)
+        lo_b = np.where(need_hi, hi_b, lo_b)
+        step = np.where(need_lo | need_hi, step * 2, step)
+        lo_b = np.where(need_lo, lo_b - step, lo_b)
+        hi_b = np.where(need_hi, hi_b + step, hi_b)
+    else:  # pragma: no cover
+        raise RuntimeError("scenario_epsilon: could not bracket the root")
+    while np.any(hi_b - lo_b > 1):
+        act = hi_b - lo_b > 1
+        mid = lo_b + (hi_b - lo_b) // 2
+        ok = np.zeros(act.shape, dtype=bool)
+        ok[act] = _log_q_at_e(k[act], n[act], _from_bits(mid[act])) <= log_b[act]
+        hi_b = np.where(act & ok, mid, hi_b)
+        lo_b = np.where(act & ~ok, mid, lo_b)
+    return hi_b
+
+
+def _tail_root(k, n, beta, want="eps"):
+    """eps (conservative float64 e) or w = 1 - eps (conservative, i.e. rounded down)."""
+    k, n, beta = np.broadcast_arrays(k, n, beta)
+    shape = k.shape
+    k, n, beta = k.ravel().astype(float), n.ravel().astype(float), beta.ravel().astype(float)
+    e = np.ones(k.shape)
+    w = np.zeros(k.shape)
+    m = k < n
+    if np.any(m):
+        log_t = _log_target(beta[m])
+        u = _solve_logit(k[m], n[m], log_t)
+        em = _polish_eps(k[m], n[m], log_t, u)
+        e[m] = em
+        if want == "w":
+            wm = 1.0 - em                      # exact for em >= 0.5; else round down:
+            wm = np.where(1.0 - wm < em, np.nextafter(wm, -1.0), wm)   # so 1 - wm >= em
+            tiny = sc.expit(-u) < _W_SMALL
+            if np.any(tiny):
+                wt = sc.expit(-u[tiny])
+                kt, nt, lb = k[m][tiny], n[m][tiny], log_t[tiny]
+                for _ in range(64):  # w down until Q(1 - w) = I_w(n-k, k+1) <= beta
+                    with np.errstate(divide="ignore"):
+                        q = np.log(sc.betainc(nt - kt, kt + 1, wt))
+                    if not np.any(q > lb):
+                        break
+                    wt = np.where(q > lb, np.nextafter(wt, -1.0), wt)
+                wm[tiny] = wt
+            w[m] = wm
+    return (e if want == "eps" else w).reshape(shape)
+
+
+# -------------------------------------------------------------------------- scenario (Thm 1)
+def scenario_epsilon(k, n, beta):
+    """Tightest eps of Theorem 1: P(Bin(n, eps) <= k) = beta; 1.0 where k == n.
+
+    k, n: counts (broadcast; ints or integral floats), beta in [1e-300, 1).
+    Returns float (scalars) or float64 array: smallest float64 eps with computed tail <= beta.
+    """
+    kf, nf = _pair(k, n)
+    b = _beta(beta)
+    return _out(_tail_root(kf, nf, b, "eps"), k, n, beta)
+
+
+def max_violations(n, epsilon, beta):
+    """Largest k with scenario_epsilon(k, n, beta) <= epsilon; -1 if even k = 0 fails."""
+    nf = _counts("n", n)
+    eps = _prob("epsilon", epsilon)
+    b = _beta(beta)
+    nf, eps, b = (x.astype(float) for x in np.broadcast_arrays(nf, eps, b))
+    lo = np.full(nf.shape, -1.0)          # eps(lo) <= epsilon  (eps(-1) := 0)
+    hi = nf.copy()                          # eps(hi) > epsilon   (eps(n) = 1)
+    while np.any(hi - lo > 1):
+        act = hi - lo > 1
+        mid = np.floor((lo + hi) / 2)
+        val = np.ones(nf.shape)
+        val[act] = _tail_root(mid[act], nf[act], b[act], "eps")
+        ok = act & (val <= eps)
+        lo = np.where(ok, mid, lo)
+        hi = np.where(act & ~ok, mid, hi)
+    res = lo.astype(np.int64)
+    return _out(res, n, epsilon, beta)
+
+
+def min_samples(epsilon, beta, k=0):
+    """Smallest n with scenario_epsilon(k, n, beta) <= epsilon (ValueError beyond 2**53)."""
+    eps = _prob("epsilon", epsilon)
+    b = _beta(beta)
+    kf = _counts("k", k)
+    eps, b, kf = (x.astype(float) for x in np.broadcast_arrays(eps, b, kf))
+    lo = kf.copy()                                  # eps(k, k) = 1 > epsilon
+    hi = np.maximum(kf + 1, np.ceil(kf / eps))      # n*eps <= k never suffices
+    for _ in range(80):                             # double until eps(k, hi) <= epsilon
+        bad = _tail_root(kf, hi, b, "eps") > eps
+        if not np.any(bad):
+            break
+        lo = np.where(bad, hi, lo)
+        hi = np.where(bad, hi * 2, hi)
+        if np.any(hi > _MAX_COUNT):
+            raise ValueError(f"min_samples: n exceeds 2**53 for epsilon={epsilon!r}, "
+                             f"beta={beta!r}, k={k!r}")
+    while np.any(hi - lo > 1):
+        act = hi - lo > 1
+        mid = np.floor((lo + hi) / 2)
+        val = np.zeros(hi.shape)
+        val[act] = _tail_root(kf[act], mid[act], b[act], "eps")
+        ok = act & (val <= eps)
+        hi = np.where(ok, mid, hi)
+        lo = np.where(act & ~ok, mid, lo)
+    return _out(hi.astype(np.int64), epsilon, beta, k)
+
+
+def iterative_sample_size(epsilon, beta):
+    """ICRA 2023 per-round N = ceil((2/eps)(ln(1/beta) + 1)); 75683 at (1e-3, 1e-16).
+
+    Evaluated exactly for the given float64 values (60-digit decimal arithmetic), so the
+    ceiling is never off by one through float rounding (the real value is never an integer
+    because ln of a rational != 1 is irrational).
+    """
+    eps = _prob("epsilon", epsilon)
+    b = _prob("beta", beta)
+    eps, b = np.broadcast_arrays(eps, b)
+    out = np.empty(eps.shape, dtype=np.int64)
+    with localcontext() as ctx:
+        ctx.prec = 60
+        for idx in np.ndindex(eps.shape):
+            e, bb = Decimal(float(eps[idx])), Decimal(float(b[idx]))
+            x = (Decimal(2) / e) * ((Decimal(1) / bb).ln() + 1)
+            out[idx] = int(x.to_integral_value(rounding="ROUND_CEILING"))
+    return _out(out, epsilon, beta)
+
+
+# ------------------------------------------------------------------------- conformal (Thm 2)
+def safe_fraction_params(k, n):
+    """(a, b) = (n - k, k + 1) of the Beta law of the safe fraction (float64 arrays/floats)."""
+    kf, nf = _pair(k, n)
+    return _out(nf - kf, k, n), _out(kf + 1, k, n)
+
+
+def safe_fraction_mean(k, n):
+    """Mean safe fraction (n - k) / (n + 1)."""
+    kf, nf = _pair(k, n)
+    return _out((nf - kf) / (nf + 1), k, n)
+
+
+def safe_fraction_pdf(x, k, n):
+    """Density of Beta(n - k, k + 1) at x in [0, 1] (requires k < n)."""
+    kf, nf = _pair(k, n)
+    if np.any(kf >= nf):
+        raise ValueError("k must be < n for the safe-fraction law (Beta(n-k, k+1) needs n-k > 0)")
+    return _out(stats.beta.pdf(np.asarray(x, dtype=np.float64), nf - kf, kf + 1), x, k, n)
+
+
+def safe_fraction_cdf(x, k, n):
+    """P(safe fraction <= x) = I_x(n-k, k+1), via the complement I_{1-x} form (Boost)."""
+    kf, nf = _pair(k, n)
+    if np.any(kf >= nf):
+        raise ValueError("k must be < n for the safe-fraction law (Beta(n-k, k+1) needs n-k > 0)")
+    x = np.asarray(x, dtype=np.float64)
+    return _out(sc.betaincc(kf + 1, nf - kf, 1.0 - x), x, k, n)
+
+
+def safe_fraction_quantile(q, k, n):
+    """q-quantile of Beta(n - k, k + 1), q in [1e-300, 1); rounded down (conservative).
+
+    Solved as the root of P(Bin(n, 1 - w) <= k) = q without forming 1 - q; for
+    q < 1e-4-sized quantiles the result keeps full relative precision.
+    """
+    kf, nf = _pair(k, n)
+    if np.any(kf >= nf):
+        raise ValueError("k must be < n for the safe-fraction law (Beta(n-k, k+1) needs n-k > 0)")
+    qq = _prob("q", q, BETA_MIN, lo_closed=True)
+    return _out(_tail_root(kf, nf, qq, "w"), q, k, n)
+
+
+def conformal_epsilon(k, n, beta):
+    """1 - (beta-quantile of the safe fraction Beta(n-k, k+1)), computed without cancellation.
+
+    Equals the (1 - beta)-quantile of the unsafe fraction Beta(k + 1, n - k), found through
+    its upper tail (complementary inverse); by Lemma 1 it equals scenario_epsilon.
+    """
+    kf, nf = _pair(k, n)
+    b = _beta(beta)
+    return _out(_tail_root(kf, nf, b, "eps"), k, n, beta)
+
+
+def conformal_discard_count(n, alpha):
+    """k = n - ceil((n + 1)(1 - alpha)): split conformal at level alpha == discarding k.
+
+    The conformal threshold (ceil((n+1)(1-alpha))-th smallest score) is the largest score
+    left after discarding the k largest. Exact rational arithmetic on the float64 alpha;
+    returns -1 where alpha < 1/(n+1) (infinite conformal threshold).
+    """
+    nf = _counts("n", n)
+    a = _prob("alpha", alpha)
+    nf, a = np.broadcast_arrays(nf, a)
+    out = np.empty(nf.shape, dtype=np.int64)
+    for idx in np.ndindex(nf.shape):
+        ni = int(nf[idx])
+        m = math.ceil((ni + 1) * (1 - Fraction(float(a[idx]))))
+        out[idx] = ni - m if m <= ni else -1
+    return _out(out, n, alpha)
+
+
+def clopper_pearson_interval(x, n, confidence=0.95):
+    """Exact two-sided (low, high) for a binomial fraction with x successes out of n."""
+    xf, nf = _pair(x, n)
+    if np.any(nf < 1):
+        raise ValueError("n must be >= 1 for a confidence interval")
+    c = _prob("confidence", confidence)
+    half = np.broadcast_to((1.0 - c) / 2.0, xf.shape)  # 1 - c is exact for c >= 0.5
+    high = _tail_root(xf, nf, half, "eps")
+    low = _tail_root(nf - xf, nf, half, "w")
+    return _out(low, x, n, confidence), _out(high, x, n, confidence)
+
+
+def certificate_summary(n, k, beta):
+    """JSON-ready dict for ``python -m reachjax certify --n N --k K --beta B``."""
+    eps = scenario_epsilon(k, n, beta)
+    if np.ndim(eps):
+        raise ValueError("certificate_summary takes scalar n, k, beta")
+    n_i, k_i = int(_counts("n", n)), int(_counts("k", k))
+    a, b = safe_fraction_params(k_i, n_i)
+    return {
+        "n": n_i, "k": k_i, "beta": float(beta), "epsilon": float(eps),
+        "safety": float(1.0 - eps), "conformal_alpha": int(a), "conformal_beta": int(b),
+        "conformal_mean": float(safe_fraction_mean(k_i, n_i)),
+        "method": "robust scenario (Theorem 1) = conformal Beta(n-k, k+1) beta-quantile (Lemma 1)",
+    }

@@ -1,0 +1,98 @@
+"""Run-directory plumbing: atomic JSON/text writes and orbax checkpoints of any state pytree.
+
+A run directory holds ``config.json`` (what was trained), ``metrics.jsonl`` (one JSON
+object a line) and ``checkpoints/<step>/`` (orbax). Writes of small files go through
+a temporary file and ``os.replace`` so a killed process never leaves half a file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import jax
+
+__all__ = ["CheckpointStore", "read_jsonl", "write_json_atomic", "write_text_atomic"]
+
+
+def write_text_atomic(path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json_atomic(path, data) -> None:
+    write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+
+def read_jsonl(path) -> list[dict]:
+    """Records of a JSON-lines file; a torn last line (killed writer) is dropped."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return records
+
+
+class CheckpointStore:
+    """Orbax ``CheckpointManager`` over one folder, saving and restoring a whole pytree per step.
+
+    Args:
+        directory: the ``checkpoints/`` folder (created on the first save).
+        max_to_keep: newest checkpoints kept; older ones are deleted.
+    """
+
+    def __init__(self, directory, *, max_to_keep: int = 3):
+        import orbax.checkpoint as ocp
+
+        self._ocp = ocp
+        self.directory = Path(directory).absolute()
+        self._manager = ocp.CheckpointManager(
+            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=False))
+
+    def steps(self) -> list[int]:
+        return sorted(self._manager.all_steps()) if self.directory.is_dir() else []
+
+    def latest_step(self) -> int | None:
+        steps = self.steps()
+        return steps[-1] if steps else None
+
+    def save(self, step: int, state) -> None:
+        """Save ``state`` as checkpoint ``step`` (asynchronously; ``wait`` to be sure it landed)."""
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self._manager.save(int(step), args=self._ocp.args.StandardSave(state), force=True)
+
+    def restore(self, step: int, like):
+        """Checkpoint ``step`` with the tree structure, shapes and dtypes of ``like``."""
+        abstract = jax.tree.map(self._ocp.utils.to_shape_dtype_struct, like)
+        return self._manager.restore(int(step), args=self._ocp.args.StandardRestore(abstract))
+
+    def wait(self) -> None:
+        self._manager.wait_until_finished()
+
+    def close(self) -> None:
+        self._manager.wait_until_finished()
+        self._manager.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

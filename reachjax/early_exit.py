@@ -1,0 +1,317 @@
+"""Early-exit rollouts for certification: stop integrating once the outcome is decided.
+
+Certificates (SPEC section 5) only need the violation flag of each rollout. The
+cost functional fixes the flag long before the horizon for many trajectories:
+
+- avoid (unsafe iff ``J = min_k l_k <= 0``): once the running minimum is ``<= 0``
+  the trajectory is unsafe whatever follows;
+- reach (unsafe iff ``J >= 0``): once the running minimum is ``< 0`` it is safe;
+- reach-avoid (``J = min_k max(l_k, G_k)``, ``G_k = max_{j<=k} -g_j``
+  nondecreasing, unsafe iff ``J >= 0``): a term ``< 0`` makes it safe; once
+  ``G_k >= 0`` every later term is ``>= 0``, so if the running minimum is still
+  ``>= 0`` it is unsafe.
+
+Compaction and refill: a fixed pool of ``num_slots`` trajectory slots (state,
+step index ``k``, running cost, running worst ``-g``) is advanced
+``block_steps`` Euler steps at a time by one compiled function of fixed shape
+(each slot queries the network at its own time-to-go ``T - k dt``). Between
+blocks the host retires decided or finished slots and refills them from the
+queue of pending initial states, so compute goes only to undecided trajectories.
+
+Every step is the same computation as ``reachjax.rollout.rollout_one`` (the same
+diffrax Euler step, wrap and cost update on a batch of the same shape), so with
+``num_slots == settings.chunk_size`` the flags, and the costs of trajectories
+that ran to the horizon, equal those of ``rollout`` (bitwise on CPU, checked in
+the tests).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from reachjax.rollout import (RolloutSettings, _running_cost_init, _running_cost_update,
+                              time_to_go_schedule, validate_states)
+from reachjax.value import ValueModel, batched_values
+
+__all__ = ["early_exit_rollout", "has_target_bound", "outcome_decided", "target_lower_bound"]
+
+
+def outcome_decided(system, cost, worst, target_bound=None):
+    """Whether the violation flag is already fixed by the running ``(cost, worst)``.
+
+    ``worst`` is the running ``max_j -g(x_j)`` (reach-avoid only; ignored otherwise).
+    ``target_bound``, if given, is a lower bound on ``l`` at every later state (see
+    ``target_lower_bound``); where it is ``> 0`` the target can no longer be
+    entered, which decides avoid problems (safe, if not already unsafe) and reach
+    and reach-avoid problems (unsafe, if not already safe).
+    """
+    if system.mode == "avoid":
+        decided = cost <= 0
+    elif system.mode == "reach":
+        decided = cost < 0
+    else:
+        decided = (cost < 0) | (worst >= 0)
+    if target_bound is not None:
+        decided = decided | (target_bound > 0)
+    return decided
+
+
+#: Relative and absolute safety margins of ``target_lower_bound`` (float32 drift of a
+#: 400-step trajectory is below 1e-4 relative; the margins are 10x that).
+_REL_MARGIN = 1e-3
+
+
+def target_lower_bound(system, x, steps_left, dt):
+    """Lower bound on ``l`` over the next ``steps_left`` Euler states from ``x``, or ``None``.
+
+    Holds for ANY admissible control (not only the learned policy), from speed bounds
+    of the Euler update, minus a margin for float32 rounding:
+    dubins3d (position moves ``v dt`` per step, ``l`` is 1-Lipschitz in it): ``l - v dt s``;
+    multivehicle (pairwise distances change by ``<= 2 v dt``): ``l - 2 v dt s``;
+    air3d (the ``u``-rotation part of the Euler step never shrinks ``norm(x, y)``,
+    the rest has norm ``<= 2 v``): ``l - 2 v dt s``;
+    rocket_landing(_nogo) (``|a_x| <= u_max``, ``|a_y| <= u_max + 9.81``, so after ``s``
+    steps ``|dp_x| <= dt (s |v_x| + u_max dt s (s - 1) / 2)``, likewise ``y``):
+    ``lam`` of the shrunk distances, mapped through ``l``'s scaling.
+    ``None`` for systems without a known bound. One state; ``vmap`` to batch.
+    """
+    s = steps_left.astype(x.dtype)
+    name = system.name
+    if name in ("dubins3d", "multivehicle", "air3d"):
+        rate = system.velocity * (1.0 if name == "dubins3d" else 2.0)
+        travel = rate * dt * s * (1 + _REL_MARGIN)
+        positions = x[:6] if name == "multivehicle" else x[:2]
+        return system.target(x) - travel - _REL_MARGIN * (1.0 + jnp.max(jnp.abs(positions)))
+    if name in ("rocket_landing", "rocket_landing_nogo"):
+        from reachjax.systems.rocket_landing import GRAVITY
+
+        acc_x, acc_y = system.thrust_max, system.thrust_max + GRAVITY
+        drift = dt * s * (1 + _REL_MARGIN)
+        quad = dt * dt * s * jnp.maximum(s - 1, 0) / 2 * (1 + _REL_MARGIN)
+        dx = drift * jnp.abs(x[3]) + quad * acc_x
+        dy = drift * jnp.abs(x[4]) + quad * acc_y
+        margin = _REL_MARGIN * (1.0 + jnp.abs(x[0]) + jnp.abs(x[1]) + dx + dy)
+        lam = jnp.maximum(jnp.abs(x[0]) - dx - system.pad_half_width,
+                          x[1] - dy - system.pad_height) - margin
+        return jnp.where(lam >= 0, lam / 150.0, lam / 10.0)
+    return None
+
+
+def has_target_bound(system) -> bool:
+    """Whether ``target_lower_bound`` knows a bound for ``system``."""
+    return system.name in ("dubins3d", "multivehicle", "air3d", "rocket_landing", "rocket_landing_nogo")
+
+
+def _euler_step(model, params, x, step, t_go, dt):
+    """One step of ``rollout_one`` for one state: diffrax Euler on the step-index clock, then wrap."""
+    term = diffrax.ODETerm(lambda _, y, t: dt * model.closed_loop_dynamics(params, t, y))
+    x_next, _, _, _, _ = diffrax.Euler().step(term, step, step + 1.0, x, t_go, None, made_jump=False)
+    return model.system.wrap(x_next)
+
+
+def _advance_slots(model, params, x, k, cost, worst, fresh, times, dt, *, block_steps,
+                   prune_unreachable=False):
+    """Advance every undecided, unfinished slot ``block_steps`` steps (one batch, any size).
+
+    ``fresh`` marks slots just refilled: their running cost starts from their state.
+    Slots with ``k >= K`` (finished or empty) or a decided outcome stay frozen.
+    Returns ``(x, k, cost, worst, done)``.
+    """
+    system = model.system
+    num_steps = times.shape[0]
+    c0, w0 = jax.vmap(functools.partial(_running_cost_init, system))(x)
+    cost = jnp.where(fresh, c0, cost)
+    worst = jnp.where(fresh, w0, worst)
+    step = jax.vmap(_euler_step, in_axes=(None, None, 0, 0, 0, None))
+    update = jax.vmap(functools.partial(_running_cost_update, system))
+
+    def decided(x, k, cost, worst):
+        bound = None
+        if prune_unreachable:
+            bound = jax.vmap(target_lower_bound, in_axes=(None, 0, 0, None))(
+                system, x, num_steps - k, dt)
+        return outcome_decided(system, cost, worst, bound)
+
+    def body(carry, _):
+        x, k, cost, worst = carry
+        running = (k < num_steps) & ~decided(x, k, cost, worst)
+        t_go = times[jnp.minimum(k, num_steps - 1)]
+        x_next = step(model, params, x, k.astype(x.dtype), t_go, dt)
+        c_next, w_next = update(cost, worst, x_next)
+        x = jnp.where(running[:, None], x_next, x)
+        cost = jnp.where(running, c_next, cost)
+        worst = jnp.where(running, w_next, worst)
+        return (x, k + running.astype(k.dtype), cost, worst), None
+
+    (x, k, cost, worst), _ = jax.lax.scan(body, (x, k, cost, worst), None, length=block_steps)
+    done = (k >= num_steps) | decided(x, k, cost, worst)
+    return x, k, cost, worst, done
+
+
+_advance = jax.jit(_advance_slots, static_argnames=("block_steps", "prune_unreachable"))
+
+
+@jax.jit
+def _wrap_states(system, states):
+    return jax.vmap(system.wrap)(states)
+
+
+@jax.jit
+def _values(model, params, t, states):
+    return batched_values(model, params, t, states)
+
+
+def early_exit_rollout(model: ValueModel, params, states, settings: RolloutSettings = RolloutSettings(),
+                       *, prune_unreachable: bool = False, block_steps: int = 8,
+                       num_slots: int | None = None, min_slots: int | None = None,
+                       values: bool = True, progress: bool = False, advance=None,
+                       slot_granule: int = 1):
+    """Violation flags of many rollouts, retiring each trajectory as soon as its flag is decided.
+
+    Args:
+        model: value model (system + architecture).
+        params: network parameters.
+        states: ``(n, state_dim)`` initial states; angles are wrapped first.
+        settings: step and horizon as for ``rollout``; ``chunk_size`` is the default slot count.
+
+    Other arguments:
+        prune_unreachable: also retire a trajectory once it provably cannot enter the
+            target in the time left, for any control (``target_lower_bound``, with a
+            float32 rounding margin): avoid trajectories are then safe, reach and
+            reach-avoid ones unsafe. Large savings on reach problems; a ValueError
+            for systems without a known bound.
+        block_steps: Euler steps between retire/refill rounds (one compiled scan).
+            Small values waste less compute on decided slots, large ones sync less.
+        num_slots: trajectories integrated together (the batch); default
+            ``settings.chunk_size``. Equal to ``chunk_size`` the numbers match ``rollout``.
+        min_slots: once the queue is empty, halve the pool whenever at most half of it
+            is live, down to ``min_slots`` (default ``num_slots``: never). Saves the
+            tail where a few slow trajectories hold a full batch; each pool size is
+            one more compilation, and a different batch shape may round matmuls
+            differently on some backends (on XLA CPU rows are bitwise independent of
+            the batch size, checked in the tests).
+        values: also return ``V(T, x0)`` (one network pass per state).
+        progress: tqdm bar over retired trajectories.
+        advance: replacement for the compiled block function (used by
+            ``reachjax.parallel`` to shard the slots over devices); called as
+            ``advance(model, params, x, k, cost, worst, fresh, times, dt, block_steps=...,
+            prune_unreachable=...)``
+            with numpy arrays of ``num_slots`` rows (fewer after shrinking).
+        slot_granule: pool sizes stay multiples of this (the device count when sharded).
+
+    Returns:
+        dict of numpy arrays, ``n`` rows each:
+        ``unsafe`` (bool, identical to ``rollout``'s);
+        ``complete`` (bool): integrated to the horizon (outcome not decided earlier);
+        ``costs``: the cost ``J`` where ``complete``, NaN otherwise;
+        ``cost_bounds``: the running cost at retirement, an upper bound on ``J``
+        (equal to ``J`` where ``complete``);
+        ``steps`` (int32): Euler steps integrated;
+        ``values`` (if ``values``): ``V(T, x0)``.
+        Also ``"state_steps"`` (int): slot-steps computed, including idle slots,
+        and ``"full_state_steps"``: ``n * K``, what ``rollout`` computes (without padding).
+    """
+    system = model.system
+    states = validate_states(states, system.state_dim)
+    if not (isinstance(block_steps, int) and block_steps > 0):
+        raise ValueError(f"block_steps must be a positive integer; got {block_steps!r}")
+    slots = settings.chunk_size if num_slots is None else num_slots
+    if not (isinstance(slots, int) and slots > 0):
+        raise ValueError(f"num_slots must be a positive integer; got {num_slots!r}")
+    min_slots = slots if min_slots is None else min_slots
+    if not (isinstance(min_slots, int) and 0 < min_slots <= slots):
+        raise ValueError(f"min_slots must be an integer in [1, num_slots={slots}]; got {min_slots!r}")
+    if slots % slot_granule or min_slots % slot_granule:
+        raise ValueError(f"num_slots ({slots}) and min_slots ({min_slots}) must be multiples of "
+                         f"{slot_granule} (one block of slots per device)")
+    if prune_unreachable and not has_target_bound(system):
+        raise ValueError(f"prune_unreachable: no speed bound on l is known for {system.name}")
+    advance = _advance if advance is None else advance
+    horizon = settings.resolve_horizon(system.t_max)
+    num_steps = settings.num_steps(horizon)
+    times = jnp.asarray(time_to_go_schedule(horizon, settings.dt, num_steps))
+    dt = np.float32(settings.dt)
+    n, d = states.shape
+    states = np.asarray(_wrap_states(system, states)) if n else states
+
+    unsafe = np.zeros((n,), bool)
+    complete = np.zeros((n,), bool)
+    bounds = np.full((n,), np.nan, np.float32)
+    steps_taken = np.zeros((n,), np.int32)
+    owner = np.full((slots,), -1, np.int64)  # queue index held by each slot, -1: empty
+    x = np.zeros((slots, d), np.float32)
+    k = np.full((slots,), num_steps, np.int32)  # empty slots count as finished (frozen)
+    cost = np.zeros((slots,), np.float32)
+    worst = np.zeros((slots,), np.float32)
+    done = np.ones((slots,), bool)
+    next_index, retired, state_steps = 0, 0, 0
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=n, desc=f"early-exit rollouts ({system.name})", unit="traj")
+    with jax.default_matmul_precision("highest"):
+        while retired < n:
+            # retire finished or decided slots
+            finished = done & (owner >= 0)
+            if finished.any():
+                idx = owner[finished]
+                unsafe[idx] = np.asarray(system.violation(cost[finished]))
+                complete[idx] = k[finished] >= num_steps
+                bounds[idx] = cost[finished]
+                steps_taken[idx] = k[finished]
+                owner[finished] = -1
+                retired += int(finished.sum())
+                if bar is not None:
+                    bar.update(int(finished.sum()))
+            # refill free slots from the queue
+            free = np.flatnonzero(owner < 0)
+            take = min(free.size, n - next_index)
+            fresh = np.zeros((slots,), bool)
+            if take:
+                slot_ids = free[:take]
+                owner[slot_ids] = np.arange(next_index, next_index + take)
+                x[slot_ids] = states[next_index:next_index + take]
+                k[slot_ids] = 0
+                fresh[slot_ids] = True
+                next_index += take
+            if retired >= n:
+                break
+            live = owner >= 0
+            half = slots // 2
+            while (next_index == n and slots % 2 == 0 and half >= min_slots
+                   and half % slot_granule == 0 and live.sum() <= half):
+                keep = np.concatenate([np.flatnonzero(live), np.flatnonzero(~live)])[:half]
+                owner, x, k, cost, worst, fresh = (a[keep] for a in (owner, x, k, cost, worst, fresh))
+                slots, live, half = half, owner >= 0, half // 2
+            out = advance(model, params, x, k, cost, worst, fresh, times, dt,
+                          block_steps=block_steps, prune_unreachable=prune_unreachable)
+            x, k, cost, worst, done = (np.array(a) for a in out)
+            state_steps += slots * block_steps
+    if bar is not None:
+        bar.close()
+    result = {"unsafe": unsafe, "complete": complete,
+              "costs": np.where(complete, bounds, np.float32(np.nan)).astype(np.float32),
+              "cost_bounds": bounds, "steps": steps_taken,
+              "state_steps": state_steps, "full_state_steps": n * num_steps}
+    if values:
+        result["values"] = _chunked_values(model, params, states, np.float32(horizon), slots)
+    return result
+
+
+def _chunked_values(model, params, states, horizon, chunk):
+    n = states.shape[0]
+    out = np.empty((n,), np.float32)
+    with jax.default_matmul_precision("highest"):
+        for start in range(0, n, chunk):
+            block = states[start:start + chunk]
+            m = block.shape[0]
+            if m < chunk:
+                block = np.concatenate([block, np.repeat(block[-1:], chunk - m, 0)])
+            out[start:start + m] = np.asarray(_values(model, params, horizon, jnp.asarray(block)))[:m]
+    return out

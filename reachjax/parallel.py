@@ -1,0 +1,394 @@
+"""Rollouts and violation counts sharded over devices and processes (``jax.sharding``).
+
+One mesh axis, ``"batch"``, over every device (``jax.devices()``: all processes'
+devices once ``jax.distributed`` is initialised). Parameters are replicated;
+states are split in per-device blocks of a FIXED size ``per_device_chunk``, so a
+call processes ``per_device_chunk * num_devices`` states and every device always
+runs the same program on a batch of the same shape. Sample ``i`` is drawn from
+``jax.random.fold_in(key, i)`` and states are assigned to blocks by their global
+index, so the samples, costs and counts do not depend on how many devices or
+processes share the work (bitwise, checked in ``tests/test_parallel.py`` with
+1, 2 and 4 simulated CPU devices and with 2 processes).
+
+Multi-process runs (``initialize_distributed`` then ``distributed_count``) are the
+same SPMD programs over a global mesh: each process creates only the shards of
+its own devices (its share of sample indices), counts are reduced with a
+``psum`` over the mesh, and per-sample arrays, when asked for, are gathered with
+``multihost_utils.process_allgather``. Only process 0 writes results.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from reachjax.early_exit import _advance_slots, _wrap_states, early_exit_rollout
+from reachjax.rollout import RolloutSettings, rollout_one, time_to_go_schedule, validate_states
+from reachjax.value import ValueModel
+
+__all__ = ["AXIS", "device_mesh", "distributed_count", "in_level_set", "initialize_distributed",
+           "sample_and_count", "sharded_early_exit_rollout", "sharded_rollout"]
+
+#: Name of the single mesh axis.
+AXIS = "batch"
+
+
+def device_mesh(devices=None) -> Mesh:
+    """1-D mesh with axis ``"batch"`` over ``devices`` (default: ``jax.devices()``, all processes)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.asarray(devices, dtype=object), (AXIS,))
+
+
+def initialize_distributed(coordinator_address: str | None = None, num_processes: int | None = None,
+                           process_id: int | None = None, **kwargs) -> None:
+    """``jax.distributed.initialize`` for CPU or accelerator clusters; call before any JAX work.
+
+    Without arguments JAX detects SLURM (``srun``), Open MPI and other cluster
+    environments; otherwise ``REACHJAX_COORDINATOR`` (``host:port``),
+    ``REACHJAX_NUM_PROCESSES`` and ``REACHJAX_PROCESS_ID`` fill missing arguments.
+    CPU processes exchange collectives over gloo (JAX's CPU default, set explicitly).
+    """
+    env = os.environ
+    coordinator_address = coordinator_address or env.get("REACHJAX_COORDINATOR")
+    if num_processes is None and "REACHJAX_NUM_PROCESSES" in env:
+        num_processes = int(env["REACHJAX_NUM_PROCESSES"])
+    if process_id is None and "REACHJAX_PROCESS_ID" in env:
+        process_id = int(env["REACHJAX_PROCESS_ID"])
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
+                               process_id=process_id, **kwargs)
+
+
+# ---- host <-> global arrays ------------------------------------------------------------
+
+def _global(host, mesh, spec):
+    """Global array of ``host`` (the same on every process); each process builds only its shards."""
+    host = np.asarray(host)
+    return jax.make_array_from_callback(host.shape, NamedSharding(mesh, spec), lambda idx: host[idx])
+
+
+def _replicate(tree, mesh):
+    return jax.tree.map(lambda a: _global(a, mesh, P()), tree)
+
+
+def _to_host(arr) -> np.ndarray:
+    """Numpy copy of a (possibly multi-process) global array, on every process."""
+    if arr.is_fully_addressable:
+        return np.asarray(arr)
+    if arr.sharding.is_fully_replicated:
+        return np.asarray(arr.addressable_data(0))
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(arr, tiled=True))
+
+
+def _check_chunk(per_device_chunk, settings):
+    chunk = settings.chunk_size if per_device_chunk is None else per_device_chunk
+    if not (isinstance(chunk, int) and chunk > 0):
+        raise ValueError(f"per_device_chunk must be a positive integer; got {per_device_chunk!r}")
+    return chunk
+
+
+def _schedule(system, settings):
+    horizon = settings.resolve_horizon(system.t_max)
+    num_steps = settings.num_steps(horizon)
+    times = time_to_go_schedule(horizon, settings.dt, num_steps)
+    return np.float32(horizon), times, np.float32(settings.dt)
+
+
+# ---- per-device programs -----------------------------------------------------------------
+
+def _device_values(model, params, states, horizon):
+    return jax.vmap(model.value, in_axes=(None, None, 0))(params, horizon, states)
+
+
+def _device_costs(model, params, states, times, dt):
+    costs, _ = jax.vmap(rollout_one, in_axes=(None, None, 0, None, None))(model, params, states, times, dt)
+    return costs
+
+
+def _device_sample(system, key, indices):
+    keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, indices)
+    return jax.vmap(lambda k: system.sample_test_box(k, 1)[0])(keys)
+
+
+def _shard(mesh, fn, in_specs, out_specs):
+    return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs)
+
+
+@functools.partial(jax.jit, static_argnames=("mesh",))
+def _sharded_values(model, params, states, horizon, *, mesh):
+    return _shard(mesh, functools.partial(_device_values, model),
+                  (P(), P(AXIS), P()), P(AXIS))(params, states, horizon)
+
+
+@functools.partial(jax.jit, static_argnames=("mesh",))
+def _sharded_costs(model, params, states, times, dt, *, mesh):
+    return _shard(mesh, functools.partial(_device_costs, model),
+                  (P(), P(AXIS), P(), P()), P(AXIS))(params, states, times, dt)
+
+
+@functools.partial(jax.jit, static_argnames=("mesh",))
+def _sharded_sample(model, params, key, indices, horizon, *, mesh):
+    """States drawn from ``fold_in(key, index)``, the same wrapped as ``rollout`` wraps its
+    input (wrapping is not bitwise idempotent), and values ``V(T, x)`` of the wrapped states."""
+    def device(params, key, indices, horizon):
+        states = _device_sample(model.system, key, indices)
+        wrapped = jax.vmap(model.system.wrap)(states)
+        return states, wrapped, _device_values(model, params, wrapped, horizon)
+
+    row = P(AXIS)
+    return _shard(mesh, device, (P(), P(), row, P()), (row, row, row))(params, key, indices, horizon)
+
+
+
+
+
+@functools.partial(jax.jit, static_argnames=("mesh",))
+def _sharded_count(model, costs, valid, *, mesh):
+    """Number of violations among the ``valid`` rows, summed over the mesh (``psum``)."""
+    def device(costs, valid):
+        local = jnp.sum(model.system.violation(costs) & valid, dtype=jnp.int32)
+        return jax.lax.psum(local, AXIS)
+
+    return _shard(mesh, device, (P(AXIS), P(AXIS)), P())(costs, valid)
+
+
+@functools.partial(jax.jit, static_argnames=("mesh", "block_steps", "prune_unreachable"))
+def _sharded_advance(model, params, x, k, cost, worst, fresh, times, dt, *, mesh, block_steps,
+                     prune_unreachable):
+    device = functools.partial(_advance_slots, model, block_steps=block_steps,
+                               prune_unreachable=prune_unreachable)
+    row = P(AXIS)
+    return _shard(mesh, device, (P(), row, row, row, row, row, P(), P()), (row,) * 5)(
+        params, x, k, cost, worst, fresh, times, dt)
+
+
+# ---- public API ------------------------------------------------------------------------
+
+def _blocks(n, size):
+    return range(0, max(n, 0), size)
+
+
+def _pad_rows(block, size):
+    m = block.shape[0]
+    if m < size:  # pad with copies of the last row: every call has the same shape
+        block = np.concatenate([block, np.repeat(block[-1:], size - m, 0)])
+    return block
+
+
+def sharded_rollout(model: ValueModel, params, states, settings: RolloutSettings = RolloutSettings(),
+                    *, per_device_chunk: int | None = None, mesh: Mesh | None = None,
+                    progress: bool = False):
+    """``rollout`` sharded over the devices of ``mesh``; the same dict of numpy arrays.
+
+    Args:
+        model, params, states, settings: as for ``reachjax.rollout.rollout``.
+
+    Other arguments:
+        per_device_chunk: states per device per call (default ``settings.chunk_size``);
+            fixed, so results are bitwise independent of the device count.
+        mesh: default ``device_mesh()`` (every device of every process). In a
+            multi-process run every process passes the same ``states``.
+        progress: tqdm bar over calls.
+
+    Returns:
+        dict of numpy arrays ``values`` (n,), ``costs`` (n,), ``unsafe`` (n,) bool.
+    """
+    system = model.system
+    states = validate_states(states, system.state_dim)
+    mesh = device_mesh() if mesh is None else mesh
+    chunk = _check_chunk(per_device_chunk, settings)
+    horizon, times, dt = _schedule(system, settings)
+    size = chunk * mesh.size
+    n = states.shape[0]
+    states = np.asarray(_wrap_states(system, states)) if n else states
+    rep_params, rep_times = _replicate(params, mesh), _global(times, mesh, P())
+    values, costs = np.empty((n,), np.float32), np.empty((n,), np.float32)
+    starts = _blocks(n, size)
+    if progress:
+        from tqdm.auto import tqdm
+        starts = tqdm(starts, total=math.ceil(n / size), desc=f"sharded rollouts ({system.name})")
+    with jax.default_matmul_precision("highest"):
+        for start in starts:
+            block = _global(_pad_rows(states[start:start + size], size), mesh, P(AXIS))
+            m = min(size, n - start)
+            v = _sharded_values(model, rep_params, block, horizon, mesh=mesh)
+            c = _sharded_costs(model, rep_params, block, rep_times, dt, mesh=mesh)
+            values[start:start + m] = _to_host(v)[:m]
+            costs[start:start + m] = _to_host(c)[:m]
+    return {"values": values, "costs": costs, "unsafe": np.asarray(system.violation(costs))}
+
+
+def sharded_early_exit_rollout(model: ValueModel, params, states,
+                               settings: RolloutSettings = RolloutSettings(), *,
+                               per_device_slots: int | None = None, mesh: Mesh | None = None,
+                               **kwargs):
+    """``early_exit_rollout`` with the slot pool split over the devices of ``mesh``.
+
+    ``per_device_slots`` (default ``settings.chunk_size``) slots per device; the other
+    keyword arguments go to ``early_exit_rollout``. Every process runs the same
+    host loop on the same (gathered) slot arrays.
+    """
+    mesh = device_mesh() if mesh is None else mesh
+    slots = _check_chunk(per_device_slots, settings) * mesh.size
+    row = P(AXIS)
+    replicated = {}
+
+    def advance(model, params, x, k, cost, worst, fresh, times, dt, *, block_steps, prune_unreachable):
+        if "params" not in replicated:
+            replicated.update(params=_replicate(params, mesh), times=_global(np.asarray(times), mesh, P()))
+        out = _sharded_advance(model, replicated["params"],
+                               *(_global(a, mesh, row) for a in (x, k, cost, worst, fresh)),
+                               replicated["times"], dt, mesh=mesh, block_steps=block_steps,
+                               prune_unreachable=prune_unreachable)
+        return tuple(_to_host(a) for a in out)
+
+    kwargs.setdefault("values", False)
+    if "min_slots" in kwargs and kwargs["min_slots"] is not None:
+        kwargs["min_slots"] *= mesh.size
+    result = early_exit_rollout(model, params, states, settings, num_slots=slots, advance=advance,
+                                slot_granule=mesh.size, **kwargs)
+    return result
+
+
+def in_level_set(system, values, delta):
+    """Membership of ``S_delta``: avoid ``V >= delta``; reach and reach-avoid ``V <= delta``."""
+    values = np.asarray(values)
+    return values >= delta if system.mode == "avoid" else values <= delta
+
+
+def sample_and_count(model: ValueModel, params, key, n: int,
+                     settings: RolloutSettings = RolloutSettings(), *,
+                     per_device_chunk: int | None = None, mesh: Mesh | None = None,
+                     delta: float | None = None, early_exit: bool = False,
+                     prune_unreachable: bool = False, start_index: int = 0,
+                     return_arrays: bool = True, max_candidates: int | None = None):
+    """Draw ``n`` states, roll them out on every device of ``mesh`` and count violations.
+
+    Sample ``i`` (global index, from ``start_index``) is the test-box draw of
+    ``jax.random.fold_in(key, i)``; with ``delta`` the candidates are filtered to
+    ``S_delta`` (``in_level_set`` of ``V(T, x)``) and the first ``n`` accepted, in
+    index order, are kept (rejection sampling). Nothing depends on the device count.
+
+    Args:
+        model, params: value model and parameters.
+        key: base PRNG key.
+        n: number of rollouts (accepted samples).
+        settings: rollout step and horizon.
+
+    Other arguments:
+        per_device_chunk: states per device per call (default ``settings.chunk_size``).
+        mesh: default ``device_mesh()``.
+        delta: level of ``S_delta``; ``None`` samples the whole test box.
+        early_exit: count with ``sharded_early_exit_rollout`` (costs are then NaN
+            where the outcome was decided early; ``k`` is unchanged).
+        prune_unreachable: see ``early_exit_rollout`` (only with ``early_exit``).
+        start_index: first sample index (to continue a stream of samples).
+        return_arrays: also gather the per-sample arrays to every process.
+        max_candidates: give up (ValueError) after this many candidates (default 1000 n + 10^5).
+
+    Returns:
+        dict: ``n``, ``k`` (violations), ``num_candidates`` (indices drawn), and, with
+        ``return_arrays``, numpy ``indices``, ``states``, ``values``, ``costs``, ``unsafe``.
+    """
+    if not (isinstance(n, (int, np.integer)) and n >= 0):
+        raise ValueError(f"n must be a non-negative integer; got {n!r}")
+    if prune_unreachable and not early_exit:
+        raise ValueError("prune_unreachable needs early_exit=True")
+    system = model.system
+    mesh = device_mesh() if mesh is None else mesh
+    chunk = _check_chunk(per_device_chunk, settings)
+    horizon, times, dt = _schedule(system, settings)
+    size = chunk * mesh.size
+    rep_params = _replicate(params, mesh)
+    if jax.dtypes.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)  # typed key -> raw threefry key data
+    rep_key = _replicate(key, mesh)
+    plain = delta is None and not early_exit
+    max_candidates = 1000 * n + 100_000 if max_candidates is None else max_candidates
+
+    def draw(start):
+        indices = np.arange(start, start + size, dtype=np.uint32)
+        return indices, _sharded_sample(model, rep_params, rep_key, _global(indices, mesh, P(AXIS)),
+                                        horizon, mesh=mesh)
+
+    names = ("indices", "states", "values", "costs")
+    k, num_candidates, accepted, parts = 0, 0, 0, []
+    with jax.default_matmul_precision("highest"):
+        if plain:
+            rep_times = _global(times, mesh, P())
+            for start in _blocks(n, size):
+                indices, (states, wrapped, values) = draw(start_index + start)
+                m = min(size, n - start)
+                costs = _sharded_costs(model, rep_params, wrapped, rep_times, dt, mesh=mesh)
+                valid = _global(np.arange(size) < m, mesh, P(AXIS))
+                k += int(_to_host(_sharded_count(model, costs, valid, mesh=mesh)))
+                num_candidates += m
+                if return_arrays:
+                    parts.append((indices[:m], _to_host(states)[:m], _to_host(values)[:m],
+                                  _to_host(costs)[:m]))
+            result = {"n": int(n), "k": k, "num_candidates": num_candidates}
+            if return_arrays:
+                arrays = _concat(parts, names, system.state_dim)
+                result.update(arrays, unsafe=np.asarray(system.violation(arrays["costs"])))
+            return result
+
+        # candidates (filtered by delta) gathered to the host, then rolled out
+        start = start_index
+        while accepted < n:
+            if num_candidates >= max_candidates:
+                raise ValueError(f"only {accepted} of {n} samples fell in S_delta (delta={delta}) "
+                                 f"after {num_candidates} candidates")
+            indices, (states, _, values) = draw(start)
+            states, values = _to_host(states), _to_host(values)
+            keep = np.ones((size,), bool) if delta is None else in_level_set(system, values, delta)
+            keep &= np.cumsum(keep) <= n - accepted
+            taken = int(keep.sum())
+            # candidates examined: the whole block, or up to the n-th acceptance
+            num_candidates += size if accepted + taken < n else int(np.flatnonzero(keep)[-1]) + 1
+            parts.append((indices[keep], states[keep], values[keep]))
+            accepted += taken
+            start += size
+    arrays = _concat(parts, names[:3], system.state_dim)
+    if early_exit:
+        out = sharded_early_exit_rollout(model, params, arrays["states"], settings,
+                                         per_device_slots=chunk, mesh=mesh,
+                                         prune_unreachable=prune_unreachable)
+    else:
+        out = sharded_rollout(model, params, arrays["states"], settings, per_device_chunk=chunk, mesh=mesh)
+    result = {"n": int(n), "k": int(out["unsafe"].sum()), "num_candidates": num_candidates}
+    if return_arrays:
+        result.update(arrays, costs=out["costs"], unsafe=out["unsafe"])
+    return result
+
+
+def _concat(parts, names, state_dim):
+    empty = {"indices": np.zeros((0,), np.uint32), "states": np.zeros((0, state_dim), np.float32),
+             "values": np.zeros((0,), np.float32), "costs": np.zeros((0,), np.float32)}
+    if not parts:
+        return {name: empty[name] for name in names}
+    return {name: np.concatenate(column) for name, column in zip(names, zip(*parts))}
+
+
+def distributed_count(model: ValueModel, params, key, n: int,
+                      settings: RolloutSettings = RolloutSettings(), *, out=None, **kwargs):
+    """``sample_and_count`` over every device of every process; process 0 writes ``out``.
+
+    Call ``initialize_distributed`` first in every process (a single process works
+    too). ``out`` (optional) is an ``.npz`` path for the per-sample arrays plus
+    ``n``, ``k``, ``num_candidates``; it is written atomically, by process 0 only.
+    Returns the ``sample_and_count`` dict on every process.
+    """
+    result = sample_and_count(model, params, key, n, settings, mesh=device_mesh(), **kwargs)
+    if out is not None and jax.process_index() == 0:
+        from reachjax.io import atomic_save_npz
+
+        atomic_save_npz(out, **{name: np.asarray(value) for name, value in result.items()})
+    return result

@@ -1,0 +1,388 @@
+"""Safe-set recovery on the host (SPEC 6): volumes, rejection sampling, the level sweep,
+valid certificates after the sweep, and the ICRA 2023 iterative baseline. numpy only;
+the rollout side is passed in as callables.
+
+Orientation. Everything works on oriented scores ``s = orient(V, mode)``: ``s = V`` for
+``"avoid"``, ``s = -V`` for ``"reach"`` / ``"reach-avoid"``. A level ``delta`` (units of V)
+has oriented level ``t = orient(delta, mode)`` and "x in S_delta" is always ``s(x) >= t``
+(avoid ``S_delta = {V >= delta}``, reach ``S_delta = {V <= delta}``). Violations are
+booleans (avoid ``cost <= 0``, reach ``cost >= 0``; see ``violations_from_cost``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from reachjax.certificates import (clopper_pearson_interval, iterative_sample_size,
+                                   min_samples, scenario_epsilon)
+
+__all__ = [
+    "mode_sign", "orient", "inside", "violations_from_cost", "volume_fraction",
+    "RejectionSample", "rejection_sample", "level_sweep", "largest_volume_at", "level_grid",
+    "fixed_sequence_certificate", "bonferroni_certificate", "recertify",
+    "certify_after_sweep", "iterative_baseline",
+]
+
+_MODES = {"avoid": 1.0, "reach": -1.0, "reach-avoid": -1.0, "reach_avoid": -1.0}
+
+
+def mode_sign(mode: str) -> float:
+    """+1 for avoid, -1 for reach and reach-avoid."""
+    try:
+        return _MODES[mode]
+    except (KeyError, TypeError):
+        raise ValueError(f"mode must be one of {sorted(_MODES)}; got mode={mode!r}") from None
+
+
+def orient(values, mode: str) -> np.ndarray:
+    """Oriented scores s = sign(mode) * V (float64); inside S_delta <=> s >= orient(delta)."""
+    v = np.asarray(values, dtype=np.float64)
+    if np.any(np.isnan(v)):
+        raise ValueError("values must not contain NaN (a NaN value is neither inside nor outside)")
+    return mode_sign(mode) * v
+
+
+def inside(values, delta, mode: str) -> np.ndarray:
+    """Boolean mask of values inside S_delta (avoid V >= delta, reach V <= delta)."""
+    return orient(values, mode) >= orient(delta, mode)
+
+
+def violations_from_cost(cost, mode: str) -> np.ndarray:
+    """Empirical violation (SPEC 4): avoid cost <= 0, reach / reach-avoid cost >= 0."""
+    c = np.asarray(cost, dtype=np.float64)
+    return c <= 0 if mode_sign(mode) > 0 else c >= 0
+
+
+def _flags(name, x, n=None):
+    f = np.asarray(x)
+    if f.dtype != bool:
+        raise ValueError(f"{name} must be a boolean array; got dtype {f.dtype}")
+    if n is not None and f.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},); got {f.shape}")
+    return f.reshape(-1)
+
+
+def _count_at_least(sorted_scores, t):
+    """#{s >= t} for an ascending array (vectorised over t)."""
+    return sorted_scores.size - np.searchsorted(sorted_scores, t, side="left")
+
+
+# ------------------------------------------------------------------------------ volumes
+def volume_fraction(values, delta=None, mode: str = "avoid", *, confidence: float = 0.95):
+    """Fraction of uniform test-box samples inside S_delta, with an exact two-sided
+    Clopper-Pearson interval. ``values``: (M,) learned V (with ``delta``) or (M,) bool
+    inside-flags (``delta=None``). Returns dict(estimate, low, high, count, total, confidence).
+    """
+    if delta is None:
+        flags = _flags("inside flags", values)
+    else:
+        flags = inside(np.asarray(values).reshape(-1), delta, mode)
+    total, count = int(flags.size), int(np.sum(flags))
+    if total == 0:
+        raise ValueError("volume_fraction needs at least one sample")
+    low, high = clopper_pearson_interval(count, total, confidence)
+    return {"estimate": count / total, "low": float(low), "high": float(high),
+            "count": count, "total": total, "confidence": float(confidence)}
+
+
+class RejectionSample(NamedTuple):
+    states: np.ndarray      # (n, d) i.i.d. uniform on S_delta
+    values: np.ndarray      # (n,) learned values at those states
+    draws: int              # uniform draws used
+    volume: dict            # volume_fraction of S_delta from all draws
+
+
+def rejection_sample(sample_uniform_fn, value_fn, delta, mode: str, n: int, *,
+                     max_draws: int, batch: int = 65536, confidence: float = 0.95):
+    """n states i.i.d. uniform on S_delta by rejection from the test box.
+
+    ``sample_uniform_fn(i, size) -> (size, d)`` uniform test-box states for batch index
+    ``i = 0, 1, ...`` (fold ``i`` into a JAX key, or ignore it and use a numpy Generator);
+    ``value_fn(states) -> (size,)`` learned V(x, T). Keeps the first n accepted states in
+    draw order (valid: the stopping rule only sees counts). Never returns fewer than n:
+    exhausting ``max_draws`` raises ValueError with the estimated volume of S_delta.
+    """
+    n, max_draws, batch = int(n), int(max_draws), int(batch)
+    if n < 1 or max_draws < 1 or batch < 1:
+        raise ValueError(f"n, max_draws, batch must be >= 1; got {n}, {max_draws}, {batch}")
+    t = orient(delta, mode)
+    states, values = [], []
+    got = draws = hits = i = 0
+    while got < n:
+        size = min(batch, max_draws - draws)
+        if size <= 0:
+            vol = volume_fraction(np.arange(draws) < hits, confidence=confidence)
+            need = n / vol["estimate"] if hits else float("inf")
+            raise ValueError(
+                f"rejection_sample: max_draws={max_draws} uniform draws gave only {got} of the "
+                f"n={n} states needed inside S_delta (delta={delta!r}, mode={mode!r}); estimated "
+                f"volume of S_delta = {vol['estimate']:.4g} of the test box "
+                f"({confidence:.0%} upper bound {vol['high']:.4g}); about {need:.4g} draws "
+                f"would be needed (at least {n / vol['high']:.4g} even at the upper bound)")
+        x = np.asarray(sample_uniform_fn(i, size))
+        v = np.asarray(value_fn(x), dtype=np.float64).reshape(-1)
+        if x.shape[0] != size or v.shape != (size,):
+            raise ValueError(f"sample_uniform_fn/value_fn returned shapes {x.shape}, {v.shape}; "
+                             f"expected ({size}, d) and ({size},)")
+        mask = orient(v, mode) >= t
+        draws, hits, i = draws + size, hits + int(mask.sum()), i + 1
+        take = np.flatnonzero(mask)[: n - got]
+        states.append(x[take])
+        values.append(v[take])
+        got += take.size
+    vol = volume_fraction(np.arange(draws) < hits, confidence=confidence)
+    return RejectionSample(np.concatenate(states), np.concatenate(values), draws, vol)
+
+
+# --------------------------------------------------------------------------- level sweep
+def _batch(sample_values, violations, uniform_values, mode, base_level):
+    s = orient(np.asarray(sample_values).reshape(-1), mode)
+    viol = _flags("violations", violations, s.size)
+    u = np.sort(orient(np.asarray(uniform_values).reshape(-1), mode))
+    t0 = float(orient(base_level, mode))
+    if s.size == 0 or u.size == 0:
+        raise ValueError("need at least one sample value and one uniform value")
+    if np.any(s < t0):
+        raise ValueError(f"every sample must lie in S_base (base_level={base_level!r}, "
+                         f"mode={mode!r}): the batch must be drawn from the set being shrunk")
+    return s, viol, u, t0
+
+
+def _rows(s_sorted, viol_scores, u_sorted, t, beta):
+    t = np.asarray(t, dtype=np.float64)
+    n = _count_at_least(s_sorted, t)
+    k = _count_at_least(viol_scores, t)
+    eps = np.asarray(scenario_epsilon(k, n, beta), dtype=np.float64).reshape(t.shape)
+    vol = _count_at_least(u_sorted, t) / u_sorted.size
+    return k.astype(np.int64), n.astype(np.int64), eps, vol
+
+
+def level_sweep(sample_values, violations, uniform_values, beta, mode: str, *,
+                base_level: float = 0.0, max_levels=None):
+    """Per-level certificates from ONE batch of N rollouts drawn from S_base (paper Figs 1-2).
+
+    sample_values (N,) learned V at the sampled states, violations (N,) bool,
+    uniform_values (M,) V at uniform test-box states. Row k has the largest level set with
+    exactly k violators inside: oriented level t_k = nextafter(v_(k+1), +inf) with v_(j) the
+    j-th largest oriented violator score (k = K: t = base level); k values hidden inside a
+    tie of violator scores are skipped. n_k = samples inside, epsilon_k =
+    scenario_epsilon(k, n_k, beta) (valid for each level alone), volume_k = uniform fraction.
+    Returns dict of (R,) arrays ``level, oriented_level, k, n, epsilon, volume`` plus meta.
+    """
+    s, viol, u, t0 = _batch(sample_values, violations, uniform_values, mode, base_level)
+    vs = np.sort(s[viol])[::-1]                        # descending violator scores
+    K = vs.size
+    keep = np.ones(K, dtype=bool)
+    keep[1:] = vs[:-1] > vs[1:]                         # exactly k violators strictly above
+    t = np.concatenate([np.nextafter(vs[keep], np.inf), [t0]])
+    if max_levels is not None and t.size > int(max_levels):
+        t = t[np.unique(np.round(np.linspace(0, t.size - 1, max(int(max_levels), 2))).astype(int))]
+    k, n, eps, vol = _rows(np.sort(s), vs[::-1].copy(), u, t, beta)
+    return {"level": mode_sign(mode) * t, "oriented_level": t, "k": k, "n": n,
+            "epsilon": eps, "volume": vol, "beta": float(beta), "mode": mode,
+            "n_total": int(s.size), "base_level": float(base_level), "method": "per_level"}
+
+
+def _row(sweep, i, **extra):
+    out = {"level": float(sweep["level"][i]), "k": int(sweep["k"][i]), "n": int(sweep["n"][i]),
+           "epsilon": float(sweep["epsilon"][i]), "beta": float(sweep["beta"]),
+           "volume": float(sweep["volume"][i])}
+    out.update(extra)
+    return out
+
+
+def largest_volume_at(sweep, epsilon_target):
+    """Row with the largest volume among rows with epsilon <= target (None if none).
+
+    This is the paper's per-level selection: its epsilon is NOT valid after selecting."""
+    ok = np.flatnonzero(np.asarray(sweep["epsilon"]) <= epsilon_target)
+    if ok.size == 0:
+        return None
+    i = ok[np.lexsort((sweep["epsilon"][ok], -sweep["volume"][ok]))[0]]
+    return _row(sweep, i, method="per_level (not valid after selection)")
+
+
+# ----------------------------------------------------------------- valid final certificates
+def level_grid(uniform_values, mode: str, *, base_level: float = 0.0, num: int = 32,
+               min_fraction=None):
+    """Levels fixed before any rollout: volume quantiles of the uniform values inside S_base.
+
+    Set j holds a fraction f_j of the uniform points inside S_base, f_j linear from
+    ``min_fraction`` (default 1/num) to 1 (the last level is base_level itself). Returned in
+    V units, ordered from the smallest set to the largest (the fixed-sequence order).
+    """
+    u = orient(np.asarray(uniform_values).reshape(-1), mode)
+    t0 = float(orient(base_level, mode))
+    desc = np.sort(u[u >= t0])[::-1]
+    if desc.size == 0:
+        raise ValueError("no uniform sample lies inside S_base: cannot build a level grid")
+    num = int(num)
+    f_min = 1.0 / num if min_fraction is None else float(min_fraction)
+    frac = np.linspace(min(max(f_min, 0.0), 1.0), 1.0, num)
+    m = np.clip(np.ceil(frac * desc.size).astype(np.int64), 1, desc.size)
+    t = desc[m - 1]
+    t[-1] = t0
+    t = t[np.concatenate([[True], t[1:] < t[:-1]])]     # strictly growing sets
+    return mode_sign(mode) * t
+
+
+def _grid_rows(sample_values, violations, uniform_values, beta, mode, levels, base_level):
+    s, viol, u, t0 = _batch(sample_values, violations, uniform_values, mode, base_level)
+    t = orient(np.asarray(levels, dtype=np.float64).reshape(-1), mode)
+    if t.size == 0 or np.any(t < t0):
+        raise ValueError("levels must be non-empty and inside S_base")
+    k, n, eps, vol = _rows(np.sort(s), np.sort(s[viol]), u, t, beta)
+    return {"level": mode_sign(mode) * t, "k": k, "n": n, "epsilon": eps, "volume": vol,
+            "beta": float(beta)}
+
+
+def _default_grid(uniform_values, mode, base_level, num, n_total, epsilon, beta):
+    # smallest set: expected to hold twice the samples a clean (k = 0) certificate needs
+    f_min = min(1.0, 2.0 * min_samples(epsilon, beta) / n_total)
+    return level_grid(uniform_values, mode, base_level=base_level, num=num, min_fraction=f_min)
+
+
+def _nothing(method, beta, **extra):
+    return dict(level=None, k=None, n=None, epsilon=None, beta=float(beta), volume=0.0,
+                method=method, certified=False, **extra)
+
+
+def fixed_sequence_certificate(sample_values, violations, uniform_values, beta, mode: str,
+                               epsilon: float, *, levels=None, base_level: float = 0.0,
+                               num: int = 32):
+    """Fixed-sequence test of H_j: "unsafe fraction of S_j > epsilon", each at full beta,
+    in the pre-set order of ``levels`` (default ``level_grid``: smallest set first), stopping
+    at the first failure; certifies the last level passed with ``epsilon`` = the target.
+
+    Valid (P(certified set has unsafe fraction > epsilon) <= beta) because the grid and its
+    order do not depend on the rollouts, and a false certificate needs the first true null
+    j* in the order to be rejected, which has probability <= beta given n_{j*}.
+    """
+    if levels is None:
+        levels = _default_grid(uniform_values, mode, base_level, num,
+                               np.asarray(sample_values).size, epsilon, beta)
+    g = _grid_rows(sample_values, violations, uniform_values, beta, mode, levels, base_level)
+    passed = g["epsilon"] <= epsilon
+    first_fail = int(np.argmin(passed)) if not np.all(passed) else passed.size
+    info = {"tested": min(first_fail + 1, passed.size), "grid_size": int(passed.size)}
+    if first_fail == 0:
+        return _nothing("fixed_sequence", beta, **info)
+    j = first_fail - 1
+    return {"level": float(g["level"][j]), "k": int(g["k"][j]), "n": int(g["n"][j]),
+            "epsilon": float(epsilon), "epsilon_level": float(g["epsilon"][j]),
+            "beta": float(beta), "volume": float(g["volume"][j]), "method": "fixed_sequence",
+            "certified": True, **info}
+
+
+def bonferroni_certificate(sample_values, violations, uniform_values, beta, mode: str,
+                           epsilon: float, *, levels=None, base_level: float = 0.0,
+                           num: int = 32):
+    """Bonferroni: every level of a fixed grid of G levels gets beta / G, so all G bounds
+    hold together with probability >= 1 - beta and the largest-volume level with
+    epsilon_j <= target may be chosen and reported with its own epsilon_j."""
+    if levels is None:
+        levels = level_grid(uniform_values, mode, base_level=base_level, num=num)
+    G = int(np.asarray(levels).size)
+    g = _grid_rows(sample_values, violations, uniform_values, beta / G, mode, levels,
+                   base_level)
+    ok = np.flatnonzero(g["epsilon"] <= epsilon)
+    if ok.size == 0:
+        return _nothing("bonferroni", beta, grid_size=G)
+    j = ok[np.lexsort((g["epsilon"][ok], -g["volume"][ok]))[0]]
+    return {"level": float(g["level"][j]), "k": int(g["k"][j]), "n": int(g["n"][j]),
+            "epsilon": float(g["epsilon"][j]), "beta": float(beta),
+            "beta_per_level": float(beta / G), "volume": float(g["volume"][j]),
+            "method": "bonferroni", "certified": True, "grid_size": G}
+
+
+def _draw(draw_and_rollout_fn, level, n, r, mode):
+    values, viol = draw_and_rollout_fn(level, n, r)
+    values = np.asarray(values, dtype=np.float64).reshape(-1)
+    viol = _flags("violations", viol, n)
+    if values.shape != (n,):
+        raise ValueError(f"draw_and_rollout_fn must return ({n},) values; got {values.shape}")
+    if not np.all(inside(values, level, mode)):
+        raise ValueError(f"draw_and_rollout_fn returned states outside S_level (level={level!r})")
+    return values, viol
+
+
+def recertify(level, draw_and_rollout_fn, mode: str, n: int, beta, *, uniform_values=None,
+              round_index: int = 0):
+    """Certify ``level`` on n FRESH samples: ``draw_and_rollout_fn(level, n, round_index)
+    -> (values (n,), violations (n,) bool)`` drawn uniformly from S_level. Valid for any
+    level chosen on other data, since the fresh batch is independent of that choice."""
+    n = int(n)
+    _, viol = _draw(draw_and_rollout_fn, level, n, round_index, mode)
+    k = int(viol.sum())
+    vol = (float(np.mean(inside(np.asarray(uniform_values).reshape(-1), level, mode)))
+           if uniform_values is not None else float("nan"))
+    return {"level": float(level), "k": k, "n": n, "epsilon": float(scenario_epsilon(k, n, beta)),
+            "beta": float(beta), "volume": vol, "method": "recertified on fresh samples",
+            "certified": True}
+
+
+def certify_after_sweep(sample_values, violations, uniform_values, beta, mode: str,
+                        epsilon: float, *, method: str = "fixed_sequence", levels=None,
+                        base_level: float = 0.0, num: int = 32, draw_and_rollout_fn=None,
+                        n_fresh=None):
+    """Valid final certificate after looking at the sweep: ``fixed_sequence`` (default),
+    ``bonferroni`` or ``recertify`` (pick the per-level winner on this batch, then certify it
+    on ``n_fresh`` fresh samples from ``draw_and_rollout_fn``)."""
+    args = (sample_values, violations, uniform_values, beta, mode, epsilon)
+    kw = dict(levels=levels, base_level=base_level, num=num)
+    if method == "fixed_sequence":
+        return fixed_sequence_certificate(*args, **kw)
+    if method == "bonferroni":
+        return bonferroni_certificate(*args, **kw)
+    if method == "recertify":
+        if draw_and_rollout_fn is None:
+            raise ValueError("method='recertify' needs draw_and_rollout_fn")
+        sweep = level_sweep(sample_values, violations, uniform_values, beta, mode,
+                            base_level=base_level)
+        pick = largest_volume_at(sweep, epsilon)
+        if pick is None:
+            return _nothing("recertified on fresh samples", beta)
+        n = int(n_fresh) if n_fresh is not None else int(np.asarray(sample_values).size)
+        return recertify(pick["level"], draw_and_rollout_fn, mode, n, beta,
+                         uniform_values=uniform_values, round_index=1)
+    raise ValueError(f"method must be 'fixed_sequence', 'bonferroni' or 'recertify'; got {method!r}")
+
+
+# ---------------------------------------------------------------------- iterative baseline
+def iterative_baseline(draw_and_rollout_fn, mode: str, epsilon: float, beta: float,
+                       rounds: int = 5, *, n=None, uniform_values=None):
+    """ICRA 2023 iterative scenario verification (SPEC 5).
+
+    Each round r draws ``n`` (default ``iterative_sample_size(epsilon, beta)``) fresh
+    samples via ``draw_and_rollout_fn(level, n, r) -> (values, violations)`` from S_level,
+    starting from the whole box (level -inf for avoid, +inf for reach). With violations the
+    level moves just beyond the most extreme violator (avoid: nextafter(max V, +inf); reach:
+    nextafter(min V, -inf)), so that violator is excluded; a clean round stops. ``epsilon``
+    in the result is scenario_epsilon(0, n, beta) for a clean final round, else NaN (the
+    last level was never re-tested). The rounds are sequential tests, so the certificate
+    holds at confidence 1 - rounds * beta (``beta_union``; union bound over rounds).
+    """
+    n = iterative_sample_size(epsilon, beta) if n is None else int(n)
+    sign = mode_sign(mode)
+    t, k_per_round, clean = -np.inf, [], False
+    for r in range(int(rounds)):
+        values, viol = _draw(draw_and_rollout_fn, float(sign * t), n, r, mode)
+        k_per_round.append(int(viol.sum()))
+        if not viol.any():
+            clean = True
+            break
+        t = float(np.nextafter(np.max(orient(values[viol], mode)), np.inf))
+    level = float(sign * t)
+    out = {"level": level, "rounds": len(k_per_round), "final_round_clean": clean,
+           "k_per_round": k_per_round, "n": n,
+           "epsilon": float(scenario_epsilon(0, n, beta)) if clean else float("nan"),
+           "beta": float(beta), "beta_union": float(min(1.0, int(rounds) * beta)),
+           "method": "iterative (ICRA 2023)",
+           "note": ("final level passed a clean round of fresh samples" if clean else
+                    f"no clean round in {len(k_per_round)} rounds: the final level was never "
+                    "re-tested, so it carries no certificate")}
+    if uniform_values is not None:
+        out["volume"] = float(np.mean(inside(np.asarray(uniform_values).reshape(-1), level, mode)))
+    return out

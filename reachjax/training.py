@@ -1,0 +1,480 @@
+"""DeepReach training: collocation sampler with curriculum, Adam train step, resumable runs.
+
+SPEC section 3. Everything that decides the result is a pure function of the settings,
+a base key and the step counter: the batch of step ``k`` is drawn with
+``fold_in(data_key, k)``, so a run restarted from a checkpoint continues exactly as an
+uninterrupted one. A run directory ``OUT`` holds ``config.json``, ``metrics.jsonl`` and
+orbax ``checkpoints/`` (see ``reachjax.checkpoints``).
+
+Main entry points: ``train``, ``load_trained``, ``load_value_model``, ``preset_settings``;
+``make_train_step`` / ``init_train_state`` are the directory-free pieces.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from reachjax import losses
+from reachjax.checkpoints import CheckpointStore, read_jsonl, write_json_atomic, write_text_atomic
+from reachjax.systems import SYSTEMS, System, make_system, system_from_dict, system_to_dict
+from reachjax.systems.base import register_static_pytree
+from reachjax.value import BOUNDARIES, ValueModel
+
+__all__ = ["PRESETS", "RunDirectoryError", "TrainResult", "TrainSettings", "TrainState", "TrainingDiverged",
+           "add_train_arguments", "curriculum_horizon", "init_train_state", "load_trained", "load_value_model",
+           "make_optimizer", "make_train_step", "preset_settings", "run_train_command", "sample_batch", "train"]
+
+PRESETS = ("quick", "paper")
+#: Settings that may change between a run and its resumption (they do not alter the result).
+RESUMABLE_FIELDS = ("num_steps", "checkpoint_every", "log_every", "keep_checkpoints")
+
+
+class RunDirectoryError(ValueError):
+    """The output directory belongs to another run, or would be overwritten."""
+
+
+class TrainingDiverged(FloatingPointError):
+    """A step produced a non-finite loss or gradient; ``step`` is its index."""
+
+    def __init__(self, message: str, step: int):
+        super().__init__(message)
+        self.step = step
+
+
+@register_static_pytree
+@dataclasses.dataclass(frozen=True)
+class TrainSettings:
+    """DeepReach training settings (SPEC 3); frozen, hashes by value.
+
+    Attributes:
+        numpoints: collocation states per batch.
+        pretrain_iters: steps with all ``t = 0`` and the boundary loss only.
+        counter_end: curriculum steps over which the time horizon grows to ``T``.
+        num_steps: total steps, pretraining included.
+        num_src_samples: last rows of each batch with ``t = 0``.
+        lr: Adam learning rate (no schedule, no clipping).
+        adj_rel_grads: adapt the boundary-loss weight (DeepReach's rule).
+        hidden_features, num_hidden_layers: SIREN size.
+        boundary: ``"soft"`` (boundary loss) or ``"exact"`` (``V(0, x) = b(x)`` built in).
+        checkpoint_every: steps between orbax checkpoints (the last step is always saved).
+        log_every: steps between ``metrics.jsonl`` lines (every step is checked for NaN).
+        keep_checkpoints: newest checkpoints kept.
+        seed: seeds the initial parameters and the data key.
+    """
+
+    numpoints: int = 65000
+    pretrain_iters: int = 4000
+    counter_end: int = 4000
+    num_steps: int = 8000
+    num_src_samples: int = 1000
+    lr: float = 2e-5
+    adj_rel_grads: bool = True
+    hidden_features: int = 512
+    num_hidden_layers: int = 3
+    boundary: str = "soft"
+    checkpoint_every: int = 1000
+    log_every: int = 100
+    keep_checkpoints: int = 3
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("numpoints", "counter_end", "num_steps", "hidden_features", "checkpoint_every", "log_every",
+                     "keep_checkpoints"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be a positive integer; got {getattr(self, name)!r}")
+        for name in ("pretrain_iters", "num_src_samples", "num_hidden_layers", "seed"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be a non-negative integer; got {getattr(self, name)!r}")
+        if self.num_src_samples > self.numpoints:
+            raise ValueError(f"num_src_samples ({self.num_src_samples}) exceeds numpoints ({self.numpoints})")
+        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr must be a positive number; got {self.lr!r}")
+        if self.boundary not in BOUNDARIES:
+            raise ValueError(f"boundary must be one of {BOUNDARIES}; got {self.boundary!r}")
+
+    def value_model(self, system: System) -> ValueModel:
+        return ValueModel(system, self.hidden_features, self.num_hidden_layers, self.boundary)
+
+
+# Paper (SPEC 3): the shipped Dubins models' settings (settings.json) and the multivehicle
+# model's for every other system. Quick: sized for two CPU cores (see the module's tests/report).
+_PAPER_DUBINS = dict(numpoints=65000, pretrain_iters=4000, counter_end=4000, num_steps=8000, num_src_samples=1000,
+                     checkpoint_every=1000)
+_PAPER = dict(numpoints=65000, pretrain_iters=60000, counter_end=100000, num_steps=160000, num_src_samples=10000,
+              checkpoint_every=5000)
+_QUICK = {
+    "dubins3d": dict(numpoints=10000, pretrain_iters=500, counter_end=3000, num_steps=4000, num_src_samples=1000,
+                     lr=1e-4, hidden_features=128, num_hidden_layers=3, checkpoint_every=500, log_every=20),
+    "air3d": dict(numpoints=10000, pretrain_iters=500, counter_end=3000, num_steps=4000, num_src_samples=1000,
+                  lr=1e-4, hidden_features=128, num_hidden_layers=3, checkpoint_every=500, log_every=20),
+    "multivehicle": dict(numpoints=16000, pretrain_iters=1000, counter_end=5000, num_steps=6000,
+                         num_src_samples=2000, lr=1e-4, hidden_features=128, num_hidden_layers=3,
+                         checkpoint_every=500, log_every=20),
+    "rocket_landing": dict(numpoints=16000, pretrain_iters=1000, counter_end=5000, num_steps=6000,
+                           num_src_samples=2000, lr=1e-4, hidden_features=128, num_hidden_layers=3,
+                           checkpoint_every=500, log_every=20),
+}
+_QUICK["rocket_landing_nogo"] = _QUICK["rocket_landing"]
+
+
+def preset_settings(system_name: str, mode: str | None = None, preset: str = "quick") -> TrainSettings:
+    """Named settings for a system: ``"paper"`` (GPU scale, SPEC 3) or ``"quick"`` (two CPU cores)."""
+    if system_name not in SYSTEMS:
+        raise ValueError(f"unknown system {system_name!r}; expected one of {sorted(SYSTEMS)}")
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {list(PRESETS)}")
+    if mode is not None and mode.replace("-", "_") not in SYSTEMS[system_name].modes:
+        raise ValueError(f"{system_name} supports mode in {SYSTEMS[system_name].modes}; got {mode!r}")
+    if preset == "paper":
+        return TrainSettings(**(_PAPER_DUBINS if system_name == "dubins3d" else _PAPER))
+    return TrainSettings(**_QUICK[system_name])
+
+
+# ---------------------------------------------------------------------------- sampler
+
+
+def curriculum_horizon(step, settings: TrainSettings, t_max: float):
+    """Largest time-to-go sampled at ``step``: 0 while pretraining, then ``T c / counter_end``
+    with ``c = min(step - pretrain_iters, counter_end)``."""
+    c = jnp.clip(jnp.asarray(step) - settings.pretrain_iters, 0, settings.counter_end)
+    return jnp.float32(t_max) * c.astype(jnp.float32) / settings.counter_end
+
+
+def sample_batch(system: System, settings: TrainSettings, key, step):
+    """Collocation batch of ``step``: ``t`` (n,), ``x`` (n, state_dim), a pure function of ``(key, step)``.
+
+    States are uniform in the training box ``state_mean +- state_var`` (normalised inputs
+    uniform in ``[-1, 1]``, angles not wrapped, as DeepReach); ``t ~ U[0, horizon]`` and the
+    last ``num_src_samples`` rows get ``t = 0``.
+    """
+    n = settings.numpoints
+    kx, kt = jax.random.split(jax.random.fold_in(key, step))
+    u = jax.random.uniform(kx, (n, system.state_dim), jnp.float32, -1.0, 1.0)
+    x = jnp.asarray(system.state_mean, jnp.float32) + jnp.asarray(system.state_var, jnp.float32) * u
+    t = jax.random.uniform(kt, (n,), jnp.float32) * curriculum_horizon(step, settings, system.t_max)
+    t = jnp.where(jnp.arange(n) >= n - settings.num_src_samples, 0.0, t)
+    return t, x
+
+
+# ---------------------------------------------------------------------------- train step
+
+
+class TrainState(NamedTuple):
+    """Everything a step needs; ``step`` counts the steps done (the index of the next one)."""
+
+    step: Any
+    params: Any
+    opt_state: Any
+    w_bc: Any
+    key: Any
+
+
+def make_optimizer(settings: TrainSettings) -> optax.GradientTransformation:
+    """Adam at ``settings.lr``: no schedule, no clipping."""
+    return optax.adam(settings.lr)
+
+
+def init_train_state(model: ValueModel, settings: TrainSettings) -> TrainState:
+    init_key, data_key = jax.random.split(jax.random.PRNGKey(settings.seed))
+    params = model.init(init_key)
+    return TrainState(jnp.int32(0), params, make_optimizer(settings).init(params), jnp.float32(1.0), data_key)
+
+
+def make_train_step(model: ValueModel, settings: TrainSettings, optimizer=None):
+    """Jitted ``step(state) -> (state, metrics)``: sample, losses, boundary weight, one Adam update.
+
+    Pretraining steps (``state.step < pretrain_iters``) use the boundary loss alone; later
+    steps ``L_pde + w_bc L_bc`` with ``w_bc`` updated first (``losses.update_boundary_weight``).
+    The boundary loss runs on the rows that have ``t = 0`` by construction (all rows while
+    pretraining, the last ``num_src_samples`` after). With ``boundary="exact"`` there is none.
+    """
+    if optimizer is None:  # equal models and settings share one compiled step
+        return _cached_train_step(model, dataclasses.replace(settings, **{k: 1 for k in RESUMABLE_FIELDS}))
+    return _build_train_step(model, settings, optimizer)
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_train_step(model: ValueModel, settings: TrainSettings):
+    return _build_train_step(model, settings, make_optimizer(settings))
+
+
+def _build_train_step(model: ValueModel, settings: TrainSettings, optimizer):
+    system = model.system
+    soft = model.boundary == "soft"
+    n_src = settings.num_src_samples
+    zero = jnp.float32(0.0)
+
+    def bc_value_and_grad(params, t, x):
+        if not soft or t.shape[0] == 0:
+            return zero, jax.tree.map(jnp.zeros_like, params)
+        return jax.value_and_grad(lambda p: losses.boundary_loss(system, (model, p), t, x))(params)
+
+    def pretrain(state, t, x):
+        loss_bc, g_bc = bc_value_and_grad(state.params, t, x)
+        grads = jax.tree.map(lambda g: state.w_bc * g, g_bc)
+        return zero, loss_bc, state.w_bc, grads
+
+    def curriculum(state, t, x):
+        loss_pde, g_pde = jax.value_and_grad(lambda p: losses.pde_loss(system, (model, p), t, x))(state.params)
+        loss_bc, g_bc = bc_value_and_grad(state.params, t[t.shape[0] - n_src:], x[x.shape[0] - n_src:])
+        w = state.w_bc
+        if soft and settings.adj_rel_grads:
+            w = losses.update_boundary_weight(w, g_pde, g_bc, loss_pde)
+        grads = jax.tree.map(lambda a, b: a + w * b, g_pde, g_bc)
+        return loss_pde, loss_bc, w, grads
+
+    def step(state: TrainState):
+        t, x = sample_batch(system, settings, state.key, state.step)
+        loss_pde, loss_bc, w, grads = jax.lax.cond(state.step < settings.pretrain_iters, pretrain, curriculum,
+                                                   state, t, x)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = {"step": state.step, "loss": loss_pde + w * loss_bc, "loss_pde": loss_pde, "loss_bc": loss_bc,
+                   "w_bc": w, "horizon": curriculum_horizon(state.step, settings, system.t_max),
+                   "grad_norm": _global_norm(grads)}
+        return TrainState(state.step + 1, params, opt_state, w, state.key), metrics
+
+    return jax.jit(step)
+
+
+# ---------------------------------------------------------------------------- runs
+
+
+def _global_norm(tree):
+    return jnp.sqrt(sum(jnp.sum(jnp.square(leaf)) for leaf in jax.tree.leaves(tree)))
+
+
+class TrainResult(NamedTuple):
+    params: Any
+    model: ValueModel
+    step: int
+    metrics_path: Path
+    last_metrics: dict | None = None
+
+
+def _versions() -> dict:
+    out = {"python": sys.version.split()[0]}
+    for pkg in ("reachjax", "jax", "jaxlib", "flax", "optax", "orbax-checkpoint"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def _run_config(system: System, settings: TrainSettings) -> dict:
+    return json.loads(json.dumps({"system": system_to_dict(system), "settings": dataclasses.asdict(settings),
+                                  "versions": _versions()}))
+
+
+def _config_differences(old: dict, new: dict) -> list[str]:
+    diffs = []
+    for section in ("system", "settings"):
+        a, b = old.get(section, {}), new[section]
+        for k in sorted(set(a) | set(b)):
+            if section == "settings" and k in RESUMABLE_FIELDS:
+                continue
+            if a.get(k, "<missing>") != b.get(k, "<missing>"):
+                diffs.append(f"{section}.{k}: {a.get(k, '<missing>')!r} in config.json, {b.get(k, '<missing>')!r} now")
+    return diffs
+
+
+def _check_run_dir(out: Path, config: dict, store: CheckpointStore, resume: bool) -> None:
+    cfg_path = out / "config.json"
+    steps = store.steps()
+    if cfg_path.is_file():
+        diffs = _config_differences(json.loads(cfg_path.read_text()), config)
+        if diffs:
+            raise RunDirectoryError(f"{out} holds a different run ({'; '.join(diffs)}); "
+                                    "choose another --out or delete that directory")
+    elif steps or (out / "metrics.jsonl").exists():
+        raise RunDirectoryError(f"{out} has checkpoints or metrics but no config.json: not a reachjax run; "
+                                "choose another --out")
+    if steps and not resume:
+        raise RunDirectoryError(f"{out} already holds checkpoints (latest step {steps[-1]}); pass --resume "
+                                "(resume=True) to continue that run, or choose another --out")
+
+
+def _host_metrics(metrics) -> dict:
+    m = jax.device_get(metrics)
+    return {k: (int(v) if k == "step" else float(v)) for k, v in m.items()}
+
+
+def train(system: System, settings: TrainSettings, out_dir, *, resume: bool = False, progress: bool = True,
+          max_steps: int | None = None) -> TrainResult:
+    """Train (or with ``resume`` continue) a DeepReach value network into ``out_dir``.
+
+    Args:
+        system: the reachability problem.
+        settings: training settings (``preset_settings`` for named ones).
+        out_dir: run directory; refused if it holds another run's config, or checkpoints
+            while ``resume`` is false.
+
+    Other arguments:
+        resume: continue from the latest checkpoint (start fresh if there is none).
+        progress: show a tqdm progress bar.
+        max_steps: stop after this many steps of this call, without a final checkpoint
+            (as if killed; for tests).
+
+    Raises ``TrainingDiverged`` naming the first step with a non-finite loss or gradient;
+    checkpoints never hold such a state.
+    """
+    out = Path(out_dir)
+    model = settings.value_model(system)
+    config = _run_config(system, settings)
+    store = CheckpointStore(out / "checkpoints", max_to_keep=settings.keep_checkpoints)
+    _check_run_dir(out, config, store, resume)
+    state = init_train_state(model, settings)
+    latest = store.latest_step() if resume else None
+    if latest is not None:
+        state = TrainState(**store.restore(latest, state._asdict()))
+    start = int(state.step)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "config.json", config)
+    metrics_path = out / "metrics.jsonl"
+    kept = [r for r in read_jsonl(metrics_path) if r.get("step", -1) < start]
+    write_text_atomic(metrics_path, "".join(json.dumps(r) + "\n" for r in kept))
+    end = settings.num_steps if max_steps is None else min(settings.num_steps, start + max_steps)
+    step_fn = make_train_step(model, settings)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=settings.num_steps, initial=start, desc=f"train {system.name}", unit="step")
+    t0, last, pending = time.perf_counter(), None, None
+
+    def check(pending_metrics, log_file):
+        nonlocal last
+        m = _host_metrics(pending_metrics)
+        if not (math.isfinite(m["loss"]) and math.isfinite(m["grad_norm"])):
+            saved = store.latest_step()
+            raise TrainingDiverged(
+                f"non-finite loss or gradient at step {m['step']} (loss_pde={m['loss_pde']}, "
+                f"loss_bc={m['loss_bc']}, grad_norm={m['grad_norm']}); last good checkpoint: "
+                f"{'none' if saved is None else f'step {saved}'} in {store.directory}", m["step"])
+        last = m
+        if (m["step"] + 1) % settings.log_every == 0 or m["step"] + 1 == end:
+            m["pretrain"] = m["step"] < settings.pretrain_iters
+            m["elapsed_s"] = round(time.perf_counter() - t0, 3)
+            log_file.write(json.dumps(m) + "\n")
+            log_file.flush()
+            if bar is not None:
+                bar.set_postfix(loss=f"{m['loss']:.4g}", pde=f"{m['loss_pde']:.4g}", w_bc=f"{m['w_bc']:.3g}")
+
+    try:
+        with open(metrics_path, "a") as log_file:
+            for k in range(start, end):
+                state, metrics = step_fn(state)  # dispatched asynchronously
+                if pending is not None:
+                    check(pending, log_file)  # the previous step's metrics, while this one runs
+                pending = metrics
+                if (k + 1) % settings.checkpoint_every == 0 or k + 1 == settings.num_steps:
+                    check(pending, log_file)
+                    pending = None
+                    store.save(k + 1, state._asdict())
+                if bar is not None:
+                    bar.update(1)
+            if pending is not None:
+                check(pending, log_file)
+    finally:
+        store.close()
+        if bar is not None:
+            bar.close()
+    return TrainResult(state.params, model, int(state.step), metrics_path, last)
+
+
+def _run_dir_and_step(path: Path) -> tuple[Path, int | None]:
+    if (path / "config.json").is_file():
+        return path, None
+    if path.name.isdigit() and path.parent.name == "checkpoints" and (path.parent.parent / "config.json").is_file():
+        return path.parent.parent, int(path.name)
+    raise FileNotFoundError(f"{path} is neither a run directory (with config.json) nor one of its "
+                            "checkpoints/<step> folders")
+
+
+def load_trained(out_dir_or_checkpoint) -> tuple[ValueModel, Any]:
+    """``(ValueModel, params)`` of a run directory (its latest checkpoint) or of ``OUT/checkpoints/<step>``."""
+    run_dir, step = _run_dir_and_step(Path(out_dir_or_checkpoint))
+    config = json.loads((run_dir / "config.json").read_text())
+    system = system_from_dict(config["system"])
+    settings = TrainSettings(**config["settings"])
+    model = settings.value_model(system)
+    store = CheckpointStore(run_dir / "checkpoints")
+    try:
+        step = store.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"{run_dir} has no checkpoints yet")
+        like = jax.eval_shape(lambda: init_train_state(model, settings)._asdict())
+        params = store.restore(step, like)["params"]
+    finally:
+        store.close()
+    return model, params
+
+
+def load_value_model(path, *, system: System | None = None) -> tuple[ValueModel, Any]:
+    """``(ValueModel, params)`` from a reachjax run directory or a DeepReach ``.pth`` file.
+
+    A ``.pth`` holds no system: pass ``system``; the SIREN size is read from the tensors.
+    For a run directory, ``system`` (if given) must equal the one it was trained for.
+    """
+    from reachjax.deepreach_io import load_deepreach_params
+    from reachjax.networks import siren_shape
+
+    path = Path(path)
+    if path.is_file():
+        if system is None:
+            raise ValueError(f"{path}: a DeepReach checkpoint does not record its system; pass system=...")
+        params = jax.tree.map(jnp.asarray, load_deepreach_params(path, in_features=system.input_dim))
+        _, hidden, layers = siren_shape(params)
+        return ValueModel(system, hidden, layers, "soft"), params
+    model, params = load_trained(path)
+    if system is not None and system != model.system:
+        raise ValueError(f"{path} was trained for {system_to_dict(model.system)}, not {system_to_dict(system)}")
+    return model, params
+
+
+# ---------------------------------------------------------------------------- command line
+
+
+def add_train_arguments(parser) -> None:
+    """Options of ``python -m reachjax train``."""
+    parser.add_argument("--system", required=True, choices=sorted(SYSTEMS), help="system to train")
+    parser.add_argument("--mode", default=None, help="avoid, reach or reach_avoid (default: the system's)")
+    parser.add_argument("--boundary", choices=BOUNDARIES, default=None,
+                        help="soft: DeepReach boundary loss (default); exact: V(0, x) = b(x) built in")
+    parser.add_argument("--preset", choices=PRESETS, default="quick", help="quick (2 CPU cores) or paper (GPU)")
+    parser.add_argument("--out", required=True, type=Path, help="run directory")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    parser.add_argument("--steps", type=int, default=None, help="total steps (overrides the preset's num_steps)")
+    parser.add_argument("--seed", type=int, default=None, help="seed (default: the preset's)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run_train_command(args) -> int:
+    """Run ``train`` from parsed ``add_train_arguments`` options; returns the exit status."""
+    try:
+        system = make_system(args.system, args.mode)
+        settings = preset_settings(args.system, system.mode, args.preset)
+        overrides = {k: v for k, v in (("boundary", args.boundary), ("num_steps", args.steps), ("seed", args.seed))
+                     if v is not None}
+        settings = dataclasses.replace(settings, **overrides)
+        result = train(system, settings, args.out, resume=args.resume, progress=not args.no_progress)
+    except (RunDirectoryError, TrainingDiverged, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1 if isinstance(e, TrainingDiverged) else 2
+    m = result.last_metrics or {}
+    print(f"trained {system.name} ({system.mode}) to step {result.step} in {args.out}"
+          + (f": loss {m['loss']:.6g} (pde {m['loss_pde']:.6g}, bc {m['loss_bc']:.6g}, w_bc {m['w_bc']:.4g})"
+             if m else ""))
+    return 0

@@ -1,0 +1,301 @@
+"""The verification pipeline: learned-set volume, rollouts from the set, certificates.
+
+Wires ``value`` + ``rollout`` (JAX) to ``recovery`` and ``certificates`` (float64,
+host). The set ``S_delta`` comes from the *set* value function and the violations
+from rollouts of the *policy* value function; they coincide unless the set was
+outlier-adjusted (SPEC 7), where the policy stays the original one.
+
+Randomness: every batch of test-box samples is drawn with
+``fold_in(fold_in(key(seed), stream), batch_index)``, so results depend only on the
+seed and the settings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+
+import jax
+import numpy as np
+
+from reachjax import certificates, recovery
+from reachjax.rollout import RolloutSettings, rollout
+from reachjax.value import ValueModel
+
+#: Independent random streams of one verification run.
+STREAM_VOLUME, STREAM_SAMPLES, STREAM_RECERTIFY, STREAM_ITERATIVE = 1, 2, 3, 100
+SELECTIONS = ("fixed_sequence", "bonferroni", "recertify")
+
+
+@dataclasses.dataclass(frozen=True)
+class VerifySettings:
+    """What to certify and how much to sample.
+
+    Attributes:
+        n: rollouts from the learned set ``S_0`` for the sweep.
+        epsilon: target bound on the unsafe fraction.
+        beta: the certificate holds with confidence ``1 - beta``.
+        volume_samples: uniform test-box samples for volumes (paper: 1e6).
+        selection: valid final-certificate procedure (see ``recovery``).
+        iterative_rounds: rounds of the ICRA 2023 baseline (0 disables it).
+        sample_size_fractions: prefixes of the ``n`` rollouts used for Fig. 2.
+        seed: base of every random stream.
+        max_draw_factor: rejection-sampling budget, in multiples of the needed draws
+            at the learned volume.
+    """
+
+    n: int
+    epsilon: float
+    beta: float
+    volume_samples: int = 200_000
+    selection: str = "fixed_sequence"
+    iterative_rounds: int = 5
+    sample_size_fractions: tuple[float, ...] = (1 / 16, 1 / 4, 1.0)
+    seed: int = 0
+    max_draw_factor: float = 20.0
+
+    def __post_init__(self):
+        for name in ("epsilon", "beta"):
+            value = getattr(self, name)
+            if not (isinstance(value, float) and 0 < value < 1):
+                raise ValueError(f"{name} must be a float in (0, 1); got {name}={value!r}")
+        for name in ("n", "volume_samples"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, np.integer)) and value >= 1):
+                raise ValueError(f"{name} must be a positive integer; got {value!r}")
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {SELECTIONS}; got {self.selection!r}")
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _draw_with_values(model: ValueModel, params, key, t, num: int):
+    states = model.system.sample_test_box(key, num)
+    values = jax.vmap(model.value, in_axes=(None, None, 0))(params, t, states)
+    return states, values
+
+
+class SetSampler:
+    """Uniform test-box draws with their learned values, in fixed-size batches.
+
+    Args:
+        model, params: the value function that defines ``S_delta``.
+        key: base key of this stream; batch ``i`` uses ``fold_in(key, i)``.
+        t: time-to-go of the tube (the horizon).
+        batch: states per draw (fixed, so one compiled function serves every draw).
+    """
+
+    def __init__(self, model: ValueModel, params, key, t: float, batch: int = 8192):
+        self.model, self.params, self.key, self.t, self.batch = model, params, key, t, batch
+
+    def draw(self, index: int):
+        """``(states (batch, d), values (batch,))`` of batch ``index`` as numpy arrays."""
+        states, values = _draw_with_values(self.model, self.params,
+                                           jax.random.fold_in(self.key, index),
+                                           np.float32(self.t), self.batch)
+        return np.asarray(states), np.asarray(values)
+
+    def values(self, num: int) -> np.ndarray:
+        """Learned values of ``num`` uniform samples (for volumes)."""
+        out = [self.draw(i)[1] for i in range(math.ceil(num / self.batch))]
+        return np.concatenate(out)[:num]
+
+    def inside(self, delta: float, num: int, max_draws: int):
+        """``num`` i.i.d. uniform samples of ``S_delta`` by rejection: ``(states, values)``.
+
+        Raises ValueError stating the estimated volume when ``max_draws`` uniform
+        draws do not suffice; never returns fewer samples.
+        """
+        cache = {}
+
+        def sample_uniform(i, size):
+            states, values = self.draw(i)
+            cache["values"] = values[:size]
+            return states[:size]
+
+        def value_fn(states):
+            return cache["values"]
+
+        got = recovery.rejection_sample(sample_uniform, value_fn, delta, self.model.system.mode,
+                                        num, max_draws=max_draws, batch=self.batch)
+        return got.states, got.values.astype(np.float32)
+
+
+def _rollout_violations(policy, states, rollout_settings, progress):
+    model, params = policy
+    return rollout(model, params, states, rollout_settings, progress=progress)["unsafe"]
+
+
+def _draw_budget(settings, n, volume):
+    """Uniform draws allowed to collect ``n`` samples of a set of estimated ``volume``."""
+    return int(settings.max_draw_factor * n / max(volume, 1.0 / settings.volume_samples)) + 1
+
+
+def sweep_rows(sweep) -> list[dict]:
+    """One ``{level, k, n, epsilon, volume}`` dict per level of a ``recovery.level_sweep``."""
+    return [{"level": float(lv), "k": int(k), "n": int(n), "epsilon": float(e), "volume": float(v)}
+            for lv, k, n, e, v in zip(sweep["level"], sweep["k"], sweep["n"], sweep["epsilon"],
+                                      sweep["volume"])]
+
+
+def verify(policy, settings: VerifySettings, *, set_value=None,
+           rollout_settings: RolloutSettings = RolloutSettings(), progress: bool = True) -> dict:
+    """Run the whole recovery; returns a JSON-ready results dict (see module docstring).
+
+    Args:
+        policy: ``(ValueModel, params)`` whose gradient drives the rollouts.
+        settings: sample sizes, target ``epsilon``, ``beta``, selection procedure.
+        set_value: ``(ValueModel, params)`` defining ``S_delta``; default ``policy``.
+        rollout_settings: Euler step, horizon, chunk size.
+    """
+    started = time.time()
+    set_model, set_params = set_value if set_value is not None else policy
+    system = set_model.system
+    mode = system.mode
+    horizon = rollout_settings.resolve_horizon(system.t_max)
+    key = jax.random.PRNGKey(settings.seed)
+
+    def sampler(stream):
+        return SetSampler(set_model, set_params, jax.random.fold_in(key, stream), horizon)
+
+    uniform_values = sampler(STREAM_VOLUME).values(settings.volume_samples)
+    learned = recovery.volume_fraction(uniform_values, 0.0, mode)
+
+    def volume_at(delta):
+        return recovery.volume_fraction(uniform_values, delta, mode)["estimate"]
+
+    states, values = sampler(STREAM_SAMPLES).inside(
+        0.0, settings.n, _draw_budget(settings, settings.n, learned["estimate"]))
+    violations = _rollout_violations(policy, states, rollout_settings, progress)
+    sweep = recovery.level_sweep(values, violations, uniform_values, settings.beta, mode)
+    per_level = recovery.largest_volume_at(sweep, settings.epsilon)
+
+    def fresh_draw_and_rollout(delta, n, stream):
+        x, v = sampler(stream).inside(delta, n, _draw_budget(settings, n, volume_at(delta)))
+        return v, _rollout_violations(policy, x, rollout_settings, progress)
+
+    certified = recovery.certify_after_sweep(
+        values, violations, uniform_values, settings.beta, mode, settings.epsilon,
+        method=settings.selection,
+        draw_and_rollout_fn=lambda delta, n, r: fresh_draw_and_rollout(delta, n, STREAM_RECERTIFY))
+    baseline = None
+    if settings.iterative_rounds > 0:
+        baseline = recovery.iterative_baseline(
+            lambda delta, n, r: fresh_draw_and_rollout(delta, n, STREAM_ITERATIVE + r),
+            mode, settings.epsilon, settings.beta, rounds=settings.iterative_rounds,
+            uniform_values=uniform_values)
+    curves = {}
+    for fraction in settings.sample_size_fractions:
+        m = max(1, int(round(fraction * settings.n)))
+        curve = recovery.level_sweep(values[:m], violations[:m], uniform_values, settings.beta, mode)
+        best = recovery.largest_volume_at(curve, settings.epsilon)
+        curves[str(m)] = {"volume": curve["volume"].tolist(), "epsilon": curve["epsilon"].tolist(),
+                          "best_volume": None if best is None else best["volume"]}
+    k = int(np.sum(violations))
+    return {
+        "system": system.name, "mode": mode,
+        "learned_volume": learned,
+        "learned_set": {"level": 0.0, "k": k, "n": settings.n,
+                        "epsilon": float(certificates.scenario_epsilon(k, settings.n, settings.beta)),
+                        "beta": settings.beta,
+                        "conformal": certificates.certificate_summary(settings.n, k, settings.beta)},
+        "sweep": sweep_rows(sweep),
+        "per_level_selection": per_level,
+        "certified": certified,
+        "iterative_baseline": baseline,
+        "sample_size_curves": curves,
+        "settings": {**dataclasses.asdict(settings), "dt": rollout_settings.dt,
+                     "horizon": horizon, "chunk_size": rollout_settings.chunk_size},
+        "wall_time_s": time.time() - started,
+    }
+
+
+def write_outputs(results: dict, out_dir, *, prefix: str = "") -> dict:
+    """Write ``results.json`` and Figs. 1-3 (SPEC 8) into ``out_dir``; returns the paths."""
+    from pathlib import Path
+
+    from reachjax import plotting
+    from reachjax.io import atomic_write_json
+
+    out = Path(out_dir)
+    eps = results["settings"]["epsilon"]
+    sweep = {key: [row[key] for row in results["sweep"]] for key in ("volume", "k", "epsilon")}
+    base = results.get("iterative_baseline")
+    files = {
+        "figure_1": plotting.plot_sweep(
+            sweep, out / f"{prefix}fig1_sweep.png", epsilon_target=eps, baseline=base,
+            title=f"{results['system']} ({results['mode']}): N = {results['learned_set']['n']:,}"),
+        "figure_2": plotting.plot_sample_sizes(
+            results["sample_size_curves"],
+            {"n": [int(n) for n in results["sample_size_curves"]],
+             "volume": [c["best_volume"] or 0.0 for c in results["sample_size_curves"].values()]},
+            out / f"{prefix}fig2_sample_sizes.png", epsilon_target=eps),
+        "figure_3": plotting.plot_beta_density(
+            results["learned_set"]["n"], results["learned_set"]["k"], results["settings"]["beta"],
+            out / f"{prefix}fig3_beta_density.png"),
+    }
+    results = {**results, "figures": {k: str(v.name) for k, v in files.items()}}
+    files["results"] = atomic_write_json(out / f"{prefix}results.json", results)
+    return files
+
+
+def _versions() -> dict:
+    from importlib import metadata
+
+    names = ("jax", "jaxlib", "flax", "optax", "diffrax", "numpy", "scipy", "orbax-checkpoint")
+    out = {}
+    for name in names:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def add_verify_parser(sub) -> None:
+    """``python -m reachjax verify ...`` (wired by ``reachjax.cli``)."""
+    from reachjax.cli import add_system_arguments
+
+    p = sub.add_parser("verify", help="certify a learned tube and recover the safe set",
+                       description="Sample N states from the learned safe set, roll them out, "
+                                   "and certify (robust scenario / conformal, SPEC 5-6); writes "
+                                   "DIR/results.json and Figs. 1-3.")
+    add_system_arguments(p)
+    p.add_argument("--n", type=int, required=True, help="rollouts from the learned set")
+    p.add_argument("--epsilon", type=float, required=True, help="target epsilon in (0, 1)")
+    p.add_argument("--beta", type=float, required=True, help="confidence parameter in (0, 1)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--volume-samples", type=int, default=200_000,
+                   help="uniform test-box samples for volumes (default 200000; paper 1e6)")
+    p.add_argument("--selection", choices=SELECTIONS, default="fixed_sequence",
+                   help="valid final certificate after the sweep (default fixed_sequence)")
+    p.add_argument("--iterative-rounds", type=int, default=5,
+                   help="rounds of the ICRA 2023 baseline; 0 skips it (default 5)")
+    p.add_argument("--dt", type=float, default=0.0025, help="Euler step (default 0.0025)")
+    p.add_argument("--chunk-size", type=int, default=1024, help="trajectories per batch")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.set_defaults(run=run_verify_command)
+
+
+def run_verify_command(args) -> None:
+    import json
+
+    from reachjax.cli import load_model_from_args
+
+    settings = VerifySettings(n=args.n, epsilon=args.epsilon, beta=args.beta, seed=args.seed,
+                              volume_samples=args.volume_samples, selection=args.selection,
+                              iterative_rounds=args.iterative_rounds)
+    rollout_settings = RolloutSettings(dt=args.dt, chunk_size=args.chunk_size)
+    policy = load_model_from_args(args)
+    results = verify(policy, settings, rollout_settings=rollout_settings,
+                     progress=not args.no_progress)
+    results["settings"].update({"system": args.system, "mode": policy[0].system.mode,
+                                "checkpoint": str(args.checkpoint),
+                                "angle_alpha_factor": policy[0].system.angle_alpha_factor,
+                                "versions": _versions()})
+    files = write_outputs(results, args.out)
+    summary = {key: results[key] for key in ("learned_volume", "certified", "iterative_baseline")}
+    summary["results"] = str(files["results"])
+    print(json.dumps(summary, indent=2, default=str))

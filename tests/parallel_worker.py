@@ -1,0 +1,67 @@
+"""Worker for tests/test_parallel.py: one process of a (possibly multi-process) sharded count.
+
+``python tests/parallel_worker.py --devices D --out OUT.npz [--num-processes P --process-id I
+--port PORT]`` simulates ``D`` CPU devices in this process (the flag must be set before
+jax is imported, hence a separate process), runs the fixed small problems below and,
+on process 0, writes every result array to ``OUT.npz``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--devices", type=int, default=1)
+    parser.add_argument("--num-processes", type=int, default=1)
+    parser.add_argument("--process-id", type=int, default=0)
+    parser.add_argument("--port", type=int, default=0)
+    parser.add_argument("--out", required=True)
+    args = parser.parse_args(argv)
+    os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={args.devices}"
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+    import jax
+    import numpy as np
+
+    from reachjax import parallel
+    from reachjax.rollout import RolloutSettings
+    from reachjax.systems import make_system
+    from reachjax.value import ValueModel
+
+    if args.num_processes > 1:
+        parallel.initialize_distributed(f"127.0.0.1:{args.port}", args.num_processes, args.process_id,
+                                        initialization_timeout=60)
+    assert jax.device_count() == args.devices * args.num_processes, jax.devices()
+
+    results = {"device_count": np.int64(jax.device_count()), "process_count": np.int64(jax.process_count())}
+    settings = RolloutSettings(dt=0.01, horizon=0.3, chunk_size=8)
+    key = jax.random.PRNGKey(7)
+    for name, mode, delta in [("dubins3d", "reach", None), ("air3d", "avoid", 0.0),
+                              ("rocket_landing_nogo", "reach_avoid", None)]:
+        system = make_system(name, mode)
+        model = ValueModel(system, hidden_features=32, num_hidden_layers=2)
+        params = model.init(jax.random.PRNGKey(1))
+        tag = f"{name}_{mode}"
+        out = parallel.distributed_count(model, params, key, 45, settings, delta=delta)
+        for field, value in out.items():
+            results[f"{tag}/{field}"] = np.asarray(value)
+        counts = parallel.distributed_count(model, params, key, 45, settings, delta=delta,
+                                            return_arrays=False)
+        results[f"{tag}/k_counts_only"] = np.int64(counts["k"])
+        ee = parallel.sample_and_count(model, params, key, 45, settings, delta=delta, early_exit=True,
+                                       prune_unreachable=True)
+        results[f"{tag}/k_early_exit"] = np.int64(ee["k"])
+        results[f"{tag}/unsafe_early_exit"] = ee["unsafe"]
+    if jax.process_index() == 0:
+        from reachjax.io import atomic_save_npz
+
+        atomic_save_npz(args.out, **results)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,188 @@
+"""Early-exit rollouts: identical outcomes to full rollouts, decision logic, speed bounds, errors."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from reachjax import early_exit as ee
+from reachjax.deepreach_io import load_deepreach_model
+from reachjax.early_exit import early_exit_rollout, outcome_decided, target_lower_bound
+from reachjax.rollout import RolloutSettings, rollout
+from reachjax.systems import SYSTEMS, make_system
+from reachjax.systems.base import register_static_pytree
+from reachjax.systems.dubins3d import Dubins3D
+from reachjax.value import ValueModel
+
+ALL = [(name, mode) for name, cls in SYSTEMS.items() for mode in cls.modes]
+
+
+def _check_against_rollout(model, params, states, settings, **kwargs):
+    full = rollout(model, params, states, settings)
+    out = early_exit_rollout(model, params, states, settings, **kwargs)
+    np.testing.assert_array_equal(out["unsafe"], full["unsafe"])
+    done = out["complete"]
+    # trajectories that ran to the horizon: bitwise the same cost (same batch shape)
+    if kwargs.get("min_slots") is None:
+        np.testing.assert_array_equal(out["costs"][done], full["costs"][done])
+        np.testing.assert_array_equal(out["values"], full["values"])
+    assert np.all(np.isnan(out["costs"][~done]))
+    # the cost at retirement bounds the full cost from above (running minimum)
+    assert np.all(out["cost_bounds"] >= full["costs"] - 1e-6 * (kwargs.get("min_slots") is not None))
+    assert np.all(out["steps"] <= settings.num_steps(settings.resolve_horizon(model.system.t_max)))
+    return full, out
+
+
+@pytest.mark.parametrize("checkpoint,mode", [("dubins3d_expert_reach", "reach"),
+                                             ("dubins3d_expert_avoid", "avoid")])
+def test_shipped_dubins_checkpoints_same_outcomes(checkpoint, mode, shared):
+    system = make_system("dubins3d", mode, angle_alpha_factor=1.2)
+    model, params = load_deepreach_model(shared("deepreach_checkpoints", f"{checkpoint}.pth"), system)
+    states = np.load(shared("reference", f"{checkpoint}_rollouts.npz"))["states"][:40]
+    settings = RolloutSettings(chunk_size=16, horizon=0.5)
+    full, out = _check_against_rollout(model, params, states, settings, prune_unreachable=True)
+    assert 0 < full["unsafe"].mean() < 1  # both outcomes occur
+    assert out["steps"].sum() < 0.8 * 40 * 200  # the early exit saved work
+    _check_against_rollout(model, params, states, settings, block_steps=5)
+
+
+@pytest.mark.parametrize("name,mode", ALL)
+def test_random_networks_same_outcomes_every_system(name, mode):
+    system = make_system(name, mode)
+    model = ValueModel(system, hidden_features=32, num_hidden_layers=2)
+    params = model.init(jax.random.PRNGKey(11))
+    states = np.asarray(system.sample_test_box(jax.random.PRNGKey(12), 70))
+    settings = RolloutSettings(dt=0.01, horizon=0.4 if name != "air3d" else 0.5, chunk_size=16)
+    full, out = _check_against_rollout(model, params, states, settings, block_steps=3)
+    assert out["complete"].sum() < 70 or mode == "avoid"
+    _check_against_rollout(model, params, states, settings, prune_unreachable=True)
+    _check_against_rollout(model, params, states, settings, num_slots=16, min_slots=2)
+
+
+def test_reach_avoid_decides_on_no_go_and_on_target():
+    """rocket_landing_nogo with a random net and a shortened horizon: both early decisions occur."""
+    system = make_system("rocket_landing_nogo")
+    model = ValueModel(system, hidden_features=32, num_hidden_layers=2)
+    params = model.init(jax.random.PRNGKey(3))
+    # start inside the wall (decided unsafe at once), on the pad (safe at once), and in the open
+    states = np.array([[-25.0, 50.0, 0, 0, 0, 0], [0.0, 15.0, 0, 0, 0, 0], [100.0, 140.0, 0, 0, 0, 0],
+                       [-60.0, 60.0, 0, 150.0, -20.0, 0]], np.float32)
+    states = np.concatenate([states, np.asarray(system.sample_test_box(jax.random.PRNGKey(4), 28))])
+    settings = RolloutSettings(dt=0.01, horizon=0.5, chunk_size=8)
+    full, out = _check_against_rollout(model, params, states, settings, block_steps=2)
+    assert out["steps"][0] == 0 and out["unsafe"][0]       # in the wall: worst >= 0 at k = 0
+    assert out["steps"][1] == 0 and not out["unsafe"][1]   # on the pad: cost < 0 at k = 0
+    assert out["complete"][2]                               # undecided without the bound
+
+
+def _brute_force_flags(system, ls, gs):
+    """For each prefix, (decided by outcome_decided, final violation flag)."""
+    cost, worst = ls[0], -gs[0] if system.mode == "reach_avoid" else 0.0
+    if system.mode == "reach_avoid":
+        cost = max(ls[0], worst)
+    decided = [bool(outcome_decided(system, cost, worst))]
+    for l, g in zip(ls[1:], gs[1:]):
+        if system.mode == "reach_avoid":
+            worst = max(worst, -g)
+            cost = min(cost, max(l, worst))
+        else:
+            cost = min(cost, l)
+        decided.append(bool(outcome_decided(system, cost, worst)))
+    return decided, bool(system.violation(cost))
+
+
+@pytest.mark.parametrize("name,mode", [("dubins3d", "avoid"), ("dubins3d", "reach"),
+                                       ("rocket_landing_nogo", "reach_avoid")])
+def test_decided_outcomes_never_change(name, mode):
+    """Property: once outcome_decided holds, the running cost's flag equals the final one."""
+    system = make_system(name, mode)
+    rng = np.random.default_rng(0)
+    flips = 0
+    for _ in range(400):
+        ls, gs = rng.normal(0.5, 1, 12).astype(np.float32), rng.normal(0.5, 1, 12).astype(np.float32)
+        decided, final = _brute_force_flags(system, ls, gs)
+        for i, dec in enumerate(decided):
+            sub = _brute_force_flags(system, ls[:i + 1], gs[:i + 1])[1]
+            if dec:
+                assert sub == final
+            flips += sub != final
+    assert flips > 0  # the undecided prefixes do change outcome: the test can see a wrong rule
+
+
+@pytest.mark.parametrize("name,mode", ALL)
+def test_target_lower_bound_holds_for_any_control(name, mode):
+    system = make_system(name, mode)
+    steps, dt, n = 60, 0.01, 256
+    x0 = system.sample_test_box(jax.random.PRNGKey(5), n)
+    us = jnp.asarray(system.control_samples(200), jnp.float32)
+    ds = jnp.asarray(system.disturbance_samples(200), jnp.float32)
+    ku, kd = jax.random.split(jax.random.PRNGKey(6))
+    iu = jax.random.randint(ku, (steps, n), 0, us.shape[0])
+    idn = jax.random.randint(kd, (steps, n), 0, max(ds.shape[0], 1))
+
+    @jax.jit
+    def simulate(x0):
+        def step(x, idx):
+            u = us[idx[0]]
+            d = ds[idx[1]] if ds.shape[1] else jnp.zeros((x.shape[0], 0), jnp.float32)
+            x = jax.vmap(lambda xx, uu, dd: system.wrap(xx + jnp.float32(dt) * system.dynamics(xx, uu, dd)))(
+                x, u, d)
+            return x, jax.vmap(system.target)(x)
+        _, ls = jax.lax.scan(step, x0, (iu, idn))
+        return ls
+
+    ls = np.asarray(simulate(x0))                      # (steps, n)
+    for s in (1, 10, steps):
+        bound = jax.vmap(target_lower_bound, in_axes=(None, 0, None, None))(
+            system, x0, jnp.int32(s), np.float32(dt))
+        assert np.all(ls[:s].min(axis=0) >= np.asarray(bound))
+
+
+def test_target_lower_bound_is_tight_for_dubins():
+    """Driving straight at the target attains the speed bound up to the float margin."""
+    system = make_system("dubins3d", "reach")
+    x = jnp.array([0.9, 0.0, np.pi], jnp.float32)
+    bound = float(target_lower_bound(system, x, jnp.int32(100), np.float32(0.0025)))
+    l_after = 0.9 - 0.6 * 0.25 - 0.25
+    assert l_after - 3e-3 < bound < l_after
+
+
+def test_early_exit_rejects_bad_arguments():
+    system = make_system("dubins3d", "reach", t_max=0.05)
+    model = ValueModel(system, hidden_features=8, num_hidden_layers=1)
+    params = model.init(jax.random.PRNGKey(0))
+    states = np.zeros((3, 3), np.float32) + 0.5
+    settings = RolloutSettings(dt=0.01, chunk_size=4)
+    for kwargs, match in [(dict(block_steps=0), "block_steps"), (dict(num_slots=0), "num_slots"),
+                          (dict(min_slots=5), "min_slots"), (dict(min_slots=0), "min_slots")]:
+        with pytest.raises(ValueError, match=match):
+            early_exit_rollout(model, params, states, settings, **kwargs)
+    with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
+        early_exit_rollout(model, params, np.zeros((2, 4)), settings)
+
+    @register_static_pytree
+    @dataclasses.dataclass(frozen=True)
+    class Unbounded(Dubins3D):
+        name = "unbounded"
+
+    model2 = ValueModel(Unbounded(mode="reach", t_max=0.05), hidden_features=8, num_hidden_layers=1)
+    with pytest.raises(ValueError, match="no speed bound"):
+        early_exit_rollout(model2, params, states, settings, prune_unreachable=True)
+    out = early_exit_rollout(model, params, np.zeros((0, 3)), settings)
+    assert out["unsafe"].shape == (0,) and out["values"].shape == (0,)
+
+
+def test_equal_new_system_does_not_recompile():
+    def run():
+        system = make_system("dubins3d", "reach", t_max=0.05)
+        model = ValueModel(system, hidden_features=8, num_hidden_layers=1)
+        params = model.init(jax.random.PRNGKey(0))
+        states = np.zeros((5, 3), np.float32) + 0.5
+        return early_exit_rollout(model, params, states, RolloutSettings(dt=0.01, chunk_size=4))
+
+    run()
+    size = ee._advance._cache_size()
+    run()
+    assert ee._advance._cache_size() == size

@@ -1,0 +1,225 @@
+"""Tests for reachjax.training: curriculum sampler, resumable runs, run-directory rules, loading."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from reachjax import training
+from reachjax.checkpoints import read_jsonl
+from reachjax.systems import Dubins3D, make_system
+from reachjax.systems.base import register_static_pytree
+from reachjax.training import (RunDirectoryError, TrainSettings, TrainingDiverged, curriculum_horizon,
+                               load_trained, load_value_model, preset_settings, sample_batch, train)
+from reachjax.value import batched_values
+
+TINY = TrainSettings(numpoints=64, pretrain_iters=3, counter_end=4, num_steps=8, num_src_samples=8, lr=1e-3,
+                     hidden_features=16, num_hidden_layers=1, checkpoint_every=3, log_every=2, seed=1)
+SYSTEM = make_system("dubins3d", "avoid")
+
+
+def shared_dir() -> Path:
+    path = Path(__file__).resolve().parents[2] / "shared"
+    if not (path / "deepreach_checkpoints").is_dir():
+        pytest.fail(f"shared data folder missing: expected {path / 'deepreach_checkpoints'} (the checkpoints "
+                    "ship there; these tests must not be skipped)")
+    return path
+
+
+def leaves_equal(a, b) -> bool:
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+# ---------------------------------------------------------------------------- sampler
+
+
+def test_curriculum_horizon_schedule():
+    st = dataclasses.replace(TINY, pretrain_iters=5, counter_end=10, num_steps=30)
+    h = np.array([float(curriculum_horizon(k, st, 2.0)) for k in range(30)])
+    np.testing.assert_array_equal(h[:6], 0.0)  # pretraining, then c = 0 at the first curriculum step
+    np.testing.assert_allclose(h[5:16], 2.0 * np.arange(11) / 10, rtol=1e-6)  # linear ramp
+    np.testing.assert_array_equal(h[15:], 2.0)  # flat at T
+
+
+def test_sampler_is_pure_and_follows_the_curriculum():
+    system = make_system("rocket_landing")  # non-zero state mean: the training box, not the test box
+    st = dataclasses.replace(TINY, numpoints=2000, num_src_samples=300, pretrain_iters=2, counter_end=4)
+    sample = jax.jit(lambda key, step: sample_batch(system, st, key, step))
+    key = jax.random.PRNGKey(7)
+    t, x = (np.asarray(a) for a in sample(key, 3))  # horizon T / 4
+    t_again, x_again = (np.asarray(a) for a in sample(key, 3))
+    np.testing.assert_array_equal(t, t_again)
+    np.testing.assert_array_equal(x, x_again)
+    t_next, x_next = (np.asarray(a) for a in sample(key, 4))
+    assert not np.allclose(x, x_next) and not np.allclose(t[:1700], t_next[:1700])
+    assert t.shape == (2000,) and x.shape == (2000, system.state_dim)
+    np.testing.assert_array_equal(t[-300:], 0.0)  # src rows
+    assert np.all(t[:-300] > 0) and np.all(t[:-300] <= system.t_max / 4) and t[:-300].max() > 0.2
+    mean, var = np.asarray(system.state_mean), np.asarray(system.state_var)
+    assert np.all(np.abs(x - mean) <= var * (1 + 1e-6))
+    # uniform over the whole training box: angles reach beyond +-pi (alpha = 1.2); py centred on 80
+    assert np.abs(x[:, 2]).max() > 1.1 * np.pi and abs(x[:, 1].mean() - 80.0) < 5.0
+    t_pre, _ = sample(key, 1)
+    np.testing.assert_array_equal(np.asarray(t_pre), 0.0)  # pretraining: all t = 0
+
+
+def test_presets_and_errors():
+    for name in ("dubins3d", "air3d", "multivehicle", "rocket_landing", "rocket_landing_nogo"):
+        for preset in ("quick", "paper"):
+            st = preset_settings(name, None, preset)
+            assert st.num_steps >= st.pretrain_iters and st.numpoints > st.num_src_samples
+    paper = preset_settings("multivehicle", "avoid", "paper")
+    assert (paper.numpoints, paper.pretrain_iters, paper.counter_end, paper.num_steps, paper.num_src_samples,
+            paper.lr, paper.hidden_features, paper.num_hidden_layers) == (65000, 60000, 100000, 160000, 10000,
+                                                                          2e-5, 512, 3)
+    with pytest.raises(ValueError, match="dubins3d"):
+        preset_settings("unicycle", None, "quick")
+    with pytest.raises(ValueError, match="quick"):
+        preset_settings("dubins3d", None, "huge")
+    with pytest.raises(ValueError, match="mode"):
+        preset_settings("multivehicle", "reach", "quick")
+    with pytest.raises(ValueError, match="boundary"):
+        dataclasses.replace(TINY, boundary="hard")
+    with pytest.raises(ValueError, match="num_src_samples"):
+        dataclasses.replace(TINY, num_src_samples=65)
+
+
+# ---------------------------------------------------------------------------- runs
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """One uninterrupted run, and one killed after 5 of 8 steps (last checkpoint at 3) then resumed."""
+    root = tmp_path_factory.mktemp("runs")
+    full = train(SYSTEM, TINY, root / "full", progress=False)
+    part = train(SYSTEM, TINY, root / "resumed", progress=False, max_steps=5)
+    ckpt_steps = sorted(int(p.name) for p in (root / "resumed" / "checkpoints").iterdir() if p.name.isdigit())
+    resumed = train(SYSTEM, TINY, root / "resumed", progress=True, resume=True)
+    return dict(root=root, full=full, part=part, resumed=resumed, ckpt_steps_after_kill=ckpt_steps)
+
+
+def test_resume_gives_the_same_parameters(runs):
+    full, part, resumed = runs["full"], runs["part"], runs["resumed"]
+    assert (full.step, part.step, resumed.step) == (8, 5, 8)
+    assert runs["ckpt_steps_after_kill"] == [3]  # the kill lost steps 3 and 4: they are redone
+    assert not leaves_equal(part.params, full.params)
+    assert leaves_equal(resumed.params, full.params)
+    keys = ("step", "loss", "loss_pde", "loss_bc", "w_bc", "horizon")
+    rec_full = [{k: r[k] for k in keys} for r in read_jsonl(full.metrics_path)]
+    rec_resumed = [{k: r[k] for k in keys} for r in read_jsonl(resumed.metrics_path)]
+    assert rec_full == rec_resumed and [r["step"] for r in rec_full] == [1, 3, 5, 7]
+    assert rec_full[0]["loss_pde"] == 0.0 and rec_full[0]["horizon"] == 0.0  # pretraining
+    assert rec_full[-1]["horizon"] == pytest.approx(1.0) and rec_full[-1]["loss_pde"] > 0
+    assert all(np.isfinite(r["loss"]) for r in rec_full)
+    config = json.loads((runs["root"] / "full" / "config.json").read_text())
+    assert config["system"]["name"] == "dubins3d" and config["settings"]["numpoints"] == 64
+    assert config["versions"]["jax"] == jax.__version__
+    # resuming a finished run is a no-op
+    again = train(SYSTEM, TINY, runs["root"] / "full", progress=False, resume=True)
+    assert again.step == 8 and leaves_equal(again.params, full.params)
+
+
+def test_run_directory_rules(runs, capsys):
+    out = runs["root"] / "full"
+    with pytest.raises(RunDirectoryError, match=r"settings\.lr"):
+        train(SYSTEM, dataclasses.replace(TINY, lr=2e-3), out, progress=False, resume=True)
+    with pytest.raises(RunDirectoryError, match=r"system\.mode"):
+        train(make_system("dubins3d", "reach"), TINY, out, progress=False, resume=True)
+    with pytest.raises(RunDirectoryError, match="--resume"):
+        train(SYSTEM, TINY, out, progress=False)
+    stray = runs["root"] / "stray"
+    (stray / "checkpoints" / "5").mkdir(parents=True)
+    with pytest.raises(RunDirectoryError, match="config.json"):
+        train(SYSTEM, TINY, stray, progress=False)
+    # more steps is a continuation of the same run, not a different run
+    longer = runs["root"] / "longer"
+    shutil.copytree(out, longer)
+    result = train(SYSTEM, dataclasses.replace(TINY, num_steps=10), longer, progress=False, resume=True)
+    assert result.step == 10 and (longer / "checkpoints" / "10").is_dir()
+    # command line: same refusal, as an exit status and a message
+    parser = argparse.ArgumentParser()
+    training.add_train_arguments(parser)
+    args = parser.parse_args(["--system", "dubins3d", "--preset", "quick", "--out", str(out), "--no-progress"])
+    assert training.run_train_command(args) == 2
+    assert "different run" in capsys.readouterr().err
+
+
+def test_load_trained_and_value_model(runs):
+    out = runs["root"] / "full"
+    model, params = load_trained(out)
+    assert (model.hidden_features, model.num_hidden_layers, model.system) == (16, 1, SYSTEM)
+    assert leaves_equal(params, runs["full"].params)
+    model6, params6 = load_trained(out / "checkpoints" / "6")
+    assert not leaves_equal(params6, params)
+    m2, p2 = load_value_model(out)
+    assert m2 == model and leaves_equal(p2, params)
+    with pytest.raises(ValueError, match="trained for"):
+        load_value_model(out, system=make_system("dubins3d", "reach"))
+    with pytest.raises(FileNotFoundError):
+        load_trained(runs["root"])
+
+
+def test_load_value_model_from_deepreach_pth():
+    path = shared_dir() / "deepreach_checkpoints" / "dubins3d_expert_avoid.pth"
+    if not path.is_file():
+        pytest.fail(f"shipped checkpoint missing: {path}")
+    with pytest.raises(ValueError, match="system"):
+        load_value_model(path)
+    model, params = load_value_model(path, system=SYSTEM)
+    assert (model.hidden_features, model.num_hidden_layers, model.boundary) == (512, 3, "soft")
+    ref = shared_dir() / "reference" / "dubins3d_expert_avoid_rollouts.npz"
+    if not ref.is_file():
+        pytest.fail(f"shipped reference missing: {ref}")
+    data = np.load(ref)
+    states, values = data["states"][:256], data["values"][:256]
+    ours = jax.jit(lambda p, x: batched_values(model, p, jnp.float32(1.0), x))(params, jnp.asarray(states))
+    np.testing.assert_allclose(np.asarray(ours), values, atol=1e-4)
+
+
+# ---------------------------------------------------------------------------- failures and variants
+
+
+@register_static_pytree
+@dataclasses.dataclass(frozen=True)
+class NaNHamiltonian(Dubins3D):
+    """Finite boundary values but a NaN Hamiltonian: the first curriculum step diverges."""
+
+    def hamiltonian(self, x, p):
+        return jnp.nan * p[0]
+
+
+def test_nan_stops_naming_the_step_and_keeps_the_last_good_checkpoint(tmp_path):
+    out = tmp_path / "nan"
+    with pytest.raises(TrainingDiverged, match="step 3") as info:
+        train(NaNHamiltonian(), TINY, out, progress=False)
+    assert info.value.step == 3 and "last good checkpoint: step 3" in str(info.value)
+    steps = sorted(int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps == [3]
+    _, params = load_trained(out)
+    assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree.leaves(params))
+    assert all(np.isfinite(r["loss"]) for r in read_jsonl(out / "metrics.jsonl"))
+
+
+def test_exact_boundary_training(tmp_path):
+    st = dataclasses.replace(TINY, boundary="exact")
+    out = tmp_path / "exact"
+    first = train(SYSTEM, st, out, progress=False, max_steps=3)
+    init = training.init_train_state(st.value_model(SYSTEM), st).params
+    assert leaves_equal(first.params, init)  # pretraining does nothing without a boundary loss
+    done = train(SYSTEM, st, out, progress=False, resume=True)
+    assert done.step == 8 and not leaves_equal(done.params, init)
+    records = read_jsonl(done.metrics_path)
+    assert all(r["loss_bc"] == 0.0 for r in records) and records[-1]["loss_pde"] > 0
+    model, params = load_trained(out)
+    x = SYSTEM.sample_test_box(jax.random.PRNGKey(0), 32)
+    np.testing.assert_array_equal(np.asarray(batched_values(model, params, 0.0, x)),
+                                  np.asarray(jax.vmap(SYSTEM.target)(x)))
