@@ -168,10 +168,7 @@ class SystemDynamics(_DynamicsBase):
     def hamiltonian(self, state, time, value, grad_value):
         # hj's H is ours: V_s + H = 0 in real time s = -(time-to-go); see the module docstring.
         del time, value
-        s = self.system
-        if s.name == "dubins3d":
-            s = dataclasses.replace(s, mode="reach" if s.mode == "avoid" else "avoid")
-        return s.hamiltonian(state, grad_value)
+        return self.system.hamiltonian(state, grad_value)
 
     def partial_max_magnitudes(self, state, time, value, grad_value_box):
         """``max |f_i(x, u, d)|`` over the bound samples: a bound on ``|dH/dp_i|``."""

@@ -129,7 +129,8 @@ def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path, *, le
         x_grid, y_grid: 1D axes of the slice.
         baseline_values, adjusted_values: ``(len(y), len(x))`` values on the slice
             (``adjusted_values`` may be ``None``).
-        levels: ``(baseline_level, adjusted_level)`` contour levels of the certified sets.
+        levels: ``(baseline_level, adjusted_level)`` of the certified sets ``{values >= level}``
+            (``inf`` when nothing was certified).
         target_values: optional ``l`` on the slice; its zero contour is drawn dashed.
     """
     plt = _pyplot()
@@ -137,14 +138,22 @@ def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path, *, le
 
     fig, ax = plt.subplots(figsize=(5, 5))
     handles = []
-    ax.contourf(x_grid, y_grid, baseline_values, levels=[levels[0], np.inf],
-                colors=[BASELINE_COLOR], alpha=0.25)
-    ax.contour(x_grid, y_grid, baseline_values, levels=[levels[0]], colors=[BASELINE_COLOR])
-    handles.append(Line2D([], [], color=BASELINE_COLOR, label=f"baseline (level {levels[0]:.3g})"))
+    base_level, adj_level = levels
+    if np.isfinite(base_level) and np.nanmax(baseline_values) > base_level:
+        ax.contourf(x_grid, y_grid, baseline_values, levels=[base_level, np.nanmax(baseline_values)],
+                    colors=[BASELINE_COLOR], alpha=0.25)
+        ax.contour(x_grid, y_grid, baseline_values, levels=[base_level], colors=[BASELINE_COLOR])
+        handles.append(Line2D([], [], color=BASELINE_COLOR, label=f"baseline (level {base_level:.3g})"))
+    else:
+        handles.append(Line2D([], [], color=BASELINE_COLOR, label="baseline: nothing certified"))
     if adjusted_values is not None:
-        ax.contour(x_grid, y_grid, adjusted_values, levels=[levels[1]], colors=[ADJUSTED_COLOR])
-        handles.append(Line2D([], [], color=ADJUSTED_COLOR,
-                              label=f"outlier-adjusted (level {levels[1]:.3g})"))
+        if np.isfinite(adj_level) and np.nanmin(adjusted_values) < adj_level < np.nanmax(adjusted_values):
+            ax.contour(x_grid, y_grid, adjusted_values, levels=[adj_level], colors=[ADJUSTED_COLOR])
+            label = f"outlier-adjusted (level {adj_level:.3g})"
+        else:
+            label = "outlier-adjusted: " + ("nothing certified" if not np.isfinite(adj_level)
+                                            else "no boundary in this slice")
+        handles.append(Line2D([], [], color=ADJUSTED_COLOR, label=label))
     if target_values is not None:
         ax.contour(x_grid, y_grid, target_values, levels=[0.0], colors="k", linestyles="--")
         handles.append(Line2D([], [], color="k", ls="--", label="target boundary l = 0"))

@@ -1,17 +1,16 @@
 """Grid ground truth (hj_reachability) and the metrics of learned tubes against it.
 
 Needs the optional ``hj-reachability`` package (``pip install -e .[groundtruth]``): without
-it the solver tests fail with an ImportError naming it. Grids are coarse (31^3, 41^3) so the module runs in about a minute on two cores; each
-distinct (system, grid shape, number of output times) compiles once (~10 s), so the
-solves are shared through module-scoped fixtures.
+it the solver tests fail with an ImportError naming it. Grids are coarse (31^3, 41^3) so the
+module runs in about a minute on two cores; each distinct (system, grid shape, number of
+output times) compiles once (~10 s), so the solves are shared through module-scoped fixtures.
+The DeepReach checkpoints come from ``../shared`` (the ``shared`` fixture fails when absent).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,18 +19,10 @@ import pytest
 from reachjax import ground_truth as G
 from reachjax.systems import make_system, system_to_dict
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-CHECKPOINTS = SHARED / "deepreach_checkpoints"
 #: dubins3d avoid BRT volume fraction (v 0.6, w 1.1, R 0.25, T 1, test box) on a 101^3
 #: very_high grid (0.07443); 41^3 .. 61^3 give 0.0741 .. 0.0745.
 DUBINS_AVOID_FRACTION_FINE = 0.0744
 TUBE_TIMES = (0.02, 0.25, 0.5, 1.0)
-
-
-def _require(path: Path) -> Path:
-    if not path.exists():
-        pytest.fail(f"shared material missing: {path} (tests expect ../shared next to the repository root)")
-    return path
 
 
 def _index(coords, value):
@@ -229,8 +220,8 @@ def test_cell_weights_trapezoid_in_space_uniform_in_angle():
 
 # ---- shipped DeepReach checkpoint -------------------------------------------------------------------
 
-def test_expert_avoid_checkpoint_matches_grid(avoid_gt31):
-    path = _require(CHECKPOINTS / "dubins3d_expert_avoid.pth")
+def test_expert_avoid_checkpoint_matches_grid(avoid_gt31, shared):
+    path = shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth")
     model, params = G.load_model_for(path, avoid_gt31.system)
     m = G.compare(model, params, avoid_gt31, chunk_size=8192)
     # Measured: IoU 0.936 (41^3), 0.948 (51^3), 0.955 (101^3); false-safe <= 0.06% of the grid BRT.
@@ -274,7 +265,7 @@ def test_save_load_roundtrip(tmp_path):
         G.save_ground_truth(gt, tmp_path / "gt.txt")
 
 
-def test_command_line_ground_truth_then_compare(tmp_path, capsys):
+def test_command_line_ground_truth_then_compare(tmp_path, capsys, shared):
     from reachjax.cli import main
 
     out = tmp_path / "gt.npz"
@@ -287,7 +278,7 @@ def test_command_line_ground_truth_then_compare(tmp_path, capsys):
     assert gt.brt_fraction == pytest.approx(summary["grid_brt_fraction"])
 
     # the alpha recorded in the file (1.0, as for the 'poor' model) is overridden for the expert network
-    ckpt = str(_require(CHECKPOINTS / "dubins3d_expert_avoid.pth"))
+    ckpt = str(shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth"))
     assert main(["compare", "--checkpoint", ckpt, "--ground-truth", str(out), "--angle-alpha-factor", "1.2"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["system"]["angle_alpha_factor"] == 1.2 and printed["resolution"] == [15, 15, 12]

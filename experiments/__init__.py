@@ -1,0 +1,1 @@
+"""Thin entry points reproducing the paper's studies (``python -m experiments.<study>``)."""

@@ -1,0 +1,207 @@
+"""The study pipeline shared by every experiment: train or load, verify, adjust, re-verify.
+
+Each step writes its outputs under ``runs/<study>/`` and is skipped on a rerun when
+its outputs exist with the same settings, so an interrupted study resumes (training
+and retraining from their orbax checkpoints, labels from their cache).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from reachjax import outlier_adjusted, plotting
+from reachjax.io import atomic_write_json, to_json
+from reachjax.rollout import RolloutSettings
+from reachjax.systems import System, system_to_dict
+from reachjax.training import load_value_model, preset_settings, train
+from reachjax.value import batched_values
+from reachjax.verification import VerifySettings, verify, write_outputs
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_CHECKPOINTS = REPO_ROOT.parent / "shared" / "deepreach_checkpoints"
+
+
+@dataclasses.dataclass(frozen=True)
+class SliceSpec:
+    """A 2D slice of the state space for Figs. 4-6: axes ``dims`` over the test box, the
+    other coordinates fixed at ``state``."""
+
+    dims: tuple[int, int]
+    state: tuple[float, ...]
+    resolution: int = 121
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """Everything one study needs; presets build these."""
+
+    name: str
+    system: System
+    verify: VerifySettings
+    retrain: outlier_adjusted.RetrainSettings
+    slice: SliceSpec
+    train_preset: str = "quick"
+    train_overrides: tuple = ()
+    checkpoint: str | None = None
+    rollout: RolloutSettings = RolloutSettings()
+
+
+def _cached(path: Path, settings: dict, compute):
+    """``compute()`` unless ``path`` holds results made with the same ``settings``."""
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old.get("study_settings") == to_json(settings):
+            return old
+    result = compute()
+    result["study_settings"] = to_json(settings)
+    atomic_write_json(path, result)
+    return result
+
+
+def policy_for(study: Study, out: Path, progress: bool):
+    """The value function whose policy is verified: a given checkpoint, or a training run."""
+    if study.checkpoint is not None:
+        return load_value_model(study.checkpoint, system=study.system)
+    settings = preset_settings(study.system.name, study.system.mode, study.train_preset)
+    settings = dataclasses.replace(settings, **dict(study.train_overrides))
+    result = train(study.system, settings, out / "train", resume=True, progress=progress)
+    return result.model, result.params
+
+
+def slice_values(model, params, spec: SliceSpec):
+    """``(x_axis, y_axis, values (res, res), target (res, res))`` on the slice at ``t = T``."""
+    system = model.system
+    (i, j), res = spec.dims, spec.resolution
+    lo, hi = np.array(system.state_test_range).T
+    xs, ys = np.linspace(lo[i], hi[i], res), np.linspace(lo[j], hi[j], res)
+    grid = np.tile(np.asarray(spec.state, np.float32), (res * res, 1))
+    gx, gy = np.meshgrid(xs, ys)
+    grid[:, i], grid[:, j] = gx.ravel(), gy.ravel()
+    states = jnp.asarray(grid)
+    values = jax.jit(lambda p, x: batched_values(model, p, system.t_max, x))(params, states)
+    target = jax.vmap(system.target)(states)
+    return xs, ys, np.asarray(values).reshape(res, res), np.asarray(target).reshape(res, res)
+
+
+def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
+    """Run (or resume) the whole study; writes ``results.json`` and Figs. 1-6 into ``out_dir``."""
+    started = time.time()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    policy = policy_for(study, out, progress)
+    common = {"system": system_to_dict(study.system), "verify": dataclasses.asdict(study.verify),
+              "rollout": dataclasses.asdict(study.rollout), "checkpoint": study.checkpoint,
+              "train_preset": study.train_preset, "train_overrides": dict(study.train_overrides)}
+
+    def verified(name, set_value):
+        def compute():
+            results = verify(policy, study.verify, set_value=set_value,
+                             rollout_settings=study.rollout, progress=progress)
+            write_outputs(results, out / name)
+            return results
+        return _cached(out / name / "summary.json", {**common, "set": name}, compute)
+
+    baseline = verified("baseline", None)
+    labels = outlier_adjusted.cost_labels(policy[0], policy[1], study.retrain, out / "labels.npz",
+                                          study.rollout, progress=progress)
+    adjusted_params, history = outlier_adjusted.retrain(policy[0], policy[1], labels, study.retrain,
+                                                        out / "retrain", progress=progress)
+    adjusted = verified("adjusted", (policy[0], adjusted_params))
+    figures = _study_figures(study, policy, adjusted_params, baseline, adjusted, out)
+    summary = _summary(study, baseline, adjusted, time.time() - started)
+    results = {"study": study.name, "summary": summary, "baseline": _strip(baseline),
+               "adjusted": _strip(adjusted), "retrain_history": history, "figures": figures,
+               "settings": {**common, "retrain": dataclasses.asdict(study.retrain)}}
+    atomic_write_json(out / "results.json", results)
+    print_summary(summary)
+    return results
+
+
+def _strip(results):
+    return {k: v for k, v in results.items() if k not in ("sweep", "sample_size_curves")}
+
+
+def _certified_volume(results):
+    cert = results["certified"]
+    return cert["volume"] if cert.get("certified") else 0.0
+
+
+def _summary(study, baseline, adjusted, wall):
+    v = study.verify
+    row = lambda r: {"volume": _certified_volume(r), "level": r["certified"]["level"],  # noqa: E731
+                     "k": r["certified"]["k"], "n": r["certified"]["n"],
+                     "per_level_volume": (r["per_level_selection"] or {}).get("volume", 0.0)}
+    return {"study": study.name, "epsilon": v.epsilon, "beta": v.beta, "n": v.n,
+            "selection": v.selection, "learned_volume": baseline["learned_volume"]["estimate"],
+            "baseline": row(baseline), "adjusted": row(adjusted),
+            "iterative_baseline": {k: (baseline["iterative_baseline"] or {}).get(k)
+                                   for k in ("volume", "epsilon", "rounds", "final_round_clean")},
+            "wall_time_s": wall}
+
+
+def _study_figures(study, policy, adjusted_params, baseline, adjusted, out):
+    model, params = policy
+    xs, ys, v_base, target = slice_values(model, params, study.slice)
+    _, _, v_adj, _ = slice_values(model, adjusted_params, study.slice)
+    names = model.system.state_names
+    sign = 1.0 if model.system.mode == "avoid" else -1.0
+    level_b = baseline["certified"]["level"] if baseline["certified"].get("certified") else np.inf
+    level_a = adjusted["certified"]["level"] if adjusted["certified"].get("certified") else np.inf
+    # plot in oriented units so the certified set is always {s >= level}
+    fig4 = plotting.plot_brt_slice(
+        xs, ys, sign * v_base, sign * v_adj, out / "fig4_brt_slice.png",
+        levels=(sign * level_b if np.isfinite(level_b) else np.inf,
+                sign * level_a if np.isfinite(level_a) else np.inf),
+        labels=(names[study.slice.dims[0]], names[study.slice.dims[1]]), target_values=target,
+        title=f"{study.name}: certified safe sets (slice)")
+    bars = plotting.plot_volume_bars(
+        {"baseline": _certified_volume(baseline), "outlier-adjusted": _certified_volume(adjusted)},
+        out / "fig5_volumes.png",
+        title=f"eps = {study.verify.epsilon:g}, beta = {study.verify.beta:g}")
+    np.savez(out / "figure_data.npz", x=xs, y=ys, baseline_values=v_base, adjusted_values=v_adj,
+             target=target)
+    return {"brt_slice": fig4.name, "volume_bars": bars.name, "data": "figure_data.npz"}
+
+
+def print_summary(s: dict) -> None:
+    lines = [
+        f"study {s['study']}: epsilon {s['epsilon']:g}, beta {s['beta']:g}, n {s['n']:,} "
+        f"({s['selection']}); learned set volume {s['learned_volume']:.4f}",
+        f"{'':12s}{'volume':>10s}{'level':>12s}{'k':>8s}{'n':>10s}{'per-level vol':>15s}",
+    ]
+    for name in ("baseline", "adjusted"):
+        r = s[name]
+        level = "-" if r["level"] is None else f"{r['level']:.4g}"
+        k = "-" if r["k"] is None else str(r["k"])
+        nn = "-" if r["n"] is None else f"{r['n']:,}"
+        lines.append(f"{name:12s}{r['volume']:10.4f}{level:>12s}{k:>8s}{nn:>10s}"
+                     f"{r['per_level_volume']:15.4f}")
+    it = s["iterative_baseline"]
+    if it.get("rounds"):
+        lines.append(f"iterative baseline: volume {it['volume']:.4f} after {it['rounds']} rounds, "
+                     f"final round clean: {it['final_round_clean']}")
+    lines.append(f"wall time {s['wall_time_s']:.0f} s")
+    print("\n".join(lines))
+
+
+def study_main(build, argv=None):
+    """Command line of one study: ``--preset quick|paper``, ``--out``, ``--checkpoint``."""
+    parser = argparse.ArgumentParser(description=build.__doc__)
+    parser.add_argument("--preset", choices=["quick", "paper", "smoke"], default="quick")
+    parser.add_argument("--out", default=None, help="output directory (default runs/<study>)")
+    parser.add_argument("--checkpoint", default=None,
+                        help="start from this DeepReach .pth or reachjax run instead of the default")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    study = build(args.preset, checkpoint=args.checkpoint)
+    out = args.out or str(REPO_ROOT / "runs" / (study.name if args.preset != "smoke"
+                                                 else f"{study.name}_smoke"))
+    run_study(study, out, progress=not args.no_progress)

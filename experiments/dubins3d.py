@@ -1,0 +1,19 @@
+"""Dubins3D avoid: the pipeline on a system with a grid ground truth; ``make dubins3d``."""
+
+from experiments import presets
+from experiments.common import SliceSpec, Study, study_main
+from reachjax.systems import make_system
+
+
+def build(preset: str, checkpoint: str | None = None) -> Study:
+    return Study(
+        name="dubins3d", system=make_system("dubins3d", "avoid"),
+        verify=presets.verify_settings(preset), retrain=presets.retrain_settings(preset),
+        slice=SliceSpec(dims=(0, 1), state=(0.0, 0.0, 0.0)), checkpoint=checkpoint,
+        train_preset="paper" if preset == "paper" else "quick",
+        train_overrides=presets.SMOKE_TRAIN if preset == "smoke" else (),
+        rollout=presets.rollout_settings(preset))
+
+
+if __name__ == "__main__":
+    study_main(build)

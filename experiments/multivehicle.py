@@ -1,0 +1,30 @@
+"""9D multi-vehicle collision avoidance (paper Sec. 5.1); ``make multivehicle``.
+
+``quick`` starts from the shared DeepReach model (``../shared/deepreach_checkpoints/
+multivehicle_avoid.pth``) when it is there, else trains the quick preset.
+"""
+
+import numpy as np
+
+from experiments import presets
+from experiments.common import SHARED_CHECKPOINTS, SliceSpec, Study, study_main
+from reachjax.systems import make_system
+
+
+def build(preset: str, checkpoint: str | None = None) -> Study:
+    shipped = SHARED_CHECKPOINTS / "multivehicle_avoid.pth"
+    if checkpoint is None and preset != "smoke" and shipped.exists():
+        checkpoint = str(shipped)
+    # ego car free in (x1, y1); others at (-0.4, 0) and (0.4, 0); headings pi/2, pi/4, 3pi/4
+    state = (0.0, 0.0, -0.4, 0.0, 0.4, 0.0, np.pi / 2, np.pi / 4, 3 * np.pi / 4)
+    return Study(
+        name="multivehicle", system=make_system("multivehicle"),
+        verify=presets.verify_settings(preset), retrain=presets.retrain_settings(preset),
+        slice=SliceSpec(dims=(0, 1), state=state), checkpoint=checkpoint,
+        train_preset="paper" if preset == "paper" else "quick",
+        train_overrides=presets.SMOKE_TRAIN if preset == "smoke" else (),
+        rollout=presets.rollout_settings(preset))
+
+
+if __name__ == "__main__":
+    study_main(build)

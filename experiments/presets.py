@@ -1,0 +1,47 @@
+"""Sizes shared by the studies: ``smoke`` (seconds), ``quick`` (2 CPU cores), ``paper`` (GPU)."""
+
+from __future__ import annotations
+
+from reachjax.outlier_adjusted import RetrainSettings
+from reachjax.rollout import RolloutSettings
+from reachjax.verification import VerifySettings
+
+PRESETS = ("smoke", "quick", "paper")
+
+#: tiny network and sample sizes: the whole pipeline in well under a minute.
+SMOKE_TRAIN = (("numpoints", 256), ("pretrain_iters", 5), ("counter_end", 10), ("num_steps", 20),
+               ("num_src_samples", 32), ("hidden_features", 16), ("num_hidden_layers", 1),
+               ("checkpoint_every", 10), ("log_every", 5), ("lr", 1e-3))
+
+
+def verify_settings(preset: str, **overrides) -> VerifySettings:
+    """``quick``: eps 1e-3 at beta 1e-16 needs n >= 36,842 even with no violation."""
+    base = {
+        "smoke": dict(n=200, epsilon=0.1, beta=0.01, volume_samples=4096, iterative_rounds=1,
+                      sample_size_fractions=(0.5, 1.0)),
+        "quick": dict(n=40_000, epsilon=1e-3, beta=1e-16, volume_samples=200_000,
+                      iterative_rounds=1),
+        "paper": dict(n=3_684_118, epsilon=1e-4, beta=1e-16, volume_samples=1_000_000,
+                      iterative_rounds=5),
+    }[_check(preset)]
+    return VerifySettings(**{**base, **overrides})
+
+
+def retrain_settings(preset: str, **overrides) -> RetrainSettings:
+    base = {
+        "smoke": dict(num_labels=200, num_steps=10, batch_size=64, eval_every=5, lr=1e-3),
+        "quick": dict(num_labels=20_000, num_steps=600, batch_size=2048, eval_every=50, lr=2e-5),
+        "paper": dict(num_labels=1_000_000, num_steps=20_000, batch_size=65_000, eval_every=500,
+                      lr=2e-5),
+    }[_check(preset)]
+    return RetrainSettings(**{**base, **overrides})
+
+
+def rollout_settings(preset: str) -> RolloutSettings:
+    return RolloutSettings(dt=0.02, chunk_size=128) if _check(preset) == "smoke" else RolloutSettings()
+
+
+def _check(preset: str) -> str:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {PRESETS}")
+    return preset
