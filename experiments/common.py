@@ -23,7 +23,7 @@ from reachjax.rollout import RolloutSettings
 from reachjax.systems import System, system_to_dict
 from reachjax.training import load_value_model, preset_settings, train
 from reachjax.value import batched_values
-from reachjax.verification import VerifySettings, verify, write_outputs
+from reachjax.verification import EmptySetError, VerifySettings, verify, write_outputs
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_CHECKPOINTS = REPO_ROOT.parent / "shared" / "deepreach_checkpoints"
@@ -103,8 +103,12 @@ def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
 
     def verified(name, set_value):
         def compute():
-            results = verify(policy, study.verify, set_value=set_value,
-                             rollout_settings=study.rollout, progress=progress)
+            try:
+                results = verify(policy, study.verify, set_value=set_value,
+                                 rollout_settings=study.rollout, progress=progress)
+            except EmptySetError as err:  # a legitimate outcome (paper: no-go baseline = 0)
+                print(f"{study.name} {name}: {err}")
+                return empty_result(study, str(err))
             write_outputs(results, out / name)
             return results
         return _cached(out / name / "summary.json", {**common, "set": name}, compute)
@@ -123,6 +127,15 @@ def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
     atomic_write_json(out / "results.json", results)
     print_summary(summary)
     return results
+
+
+def empty_result(study: Study, note: str) -> dict:
+    """Results of a verification whose learned set is empty: nothing certified."""
+    nothing = {"level": None, "k": None, "n": None, "epsilon": None, "beta": study.verify.beta,
+               "volume": 0.0, "certified": False, "note": note}
+    return {"system": study.system.name, "mode": study.system.mode,
+            "learned_volume": {"estimate": 0.0, "note": note}, "certified": nothing,
+            "per_level_selection": None, "iterative_baseline": None, "empty_set": True}
 
 
 def _strip(results):

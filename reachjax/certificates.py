@@ -9,18 +9,18 @@ the unsafe fraction of ``S`` is at most ``eps(k, n, beta)``, the root in ``e`` o
 ``Beta(n - k, k + 1)`` and ``Q(e) = I_{1-e}(n - k, k + 1)``, so the ``beta``-quantile of
 that law is ``1 - eps`` (Theorem 2, Lemma 1).
 
-Numerics. ``Q`` is never formed as ``1 - betainc`` and ``1 - beta`` is never formed.
-``Q`` is evaluated as ``betaincc(k+1, n-k, e)`` (Boost, accurate to ~1e-13 in
-``log Q``), by an exact log-space sum (~1e-14) for ``k <= 40, n >= 1e5`` (where Boost's
-complement drifts like ``2e-20 n``, to ~5e-11 at ``n = 1e10``), and as ``betainc(n-k, k+1, w)`` with
-``w = 1 - e`` only when ``w < 1e-4`` (``betainc`` with a large first argument is wrong by up
-to 1e-3 in ``log Q`` in the far tail). The root is found by safeguarded Newton in
-``logit(e)`` started from ``scipy.special.betainccinv`` (which is itself off by up to 4e-4
-relative, e.g. at ``(k, n, beta) = (10, 1000, 1e-300)``), then moved ulp by ulp to the
-smallest float64 ``e`` with computed ``log Q(e) <= log(beta) - 1e-13 max(1, |log beta|)``.
-The margin exceeds the worst evaluation error seen against mpmath (6e-15 relative in
-``log Q``), so the returned eps is conservative (true tail <= beta), and it is within
-~1e-13 relative of the exact root. Supported: ``1e-300 <= beta < 1``, counts up to ``2**53``.
+Numerics (all float64; ``1 - beta`` and ``1 - betainc`` are never formed). ``log Q`` is
+evaluated by an exact log-space binomial sum (~1e-14 relative) when ``k <= 40`` and
+``n >= 1e5`` or ``w = 1 - e < 1e-4`` (Boost's complement drifts like ``2e-20 n`` there;
+its lower ``betainc`` underflows to 0 in the far tail); else by ``betaincc(k+1, n-k, e)``
+(Boost, ~1e-13), or, for ``k > 40, w < 1e-4``, by ``betainc(n-k, k+1, w)`` biased
+pessimistically by 1e-9 (it is good to ~1e-10 there). The root is found by safeguarded
+Newton in ``logit(e)`` from ``scipy.special.betainccinv`` (itself off by up to 4e-4
+relative, e.g. at ``(10, 1000, 1e-300)``), then fixed to the smallest float64 ``e`` with
+computed ``log Q(e) <= log(beta) - 1e-13 max(1, |log beta|)``. The margin exceeds the
+evaluation errors seen against mpmath, so eps is conservative (true tail <= beta) and
+within ~1e-13 relative (or one ulp) of the exact root. Supported: ``1e-300 <= beta < 1``,
+counts up to ``2**53``.
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ _SERIES_K = 40                        # k <= 40 and n >= 1e5: exact log-space bi
 _SERIES_N = 1e5                       # (Boost's complement drifts ~2e-20 * n in log Q there)
 _W_SMALL = 1e-4                       # w = 1 - e below this: evaluate through w
 _MARGIN = 1e-13                       # relative safety margin on log beta (see _log_target)
+_TINY_W_SLACK = 1e-9                  # pessimistic bias of log Q for k > 40, w < 1e-4
 _LOGFACT = np.array([math.log(math.factorial(i)) for i in range(_SERIES_K + 1)])
 
 
@@ -103,14 +104,15 @@ def _out(x, *inputs):
 def _log_q(k, n, e, w, log_w):
     """log P(Bin(n, e) <= k) for 0 <= k < n; e, w = 1 - e and log w given separately."""
     out = np.empty(np.shape(e))
-    small = (k <= _SERIES_K) & (n >= _SERIES_N)
+    small = (k <= _SERIES_K) & ((n >= _SERIES_N) | (w < _W_SMALL))
     tiny_w = ~small & (w < _W_SMALL)
     boost = ~small & ~tiny_w
     with np.errstate(divide="ignore", invalid="ignore", over="ignore", under="ignore"):
         if np.any(boost):
             out[boost] = np.log(sc.betaincc(k[boost] + 1, n[boost] - k[boost], e[boost]))
-        if np.any(tiny_w):
-            out[tiny_w] = np.log(sc.betainc(n[tiny_w] - k[tiny_w], k[tiny_w] + 1, w[tiny_w]))
+        if np.any(tiny_w):  # Boost is good to ~1e-10 here only: bias Q upwards (pessimistic)
+            lq = np.log(sc.betainc(n[tiny_w] - k[tiny_w], k[tiny_w] + 1, w[tiny_w]))
+            out[tiny_w] = lq + _TINY_W_SLACK * np.maximum(1.0, np.abs(lq))
         if np.any(small):
             ks, ns = k[small][:, None], n[small][:, None]
             i = np.arange(int(ks.max()) + 1, dtype=np.float64)[None, :]
@@ -278,7 +280,7 @@ def _tail_root(k, n, beta, want="eps"):
                 kt, nt, lb = k[m][tiny], n[m][tiny], log_t[tiny]
                 for _ in range(64):  # w down until Q(1 - w) = I_w(n-k, k+1) <= beta
                     with np.errstate(divide="ignore"):
-                        q = np.log(sc.betainc(nt - kt, kt + 1, wt))
+                        q = _log_q(kt, nt, 1.0 - wt, wt, np.log(wt))
                     if not np.any(q > lb):
                         break
                     wt = np.where(q > lb, np.nextafter(wt, -1.0), wt)

@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import tempfile
+from importlib import metadata
 from pathlib import Path
 
 import jax
 
-__all__ = ["CheckpointStore", "read_jsonl", "write_json_atomic", "write_text_atomic"]
+__all__ = ["CheckpointStore", "RunDirectoryError", "check_run_dir", "config_differences", "read_jsonl", "run_config",
+           "write_json_atomic", "write_text_atomic"]
 
 
 def write_text_atomic(path, text: str) -> None:
@@ -96,3 +99,59 @@ class CheckpointStore:
 
     def __exit__(self, *exc):
         self.close()
+
+
+# ---------------------------------------------------------------------------- run directories
+
+
+class RunDirectoryError(ValueError):
+    """The output directory belongs to another run, or would be overwritten."""
+
+
+def _versions() -> dict:
+    out = {"python": sys.version.split()[0]}
+    for pkg in ("reachjax", "jax", "jaxlib", "flax", "optax", "orbax-checkpoint"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def run_config(system: dict, settings: dict) -> dict:
+    """``config.json`` contents: the system and settings (JSON-normalised) and package versions."""
+    return json.loads(json.dumps({"system": system, "settings": settings, "versions": _versions()}))
+
+
+def config_differences(old: dict, new: dict, *, ignore=()) -> list[str]:
+    """``"section.key: old in config.json, new now"`` for each system/settings entry that differs."""
+    diffs = []
+    for section in ("system", "settings"):
+        a, b = old.get(section, {}), new[section]
+        for k in sorted(set(a) | set(b)):
+            if section == "settings" and k in ignore:
+                continue
+            if a.get(k, "<missing>") != b.get(k, "<missing>"):
+                diffs.append(f"{section}.{k}: {a.get(k, '<missing>')!r} in config.json, {b.get(k, '<missing>')!r} now")
+    return diffs
+
+
+def check_run_dir(out: Path, config: dict, store: CheckpointStore, resume: bool, *, resumable=()) -> None:
+    """Raise ``RunDirectoryError`` unless ``config`` may (re)start in ``out``.
+
+    Refused: another run's ``config.json`` (settings in ``resumable`` may differ), checkpoints
+    or metrics without a ``config.json``, and checkpoints when ``resume`` is false.
+    """
+    cfg_path = out / "config.json"
+    steps = store.steps()
+    if cfg_path.is_file():
+        diffs = config_differences(json.loads(cfg_path.read_text()), config, ignore=resumable)
+        if diffs:
+            raise RunDirectoryError(f"{out} holds a different run ({'; '.join(diffs)}); "
+                                    "choose another --out or delete that directory")
+    elif steps or (out / "metrics.jsonl").exists():
+        raise RunDirectoryError(f"{out} has checkpoints or metrics but no config.json: not a reachjax run; "
+                                "choose another --out")
+    if steps and not resume:
+        raise RunDirectoryError(f"{out} already holds checkpoints (latest step {steps[-1]}); pass --resume "
+                                "(resume=True) to continue that run, or choose another --out")

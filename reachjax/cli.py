@@ -125,42 +125,36 @@ def _run_certify(args):
     print(json.dumps(summary, indent=2))
 
 
+def _add_train_parser(sub):
+    from reachjax.training import add_train_arguments, run_train_command
+
+    p = sub.add_parser("train", help="train a DeepReach value network (HJB-VI, SPEC 3)",
+                       description="Train a SIREN value function self-supervised on the HJB "
+                                   "variational inequality; orbax checkpoints in --out, resumable.")
+    add_train_arguments(p)
+    p.set_defaults(run=run_train_command)
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from reachjax.ground_truth import add_compare_parser, add_ground_truth_parser
+    from reachjax.verification import add_verify_parser
+
     parser = argparse.ArgumentParser(
         prog="python -m reachjax",
         description="Neural Hamilton-Jacobi reachability with scenario/conformal guarantees.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    _add_rollout_parser(sub)
-    _add_certify_parser(sub)
-    for add in _optional_parsers():
+    for add in (_add_rollout_parser, _add_certify_parser, add_verify_parser, _add_train_parser,
+                add_ground_truth_parser, add_compare_parser):
         add(sub)
     return parser
-
-
-def _optional_parsers():
-    """Parsers of subcommands whose modules may be absent in a partial install."""
-    adders = []
-    for module, name in [("reachjax.verification", "add_verify_parser"),
-                         ("reachjax.training", "add_train_parser"),
-                         ("reachjax.ground_truth", "add_ground_truth_parser"),
-                         ("reachjax.ground_truth", "add_compare_parser")]:
-        import importlib
-
-        try:
-            mod = importlib.import_module(module)
-        except ImportError:
-            continue
-        if hasattr(mod, name):
-            adders.append(getattr(mod, name))
-    return adders
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        args.run(args)
+        status = args.run(args)
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    return 0
+    return int(status or 0)

@@ -12,14 +12,16 @@ Every formula is written for one ``(t, x)`` and ``vmap``ped. A value is either a
 callable ``value_fn(t, x) -> V`` or a ``(ValueModel, params)`` pair; ``dV/dt`` and
 ``grad_x V`` come from autodiff of the real-units value (``value_and_derivatives``).
 
-Speed (see ``benchmarks/training_throughput.py``): XLA's CPU ``sin``/``cos`` cost
-about 50 ns an element, more than the matrix products of a 128-wide SIREN, so the
-``(ValueModel, params)`` path evaluates the network with ``fast_sin`` (Cody-Waite
-reduction and Cephes polynomials, exact to 1e-7 absolute, with exact ``cos`` /
-``-sin`` derivatives). Input derivatives default to reverse mode: one extra
-backward pass per point costs 2 matrix products per hidden layer against
-``2 (1 + state_dim)`` for forward mode, and the parameter gradient doubles either;
-``mode="forward"`` (a ``vmap``ped ``jvp`` sharing the primal) is kept for checks.
+Speed (``benchmarks/training_throughput.py``). XLA's CPU ``sin``/``cos`` cost about 50 ns
+an element, more than the matrix products of a 128-wide SIREN, so the ``(ValueModel,
+params)`` path evaluates the network with ``fast_sin`` (Cody-Waite reduction and Cephes
+polynomials, within 1e-7 absolute, with exact ``cos`` / ``-sin`` derivatives). On such a
+pair ``pde_loss`` runs ``siren_and_input_grad``: one batched pass giving the output and its
+input gradient in reverse mode (2 matrix products per hidden layer), with a hand-written
+parameter backward pass (4 more, and few elementwise passes). Forward-mode input
+derivatives (``mode="forward"``, a ``vmap``ped ``jvp`` sharing the primal) cost
+``2 + state_dim`` products per hidden layer forward and twice that backward, 2.5 times
+more for dubins3d and 5.5 times for multivehicle; they are kept for checks.
 """
 
 from __future__ import annotations

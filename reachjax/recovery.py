@@ -11,6 +11,7 @@ booleans (avoid ``cost <= 0``, reach ``cost >= 0``; see ``violations_from_cost``
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -238,9 +239,14 @@ def _grid_rows(sample_values, violations, uniform_values, beta, mode, levels, ba
             "beta": float(beta)}
 
 
+@functools.lru_cache(maxsize=256)
+def _n_clean(epsilon: float, beta: float) -> int:
+    return int(min_samples(epsilon, beta))
+
+
 def _default_grid(uniform_values, mode, base_level, num, n_total, epsilon, beta):
     # smallest set: expected to hold twice the samples a clean (k = 0) certificate needs
-    f_min = min(1.0, 2.0 * min_samples(epsilon, beta) / n_total)
+    f_min = min(1.0, 2.0 * _n_clean(float(epsilon), float(beta)) / n_total)
     return level_grid(uniform_values, mode, base_level=base_level, num=num, min_fraction=f_min)
 
 

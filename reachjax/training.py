@@ -18,7 +18,6 @@ import json
 import math
 import sys
 import time
-from importlib import metadata
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -27,7 +26,8 @@ import jax.numpy as jnp
 import optax
 
 from reachjax import losses
-from reachjax.checkpoints import CheckpointStore, read_jsonl, write_json_atomic, write_text_atomic
+from reachjax.checkpoints import (CheckpointStore, RunDirectoryError, check_run_dir, read_jsonl, run_config,
+                                  write_json_atomic, write_text_atomic)
 from reachjax.systems import SYSTEMS, System, make_system, system_from_dict, system_to_dict
 from reachjax.systems.base import register_static_pytree
 from reachjax.value import BOUNDARIES, ValueModel
@@ -39,10 +39,6 @@ __all__ = ["PRESETS", "RunDirectoryError", "TrainResult", "TrainSettings", "Trai
 PRESETS = ("quick", "paper")
 #: Settings that may change between a run and its resumption (they do not alter the result).
 RESUMABLE_FIELDS = ("num_steps", "checkpoint_every", "log_every", "keep_checkpoints")
-
-
-class RunDirectoryError(ValueError):
-    """The output directory belongs to another run, or would be overwritten."""
 
 
 class TrainingDiverged(FloatingPointError):
@@ -264,49 +260,6 @@ class TrainResult(NamedTuple):
     last_metrics: dict | None = None
 
 
-def _versions() -> dict:
-    out = {"python": sys.version.split()[0]}
-    for pkg in ("reachjax", "jax", "jaxlib", "flax", "optax", "orbax-checkpoint"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = None
-    return out
-
-
-def _run_config(system: System, settings: TrainSettings) -> dict:
-    return json.loads(json.dumps({"system": system_to_dict(system), "settings": dataclasses.asdict(settings),
-                                  "versions": _versions()}))
-
-
-def _config_differences(old: dict, new: dict) -> list[str]:
-    diffs = []
-    for section in ("system", "settings"):
-        a, b = old.get(section, {}), new[section]
-        for k in sorted(set(a) | set(b)):
-            if section == "settings" and k in RESUMABLE_FIELDS:
-                continue
-            if a.get(k, "<missing>") != b.get(k, "<missing>"):
-                diffs.append(f"{section}.{k}: {a.get(k, '<missing>')!r} in config.json, {b.get(k, '<missing>')!r} now")
-    return diffs
-
-
-def _check_run_dir(out: Path, config: dict, store: CheckpointStore, resume: bool) -> None:
-    cfg_path = out / "config.json"
-    steps = store.steps()
-    if cfg_path.is_file():
-        diffs = _config_differences(json.loads(cfg_path.read_text()), config)
-        if diffs:
-            raise RunDirectoryError(f"{out} holds a different run ({'; '.join(diffs)}); "
-                                    "choose another --out or delete that directory")
-    elif steps or (out / "metrics.jsonl").exists():
-        raise RunDirectoryError(f"{out} has checkpoints or metrics but no config.json: not a reachjax run; "
-                                "choose another --out")
-    if steps and not resume:
-        raise RunDirectoryError(f"{out} already holds checkpoints (latest step {steps[-1]}); pass --resume "
-                                "(resume=True) to continue that run, or choose another --out")
-
-
 def _host_metrics(metrics) -> dict:
     m = jax.device_get(metrics)
     return {k: (int(v) if k == "step" else float(v)) for k, v in m.items()}
@@ -333,9 +286,9 @@ def train(system: System, settings: TrainSettings, out_dir, *, resume: bool = Fa
     """
     out = Path(out_dir)
     model = settings.value_model(system)
-    config = _run_config(system, settings)
+    config = run_config(system_to_dict(system), dataclasses.asdict(settings))
     store = CheckpointStore(out / "checkpoints", max_to_keep=settings.keep_checkpoints)
-    _check_run_dir(out, config, store, resume)
+    check_run_dir(out, config, store, resume, resumable=RESUMABLE_FIELDS)
     state = init_train_state(model, settings)
     latest = store.latest_step() if resume else None
     if latest is not None:
@@ -428,16 +381,13 @@ def load_value_model(path, *, system: System | None = None) -> tuple[ValueModel,
     A ``.pth`` holds no system: pass ``system``; the SIREN size is read from the tensors.
     For a run directory, ``system`` (if given) must equal the one it was trained for.
     """
-    from reachjax.deepreach_io import load_deepreach_params
-    from reachjax.networks import siren_shape
-
     path = Path(path)
     if path.is_file():
         if system is None:
             raise ValueError(f"{path}: a DeepReach checkpoint does not record its system; pass system=...")
-        params = jax.tree.map(jnp.asarray, load_deepreach_params(path, in_features=system.input_dim))
-        _, hidden, layers = siren_shape(params)
-        return ValueModel(system, hidden, layers, "soft"), params
+        from reachjax.deepreach_io import load_deepreach_model
+
+        return load_deepreach_model(path, system)
     model, params = load_trained(path)
     if system is not None and system != model.system:
         raise ValueError(f"{path} was trained for {system_to_dict(model.system)}, not {system_to_dict(system)}")

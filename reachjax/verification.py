@@ -29,6 +29,10 @@ STREAM_VOLUME, STREAM_SAMPLES, STREAM_RECERTIFY, STREAM_ITERATIVE = 1, 2, 3, 100
 SELECTIONS = ("fixed_sequence", "bonferroni", "recertify")
 
 
+class EmptySetError(ValueError):
+    """The learned set holds none of the uniform volume samples: nothing can be sampled."""
+
+
 @dataclasses.dataclass(frozen=True)
 class VerifySettings:
     """What to certify and how much to sample.
@@ -161,6 +165,12 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
 
     uniform_values = sampler(STREAM_VOLUME).values(settings.volume_samples)
     learned = recovery.volume_fraction(uniform_values, 0.0, mode)
+    if learned["count"] == 0:
+        raise EmptySetError(
+            f"the learned set ({'V >= 0' if mode == 'avoid' else 'V <= 0'}) holds none of "
+            f"{learned['total']:,} uniform test-box samples: estimated volume 0 "
+            f"({learned['confidence']:.0%} upper bound {learned['high']:.3g}); "
+            "nothing can be sampled from it or certified")
 
     def volume_at(delta):
         return recovery.volume_fraction(uniform_values, delta, mode)["estimate"]

@@ -13,12 +13,46 @@ import os
 import sys
 
 
+PROBLEMS = [("air3d", "avoid", 0.0), ("rocket_landing_nogo", "reach_avoid", None)]
+
+
+def save_params(path) -> None:
+    """Random 2x32 SIRENs for ``PROBLEMS``, made once by the test (flax init is slow per process)."""
+    import jax
+    import numpy as np
+
+    from reachjax.systems import make_system
+    from reachjax.value import ValueModel
+
+    arrays = {}
+    for name, mode, _ in PROBLEMS:
+        params = ValueModel(make_system(name, mode), 32, 2).init(jax.random.PRNGKey(1))
+        for layer, leaves in params["params"].items():
+            for leaf, value in leaves.items():
+                arrays[f"{name}_{mode}/{layer}/{leaf}"] = np.asarray(value)
+    np.savez(path, **arrays)
+
+
+def load_params(path, tag):
+    import jax.numpy as jnp
+    import numpy as np
+
+    tree = {}
+    with np.load(path) as data:
+        for key in data.files:
+            prefix, layer, leaf = key.split("/")
+            if prefix == tag:
+                tree.setdefault(layer, {})[leaf] = jnp.asarray(data[key])
+    return {"params": tree}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--devices", type=int, default=1)
     parser.add_argument("--num-processes", type=int, default=1)
     parser.add_argument("--process-id", type=int, default=0)
     parser.add_argument("--port", type=int, default=0)
+    parser.add_argument("--params", required=True, help="npz of network parameters (see save_params)")
     parser.add_argument("--out", required=True)
     args = parser.parse_args(argv)
     os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={args.devices}"
@@ -40,22 +74,22 @@ def main(argv=None) -> int:
     results = {"device_count": np.int64(jax.device_count()), "process_count": np.int64(jax.process_count())}
     settings = RolloutSettings(dt=0.01, horizon=0.3, chunk_size=8)
     key = jax.random.PRNGKey(7)
-    for name, mode, delta in [("dubins3d", "reach", None), ("air3d", "avoid", 0.0),
-                              ("rocket_landing_nogo", "reach_avoid", None)]:
+    for name, mode, delta in PROBLEMS:
         system = make_system(name, mode)
         model = ValueModel(system, hidden_features=32, num_hidden_layers=2)
-        params = model.init(jax.random.PRNGKey(1))
         tag = f"{name}_{mode}"
+        params = load_params(args.params, tag)
         out = parallel.distributed_count(model, params, key, 45, settings, delta=delta)
         for field, value in out.items():
             results[f"{tag}/{field}"] = np.asarray(value)
         counts = parallel.distributed_count(model, params, key, 45, settings, delta=delta,
                                             return_arrays=False)
         results[f"{tag}/k_counts_only"] = np.int64(counts["k"])
-        ee = parallel.sample_and_count(model, params, key, 45, settings, delta=delta, early_exit=True,
-                                       prune_unreachable=True)
-        results[f"{tag}/k_early_exit"] = np.int64(ee["k"])
-        results[f"{tag}/unsafe_early_exit"] = ee["unsafe"]
+        if delta is not None:  # the early-exit path (once: each path is one more compilation)
+            ee = parallel.sample_and_count(model, params, key, 45, settings, delta=delta, early_exit=True,
+                                           prune_unreachable=True)
+            results[f"{tag}/k_early_exit"] = np.int64(ee["k"])
+            results[f"{tag}/unsafe_early_exit"] = ee["unsafe"]
     if jax.process_index() == 0:
         from reachjax.io import atomic_save_npz
 

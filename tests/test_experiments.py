@@ -1,0 +1,55 @@
+"""Smoke tests: every study's whole pipeline with a tiny network and tiny n; resume."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from experiments import dubins3d, multivehicle, rocket_landing, rocket_landing_nogo
+from experiments.common import policy_for, run_study, slice_values
+
+STUDIES = {"multivehicle": multivehicle, "rocket_landing": rocket_landing,
+           "rocket_landing_nogo": rocket_landing_nogo, "dubins3d": dubins3d}
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("name", sorted(STUDIES))
+def test_study_smoke_pipeline(name, tmp_path):
+    study = STUDIES[name].build("smoke")
+    out = tmp_path / name
+    results = run_study(study, out, progress=False)
+    for part in ("baseline", "adjusted"):
+        if results[part].get("empty_set"):  # a tiny net may learn an empty set: said, not hidden
+            assert "estimated volume 0" in results[part]["certified"]["note"]
+            assert results[part]["certified"]["volume"] == 0.0
+            assert not (out / part / "results.json").exists()
+            continue
+        for fig in ("fig1_sweep.png", "fig2_sample_sizes.png", "fig3_beta_density.png"):
+            assert (out / part / fig).read_bytes()[:8] == PNG
+        on_disk = json.loads((out / part / "results.json").read_text())
+        assert on_disk["certified"] == results[part]["certified"]
+    for fig in ("fig4_brt_slice.png", "fig5_volumes.png"):
+        assert (out / fig).read_bytes()[:8] == PNG
+    saved = json.loads((out / "results.json").read_text())
+    s = saved["summary"]
+    base_cert = saved["baseline"]["certified"]
+    assert s["baseline"]["volume"] == (base_cert["volume"] if base_cert["certified"] else 0.0)
+    assert s["n"] == study.verify.n and s["epsilon"] == study.verify.epsilon
+    # the data behind the slice figure is the policy's value on the slice
+    model, params = policy_for(study, out, progress=False)
+    _, _, values, _ = slice_values(model, params, study.slice)
+    np.testing.assert_allclose(np.load(out / "figure_data.npz")["baseline_values"], values, atol=1e-6)
+
+
+def test_study_rerun_resumes_without_recomputing(tmp_path):
+    study = dubins3d.build("smoke")
+    out = tmp_path / "d"
+    run_study(study, out, progress=False)
+    stamps = {p: os.stat(out / p).st_mtime_ns for p in
+              ("labels.npz", "baseline/summary.json", "adjusted/summary.json", "retrain/history.json")}
+    steps = sorted(os.listdir(out / "train" / "checkpoints"))
+    again = run_study(study, out, progress=False)
+    assert {p: os.stat(out / p).st_mtime_ns for p in stamps} == stamps
+    assert sorted(os.listdir(out / "train" / "checkpoints")) == steps
+    assert again["summary"]["baseline"] == json.loads((out / "results.json").read_text())["summary"]["baseline"]

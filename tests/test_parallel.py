@@ -1,0 +1,169 @@
+"""Sharded rollouts and counts: bitwise independent of device and process count.
+
+Device counts are simulated with ``--xla_force_host_platform_device_count``, which must be
+set before jax is imported, so each configuration runs ``tests/parallel_worker.py`` in a
+subprocess (1, 2 and 4 devices; 2 processes of 2 devices on loopback through
+``jax.distributed``). The in-process tests compare the sharded paths with ``rollout``.
+"""
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from reachjax.early_exit import early_exit_rollout
+from reachjax.parallel import (device_mesh, in_level_set, sample_and_count, sharded_early_exit_rollout,
+                               sharded_rollout)
+from reachjax.rollout import RolloutSettings, rollout
+from reachjax.systems import make_system
+from reachjax.value import ValueModel
+
+WORKER = Path(__file__).with_name("parallel_worker.py")
+TIMEOUT_S = 150
+
+
+def _env():
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    env["PYTHONPATH"] = os.pathsep.join([str(WORKER.parents[1]), env.get("PYTHONPATH", "")])
+    return env
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _run_workers(tmp_path, tag, devices, num_processes=1):
+    out = tmp_path / f"{tag}.npz"
+    params = tmp_path / "params.npz"
+    port = _free_port()
+    procs = []
+    for pid in range(num_processes):
+        cmd = [sys.executable, str(WORKER), "--devices", str(devices), "--params", str(params),
+               "--out", str(out)]
+        if num_processes > 1:
+            cmd += ["--num-processes", str(num_processes), "--process-id", str(pid), "--port", str(port)]
+        procs.append(subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                      text=True))
+    logs = []
+    try:
+        for p in procs:
+            logs.append(p.communicate(timeout=TIMEOUT_S)[0])
+    except subprocess.TimeoutExpired:
+        for p in procs:
+            p.kill()
+        pytest.fail(f"{tag}: workers did not finish within {TIMEOUT_S} s")
+    for p, log in zip(procs, logs):
+        assert p.returncode == 0, f"{tag} worker failed:\n{log[-4000:]}"
+    with np.load(out) as data:
+        return {name: data[name] for name in data.files}
+
+
+@pytest.fixture(scope="module")
+def worker_results(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("parallel")
+    sys.path.insert(0, str(WORKER.parent))
+    try:
+        import parallel_worker
+    finally:
+        sys.path.remove(str(WORKER.parent))
+    parallel_worker.save_params(tmp / "params.npz")
+    return {
+        "1 device": _run_workers(tmp, "d1", 1),
+        "2 devices": _run_workers(tmp, "d2", 2),
+        "4 devices": _run_workers(tmp, "d4", 4),
+        "2 processes x 2 devices": _run_workers(tmp, "p2", 2, num_processes=2),
+    }
+
+
+def test_results_independent_of_device_and_process_count(worker_results):
+    base = worker_results["1 device"]
+    assert int(base["device_count"]) == 1
+    for tag, res in worker_results.items():
+        assert set(res) == set(base), tag
+        for name in base:
+            if name in ("device_count", "process_count"):
+                continue
+            np.testing.assert_array_equal(res[name], base[name], err_msg=f"{tag}: {name}")
+    assert int(worker_results["4 devices"]["device_count"]) == 4
+    multi = worker_results["2 processes x 2 devices"]
+    assert int(multi["process_count"]) == 2 and int(multi["device_count"]) == 4
+    for prefix in ("air3d_avoid", "rocket_landing_nogo_reach_avoid"):
+        k = int(base[f"{prefix}/k"])
+        assert 0 < k < 45  # both outcomes occur: the comparison can see a wrong count
+        assert k == int(base[f"{prefix}/unsafe"].sum()) == int(base[f"{prefix}/k_counts_only"])
+    assert int(base["air3d_avoid/k_early_exit"]) == int(base["air3d_avoid/k"])
+    np.testing.assert_array_equal(base["air3d_avoid/unsafe_early_exit"], base["air3d_avoid/unsafe"])
+
+
+@pytest.fixture(scope="module")
+def small():
+    system = make_system("dubins3d", "reach")
+    model = ValueModel(system, hidden_features=32, num_hidden_layers=2)
+    params = model.init(jax.random.PRNGKey(1))
+    return model, params, RolloutSettings(dt=0.01, horizon=0.3, chunk_size=8)
+
+
+def test_sharded_paths_match_rollout_bitwise(small):
+    model, params, settings = small
+    system = model.system
+    key = jax.random.PRNGKey(7)
+    out = sample_and_count(model, params, key, 45, settings)
+    expected_states = np.stack([np.asarray(system.sample_test_box(jax.random.fold_in(key, i), 1)[0])
+                                for i in range(45)])
+    np.testing.assert_array_equal(out["states"], expected_states)
+    np.testing.assert_array_equal(out["indices"], np.arange(45))
+    full = rollout(model, params, out["states"], settings)
+    for name in ("values", "costs", "unsafe"):
+        np.testing.assert_array_equal(out[name], full[name])
+    assert out["k"] == int(full["unsafe"].sum()) and 0 < out["k"] < 45
+    sharded = sharded_rollout(model, params, out["states"], settings, per_device_chunk=8)
+    for name in ("values", "costs", "unsafe"):
+        np.testing.assert_array_equal(sharded[name], full[name])
+    exits = sharded_early_exit_rollout(model, params, out["states"], settings, prune_unreachable=True)
+    plain = early_exit_rollout(model, params, out["states"], settings, prune_unreachable=True)
+    for name in ("unsafe", "steps", "cost_bounds"):
+        np.testing.assert_array_equal(exits[name], plain[name])
+    np.testing.assert_array_equal(exits["unsafe"], full["unsafe"])
+    # a continued stream: samples 45.. equal the tail of a longer run
+    more = sample_and_count(model, params, key, 60, settings)
+    tail = sample_and_count(model, params, key, 15, settings, start_index=45)
+    np.testing.assert_array_equal(tail["costs"], more["costs"][45:])
+    assert out["k"] + tail["k"] == more["k"]
+
+
+def test_rejection_sampling_of_level_set(small):
+    model, params, settings = small
+    key = jax.random.PRNGKey(3)
+    delta = 0.0
+    out = sample_and_count(model, params, key, 20, settings, delta=delta)
+    cand = sample_and_count(model, params, key, out["num_candidates"], settings)
+    inside = in_level_set(model.system, cand["values"], delta)
+    assert inside[-1] and inside.sum() == 20 and out["num_candidates"] > 20  # first 20 accepted, in order
+    np.testing.assert_array_equal(out["indices"], np.flatnonzero(inside))
+    np.testing.assert_array_equal(out["costs"], cand["costs"][inside])
+    assert out["k"] == int(cand["unsafe"][inside].sum())
+    with pytest.raises(ValueError, match="fell in S_delta"):
+        sample_and_count(model, params, key, 5, settings, delta=-1e9, max_candidates=50)
+
+
+def test_bad_arguments(small):
+    model, params, settings = small
+    with pytest.raises(ValueError, match="per_device_chunk"):
+        sharded_rollout(model, params, np.zeros((3, 3)), settings, per_device_chunk=0)
+    with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
+        sharded_rollout(model, params, np.zeros((3, 4)), settings)
+    with pytest.raises(ValueError, match="non-negative"):
+        sample_and_count(model, params, jax.random.PRNGKey(0), -1, settings)
+    with pytest.raises(ValueError, match="early_exit"):
+        sample_and_count(model, params, jax.random.PRNGKey(0), 3, settings, prune_unreachable=True)
+    assert device_mesh().axis_names == ("batch",)
+    empty = sample_and_count(model, params, jax.random.PRNGKey(0), 0, settings)
+    assert empty["k"] == 0 and empty["states"].shape == (0, 3)

@@ -1,0 +1,294 @@
+"""Safe-set recovery (SPEC 6): sweep exactness, sampling, and statistical validity by
+simulation on a synthetic 1-D system whose unsafe fraction of every level set is known."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from reachjax import recovery as R
+from reachjax.certificates import clopper_pearson_interval, scenario_epsilon
+
+BETA = 0.05
+REPS = 2000
+
+
+def upper_limit(rate, reps=REPS, beta=BETA):
+    """beta + 3 standard errors: the most a valid procedure's miscoverage may show."""
+    return beta + 3 * math.sqrt(beta * (1 - beta) / reps)
+
+
+# ------------------------------------------------------------------------- conventions
+def test_orientation_and_violations():
+    v = np.array([-1.0, 0.0, 2.0])
+    assert list(R.inside(v, 0.0, "avoid")) == [False, True, True]        # V >= delta
+    assert list(R.inside(v, 0.0, "reach")) == [True, True, False]        # V <= delta
+    assert list(R.inside(v, 0.0, "reach-avoid")) == [True, True, False]
+    assert np.array_equal(R.orient(v, "reach"), -v)
+    assert list(R.violations_from_cost(v, "avoid")) == [True, True, False]   # J <= 0
+    assert list(R.violations_from_cost(v, "reach")) == [False, True, True]   # J >= 0
+    with pytest.raises(ValueError, match="mode must be one of"):
+        R.orient(v, "avoidance")
+    with pytest.raises(ValueError, match="NaN"):
+        R.inside(np.array([np.nan]), 0.0, "avoid")
+
+
+def test_volume_fraction_and_ci_coverage():
+    vol = R.volume_fraction(np.array([0.5, -0.2, 0.1, 0.9]), 0.0, "avoid")
+    assert vol["estimate"] == 0.75 and vol["count"] == 3 and vol["total"] == 4
+    low, high = clopper_pearson_interval(3, 4, 0.95)
+    assert (vol["low"], vol["high"]) == (low, high)
+    assert R.volume_fraction(np.array([True, False]))["estimate"] == 0.5
+    # exact CP interval covers the truth at >= 95% (quick check, vectorised)
+    rng = np.random.default_rng(0)
+    p, m = 0.3, 200
+    x = rng.binomial(m, p, 4000)
+    lo, hi = clopper_pearson_interval(x, m, 0.95)
+    cover = np.mean((lo <= p) & (p <= hi))
+    assert cover >= 0.95 - 3 * math.sqrt(0.05 * 0.95 / 4000)
+
+
+# ------------------------------------------------------------------------ rejection sampling
+def _uniform_sampler(seed=0):
+    rng = np.random.default_rng(seed)
+    return lambda i, size: rng.uniform(0.0, 1.0, (size, 1))
+
+
+def test_rejection_sample_returns_exactly_n_inside():
+    out = R.rejection_sample(_uniform_sampler(), lambda x: x[:, 0], 0.8, "avoid", 500,
+                             max_draws=100_000, batch=1000)
+    assert out.states.shape == (500, 1) and out.values.shape == (500,)
+    assert np.all(out.values >= 0.8) and np.array_equal(out.values, out.states[:, 0])
+    assert out.draws % 1000 == 0 and out.volume["low"] <= 0.2 <= out.volume["high"]
+    reach = R.rejection_sample(_uniform_sampler(1), lambda x: x[:, 0], 0.1, "reach", 50,
+                               max_draws=10_000, batch=64)
+    assert np.all(reach.values <= 0.1) and reach.values.shape == (50,)
+
+
+def test_rejection_sample_budget_error_states_volume():
+    with pytest.raises(ValueError) as err:
+        R.rejection_sample(_uniform_sampler(), lambda x: x[:, 0], 0.999, "avoid", 1000,
+                           max_draws=50_000, batch=4096)
+    msg = str(err.value)
+    assert "estimated volume of S_delta" in msg and "upper bound" in msg
+    assert "draws would be needed" in msg and "max_draws=50000" in msg
+    est = float(msg.split("estimated volume of S_delta = ")[1].split(" ")[0])
+    assert 0.0003 < est < 0.002                       # truth 0.001
+
+
+# -------------------------------------------------------------------------- level sweep
+def _brute_force_rows(s, viol, u, t0):
+    """All achievable k with the largest oriented-threshold set holding exactly k violators."""
+    cands = np.unique(np.concatenate([s, np.nextafter(s, np.inf), [t0]]))
+    cands = cands[cands >= t0]
+    rows = {}
+    for t in cands:                                   # ascending t: largest set first
+        k = int(np.sum(viol & (s >= t)))
+        rows.setdefault(k, t)
+    return rows
+
+
+@pytest.mark.parametrize("mode", ["avoid", "reach"])
+@pytest.mark.parametrize("seed", range(6))
+def test_level_sweep_matches_brute_force(mode, seed):
+    rng = np.random.default_rng(seed)
+    sign = R.mode_sign(mode)
+    n = int(rng.integers(20, 80))
+    # integer-valued scores force ties among violators and with safe samples
+    s = rng.integers(0, 15, n).astype(float) if seed % 2 else rng.random(n)
+    viol = rng.random(n) < 0.3
+    u = np.concatenate([rng.integers(-3, 15, 300).astype(float), rng.random(300) * 15])
+    sweep = R.level_sweep(sign * s, viol, sign * u, 0.1, mode, base_level=0.0)
+    rows = _brute_force_rows(s, viol, u, 0.0)
+    assert sorted(rows) == list(sweep["k"])          # every achievable k, each once
+    for k, n_k, lev, t, eps, vol in zip(sweep["k"], sweep["n"], sweep["level"],
+                                        sweep["oriented_level"], sweep["epsilon"],
+                                        sweep["volume"]):
+        inside = R.inside(sign * s, lev, mode)
+        assert np.sum(inside & viol) == k and np.sum(inside) == n_k
+        assert t == rows[k] and lev == sign * t
+        assert vol == np.mean(R.inside(sign * u, lev, mode))
+        assert eps == scenario_epsilon(int(k), int(n_k), 0.1)
+        if k < viol.sum():                           # one float further includes a violator
+            assert np.sum(viol & (s >= np.nextafter(t, -np.inf))) > k
+
+
+def test_level_sweep_checks_and_max_levels():
+    rng = np.random.default_rng(1)
+    s, viol = rng.random(500), rng.random(500) < 0.2
+    full = R.level_sweep(s, viol, rng.random(1000), 0.05, "avoid")
+    assert full["k"][0] == 0 and full["k"][-1] == viol.sum() and full["n"][-1] == 500
+    few = R.level_sweep(s, viol, rng.random(1000), 0.05, "avoid", max_levels=10)
+    assert len(few["k"]) == 10 and few["k"][0] == 0 and few["k"][-1] == viol.sum()
+    with pytest.raises(ValueError, match="S_base"):
+        R.level_sweep(s - 0.5, viol, rng.random(10), 0.05, "avoid")
+    with pytest.raises(ValueError, match="boolean"):
+        R.level_sweep(s, viol.astype(int), rng.random(10), 0.05, "avoid")
+    pick = R.largest_volume_at(full, 0.3)
+    ok = full["epsilon"] <= 0.3
+    assert pick["volume"] == full["volume"][ok].max()
+    assert pick["method"] == "per_level (not valid after selection)"
+    assert R.largest_volume_at(full, 1e-9) is None
+
+
+# --------------------------------------------------------------- statistical validity
+# Synthetic system: states x, learned value V(x) = x (avoid), test box [-0.25, 1], learned
+# set S_0 = [0, 1]; a state is unsafe with probability q(x), independent across states
+# (equivalent to a deterministic unsafe set finely interleaved at density q(x)). The true
+# unsafe fraction of S_delta = [delta, 1] is p(delta) = mean of q over [delta, 1].
+U_VALUES = np.random.default_rng(99).uniform(-0.25, 1.0, 4000)   # fixed before any rollout
+
+
+def _flat(p):
+    return (lambda x: np.full(x.shape, p)), (lambda d: p)
+
+
+def _boundary(a=0.3, hi=0.3, lo=0.01):
+    def q(x):
+        return np.where(x < a, hi, lo)
+
+    def p(d):
+        d = max(d, 0.0)
+        return (hi * max(a - d, 0.0) + lo * (1 - max(a, d))) / (1 - d)
+    return q, p
+
+
+def _simulate(q, p_true, n, target, procedures, seed):
+    rng = np.random.default_rng(seed)
+    miss = dict.fromkeys(procedures, 0)
+    certified = dict.fromkeys(procedures, 0)
+    for _ in range(REPS):
+        x = rng.random(n)
+        viol = rng.random(n) < q(x)
+        for name, proc in procedures.items():
+            c = proc(x, viol, target)
+            if c is not None and c["level"] is not None:
+                certified[name] += 1
+                miss[name] += c["epsilon"] < p_true(c["level"])
+    return ({k: v / REPS for k, v in miss.items()}, {k: v / REPS for k, v in certified.items()})
+
+
+def _naive(x, viol, target):
+    return R.largest_volume_at(R.level_sweep(x, viol, U_VALUES, BETA, "avoid"), target)
+
+
+def _fixed_sequence(x, viol, target):
+    return R.fixed_sequence_certificate(x, viol, U_VALUES, BETA, "avoid", target)
+
+
+def _bonferroni(x, viol, target):
+    return R.bonferroni_certificate(x, viol, U_VALUES, BETA, "avoid", target)
+
+
+def test_single_level_certificate_is_valid():
+    """(i) one fixed set: P(eps(k, N, beta) < p) <= beta, by simulation and exactly."""
+    rng = np.random.default_rng(5)
+    n, p = 200, 0.1
+    k = rng.binomial(n, p, 20000)
+    eps = scenario_epsilon(k, n, BETA)
+    assert np.mean(eps < p) <= upper_limit(BETA, 20000)
+    kk = np.arange(n + 1)
+    from scipy.stats import binom
+    exact = binom.pmf(kk, n, p)[scenario_epsilon(kk, n, BETA) < p].sum()
+    assert exact <= BETA and exact > 0.5 * BETA       # valid and not vacuous
+
+
+def test_naive_selection_fails_and_valid_procedures_hold_flat_risk():
+    """(ii)+(iii) every level set has the same unsafe fraction 0.1: choosing the best-looking
+    level is pure selection bias. The naive per-level epsilon undercovers far beyond beta;
+    fixed-sequence testing and Bonferroni do not."""
+    q, p = _flat(0.1)
+    miss, cert = _simulate(q, p, 300, 0.095, {"naive": _naive, "fs": _fixed_sequence,
+                                              "bonf": _bonferroni}, 1)
+    se = math.sqrt(BETA * (1 - BETA) / REPS)
+    assert miss["naive"] > BETA + 8 * se, miss          # ~0.14 observed
+    assert miss["fs"] <= upper_limit(BETA) and miss["bonf"] <= upper_limit(BETA), miss
+
+
+def test_valid_procedures_hold_with_boundary_risk():
+    """Unsafe states crowd the boundary: smaller sets really are safer, so certificates
+    exist; fixed-sequence and Bonferroni keep P(p_true(certified) > epsilon) <= beta."""
+    q, p = _boundary()
+    miss, cert = _simulate(q, p, 300, 0.05, {"fs": _fixed_sequence, "bonf": _bonferroni}, 2)
+    assert miss["fs"] <= upper_limit(BETA) and miss["bonf"] <= upper_limit(BETA), miss
+    assert cert["fs"] > 0.5 and cert["bonf"] > 0.3, cert      # not vacuous
+
+
+def test_fixed_sequence_mechanics():
+    rng = np.random.default_rng(4)
+    x = rng.random(2000)
+    viol = (x < 0.2) & (rng.random(2000) < 0.5)                 # unsafe only near the edge
+    c = R.fixed_sequence_certificate(x, viol, U_VALUES, BETA, "avoid", 0.01)
+    assert c["certified"] and c["method"] == "fixed_sequence" and c["epsilon"] == 0.01
+    assert c["epsilon_level"] <= 0.01 and c["level"] >= 0.0
+    grid = R.level_grid(U_VALUES, "avoid", num=32, min_fraction=0.2)
+    assert np.all(np.diff(grid) < 0) and grid[-1] == 0.0      # smallest set first
+    none = R.fixed_sequence_certificate(x, viol, U_VALUES, BETA, "avoid", 1e-6)
+    assert not none["certified"] and none["level"] is None and none["volume"] == 0.0
+    b = R.bonferroni_certificate(x, viol, U_VALUES, BETA, "avoid", 0.01)
+    assert b["beta_per_level"] == BETA / b["grid_size"] and b["epsilon"] <= 0.01
+    assert b["epsilon"] == scenario_epsilon(b["k"], b["n"], BETA / b["grid_size"])
+    # reach mode mirrors avoid mode exactly
+    cr = R.fixed_sequence_certificate(-x, viol, -U_VALUES, BETA, "reach", 0.01,
+                                      base_level=-0.0)
+    assert cr["level"] == -c["level"] and cr["k"] == c["k"] and cr["n"] == c["n"]
+
+
+# ------------------------------------------------------------ fresh-sample recertification
+def _draw_fn(unsafe_below, seed=0):
+    """draw_and_rollout_fn for the synthetic avoid system: x ~ U(S_level), unsafe iff x < a."""
+    rng = np.random.default_rng(seed)
+
+    def draw(level, n, r):
+        lo = max(level, -0.25)
+        x = rng.uniform(lo, 1.0, n)
+        return x, x < unsafe_below
+    return draw
+
+
+def test_recertify():
+    c = R.recertify(0.3, _draw_fn(0.2), "avoid", 1000, 1e-3, uniform_values=U_VALUES)
+    assert c["k"] == 0 and c["epsilon"] == scenario_epsilon(0, 1000, 1e-3)
+    rng = np.random.default_rng(8)
+    x = rng.random(1000)
+    viol = x < 0.2
+    c2 = R.certify_after_sweep(x, viol, U_VALUES, 1e-3, "avoid", 0.02, method="recertify",
+                               draw_and_rollout_fn=_draw_fn(0.2, 1))
+    assert c2["method"] == "recertified on fresh samples" and 0.15 < c2["level"] < 0.2
+    assert c2["n"] == 1000 and c2["epsilon"] == scenario_epsilon(c2["k"], 1000, 1e-3)
+
+
+# --------------------------------------------------------------------- iterative baseline
+def test_iterative_baseline_clean_and_excludes_violator():
+    seen = []
+
+    def draw(level, n, r):
+        seen.append(level)
+        rng = np.random.default_rng(r)
+        x = rng.uniform(max(level, -0.25), 1.0, n)
+        if r == 0:                              # violators x < 0.2, the most extreme at 0.1999
+            x = np.where(x < 0.2, np.minimum(x, 0.15), x)
+            x[0] = 0.1999
+        return x, x < 0.2
+    out = R.iterative_baseline(draw, "avoid", 1e-3, 1e-16, n=5000)
+    assert seen[0] == -np.inf and seen[1] == np.nextafter(0.1999, np.inf)
+    assert out["final_round_clean"] and out["epsilon"] == scenario_epsilon(0, 5000, 1e-16)
+    assert out["k_per_round"][-1] == 0 and out["rounds"] == len(out["k_per_round"]) <= 5
+    assert out["k_per_round"][0] > 0 and out["level"] > 0.1999    # violator excluded
+    assert out["method"] == "iterative (ICRA 2023)"
+    default_n = R.iterative_baseline(lambda lv, n, r: (np.full(n, 1.0), np.zeros(n, bool)),
+                                     "avoid", 1e-3, 1e-16)
+    assert default_n["n"] == 75683 and default_n["rounds"] == 1
+
+
+def test_iterative_baseline_reports_untested_final_level():
+    def draw(level, n, r):                       # reach mode: violators everywhere
+        rng = np.random.default_rng(r)
+        v = rng.uniform(-1.0, min(level, 1.0), n)
+        return v, rng.random(n) < 0.5
+    out = R.iterative_baseline(draw, "reach", 1e-2, 1e-3, rounds=2, n=100)
+    assert not out["final_round_clean"] and math.isnan(out["epsilon"])
+    assert out["rounds"] == 2 and all(k > 0 for k in out["k_per_round"])
+    assert "never re-tested" in out["note"] and out["beta_union"] == 2e-3

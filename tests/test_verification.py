@@ -1,0 +1,79 @@
+"""Verification pipeline and the verify command on the shipped DeepReach checkpoints."""
+
+import json
+
+import numpy as np
+import pytest
+
+from reachjax.cli import main as cli_main
+from reachjax.deepreach_io import load_deepreach_model
+from reachjax.rollout import RolloutSettings
+from reachjax.systems import make_system
+from reachjax.verification import VerifySettings, verify
+
+
+def test_verify_end_to_end_on_multivehicle(tmp_path, shared, capsys):
+    ckpt = str(shared("deepreach_checkpoints", "multivehicle_avoid.pth"))
+    args = ["verify", "--system", "multivehicle", "--checkpoint", ckpt, "--n", "64",
+            "--epsilon", "0.2", "--beta", "0.01", "--out", str(tmp_path), "--seed", "3",
+            "--volume-samples", "40000", "--iterative-rounds", "1", "--dt", "0.02",
+            "--chunk-size", "64", "--no-progress"]
+    assert cli_main(args) == 0
+    results = json.loads((tmp_path / "results.json").read_text())
+    # the paper's learned set {V >= 0} has volume 0.81
+    vol = results["learned_volume"]
+    assert abs(vol["estimate"] - 0.81) < 0.02 and vol["low"] < vol["estimate"] < vol["high"]
+    for key in ("level", "k", "n", "epsilon", "volume"):
+        assert all(key in row for row in results["sweep"])
+    for key in ("level", "k", "n", "epsilon", "beta", "volume", "method"):
+        assert key in results["certified"]
+    for key in ("level", "volume", "epsilon", "rounds", "final_round_clean"):
+        assert key in results["iterative_baseline"]
+    assert results["settings"]["seed"] == 3 and results["settings"]["versions"]["jax"]
+    assert results["settings"]["checkpoint"] == ckpt
+    for fig in ("fig1_sweep.png", "fig2_sample_sizes.png", "fig3_beta_density.png"):
+        assert (tmp_path / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # sweep: fewer violators inside as the set shrinks, exact per-level epsilon
+    ks = [row["k"] for row in results["sweep"]]
+    vols = [row["volume"] for row in results["sweep"]]
+    assert ks == sorted(ks) and vols == sorted(vols)
+    assert results["sweep"][-1]["n"] == 64 and results["sweep"][-1]["k"] == results["learned_set"]["k"]
+
+
+def test_verify_samples_lie_in_set_and_violations_match_rollouts(shared):
+    system = make_system("dubins3d", "reach", angle_alpha_factor=1.2)
+    policy = load_deepreach_model(shared("deepreach_checkpoints", "dubins3d_expert_reach.pth"), system)
+    settings = VerifySettings(n=48, epsilon=0.3, beta=0.05, volume_samples=8192, iterative_rounds=2,
+                              sample_size_fractions=(1.0,), seed=1)
+    results = verify(policy, settings, rollout_settings=RolloutSettings(dt=0.02, chunk_size=48),
+                     progress=False)
+    learned = results["learned_volume"]["estimate"]
+    assert 0.15 < learned < 0.26  # grid ground truth of the reach BRT: 0.198
+    top = results["sweep"][-1]
+    assert top["level"] == 0.0 and top["n"] == 48
+    base = results["iterative_baseline"]
+    assert base["rounds"] <= 2 and isinstance(base["final_round_clean"], bool)
+    if not base["final_round_clean"]:
+        assert base["epsilon"] != base["epsilon"]  # NaN: never re-tested, no certificate
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("epsilon", 1.5, "epsilon must be a float in"), ("beta", 0.0, "beta must be a float in"),
+    ("n", 0, "n must be a positive integer"), ("selection", "best", "selection must be one of")])
+def test_bad_verify_settings(field, value, match):
+    kwargs = dict(n=10, epsilon=0.1, beta=0.1)
+    kwargs[field] = value
+    with pytest.raises(ValueError, match=match):
+        VerifySettings(**kwargs)
+
+
+def test_certify_command(capsys):
+    assert cli_main(["certify", "--n", "3684118", "--k", "731", "--beta", "1e-16"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["epsilon"] == pytest.approx(2.65221987e-4, rel=1e-8)
+    assert out["safety"] == pytest.approx(1 - 2.65221987e-4, rel=1e-12)
+    assert out["conformal_alpha"] == 3684118 - 731 and out["conformal_beta"] == 732
+    for bad in (["--n", "10", "--k", "11", "--beta", "0.1"], ["--n", "10", "--k", "2.5", "--beta", "0.1"],
+                ["--n", "10", "--k", "1", "--beta", "1.5"], ["--n", "-3", "--k", "0", "--beta", "0.1"]):
+        assert cli_main(["certify", *bad]) == 2
+        assert "error:" in capsys.readouterr().err
