@@ -6,13 +6,12 @@ For each batch size ``B`` it times, in the same process and interleaved round-ro
 
 - ``rollout``: ``reachjax.rollout.rollout`` with ``chunk_size = B`` (the public call,
   host work included);
-- ``rollout_core``: its compiled chunk function alone (``rollout._rollout_chunk``);
 - ``baseline``: the straightforward JAX rollout (previous implementation):
   ``jit(vmap(scan))`` of Euler steps whose policy takes ``jax.grad`` of the flax
   value network with plain ``jnp.sin`` (``baseline_rollout`` below);
-- ``matmul_nn`` / ``matmul_nt``: chains of ``(B, 512) x (512, 512)`` float32 products
-  (``x W`` and ``x W^T``, the shapes of the forward and input-gradient passes), the
-  machine's reference rate at the rollout's shapes.
+- ``matmul``: a chain of the rollout's ``6 K`` large products, ``(B, 512) x (512, 512)``
+  float32 (``3 K`` of ``x W``, then ``3 K`` of ``x W^T``: the forward and input-gradient
+  shapes), the machine's reference rate at the rollout's shapes over as long a run.
 
 FLOPs per state-step: forward ``2 (in 512 + 3 512^2 + 512)`` (``in = 10``: time + 9
 states) plus the input-gradient backward pass of the same size, i.e.
@@ -38,7 +37,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax import rollout as rollout_mod
 from reachjax.io import atomic_write_json
 from reachjax.networks import Siren
 from reachjax.rollout import RolloutSettings, rollout, time_to_go_schedule
@@ -98,26 +96,35 @@ def state_step_flops(in_features: int, hidden: int = 512, layers: int = 3) -> fl
     return 2 * 2 * (in_features * hidden + layers * hidden ** 2 + hidden)
 
 
-def _matmul_chains(batch: int, hidden: int, length: int):
-    """Jitted chains of ``length`` products ``x W`` / ``x W^T`` with an orthogonal ``W`` (no denormals)."""
+def _matmul_chain(batch: int, hidden: int, length: int):
+    """Jitted chain of ``length`` products ``x W`` then ``length`` products ``x W^T``.
+
+    ``W`` is orthogonal (norms stay put: no overflow, no denormals), so the chain is exactly
+    the rollout's ``6 K`` large products (3 forward + 3 input-gradient per step, ``length = 3 K``).
+    """
     q, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(hidden, hidden)))
     w = jnp.asarray(q, jnp.float32)
     x = jax.random.normal(jax.random.PRNGKey(0), (batch, hidden), jnp.float32)
 
-    def chain(transpose):
-        @jax.jit
-        def run(x, w):
-            def body(c, _):
-                return jnp.dot(c, w.T if transpose else w, precision=jax.lax.Precision.HIGHEST), None
-            return jax.lax.scan(body, x, None, length=length)[0]
-        return lambda: run(x, w)
+    @jax.jit
+    def run(x, w):
+        hi = jax.lax.Precision.HIGHEST
+        x = jax.lax.scan(lambda c, _: (jnp.dot(c, w, precision=hi), None), x, None, length=length)[0]
+        return jax.lax.scan(lambda c, _: (jnp.dot(c, w.T, precision=hi), None), x, None, length=length)[0]
 
-    return chain(False), chain(True)
+    return lambda: run(x, w)
 
 
 def _time(fn):
-    t0 = time.perf_counter()
+    w0, c0 = time.perf_counter(), time.process_time()
     jax.block_until_ready(fn())
+    return time.perf_counter() - w0, time.process_time() - c0
+
+
+def _fresh_wrap_seconds(system, states) -> float:
+    """What ``rollout`` spends per call on ``jax.jit(jax.vmap(system.wrap))`` (a new jit each call)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(jax.jit(jax.vmap(system.wrap))(jnp.asarray(states)))
     return time.perf_counter() - t0
 
 
@@ -141,41 +148,39 @@ def bench_batch(model, params, batch: int, settings: RolloutSettings, repeats: i
     settings = RolloutSettings(dt=settings.dt, horizon=horizon, chunk_size=batch)
     wrapped = jax.vmap(system.wrap)(jnp.asarray(states))
     base = baseline_rollout(model)
-    chain_len = 48
-    nn_chain, nt_chain = _matmul_chains(batch, model.hidden_features, chain_len)
-
-    def core():
-        with jax.default_matmul_precision("highest"):
-            return rollout_mod._rollout_chunk(model, params, wrapped, times, np.float32(settings.dt),
-                                              np.float32(horizon))
-
+    hidden = model.hidden_features
     fns = {"rollout": lambda: rollout(model, params, states, settings)["costs"],
-           "rollout_core": core,
            "baseline": lambda: base(params, wrapped, times, jnp.float32(settings.dt)),
-           "matmul_nn": nn_chain, "matmul_nt": nt_chain}
-    compile_s = {name: round(_time(fn), 3) for name, fn in fns.items()}  # compile + warm-up
+           "matmul": _matmul_chain(batch, hidden, 3 * steps)}
+    compile_s = {name: round(_time(fn)[0], 3) for name, fn in fns.items()}  # compile + warm-up
     wall = {name: [] for name in fns}
+    cpu = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
-            wall[name].append(_time(fn))
+            w, c = _time(fn)
+            wall[name].append(w)
+            cpu[name].append(c)
 
-    flops_traj = state_step_flops(model.in_features, model.hidden_features, model.num_hidden_layers) * steps
-    mm_flops = 2 * batch * model.hidden_features ** 2 * chain_len
-    mm = {name: mm_flops / min(wall[name]) / 1e9 for name in ("matmul_nn", "matmul_nt")}
-    ref = mm["matmul_nn"]
+    flops_traj = state_step_flops(model.in_features, hidden, model.num_hidden_layers) * steps
+    mm_flops = 2 * batch * hidden ** 2 * 6 * steps
+    mm_wall, mm_cpu = mm_flops / min(wall["matmul"]) / 1e9, mm_flops / min(cpu["matmul"]) / 1e9
     out = {"batch": batch, "steps": steps, "flop_per_trajectory": flops_traj,
-           "matmul_gflop_per_s": mm, "roofline_traj_per_s": ref * 1e9 / flops_traj,
+           "matmul_shape": [[batch, hidden], [hidden, hidden]],
+           "matmul_gflop_per_s": mm_wall, "matmul_gflop_per_cpu_s": mm_cpu,
+           "roofline_traj_per_s": mm_wall * 1e9 / flops_traj,
            "compile_and_first_call_s": compile_s, "candidates": {}}
-    for name in ("rollout", "rollout_core", "baseline"):
-        best = min(wall[name])
+    for name in ("rollout", "baseline"):
+        best, best_cpu = min(wall[name]), min(cpu[name])
         out["candidates"][name] = {
-            "seconds_min": best, "seconds_median": statistics.median(wall[name]),
-            "seconds_all": [round(v, 3) for v in wall[name]],
+            "seconds_min": best, "seconds_all": [round(v, 3) for v in wall[name]],
+            "cpu_seconds_min": best_cpu, "cpu_seconds_all": [round(v, 3) for v in cpu[name]],
             "traj_per_s": batch / best, "gflop_per_s": batch * flops_traj / best / 1e9,
-            "flop_ratio": batch * flops_traj / best / 1e9 / ref}
+            "flop_ratio": batch * flops_traj / best / 1e9 / mm_wall,
+            "flop_ratio_cpu_time": batch * flops_traj / best_cpu / 1e9 / mm_cpu}
     c = out["candidates"]
     out["speedup_over_baseline"] = c["baseline"]["seconds_min"] / c["rollout"]["seconds_min"]
-    out["host_overhead_fraction"] = 1 - c["rollout_core"]["seconds_min"] / c["rollout"]["seconds_min"]
+    out["speedup_over_baseline_cpu_time"] = c["baseline"]["cpu_seconds_min"] / c["rollout"]["cpu_seconds_min"]
+    out["rollout_fresh_wrap_jit_s"] = _fresh_wrap_seconds(system, states)
     # the baseline computes the same rollouts: outcomes agree (float32 rounding aside)
     ours, theirs = np.asarray(fns["rollout"]()), np.asarray(fns["baseline"]())
     out["baseline_agreement"] = {"max_abs_cost_diff": float(np.max(np.abs(ours - theirs))),
@@ -206,7 +211,7 @@ def main(argv=None) -> dict:
         c = r["candidates"]
         print(f"B={batch}: rollout {c['rollout']['traj_per_s']:.1f} traj/s "
               f"({c['rollout']['gflop_per_s']:.0f} GFLOP/s, {c['rollout']['flop_ratio']:.0%} of matmul "
-              f"{r['matmul_gflop_per_s']['matmul_nn']:.0f}), core {c['rollout_core']['traj_per_s']:.1f}, "
+              f"{r['matmul_gflop_per_s']:.0f}; by CPU time {c['rollout']['flop_ratio_cpu_time']:.0%}), "
               f"baseline {c['baseline']['traj_per_s']:.1f} traj/s, speed-up {r['speedup_over_baseline']:.2f}x",
               flush=True)
     report = {
@@ -214,8 +219,11 @@ def main(argv=None) -> dict:
         "dt": args.dt, "horizon": settings.resolve_horizon(model.system.t_max),
         "flop_count": "per state-step 4 x (in 512 + 3 512^2 + 512), in = 10: forward + input-gradient pass; "
                       "matrix products only",
-        "timing": f"min of {args.repeats} interleaved repeats after compile + warm-up",
-        "headline": {str(r["batch"]): r["candidates"]["rollout"]["flop_ratio"] for r in results},
+        "timing": f"min of {args.repeats} interleaved repeats after compile + warm-up; wall clock and "
+                  "process CPU time (robust to other processes' load)",
+        "headline_flop_ratio": {str(r["batch"]): r["candidates"]["rollout"]["flop_ratio"] for r in results},
+        "headline_flop_ratio_cpu_time": {str(r["batch"]): r["candidates"]["rollout"]["flop_ratio_cpu_time"]
+                                         for r in results},
         "anchors": ANCHORS, "results": results,
         "machine": {"platform": platform.platform(), "processor": platform.processor(),
                     "cpu_count": os.cpu_count(), "jax": jax.__version__, "device": str(jax.devices()[0]),

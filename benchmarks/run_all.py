@@ -23,7 +23,8 @@ from reachjax.io import atomic_write_json
 HERE = Path(__file__).resolve().parent
 SKIP = {"__init__", "run_all"}
 #: quick settings of scripts that have no ``--quick`` flag.
-QUICK_ARGS = {"training_throughput": ["--repeats", "1", "--workloads", "3x128@4000"]}
+QUICK_ARGS = {"training_throughput": ["--repeats", "1", "--workloads", "3x128@4000"],
+              "fidelity": ["--n", "64"]}
 
 
 def discover() -> list[str]:

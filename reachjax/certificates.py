@@ -51,11 +51,18 @@ _LOGFACT = np.array([math.log(math.factorial(i)) for i in range(_SERIES_K + 1)])
 
 
 # ----------------------------------------------------------------------------- validation
-def _counts(name, value):
+def _numeric(name, value, what):
     arr = np.asarray(value)
     if arr.dtype == bool or not (np.issubdtype(arr.dtype, np.integer)
                                   or np.issubdtype(arr.dtype, np.floating)):
-        raise ValueError(f"{name} must be integers (int or integral float); got {name}={value!r}")
+        raise ValueError(f"{name} must be {what}; got {name}={value!r}")
+    return arr
+
+
+def _counts(name, value):
+    arr = _numeric(name, value, "integers (int or integral float)")
+    if np.issubdtype(arr.dtype, np.integer) and np.any(arr > _MAX_COUNT):
+        raise ValueError(f"{name} must be integers <= 2**53; got {name}={value!r}")
     f = arr.astype(np.float64)
     bad = ~np.isfinite(f) | (f < 0) | (f != np.floor(f)) | (f > _MAX_COUNT)
     if np.any(bad):
@@ -76,11 +83,7 @@ def _pair(k, n):
 
 
 def _prob(name, value, lo=0.0, lo_closed=False):
-    arr = np.asarray(value)
-    if arr.dtype == bool or not (np.issubdtype(arr.dtype, np.integer)
-                                  or np.issubdtype(arr.dtype, np.floating)):
-        raise ValueError(f"{name} must be a float in ({lo:g}, 1); got {name}={value!r}")
-    f = arr.astype(np.float64)
+    f = _numeric(name, value, f"a float in ({lo:g}, 1)").astype(np.float64)
     ok = (f >= lo if lo_closed else f > lo) & (f < 1)
     if not np.all(ok):
         v = f[~ok].flat[0] if f.ndim else float(f)
@@ -112,7 +115,7 @@ def _log_q(k, n, e, w, log_w):
             out[boost] = np.log(sc.betaincc(k[boost] + 1, n[boost] - k[boost], e[boost]))
         if np.any(tiny_w):  # Boost is good to ~1e-10 here only: bias Q upwards (pessimistic)
             lq = np.log(sc.betainc(n[tiny_w] - k[tiny_w], k[tiny_w] + 1, w[tiny_w]))
-            out[tiny_w] = lq + _TINY_W_SLACK * np.maximum(1.0, np.abs(lq))
+            out[tiny_w] = np.where(np.isfinite(lq), lq + _TINY_W_SLACK * np.maximum(1.0, np.abs(lq)), lq)
         if np.any(small):
             ks, ns = k[small][:, None], n[small][:, None]
             i = np.arange(int(ks.max()) + 1, dtype=np.float64)[None, :]
@@ -128,11 +131,6 @@ def _log_q(k, n, e, w, log_w):
             tot = top + np.log(np.sum(np.exp(terms - top), axis=1, keepdims=True))
             out[small] = np.where(np.isneginf(top), -np.inf, tot)[:, 0]
     return out
-
-
-def _log_q_at_u(k, n, u):
-    e, w = sc.expit(u), sc.expit(-u)
-    return _log_q(k, n, e, w, sc.log_expit(-u))
 
 
 def _log_q_at_e(k, n, e):
@@ -167,7 +165,7 @@ def _solve_logit(k, n, log_b):
             break
         ui, ki, ni, lbi = u[idx], k[idx], n[idx], log_b[idx]
         with np.errstate(all="ignore"):
-            g = _log_q_at_u(ki, ni, ui) - lbi
+            g = _log_q(ki, ni, sc.expit(ui), sc.expit(-ui), sc.log_expit(-ui)) - lbi
             lo_i = np.where(g > 0, ui, lo[idx])
             hi_i = np.where(g < 0, ui, hi[idx])
             dg = -np.exp((ki + 1) * sc.log_expit(ui) + (ni - ki) * sc.log_expit(-ui)
@@ -205,57 +203,48 @@ def _from_bits(b):
     return np.asarray(b, dtype=np.int64).view(np.float64)
 
 
-def _polish_eps(k, n, log_b, u):
-    """Smallest float64 e with computed Q(e) <= beta near e = expit(u): unit ulp steps from
-    the start (4 at most), then galloping and bisection on the float64 bit patterns
-    (positive floats are ordered like their bits)."""
+def _smallest_true(pred, start):
+    """Per element, the smallest float64 bit pattern b in [0, bits(1.0)] with pred(sel, b)
+    True, for pred monotone in b (False at 0, True at 1.0); positive floats are ordered like
+    their bits. Unit steps from ``start`` first (the usual case), then galloping + bisection.
+    ``pred(sel, b)`` evaluates elements ``sel`` (index array) at bit patterns ``b``."""
     one = _bits(1.0)
-    cur = np.minimum(_bits(sc.expit(u)), one)
-    ok = _log_q_at_e(k, n, _from_bits(cur)) <= log_b
-    down = ok.copy()                  # ok: step down while the float below is still ok
-    act = np.ones(cur.shape, dtype=bool)
+    cur = np.clip(start, 0, one)
+    allidx = np.arange(cur.size)
+    down = pred(allidx, cur)                 # True: step down while the float below is True
+    act = np.ones(cur.size, dtype=bool)
     for _ in range(4):
         idx = np.flatnonzero(act)
         if idx.size == 0:
-            break
+            return cur
         cand = np.clip(cur[idx] + np.where(down[idx], -1, 1), 0, one)
-        okc = _log_q_at_e(k[idx], n[idx], _from_bits(cand)) <= log_b[idx]
-        move = np.where(down[idx], okc & (cand > 0), True)
+        okc = pred(idx, cand)
+        move = np.where(down[idx], okc, True)
         cur[idx] = np.where(move, cand, cur[idx])
-        stop = np.where(down[idx], ~move, okc)
-        act[idx[stop]] = False
-    todo = np.flatnonzero(act)
-    if todo.size:
-        cur[todo] = _gallop(k[todo], n[todo], log_b[todo], cur[todo], one)
-    return _from_bits(cur)
-
-
-def _gallop(k, n, log_b, start, one):
-    ok0 = _log_q_at_e(k, n, _from_bits(start)) <= log_b
-    lo_b = np.where(ok0, start - 1, start)      # candidate with Q > beta
-    hi_b = np.where(ok0, start, start + 1)      # candidate with Q <= beta
-    step = np.ones(start.shape, dtype=np.int64)
-    for _ in range(64):  # gallop outwards until Q(lo) > beta >= Q(hi)
-        lo_b, hi_b = np.maximum(lo_b, 0), np.minimum(hi_b, one)
-        need_lo = (lo_b > 0) & ~(_log_q_at_e(k, n, _from_bits(lo_b)) > log_b)
-        need_hi = (hi_b < one) & ~(_log_q_at_e(k, n, _from_bits(hi_b)) <= log_b)
-        if not (np.any(need_lo) or np.any(need_hi)):
+        act[idx[np.where(down[idx], ~okc, okc)]] = False
+    idx = np.flatnonzero(act)
+    if idx.size == 0:
+        return cur
+    ok0 = pred(idx, cur[idx])
+    lo = np.where(ok0, cur[idx] - 1, cur[idx])      # want pred(lo) False
+    hi = np.where(ok0, cur[idx], cur[idx] + 1)      # want pred(hi) True
+    step = np.ones(idx.size, dtype=np.int64)
+    for _ in range(70):  # gallop outwards until the boundary is bracketed
+        lo, hi = np.maximum(lo, 0), np.minimum(hi, one)
+        bad_lo = (lo > 0) & pred(idx, lo)
+        bad_hi = (hi < one) & ~pred(idx, hi)
+        if not (np.any(bad_lo) or np.any(bad_hi)):
             break
-        hi_b = np.where(need_lo, lo_b, hi_b)
-        lo_b = np.where(need_hi, hi_b, lo_b)
-        step = np.where(need_lo | need_hi, step * 2, step)
-        lo_b = np.where(need_lo, lo_b - step, lo_b)
-        hi_b = np.where(need_hi, hi_b + step, hi_b)
-    else:  # pragma: no cover
-        raise RuntimeError("scenario_epsilon: could not bracket the root")
-    while np.any(hi_b - lo_b > 1):
-        act = hi_b - lo_b > 1
-        mid = lo_b + (hi_b - lo_b) // 2
-        ok = np.zeros(act.shape, dtype=bool)
-        ok[act] = _log_q_at_e(k[act], n[act], _from_bits(mid[act])) <= log_b[act]
-        hi_b = np.where(act & ok, mid, hi_b)
-        lo_b = np.where(act & ~ok, mid, lo_b)
-    return hi_b
+        hi, lo = np.where(bad_lo, lo, hi), np.where(bad_hi, hi, lo)
+        step = np.where(bad_lo | bad_hi, 2 * step, step)
+        lo, hi = np.where(bad_lo, lo - step, lo), np.where(bad_hi, hi + step, hi)
+    while np.any(hi - lo > 1):
+        sub = np.flatnonzero(hi - lo > 1)
+        mid = lo[sub] + (hi[sub] - lo[sub]) // 2
+        ok = pred(idx[sub], mid)
+        hi[sub], lo[sub] = np.where(ok, mid, hi[sub]), np.where(ok, lo[sub], mid)
+    cur[idx] = hi
+    return cur
 
 
 def _tail_root(k, n, beta, want="eps"):
@@ -263,30 +252,33 @@ def _tail_root(k, n, beta, want="eps"):
     k, n, beta = np.broadcast_arrays(k, n, beta)
     shape = k.shape
     k, n, beta = k.ravel().astype(float), n.ravel().astype(float), beta.ravel().astype(float)
-    e = np.ones(k.shape)
-    w = np.zeros(k.shape)
-    m = k < n
-    if np.any(m):
-        log_t = _log_target(beta[m])
-        u = _solve_logit(k[m], n[m], log_t)
-        em = _polish_eps(k[m], n[m], log_t, u)
-        e[m] = em
-        if want == "w":
-            wm = 1.0 - em                      # exact for em >= 0.5; else round down:
-            wm = np.where(1.0 - wm < em, np.nextafter(wm, -1.0), wm)   # so 1 - wm >= em
-            tiny = sc.expit(-u) < _W_SMALL
-            if np.any(tiny):
-                wt = sc.expit(-u[tiny])
-                kt, nt, lb = k[m][tiny], n[m][tiny], log_t[tiny]
-                for _ in range(64):  # w down until Q(1 - w) = I_w(n-k, k+1) <= beta
-                    with np.errstate(divide="ignore"):
-                        q = _log_q(kt, nt, 1.0 - wt, wt, np.log(wt))
-                    if not np.any(q > lb):
-                        break
-                    wt = np.where(q > lb, np.nextafter(wt, -1.0), wt)
-                wm[tiny] = wt
-            w[m] = wm
-    return (e if want == "eps" else w).reshape(shape)
+    out = np.ones(k.shape) if want == "eps" else np.zeros(k.shape)
+    m = np.flatnonzero(k < n)
+    if m.size == 0:
+        return out.reshape(shape)
+    km, nm, lt = k[m], n[m], _log_target(beta[m])
+    u = _solve_logit(km, nm, lt)
+
+    def e_ok(sel, b):  # Q(e) <= target at e = float(b)
+        return _log_q_at_e(km[sel], nm[sel], _from_bits(b)) <= lt[sel]
+
+    em = _from_bits(_smallest_true(e_ok, _bits(sc.expit(u))))
+    if want == "eps":
+        out[m] = em
+        return out.reshape(shape)
+    wm = 1.0 - em                      # exact for em >= 0.5; else round down so 1 - wm >= em
+    wm = np.where(1.0 - wm < em, np.nextafter(wm, -1.0), wm)
+    tiny = np.flatnonzero(sc.expit(-u) < _W_SMALL)
+    if tiny.size:  # w itself carries the precision: search on w's bits
+
+        def w_bad(sel, b):  # Q(1 - w) > target at w = float(b): True for large w
+            t, wb = tiny[sel], _from_bits(b)
+            with np.errstate(divide="ignore"):
+                return _log_q(km[t], nm[t], 1.0 - wb, wb, np.log(wb)) > lt[t]
+
+        wm[tiny] = _from_bits(_smallest_true(w_bad, _bits(sc.expit(-u[tiny]))) - 1)
+    out[m] = wm
+    return out.reshape(shape)
 
 
 # -------------------------------------------------------------------------- scenario (Thm 1)
@@ -382,41 +374,53 @@ def safe_fraction_mean(k, n):
     return _out((nf - kf) / (nf + 1), k, n)
 
 
-def safe_fraction_pdf(x, k, n):
-    """Density of Beta(n - k, k + 1) at x in [0, 1] (requires k < n)."""
+def _law(k, n):
     kf, nf = _pair(k, n)
     if np.any(kf >= nf):
-        raise ValueError("k must be < n for the safe-fraction law (Beta(n-k, k+1) needs n-k > 0)")
-    return _out(stats.beta.pdf(np.asarray(x, dtype=np.float64), nf - kf, kf + 1), x, k, n)
+        raise ValueError("k must be < n for the safe-fraction law Beta(n-k, k+1); got k == n")
+    return kf, nf
+
+
+def _unit(name, x):
+    x = np.asarray(x, dtype=np.float64)
+    if not np.all((x >= 0) & (x <= 1)):
+        raise ValueError(f"{name} must lie in [0, 1]; got {name}={x!r}")
+    return x
+
+
+def safe_fraction_pdf(x, k, n):
+    """Density of Beta(n - k, k + 1) at x in [0, 1] (k < n)."""
+    kf, nf = _law(k, n)
+    return _out(stats.beta.pdf(_unit("x", x), nf - kf, kf + 1), x, k, n)
 
 
 def safe_fraction_cdf(x, k, n):
-    """P(safe fraction <= x) = I_x(n-k, k+1), via the complement I_{1-x} form (Boost)."""
-    kf, nf = _pair(k, n)
-    if np.any(kf >= nf):
-        raise ValueError("k must be < n for the safe-fraction law (Beta(n-k, k+1) needs n-k > 0)")
-    x = np.asarray(x, dtype=np.float64)
-    return _out(sc.betaincc(kf + 1, nf - kf, 1.0 - x), x, k, n)
+    """P(safe fraction <= x) = I_x(n-k, k+1) = P(Bin(n, 1-x) <= k), by the same accurate
+    tail evaluation as the certificates (x near 1: 1 - x is exact)."""
+    kf, nf = _law(k, n)
+    kb, nb, xb = np.broadcast_arrays(kf, nf, _unit("x", x))
+    kr, nr, xr = kb.ravel(), nb.ravel(), xb.ravel()
+    with np.errstate(divide="ignore"):
+        q = np.exp(_log_q(kr, nr, 1.0 - xr, xr, np.log(xr)))
+    return _out(q.reshape(xb.shape), x, k, n)
 
 
 def safe_fraction_quantile(q, k, n):
-    """q-quantile of Beta(n - k, k + 1), q in [1e-300, 1); rounded down (conservative).
+    """q-quantile of Beta(n - k, k + 1) for q in [1e-300, 1), rounded down (conservative).
 
-    Solved as the root of P(Bin(n, 1 - w) <= k) = q without forming 1 - q; for
-    q < 1e-4-sized quantiles the result keeps full relative precision.
+    Root of P(Bin(n, 1 - w) <= k) = q, never forming 1 - q; quantiles below 1e-4 are
+    searched on w itself and keep full relative precision.
     """
-    kf, nf = _pair(k, n)
-    if np.any(kf >= nf):
-        raise ValueError("k must be < n for the safe-fraction law (Beta(n-k, k+1) needs n-k > 0)")
+    kf, nf = _law(k, n)
     qq = _prob("q", q, BETA_MIN, lo_closed=True)
     return _out(_tail_root(kf, nf, qq, "w"), q, k, n)
 
 
 def conformal_epsilon(k, n, beta):
-    """1 - (beta-quantile of the safe fraction Beta(n-k, k+1)), computed without cancellation.
-
-    Equals the (1 - beta)-quantile of the unsafe fraction Beta(k + 1, n - k), found through
-    its upper tail (complementary inverse); by Lemma 1 it equals scenario_epsilon.
+    """1 - (beta-quantile of the safe fraction Beta(n-k, k+1)), without cancellation: the
+    (1 - beta)-quantile of the unsafe fraction Beta(k+1, n-k) via its upper tail. That tail
+    I_{1-e}(n-k, k+1) is the binomial tail of Theorem 1, so this shares scenario_epsilon's
+    evaluation (Lemma 1 holds to the last bit; tests check it against mpmath's Beta integral).
     """
     kf, nf = _pair(k, n)
     b = _beta(beta)

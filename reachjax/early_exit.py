@@ -28,7 +28,6 @@ the tests).
 from __future__ import annotations
 
 import functools
-import math
 
 import diffrax
 import jax

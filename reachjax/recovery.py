@@ -12,6 +12,7 @@ booleans (avoid ``cost <= 0``, reach ``cost >= 0``; see ``violations_from_cost``
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -80,7 +81,10 @@ def volume_fraction(values, delta=None, mode: str = "avoid", *, confidence: floa
         flags = _flags("inside flags", values)
     else:
         flags = inside(np.asarray(values).reshape(-1), delta, mode)
-    total, count = int(flags.size), int(np.sum(flags))
+    return _volume(int(np.sum(flags)), int(flags.size), confidence)
+
+
+def _volume(count, total, confidence):
     if total == 0:
         raise ValueError("volume_fraction needs at least one sample")
     low, high = clopper_pearson_interval(count, total, confidence)
@@ -114,7 +118,7 @@ def rejection_sample(sample_uniform_fn, value_fn, delta, mode: str, n: int, *,
     while got < n:
         size = min(batch, max_draws - draws)
         if size <= 0:
-            vol = volume_fraction(np.arange(draws) < hits, confidence=confidence)
+            vol = _volume(hits, draws, confidence)
             need = n / vol["estimate"] if hits else float("inf")
             raise ValueError(
                 f"rejection_sample: max_draws={max_draws} uniform draws gave only {got} of the "
@@ -133,7 +137,7 @@ def rejection_sample(sample_uniform_fn, value_fn, delta, mode: str, n: int, *,
         states.append(x[take])
         values.append(v[take])
         got += take.size
-    vol = volume_fraction(np.arange(draws) < hits, confidence=confidence)
+    vol = _volume(hits, draws, confidence)
     return RejectionSample(np.concatenate(states), np.concatenate(values), draws, vol)
 
 
@@ -240,13 +244,23 @@ def _grid_rows(sample_values, violations, uniform_values, beta, mode, levels, ba
 
 
 @functools.lru_cache(maxsize=256)
-def _n_clean(epsilon: float, beta: float) -> int:
-    return int(min_samples(epsilon, beta))
+def _start_size(epsilon: float, beta: float, rate: float) -> int:
+    """Smallest n (doubling, then bisection) with eps(floor(rate eps n), n, beta) <= eps:
+    a set of that many samples passes when its violation rate is rate * epsilon."""
+    def passes(n):
+        return scenario_epsilon(math.floor(rate * epsilon * n), n, beta) <= epsilon
+    lo, hi = 0, int(min_samples(epsilon, beta))
+    while not passes(hi):
+        lo, hi = hi, 2 * hi
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (lo, mid) if passes(mid) else (mid, hi)
+    return hi
 
 
-def _default_grid(uniform_values, mode, base_level, num, n_total, epsilon, beta):
-    # smallest set: expected to hold twice the samples a clean (k = 0) certificate needs
-    f_min = min(1.0, 2.0 * _n_clean(float(epsilon), float(beta)) / n_total)
+def _default_grid(uniform_values, mode, base_level, num, n_total, epsilon, beta, rate):
+    # smallest set: expected to hold enough samples to pass at violation rate rate * epsilon
+    f_min = min(1.0, _start_size(float(epsilon), float(beta), float(rate)) / n_total)
     return level_grid(uniform_values, mode, base_level=base_level, num=num, min_fraction=f_min)
 
 
@@ -257,18 +271,22 @@ def _nothing(method, beta, **extra):
 
 def fixed_sequence_certificate(sample_values, violations, uniform_values, beta, mode: str,
                                epsilon: float, *, levels=None, base_level: float = 0.0,
-                               num: int = 32):
+                               num: int = 32, start_rate: float = 0.5):
     """Fixed-sequence test of H_j: "unsafe fraction of S_j > epsilon", each at full beta,
-    in the pre-set order of ``levels`` (default ``level_grid``: smallest set first), stopping
-    at the first failure; certifies the last level passed with ``epsilon`` = the target.
+    in the pre-set order of ``levels``, stopping at the first failure; certifies the last
+    level passed, with ``epsilon`` = the target (``epsilon_level`` is informational).
 
-    Valid (P(certified set has unsafe fraction > epsilon) <= beta) because the grid and its
-    order do not depend on the rollouts, and a false certificate needs the first true null
-    j* in the order to be rejected, which has probability <= beta given n_{j*}.
+    Default grid: ``num`` levels of ``level_grid`` from the smallest set expected to hold
+    enough of the N samples to pass at a violation rate ``start_rate * epsilon`` up to
+    S_base (the start only affects power, never validity). Valid (P(certified set has unsafe
+    fraction > epsilon) <= beta) because grid, order and target are fixed before the
+    rollouts, and a false certificate needs the first true null j* in the order to be
+    rejected, which has probability <= beta given n_{j*} (those samples are i.i.d. uniform on
+    S_{j*}). Choose ``epsilon`` before looking at the rollouts.
     """
     if levels is None:
         levels = _default_grid(uniform_values, mode, base_level, num,
-                               np.asarray(sample_values).size, epsilon, beta)
+                               np.asarray(sample_values).size, epsilon, beta, start_rate)
     g = _grid_rows(sample_values, violations, uniform_values, beta, mode, levels, base_level)
     passed = g["epsilon"] <= epsilon
     first_fail = int(np.argmin(passed)) if not np.all(passed) else passed.size
@@ -285,9 +303,10 @@ def fixed_sequence_certificate(sample_values, violations, uniform_values, beta, 
 def bonferroni_certificate(sample_values, violations, uniform_values, beta, mode: str,
                            epsilon: float, *, levels=None, base_level: float = 0.0,
                            num: int = 32):
-    """Bonferroni: every level of a fixed grid of G levels gets beta / G, so all G bounds
-    hold together with probability >= 1 - beta and the largest-volume level with
-    epsilon_j <= target may be chosen and reported with its own epsilon_j."""
+    """Bonferroni: every level of a fixed grid of G levels (default ``level_grid``, volume
+    fractions 1/num .. 1) gets beta / G, so all G bounds hold together with probability
+    >= 1 - beta and the largest-volume level with epsilon_j <= target may be chosen and
+    reported with its own epsilon_j."""
     if levels is None:
         levels = level_grid(uniform_values, mode, base_level=base_level, num=num)
     G = int(np.asarray(levels).size)
@@ -331,15 +350,15 @@ def recertify(level, draw_and_rollout_fn, mode: str, n: int, beta, *, uniform_va
 
 def certify_after_sweep(sample_values, violations, uniform_values, beta, mode: str,
                         epsilon: float, *, method: str = "fixed_sequence", levels=None,
-                        base_level: float = 0.0, num: int = 32, draw_and_rollout_fn=None,
-                        n_fresh=None):
+                        base_level: float = 0.0, num: int = 32, start_rate: float = 0.5,
+                        draw_and_rollout_fn=None, n_fresh=None):
     """Valid final certificate after looking at the sweep: ``fixed_sequence`` (default),
     ``bonferroni`` or ``recertify`` (pick the per-level winner on this batch, then certify it
     on ``n_fresh`` fresh samples from ``draw_and_rollout_fn``)."""
     args = (sample_values, violations, uniform_values, beta, mode, epsilon)
     kw = dict(levels=levels, base_level=base_level, num=num)
     if method == "fixed_sequence":
-        return fixed_sequence_certificate(*args, **kw)
+        return fixed_sequence_certificate(*args, start_rate=start_rate, **kw)
     if method == "bonferroni":
         return bonferroni_certificate(*args, **kw)
     if method == "recertify":

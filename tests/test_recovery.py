@@ -213,7 +213,7 @@ def test_valid_procedures_hold_with_boundary_risk():
     q, p = _boundary()
     miss, cert = _simulate(q, p, 300, 0.05, {"fs": _fixed_sequence, "bonf": _bonferroni}, 2)
     assert miss["fs"] <= upper_limit(BETA) and miss["bonf"] <= upper_limit(BETA), miss
-    assert cert["fs"] > 0.5 and cert["bonf"] > 0.3, cert      # not vacuous
+    assert cert["fs"] > 0.8 and cert["bonf"] > 0.4, cert      # not vacuous (~0.96, ~0.58)
 
 
 def test_fixed_sequence_mechanics():
@@ -227,6 +227,8 @@ def test_fixed_sequence_mechanics():
     assert np.all(np.diff(grid) < 0) and grid[-1] == 0.0      # smallest set first
     none = R.fixed_sequence_certificate(x, viol, U_VALUES, BETA, "avoid", 1e-6)
     assert not none["certified"] and none["level"] is None and none["volume"] == 0.0
+    via = R.certify_after_sweep(x, viol, U_VALUES, BETA, "avoid", 0.01)     # default method
+    assert via == c
     b = R.bonferroni_certificate(x, viol, U_VALUES, BETA, "avoid", 0.01)
     assert b["beta_per_level"] == BETA / b["grid_size"] and b["epsilon"] <= 0.01
     assert b["epsilon"] == scenario_epsilon(b["k"], b["n"], BETA / b["grid_size"])
