@@ -3,13 +3,14 @@
 For each workload (SIREN width x depth, batch size) it times, in the same process and
 interleaved round-robin so that a shared machine's load hits every candidate alike:
 
-- ``fused``: ours: ``losses.pde_loss`` on a ``(ValueModel, params)`` pair (fast sine,
-  hand-written backward pass) + Adam: one full step on the plain HJB-VI loss;
+- ``fused``: ours: ``losses.pde_loss`` on a ``(ValueModel, params)`` pair (batched SIREN
+  pass with the input gradient and a hand-written parameter backward pass) + Adam: one
+  full step on the plain HJB-VI loss;
 - ``train_step``: ``training.make_train_step`` (sampling, PDE + boundary loss, adaptive weight, Adam);
-- ``reverse`` / ``forward``: autodiff of the same fast-sine network for the input
-  derivatives (reverse-over-reverse / forward-then-reverse);
+- ``reverse`` / ``forward``: autodiff of ``model.value`` (``networks.fast_sin``) for the input
+  derivatives (reverse over reverse / forward then reverse);
 - ``baseline``: the straightforward JAX step: ``jit(grad(sum(vmap(residual))))`` with
-  ``jax.grad`` of the flax ``model.value`` (``jnp.sin``) for the input derivatives;
+  ``jax.grad`` for the input derivatives of a SIREN with ``jnp.sin`` (as first written);
 - ``matmul``: ``jnp.dot`` of ``(N, H) x (H, H)`` float32, as the machine's reference rate.
 
 FLOPs counted for a step are the matrix products only (elementwise work is not counted):
@@ -37,6 +38,7 @@ import optax
 
 from reachjax import losses, training
 from reachjax.checkpoints import write_json_atomic
+from reachjax.networks import OMEGA_0
 from reachjax.systems import make_system
 from reachjax.value import ValueModel
 
@@ -63,9 +65,18 @@ def _candidates(system, model, params, t, x):
             return optax.apply_updates(p, updates), o, loss
         return lambda: step(params, opt_state)
 
+    def plain_value(p, ti, xi):  # the SIREN as first written: jnp.sin after each hidden layer
+        z = model.network_input(ti, xi)
+        layers = [p["params"][f"dense_{i}"] for i in range(len(p["params"]))]
+        for i, layer in enumerate(layers):
+            z = jnp.dot(z, layer["kernel"], precision=jax.lax.Precision.HIGHEST) + layer["bias"]
+            if i < len(layers) - 1:
+                z = jnp.sin(OMEGA_0 * z)
+        return model.value_from_output(ti, xi, z[0])
+
     def baseline_loss(p):
         def residual(ti, xi):
-            v, (vt, vx) = jax.value_and_grad(model.value, argnums=(1, 2))(p, ti, xi)
+            v, (vt, vx) = jax.value_and_grad(plain_value, argnums=(1, 2))(p, ti, xi)
             return jnp.abs(jnp.maximum(vt - system.hamiltonian(xi, vx), v - system.target(xi)))
         return jnp.sum(jax.vmap(residual)(t, x))
 

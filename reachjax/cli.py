@@ -157,4 +157,4 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    return int(status or 0)
+    return status if isinstance(status, int) else 0

@@ -11,6 +11,11 @@ cost functional fixes the flag long before the horizon for many trajectories:
   ``G_k >= 0`` every later term is ``>= 0``, so if the running minimum is still
   ``>= 0`` it is unsafe.
 
+Optionally (``prune_unreachable=True``) a speed bound decides more: when the target
+cannot be entered in the time left under ANY admissible control
+(``target_lower_bound > 0``, with a float32 rounding margin), an avoid trajectory
+not yet unsafe is safe and a reach / reach-avoid one not yet safe is unsafe.
+
 Compaction and refill: a fixed pool of ``num_slots`` trajectory slots (state,
 step index ``k``, running cost, running worst ``-g``) is advanced
 ``block_steps`` Euler steps at a time by one compiled function of fixed shape

@@ -12,16 +12,15 @@ Every formula is written for one ``(t, x)`` and ``vmap``ped. A value is either a
 callable ``value_fn(t, x) -> V`` or a ``(ValueModel, params)`` pair; ``dV/dt`` and
 ``grad_x V`` come from autodiff of the real-units value (``value_and_derivatives``).
 
-Speed (``benchmarks/training_throughput.py``). XLA's CPU ``sin``/``cos`` cost about 50 ns
-an element, more than the matrix products of a 128-wide SIREN, so the ``(ValueModel,
-params)`` path evaluates the network with ``fast_sin`` (Cody-Waite reduction and Cephes
-polynomials, within 1e-7 absolute, with exact ``cos`` / ``-sin`` derivatives). On such a
-pair ``pde_loss`` runs ``siren_and_input_grad``: one batched pass giving the output and its
-input gradient in reverse mode (2 matrix products per hidden layer), with a hand-written
-parameter backward pass (4 more, and few elementwise passes). Forward-mode input
-derivatives (``mode="forward"``, a ``vmap``ped ``jvp`` sharing the primal) cost
-``2 + state_dim`` products per hidden layer forward and twice that backward, 2.5 times
-more for dubins3d and 5.5 times for multivehicle; they are kept for checks.
+Speed (``benchmarks/training_throughput.py``). On a ``(ValueModel, params)`` pair
+``pde_loss`` runs ``siren_and_input_grad``: one batched pass giving the network output and
+its input gradient in reverse mode (2 matrix products per hidden layer, one
+``networks.sincos`` per sine layer), with a hand-written parameter backward pass (4 more
+products, few elementwise passes). Autodiff of the same network (``mode="reverse"``,
+reverse over reverse) does the same products with about twice the elementwise passes;
+forward-mode input derivatives (``mode="forward"``, a ``vmap``ped ``jvp`` sharing the
+primal) cost ``2 + state_dim`` products per hidden layer forward and twice that backward
+(2.5 times more for dubins3d, 5.5 for multivehicle); both are kept for checks.
 """
 
 from __future__ import annotations
@@ -32,14 +31,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.networks import OMEGA_0
+from reachjax.networks import OMEGA_0, sincos
 from reachjax.systems.base import System
 from reachjax.value import ValueModel
 
 __all__ = [
-    "DERIVATIVE_MODES", "Derivatives", "as_value_fn", "batch_derivatives", "boundary_loss", "fast_sin",
-    "fast_sincos", "hjb_residual", "pde_loss", "pde_residuals", "pointwise_residual", "siren_and_input_grad",
-    "siren_output", "update_boundary_weight", "value_and_derivatives",
+    "DERIVATIVE_MODES", "Derivatives", "as_value_fn", "batch_derivatives", "boundary_loss", "hjb_residual",
+    "pde_loss", "pde_residuals", "pointwise_residual", "siren_and_input_grad", "update_boundary_weight",
+    "value_and_derivatives",
 ]
 
 #: How ``value_and_derivatives`` differentiates with respect to ``(t, x)``.
@@ -47,85 +46,20 @@ DERIVATIVE_MODES = ("auto", "fused", "reverse", "forward")
 
 ValueLike = Callable | tuple  # value_fn(t, x) -> V, or (ValueModel, params)
 
-# ---------------------------------------------------------------------------- fast sine
 
-# pi/2 split so that k * _PIO2_1 is exact for |k| < 2**16 (Cephes sinf).
-_TWO_OVER_PI = 0.636619772367581343
-_PIO2_1, _PIO2_2, _PIO2_3 = 1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8
-
-
-def fast_sincos(x):
-    """``(sin x, cos x)`` elementwise, vectorisable; absolute error < 1e-7 for ``|x| < 1e4``.
-
-    Reduce ``x = k pi/2 + r`` with ``|r| <= pi/4`` (three-part Cody-Waite), evaluate
-    the Cephes ``sinf``/``cosf`` polynomials on ``r`` and rotate by the quadrant ``k mod 4``.
-    """
-    k = jnp.round(x * _TWO_OVER_PI)
-    r = ((x - k * _PIO2_1) - k * _PIO2_2) - k * _PIO2_3
-    z = r * r
-    s = ((-1.9515295891e-4 * z + 8.3321608736e-3) * z - 1.6666654611e-1) * z * r + r
-    c = ((2.443315711809948e-5 * z - 1.388731625493765e-3) * z + 4.166664568298827e-2) * z * z - 0.5 * z + 1.0
-    q = k - 4.0 * jnp.floor(k * 0.25)  # quadrant in {0, 1, 2, 3}
-    odd = (q == 1.0) | (q == 3.0)
-    sin = jnp.where(odd, c, s)
-    cos = jnp.where(odd, s, c)
-    return jnp.where(q >= 2.0, -sin, sin), jnp.where((q == 1.0) | (q == 2.0), -cos, cos)
-
-
-@jax.custom_jvp
-def fast_sin(x):
-    """``sin`` via ``fast_sincos``; its derivative is ``fast_cos`` (not the polynomial's)."""
-    return fast_sincos(x)[0]
-
-
-@jax.custom_jvp
-def fast_cos(x):
-    return fast_sincos(x)[1]
-
-
-@fast_sin.defjvp
-def _fast_sin_jvp(primals, tangents):
-    s, c = fast_sincos(primals[0])
-    return s, c * tangents[0]
-
-
-@fast_cos.defjvp
-def _fast_cos_jvp(primals, tangents):
-    s, c = fast_sincos(primals[0])
-    return c, -s * tangents[0]
-
-
-def siren_output(params, inputs):
-    """Raw SIREN output (scalar) for one input vector; ``networks.Siren`` with ``fast_sin``."""
-    layers = params["params"]
-    n = len(layers)
-    z = inputs
-    for i in range(n):
-        layer = layers[f"dense_{i}"]
-        z = jnp.dot(z, layer["kernel"], precision=jax.lax.Precision.HIGHEST) + layer["bias"]
-        if i < n - 1:
-            z = fast_sin(OMEGA_0 * z)
-    return z[0]
-
+def _is_model_pair(value) -> bool:
+    return isinstance(value, tuple) and len(value) == 2 and isinstance(value[0], ValueModel)
 
 # ---------------------------------------------------------------------------- values
 
 
 def as_value_fn(value: ValueLike) -> Callable:
-    """``value_fn(t, x) -> V`` from a callable or a ``(ValueModel, params)`` pair.
-
-    The pair evaluates ``model.value_from_output`` on ``siren_output`` (fast sine), so it
-    equals ``model.value(params, t, x)`` to float32 rounding.
-    """
+    """``value_fn(t, x) -> V`` from a callable or a ``(ValueModel, params)`` pair."""
     if callable(value):
         return value
-    if isinstance(value, tuple) and len(value) == 2 and isinstance(value[0], ValueModel):
+    if _is_model_pair(value):
         model, params = value
-
-        def value_fn(t, x):
-            return model.value_from_output(t, x, siren_output(params, model.network_input(t, x)))
-
-        return value_fn
+        return lambda t, x: model.value(params, t, x)
     raise TypeError(f"value must be a callable value_fn(t, x) or a (ValueModel, params) pair; got {type(value)}")
 
 
@@ -135,10 +69,6 @@ class Derivatives(NamedTuple):
     value: Any
     dvdt: Any
     dvdx: Any
-
-
-def _is_model_pair(value) -> bool:
-    return isinstance(value, tuple) and len(value) == 2 and isinstance(value[0], ValueModel)
 
 
 def value_and_derivatives(value: ValueLike, t, x, *, mode: str = "reverse") -> Derivatives:
@@ -213,7 +143,7 @@ def _siren_forward(params, inputs):
     layers = _layers(params)
     hs, cs, z = [inputs], [], inputs
     for w, b in layers[:-1]:
-        s, c = fast_sincos(OMEGA_0 * (_dot(z, w) + b))
+        s, c = sincos(OMEGA_0 * (_dot(z, w) + b))
         hs.append(s)
         cs.append(c)
         z = s
@@ -234,8 +164,10 @@ def _siren_forward(params, inputs):
 def siren_and_input_grad(params, inputs):
     """Raw SIREN output ``o`` (n,) and ``d o / d inputs`` (n, in_features) for a batch of inputs.
 
-    Same network as ``networks.Siren`` (with ``fast_sin``). Differentiable once in reverse
-    mode with respect to ``params`` and ``inputs`` (a hand-written backward pass).
+    The batched counterpart of ``networks.siren_value_and_input_grad`` (same network as
+    ``networks.Siren``), differentiable once in reverse mode with respect to ``params`` and
+    ``inputs`` by a hand-written backward pass that reuses the forward pass's sines, cosines
+    and input-gradient chain.
     """
     out, grad_in, _ = _siren_forward(params, inputs)
     return out, grad_in

@@ -218,21 +218,11 @@ def test_fused_gradient_wrt_inputs():
         return jnp.sum(out) + jnp.sum(w * g)
 
     def plain(z):
-        out_fn = lambda zi: losses.siren_output(params, zi)
+        out_fn = lambda zi: model.network.apply(params, zi)[0]
         return jnp.sum(jax.vmap(out_fn)(z)) + jnp.sum(w * jax.vmap(jax.grad(out_fn))(z))
 
     np.testing.assert_allclose(jax.jit(jax.grad(fused))(inputs), jax.jit(jax.grad(plain))(inputs), rtol=1e-4,
                                atol=1e-4)
-
-
-def test_fast_sincos_accuracy():
-    x = np.linspace(-2000.0, 2000.0, 400001, dtype=np.float32)
-    s, c = losses.fast_sincos(jnp.asarray(x))
-    np.testing.assert_allclose(np.asarray(s), np.sin(x.astype(np.float64)), atol=2e-7)
-    np.testing.assert_allclose(np.asarray(c), np.cos(x.astype(np.float64)), atol=2e-7)
-    z = jnp.float32(0.7)
-    np.testing.assert_allclose(jax.grad(losses.fast_sin)(z), np.cos(0.7), rtol=1e-6)
-    np.testing.assert_allclose(jax.grad(jax.grad(losses.fast_sin))(z), -np.sin(0.7), rtol=1e-6)
 
 
 def test_boundary_loss_counts_only_t_zero_rows():
