@@ -293,6 +293,7 @@ def run_verify_command(args) -> None:
     import json
 
     from reachjax.cli import load_model_from_args
+    from reachjax.io import to_json
 
     settings = VerifySettings(n=args.n, epsilon=args.epsilon, beta=args.beta, seed=args.seed,
                               volume_samples=args.volume_samples, selection=args.selection,
@@ -308,4 +309,4 @@ def run_verify_command(args) -> None:
     files = write_outputs(results, args.out)
     summary = {key: results[key] for key in ("learned_volume", "certified", "iterative_baseline")}
     summary["results"] = str(files["results"])
-    print(json.dumps(summary, indent=2, default=str))
+    print(json.dumps(to_json(summary), indent=2))
