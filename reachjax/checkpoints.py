@@ -8,13 +8,13 @@ a temporary file and ``os.replace`` so a killed process never leaves half a file
 from __future__ import annotations
 
 import json
-import os
 import sys
-import tempfile
 from importlib import metadata
 from pathlib import Path
 
 import jax
+
+from reachjax.io import atomic_write_bytes
 
 __all__ = ["CheckpointStore", "RunDirectoryError", "check_run_dir", "config_differences", "read_jsonl", "run_config",
            "write_json_atomic", "write_text_atomic"]
@@ -22,18 +22,7 @@ __all__ = ["CheckpointStore", "RunDirectoryError", "check_run_dir", "config_diff
 
 def write_text_atomic(path, text: str) -> None:
     """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, text.encode())
 
 
 def write_json_atomic(path, data) -> None:

@@ -27,6 +27,11 @@ def _atomic_write(path, write) -> Path:
     return path
 
 
+def atomic_write_bytes(path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    return _atomic_write(path, lambda f: f.write(data))
+
+
 def atomic_save_npz(path, **arrays) -> Path:
     """Write ``arrays`` to ``path`` (npz) via a temporary file and ``os.replace``."""
     return _atomic_write(path, lambda f: np.savez(f, **arrays))
@@ -35,7 +40,7 @@ def atomic_save_npz(path, **arrays) -> Path:
 def atomic_write_json(path, data) -> Path:
     """Write ``data`` as indented, strict JSON to ``path`` atomically (NaN/inf -> null)."""
     text = json.dumps(to_json(data), indent=2, allow_nan=False) + "\n"
-    return _atomic_write(path, lambda f: f.write(text.encode()))
+    return atomic_write_bytes(path, text.encode())
 
 
 def to_json(obj):

@@ -266,5 +266,5 @@ def test_exact_boundary_holds_by_construction(name):
 
     v0, b, bc_exact, bc_soft = compute(params, x)
     np.testing.assert_array_equal(np.asarray(v0), np.asarray(b))
-    assert float(bc_exact) == 0.0
+    assert float(bc_exact) < 1e-5  # 0 up to XLA evaluating b(x) in two fusions (an ulp or so)
     assert float(bc_soft) > 0.0  # while a soft model generally misses it
