@@ -8,8 +8,8 @@ Cases (3x512 SIRENs, dt = 0.0025, T = 1, 400 steps):
 
 For each, in one process and on the same ``n`` states: ``rollout`` (``chunk_size = slots``),
 ``early_exit_rollout`` with the outcome rule only, with ``prune_unreachable`` (speed bound),
-and with ``prune_unreachable`` plus tail shrinking (``min_slots``). Every variant is compiled
-and warmed up on other states first. The flags of every variant are checked equal to the
+and with ``prune_unreachable`` plus tail shrinking (``min_slots``). Every variant (and every
+pool size of the shrinking one) is compiled and warmed up on other states first. The flags of every variant are checked equal to the
 full rollouts' (``identical_unsafe``). ``work_fraction`` is slot-steps computed / ``n K``.
 
 Usage: ``python -m benchmarks.early_exit [--out PATH] [--quick]``.
@@ -75,8 +75,13 @@ def bench_case(name, n, slots, settings, rocket_checkpoint, block_steps):
             model, params, s, run_settings, block_steps=block_steps, prune_unreachable=True,
             min_slots=min_slots),
     }
-    for fn in variants.values():  # compile and warm up (the shrink variant compiles its pool sizes)
+    for fn in variants.values():  # compile and warm up
         fn(warm)
+    size = slots // 2
+    while size >= min_slots:  # every pool size the shrinking variant may use
+        early_exit_rollout(model, params, warm[:size], run_settings, num_slots=size, block_steps=block_steps,
+                           prune_unreachable=True, values=False)
+        size //= 2
     timed = {name_: _timed(lambda: fn(states)) for name_, fn in variants.items()}
     full_s, full = timed["rollout"]
     out = {"case": name, "network": source, "n": n, "slots": slots, "block_steps": block_steps,

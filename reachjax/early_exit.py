@@ -119,11 +119,11 @@ def _euler_step(model, params, x, step, t_go, dt):
     return model.system.wrap(x_next)
 
 
-def _advance_slots(model, params, x, k, cost, worst, fresh, times, dt, *, block_steps,
-                   prune_unreachable=False):
+def _advance_slots(model, params, x, k, cost, worst, fresh, prune, times, dt, *, block_steps):
     """Advance every undecided, unfinished slot ``block_steps`` steps (one batch, any size).
 
     ``fresh`` marks slots just refilled: their running cost starts from their state.
+    ``prune`` (bool scalar, traced: one compilation serves both) enables the speed bound.
     Slots with ``k >= K`` (finished or empty) or a decided outcome stay frozen.
     Returns ``(x, k, cost, worst, done)``.
     """
@@ -137,9 +137,9 @@ def _advance_slots(model, params, x, k, cost, worst, fresh, times, dt, *, block_
 
     def decided(x, k, cost, worst):
         bound = None
-        if prune_unreachable:
-            bound = jax.vmap(target_lower_bound, in_axes=(None, 0, 0, None))(
-                system, x, num_steps - k, dt)
+        if has_target_bound(system):
+            bound = jax.vmap(target_lower_bound, in_axes=(None, 0, 0, None))(system, x, num_steps - k, dt)
+            bound = jnp.where(prune, bound, -jnp.inf)
         return outcome_decided(system, cost, worst, bound)
 
     def body(carry, _):
@@ -158,7 +158,7 @@ def _advance_slots(model, params, x, k, cost, worst, fresh, times, dt, *, block_
     return x, k, cost, worst, done
 
 
-_advance = jax.jit(_advance_slots, static_argnames=("block_steps", "prune_unreachable"))
+_advance = jax.jit(_advance_slots, static_argnames=("block_steps",))
 
 
 @jax.jit
@@ -204,8 +204,7 @@ def early_exit_rollout(model: ValueModel, params, states, settings: RolloutSetti
         progress: tqdm bar over retired trajectories.
         advance: replacement for the compiled block function (used by
             ``reachjax.parallel`` to shard the slots over devices); called as
-            ``advance(model, params, x, k, cost, worst, fresh, times, dt, block_steps=...,
-            prune_unreachable=...)``
+            ``advance(model, params, x, k, cost, worst, fresh, prune, times, dt, block_steps=...)``
             with numpy arrays of ``num_slots`` rows (fewer after shrinking).
         slot_granule: pool sizes stay multiples of this (the device count when sharded).
 
@@ -293,8 +292,8 @@ def early_exit_rollout(model: ValueModel, params, states, settings: RolloutSetti
                 keep = np.concatenate([np.flatnonzero(live), np.flatnonzero(~live)])[:half]
                 owner, x, k, cost, worst, fresh = (a[keep] for a in (owner, x, k, cost, worst, fresh))
                 slots, live, half = half, owner >= 0, half // 2
-            out = advance(model, params, x, k, cost, worst, fresh, times, dt,
-                          block_steps=block_steps, prune_unreachable=prune_unreachable)
+            out = advance(model, params, x, k, cost, worst, fresh, np.bool_(prune_unreachable), times, dt,
+                          block_steps=block_steps)
             x, k, cost, worst, done = (np.array(a) for a in out)
             state_steps += slots * block_steps
     if bar is not None:

@@ -160,14 +160,12 @@ def _sharded_count(model, costs, valid, *, mesh):
     return _shard(mesh, device, (P(AXIS), P(AXIS)), P())(costs, valid)
 
 
-@functools.partial(jax.jit, static_argnames=("mesh", "block_steps", "prune_unreachable"))
-def _sharded_advance(model, params, x, k, cost, worst, fresh, times, dt, *, mesh, block_steps,
-                     prune_unreachable):
-    device = functools.partial(_advance_slots, model, block_steps=block_steps,
-                               prune_unreachable=prune_unreachable)
+@functools.partial(jax.jit, static_argnames=("mesh", "block_steps"))
+def _sharded_advance(model, params, x, k, cost, worst, fresh, prune, times, dt, *, mesh, block_steps):
+    device = functools.partial(_advance_slots, model, block_steps=block_steps)
     row = P(AXIS)
-    return _shard(mesh, device, (P(), row, row, row, row, row, P(), P()), (row,) * 5)(
-        params, x, k, cost, worst, fresh, times, dt)
+    return _shard(mesh, device, (P(), row, row, row, row, row, P(), P(), P()), (row,) * 5)(
+        params, x, k, cost, worst, fresh, prune, times, dt)
 
 
 # ---- public API ------------------------------------------------------------------------
@@ -241,13 +239,13 @@ def sharded_early_exit_rollout(model: ValueModel, params, states,
     row = P(AXIS)
     replicated = {}
 
-    def advance(model, params, x, k, cost, worst, fresh, times, dt, *, block_steps, prune_unreachable):
+    def advance(model, params, x, k, cost, worst, fresh, prune, times, dt, *, block_steps):
         if "params" not in replicated:
             replicated.update(params=_replicate(params, mesh), times=_global(np.asarray(times), mesh, P()))
         out = _sharded_advance(model, replicated["params"],
                                *(_global(a, mesh, row) for a in (x, k, cost, worst, fresh)),
-                               replicated["times"], dt, mesh=mesh, block_steps=block_steps,
-                               prune_unreachable=prune_unreachable)
+                               _global(prune, mesh, P()), replicated["times"], _global(dt, mesh, P()),
+                               mesh=mesh, block_steps=block_steps)
         return tuple(_to_host(a) for a in out)
 
     kwargs.setdefault("values", False)
