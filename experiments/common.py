@@ -101,24 +101,32 @@ def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
               "rollout": dataclasses.asdict(study.rollout), "checkpoint": study.checkpoint,
               "train_preset": study.train_preset, "train_overrides": dict(study.train_overrides)}
 
-    def verified(name, set_value):
+    def verified(name, set_value, settings, box_rollouts=None):
         def compute():
             try:
-                results = verify(policy, study.verify, set_value=set_value,
-                                 rollout_settings=study.rollout, progress=progress)
+                results = verify(policy, settings, set_value=set_value, rollout_settings=study.rollout,
+                                 progress=progress, box_rollouts=box_rollouts)
             except EmptySetError as err:  # a legitimate outcome (paper: no-go baseline = 0)
                 print(f"{study.name} {name}: {err}")
                 return empty_result(study, str(err))
             write_outputs(results, out / name)
             return results
-        return _cached(out / name / "summary.json", {**common, "set": name}, compute)
+        key = {**common, "verify": dataclasses.asdict(settings), "set": name,
+               "iterative_first_round_from_labels": box_rollouts is not None}
+        return _cached(out / name / "summary.json", key, compute)
 
-    baseline = verified("baseline", None)
+    # The cost labels are i.i.d. uniform test-box rollouts under the original policy: they
+    # double as the iterative baseline's first (whole-box) round.
     labels = outlier_adjusted.cost_labels(policy[0], policy[1], study.retrain, out / "labels.npz",
                                           study.rollout, progress=progress)
+    box_states = np.concatenate([labels["val_states"], labels["train_states"]])
+    box_unsafe = np.asarray(study.system.violation(np.concatenate([labels["val_costs"], labels["train_costs"]])))
+    baseline = verified("baseline", None, study.verify, (box_states, box_unsafe))
     adjusted_params, history = outlier_adjusted.retrain(policy[0], policy[1], labels, study.retrain,
                                                         out / "retrain", progress=progress)
-    adjusted = verified("adjusted", (policy[0], adjusted_params))
+    # the iterative method is the baseline's alternative, run on the original tube only
+    adjusted = verified("adjusted", (policy[0], adjusted_params),
+                        dataclasses.replace(study.verify, iterative_rounds=0))
     figures = _study_figures(study, policy, adjusted_params, baseline, adjusted, out)
     summary = _summary(study, baseline, adjusted, time.time() - started)
     results = {"study": study.name, "summary": summary, "baseline": _strip(baseline),

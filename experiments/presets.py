@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from reachjax.certificates import iterative_sample_size
 from reachjax.outlier_adjusted import RetrainSettings
 from reachjax.rollout import RolloutSettings
 from reachjax.verification import VerifySettings
@@ -30,7 +31,9 @@ def verify_settings(preset: str, **overrides) -> VerifySettings:
 def retrain_settings(preset: str, **overrides) -> RetrainSettings:
     base = {
         "smoke": dict(num_labels=200, num_steps=10, batch_size=64, eval_every=5, lr=1e-3),
-        "quick": dict(num_labels=20_000, num_steps=600, batch_size=2048, eval_every=50, lr=2e-5),
+        # the labels double as the iterative baseline's whole-box round: at least its size
+        "quick": dict(num_labels=int(iterative_sample_size(1e-3, 1e-16)), num_steps=600, batch_size=2048,
+                      eval_every=50, lr=2e-5),
         "paper": dict(num_labels=1_000_000, num_steps=20_000, batch_size=65_000, eval_every=500,
                       lr=2e-5),
     }[_check(preset)]

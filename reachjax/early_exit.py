@@ -34,14 +34,13 @@ from __future__ import annotations
 
 import functools
 
-import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.rollout import (RolloutSettings, _running_cost_init, _running_cost_update,
-                              time_to_go_schedule, validate_states)
-from reachjax.value import ValueModel, batched_values
+from reachjax.rollout import (RolloutSettings, euler_step, running_cost_init, running_cost_update,
+                              time_to_go_schedule, validate_states, wrap_states)
+from reachjax.value import ValueModel, chunked_values
 
 __all__ = ["early_exit_rollout", "has_target_bound", "outcome_decided", "target_lower_bound"]
 
@@ -112,13 +111,6 @@ def has_target_bound(system) -> bool:
     return system.name in ("dubins3d", "multivehicle", "air3d", "rocket_landing", "rocket_landing_nogo")
 
 
-def _euler_step(model, params, x, step, t_go, dt):
-    """One step of ``rollout_one`` for one state: diffrax Euler on the step-index clock, then wrap."""
-    term = diffrax.ODETerm(lambda _, y, t: dt * model.closed_loop_dynamics(params, t, y))
-    x_next, _, _, _, _ = diffrax.Euler().step(term, step, step + 1.0, x, t_go, None, made_jump=False)
-    return model.system.wrap(x_next)
-
-
 def _advance_slots(model, params, x, k, cost, worst, fresh, prune, times, dt, *, block_steps):
     """Advance every undecided, unfinished slot ``block_steps`` steps (one batch, any size).
 
@@ -129,11 +121,11 @@ def _advance_slots(model, params, x, k, cost, worst, fresh, prune, times, dt, *,
     """
     system = model.system
     num_steps = times.shape[0]
-    c0, w0 = jax.vmap(functools.partial(_running_cost_init, system))(x)
+    c0, w0 = jax.vmap(functools.partial(running_cost_init, system))(x)
     cost = jnp.where(fresh, c0, cost)
     worst = jnp.where(fresh, w0, worst)
-    step = jax.vmap(_euler_step, in_axes=(None, None, 0, 0, 0, None))
-    update = jax.vmap(functools.partial(_running_cost_update, system))
+    step = jax.vmap(euler_step, in_axes=(None, None, 0, 0, 0, None))
+    update = jax.vmap(functools.partial(running_cost_update, system))
 
     def decided(x, k, cost, worst):
         bound = None
@@ -159,16 +151,6 @@ def _advance_slots(model, params, x, k, cost, worst, fresh, prune, times, dt, *,
 
 
 _advance = jax.jit(_advance_slots, static_argnames=("block_steps",))
-
-
-@jax.jit
-def _wrap_states(system, states):
-    return jax.vmap(system.wrap)(states)
-
-
-@jax.jit
-def _values(model, params, t, states):
-    return batched_values(model, params, t, states)
 
 
 def early_exit_rollout(model: ValueModel, params, states, settings: RolloutSettings = RolloutSettings(),
@@ -241,7 +223,7 @@ def early_exit_rollout(model: ValueModel, params, states, settings: RolloutSetti
     times = jnp.asarray(time_to_go_schedule(horizon, settings.dt, num_steps))
     dt = np.float32(settings.dt)
     n, d = states.shape
-    states = np.asarray(_wrap_states(system, states)) if n else states
+    states = np.asarray(wrap_states(system, states)) if n else states
 
     unsafe = np.zeros((n,), bool)
     complete = np.zeros((n,), bool)
@@ -303,18 +285,5 @@ def early_exit_rollout(model: ValueModel, params, states, settings: RolloutSetti
               "cost_bounds": bounds, "steps": steps_taken,
               "state_steps": state_steps, "full_state_steps": n * num_steps}
     if values:
-        result["values"] = _chunked_values(model, params, states, np.float32(horizon), slots)
+        result["values"] = chunked_values(model, params, horizon, states, slots)
     return result
-
-
-def _chunked_values(model, params, states, horizon, chunk):
-    n = states.shape[0]
-    out = np.empty((n,), np.float32)
-    with jax.default_matmul_precision("highest"):
-        for start in range(0, n, chunk):
-            block = states[start:start + chunk]
-            m = block.shape[0]
-            if m < chunk:
-                block = np.concatenate([block, np.repeat(block[-1:], chunk - m, 0)])
-            out[start:start + m] = np.asarray(_values(model, params, horizon, jnp.asarray(block)))[:m]
-    return out

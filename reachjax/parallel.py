@@ -28,8 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from reachjax.early_exit import _advance_slots, _wrap_states, early_exit_rollout
-from reachjax.rollout import RolloutSettings, rollout_one, time_to_go_schedule, validate_states
+from reachjax.early_exit import _advance_slots, early_exit_rollout
+from reachjax.rollout import RolloutSettings, rollout_one, time_to_go_schedule, validate_states, wrap_states
 from reachjax.value import ValueModel
 
 __all__ = ["AXIS", "device_mesh", "distributed_count", "in_level_set", "initialize_distributed",
@@ -206,7 +206,7 @@ def sharded_rollout(model: ValueModel, params, states, settings: RolloutSettings
     horizon, times, dt = _schedule(system, settings)
     size = chunk * mesh.size
     n = states.shape[0]
-    states = np.asarray(_wrap_states(system, states)) if n else states
+    states = np.asarray(wrap_states(system, states)) if n else states
     rep_params, rep_times = _replicate(params, mesh), _global(times, mesh, P())
     values, costs = np.empty((n,), np.float32), np.empty((n,), np.float32)
     starts = _blocks(n, size)

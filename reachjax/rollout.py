@@ -68,7 +68,7 @@ def time_to_go_schedule(horizon: float, dt: float, num_steps: int) -> np.ndarray
     return (horizon - dt * np.arange(num_steps, dtype=np.float64)).astype(np.float32)
 
 
-def _running_cost_init(system, x):
+def running_cost_init(system, x):
     """Initial ``(cost, worst_avoid)`` of the cost functional at the first state."""
     l0 = system.target(x)
     if system.mode == "reach_avoid":
@@ -77,11 +77,23 @@ def _running_cost_init(system, x):
     return l0, jnp.zeros_like(l0)
 
 
-def _running_cost_update(system, cost, worst, x):
+def running_cost_update(system, cost, worst, x):
+    """Cost functional after one more state ``x``: returns the new ``(cost, worst_avoid)``."""
     if system.mode == "reach_avoid":
         worst = jnp.maximum(worst, -system.avoid_set(x))
         return jnp.minimum(cost, jnp.maximum(system.target(x), worst)), worst
     return jnp.minimum(cost, system.target(x)), worst
+
+
+def euler_step(model: ValueModel, params, x, step, t_go, dt):
+    """One closed-loop step for one state: diffrax Euler on the step-index clock, then wrap.
+
+    ``step`` is the step index ``k`` (the clock runs from ``k`` to ``k + 1`` with the vector
+    field scaled by ``dt``, so the update is exactly ``x + dt f``); ``t_go`` the time-to-go.
+    """
+    term = diffrax.ODETerm(lambda _, y, t: dt * model.closed_loop_dynamics(params, t, y))
+    x_next, _, _, _, _ = diffrax.Euler().step(term, step, step + 1.0, x, t_go, None, made_jump=False)
+    return model.system.wrap(x_next)
 
 
 def rollout_one(model: ValueModel, params, x0, times, dt: float):
@@ -95,22 +107,24 @@ def rollout_one(model: ValueModel, params, x0, times, dt: float):
         dt: Euler step, seconds.
     """
     system = model.system
-    solver = diffrax.Euler()
-    term = diffrax.ODETerm(
-        lambda _, x, t_go: dt * model.closed_loop_dynamics(params, t_go, x))
 
     def step(carry, inputs):
         x, cost, worst = carry
         k, t_go = inputs
-        x_next, _, _, _, _ = solver.step(term, k, k + 1.0, x, t_go, None, made_jump=False)
-        x_next = system.wrap(x_next)
-        cost, worst = _running_cost_update(system, cost, worst, x_next)
+        x_next = euler_step(model, params, x, k, t_go, dt)
+        cost, worst = running_cost_update(system, cost, worst, x_next)
         return (x_next, cost, worst), None
 
-    cost0, worst0 = _running_cost_init(system, x0)
+    cost0, worst0 = running_cost_init(system, x0)
     steps = jnp.arange(times.shape[0], dtype=x0.dtype)
     (x_final, cost, _), _ = jax.lax.scan(step, (x0, cost0, worst0), (steps, times))
     return cost, x_final
+
+
+@jax.jit
+def wrap_states(system, states):
+    """``(n, state_dim)`` states with angles wrapped (jitted once per system)."""
+    return jax.vmap(system.wrap)(states)
 
 
 @jax.jit
@@ -155,7 +169,6 @@ def rollout(model: ValueModel, params, states, settings: RolloutSettings = Rollo
     horizon = settings.resolve_horizon(system.t_max)
     num_steps = settings.num_steps(horizon)
     times = jnp.asarray(time_to_go_schedule(horizon, settings.dt, num_steps))
-    wrap = jax.jit(jax.vmap(system.wrap))
     n, chunk = states.shape[0], settings.chunk_size
     values = np.empty((n,), np.float32)
     costs = np.empty((n,), np.float32)
@@ -170,7 +183,7 @@ def rollout(model: ValueModel, params, states, settings: RolloutSettings = Rollo
             m = block.shape[0]
             if m < chunk:  # pad the last chunk so every call has the same shape
                 block = np.concatenate([block, np.repeat(block[-1:], chunk - m, 0)])
-            v, c = _rollout_chunk(model, params, wrap(jnp.asarray(block)), times,
+            v, c = _rollout_chunk(model, params, wrap_states(system, jnp.asarray(block)), times,
                                   np.float32(settings.dt), np.float32(horizon))
             values[start:start + m] = np.asarray(v)[:m]
             costs[start:start + m] = np.asarray(c)[:m]

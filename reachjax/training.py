@@ -105,22 +105,25 @@ class TrainSettings:
 
 
 # Paper (SPEC 3): the shipped Dubins models' settings (settings.json) and the multivehicle
-# model's for every other system. Quick: sized for two CPU cores (see the module's tests/report).
+# model's for every other system. Quick: sized for two CPU cores, with the exact boundary
+# (dubins3d avoid against the grid: IoU 0.93 exact vs 0.77 soft at these settings; README).
 _PAPER_DUBINS = dict(numpoints=65000, pretrain_iters=4000, counter_end=4000, num_steps=8000, num_src_samples=1000,
                      checkpoint_every=1000)
 _PAPER = dict(numpoints=65000, pretrain_iters=60000, counter_end=100000, num_steps=160000, num_src_samples=10000,
               checkpoint_every=5000)
 _QUICK = {
     "dubins3d": dict(numpoints=10000, pretrain_iters=500, counter_end=3000, num_steps=4000, num_src_samples=1000,
-                     lr=1e-4, hidden_features=128, num_hidden_layers=3, checkpoint_every=500, log_every=20),
+                     lr=1e-4, hidden_features=128, num_hidden_layers=3, checkpoint_every=500, log_every=20,
+                     boundary="exact"),
     "air3d": dict(numpoints=10000, pretrain_iters=500, counter_end=3000, num_steps=4000, num_src_samples=1000,
-                  lr=1e-4, hidden_features=128, num_hidden_layers=3, checkpoint_every=500, log_every=20),
+                  lr=1e-4, hidden_features=128, num_hidden_layers=3, checkpoint_every=500, log_every=20,
+                  boundary="exact"),
     "multivehicle": dict(numpoints=16000, pretrain_iters=1000, counter_end=5000, num_steps=6000,
                          num_src_samples=2000, lr=1e-4, hidden_features=128, num_hidden_layers=3,
-                         checkpoint_every=500, log_every=20),
+                         checkpoint_every=500, log_every=20, boundary="exact"),
     "rocket_landing": dict(numpoints=16000, pretrain_iters=1000, counter_end=5000, num_steps=6000,
                            num_src_samples=2000, lr=1e-4, hidden_features=128, num_hidden_layers=3,
-                           checkpoint_every=500, log_every=20),
+                           checkpoint_every=500, log_every=20, boundary="exact"),
 }
 _QUICK["rocket_landing_nogo"] = _QUICK["rocket_landing"]
 

@@ -21,8 +21,9 @@ import jax
 import numpy as np
 
 from reachjax import certificates, recovery
-from reachjax.rollout import RolloutSettings, rollout
-from reachjax.value import ValueModel
+from reachjax.early_exit import early_exit_rollout, has_target_bound
+from reachjax.rollout import RolloutSettings, rollout, validate_states
+from reachjax.value import ValueModel, chunked_values
 
 #: Independent random streams of one verification run.
 STREAM_VOLUME, STREAM_SAMPLES, STREAM_RECERTIFY, STREAM_ITERATIVE = 1, 2, 3, 100
@@ -48,6 +49,9 @@ class VerifySettings:
         seed: base of every random stream.
         max_draw_factor: rejection-sampling budget, in multiples of the needed draws
             at the learned volume.
+        early_exit: roll out with ``reachjax.early_exit`` (retire each trajectory once its
+            flag is decided, pruning by the system's speed bound where one is known);
+            the flags are identical to full rollouts (tested), only faster.
     """
 
     n: int
@@ -59,6 +63,7 @@ class VerifySettings:
     sample_size_fractions: tuple[float, ...] = (1 / 16, 1 / 4, 1.0)
     seed: int = 0
     max_draw_factor: float = 20.0
+    early_exit: bool = True
 
     def __post_init__(self):
         for name in ("epsilon", "beta"):
@@ -126,8 +131,13 @@ class SetSampler:
         return got.states, got.values.astype(np.float32)
 
 
-def _rollout_violations(policy, states, rollout_settings, progress):
+def _rollout_violations(policy, states, rollout_settings, progress, early_exit=False):
+    """``(n,)`` violation flags of rollouts under ``policy`` (full or early-exit: same flags)."""
     model, params = policy
+    if early_exit:
+        return early_exit_rollout(model, params, states, rollout_settings,
+                                  prune_unreachable=has_target_bound(model.system), values=False,
+                                  progress=progress)["unsafe"]
     return rollout(model, params, states, rollout_settings, progress=progress)["unsafe"]
 
 
@@ -144,7 +154,8 @@ def sweep_rows(sweep) -> list[dict]:
 
 
 def verify(policy, settings: VerifySettings, *, set_value=None,
-           rollout_settings: RolloutSettings = RolloutSettings(), progress: bool = True) -> dict:
+           rollout_settings: RolloutSettings = RolloutSettings(), progress: bool = True,
+           box_rollouts=None) -> dict:
     """Run the whole recovery; returns a JSON-ready results dict (see module docstring).
 
     Args:
@@ -152,6 +163,11 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
         settings: sample sizes, target ``epsilon``, ``beta``, selection procedure.
         set_value: ``(ValueModel, params)`` defining ``S_delta``; default ``policy``.
         rollout_settings: Euler step, horizon, chunk size.
+        box_rollouts: optional ``(states (m, d), unsafe (m,))``: i.i.d. uniform test-box
+            states already rolled out under ``policy`` (e.g. the outlier-adjusted cost
+            labels) and drawn independently of everything else here. The iterative
+            baseline's first round, which samples the whole box, uses the first ``n`` of
+            them instead of new rollouts when ``m >= n``.
     """
     started = time.time()
     set_model, set_params = set_value if set_value is not None else policy
@@ -177,13 +193,19 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
 
     states, values = sampler(STREAM_SAMPLES).inside(
         0.0, settings.n, _draw_budget(settings, settings.n, learned["estimate"]))
-    violations = _rollout_violations(policy, states, rollout_settings, progress)
+    violations = _rollout_violations(policy, states, rollout_settings, progress, settings.early_exit)
     sweep = recovery.level_sweep(values, violations, uniform_values, settings.beta, mode)
     per_level = recovery.largest_volume_at(sweep, settings.epsilon)
 
     def fresh_draw_and_rollout(delta, n, stream):
+        if box_rollouts is not None and stream == STREAM_ITERATIVE and np.isinf(delta):
+            box_states, box_unsafe = box_rollouts
+            if len(box_unsafe) >= n:  # whole-box round: the given uniform rollouts
+                box_states = validate_states(box_states[:n], system.state_dim, "box_rollouts states")
+                values = np.asarray(chunked_values(set_model, set_params, horizon, box_states))
+                return values, np.asarray(box_unsafe[:n], bool)
         x, v = sampler(stream).inside(delta, n, _draw_budget(settings, n, volume_at(delta)))
-        return v, _rollout_violations(policy, x, rollout_settings, progress)
+        return v, _rollout_violations(policy, x, rollout_settings, progress, settings.early_exit)
 
     certified = recovery.certify_after_sweep(
         values, violations, uniform_values, settings.beta, mode, settings.epsilon,
@@ -285,6 +307,8 @@ def add_verify_parser(sub) -> None:
                    help="rounds of the ICRA 2023 baseline; 0 skips it (default 5)")
     p.add_argument("--dt", type=float, default=0.0025, help="Euler step (default 0.0025)")
     p.add_argument("--chunk-size", type=int, default=1024, help="trajectories per batch")
+    p.add_argument("--no-early-exit", action="store_true",
+                   help="integrate every rollout to the horizon (default: retire decided ones; same flags)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(run=run_verify_command)
 
@@ -297,7 +321,7 @@ def run_verify_command(args) -> None:
 
     settings = VerifySettings(n=args.n, epsilon=args.epsilon, beta=args.beta, seed=args.seed,
                               volume_samples=args.volume_samples, selection=args.selection,
-                              iterative_rounds=args.iterative_rounds)
+                              iterative_rounds=args.iterative_rounds, early_exit=not args.no_early_exit)
     rollout_settings = RolloutSettings(dt=args.dt, chunk_size=args.chunk_size)
     policy = load_model_from_args(args)
     results = verify(policy, settings, rollout_settings=rollout_settings,

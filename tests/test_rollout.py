@@ -74,15 +74,15 @@ def test_cost_functional_matches_independent_loop(name, mode):
 
 def test_reach_avoid_cost_counts_no_go_before_target():
     """A cost is positive if the trajectory hit the wall, even if it lands afterwards."""
-    from reachjax.rollout import _running_cost_init, _running_cost_update
+    from reachjax.rollout import running_cost_init, running_cost_update
 
     system = make_system("rocket_landing_nogo")
 
     def cost_of(points):
         path = [jnp.array(p + [0.0] * 4) for p in points]
-        cost, worst = _running_cost_init(system, path[0])
+        cost, worst = running_cost_init(system, path[0])
         for x in path[1:]:
-            cost, worst = _running_cost_update(system, cost, worst, x)
+            cost, worst = running_cost_update(system, cost, worst, x)
         return float(cost)
 
     start, wall, pad = [-40.0, 50.0], [-25.0, 50.0], [0.0, 15.0]

@@ -2,6 +2,7 @@
 
 import json
 
+import jax
 import numpy as np
 import pytest
 
@@ -9,6 +10,7 @@ from reachjax.cli import main as cli_main
 from reachjax.deepreach_io import load_deepreach_model
 from reachjax.rollout import RolloutSettings
 from reachjax.systems import make_system
+from reachjax.value import chunked_values
 from reachjax.verification import VerifySettings, verify
 
 
@@ -55,6 +57,46 @@ def test_verify_samples_lie_in_set_and_violations_match_rollouts(shared):
     assert base["rounds"] <= 2 and isinstance(base["final_round_clean"], bool)
     if not base["final_round_clean"]:
         assert base["epsilon"] != base["epsilon"]  # NaN: never re-tested, no certificate
+
+
+def _dubins_reach(shared):
+    system = make_system("dubins3d", "reach", angle_alpha_factor=1.2)
+    return load_deepreach_model(shared("deepreach_checkpoints", "dubins3d_expert_reach.pth"), system)
+
+
+def test_verify_early_exit_gives_identical_results(shared):
+    policy = _dubins_reach(shared)
+    settings = VerifySettings(n=96, epsilon=0.3, beta=0.05, volume_samples=4096, iterative_rounds=1,
+                              sample_size_fractions=(1.0,), seed=2)
+    rs = RolloutSettings(dt=0.02, chunk_size=32)
+    fast = verify(policy, settings, rollout_settings=rs, progress=False)
+    full = verify(policy, VerifySettings(**{**settings.__dict__, "early_exit": False}), rollout_settings=rs,
+                  progress=False)
+    assert fast["sweep"] == full["sweep"] and fast["certified"] == full["certified"]
+    assert json.dumps(fast["iterative_baseline"]) == json.dumps(full["iterative_baseline"])  # NaN-safe
+    assert fast["learned_set"]["k"] == full["learned_set"]["k"]
+
+
+def test_verify_reuses_given_box_rollouts_for_the_iterative_first_round(shared):
+    policy = _dubins_reach(shared)
+    system = policy[0].system
+    settings = VerifySettings(n=16, epsilon=0.3, beta=0.05, volume_samples=4096, iterative_rounds=1,
+                              sample_size_fractions=(1.0,))
+    rs = RolloutSettings(dt=0.02, chunk_size=16)
+    m = 40  # the round needs iterative_sample_size(0.3, 0.05) = 27
+    states = np.asarray(system.sample_test_box(jax.random.PRNGKey(9), m))
+    # flags deliberately not the rollouts' own: every state "unsafe" -> round 0 counts all of them
+    out = verify(policy, settings, rollout_settings=rs, progress=False,
+                 box_rollouts=(states, np.ones(m, bool)))
+    base = out["iterative_baseline"]
+    assert base["n"] == 27 and base["k_per_round"] == [27]
+    # the level moves just beyond the most extreme of the first 27 states' values (reach: min V)
+    values = chunked_values(policy[0], policy[1], 1.0, states[:27])
+    assert base["level"] == np.nextafter(float(np.min(values)), -np.inf)
+    # too few given states: the round is drawn and rolled out afresh
+    fresh = verify(policy, settings, rollout_settings=rs, progress=False,
+                   box_rollouts=(states[:10], np.ones(10, bool)))
+    assert fresh["iterative_baseline"]["k_per_round"][0] < 27
 
 
 @pytest.mark.parametrize("field,value,match", [
