@@ -61,31 +61,60 @@ class RetrainSettings:
 
 
 def cost_labels(model: ValueModel, params, settings: RetrainSettings, path,
-                rollout_settings: RolloutSettings = RolloutSettings(), *, progress=False) -> dict:
+                rollout_settings: RolloutSettings = RolloutSettings(), *, progress=False,
+                block: int = 8192) -> dict:
     """Uniform states and their rollout costs, cached in ``path`` (npz) across reruns.
 
     Returns dict with ``train_states, train_costs, val_states, val_costs``. A cached
-    file made with other settings is refused rather than silently reused.
+    file made with other settings is refused rather than silently reused. Rollouts run
+    ``block`` states at a time and the costs done so far are saved (atomically) to
+    ``<path>.partial.npz`` after each block, so an interrupted collection resumes there.
     """
     path = Path(path)
     meta = {"num_labels": settings.num_labels, "validation_fraction": settings.validation_fraction,
             "seed": settings.seed, "dt": rollout_settings.dt, "horizon": rollout_settings.horizon,
             "system": model.system.name, "mode": model.system.mode}
     if path.exists():
-        with np.load(path, allow_pickle=False) as data:
-            stored = json.loads(str(data["meta"]))
-            if stored != meta:
-                raise ValueError(f"{path} holds labels made with {stored}, not {meta}; "
-                                 "remove it or use another output directory")
-            return {k: data[k] for k in data.files if k != "meta"}
+        return _load_labels(path, meta)
     key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 7)
     states = np.asarray(model.system.sample_test_box(key, settings.num_labels))
-    costs = rollout(model, params, states, rollout_settings, progress=progress)["costs"]
+    partial = path.with_name(path.name.removesuffix(".npz") + ".partial.npz")
+    costs = np.full((settings.num_labels,), np.nan, np.float32)
+    done = 0
+    if partial.exists():
+        old = _load_labels(partial, meta)
+        done = int(old["done"])
+        costs[:done] = old["costs"][:done]
+    bar = None
+    if progress and done < settings.num_labels:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=settings.num_labels, initial=done, desc=f"cost labels ({model.system.name})",
+                   unit="rollout")
+    while done < settings.num_labels:
+        stop = min(done + block, settings.num_labels)
+        costs[done:stop] = rollout(model, params, states[done:stop], rollout_settings)["costs"]
+        if bar is not None:
+            bar.update(stop - done)
+        done = stop
+        if done < settings.num_labels:
+            atomic_save_npz(partial, meta=np.asarray(json.dumps(meta)), done=np.int64(done), costs=costs)
+    if bar is not None:
+        bar.close()
     n_val = max(1, int(round(settings.validation_fraction * settings.num_labels)))
     data = {"train_states": states[n_val:], "train_costs": costs[n_val:],
             "val_states": states[:n_val], "val_costs": costs[:n_val]}
     atomic_save_npz(path, meta=np.asarray(json.dumps(meta)), **data)
+    partial.unlink(missing_ok=True)
     return data
+
+
+def _load_labels(path: Path, meta: dict) -> dict:
+    with np.load(path, allow_pickle=False) as data:
+        stored = json.loads(str(data["meta"]))
+        if stored != meta:
+            raise ValueError(f"{path} holds labels made with {stored}, not {meta}; "
+                             "remove it or use another output directory")
+        return {k: data[k] for k in data.files if k != "meta"}
 
 
 def error_weights(values, costs, mode: str, conservative_weight: float):

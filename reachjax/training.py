@@ -121,8 +121,9 @@ _QUICK = {
     "multivehicle": dict(numpoints=16000, pretrain_iters=1000, counter_end=5000, num_steps=6000,
                          num_src_samples=2000, lr=1e-4, hidden_features=128, num_hidden_layers=3,
                          checkpoint_every=500, log_every=20, boundary="exact"),
-    "rocket_landing": dict(numpoints=16000, pretrain_iters=1000, counter_end=5000, num_steps=6000,
-                           num_src_samples=2000, lr=1e-4, hidden_features=128, num_hidden_layers=3,
+    # sized so that a whole quick rocket study (train + verify + refit) fits 30 minutes
+    "rocket_landing": dict(numpoints=10000, pretrain_iters=500, counter_end=3000, num_steps=4000,
+                           num_src_samples=1000, lr=1e-4, hidden_features=128, num_hidden_layers=3,
                            checkpoint_every=500, log_every=20, boundary="exact"),
 }
 _QUICK["rocket_landing_nogo"] = _QUICK["rocket_landing"]

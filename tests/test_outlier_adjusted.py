@@ -65,6 +65,32 @@ def test_labels_cached_and_refused_when_settings_differ(tmp_path):
                        RolloutSettings(dt=0.01))
 
 
+def test_interrupted_label_collection_resumes_where_it_stopped(tmp_path, monkeypatch):
+    model, params, settings, labels = _setup(tmp_path)  # 120 labels in one go
+    calls = []
+    real = oa.rollout
+
+    def flaky(model_, params_, states, rs):
+        calls.append(len(states))
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # killed during the third block
+        return real(model_, params_, states, rs)
+
+    monkeypatch.setattr(oa, "rollout", flaky)
+    path = tmp_path / "b" / "labels.npz"
+    path.parent.mkdir()
+    with pytest.raises(KeyboardInterrupt):
+        oa.cost_labels(model, params, settings, path, RolloutSettings(dt=0.01), block=50)
+    assert not path.exists() and (tmp_path / "b" / "labels.partial.npz").exists()
+    calls.clear()
+    monkeypatch.setattr(oa, "rollout", lambda *a: (calls.append(len(a[2])), real(*a))[1])
+    resumed = oa.cost_labels(model, params, settings, path, RolloutSettings(dt=0.01), block=50)
+    assert calls == [20]  # only the last block is rolled out again
+    for key in labels:
+        np.testing.assert_array_equal(resumed[key], labels[key])
+    assert not (tmp_path / "b" / "labels.partial.npz").exists()
+
+
 def test_retrain_improves_score_and_resumes_identically(tmp_path):
     model, params, settings, labels = _setup(tmp_path)
     full, history = oa.retrain(model, params, labels, settings, tmp_path / "a")
