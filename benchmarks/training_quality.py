@@ -6,8 +6,9 @@
   states drawn uniformly from its learned safe set ``{V >= 0}``: the violation rate.
 
 Each training run lives in ``--runs/<name>`` and resumes (so an interrupted benchmark
-continues); ``train_s`` is the wall time of the training call that finished the run, so
-it is the full time only for a run trained in one go (``resumed: false``). Long (about
+continues); ``train_s`` is the wall time of this call's training (about 0 for a finished
+run) and ``train_s_logged`` the ``elapsed_s`` of its last ``metrics.jsonl`` line, i.e. the
+training call that finished it: the full training time for a run trained in one go. Long (about
 45 minutes on 2 cores in total): not part of ``make bench``; run it alone, e.g.
 ``python -m benchmarks.training_quality --cases dubins3d``.
 """
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import platform
 import time
@@ -38,7 +40,11 @@ def _train(system, settings, out):
     resumed = (out / "checkpoints").exists()
     start = time.perf_counter()
     result = train(system, settings, out, resume=True, progress=True)
+    lines = (out / "metrics.jsonl").read_text().splitlines()
+    logged = json.loads(lines[-1]).get("elapsed_s") if lines else None
     return result, {"train_s": round(time.perf_counter() - start, 1), "resumed": resumed,
+                    # elapsed_s of the last logged step: the training call that finished the run
+                    "train_s_logged": logged, "boundary": settings.boundary,
                     "steps": settings.num_steps, "numpoints": settings.numpoints,
                     "network": f"{settings.num_hidden_layers}x{settings.hidden_features}"}
 
@@ -92,8 +98,6 @@ def main(argv=None) -> dict:
               "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
                           "device": str(jax.devices()[0]), "loadavg_before": os.getloadavg()}}
     if args.out.exists():  # keep the other case's figures when only one is rerun
-        import json
-
         report = {**json.loads(args.out.read_text()), **{k: report[k] for k in ("machine",)}}
     if "dubins3d" in cases:
         report["dubins3d"] = dubins3d_case(args.runs, args.resolution)

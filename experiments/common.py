@@ -101,7 +101,7 @@ def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
               "rollout": dataclasses.asdict(study.rollout), "checkpoint": study.checkpoint,
               "train_preset": study.train_preset, "train_overrides": dict(study.train_overrides)}
 
-    def verified(name, set_value, settings, box_rollouts=None):
+    def verified(name, set_value, settings, box_rollouts=None, extra=None):
         def compute():
             try:
                 results = verify(policy, settings, set_value=set_value, rollout_settings=study.rollout,
@@ -112,7 +112,7 @@ def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
             write_outputs(results, out / name)
             return results
         key = {**common, "verify": dataclasses.asdict(settings), "set": name,
-               "iterative_first_round_from_labels": box_rollouts is not None}
+               "iterative_first_round_from_labels": box_rollouts is not None, **(extra or {})}
         return _cached(out / name / "summary.json", key, compute)
 
     # The cost labels are i.i.d. uniform test-box rollouts under the original policy: they
@@ -126,7 +126,8 @@ def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
                                                         out / "retrain", progress=progress)
     # the iterative method is the baseline's alternative, run on the original tube only
     adjusted = verified("adjusted", (policy[0], adjusted_params),
-                        dataclasses.replace(study.verify, iterative_rounds=0))
+                        dataclasses.replace(study.verify, iterative_rounds=0),
+                        extra={"retrain": dataclasses.asdict(study.retrain)})
     figures = _study_figures(study, policy, adjusted_params, baseline, adjusted, out)
     summary = _summary(study, baseline, adjusted, time.time() - started)
     results = {"study": study.name, "summary": summary, "baseline": _strip(baseline),

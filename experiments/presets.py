@@ -16,11 +16,12 @@ SMOKE_TRAIN = (("numpoints", 256), ("pretrain_iters", 5), ("counter_end", 10), (
 
 
 def verify_settings(preset: str, **overrides) -> VerifySettings:
-    """``quick``: eps 1e-3 at beta 1e-16 needs n >= 36,842 even with no violation."""
+    """``quick``: eps 1e-3 at beta 1e-16 needs n >= 36,842 even with no violation; 45,000 keeps
+    ``make multivehicle`` (with the 75,683 label rollouts) within 30 minutes on 2 cores."""
     base = {
         "smoke": dict(n=200, epsilon=0.1, beta=0.01, volume_samples=4096, iterative_rounds=1,
                       sample_size_fractions=(0.5, 1.0)),
-        "quick": dict(n=40_000, epsilon=1e-3, beta=1e-16, volume_samples=200_000,
+        "quick": dict(n=45_000, epsilon=1e-3, beta=1e-16, volume_samples=200_000,
                       iterative_rounds=1),
         "paper": dict(n=3_684_118, epsilon=1e-4, beta=1e-16, volume_samples=1_000_000,
                       iterative_rounds=5),
@@ -30,12 +31,13 @@ def verify_settings(preset: str, **overrides) -> VerifySettings:
 
 def retrain_settings(preset: str, **overrides) -> RetrainSettings:
     base = {
-        "smoke": dict(num_labels=200, num_steps=10, batch_size=64, eval_every=5, lr=1e-3),
+        "smoke": dict(num_labels=200, num_steps=10, batch_size=64, eval_every=5, lr=1e-3,
+                      selection="recoverable_volume"),
         # the labels double as the iterative baseline's whole-box round: at least its size
         "quick": dict(num_labels=int(iterative_sample_size(1e-3, 1e-16)), num_steps=600, batch_size=2048,
-                      eval_every=50, lr=2e-5),
+                      eval_every=50, lr=2e-5, selection="recoverable_volume"),
         "paper": dict(num_labels=1_000_000, num_steps=20_000, batch_size=65_000, eval_every=500,
-                      lr=2e-5),
+                      lr=2e-5, selection="recoverable_volume"),
     }[_check(preset)]
     return RetrainSettings(**{**base, **overrides})
 

@@ -24,6 +24,10 @@ from reachjax.rollout import RolloutSettings, rollout
 from reachjax.value import ValueModel, batched_values
 
 
+#: Checkpoint-selection criteria of ``retrain`` (see ``RetrainSettings.selection``).
+SELECTIONS = ("max_unsafe_value", "recoverable_volume")
+
+
 @dataclasses.dataclass(frozen=True)
 class RetrainSettings:
     """Settings of the weighted-MSE refit.
@@ -36,6 +40,12 @@ class RetrainSettings:
         num_steps: Adam steps; ``batch_size`` labels per step.
         eval_every: steps between validation evaluations (and candidate checkpoints).
         seed: labels and minibatch order derive from it.
+        selection: checkpoint-selection criterion on the validation split:
+            ``"max_unsafe_value"`` (SPEC 7: minimise ``max {V : J <= 0}``, mirrored for
+            reach) or ``"recoverable_volume"`` (maximise the fraction of validation states
+            strictly beyond that level, i.e. inside the largest level set free of
+            empirically unsafe validation states; unlike the SPEC's score it does not
+            reward shifting every value towards the unsafe side).
     """
 
     num_labels: int = 20_000
@@ -46,8 +56,11 @@ class RetrainSettings:
     batch_size: int = 4_096
     eval_every: int = 100
     seed: int = 0
+    selection: str = "max_unsafe_value"
 
     def __post_init__(self):
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {SELECTIONS}; got {self.selection!r}")
         if not (isinstance(self.num_labels, int) and self.num_labels >= 10):
             raise ValueError(f"num_labels must be an integer >= 10; got {self.num_labels!r}")
         if not 0 < self.validation_fraction < 1:
@@ -144,6 +157,24 @@ def validation_score(values, costs, mode: str) -> float:
     return float(-values[unsafe].min()) if unsafe.any() else -np.inf
 
 
+def recoverable_fraction(values, costs, mode: str) -> float:
+    """Fraction of validation states strictly beyond ``validation_score``'s level (to MAXIMISE).
+
+    Avoid: ``mean[V > max {V : J <= 0}]``; reach: ``mean[V < min {V : J >= 0}]``: the
+    empirical volume of the largest level set holding no empirically unsafe state.
+    """
+    values = np.asarray(values)
+    level = validation_score(values, costs, mode)
+    return float(np.mean(values > level) if mode == "avoid" else np.mean(-values > level))
+
+
+def selection_score(values, costs, mode: str, selection: str) -> float:
+    """The ``selection`` criterion as a score to minimise (see ``RetrainSettings``)."""
+    if selection == "max_unsafe_value":
+        return validation_score(values, costs, mode)
+    return -recoverable_fraction(values, costs, mode)
+
+
 def make_retrain_step(model: ValueModel, optimizer, conservative_weight: float):
     """Jitted ``(params, opt_state, states, costs) -> (params, opt_state, loss)``."""
 
@@ -177,10 +208,18 @@ def retrain(model: ValueModel, params, labels: dict, settings: RetrainSettings, 
     batch = min(settings.batch_size, n_train)
 
     def score(p):
-        return validation_score(values_fn(p, val_x), val_j, model.system.mode)
+        return selection_score(values_fn(p, val_x), val_j, model.system.mode, settings.selection)
 
     state = {"params": params, "opt_state": optimizer.init(params), "best_params": params,
              "best_score": jnp.asarray(score(params), jnp.float32), "step": jnp.asarray(0)}
+    # num_steps may grow between a run and its continuation; everything else must match
+    config = {"settings": {k: v for k, v in dataclasses.asdict(settings).items() if k != "num_steps"},
+              "num_train": int(train_x.shape[0]), "num_val": int(val_x.shape[0])}
+    config_path = Path(out_dir) / "config.json"
+    if config_path.exists() and json.loads(config_path.read_text()) != json.loads(json.dumps(config)):
+        raise ValueError(f"{out_dir} holds a refit made with {config_path.read_text().strip()}, not {config}; "
+                         "remove it or use another directory")
+    atomic_write_json(config_path, config)
     ckpt = CheckpointStore(Path(out_dir) / "checkpoints", max_to_keep=2)
     if ckpt.latest_step() is not None:
         state = ckpt.restore(ckpt.latest_step(), state)
@@ -200,8 +239,11 @@ def retrain(model: ValueModel, params, labels: dict, settings: RetrainSettings, 
             raise FloatingPointError(f"retraining loss is {float(loss)} at step {i}; "
                                      f"the last good checkpoint in {out_dir} is kept")
         if (i + 1) % settings.eval_every == 0 or i + 1 == settings.num_steps:
-            s = score(p)
-            history.append({"step": i + 1, "loss": float(loss), "validation_score": s})
+            v = np.asarray(values_fn(p, val_x))
+            s = selection_score(v, val_j, model.system.mode, settings.selection)
+            history.append({"step": i + 1, "loss": float(loss), "validation_score": s,
+                            "max_unsafe_value": validation_score(v, val_j, model.system.mode),
+                            "recoverable_fraction": recoverable_fraction(v, val_j, model.system.mode)})
             if s < best:
                 best, best_params = s, p
             ckpt.save(i + 1, {"params": p, "opt_state": opt_state, "best_params": best_params,

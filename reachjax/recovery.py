@@ -259,8 +259,14 @@ def _start_size(epsilon: float, beta: float, rate: float) -> int:
 
 
 def _default_grid(uniform_values, mode, base_level, num, n_total, epsilon, beta, rate):
-    # smallest set: expected to hold enough samples to pass at violation rate rate * epsilon
-    f_min = min(1.0, _start_size(float(epsilon), float(beta), float(rate)) / n_total)
+    # smallest set: expected to hold enough samples to pass at violation rate rate * epsilon;
+    # when even S_base cannot hold that many, 10% more than the fewest samples that can pass
+    # at all (k = 0; the margin absorbs the binomial spread of the count in the first set).
+    # Both depend only on (n_total, epsilon, beta, rate), fixed before the rollouts.
+    size = _start_size(float(epsilon), float(beta), float(rate))
+    if size > n_total:
+        size = math.ceil(1.1 * int(min_samples(float(epsilon), float(beta))))
+    f_min = min(1.0, size / n_total)
     return level_grid(uniform_values, mode, base_level=base_level, num=num, min_fraction=f_min)
 
 
@@ -277,7 +283,8 @@ def fixed_sequence_certificate(sample_values, violations, uniform_values, beta, 
     level passed, with ``epsilon`` = the target (``epsilon_level`` is informational).
 
     Default grid: ``num`` levels of ``level_grid`` from the smallest set expected to hold
-    enough of the N samples to pass at a violation rate ``start_rate * epsilon`` up to
+    enough of the N samples to pass at a violation rate ``start_rate * epsilon`` (or, when N
+    is too small for that, 1.1 x the fewest samples that can pass at all, ``min_samples``) up to
     S_base (the start only affects power, never validity). Valid (P(certified set has unsafe
     fraction > epsilon) <= beta) because grid, order and target are fixed before the
     rollouts, and a false certificate needs the first true null j* in the order to be

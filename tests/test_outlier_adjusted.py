@@ -1,5 +1,7 @@
 """Outlier-adjusted retraining: weights, validation proxy, label caching, resumable refit."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -37,6 +39,13 @@ def test_validation_score():
     assert oa.validation_score(values, costs, "avoid") == 0.5  # max V over J <= 0
     assert oa.validation_score(values, costs, "reach") == pytest.approx(-0.2)  # -min V over J >= 0
     assert oa.validation_score(values, np.ones(4), "avoid") == -np.inf
+    # recoverable fraction: share of states strictly beyond that level
+    assert oa.recoverable_fraction(values, costs, "avoid") == np.mean(values > 0.5)
+    assert oa.recoverable_fraction(values, costs, "reach") == np.mean(values < 0.2)
+    assert oa.selection_score(values, costs, "avoid", "recoverable_volume") == -np.mean(values > 0.5)
+    assert oa.selection_score(values, costs, "avoid", "max_unsafe_value") == 0.5
+    with pytest.raises(ValueError, match="selection must be one of"):
+        oa.RetrainSettings(selection="best")
 
 
 def test_settings_errors():
@@ -102,6 +111,8 @@ def test_retrain_improves_score_and_resumes_identically(tmp_path):
     # interrupted after 10 steps, then rerun with the same call: same result
     half = oa.RetrainSettings(**{**settings.__dict__, "num_steps": 10})
     oa.retrain(model, params, labels, half, tmp_path / "b")
+    with pytest.raises(ValueError, match="holds a refit made with"):
+        oa.retrain(model, params, labels, dataclasses.replace(settings, lr=2e-3), tmp_path / "a")
     resumed, history_b = oa.retrain(model, params, labels, settings, tmp_path / "b")
     assert history_b == history
     for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(resumed)):

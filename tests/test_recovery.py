@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from reachjax import recovery as R
-from reachjax.certificates import clopper_pearson_interval, scenario_epsilon
+from reachjax.certificates import clopper_pearson_interval, min_samples, scenario_epsilon
 
 BETA = 0.05
 REPS = 2000
@@ -236,6 +236,20 @@ def test_fixed_sequence_mechanics():
     cr = R.fixed_sequence_certificate(-x, viol, -U_VALUES, BETA, "reach", 0.01,
                                       base_level=-0.0)
     assert cr["level"] == -c["level"] and cr["k"] == c["k"] and cr["n"] == c["n"]
+
+
+def test_fixed_sequence_grid_starts_where_a_clean_set_can_pass_when_n_is_small():
+    # N = 1.25 x the k = 0 minimum: too few samples to pass at violation rate eps / 2, so
+    # the grid must start at the fewest samples that can pass at all (not at S_base alone)
+    beta, eps = 1e-16, 1e-3
+    n = int(1.25 * min_samples(eps, beta))
+    rng = np.random.default_rng(5)
+    x = rng.random(n)
+    viol = x < 0.05                                              # unsafe only at the edge
+    c = R.fixed_sequence_certificate(x, viol, U_VALUES, beta, "avoid", eps)
+    assert c["certified"] and c["k"] == 0 and c["n"] >= min_samples(eps, beta)
+    assert c["epsilon_level"] <= eps and 0.86 <= c["n"] / n <= 0.951
+    assert c["grid_size"] > 2
 
 
 # ------------------------------------------------------------ fresh-sample recertification
