@@ -76,27 +76,43 @@ def policy_for(study: Study, out: Path, progress: bool):
     return result.model, result.params
 
 
-def slice_values(model, params, spec: SliceSpec):
-    """``(x_axis, y_axis, values (res, res), target (res, res))`` on the slice at ``t = T``."""
-    system = model.system
+def slice_states(system: System, spec: SliceSpec):
+    """``(x_axis, y_axis, states (res * res, state_dim))`` of the slice over the test box."""
     (i, j), res = spec.dims, spec.resolution
     lo, hi = np.array(system.state_test_range).T
     xs, ys = np.linspace(lo[i], hi[i], res), np.linspace(lo[j], hi[j], res)
     grid = np.tile(np.asarray(spec.state, np.float32), (res * res, 1))
     gx, gy = np.meshgrid(xs, ys)
     grid[:, i], grid[:, j] = gx.ravel(), gy.ravel()
-    states = jnp.asarray(grid)
+    return xs, ys, jnp.asarray(grid)
+
+
+def slice_values(model, params, spec: SliceSpec):
+    """``(x_axis, y_axis, values (res, res), target (res, res))`` on the slice at ``t = T``."""
+    system = model.system
+    xs, ys, states = slice_states(system, spec)
     values = jax.jit(lambda p, x: batched_values(model, p, system.t_max, x))(params, states)
     target = jax.vmap(system.target)(states)
-    return xs, ys, np.asarray(values).reshape(res, res), np.asarray(target).reshape(res, res)
+    shape = (spec.resolution, spec.resolution)
+    return xs, ys, np.asarray(values).reshape(shape), np.asarray(target).reshape(shape)
+
+
+def slice_avoid_values(system: System, spec: SliceSpec):
+    """``g`` (the no-go zone is ``g < 0``) on the slice for reach-avoid systems, else None."""
+    if system.mode != "reach_avoid":
+        return None
+    _, _, states = slice_states(system, spec)
+    return np.asarray(jax.vmap(system.avoid_set)(states)).reshape(spec.resolution, spec.resolution)
 
 
 def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
     """Run (or resume) the whole study; writes ``results.json`` and Figs. 1-6 into ``out_dir``."""
     started = time.time()
+    laps = _Laps()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     policy = policy_for(study, out, progress)
+    laps("train")
     common = {"system": system_to_dict(study.system), "verify": dataclasses.asdict(study.verify),
               "rollout": dataclasses.asdict(study.rollout), "checkpoint": study.checkpoint,
               "train_preset": study.train_preset, "train_overrides": dict(study.train_overrides)}
@@ -121,21 +137,38 @@ def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
                                           study.rollout, progress=progress)
     box_states = np.concatenate([labels["val_states"], labels["train_states"]])
     box_unsafe = np.asarray(study.system.violation(np.concatenate([labels["val_costs"], labels["train_costs"]])))
+    laps("labels")
     baseline = verified("baseline", None, study.verify, (box_states, box_unsafe))
+    laps("verify_baseline")
     adjusted_params, history = outlier_adjusted.retrain(policy[0], policy[1], labels, study.retrain,
                                                         out / "retrain", progress=progress)
+    laps("retrain")
     # the iterative method is the baseline's alternative, run on the original tube only
     adjusted = verified("adjusted", (policy[0], adjusted_params),
                         dataclasses.replace(study.verify, iterative_rounds=0),
                         extra={"retrain": dataclasses.asdict(study.retrain)})
+    laps("verify_adjusted")
     figures = _study_figures(study, policy, adjusted_params, baseline, adjusted, out)
+    laps("figures")
     summary = _summary(study, baseline, adjusted, time.time() - started)
+    summary["step_seconds"] = laps.seconds
     results = {"study": study.name, "summary": summary, "baseline": _strip(baseline),
                "adjusted": _strip(adjusted), "retrain_history": history, "figures": figures,
                "settings": {**common, "retrain": dataclasses.asdict(study.retrain)}}
     atomic_write_json(out / "results.json", results)
     print_summary(summary)
     return results
+
+
+class _Laps:
+    """Seconds spent in each step of this invocation (a cached step takes ~0 s)."""
+
+    def __init__(self):
+        self.seconds, self._last = {}, time.time()
+
+    def __call__(self, name):
+        now = time.time()
+        self.seconds[name], self._last = round(now - self._last, 1), now
 
 
 def empty_result(study: Study, note: str) -> dict:
@@ -173,6 +206,7 @@ def _study_figures(study, policy, adjusted_params, baseline, adjusted, out):
     model, params = policy
     xs, ys, v_base, target = slice_values(model, params, study.slice)
     _, _, v_adj, _ = slice_values(model, adjusted_params, study.slice)
+    avoid = slice_avoid_values(model.system, study.slice)
     names = model.system.state_names
     sign = 1.0 if model.system.mode == "avoid" else -1.0
     level_b = baseline["certified"]["level"] if baseline["certified"].get("certified") else np.inf
@@ -183,13 +217,15 @@ def _study_figures(study, policy, adjusted_params, baseline, adjusted, out):
         levels=(sign * level_b if np.isfinite(level_b) else np.inf,
                 sign * level_a if np.isfinite(level_a) else np.inf),
         labels=(names[study.slice.dims[0]], names[study.slice.dims[1]]), target_values=target,
+        avoid_values=avoid,
+        sign=sign,
         title=f"{study.name}: certified safe sets (slice)")
     bars = plotting.plot_volume_bars(
         {"baseline": _certified_volume(baseline), "outlier-adjusted": _certified_volume(adjusted)},
         out / "fig5_volumes.png",
         title=f"eps = {study.verify.epsilon:g}, beta = {study.verify.beta:g}")
     np.savez(out / "figure_data.npz", x=xs, y=ys, baseline_values=v_base, adjusted_values=v_adj,
-             target=target)
+             target=target, **({} if avoid is None else {"avoid": avoid}))
     return {"brt_slice": fig4.name, "volume_bars": bars.name, "data": "figure_data.npz"}
 
 
@@ -210,7 +246,8 @@ def print_summary(s: dict) -> None:
     if it.get("rounds"):
         lines.append(f"iterative baseline: volume {it['volume']:.4f} after {it['rounds']} rounds, "
                      f"final round clean: {it['final_round_clean']}")
-    lines.append(f"wall time {s['wall_time_s']:.0f} s")
+    steps = ", ".join(f"{k} {v:.0f}" for k, v in s.get("step_seconds", {}).items())
+    lines.append(f"wall time {s['wall_time_s']:.0f} s" + (f" ({steps}; cached steps ~0)" if steps else ""))
     print("\n".join(lines))
 
 

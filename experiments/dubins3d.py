@@ -8,7 +8,8 @@ from reachjax.systems import make_system
 def build(preset: str, checkpoint: str | None = None) -> Study:
     return Study(
         name="dubins3d", system=make_system("dubins3d", "avoid"),
-        verify=presets.verify_settings(preset), retrain=presets.retrain_settings(preset),
+        verify=presets.verify_settings(preset, "dubins3d"),
+        retrain=presets.retrain_settings(preset, "dubins3d"),
         slice=SliceSpec(dims=(0, 1), state=(0.0, 0.0, 0.0)), checkpoint=checkpoint,
         train_preset="paper" if preset == "paper" else "quick",
         train_overrides=presets.SMOKE_TRAIN if preset == "smoke" else (),

@@ -19,7 +19,8 @@ def build(preset: str, checkpoint: str | None = None) -> Study:
     state = (0.0, 0.0, -0.4, 0.0, 0.4, 0.0, np.pi / 2, np.pi / 4, 3 * np.pi / 4)
     return Study(
         name="multivehicle", system=make_system("multivehicle"),
-        verify=presets.verify_settings(preset), retrain=presets.retrain_settings(preset),
+        verify=presets.verify_settings(preset, "multivehicle"),
+        retrain=presets.retrain_settings(preset, "multivehicle"),
         slice=SliceSpec(dims=(0, 1), state=state), checkpoint=checkpoint,
         train_preset="paper" if preset == "paper" else "quick",
         train_overrides=presets.SMOKE_TRAIN if preset == "smoke" else (),

@@ -15,13 +15,33 @@ SMOKE_TRAIN = (("numpoints", 256), ("pretrain_iters", 5), ("counter_end", 10), (
                ("checkpoint_every", 10), ("log_every", 5), ("lr", 1e-3))
 
 
-def verify_settings(preset: str, **overrides) -> VerifySettings:
-    """``quick``: eps 1e-3 at beta 1e-16 needs n >= 36,842 even with no violation; 45,000 keeps
-    ``make multivehicle`` (with the 75,683 label rollouts) within 30 minutes on 2 cores."""
+#: ``quick`` sizes per study: the largest ``n`` (and label count) whose whole study fits 30
+#: minutes on 2 CPU cores. eps 1e-3 at beta 1e-16 needs n >= 36,842 even with no violation.
+#: The 3x512 multivehicle net rolls out at ~170 trajectories/s (early exit) and its 75,683
+#: full-cost label rollouts take ~17 minutes, so it gets 45,000; the 3x128 rocket net rolls
+#: out ~10x faster and gets 200,000 (and 150,000 labels); the no-go study, whose training
+#: and rollouts are ~1.5x slower, 150,000 (and one iterative round of labels).
+_ONE_ROUND = int(iterative_sample_size(1e-3, 1e-16))
+QUICK_SIZES = {
+    "multivehicle": dict(n=45_000, num_labels=_ONE_ROUND),
+    "dubins3d": dict(n=45_000, num_labels=_ONE_ROUND),
+    "rocket_landing": dict(n=200_000, num_labels=150_000),
+    "rocket_landing_nogo": dict(n=150_000, num_labels=_ONE_ROUND),
+}
+
+
+def _quick_size(study, key):
+    if study not in QUICK_SIZES:
+        raise ValueError(f"unknown study {study!r}; expected one of {sorted(QUICK_SIZES)}")
+    return QUICK_SIZES[study][key]
+
+
+def verify_settings(preset: str, study: str, **overrides) -> VerifySettings:
+    """Verification settings of ``preset`` (``quick`` sizes per ``study``, see QUICK_SIZES)."""
     base = {
         "smoke": dict(n=200, epsilon=0.1, beta=0.01, volume_samples=4096, iterative_rounds=1,
                       sample_size_fractions=(0.5, 1.0)),
-        "quick": dict(n=45_000, epsilon=1e-3, beta=1e-16, volume_samples=200_000,
+        "quick": dict(n=_quick_size(study, "n"), epsilon=1e-3, beta=1e-16, volume_samples=200_000,
                       iterative_rounds=1),
         "paper": dict(n=3_684_118, epsilon=1e-4, beta=1e-16, volume_samples=1_000_000,
                       iterative_rounds=5),
@@ -29,12 +49,13 @@ def verify_settings(preset: str, **overrides) -> VerifySettings:
     return VerifySettings(**{**base, **overrides})
 
 
-def retrain_settings(preset: str, **overrides) -> RetrainSettings:
+def retrain_settings(preset: str, study: str, **overrides) -> RetrainSettings:
+    """Outlier-adjustment settings of ``preset`` (``quick`` label count per ``study``)."""
     base = {
         "smoke": dict(num_labels=200, num_steps=10, batch_size=64, eval_every=5, lr=1e-3,
                       selection="recoverable_volume"),
         # the labels double as the iterative baseline's whole-box round: at least its size
-        "quick": dict(num_labels=int(iterative_sample_size(1e-3, 1e-16)), num_steps=600, batch_size=2048,
+        "quick": dict(num_labels=_quick_size(study, "num_labels"), num_steps=600, batch_size=2048,
                       eval_every=50, lr=2e-5, selection="recoverable_volume"),
         "paper": dict(num_labels=1_000_000, num_steps=20_000, batch_size=65_000, eval_every=500,
                       lr=2e-5, selection="recoverable_volume"),

@@ -10,7 +10,8 @@ def build(preset: str, checkpoint: str | None = None, name: str = "rocket_landin
     state = (0.0, 0.0, 0.0, 150.0, -5.0, 0.0)
     return Study(
         name=name, system=make_system(name),
-        verify=presets.verify_settings(preset), retrain=presets.retrain_settings(preset),
+        verify=presets.verify_settings(preset, name),
+        retrain=presets.retrain_settings(preset, name),
         slice=SliceSpec(dims=(0, 1), state=state), checkpoint=checkpoint,
         train_preset="paper" if preset == "paper" else "quick",
         train_overrides=presets.SMOKE_TRAIN if preset == "smoke" else (),

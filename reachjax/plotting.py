@@ -122,7 +122,7 @@ def plot_beta_density(n, k, beta, path):
 
 
 def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path, *, levels,
-                   labels=("x", "y"), title="", target_values=None):
+                   labels=("x", "y"), title="", target_values=None, avoid_values=None, sign=1.0):
     """Figs. 4-6: the certified safe set boundary in one 2D slice, baseline against adjusted.
 
     Args:
@@ -132,9 +132,15 @@ def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path, *, le
         levels: ``(baseline_level, adjusted_level)`` of the certified sets ``{values >= level}``
             (``inf`` when nothing was certified).
         target_values: optional ``l`` on the slice; its zero contour is drawn dashed.
+        avoid_values: optional ``g`` on the slice (reach-avoid); ``{g < 0}`` is hatched red.
+        sign: ``values = sign * V`` (+1 avoid, -1 reach); the legend names each set in V
+            units (``V >= level`` or ``V <= level``).
     """
     plt = _pyplot()
     from matplotlib.lines import Line2D
+
+    def set_name(level):
+        return f"V >= {level:.3g}" if sign > 0 else f"V <= {-level:.3g}"
 
     fig, ax = plt.subplots(figsize=(5, 5))
     handles = []
@@ -143,13 +149,13 @@ def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path, *, le
         ax.contourf(x_grid, y_grid, baseline_values, levels=[base_level, np.nanmax(baseline_values)],
                     colors=[BASELINE_COLOR], alpha=0.25)
         ax.contour(x_grid, y_grid, baseline_values, levels=[base_level], colors=[BASELINE_COLOR])
-        handles.append(Line2D([], [], color=BASELINE_COLOR, label=f"baseline (level {base_level:.3g})"))
+        handles.append(Line2D([], [], color=BASELINE_COLOR, label=f"baseline ({set_name(base_level)})"))
     else:
         handles.append(Line2D([], [], color=BASELINE_COLOR, label="baseline: nothing certified"))
     if adjusted_values is not None:
         if np.isfinite(adj_level) and np.nanmin(adjusted_values) < adj_level < np.nanmax(adjusted_values):
             ax.contour(x_grid, y_grid, adjusted_values, levels=[adj_level], colors=[ADJUSTED_COLOR])
-            label = f"outlier-adjusted (level {adj_level:.3g})"
+            label = f"outlier-adjusted ({set_name(adj_level)})"
         else:
             label = "outlier-adjusted: " + ("nothing certified" if not np.isfinite(adj_level)
                                             else "no boundary in this slice")
@@ -157,10 +163,17 @@ def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path, *, le
     if target_values is not None:
         ax.contour(x_grid, y_grid, target_values, levels=[0.0], colors="k", linestyles="--")
         handles.append(Line2D([], [], color="k", ls="--", label="target boundary l = 0"))
+    if avoid_values is not None and np.nanmin(avoid_values) < 0:
+        from matplotlib.patches import Patch
+        ax.contourf(x_grid, y_grid, avoid_values, levels=[np.nanmin(avoid_values), 0.0],
+                    colors="none", hatches=["////"])
+        ax.contour(x_grid, y_grid, avoid_values, levels=[0.0], colors="tab:red", linewidths=1)
+        handles.append(Patch(facecolor="none", edgecolor="tab:red", hatch="////",
+                             label="no-go zone g < 0"))
     ax.set_xlabel(labels[0])
     ax.set_ylabel(labels[1])
     ax.set_aspect("auto")
-    ax.legend(handles=handles, fontsize=8, loc="lower right")
+    ax.legend(handles=handles, fontsize=8, loc="best")
     ax.set_title(title)
     return _save(fig, path)
 

@@ -36,6 +36,9 @@ def test_study_smoke_pipeline(name, tmp_path):
     base_cert = saved["baseline"]["certified"]
     assert s["baseline"]["volume"] == (base_cert["volume"] if base_cert["certified"] else 0.0)
     assert s["n"] == study.verify.n and s["epsilon"] == study.verify.epsilon
+    steps = s["step_seconds"]
+    assert list(steps) == ["train", "labels", "verify_baseline", "retrain", "verify_adjusted", "figures"]
+    assert 0 <= sum(steps.values()) <= s["wall_time_s"] + 0.5
     # the data behind the slice figure is the policy's value on the slice
     model, params = policy_for(study, out, progress=False)
     _, _, values, _ = slice_values(model, params, study.slice)
@@ -53,3 +56,28 @@ def test_study_rerun_resumes_without_recomputing(tmp_path):
     assert {p: os.stat(out / p).st_mtime_ns for p in stamps} == stamps
     assert sorted(os.listdir(out / "train" / "checkpoints")) == steps
     assert again["summary"]["baseline"] == json.loads((out / "results.json").read_text())["summary"]["baseline"]
+    # nothing recomputed: the rerun's labels, verifications and refit take no time
+    cached = again["summary"]["step_seconds"]
+    assert max(cached[k] for k in ("labels", "verify_baseline", "retrain", "verify_adjusted")) < 5.0
+
+
+@pytest.mark.parametrize("name", sorted(STUDIES))
+def test_quick_sizes_can_certify_the_target(name):
+    # each study's quick n can certify eps at beta (k = 0 needs min_samples), and its labels
+    # are at least one whole-box round of the iterative baseline they double as
+    from reachjax.certificates import iterative_sample_size, min_samples
+
+    study = STUDIES[name].build("quick")
+    v = study.verify
+    assert (v.epsilon, v.beta) == (1e-3, 1e-16)
+    assert v.n >= 1.1 * min_samples(v.epsilon, v.beta)
+    assert study.retrain.num_labels >= iterative_sample_size(v.epsilon, v.beta)
+
+
+def test_presets_reject_unknown_study():
+    from experiments import presets
+
+    with pytest.raises(ValueError, match="unknown study 'unicycle'"):
+        presets.verify_settings("quick", "unicycle")
+    with pytest.raises(ValueError, match="unknown preset"):
+        presets.retrain_settings("fast", "dubins3d")

@@ -1,0 +1,61 @@
+"""Figures: the legends name the certified sets in V units and follow the colour convention."""
+
+import matplotlib.colors as mcolors
+import numpy as np
+import pytest
+
+from reachjax import plotting
+
+
+@pytest.fixture
+def captured(monkeypatch):
+    """Legend (text, colour) pairs of every figure saved, captured before it is closed."""
+    seen = []
+    real_save = plotting._save
+
+    def save(fig, path):
+        legend = fig.axes[0].get_legend()
+        seen.append([(t.get_text(), mcolors.to_hex(h.get_edgecolor() if hasattr(h, "get_edgecolor")
+                                                   else h.get_color()))
+                     for t, h in zip(legend.get_texts(), legend.legend_handles)])
+        return real_save(fig, path)
+
+    monkeypatch.setattr(plotting, "_save", save)
+    return seen
+
+
+@pytest.mark.parametrize("sign,expected", [(1.0, ("V >= 0.05", "V >= 0.2")),
+                                           (-1.0, ("V <= -0.05", "V <= -0.2"))])
+def test_brt_slice_legend_in_value_units(tmp_path, captured, sign, expected):
+    xs = ys = np.linspace(-1.0, 1.0, 41)
+    gx, gy = np.meshgrid(xs, ys)
+    oriented = 1.0 - np.hypot(gx, gy)          # sign * V, largest at the centre
+    path = plotting.plot_brt_slice(xs, ys, oriented, oriented - 0.1, tmp_path / "s.png",
+                                   levels=(0.05, 0.2), target_values=np.hypot(gx, gy) - 0.3,
+                                   sign=sign)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    (base_text, base_color), (adj_text, adj_color), (target_text, _) = captured[0]
+    assert base_text == f"baseline ({expected[0]})" and adj_text == f"outlier-adjusted ({expected[1]})"
+    assert base_color == mcolors.to_hex(plotting.BASELINE_COLOR)
+    assert adj_color == mcolors.to_hex(plotting.ADJUSTED_COLOR)
+    assert target_text == "target boundary l = 0"
+
+
+def test_brt_slice_says_when_nothing_is_certified(tmp_path, captured):
+    xs = ys = np.linspace(-1.0, 1.0, 11)
+    values = np.zeros((11, 11))
+    plotting.plot_brt_slice(xs, ys, values, values, tmp_path / "s.png", levels=(np.inf, np.inf))
+    texts = [t for t, _ in captured[0]]
+    assert texts == ["baseline: nothing certified", "outlier-adjusted: nothing certified"]
+
+
+def test_brt_slice_hatches_the_no_go_zone(tmp_path, captured):
+    xs = ys = np.linspace(-1.0, 1.0, 21)
+    gx, gy = np.meshgrid(xs, ys)
+    wall = np.maximum(np.abs(gx) - 0.1, -gy)        # g < 0 on a thin wall x in (-0.1, 0.1), y > 0
+    plotting.plot_brt_slice(xs, ys, -gx, None, tmp_path / "s.png", levels=(0.5, np.inf),
+                            avoid_values=wall, sign=-1.0)
+    assert [t for t, _ in captured[0]] == ["baseline (V <= -0.5)", "no-go zone g < 0"]
+    plotting.plot_brt_slice(xs, ys, -gx, None, tmp_path / "t.png", levels=(0.5, np.inf),
+                            avoid_values=np.abs(wall) + 1.0, sign=-1.0)  # no zone here: no entry
+    assert [t for t, _ in captured[1]] == ["baseline (V <= -0.5)"]
