@@ -128,11 +128,12 @@ def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
             write_outputs(results, out / name)
             return results
         key = {**common, "verify": dataclasses.asdict(settings), "set": name,
-               "iterative_first_round_from_labels": box_rollouts is not None, **(extra or {})}
+               "samples_and_first_round_from_labels": box_rollouts is not None, **(extra or {})}
         return _cached(out / name / "summary.json", key, compute)
 
-    # The cost labels are i.i.d. uniform test-box rollouts under the original policy: they
-    # double as the iterative baseline's first (whole-box) round.
+    # The cost labels are i.i.d. uniform test-box rollouts under the original policy: for the
+    # original tube they double as sweep samples (those inside S_0) and as the iterative
+    # baseline's first (whole-box) round. Not for the adjusted tube, which is fitted to them.
     labels = outlier_adjusted.cost_labels(policy[0], policy[1], study.retrain, out / "labels.npz",
                                           study.rollout, progress=progress)
     box_states = np.concatenate([labels["val_states"], labels["train_states"]])

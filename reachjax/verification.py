@@ -141,6 +141,23 @@ def _rollout_violations(policy, states, rollout_settings, progress, early_exit=F
     return rollout(model, params, states, rollout_settings, progress=progress)["unsafe"]
 
 
+def _box_rollouts(box_rollouts, set_model, set_params, horizon):
+    """``(states, values, unsafe)`` of the given uniform rollouts (values under the set), or None."""
+    if box_rollouts is None:
+        return None
+    try:
+        states, unsafe = box_rollouts
+    except (TypeError, ValueError):
+        raise ValueError("box_rollouts must be a pair (states (m, d), unsafe (m,))") from None
+    states = validate_states(states, set_model.system.state_dim, "box_rollouts states")
+    unsafe = np.asarray(unsafe)
+    if unsafe.shape != (states.shape[0],) or unsafe.dtype != bool:
+        raise ValueError(f"box_rollouts unsafe flags must be a bool array of shape "
+                         f"({states.shape[0]},); got {unsafe.dtype} {unsafe.shape}")
+    values = np.asarray(chunked_values(set_model, set_params, horizon, states))
+    return states, values, unsafe
+
+
 def _draw_budget(settings, n, volume):
     """Uniform draws allowed to collect ``n`` samples of a set of estimated ``volume``."""
     return int(settings.max_draw_factor * n / max(volume, 1.0 / settings.volume_samples)) + 1
@@ -165,9 +182,12 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
         rollout_settings: Euler step, horizon, chunk size.
         box_rollouts: optional ``(states (m, d), unsafe (m,))``: i.i.d. uniform test-box
             states already rolled out under ``policy`` (e.g. the outlier-adjusted cost
-            labels) and drawn independently of everything else here. The iterative
-            baseline's first round, which samples the whole box, uses the first ``n`` of
-            them instead of new rollouts when ``m >= n``.
+            labels), drawn independently of everything else here *and of* ``set_value``
+            (never pass the states a set was fitted on). Those inside ``S_0``, in order,
+            are the first of the ``n`` sweep samples (uniform on the box and kept when
+            inside ``S_0`` is rejection sampling, so they are i.i.d. uniform on ``S_0``);
+            fresh draws fill up the rest. The iterative baseline's first round, which
+            samples the whole box, uses the first of them when there are enough.
     """
     started = time.time()
     set_model, set_params = set_value if set_value is not None else policy
@@ -191,19 +211,26 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
     def volume_at(delta):
         return recovery.volume_fraction(uniform_values, delta, mode)["estimate"]
 
-    states, values = sampler(STREAM_SAMPLES).inside(
-        0.0, settings.n, _draw_budget(settings, settings.n, learned["estimate"]))
-    violations = _rollout_violations(policy, states, rollout_settings, progress, settings.early_exit)
+    box = _box_rollouts(box_rollouts, set_model, set_params, horizon)
+    values, violations = np.zeros((0,), np.float32), np.zeros((0,), bool)
+    if box is not None:  # the given uniform rollouts that fall inside S_0 come first
+        first = np.flatnonzero(recovery.inside(box[1], 0.0, mode))[:settings.n]
+        values, violations = box[1][first], box[2][first]
+    reused = values.size
+    if reused < settings.n:  # fresh draws from S_0 fill up the rest
+        need = settings.n - reused
+        fresh_states, fresh_values = sampler(STREAM_SAMPLES).inside(
+            0.0, need, _draw_budget(settings, need, learned["estimate"]))
+        fresh = _rollout_violations(policy, fresh_states, rollout_settings, progress,
+                                    settings.early_exit)
+        values = np.concatenate([values, fresh_values])
+        violations = np.concatenate([violations, np.asarray(fresh, bool)])
     sweep = recovery.level_sweep(values, violations, uniform_values, settings.beta, mode)
     per_level = recovery.largest_volume_at(sweep, settings.epsilon)
 
     def fresh_draw_and_rollout(delta, n, stream):
-        if box_rollouts is not None and stream == STREAM_ITERATIVE and np.isinf(delta):
-            box_states, box_unsafe = box_rollouts
-            if len(box_unsafe) >= n:  # whole-box round: the given uniform rollouts
-                box_states = validate_states(box_states[:n], system.state_dim, "box_rollouts states")
-                values = np.asarray(chunked_values(set_model, set_params, horizon, box_states))
-                return values, np.asarray(box_unsafe[:n], bool)
+        if box is not None and stream == STREAM_ITERATIVE and np.isinf(delta) and len(box[1]) >= n:
+            return box[1][:n], box[2][:n]  # whole-box round: the given uniform rollouts
         x, v = sampler(stream).inside(delta, n, _draw_budget(settings, n, volume_at(delta)))
         return v, _rollout_violations(policy, x, rollout_settings, progress, settings.early_exit)
 
@@ -228,6 +255,7 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
     return {
         "system": system.name, "mode": mode,
         "learned_volume": learned,
+        "samples_from_box_rollouts": int(reused),
         "learned_set": {"level": 0.0, "k": k, "n": settings.n,
                         "epsilon": float(certificates.scenario_epsilon(k, settings.n, settings.beta)),
                         "beta": settings.beta,

@@ -99,6 +99,38 @@ def test_verify_reuses_given_box_rollouts_for_the_iterative_first_round(shared):
     assert fresh["iterative_baseline"]["k_per_round"][0] < 27
 
 
+def test_verify_takes_sweep_samples_from_given_box_rollouts_inside_the_set(shared, monkeypatch):
+    policy = _dubins_reach(shared)
+    system = policy[0].system
+    settings = VerifySettings(n=16, epsilon=0.3, beta=0.05, volume_samples=4096, iterative_rounds=0,
+                              sample_size_fractions=(1.0,))
+    rs = RolloutSettings(dt=0.02, chunk_size=16)
+    states = np.asarray(system.sample_test_box(jax.random.PRNGKey(9), 400))
+    inside = np.flatnonzero(chunked_values(policy[0], policy[1], 1.0, states) <= 0.0)
+    assert inside.size >= 16  # reach set: about a fifth of the box
+
+    def no_rollouts(*args, **kwargs):
+        raise AssertionError("enough given rollouts lie inside S_0: none may be drawn afresh")
+
+    with monkeypatch.context() as m:
+        m.setattr("reachjax.verification._rollout_violations", no_rollouts)
+        out = verify(policy, settings, rollout_settings=rs, progress=False,
+                     box_rollouts=(states, np.ones(400, bool)))
+    # flags deliberately all "unsafe": the sweep counts exactly the given ones
+    assert out["samples_from_box_rollouts"] == 16 and out["learned_set"]["k"] == 16
+    # too few inside: the given ones first, fresh draws fill up; the fresh part is the same
+    # draws whatever the given flags say, so the counts differ by exactly the reused ones
+    few = inside[5] + 1
+    runs = [verify(policy, settings, rollout_settings=rs, progress=False,
+                   box_rollouts=(states[:few], np.full(few, flag))) for flag in (True, False)]
+    assert [r["samples_from_box_rollouts"] for r in runs] == [6, 6]
+    assert runs[0]["learned_set"]["k"] - runs[1]["learned_set"]["k"] == 6
+    assert runs[0]["learned_set"]["n"] == runs[1]["learned_set"]["n"] == 16
+    with pytest.raises(ValueError, match="box_rollouts unsafe flags must be a bool array"):
+        verify(policy, settings, rollout_settings=rs, progress=False,
+               box_rollouts=(states, np.ones(399, bool)))
+
+
 @pytest.mark.parametrize("field,value,match", [
     ("epsilon", 1.5, "epsilon must be a float in"), ("beta", 0.0, "beta must be a float in"),
     ("n", 0, "n must be a positive integer"), ("selection", "best", "selection must be one of")])
