@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax import outlier_adjusted, plotting
+from reachjax import outlier_adjusted, plotting, recovery
 from reachjax.io import atomic_write_json, to_json
 from reachjax.rollout import RolloutSettings
 from reachjax.systems import System, system_to_dict
@@ -209,7 +209,7 @@ def _study_figures(study, policy, adjusted_params, baseline, adjusted, out):
     _, _, v_adj, _ = slice_values(model, adjusted_params, study.slice)
     avoid = slice_avoid_values(model.system, study.slice)
     names = model.system.state_names
-    sign = 1.0 if model.system.mode == "avoid" else -1.0
+    sign = recovery.mode_sign(model.system.mode)
     level_b = baseline["certified"]["level"] if baseline["certified"].get("certified") else np.inf
     level_a = adjusted["certified"]["level"] if adjusted["certified"].get("certified") else np.inf
     # plot in oriented units so the certified set is always {s >= level}
