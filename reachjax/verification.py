@@ -142,7 +142,7 @@ def _rollout_violations(policy, states, rollout_settings, progress, early_exit=F
 
 
 def _box_rollouts(box_rollouts, set_model, set_params, horizon):
-    """``(states, values, unsafe)`` of the given uniform rollouts (values under the set), or None."""
+    """``(values, unsafe)`` of the given uniform rollouts (values under the set), or None."""
     if box_rollouts is None:
         return None
     try:
@@ -154,8 +154,7 @@ def _box_rollouts(box_rollouts, set_model, set_params, horizon):
     if unsafe.shape != (states.shape[0],) or unsafe.dtype != bool:
         raise ValueError(f"box_rollouts unsafe flags must be a bool array of shape "
                          f"({states.shape[0]},); got {unsafe.dtype} {unsafe.shape}")
-    values = np.asarray(chunked_values(set_model, set_params, horizon, states))
-    return states, values, unsafe
+    return np.asarray(chunked_values(set_model, set_params, horizon, states)), unsafe
 
 
 def _draw_budget(settings, n, volume):
@@ -214,8 +213,8 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
     box = _box_rollouts(box_rollouts, set_model, set_params, horizon)
     values, violations = np.zeros((0,), np.float32), np.zeros((0,), bool)
     if box is not None:  # the given uniform rollouts that fall inside S_0 come first
-        first = np.flatnonzero(recovery.inside(box[1], 0.0, mode))[:settings.n]
-        values, violations = box[1][first], box[2][first]
+        first = np.flatnonzero(recovery.inside(box[0], 0.0, mode))[:settings.n]
+        values, violations = box[0][first], box[1][first]
     reused = values.size
     if reused < settings.n:  # fresh draws from S_0 fill up the rest
         need = settings.n - reused
@@ -229,8 +228,8 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
     per_level = recovery.largest_volume_at(sweep, settings.epsilon)
 
     def fresh_draw_and_rollout(delta, n, stream):
-        if box is not None and stream == STREAM_ITERATIVE and np.isinf(delta) and len(box[1]) >= n:
-            return box[1][:n], box[2][:n]  # whole-box round: the given uniform rollouts
+        if box is not None and stream == STREAM_ITERATIVE and np.isinf(delta) and len(box[0]) >= n:
+            return box[0][:n], box[1][:n]  # whole-box round: the given uniform rollouts
         x, v = sampler(stream).inside(delta, n, _draw_budget(settings, n, volume_at(delta)))
         return v, _rollout_violations(policy, x, rollout_settings, progress, settings.early_exit)
 
