@@ -87,22 +87,20 @@ def slice_states(system: System, spec: SliceSpec):
     return xs, ys, jnp.asarray(grid)
 
 
-def slice_values(model, params, spec: SliceSpec):
-    """``(x_axis, y_axis, values (res, res), target (res, res))`` on the slice at ``t = T``."""
+def slice_fields(model, param_sets, spec: SliceSpec):
+    """Fields on the slice at ``t = T``, each ``(res, res)``: ``(x_axis, y_axis, values, target,
+    avoid)`` with ``values`` a list holding ``V`` for each parameter set in ``param_sets``,
+    ``target`` = ``l`` and ``avoid`` = ``g`` (the no-go zone is ``g < 0``; None unless
+    reach-avoid). The slice states are built and the value function compiled once."""
     system = model.system
     xs, ys, states = slice_states(system, spec)
-    values = jax.jit(lambda p, x: batched_values(model, p, system.t_max, x))(params, states)
-    target = jax.vmap(system.target)(states)
     shape = (spec.resolution, spec.resolution)
-    return xs, ys, np.asarray(values).reshape(shape), np.asarray(target).reshape(shape)
-
-
-def slice_avoid_values(system: System, spec: SliceSpec):
-    """``g`` (the no-go zone is ``g < 0``) on the slice for reach-avoid systems, else None."""
-    if system.mode != "reach_avoid":
-        return None
-    _, _, states = slice_states(system, spec)
-    return np.asarray(jax.vmap(system.avoid_set)(states)).reshape(spec.resolution, spec.resolution)
+    value_fn = jax.jit(lambda p, x: batched_values(model, p, system.t_max, x))
+    values = [np.asarray(value_fn(params, states)).reshape(shape) for params in param_sets]
+    target = np.asarray(jax.vmap(system.target)(states)).reshape(shape)
+    avoid = (np.asarray(jax.vmap(system.avoid_set)(states)).reshape(shape)
+             if system.mode == "reach_avoid" else None)
+    return xs, ys, values, target, avoid
 
 
 def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
@@ -205,9 +203,8 @@ def _summary(study, baseline, adjusted, wall):
 
 def _study_figures(study, policy, adjusted_params, baseline, adjusted, out):
     model, params = policy
-    xs, ys, v_base, target = slice_values(model, params, study.slice)
-    _, _, v_adj, _ = slice_values(model, adjusted_params, study.slice)
-    avoid = slice_avoid_values(model.system, study.slice)
+    xs, ys, (v_base, v_adj), target, avoid = slice_fields(model, (params, adjusted_params),
+                                                          study.slice)
     names = model.system.state_names
     sign = recovery.mode_sign(model.system.mode)
     level_b = baseline["certified"]["level"] if baseline["certified"].get("certified") else np.inf

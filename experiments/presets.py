@@ -17,12 +17,12 @@ SMOKE_TRAIN = (("numpoints", 256), ("pretrain_iters", 5), ("counter_end", 10), (
 
 #: ``quick`` sizes per study, each fitting its whole study in 30 minutes on 2 CPU cores.
 #: eps 1e-3 at beta 1e-16 needs n >= 36,842 even with no violation. The 3x512 multivehicle
-#: net's 75,683 full-cost label rollouts take ~15 minutes and its early-exit rollouts run at
-#: ~154/s; the original tube's samples are the labels inside S_0 (0.81 of them), so n =
-#: 60,000 needs no rollouts beyond the labels for the baseline and ~6.5 minutes for the
-#: adjusted tube. The 3-state Dubins net rolls out ~30x faster: n = 1,000,000. The 3x128
+#: net's 75,683 full-cost label rollouts take ~14-15 minutes and its early-exit rollouts run
+#: at ~150/s; the original tube's samples are the labels inside S_0 (0.81 of them), so n =
+#: 60,000 needs no rollouts beyond the labels for the baseline and ~7 minutes for the
+#: adjusted tube. The 3-state Dubins net rolls out 20-35x faster: n = 1,000,000. The 3x128
 #: rocket net rolls out ~7x faster than multivehicle and gets 200,000 (and 150,000 labels);
-#: the no-go study, whose training and rollouts are ~1.5x slower, 150,000.
+#: the no-go study 150,000 (its sizes were set when it measured 21.5 minutes; 14.4 since).
 _ONE_ROUND = int(iterative_sample_size(1e-3, 1e-16))
 QUICK_SIZES = {
     "multivehicle": dict(n=60_000, num_labels=_ONE_ROUND),

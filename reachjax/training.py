@@ -121,12 +121,13 @@ _QUICK = {
     "multivehicle": dict(numpoints=16000, pretrain_iters=1000, counter_end=5000, num_steps=6000,
                          num_src_samples=2000, lr=1e-4, hidden_features=128, num_hidden_layers=3,
                          checkpoint_every=500, log_every=20, boundary="exact"),
-    # sized so that a whole quick rocket study (train ~10 min + verify + refit) fits 30 minutes
+    # sized so that a whole quick rocket study (train 805 s measured + verify + refit) fits 30 min
     "rocket_landing": dict(numpoints=10000, pretrain_iters=1000, counter_end=6000, num_steps=8000,
                            num_src_samples=1000, lr=1e-4, hidden_features=128, num_hidden_layers=3,
                            checkpoint_every=500, log_every=20, boundary="exact"),
 }
-# the reach-avoid training steps run ~1.4x slower than the reach ones: 6,000 steps (~14 min)
+# 6,000 steps for the reach-avoid study: 536-750 s measured (its steps ran 0.9-1.3x as long
+# as the reach ones, with the host's load)
 _QUICK["rocket_landing_nogo"] = dict(_QUICK["rocket_landing"], pretrain_iters=750, counter_end=4500,
                                      num_steps=6000)
 

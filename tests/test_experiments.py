@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from experiments import dubins3d, multivehicle, rocket_landing, rocket_landing_nogo
-from experiments.common import policy_for, run_study, slice_values
+from experiments.common import policy_for, run_study, slice_fields
 
 STUDIES = {"multivehicle": multivehicle, "rocket_landing": rocket_landing,
            "rocket_landing_nogo": rocket_landing_nogo, "dubins3d": dubins3d}
@@ -41,7 +41,7 @@ def test_study_smoke_pipeline(name, tmp_path):
     assert 0 <= sum(steps.values()) <= s["wall_time_s"] + 0.5
     # the data behind the slice figure is the policy's value on the slice
     model, params = policy_for(study, out, progress=False)
-    _, _, values, _ = slice_values(model, params, study.slice)
+    _, _, (values,), _, _ = slice_fields(model, [params], study.slice)
     np.testing.assert_allclose(np.load(out / "figure_data.npz")["baseline_values"], values, atol=1e-6)
 
 
