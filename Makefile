@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PRESET ?= quick
 
-.PHONY: install test multivehicle rocket rocket-nogo dubins3d bench clean
+.PHONY: install test test-fast lint multivehicle rocket rocket-nogo dubins3d bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -17,6 +17,12 @@ install: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile tests
+
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow" tests
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
 
 multivehicle: $(STAMP)
 	$(PY) -m experiments.multivehicle --preset $(PRESET)

@@ -49,7 +49,6 @@ def main(argv=None) -> dict:
     if args.distributed:
         parallel.initialize_distributed()
     import jax
-    import numpy as np
 
     from reachjax.io import atomic_write_json
     from reachjax.rollout import RolloutSettings

@@ -9,8 +9,9 @@ Cases (3x512 SIRENs, dt = 0.0025, T = 1, 400 steps):
 For each, in one process and on the same ``n`` states: ``rollout`` (``chunk_size = slots``),
 ``early_exit_rollout`` with the outcome rule only, with ``prune_unreachable`` (speed bound),
 and with ``prune_unreachable`` plus tail shrinking (``min_slots``). Every variant (and every
-pool size of the shrinking one) is compiled and warmed up on other states first. The flags of every variant are checked equal to the
-full rollouts' (``identical_unsafe``). ``work_fraction`` is slot-steps computed / ``n K``.
+pool size of the shrinking one) is compiled and warmed up on other states first. The flags of
+every variant are checked equal to the full rollouts' (``identical_unsafe``). ``work_fraction``
+is slot-steps computed / ``n K``.
 
 Usage: ``python -m benchmarks.early_exit [--out PATH] [--quick]``.
 """
@@ -45,7 +46,7 @@ def load_case(name: str, rocket_checkpoint: str | None):
         return model, params, "dubins3d_expert_reach.pth"
     system = make_system(name)
     if name == "rocket_landing" and rocket_checkpoint:
-        from reachjax.training import load_value_model
+        from reachjax.loading import load_value_model
 
         model, params = load_value_model(Path(rocket_checkpoint), system=system)
         return model, params, str(rocket_checkpoint)

@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -38,7 +37,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from reachjax.io import atomic_write_json
-from reachjax.networks import Siren
 from reachjax.rollout import RolloutSettings, rollout, time_to_go_schedule
 from reachjax.systems import make_system
 from reachjax.value import ValueModel

@@ -24,7 +24,6 @@ Usage: ``python benchmarks/training_throughput.py [--out PATH] [--repeats 7]``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -37,7 +36,7 @@ import jax.numpy as jnp
 import optax
 
 from reachjax import losses, training
-from reachjax.checkpoints import write_json_atomic
+from reachjax.io import atomic_write_json
 from reachjax.networks import OMEGA_0
 from reachjax.systems import make_system
 from reachjax.value import ValueModel
@@ -180,7 +179,7 @@ def main(argv=None) -> dict:
                     "loadavg_before": load_before, "loadavg_after": os.getloadavg()},
         "seconds": round(time.time() - start, 1),
     }
-    write_json_atomic(args.out, report)
+    atomic_write_json(args.out, report)
     print(f"wrote {args.out}")
     return report
 

@@ -17,13 +17,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax import outlier_adjusted, plotting, recovery
+from reachjax import outlier_adjusted
+from reachjax.cli import draw_figures
 from reachjax.io import atomic_write_json, to_json
+from reachjax.loading import load_value_model
 from reachjax.rollout import RolloutSettings
 from reachjax.systems import System, system_to_dict
-from reachjax.training import load_value_model, preset_settings, train
+from reachjax.training import preset_settings, train
 from reachjax.value import batched_values
-from reachjax.verification import EmptySetError, VerifySettings, verify, write_outputs
+from reachjax.verification import EmptySetError, VerifySettings, save_results, verify
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_CHECKPOINTS = REPO_ROOT.parent / "shared" / "deepreach_checkpoints"
@@ -99,7 +101,7 @@ def slice_fields(model, param_sets, spec: SliceSpec):
     values = [np.asarray(value_fn(params, states)).reshape(shape) for params in param_sets]
     target = np.asarray(jax.vmap(system.target)(states)).reshape(shape)
     avoid = (np.asarray(jax.vmap(system.avoid_set)(states)).reshape(shape)
-             if system.mode == "reach_avoid" else None)
+             if system.mode.has_avoid_set else None)
     return xs, ys, values, target, avoid
 
 
@@ -123,7 +125,8 @@ def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
             except EmptySetError as err:  # a legitimate outcome (paper: no-go baseline = 0)
                 print(f"{study.name} {name}: {err}")
                 return empty_result(study, str(err))
-            write_outputs(results, out / name)
+            save_results(results, out / name)
+            draw_figures(lambda plotting: plotting.verification_figures(results, out / name))
             return results
         key = {**common, "verify": dataclasses.asdict(settings), "set": name,
                "samples_and_first_round_from_labels": box_rollouts is not None, **(extra or {})}
@@ -147,7 +150,7 @@ def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
                         dataclasses.replace(study.verify, iterative_rounds=0),
                         extra={"retrain": dataclasses.asdict(study.retrain)})
     laps("verify_adjusted")
-    figures = _study_figures(study, policy, adjusted_params, baseline, adjusted, out)
+    figures = _study_figures(study, policy, adjusted_params, baseline, adjusted, out) or {}
     laps("figures")
     summary = _summary(study, baseline, adjusted, time.time() - started)
     summary["step_seconds"] = laps.seconds
@@ -206,24 +209,27 @@ def _study_figures(study, policy, adjusted_params, baseline, adjusted, out):
     xs, ys, (v_base, v_adj), target, avoid = slice_fields(model, (params, adjusted_params),
                                                           study.slice)
     names = model.system.state_names
-    sign = recovery.mode_sign(model.system.mode)
+    sign = model.system.mode.sign
     level_b = baseline["certified"]["level"] if baseline["certified"].get("certified") else np.inf
     level_a = adjusted["certified"]["level"] if adjusted["certified"].get("certified") else np.inf
+    np.savez(out / "figure_data.npz", x=xs, y=ys, baseline_values=v_base, adjusted_values=v_adj,
+             target=target, **({} if avoid is None else {"avoid": avoid}))
     # plot in oriented units so the certified set is always {s >= level}
+    return draw_figures(lambda plotting: _draw_study_figures(
+        plotting, study, xs, ys, sign * v_base, sign * v_adj, target, avoid, sign,
+        (sign * level_b if np.isfinite(level_b) else np.inf, sign * level_a if np.isfinite(level_a) else np.inf),
+        (names[study.slice.dims[0]], names[study.slice.dims[1]]), baseline, adjusted, out))
+
+
+def _draw_study_figures(plotting, study, xs, ys, s_base, s_adj, target, avoid, sign, levels, labels,
+                        baseline, adjusted, out):
     fig4 = plotting.plot_brt_slice(
-        xs, ys, sign * v_base, sign * v_adj, out / "fig4_brt_slice.png",
-        levels=(sign * level_b if np.isfinite(level_b) else np.inf,
-                sign * level_a if np.isfinite(level_a) else np.inf),
-        labels=(names[study.slice.dims[0]], names[study.slice.dims[1]]), target_values=target,
-        avoid_values=avoid,
-        sign=sign,
-        title=f"{study.name}: certified safe sets (slice)")
+        xs, ys, s_base, s_adj, out / "fig4_brt_slice.png", levels=levels, labels=labels,
+        target_values=target, avoid_values=avoid, sign=sign, title=f"{study.name}: certified safe sets (slice)")
     bars = plotting.plot_volume_bars(
         {"baseline": _certified_volume(baseline), "outlier-adjusted": _certified_volume(adjusted)},
         out / "fig5_volumes.png",
         title=f"eps = {study.verify.epsilon:g}, beta = {study.verify.beta:g}")
-    np.savez(out / "figure_data.npz", x=xs, y=ys, baseline_values=v_base, adjusted_values=v_adj,
-             target=target, **({} if avoid is None else {"avoid": avoid}))
     return {"brt_slice": fig4.name, "volume_bars": bars.name, "data": "figure_data.npz"}
 
 

@@ -7,7 +7,7 @@ from reachjax.outlier_adjusted import RetrainSettings
 from reachjax.rollout import RolloutSettings
 from reachjax.verification import VerifySettings
 
-PRESETS = ("smoke", "quick", "paper")
+STUDY_PRESETS = ("smoke", "quick", "paper")
 
 #: tiny network and sample sizes: the whole pipeline in well under a minute.
 SMOKE_TRAIN = (("numpoints", 256), ("pretrain_iters", 5), ("counter_end", 10), ("num_steps", 20),
@@ -15,14 +15,11 @@ SMOKE_TRAIN = (("numpoints", 256), ("pretrain_iters", 5), ("counter_end", 10), (
                ("checkpoint_every", 10), ("log_every", 5), ("lr", 1e-3))
 
 
-#: ``quick`` sizes per study, each fitting its whole study in 30 minutes on 2 CPU cores.
-#: eps 1e-3 at beta 1e-16 needs n >= 36,842 even with no violation. The 3x512 multivehicle
-#: net's 75,683 full-cost label rollouts take ~14-15 minutes and its early-exit rollouts run
-#: at ~150/s; the original tube's samples are the labels inside S_0 (0.81 of them), so n =
-#: 60,000 needs no rollouts beyond the labels for the baseline and ~7 minutes for the
-#: adjusted tube. The 3-state Dubins net rolls out 20-35x faster: n = 1,000,000. The 3x128
-#: rocket net rolls out ~7x faster than multivehicle and gets 200,000 (and 150,000 labels);
-#: the no-go study 150,000 (its sizes were set when it measured 21.5 minutes; 14.4 since).
+#: ``quick`` sizes per study, each chosen so that its whole study fits in 30 minutes on 2 CPU
+#: cores (measured wall times in docs/results.md). eps 1e-3 at beta 1e-16 needs
+#: ``min_samples(1e-3, 1e-16)`` samples even with no violation. Multivehicle: the original
+#: tube's samples are the labels inside S_0, so its n needs no rollouts beyond the labels for
+#: the baseline. The smaller networks roll out faster and get larger n.
 _ONE_ROUND = int(iterative_sample_size(1e-3, 1e-16))
 QUICK_SIZES = {
     "multivehicle": dict(n=60_000, num_labels=_ONE_ROUND),
@@ -70,6 +67,6 @@ def rollout_settings(preset: str) -> RolloutSettings:
 
 
 def _check(preset: str) -> str:
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; expected one of {PRESETS}")
+    if preset not in STUDY_PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {STUDY_PRESETS}")
     return preset

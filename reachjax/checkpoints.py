@@ -1,46 +1,19 @@
-"""Run-directory plumbing: atomic JSON/text writes and orbax checkpoints of any state pytree.
+"""Run directories: orbax checkpoints of any state pytree, and the rules for reusing a directory.
 
 A run directory holds ``config.json`` (what was trained), ``metrics.jsonl`` (one JSON
-object a line) and ``checkpoints/<step>/`` (orbax). Writes of small files go through
-a temporary file and ``os.replace`` so a killed process never leaves half a file.
+object a line) and ``checkpoints/<step>/`` (orbax); ``reachjax.runner`` writes them.
 """
 
 from __future__ import annotations
 
 import json
-import sys
-from importlib import metadata
 from pathlib import Path
 
 import jax
 
-from reachjax.io import atomic_write_bytes
+from reachjax.io import package_versions, to_json
 
-__all__ = ["CheckpointStore", "RunDirectoryError", "check_run_dir", "config_differences", "read_jsonl", "run_config",
-           "write_json_atomic", "write_text_atomic"]
-
-
-def write_text_atomic(path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    atomic_write_bytes(path, text.encode())
-
-
-def write_json_atomic(path, data) -> None:
-    write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
-
-
-def read_jsonl(path) -> list[dict]:
-    """Records of a JSON-lines file; a torn last line (killed writer) is dropped."""
-    path = Path(path)
-    if not path.is_file():
-        return []
-    records = []
-    for line in path.read_text().splitlines():
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            break
-    return records
+__all__ = ["CheckpointStore", "RunDirectoryError", "check_run_dir", "config_differences", "run_config"]
 
 
 class CheckpointStore:
@@ -67,14 +40,17 @@ class CheckpointStore:
         return steps[-1] if steps else None
 
     def save(self, step: int, state) -> None:
-        """Save ``state`` as checkpoint ``step`` (asynchronously; ``wait`` to be sure it landed)."""
+        """Save ``state`` as checkpoint ``step`` (asynchronously; ``wait`` to be sure it landed).
+
+        A NamedTuple state is stored as its dict of fields."""
         self.directory.mkdir(parents=True, exist_ok=True)
-        self._manager.save(int(step), args=self._ocp.args.StandardSave(state), force=True)
+        self._manager.save(int(step), args=self._ocp.args.StandardSave(_as_dict(state)), force=True)
 
     def restore(self, step: int, like):
         """Checkpoint ``step`` with the tree structure, shapes and dtypes of ``like``."""
-        abstract = jax.tree.map(self._ocp.utils.to_shape_dtype_struct, like)
-        return self._manager.restore(int(step), args=self._ocp.args.StandardRestore(abstract))
+        abstract = jax.tree.map(self._ocp.utils.to_shape_dtype_struct, _as_dict(like))
+        restored = self._manager.restore(int(step), args=self._ocp.args.StandardRestore(abstract))
+        return type(like)(**restored) if hasattr(like, "_asdict") else restored
 
     def wait(self) -> None:
         self._manager.wait_until_finished()
@@ -97,26 +73,24 @@ class RunDirectoryError(ValueError):
     """The output directory belongs to another run, or would be overwritten."""
 
 
-def _versions() -> dict:
-    out = {"python": sys.version.split()[0]}
-    for pkg in ("reachjax", "jax", "jaxlib", "flax", "optax", "orbax-checkpoint"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = None
-    return out
+def _as_dict(state):
+    return state._asdict() if hasattr(state, "_asdict") else state
 
 
-def run_config(system: dict, settings: dict) -> dict:
-    """``config.json`` contents: the system and settings (JSON-normalised) and package versions."""
-    return json.loads(json.dumps({"system": system, "settings": settings, "versions": _versions()}))
+def run_config(system: dict, settings: dict, **extra) -> dict:
+    """``config.json`` contents: the system and settings (JSON-normalised), package versions
+    and any ``extra`` sections."""
+    return to_json({"system": system, "settings": settings, **extra, "versions": package_versions()})
 
 
 def config_differences(old: dict, new: dict, *, ignore=()) -> list[str]:
-    """``"section.key: old in config.json, new now"`` for each system/settings entry that differs."""
+    """``"section.key: old in config.json, new now"`` for each entry that differs, in every
+    section but ``versions``; ``ignore`` names ``settings`` keys that may differ."""
     diffs = []
-    for section in ("system", "settings"):
-        a, b = old.get(section, {}), new[section]
+    for section in [s for s in new if s != "versions"] + sorted(set(old) - set(new) - {"versions"}):
+        a, b = old.get(section, {}), new.get(section, {})
+        if not (isinstance(a, dict) and isinstance(b, dict)):
+            a, b = {"": a}, {"": b}
         for k in sorted(set(a) | set(b)):
             if section == "settings" and k in ignore:
                 continue
@@ -125,19 +99,21 @@ def config_differences(old: dict, new: dict, *, ignore=()) -> list[str]:
     return diffs
 
 
-def check_run_dir(out: Path, config: dict, store: CheckpointStore, resume: bool, *, resumable=()) -> None:
+def check_run_dir(out: Path, config: dict, store: CheckpointStore, resume: bool, *, resumable=(),
+                  kind: str = "run") -> None:
     """Raise ``RunDirectoryError`` unless ``config`` may (re)start in ``out``.
 
     Refused: another run's ``config.json`` (settings in ``resumable`` may differ), checkpoints
-    or metrics without a ``config.json``, and checkpoints when ``resume`` is false.
+    or metrics without a ``config.json``, and checkpoints when ``resume`` is false. ``kind``
+    names the run in the messages.
     """
     cfg_path = out / "config.json"
     steps = store.steps()
     if cfg_path.is_file():
         diffs = config_differences(json.loads(cfg_path.read_text()), config, ignore=resumable)
         if diffs:
-            raise RunDirectoryError(f"{out} holds a different run ({'; '.join(diffs)}); "
-                                    "choose another --out or delete that directory")
+            raise RunDirectoryError(f"{out} holds a {kind} made with other settings (a different {kind}: "
+                                    f"{'; '.join(diffs)}); choose another --out or delete that directory")
     elif steps or (out / "metrics.jsonl").exists():
         raise RunDirectoryError(f"{out} has checkpoints or metrics but no config.json: not a reachjax run; "
                                 "choose another --out")

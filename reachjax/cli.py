@@ -1,19 +1,32 @@
-"""Command line: ``python -m reachjax {rollout,certify,verify,train,ground-truth,compare} ...``."""
+"""Command line: ``python -m reachjax {rollout,certify,verify,train,ground-truth,compare} ...``.
+
+The only module that parses arguments, prints results and chooses exit codes: every
+command wires public library functions (which take and return Python values) and
+saves what they return. A user error is one ``error:`` line and exit status 2.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import sys
+from pathlib import Path
 
 from reachjax.systems import SYSTEMS
+
+__all__ = ["build_parser", "main"]
+
+
+# ---------------------------------------------------------------------------- shared options
 
 
 def add_system_arguments(parser: argparse.ArgumentParser, *, checkpoint: bool = True) -> None:
     """``--system``, ``--mode``, ``--angle-alpha-factor`` and (optionally) ``--checkpoint``."""
     parser.add_argument("--system", required=True, choices=sorted(SYSTEMS),
                         help="reachability problem (paper parameters as defaults)")
-    parser.add_argument("--mode", default=None, choices=["avoid", "reach", "reach-avoid"],
+    parser.add_argument("--mode", default=None, choices=["avoid", "reach", "reach_avoid"],
                         help="problem type; default: the system's first supported mode")
     parser.add_argument("--angle-alpha-factor", type=float, default=None, metavar="A",
                         help="angles are normalised by A*pi in the network input "
@@ -32,20 +45,14 @@ def system_from_args(args):
     return make_system(args.system, args.mode, **params)
 
 
-def load_model_from_args(args):
-    """``(ValueModel, params)`` for ``--checkpoint`` interpreted with the CLI's system."""
-    from pathlib import Path
+def _load_model(path, system):
+    from reachjax.loading import load_value_model
 
-    path, system = Path(args.checkpoint), system_from_args(args)
+    path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"--checkpoint {path} does not exist")
-    if path.is_file():
-        from reachjax.deepreach_io import load_deepreach_model
-
-        return load_deepreach_model(path, system)
-    from reachjax.training import load_value_model
-
-    return load_value_model(path, system=system)
+    # a .pth needs the command line's system; a run directory knows its own
+    return load_value_model(path, system if path.is_file() else None)
 
 
 def _positive_float(name):
@@ -54,10 +61,19 @@ def _positive_float(name):
             value = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} must be a number; got {text!r}") from None
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"{name} must be positive; got {text}")
+        if not (value > 0 and math.isfinite(value)):
+            raise argparse.ArgumentTypeError(f"{name} must be a positive finite number; got {text}")
         return value
     return parse
+
+
+def _print_json(data) -> None:
+    from reachjax.io import to_json
+
+    print(json.dumps(to_json(data), indent=2))
+
+
+# ---------------------------------------------------------------------------- rollout
 
 
 def _add_rollout_parser(sub):
@@ -86,13 +102,16 @@ def _run_rollout(args):
     from reachjax.rollout import RolloutSettings, rollout
 
     settings = RolloutSettings(dt=args.dt, horizon=args.horizon, chunk_size=args.chunk_size)
-    model, params = load_model_from_args(args)
+    model, params = _load_model(args.checkpoint, system_from_args(args))
     states = load_states(args.states, model.system.state_dim)
     result = rollout(model, params, states, settings, progress=not args.no_progress)
     atomic_save_npz(args.out, states=states, **result)
     print(json.dumps({"n": int(states.shape[0]), "unsafe": int(np.sum(result["unsafe"])),
                       "unsafe_fraction": float(np.mean(result["unsafe"])) if len(states) else 0.0,
                       "out": args.out}))
+
+
+# ---------------------------------------------------------------------------- certify
 
 
 def _add_certify_parser(sub):
@@ -106,8 +125,6 @@ def _add_certify_parser(sub):
 
 def _parse_count(text, name):
     """An integer count written as ``100``, ``1e7`` or ``3684118.0``."""
-    import math
-
     try:
         value = float(text)
     except ValueError:
@@ -125,36 +142,209 @@ def _run_certify(args):
     print(json.dumps(summary, indent=2))
 
 
+# ---------------------------------------------------------------------------- verify
+
+
+def _add_verify_parser(sub):
+    from reachjax.verification import FINAL_CERTIFICATES
+
+    p = sub.add_parser("verify", help="certify a learned tube and recover the safe set",
+                       description="Sample N states from the learned safe set, roll them out, "
+                                   "and certify (robust scenario / conformal, SPEC 5-6); writes "
+                                   "DIR/results.json and Figs. 1-3.")
+    add_system_arguments(p)
+    p.add_argument("--n", type=int, required=True, help="rollouts from the learned set")
+    p.add_argument("--epsilon", type=float, required=True, help="target epsilon in (0, 1)")
+    p.add_argument("--beta", type=float, required=True, help="confidence parameter in (0, 1)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--volume-samples", type=int, default=200_000,
+                   help="uniform test-box samples for volumes (default 200000; paper 1e6)")
+    p.add_argument("--selection", choices=FINAL_CERTIFICATES, default="fixed_sequence",
+                   help="valid final certificate after the sweep (default fixed_sequence)")
+    p.add_argument("--iterative-rounds", type=int, default=5,
+                   help="rounds of the ICRA 2023 baseline, each of iterative_sample_size(epsilon, beta) "
+                        "rollouts; 0 skips it (default 5)")
+    p.add_argument("--dt", type=float, default=0.0025, help="Euler step (default 0.0025)")
+    p.add_argument("--chunk-size", type=int, default=1024, help="trajectories per batch")
+    p.add_argument("--no-early-exit", action="store_true",
+                   help="integrate every rollout to the horizon (default: retire decided ones; same flags)")
+    p.add_argument("--no-figures", action="store_true", help="save results only, draw no figures")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.set_defaults(run=_run_verify)
+
+
+def _run_verify(args):
+    from reachjax.rollout import RolloutSettings
+    from reachjax.verification import VerifySettings, save_results, verify
+
+    settings = VerifySettings(n=args.n, epsilon=args.epsilon, beta=args.beta, seed=args.seed,
+                              volume_samples=args.volume_samples, selection=args.selection,
+                              iterative_rounds=args.iterative_rounds, early_exit=not args.no_early_exit)
+    rollout_settings = RolloutSettings(dt=args.dt, chunk_size=args.chunk_size)
+    policy = _load_model(args.checkpoint, system_from_args(args))
+    results = verify(policy, settings, rollout_settings=rollout_settings, progress=not args.no_progress)
+    system = policy[0].system
+    results["settings"].update({"system": system.name, "mode": system.mode, "checkpoint": str(args.checkpoint),
+                                "angle_alpha_factor": getattr(system, "angle_alpha_factor", None)})
+    path = save_results(results, args.out)
+    if not args.no_figures:
+        draw_figures(lambda plotting: plotting.verification_figures(results, args.out))
+    summary = {key: results[key] for key in ("learned_volume", "certified", "iterative_baseline")}
+    summary["results"] = str(path)
+    _print_json(summary)
+
+
+def draw_figures(draw):
+    """``draw(reachjax.plotting)``, or a warning naming the ``plots`` extra without matplotlib."""
+    try:
+        from reachjax import plotting
+
+        return draw(plotting)
+    except ImportError as err:
+        print(f"warning: no figures drawn ({err}); results are saved", file=sys.stderr)
+        return None
+
+
+# ---------------------------------------------------------------------------- train
+
+
 def _add_train_parser(sub):
-    from reachjax.training import add_train_arguments, run_train_command
+    from reachjax.training import TRAIN_PRESETS
+    from reachjax.value import BOUNDARIES
 
     p = sub.add_parser("train", help="train a DeepReach value network (HJB-VI, SPEC 3)",
                        description="Train a SIREN value function self-supervised on the HJB "
                                    "variational inequality; orbax checkpoints in --out, resumable.")
-    add_train_arguments(p)
-    p.set_defaults(run=run_train_command)
+    p.add_argument("--system", required=True, choices=sorted(SYSTEMS), help="system to train")
+    p.add_argument("--mode", default=None, choices=["avoid", "reach", "reach_avoid"],
+                   help="problem type (default: the system's)")
+    p.add_argument("--boundary", choices=BOUNDARIES, default=None,
+                   help="soft: DeepReach boundary loss (default); exact: V(0, x) = b(x) built in")
+    p.add_argument("--preset", choices=TRAIN_PRESETS, default="quick", help="quick (2 CPU cores) or paper (GPU)")
+    p.add_argument("--out", required=True, type=Path, help="run directory")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--steps", type=int, default=None, help="total steps (overrides the preset's num_steps)")
+    p.add_argument("--seed", type=int, default=None, help="seed (default: the preset's)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_train)
+
+
+def _run_train(args) -> int:
+    from reachjax.systems import make_system
+    from reachjax.training import preset_settings, train
+
+    system = make_system(args.system, args.mode)
+    settings = preset_settings(args.system, system.mode, args.preset)
+    overrides = {k: v for k, v in (("boundary", args.boundary), ("num_steps", args.steps), ("seed", args.seed))
+                 if v is not None}
+    settings = dataclasses.replace(settings, **overrides)
+    result = train(system, settings, args.out, resume=args.resume, progress=not args.no_progress)
+    m = result.last_metrics or {}
+    print(f"trained {system.name} ({system.mode}) to step {result.step} in {args.out}"
+          + (f": loss {m['loss']:.6g} (pde {m['loss_pde']:.6g}, bc {m['loss_bc']:.6g}, w_bc {m['w_bc']:.4g})"
+             if m else ""))
+    return 0
+
+
+# ---------------------------------------------------------------------------- ground truth
+
+
+def _parse_resolution(text: str):
+    try:
+        values = [int(p) for p in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"resolution must be an int or comma-separated ints; got {text!r}") from None
+    return values[0] if len(values) == 1 else tuple(values)
+
+
+def _add_ground_truth_parser(sub):
+    from reachjax.ground_truth import ACCURACIES
+
+    p = sub.add_parser("ground-truth", help="grid BRT of a low-dimensional system (hj_reachability)",
+                       description="Solve the tube at T = t_max on a grid over the test box and save an npz "
+                                   "(states, values, system, resolution).")
+    add_system_arguments(p, checkpoint=False)
+    p.add_argument("--t-max", type=_positive_float("--t-max"), default=None, metavar="T",
+                   help="horizon T in seconds (default: the system's t_max)")
+    p.add_argument("--resolution", type=_parse_resolution, required=True, metavar="R",
+                   help="grid points per dimension: an int, or one per dimension as 51,51,41")
+    p.add_argument("--accuracy", choices=ACCURACIES, default="very_high",
+                   help="hj_reachability solver preset (default very_high: WENO5 + TVD-RK3)")
+    p.add_argument("--out", required=True, metavar="FILE.npz", help="output npz")
+    p.set_defaults(run=_run_ground_truth)
+
+
+def _run_ground_truth(args):
+    from reachjax.ground_truth import save_ground_truth, solve_ground_truth
+    from reachjax.systems import system_to_dict
+
+    system = system_from_args(args)
+    if args.t_max is not None:
+        system = dataclasses.replace(system, t_max=args.t_max)
+    gt = solve_ground_truth(system, args.resolution, accuracy=args.accuracy)
+    path = save_ground_truth(gt, args.out)
+    _print_json({"out": str(path), "system": system_to_dict(system), "resolution": list(gt.shape),
+                 "accuracy": gt.accuracy, "grid_brt_fraction": gt.brt_fraction,
+                 "solve_seconds": round(gt.solve_seconds, 3)})
+
+
+def _add_compare_parser(sub):
+    p = sub.add_parser("compare", help="IoU / false-safe metrics of a learned tube against a grid ground truth",
+                       description="Evaluate the checkpoint at t = T on the ground-truth grid and print JSON "
+                                   "metrics; the system comes from the ground-truth file.")
+    p.add_argument("--checkpoint", required=True, metavar="PATH",
+                   help="DeepReach .pth file or a reachjax training run directory")
+    p.add_argument("--ground-truth", required=True, metavar="FILE.npz", help="npz written by 'ground-truth'")
+    p.add_argument("--angle-alpha-factor", type=float, default=None, metavar="A",
+                   help="angle normalisation of a .pth network (1.0 for the 'poor' Dubins model); "
+                        "default: the one recorded in the ground-truth file")
+    p.add_argument("--chunk-size", type=int, default=65536, help="states per compiled batch")
+    p.set_defaults(run=_run_compare)
+
+
+def _run_compare(args):
+    from reachjax.ground_truth import compare, load_ground_truth
+    from reachjax.systems import system_to_dict
+
+    gt = load_ground_truth(args.ground_truth)
+    system = gt.system
+    if args.angle_alpha_factor is not None:
+        if not hasattr(system, "angle_alpha_factor"):
+            raise ValueError(f"{system.name} has no angle_alpha_factor")
+        system = dataclasses.replace(system, angle_alpha_factor=args.angle_alpha_factor)
+    model, params = _load_model(args.checkpoint, system)
+    metrics = compare(model, params, gt, chunk_size=args.chunk_size)
+    _print_json({"checkpoint": str(args.checkpoint), "ground_truth": str(args.ground_truth),
+                 "system": system_to_dict(model.system), **metrics})
+
+
+# ---------------------------------------------------------------------------- entry point
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from reachjax.ground_truth import add_compare_parser, add_ground_truth_parser
-    from reachjax.verification import add_verify_parser
-
     parser = argparse.ArgumentParser(
         prog="python -m reachjax",
         description="Neural Hamilton-Jacobi reachability with scenario/conformal guarantees.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_rollout_parser, _add_certify_parser, add_verify_parser, _add_train_parser,
-                add_ground_truth_parser, add_compare_parser):
+    for add in (_add_rollout_parser, _add_certify_parser, _add_verify_parser, _add_train_parser,
+                _add_ground_truth_parser, _add_compare_parser):
         add(sub)
     return parser
 
 
 def main(argv=None) -> int:
+    """Run one command; returns the exit status (0 ok, 1 training diverged, 2 user error)."""
+    from reachjax.runner import TrainingDiverged
+
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         status = args.run(args)
-    except (ValueError, FileNotFoundError) as err:
+    except TrainingDiverged as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    except (ValueError, FileNotFoundError, ImportError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return status if isinstance(status, int) else 0

@@ -13,7 +13,7 @@ cost functional fixes the flag long before the horizon for many trajectories:
 
 Optionally (``prune_unreachable=True``) a speed bound decides more: when the target
 cannot be entered in the time left under ANY admissible control
-(``target_lower_bound > 0``, with a float32 rounding margin), an avoid trajectory
+(``System.target_lower_bound > 0``, with a float32 rounding margin), an avoid trajectory
 not yet unsafe is safe and a reach / reach-avoid one not yet safe is unsafe.
 
 Compaction and refill: a fixed pool of ``num_slots`` trajectory slots (state,
@@ -32,17 +32,25 @@ the tests).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.rollout import (RolloutSettings, euler_step, running_cost_init, running_cost_update,
-                              time_to_go_schedule, validate_states, wrap_states)
+from reachjax.io import validate_states
+from reachjax.rollout import (
+    RolloutSettings,
+    euler_step,
+    running_cost_init,
+    running_cost_update,
+    time_to_go_schedule,
+    wrap_states,
+)
 from reachjax.value import ValueModel, chunked_values
 
-__all__ = ["early_exit_rollout", "has_target_bound", "outcome_decided", "target_lower_bound"]
+__all__ = ["advance_slots", "early_exit_rollout", "outcome_decided", "target_lower_bound"]
 
 
 def outcome_decided(system, cost, worst, target_bound=None):
@@ -50,68 +58,23 @@ def outcome_decided(system, cost, worst, target_bound=None):
 
     ``worst`` is the running ``max_j -g(x_j)`` (reach-avoid only; ignored otherwise).
     ``target_bound``, if given, is a lower bound on ``l`` at every later state (see
-    ``target_lower_bound``); where it is ``> 0`` the target can no longer be
+    ``System.target_lower_bound``); where it is ``> 0`` the target can no longer be
     entered, which decides avoid problems (safe, if not already unsafe) and reach
     and reach-avoid problems (unsafe, if not already safe).
     """
-    if system.mode == "avoid":
-        decided = cost <= 0
-    elif system.mode == "reach":
-        decided = cost < 0
-    else:
-        decided = (cost < 0) | (worst >= 0)
+    decided = system.mode.decided(cost, worst)
     if target_bound is not None:
         decided = decided | (target_bound > 0)
     return decided
 
 
-#: Relative and absolute safety margins of ``target_lower_bound`` (float32 drift of a
-#: 400-step trajectory is below 1e-4 relative; the margins are 10x that).
-_REL_MARGIN = 1e-3
-
-
 def target_lower_bound(system, x, steps_left, dt):
-    """Lower bound on ``l`` over the next ``steps_left`` Euler states from ``x``, or ``None``.
-
-    Holds for ANY admissible control (not only the learned policy), from speed bounds
-    of the Euler update, minus a margin for float32 rounding:
-    dubins3d (position moves ``v dt`` per step, ``l`` is 1-Lipschitz in it): ``l - v dt s``;
-    multivehicle (pairwise distances change by ``<= 2 v dt``): ``l - 2 v dt s``;
-    air3d (the ``u``-rotation part of the Euler step never shrinks ``norm(x, y)``,
-    the rest has norm ``<= 2 v``): ``l - 2 v dt s``;
-    rocket_landing(_nogo) (``|a_x| <= u_max``, ``|a_y| <= u_max + 9.81``, so after ``s``
-    steps ``|dp_x| <= dt (s |v_x| + u_max dt s (s - 1) / 2)``, likewise ``y``):
-    ``lam`` of the shrunk distances, mapped through ``l``'s scaling.
-    ``None`` for systems without a known bound. One state; ``vmap`` to batch.
-    """
-    s = steps_left.astype(x.dtype)
-    name = system.name
-    if name in ("dubins3d", "multivehicle", "air3d"):
-        rate = system.velocity * (1.0 if name == "dubins3d" else 2.0)
-        travel = rate * dt * s * (1 + _REL_MARGIN)
-        positions = x[:6] if name == "multivehicle" else x[:2]
-        return system.target(x) - travel - _REL_MARGIN * (1.0 + jnp.max(jnp.abs(positions)))
-    if name in ("rocket_landing", "rocket_landing_nogo"):
-        from reachjax.systems.rocket_landing import GRAVITY
-
-        acc_x, acc_y = system.thrust_max, system.thrust_max + GRAVITY
-        drift = dt * s * (1 + _REL_MARGIN)
-        quad = dt * dt * s * jnp.maximum(s - 1, 0) / 2 * (1 + _REL_MARGIN)
-        dx = drift * jnp.abs(x[3]) + quad * acc_x
-        dy = drift * jnp.abs(x[4]) + quad * acc_y
-        margin = _REL_MARGIN * (1.0 + jnp.abs(x[0]) + jnp.abs(x[1]) + dx + dy)
-        lam = jnp.maximum(jnp.abs(x[0]) - dx - system.pad_half_width,
-                          x[1] - dy - system.pad_height) - margin
-        return jnp.where(lam >= 0, lam / 150.0, lam / 10.0)
-    return None
+    """``system.target_lower_bound(x, steps_left, dt)``: a lower bound on ``l`` over the
+    next ``steps_left`` Euler states for any admissible control, or ``None``."""
+    return system.target_lower_bound(x, steps_left, dt)
 
 
-def has_target_bound(system) -> bool:
-    """Whether ``target_lower_bound`` knows a bound for ``system``."""
-    return system.name in ("dubins3d", "multivehicle", "air3d", "rocket_landing", "rocket_landing_nogo")
-
-
-def _advance_slots(model, params, x, k, cost, worst, fresh, prune, times, dt, *, block_steps):
+def advance_slots(model, params, x, k, cost, worst, fresh, prune, times, dt, *, block_steps):
     """Advance every undecided, unfinished slot ``block_steps`` steps (one batch, any size).
 
     ``fresh`` marks slots just refilled: their running cost starts from their state.
@@ -129,8 +92,8 @@ def _advance_slots(model, params, x, k, cost, worst, fresh, prune, times, dt, *,
 
     def decided(x, k, cost, worst):
         bound = None
-        if has_target_bound(system):
-            bound = jax.vmap(target_lower_bound, in_axes=(None, 0, 0, None))(system, x, num_steps - k, dt)
+        if system.has_target_bound:
+            bound = jax.vmap(system.target_lower_bound, in_axes=(0, 0, None))(x, num_steps - k, dt)
             bound = jnp.where(prune, bound, -jnp.inf)
         return outcome_decided(system, cost, worst, bound)
 
@@ -150,7 +113,97 @@ def _advance_slots(model, params, x, k, cost, worst, fresh, prune, times, dt, *,
     return x, k, cost, worst, done
 
 
-_advance = jax.jit(_advance_slots, static_argnames=("block_steps",))
+_advance = jax.jit(advance_slots, static_argnames=("block_steps",))
+
+
+@dataclasses.dataclass
+class _SlotPool:
+    """Host-side slot arrays; ``owner`` is the queue index a slot holds (-1: empty)."""
+
+    owner: np.ndarray
+    x: np.ndarray
+    k: np.ndarray
+    cost: np.ndarray
+    worst: np.ndarray
+    done: np.ndarray
+    fresh: np.ndarray
+
+    @classmethod
+    def empty(cls, slots: int, state_dim: int, num_steps: int) -> _SlotPool:
+        # empty slots count as finished (frozen)
+        return cls(np.full((slots,), -1, np.int64), np.zeros((slots, state_dim), np.float32),
+                   np.full((slots,), num_steps, np.int32), np.zeros((slots,), np.float32),
+                   np.zeros((slots,), np.float32), np.ones((slots,), bool), np.zeros((slots,), bool))
+
+    @property
+    def size(self) -> int:
+        return self.owner.size
+
+    def keep(self, rows):
+        for field in dataclasses.fields(self):
+            setattr(self, field.name, getattr(self, field.name)[rows])
+
+
+class _Outcomes:
+    """Per-trajectory results, filled as slots retire."""
+
+    def __init__(self, n: int):
+        self.unsafe = np.zeros((n,), bool)
+        self.complete = np.zeros((n,), bool)
+        self.bounds = np.full((n,), np.nan, np.float32)
+        self.steps = np.zeros((n,), np.int32)
+        self.retired = 0
+
+    def retire(self, pool: _SlotPool, system, num_steps: int) -> int:
+        """Record and free the finished or decided slots; returns how many."""
+        finished = pool.done & (pool.owner >= 0)
+        count = int(finished.sum())
+        if count:
+            idx = pool.owner[finished]
+            self.unsafe[idx] = np.asarray(system.violation(pool.cost[finished]))
+            self.complete[idx] = pool.k[finished] >= num_steps
+            self.bounds[idx] = pool.cost[finished]
+            self.steps[idx] = pool.k[finished]
+            pool.owner[finished] = -1
+            self.retired += count
+        return count
+
+
+def _refill(pool: _SlotPool, states: np.ndarray, next_index: int) -> int:
+    """Fill free slots from the queue; returns the new queue position."""
+    free = np.flatnonzero(pool.owner < 0)
+    take = min(free.size, states.shape[0] - next_index)
+    pool.fresh = np.zeros((pool.size,), bool)
+    if take:
+        slot_ids = free[:take]
+        pool.owner[slot_ids] = np.arange(next_index, next_index + take)
+        pool.x[slot_ids] = states[next_index:next_index + take]
+        pool.k[slot_ids] = 0
+        pool.fresh[slot_ids] = True
+    return next_index + take
+
+
+def _shrink(pool: _SlotPool, min_slots: int, granule: int) -> None:
+    """Halve the pool while at most half of it is live (only once the queue is empty)."""
+    live, half = pool.owner >= 0, pool.size // 2
+    while pool.size % 2 == 0 and half >= min_slots and half % granule == 0 and live.sum() <= half:
+        pool.keep(np.concatenate([np.flatnonzero(live), np.flatnonzero(~live)])[:half])
+        live, half = pool.owner >= 0, half // 2
+
+
+def _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps):
+    if not (isinstance(block_steps, int) and block_steps > 0):
+        raise ValueError(f"block_steps must be a positive integer; got {block_steps!r}")
+    slots = settings.chunk_size if num_slots is None else num_slots
+    if not (isinstance(slots, int) and slots > 0):
+        raise ValueError(f"num_slots must be a positive integer; got {num_slots!r}")
+    min_slots = slots if min_slots is None else min_slots
+    if not (isinstance(min_slots, int) and 0 < min_slots <= slots):
+        raise ValueError(f"min_slots must be an integer in [1, num_slots={slots}]; got {min_slots!r}")
+    if slots % slot_granule or min_slots % slot_granule:
+        raise ValueError(f"num_slots ({slots}) and min_slots ({min_slots}) must be multiples of "
+                         f"{slot_granule} (one block of slots per device)")
+    return slots, min_slots
 
 
 def early_exit_rollout(model: ValueModel, params, states, settings: RolloutSettings = RolloutSettings(),
@@ -168,7 +221,7 @@ def early_exit_rollout(model: ValueModel, params, states, settings: RolloutSetti
 
     Other arguments:
         prune_unreachable: also retire a trajectory once it provably cannot enter the
-            target in the time left, for any control (``target_lower_bound``, with a
+            target in the time left, for any control (``System.target_lower_bound``, with a
             float32 rounding margin): avoid trajectories are then safe, reach and
             reach-avoid ones unsafe. Large savings on reach problems; a ValueError
             for systems without a known bound.
@@ -204,85 +257,42 @@ def early_exit_rollout(model: ValueModel, params, states, settings: RolloutSetti
     """
     system = model.system
     states = validate_states(states, system.state_dim)
-    if not (isinstance(block_steps, int) and block_steps > 0):
-        raise ValueError(f"block_steps must be a positive integer; got {block_steps!r}")
-    slots = settings.chunk_size if num_slots is None else num_slots
-    if not (isinstance(slots, int) and slots > 0):
-        raise ValueError(f"num_slots must be a positive integer; got {num_slots!r}")
-    min_slots = slots if min_slots is None else min_slots
-    if not (isinstance(min_slots, int) and 0 < min_slots <= slots):
-        raise ValueError(f"min_slots must be an integer in [1, num_slots={slots}]; got {min_slots!r}")
-    if slots % slot_granule or min_slots % slot_granule:
-        raise ValueError(f"num_slots ({slots}) and min_slots ({min_slots}) must be multiples of "
-                         f"{slot_granule} (one block of slots per device)")
-    if prune_unreachable and not has_target_bound(system):
+    slots, min_slots = _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps)
+    if prune_unreachable and not system.has_target_bound:
         raise ValueError(f"prune_unreachable: no speed bound on l is known for {system.name}")
     advance = _advance if advance is None else advance
     horizon = settings.resolve_horizon(system.t_max)
     num_steps = settings.num_steps(horizon)
     times = jnp.asarray(time_to_go_schedule(horizon, settings.dt, num_steps))
     dt = np.float32(settings.dt)
-    n, d = states.shape
+    n = states.shape[0]
     states = np.asarray(wrap_states(system, states)) if n else states
-
-    unsafe = np.zeros((n,), bool)
-    complete = np.zeros((n,), bool)
-    bounds = np.full((n,), np.nan, np.float32)
-    steps_taken = np.zeros((n,), np.int32)
-    owner = np.full((slots,), -1, np.int64)  # queue index held by each slot, -1: empty
-    x = np.zeros((slots, d), np.float32)
-    k = np.full((slots,), num_steps, np.int32)  # empty slots count as finished (frozen)
-    cost = np.zeros((slots,), np.float32)
-    worst = np.zeros((slots,), np.float32)
-    done = np.ones((slots,), bool)
-    next_index, retired, state_steps = 0, 0, 0
+    pool = _SlotPool.empty(slots, system.state_dim, num_steps)
+    outcomes = _Outcomes(n)
+    next_index, state_steps = 0, 0
     bar = None
     if progress:
         from tqdm.auto import tqdm
         bar = tqdm(total=n, desc=f"early-exit rollouts ({system.name})", unit="traj")
     with jax.default_matmul_precision("highest"):
-        while retired < n:
-            # retire finished or decided slots
-            finished = done & (owner >= 0)
-            if finished.any():
-                idx = owner[finished]
-                unsafe[idx] = np.asarray(system.violation(cost[finished]))
-                complete[idx] = k[finished] >= num_steps
-                bounds[idx] = cost[finished]
-                steps_taken[idx] = k[finished]
-                owner[finished] = -1
-                retired += int(finished.sum())
-                if bar is not None:
-                    bar.update(int(finished.sum()))
-            # refill free slots from the queue
-            free = np.flatnonzero(owner < 0)
-            take = min(free.size, n - next_index)
-            fresh = np.zeros((slots,), bool)
-            if take:
-                slot_ids = free[:take]
-                owner[slot_ids] = np.arange(next_index, next_index + take)
-                x[slot_ids] = states[next_index:next_index + take]
-                k[slot_ids] = 0
-                fresh[slot_ids] = True
-                next_index += take
-            if retired >= n:
+        while outcomes.retired < n:
+            count = outcomes.retire(pool, system, num_steps)
+            if bar is not None and count:
+                bar.update(count)
+            next_index = _refill(pool, states, next_index)
+            if outcomes.retired >= n:
                 break
-            live = owner >= 0
-            half = slots // 2
-            while (next_index == n and slots % 2 == 0 and half >= min_slots
-                   and half % slot_granule == 0 and live.sum() <= half):
-                keep = np.concatenate([np.flatnonzero(live), np.flatnonzero(~live)])[:half]
-                owner, x, k, cost, worst, fresh = (a[keep] for a in (owner, x, k, cost, worst, fresh))
-                slots, live, half = half, owner >= 0, half // 2
-            out = advance(model, params, x, k, cost, worst, fresh, np.bool_(prune_unreachable), times, dt,
-                          block_steps=block_steps)
-            x, k, cost, worst, done = (np.array(a) for a in out)
-            state_steps += slots * block_steps
+            if next_index == n:
+                _shrink(pool, min_slots, slot_granule)
+            out = advance(model, params, pool.x, pool.k, pool.cost, pool.worst, pool.fresh,
+                          np.bool_(prune_unreachable), times, dt, block_steps=block_steps)
+            pool.x, pool.k, pool.cost, pool.worst, pool.done = (np.array(a) for a in out)
+            state_steps += pool.size * block_steps
     if bar is not None:
         bar.close()
-    result = {"unsafe": unsafe, "complete": complete,
-              "costs": np.where(complete, bounds, np.float32(np.nan)).astype(np.float32),
-              "cost_bounds": bounds, "steps": steps_taken,
+    result = {"unsafe": outcomes.unsafe, "complete": outcomes.complete,
+              "costs": np.where(outcomes.complete, outcomes.bounds, np.float32(np.nan)).astype(np.float32),
+              "cost_bounds": outcomes.bounds, "steps": outcomes.steps,
               "state_steps": state_steps, "full_state_steps": n * num_steps}
     if values:
         result["values"] = chunked_values(model, params, horizon, states, slots)

@@ -1,9 +1,9 @@
 """Grid ground truth of reachable tubes with ``hj_reachability``, and metrics of learned tubes against it.
 
 The solver is StanfordASL's ``hj_reachability`` (the optional ``groundtruth`` extra; only
-this module imports it, and without it everything but the solver still works). Our systems already give ``H(x, p)`` with the
-optimal control and disturbance folded in; ``SystemDynamics`` hands that Hamiltonian to
-the solver unchanged.
+this module imports it, and without it everything but the solver still works). Our systems
+already give ``H(x, p)`` with the optimal control and disturbance folded in;
+``SystemDynamics`` hands that Hamiltonian to the solver unchanged.
 
 Sign convention (checked in ``tests/test_ground_truth.py``). ``hj_reachability`` solves
 ``V_s + H_hj(x, grad V) = 0`` in real time ``s`` from ``s = 0`` back to ``s = -T`` with
@@ -27,7 +27,6 @@ Compatibility: ``hj_reachability`` 0.7.0 runs unchanged on jax 0.10.2 (no shim n
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import itertools
@@ -40,14 +39,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from reachjax.chunking import chunked_map
 from reachjax.systems import System, system_from_dict, system_to_dict
 from reachjax.value import ValueModel, batched_values
 
-__all__ = ["GroundTruth", "SystemDynamics", "add_compare_arguments", "add_compare_parser",
-           "add_ground_truth_arguments", "add_ground_truth_parser", "brt_metrics", "cell_weights", "compare",
-           "grid_states", "learned_values_on_grid", "load_ground_truth", "load_model_for",
-           "run_compare_command", "run_ground_truth_command", "save_ground_truth", "solve_ground_truth",
-           "solve_tube"]
+__all__ = ["GroundTruth", "SystemDynamics", "brt_metrics", "cell_weights", "compare", "grid_states",
+           "learned_values_on_grid", "load_ground_truth", "save_ground_truth", "solve_ground_truth", "solve_tube"]
 
 ACCURACIES = ("low", "medium", "high", "very_high")
 #: Grids beyond this many points are refused (a 101^3 grid has 1.03e6).
@@ -65,8 +62,8 @@ except ImportError as _e:  # pragma: no cover - depends on the environment
 
 def _hj():
     if _hj_module is None:  # pragma: no cover
-        raise ImportError("grid ground truth needs the optional 'hj-reachability' package "
-                          "(pip install hj-reachability)") from _HJ_IMPORT_ERROR
+        raise ImportError("grid ground truth needs the optional 'hj-reachability' package: "
+                          "pip install 'reachjax[groundtruth]'") from _HJ_IMPORT_ERROR
     return _hj_module
 
 
@@ -142,7 +139,7 @@ class SystemDynamics(_DynamicsBase):
         pairs = list(itertools.product(range(len(controls)), range(len(disturbances))))
         self._bound_controls = controls[[i for i, _ in pairs]]
         self._bound_disturbances = disturbances[[j for _, j in pairs]]
-        control_mode = "max" if system.mode == "avoid" else "min"
+        control_mode = "max" if system.mode.control_maximises else "min"
         disturbance_mode = "min" if control_mode == "max" else "max"
         super().__init__(control_mode, disturbance_mode,
                          hj.sets.Box(controls.min(0), controls.max(0)),
@@ -388,13 +385,7 @@ def learned_values_on_grid(model: ValueModel, params, gt: GroundTruth, *, chunk_
     flat = np.asarray(gt.states, dtype=np.float32).reshape(-1, gt.system.state_dim)
     chunk_size = max(1, min(int(chunk_size), flat.shape[0]))
     fn = jax.jit(lambda p, x: batched_values(model, p, jnp.float32(gt.system.t_max), x))
-    out = np.empty(flat.shape[0], np.float32)
-    for start in range(0, flat.shape[0], chunk_size):
-        chunk = flat[start:start + chunk_size]
-        n = chunk.shape[0]
-        if n < chunk_size:  # pad so that every call has the same shape (one compilation)
-            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], chunk_size - n, axis=0)])
-        out[start:start + n] = np.asarray(fn(params, jnp.asarray(chunk)))[:n]
+    out = chunked_map(lambda block: fn(params, jnp.asarray(block)), flat, chunk_size)
     return out.reshape(gt.shape)
 
 
@@ -407,116 +398,3 @@ def compare(model: ValueModel, params, gt: GroundTruth, *, chunk_size: int = 655
     metrics = brt_metrics(learned, gt.values, gt.system.mode, weights=gt.weights)
     metrics["resolution"] = list(gt.shape)
     return metrics
-
-
-# ---- command line ------------------------------------------------------------------------------
-
-def _parse_resolution(text: str):
-    try:
-        values = [int(p) for p in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"resolution must be an int or comma-separated ints; got {text!r}") from None
-    return values[0] if len(values) == 1 else tuple(values)
-
-
-def add_ground_truth_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Options of ``python -m reachjax ground-truth``."""
-    from reachjax.cli import add_system_arguments
-
-    add_system_arguments(parser, checkpoint=False)
-    parser.add_argument("--t-max", type=float, default=None, metavar="T",
-                        help="horizon T in seconds (default: the system's t_max)")
-    parser.add_argument("--resolution", type=_parse_resolution, required=True, metavar="R",
-                        help="grid points per dimension: an int, or one per dimension as 51,51,41")
-    parser.add_argument("--accuracy", choices=ACCURACIES, default="very_high",
-                        help="hj_reachability solver preset (default very_high: WENO5 + TVD-RK3)")
-    parser.add_argument("--out", required=True, metavar="FILE.npz", help="output npz")
-    return parser
-
-
-def run_ground_truth_command(args) -> dict:
-    """Solve, save ``args.out`` and print a JSON summary (also returned)."""
-    from reachjax.cli import system_from_args
-
-    system = system_from_args(args)
-    if args.t_max is not None:
-        system = dataclasses.replace(system, t_max=args.t_max)
-    gt = solve_ground_truth(system, args.resolution, accuracy=args.accuracy)
-    path = save_ground_truth(gt, args.out)
-    summary = {"out": str(path), "system": system_to_dict(system), "resolution": list(gt.shape),
-               "accuracy": gt.accuracy, "grid_brt_fraction": gt.brt_fraction,
-               "solve_seconds": round(gt.solve_seconds, 3)}
-    print(json.dumps(summary, indent=2))
-    return summary
-
-
-def add_ground_truth_parser(sub):
-    """The ``ground-truth`` subcommand (for ``reachjax.cli``)."""
-    p = sub.add_parser("ground-truth", help="grid BRT of a low-dimensional system (hj_reachability)",
-                       description="Solve the tube at T = t_max on a grid over the test box and save an npz "
-                                   "(states, values, system, resolution).")
-    add_ground_truth_arguments(p)
-    p.set_defaults(run=run_ground_truth_command)
-    return p
-
-
-def add_compare_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Options of ``python -m reachjax compare``."""
-    parser.add_argument("--checkpoint", required=True, metavar="PATH",
-                        help="DeepReach .pth file or a reachjax training run directory")
-    parser.add_argument("--ground-truth", required=True, metavar="FILE.npz", help="npz written by 'ground-truth'")
-    parser.add_argument("--angle-alpha-factor", type=float, default=None, metavar="A",
-                        help="angle normalisation of a .pth network (1.0 for the 'poor' Dubins model); "
-                             "default: the one recorded in the ground-truth file")
-    parser.add_argument("--chunk-size", type=int, default=65536, help="states per compiled batch")
-    return parser
-
-
-def load_model_for(path, system: System):
-    """``(ValueModel, params)`` of a DeepReach ``.pth`` (read with ``system``) or a training run directory."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    if path.is_file():
-        from reachjax.deepreach_io import load_deepreach_model
-
-        return load_deepreach_model(path, system)
-    from reachjax.training import load_value_model
-
-    return load_value_model(path)
-
-
-def _json_ready(obj):
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _json_ready(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_ready(v) for v in obj]
-    return obj
-
-
-def run_compare_command(args) -> dict:
-    """Load the ground truth and the checkpoint, print ``compare`` metrics as JSON (also returned)."""
-    gt = load_ground_truth(args.ground_truth)
-    system = gt.system
-    if args.angle_alpha_factor is not None:
-        if not hasattr(system, "angle_alpha_factor"):
-            raise ValueError(f"{system.name} has no angle_alpha_factor")
-        system = dataclasses.replace(system, angle_alpha_factor=args.angle_alpha_factor)
-    model, params = load_model_for(args.checkpoint, system)
-    metrics = compare(model, params, gt, chunk_size=args.chunk_size)
-    out = _json_ready({"checkpoint": str(args.checkpoint), "ground_truth": str(args.ground_truth),
-                       "system": system_to_dict(model.system), **metrics})
-    print(json.dumps(out, indent=2))
-    return out
-
-
-def add_compare_parser(sub):
-    """The ``compare`` subcommand (for ``reachjax.cli``)."""
-    p = sub.add_parser("compare", help="IoU / false-safe metrics of a learned tube against a grid ground truth",
-                       description="Evaluate the checkpoint at t = T on the ground-truth grid and print JSON "
-                                   "metrics; the system comes from the ground-truth file.")
-    add_compare_arguments(p)
-    p.set_defaults(run=run_compare_command)
-    return p

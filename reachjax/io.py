@@ -1,4 +1,8 @@
-"""Atomic file writes and input loading shared by the command line and experiments."""
+"""Plumbing with one home each: atomic file writes, the JSON encoder, input states, versions.
+
+NaN policy: JSON has no NaN or infinity, so ``to_json`` writes both as ``null`` and
+every JSON file of the project is strict (``allow_nan=False``). Keys keep their order.
+"""
 
 from __future__ import annotations
 
@@ -67,10 +71,51 @@ def to_json(obj):
     raise TypeError(f"cannot serialise {type(obj).__name__} to JSON")
 
 
+def read_jsonl(path) -> list[dict]:
+    """Records of a JSON-lines file; a torn last line (killed writer) is dropped."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return records
+
+
+def package_versions() -> dict:
+    """Python and package versions, recorded with every run and result."""
+    import sys
+    from importlib import metadata
+
+    out = {"python": sys.version.split()[0]}
+    for name in ("reachjax", "jax", "jaxlib", "flax", "optax", "diffrax", "numpy", "scipy", "orbax-checkpoint"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def validate_states(states, state_dim: int, name: str = "states") -> np.ndarray:
+    """Return ``states`` as a float32 ``(n, state_dim)`` array or raise a clear ValueError."""
+    arr = np.asarray(states)
+    if arr.ndim != 2 or arr.shape[1] != state_dim:
+        raise ValueError(
+            f"{name} must have shape (n, {state_dim}) for this system; got shape {arr.shape}")
+    if not np.issubdtype(arr.dtype, np.number):
+        raise ValueError(f"{name} must be numeric; got dtype {arr.dtype}")
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        rows = np.flatnonzero(bad)[:5].tolist()
+        raise ValueError(f"{name} holds NaN or inf in {int(bad.sum())} rows (first: {rows})")
+    return arr.astype(np.float32, copy=False)
+
+
 def load_states(path, state_dim: int) -> np.ndarray:
     """``(n, state_dim)`` float32 states from the ``states`` entry of an npz file."""
-    from reachjax.rollout import validate_states
-
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"--states file {path} does not exist")

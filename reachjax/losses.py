@@ -12,15 +12,11 @@ Every formula is written for one ``(t, x)`` and ``vmap``ped. A value is either a
 callable ``value_fn(t, x) -> V`` or a ``(ValueModel, params)`` pair; ``dV/dt`` and
 ``grad_x V`` come from autodiff of the real-units value (``value_and_derivatives``).
 
-Speed (``benchmarks/training_throughput.py``). On a ``(ValueModel, params)`` pair
-``pde_loss`` runs ``siren_and_input_grad``: one batched pass giving the network output and
-its input gradient in reverse mode (2 matrix products per hidden layer, one
-``networks.sincos`` per sine layer), with a hand-written parameter backward pass (4 more
-products, few elementwise passes). Autodiff of the same network (``mode="reverse"``,
-reverse over reverse) does the same products with about twice the elementwise passes;
-forward-mode input derivatives (``mode="forward"``, a ``vmap``ped ``jvp`` sharing the
-primal) cost ``2 + state_dim`` products per hidden layer forward and twice that backward
-(2.5 times more for dubins3d, 5.5 for multivehicle); both are kept for checks.
+On a ``(ValueModel, params)`` pair ``pde_loss`` runs ``networks.siren_and_input_grad``
+(one pass giving the network output and its input gradient, with a hand-written
+parameter backward pass); ``mode="reverse"`` (autodiff, reverse over reverse) and
+``mode="forward"`` (a ``vmap``ped ``jvp``) compute the same and are kept for checks.
+Their speeds are measured by ``benchmarks/training_throughput.py``.
 """
 
 from __future__ import annotations
@@ -31,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.networks import OMEGA_0, sincos
+from reachjax.networks import siren_and_input_grad
 from reachjax.systems.base import System
 from reachjax.value import ValueModel
 
@@ -126,95 +122,6 @@ def batch_derivatives(value: ValueLike, t, x, *, mode: str = "auto") -> Derivati
     return jax.vmap(to_real_units)(t, x, out, grad_in)
 
 
-# ---------------------------------------------------------------------------- fused SIREN
-
-
-def _dot(a, b):
-    return jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST)
-
-
-def _layers(params):
-    layers = params["params"]
-    return [(layers[f"dense_{i}"]["kernel"], layers[f"dense_{i}"]["bias"]) for i in range(len(layers))]
-
-
-def _siren_forward(params, inputs):
-    """Forward pass and input gradient, with what the backward pass needs."""
-    layers = _layers(params)
-    hs, cs, z = [inputs], [], inputs
-    for w, b in layers[:-1]:
-        s, c = sincos(OMEGA_0 * (_dot(z, w) + b))
-        hs.append(s)
-        cs.append(c)
-        z = s
-    w_out, b_out = layers[-1]
-    out = _dot(z, w_out)[:, 0] + b_out[0]
-    # input gradient: delta_i = d out / d h_i, u_i = d out / d z_i
-    delta = jnp.broadcast_to(w_out[:, 0], z.shape)
-    deltas, us = [], []
-    for i in range(len(layers) - 2, -1, -1):
-        u = delta * (OMEGA_0 * cs[i])
-        deltas.append(delta)
-        us.append(u)
-        delta = _dot(u, layers[i][0].T)
-    return out, delta, (hs, cs, deltas[::-1], us[::-1])
-
-
-@jax.custom_vjp
-def siren_and_input_grad(params, inputs):
-    """Raw SIREN output ``o`` (n,) and ``d o / d inputs`` (n, in_features) for a batch of inputs.
-
-    The batched counterpart of ``networks.siren_value_and_input_grad`` (same network as
-    ``networks.Siren``), differentiable once in reverse mode with respect to ``params`` and
-    ``inputs`` by a hand-written backward pass that reuses the forward pass's sines, cosines
-    and input-gradient chain.
-    """
-    out, grad_in, _ = _siren_forward(params, inputs)
-    return out, grad_in
-
-
-def _siren_fwd(params, inputs):
-    out, grad_in, saved = _siren_forward(params, inputs)
-    return (out, grad_in), (params, saved)
-
-
-def _siren_bwd(res, cotangents):
-    params, (hs, cs, deltas, us) = res
-    out_bar, grad_in_bar = cotangents
-    layers = _layers(params)
-    n_sine = len(layers) - 1
-    w_bar = [None] * len(layers)
-    b_bar = [None] * len(layers)
-    # adjoint of the input-gradient chain, bottom up: grad_in = u_0 W_0^T, delta_i = u_{i+1} W_{i+1}^T
-    u_bar = _dot(grad_in_bar, layers[0][0])
-    w_bar[0] = _dot(grad_in_bar.T, us[0])
-    z_bar_cos = []
-    for i in range(n_sine):
-        s, c = hs[i + 1], cs[i]
-        delta_bar = u_bar * (OMEGA_0 * c)
-        z_bar_cos.append(u_bar * deltas[i] * (-OMEGA_0 ** 2 * s))
-        if i + 1 < n_sine:
-            u_bar = _dot(delta_bar, layers[i + 1][0])
-            w_bar[i + 1] = _dot(delta_bar.T, us[i + 1])
-        else:
-            top_bar = jnp.sum(delta_bar, axis=0)  # delta_top = W_out[:, 0] for every point
-    # adjoint of the forward chain, top down
-    w_out = layers[-1][0]
-    w_bar[-1] = (_dot(hs[-1].T, out_bar) + top_bar)[:, None]
-    b_bar[-1] = jnp.sum(out_bar)[None]
-    h_bar = out_bar[:, None] * w_out[:, 0][None, :]
-    for i in range(n_sine - 1, -1, -1):
-        z_bar = OMEGA_0 * cs[i] * h_bar + z_bar_cos[i]
-        w_bar[i] = w_bar[i] + _dot(hs[i].T, z_bar)
-        b_bar[i] = jnp.sum(z_bar, axis=0)
-        h_bar = _dot(z_bar, layers[i][0].T)  # at i == 0: the cotangent of the inputs
-    grads = {"params": {f"dense_{i}": {"kernel": w_bar[i], "bias": b_bar[i]} for i in range(len(layers))}}
-    return grads, h_bar
-
-
-siren_and_input_grad.defvjp(_siren_fwd, _siren_bwd)
-
-
 # ---------------------------------------------------------------------------- residuals
 
 
@@ -224,7 +131,7 @@ def hjb_residual(system: System, d: Derivatives, x):
     avoid / reach: ``max(dV/dt - H, V - l)``; reach-avoid: ``min(max(dV/dt - H, V - l), V + g)``.
     """
     r = jnp.maximum(d.dvdt - system.hamiltonian(x, d.dvdx), d.value - system.target(x))
-    if system.mode == "reach_avoid":
+    if system.mode.has_avoid_set:
         r = jnp.minimum(r, d.value + system.avoid_set(x))
     return r
 

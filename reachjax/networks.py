@@ -21,8 +21,8 @@ _PIO2_LO = 7.54978995489188216e-8
 def sincos(x):
     """``(sin x, cos x)`` in float32 from one range reduction and two short polynomials.
 
-    Vectorises under XLA (``jnp.sin``/``jnp.cos`` lower to scalar libm calls on CPU and
-    cost about 13x more). Max error about 1e-7 for ``|x| < 6000`` (checked in tests).
+    Vectorises under XLA (``jnp.sin``/``jnp.cos`` lower to scalar libm calls on CPU).
+    Max error about 1e-7 for ``|x| < 6000`` (checked in tests).
     """
     dtype = x.dtype
     c = lambda v: jnp.asarray(v, dtype)  # noqa: E731
@@ -111,12 +111,40 @@ class Siren(nn.Module):
         return z
 
 
+def _siren_pass(params, inputs, precision=jax.lax.Precision.HIGHEST):
+    """One input's forward pass and input gradient, with what the parameter VJP needs.
+
+    The forward pass keeps ``cos(30 z)`` of every sine layer (from the same range
+    reduction as the sine); the input gradient is one matrix-vector product per layer:
+    ``delta_i = d out / d h_i`` (``h_i`` the output of sine layer ``i``) and
+    ``u_i = delta_i * 30 cos(30 z_i)``, ``delta_{i-1} = W_i u_i``, ``d out / d inputs = W_0 u_0``.
+    Returns ``(out (), input_grad (in,), (hs, cs, deltas, us))``.
+    """
+    layers = params["params"]
+    num_layers = len(layers)
+    a, hs, cs = inputs, [inputs], []
+    for i in range(num_layers - 1):
+        layer = layers[f"dense_{i}"]
+        z = jnp.dot(a, layer["kernel"], precision=precision) + layer["bias"]
+        a, cos_z = sincos(OMEGA_0 * z)
+        hs.append(a)
+        cs.append(cos_z)
+    last = layers[f"dense_{num_layers - 1}"]
+    out = jnp.dot(a, last["kernel"][:, 0], precision=precision) + last["bias"][0]
+    delta, deltas, us = last["kernel"][:, 0], [], []
+    for i in range(num_layers - 2, -1, -1):
+        u = delta * (OMEGA_0 * cs[i])
+        deltas.append(delta)
+        us.append(u)
+        delta = jnp.dot(layers[f"dense_{i}"]["kernel"], u, precision=precision)
+    return out, delta, (hs, cs, deltas[::-1], us[::-1])
+
+
 def siren_value_and_input_grad(params, inputs, precision=jax.lax.Precision.HIGHEST):
     """SIREN output and its gradient with respect to the inputs, sharing one pass.
 
-    The forward pass keeps ``30 cos(30 z)`` of every sine layer (from the same range
-    reduction as the sine); the backward pass is one matrix-vector product per
-    layer. Written for one input; ``vmap`` turns the products into matmuls.
+    Written for one input; ``vmap`` turns the products into matmuls (for a batch that
+    is also differentiated with respect to the parameters, use ``siren_and_input_grad``).
 
     Args:
         params: SIREN parameter tree (``{"params": {"dense_i": ...}}``).
@@ -124,22 +152,71 @@ def siren_value_and_input_grad(params, inputs, precision=jax.lax.Precision.HIGHE
     Returns:
         ``(output (), input_grad (in_features,))``.
     """
-    layers = params["params"]
-    num_layers = len(layers)
-    a, slopes = inputs, []
-    for i in range(num_layers - 1):
-        layer = layers[f"dense_{i}"]
-        z = jnp.dot(a, layer["kernel"], precision=precision) + layer["bias"]
-        a, cos_z = sincos(OMEGA_0 * z)
-        slopes.append(OMEGA_0 * cos_z)
-    last = layers[f"dense_{num_layers - 1}"]
-    out = jnp.dot(a, last["kernel"][:, 0], precision=precision) + last["bias"][0]
-    g = last["kernel"][:, 0] * slopes[-1]
-    for i in range(num_layers - 2, -1, -1):
-        g = jnp.dot(layers[f"dense_{i}"]["kernel"], g, precision=precision)
-        if i > 0:
-            g = g * slopes[i - 1]
-    return out, g
+    out, grad, _ = _siren_pass(params, inputs, precision)
+    return out, grad
+
+
+def _dot(a, b):
+    return jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST)
+
+
+_batched_pass = jax.vmap(_siren_pass, in_axes=(None, 0))
+
+
+@jax.custom_vjp
+def siren_and_input_grad(params, inputs):
+    """Raw SIREN output ``o`` (n,) and ``d o / d inputs`` (n, in_features) for a batch of inputs.
+
+    ``siren_value_and_input_grad`` over a batch, differentiable once in reverse mode with
+    respect to ``params`` and ``inputs`` by a hand-written backward pass that reuses the
+    forward pass's sines, cosines and input-gradient chain (what the HJB residual loss
+    needs: a parameter gradient of an expression in ``o`` and ``d o / d inputs``).
+    """
+    out, grad_in, _ = _batched_pass(params, inputs)
+    return out, grad_in
+
+
+def _siren_fwd(params, inputs):
+    out, grad_in, saved = _batched_pass(params, inputs)
+    return (out, grad_in), (params, saved)
+
+
+def _siren_bwd(res, cotangents):
+    params, (hs, cs, deltas, us) = res
+    out_bar, grad_in_bar = cotangents
+    layers = [(params["params"][f"dense_{i}"]["kernel"], params["params"][f"dense_{i}"]["bias"])
+              for i in range(len(params["params"]))]
+    n_sine = len(layers) - 1
+    w_bar = [None] * len(layers)
+    b_bar = [None] * len(layers)
+    # adjoint of the input-gradient chain, bottom up: grad_in = u_0 W_0^T, delta_i = u_{i+1} W_{i+1}^T
+    u_bar = _dot(grad_in_bar, layers[0][0])
+    w_bar[0] = _dot(grad_in_bar.T, us[0])
+    z_bar_cos = []
+    for i in range(n_sine):
+        s, c = hs[i + 1], cs[i]
+        delta_bar = u_bar * (OMEGA_0 * c)
+        z_bar_cos.append(u_bar * deltas[i] * (-OMEGA_0 ** 2 * s))
+        if i + 1 < n_sine:
+            u_bar = _dot(delta_bar, layers[i + 1][0])
+            w_bar[i + 1] = _dot(delta_bar.T, us[i + 1])
+        else:
+            top_bar = jnp.sum(delta_bar, axis=0)  # delta_top = W_out[:, 0] for every point
+    # adjoint of the forward chain, top down
+    w_out = layers[-1][0]
+    w_bar[-1] = (_dot(hs[-1].T, out_bar) + top_bar)[:, None]
+    b_bar[-1] = jnp.sum(out_bar)[None]
+    h_bar = out_bar[:, None] * w_out[:, 0][None, :]
+    for i in range(n_sine - 1, -1, -1):
+        z_bar = OMEGA_0 * cs[i] * h_bar + z_bar_cos[i]
+        w_bar[i] = w_bar[i] + _dot(hs[i].T, z_bar)
+        b_bar[i] = jnp.sum(z_bar, axis=0)
+        h_bar = _dot(z_bar, layers[i][0].T)  # at i == 0: the cotangent of the inputs
+    grads = {"params": {f"dense_{i}": {"kernel": w_bar[i], "bias": b_bar[i]} for i in range(len(layers))}}
+    return grads, h_bar
+
+
+siren_and_input_grad.defvjp(_siren_fwd, _siren_bwd)
 
 
 def siren_shape(params) -> tuple[int, int, int]:

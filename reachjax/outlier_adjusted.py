@@ -13,19 +13,23 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from reachjax.io import atomic_save_npz, atomic_write_json
+from reachjax.checkpoints import run_config
+from reachjax.io import atomic_save_npz, atomic_write_json, read_jsonl
+from reachjax.modes import Mode
 from reachjax.rollout import RolloutSettings, rollout
+from reachjax.runner import LoopSettings, run_steps
+from reachjax.systems import system_to_dict
 from reachjax.value import ValueModel, batched_values
 
-
 #: Checkpoint-selection criteria of ``retrain`` (see ``RetrainSettings.selection``).
-SELECTIONS = ("max_unsafe_value", "recoverable_volume")
+CHECKPOINT_SELECTIONS = ("max_unsafe_value", "recoverable_volume")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,8 +63,8 @@ class RetrainSettings:
     selection: str = "max_unsafe_value"
 
     def __post_init__(self):
-        if self.selection not in SELECTIONS:
-            raise ValueError(f"selection must be one of {SELECTIONS}; got {self.selection!r}")
+        if self.selection not in CHECKPOINT_SELECTIONS:
+            raise ValueError(f"selection must be one of {CHECKPOINT_SELECTIONS}; got {self.selection!r}")
         if not (isinstance(self.num_labels, int) and self.num_labels >= 10):
             raise ValueError(f"num_labels must be an integer >= 10; got {self.num_labels!r}")
         if not 0 < self.validation_fraction < 1:
@@ -132,8 +136,7 @@ def _load_labels(path: Path, meta: dict) -> dict:
 
 def error_weights(values, costs, mode: str, conservative_weight: float):
     """``w_i``: ``conservative_weight`` where ``V`` errs on the safe side, else 1."""
-    conservative = values < costs if mode == "avoid" else values > costs
-    return jnp.where(conservative, conservative_weight, 1.0)
+    return jnp.where(Mode.parse(mode).conservative(values, costs), conservative_weight, 1.0)
 
 
 def weighted_mse(model: ValueModel, params, states, costs, conservative_weight: float):
@@ -149,12 +152,10 @@ def validation_score(values, costs, mode: str) -> float:
     It is the level beyond which no empirically unsafe validation state lies, a
     proxy for the recoverable volume. ``-inf`` when no validation state is unsafe.
     """
-    values, costs = np.asarray(values), np.asarray(costs)
-    if mode == "avoid":
-        unsafe = costs <= 0
-        return float(values[unsafe].max()) if unsafe.any() else -np.inf
-    unsafe = costs >= 0
-    return float(-values[unsafe].min()) if unsafe.any() else -np.inf
+    mode = Mode.parse(mode)
+    oriented = mode.sign * np.asarray(values)
+    unsafe = mode.violation(np.asarray(costs))
+    return float(oriented[unsafe].max()) if unsafe.any() else -np.inf
 
 
 def recoverable_fraction(values, costs, mode: str) -> float:
@@ -163,9 +164,8 @@ def recoverable_fraction(values, costs, mode: str) -> float:
     Avoid: ``mean[V > max {V : J <= 0}]``; reach: ``mean[V < min {V : J >= 0}]``: the
     empirical volume of the largest level set holding no empirically unsafe state.
     """
-    values = np.asarray(values)
-    level = validation_score(values, costs, mode)
-    return float(np.mean(values > level) if mode == "avoid" else np.mean(-values > level))
+    oriented = Mode.parse(mode).sign * np.asarray(values)
+    return float(np.mean(oriented > validation_score(values, costs, mode)))
 
 
 def selection_score(values, costs, mode: str, selection: str) -> float:
@@ -175,86 +175,85 @@ def selection_score(values, costs, mode: str, selection: str) -> float:
     return -recoverable_fraction(values, costs, mode)
 
 
-def make_retrain_step(model: ValueModel, optimizer, conservative_weight: float):
-    """Jitted ``(params, opt_state, states, costs) -> (params, opt_state, loss)``."""
+class RetrainState(NamedTuple):
+    """The refit's state: Adam over ``params``, and the best parameters by validation score."""
+
+    step: Any
+    params: Any
+    opt_state: Any
+    best_params: Any
+    best_score: Any
+    key: Any
+
+
+def make_retrain_step(model: ValueModel, optimizer, settings: RetrainSettings, train_states, train_costs):
+    """Jitted ``step(state) -> (state, metrics)``: a minibatch of ``batch_size`` labels drawn
+    without replacement from ``fold_in(key, step)``, one Adam step on ``weighted_mse``."""
+    train_states, train_costs = jnp.asarray(train_states), jnp.asarray(train_costs)
+    n_train = train_states.shape[0]
+    batch = min(settings.batch_size, n_train)
 
     @jax.jit
-    def step(params, opt_state, states, costs):
-        loss, grads = jax.value_and_grad(
-            lambda p: weighted_mse(model, p, states, costs, conservative_weight))(params)
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, loss
+    def step(state: RetrainState):
+        idx = jax.random.choice(jax.random.fold_in(state.key, state.step), n_train, (batch,), replace=False)
+        loss, grads = jax.value_and_grad(lambda p: weighted_mse(
+            model, p, train_states[idx], train_costs[idx], settings.conservative_weight))(state.params)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        state = state._replace(step=state.step + 1, params=optax.apply_updates(state.params, updates),
+                               opt_state=opt_state)
+        return state, {"step": state.step, "loss": loss}
 
     return step
+
+
+def _history(rows) -> list[dict]:
+    return [{k: r[k] for k in HISTORY_KEYS} for r in rows if "validation_score" in r]
+
+
+#: Fields of each ``retrain`` history row (one per evaluation).
+HISTORY_KEYS = ("step", "loss", "validation_score", "max_unsafe_value", "recoverable_fraction")
 
 
 def retrain(model: ValueModel, params, labels: dict, settings: RetrainSettings, out_dir,
             *, progress=False):
     """Refit ``V(., T)`` from ``params``; returns ``(best_params, history)``.
 
-    Resumable: orbax checkpoints of the optimiser state and of the best parameters
-    so far are written every ``eval_every`` steps under ``out_dir``; rerunning the
-    same call continues from the last one and ends with the same parameters.
+    Resumable (``reachjax.runner``): orbax checkpoints of the optimiser state and of the
+    best parameters so far are written every ``eval_every`` steps under ``out_dir``;
+    rerunning the same call continues from the last one and ends with the same parameters.
+    ``history`` holds one row per evaluation (``HISTORY_KEYS``), also in ``history.json``.
     """
-    from reachjax.checkpoints import CheckpointStore
-
+    out = Path(out_dir)
     optimizer = optax.adam(settings.lr)
-    step_fn = make_retrain_step(model, optimizer, settings.conservative_weight)
-    t_max = model.system.t_max
+    mode, t_max = model.system.mode, model.system.t_max
     val_x, val_j = jnp.asarray(labels["val_states"]), np.asarray(labels["val_costs"])
-    train_x, train_j = jnp.asarray(labels["train_states"]), jnp.asarray(labels["train_costs"])
     values_fn = jax.jit(lambda p, x: batched_values(model, p, t_max, x))
-    n_train = train_x.shape[0]
-    batch = min(settings.batch_size, n_train)
 
-    def score(p):
-        return selection_score(values_fn(p, val_x), val_j, model.system.mode, settings.selection)
+    def evaluate(state, metrics):
+        v = np.asarray(values_fn(state.params, val_x))
+        s = selection_score(v, val_j, mode, settings.selection)
+        if np.float32(s) < np.float32(state.best_score):  # float32, as stored in checkpoints
+            state = state._replace(best_params=state.params, best_score=jnp.asarray(s, jnp.float32))
+        return state, {"validation_score": s, "max_unsafe_value": validation_score(v, val_j, mode),
+                       "recoverable_fraction": recoverable_fraction(v, val_j, mode)}
 
-    state = {"params": params, "opt_state": optimizer.init(params), "best_params": params,
-             "best_score": jnp.asarray(score(params), jnp.float32), "step": jnp.asarray(0)}
-    # num_steps may grow between a run and its continuation; everything else must match
-    config = {"settings": {k: v for k, v in dataclasses.asdict(settings).items() if k != "num_steps"},
-              "num_train": int(train_x.shape[0]), "num_val": int(val_x.shape[0])}
-    config_path = Path(out_dir) / "config.json"
-    if config_path.exists() and json.loads(config_path.read_text()) != json.loads(json.dumps(config)):
-        raise ValueError(f"{out_dir} holds a refit made with {config_path.read_text().strip()}, not {config}; "
-                         "remove it or use another directory")
-    atomic_write_json(config_path, config)
-    ckpt = CheckpointStore(Path(out_dir) / "checkpoints", max_to_keep=2)
-    if ckpt.latest_step() is not None:
-        state = ckpt.restore(ckpt.latest_step(), state)
-    history = _read_history(Path(out_dir) / "history.json", int(state["step"]))
-    base_key = jax.random.PRNGKey(settings.seed + 1)
-    steps = range(int(state["step"]), settings.num_steps)
-    if progress:
-        from tqdm.auto import tqdm
-
-        steps = tqdm(steps, initial=int(state["step"]), total=settings.num_steps, desc="retrain")
-    p, opt_state = state["params"], state["opt_state"]
-    best_params, best = state["best_params"], float(state["best_score"])
-    for i in steps:
-        idx = jax.random.choice(jax.random.fold_in(base_key, i), n_train, (batch,), replace=False)
-        p, opt_state, loss = step_fn(p, opt_state, train_x[idx], train_j[idx])
-        if not np.isfinite(float(loss)):
-            raise FloatingPointError(f"retraining loss is {float(loss)} at step {i}; "
-                                     f"the last good checkpoint in {out_dir} is kept")
-        if (i + 1) % settings.eval_every == 0 or i + 1 == settings.num_steps:
-            v = np.asarray(values_fn(p, val_x))
-            s = selection_score(v, val_j, model.system.mode, settings.selection)
-            history.append({"step": i + 1, "loss": float(loss), "validation_score": s,
-                            "max_unsafe_value": validation_score(v, val_j, model.system.mode),
-                            "recoverable_fraction": recoverable_fraction(v, val_j, model.system.mode)})
-            if s < best:
-                best, best_params = s, p
-            ckpt.save(i + 1, {"params": p, "opt_state": opt_state, "best_params": best_params,
-                              "best_score": jnp.asarray(best, jnp.float32), "step": jnp.asarray(i + 1)})
-            ckpt.wait()  # the history below must never run ahead of the checkpoint
-            atomic_write_json(Path(out_dir) / "history.json", history)
-    ckpt.close()
-    return best_params, history
+    start = jnp.asarray(selection_score(values_fn(params, val_x), val_j, mode, settings.selection), jnp.float32)
+    state = RetrainState(jnp.asarray(0), params, optimizer.init(params), params, start,
+                         jax.random.PRNGKey(settings.seed + 1))
+    config = run_config(system_to_dict(model.system), {**dataclasses.asdict(settings),
+                        "num_train": int(len(labels["train_states"])), "num_val": int(val_x.shape[0])})
+    loop = LoopSettings(settings.num_steps, settings.eval_every, settings.eval_every, keep_checkpoints=2)
+    ran = _steps_to_run(out, settings)
+    state, _ = run_steps(make_retrain_step(model, optimizer, settings, labels["train_states"], labels["train_costs"]),
+                         state, out, config=config, loop=loop, resume=True, resumable=("num_steps",),
+                         kind="refit", evaluate=evaluate, progress=progress, desc="retrain")
+    history = _history(read_jsonl(out / "metrics.jsonl"))
+    if ran or not (out / "history.json").exists():
+        atomic_write_json(out / "history.json", history)
+    return state.best_params, history
 
 
-def _read_history(path: Path, step: int) -> list:
-    if not path.exists():
-        return []
-    return [row for row in json.loads(path.read_text()) if row["step"] <= step]
+def _steps_to_run(out: Path, settings: RetrainSettings) -> bool:
+    """Whether the refit in ``out`` has steps left (a finished refit is not rewritten)."""
+    done = [r.get("steps_done", 0) for r in read_jsonl(out / "metrics.jsonl")]
+    return max(done, default=0) < settings.num_steps

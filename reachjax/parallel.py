@@ -20,16 +20,18 @@ its own devices (its share of sample indices), counts are reduced with a
 from __future__ import annotations
 
 import functools
-import math
 import os
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
-from reachjax.early_exit import _advance_slots, early_exit_rollout
-from reachjax.rollout import RolloutSettings, rollout_one, time_to_go_schedule, validate_states, wrap_states
+from reachjax.chunking import chunked_map
+from reachjax.early_exit import advance_slots, early_exit_rollout
+from reachjax.io import validate_states
+from reachjax.rollout import RolloutSettings, rollout_one, time_to_go_schedule, wrap_states
 from reachjax.value import ValueModel
 
 __all__ = ["AXIS", "device_mesh", "distributed_count", "in_level_set", "initialize_distributed",
@@ -162,7 +164,7 @@ def _sharded_count(model, costs, valid, *, mesh):
 
 @functools.partial(jax.jit, static_argnames=("mesh", "block_steps"))
 def _sharded_advance(model, params, x, k, cost, worst, fresh, prune, times, dt, *, mesh, block_steps):
-    device = functools.partial(_advance_slots, model, block_steps=block_steps)
+    device = functools.partial(advance_slots, model, block_steps=block_steps)
     row = P(AXIS)
     return _shard(mesh, device, (P(), row, row, row, row, row, P(), P(), P()), (row,) * 5)(
         params, x, k, cost, worst, fresh, prune, times, dt)
@@ -172,13 +174,6 @@ def _sharded_advance(model, params, x, k, cost, worst, fresh, prune, times, dt, 
 
 def _blocks(n, size):
     return range(0, max(n, 0), size)
-
-
-def _pad_rows(block, size):
-    m = block.shape[0]
-    if m < size:  # pad with copies of the last row: every call has the same shape
-        block = np.concatenate([block, np.repeat(block[-1:], size - m, 0)])
-    return block
 
 
 def sharded_rollout(model: ValueModel, params, states, settings: RolloutSettings = RolloutSettings(),
@@ -208,19 +203,16 @@ def sharded_rollout(model: ValueModel, params, states, settings: RolloutSettings
     n = states.shape[0]
     states = np.asarray(wrap_states(system, states)) if n else states
     rep_params, rep_times = _replicate(params, mesh), _global(times, mesh, P())
-    values, costs = np.empty((n,), np.float32), np.empty((n,), np.float32)
-    starts = _blocks(n, size)
-    if progress:
-        from tqdm.auto import tqdm
-        starts = tqdm(starts, total=math.ceil(n / size), desc=f"sharded rollouts ({system.name})")
+
+    def block(x):
+        x = _global(x, mesh, P(AXIS))
+        v = _sharded_values(model, rep_params, x, horizon, mesh=mesh)
+        c = _sharded_costs(model, rep_params, x, rep_times, dt, mesh=mesh)
+        return _to_host(v), _to_host(c)
+
     with jax.default_matmul_precision("highest"):
-        for start in starts:
-            block = _global(_pad_rows(states[start:start + size], size), mesh, P(AXIS))
-            m = min(size, n - start)
-            v = _sharded_values(model, rep_params, block, horizon, mesh=mesh)
-            c = _sharded_costs(model, rep_params, block, rep_times, dt, mesh=mesh)
-            values[start:start + m] = _to_host(v)[:m]
-            costs[start:start + m] = _to_host(c)[:m]
+        values, costs = chunked_map(block, states, size, progress=progress,
+                                    desc=f"sharded rollouts ({system.name})")
     return {"values": values, "costs": costs, "unsafe": np.asarray(system.violation(costs))}
 
 
@@ -258,8 +250,7 @@ def sharded_early_exit_rollout(model: ValueModel, params, states,
 
 def in_level_set(system, values, delta):
     """Membership of ``S_delta``: avoid ``V >= delta``; reach and reach-avoid ``V <= delta``."""
-    values = np.asarray(values)
-    return values >= delta if system.mode == "avoid" else values <= delta
+    return system.mode.in_safe_set(np.asarray(values), delta)
 
 
 def sample_and_count(model: ValueModel, params, key, n: int,

@@ -1,24 +1,29 @@
 """Figures of the paper (SPEC 8) from computed data; matplotlib is imported only here.
 
 Each function takes plain arrays/dicts (what ``results.json`` holds), writes one PNG
-atomically and returns its path. Colours follow the paper: baseline grey,
-outlier-adjusted blue.
+atomically and returns its path; ``verification_figures`` draws Figs. 1-3 of a ``verify``
+result. Colours follow the paper: baseline grey, outlier-adjusted blue. Needs the
+``plots`` extra (``pip install 'reachjax[plots]'``).
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
+import io
 from pathlib import Path
 
 import numpy as np
+
+from reachjax.io import atomic_write_bytes
 
 BASELINE_COLOR = "0.45"
 ADJUSTED_COLOR = "tab:blue"
 
 
 def _pyplot():
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError as err:
+        raise ImportError("figures need matplotlib: pip install 'reachjax[plots]'") from err
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
@@ -27,19 +32,32 @@ def _pyplot():
 
 
 def _save(fig, path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    os.close(fd)
+    buffer = io.BytesIO()
     try:
-        fig.savefig(tmp, dpi=110, bbox_inches="tight")
-        os.replace(tmp, path)
+        fig.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
         fig.get_figure().clf()
         _pyplot().close(fig)
-    return path
+    return atomic_write_bytes(path, buffer.getvalue())
+
+
+def verification_figures(results: dict, out_dir, *, prefix: str = "") -> dict[str, Path]:
+    """Figs. 1-3 (SPEC 8) of a ``verify`` result into ``out_dir``; returns their paths."""
+    out = Path(out_dir)
+    eps = results["settings"]["epsilon"]
+    sweep = {key: [row[key] for row in results["sweep"]] for key in ("volume", "k", "epsilon")}
+    curves = results["sample_size_curves"]
+    return {
+        "figure_1": plot_sweep(
+            sweep, out / f"{prefix}fig1_sweep.png", epsilon_target=eps, baseline=results.get("iterative_baseline"),
+            title=f"{results['system']} ({results['mode']}): N = {results['learned_set']['n']:,}"),
+        "figure_2": plot_sample_sizes(
+            curves, {"n": [int(n) for n in curves], "volume": [c["best_volume"] or 0.0 for c in curves.values()]},
+            out / f"{prefix}fig2_sample_sizes.png", epsilon_target=eps),
+        "figure_3": plot_beta_density(
+            results["learned_set"]["n"], results["learned_set"]["k"], results["settings"]["beta"],
+            out / f"{prefix}fig3_beta_density.png"),
+    }
 
 
 def plot_sweep(sweep, path, *, epsilon_target=None, baseline=None, title=""):

@@ -2,11 +2,12 @@
 valid certificates after the sweep, and the ICRA 2023 iterative baseline. numpy only;
 the rollout side is passed in as callables.
 
-Orientation. Everything works on oriented scores ``s = orient(V, mode)``: ``s = V`` for
-``"avoid"``, ``s = -V`` for ``"reach"`` / ``"reach-avoid"``. A level ``delta`` (units of V)
-has oriented level ``t = orient(delta, mode)`` and "x in S_delta" is always ``s(x) >= t``
-(avoid ``S_delta = {V >= delta}``, reach ``S_delta = {V <= delta}``). Violations are
-booleans (avoid ``cost <= 0``, reach ``cost >= 0``; see ``violations_from_cost``).
+Orientation (``reachjax.modes.Mode``). Everything works on oriented scores
+``s = orient(V, mode)``: ``s = V`` for ``"avoid"``, ``s = -V`` for ``"reach"`` /
+``"reach_avoid"``. A level ``delta`` (units of V) has oriented level ``t = orient(delta, mode)``
+and "x in S_delta" is always ``s(x) >= t`` (avoid ``S_delta = {V >= delta}``, reach
+``S_delta = {V <= delta}``). Violations are booleans (avoid ``cost <= 0``, reach
+``cost >= 0``; see ``violations_from_cost``).
 """
 
 from __future__ import annotations
@@ -17,8 +18,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from reachjax.certificates import (clopper_pearson_interval, iterative_sample_size,
-                                   min_samples, scenario_epsilon)
+from reachjax.certificates import clopper_pearson_interval, iterative_sample_size, min_samples, scenario_epsilon
+from reachjax.modes import Mode
 
 __all__ = [
     "mode_sign", "orient", "inside", "violations_from_cost", "volume_fraction",
@@ -27,15 +28,9 @@ __all__ = [
     "certify_after_sweep", "iterative_baseline",
 ]
 
-_MODES = {"avoid": 1.0, "reach": -1.0, "reach-avoid": -1.0, "reach_avoid": -1.0}
-
-
 def mode_sign(mode: str) -> float:
-    """+1 for avoid, -1 for reach and reach-avoid."""
-    try:
-        return _MODES[mode]
-    except (KeyError, TypeError):
-        raise ValueError(f"mode must be one of {sorted(_MODES)}; got mode={mode!r}") from None
+    """+1 for avoid, -1 for reach and reach-avoid (``Mode.sign``)."""
+    return Mode.parse(mode).sign
 
 
 def orient(values, mode: str) -> np.ndarray:
@@ -52,9 +47,9 @@ def inside(values, delta, mode: str) -> np.ndarray:
 
 
 def violations_from_cost(cost, mode: str) -> np.ndarray:
-    """Empirical violation (SPEC 4): avoid cost <= 0, reach / reach-avoid cost >= 0."""
+    """Empirical violation (SPEC 4): avoid cost <= 0, reach / reach-avoid cost >= 0; NaN unsafe."""
     c = np.asarray(cost, dtype=np.float64)
-    return c <= 0 if mode_sign(mode) > 0 else c >= 0
+    return Mode.parse(mode).violation(c) | np.isnan(c)  # a NaN cost is never evidence of safety
 
 
 def _flags(name, x, n=None):

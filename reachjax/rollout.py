@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from reachjax.chunking import chunked_map
+from reachjax.io import validate_states
 from reachjax.systems.base import register_static_pytree
 from reachjax.value import ValueModel
 
@@ -135,21 +137,6 @@ def _rollout_chunk(model, params, states, times, dt, horizon):
     return values, costs
 
 
-def validate_states(states, state_dim: int, name: str = "states") -> np.ndarray:
-    """Return ``states`` as a float32 ``(n, state_dim)`` array or raise a clear ValueError."""
-    arr = np.asarray(states)
-    if arr.ndim != 2 or arr.shape[1] != state_dim:
-        raise ValueError(
-            f"{name} must have shape (n, {state_dim}) for this system; got shape {arr.shape}")
-    if not np.issubdtype(arr.dtype, np.number):
-        raise ValueError(f"{name} must be numeric; got dtype {arr.dtype}")
-    bad = ~np.isfinite(arr).all(axis=1)
-    if bad.any():
-        rows = np.flatnonzero(bad)[:5].tolist()
-        raise ValueError(f"{name} holds NaN or inf in {int(bad.sum())} rows (first: {rows})")
-    return arr.astype(np.float32, copy=False)
-
-
 def rollout(model: ValueModel, params, states, settings: RolloutSettings = RolloutSettings(),
             *, progress: bool = False):
     """Values at ``t = horizon`` and rollout costs of many states, in fixed-size chunks.
@@ -169,22 +156,12 @@ def rollout(model: ValueModel, params, states, settings: RolloutSettings = Rollo
     horizon = settings.resolve_horizon(system.t_max)
     num_steps = settings.num_steps(horizon)
     times = jnp.asarray(time_to_go_schedule(horizon, settings.dt, num_steps))
-    n, chunk = states.shape[0], settings.chunk_size
-    values = np.empty((n,), np.float32)
-    costs = np.empty((n,), np.float32)
-    starts = range(0, n, chunk)
-    if progress:
-        from tqdm.auto import tqdm
-        starts = tqdm(starts, total=math.ceil(n / chunk), desc=f"rollouts ({system.name})",
-                      unit="chunk")
+    dt, t_top = np.float32(settings.dt), np.float32(horizon)
+
+    def block(x):
+        return _rollout_chunk(model, params, wrap_states(system, jnp.asarray(x)), times, dt, t_top)
+
     with jax.default_matmul_precision("highest"):
-        for start in starts:
-            block = states[start:start + chunk]
-            m = block.shape[0]
-            if m < chunk:  # pad the last chunk so every call has the same shape
-                block = np.concatenate([block, np.repeat(block[-1:], chunk - m, 0)])
-            v, c = _rollout_chunk(model, params, wrap_states(system, jnp.asarray(block)), times,
-                                  np.float32(settings.dt), np.float32(horizon))
-            values[start:start + m] = np.asarray(v)[:m]
-            costs[start:start + m] = np.asarray(c)[:m]
+        values, costs = chunked_map(block, states, settings.chunk_size, progress=progress,
+                                    desc=f"rollouts ({system.name})")
     return {"values": values, "costs": costs, "unsafe": np.asarray(system.violation(costs))}

@@ -3,11 +3,11 @@
 SPEC section 3. Everything that decides the result is a pure function of the settings,
 a base key and the step counter: the batch of step ``k`` is drawn with
 ``fold_in(data_key, k)``, so a run restarted from a checkpoint continues exactly as an
-uninterrupted one. A run directory ``OUT`` holds ``config.json``, ``metrics.jsonl`` and
-orbax ``checkpoints/`` (see ``reachjax.checkpoints``).
+uninterrupted one. The host loop (resume, config check, divergence, ``metrics.jsonl``)
+is ``reachjax.runner.run_steps``, shared with the outlier-adjusted refit.
 
-Main entry points: ``train``, ``load_trained``, ``load_value_model``, ``preset_settings``;
-``make_train_step`` / ``init_train_state`` are the directory-free pieces.
+Main entry points: ``train``, ``load_trained``, ``preset_settings``; ``make_train_step`` /
+``init_train_state`` are the directory-free pieces.
 """
 
 from __future__ import annotations
@@ -16,8 +16,6 @@ import dataclasses
 import functools
 import json
 import math
-import sys
-import time
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -26,27 +24,21 @@ import jax.numpy as jnp
 import optax
 
 from reachjax import losses
-from reachjax.checkpoints import (CheckpointStore, RunDirectoryError, check_run_dir, read_jsonl, run_config,
-                                  write_json_atomic, write_text_atomic)
-from reachjax.systems import SYSTEMS, System, make_system, system_from_dict, system_to_dict
+from reachjax.checkpoints import CheckpointStore, RunDirectoryError, run_config
+from reachjax.modes import Mode
+from reachjax.runner import LoopSettings, TrainingDiverged, run_steps
+from reachjax.systems import SYSTEMS, System, system_from_dict, system_to_dict
 from reachjax.systems.base import register_static_pytree
 from reachjax.value import BOUNDARIES, ValueModel
 
-__all__ = ["PRESETS", "RunDirectoryError", "TrainResult", "TrainSettings", "TrainState", "TrainingDiverged",
-           "add_train_arguments", "curriculum_horizon", "init_train_state", "load_trained", "load_value_model",
-           "make_optimizer", "make_train_step", "preset_settings", "run_train_command", "sample_batch", "train"]
+__all__ = ["RunDirectoryError", "TRAIN_PRESETS", "TrainResult", "TrainSettings", "TrainState", "TrainingDiverged",
+           "curriculum_horizon", "init_train_state", "load_trained", "make_optimizer", "make_train_step",
+           "preset_settings", "sample_batch", "train"]
 
-PRESETS = ("quick", "paper")
+#: Named training settings of ``preset_settings``.
+TRAIN_PRESETS = ("quick", "paper")
 #: Settings that may change between a run and its resumption (they do not alter the result).
 RESUMABLE_FIELDS = ("num_steps", "checkpoint_every", "log_every", "keep_checkpoints")
-
-
-class TrainingDiverged(FloatingPointError):
-    """A step produced a non-finite loss or gradient; ``step`` is its index."""
-
-    def __init__(self, message: str, step: int):
-        super().__init__(message)
-        self.step = step
 
 
 @register_static_pytree
@@ -106,7 +98,7 @@ class TrainSettings:
 
 # Paper (SPEC 3): the shipped Dubins models' settings (settings.json) and the multivehicle
 # model's for every other system. Quick: sized for two CPU cores, with the exact boundary
-# (dubins3d avoid against the grid: IoU 0.93 exact vs 0.77 soft at these settings; README).
+# (its effect on dubins3d against the grid is measured by benchmarks/training_quality.py).
 _PAPER_DUBINS = dict(numpoints=65000, pretrain_iters=4000, counter_end=4000, num_steps=8000, num_src_samples=1000,
                      checkpoint_every=1000)
 _PAPER = dict(numpoints=65000, pretrain_iters=60000, counter_end=100000, num_steps=160000, num_src_samples=10000,
@@ -121,13 +113,12 @@ _QUICK = {
     "multivehicle": dict(numpoints=16000, pretrain_iters=1000, counter_end=5000, num_steps=6000,
                          num_src_samples=2000, lr=1e-4, hidden_features=128, num_hidden_layers=3,
                          checkpoint_every=500, log_every=20, boundary="exact"),
-    # sized so that a whole quick rocket study (train 805 s measured + verify + refit) fits 30 min
+    # sized so that a whole quick rocket study (train, verify, refit) fits 30 minutes on 2 cores
     "rocket_landing": dict(numpoints=10000, pretrain_iters=1000, counter_end=6000, num_steps=8000,
                            num_src_samples=1000, lr=1e-4, hidden_features=128, num_hidden_layers=3,
                            checkpoint_every=500, log_every=20, boundary="exact"),
 }
-# 6,000 steps for the reach-avoid study: 536-750 s measured (its steps ran 0.9-1.3x as long
-# as the reach ones, with the host's load)
+# the reach-avoid study trains fewer steps: its steps cost more than the reach ones
 _QUICK["rocket_landing_nogo"] = dict(_QUICK["rocket_landing"], pretrain_iters=750, counter_end=4500,
                                      num_steps=6000)
 
@@ -136,13 +127,14 @@ def preset_settings(system_name: str, mode: str | None = None, preset: str = "qu
     """Named settings for a system: ``"paper"`` (GPU scale, SPEC 3) or ``"quick"`` (two CPU cores)."""
     if system_name not in SYSTEMS:
         raise ValueError(f"unknown system {system_name!r}; expected one of {sorted(SYSTEMS)}")
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; expected one of {list(PRESETS)}")
-    if mode is not None and mode.replace("-", "_") not in SYSTEMS[system_name].modes:
+    if preset not in TRAIN_PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {list(TRAIN_PRESETS)}")
+    if mode is not None and Mode.parse(mode) not in SYSTEMS[system_name].modes:
         raise ValueError(f"{system_name} supports mode in {SYSTEMS[system_name].modes}; got {mode!r}")
     if preset == "paper":
         return TrainSettings(**(_PAPER_DUBINS if system_name == "dubins3d" else _PAPER))
-    return TrainSettings(**_QUICK[system_name])
+    # systems registered by users train at the multivehicle quick sizes
+    return TrainSettings(**_QUICK.get(system_name, _QUICK["multivehicle"]))
 
 
 # ---------------------------------------------------------------------------- sampler
@@ -267,11 +259,6 @@ class TrainResult(NamedTuple):
     last_metrics: dict | None = None
 
 
-def _host_metrics(metrics) -> dict:
-    m = jax.device_get(metrics)
-    return {k: (int(v) if k == "step" else float(v)) for k, v in m.items()}
-
-
 def train(system: System, settings: TrainSettings, out_dir, *, resume: bool = False, progress: bool = True,
           max_steps: int | None = None) -> TrainResult:
     """Train (or with ``resume`` continue) a DeepReach value network into ``out_dir``.
@@ -293,65 +280,15 @@ def train(system: System, settings: TrainSettings, out_dir, *, resume: bool = Fa
     """
     out = Path(out_dir)
     model = settings.value_model(system)
-    config = run_config(system_to_dict(system), dataclasses.asdict(settings))
-    store = CheckpointStore(out / "checkpoints", max_to_keep=settings.keep_checkpoints)
-    check_run_dir(out, config, store, resume, resumable=RESUMABLE_FIELDS)
-    state = init_train_state(model, settings)
-    latest = store.latest_step() if resume else None
-    if latest is not None:
-        state = TrainState(**store.restore(latest, state._asdict()))
-    start = int(state.step)
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "config.json", config)
-    metrics_path = out / "metrics.jsonl"
-    kept = [r for r in read_jsonl(metrics_path) if r.get("step", -1) < start]
-    write_text_atomic(metrics_path, "".join(json.dumps(r) + "\n" for r in kept))
-    end = settings.num_steps if max_steps is None else min(settings.num_steps, start + max_steps)
-    step_fn = make_train_step(model, settings)
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=settings.num_steps, initial=start, desc=f"train {system.name}", unit="step")
-    t0, last, pending = time.perf_counter(), None, None
-
-    def check(pending_metrics, log_file):
-        nonlocal last
-        m = _host_metrics(pending_metrics)
-        if not (math.isfinite(m["loss"]) and math.isfinite(m["grad_norm"])):
-            saved = store.latest_step()
-            raise TrainingDiverged(
-                f"non-finite loss or gradient at step {m['step']} (loss_pde={m['loss_pde']}, "
-                f"loss_bc={m['loss_bc']}, grad_norm={m['grad_norm']}); last good checkpoint: "
-                f"{'none' if saved is None else f'step {saved}'} in {store.directory}", m["step"])
-        last = m
-        if (m["step"] + 1) % settings.log_every == 0 or m["step"] + 1 == end:
-            m["pretrain"] = m["step"] < settings.pretrain_iters
-            m["elapsed_s"] = round(time.perf_counter() - t0, 3)
-            log_file.write(json.dumps(m) + "\n")
-            log_file.flush()
-            if bar is not None:
-                bar.set_postfix(loss=f"{m['loss']:.4g}", pde=f"{m['loss_pde']:.4g}", w_bc=f"{m['w_bc']:.3g}")
-
-    try:
-        with open(metrics_path, "a") as log_file:
-            for k in range(start, end):
-                state, metrics = step_fn(state)  # dispatched asynchronously
-                if pending is not None:
-                    check(pending, log_file)  # the previous step's metrics, while this one runs
-                pending = metrics
-                if (k + 1) % settings.checkpoint_every == 0 or k + 1 == settings.num_steps:
-                    check(pending, log_file)
-                    pending = None
-                    store.save(k + 1, state._asdict())
-                if bar is not None:
-                    bar.update(1)
-            if pending is not None:
-                check(pending, log_file)
-    finally:
-        store.close()
-        if bar is not None:
-            bar.close()
-    return TrainResult(state.params, model, int(state.step), metrics_path, last)
+    config = run_config(system_to_dict(system), dataclasses.asdict(settings),
+                        x64=bool(jax.config.jax_enable_x64))
+    loop = LoopSettings(settings.num_steps, settings.checkpoint_every, settings.log_every,
+                        settings.keep_checkpoints)
+    state, last = run_steps(make_train_step(model, settings), init_train_state(model, settings), out,
+                            config=config, loop=loop, resume=resume, resumable=RESUMABLE_FIELDS,
+                            progress=progress, desc=f"train {system.name}", max_steps=max_steps,
+                            annotate=lambda m: {"pretrain": m["step"] < settings.pretrain_iters})
+    return TrainResult(state.params, model, int(state.step), out / "metrics.jsonl", last)
 
 
 def _run_dir_and_step(path: Path) -> tuple[Path, int | None]:
@@ -380,58 +317,3 @@ def load_trained(out_dir_or_checkpoint) -> tuple[ValueModel, Any]:
     finally:
         store.close()
     return model, params
-
-
-def load_value_model(path, *, system: System | None = None) -> tuple[ValueModel, Any]:
-    """``(ValueModel, params)`` from a reachjax run directory or a DeepReach ``.pth`` file.
-
-    A ``.pth`` holds no system: pass ``system``; the SIREN size is read from the tensors.
-    For a run directory, ``system`` (if given) must equal the one it was trained for.
-    """
-    path = Path(path)
-    if path.is_file():
-        if system is None:
-            raise ValueError(f"{path}: a DeepReach checkpoint does not record its system; pass system=...")
-        from reachjax.deepreach_io import load_deepreach_model
-
-        return load_deepreach_model(path, system)
-    model, params = load_trained(path)
-    if system is not None and system != model.system:
-        raise ValueError(f"{path} was trained for {system_to_dict(model.system)}, not {system_to_dict(system)}")
-    return model, params
-
-
-# ---------------------------------------------------------------------------- command line
-
-
-def add_train_arguments(parser) -> None:
-    """Options of ``python -m reachjax train``."""
-    parser.add_argument("--system", required=True, choices=sorted(SYSTEMS), help="system to train")
-    parser.add_argument("--mode", default=None, help="avoid, reach or reach_avoid (default: the system's)")
-    parser.add_argument("--boundary", choices=BOUNDARIES, default=None,
-                        help="soft: DeepReach boundary loss (default); exact: V(0, x) = b(x) built in")
-    parser.add_argument("--preset", choices=PRESETS, default="quick", help="quick (2 CPU cores) or paper (GPU)")
-    parser.add_argument("--out", required=True, type=Path, help="run directory")
-    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    parser.add_argument("--steps", type=int, default=None, help="total steps (overrides the preset's num_steps)")
-    parser.add_argument("--seed", type=int, default=None, help="seed (default: the preset's)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def run_train_command(args) -> int:
-    """Run ``train`` from parsed ``add_train_arguments`` options; returns the exit status."""
-    try:
-        system = make_system(args.system, args.mode)
-        settings = preset_settings(args.system, system.mode, args.preset)
-        overrides = {k: v for k, v in (("boundary", args.boundary), ("num_steps", args.steps), ("seed", args.seed))
-                     if v is not None}
-        settings = dataclasses.replace(settings, **overrides)
-        result = train(system, settings, args.out, resume=args.resume, progress=not args.no_progress)
-    except (RunDirectoryError, TrainingDiverged, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1 if isinstance(e, TrainingDiverged) else 2
-    m = result.last_metrics or {}
-    print(f"trained {system.name} ({system.mode}) to step {result.step} in {args.out}"
-          + (f": loss {m['loss']:.6g} (pde {m['loss_pde']:.6g}, bc {m['loss_bc']:.6g}, w_bc {m['w_bc']:.4g})"
-             if m else ""))
-    return 0

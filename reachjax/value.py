@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from reachjax.chunking import chunked_map
 from reachjax.networks import Siren, siren_value_and_input_grad
 from reachjax.systems.base import System, register_static_pytree
 
@@ -123,14 +124,6 @@ def chunked_values(model: ValueModel, params, t, states, chunk: int = 8192):
     The last chunk is padded, so one compilation serves any ``n``; memory stays bounded.
     """
     states = np.asarray(states, np.float32)
-    n = states.shape[0]
-    out = np.empty((n,), np.float32)
     t = np.float32(t)
     with jax.default_matmul_precision("highest"):
-        for start in range(0, n, chunk):
-            block = states[start:start + chunk]
-            m = block.shape[0]
-            if m < chunk:
-                block = np.concatenate([block, np.repeat(block[-1:], chunk - m, 0)])
-            out[start:start + m] = np.asarray(_jitted_batched_values(model, params, t, block))[:m]
-    return out
+        return chunked_map(lambda block: _jitted_batched_values(model, params, t, block), states, chunk)

@@ -16,18 +16,21 @@ import dataclasses
 import functools
 import math
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
 
 from reachjax import certificates, recovery
-from reachjax.early_exit import early_exit_rollout, has_target_bound
-from reachjax.rollout import RolloutSettings, rollout, validate_states
+from reachjax.early_exit import early_exit_rollout
+from reachjax.io import atomic_write_json, package_versions, validate_states
+from reachjax.rollout import RolloutSettings, rollout
 from reachjax.value import ValueModel, chunked_values
 
 #: Independent random streams of one verification run.
 STREAM_VOLUME, STREAM_SAMPLES, STREAM_RECERTIFY, STREAM_ITERATIVE = 1, 2, 3, 100
-SELECTIONS = ("fixed_sequence", "bonferroni", "recertify")
+#: Valid final-certificate procedures after the level sweep (``VerifySettings.selection``).
+FINAL_CERTIFICATES = ("fixed_sequence", "bonferroni", "recertify")
 
 
 class EmptySetError(ValueError):
@@ -74,8 +77,8 @@ class VerifySettings:
             value = getattr(self, name)
             if not (isinstance(value, (int, np.integer)) and value >= 1):
                 raise ValueError(f"{name} must be a positive integer; got {value!r}")
-        if self.selection not in SELECTIONS:
-            raise ValueError(f"selection must be one of {SELECTIONS}; got {self.selection!r}")
+        if self.selection not in FINAL_CERTIFICATES:
+            raise ValueError(f"selection must be one of {FINAL_CERTIFICATES}; got {self.selection!r}")
 
 
 @functools.partial(jax.jit, static_argnums=(0, 4))
@@ -136,7 +139,7 @@ def _rollout_violations(policy, states, rollout_settings, progress, early_exit=F
     model, params = policy
     if early_exit:
         return early_exit_rollout(model, params, states, rollout_settings,
-                                  prune_unreachable=has_target_bound(model.system), values=False,
+                                  prune_unreachable=model.system.has_target_bound, values=False,
                                   progress=progress)["unsafe"]
     return rollout(model, params, states, rollout_settings, progress=progress)["unsafe"]
 
@@ -202,7 +205,7 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
     learned = recovery.volume_fraction(uniform_values, 0.0, mode)
     if learned["count"] == 0:
         raise EmptySetError(
-            f"the learned set ({'V >= 0' if mode == 'avoid' else 'V <= 0'}) holds none of "
+            f"the learned set ({mode.set_name()}) holds none of "
             f"{learned['total']:,} uniform test-box samples: estimated volume 0 "
             f"({learned['confidence']:.0%} upper bound {learned['high']:.3g}); "
             "nothing can be sampled from it or certified")
@@ -265,99 +268,13 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
         "iterative_baseline": baseline,
         "sample_size_curves": curves,
         "settings": {**dataclasses.asdict(settings), "dt": rollout_settings.dt,
-                     "horizon": horizon, "chunk_size": rollout_settings.chunk_size},
+                     "horizon": horizon, "chunk_size": rollout_settings.chunk_size,
+                     "versions": package_versions()},
         "wall_time_s": time.time() - started,
     }
 
 
-def write_outputs(results: dict, out_dir, *, prefix: str = "") -> dict:
-    """Write ``results.json`` and Figs. 1-3 (SPEC 8) into ``out_dir``; returns the paths."""
-    from pathlib import Path
-
-    from reachjax import plotting
-    from reachjax.io import atomic_write_json
-
-    out = Path(out_dir)
-    eps = results["settings"]["epsilon"]
-    sweep = {key: [row[key] for row in results["sweep"]] for key in ("volume", "k", "epsilon")}
-    base = results.get("iterative_baseline")
-    files = {
-        "figure_1": plotting.plot_sweep(
-            sweep, out / f"{prefix}fig1_sweep.png", epsilon_target=eps, baseline=base,
-            title=f"{results['system']} ({results['mode']}): N = {results['learned_set']['n']:,}"),
-        "figure_2": plotting.plot_sample_sizes(
-            results["sample_size_curves"],
-            {"n": [int(n) for n in results["sample_size_curves"]],
-             "volume": [c["best_volume"] or 0.0 for c in results["sample_size_curves"].values()]},
-            out / f"{prefix}fig2_sample_sizes.png", epsilon_target=eps),
-        "figure_3": plotting.plot_beta_density(
-            results["learned_set"]["n"], results["learned_set"]["k"], results["settings"]["beta"],
-            out / f"{prefix}fig3_beta_density.png"),
-    }
-    results = {**results, "figures": {k: str(v.name) for k, v in files.items()}}
-    files["results"] = atomic_write_json(out / f"{prefix}results.json", results)
-    return files
-
-
-def _versions() -> dict:
-    from importlib import metadata
-
-    names = ("jax", "jaxlib", "flax", "optax", "diffrax", "numpy", "scipy", "orbax-checkpoint")
-    out = {}
-    for name in names:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
-def add_verify_parser(sub) -> None:
-    """``python -m reachjax verify ...`` (wired by ``reachjax.cli``)."""
-    from reachjax.cli import add_system_arguments
-
-    p = sub.add_parser("verify", help="certify a learned tube and recover the safe set",
-                       description="Sample N states from the learned safe set, roll them out, "
-                                   "and certify (robust scenario / conformal, SPEC 5-6); writes "
-                                   "DIR/results.json and Figs. 1-3.")
-    add_system_arguments(p)
-    p.add_argument("--n", type=int, required=True, help="rollouts from the learned set")
-    p.add_argument("--epsilon", type=float, required=True, help="target epsilon in (0, 1)")
-    p.add_argument("--beta", type=float, required=True, help="confidence parameter in (0, 1)")
-    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--volume-samples", type=int, default=200_000,
-                   help="uniform test-box samples for volumes (default 200000; paper 1e6)")
-    p.add_argument("--selection", choices=SELECTIONS, default="fixed_sequence",
-                   help="valid final certificate after the sweep (default fixed_sequence)")
-    p.add_argument("--iterative-rounds", type=int, default=5,
-                   help="rounds of the ICRA 2023 baseline; 0 skips it (default 5)")
-    p.add_argument("--dt", type=float, default=0.0025, help="Euler step (default 0.0025)")
-    p.add_argument("--chunk-size", type=int, default=1024, help="trajectories per batch")
-    p.add_argument("--no-early-exit", action="store_true",
-                   help="integrate every rollout to the horizon (default: retire decided ones; same flags)")
-    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
-    p.set_defaults(run=run_verify_command)
-
-
-def run_verify_command(args) -> None:
-    import json
-
-    from reachjax.cli import load_model_from_args
-    from reachjax.io import to_json
-
-    settings = VerifySettings(n=args.n, epsilon=args.epsilon, beta=args.beta, seed=args.seed,
-                              volume_samples=args.volume_samples, selection=args.selection,
-                              iterative_rounds=args.iterative_rounds, early_exit=not args.no_early_exit)
-    rollout_settings = RolloutSettings(dt=args.dt, chunk_size=args.chunk_size)
-    policy = load_model_from_args(args)
-    results = verify(policy, settings, rollout_settings=rollout_settings,
-                     progress=not args.no_progress)
-    results["settings"].update({"system": args.system, "mode": policy[0].system.mode,
-                                "checkpoint": str(args.checkpoint),
-                                "angle_alpha_factor": policy[0].system.angle_alpha_factor,
-                                "versions": _versions()})
-    files = write_outputs(results, args.out)
-    summary = {key: results[key] for key in ("learned_volume", "certified", "iterative_baseline")}
-    summary["results"] = str(files["results"])
-    print(json.dumps(to_json(summary), indent=2))
+def save_results(results: dict, out_dir, *, prefix: str = "") -> Path:
+    """Write ``results`` (a ``verify`` dict) as strict JSON to ``out_dir/<prefix>results.json``,
+    atomically; returns the path. Figures are separate (``plotting.verification_figures``)."""
+    return atomic_write_json(Path(out_dir) / f"{prefix}results.json", results)

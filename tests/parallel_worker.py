@@ -12,7 +12,6 @@ import argparse
 import os
 import sys
 
-
 PROBLEMS = [("air3d", "avoid", 0.0), ("rocket_landing_nogo", "reach_avoid", None)]
 
 

@@ -11,7 +11,7 @@ from reachjax import early_exit as ee
 from reachjax.deepreach_io import load_deepreach_model
 from reachjax.early_exit import early_exit_rollout, outcome_decided, target_lower_bound
 from reachjax.rollout import RolloutSettings, rollout
-from reachjax.systems import SYSTEMS, make_system
+from reachjax.systems import SYSTEMS, System, make_system
 from reachjax.systems.base import register_static_pytree
 from reachjax.systems.dubins3d import Dubins3D
 from reachjax.value import ValueModel
@@ -167,6 +167,7 @@ def test_early_exit_rejects_bad_arguments():
     @dataclasses.dataclass(frozen=True)
     class Unbounded(Dubins3D):
         name = "unbounded"
+        target_lower_bound = System.target_lower_bound  # a system that knows no speed bound
 
     model2 = ValueModel(Unbounded(mode="reach", t_max=0.05), hidden_features=8, num_hidden_layers=1)
     with pytest.raises(ValueError, match="no speed bound"):

@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from reachjax import ground_truth as G
+from reachjax.loading import load_value_model
 from reachjax.systems import make_system, system_to_dict
 
 #: dubins3d avoid BRT volume fraction (v 0.6, w 1.1, R 0.25, T 1, test box) on a 101^3
@@ -222,7 +224,7 @@ def test_cell_weights_trapezoid_in_space_uniform_in_angle():
 
 def test_expert_avoid_checkpoint_matches_grid(avoid_gt31, shared):
     path = shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth")
-    model, params = G.load_model_for(path, avoid_gt31.system)
+    model, params = load_value_model(path, avoid_gt31.system)
     m = G.compare(model, params, avoid_gt31, chunk_size=8192)
     # Measured: IoU 0.936 (41^3), 0.948 (51^3), 0.955 (101^3); false-safe <= 0.06% of the grid BRT.
     # The grid of the opposite game (reach: control minimising) has IoU 0.37 with this one.

@@ -17,8 +17,7 @@ import numpy as np
 import pytest
 
 from reachjax.early_exit import early_exit_rollout
-from reachjax.parallel import (device_mesh, in_level_set, sample_and_count, sharded_early_exit_rollout,
-                               sharded_rollout)
+from reachjax.parallel import device_mesh, in_level_set, sample_and_count, sharded_early_exit_rollout, sharded_rollout
 from reachjax.rollout import RolloutSettings, rollout
 from reachjax.systems import make_system
 from reachjax.value import ValueModel

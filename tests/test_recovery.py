@@ -25,7 +25,7 @@ def test_orientation_and_violations():
     v = np.array([-1.0, 0.0, 2.0])
     assert list(R.inside(v, 0.0, "avoid")) == [False, True, True]        # V >= delta
     assert list(R.inside(v, 0.0, "reach")) == [True, True, False]        # V <= delta
-    assert list(R.inside(v, 0.0, "reach-avoid")) == [True, True, False]
+    assert list(R.inside(v, 0.0, "reach_avoid")) == [True, True, False]
     assert np.array_equal(R.orient(v, "reach"), -v)
     assert list(R.violations_from_cost(v, "avoid")) == [True, True, False]   # J <= 0
     assert list(R.violations_from_cost(v, "reach")) == [False, True, True]   # J >= 0

@@ -1,6 +1,5 @@
 """Systems: dynamics and targets at hand-computed points, Hamiltonians against sampled controls."""
 
-import itertools
 
 import jax
 import jax.numpy as jnp

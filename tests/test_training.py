@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import shutil
@@ -14,11 +13,21 @@ import numpy as np
 import pytest
 
 from reachjax import training
-from reachjax.checkpoints import read_jsonl
+from reachjax.cli import main as cli_main
+from reachjax.io import read_jsonl
+from reachjax.loading import load_value_model
 from reachjax.systems import Dubins3D, make_system
 from reachjax.systems.base import register_static_pytree
-from reachjax.training import (RunDirectoryError, TrainSettings, TrainingDiverged, curriculum_horizon,
-                               load_trained, load_value_model, preset_settings, sample_batch, train)
+from reachjax.training import (
+    RunDirectoryError,
+    TrainingDiverged,
+    TrainSettings,
+    curriculum_horizon,
+    load_trained,
+    preset_settings,
+    sample_batch,
+    train,
+)
 from reachjax.value import batched_values
 
 TINY = TrainSettings(numpoints=64, pretrain_iters=3, counter_end=4, num_steps=8, num_src_samples=8, lr=1e-3,
@@ -146,10 +155,7 @@ def test_run_directory_rules(runs, capsys):
     result = train(SYSTEM, dataclasses.replace(TINY, num_steps=10), longer, progress=False, resume=True)
     assert result.step == 10 and (longer / "checkpoints" / "10").is_dir()
     # command line: same refusal, as an exit status and a message
-    parser = argparse.ArgumentParser()
-    training.add_train_arguments(parser)
-    args = parser.parse_args(["--system", "dubins3d", "--preset", "quick", "--out", str(out), "--no-progress"])
-    assert training.run_train_command(args) == 2
+    assert cli_main(["train", "--system", "dubins3d", "--preset", "quick", "--out", str(out), "--no-progress"]) == 2
     assert "different run" in capsys.readouterr().err
 
 

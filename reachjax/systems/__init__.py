@@ -1,5 +1,6 @@
 """Reachability systems, one per module, and a by-name registry."""
 
+from reachjax.modes import Mode
 from reachjax.systems.air3d import Air3D
 from reachjax.systems.base import System, smooth_norm, wrap_angle
 from reachjax.systems.dubins3d import Dubins3D
@@ -12,14 +13,28 @@ SYSTEMS: dict[str, type[System]] = {
 }
 
 
+def register_system(cls: type[System], *, replace: bool = False) -> type[System]:
+    """Make a ``System`` subclass available by its ``name`` to ``make_system``, training,
+    the studies and the command line; returns ``cls`` (usable as a decorator)."""
+    if not (isinstance(cls, type) and issubclass(cls, System)):
+        raise TypeError(f"register_system needs a System subclass; got {cls!r}")
+    name = getattr(cls, "name", None)
+    if not isinstance(name, str) or not name or name == System.name:
+        raise ValueError(f"{cls.__name__} needs a class attribute name (a non-empty registry name)")
+    if name in SYSTEMS and SYSTEMS[name] is not cls and not replace:
+        raise ValueError(f"a system named {name!r} is already registered ({SYSTEMS[name].__name__}); "
+                         "pass replace=True to replace it")
+    SYSTEMS[name] = cls
+    return cls
+
+
 def make_system(name: str, mode: str | None = None, **params) -> System:
     """Build a system by registry name with the paper's defaults, overridden by ``params``."""
     if name not in SYSTEMS:
         raise ValueError(f"unknown system {name!r}; expected one of {sorted(SYSTEMS)}")
     cls = SYSTEMS[name]
     if mode is not None:
-        mode = mode.replace("-", "_")
-        params["mode"] = mode
+        params["mode"] = Mode.parse(mode)
     return cls(**params)
 
 
@@ -28,7 +43,7 @@ def system_to_dict(system: System) -> dict:
     import dataclasses
 
     fields = {f.name: getattr(system, f.name) for f in dataclasses.fields(system)}
-    return {"name": system.name, **{k: list(v) if isinstance(v, tuple) else v
+    return {"name": system.name, **{k: list(v) if isinstance(v, tuple) else str(v) if isinstance(v, Mode) else v
                                     for k, v in fields.items()}}
 
 
@@ -41,5 +56,5 @@ def system_from_dict(data: dict) -> System:
     return make_system(name, **{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
-__all__ = ["SYSTEMS", "System", "make_system", "system_from_dict", "system_to_dict", "smooth_norm", "wrap_angle",
-           "Air3D", "Dubins3D", "MultiVehicle", "RocketLanding", "RocketLandingNoGo"]
+__all__ = ["SYSTEMS", "Mode", "System", "make_system", "register_system", "system_from_dict", "system_to_dict",
+           "smooth_norm", "wrap_angle", "Air3D", "Dubins3D", "MultiVehicle", "RocketLanding", "RocketLandingNoGo"]

@@ -8,7 +8,7 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.systems.base import System, angle_var, register_static_pytree, smooth_norm
+from reachjax.systems.base import System, angle_var, register_static_pytree, smooth_norm, speed_target_bound
 
 
 @register_static_pytree
@@ -58,6 +58,11 @@ class Air3D(System):
 
     def target(self, x):
         return smooth_norm(x[:2]) - self.radius
+
+    def target_lower_bound(self, x, steps_left, dt):
+        """The ``u``-rotation part of the Euler step never shrinks ``norm(x, y)``; the rest
+        has norm ``<= 2 v``."""
+        return speed_target_bound(self.target(x), x[:2], 2 * self.velocity, steps_left, dt)
 
     def _control_switch(self, x, p):
         return p[0] * x[1] - p[1] * x[0] - p[2]

@@ -14,6 +14,7 @@ scaling, angle coordinates) is data.
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import functools
 from typing import ClassVar
@@ -22,7 +23,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-MODES = ("avoid", "reach", "reach_avoid")
+from reachjax.modes import Mode
+
+MODES = tuple(m.value for m in Mode)
+#: Relative safety margin of ``target_lower_bound`` against float32 drift over a trajectory.
+TARGET_BOUND_MARGIN = 1e-3
 
 
 def wrap_angle(a):
@@ -33,10 +38,11 @@ def wrap_angle(a):
 def smooth_norm(v):
     """Euclidean norm over the last axis whose gradient is finite (zero) at the origin.
 
-    Double-``where`` trick: ``grad`` never sees ``0 / 0``; the value is exact.
+    Double-``where`` trick: ``grad`` never sees ``0 / 0``; the value is exact. NaN and
+    inf entries propagate (a non-finite state never looks like the origin).
     """
     sq = jnp.sum(jnp.square(v), axis=-1)
-    positive = sq > 0
+    positive = (sq > 0) | ~jnp.isfinite(sq)
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
 
@@ -47,12 +53,13 @@ def register_static_pytree(cls):
 
 
 @dataclasses.dataclass(frozen=True)
-class System:
+class System(abc.ABC):
     """Common data and derived quantities of a reachability problem.
 
     Attributes (set by subclasses as dataclass fields or class variables):
         name: registry name, e.g. ``"dubins3d"``.
-        mode: ``"avoid"``, ``"reach"`` or ``"reach_avoid"``.
+        mode: a ``Mode`` (``"avoid"``, ``"reach"`` or ``"reach_avoid"``; strings are
+            converted), which holds every sign convention.
         t_max: horizon ``T`` (time-to-go of the initial-time tube), seconds.
         angle_alpha_factor: angles are normalised by ``alpha * pi``.
     """
@@ -69,18 +76,21 @@ class System:
     state_names: ClassVar[tuple[str, ...]] = ()
     modes: ClassVar[tuple[str, ...]] = ("avoid",)
 
-    # ---- data every subclass overrides -------------------------------------
+    # ---- data every subclass defines ---------------------------------------
     @property
+    @abc.abstractmethod
     def state_test_range(self) -> tuple[tuple[float, float], ...]:
-        raise NotImplementedError
+        """``((lo, hi),) * state_dim``: the box states are tested (and sampled) in."""
 
     @property
+    @abc.abstractmethod
     def state_mean(self) -> tuple[float, ...]:
-        raise NotImplementedError
+        """Network input normalisation: centre of the training box."""
 
     @property
+    @abc.abstractmethod
     def state_var(self) -> tuple[float, ...]:
-        raise NotImplementedError
+        """Network input normalisation: half-width of the training box."""
 
     value_mean: ClassVar[float] = 0.25
     value_var: ClassVar[float] = 0.5
@@ -88,24 +98,25 @@ class System:
     diff_model: ClassVar[bool] = False
 
     # ---- dynamics interface (one unbatched state) --------------------------
+    @abc.abstractmethod
     def dynamics(self, x, u, d):
         """``dx/dt`` for state ``x`` (state_dim,), control ``u``, disturbance ``d``."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def target(self, x):
         """Target function ``l(x)`` (scalar); the target set is ``{l <= 0}``."""
-        raise NotImplementedError
 
     def avoid_set(self, x):
         """Avoid function ``g(x)`` (scalar) of reach-avoid problems; no-go set ``{g <= 0}``."""
         raise NotImplementedError(f"{self.name} has no avoid function g (mode {self.mode!r})")
 
+    @abc.abstractmethod
     def hamiltonian(self, x, p):
         """``H(x, p)`` with optimal control (and disturbance), ``p = grad_x V``."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def optimal_control(self, x, p):
-        raise NotImplementedError
+        """``u*(x, p)`` (control_dim,): maximises ``p . f`` for avoid, minimises for reach."""
 
     def optimal_disturbance(self, x, p):
         return jnp.zeros((self.disturbance_dim,), dtype=jnp.result_type(x))
@@ -117,12 +128,29 @@ class System:
     def disturbance_samples(self, num: int, seed: int = 0) -> np.ndarray:
         return np.zeros((num, self.disturbance_dim))
 
+    def target_lower_bound(self, x, steps_left, dt):
+        """Lower bound on ``l`` over the next ``steps_left`` Euler states from ``x``, for ANY
+        admissible control, or ``None`` when the system knows none (the default).
+
+        Used by early exit to retire trajectories that can no longer enter the target.
+        One state; ``vmap`` to batch.
+        """
+        del x, steps_left, dt
+        return None
+
+    @property
+    def has_target_bound(self) -> bool:
+        """Whether ``target_lower_bound`` is defined for this system."""
+        return type(self).target_lower_bound is not System.target_lower_bound
+
     # ---- derived -------------------------------------------------------------
     def __post_init__(self):
-        if self.mode not in self.modes:
+        mode = Mode.parse(self.mode)
+        if mode not in self.modes:
             raise ValueError(
-                f"{self.name} supports mode in {self.modes}; got mode={self.mode!r}"
+                f"{self.name} supports mode in {tuple(self.modes)}; got mode={str(mode)!r}"
             )
+        object.__setattr__(self, "mode", mode)
         if not (self.t_max > 0):
             raise ValueError(f"t_max must be a positive number of seconds; got {self.t_max!r}")
 
@@ -133,7 +161,7 @@ class System:
 
     def boundary_value(self, x):
         """``b(x)`` added to the scaled output by ``diff_model``: ``l`` or ``max(l, -g)``."""
-        if self.mode == "reach_avoid":
+        if self.mode.has_avoid_set:
             return jnp.maximum(self.target(x), -self.avoid_set(x))
         return self.target(x)
 
@@ -157,11 +185,11 @@ class System:
 
     @property
     def is_avoid(self) -> bool:
-        return self.mode == "avoid"
+        return self.mode is Mode.AVOID
 
     def violation(self, cost):
-        """Empirically unsafe: avoid ``J <= 0``; reach and reach-avoid ``J >= 0``."""
-        return cost <= 0 if self.mode == "avoid" else cost >= 0
+        """Empirically unsafe: avoid ``J <= 0``; reach and reach-avoid ``J >= 0``; NaN unsafe."""
+        return self.mode.violation(cost) | (cost != cost)
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
@@ -174,3 +202,12 @@ def _sample_box(system: System, key, num: int, dtype):
 
 def angle_var(alpha: float) -> float:
     return float(alpha * np.pi)
+
+
+def speed_target_bound(target_value, positions, rate, steps_left, dt):
+    """``l - rate dt s`` minus a float32 margin: a lower bound on ``l`` over the next ``s``
+    Euler states for any control, when ``l`` is 1-Lipschitz in distances that change at
+    most at ``rate`` (``positions`` only scale the margin)."""
+    s = steps_left.astype(positions.dtype)
+    travel = rate * dt * s * (1 + TARGET_BOUND_MARGIN)
+    return target_value - travel - TARGET_BOUND_MARGIN * (1.0 + jnp.max(jnp.abs(positions)))

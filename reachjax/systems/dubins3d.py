@@ -8,7 +8,7 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.systems.base import System, angle_var, register_static_pytree, smooth_norm
+from reachjax.systems.base import System, angle_var, register_static_pytree, smooth_norm, speed_target_bound
 
 
 @register_static_pytree
@@ -52,15 +52,16 @@ class Dubins3D(System):
     def target(self, x):
         return smooth_norm(x[:2]) - self.radius
 
-    def _sign(self):
-        return 1.0 if self.mode == "avoid" else -1.0
+    def target_lower_bound(self, x, steps_left, dt):
+        """The position moves ``v dt`` per step and ``l`` is 1-Lipschitz in it."""
+        return speed_target_bound(self.target(x), x[:2], self.velocity, steps_left, dt)
 
     def hamiltonian(self, x, p):
         drift = self.velocity * (jnp.cos(x[2]) * p[0] + jnp.sin(x[2]) * p[1])
-        return drift + self._sign() * self.omega_max * jnp.abs(p[2])
+        return drift + self.mode.sign * self.omega_max * jnp.abs(p[2])
 
     def optimal_control(self, x, p):
-        return (self._sign() * self.omega_max * jnp.sign(p[2]))[None]
+        return (self.mode.sign * self.omega_max * jnp.sign(p[2]))[None]
 
     def control_samples(self, num, seed=0):
         return np.linspace(-self.omega_max, self.omega_max, num)[:, None]

@@ -9,7 +9,7 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.systems.base import System, angle_var, register_static_pytree, smooth_norm
+from reachjax.systems.base import System, angle_var, register_static_pytree, smooth_norm, speed_target_bound
 
 _NUM_CARS = 3
 _PAIRS = tuple(itertools.combinations(range(_NUM_CARS), 2))
@@ -59,6 +59,10 @@ class MultiVehicle(System):
         pos = x[:6].reshape(_NUM_CARS, 2)
         dists = jnp.stack([smooth_norm(pos[i] - pos[j]) for i, j in _PAIRS])
         return jnp.min(dists) - self.radius
+
+    def target_lower_bound(self, x, steps_left, dt):
+        """Pairwise distances change by at most ``2 v dt`` per step."""
+        return speed_target_bound(self.target(x), x[:6], 2 * self.velocity, steps_left, dt)
 
     def hamiltonian(self, x, p):
         th = x[6:9]

@@ -8,7 +8,7 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.systems.base import System, angle_var, register_static_pytree, smooth_norm
+from reachjax.systems.base import TARGET_BOUND_MARGIN, System, angle_var, register_static_pytree, smooth_norm
 
 GRAVITY = 9.81
 
@@ -66,6 +66,20 @@ class RocketLanding(System):
 
     def target(self, x):
         lam = jnp.maximum(jnp.abs(x[0]) - self.pad_half_width, x[1] - self.pad_height)
+        return jnp.where(lam >= 0, lam / 150.0, lam / 10.0)
+
+    def target_lower_bound(self, x, steps_left, dt):
+        """``|a_x| <= u_max`` and ``|a_y| <= u_max + g``, so after ``s`` steps
+        ``|dp_x| <= dt (s |v_x| + u_max dt s (s - 1) / 2)`` (likewise ``y``); ``lam`` of the
+        shrunk distances, minus a float32 margin, mapped through ``l``'s scaling."""
+        s = steps_left.astype(x.dtype)
+        acc_x, acc_y = self.thrust_max, self.thrust_max + GRAVITY
+        drift = dt * s * (1 + TARGET_BOUND_MARGIN)
+        quad = dt * dt * s * jnp.maximum(s - 1, 0) / 2 * (1 + TARGET_BOUND_MARGIN)
+        dx = drift * jnp.abs(x[3]) + quad * acc_x
+        dy = drift * jnp.abs(x[4]) + quad * acc_y
+        margin = TARGET_BOUND_MARGIN * (1.0 + jnp.abs(x[0]) + jnp.abs(x[1]) + dx + dy)
+        lam = jnp.maximum(jnp.abs(x[0]) - dx - self.pad_half_width, x[1] - dy - self.pad_height) - margin
         return jnp.where(lam >= 0, lam / 150.0, lam / 10.0)
 
     def _thrust_direction(self, x, p):

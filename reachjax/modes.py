@@ -1,0 +1,90 @@
+"""The three kinds of reachability problem and their sign conventions, in one place.
+
+SPEC sections 3-6. With ``V`` the learned value at the horizon and ``J`` the rollout cost:
+
+=============  ======================  ======================  ==================
+mode           safe set ``S_delta``    empirical violation     conservative error
+=============  ======================  ======================  ==================
+avoid          ``V >= delta``          ``J <= 0``              ``V < J``
+reach          ``V <= delta``          ``J >= 0``              ``V > J``
+reach_avoid    ``V <= delta``          ``J >= 0``              ``V > J``
+=============  ======================  ======================  ==================
+
+Everything is also written on oriented scores ``s = sign * V`` (``sign`` +1 for avoid,
+-1 otherwise), for which the safe set is always ``s >= sign * delta``. The methods
+work on numpy and JAX arrays alike; this module imports neither.
+"""
+
+from __future__ import annotations
+
+import enum
+
+__all__ = ["Mode"]
+
+
+class Mode(enum.StrEnum):
+    """``"avoid"``, ``"reach"`` or ``"reach_avoid"``; compares equal to those strings."""
+
+    AVOID = "avoid"
+    REACH = "reach"
+    REACH_AVOID = "reach_avoid"
+
+    __hash__ = str.__hash__  # equal to its string, so it must hash like it
+
+    @classmethod
+    def parse(cls, mode, *, name: str = "mode") -> Mode:
+        """``mode`` as a ``Mode``; any other spelling is a ValueError naming the valid ones."""
+        if isinstance(mode, cls):
+            return mode
+        if isinstance(mode, str):
+            for member in cls:
+                if mode == member.value:
+                    return member
+        raise ValueError(f"{name} must be one of {[m.value for m in cls]}; got {name}={mode!r}")
+
+    @property
+    def sign(self) -> float:
+        """+1 for avoid, -1 for reach and reach-avoid: oriented score ``s = sign * V``."""
+        return 1.0 if self is Mode.AVOID else -1.0
+
+    @property
+    def has_avoid_set(self) -> bool:
+        """Whether the problem has an avoid function ``g`` (reach-avoid)."""
+        return self is Mode.REACH_AVOID
+
+    @property
+    def control_maximises(self) -> bool:
+        """Avoid: the control maximises ``V`` (and the disturbance minimises); else the reverse."""
+        return self is Mode.AVOID
+
+    def in_safe_set(self, values, delta=0.0):
+        """Membership of ``S_delta``: avoid ``V >= delta``; reach and reach-avoid ``V <= delta``."""
+        return values >= delta if self is Mode.AVOID else values <= delta
+
+    def violation(self, cost):
+        """Empirically unsafe rollout: avoid ``J <= 0``; reach and reach-avoid ``J >= 0``.
+
+        NaN costs compare false here; callers that can meet them mark them unsafe first.
+        """
+        return cost <= 0 if self is Mode.AVOID else cost >= 0
+
+    def decided(self, cost, worst):
+        """Whether a running cost already fixes the violation flag (early exit, SPEC 4).
+
+        avoid: ``cost <= 0`` (unsafe for good); reach: ``cost < 0`` (safe for good);
+        reach-avoid: ``cost < 0`` (safe) or ``worst >= 0`` (every later term is ``>= 0``).
+        ``worst`` is the running ``max_j -g(x_j)``, ignored but for reach-avoid.
+        """
+        if self is Mode.AVOID:
+            return cost <= 0
+        if self is Mode.REACH:
+            return cost < 0
+        return (cost < 0) | (worst >= 0)
+
+    def conservative(self, values, costs):
+        """Where ``V`` errs on the safe side of ``J``: avoid ``V < J``; reach ``V > J``."""
+        return values < costs if self is Mode.AVOID else values > costs
+
+    def set_name(self, delta: float = 0.0) -> str:
+        """``"V >= 0"`` or ``"V <= 0"``: the safe set in words."""
+        return f"V {'>=' if self is Mode.AVOID else '<='} {delta:g}"

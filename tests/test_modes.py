@@ -1,0 +1,59 @@
+"""The sign conventions of avoid, reach and reach-avoid problems, in one place."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from reachjax import recovery
+from reachjax.modes import Mode
+from reachjax.systems import make_system
+
+
+def test_parse_accepts_only_the_canonical_spellings():
+    assert Mode.parse("reach_avoid") is Mode.REACH_AVOID and Mode.parse(Mode.AVOID) is Mode.AVOID
+    for bad in ("reach-avoid", "Avoid", "", None, 1):
+        with pytest.raises(ValueError, match=r"mode must be one of \['avoid', 'reach', 'reach_avoid'\]"):
+            Mode.parse(bad)
+    with pytest.raises(ValueError, match="reach_avoid"):
+        make_system("rocket_landing_nogo", "reach-avoid")
+    with pytest.raises(ValueError, match="mode must be one of"):
+        recovery.inside(np.zeros(2), 0.0, "reach-avoid")
+
+
+def test_mode_equals_and_hashes_like_its_string():
+    assert Mode.AVOID == "avoid" and hash(Mode.AVOID) == hash("avoid")
+    assert {"avoid": 1}[Mode.AVOID] == 1
+    system = make_system("dubins3d", "reach")
+    assert system.mode is Mode.REACH and system == make_system("dubins3d", Mode.REACH)
+
+
+@pytest.mark.parametrize("mode,inside,violation,conservative", [
+    ("avoid", [False, True, True], [True, True, False], [True, False, False]),
+    ("reach", [True, True, False], [False, True, True], [False, False, True]),
+    ("reach_avoid", [True, True, False], [False, True, True], [False, False, True]),
+])
+def test_sign_conventions(mode, inside, violation, conservative):
+    m = Mode.parse(mode)
+    v = np.array([-1.0, 0.0, 1.0])
+    assert list(m.in_safe_set(v, 0.0)) == inside
+    assert list(m.violation(v)) == violation
+    assert list(m.conservative(v, np.zeros(3))) == conservative
+    assert m.sign == (1.0 if mode == "avoid" else -1.0)
+    # the oriented score puts the safe set on the same side in every mode
+    assert list(m.sign * v >= m.sign * 0.0) == inside
+    np.testing.assert_array_equal(np.asarray(m.in_safe_set(jnp.asarray(v), 0.0)), inside)
+
+
+def test_decided_rules():
+    cost = np.array([-0.1, 0.0, 0.1, 0.1])
+    worst = np.array([-1.0, -1.0, -1.0, 0.0])
+    assert list(Mode.AVOID.decided(cost, worst)) == [True, True, False, False]
+    assert list(Mode.REACH.decided(cost, worst)) == [True, False, False, False]
+    assert list(Mode.REACH_AVOID.decided(cost, worst)) == [True, False, False, True]
+
+
+def test_nan_costs_are_violations_in_every_mode():
+    for name, mode in (("dubins3d", "avoid"), ("dubins3d", "reach"), ("rocket_landing_nogo", "reach_avoid")):
+        system = make_system(name, mode)
+        assert bool(system.violation(np.float32(np.nan)))
+        assert bool(recovery.violations_from_cost(np.array([np.nan]), mode)[0])
