@@ -37,6 +37,7 @@ def _check_against_rollout(model, params, states, settings, full=None, **kwargs)
 
 @pytest.mark.parametrize("checkpoint,mode", [("dubins3d_expert_reach", "reach"),
                                              ("dubins3d_expert_avoid", "avoid")])
+@pytest.mark.slow
 def test_shipped_dubins_checkpoints_same_outcomes(checkpoint, mode, shared):
     system = make_system("dubins3d", mode, angle_alpha_factor=1.2)
     model, params = load_deepreach_model(shared("deepreach_checkpoints", f"{checkpoint}.pth"), system)
@@ -48,6 +49,7 @@ def test_shipped_dubins_checkpoints_same_outcomes(checkpoint, mode, shared):
     _check_against_rollout(model, params, states, settings, full)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name,mode", ALL)
 def test_random_networks_same_outcomes_every_system(name, mode):
     system = make_system(name, mode)
@@ -62,6 +64,7 @@ def test_random_networks_same_outcomes_every_system(name, mode):
         _check_against_rollout(model, params, states, settings, full, block_steps=3, min_slots=2)
 
 
+@pytest.mark.slow
 def test_reach_avoid_decides_on_no_go_and_on_target():
     """rocket_landing_nogo with a random net and a shortened horizon: both early decisions occur."""
     system = make_system("rocket_landing_nogo")
@@ -112,6 +115,7 @@ def test_decided_outcomes_never_change(name, mode):
     assert flips > 0  # the undecided prefixes do change outcome: the test can see a wrong rule
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name,mode", ALL)
 def test_target_lower_bound_holds_for_any_control(name, mode):
     system = make_system(name, mode)

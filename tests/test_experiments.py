@@ -14,6 +14,7 @@ STUDIES = {"multivehicle": multivehicle, "rocket_landing": rocket_landing,
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(STUDIES))
 def test_study_smoke_pipeline(name, tmp_path):
     study = STUDIES[name].build("smoke")
@@ -45,6 +46,7 @@ def test_study_smoke_pipeline(name, tmp_path):
     np.testing.assert_allclose(np.load(out / "figure_data.npz")["baseline_values"], values, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_study_rerun_resumes_without_recomputing(tmp_path):
     study = dubins3d.build("smoke")
     out = tmp_path / "d"

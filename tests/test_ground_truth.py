@@ -140,6 +140,7 @@ def test_tiny_horizon_brt_is_the_disc_and_tube_grows(avoid_tube):
         assert not np.any((earlier <= 0) & (later > 0))
 
 
+@pytest.mark.slow
 def test_brt_volume_stable_across_resolutions(avoid_gt31, avoid_gt41):
     f31, f41 = avoid_gt31.brt_fraction, avoid_gt41.brt_fraction
     # Measured (very_high): 21: 0.0760, 31: 0.0748, 41: 0.0741, 51: 0.0743, 61: 0.0745,
@@ -159,6 +160,7 @@ def test_reach_tube_contains_target_and_avoid_brt(avoid_gt31, reach_gt31):
     assert np.all(reach_gt31.values[avoid_gt31.values <= 0] <= 0)
 
 
+@pytest.mark.slow
 def test_air3d_solves():
     system = dataclasses.replace(make_system("air3d"), t_max=0.5)
     gt = G.solve_ground_truth(system, 21, accuracy="high")

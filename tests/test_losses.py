@@ -131,6 +131,7 @@ def test_pointwise_residual_formula():
     np.testing.assert_allclose(float(losses.pointwise_residual(avoid, v, t, x)), max(3.5, val + 0.05), rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_model_pair_and_callable_give_the_same_losses():
     system = Line1D(mode="reach_avoid")
     model = ValueModel(system, 32, 2)
@@ -164,6 +165,7 @@ def _batch_for(system, n=12, seed=0):
 
 @pytest.mark.parametrize("name,boundary", [(name, "soft") for name in sorted(SYSTEMS)]
                          + [("dubins3d", "exact"), ("rocket_landing_nogo", "exact")])
+@pytest.mark.slow
 def test_derivatives_match_jax_grad_of_model_value(name, boundary):
     """Fused, forward and reverse input derivatives equal ``jax.grad`` of ``model.value``."""
     system = make_system(name)
@@ -185,6 +187,7 @@ def test_derivatives_match_jax_grad_of_model_value(name, boundary):
             np.testing.assert_allclose(np.asarray(got) / scale, np.asarray(ref) / scale, atol=2e-6, err_msg=mode)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["dubins3d", "rocket_landing_nogo"])
 def test_parameter_gradients_match_autodiff(name):
     """The hand-written backward pass of the fused path equals autodiff through ``model.value``."""
@@ -206,6 +209,7 @@ def test_parameter_gradients_match_autodiff(name):
             np.testing.assert_allclose(np.asarray(g) / scale, np.asarray(r) / scale, atol=1e-5, err_msg=mode)
 
 
+@pytest.mark.slow
 def test_fused_gradient_wrt_inputs():
     """``siren_and_input_grad`` differentiates correctly with respect to its inputs too."""
     model = ValueModel(make_system("dubins3d"), 16, 1)
@@ -249,6 +253,7 @@ def test_boundary_weight_update_formula():
     assert losses.update_boundary_weight(jnp.float32(1.7), g_pde, zero, jnp.float32(5.0)) == np.float32(1.7)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(SYSTEMS))
 def test_exact_boundary_holds_by_construction(name):
     system = make_system(name)

@@ -49,6 +49,7 @@ def test_siren_matches_plain_numpy_forward():
     np.testing.assert_allclose(out, a, atol=2e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(SYSTEMS))
 @pytest.mark.parametrize("boundary", ["soft", "exact"])
 def test_shared_pass_gradient_equals_autodiff(name, boundary):

@@ -100,6 +100,7 @@ def test_interrupted_label_collection_resumes_where_it_stopped(tmp_path, monkeyp
     assert not (tmp_path / "b" / "labels.partial.npz").exists()
 
 
+@pytest.mark.slow
 def test_retrain_improves_score_and_resumes_identically(tmp_path):
     model, params, settings, labels = _setup(tmp_path)
     full, history = oa.retrain(model, params, labels, settings, tmp_path / "a")

@@ -22,6 +22,8 @@ from reachjax.rollout import RolloutSettings, rollout
 from reachjax.systems import make_system
 from reachjax.value import ValueModel
 
+pytestmark = pytest.mark.slow  # every test here runs the pipeline or several processes
+
 WORKER = Path(__file__).with_name("parallel_worker.py")
 TIMEOUT_S = 150
 

@@ -195,6 +195,7 @@ def test_single_level_certificate_is_valid():
     assert exact <= BETA and exact > 0.5 * BETA       # valid and not vacuous
 
 
+@pytest.mark.slow
 def test_naive_selection_fails_and_valid_procedures_hold_flat_risk():
     """(ii)+(iii) every level set has the same unsafe fraction 0.1: choosing the best-looking
     level is pure selection bias. The naive per-level epsilon undercovers far beyond beta;
@@ -207,6 +208,7 @@ def test_naive_selection_fails_and_valid_procedures_hold_flat_risk():
     assert miss["fs"] <= upper_limit(BETA) and miss["bonf"] <= upper_limit(BETA), miss
 
 
+@pytest.mark.slow
 def test_valid_procedures_hold_with_boundary_risk():
     """Unsafe states crowd the boundary: smaller sets really are safer, so certificates
     exist; fixed-sequence and Bonferroni keep P(p_true(certified) > epsilon) <= beta."""

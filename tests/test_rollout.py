@@ -23,6 +23,7 @@ REFERENCE = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("reference", sorted(REFERENCE))
 def test_fidelity_against_original_simulator(reference, shared):
     checkpoint, name, mode, alpha, n = REFERENCE[reference]
@@ -60,6 +61,7 @@ def _numpy_rollout(model, params, x0, dt, steps):
 @pytest.mark.parametrize("name,mode", [("air3d", "avoid"), ("rocket_landing", "reach"),
                                        ("rocket_landing_nogo", "reach_avoid"),
                                        ("dubins3d", "reach")])
+@pytest.mark.slow
 def test_cost_functional_matches_independent_loop(name, mode):
     system = make_system(name, mode, t_max=0.1)
     model = ValueModel(system, hidden_features=16, num_hidden_layers=1)

@@ -116,6 +116,7 @@ def runs(tmp_path_factory):
     return dict(root=root, full=full, part=part, resumed=resumed, ckpt_steps_after_kill=ckpt_steps)
 
 
+@pytest.mark.slow
 def test_resume_gives_the_same_parameters(runs):
     full, part, resumed = runs["full"], runs["part"], runs["resumed"]
     assert (full.step, part.step, resumed.step) == (8, 5, 8)
@@ -137,6 +138,7 @@ def test_resume_gives_the_same_parameters(runs):
     assert again.step == 8 and leaves_equal(again.params, full.params)
 
 
+@pytest.mark.slow
 def test_run_directory_rules(runs, capsys):
     out = runs["root"] / "full"
     with pytest.raises(RunDirectoryError, match=r"settings\.lr"):
@@ -159,6 +161,7 @@ def test_run_directory_rules(runs, capsys):
     assert "different run" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_load_trained_and_value_model(runs):
     out = runs["root"] / "full"
     model, params = load_trained(out)
@@ -203,6 +206,7 @@ class NaNHamiltonian(Dubins3D):
         return jnp.nan * p[0]
 
 
+@pytest.mark.slow
 def test_nan_stops_naming_the_step_and_keeps_the_last_good_checkpoint(tmp_path):
     out = tmp_path / "nan"
     with pytest.raises(TrainingDiverged, match="step 3") as info:
@@ -215,6 +219,7 @@ def test_nan_stops_naming_the_step_and_keeps_the_last_good_checkpoint(tmp_path):
     assert all(np.isfinite(r["loss"]) for r in read_jsonl(out / "metrics.jsonl"))
 
 
+@pytest.mark.slow
 def test_exact_boundary_training(tmp_path):
     st = dataclasses.replace(TINY, boundary="exact")
     out = tmp_path / "exact"

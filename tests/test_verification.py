@@ -14,6 +14,7 @@ from reachjax.value import chunked_values
 from reachjax.verification import VerifySettings, verify
 
 
+@pytest.mark.slow
 def test_verify_end_to_end_on_multivehicle(tmp_path, shared, capsys):
     ckpt = str(shared("deepreach_checkpoints", "multivehicle_avoid.pth"))
     args = ["verify", "--system", "multivehicle", "--checkpoint", ckpt, "--n", "64",
@@ -64,6 +65,7 @@ def _dubins_reach(shared):
     return load_deepreach_model(shared("deepreach_checkpoints", "dubins3d_expert_reach.pth"), system)
 
 
+@pytest.mark.slow
 def test_verify_early_exit_gives_identical_results(shared):
     policy = _dubins_reach(shared)
     settings = VerifySettings(n=96, epsilon=0.3, beta=0.05, volume_samples=4096, iterative_rounds=1,
