@@ -124,12 +124,14 @@ def _add_certify_parser(sub):
 
 
 def _parse_count(text, name):
-    """An integer count written as ``100``, ``1e7`` or ``3684118.0``."""
+    """An integer count written as ``100``, ``1e7`` or ``3684118.0``, parsed exactly (no float)."""
+    import decimal
+
     try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value) or value != int(value):
+        value = decimal.Decimal(text.strip())
+    except decimal.InvalidOperation:
+        value = decimal.Decimal("NaN")
+    if not value.is_finite() or value != value.to_integral_value():
         raise ValueError(f"{name} must be an integer count; got {text!r}")
     return int(value)
 

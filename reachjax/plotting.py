@@ -105,16 +105,21 @@ def plot_sample_sizes(curves, best, path, *, epsilon_target):
     ax1.set_ylabel("epsilon")
     ax1.legend(fontsize=8)
     ax2.semilogx(best["n"], best["volume"], "o-", color=ADJUSTED_COLOR,
-                 label=f"largest volume with epsilon <= {epsilon_target:g}")
+                 label=f"largest volume with per-level epsilon <= {epsilon_target:g}\n"
+                       "(per-level pick: not a valid certificate after selection)")
     ax2.set_xlabel("number of rollouts N")
     ax2.set_ylabel("safe volume")
     ax2.legend(fontsize=8)
-    fig.suptitle("Effect of the sample size")
+    fig.suptitle("Effect of the sample size (per-level epsilons, each valid for its level alone)")
     return _save(fig, path)
 
 
 def plot_beta_density(n, k, beta, path):
-    """Fig. 3: density of the safe fraction ``Beta(n - k, k + 1)`` with the beta-quantile shaded."""
+    """Fig. 3: the law ``Beta(n - k, k + 1)`` whose beta-quantile is ``1 - epsilon``, shaded below it.
+
+    For a fixed set the safe fraction is a number, not a random variable; the guarantee is the
+    quantile statement: with probability at least ``1 - beta`` over the samples, the safe
+    fraction is at least ``1 - epsilon``."""
     from scipy import stats
 
     from reachjax.certificates import scenario_epsilon
@@ -132,10 +137,12 @@ def plot_beta_density(n, k, beta, path):
     ax.fill_between(x[mask], dist.pdf(x[mask]), color=BASELINE_COLOR, alpha=0.5,
                     label=f"mass beta = {beta:g} below {quantile:.6f}")
     ax.axvline(quantile, color="k", ls=":")
-    ax.set_xlabel("safe fraction of the candidate set")
+    ax.set_xlabel("1 - epsilon")
     ax.set_ylabel("density")
     ax.legend(fontsize=8)
-    ax.set_title(f"Conformal distribution of the safe fraction (N = {n:,}, k = {k:,})")
+    ax.set_title(f"Beta(N - k, k + 1), N = {n:,}, k = {k:,}: its beta-quantile is 1 - epsilon\n"
+                 "(with probability >= 1 - beta the set's safe fraction is at least that quantile)",
+                 fontsize=9)
     return _save(fig, path)
 
 

@@ -240,8 +240,10 @@ def _grid_rows(sample_values, violations, uniform_values, beta, mode, levels, ba
 
 @functools.lru_cache(maxsize=256)
 def _start_size(epsilon: float, beta: float, rate: float) -> int:
-    """Smallest n (doubling, then bisection) with eps(floor(rate eps n), n, beta) <= eps:
-    a set of that many samples passes when its violation rate is rate * epsilon."""
+    """An n (doubling, then bisection) with eps(floor(rate eps n), n, beta) <= eps: a set of
+    that many samples passes when its violation rate is rate * epsilon. The test is not
+    monotone in n (the floor jumps), so this n is near the smallest, not always it; it only
+    places the first set of the fixed sequence (power), never validity."""
     def passes(n):
         return scenario_epsilon(math.floor(rate * epsilon * n), n, beta) <= epsilon
     lo, hi = 0, int(min_samples(epsilon, beta))
@@ -335,19 +337,23 @@ def _draw(draw_and_rollout_fn, level, n, r, mode):
     return values, viol
 
 
-def recertify(level, draw_and_rollout_fn, mode: str, n: int, beta, *, uniform_values=None,
+def recertify(level, draw_and_rollout_fn, mode: str, n: int, beta, *, epsilon=None, uniform_values=None,
               round_index: int = 0):
     """Certify ``level`` on n FRESH samples: ``draw_and_rollout_fn(level, n, round_index)
     -> (values (n,), violations (n,) bool)`` drawn uniformly from S_level. Valid for any
-    level chosen on other data, since the fresh batch is independent of that choice."""
+    level chosen on other data, since the fresh batch is independent of that choice.
+
+    ``certified`` is whether the fresh epsilon meets the target ``epsilon`` (``None``
+    without a target: the bound is reported, nothing is claimed at a target)."""
     n = int(n)
     _, viol = _draw(draw_and_rollout_fn, level, n, round_index, mode)
     k = int(viol.sum())
     vol = (float(np.mean(inside(np.asarray(uniform_values).reshape(-1), level, mode)))
            if uniform_values is not None else float("nan"))
-    return {"level": float(level), "k": k, "n": n, "epsilon": float(scenario_epsilon(k, n, beta)),
+    eps = float(scenario_epsilon(k, n, beta))
+    return {"level": float(level), "k": k, "n": n, "epsilon": eps,
             "beta": float(beta), "volume": vol, "method": "recertified on fresh samples",
-            "certified": True}
+            "certified": None if epsilon is None else bool(eps <= epsilon), "epsilon_target": epsilon}
 
 
 def certify_after_sweep(sample_values, violations, uniform_values, beta, mode: str,
@@ -372,7 +378,7 @@ def certify_after_sweep(sample_values, violations, uniform_values, beta, mode: s
         if pick is None:
             return _nothing("recertified on fresh samples", beta)
         n = int(n_fresh) if n_fresh is not None else int(np.asarray(sample_values).size)
-        return recertify(pick["level"], draw_and_rollout_fn, mode, n, beta,
+        return recertify(pick["level"], draw_and_rollout_fn, mode, n, beta, epsilon=epsilon,
                          uniform_values=uniform_values, round_index=1)
     raise ValueError(f"method must be 'fixed_sequence', 'bonferroni' or 'recertify'; got {method!r}")
 

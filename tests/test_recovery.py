@@ -278,6 +278,15 @@ def test_recertify():
     assert c2["n"] == 1000 and c2["epsilon"] == scenario_epsilon(c2["k"], 1000, 1e-3)
 
 
+def test_recertify_with_a_failing_fresh_epsilon_is_not_certified():
+    # a level whose fresh samples are 20% unsafe cannot meet a 2% target
+    c = R.recertify(0.0, _draw_fn(0.2), "avoid", 1000, 1e-3, epsilon=0.02, uniform_values=U_VALUES)
+    assert c["k"] > 100 and c["epsilon"] > 0.02 and c["certified"] is False
+    ok = R.recertify(0.3, _draw_fn(0.2), "avoid", 1000, 1e-3, epsilon=0.02, uniform_values=U_VALUES)
+    assert ok["certified"] is True and ok["epsilon"] <= 0.02
+    assert R.recertify(0.3, _draw_fn(0.2), "avoid", 1000, 1e-3)["certified"] is None  # no target, no claim
+
+
 # --------------------------------------------------------------------- iterative baseline
 def test_iterative_baseline_clean_and_excludes_violator():
     seen = []

@@ -153,3 +153,16 @@ def test_certify_command(capsys):
                 ["--n", "10", "--k", "1", "--beta", "1.5"], ["--n", "-3", "--k", "0", "--beta", "0.1"]):
         assert cli_main(["certify", *bad]) == 2
         assert "error:" in capsys.readouterr().err
+
+
+def test_certify_counts_parse_exactly_above_two_to_the_53(capsys):
+    n = 2 ** 53 + 1  # read through a float it became 2**53, which the certificates accept
+    assert cli_main(["certify", "--n", str(n), "--k", "1", "--beta", "1e-9"]) == 2
+    assert str(n) in capsys.readouterr().err  # parsed exactly, then refused by name
+    assert cli_main(["certify", "--n", str(2 ** 53 - 1), "--k", "1", "--beta", "1e-9"]) == 0
+    assert json.loads(capsys.readouterr().out)["n"] == 2 ** 53 - 1
+    assert cli_main(["certify", "--n", "1e7", "--k", "7.0", "--beta", "1e-9"]) == 0
+    assert json.loads(capsys.readouterr().out)["n"] == 10 ** 7
+    for bad in ("nan", "inf", "1e400.5", "9007199254740993.5"):
+        assert cli_main(["certify", "--n", bad, "--k", "0", "--beta", "0.1"]) == 2
+        assert "--n must be an integer count" in capsys.readouterr().err
