@@ -105,8 +105,10 @@ def _run_rollout(args):
     model, params = _load_model(args.checkpoint, system_from_args(args))
     states = load_states(args.states, model.system.state_dim)
     result = rollout(model, params, states, settings, progress=not args.no_progress)
-    atomic_save_npz(args.out, states=states, **result)
+    atomic_save_npz(args.out, states=states, values=result["values"], costs=result["costs"],
+                    unsafe=result["unsafe"])  # a NaN cost marks a non-finite trajectory
     print(json.dumps({"n": int(states.shape[0]), "unsafe": int(np.sum(result["unsafe"])),
+                      "nonfinite": int(np.sum(result["nonfinite"])),
                       "unsafe_fraction": float(np.mean(result["unsafe"])) if len(states) else 0.0,
                       "out": args.out}))
 

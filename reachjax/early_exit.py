@@ -46,6 +46,7 @@ from reachjax.rollout import (
     running_cost_init,
     running_cost_update,
     time_to_go_schedule,
+    warn_nonfinite,
     wrap_states,
 )
 from reachjax.value import ValueModel, chunked_values
@@ -62,7 +63,7 @@ def outcome_decided(system, cost, worst, target_bound=None):
     entered, which decides avoid problems (safe, if not already unsafe) and reach
     and reach-avoid problems (unsafe, if not already safe).
     """
-    decided = system.mode.decided(cost, worst)
+    decided = system.mode.decided(cost, worst) | jnp.isnan(cost)  # non-finite: unsafe for good
     if target_bound is not None:
         decided = decided | (target_bound > 0)
     return decided
@@ -221,10 +222,12 @@ def early_exit_rollout(model: ValueModel, params, states, settings: RolloutSetti
 
     Other arguments:
         prune_unreachable: also retire a trajectory once it provably cannot enter the
-            target in the time left, for any control (``System.target_lower_bound``, with a
-            float32 rounding margin): avoid trajectories are then safe, reach and
+            target in the time left, for any admissible control (``System.target_lower_bound``,
+            with a float32 rounding margin): avoid trajectories are then safe, reach and
             reach-avoid ones unsafe. Large savings on reach problems; a ValueError
-            for systems without a known bound.
+            for systems without a known bound. A policy that would turn the state
+            non-finite later (no admissible control does) is not seen on a pruned
+            trajectory; without pruning such trajectories are violations.
         block_steps: Euler steps between retire/refill rounds (one compiled scan).
             Small values waste less compute on decided slots, large ones sync less.
         num_slots: trajectories integrated together (the batch); default
@@ -251,6 +254,7 @@ def early_exit_rollout(model: ValueModel, params, states, settings: RolloutSetti
         ``cost_bounds``: the running cost at retirement, an upper bound on ``J``
         (equal to ``J`` where ``complete``);
         ``steps`` (int32): Euler steps integrated;
+        ``nonfinite`` (bool): a state turned NaN or inf (cost NaN, counted unsafe);
         ``values`` (if ``values``): ``V(T, x0)``.
         Also ``"state_steps"`` (int): slot-steps computed, including idle slots,
         and ``"full_state_steps"``: ``n * K``, what ``rollout`` computes (without padding).
@@ -290,7 +294,9 @@ def early_exit_rollout(model: ValueModel, params, states, settings: RolloutSetti
             state_steps += pool.size * block_steps
     if bar is not None:
         bar.close()
-    result = {"unsafe": outcomes.unsafe, "complete": outcomes.complete,
+    nonfinite = np.isnan(outcomes.bounds)
+    warn_nonfinite(nonfinite)
+    result = {"unsafe": outcomes.unsafe, "complete": outcomes.complete, "nonfinite": nonfinite,
               "costs": np.where(outcomes.complete, outcomes.bounds, np.float32(np.nan)).astype(np.float32),
               "cost_bounds": outcomes.bounds, "steps": outcomes.steps,
               "state_steps": state_steps, "full_state_steps": n * num_steps}

@@ -105,12 +105,16 @@ def validate_states(states, state_dim: int, name: str = "states") -> np.ndarray:
     if arr.ndim != 2 or arr.shape[1] != state_dim:
         raise ValueError(
             f"{name} must have shape (n, {state_dim}) for this system; got shape {arr.shape}")
-    if not np.issubdtype(arr.dtype, np.number):
-        raise ValueError(f"{name} must be numeric; got dtype {arr.dtype}")
+    if np.iscomplexobj(arr) or not np.issubdtype(arr.dtype, np.number) or arr.dtype == bool:
+        raise ValueError(f"{name} must be real numbers; got dtype {arr.dtype}")
     bad = ~np.isfinite(arr).all(axis=1)
     if bad.any():
         rows = np.flatnonzero(bad)[:5].tolist()
         raise ValueError(f"{name} holds NaN or inf in {int(bad.sum())} rows (first: {rows})")
+    big = (np.abs(arr) > np.finfo(np.float32).max).any(axis=1)
+    if big.any():
+        rows = np.flatnonzero(big)[:5].tolist()
+        raise ValueError(f"{name} overflows float32 (|x| > 3.4e38) in {int(big.sum())} rows (first: {rows})")
     return arr.astype(np.float32, copy=False)
 
 

@@ -140,10 +140,12 @@ def error_weights(values, costs, mode: str, conservative_weight: float):
 
 
 def weighted_mse(model: ValueModel, params, states, costs, conservative_weight: float):
-    """``(1/n) sum_i w_i (V(x_i, T) - J(x_i))^2`` (SPEC 7)."""
+    """``(1/n) sum_i w_i (V(x_i, T) - J(x_i))^2`` (SPEC 7); rows with a NaN cost add 0."""
     values = batched_values(model, params, model.system.t_max, states)
+    finite = jnp.isfinite(costs)  # a NaN label (non-finite rollout) is unsafe, but has no target value
+    costs = jnp.where(finite, costs, 0.0)
     w = jax.lax.stop_gradient(error_weights(values, costs, model.system.mode, conservative_weight))
-    return jnp.mean(w * jnp.square(values - costs))
+    return jnp.mean(jnp.where(finite, w * jnp.square(values - costs), 0.0))
 
 
 def validation_score(values, costs, mode: str) -> float:
@@ -154,7 +156,8 @@ def validation_score(values, costs, mode: str) -> float:
     """
     mode = Mode.parse(mode)
     oriented = mode.sign * np.asarray(values)
-    unsafe = mode.violation(np.asarray(costs))
+    costs = np.asarray(costs)
+    unsafe = mode.violation(costs) | np.isnan(costs)
     return float(oriented[unsafe].max()) if unsafe.any() else -np.inf
 
 

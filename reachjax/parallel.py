@@ -213,7 +213,8 @@ def sharded_rollout(model: ValueModel, params, states, settings: RolloutSettings
     with jax.default_matmul_precision("highest"):
         values, costs = chunked_map(block, states, size, progress=progress,
                                     desc=f"sharded rollouts ({system.name})")
-    return {"values": values, "costs": costs, "unsafe": np.asarray(system.violation(costs))}
+    return {"values": values, "costs": costs, "unsafe": np.asarray(system.violation(costs)),
+            "nonfinite": np.isnan(costs)}
 
 
 def sharded_early_exit_rollout(model: ValueModel, params, states,

@@ -3,7 +3,9 @@
 SPEC section 4: ``K = T / dt`` Euler steps from time-to-go ``T`` down to ``0``; at
 step ``k`` the policy queries ``V`` at time-to-go ``T - k dt``; angles are wrapped
 after every step. Costs: avoid and reach ``J = min_k l(x_k)``; reach-avoid
-``J = min_k max(l(x_k), max_{j <= k} -g(x_j))``; all ``K + 1`` states count.
+``J = min_k max(l(x_k), max_{j <= k} -g(x_j))``; all ``K + 1`` states count. A trajectory
+that turns non-finite before its outcome is decided gets the cost NaN, which every mode
+counts as a violation (``nonfinite`` in the results; a warning names how many).
 
 The diffrax Euler step runs on a unit step-index clock (``t0 = k``, ``t1 = k + 1``)
 with the vector field pre-multiplied by ``dt``, so each update is exactly
@@ -35,11 +37,14 @@ class RolloutSettings:
         dt: Euler step, seconds (> 0, must divide the horizon).
         horizon: seconds of time-to-go to integrate; ``None`` uses the system's ``t_max``.
         chunk_size: trajectories per compiled batch (bounds memory).
+        extrapolate: allow a horizon beyond the system's ``t_max`` (the value function is
+            only trained up to ``t_max``; results then record the extrapolation).
     """
 
     dt: float = 0.0025
     horizon: float | None = None
     chunk_size: int = 1024
+    extrapolate: bool = False
 
     def __post_init__(self):
         if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
@@ -52,6 +57,10 @@ class RolloutSettings:
             self.num_steps(self.horizon)
 
     def resolve_horizon(self, t_max: float) -> float:
+        """The horizon, ``t_max`` by default; beyond ``t_max`` only with ``extrapolate``."""
+        if self.horizon is not None and self.horizon > t_max * (1 + 1e-9) and not self.extrapolate:
+            raise ValueError(f"horizon {self.horizon} exceeds the system's t_max {t_max} (the value function "
+                             "is trained up to t_max); pass extrapolate=True to roll out beyond it")
         return float(t_max if self.horizon is None else self.horizon)
 
     def num_steps(self, horizon: float) -> int:
@@ -71,20 +80,39 @@ def time_to_go_schedule(horizon: float, dt: float, num_steps: int) -> np.ndarray
 
 
 def running_cost_init(system, x):
-    """Initial ``(cost, worst_avoid)`` of the cost functional at the first state."""
+    """Initial ``(cost, worst_avoid)`` of the cost functional at the first state (cost NaN
+    if the state is not finite)."""
     l0 = system.target(x)
-    if system.mode == "reach_avoid":
-        worst = -system.avoid_set(x)
-        return jnp.maximum(l0, worst), worst
-    return l0, jnp.zeros_like(l0)
+    worst = -system.avoid_set(x) if system.mode.has_avoid_set else jnp.zeros_like(l0)
+    cost = jnp.maximum(l0, worst) if system.mode.has_avoid_set else l0
+    return jnp.where(jnp.all(jnp.isfinite(x)), cost, jnp.nan), worst
 
 
 def running_cost_update(system, cost, worst, x):
-    """Cost functional after one more state ``x``: returns the new ``(cost, worst_avoid)``."""
-    if system.mode == "reach_avoid":
-        worst = jnp.maximum(worst, -system.avoid_set(x))
-        return jnp.minimum(cost, jnp.maximum(system.target(x), worst)), worst
-    return jnp.minimum(cost, system.target(x)), worst
+    """Cost functional after one more state ``x``: returns the new ``(cost, worst_avoid)``.
+
+    A non-finite ``x`` makes the cost NaN (a violation in every mode, and NaN survives every
+    later min and max), unless the outcome was already decided (``Mode.decided``): a
+    trajectory that reached the target, or hit the obstacle, keeps that outcome.
+    """
+    if system.mode.has_avoid_set:
+        new_worst = jnp.maximum(worst, -system.avoid_set(x))
+        new_cost = jnp.minimum(cost, jnp.maximum(system.target(x), new_worst))
+    else:
+        new_worst, new_cost = worst, jnp.minimum(cost, system.target(x))
+    finite = jnp.all(jnp.isfinite(x))
+    stuck = jnp.where(system.mode.decided(cost, worst), cost, jnp.nan)
+    return jnp.where(finite, new_cost, stuck), jnp.where(finite, new_worst, worst)
+
+
+def warn_nonfinite(nonfinite, what: str = "trajectories") -> None:
+    """Warn when any of the ``nonfinite`` flags is set (those count as violations)."""
+    count = int(np.sum(nonfinite))
+    if count:
+        import warnings
+
+        warnings.warn(f"{count} of {np.size(nonfinite)} {what} became non-finite (NaN or inf); "
+                      "they are counted as violations", RuntimeWarning, stacklevel=3)
 
 
 def euler_step(model: ValueModel, params, x, step, t_go, dt):
@@ -149,7 +177,8 @@ def rollout(model: ValueModel, params, states, settings: RolloutSettings = Rollo
         progress: show a tqdm progress bar over chunks.
 
     Returns:
-        dict of numpy arrays ``values`` (n,), ``costs`` (n,), ``unsafe`` (n,) bool.
+        dict of numpy arrays ``values`` (n,), ``costs`` (n,), ``unsafe`` (n,) bool,
+        ``nonfinite`` (n,) bool (a non-finite state along the way: cost NaN, unsafe).
     """
     system = model.system
     states = validate_states(states, system.state_dim)
@@ -164,4 +193,7 @@ def rollout(model: ValueModel, params, states, settings: RolloutSettings = Rollo
     with jax.default_matmul_precision("highest"):
         values, costs = chunked_map(block, states, settings.chunk_size, progress=progress,
                                     desc=f"rollouts ({system.name})")
-    return {"values": values, "costs": costs, "unsafe": np.asarray(system.violation(costs))}
+    nonfinite = np.isnan(costs)
+    warn_nonfinite(nonfinite)
+    return {"values": values, "costs": costs, "unsafe": np.asarray(system.violation(costs)),
+            "nonfinite": nonfinite}

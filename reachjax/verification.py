@@ -134,14 +134,19 @@ class SetSampler:
         return got.states, got.values.astype(np.float32)
 
 
-def _rollout_violations(policy, states, rollout_settings, progress, early_exit=False):
-    """``(n,)`` violation flags of rollouts under ``policy`` (full or early-exit: same flags)."""
+def _rollout_violations(policy, states, rollout_settings, progress, early_exit=False, nonfinite=None):
+    """``(n,)`` violation flags of rollouts under ``policy`` (full or early-exit: same flags);
+    the count of non-finite trajectories is added to ``nonfinite["count"]`` when given."""
     model, params = policy
     if early_exit:
-        return early_exit_rollout(model, params, states, rollout_settings,
-                                  prune_unreachable=model.system.has_target_bound, values=False,
-                                  progress=progress)["unsafe"]
-    return rollout(model, params, states, rollout_settings, progress=progress)["unsafe"]
+        out = early_exit_rollout(model, params, states, rollout_settings,
+                                 prune_unreachable=model.system.has_target_bound, values=False,
+                                 progress=progress)
+    else:
+        out = rollout(model, params, states, rollout_settings, progress=progress)
+    if nonfinite is not None:
+        nonfinite["count"] += int(out["nonfinite"].sum())
+    return out["unsafe"]
 
 
 def _box_rollouts(box_rollouts, set_model, set_params, horizon):
@@ -219,12 +224,13 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
         first = np.flatnonzero(recovery.inside(box[0], 0.0, mode))[:settings.n]
         values, violations = box[0][first], box[1][first]
     reused = values.size
+    nonfinite = {"count": 0}  # among the sweep's fresh rollouts (given ones count as flagged)
     if reused < settings.n:  # fresh draws from S_0 fill up the rest
         need = settings.n - reused
         fresh_states, fresh_values = sampler(STREAM_SAMPLES).inside(
             0.0, need, _draw_budget(settings, need, learned["estimate"]))
         fresh = _rollout_violations(policy, fresh_states, rollout_settings, progress,
-                                    settings.early_exit)
+                                    settings.early_exit, nonfinite)
         values = np.concatenate([values, fresh_values])
         violations = np.concatenate([violations, np.asarray(fresh, bool)])
     sweep = recovery.level_sweep(values, violations, uniform_values, settings.beta, mode)
@@ -258,7 +264,7 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
         "system": system.name, "mode": mode,
         "learned_volume": learned,
         "samples_from_box_rollouts": int(reused),
-        "learned_set": {"level": 0.0, "k": k, "n": settings.n,
+        "learned_set": {"level": 0.0, "k": k, "n": settings.n, "nonfinite": nonfinite["count"],
                         "epsilon": float(certificates.scenario_epsilon(k, settings.n, settings.beta)),
                         "beta": settings.beta,
                         "conformal": certificates.certificate_summary(settings.n, k, settings.beta)},

@@ -174,3 +174,49 @@ def test_cli_rollout_roundtrip_and_errors(tmp_path, shared, capsys):
     assert "expects 10 inputs" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli_main(args + ["--dt", "-1"])
+
+
+@pytest.mark.parametrize("name,mode", [("dubins3d", "avoid"), ("dubins3d", "reach"),
+                                       ("rocket_landing_nogo", "reach_avoid")])
+def test_nonfinite_trajectories_are_violations_in_every_mode(name, mode):
+    """A policy that turns the state NaN used to 'reach' the target (smooth_norm(NaN) was 0)."""
+    from reachjax.early_exit import early_exit_rollout
+    from reachjax.rollout import running_cost_init
+
+    system = make_system(name, mode)
+    model = ValueModel(system, hidden_features=8, num_hidden_layers=1)
+    params = jax.tree.map(lambda w: w * jnp.nan, model.init(jax.random.PRNGKey(0)))
+    states = np.asarray(system.sample_test_box(jax.random.PRNGKey(1), 16))
+    settings = RolloutSettings(dt=0.05, horizon=0.5, chunk_size=8)
+    # decided at the first state (avoid: inside the obstacle; reach: inside the target): kept
+    decided_at_start = np.asarray(system.mode.decided(*jax.vmap(running_cost_init, (None, 0))(system, states)))
+    assert (~decided_at_start).sum() >= 8
+    with pytest.warns(RuntimeWarning, match=f"{(~decided_at_start).sum()} of 16 trajectories became non-finite"):
+        full = rollout(model, params, states, settings)
+    np.testing.assert_array_equal(full["nonfinite"], ~decided_at_start)
+    assert full["unsafe"][~decided_at_start].all() and np.isnan(full["costs"][~decided_at_start]).all()
+    assert not np.isnan(full["costs"][decided_at_start]).any()
+    with pytest.warns(RuntimeWarning, match="non-finite"):
+        early = early_exit_rollout(model, params, states, settings)
+    np.testing.assert_array_equal(early["unsafe"], full["unsafe"])
+    np.testing.assert_array_equal(early["nonfinite"], full["nonfinite"])
+    assert early["steps"].max() <= 1  # decided at the first step
+
+
+def test_states_that_overflow_float32_or_are_complex_are_refused():
+    model = ValueModel(make_system("dubins3d"), hidden_features=8, num_hidden_layers=1)
+    params = model.init(jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="overflows float32"):
+        rollout(model, params, np.array([[1e30, 0.0, 0.0], [1e39, 0.0, 0.0]]))
+    with pytest.raises(ValueError, match="real numbers"):
+        rollout(model, params, np.zeros((2, 3), complex))
+
+
+def test_horizon_beyond_the_trained_one_needs_extrapolate():
+    model = ValueModel(make_system("dubins3d"), hidden_features=8, num_hidden_layers=1)
+    params = model.init(jax.random.PRNGKey(0))
+    x = np.zeros((1, 3), np.float32) + 0.5
+    with pytest.raises(ValueError, match="exceeds the system's t_max 1.0"):
+        rollout(model, params, x, RolloutSettings(dt=0.5, horizon=5.0))
+    out = rollout(model, params, x, RolloutSettings(dt=0.5, horizon=5.0, extrapolate=True))
+    assert np.isfinite(out["costs"]).all()

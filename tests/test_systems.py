@@ -146,3 +146,12 @@ def test_bad_system_arguments():
         make_system("multivehicle", "reach")
     with pytest.raises(ValueError, match="t_max"):
         make_system("dubins3d", t_max=-1.0)
+
+
+@pytest.mark.parametrize("alpha", [0.0, -1.2, float("nan"), float("inf")])
+def test_angle_alpha_factor_must_be_positive_and_finite(alpha):
+    for name in ("dubins3d", "multivehicle", "rocket_landing"):
+        with pytest.raises(ValueError, match="angle_alpha_factor must be a positive finite number"):
+            make_system(name, angle_alpha_factor=alpha)
+    with pytest.raises(ValueError, match="t_max must be a positive finite"):
+        make_system("dubins3d", t_max=float("inf"))

@@ -151,8 +151,12 @@ class System(abc.ABC):
                 f"{self.name} supports mode in {tuple(self.modes)}; got mode={str(mode)!r}"
             )
         object.__setattr__(self, "mode", mode)
-        if not (self.t_max > 0):
-            raise ValueError(f"t_max must be a positive number of seconds; got {self.t_max!r}")
+        if not (isinstance(self.t_max, (int, float)) and np.isfinite(self.t_max) and self.t_max > 0):
+            raise ValueError(f"t_max must be a positive finite number of seconds; got {self.t_max!r}")
+        alpha = getattr(self, "angle_alpha_factor", None)
+        if alpha is not None and not (isinstance(alpha, (int, float)) and np.isfinite(alpha) and alpha > 0):
+            raise ValueError(f"angle_alpha_factor must be a positive finite number (angles are normalised "
+                             f"by angle_alpha_factor * pi); got {alpha!r}")
 
     @property
     def input_dim(self) -> int:

@@ -95,7 +95,8 @@ class RocketLanding(System):
     def optimal_control(self, x, p):
         ab = self._thrust_direction(x, p)
         n = smooth_norm(ab)
-        return jnp.where(n > 0, -self.thrust_max * ab / jnp.where(n > 0, n, 1.0), 0.0)
+        steer = (n > 0) | jnp.isnan(n)  # a NaN gradient gives a NaN thrust, never a silent zero
+        return jnp.where(steer, -self.thrust_max * ab / jnp.where(steer, n, 1.0), 0.0)
 
     def control_samples(self, num, seed=0):
         rng = np.random.default_rng(seed)
