@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -105,6 +106,27 @@ def slice_fields(model, param_sets, spec: SliceSpec):
     return xs, ys, values, target, avoid
 
 
+#: What a study derives from its policy: recomputed when the policy changes.
+POLICY_ARTEFACTS = ("labels.npz", "labels.partial.npz", "retrain", "baseline", "adjusted", "results.json",
+                    "figure_data.npz", "fig4_brt_slice.png", "fig5_volumes.png")
+
+
+def forget_other_policy(out: Path, policy_id: str, checkpoint) -> None:
+    """Remove what ``out`` holds from another policy (saying so) and record this one in
+    ``out/policy.json``: a study never mixes the artefacts of two policies."""
+    record = out / "policy.json"
+    old = json.loads(record.read_text()) if record.is_file() else None
+    present = [name for name in POLICY_ARTEFACTS if (out / name).exists()]
+    if present and (old is None or old.get("fingerprint") != policy_id):
+        print(f"{out}: the policy differs from the one its results came from "
+              f"({'unknown' if old is None else old.get('checkpoint') or 'trained'} -> {checkpoint or 'trained'}); "
+              f"recomputing {', '.join(present)}")
+        for name in present:
+            path = out / name
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+    atomic_write_json(record, {"fingerprint": policy_id, "checkpoint": checkpoint})
+
+
 def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
     """Run (or resume) the whole study; writes ``results.json`` and Figs. 1-6 into ``out_dir``."""
     started = time.time()
@@ -113,9 +135,12 @@ def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     policy = policy_for(study, out, progress)
     laps("train")
+    policy_id = policy[0].fingerprint(policy[1])
+    forget_other_policy(out, policy_id, study.checkpoint)
     common = {"system": system_to_dict(study.system), "verify": dataclasses.asdict(study.verify),
               "rollout": dataclasses.asdict(study.rollout), "checkpoint": study.checkpoint,
-              "train_preset": study.train_preset, "train_overrides": dict(study.train_overrides)}
+              "policy": policy_id, "train_preset": study.train_preset,
+              "train_overrides": dict(study.train_overrides)}
 
     def verified(name, set_value, settings, box_rollouts=None, extra=None):
         def compute():

@@ -99,6 +99,27 @@ def package_versions() -> dict:
     return out
 
 
+def fingerprint(*parts) -> str:
+    """A SHA-256 hex digest of JSON-able ``parts`` and array pytrees (numpy / JAX leaves by
+    dtype, shape and bytes, with the tree structure): equal content, equal fingerprint."""
+    import hashlib
+
+    import jax
+
+    digest = hashlib.sha256()
+    for part in parts:
+        leaves, treedef = jax.tree.flatten(part)
+        if leaves and all(hasattr(leaf, "dtype") for leaf in leaves):
+            digest.update(str(treedef).encode())
+            for leaf in leaves:
+                arr = np.ascontiguousarray(np.asarray(leaf))
+                digest.update(f"{arr.dtype.str}{arr.shape}".encode())
+                digest.update(arr.tobytes())
+        else:
+            digest.update(json.dumps(to_json(part), sort_keys=True).encode())
+    return digest.hexdigest()
+
+
 def validate_states(states, state_dim: int, name: str = "states") -> np.ndarray:
     """Return ``states`` as a float32 ``(n, state_dim)`` array or raise a clear ValueError."""
     arr = np.asarray(states)

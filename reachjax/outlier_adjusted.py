@@ -21,7 +21,7 @@ import numpy as np
 import optax
 
 from reachjax.checkpoints import run_config
-from reachjax.io import atomic_save_npz, atomic_write_json, read_jsonl
+from reachjax.io import atomic_save_npz, atomic_write_json, fingerprint, read_jsonl
 from reachjax.modes import Mode
 from reachjax.rollout import RolloutSettings, rollout
 from reachjax.runner import LoopSettings, run_steps
@@ -90,7 +90,7 @@ def cost_labels(model: ValueModel, params, settings: RetrainSettings, path,
     path = Path(path)
     meta = {"num_labels": settings.num_labels, "validation_fraction": settings.validation_fraction,
             "seed": settings.seed, "dt": rollout_settings.dt, "horizon": rollout_settings.horizon,
-            "system": model.system.name, "mode": model.system.mode}
+            "system": model.system.name, "mode": model.system.mode, "policy": model.fingerprint(params)}
     if path.exists():
         return _load_labels(path, meta)
     key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 7)
@@ -244,7 +244,9 @@ def retrain(model: ValueModel, params, labels: dict, settings: RetrainSettings, 
     state = RetrainState(jnp.asarray(0), params, optimizer.init(params), params, start,
                          jax.random.PRNGKey(settings.seed + 1))
     config = run_config(system_to_dict(model.system), {**dataclasses.asdict(settings),
-                        "num_train": int(len(labels["train_states"])), "num_val": int(val_x.shape[0])})
+                        "num_train": int(len(labels["train_states"])), "num_val": int(val_x.shape[0])},
+                        policy=model.fingerprint(params), labels=fingerprint(labels),
+                        x64=bool(jax.config.jax_enable_x64))
     loop = LoopSettings(settings.num_steps, settings.eval_every, settings.eval_every, keep_checkpoints=2)
     ran = _steps_to_run(out, settings)
     state, _ = run_steps(make_retrain_step(model, optimizer, settings, labels["train_states"], labels["train_costs"]),

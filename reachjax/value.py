@@ -98,6 +98,20 @@ class ValueModel:
         state_grad = input_grad[1:1 + s.state_dim] / jnp.asarray(s.state_var, x.dtype)
         return output * scale + offset, state_grad * scale + offset_grad
 
+    def config(self) -> dict:
+        """JSON description of the model: its system and architecture."""
+        from reachjax.systems import system_to_dict
+
+        return {"system": system_to_dict(self.system), "hidden_features": self.hidden_features,
+                "num_hidden_layers": self.num_hidden_layers, "boundary": self.boundary}
+
+    def fingerprint(self, params) -> str:
+        """SHA-256 of the model configuration and the parameter values: the identity of a
+        policy, recorded with every cached artefact made from it."""
+        from reachjax.io import fingerprint
+
+        return fingerprint(self.config(), params)
+
     def policy(self, params, t, x):
         """Optimal control and disturbance ``(u*, d*)`` from ``grad_x V`` at ``(t, x)``."""
         _, p = self.value_and_grad(params, t, x)

@@ -8,6 +8,7 @@ import pytest
 
 from experiments import dubins3d, multivehicle, rocket_landing, rocket_landing_nogo
 from experiments.common import policy_for, run_study, slice_fields
+from reachjax.io import to_json
 
 STUDIES = {"multivehicle": multivehicle, "rocket_landing": rocket_landing,
            "rocket_landing_nogo": rocket_landing_nogo, "dubins3d": dubins3d}
@@ -83,3 +84,25 @@ def test_presets_reject_unknown_study():
         presets.verify_settings("quick", "unicycle")
     with pytest.raises(ValueError, match="unknown preset"):
         presets.retrain_settings("fast", "dubins3d")
+
+
+@pytest.mark.slow
+def test_rerun_with_another_policy_gives_that_policys_fresh_results(tmp_path, shared, capsys):
+    """The same --out with a second checkpoint used to reuse the first one's labels and refit."""
+    expert = str(shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth"))
+    poor = str(shared("deepreach_checkpoints", "dubins3d_poor_avoid.pth"))
+    run_study(dubins3d.build("smoke", checkpoint=expert), tmp_path / "d", progress=False)
+    again = run_study(dubins3d.build("smoke", checkpoint=poor), tmp_path / "d", progress=False)
+    assert "the policy differs from the one its results came from" in capsys.readouterr().out
+    fresh = run_study(dubins3d.build("smoke", checkpoint=poor), tmp_path / "e", progress=False)
+    for part in ("baseline", "adjusted"):
+        a, b = dict(again[part]), dict(fresh[part])
+        for r in (a, b):
+            r.pop("wall_time_s", None)
+            r["settings"].pop("versions", None)
+        assert to_json(a) == to_json(b)  # NaN (an uncertified iterative epsilon) as null
+    assert again["retrain_history"] == fresh["retrain_history"]
+    for name in ("labels.npz",):
+        with np.load(tmp_path / "d" / name) as x, np.load(tmp_path / "e" / name) as y:
+            for key in x.files:
+                np.testing.assert_array_equal(x[key], y[key])

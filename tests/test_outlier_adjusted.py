@@ -64,14 +64,19 @@ def _setup(tmp_path):
     return model, params, settings, labels
 
 
-def test_labels_cached_and_refused_when_settings_differ(tmp_path):
+def test_labels_cached_and_refused_when_settings_differ(tmp_path, monkeypatch):
     model, params, settings, labels = _setup(tmp_path)
     assert labels["train_states"].shape == (96, 3) and labels["val_costs"].shape == (24,)
-    again = oa.cost_labels(model, None, settings, tmp_path / "labels.npz", RolloutSettings(dt=0.01))
+    monkeypatch.setattr(oa, "rollout", lambda *a, **k: pytest.fail("cached labels were recomputed"))
+    again = oa.cost_labels(model, params, settings, tmp_path / "labels.npz", RolloutSettings(dt=0.01))
     np.testing.assert_array_equal(again["train_costs"], labels["train_costs"])  # no recompute
     with pytest.raises(ValueError, match="holds labels made with"):
         oa.cost_labels(model, params, oa.RetrainSettings(num_labels=130), tmp_path / "labels.npz",
                        RolloutSettings(dt=0.01))
+    # another policy (same shapes, other weights) is refused too: labels are keyed on the policy
+    other = jax.tree.map(lambda w: w + 1e-3, params)
+    with pytest.raises(ValueError, match="holds labels made with"):
+        oa.cost_labels(model, other, settings, tmp_path / "labels.npz", RolloutSettings(dt=0.01))
 
 
 def test_interrupted_label_collection_resumes_where_it_stopped(tmp_path, monkeypatch):
@@ -116,5 +121,9 @@ def test_retrain_improves_score_and_resumes_identically(tmp_path):
         oa.retrain(model, params, labels, dataclasses.replace(settings, lr=2e-3), tmp_path / "a")
     resumed, history_b = oa.retrain(model, params, labels, settings, tmp_path / "b")
     assert history_b == history
+    # a refit directory of another policy is refused, not resumed
+    other = jax.tree.map(lambda w: w * 1.01, params)
+    with pytest.raises(ValueError, match=r"holds a refit made with other settings.*policy"):
+        oa.retrain(model, other, labels, settings, tmp_path / "b")
     for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(resumed)):
         np.testing.assert_array_equal(a, b)
