@@ -8,7 +8,13 @@ from typing import Callable
 import jax
 import numpy as np
 
-__all__ = ["chunked_map", "pad_rows"]
+__all__ = ["chunked_map", "clip_chunk", "pad_rows"]
+
+
+def clip_chunk(chunk_size: int, n: int) -> int:
+    """``chunk_size``, or the smallest power of two holding ``n`` rows if that is smaller (a
+    few rows are not padded to a huge block; powers of two keep compilations few)."""
+    return min(int(chunk_size), 1 << max(int(n) - 1, 0).bit_length())
 
 
 def pad_rows(block: np.ndarray, size: int) -> np.ndarray:

@@ -18,6 +18,9 @@ from reachjax.systems import SYSTEMS
 
 __all__ = ["build_parser", "main"]
 
+#: Rollouts a single ``verify`` plans at most without ``--force`` (the paper's N is 3.7e6).
+MAX_ROLLOUTS = 100_000_000
+
 
 # ---------------------------------------------------------------------------- shared options
 
@@ -98,10 +101,11 @@ def _add_rollout_parser(sub):
 def _run_rollout(args):
     import numpy as np
 
-    from reachjax.io import atomic_save_npz, load_states
+    from reachjax.io import atomic_save_npz, check_output_file, load_states
     from reachjax.rollout import RolloutSettings, rollout
 
     settings = RolloutSettings(dt=args.dt, horizon=args.horizon, chunk_size=args.chunk_size)
+    check_output_file(args.out, inputs=(args.states, args.checkpoint))
     model, params = _load_model(args.checkpoint, system_from_args(args))
     states = load_states(args.states, model.system.state_dim)
     result = rollout(model, params, states, settings, progress=not args.no_progress)
@@ -174,29 +178,57 @@ def _add_verify_parser(sub):
     p.add_argument("--no-early-exit", action="store_true",
                    help="integrate every rollout to the horizon (default: retire decided ones; same flags)")
     p.add_argument("--no-figures", action="store_true", help="save results only, draw no figures")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run in --out (its saved rollouts are reused)")
+    p.add_argument("--force", action="store_true",
+                   help="replace the results in a non-empty --out; also allows --n above "
+                        f"{MAX_ROLLOUTS:,}")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(run=_run_verify)
 
 
 def _run_verify(args):
+    from reachjax.certificates import iterative_sample_size
+    from reachjax.io import check_output_dir, directory_lock
     from reachjax.rollout import RolloutSettings
     from reachjax.verification import VerifySettings, save_results, verify
 
     settings = VerifySettings(n=args.n, epsilon=args.epsilon, beta=args.beta, seed=args.seed,
                               volume_samples=args.volume_samples, selection=args.selection,
                               iterative_rounds=args.iterative_rounds, early_exit=not args.no_early_exit)
+    planned = settings.n + settings.iterative_rounds * int(iterative_sample_size(settings.epsilon, settings.beta))
+    if planned > MAX_ROLLOUTS and not args.force:
+        raise ValueError(f"this verification plans {planned:,} rollouts, more than {MAX_ROLLOUTS:,}; "
+                         "pass --force if that is meant")
     rollout_settings = RolloutSettings(dt=args.dt, chunk_size=args.chunk_size)
+    out = check_output_dir(args.out, resume=args.resume, force=args.force)
     policy = _load_model(args.checkpoint, system_from_args(args))
-    results = verify(policy, settings, rollout_settings=rollout_settings, progress=not args.no_progress)
-    system = policy[0].system
-    results["settings"].update({"system": system.name, "mode": system.mode, "checkpoint": str(args.checkpoint),
-                                "angle_alpha_factor": getattr(system, "angle_alpha_factor", None)})
-    path = save_results(results, args.out)
-    if not args.no_figures:
-        draw_figures(lambda plotting: plotting.verification_figures(results, args.out))
+    with directory_lock(out):
+        if args.force and not args.resume:
+            _clear_verify_outputs(out)
+        print(f"verify: up to {planned:,} rollouts ({settings.n:,} from the learned set, "
+              f"{settings.iterative_rounds} iterative rounds); a re-certification adds up to {settings.n:,} "
+              "more", file=sys.stderr)
+        results = verify(policy, settings, rollout_settings=rollout_settings, progress=not args.no_progress,
+                         cache_dir=out / ".rollouts")
+        system = policy[0].system
+        results["settings"].update({"system": system.name, "mode": system.mode, "checkpoint": str(args.checkpoint),
+                                    "angle_alpha_factor": getattr(system, "angle_alpha_factor", None)})
+        path = save_results(results, out)
+        if not args.no_figures:
+            draw_figures(lambda plotting: plotting.verification_figures(results, out))
     summary = {key: results[key] for key in ("learned_volume", "certified", "iterative_baseline")}
     summary["results"] = str(path)
     _print_json(summary)
+
+
+def _clear_verify_outputs(out: Path) -> None:
+    """Remove a previous run's outputs, so a killed run can never leave old beside new."""
+    import shutil
+
+    for path in [out / "results.json", *out.glob("fig*.png")]:
+        path.unlink(missing_ok=True)
+    shutil.rmtree(out / ".rollouts", ignore_errors=True)
 
 
 def draw_figures(draw):
@@ -281,8 +313,10 @@ def _add_ground_truth_parser(sub):
 
 def _run_ground_truth(args):
     from reachjax.ground_truth import save_ground_truth, solve_ground_truth
+    from reachjax.io import check_output_file
     from reachjax.systems import system_to_dict
 
+    check_output_file(args.out)
     system = system_from_args(args)
     if args.t_max is not None:
         system = dataclasses.replace(system, t_max=args.t_max)
@@ -351,4 +385,8 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError, ImportError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: what was done is saved; rerun with --resume to continue ({args.command})",
+              file=sys.stderr)
+        return 130
     return status if isinstance(status, int) else 0

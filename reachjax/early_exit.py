@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from reachjax.chunking import clip_chunk
 from reachjax.io import validate_states
 from reachjax.rollout import (
     RolloutSettings,
@@ -261,6 +262,8 @@ def early_exit_rollout(model: ValueModel, params, states, settings: RolloutSetti
     """
     system = model.system
     states = validate_states(states, system.state_dim)
+    if num_slots is None and min_slots is None and slot_granule == 1:  # few states: no huge pool
+        num_slots = clip_chunk(settings.chunk_size, len(states))
     slots, min_slots = _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps)
     if prune_unreachable and not system.has_target_bound:
         raise ValueError(f"prune_unreachable: no speed bound on l is known for {system.name}")

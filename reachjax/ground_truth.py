@@ -285,18 +285,18 @@ def save_ground_truth(gt: GroundTruth, path) -> Path:
 
 def load_ground_truth(path) -> GroundTruth:
     """Inverse of ``save_ground_truth``; checks shapes against the stored resolution."""
+    from reachjax.io import load_npz
+
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"ground-truth file not found: {path}")
-    with np.load(path, allow_pickle=False) as data:
-        missing = {"states", "values", "system", "resolution"} - set(data.files)
-        if missing:
-            raise ValueError(f"{path}: not a ground-truth file (missing {sorted(missing)})")
+    data = load_npz(path, ("states", "values", "system", "resolution"), what="ground-truth file")
+    try:
         states, values = data["states"], data["values"]
         system = system_from_dict(json.loads(str(data["system"])))
-        resolution = tuple(int(n) for n in data["resolution"])
-        accuracy = str(data["accuracy"]) if "accuracy" in data.files else "unknown"
-        seconds = float(data["solve_seconds"]) if "solve_seconds" in data.files else float("nan")
+        resolution = tuple(int(n) for n in np.atleast_1d(data["resolution"]))
+        accuracy = str(data["accuracy"]) if "accuracy" in data else "unknown"
+        seconds = float(data["solve_seconds"]) if "solve_seconds" in data else float("nan")
+    except (TypeError, KeyError, AttributeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not a ground-truth file written by save_ground_truth ({err})") from None
     if values.shape != resolution or states.shape != (*resolution, system.state_dim):
         raise ValueError(f"{path}: values {values.shape} / states {states.shape} do not match "
                          f"resolution {resolution} of {system.name}")

@@ -139,18 +139,124 @@ def validate_states(states, state_dim: int, name: str = "states") -> np.ndarray:
     return arr.astype(np.float32, copy=False)
 
 
-def load_states(path, state_dim: int) -> np.ndarray:
-    """``(n, state_dim)`` float32 states from the ``states`` entry of an npz file."""
+def load_npz(path, required=(), *, what: str = "npz file") -> dict:
+    """The arrays of an ``.npz`` file (no pickles), or a clear ValueError: missing, not an npz
+    (a ``.npy``, an empty or a garbage file), or lacking one of ``required``."""
+    import zipfile
+
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"--states file {path} does not exist")
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} {path} does not exist")
     try:
         with np.load(path, allow_pickle=False) as data:
-            if "states" not in data.files:
-                raise ValueError(f"{path} has no 'states' array (found {data.files})")
-            states = data["states"]
-    except (OSError, ValueError) as err:
-        if "states" in str(err):
-            raise
-        raise ValueError(f"{path} is not a readable npz file: {err}") from None
+            if not isinstance(data, np.lib.npyio.NpzFile):
+                raise ValueError("it holds a single array (.npy), not named arrays")
+            arrays = {name: data[name] for name in data.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        reason = "pickled objects are refused" if "allow_pickle" in str(err) else str(err) or type(err).__name__
+        raise ValueError(f"{what} {path} is not a readable .npz file ({reason})") from None
+    missing = [name for name in required if name not in arrays]
+    if missing:
+        raise ValueError(f"{what} {path} has no {missing} array(s) (found {sorted(arrays)})")
+    return arrays
+
+
+def load_states(path, state_dim: int) -> np.ndarray:
+    """``(n, state_dim)`` float32 states from the ``states`` entry of an npz file."""
+    states = load_npz(path, ("states",), what="--states file")["states"]
     return validate_states(states, state_dim, name=f"'states' in {path}")
+
+
+class DirectoryLocked(ValueError):
+    """Another live process holds the lock of a run directory."""
+
+
+class directory_lock:
+    """``with directory_lock(path):`` refuses a second concurrent run into one directory.
+
+    Creates ``path/.lock`` (exclusively) holding the owner's PID and removes it on exit. A
+    lock whose PID is no longer alive (a killed run) is taken over.
+    """
+
+    def __init__(self, path):
+        self.path = Path(path) / ".lock"
+
+    def __enter__(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                holder = _lock_holder(self.path)
+                if holder is not None and _alive(holder):
+                    raise DirectoryLocked(f"{self.path.parent} is in use by another run (PID {holder}); "
+                                          "wait for it or choose another output directory") from None
+                self.path.unlink(missing_ok=True)  # stale: its process is gone
+                continue
+            with os.fdopen(fd, "w") as f:
+                f.write(str(os.getpid()))
+            return self
+        raise DirectoryLocked(f"could not lock {self.path.parent}")
+
+    def __exit__(self, *exc):
+        if _lock_holder(self.path) == os.getpid():
+            self.path.unlink(missing_ok=True)
+
+
+def _lock_holder(path: Path) -> int | None:
+    try:
+        return int(path.read_text().strip())
+    except (OSError, ValueError):
+        return None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def check_output_file(path, *, inputs=(), name: str = "--out") -> Path:
+    """Refuse an output file that would destroy something, BEFORE any computation.
+
+    Refused: an existing path that is not a regular file (a directory, a device), a
+    symbolic link, a path that is one of ``inputs``, and a folder that cannot be written.
+    Missing parent folders are created.
+    """
+    path = Path(path)
+    if path.is_symlink():
+        raise ValueError(f"{name} {path} is a symbolic link; give the real path")
+    if path.exists() and not path.is_file():
+        raise ValueError(f"{name} {path} exists and is not a regular file")
+    for given in inputs:
+        if given is not None and Path(given).exists() and path.exists() and os.path.samefile(path, given):
+            raise ValueError(f"{name} {path} is also an input ({given}); choose another output path")
+    _check_writable(path.parent, name)
+    return path
+
+
+def check_output_dir(path, *, resume: bool = False, force: bool = False, name: str = "--out") -> Path:
+    """Refuse an output directory that is not one, is not writable, or already holds results
+    (unless ``resume`` or ``force``), BEFORE any computation."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{name} {path} exists and is not a directory")
+    if path.is_dir() and any(p.name != ".lock" for p in path.iterdir()) and not (resume or force):
+        raise ValueError(f"{name} {path} already holds results; pass --resume to continue that run "
+                         "or --force to replace it")
+    _check_writable(path, name)
+    return path
+
+
+def _check_writable(folder: Path, name: str) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".write-test.")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as err:
+        raise ValueError(f"{name}: cannot write into {folder} ({err.strerror or err})") from None

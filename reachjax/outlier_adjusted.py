@@ -63,6 +63,8 @@ class RetrainSettings:
     selection: str = "max_unsafe_value"
 
     def __post_init__(self):
+        if not (isinstance(self.seed, int) and 0 <= self.seed < 2 ** 63 - 1):
+            raise ValueError(f"seed must be an integer in [0, 2**63 - 1); got {self.seed!r}")
         if self.selection not in CHECKPOINT_SELECTIONS:
             raise ValueError(f"selection must be one of {CHECKPOINT_SELECTIONS}; got {self.selection!r}")
         if not (isinstance(self.num_labels, int) and self.num_labels >= 10):

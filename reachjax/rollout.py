@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.chunking import chunked_map
+from reachjax.chunking import chunked_map, clip_chunk
 from reachjax.io import validate_states
 from reachjax.systems.base import register_static_pytree
 from reachjax.value import ValueModel
@@ -191,7 +191,7 @@ def rollout(model: ValueModel, params, states, settings: RolloutSettings = Rollo
         return _rollout_chunk(model, params, wrap_states(system, jnp.asarray(x)), times, dt, t_top)
 
     with jax.default_matmul_precision("highest"):
-        values, costs = chunked_map(block, states, settings.chunk_size, progress=progress,
+        values, costs = chunked_map(block, states, clip_chunk(settings.chunk_size, len(states)), progress=progress,
                                     desc=f"rollouts ({system.name})")
     nonfinite = np.isnan(costs)
     warn_nonfinite(nonfinite)

@@ -26,8 +26,8 @@ from typing import Any, Callable
 
 import jax
 
-from reachjax.checkpoints import CheckpointStore, check_run_dir
-from reachjax.io import atomic_write_bytes, atomic_write_json, read_jsonl
+from reachjax.checkpoints import CheckpointStore, RunDirectoryError, check_run_dir
+from reachjax.io import atomic_write_bytes, atomic_write_json, directory_lock, read_jsonl
 
 __all__ = ["LoopSettings", "TrainingDiverged", "run_steps"]
 
@@ -91,9 +91,20 @@ def run_steps(step_fn: Callable, state, out_dir, *, config: dict, loop: LoopSett
     ``elapsed_s``.
     """
     out = Path(out_dir)
+    with directory_lock(out):
+        return _run_locked(step_fn, state, out, config=config, loop=loop, resume=resume, resumable=resumable,
+                           kind=kind, evaluate=evaluate, progress=progress, desc=desc, max_steps=max_steps,
+                           annotate=annotate)
+
+
+def _run_locked(step_fn, state, out, *, config, loop, resume, resumable, kind, evaluate, progress, desc,
+                max_steps, annotate):
     store = CheckpointStore(out / "checkpoints", max_to_keep=loop.keep_checkpoints)
     check_run_dir(out, config, store, resume, resumable=resumable, kind=kind)
     latest = store.latest_step() if resume else None
+    if latest is not None and latest > loop.num_steps:
+        raise RunDirectoryError(f"{out} holds a {kind} at step {latest}, beyond the {loop.num_steps} steps asked "
+                                "for; ask for at least as many steps, or choose another --out")
     if latest is not None:
         state = store.restore(latest, state)
     start = int(jax.device_get(_steps_done(state)))

@@ -85,6 +85,8 @@ class TrainSettings:
         for name in ("pretrain_iters", "num_src_samples", "num_hidden_layers", "seed"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 0):
                 raise ValueError(f"{name} must be a non-negative integer; got {getattr(self, name)!r}")
+        if self.seed >= 2 ** 63:
+            raise ValueError(f"seed must be below 2**63; got {self.seed!r}")
         if self.num_src_samples > self.numpoints:
             raise ValueError(f"num_src_samples ({self.num_src_samples}) exceeds numpoints ({self.numpoints})")
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
@@ -303,9 +305,13 @@ def _run_dir_and_step(path: Path) -> tuple[Path, int | None]:
 def load_trained(out_dir_or_checkpoint) -> tuple[ValueModel, Any]:
     """``(ValueModel, params)`` of a run directory (its latest checkpoint) or of ``OUT/checkpoints/<step>``."""
     run_dir, step = _run_dir_and_step(Path(out_dir_or_checkpoint))
-    config = json.loads((run_dir / "config.json").read_text())
-    system = system_from_dict(config["system"])
-    settings = TrainSettings(**config["settings"])
+    try:
+        config = json.loads((run_dir / "config.json").read_text())
+        system = system_from_dict(config["system"])
+        settings = TrainSettings(**config["settings"])
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"{run_dir}/config.json is not a reachjax training config ({type(err).__name__}: "
+                         f"{err})") from None
     model = settings.value_model(system)
     store = CheckpointStore(run_dir / "checkpoints")
     try:

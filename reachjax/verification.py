@@ -77,6 +77,12 @@ class VerifySettings:
             value = getattr(self, name)
             if not (isinstance(value, (int, np.integer)) and value >= 1):
                 raise ValueError(f"{name} must be a positive integer; got {value!r}")
+        if not (isinstance(self.iterative_rounds, (int, np.integer)) and self.iterative_rounds >= 0):
+            raise ValueError(f"iterative_rounds must be a non-negative integer; got {self.iterative_rounds!r}")
+        if not (isinstance(self.seed, (int, np.integer)) and 0 <= self.seed < 2 ** 63):
+            raise ValueError(f"seed must be an integer in [0, 2**63); got {self.seed!r}")
+        if not all(0 < f <= 1 for f in self.sample_size_fractions):
+            raise ValueError(f"sample_size_fractions must lie in (0, 1]; got {self.sample_size_fractions!r}")
         if self.selection not in FINAL_CERTIFICATES:
             raise ValueError(f"selection must be one of {FINAL_CERTIFICATES}; got {self.selection!r}")
 
@@ -134,19 +140,70 @@ class SetSampler:
         return got.states, got.values.astype(np.float32)
 
 
-def _rollout_violations(policy, states, rollout_settings, progress, early_exit=False, nonfinite=None):
+class RolloutCache:
+    """Violation flags saved block by block under ``directory``, so an interrupted ``verify``
+    resumes where it stopped. Each block file is named by a fingerprint of the policy, the
+    rollout settings and the block's states: a block is reused only for exactly that work.
+
+    Args:
+        directory: where the block files go (created).
+        block: states per block (per saved file).
+    """
+
+    def __init__(self, directory, block: int = 4096):
+        if not (isinstance(block, int) and block > 0):
+            raise ValueError(f"block must be a positive integer; got {block!r}")
+        self.directory, self.block = Path(directory), block
+        self.directory.mkdir(parents=True, exist_ok=True)
+
+    def flags(self, compute, key: str, states: np.ndarray, progress: bool):
+        """``(unsafe, nonfinite)`` of ``states``, ``compute(block) -> (unsafe, nonfinite)`` per
+        missing block."""
+        from reachjax.io import atomic_save_npz, fingerprint
+
+        parts = []
+        starts = range(0, len(states), self.block)
+        if progress:
+            from tqdm.auto import tqdm
+            starts = tqdm(starts, desc="rollout blocks", unit="block")
+        for start in starts:
+            block = states[start:start + self.block]
+            path = self.directory / f"{fingerprint(key, block)}.npz"
+            if path.is_file():
+                with np.load(path, allow_pickle=False) as data:
+                    parts.append((data["unsafe"], data["nonfinite"]))
+                continue
+            unsafe, nonfinite = compute(block)
+            atomic_save_npz(path, unsafe=unsafe, nonfinite=nonfinite)
+            parts.append((unsafe, nonfinite))
+        if not parts:
+            return np.zeros((0,), bool), np.zeros((0,), bool)
+        return tuple(np.concatenate(column) for column in zip(*parts))
+
+
+def _rollout_violations(policy, states, rollout_settings, progress, early_exit=False, nonfinite=None,
+                        cache: RolloutCache | None = None, policy_id: str = ""):
     """``(n,)`` violation flags of rollouts under ``policy`` (full or early-exit: same flags);
     the count of non-finite trajectories is added to ``nonfinite["count"]`` when given."""
     model, params = policy
-    if early_exit:
-        out = early_exit_rollout(model, params, states, rollout_settings,
-                                 prune_unreachable=model.system.has_target_bound, values=False,
-                                 progress=progress)
+
+    def compute(x, progress=progress):
+        if early_exit:
+            out = early_exit_rollout(model, params, x, rollout_settings,
+                                     prune_unreachable=model.system.has_target_bound, values=False,
+                                     progress=progress)
+        else:
+            out = rollout(model, params, x, rollout_settings, progress=progress)
+        return out["unsafe"], out["nonfinite"]
+
+    if cache is None:
+        unsafe, bad = compute(states)
     else:
-        out = rollout(model, params, states, rollout_settings, progress=progress)
+        key = f"{policy_id}|{dataclasses.asdict(rollout_settings)}|early_exit={early_exit}"
+        unsafe, bad = cache.flags(lambda x: compute(x, progress=False), key, np.asarray(states), progress)
     if nonfinite is not None:
-        nonfinite["count"] += int(out["nonfinite"].sum())
-    return out["unsafe"]
+        nonfinite["count"] += int(bad.sum())
+    return unsafe
 
 
 def _box_rollouts(box_rollouts, set_model, set_params, horizon):
@@ -177,9 +234,21 @@ def sweep_rows(sweep) -> list[dict]:
                                       sweep["volume"])]
 
 
+def _sample_size_curves(values, violations, uniform_values, settings, mode) -> dict:
+    """Fig. 2 data: the level sweep of each prefix ``sample_size_fractions`` of the samples."""
+    curves = {}
+    for fraction in settings.sample_size_fractions:
+        m = max(1, int(round(fraction * settings.n)))
+        curve = recovery.level_sweep(values[:m], violations[:m], uniform_values, settings.beta, mode)
+        best = recovery.largest_volume_at(curve, settings.epsilon)
+        curves[str(m)] = {"volume": curve["volume"].tolist(), "epsilon": curve["epsilon"].tolist(),
+                          "best_volume": None if best is None else best["volume"]}
+    return curves
+
+
 def verify(policy, settings: VerifySettings, *, set_value=None,
            rollout_settings: RolloutSettings = RolloutSettings(), progress: bool = True,
-           box_rollouts=None) -> dict:
+           box_rollouts=None, cache_dir=None) -> dict:
     """Run the whole recovery; returns a JSON-ready results dict (see module docstring).
 
     Args:
@@ -195,8 +264,14 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
             inside ``S_0`` is rejection sampling, so they are i.i.d. uniform on ``S_0``);
             fresh draws fill up the rest. The iterative baseline's first round, which
             samples the whole box, uses the first of them when there are enough.
+        cache_dir: save the violation flags there block by block (``RolloutCache``) and
+            reuse those of an interrupted run: the results equal an uninterrupted run's.
     """
     started = time.time()
+    cache = None if cache_dir is None else RolloutCache(cache_dir)
+    roll = functools.partial(_rollout_violations, policy, rollout_settings=rollout_settings, progress=progress,
+                             early_exit=settings.early_exit, cache=cache,
+                             policy_id="" if cache is None else policy[0].fingerprint(policy[1]))
     set_model, set_params = set_value if set_value is not None else policy
     system = set_model.system
     mode = system.mode
@@ -229,8 +304,7 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
         need = settings.n - reused
         fresh_states, fresh_values = sampler(STREAM_SAMPLES).inside(
             0.0, need, _draw_budget(settings, need, learned["estimate"]))
-        fresh = _rollout_violations(policy, fresh_states, rollout_settings, progress,
-                                    settings.early_exit, nonfinite)
+        fresh = roll(fresh_states, nonfinite=nonfinite)
         values = np.concatenate([values, fresh_values])
         violations = np.concatenate([violations, np.asarray(fresh, bool)])
     sweep = recovery.level_sweep(values, violations, uniform_values, settings.beta, mode)
@@ -240,7 +314,7 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
         if box is not None and stream == STREAM_ITERATIVE and np.isinf(delta) and len(box[0]) >= n:
             return box[0][:n], box[1][:n]  # whole-box round: the given uniform rollouts
         x, v = sampler(stream).inside(delta, n, _draw_budget(settings, n, volume_at(delta)))
-        return v, _rollout_violations(policy, x, rollout_settings, progress, settings.early_exit)
+        return v, roll(x)
 
     certified = recovery.certify_after_sweep(
         values, violations, uniform_values, settings.beta, mode, settings.epsilon,
@@ -252,13 +326,7 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
             lambda delta, n, r: fresh_draw_and_rollout(delta, n, STREAM_ITERATIVE + r),
             mode, settings.epsilon, settings.beta, rounds=settings.iterative_rounds,
             uniform_values=uniform_values)
-    curves = {}
-    for fraction in settings.sample_size_fractions:
-        m = max(1, int(round(fraction * settings.n)))
-        curve = recovery.level_sweep(values[:m], violations[:m], uniform_values, settings.beta, mode)
-        best = recovery.largest_volume_at(curve, settings.epsilon)
-        curves[str(m)] = {"volume": curve["volume"].tolist(), "epsilon": curve["epsilon"].tolist(),
-                          "best_volume": None if best is None else best["volume"]}
+    curves = _sample_size_curves(values, violations, uniform_values, settings, mode)
     k = int(np.sum(violations))
     return {
         "system": system.name, "mode": mode,

@@ -49,11 +49,16 @@ def system_to_dict(system: System) -> dict:
 
 def system_from_dict(data: dict) -> System:
     """Rebuild a system from ``system_to_dict`` output."""
+    if not isinstance(data, dict):
+        raise ValueError(f"a system description is a dict with a 'name'; got {type(data).__name__}")
     data = dict(data)
     name = data.pop("name", None)
     if name is None:
         raise ValueError("system description needs a 'name' key")
-    return make_system(name, **{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+    try:
+        return make_system(name, **{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+    except TypeError as err:  # unknown or missing fields
+        raise ValueError(f"system description of {name!r} does not fit the system: {err}") from None
 
 
 __all__ = ["SYSTEMS", "Mode", "System", "make_system", "register_system", "system_from_dict", "system_to_dict",
