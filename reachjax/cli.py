@@ -108,11 +108,15 @@ def _run_rollout(args):
     check_output_file(args.out, inputs=(args.states, args.checkpoint))
     model, params = _load_model(args.checkpoint, system_from_args(args))
     states = load_states(args.states, model.system.state_dim)
+    outside = int(np.sum(~model.system.in_test_box(states)))
+    if outside:
+        print(f"warning: {outside} of {len(states)} states lie outside the test box of {model.system.name}, "
+              "where the value function was not trained", file=sys.stderr)
     result = rollout(model, params, states, settings, progress=not args.no_progress)
     atomic_save_npz(args.out, states=states, values=result["values"], costs=result["costs"],
                     unsafe=result["unsafe"])  # a NaN cost marks a non-finite trajectory
     print(json.dumps({"n": int(states.shape[0]), "unsafe": int(np.sum(result["unsafe"])),
-                      "nonfinite": int(np.sum(result["nonfinite"])),
+                      "nonfinite": int(np.sum(result["nonfinite"])), "outside_test_box": outside,
                       "unsafe_fraction": float(np.mean(result["unsafe"])) if len(states) else 0.0,
                       "out": args.out}))
 
@@ -146,7 +150,10 @@ def _run_certify(args):
     from reachjax.certificates import certificate_summary
 
     beta = float(args.beta)
-    summary = certificate_summary(_parse_count(args.n, "--n"), _parse_count(args.k, "--k"), beta)
+    n = _parse_count(args.n, "--n")
+    if n < 1:
+        raise ValueError(f"--n must be at least 1 (a certificate needs rollouts); got {n}")
+    summary = certificate_summary(n, _parse_count(args.k, "--k"), beta)
     print(json.dumps(summary, indent=2))
 
 
@@ -180,6 +187,8 @@ def _add_verify_parser(sub):
     p.add_argument("--no-figures", action="store_true", help="save results only, draw no figures")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run in --out (its saved rollouts are reused)")
+    p.add_argument("--save-every", type=int, default=4096, metavar="N",
+                   help="rollouts per saved block of an interruptible run (default 4096)")
     p.add_argument("--force", action="store_true",
                    help="replace the results in a non-empty --out; also allows --n above "
                         f"{MAX_ROLLOUTS:,}")
@@ -210,7 +219,7 @@ def _run_verify(args):
               f"{settings.iterative_rounds} iterative rounds); a re-certification adds up to {settings.n:,} "
               "more", file=sys.stderr)
         results = verify(policy, settings, rollout_settings=rollout_settings, progress=not args.no_progress,
-                         cache_dir=out / ".rollouts")
+                         cache_dir=out / ".rollouts", cache_block=args.save_every)
         system = policy[0].system
         results["settings"].update({"system": system.name, "mode": system.mode, "checkpoint": str(args.checkpoint),
                                     "angle_alpha_factor": getattr(system, "angle_alpha_factor", None)})

@@ -18,6 +18,14 @@ import numpy as np
 
 __all__ = ["CheckpointError", "load_state_dict", "siren_params_from_state_dict", "load_deepreach_params"]
 
+#: Limits on an untrusted checkpoint, checked before any allocation (each refusal names its limit).
+MAX_PICKLE_BYTES = 64 << 20            # data.pkl, decompressed
+MAX_STORAGE_BYTES = 256 << 20          # one storage, decompressed
+MAX_TOTAL_STORAGE_BYTES = 1 << 30      # all storages together
+#: Tensors may hold at most this many elements more than the storages present (views that
+#: overlap or repeat, as stride 0 does, cannot make a small file expand in memory).
+TENSOR_ELEMENT_SLACK = 1 << 20
+
 
 class CheckpointError(ValueError):
     """A checkpoint is malformed, unsupported, unsafe, or does not fit the network."""
@@ -125,7 +133,6 @@ def _rebuild_parameter(data, requires_grad=False, backward_hooks=None, *_ignored
 
 
 _GLOBALS = {("collections", "OrderedDict"): _OrderedDict,
-            ("torch._utils", "_rebuild_tensor_v2"): _Function(_rebuild_tensor_v2),
             ("torch._utils", "_rebuild_parameter"): _Function(_rebuild_parameter),
             **{("torch", n): s for n, s in _STORAGES.items()}}
 
@@ -136,8 +143,24 @@ class _RestrictedUnpickler(pickle.Unpickler):
     def __init__(self, data: bytes, archive: zipfile.ZipFile, prefix: str, byteorder: str):
         super().__init__(io.BytesIO(data))
         self._zip, self._prefix, self._byteorder, self._cache = archive, prefix, byteorder, {}
+        self._storage_bytes = 0
+        self._elements_left = TENSOR_ELEMENT_SLACK + sum(
+            i.file_size for i in archive.infolist() if i.filename.startswith(f"{prefix}data/"))
+        self._rebuild = _Function(self._rebuild_tensor)
+
+    def _rebuild_tensor(self, storage, storage_offset, size, stride, *rest):
+        """``_rebuild_tensor_v2`` within the element budget of the storages present."""
+        numel = int(np.prod(_as_int_tuple(size, "size"), dtype=object))
+        if numel > self._elements_left:
+            raise CheckpointError(
+                f"tensors claim more elements than the checkpoint's storages hold (limit: storage bytes "
+                f"+ {TENSOR_ELEMENT_SLACK:,} elements; a tensor of size {size} exceeds it)")
+        self._elements_left -= numel
+        return _rebuild_tensor_v2(storage, storage_offset, size, stride, *rest)
 
     def find_class(self, module, name):
+        if (module, name) == ("torch._utils", "_rebuild_tensor_v2"):
+            return self._rebuild
         try:
             return _GLOBALS[(module, name)]
         except (KeyError, TypeError):
@@ -160,6 +183,11 @@ class _RestrictedUnpickler(pickle.Unpickler):
             except KeyError:
                 raise CheckpointError(f"storage record {name!r} is missing") from None
             nbytes = numel * stype.dtype.itemsize
+            if nbytes > MAX_STORAGE_BYTES or self._storage_bytes + nbytes > MAX_TOTAL_STORAGE_BYTES:
+                raise CheckpointError(f"storage {name!r} of {nbytes:,} bytes exceeds the limits "
+                                      f"({MAX_STORAGE_BYTES:,} bytes per storage, {MAX_TOTAL_STORAGE_BYTES:,} "
+                                      "in all)")
+            self._storage_bytes += nbytes
             if info.file_size < nbytes:
                 raise CheckpointError(f"storage {name!r} holds {info.file_size} bytes, {stype!r} of {numel} "
                                       f"elements needs {nbytes}")
@@ -199,7 +227,15 @@ def load_state_dict(path) -> dict[str, np.ndarray]:
                 if order not in ("little", "big"):
                     raise CheckpointError(f"unknown byteorder record {order!r}")
                 byteorder = "<" if order == "little" else ">"
-            obj = _RestrictedUnpickler(archive.read(pkls[0]), archive, prefix, byteorder).load()
+            info = archive.getinfo(pkls[0])
+            if info.file_size > MAX_PICKLE_BYTES:
+                raise CheckpointError(f"data.pkl of {info.file_size:,} bytes exceeds the limit of "
+                                      f"{MAX_PICKLE_BYTES:,} bytes")
+            with archive.open(info) as f:
+                data = f.read(MAX_PICKLE_BYTES + 1)  # never more, whatever the header claims
+            if len(data) > MAX_PICKLE_BYTES:
+                raise CheckpointError(f"data.pkl exceeds the limit of {MAX_PICKLE_BYTES:,} bytes")
+            obj = _RestrictedUnpickler(data, archive, prefix, byteorder).load()
     except CheckpointError as e:
         raise CheckpointError(f"{path}: {e}") from None
     except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError) as e:

@@ -148,9 +148,10 @@ def load_npz(path, required=(), *, what: str = "npz file") -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{what} {path} does not exist")
     try:
-        with np.load(path, allow_pickle=False) as data:
-            if not isinstance(data, np.lib.npyio.NpzFile):
-                raise ValueError("it holds a single array (.npy), not named arrays")
+        data = np.load(path, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise ValueError("it holds a single array (.npy), not named arrays")
+        with data:
             arrays = {name: data[name] for name in data.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
         reason = "pickled objects are refused" if "allow_pickle" in str(err) else str(err) or type(err).__name__

@@ -248,7 +248,7 @@ def _sample_size_curves(values, violations, uniform_values, settings, mode) -> d
 
 def verify(policy, settings: VerifySettings, *, set_value=None,
            rollout_settings: RolloutSettings = RolloutSettings(), progress: bool = True,
-           box_rollouts=None, cache_dir=None) -> dict:
+           box_rollouts=None, cache_dir=None, cache_block: int = 4096) -> dict:
     """Run the whole recovery; returns a JSON-ready results dict (see module docstring).
 
     Args:
@@ -264,11 +264,12 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
             inside ``S_0`` is rejection sampling, so they are i.i.d. uniform on ``S_0``);
             fresh draws fill up the rest. The iterative baseline's first round, which
             samples the whole box, uses the first of them when there are enough.
-        cache_dir: save the violation flags there block by block (``RolloutCache``) and
-            reuse those of an interrupted run: the results equal an uninterrupted run's.
+        cache_dir: save the violation flags there in blocks of ``cache_block`` states
+            (``RolloutCache``) and reuse those of an interrupted run: the results equal an
+            uninterrupted run's.
     """
     started = time.time()
-    cache = None if cache_dir is None else RolloutCache(cache_dir)
+    cache = None if cache_dir is None else RolloutCache(cache_dir, cache_block)
     roll = functools.partial(_rollout_violations, policy, rollout_settings=rollout_settings, progress=progress,
                              early_exit=settings.early_exit, cache=cache,
                              policy_id="" if cache is None else policy[0].fingerprint(policy[1]))

@@ -398,3 +398,41 @@ def test_bad_state_dicts(edit, match):
 def test_in_features_message():
     with pytest.raises(CheckpointError, match=r"expects 10 inputs \(1 time \+ 9 state\), system needs 4"):
         siren_params_from_state_dict(_net([10, 8, 1]), in_features=4)
+
+
+def test_stride_zero_tensors_are_refused_with_bounded_memory(tmp_path, monkeypatch):
+    """A ~1 KB file of stride-0 views of one element used to expand to gigabytes."""
+    import subprocess
+    import textwrap
+
+    huge = {f"t{i}": ("0", "FloatStorage", 1, 0, (20_000, 20_000), (0, 0), False) for i in range(60)}
+    path = _synthetic(tmp_path, monkeypatch, huge, {"0": np.zeros(1, "<f4").tobytes()})
+    assert path.stat().st_size < 5_000
+    probe = textwrap.dedent(f"""
+        import resource, sys
+        from reachjax.deepreach_io import CheckpointError, load_state_dict
+        try:
+            load_state_dict({str(path)!r})
+        except CheckpointError as err:
+            print("refused:", err)
+        print("peak_mb", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    """)
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120).stdout
+    assert "refused:" in out and "tensors claim more elements than the checkpoint's storages hold" in out, out
+    peak = float(out.split("peak_mb")[1])
+    assert peak < 200, f"peak memory {peak:.0f} MB"
+
+
+def test_storage_and_pickle_size_limits(tmp_path, monkeypatch):
+    from reachjax import deepreach_io
+
+    # a storage record claiming 300 MB (a zip bomb would inflate to it) is refused before reading
+    path = _synthetic(tmp_path, monkeypatch, {"w": ("0", "FloatStorage", 75_000_000, 0, (10,), (1,), False)},
+                      {"0": np.zeros(10, "<f4").tobytes()})
+    with pytest.raises(CheckpointError, match=r"exceeds the limits \(268,435,456 bytes per storage"):
+        load_state_dict(path)
+    ok = _synthetic(tmp_path, monkeypatch, {"w": ("0", "FloatStorage", 4, 0, (4,), (1,), False)},
+                    {"0": np.zeros(4, "<f4").tobytes()})
+    monkeypatch.setattr(deepreach_io, "MAX_PICKLE_BYTES", 64)
+    with pytest.raises(CheckpointError, match="data.pkl of .* bytes exceeds the limit of 64 bytes"):
+        load_state_dict(ok)

@@ -166,3 +166,47 @@ def test_certify_counts_parse_exactly_above_two_to_the_53(capsys):
     for bad in ("nan", "inf", "1e400.5", "9007199254740993.5"):
         assert cli_main(["certify", "--n", bad, "--k", "0", "--beta", "0.1"]) == 2
         assert "--n must be an integer count" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_verify_killed_at_three_points_resumes_to_the_uninterrupted_results(tmp_path, shared):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    ckpt = str(shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth"))
+
+    def command(out, *extra):
+        return [sys.executable, "-m", "reachjax", "verify", "--system", "dubins3d", "--mode", "avoid",
+                "--checkpoint", ckpt, "--n", "1200", "--epsilon", "0.05", "--beta", "0.01", "--seed", "4",
+                "--volume-samples", "20000", "--iterative-rounds", "1", "--dt", "0.02", "--chunk-size", "64",
+                "--save-every", "100", "--no-progress", "--out", str(out), *extra]
+
+    def killed_when(out, ready):
+        proc = subprocess.Popen(command(out, "--resume"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.time() + 300
+        while not ready() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        return proc.returncode
+
+    def load(out):
+        results = json.loads((out / "results.json").read_text())
+        results.pop("wall_time_s")
+        return results
+
+    reference = tmp_path / "ref"
+    subprocess.run(command(reference), check=True, capture_output=True, timeout=600)
+    out = tmp_path / "run"
+    blocks = lambda: len(list((out / ".rollouts").glob("*.npz"))) if (out / ".rollouts").is_dir() else 0
+    assert killed_when(out, lambda: blocks() >= 1) == -signal.SIGKILL
+    first = blocks()
+    assert killed_when(out, lambda: blocks() >= first + 4) == -signal.SIGKILL
+    assert not (out / "results.json").exists()
+    assert killed_when(out, lambda: (out / "results.json").exists()) == -signal.SIGKILL  # during the figures
+    subprocess.run(command(out, "--resume"), check=True, capture_output=True, timeout=600)
+    assert load(out) == load(reference)
+    assert not list(out.glob("*.tmp")) and not list(out.glob(".*.tmp"))

@@ -184,6 +184,12 @@ class System(abc.ABC):
         """``(num, state_dim)`` uniform samples of the test box (angles in ``[-pi, pi)``)."""
         return _sample_box(self, key, num, jnp.dtype(dtype))
 
+    def in_test_box(self, states) -> np.ndarray:
+        """``(n,)`` bool: which of the ``(n, state_dim)`` states lie in the test box (numpy)."""
+        lo, hi = np.asarray(self.state_test_range, np.float64).T
+        states = np.asarray(states, np.float64)
+        return np.all((states >= lo) & (states <= hi), axis=-1)
+
     def test_box_volume(self) -> float:
         return float(np.prod([hi - lo for lo, hi in self.state_test_range]))
 

@@ -1,0 +1,136 @@
+"""The command line as an adversarial user meets it: one-line errors, outputs that cannot destroy inputs."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from reachjax.cli import main
+
+DUBINS = ["--system", "dubins3d", "--mode", "avoid"]
+
+
+def _ckpt(shared, name="dubins3d_expert_avoid.pth"):
+    return str(shared("deepreach_checkpoints", name))
+
+
+def _one_line_error(capsys, *fragments):
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and len(err.splitlines()) == 1, err
+    for fragment in fragments:
+        assert fragment in err, err
+    assert "Traceback" not in err and "allow_pickle" not in err
+    return err
+
+
+def test_out_equal_to_the_states_is_refused_and_the_input_is_intact(tmp_path, shared, capsys):
+    states = tmp_path / "x.npz"
+    np.savez(states, states=np.zeros((4, 3), np.float32) + 0.5)
+    before = states.read_bytes()
+    args = ["rollout", *DUBINS, "--checkpoint", _ckpt(shared), "--states", str(states), "--no-progress"]
+    assert main([*args, "--out", str(states)]) == 2
+    _one_line_error(capsys, "is also an input")
+    assert states.read_bytes() == before
+    (tmp_path / "adir").mkdir()
+    assert main([*args, "--out", str(tmp_path / "adir")]) == 2
+    _one_line_error(capsys, "is not a regular file")
+    os.symlink(tmp_path / "target.npz", tmp_path / "link.npz")
+    assert main([*args, "--out", str(tmp_path / "link.npz")]) == 2
+    _one_line_error(capsys, "symbolic link")
+    assert not (tmp_path / "target.npz").exists()
+
+
+@pytest.mark.parametrize("content,fragment", [
+    (b"", "not a readable .npz file"),
+    (b"garbage, not a zip", "not a readable .npz file"),
+    ("npy", "single array (.npy)"),
+    ("pickle", "pickled objects are refused"),
+    ("nostates", "has no ['states'] array"),
+])
+def test_bad_states_files_are_one_line_errors(tmp_path, shared, capsys, content, fragment):
+    path = tmp_path / "in.npz"
+    if content == "npy":
+        with open(path, "wb") as f:
+            np.save(f, np.zeros((3, 3)))
+    elif content == "pickle":
+        np.savez(path, states=np.array([{"a": 1}], dtype=object))
+    elif content == "nostates":
+        np.savez(path, other=np.zeros(3))
+    else:
+        path.write_bytes(content)
+    assert main(["rollout", *DUBINS, "--checkpoint", _ckpt(shared), "--states", str(path),
+                 "--out", str(tmp_path / "o.npz"), "--no-progress"]) == 2
+    _one_line_error(capsys, fragment)
+
+
+def test_states_outside_the_test_box_are_counted_and_warned(tmp_path, shared, capsys):
+    np.savez(tmp_path / "in.npz", states=np.array([[0.5, 0.5, 0.0], [3.0, 0.0, 0.0]], np.float32))
+    assert main(["rollout", *DUBINS, "--checkpoint", _ckpt(shared), "--states", str(tmp_path / "in.npz"),
+                 "--out", str(tmp_path / "o.npz"), "--no-progress", "--dt", "0.05"]) == 0
+    captured = capsys.readouterr()
+    assert "1 of 2 states lie outside the test box" in captured.err
+    assert json.loads(captured.out.strip().splitlines()[-1])["outside_test_box"] == 1
+
+
+@pytest.mark.parametrize("extra,fragment", [
+    (["--iterative-rounds", "-3"], "iterative_rounds must be a non-negative integer"),
+    (["--seed", str(2 ** 64)], "seed must be an integer in [0, 2**63)"),
+    (["--n", "0"], "n must be a positive integer"),
+    (["--n", "200000000"], "more than 100,000,000"),
+    (["--angle-alpha-factor", "0"], "angle_alpha_factor must be a positive finite number"),
+    (["--angle-alpha-factor", "nan"], "angle_alpha_factor must be a positive finite number"),
+])
+def test_verify_arguments_are_validated_before_any_work(tmp_path, shared, capsys, extra, fragment):
+    args = ["verify", *DUBINS, "--checkpoint", _ckpt(shared), "--n", "10", "--epsilon", "0.1", "--beta", "0.1",
+            "--out", str(tmp_path / "v"), "--no-progress"]
+    # later flags win: each case overrides one of the valid ones
+    assert main([*args, *extra]) == 2
+    _one_line_error(capsys, fragment)
+
+
+def test_certify_needs_at_least_one_rollout(capsys):
+    assert main(["certify", "--n", "0", "--k", "0", "--beta", "0.1"]) == 2
+    _one_line_error(capsys, "--n must be at least 1")
+
+
+def test_verify_refuses_a_non_empty_out_and_a_locked_one(tmp_path, shared, capsys):
+    out = tmp_path / "v"
+    out.mkdir()
+    (out / "results.json").write_text("{}")
+    args = ["verify", *DUBINS, "--checkpoint", _ckpt(shared), "--n", "10", "--epsilon", "0.1", "--beta", "0.1",
+            "--out", str(out), "--no-progress"]
+    assert main(args) == 2
+    _one_line_error(capsys, "already holds results", "--resume", "--force")
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (out / ".lock").write_text(str(holder.pid))
+        assert main([*args, "--resume"]) == 2
+        _one_line_error(capsys, f"in use by another run (PID {holder.pid})")
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_crafted_ground_truth_and_run_config_are_one_line_errors(tmp_path, shared, capsys):
+    np.savez(tmp_path / "gt.npz", states=np.zeros((2, 2, 2, 3)), values=np.zeros((2, 2, 2)),
+             system=np.asarray(json.dumps({"name": "dubins3d", "wings": 2})), resolution=np.array([2, 2, 2]))
+    assert main(["compare", "--checkpoint", _ckpt(shared), "--ground-truth", str(tmp_path / "gt.npz")]) == 2
+    _one_line_error(capsys, "does not fit the system")
+    run = tmp_path / "run"
+    (run / "checkpoints" / "3").mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"system": {"name": "dubins3d"}, "settings": {"warp": 9}}))
+    np.savez(tmp_path / "in.npz", states=np.zeros((2, 3), np.float32))
+    assert main(["rollout", *DUBINS, "--checkpoint", str(run), "--states", str(tmp_path / "in.npz"),
+                 "--out", str(tmp_path / "o.npz")]) == 2
+    _one_line_error(capsys, "is not a reachjax training config")
+
+
+def test_infinite_horizon_is_refused(tmp_path):
+    with pytest.raises(SystemExit) as info:
+        main(["ground-truth", *DUBINS, "--t-max", "inf", "--resolution", "9", "--out", str(tmp_path / "g.npz")])
+    assert info.value.code == 2
