@@ -11,6 +11,7 @@ import argparse
 import dataclasses
 import json
 import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -20,7 +21,7 @@ import numpy as np
 
 from reachjax import outlier_adjusted
 from reachjax.cli import draw_figures
-from reachjax.io import atomic_write_json, to_json
+from reachjax.io import atomic_write_json, directory_lock, to_json
 from reachjax.loading import load_value_model
 from reachjax.rollout import RolloutSettings
 from reachjax.systems import System, system_to_dict
@@ -128,10 +129,16 @@ def forget_other_policy(out: Path, policy_id: str, checkpoint) -> None:
 
 
 def run_study(study: Study, out_dir, *, progress: bool = True) -> dict:
-    """Run (or resume) the whole study; writes ``results.json`` and Figs. 1-6 into ``out_dir``."""
+    """Run (or resume) the whole study; writes ``results.json`` and Figs. 1-6 into ``out_dir``.
+
+    A second concurrent run into the same ``out_dir`` is refused (``io.directory_lock``)."""
+    with directory_lock(out_dir):
+        return _run_study(study, Path(out_dir), progress)
+
+
+def _run_study(study: Study, out: Path, progress: bool) -> dict:
     started = time.time()
     laps = _Laps()
-    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     policy = policy_for(study, out, progress)
     laps("train")
@@ -292,4 +299,12 @@ def study_main(build, argv=None):
     study = build(args.preset, checkpoint=args.checkpoint)
     out = args.out or str(REPO_ROOT / "runs" / (study.name if args.preset != "smoke"
                                                  else f"{study.name}_smoke"))
-    run_study(study, out, progress=not args.no_progress)
+    try:
+        run_study(study, out, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print(f"interrupted: every finished step is saved in {out}; rerun the same command to resume",
+              file=sys.stderr)
+        raise SystemExit(130) from None
+    except ValueError as err:  # bad settings, a directory in use, another run's files
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None

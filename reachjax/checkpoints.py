@@ -95,7 +95,8 @@ def config_differences(old: dict, new: dict, *, ignore=()) -> list[str]:
             if section == "settings" and k in ignore:
                 continue
             if a.get(k, "<missing>") != b.get(k, "<missing>"):
-                diffs.append(f"{section}.{k}: {a.get(k, '<missing>')!r} in config.json, {b.get(k, '<missing>')!r} now")
+                where = f"{section}.{k}" if k else section
+                diffs.append(f"{where}: {a.get(k, '<missing>')!r} in config.json, {b.get(k, '<missing>')!r} now")
     return diffs
 
 

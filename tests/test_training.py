@@ -234,3 +234,37 @@ def test_exact_boundary_training(tmp_path):
     x = SYSTEM.sample_test_box(jax.random.PRNGKey(0), 32)
     np.testing.assert_array_equal(np.asarray(batched_values(model, params, 0.0, x)),
                                   np.asarray(jax.vmap(SYSTEM.target)(x)))
+
+
+@pytest.mark.slow
+def test_resume_refuses_another_x64_setting_and_fewer_steps(runs):
+    longer = runs["root"] / "x64"
+    shutil.copytree(runs["root"] / "full", longer)
+    config = json.loads((longer / "config.json").read_text())
+    assert config["x64"] is False  # recorded with every run
+    with pytest.raises(RunDirectoryError, match=r"steps 8, beyond the 5 steps|at step 8, beyond the 5 steps"):
+        train(SYSTEM, dataclasses.replace(TINY, num_steps=5), longer, progress=False, resume=True)
+    assert json.loads((longer / "config.json").read_text()) == config  # not rewritten
+    (longer / "config.json").write_text(json.dumps({**config, "x64": True}))
+    with pytest.raises(RunDirectoryError, match=r"x64: True in config.json, False now"):
+        train(SYSTEM, TINY, longer, progress=False, resume=True)
+
+
+def test_a_second_concurrent_run_into_one_directory_is_refused(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from reachjax.io import DirectoryLocked, directory_lock
+
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (tmp_path / ".lock").write_text(str(holder.pid))
+        with pytest.raises(DirectoryLocked, match=f"PID {holder.pid}"):
+            train(SYSTEM, TINY, tmp_path, progress=False)
+    finally:
+        holder.kill()
+        holder.wait()
+    with directory_lock(tmp_path):  # the holder is gone: a stale lock is taken over
+        assert (tmp_path / ".lock").read_text() == str(os.getpid())
+    assert not (tmp_path / ".lock").exists()
