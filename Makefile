@@ -4,6 +4,8 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PRESET ?= quick
+# SEED=N: the verifications' seed (default: the preset's)
+STUDY_ARGS = --preset $(PRESET) $(if $(SEED),--seed $(SEED) --out runs/$@_seed$(SEED))
 
 .PHONY: install test test-fast lint multivehicle rocket rocket-nogo dubins3d bench clean
 
@@ -25,16 +27,16 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 multivehicle: $(STAMP)
-	$(PY) -m experiments.multivehicle --preset $(PRESET)
+	$(PY) -m experiments.multivehicle $(STUDY_ARGS)
 
 rocket: $(STAMP)
-	$(PY) -m experiments.rocket_landing --preset $(PRESET)
+	$(PY) -m experiments.rocket_landing $(STUDY_ARGS)
 
 rocket-nogo: $(STAMP)
-	$(PY) -m experiments.rocket_landing_nogo --preset $(PRESET)
+	$(PY) -m experiments.rocket_landing_nogo $(STUDY_ARGS)
 
 dubins3d: $(STAMP)
-	$(PY) -m experiments.dubins3d --preset $(PRESET)
+	$(PY) -m experiments.dubins3d $(STUDY_ARGS)
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.run_all

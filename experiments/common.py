@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax import outlier_adjusted
+from reachjax import outlier_adjusted, recovery
 from reachjax.cli import draw_figures
 from reachjax.io import atomic_write_json, directory_lock, to_json
 from reachjax.loading import load_value_model
@@ -27,7 +27,7 @@ from reachjax.rollout import RolloutSettings
 from reachjax.systems import System, system_to_dict
 from reachjax.training import preset_settings, train
 from reachjax.value import batched_values
-from reachjax.verification import EmptySetError, VerifySettings, save_results, verify
+from reachjax.verification import EmptySetError, VerifySettings, save_results, verify, volume_sample_values
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_CHECKPOINTS = REPO_ROOT.parent / "shared" / "deepreach_checkpoints"
@@ -184,7 +184,8 @@ def _run_study(study: Study, out: Path, progress: bool) -> dict:
     laps("verify_adjusted")
     figures = _study_figures(study, policy, adjusted_params, baseline, adjusted, out) or {}
     laps("figures")
-    summary = _summary(study, baseline, adjusted, time.time() - started)
+    difference = _paired_difference(study, policy, adjusted_params, baseline, adjusted)
+    summary = _summary(study, baseline, adjusted, time.time() - started, difference)
     summary["step_seconds"] = laps.seconds
     results = {"study": study.name, "summary": summary, "baseline": _strip(baseline),
                "adjusted": _strip(adjusted), "retrain_history": history, "figures": figures,
@@ -223,17 +224,39 @@ def _certified_volume(results):
     return cert["volume"] if cert.get("certified") else 0.0
 
 
-def _summary(study, baseline, adjusted, wall):
+def _summary(study, baseline, adjusted, wall, difference=None):
     v = study.verify
-    row = lambda r: {"volume": _certified_volume(r), "level": r["certified"]["level"],  # noqa: E731
-                     "k": r["certified"]["k"], "n": r["certified"]["n"],
-                     "per_level_volume": (r["per_level_selection"] or {}).get("volume", 0.0)}
-    return {"study": study.name, "epsilon": v.epsilon, "beta": v.beta, "n": v.n,
+
+    def row(r):
+        cert = r["certified"]
+        interval = cert.get("volume_interval") or {}
+        return {"volume": _certified_volume(r), "volume_interval": [interval.get("low"), interval.get("high")],
+                "level": cert["level"], "k": cert["k"], "n": cert["n"], "method": cert.get("method"),
+                "epsilon_reached": cert.get("epsilon_level"), "margin": cert.get("margin"),
+                "per_level_volume": (r["per_level_selection"] or {}).get("volume", 0.0),
+                "procedures": {name: _certified_volume({"certified": c})
+                               for name, c in (r.get("procedures") or {}).items()}}
+    return {"study": study.name, "epsilon": v.epsilon, "beta": v.beta, "n": v.n, "seed": v.seed,
             "selection": v.selection, "learned_volume": baseline["learned_volume"]["estimate"],
-            "baseline": row(baseline), "adjusted": row(adjusted),
+            "baseline": row(baseline), "adjusted": row(adjusted), "adjusted_minus_baseline": difference,
             "iterative_baseline": {k: (baseline["iterative_baseline"] or {}).get(k)
                                    for k in ("volume", "epsilon", "rounds", "final_round_clean")},
             "wall_time_s": wall}
+
+
+def _paired_difference(study, policy, adjusted_params, baseline, adjusted):
+    """Adjusted minus baseline certified volume on the same uniform points, with a paired interval."""
+    horizon = study.rollout.resolve_horizon(study.system.t_max)
+    mode = study.system.mode
+
+    def members(params, result):
+        cert = result["certified"]
+        values = volume_sample_values((policy[0], params), study.verify, horizon)
+        if not cert.get("certified"):
+            return np.zeros(values.shape, bool)
+        return mode.in_safe_set(values, cert["level"])
+
+    return recovery.paired_volume_difference(members(policy[1], baseline), members(adjusted_params, adjusted))
 
 
 def _study_figures(study, policy, adjusted_params, baseline, adjusted, out):
@@ -269,15 +292,27 @@ def print_summary(s: dict) -> None:
     lines = [
         f"study {s['study']}: epsilon {s['epsilon']:g}, beta {s['beta']:g}, n {s['n']:,} "
         f"({s['selection']}); learned set volume {s['learned_volume']:.4f}",
-        f"{'':12s}{'volume':>10s}{'level':>12s}{'k':>8s}{'n':>10s}{'per-level vol':>15s}",
+        f"{'':12s}{'volume':>10s}{'95% interval':>20s}{'level':>12s}{'k':>8s}{'n':>10s}{'margin':>11s}"
+        f"{'per-level vol':>15s}",
     ]
     for name in ("baseline", "adjusted"):
         r = s[name]
         level = "-" if r["level"] is None else f"{r['level']:.4g}"
         k = "-" if r["k"] is None else str(r["k"])
         nn = "-" if r["n"] is None else f"{r['n']:,}"
-        lines.append(f"{name:12s}{r['volume']:10.4f}{level:>12s}{k:>8s}{nn:>10s}"
+        lo, hi = r.get("volume_interval") or (None, None)
+        interval = "-" if lo is None else f"[{lo:.4f}, {hi:.4f}]"
+        margin = "-" if r.get("margin") is None else f"{r['margin']:.2e}"
+        lines.append(f"{name:12s}{r['volume']:10.4f}{interval:>20s}{level:>12s}{k:>8s}{nn:>10s}{margin:>11s}"
                      f"{r['per_level_volume']:15.4f}")
+    for name in ("baseline", "adjusted"):
+        procs = ", ".join(f"{k} {v:.4f}" for k, v in s[name].get("procedures", {}).items())
+        if procs:
+            lines.append(f"{name} by procedure: {procs}")
+    d = s.get("adjusted_minus_baseline")
+    if d:
+        lines.append(f"adjusted - baseline volume: {d['estimate']:.4f} (95% paired interval "
+                     f"[{d['low']:.4f}, {d['high']:.4f}])")
     it = s["iterative_baseline"]
     if it.get("rounds"):
         lines.append(f"iterative baseline: volume {it['volume']:.4f} after {it['rounds']} rounds, "
@@ -294,9 +329,12 @@ def study_main(build, argv=None):
     parser.add_argument("--out", default=None, help="output directory (default runs/<study>)")
     parser.add_argument("--checkpoint", default=None,
                         help="start from this DeepReach .pth or reachjax run instead of the default")
+    parser.add_argument("--seed", type=int, default=None, help="seed of the verifications (default: the preset's)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     study = build(args.preset, checkpoint=args.checkpoint)
+    if args.seed is not None:
+        study = dataclasses.replace(study, verify=dataclasses.replace(study.verify, seed=args.seed))
     out = args.out or str(REPO_ROOT / "runs" / (study.name if args.preset != "smoke"
                                                  else f"{study.name}_smoke"))
     try:

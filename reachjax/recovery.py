@@ -24,7 +24,9 @@ from reachjax.modes import Mode
 __all__ = [
     "mode_sign", "orient", "inside", "violations_from_cost", "volume_fraction",
     "RejectionSample", "rejection_sample", "level_sweep", "largest_volume_at", "level_grid",
-    "fixed_sequence_certificate", "bonferroni_certificate", "recertify",
+    "FINAL_CERTIFICATES", "fixed_sequence_certificate", "adaptive_sequence_certificate", "split_certificate",
+    "bonferroni_certificate", "recertify",
+    "volume_interval", "paired_volume_difference",
     "certify_after_sweep", "iterative_baseline",
 ]
 
@@ -326,6 +328,143 @@ def bonferroni_certificate(sample_values, violations, uniform_values, beta, mode
             "method": "bonferroni", "certified": True, "grid_size": G}
 
 
+#: Valid final certificates of ``certify_after_sweep``.
+FINAL_CERTIFICATES = ("auto", "fixed_sequence", "adaptive_sequence", "split", "bonferroni", "recertify")
+
+
+def auto_certificate_method(n: int, epsilon: float, beta: float) -> str:
+    """The procedure ``"auto"`` stands for, from ``(N, epsilon, beta)`` alone (fixed before any
+    rollout, so the choice keeps validity): ``adaptive_sequence`` when ``N`` is at least
+    ``AUTO_ADAPTIVE_MIN_RATIO`` times the fewest samples that can certify at all, else
+    ``fixed_sequence`` (sample-starved: splitting off a quarter costs more than it gains)."""
+    enough = n >= AUTO_ADAPTIVE_MIN_RATIO * int(min_samples(float(epsilon), float(beta)))
+    return "adaptive_sequence" if enough else "fixed_sequence"
+#: Share of the N samples that ``split_certificate`` spends on choosing the level.
+SPLIT_SELECT_FRACTION = 0.25
+#: ``"auto"`` runs ``adaptive_sequence`` when N is at least this many times ``min_samples(eps, beta)``
+#: (then a quarter of the samples can choose where to start), else ``fixed_sequence``.
+AUTO_ADAPTIVE_MIN_RATIO = 4.0
+
+
+def split_certificate(sample_values, violations, uniform_values, beta, mode: str, epsilon: float, *,
+                      select_fraction: float = SPLIT_SELECT_FRACTION, base_level: float = 0.0):
+    """Choose the level on the first ``select_fraction`` of the samples, test it on the rest.
+
+    Selection (first part, ``N_A`` samples): among the per-level sweep levels of that part,
+    the largest-volume one predicted to pass on the test part, where the prediction scales
+    its counts to the test part's size (``k_B = k_A N_B / N_A``, ``n_B = n_A N_B / N_A``) and
+    adds two Poisson standard deviations to ``k_B``; if none is predicted to pass, the one
+    with the smallest predicted epsilon. Test (the other ``N_B`` samples, in draw order):
+    ``epsilon_B = scenario_epsilon(k_B, n_B, beta)`` of the chosen set; certified iff
+    ``epsilon_B <= epsilon``.
+
+    Valid (P(certified set has unsafe fraction > epsilon) <= beta) for any selection rule:
+    the chosen level depends only on the first part and the uniform values, and the test
+    part's samples inside the chosen set are i.i.d. uniform on it, independent of the choice.
+    The proportion is fixed in advance; the samples must be in draw order (i.i.d.).
+    """
+    s, viol, u, t0 = _batch(sample_values, violations, uniform_values, mode, base_level)
+    n_a = int(math.floor(float(select_fraction) * s.size))
+    if not (0 < select_fraction < 1) or n_a < 1 or n_a >= s.size:
+        raise ValueError(f"select_fraction must leave samples on both sides; got {select_fraction} of {s.size}")
+    sign = mode_sign(mode)
+    pick = level_sweep(sign * s[:n_a], viol[:n_a], sign * u, beta, mode, base_level=base_level)
+    ratio = (s.size - n_a) / n_a
+    k_pred = pick["k"] * ratio
+    k_pred = np.ceil(k_pred + 2.0 * np.sqrt(k_pred + 1.0)).astype(np.int64)
+    n_pred = np.floor(pick["n"] * ratio).astype(np.int64)
+    eps_pred = np.asarray(scenario_epsilon(np.minimum(k_pred, n_pred), np.maximum(n_pred, 1), beta), np.float64)
+    ok = np.flatnonzero(eps_pred <= epsilon)
+    j = ok[np.argmax(pick["volume"][ok])] if ok.size else int(np.argmin(eps_pred))
+    t = pick["oriented_level"][j]
+    test_s, test_v = s[n_a:], viol[n_a:]
+    inside_b = test_s >= t
+    n_b, k_b = int(inside_b.sum()), int((inside_b & test_v).sum())
+    info = {"select_fraction": float(select_fraction), "n_select": n_a, "n_test": int(s.size - n_a),
+            "predicted_epsilon": float(eps_pred[j])}
+    if n_b == 0:
+        return _nothing("split", beta, **info)
+    eps_b = float(scenario_epsilon(k_b, n_b, beta))
+    if eps_b > epsilon:
+        return _nothing("split", beta, epsilon_level=eps_b, **info)
+    return {"level": float(sign * t), "k": k_b, "n": n_b, "epsilon": float(epsilon), "epsilon_level": eps_b,
+            "beta": float(beta), "volume": float(np.mean(u >= t)), "method": "split", "certified": True, **info}
+
+
+def adaptive_sequence_certificate(sample_values, violations, uniform_values, beta, mode: str, epsilon: float, *,
+                                  select_fraction: float = SPLIT_SELECT_FRACTION, base_level: float = 0.0,
+                                  num: int = 32):
+    """A fixed-sequence test on the last ``1 - select_fraction`` of the samples whose START is
+    chosen on the first part.
+
+    Levels: the ``num`` volume quantiles of ``level_grid`` (fixed before the rollouts). On
+    the first part, each level's epsilon is predicted for the test part's size (counts
+    scaled by ``N_B / N_A``); the start is the level with the smallest predicted epsilon
+    (ties: the larger set). On the test part, the levels from the start outwards (growing
+    sets, up to ``S_base``) are tested in order at full ``beta``, stopping at the first
+    failure; the last level passed is certified.
+
+    Valid: the order is a function of the first part and the uniform values only, and a
+    fixed sequence at full beta is valid for any order fixed independently of the test data.
+    It keeps the fixed sequence's reach to larger sets while its start, unlike a pre-set
+    smallest set, avoids a risky core (violations inside the set rather than at its edge).
+    """
+    s, viol, u, t0 = _batch(sample_values, violations, uniform_values, mode, base_level)
+    n_a = int(math.floor(float(select_fraction) * s.size))
+    if not (0 < select_fraction < 1) or n_a < 1 or n_a >= s.size:
+        raise ValueError(f"select_fraction must leave samples on both sides; got {select_fraction} of {s.size}")
+    sign = mode_sign(mode)
+    levels = level_grid(sign * u, mode, base_level=base_level, num=num)
+    first = _grid_rows(sign * s[:n_a], viol[:n_a], sign * u, beta, mode, levels, base_level)
+    ratio = (s.size - n_a) / n_a
+    n_pred = np.maximum(np.floor(first["n"] * ratio).astype(np.int64), 1)
+    k_pred = first["k"] * ratio
+    k_pred = np.minimum(np.ceil(k_pred + 2.0 * np.sqrt(k_pred + 1.0)).astype(np.int64), n_pred)
+    eps_pred = np.asarray(scenario_epsilon(k_pred, n_pred, beta), np.float64)
+    start = int(np.flatnonzero(eps_pred == eps_pred.min())[-1])  # levels go from small to large sets
+    order = levels[start:]
+    g = _grid_rows(sign * s[n_a:], viol[n_a:], sign * u, beta, mode, order, base_level)
+    passed = g["epsilon"] <= epsilon
+    first_fail = int(np.argmin(passed)) if not np.all(passed) else passed.size
+    info = {"select_fraction": float(select_fraction), "n_select": n_a, "n_test": int(s.size - n_a),
+            "start_volume": float(g["volume"][0]), "tested": min(first_fail + 1, passed.size),
+            "sequence_length": int(passed.size)}
+    if first_fail == 0:
+        return _nothing("adaptive_sequence", beta, **info)
+    j = first_fail - 1
+    return {"level": float(g["level"][j]), "k": int(g["k"][j]), "n": int(g["n"][j]), "epsilon": float(epsilon),
+            "epsilon_level": float(g["epsilon"][j]), "beta": float(beta), "volume": float(g["volume"][j]),
+            "method": "adaptive_sequence", "certified": True, **info}
+
+
+def volume_interval(uniform_values, level, mode: str, *, confidence: float = 0.95) -> dict:
+    """Exact (Clopper-Pearson) interval on the volume of ``S_level`` from the uniform values;
+    ``level`` None (nothing certified) gives the empty set, volume 0 exactly."""
+    u = np.asarray(uniform_values).reshape(-1)
+    if level is None:
+        return {"estimate": 0.0, "low": 0.0, "high": 0.0, "count": 0, "total": int(u.size),
+                "confidence": float(confidence)}
+    return volume_fraction(u, level, mode, confidence=confidence)
+
+
+def paired_volume_difference(inside_a, inside_b, *, confidence: float = 0.95) -> dict:
+    """``vol(B) - vol(A)`` of two sets from membership flags on the SAME uniform points, with a
+    Wald interval for paired proportions (it uses the discordant counts ``n_ab`` in A only
+    and ``n_ba`` in B only: ``d = (n_ba - n_ab) / n``, ``var = (n_ab + n_ba - n d^2) / n^2``)."""
+    from scipy.stats import norm
+
+    a, b = _flags("inside_a", inside_a), _flags("inside_b", inside_b)
+    if a.shape != b.shape or a.size == 0:
+        raise ValueError(f"inside_a and inside_b must be non-empty and of one shape; got {a.shape}, {b.shape}")
+    n = a.size
+    only_a, only_b = int(np.sum(a & ~b)), int(np.sum(b & ~a))
+    d = (only_b - only_a) / n
+    half = float(norm.isf((1 - confidence) / 2)) * math.sqrt(max(only_a + only_b - n * d * d, 0.0)) / n
+    return {"estimate": d, "low": d - half, "high": d + half, "confidence": float(confidence),
+            "only_first": only_a, "only_second": only_b, "total": n,
+            "method": "Wald interval for paired proportions (same uniform points)"}
+
+
 def _draw(draw_and_rollout_fn, level, n, r, mode):
     values, viol = draw_and_rollout_fn(level, n, r)
     values = np.asarray(values, dtype=np.float64).reshape(-1)
@@ -360,15 +499,22 @@ def certify_after_sweep(sample_values, violations, uniform_values, beta, mode: s
                         epsilon: float, *, method: str = "fixed_sequence", levels=None,
                         base_level: float = 0.0, num: int = 32, start_rate: float = 0.5,
                         draw_and_rollout_fn=None, n_fresh=None):
-    """Valid final certificate after looking at the sweep: ``fixed_sequence`` (default),
-    ``bonferroni`` or ``recertify`` (pick the per-level winner on this batch, then certify it
-    on ``n_fresh`` fresh samples from ``draw_and_rollout_fn``)."""
+    """Valid final certificate after looking at the sweep: ``fixed_sequence`` (default here),
+    ``adaptive_sequence``, ``split``, ``bonferroni``, ``auto`` (``auto_certificate_method``:
+    what ``VerifySettings`` uses) or ``recertify`` (pick the per-level winner on this batch,
+    then certify it on ``n_fresh`` fresh samples from ``draw_and_rollout_fn``)."""
     args = (sample_values, violations, uniform_values, beta, mode, epsilon)
     kw = dict(levels=levels, base_level=base_level, num=num)
+    if method == "auto":
+        method = auto_certificate_method(np.asarray(sample_values).size, epsilon, beta)
     if method == "fixed_sequence":
         return fixed_sequence_certificate(*args, start_rate=start_rate, **kw)
     if method == "bonferroni":
         return bonferroni_certificate(*args, **kw)
+    if method == "split":
+        return split_certificate(*args, base_level=base_level)
+    if method == "adaptive_sequence":
+        return adaptive_sequence_certificate(*args, base_level=base_level, num=num)
     if method == "recertify":
         if draw_and_rollout_fn is None:
             raise ValueError("method='recertify' needs draw_and_rollout_fn")
@@ -380,7 +526,7 @@ def certify_after_sweep(sample_values, violations, uniform_values, beta, mode: s
         n = int(n_fresh) if n_fresh is not None else int(np.asarray(sample_values).size)
         return recertify(pick["level"], draw_and_rollout_fn, mode, n, beta, epsilon=epsilon,
                          uniform_values=uniform_values, round_index=1)
-    raise ValueError(f"method must be 'fixed_sequence', 'bonferroni' or 'recertify'; got {method!r}")
+    raise ValueError(f"method must be one of {FINAL_CERTIFICATES}; got {method!r}")
 
 
 # ---------------------------------------------------------------------- iterative baseline

@@ -30,7 +30,7 @@ from reachjax.value import ValueModel, chunked_values
 #: Independent random streams of one verification run.
 STREAM_VOLUME, STREAM_SAMPLES, STREAM_RECERTIFY, STREAM_ITERATIVE = 1, 2, 3, 100
 #: Valid final-certificate procedures after the level sweep (``VerifySettings.selection``).
-FINAL_CERTIFICATES = ("fixed_sequence", "bonferroni", "recertify")
+FINAL_CERTIFICATES = recovery.FINAL_CERTIFICATES
 
 
 class EmptySetError(ValueError):
@@ -46,8 +46,14 @@ class VerifySettings:
         epsilon: target bound on the unsafe fraction.
         beta: the certificate holds with confidence ``1 - beta``.
         volume_samples: uniform test-box samples for volumes (paper: 1e6).
-        selection: valid final-certificate procedure (see ``recovery``).
-        iterative_rounds: rounds of the ICRA 2023 baseline (0 disables it).
+        selection: valid final-certificate procedure (``recovery.certify_after_sweep``):
+            ``"auto"`` (default: ``adaptive_sequence`` when ``n`` is at least 4 times the
+            fewest samples that can certify, else ``fixed_sequence``; see docs/results.md
+            for the measured power), ``"fixed_sequence"``, ``"adaptive_sequence"``,
+            ``"split"``, ``"bonferroni"`` or ``"recertify"`` (``n`` more rollouts).
+        iterative_rounds: rounds of the ICRA 2023 baseline (0 disables it), each of
+            ``certificates.iterative_sample_size(epsilon, beta)`` rollouts on top of ``n``
+            (75,683 at ``epsilon = 1e-3``, ``beta = 1e-16``).
         sample_size_fractions: prefixes of the ``n`` rollouts used for Fig. 2.
         seed: base of every random stream.
         max_draw_factor: rejection-sampling budget, in multiples of the needed draws
@@ -61,7 +67,7 @@ class VerifySettings:
     epsilon: float
     beta: float
     volume_samples: int = 200_000
-    selection: str = "fixed_sequence"
+    selection: str = "auto"
     iterative_rounds: int = 5
     sample_size_fractions: tuple[float, ...] = (1 / 16, 1 / 4, 1.0)
     seed: int = 0
@@ -227,11 +233,53 @@ def _draw_budget(settings, n, volume):
     return int(settings.max_draw_factor * n / max(volume, 1.0 / settings.volume_samples)) + 1
 
 
-def sweep_rows(sweep) -> list[dict]:
-    """One ``{level, k, n, epsilon, volume}`` dict per level of a ``recovery.level_sweep``."""
-    return [{"level": float(lv), "k": int(k), "n": int(n), "epsilon": float(e), "volume": float(v)}
+def sweep_rows(sweep, num_uniform: int | None = None, confidence: float = 0.95) -> list[dict]:
+    """One ``{level, k, n, epsilon, volume}`` dict per level of a ``recovery.level_sweep``;
+    with ``num_uniform`` (the uniform samples behind the volumes) also the exact two-sided
+    ``volume_low`` / ``volume_high`` at ``confidence``."""
+    rows = [{"level": float(lv), "k": int(k), "n": int(n), "epsilon": float(e), "volume": float(v)}
             for lv, k, n, e, v in zip(sweep["level"], sweep["k"], sweep["n"], sweep["epsilon"],
                                       sweep["volume"])]
+    if num_uniform and rows:
+        counts = np.rint(np.asarray(sweep["volume"]) * num_uniform).astype(np.int64)
+        low, high = certificates.clopper_pearson_interval(counts, num_uniform, confidence)
+        for row, lo, hi in zip(rows, np.atleast_1d(low), np.atleast_1d(high)):
+            row["volume_low"], row["volume_high"] = float(lo), float(hi)
+    return rows
+
+
+#: Valid procedures reported side by side in ``results["procedures"]`` (host-side, no rollouts).
+COMPARED_PROCEDURES = ("fixed_sequence", "adaptive_sequence", "split", "bonferroni")
+
+
+def with_volume_interval(certificate, uniform_values, mode, epsilon=None):
+    """``certificate`` plus ``volume_interval`` (exact, 95%) and, when it passed a target,
+    ``margin``: the target ``epsilon`` minus the epsilon reached (how much it passed by)."""
+    if certificate is None:
+        return None
+    out = dict(certificate)
+    level = out.get("level") if out.get("certified", True) is not False else None
+    out["volume_interval"] = recovery.volume_interval(uniform_values, level, mode)
+    reached = out.get("epsilon_level", out.get("epsilon"))
+    if epsilon is not None and out.get("certified") and reached is not None:
+        out["margin"] = float(epsilon - reached)
+    return out
+
+
+def _compare_procedures(values, violations, uniform_values, settings, mode) -> dict:
+    return {name: with_volume_interval(recovery.certify_after_sweep(
+                values, violations, uniform_values, settings.beta, mode, settings.epsilon, method=name),
+                uniform_values, mode, settings.epsilon)
+            for name in COMPARED_PROCEDURES}
+
+
+def volume_sample_values(value, settings: VerifySettings, horizon: float) -> np.ndarray:
+    """``(volume_samples,)`` learned values at the uniform test-box states ``verify`` measures
+    volumes with: the same states for every value function at one seed, so the volumes of two
+    tubes can be compared point by point (``recovery.paired_volume_difference``)."""
+    model, params = value
+    key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), STREAM_VOLUME)
+    return SetSampler(model, params, key, horizon).values(settings.volume_samples)
 
 
 def _sample_size_curves(values, violations, uniform_values, settings, mode) -> dict:
@@ -282,7 +330,7 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
     def sampler(stream):
         return SetSampler(set_model, set_params, jax.random.fold_in(key, stream), horizon)
 
-    uniform_values = sampler(STREAM_VOLUME).values(settings.volume_samples)
+    uniform_values = volume_sample_values(set_value or policy, settings, horizon)
     learned = recovery.volume_fraction(uniform_values, 0.0, mode)
     if learned["count"] == 0:
         raise EmptySetError(
@@ -317,10 +365,11 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
         x, v = sampler(stream).inside(delta, n, _draw_budget(settings, n, volume_at(delta)))
         return v, roll(x)
 
-    certified = recovery.certify_after_sweep(
+    certified = with_volume_interval(recovery.certify_after_sweep(
         values, violations, uniform_values, settings.beta, mode, settings.epsilon,
         method=settings.selection,
-        draw_and_rollout_fn=lambda delta, n, r: fresh_draw_and_rollout(delta, n, STREAM_RECERTIFY))
+        draw_and_rollout_fn=lambda delta, n, r: fresh_draw_and_rollout(delta, n, STREAM_RECERTIFY)),
+        uniform_values, mode, settings.epsilon)
     baseline = None
     if settings.iterative_rounds > 0:
         baseline = recovery.iterative_baseline(
@@ -337,10 +386,11 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
                         "epsilon": float(certificates.scenario_epsilon(k, settings.n, settings.beta)),
                         "beta": settings.beta,
                         "conformal": certificates.certificate_summary(settings.n, k, settings.beta)},
-        "sweep": sweep_rows(sweep),
-        "per_level_selection": per_level,
+        "sweep": sweep_rows(sweep, len(uniform_values)),
+        "per_level_selection": with_volume_interval(per_level, uniform_values, mode),
         "certified": certified,
-        "iterative_baseline": baseline,
+        "procedures": _compare_procedures(values, violations, uniform_values, settings, mode),
+        "iterative_baseline": with_volume_interval(baseline, uniform_values, mode),
         "sample_size_curves": curves,
         "settings": {**dataclasses.asdict(settings), "dt": rollout_settings.dt,
                      "horizon": horizon, "chunk_size": rollout_settings.chunk_size,

@@ -218,6 +218,72 @@ def test_valid_procedures_hold_with_boundary_risk():
     assert cert["fs"] > 0.8 and cert["bonf"] > 0.4, cert      # not vacuous (~0.96, ~0.58)
 
 
+def _split(x, viol, target):
+    c = R.split_certificate(x, viol, U_VALUES, BETA, "avoid", target)
+    return c if c["certified"] else None
+
+
+def _interior(lo=0.85, hi=0.95, q_in=0.3, q_out=0.002):
+    """Violations sit inside the set (a band of states well inside S_0), not at its edge."""
+    def q(x):
+        return np.where((x >= lo) & (x < hi), q_in, q_out)
+
+    def p(d):
+        d = max(d, 0.0)
+        band = max(min(hi, 1.0) - max(lo, d), 0.0)
+        return (q_in * band + q_out * (1 - d - band)) / (1 - d)
+    return q, p
+
+
+@pytest.mark.slow
+def test_split_certificate_is_valid_and_beats_fixed_sequence_on_interior_risk():
+    q, p = _interior()
+    miss, cert = _simulate(q, p, 2000, 0.05, {"fs": _fixed_sequence, "split": _split}, 3)
+    assert miss["split"] <= upper_limit(BETA) and miss["fs"] <= upper_limit(BETA), miss
+    assert cert["split"] > cert["fs"] + 0.2, cert
+    q, p = _flat(0.1)
+    miss, _ = _simulate(q, p, 300, 0.095, {"split": _split}, 4)
+    assert miss["split"] <= upper_limit(BETA), miss
+
+
+def test_split_certificate_mechanics():
+    rng = np.random.default_rng(4)
+    x = rng.random(4000)
+    viol = (x < 0.2) & (rng.random(4000) < 0.5)                 # unsafe only near the edge
+    c = R.split_certificate(x, viol, U_VALUES, BETA, "avoid", 0.01)
+    assert c["certified"] and c["n_select"] == 1000 and c["n_test"] == 3000
+    test = x[1000:] >= c["level"]
+    assert c["n"] == test.sum() and c["k"] == (test & viol[1000:]).sum()
+    assert c["epsilon_level"] == scenario_epsilon(c["k"], c["n"], BETA) <= 0.01
+    assert c["volume"] == np.mean(U_VALUES >= c["level"])
+    assert R.certify_after_sweep(x, viol, U_VALUES, BETA, "avoid", 0.01, method="split") == c
+    # the test part alone decides: flags flipped in the selection part change nothing there
+    flipped = viol.copy()
+    flipped[:1000] = False
+    other = R.split_certificate(x, flipped, U_VALUES, BETA, "avoid", 0.01)
+    if other["level"] == c["level"]:
+        assert other["k"] == c["k"]
+    assert not R.split_certificate(x, viol, U_VALUES, BETA, "avoid", 1e-6)["certified"]
+    with pytest.raises(ValueError, match="select_fraction"):
+        R.split_certificate(x, viol, U_VALUES, BETA, "avoid", 0.01, select_fraction=1.0)
+
+
+def test_volume_interval_and_paired_difference():
+    v = R.volume_interval(U_VALUES, 0.5, "avoid")
+    assert v["low"] < v["estimate"] == np.mean(U_VALUES >= 0.5) < v["high"]
+    assert R.volume_interval(U_VALUES, None, "avoid")["high"] == 0.0
+    rng = np.random.default_rng(0)
+    u = rng.random(100_000)
+    a, b = u >= 0.5, u >= 0.4                     # B contains A: the difference is 0.1
+    d = R.paired_volume_difference(a, b)
+    share = np.mean(b & ~a)                       # about 0.1
+    assert d["estimate"] == share and d["low"] < share < d["high"]
+    assert d["high"] - d["low"] == pytest.approx(2 * 1.959964 * math.sqrt(share * (1 - share) / u.size), rel=1e-4)
+    assert d["only_first"] == 0 and d["only_second"] == np.sum(b & ~a)
+    # paired beats unpaired: the interval is much narrower than from two independent samples
+    assert d["high"] - d["low"] < 0.5 * 2 * 1.96 * math.sqrt(2 * 0.25 / u.size)
+
+
 def test_fixed_sequence_mechanics():
     rng = np.random.default_rng(4)
     x = rng.random(2000)

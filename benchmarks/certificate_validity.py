@@ -1,0 +1,134 @@
+"""Validity and power of the final-certificate procedures on synthetic risk profiles.
+
+Synthetic tube (as in ``tests/test_recovery.py``): learned value ``V(x) = x`` (avoid), test
+box ``x in [-0.25, 1]``, learned set ``S_0 = [0, 1]``, the level sets ``S_d = [d, 1]``. A
+state is unsafe with probability ``q(x)``, so the true unsafe fraction of ``S_d`` is
+``p(d) = mean of q over [d, 1]``, known in closed form. Each repetition draws ``N`` i.i.d.
+uniform samples of ``S_0`` and runs every procedure on the same draw.
+
+Reported per profile and procedure: miscoverage ``P(certified and p(level) > epsilon)`` (a
+valid procedure keeps it at most ``beta``) with its standard error, power ``P(certified)``,
+and the mean certified volume as a share of ``S_0`` (0 when nothing is certified), beside
+the oracle: the largest set whose true unsafe fraction is at most ``epsilon``.
+
+Two regimes (``REGIMES``): many samples, and sample-starved as in the quick studies.
+
+Usage: ``python -m benchmarks.certificate_validity [--reps 20000] [--out PATH]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import multiprocessing
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from reachjax import recovery as R
+from reachjax.io import atomic_write_json, package_versions
+
+#: (N, epsilon, beta) of each regime: many samples, and sample-starved (N about 1.7 x the
+#: fewest that can certify at all, as in the quick studies).
+REGIMES = {"ample": (2000, 0.05, 0.05), "starved": (500, 0.01, 0.05)}
+U_VALUES = np.random.default_rng(99).uniform(-0.25, 1.0, 20_000)  # fixed before any rollout
+
+
+def _profile(name, eps):
+    """``(q(x), p(d))`` of a named risk profile, scaled to the target ``eps``."""
+    if name == "flat":  # every set slightly above the target: any certificate is a miss
+        return (lambda x: np.full(x.shape, 1.1 * eps)), (lambda d: 1.1 * eps)
+    if name == "boundary":  # unsafe states crowd the edge of S_0
+        a, hi, lo = 0.2, 6 * eps, 0.2 * eps
+        return (lambda x: np.where(x < a, hi, lo)), (
+            lambda d: (hi * max(a - d, 0.0) + lo * (1 - max(a, d))) / (1 - d))
+    if name == "slow_creep":  # the risk falls off linearly towards the inside
+        return (lambda x: 2.4 * eps * (1 - x)), (lambda d: 1.2 * eps * (1 - d))
+    if name == "interior":  # a risky band deep inside the set, not at its edge
+        lo, hi, q_in, q_out = 0.85, 0.95, 6 * eps, 0.04 * eps
+
+        def p(d):
+            band = max(hi - max(lo, d), 0.0)
+            return (q_in * band + q_out * (1 - d - band)) / (1 - d)
+        return (lambda x: np.where((x >= lo) & (x < hi), q_in, q_out)), p
+    raise ValueError(f"unknown profile {name!r}")
+
+
+PROFILES = ("flat", "boundary", "slow_creep", "interior")
+
+
+def _procedures(eps, beta):
+    def valid(method):
+        return lambda x, v: R.certify_after_sweep(x, v, U_VALUES, beta, "avoid", eps, method=method)
+    return {"auto": valid("auto"), "fixed_sequence": valid("fixed_sequence"),
+            "adaptive_sequence": valid("adaptive_sequence"), "split": valid("split"),
+            "bonferroni": valid("bonferroni"),
+            "per_level (invalid)": lambda x, v: R.largest_volume_at(R.level_sweep(x, v, U_VALUES, beta, "avoid"), eps)}
+
+
+def _oracle(p, eps) -> float:
+    """Largest share of S_0 whose true unsafe fraction is at most epsilon (0 if none)."""
+    ok = [d for d in np.linspace(0.0, 0.999, 9991) if p(d) <= eps]
+    return 1.0 - min(ok) if ok else 0.0
+
+
+def run_profile(args) -> dict:
+    regime, name, reps, seed = args
+    n, eps, beta = REGIMES[regime]
+    q, p = _profile(name, eps)
+    procedures = _procedures(eps, beta)
+    rng = np.random.default_rng(seed)
+    miss = dict.fromkeys(procedures, 0)
+    certified = dict.fromkeys(procedures, 0)
+    volume = dict.fromkeys(procedures, 0.0)
+    for _ in range(reps):
+        x = rng.random(n)
+        viol = rng.random(n) < q(x)
+        for proc, fn in procedures.items():
+            c = fn(x, viol)
+            if c is None or c.get("level") is None or c.get("certified") is False:
+                continue
+            level = max(float(c["level"]), 0.0)
+            certified[proc] += 1
+            miss[proc] += p(level) > eps
+            volume[proc] += 1.0 - level
+    out = {}
+    for proc in procedures:
+        rate = miss[proc] / reps
+        out[proc] = {"miscoverage": rate, "miscoverage_se": math.sqrt(max(rate * (1 - rate), 1e-12) / reps),
+                     "power": certified[proc] / reps, "mean_certified_share_of_S0": volume[proc] / reps}
+    return {"regime": regime, "n": n, "epsilon": eps, "beta": beta, "profile": name, "p_of_S0": p(0.0),
+            "oracle_share_of_S0": _oracle(p, eps), "procedures": out}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--reps", type=int, default=20_000, help="repetitions per profile (default 20000)")
+    parser.add_argument("--out", default="benchmarks/results/certificate_validity.json")
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args(argv)
+    start = time.time()
+    jobs = [(regime, name, args.reps, 1000 + 10 * j + i)
+            for j, regime in enumerate(REGIMES) for i, name in enumerate(PROFILES)]
+    with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+        rows = pool.map(run_profile, jobs)
+    report = {"benchmark": "certificate_validity", "regimes": REGIMES, "reps": args.reps,
+              "split_select_fraction": R.SPLIT_SELECT_FRACTION, "auto_adaptive_min_ratio": R.AUTO_ADAPTIVE_MIN_RATIO,
+              "max_valid_miscoverage": {r: b + 3 * math.sqrt(b * (1 - b) / args.reps)
+                                        for r, (_, _, b) in REGIMES.items()},
+              "profiles": rows, "wall_time_s": round(time.time() - start, 1),
+              "machine": platform.processor() or platform.machine(), "versions": package_versions()}
+    atomic_write_json(Path(args.out), report)
+    for row in rows:
+        print(f"{row['regime']} {row['profile']:>11s}: p(S_0) {row['p_of_S0']:.4f}, "
+              f"oracle share {row['oracle_share_of_S0']:.3f}")
+        for proc, r in row["procedures"].items():
+            print(f"  {proc:>20s}: miscoverage {r['miscoverage']:.4f} +- {r['miscoverage_se']:.4f}, "
+                  f"power {r['power']:.3f}, mean share {r['mean_certified_share_of_S0']:.3f}")
+    return report
+
+
+if __name__ == "__main__":
+    main()
