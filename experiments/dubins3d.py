@@ -2,12 +2,15 @@
 
 from experiments import presets
 from experiments.common import SliceSpec, Study, study_main
+from reachjax.loading import system_from_settings
 from reachjax.systems import make_system
 
 
 def build(preset: str, checkpoint: str | None = None) -> Study:
+    # a given DeepReach checkpoint brings its own normalisation (its settings file), if any
+    system = (system_from_settings(checkpoint) if checkpoint else None) or make_system("dubins3d", "avoid")
     return Study(
-        name="dubins3d", system=make_system("dubins3d", "avoid"),
+        name="dubins3d", system=system,
         verify=presets.verify_settings(preset, "dubins3d"),
         retrain=presets.retrain_settings(preset, "dubins3d"),
         slice=SliceSpec(dims=(0, 1), state=(0.0, 0.0, 0.0)), checkpoint=checkpoint,

@@ -8,6 +8,7 @@ import numpy as np
 
 from experiments import presets
 from experiments.common import SHARED_CHECKPOINTS, SliceSpec, Study, study_main
+from reachjax.loading import system_from_settings
 from reachjax.systems import make_system
 
 
@@ -18,7 +19,8 @@ def build(preset: str, checkpoint: str | None = None) -> Study:
     # ego car free in (x1, y1); others at (-0.4, 0) and (0.4, 0); headings pi/2, pi/4, 3pi/4
     state = (0.0, 0.0, -0.4, 0.0, 0.4, 0.0, np.pi / 2, np.pi / 4, 3 * np.pi / 4)
     return Study(
-        name="multivehicle", system=make_system("multivehicle"),
+        name="multivehicle",
+        system=(system_from_settings(checkpoint) if checkpoint else None) or make_system("multivehicle"),
         verify=presets.verify_settings(preset, "multivehicle"),
         retrain=presets.retrain_settings(preset, "multivehicle"),
         slice=SliceSpec(dims=(0, 1), state=state), checkpoint=checkpoint,

@@ -1,32 +1,129 @@
-"""One loader for value functions: a reachjax training run or a DeepReach ``.pth`` file."""
+"""One loader for value functions: a reachjax training run or a DeepReach ``.pth`` file.
+
+A DeepReach ``.pth`` holds tensors only. Its system and normalisation are read from a
+settings file when one is present: ``<file>.json`` beside it, or ``settings.json`` in its
+folder keyed by the file name (the format of the shipped checkpoints). A given system that
+disagrees with those settings is refused, naming the field; without settings the loader
+warns that the given system's normalisation is assumed.
+"""
 
 from __future__ import annotations
 
+import json
+import math
+import warnings
 from pathlib import Path
 from typing import Any
 
-from reachjax.systems import System, system_to_dict
+from reachjax.systems import System, make_system, system_to_dict
 from reachjax.value import ValueModel
 
-__all__ = ["load_value_model"]
+__all__ = ["CheckpointSettingsError", "checkpoint_settings", "load_value_model", "system_from_settings"]
+
+#: Settings-file names of system fields that reachjax spells otherwise.
+_ALIASES = {"goal_radius": "radius", "collision_radius": "radius"}
+#: Settings compared with the system's derived quantities (normalisation and value scaling).
+_DERIVED = ("state_mean", "state_var", "value_mean", "value_var", "value_normto", "diff_model")
+
+
+class CheckpointSettingsError(ValueError):
+    """A checkpoint's settings file disagrees with the system it is loaded with."""
+
+
+def checkpoint_settings(path) -> tuple[dict, Path] | None:
+    """``(settings, settings_file)`` of a DeepReach ``.pth``, or ``None`` when there is none."""
+    path = Path(path)
+    for candidate, key in ((path.with_name(path.name + ".json"), None), (path.with_suffix(".json"), None),
+                           (path.parent / "settings.json", path.name)):
+        if not candidate.is_file():
+            continue
+        try:
+            data = json.loads(candidate.read_text())
+        except json.JSONDecodeError as err:
+            raise CheckpointSettingsError(f"{candidate} is not valid JSON ({err})") from None
+        entry = data.get(key) if key is not None else data
+        if isinstance(entry, dict):
+            return entry, candidate
+    return None
+
+
+def system_from_settings(path) -> System | None:
+    """The system a DeepReach ``.pth`` was trained for, from its settings file (``None``
+    without one): registry name, mode and every system field the settings give."""
+    found = checkpoint_settings(path)
+    if found is None:
+        return None
+    settings, source = found
+    if "system" not in settings:
+        raise CheckpointSettingsError(f"{source}: the entry for {Path(path).name} names no 'system'")
+    base = make_system(settings["system"], settings.get("mode"))
+    fields = {_ALIASES.get(k, k): v for k, v in settings.items()}
+    params = {k: fields[k] for k in system_to_dict(base) if k not in ("name", "mode") and k in fields}
+    system = make_system(settings["system"], settings.get("mode"), **params)
+    check_system_against_settings(system, settings, source, Path(path).name)
+    return system
+
+
+def _differs(a, b) -> bool:
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) != len(b) or any(_differs(x, y) for x, y in zip(a, b))
+    if isinstance(a, bool) or isinstance(b, bool):
+        return bool(a) != bool(b)
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return not math.isclose(float(a), float(b), rel_tol=1e-6, abs_tol=1e-9)
+    return a != b
+
+
+def check_system_against_settings(system: System, settings: dict, source, name: str) -> None:
+    """Raise ``CheckpointSettingsError`` naming the first field where ``system`` disagrees
+    with a checkpoint's ``settings`` (system fields and the derived normalisation)."""
+    ours = {**system_to_dict(system), "system": system.name,
+            **{k: getattr(system, k) for k in _DERIVED}}
+    for key, theirs in settings.items():
+        field = _ALIASES.get(key, key)
+        if field in ("training", "name") or key.startswith("_") or field not in ours:
+            continue
+        if field == "t_max":  # the trained horizon: any horizon up to it is within the network's domain
+            if ours["t_max"] > float(theirs) * (1 + 1e-9):
+                raise CheckpointSettingsError(f"{name}: the given system's t_max {ours['t_max']} exceeds the "
+                                              f"trained horizon {theirs} in {source}")
+            continue
+        if _differs(ours[field], theirs):
+            raise CheckpointSettingsError(
+                f"{name}: {field} is {theirs!r} in {source}, but the given system has {ours[field]!r} "
+                f"(load it with that {field}, or pass system=None to use the settings)")
 
 
 def load_value_model(path, system: System | None = None) -> tuple[ValueModel, Any]:
     """``(ValueModel, params)`` from a reachjax run directory (or one of its
     ``checkpoints/<step>`` folders) or a DeepReach ``.pth`` file.
 
-    A ``.pth`` holds no system: pass ``system``; the SIREN size is read from the tensors.
-    For a run directory, ``system`` (if given) must equal the one it was trained for.
+    A ``.pth`` is read with its settings file when there is one (module docstring): the
+    system comes from it when ``system`` is None, and a given ``system`` must agree with it
+    (``CheckpointSettingsError`` names the field). Without settings ``system`` is required and
+    a warning names the normalisation assumed. The SIREN size is read from the tensors. For a
+    run directory, ``system`` (if given) must equal the one it was trained for.
     """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     if path.is_file():
-        if system is None:
-            raise ValueError(f"{path}: a DeepReach checkpoint does not record its system; pass system=...")
         from reachjax.deepreach_io import load_deepreach_model
 
-        return load_deepreach_model(path, system)
+        found = checkpoint_settings(path)
+        if found is None:
+            if system is None:
+                raise ValueError(f"{path}: a DeepReach checkpoint does not record its system and no settings "
+                                 "file is beside it; pass system=...")
+            warnings.warn(f"{path}: no settings file beside it; assuming the normalisation of the given system "
+                          f"(state_var={tuple(round(v, 6) for v in system.state_var)}, value_var={system.value_var}, "
+                          f"value_normto={system.value_normto})", UserWarning, stacklevel=2)
+        elif system is None:
+            system = system_from_settings(path)
+        loaded = load_deepreach_model(path, system)  # a shape mismatch is reported first, by the tensors
+        if found is not None:
+            check_system_against_settings(system, found[0], found[1], path.name)
+        return loaded
     from reachjax.training import load_trained
 
     model, params = load_trained(path)

@@ -438,3 +438,31 @@ def test_storage_and_pickle_size_limits(tmp_path, monkeypatch):
     monkeypatch.setattr(deepreach_io, "MAX_PICKLE_BYTES", 64)
     with pytest.raises(CheckpointError, match="data.pkl of .* bytes exceeds the limit of 64 bytes"):
         load_state_dict(ok)
+
+
+def test_loading_with_the_wrong_normalisation_is_refused_naming_the_field(shared, tmp_path):
+    import shutil
+    import warnings
+
+    from reachjax.loading import CheckpointSettingsError, load_value_model
+    from reachjax.systems import make_system
+
+    poor = shared("deepreach_checkpoints", "dubins3d_poor_avoid.pth")
+    with pytest.raises(CheckpointSettingsError, match=r"angle_alpha_factor is 1.0 in .*settings.json.*has 1.2"):
+        load_value_model(poor, make_system("dubins3d"))        # the default angle factor is 1.2
+    model, _ = load_value_model(poor)                          # the system from the settings file
+    assert model.system == make_system("dubins3d", "avoid", angle_alpha_factor=1.0)
+    with pytest.raises(CheckpointSettingsError, match="mode is 'avoid'"):
+        load_value_model(poor, make_system("dubins3d", "reach", angle_alpha_factor=1.0))
+    # without a settings file: the given normalisation is assumed, and said
+    alone = tmp_path / "poor.pth"
+    shutil.copy(poor, alone)
+    with pytest.warns(UserWarning, match="no settings file beside it; assuming the normalisation"):
+        load_value_model(alone, make_system("dubins3d", angle_alpha_factor=1.0))
+    with pytest.raises(ValueError, match="pass system="):
+        load_value_model(alone)
+    # a <file>.json beside it counts too
+    (tmp_path / "poor.pth.json").write_text('{"system": "dubins3d", "mode": "avoid", "angle_alpha_factor": 1.0}')
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert load_value_model(alone)[0].system.angle_alpha_factor == 1.0

@@ -1,5 +1,6 @@
 """Rollouts: fidelity to the original simulator, cost functionals, chunking, recompilation, errors."""
 
+import importlib
 import json
 
 import jax
@@ -7,12 +8,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reachjax import rollout as rollout_mod
 from reachjax.cli import main as cli_main
 from reachjax.deepreach_io import load_deepreach_model
 from reachjax.rollout import RolloutSettings, rollout
 from reachjax.systems import make_system
 from reachjax.value import ValueModel
+
+rollout_mod = importlib.import_module("reachjax.rollout")  # the module (rj.rollout is the function)
 
 # reference file -> (checkpoint, system, mode, alpha, states checked)
 REFERENCE = {
