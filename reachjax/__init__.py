@@ -19,9 +19,9 @@ from reachjax.loading import load_value_model
 from reachjax.modes import Mode
 from reachjax.outlier_adjusted import RetrainSettings, cost_labels, retrain
 from reachjax.rollout import RolloutSettings, rollout
-from reachjax.systems import System, make_system, register_system
+from reachjax.systems import ControlAffineSystem, System, check_system, make_system, register_system
 from reachjax.training import TrainSettings, train
-from reachjax.value import ValueModel
+from reachjax.value import ValueFunction, ValueModel
 from reachjax.verification import VerifySettings, save_results, verify
 
 try:
@@ -30,8 +30,9 @@ except _metadata.PackageNotFoundError:  # a source checkout run with PYTHONPATH=
     __version__ = "0.1.0"
 
 __all__ = [
-    "Mode", "RetrainSettings", "RolloutSettings", "System", "TrainSettings", "ValueModel", "VerifySettings",
-    "__version__", "compare", "conformal_epsilon", "cost_labels", "early_exit_rollout", "iterative_sample_size",
-    "load_value_model", "make_system", "max_violations", "min_samples", "register_system", "retrain", "rollout",
-    "save_results", "scenario_epsilon", "solve_ground_truth", "train", "verify",
+    "check_system", "compare", "conformal_epsilon", "ControlAffineSystem", "cost_labels", "early_exit_rollout",
+    "iterative_sample_size", "load_value_model", "make_system", "max_violations", "min_samples", "Mode",
+    "register_system", "retrain", "RetrainSettings", "rollout", "RolloutSettings", "save_results",
+    "scenario_epsilon", "solve_ground_truth", "System", "train", "TrainSettings", "ValueFunction", "ValueModel",
+    "verify", "VerifySettings", "__version__",
 ]

@@ -10,6 +10,7 @@ by construction. Every function works on one ``(t, x)``; ``vmap`` to batch.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -141,3 +142,62 @@ def chunked_values(model: ValueModel, params, t, states, chunk: int = 8192):
     t = np.float32(t)
     with jax.default_matmul_precision("highest"):
         return chunked_map(lambda block: _jitted_batched_values(model, params, t, block), states, chunk)
+
+
+@register_static_pytree
+@dataclasses.dataclass(frozen=True)
+class ValueFunction:
+    """Any JAX value function ``V(params, t, x)`` (or ``V(t, x)``) bundled with its system.
+
+    Works wherever a ``ValueModel`` does (``rollout``, ``early_exit_rollout``, ``verify``):
+    the policy comes from ``grad_x V`` through the system's optimal control, or from an
+    explicit ``policy(t, x) -> (u, d)``. ``fn`` and ``policy`` are static (hashed by
+    identity: reuse the same function objects to reuse compiled code); ``params`` (any
+    pytree, or None) is passed to ``fn`` at each call. A grid solution, an analytic value or
+    a network of another architecture are all one line.
+
+    Attributes:
+        system: the reachability problem.
+        fn: ``fn(params, t, x)`` (``takes_params=True``) or ``fn(t, x)``: scalar V in real units.
+        policy_fn: optional ``policy_fn(t, x) -> (u (control_dim,), d (disturbance_dim,))``.
+        name: recorded in fingerprints and results.
+    """
+
+    system: System
+    fn: Any
+    takes_params: bool = True
+    policy_fn: Any = None
+    name: str = "value_function"
+
+    def value(self, params, t, x):
+        """``V(t, x)``, scalar, real units."""
+        return self.fn(params, t, x) if self.takes_params else self.fn(t, x)
+
+    def value_and_grad(self, params, t, x):
+        """``(V, grad_x V)`` at one ``(t, x)`` by autodiff."""
+        return jax.value_and_grad(lambda y: self.value(params, t, y))(x)
+
+    def policy(self, params, t, x):
+        """``(u*, d*)``: the explicit policy, or the optimal inputs from ``grad_x V``."""
+        if self.policy_fn is not None:
+            return self.policy_fn(t, x)
+        _, p = self.value_and_grad(params, t, x)
+        return self.system.optimal_control(x, p), self.system.optimal_disturbance(x, p)
+
+    def closed_loop_dynamics(self, params, t, x):
+        """``dx/dt`` under the policy at time-to-go ``t``."""
+        u, d = self.policy(params, t, x)
+        return self.system.dynamics(x, u, d)
+
+    def config(self) -> dict:
+        from reachjax.systems import system_to_dict
+
+        qualname = getattr(self.fn, "__qualname__", repr(self.fn))
+        return {"system": system_to_dict(self.system), "value_function": self.name, "fn": qualname,
+                "policy": None if self.policy_fn is None else getattr(self.policy_fn, "__qualname__", "policy")}
+
+    def fingerprint(self, params) -> str:
+        """SHA-256 of the configuration and ``params`` (the function's code is named, not hashed)."""
+        from reachjax.io import fingerprint
+
+        return fingerprint(self.config(), params if params is not None else {})

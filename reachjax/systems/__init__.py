@@ -3,6 +3,7 @@
 from reachjax.modes import Mode
 from reachjax.systems.air3d import Air3D
 from reachjax.systems.base import System, smooth_norm, wrap_angle
+from reachjax.systems.control_affine import ControlAffineSystem, SystemCheckError, check_system
 from reachjax.systems.dubins3d import Dubins3D
 from reachjax.systems.multivehicle import MultiVehicle
 from reachjax.systems.rocket_landing import RocketLanding
@@ -61,5 +62,8 @@ def system_from_dict(data: dict) -> System:
         raise ValueError(f"system description of {name!r} does not fit the system: {err}") from None
 
 
-__all__ = ["SYSTEMS", "Mode", "System", "make_system", "register_system", "system_from_dict", "system_to_dict",
-           "smooth_norm", "wrap_angle", "Air3D", "Dubins3D", "MultiVehicle", "RocketLanding", "RocketLandingNoGo"]
+__all__ = [
+    "ControlAffineSystem", "Mode", "MultiVehicle", "RocketLanding", "RocketLandingNoGo", "SYSTEMS", "System",
+    "SystemCheckError", "check_system", "make_system", "register_system", "smooth_norm", "system_from_dict",
+    "system_to_dict", "wrap_angle",
+]
