@@ -217,8 +217,8 @@ def _run_verify(args):
         if args.force and not args.resume:
             _clear_verify_outputs(out)
         print(f"verify: up to {planned:,} rollouts ({settings.n:,} from the learned set, "
-              f"{settings.iterative_rounds} iterative rounds); a re-certification adds up to {settings.n:,} "
-              "more", file=sys.stderr)
+              f"{settings.iterative_rounds} iterative rounds){_estimate(policy, rollout_settings, planned)}",
+              file=sys.stderr)
         results = verify(policy, settings, rollout_settings=rollout_settings, progress=not args.no_progress,
                          cache_dir=out / ".rollouts", cache_block=args.save_every)
         system = policy[0].system
@@ -230,6 +230,30 @@ def _run_verify(args):
     summary = {key: results[key] for key in ("learned_volume", "certified", "iterative_baseline")}
     summary["results"] = str(path)
     _print_json(summary)
+
+
+def _estimate(policy, rollout_settings, planned: int) -> str:
+    """``"; about N min"`` from timing one compiled batch of full rollouts (an upper bound: early
+    exit retires decided trajectories sooner), for jobs of more than ten batches."""
+    import time
+
+    import jax
+    import numpy as np
+
+    from reachjax.rollout import rollout
+
+    model, params = policy
+    batch = rollout_settings.chunk_size
+    if planned <= 10 * batch:
+        return ""
+    states = np.asarray(model.system.sample_test_box(jax.random.PRNGKey(12345), batch))
+    rollout(model, params, states, rollout_settings)  # compiles the batch shape the run uses
+    start = time.perf_counter()
+    rollout(model, params, states, rollout_settings)
+    per_rollout = (time.perf_counter() - start) / batch
+    seconds = planned * per_rollout
+    took = f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min"
+    return f"; at most about {took} at {1 / per_rollout:,.0f} rollouts/s (timed on one batch)"
 
 
 def _clear_verify_outputs(out: Path) -> None:
