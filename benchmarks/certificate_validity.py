@@ -62,7 +62,8 @@ PROFILES = ("flat", "boundary", "slow_creep", "interior")
 def _procedures(eps, beta):
     def valid(method):
         return lambda x, v: R.certify_after_sweep(x, v, U_VALUES, beta, "avoid", eps, method=method)
-    return {"auto": valid("auto"), "fixed_sequence": valid("fixed_sequence"),
+    return {"auto": valid("auto"), "sequence_or_bonferroni": valid("sequence_or_bonferroni"),
+            "fixed_sequence": valid("fixed_sequence"),
             "adaptive_sequence": valid("adaptive_sequence"), "split": valid("split"),
             "bonferroni": valid("bonferroni"),
             "per_level (invalid)": lambda x, v: R.largest_volume_at(R.level_sweep(x, v, U_VALUES, beta, "avoid"), eps)}

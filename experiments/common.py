@@ -146,7 +146,8 @@ def _run_study(study: Study, out: Path, progress: bool) -> dict:
     forget_other_policy(out, policy_id, study.checkpoint)
     common = {"system": system_to_dict(study.system), "verify": dataclasses.asdict(study.verify),
               "rollout": dataclasses.asdict(study.rollout), "checkpoint": study.checkpoint,
-              "policy": policy_id, "train_preset": study.train_preset,
+              "policy": policy_id, "procedures_revision": recovery.PROCEDURES_REVISION,
+              "train_preset": study.train_preset,
               "train_overrides": dict(study.train_overrides)}
 
     def verified(name, set_value, settings, box_rollouts=None, extra=None):

@@ -176,8 +176,9 @@ def _add_verify_parser(sub):
     p.add_argument("--volume-samples", type=int, default=200_000,
                    help="uniform test-box samples for volumes (default 200000; paper 1e6)")
     p.add_argument("--selection", choices=FINAL_CERTIFICATES, default="auto",
-                   help="valid final certificate after the sweep (default auto: adaptive_sequence with "
-                        "n >= 4 min_samples(epsilon, beta), else fixed_sequence)")
+                   help="valid final certificate after the sweep (default auto: at beta <= 1e-6 the "
+                        "larger of a sequence test and Bonferroni at beta/2 each; else adaptive_sequence "
+                        "with n >= 4 min_samples(epsilon, beta), else fixed_sequence)")
     p.add_argument("--iterative-rounds", type=int, default=5,
                    help="rounds of the ICRA 2023 baseline, each of iterative_sample_size(epsilon, beta) "
                         "rollouts; 0 skips it (default 5)")

@@ -329,14 +329,19 @@ def bonferroni_certificate(sample_values, violations, uniform_values, beta, mode
 
 
 #: Valid final certificates of ``certify_after_sweep``.
-FINAL_CERTIFICATES = ("auto", "fixed_sequence", "adaptive_sequence", "split", "bonferroni", "recertify")
+FINAL_CERTIFICATES = ("auto", "sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split",
+                      "bonferroni", "recertify")
 
 
-def auto_certificate_method(n: int, epsilon: float, beta: float) -> str:
+def auto_certificate_method(n: int, epsilon: float, beta: float, *, fallback: bool = True) -> str:
     """The procedure ``"auto"`` stands for, from ``(N, epsilon, beta)`` alone (fixed before any
-    rollout, so the choice keeps validity): ``adaptive_sequence`` when ``N`` is at least
+    rollout, so the choice keeps validity): ``sequence_or_bonferroni`` when ``beta <=
+    AUTO_FALLBACK_MAX_BETA`` (halving beta then costs little, and Bonferroni rescues a failed
+    first set); otherwise ``adaptive_sequence`` when ``N`` is at least
     ``AUTO_ADAPTIVE_MIN_RATIO`` times the fewest samples that can certify at all, else
     ``fixed_sequence`` (sample-starved: splitting off a quarter costs more than it gains)."""
+    if fallback and beta <= AUTO_FALLBACK_MAX_BETA:
+        return "sequence_or_bonferroni"
     enough = n >= AUTO_ADAPTIVE_MIN_RATIO * int(min_samples(float(epsilon), float(beta)))
     return "adaptive_sequence" if enough else "fixed_sequence"
 #: Share of the N samples that ``split_certificate`` spends on choosing the level.
@@ -344,6 +349,10 @@ SPLIT_SELECT_FRACTION = 0.25
 #: ``"auto"`` runs ``adaptive_sequence`` when N is at least this many times ``min_samples(eps, beta)``
 #: (then a quarter of the samples can choose where to start), else ``fixed_sequence``.
 AUTO_ADAPTIVE_MIN_RATIO = 4.0
+#: ``"auto"`` adds the Bonferroni fallback (each test at ``beta / 2``) at or below this beta.
+AUTO_FALLBACK_MAX_BETA = 1e-6
+#: Bumped whenever a certificate procedure changes: cached study results record it.
+PROCEDURES_REVISION = 2
 
 
 def split_certificate(sample_values, violations, uniform_values, beta, mode: str, epsilon: float, *,
@@ -437,6 +446,28 @@ def adaptive_sequence_certificate(sample_values, violations, uniform_values, bet
             "method": "adaptive_sequence", "certified": True, **info}
 
 
+def sequence_or_bonferroni_certificate(sample_values, violations, uniform_values, beta, mode: str,
+                                       epsilon: float, *, base_level: float = 0.0, num: int = 32):
+    """The larger of two certificates at ``beta / 2`` each: the sequence test (adaptive or
+    fixed, as ``auto_certificate_method`` picks for ``(N, epsilon, beta / 2)``) and Bonferroni.
+
+    Valid by the union bound: the reported set is wrong only if one of the two is, which has
+    probability at most ``beta / 2 + beta / 2``. It guards the sequence test's one weakness (a
+    first set that fails stops it, even when other sets pass) at the price of halving
+    ``beta``, which costs ``ln 2`` nats of evidence: little at small ``beta``.
+    """
+    n = np.asarray(sample_values).size
+    args = (sample_values, violations, uniform_values, beta / 2, mode, epsilon)
+    seq_method = auto_certificate_method(n, epsilon, beta / 2, fallback=False)
+    seq = (adaptive_sequence_certificate(*args, base_level=base_level, num=num) if seq_method == "adaptive_sequence"
+           else fixed_sequence_certificate(*args, base_level=base_level, num=num))
+    bonf = bonferroni_certificate(*args, base_level=base_level, num=num)
+    best = max((seq, bonf), key=lambda c: c["volume"] if c.get("certified") else -1.0)
+    return {**best, "beta": float(beta), "beta_each": float(beta / 2), "method": "sequence_or_bonferroni",
+            "chosen": best["method"], "sequence_volume": seq["volume"] if seq.get("certified") else 0.0,
+            "bonferroni_volume": bonf["volume"] if bonf.get("certified") else 0.0}
+
+
 def volume_interval(uniform_values, level, mode: str, *, confidence: float = 0.95) -> dict:
     """Exact (Clopper-Pearson) interval on the volume of ``S_level`` from the uniform values;
     ``level`` None (nothing certified) gives the empty set, volume 0 exactly."""
@@ -507,6 +538,8 @@ def certify_after_sweep(sample_values, violations, uniform_values, beta, mode: s
     kw = dict(levels=levels, base_level=base_level, num=num)
     if method == "auto":
         method = auto_certificate_method(np.asarray(sample_values).size, epsilon, beta)
+    if method == "sequence_or_bonferroni":
+        return sequence_or_bonferroni_certificate(*args, base_level=base_level, num=num)
     if method == "fixed_sequence":
         return fixed_sequence_certificate(*args, start_rate=start_rate, **kw)
     if method == "bonferroni":

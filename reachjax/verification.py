@@ -47,9 +47,11 @@ class VerifySettings:
         beta: the certificate holds with confidence ``1 - beta``.
         volume_samples: uniform test-box samples for volumes (paper: 1e6).
         selection: valid final-certificate procedure (``recovery.certify_after_sweep``):
-            ``"auto"`` (default: ``adaptive_sequence`` when ``n`` is at least 4 times the
-            fewest samples that can certify, else ``fixed_sequence``; see docs/results.md
-            for the measured power), ``"fixed_sequence"``, ``"adaptive_sequence"``,
+            ``"auto"`` (default, ``recovery.auto_certificate_method``: at ``beta <= 1e-6``
+            the larger of a sequence test and Bonferroni at ``beta / 2`` each; otherwise
+            ``adaptive_sequence`` when ``n`` is at least 4 times the fewest samples that can
+            certify, else ``fixed_sequence``; docs/results.md has the measured power),
+            ``"sequence_or_bonferroni"``, ``"fixed_sequence"``, ``"adaptive_sequence"``,
             ``"split"``, ``"bonferroni"`` or ``"recertify"`` (``n`` more rollouts).
         iterative_rounds: rounds of the ICRA 2023 baseline (0 disables it), each of
             ``certificates.iterative_sample_size(epsilon, beta)`` rollouts on top of ``n``
@@ -249,7 +251,7 @@ def sweep_rows(sweep, num_uniform: int | None = None, confidence: float = 0.95) 
 
 
 #: Valid procedures reported side by side in ``results["procedures"]`` (host-side, no rollouts).
-COMPARED_PROCEDURES = ("fixed_sequence", "adaptive_sequence", "split", "bonferroni")
+COMPARED_PROCEDURES = ("sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni")
 
 
 def with_volume_interval(certificate, uniform_values, mode, epsilon=None):
