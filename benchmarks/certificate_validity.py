@@ -76,10 +76,10 @@ def _oracle(p, eps) -> float:
 
 
 def run_profile(args) -> dict:
-    regime, name, reps, seed = args
+    regime, name, reps, seed, only = args
     n, eps, beta = REGIMES[regime]
     q, p = _profile(name, eps)
-    procedures = _procedures(eps, beta)
+    procedures = {k: v for k, v in _procedures(eps, beta).items() if not only or k in only}
     rng = np.random.default_rng(seed)
     miss = dict.fromkeys(procedures, 0)
     certified = dict.fromkeys(procedures, 0)
@@ -109,9 +109,10 @@ def main(argv=None):
     parser.add_argument("--reps", type=int, default=20_000, help="repetitions per profile (default 20000)")
     parser.add_argument("--out", default="benchmarks/results/certificate_validity.json")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--procedures", nargs="*", default=None, help="only these procedures (default: all)")
     args = parser.parse_args(argv)
     start = time.time()
-    jobs = [(regime, name, args.reps, 1000 + 10 * j + i)
+    jobs = [(regime, name, args.reps, 1000 + 10 * j + i, args.procedures)
             for j, regime in enumerate(REGIMES) for i, name in enumerate(PROFILES)]
     with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
         rows = pool.map(run_profile, jobs)
