@@ -408,16 +408,19 @@ def test_stride_zero_tensors_are_refused_with_bounded_memory(tmp_path, monkeypat
     huge = {f"t{i}": ("0", "FloatStorage", 1, 0, (20_000, 20_000), (0, 0), False) for i in range(60)}
     path = _synthetic(tmp_path, monkeypatch, huge, {"0": np.zeros(1, "<f4").tobytes()})
     assert path.stat().st_size < 5_000
-    # peak resident memory of the loading process: VmHWM (per address space, so unlike ru_maxrss
-    # it does not inherit the forking test process's memory)
+    # the rise of the loading process's peak resident memory (VmHWM, per address space, so
+    # unlike ru_maxrss it does not inherit the forking test process's memory) over its memory
+    # once the package is imported
     probe = textwrap.dedent(f"""
+        def status(key):
+            return int([line for line in open("/proc/self/status") if line.startswith(key)][0].split()[1])
         from reachjax.deepreach_io import CheckpointError, load_state_dict
+        before = status("VmRSS:")
         try:
             load_state_dict({str(path)!r})
         except CheckpointError as err:
             print("refused:", err)
-        hwm = [line for line in open("/proc/self/status") if line.startswith("VmHWM:")][0]
-        print("peak_mb", int(hwm.split()[1]) / 1024)
+        print("peak_mb", (status("VmHWM:") - before) / 1024)
     """)
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120).stdout
     assert "refused:" in out and "tensors claim more elements than the checkpoint's storages hold" in out, out

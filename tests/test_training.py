@@ -177,12 +177,14 @@ def test_load_trained_and_value_model(runs):
         load_trained(runs["root"])
 
 
-def test_load_value_model_from_deepreach_pth():
+def test_load_value_model_from_deepreach_pth(tmp_path):
     path = shared_dir() / "deepreach_checkpoints" / "dubins3d_expert_avoid.pth"
     if not path.is_file():
         pytest.fail(f"shipped checkpoint missing: {path}")
+    alone = tmp_path / path.name  # without the settings file beside it, nothing tells the system
+    shutil.copy(path, alone)
     with pytest.raises(ValueError, match="system"):
-        load_value_model(path)
+        load_value_model(alone)
     model, params = load_value_model(path, system=SYSTEM)
     assert (model.hidden_features, model.num_hidden_layers, model.boundary) == (512, 3, "soft")
     ref = shared_dir() / "reference" / "dubins3d_expert_avoid_rollouts.npz"
