@@ -32,7 +32,9 @@ from reachjax.io import atomic_write_json, package_versions
 
 #: (N, epsilon, beta) of each regime: many samples, and sample-starved (N about 1.7 x the
 #: fewest that can certify at all, as in the quick studies).
-REGIMES = {"ample": (2000, 0.05, 0.05), "starved": (500, 0.01, 0.05)}
+REGIMES = {"ample": (2000, 0.05, 0.05), "starved": (500, 0.01, 0.05),
+           # power only (a miscoverage of 1e-16 cannot be simulated): the studies' beta
+           "tiny_beta": (2000, 0.05, 1e-16)}
 U_VALUES = np.random.default_rng(99).uniform(-0.25, 1.0, 20_000)  # fixed before any rollout
 
 
@@ -110,16 +112,19 @@ def main(argv=None):
     parser.add_argument("--out", default="benchmarks/results/certificate_validity.json")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--procedures", nargs="*", default=None, help="only these procedures (default: all)")
+    parser.add_argument("--regimes", nargs="*", default=["ample", "starved"], choices=sorted(REGIMES),
+                        help="regimes to run (default: ample starved)")
     args = parser.parse_args(argv)
     start = time.time()
     jobs = [(regime, name, args.reps, 1000 + 10 * j + i, args.procedures)
-            for j, regime in enumerate(REGIMES) for i, name in enumerate(PROFILES)]
+            for j, regime in enumerate(args.regimes) for i, name in enumerate(PROFILES)]
     with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
         rows = pool.map(run_profile, jobs)
-    report = {"benchmark": "certificate_validity", "regimes": REGIMES, "reps": args.reps,
+    report = {"benchmark": "certificate_validity", "regimes": {r: REGIMES[r] for r in args.regimes},
+              "reps": args.reps,
               "split_select_fraction": R.SPLIT_SELECT_FRACTION, "auto_adaptive_min_ratio": R.AUTO_ADAPTIVE_MIN_RATIO,
               "max_valid_miscoverage": {r: b + 3 * math.sqrt(b * (1 - b) / args.reps)
-                                        for r, (_, _, b) in REGIMES.items()},
+                                        for r, (_, _, b) in REGIMES.items() if r in args.regimes},
               "profiles": rows, "wall_time_s": round(time.time() - start, 1),
               "machine": platform.processor() or platform.machine(), "versions": package_versions()}
     atomic_write_json(Path(args.out), report)
