@@ -399,6 +399,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m reachjax",
         description="Neural Hamilton-Jacobi reachability with scenario/conformal guarantees.")
+    from reachjax import __version__
+
+    parser.add_argument("--version", action="version", version=f"reachjax {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_rollout_parser, _add_certify_parser, _add_verify_parser, _add_train_parser,
                 _add_ground_truth_parser, _add_compare_parser):

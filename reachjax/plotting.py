@@ -20,13 +20,10 @@ ADJUSTED_COLOR = "tab:blue"
 
 
 def _pyplot():
-    try:
-        import matplotlib
+    try:  # the backend is the user's (headless machines fall back to Agg by themselves)
+        import matplotlib.pyplot as plt
     except ImportError as err:
         raise ImportError("figures need matplotlib: pip install 'reachjax[plots]'") from err
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
 
     return plt
 

@@ -134,3 +134,24 @@ def test_infinite_horizon_is_refused(tmp_path):
     with pytest.raises(SystemExit) as info:
         main(["ground-truth", *DUBINS, "--t-max", "inf", "--resolution", "9", "--out", str(tmp_path / "g.npz")])
     assert info.value.code == 2
+
+
+def test_version(capsys):
+    import reachjax
+
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code == 0 and capsys.readouterr().out.strip() == f"reachjax {reachjax.__version__}"
+
+
+def test_verify_without_matplotlib_saves_the_results_and_names_the_extra(tmp_path, shared, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "matplotlib", None)          # as if the plots extra were absent
+    monkeypatch.setitem(sys.modules, "matplotlib.pyplot", None)
+    out = tmp_path / "v"
+    assert main(["verify", *DUBINS, "--checkpoint", _ckpt(shared), "--n", "40", "--epsilon", "0.2", "--beta", "0.1",
+                 "--volume-samples", "4000", "--iterative-rounds", "0", "--dt", "0.05", "--chunk-size", "64",
+                 "--out", str(out), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "no figures drawn" in err and "reachjax[plots]" in err
+    results = json.loads((out / "results.json").read_text())
+    assert results["learned_set"]["n"] == 40 and not list(out.glob("*.png"))
