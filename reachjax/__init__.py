@@ -22,7 +22,7 @@ from reachjax.rollout import RolloutSettings, rollout
 from reachjax.systems import ControlAffineSystem, System, check_system, make_system, register_system
 from reachjax.training import TrainSettings, train
 from reachjax.value import ValueFunction, ValueModel
-from reachjax.verification import VerifySettings, save_results, verify
+from reachjax.verification import Verification, VerifySettings, load_verification, save_results, verify
 
 try:
     __version__ = _metadata.version("reachjax")
@@ -30,6 +30,7 @@ except _metadata.PackageNotFoundError:  # a source checkout run with PYTHONPATH=
     __version__ = "0.1.0"
 
 __all__ = [
+    "Verification", "load_verification",
     "check_system", "compare", "conformal_epsilon", "ControlAffineSystem", "cost_labels", "early_exit_rollout",
     "iterative_sample_size", "load_value_model", "make_system", "max_violations", "min_samples", "Mode",
     "register_system", "retrain", "RetrainSettings", "rollout", "RolloutSettings", "save_results",

@@ -215,7 +215,7 @@ def _rollout_violations(policy, states, rollout_settings, progress, early_exit=F
 
 
 def _box_rollouts(box_rollouts, set_model, set_params, horizon):
-    """``(values, unsafe)`` of the given uniform rollouts (values under the set), or None."""
+    """``(values, unsafe, states)`` of the given uniform rollouts (values under the set), or None."""
     if box_rollouts is None:
         return None
     try:
@@ -227,7 +227,7 @@ def _box_rollouts(box_rollouts, set_model, set_params, horizon):
     if unsafe.shape != (states.shape[0],) or unsafe.dtype != bool:
         raise ValueError(f"box_rollouts unsafe flags must be a bool array of shape "
                          f"({states.shape[0]},); got {unsafe.dtype} {unsafe.shape}")
-    return np.asarray(chunked_values(set_model, set_params, horizon, states)), unsafe
+    return np.asarray(chunked_values(set_model, set_params, horizon, states)), unsafe, states
 
 
 def _draw_budget(settings, n, volume):
@@ -298,7 +298,8 @@ def _sample_size_curves(values, violations, uniform_values, settings, mode) -> d
 
 def verify(policy, settings: VerifySettings, *, set_value=None,
            rollout_settings: RolloutSettings = RolloutSettings(), progress: bool = True,
-           box_rollouts=None, cache_dir=None, cache_block: int = 4096) -> dict:
+           box_rollouts=None, cache_dir=None, cache_block: int = 4096,
+           return_samples: bool = False) -> Verification:
     """Run the whole recovery; returns a JSON-ready results dict (see module docstring).
 
     Args:
@@ -314,6 +315,9 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
             inside ``S_0`` is rejection sampling, so they are i.i.d. uniform on ``S_0``);
             fresh draws fill up the rest. The iterative baseline's first round, which
             samples the whole box, uses the first of them when there are enough.
+        return_samples: keep the sweep's samples on the result (``Verification.samples``:
+            ``states`` (N, d), ``values`` (N,), ``violations`` (N,), ``uniform_values`` (M,)),
+            saved as ``samples.npz`` by ``Verification.save``.
         cache_dir: save the violation flags there in blocks of ``cache_block`` states
             (``RolloutCache``) and reuse those of an interrupted run: the results equal an
             uninterrupted run's.
@@ -345,19 +349,9 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
         return recovery.volume_fraction(uniform_values, delta, mode)["estimate"]
 
     box = _box_rollouts(box_rollouts, set_model, set_params, horizon)
-    values, violations = np.zeros((0,), np.float32), np.zeros((0,), bool)
-    if box is not None:  # the given uniform rollouts that fall inside S_0 come first
-        first = np.flatnonzero(recovery.inside(box[0], 0.0, mode))[:settings.n]
-        values, violations = box[0][first], box[1][first]
-    reused = values.size
     nonfinite = {"count": 0}  # among the sweep's fresh rollouts (given ones count as flagged)
-    if reused < settings.n:  # fresh draws from S_0 fill up the rest
-        need = settings.n - reused
-        fresh_states, fresh_values = sampler(STREAM_SAMPLES).inside(
-            0.0, need, _draw_budget(settings, need, learned["estimate"]))
-        fresh = roll(fresh_states, nonfinite=nonfinite)
-        values = np.concatenate([values, fresh_values])
-        violations = np.concatenate([violations, np.asarray(fresh, bool)])
+    values, violations, states, reused = _sweep_samples(box, sampler(STREAM_SAMPLES), roll, settings, mode,
+                                                        learned["estimate"], nonfinite, return_samples)
     sweep = recovery.level_sweep(values, violations, uniform_values, settings.beta, mode)
     per_level = recovery.largest_volume_at(sweep, settings.epsilon)
 
@@ -380,7 +374,7 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
             uniform_values=uniform_values)
     curves = _sample_size_curves(values, violations, uniform_values, settings, mode)
     k = int(np.sum(violations))
-    return {
+    result = Verification({
         "system": system.name, "mode": mode,
         "learned_volume": learned,
         "samples_from_box_rollouts": int(reused),
@@ -398,10 +392,80 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
                      "horizon": horizon, "chunk_size": rollout_settings.chunk_size,
                      "versions": package_versions()},
         "wall_time_s": time.time() - started,
-    }
+    })
+    if return_samples:
+        result.samples = {"states": states, "values": values, "violations": violations,
+                          "uniform_values": uniform_values}
+    return result
+
+
+def _sweep_samples(box, sampler, roll, settings, mode, learned_volume, nonfinite, keep_states):
+    """The N sweep samples in draw order: the given uniform rollouts inside ``S_0`` first,
+    fresh draws from ``S_0`` after; ``(values, violations, states or None, reused)``."""
+    values, violations = np.zeros((0,), np.float32), np.zeros((0,), bool)
+    states = []
+    if box is not None:  # the given uniform rollouts that fall inside S_0 come first
+        first = np.flatnonzero(recovery.inside(box[0], 0.0, mode))[:settings.n]
+        values, violations = box[0][first], box[1][first]
+        states.append(box[2][first])
+    reused = values.size
+    if reused < settings.n:  # fresh draws from S_0 fill up the rest
+        need = settings.n - reused
+        fresh_states, fresh_values = sampler.inside(0.0, need, _draw_budget(settings, need, learned_volume))
+        fresh = roll(fresh_states, nonfinite=nonfinite)
+        values = np.concatenate([values, fresh_values])
+        violations = np.concatenate([violations, np.asarray(fresh, bool)])
+        states.append(fresh_states)
+    return values, violations, (np.concatenate(states) if keep_states else None), reused
+
+
+#: Version of the ``results.json`` layout (docs/results-schema.md).
+SCHEMA_VERSION = 1
+
+
+class Verification(dict):
+    """What ``verify`` returns: the ``results.json`` content as a dict (docs/results-schema.md),
+    and, with ``return_samples=True``, the sweep's samples in ``samples``."""
+
+    samples: dict | None = None
+
+    def save(self, out_dir, *, prefix: str = "") -> Path:
+        """Write ``results.json`` (strict JSON, with ``schema_version``) and, when there are
+        samples, ``samples.npz``, each atomically, into ``out_dir``; returns the JSON's path.
+        Figures are separate (``plotting.verification_figures``), drawn after this."""
+        return save_results(self, out_dir, prefix=prefix)
 
 
 def save_results(results: dict, out_dir, *, prefix: str = "") -> Path:
-    """Write ``results`` (a ``verify`` dict) as strict JSON to ``out_dir/<prefix>results.json``,
-    atomically; returns the path. Figures are separate (``plotting.verification_figures``)."""
-    return atomic_write_json(Path(out_dir) / f"{prefix}results.json", results)
+    """Write ``results`` (a ``verify`` result) as strict JSON to ``out_dir/<prefix>results.json``
+    and its samples (if any) to ``<prefix>samples.npz``, atomically; returns the JSON's path."""
+    from reachjax.io import atomic_save_npz
+
+    samples = getattr(results, "samples", None)
+    if samples is not None:
+        atomic_save_npz(Path(out_dir) / f"{prefix}samples.npz",
+                        **{k: np.asarray(v) for k, v in samples.items() if v is not None})
+    return atomic_write_json(Path(out_dir) / f"{prefix}results.json", {"schema_version": SCHEMA_VERSION, **results})
+
+
+def load_verification(out_dir, *, prefix: str = "") -> Verification:
+    """Read back what ``Verification.save`` wrote (``samples`` too when ``samples.npz`` is there)."""
+    import json
+
+    from reachjax.io import load_npz
+
+    out = Path(out_dir)
+    path = out / f"{prefix}results.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"no {path.name} in {out}")
+    try:
+        result = Verification(json.loads(path.read_text()))
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not valid JSON ({err})") from None
+    if result.get("schema_version", SCHEMA_VERSION) > SCHEMA_VERSION:
+        raise ValueError(f"{path} has schema_version {result['schema_version']}; this reachjax reads up to "
+                         f"{SCHEMA_VERSION}")
+    samples = out / f"{prefix}samples.npz"
+    if samples.is_file():
+        result.samples = load_npz(samples, what="samples file")
+    return result

@@ -210,3 +210,24 @@ def test_verify_killed_at_three_points_resumes_to_the_uninterrupted_results(tmp_
     subprocess.run(command(out, "--resume"), check=True, capture_output=True, timeout=600)
     assert load(out) == load(reference)
     assert not list(out.glob("*.tmp")) and not list(out.glob(".*.tmp"))
+
+
+def test_verification_result_saves_and_loads_with_its_samples(tmp_path, shared):
+    import reachjax as rj
+
+    system = make_system("dubins3d", "avoid")
+    policy = rj.load_value_model(shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth"), system)
+    settings = VerifySettings(n=64, epsilon=0.3, beta=0.05, volume_samples=4096, iterative_rounds=0,
+                              sample_size_fractions=(1.0,))
+    result = verify(policy, settings, rollout_settings=RolloutSettings(dt=0.05, chunk_size=64), progress=False,
+                    return_samples=True)
+    assert isinstance(result, rj.Verification) and result.samples["states"].shape == (64, 3)
+    assert result.samples["violations"].sum() == result["learned_set"]["k"]
+    assert np.all(result.samples["values"] >= 0)  # every sweep sample lies in {V >= 0}
+    result.save(tmp_path)
+    back = rj.load_verification(tmp_path)
+    assert back["schema_version"] == 1 and back["certified"] == json.loads(json.dumps(result["certified"]))
+    for key, value in result.samples.items():
+        np.testing.assert_array_equal(back.samples[key], value)
+    with pytest.raises(FileNotFoundError):
+        rj.load_verification(tmp_path / "nothing")
