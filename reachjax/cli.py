@@ -221,7 +221,7 @@ def _run_verify(args):
               f"{settings.iterative_rounds} iterative rounds){_estimate(policy, rollout_settings, planned)}",
               file=sys.stderr)
         results = verify(policy, settings, rollout_settings=rollout_settings, progress=not args.no_progress,
-                         cache_dir=out / ".rollouts", cache_block=args.save_every)
+                         cache_dir=out / ".rollouts", cache_block=args.save_every, return_samples=True)
         system = policy[0].system
         results["settings"].update({"system": system.name, "mode": system.mode, "checkpoint": str(args.checkpoint),
                                     "angle_alpha_factor": getattr(system, "angle_alpha_factor", None)})

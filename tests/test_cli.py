@@ -155,3 +155,5 @@ def test_verify_without_matplotlib_saves_the_results_and_names_the_extra(tmp_pat
     assert "no figures drawn" in err and "reachjax[plots]" in err
     results = json.loads((out / "results.json").read_text())
     assert results["learned_set"]["n"] == 40 and not list(out.glob("*.png"))
+    with np.load(out / "samples.npz") as samples:
+        assert samples["states"].shape == (40, 3) and samples["violations"].sum() == results["learned_set"]["k"]
