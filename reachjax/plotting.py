@@ -1,8 +1,10 @@
 """Figures of the paper (SPEC 8) from computed data; matplotlib is imported only here.
 
-Each function takes plain arrays/dicts (what ``results.json`` holds), writes one PNG
-atomically and returns its path; ``verification_figures`` draws Figs. 1-3 of a ``verify``
-result. Colours follow the paper: baseline grey, outlier-adjusted blue. Needs the
+Each function takes plain arrays/dicts (what ``results.json`` holds) and an optional
+``ax`` to draw into. With a ``path`` it writes one PNG atomically and returns the path;
+with ``path=None`` it returns the matplotlib ``Figure`` (for a notebook: it shows inline).
+``verification_figures`` draws Figs. 1-3 of a ``verify`` result. The library never
+changes the matplotlib backend. Colours follow the paper: baseline grey, outlier-adjusted blue. Needs the
 ``plots`` extra (``pip install 'reachjax[plots]'``).
 """
 
@@ -26,6 +28,18 @@ def _pyplot():
         raise ImportError("figures need matplotlib: pip install 'reachjax[plots]'") from err
 
     return plt
+
+
+def _figure(ax, **kwargs):
+    """``(figure, axes)``: the given axes and their figure, or new ones."""
+    if ax is not None:
+        return ax.get_figure(), ax
+    return _pyplot().subplots(**kwargs)
+
+
+def _finish(fig, path):
+    """Save and close ``fig`` when there is a ``path`` (returns the path), else return ``fig``."""
+    return fig if path is None else _save(fig, path)
 
 
 def _save(fig, path) -> Path:
@@ -57,15 +71,15 @@ def verification_figures(results: dict, out_dir, *, prefix: str = "") -> dict[st
     }
 
 
-def plot_sweep(sweep, path, *, epsilon_target=None, baseline=None, title=""):
+def plot_sweep(sweep, path=None, *, epsilon_target=None, baseline=None, title="", ax=None):
     """Fig. 1: ``k`` and ``epsilon`` against safe volume for one ``N``.
 
     Args:
         sweep: dict of equal-length lists ``volume``, ``k``, ``epsilon``.
         baseline: optional dict with ``volume`` and ``epsilon`` of the iterative method.
     """
-    plt = _pyplot()
-    fig, ax_k = plt.subplots(figsize=(6, 4))
+    _pyplot()  # the plots extra, or an error naming it
+    fig, ax_k = _figure(ax, figsize=(6, 4))
     vol, k, eps = (np.asarray(sweep[key], float) for key in ("volume", "k", "epsilon"))
     ax_k.plot(vol, k, ".-", color=BASELINE_COLOR, label="violations k")
     ax_k.set_xlabel("safe volume (fraction of the test box)")
@@ -81,10 +95,10 @@ def plot_sweep(sweep, path, *, epsilon_target=None, baseline=None, title=""):
                                     color="tab:red", zorder=5, label="iterative baseline"))
     ax_k.legend(handles, [h.get_label() for h in handles], loc="upper left", fontsize=8)
     ax_k.set_title(title or "Level sweep: violations and epsilon against volume")
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
-def plot_sample_sizes(curves, best, path, *, epsilon_target):
+def plot_sample_sizes(curves, best, path=None, *, epsilon_target, axes=None):
     """Fig. 2: epsilon against volume for several ``N``; best volume at the target against ``N``.
 
     Args:
@@ -92,7 +106,7 @@ def plot_sample_sizes(curves, best, path, *, epsilon_target):
         best: dict of lists ``n`` and ``volume`` (largest volume with epsilon <= target).
     """
     plt = _pyplot()
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    fig, (ax1, ax2) = (axes[0].get_figure(), axes) if axes is not None else plt.subplots(1, 2, figsize=(10, 4))
     cmap = plt.get_cmap("viridis")
     for i, (n, c) in enumerate(sorted(curves.items(), key=lambda kv: int(kv[0]))):
         ax1.semilogy(c["volume"], c["epsilon"], ".-", color=cmap(i / max(1, len(curves) - 1)),
@@ -108,10 +122,10 @@ def plot_sample_sizes(curves, best, path, *, epsilon_target):
     ax2.set_ylabel("safe volume")
     ax2.legend(fontsize=8)
     fig.suptitle("Effect of the sample size (per-level epsilons, each valid for its level alone)")
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
-def plot_beta_density(n, k, beta, path):
+def plot_beta_density(n, k, beta, path=None, *, ax=None):
     """Fig. 3: the law ``Beta(n - k, k + 1)`` whose beta-quantile is ``1 - epsilon``, shaded below it.
 
     For a fixed set the safe fraction is a number, not a random variable; the guarantee is the
@@ -121,14 +135,14 @@ def plot_beta_density(n, k, beta, path):
 
     from reachjax.certificates import scenario_epsilon
 
-    plt = _pyplot()
+    _pyplot()  # the plots extra, or an error naming it
     a, b = n - k, k + 1
     dist = stats.beta(a, b)
     lo_q, hi_q = dist.ppf(1e-6), dist.isf(1e-9)
     quantile = 1.0 - float(scenario_epsilon(k, n, beta))
     lo = min(lo_q, quantile - 0.2 * (hi_q - lo_q))
     x = np.linspace(lo, hi_q, 800)
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = _figure(ax, figsize=(6, 4))
     ax.plot(x, dist.pdf(x), color=ADJUSTED_COLOR, label=f"Beta({a:,}, {b:,})")
     mask = x <= quantile
     ax.fill_between(x[mask], dist.pdf(x[mask]), color=BASELINE_COLOR, alpha=0.5,
@@ -140,11 +154,11 @@ def plot_beta_density(n, k, beta, path):
     ax.set_title(f"Beta(N - k, k + 1), N = {n:,}, k = {k:,}: its beta-quantile is 1 - epsilon\n"
                  "(with probability >= 1 - beta the set's safe fraction is at least that quantile)",
                  fontsize=9)
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
-def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path, *, levels,
-                   labels=("x", "y"), title="", target_values=None, avoid_values=None, sign=1.0):
+def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path=None, *, levels,
+                   labels=("x", "y"), title="", target_values=None, avoid_values=None, sign=1.0, ax=None):
     """Figs. 4-6: the certified safe set boundary in one 2D slice, baseline against adjusted.
 
     Args:
@@ -158,13 +172,13 @@ def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path, *, le
         sign: ``values = sign * V`` (+1 avoid, -1 reach); the legend names each set in V
             units (``V >= level`` or ``V <= level``).
     """
-    plt = _pyplot()
+    _pyplot()  # the plots extra, or an error naming it
     from matplotlib.lines import Line2D
 
     def set_name(level):
         return f"V >= {level:.3g}" if sign > 0 else f"V <= {-level:.3g}"
 
-    fig, ax = plt.subplots(figsize=(5, 5))
+    fig, ax = _figure(ax, figsize=(5, 5))
     handles = []
     base_level, adj_level = levels
     if np.isfinite(base_level) and np.nanmax(baseline_values) > base_level:
@@ -197,13 +211,13 @@ def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path, *, le
     ax.set_aspect("auto")
     ax.legend(handles=handles, fontsize=8, loc="best")
     ax.set_title(title)
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
-def plot_volume_bars(volumes, path, *, title=""):
+def plot_volume_bars(volumes, path=None, *, title="", ax=None):
     """Certified safe volumes as bars: ``{"baseline": v0, "outlier-adjusted": v1, ...}``."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(4, 4))
+    _pyplot()  # the plots extra, or an error naming it
+    fig, ax = _figure(ax, figsize=(4, 4))
     names = list(volumes)
     colors = [ADJUSTED_COLOR if "adjust" in n else BASELINE_COLOR for n in names]
     bars = ax.bar(names, [volumes[n] for n in names], color=colors)
@@ -212,4 +226,4 @@ def plot_volume_bars(volumes, path, *, title=""):
                     ha="center", va="bottom", fontsize=9)
     ax.set_ylabel("certified safe volume")
     ax.set_title(title or "Certified safe volume")
-    return _save(fig, path)
+    return _finish(fig, path)

@@ -59,3 +59,19 @@ def test_brt_slice_hatches_the_no_go_zone(tmp_path, captured):
     plotting.plot_brt_slice(xs, ys, -gx, None, tmp_path / "t.png", levels=(0.5, np.inf),
                             avoid_values=np.abs(wall) + 1.0, sign=-1.0)  # no zone here: no entry
     assert [t for t, _ in captured[1]] == ["baseline (V <= -0.5)"]
+
+
+def test_figures_for_notebooks_draw_into_given_axes_and_return_the_figure():
+    import matplotlib
+    from matplotlib.figure import Figure
+
+    backend = matplotlib.get_backend()
+    sweep = {"volume": [0.2, 0.5, 0.8], "k": [0, 1, 3], "epsilon": [0.01, 0.02, 0.05]}
+    fig = plotting.plot_sweep(sweep, epsilon_target=0.03)          # no path: the Figure, not saved
+    assert isinstance(fig, Figure) and fig.axes[0].get_xlabel().startswith("safe volume")
+    other = Figure()
+    ax = other.subplots()
+    assert plotting.plot_volume_bars({"baseline": 0.1, "outlier-adjusted": 0.4}, ax=ax) is other
+    assert [round(b.get_height(), 3) for b in ax.patches] == [0.1, 0.4]
+    assert isinstance(plotting.plot_beta_density(1000, 3, 1e-3), Figure)
+    assert matplotlib.get_backend() == backend                      # the library never switches it
