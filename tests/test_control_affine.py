@@ -160,3 +160,37 @@ def test_verify_an_analytic_value_function_on_a_user_system_certifies_the_closed
     flags = rj.rollout(value, None, np.array([[1.0], [1.3], [-2.0], [-1.2]], np.float32),
                        rj.RolloutSettings(dt=0.01))["unsafe"]
     assert flags.tolist() == [True, False, False, True]
+
+
+def test_a_flax_mlp_that_is_not_a_siren_rolls_out_refits_and_verifies(tmp_path):
+    import flax.linen as nn
+
+    from reachjax.outlier_adjusted import RetrainSettings
+
+    class MLP(nn.Module):
+        @nn.compact
+        def __call__(self, z):
+            return nn.Dense(1)(nn.tanh(nn.Dense(32)(z)))[0]
+
+    system = rj.make_system("dubins3d", t_max=0.2)
+    mlp = MLP()
+    params = mlp.init(jax.random.PRNGKey(0), jnp.zeros(4))
+
+    def value(params, t, x):  # a learned V of another architecture: l(x) plus a small network term
+        return system.target(x) + 0.1 * mlp.apply(params, jnp.concatenate([jnp.reshape(t, (1,)), x]))
+
+    fn = rj.ValueFunction(system, value, name="mlp")
+    states = np.asarray(system.sample_test_box(jax.random.PRNGKey(1), 32))
+    out = rj.rollout(fn, params, states, rj.RolloutSettings(dt=0.02))
+    assert out["costs"].shape == (32,) and np.isfinite(out["costs"]).all()
+    early = rj.early_exit_rollout(fn, params, states, rj.RolloutSettings(dt=0.02))
+    np.testing.assert_array_equal(early["unsafe"], out["unsafe"])
+    settings = RetrainSettings(num_labels=64, num_steps=4, batch_size=16, eval_every=2, lr=1e-3)
+    labels = rj.cost_labels(fn, params, settings, tmp_path / "labels.npz", rj.RolloutSettings(dt=0.02))
+    refit, history = rj.retrain(fn, params, labels, settings, tmp_path / "refit")
+    assert [h["step"] for h in history] == [2, 4]
+    assert jax.tree.structure(refit) == jax.tree.structure(params)
+    results = rj.verify((fn, params), rj.VerifySettings(n=50, epsilon=0.3, beta=0.05, volume_samples=2000,
+                                                        iterative_rounds=0), set_value=(fn, refit),
+                        rollout_settings=rj.RolloutSettings(dt=0.02), progress=False)
+    assert results["learned_set"]["n"] == 50
