@@ -355,6 +355,22 @@ AUTO_FALLBACK_MAX_BETA = 1e-6
 PROCEDURES_REVISION = 2
 
 
+def _selection_size(select_fraction, total: int) -> int:
+    n_a = int(math.floor(float(select_fraction) * total))
+    if not (0 < select_fraction < 1) or n_a < 1 or n_a >= total:
+        raise ValueError(f"select_fraction must leave samples on both sides; got {select_fraction} of {total}")
+    return n_a
+
+
+def _predicted_epsilon(k_a, n_a, ratio, beta):
+    """Epsilon predicted for the test part from the selection part's counts: both scaled by
+    ``ratio`` (test / selection sizes), plus two Poisson standard deviations on ``k``."""
+    n_pred = np.maximum(np.floor(np.asarray(n_a) * ratio).astype(np.int64), 1)
+    k_pred = np.asarray(k_a) * ratio
+    k_pred = np.minimum(np.ceil(k_pred + 2.0 * np.sqrt(k_pred + 1.0)).astype(np.int64), n_pred)
+    return np.asarray(scenario_epsilon(k_pred, n_pred, beta), np.float64)
+
+
 def split_certificate(sample_values, violations, uniform_values, beta, mode: str, epsilon: float, *,
                       select_fraction: float = SPLIT_SELECT_FRACTION, base_level: float = 0.0):
     """Choose the level on the first ``select_fraction`` of the samples, test it on the rest.
@@ -373,16 +389,10 @@ def split_certificate(sample_values, violations, uniform_values, beta, mode: str
     The proportion is fixed in advance; the samples must be in draw order (i.i.d.).
     """
     s, viol, u, t0 = _batch(sample_values, violations, uniform_values, mode, base_level)
-    n_a = int(math.floor(float(select_fraction) * s.size))
-    if not (0 < select_fraction < 1) or n_a < 1 or n_a >= s.size:
-        raise ValueError(f"select_fraction must leave samples on both sides; got {select_fraction} of {s.size}")
+    n_a = _selection_size(select_fraction, s.size)
     sign = mode_sign(mode)
     pick = level_sweep(sign * s[:n_a], viol[:n_a], sign * u, beta, mode, base_level=base_level)
-    ratio = (s.size - n_a) / n_a
-    k_pred = pick["k"] * ratio
-    k_pred = np.ceil(k_pred + 2.0 * np.sqrt(k_pred + 1.0)).astype(np.int64)
-    n_pred = np.floor(pick["n"] * ratio).astype(np.int64)
-    eps_pred = np.asarray(scenario_epsilon(np.minimum(k_pred, n_pred), np.maximum(n_pred, 1), beta), np.float64)
+    eps_pred = _predicted_epsilon(pick["k"], pick["n"], (s.size - n_a) / n_a, beta)
     ok = np.flatnonzero(eps_pred <= epsilon)
     j = ok[np.argmax(pick["volume"][ok])] if ok.size else int(np.argmin(eps_pred))
     t = pick["oriented_level"][j]
@@ -419,17 +429,11 @@ def adaptive_sequence_certificate(sample_values, violations, uniform_values, bet
     smallest set, avoids a risky core (violations inside the set rather than at its edge).
     """
     s, viol, u, t0 = _batch(sample_values, violations, uniform_values, mode, base_level)
-    n_a = int(math.floor(float(select_fraction) * s.size))
-    if not (0 < select_fraction < 1) or n_a < 1 or n_a >= s.size:
-        raise ValueError(f"select_fraction must leave samples on both sides; got {select_fraction} of {s.size}")
+    n_a = _selection_size(select_fraction, s.size)
     sign = mode_sign(mode)
     levels = level_grid(sign * u, mode, base_level=base_level, num=num)
     first = _grid_rows(sign * s[:n_a], viol[:n_a], sign * u, beta, mode, levels, base_level)
-    ratio = (s.size - n_a) / n_a
-    n_pred = np.maximum(np.floor(first["n"] * ratio).astype(np.int64), 1)
-    k_pred = first["k"] * ratio
-    k_pred = np.minimum(np.ceil(k_pred + 2.0 * np.sqrt(k_pred + 1.0)).astype(np.int64), n_pred)
-    eps_pred = np.asarray(scenario_epsilon(k_pred, n_pred, beta), np.float64)
+    eps_pred = _predicted_epsilon(first["k"], first["n"], (s.size - n_a) / n_a, beta)
     start = int(np.flatnonzero(eps_pred == eps_pred.min())[-1])  # levels go from small to large sets
     order = levels[start:]
     g = _grid_rows(sign * s[n_a:], viol[n_a:], sign * u, beta, mode, order, base_level)
