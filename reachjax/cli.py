@@ -215,6 +215,8 @@ def _run_verify(args):
     out = check_output_dir(args.out, resume=args.resume, force=args.force)
     policy = _load_model(args.checkpoint, system_from_args(args))
     with directory_lock(out):
+        for stale in out.glob(".*.tmp"):  # half-written files of a killed run (each write is atomic)
+            stale.unlink(missing_ok=True)
         if args.force and not args.resume:
             _clear_verify_outputs(out)
         print(f"verify: up to {planned:,} rollouts ({settings.n:,} from the learned set, "
