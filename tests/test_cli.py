@@ -144,6 +144,7 @@ def test_version(capsys):
     assert info.value.code == 0 and capsys.readouterr().out.strip() == f"reachjax {reachjax.__version__}"
 
 
+@pytest.mark.slow
 def test_verify_without_matplotlib_saves_the_results_and_names_the_extra(tmp_path, shared, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "matplotlib", None)          # as if the plots extra were absent
     monkeypatch.setitem(sys.modules, "matplotlib.pyplot", None)

@@ -140,6 +140,7 @@ def _corridor_value(t, x):
     return jnp.maximum(jnp.abs(x[0]) - t, 0.0) - 0.25
 
 
+@pytest.mark.slow
 def test_verify_an_analytic_value_function_on_a_user_system_certifies_the_closed_form_volume(monkeypatch):
     from reachjax.systems import SYSTEMS
 
@@ -162,6 +163,7 @@ def test_verify_an_analytic_value_function_on_a_user_system_certifies_the_closed
     assert flags.tolist() == [True, False, False, True]
 
 
+@pytest.mark.slow
 def test_a_flax_mlp_that_is_not_a_siren_rolls_out_refits_and_verifies(tmp_path):
     import flax.linen as nn
 

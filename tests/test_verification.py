@@ -212,6 +212,7 @@ def test_verify_killed_at_three_points_resumes_to_the_uninterrupted_results(tmp_
     assert not list(out.glob("*.tmp")) and not list(out.glob(".*.tmp"))
 
 
+@pytest.mark.slow
 def test_verification_result_saves_and_loads_with_its_samples(tmp_path, shared):
     import reachjax as rj
 
