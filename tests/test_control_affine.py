@@ -63,6 +63,7 @@ class AffineAir3D(rj.ControlAffineSystem, Air3D):
 @pytest.mark.parametrize("derived,shipped", [(AffineDubins(mode="avoid"), Dubins3D(mode="avoid")),
                                              (AffineDubins(mode="reach"), Dubins3D(mode="reach")),
                                              (AffineAir3D(), Air3D())])
+@pytest.mark.slow
 def test_shipped_systems_agree_with_their_derived_control_affine_form(derived, shipped):
     x = shipped.sample_test_box(jax.random.PRNGKey(0), 512)
     p = jax.random.normal(jax.random.PRNGKey(1), (512, 3))

@@ -180,6 +180,7 @@ def test_cli_rollout_roundtrip_and_errors(tmp_path, shared, capsys):
 
 @pytest.mark.parametrize("name,mode", [("dubins3d", "avoid"), ("dubins3d", "reach"),
                                        ("rocket_landing_nogo", "reach_avoid")])
+@pytest.mark.slow
 def test_nonfinite_trajectories_are_violations_in_every_mode(name, mode):
     """A policy that turns the state NaN used to 'reach' the target (smooth_norm(NaN) was 0)."""
     from reachjax.early_exit import early_exit_rollout
