@@ -62,11 +62,9 @@ class Mode(enum.StrEnum):
         return values >= delta if self is Mode.AVOID else values <= delta
 
     def violation(self, cost):
-        """Empirically unsafe rollout: avoid ``J <= 0``; reach and reach-avoid ``J >= 0``.
-
-        NaN costs compare false here; callers that can meet them mark them unsafe first.
-        """
-        return cost <= 0 if self is Mode.AVOID else cost >= 0
+        """Empirically unsafe rollout: avoid ``J <= 0``; reach and reach-avoid ``J >= 0``; a NaN
+        cost (a trajectory that turned non-finite) is unsafe in every mode."""
+        return (cost <= 0 if self is Mode.AVOID else cost >= 0) | (cost != cost)
 
     def decided(self, cost, worst):
         """Whether a running cost already fixes the violation flag (early exit, SPEC 4).

@@ -159,7 +159,7 @@ def validation_score(values, costs, mode: str) -> float:
     mode = Mode.parse(mode)
     oriented = mode.sign * np.asarray(values)
     costs = np.asarray(costs)
-    unsafe = mode.violation(costs) | np.isnan(costs)
+    unsafe = mode.violation(costs)
     return float(oriented[unsafe].max()) if unsafe.any() else -np.inf
 
 

@@ -51,7 +51,7 @@ def inside(values, delta, mode: str) -> np.ndarray:
 def violations_from_cost(cost, mode: str) -> np.ndarray:
     """Empirical violation (SPEC 4): avoid cost <= 0, reach / reach-avoid cost >= 0; NaN unsafe."""
     c = np.asarray(cost, dtype=np.float64)
-    return Mode.parse(mode).violation(c) | np.isnan(c)  # a NaN cost is never evidence of safety
+    return Mode.parse(mode).violation(c)
 
 
 def _flags(name, x, n=None):

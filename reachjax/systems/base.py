@@ -199,7 +199,7 @@ class System(abc.ABC):
 
     def violation(self, cost):
         """Empirically unsafe: avoid ``J <= 0``; reach and reach-avoid ``J >= 0``; NaN unsafe."""
-        return self.mode.violation(cost) | (cost != cost)
+        return self.mode.violation(cost)
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
