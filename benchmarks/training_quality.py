@@ -29,9 +29,9 @@ import numpy as np
 from reachjax import ground_truth
 from reachjax.io import atomic_write_json
 from reachjax.rollout import rollout
+from reachjax.sampling import SetSampler
 from reachjax.systems import make_system
 from reachjax.training import preset_settings, train
-from reachjax.verification import SetSampler
 
 HERE = Path(__file__).resolve().parent
 

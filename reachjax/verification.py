@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import time
 from pathlib import Path
 
@@ -25,7 +24,8 @@ from reachjax import certificates, recovery
 from reachjax.early_exit import early_exit_rollout
 from reachjax.io import atomic_write_json, package_versions, validate_states
 from reachjax.rollout import RolloutSettings, rollout
-from reachjax.value import ValueModel, chunked_values
+from reachjax.sampling import SetSampler
+from reachjax.value import chunked_values
 
 #: Independent random streams of one verification run.
 STREAM_VOLUME, STREAM_SAMPLES, STREAM_RECERTIFY, STREAM_ITERATIVE = 1, 2, 3, 100
@@ -93,59 +93,6 @@ class VerifySettings:
             raise ValueError(f"sample_size_fractions must lie in (0, 1]; got {self.sample_size_fractions!r}")
         if self.selection not in FINAL_CERTIFICATES:
             raise ValueError(f"selection must be one of {FINAL_CERTIFICATES}; got {self.selection!r}")
-
-
-@functools.partial(jax.jit, static_argnums=(0, 4))
-def _draw_with_values(model: ValueModel, params, key, t, num: int):
-    states = model.system.sample_test_box(key, num)
-    values = jax.vmap(model.value, in_axes=(None, None, 0))(params, t, states)
-    return states, values
-
-
-class SetSampler:
-    """Uniform test-box draws with their learned values, in fixed-size batches.
-
-    Args:
-        model, params: the value function that defines ``S_delta``.
-        key: base key of this stream; batch ``i`` uses ``fold_in(key, i)``.
-        t: time-to-go of the tube (the horizon).
-        batch: states per draw (fixed, so one compiled function serves every draw).
-    """
-
-    def __init__(self, model: ValueModel, params, key, t: float, batch: int = 8192):
-        self.model, self.params, self.key, self.t, self.batch = model, params, key, t, batch
-
-    def draw(self, index: int):
-        """``(states (batch, d), values (batch,))`` of batch ``index`` as numpy arrays."""
-        states, values = _draw_with_values(self.model, self.params,
-                                           jax.random.fold_in(self.key, index),
-                                           np.float32(self.t), self.batch)
-        return np.asarray(states), np.asarray(values)
-
-    def values(self, num: int) -> np.ndarray:
-        """Learned values of ``num`` uniform samples (for volumes)."""
-        out = [self.draw(i)[1] for i in range(math.ceil(num / self.batch))]
-        return np.concatenate(out)[:num]
-
-    def inside(self, delta: float, num: int, max_draws: int):
-        """``num`` i.i.d. uniform samples of ``S_delta`` by rejection: ``(states, values)``.
-
-        Raises ValueError stating the estimated volume when ``max_draws`` uniform
-        draws do not suffice; never returns fewer samples.
-        """
-        cache = {}
-
-        def sample_uniform(i, size):
-            states, values = self.draw(i)
-            cache["values"] = values[:size]
-            return states[:size]
-
-        def value_fn(states):
-            return cache["values"]
-
-        got = recovery.rejection_sample(sample_uniform, value_fn, delta, self.model.system.mode,
-                                        num, max_draws=max_draws, batch=self.batch)
-        return got.states, got.values.astype(np.float32)
 
 
 class RolloutCache:

@@ -5,12 +5,13 @@ from reachjax.systems.air3d import Air3D
 from reachjax.systems.base import System, smooth_norm, wrap_angle
 from reachjax.systems.control_affine import ControlAffineSystem, SystemCheckError, check_system
 from reachjax.systems.dubins3d import Dubins3D
+from reachjax.systems.dubins_pair import DubinsPair
 from reachjax.systems.multivehicle import MultiVehicle
 from reachjax.systems.rocket_landing import RocketLanding
 from reachjax.systems.rocket_landing_nogo import RocketLandingNoGo
 
 SYSTEMS: dict[str, type[System]] = {
-    cls.name: cls for cls in (Dubins3D, Air3D, MultiVehicle, RocketLanding, RocketLandingNoGo)
+    cls.name: cls for cls in (Dubins3D, Air3D, DubinsPair, MultiVehicle, RocketLanding, RocketLandingNoGo)
 }
 
 
@@ -63,7 +64,8 @@ def system_from_dict(data: dict) -> System:
 
 
 __all__ = [
-    "ControlAffineSystem", "Mode", "MultiVehicle", "RocketLanding", "RocketLandingNoGo", "SYSTEMS", "System",
+    "ControlAffineSystem", "DubinsPair", "Mode", "MultiVehicle", "RocketLanding", "RocketLandingNoGo", "SYSTEMS",
+    "System",
     "SystemCheckError", "check_system", "make_system", "register_system", "smooth_norm", "system_from_dict",
     "system_to_dict", "wrap_angle",
 ]

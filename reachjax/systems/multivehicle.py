@@ -12,7 +12,7 @@ import numpy as np
 from reachjax.systems.base import System, angle_var, register_static_pytree, smooth_norm, speed_target_bound
 
 _NUM_CARS = 3
-_PAIRS = tuple(itertools.combinations(range(_NUM_CARS), 2))
+PAIRS = tuple(itertools.combinations(range(_NUM_CARS), 2))
 
 
 @register_static_pytree
@@ -57,7 +57,7 @@ class MultiVehicle(System):
 
     def target(self, x):
         pos = x[:6].reshape(_NUM_CARS, 2)
-        dists = jnp.stack([smooth_norm(pos[i] - pos[j]) for i, j in _PAIRS])
+        dists = jnp.stack([smooth_norm(pos[i] - pos[j]) for i, j in PAIRS])
         return jnp.min(dists) - self.radius
 
     def target_lower_bound(self, x, steps_left, dt):

@@ -1,0 +1,71 @@
+"""Uniform samples of the test box and of a learned set ``S_delta``, with their values.
+
+Every batch is drawn with ``fold_in(key, batch_index)`` in a fixed batch size, so one
+compiled function serves every draw and results depend only on the key.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import numpy as np
+
+from reachjax import recovery
+from reachjax.value import ValueModel
+
+__all__ = ["SetSampler"]
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _draw_with_values(model: ValueModel, params, key, t, num: int):
+    states = model.system.sample_test_box(key, num)
+    values = jax.vmap(model.value, in_axes=(None, None, 0))(params, t, states)
+    return states, values
+
+
+class SetSampler:
+    """Uniform test-box draws with their learned values, in fixed-size batches.
+
+    Args:
+        model, params: the value function that defines ``S_delta``.
+        key: base key of this stream; batch ``i`` uses ``fold_in(key, i)``.
+        t: time-to-go of the tube (the horizon).
+        batch: states per draw (fixed, so one compiled function serves every draw).
+    """
+
+    def __init__(self, model: ValueModel, params, key, t: float, batch: int = 8192):
+        self.model, self.params, self.key, self.t, self.batch = model, params, key, t, batch
+
+    def draw(self, index: int):
+        """``(states (batch, d), values (batch,))`` of batch ``index`` as numpy arrays."""
+        states, values = _draw_with_values(self.model, self.params,
+                                           jax.random.fold_in(self.key, index),
+                                           np.float32(self.t), self.batch)
+        return np.asarray(states), np.asarray(values)
+
+    def values(self, num: int) -> np.ndarray:
+        """Learned values of ``num`` uniform samples (for volumes)."""
+        out = [self.draw(i)[1] for i in range(math.ceil(num / self.batch))]
+        return np.concatenate(out)[:num]
+
+    def inside(self, delta: float, num: int, max_draws: int):
+        """``num`` i.i.d. uniform samples of ``S_delta`` by rejection: ``(states, values)``.
+
+        Raises ValueError stating the estimated volume when ``max_draws`` uniform
+        draws do not suffice; never returns fewer samples.
+        """
+        cache = {}
+
+        def sample_uniform(i, size):
+            states, values = self.draw(i)
+            cache["values"] = values[:size]
+            return states[:size]
+
+        def value_fn(states):
+            return cache["values"]
+
+        got = recovery.rejection_sample(sample_uniform, value_fn, delta, self.model.system.mode,
+                                        num, max_draws=max_draws, batch=self.batch)
+        return got.states, got.values.astype(np.float32)

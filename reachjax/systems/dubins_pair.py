@@ -1,0 +1,110 @@
+"""Two Dubins cars of equal speed that both steer to avoid each other, in relative coordinates.
+
+Cars ``i`` and ``j`` move as ``p' = v (cos th, sin th)``, ``th' = w`` with ``|w| <= w_max``.
+In the frame of car ``i`` (origin at ``p_i``, x axis along its heading) car ``j`` sits at
+``r = Rot(-th_i) (p_j - p_i)`` with relative heading ``psi = th_j - th_i``. Differentiating,
+``d/dt Rot(-th_i) = -w_i J Rot(-th_i)`` with ``J`` the quarter turn, ``Rot(-th_i) p_i' =
+(v, 0)`` and ``Rot(-th_i) p_j' = v (cos psi, sin psi)``, so
+
+    x' = -v + v cos psi + w_i y,    y' = v sin psi - w_i x,    psi' = w_j - w_i,
+
+Air3D's dynamics with the pursuer's turn rate ``w_j`` now on the avoiding side: both turn
+rates are controls and both maximise ``V`` (cooperative avoidance). Collision:
+``norm(r) = norm(p_i - p_j) <= R``, so ``l = norm(x, y) - R``. If this pair's BRT holds
+``(x, y, psi)``, no pair of turn-rate signals avoids a collision within the horizon, so any
+multi-car state holding that pair collides under every policy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
+
+import jax.numpy as jnp
+import numpy as np
+
+from reachjax.systems.base import System, angle_var, register_static_pytree, smooth_norm, speed_target_bound
+
+
+@register_static_pytree
+@dataclasses.dataclass(frozen=True)
+class DubinsPair(System):
+    """State ``(x, y, psi)`` of car ``j`` in the frame of car ``i``; controls ``(w_i, w_j)``.
+
+    Attributes:
+        velocity, omega_max, radius, t_max: as in ``MultiVehicle`` (same units).
+        extent: the test box is ``[-extent, extent]^2 x [-pi, pi)``; it must hold every
+            relative position from which a collision within ``t_max`` is unavoidable
+            (``norm(r) <= radius + 2 velocity t_max`` suffices).
+    """
+
+    mode: str = "avoid"
+    velocity: float = 0.6
+    omega_max: float = 1.1
+    radius: float = 0.25
+    angle_alpha_factor: float = 1.2
+    t_max: float = 1.0
+    extent: float = 1.6
+
+    name: ClassVar[str] = "dubins_pair"
+    state_dim: ClassVar[int] = 3
+    control_dim: ClassVar[int] = 2
+    angle_dims: ClassVar[tuple[int, ...]] = (2,)
+    state_names: ClassVar[tuple[str, ...]] = ("x", "y", "psi")
+    modes: ClassVar[tuple[str, ...]] = ("avoid",)
+
+    def __post_init__(self):
+        super().__post_init__()
+        reach = self.radius + 2 * self.velocity * self.t_max
+        if not self.extent > reach:
+            raise ValueError(f"extent must exceed radius + 2 velocity t_max = {reach:g} so the box holds the "
+                             f"whole BRT; got extent={self.extent!r}")
+
+    @classmethod
+    def of(cls, system, extent: float | None = None) -> DubinsPair:
+        """The pair problem of a ``MultiVehicle`` (same speed, turn rate, radius, horizon)."""
+        reach = system.radius + 2 * system.velocity * system.t_max
+        return cls(velocity=system.velocity, omega_max=system.omega_max, radius=system.radius,
+                   angle_alpha_factor=system.angle_alpha_factor, t_max=system.t_max,
+                   extent=float(extent if extent is not None else round(reach + 0.15, 6)))
+
+    @property
+    def state_test_range(self):
+        return ((-self.extent, self.extent), (-self.extent, self.extent), (-np.pi, np.pi))
+
+    @property
+    def state_mean(self):
+        return (0.0, 0.0, 0.0)
+
+    @property
+    def state_var(self):
+        return (self.extent, self.extent, angle_var(self.angle_alpha_factor))
+
+    def dynamics(self, x, u, d):
+        del d
+        v = self.velocity
+        return jnp.stack([-v + v * jnp.cos(x[2]) + u[0] * x[1], v * jnp.sin(x[2]) - u[0] * x[0], u[1] - u[0]])
+
+    def target(self, x):
+        return smooth_norm(x[:2]) - self.radius
+
+    def target_lower_bound(self, x, steps_left, dt):
+        """As Air3D: the rotation part never shrinks ``norm(x, y)``; the rest has norm ``<= 2 v``."""
+        return speed_target_bound(self.target(x), x[:2], 2 * self.velocity, steps_left, dt)
+
+    def _switches(self, x, p):
+        return jnp.stack([p[0] * x[1] - p[1] * x[0] - p[2], p[2]])
+
+    def hamiltonian(self, x, p):
+        v = self.velocity
+        drift = v * (jnp.cos(x[2]) - 1.0) * p[0] + v * jnp.sin(x[2]) * p[1]
+        return drift + self.omega_max * jnp.sum(jnp.abs(self._switches(x, p)))
+
+    def optimal_control(self, x, p):
+        return self.omega_max * jnp.sign(self._switches(x, p))
+
+    def control_samples(self, num, seed=0):
+        per_axis = max(2, round(num ** 0.5))
+        g = np.linspace(-self.omega_max, self.omega_max, per_axis)
+        return np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+
