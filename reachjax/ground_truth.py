@@ -41,10 +41,11 @@ import numpy as np
 
 from reachjax.chunking import chunked_map
 from reachjax.systems import System, system_from_dict, system_to_dict
-from reachjax.value import ValueModel, batched_values
+from reachjax.value import ValueFunction, ValueModel, batched_values
 
-__all__ = ["GroundTruth", "SystemDynamics", "brt_metrics", "cell_weights", "compare", "grid_states",
-           "learned_values_on_grid", "load_ground_truth", "save_ground_truth", "solve_ground_truth", "solve_tube"]
+__all__ = ["GridInterpolant", "GroundTruth", "SystemDynamics", "brt_metrics", "cell_weights", "compare",
+           "grid_states", "grid_value_function", "learned_values_on_grid", "load_ground_truth",
+           "save_ground_truth", "solve_ground_truth", "solve_tube", "tube_times", "tube_value_function"]
 
 ACCURACIES = ("low", "medium", "high", "very_high")
 #: Grids beyond this many points are refused (a 101^3 grid has 1.03e6).
@@ -268,6 +269,124 @@ def solve_ground_truth(system: System, resolution, *, accuracy: str = "very_high
     states, values = solve_tube(system, resolution, [system.t_max], accuracy=accuracy)
     return GroundTruth(states=states, values=values[-1], system=system, accuracy=accuracy,
                        solve_seconds=_time.perf_counter() - start)
+
+
+# ---- the grid tube as a value function ----------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class GridInterpolant:
+    """``V(values, t, x)``: multilinear interpolation of tube values in ``(t, x)``; hashes by value.
+
+    Same lattice as ``solve_tube``: non-periodic dim ``i`` has ``shape[i]`` points from
+    ``lower[i]`` to the box's high face; a periodic (angle) dim has ``shape[i]`` points over
+    ``[lo, hi)`` (hj's periodic grids exclude the endpoint) and wraps around. Outside the box
+    (and outside ``[0, times[-1]]`` in ``t``) the value is clamped to the nearest face, so its
+    gradient across that face is 0 there. Differentiable in ``x`` (the gradient of the
+    interpolant, piecewise constant per cell) and in ``values``; jittable.
+
+    Attributes:
+        lower: first grid coordinate of each state dim (the box's low face).
+        spacing: grid step of each state dim.
+        shape: points per state dim.
+        periodic: per state dim, whether it wraps.
+        times: increasing times-to-go (s) of the value slices, ``times[0] = 0``.
+    """
+
+    lower: tuple[float, ...]
+    spacing: tuple[float, ...]
+    shape: tuple[int, ...]
+    periodic: tuple[bool, ...]
+    times: tuple[float, ...]
+
+    @classmethod
+    def for_system(cls, system: System, shape: tuple[int, ...], times) -> GridInterpolant:
+        """The interpolant of ``solve_tube(system, shape, times)`` values (times incl. 0)."""
+        times = tuple(float(t) for t in np.asarray(times, dtype=np.float64).reshape(-1))
+        if len(times) < 2 or times[0] != 0.0 or np.any(np.diff(times) <= 0):
+            raise ValueError(f"times must be increasing times-to-go starting at 0, at least two; got {times}")
+        lower, spacing, periodic = [], [], []
+        for i, ((lo, hi), n) in enumerate(zip(system.state_test_range, shape)):
+            wraps = i in system.angle_dims
+            lower.append(float(lo))
+            spacing.append((float(hi) - float(lo)) / (n if wraps else n - 1))
+            periodic.append(wraps)
+        return cls(tuple(lower), tuple(spacing), tuple(int(n) for n in shape), tuple(periodic), times)
+
+    def __call__(self, values: jax.Array, t: jax.typing.ArrayLike, x: jax.Array) -> jax.Array:
+        """Scalar ``V(t, x)`` from ``values`` ``(len(times), *shape)``, ``t`` scalar (s), ``x`` ``(d,)``."""
+        times = jnp.asarray(self.times, x.dtype)
+        t = jnp.asarray(t, x.dtype)
+        k0 = jnp.clip(jnp.searchsorted(times, t, side="right") - 1, 0, len(self.times) - 2)
+        wt = jnp.clip((t - times[k0]) / (times[k0 + 1] - times[k0]), 0.0, 1.0)
+        axes = [(k0, k0 + 1, wt)]
+        for i, n in enumerate(self.shape):
+            s = (x[i] - self.lower[i]) / self.spacing[i]
+            if self.periodic[i]:
+                s = jnp.mod(s, n)
+                base = jnp.floor(s)
+                i0 = base.astype(jnp.int32) % n
+                axes.append((i0, (i0 + 1) % n, s - base))
+            else:
+                s = jnp.clip(s, 0.0, n - 1.0)
+                i0 = jnp.clip(jnp.floor(s), 0, n - 2).astype(jnp.int32)
+                axes.append((i0, i0 + 1, s - i0))
+        total = jnp.zeros((), x.dtype)
+        for corner in itertools.product((0, 1), repeat=len(axes)):
+            index = tuple(hi if c else lo for c, (lo, hi, _) in zip(corner, axes))
+            weight = functools.reduce(jnp.multiply, [w if c else 1.0 - w for c, (_, _, w) in zip(corner, axes)])
+            total = total + weight * values[index].astype(x.dtype)
+        return total
+
+
+def tube_times(t_max: float, time_step: float) -> np.ndarray:
+    """Uniform times-to-go ``0, ..., t_max`` (s) with steps of at most ``time_step``."""
+    if not (math.isfinite(t_max) and t_max > 0 and math.isfinite(time_step) and time_step > 0):
+        raise ValueError(f"t_max and time_step must be positive; got {t_max!r}, {time_step!r}")
+    return np.linspace(0.0, t_max, max(1, math.ceil(t_max / time_step - 1e-9)) + 1)
+
+
+def tube_value_function(system: System, values: np.ndarray, times, *,
+                        dtype: jax.typing.DTypeLike = np.float32) -> tuple[ValueFunction, jax.Array]:
+    """``(ValueFunction, params)`` interpolating tube values already solved (``solve_tube``).
+
+    Args:
+        system: the solved problem.
+        values: ``(len(times), *shape)`` tube values on the ``solve_tube`` grid.
+        times: their times-to-go (s), increasing from 0.
+        dtype: dtype of ``params``.
+
+    Returns:
+        a ``ValueFunction`` whose ``fn`` is a ``GridInterpolant`` (equal grids hash equal,
+        so compiled rollouts are reused) and ``params``: the ``values`` as a JAX array.
+    """
+    values = np.asarray(values)
+    interpolant = GridInterpolant.for_system(system, tuple(values.shape[1:]), times)
+    if values.shape != (len(interpolant.times), *interpolant.shape) or len(interpolant.shape) != system.state_dim:
+        raise ValueError(f"values of shape {values.shape} do not match {len(interpolant.times)} times and "
+                         f"the {system.state_dim}-dimensional state of {system.name}")
+    name = f"grid {'x'.join(map(str, interpolant.shape))} tube"
+    return ValueFunction(system, interpolant, name=name), jnp.asarray(values, dtype)
+
+
+def grid_value_function(system: System, resolution: int | tuple[int, ...], *, time_step: float = 0.02,
+                        accuracy: str = "very_high",
+                        dtype: jax.typing.DTypeLike = np.float32) -> tuple[ValueFunction, jax.Array]:
+    """The grid tube as a certifiable value function: ``(ValueFunction, params)``.
+
+    Solves the tube (``solve_tube``) at the times-to-go ``tube_times(system.t_max, time_step)``
+    and interpolates multilinearly in ``(t, x)`` (``GridInterpolant``): pass the pair wherever
+    a ``(model, params)`` policy goes (``verify``, ``rollout``, ``early_exit_rollout``).
+
+    Args:
+        system: an avoid or reach system of at most 4 state dims.
+        resolution: points per state dim, an int for all or one per dim.
+        time_step: largest step (s) of the solved time grid.
+        accuracy: ``hj.SolverSettings.with_accuracy`` preset.
+        dtype: dtype of ``params`` (the ``(num_times, *shape)`` value array).
+    """
+    times = tube_times(system.t_max, time_step)
+    _, values = solve_tube(system, resolution, times, accuracy=accuracy)
+    return tube_value_function(system, values, times, dtype=dtype)
 
 
 def save_ground_truth(gt: GroundTruth, path) -> Path:
