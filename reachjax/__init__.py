@@ -14,7 +14,7 @@ from reachjax.certificates import (
     scenario_epsilon,
 )
 from reachjax.early_exit import early_exit_rollout
-from reachjax.ground_truth import compare, solve_ground_truth
+from reachjax.ground_truth import compare, grid_value_function, solve_ground_truth
 from reachjax.loading import load_value_model
 from reachjax.modes import Mode
 from reachjax.outlier_adjusted import RetrainSettings, cost_labels, retrain
@@ -32,7 +32,8 @@ except _metadata.PackageNotFoundError:  # a source checkout run with PYTHONPATH=
 __all__ = [
     "Verification", "load_verification",
     "check_system", "compare", "conformal_epsilon", "ControlAffineSystem", "cost_labels", "early_exit_rollout",
-    "iterative_sample_size", "load_value_model", "make_system", "max_violations", "min_samples", "Mode",
+    "grid_value_function", "iterative_sample_size", "load_value_model", "make_system", "max_violations",
+    "min_samples", "Mode",
     "register_system", "retrain", "RetrainSettings", "rollout", "RolloutSettings", "save_results",
     "scenario_epsilon", "solve_ground_truth", "System", "train", "TrainSettings", "ValueFunction", "ValueModel",
     "verify", "VerifySettings", "__version__",

@@ -22,6 +22,10 @@ system.disturbance_samples(3)``. That is exact for dynamics affine in ``(u, d)``
 interval control sets whose samples include the endpoints (dubins3d, air3d: for dubins3d
 it gives ``(|v cos th|, |v sin th|, w)``).
 
+``grid_value_function`` wraps a tube solved on a time grid ``0 .. t_max`` as a
+``(ValueFunction, params)`` pair (``GridInterpolant``: multilinear in ``(t, x)``, periodic
+in angles, clamped outside the box) that ``rollout`` and ``verify`` take like a network.
+
 Compatibility: ``hj_reachability`` 0.7.0 runs unchanged on jax 0.10.2 (no shim needed).
 """
 
