@@ -30,6 +30,7 @@ from decimal import Decimal, localcontext
 from fractions import Fraction
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy import special as sc
 from scipy import stats
 
@@ -282,7 +283,7 @@ def _tail_root(k, n, beta, want="eps"):
 
 
 # -------------------------------------------------------------------------- scenario (Thm 1)
-def scenario_epsilon(k, n, beta):
+def scenario_epsilon(k: ArrayLike, n: ArrayLike, beta: ArrayLike) -> float | np.ndarray:
     """Tightest eps of Theorem 1: P(Bin(n, eps) <= k) = beta; 1.0 where k == n.
 
     k, n: counts (broadcast; ints or integral floats), beta in [1e-300, 1).
@@ -293,7 +294,7 @@ def scenario_epsilon(k, n, beta):
     return _out(_tail_root(kf, nf, b, "eps"), k, n, beta)
 
 
-def max_violations(n, epsilon, beta):
+def max_violations(n: ArrayLike, epsilon: ArrayLike, beta: ArrayLike) -> int | np.ndarray:
     """Largest k with scenario_epsilon(k, n, beta) <= epsilon; -1 if even k = 0 fails."""
     nf = _counts("n", n)
     eps = _prob("epsilon", epsilon)
@@ -313,7 +314,7 @@ def max_violations(n, epsilon, beta):
     return _out(res, n, epsilon, beta)
 
 
-def min_samples(epsilon, beta, k=0):
+def min_samples(epsilon: ArrayLike, beta: ArrayLike, k: ArrayLike = 0) -> int | np.ndarray:
     """Smallest n with scenario_epsilon(k, n, beta) <= epsilon (ValueError beyond 2**53)."""
     eps = _prob("epsilon", epsilon)
     b = _beta(beta)
@@ -341,7 +342,7 @@ def min_samples(epsilon, beta, k=0):
     return _out(hi.astype(np.int64), epsilon, beta, k)
 
 
-def iterative_sample_size(epsilon, beta):
+def iterative_sample_size(epsilon: ArrayLike, beta: ArrayLike) -> int | np.ndarray:
     """ICRA 2023 per-round N = ceil((2/eps)(ln(1/beta) + 1)); 75683 at (1e-3, 1e-16).
 
     Evaluated exactly for the given float64 values (60-digit decimal arithmetic), so the
@@ -362,13 +363,13 @@ def iterative_sample_size(epsilon, beta):
 
 
 # ------------------------------------------------------------------------- conformal (Thm 2)
-def safe_fraction_params(k, n):
+def safe_fraction_params(k: ArrayLike, n: ArrayLike) -> tuple[float | np.ndarray, float | np.ndarray]:
     """(a, b) = (n - k, k + 1) of the Beta law of the safe fraction (float64 arrays/floats)."""
     kf, nf = _pair(k, n)
     return _out(nf - kf, k, n), _out(kf + 1, k, n)
 
 
-def safe_fraction_mean(k, n):
+def safe_fraction_mean(k: ArrayLike, n: ArrayLike) -> float | np.ndarray:
     """Mean safe fraction (n - k) / (n + 1)."""
     kf, nf = _pair(k, n)
     return _out((nf - kf) / (nf + 1), k, n)
@@ -388,13 +389,13 @@ def _unit(name, x):
     return x
 
 
-def safe_fraction_pdf(x, k, n):
+def safe_fraction_pdf(x: ArrayLike, k: ArrayLike, n: ArrayLike) -> float | np.ndarray:
     """Density of Beta(n - k, k + 1) at x in [0, 1] (k < n)."""
     kf, nf = _law(k, n)
     return _out(stats.beta.pdf(_unit("x", x), nf - kf, kf + 1), x, k, n)
 
 
-def safe_fraction_cdf(x, k, n):
+def safe_fraction_cdf(x: ArrayLike, k: ArrayLike, n: ArrayLike) -> float | np.ndarray:
     """P(safe fraction <= x) = I_x(n-k, k+1) = P(Bin(n, 1-x) <= k), by the same accurate
     tail evaluation as the certificates (x near 1: 1 - x is exact)."""
     kf, nf = _law(k, n)
@@ -405,7 +406,7 @@ def safe_fraction_cdf(x, k, n):
     return _out(q.reshape(xb.shape), x, k, n)
 
 
-def safe_fraction_quantile(q, k, n):
+def safe_fraction_quantile(q: ArrayLike, k: ArrayLike, n: ArrayLike) -> float | np.ndarray:
     """q-quantile of Beta(n - k, k + 1) for q in [1e-300, 1), rounded down (conservative).
 
     Root of P(Bin(n, 1 - w) <= k) = q, never forming 1 - q; quantiles below 1e-4 are
@@ -416,7 +417,7 @@ def safe_fraction_quantile(q, k, n):
     return _out(_tail_root(kf, nf, qq, "w"), q, k, n)
 
 
-def conformal_epsilon(k, n, beta):
+def conformal_epsilon(k: ArrayLike, n: ArrayLike, beta: ArrayLike) -> float | np.ndarray:
     """1 - (beta-quantile of the safe fraction Beta(n-k, k+1)), without cancellation: the
     (1 - beta)-quantile of the unsafe fraction Beta(k+1, n-k) via its upper tail. That tail
     I_{1-e}(n-k, k+1) is the binomial tail of Theorem 1, so this shares scenario_epsilon's
@@ -427,7 +428,7 @@ def conformal_epsilon(k, n, beta):
     return _out(_tail_root(kf, nf, b, "eps"), k, n, beta)
 
 
-def conformal_discard_count(n, alpha):
+def conformal_discard_count(n: ArrayLike, alpha: ArrayLike) -> int | np.ndarray:
     """k = n - ceil((n + 1)(1 - alpha)): split conformal at level alpha == discarding k.
 
     The conformal threshold (ceil((n+1)(1-alpha))-th smallest score) is the largest score
@@ -445,7 +446,8 @@ def conformal_discard_count(n, alpha):
     return _out(out, n, alpha)
 
 
-def clopper_pearson_interval(x, n, confidence=0.95):
+def clopper_pearson_interval(x: ArrayLike, n: ArrayLike, confidence: float = 0.95
+                             ) -> tuple[float | np.ndarray, float | np.ndarray]:
     """Exact two-sided (low, high) for a binomial fraction with x successes out of n."""
     xf, nf = _pair(x, n)
     if np.any(nf < 1):
@@ -457,7 +459,7 @@ def clopper_pearson_interval(x, n, confidence=0.95):
     return _out(low, x, n, confidence), _out(high, x, n, confidence)
 
 
-def certificate_summary(n, k, beta):
+def certificate_summary(n: int, k: int, beta: float) -> dict:
     """JSON-ready dict for ``python -m reachjax certify --n N --k K --beta B``."""
     eps = scenario_epsilon(k, n, beta)
     if np.ndim(eps):

@@ -45,6 +45,7 @@ import numpy as np
 
 from reachjax.chunking import chunked_map
 from reachjax.systems import System, system_from_dict, system_to_dict
+from reachjax.types import Array, ArrayLike, DTypeLike, PathLike, PyTree
 from reachjax.value import ValueFunction, ValueModel, batched_values
 
 __all__ = ["GridInterpolant", "GroundTruth", "SystemDynamics", "brt_metrics", "cell_weights", "compare",
@@ -74,7 +75,11 @@ def _hj():
 
 # ---- lattice --------------------------------------------------------------------------------
 
-def _resolution_tuple(system: System, resolution) -> tuple[int, ...]:
+#: Points per state dim: one int for all dims, or one per dim.
+Resolution = int | tuple[int, ...]
+
+
+def _resolution_tuple(system: System, resolution: Resolution) -> tuple[int, ...]:
     if system.state_dim > MAX_GRID_DIM:
         raise ValueError(f"{system.name} has {system.state_dim} state dimensions; grid ground truth is for "
                          f"at most {MAX_GRID_DIM} (dubins3d, air3d)")
@@ -100,7 +105,7 @@ def _hj_grid(system: System, shape: tuple[int, ...]):
         hj.sets.Box(lo, hi), shape, periodic_dims=tuple(system.angle_dims))
 
 
-def grid_states(system: System, resolution) -> np.ndarray:
+def grid_states(system: System, resolution: Resolution) -> np.ndarray:
     """``(*shape, state_dim)`` grid points of the test box used by ``solve_tube``."""
     return np.asarray(_hj_grid(system, _resolution_tuple(system, resolution)).states)
 
@@ -129,7 +134,7 @@ class SystemDynamics(_DynamicsBase):
     the dynamics as a static jit argument) reuses its compiled code.
     """
 
-    def __init__(self, system: System, num_bound_samples: int = 3):
+    def __init__(self, system: System, num_bound_samples: int = 3) -> None:
         hj = _hj()
         if system.mode not in ("avoid", "reach"):
             raise ValueError(f"grid ground truth supports avoid and reach tubes; "
@@ -160,19 +165,21 @@ class SystemDynamics(_DynamicsBase):
     def __repr__(self):
         return f"SystemDynamics({self.system!r})"
 
-    def __call__(self, state, control, disturbance, time):
+    def __call__(self, state: Array, control: Array, disturbance: Array, time: ArrayLike) -> Array:
         return self.system.dynamics(state, control, disturbance)
 
-    def optimal_control_and_disturbance(self, state, time, grad_value):
+    def optimal_control_and_disturbance(self, state: Array, time: ArrayLike, grad_value: Array
+                                        ) -> tuple[Array, Array]:
         return (self.system.optimal_control(state, grad_value),
                 self.system.optimal_disturbance(state, grad_value))
 
-    def hamiltonian(self, state, time, value, grad_value):
+    def hamiltonian(self, state: Array, time: ArrayLike, value: ArrayLike, grad_value: Array) -> Array:
         # hj's H is ours: V_s + H = 0 in real time s = -(time-to-go); see the module docstring.
         del time, value
         return self.system.hamiltonian(state, grad_value)
 
-    def partial_max_magnitudes(self, state, time, value, grad_value_box):
+    def partial_max_magnitudes(self, state: Array, time: ArrayLike, value: ArrayLike, grad_value_box: object
+                               ) -> Array:
         """``max |f_i(x, u, d)|`` over the bound samples: a bound on ``|dH/dp_i|``."""
         del time, value, grad_value_box
         u = jnp.asarray(self._bound_controls, state.dtype)
@@ -198,7 +205,8 @@ class _MinWithTarget:
 
 # ---- solving ----------------------------------------------------------------------------------
 
-def solve_tube(system: System, resolution, times, *, accuracy: str = "very_high"):
+def solve_tube(system: System, resolution: Resolution, times: ArrayLike, *, accuracy: str = "very_high"
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Tube values on the test-box grid at each time-to-go in ``times``.
 
     Args:
@@ -267,7 +275,7 @@ class GroundTruth:
         return float(np.sum(self.weights * (self.values <= 0)))
 
 
-def solve_ground_truth(system: System, resolution, *, accuracy: str = "very_high") -> GroundTruth:
+def solve_ground_truth(system: System, resolution: Resolution, *, accuracy: str = "very_high") -> GroundTruth:
     """Grid tube of ``system`` at ``T = system.t_max`` over its test box (see ``solve_tube``)."""
     start = _time.perf_counter()
     states, values = solve_tube(system, resolution, [system.t_max], accuracy=accuracy)
@@ -303,7 +311,7 @@ class GridInterpolant:
     times: tuple[float, ...]
 
     @classmethod
-    def for_system(cls, system: System, shape: tuple[int, ...], times) -> GridInterpolant:
+    def for_system(cls, system: System, shape: tuple[int, ...], times: ArrayLike) -> GridInterpolant:
         """The interpolant of ``solve_tube(system, shape, times)`` values (times incl. 0)."""
         times = tuple(float(t) for t in np.asarray(times, dtype=np.float64).reshape(-1))
         if len(times) < 2 or times[0] != 0.0 or np.any(np.diff(times) <= 0):
@@ -316,7 +324,7 @@ class GridInterpolant:
             periodic.append(wraps)
         return cls(tuple(lower), tuple(spacing), tuple(int(n) for n in shape), tuple(periodic), times)
 
-    def __call__(self, values: jax.Array, t: jax.typing.ArrayLike, x: jax.Array) -> jax.Array:
+    def __call__(self, values: Array, t: ArrayLike, x: Array) -> Array:
         """Scalar ``V(t, x)`` from ``values`` ``(len(times), *shape)``, ``t`` scalar (s), ``x`` ``(d,)``."""
         times = jnp.asarray(self.times, x.dtype)
         t = jnp.asarray(t, x.dtype)
@@ -349,8 +357,8 @@ def tube_times(t_max: float, time_step: float) -> np.ndarray:
     return np.linspace(0.0, t_max, max(1, math.ceil(t_max / time_step - 1e-9)) + 1)
 
 
-def tube_value_function(system: System, values: np.ndarray, times, *,
-                        dtype: jax.typing.DTypeLike = np.float32) -> tuple[ValueFunction, jax.Array]:
+def tube_value_function(system: System, values: np.ndarray, times: ArrayLike, *,
+                        dtype: DTypeLike = np.float32) -> tuple[ValueFunction, Array]:
     """``(ValueFunction, params)`` interpolating tube values already solved (``solve_tube``).
 
     Args:
@@ -372,9 +380,9 @@ def tube_value_function(system: System, values: np.ndarray, times, *,
     return ValueFunction(system, interpolant, name=name), jnp.asarray(values, dtype)
 
 
-def grid_value_function(system: System, resolution: int | tuple[int, ...], *, time_step: float = 0.02,
+def grid_value_function(system: System, resolution: Resolution, *, time_step: float = 0.02,
                         accuracy: str = "very_high",
-                        dtype: jax.typing.DTypeLike = np.float32) -> tuple[ValueFunction, jax.Array]:
+                        dtype: DTypeLike = np.float32) -> tuple[ValueFunction, Array]:
     """The grid tube as a certifiable value function: ``(ValueFunction, params)``.
 
     Solves the tube (``solve_tube``) at the times-to-go ``tube_times(system.t_max, time_step)``
@@ -393,7 +401,7 @@ def grid_value_function(system: System, resolution: int | tuple[int, ...], *, ti
     return tube_value_function(system, values, times, dtype=dtype)
 
 
-def save_ground_truth(gt: GroundTruth, path) -> Path:
+def save_ground_truth(gt: GroundTruth, path: PathLike) -> Path:
     """Write ``states``, ``values``, ``system`` (JSON) and ``resolution`` to an npz, atomically."""
     from reachjax.io import atomic_save_npz
 
@@ -406,7 +414,7 @@ def save_ground_truth(gt: GroundTruth, path) -> Path:
                            accuracy=np.asarray(gt.accuracy), solve_seconds=np.asarray(gt.solve_seconds))
 
 
-def load_ground_truth(path) -> GroundTruth:
+def load_ground_truth(path: PathLike) -> GroundTruth:
     """Inverse of ``save_ground_truth``; checks shapes against the stored resolution."""
     from reachjax.io import load_npz
 
@@ -432,7 +440,8 @@ def _ratio(num: float, den: float) -> float:
     return float(num / den) if den > 0 else float("nan")
 
 
-def brt_metrics(learned_values, gt_values, mode: str, *, weights=None) -> dict:
+def brt_metrics(learned_values: ArrayLike, gt_values: ArrayLike, mode: str, *,
+                weights: ArrayLike | None = None) -> dict:
     """Compare a learned tube with the grid one on the same points; all sets are ``{V <= 0}``.
 
     Args:
@@ -503,7 +512,8 @@ def _check_compatible(model_system: System, gt_system: System):
         raise ValueError(f"model system differs from the ground truth's (model, grid): {diff}")
 
 
-def learned_values_on_grid(model: ValueModel, params, gt: GroundTruth, *, chunk_size: int = 65536) -> np.ndarray:
+def learned_values_on_grid(model: ValueModel | ValueFunction, params: PyTree, gt: GroundTruth, *,
+                           chunk_size: int = 65536) -> np.ndarray:
     """``V(x, T)`` of the model at the ground-truth grid states, float32, in fixed-size chunks."""
     flat = np.asarray(gt.states, dtype=np.float32).reshape(-1, gt.system.state_dim)
     chunk_size = max(1, min(int(chunk_size), flat.shape[0]))
@@ -512,7 +522,8 @@ def learned_values_on_grid(model: ValueModel, params, gt: GroundTruth, *, chunk_
     return out.reshape(gt.shape)
 
 
-def compare(model: ValueModel, params, gt: GroundTruth, *, chunk_size: int = 65536) -> dict:
+def compare(model: ValueModel | ValueFunction, params: PyTree, gt: GroundTruth, *,
+            chunk_size: int = 65536) -> dict:
     """``brt_metrics`` of the model's tube at ``t = T`` against the grid (volume-weighted)."""
     _check_compatible(model.system, gt.system)
     learned = learned_values_on_grid(model, params, gt, chunk_size=chunk_size)

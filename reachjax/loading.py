@@ -13,9 +13,9 @@ import json
 import math
 import warnings
 from pathlib import Path
-from typing import Any
 
 from reachjax.systems import System, make_system, system_to_dict
+from reachjax.types import PathLike, PyTree
 from reachjax.value import ValueModel
 
 __all__ = ["CheckpointSettingsError", "checkpoint_settings", "load_value_model", "system_from_settings"]
@@ -30,7 +30,7 @@ class CheckpointSettingsError(ValueError):
     """A checkpoint's settings file disagrees with the system it is loaded with."""
 
 
-def checkpoint_settings(path) -> tuple[dict, Path] | None:
+def checkpoint_settings(path: PathLike) -> tuple[dict, Path] | None:
     """``(settings, settings_file)`` of a DeepReach ``.pth``, or ``None`` when there is none."""
     path = Path(path)
     for candidate, key in ((path.with_name(path.name + ".json"), None), (path.with_suffix(".json"), None),
@@ -47,7 +47,7 @@ def checkpoint_settings(path) -> tuple[dict, Path] | None:
     return None
 
 
-def system_from_settings(path) -> System | None:
+def system_from_settings(path: PathLike) -> System | None:
     """The system a DeepReach ``.pth`` was trained for, from its settings file (``None``
     without one): registry name, mode and every system field the settings give."""
     found = checkpoint_settings(path)
@@ -74,7 +74,7 @@ def _differs(a, b) -> bool:
     return a != b
 
 
-def check_system_against_settings(system: System, settings: dict, source, name: str) -> None:
+def check_system_against_settings(system: System, settings: dict, source: PathLike, name: str) -> None:
     """Raise ``CheckpointSettingsError`` naming the first field where ``system`` disagrees
     with a checkpoint's ``settings`` (system fields and the derived normalisation)."""
     ours = {**system_to_dict(system), "system": system.name,
@@ -94,7 +94,7 @@ def check_system_against_settings(system: System, settings: dict, source, name: 
                 f"(load it with that {field}, or pass system=None to use the settings)")
 
 
-def load_value_model(path, system: System | None = None) -> tuple[ValueModel, Any]:
+def load_value_model(path: PathLike, system: System | None = None) -> tuple[ValueModel, PyTree]:
     """``(ValueModel, params)`` from a reachjax run directory (or one of its
     ``checkpoints/<step>`` folders) or a DeepReach ``.pth`` file.
 

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import enum
 
+from numpy.typing import ArrayLike
+
 __all__ = ["Mode"]
 
 
@@ -32,7 +34,7 @@ class Mode(enum.StrEnum):
     __hash__ = str.__hash__  # equal to its string, so it must hash like it
 
     @classmethod
-    def parse(cls, mode, *, name: str = "mode") -> Mode:
+    def parse(cls, mode: str | Mode, *, name: str = "mode") -> Mode:
         """``mode`` as a ``Mode``; any other spelling is a ValueError naming the valid ones."""
         if isinstance(mode, cls):
             return mode
@@ -57,16 +59,16 @@ class Mode(enum.StrEnum):
         """Avoid: the control maximises ``V`` (and the disturbance minimises); else the reverse."""
         return self is Mode.AVOID
 
-    def in_safe_set(self, values, delta=0.0):
+    def in_safe_set(self, values: ArrayLike, delta: float = 0.0) -> ArrayLike:
         """Membership of ``S_delta``: avoid ``V >= delta``; reach and reach-avoid ``V <= delta``."""
         return values >= delta if self is Mode.AVOID else values <= delta
 
-    def violation(self, cost):
+    def violation(self, cost: ArrayLike) -> ArrayLike:
         """Empirically unsafe rollout: avoid ``J <= 0``; reach and reach-avoid ``J >= 0``; a NaN
         cost (a trajectory that turned non-finite) is unsafe in every mode."""
         return (cost <= 0 if self is Mode.AVOID else cost >= 0) | (cost != cost)
 
-    def decided(self, cost, worst):
+    def decided(self, cost: ArrayLike, worst: ArrayLike) -> ArrayLike:
         """Whether a running cost already fixes the violation flag (early exit, SPEC 4).
 
         avoid: ``cost <= 0`` (unsafe for good); reach: ``cost < 0`` (safe for good);
@@ -79,7 +81,7 @@ class Mode(enum.StrEnum):
             return cost < 0
         return (cost < 0) | (worst >= 0)
 
-    def conservative(self, values, costs):
+    def conservative(self, values: ArrayLike, costs: ArrayLike) -> ArrayLike:
         """Where ``V`` errs on the safe side of ``J``: avoid ``V < J``; reach ``V > J``."""
         return values < costs if self is Mode.AVOID else values > costs
 

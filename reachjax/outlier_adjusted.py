@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -26,7 +26,8 @@ from reachjax.modes import Mode
 from reachjax.rollout import RolloutSettings, rollout
 from reachjax.runner import LoopSettings, run_steps
 from reachjax.systems import system_to_dict
-from reachjax.value import ValueModel, batched_values
+from reachjax.types import Array, ArrayLike, PathLike, PyTree
+from reachjax.value import ValueFunction, ValueModel, batched_values
 
 #: Checkpoint-selection criteria of ``retrain`` (see ``RetrainSettings.selection``).
 CHECKPOINT_SELECTIONS = ("max_unsafe_value", "recoverable_volume")
@@ -79,8 +80,8 @@ class RetrainSettings:
                 raise ValueError(f"{name} must be a positive integer; got {value!r}")
 
 
-def cost_labels(model: ValueModel, params, settings: RetrainSettings, path,
-                rollout_settings: RolloutSettings = RolloutSettings(), *, progress=False,
+def cost_labels(model: ValueModel | ValueFunction, params: PyTree, settings: RetrainSettings, path: PathLike,
+                rollout_settings: RolloutSettings = RolloutSettings(), *, progress: bool = False,
                 block: int = 8192) -> dict:
     """Uniform states and their rollout costs, cached in ``path`` (npz) across reruns.
 
@@ -136,12 +137,13 @@ def _load_labels(path: Path, meta: dict) -> dict:
         return {k: data[k] for k in data.files if k != "meta"}
 
 
-def error_weights(values, costs, mode: str, conservative_weight: float):
+def error_weights(values: ArrayLike, costs: ArrayLike, mode: str, conservative_weight: float) -> Array:
     """``w_i``: ``conservative_weight`` where ``V`` errs on the safe side, else 1."""
     return jnp.where(Mode.parse(mode).conservative(values, costs), conservative_weight, 1.0)
 
 
-def weighted_mse(model: ValueModel, params, states, costs, conservative_weight: float):
+def weighted_mse(model: ValueModel | ValueFunction, params: PyTree, states: Array, costs: Array,
+                 conservative_weight: float) -> Array:
     """``(1/n) sum_i w_i (V(x_i, T) - J(x_i))^2`` (SPEC 7); rows with a NaN cost add 0."""
     values = batched_values(model, params, model.system.t_max, states)
     finite = jnp.isfinite(costs)  # a NaN label (non-finite rollout) is unsafe, but has no target value
@@ -150,7 +152,7 @@ def weighted_mse(model: ValueModel, params, states, costs, conservative_weight: 
     return jnp.mean(jnp.where(finite, w * jnp.square(values - costs), 0.0))
 
 
-def validation_score(values, costs, mode: str) -> float:
+def validation_score(values: ArrayLike, costs: ArrayLike, mode: str) -> float:
     """Score to MINIMISE: avoid ``max {V : J <= 0}``; reach ``-min {V : J >= 0}``.
 
     It is the level beyond which no empirically unsafe validation state lies, a
@@ -163,7 +165,7 @@ def validation_score(values, costs, mode: str) -> float:
     return float(oriented[unsafe].max()) if unsafe.any() else -np.inf
 
 
-def recoverable_fraction(values, costs, mode: str) -> float:
+def recoverable_fraction(values: ArrayLike, costs: ArrayLike, mode: str) -> float:
     """Fraction of validation states strictly beyond ``validation_score``'s level (to MAXIMISE).
 
     Avoid: ``mean[V > max {V : J <= 0}]``; reach: ``mean[V < min {V : J >= 0}]``: the
@@ -173,7 +175,7 @@ def recoverable_fraction(values, costs, mode: str) -> float:
     return float(np.mean(oriented > validation_score(values, costs, mode)))
 
 
-def selection_score(values, costs, mode: str, selection: str) -> float:
+def selection_score(values: ArrayLike, costs: ArrayLike, mode: str, selection: str) -> float:
     """The ``selection`` criterion as a score to minimise (see ``RetrainSettings``)."""
     if selection == "max_unsafe_value":
         return validation_score(values, costs, mode)
@@ -191,7 +193,9 @@ class RetrainState(NamedTuple):
     key: Any
 
 
-def make_retrain_step(model: ValueModel, optimizer, settings: RetrainSettings, train_states, train_costs):
+def make_retrain_step(model: ValueModel | ValueFunction, optimizer: optax.GradientTransformation,
+                      settings: RetrainSettings, train_states: ArrayLike, train_costs: ArrayLike
+                      ) -> Callable[[RetrainState], tuple[RetrainState, dict]]:
     """Jitted ``step(state) -> (state, metrics)``: a minibatch of ``batch_size`` labels drawn
     without replacement from ``fold_in(key, step)``, one Adam step on ``weighted_mse``."""
     train_states, train_costs = jnp.asarray(train_states), jnp.asarray(train_costs)
@@ -219,8 +223,8 @@ def _history(rows) -> list[dict]:
 HISTORY_KEYS = ("step", "loss", "validation_score", "max_unsafe_value", "recoverable_fraction")
 
 
-def retrain(model: ValueModel, params, labels: dict, settings: RetrainSettings, out_dir,
-            *, progress=False):
+def retrain(model: ValueModel | ValueFunction, params: PyTree, labels: dict, settings: RetrainSettings,
+            out_dir: PathLike, *, progress: bool = False) -> tuple[PyTree, list[dict]]:
     """Refit ``V(., T)`` from ``params``; returns ``(best_params, history)``.
 
     Resumable (``reachjax.runner``): orbax checkpoints of the optimiser state and of the

@@ -17,7 +17,7 @@ import functools
 import json
 import math
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +29,7 @@ from reachjax.modes import Mode
 from reachjax.runner import LoopSettings, TrainingDiverged, run_steps
 from reachjax.systems import SYSTEMS, System, system_from_dict, system_to_dict
 from reachjax.systems.base import register_static_pytree
+from reachjax.types import Array, ArrayLike, PathLike, PyTree
 from reachjax.value import BOUNDARIES, ValueModel
 
 __all__ = ["RunDirectoryError", "TRAIN_PRESETS", "TrainResult", "TrainSettings", "TrainState", "TrainingDiverged",
@@ -142,14 +143,14 @@ def preset_settings(system_name: str, mode: str | None = None, preset: str = "qu
 # ---------------------------------------------------------------------------- sampler
 
 
-def curriculum_horizon(step, settings: TrainSettings, t_max: float):
+def curriculum_horizon(step: ArrayLike, settings: TrainSettings, t_max: float) -> Array:
     """Largest time-to-go sampled at ``step``: 0 while pretraining, then ``T c / counter_end``
     with ``c = min(step - pretrain_iters, counter_end)``."""
     c = jnp.clip(jnp.asarray(step) - settings.pretrain_iters, 0, settings.counter_end)
     return jnp.float32(t_max) * c.astype(jnp.float32) / settings.counter_end
 
 
-def sample_batch(system: System, settings: TrainSettings, key, step):
+def sample_batch(system: System, settings: TrainSettings, key: Array, step: ArrayLike) -> tuple[Array, Array]:
     """Collocation batch of ``step``: ``t`` (n,), ``x`` (n, state_dim), a pure function of ``(key, step)``.
 
     States are uniform in the training box ``state_mean +- state_var`` (normalised inputs
@@ -189,7 +190,8 @@ def init_train_state(model: ValueModel, settings: TrainSettings) -> TrainState:
     return TrainState(jnp.int32(0), params, make_optimizer(settings).init(params), jnp.float32(1.0), data_key)
 
 
-def make_train_step(model: ValueModel, settings: TrainSettings, optimizer=None):
+def make_train_step(model: ValueModel, settings: TrainSettings, optimizer: optax.GradientTransformation | None = None
+                    ) -> Callable[[TrainState], tuple[TrainState, dict]]:
     """Jitted ``step(state) -> (state, metrics)``: sample, losses, boundary weight, one Adam update.
 
     Pretraining steps (``state.step < pretrain_iters``) use the boundary loss alone; later
@@ -261,7 +263,7 @@ class TrainResult(NamedTuple):
     last_metrics: dict | None = None
 
 
-def train(system: System, settings: TrainSettings, out_dir, *, resume: bool = False, progress: bool = True,
+def train(system: System, settings: TrainSettings, out_dir: PathLike, *, resume: bool = False, progress: bool = True,
           max_steps: int | None = None) -> TrainResult:
     """Train (or with ``resume`` continue) a DeepReach value network into ``out_dir``.
 
@@ -302,7 +304,7 @@ def _run_dir_and_step(path: Path) -> tuple[Path, int | None]:
                             "checkpoints/<step> folders")
 
 
-def load_trained(out_dir_or_checkpoint) -> tuple[ValueModel, Any]:
+def load_trained(out_dir_or_checkpoint: PathLike) -> tuple[ValueModel, PyTree]:
     """``(ValueModel, params)`` of a run directory (its latest checkpoint) or of ``OUT/checkpoints/<step>``."""
     run_dir, step = _run_dir_and_step(Path(out_dir_or_checkpoint))
     try:

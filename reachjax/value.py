@@ -19,6 +19,7 @@ import numpy as np
 from reachjax.chunking import chunked_map
 from reachjax.networks import Siren, siren_value_and_input_grad
 from reachjax.systems.base import System, register_static_pytree
+from reachjax.types import Array, ArrayLike, PyTree
 
 BOUNDARIES = ("soft", "exact")
 
@@ -52,11 +53,11 @@ class ValueModel:
     def in_features(self) -> int:
         return self.system.input_dim
 
-    def init(self, key):
+    def init(self, key: Array) -> PyTree:
         """Fresh DeepReach-initialised parameters."""
         return self.network.init(key, jnp.zeros((self.in_features,), jnp.float32))
 
-    def network_input(self, t, x):
+    def network_input(self, t: ArrayLike, x: Array) -> Array:
         """``(in_features,)`` network input for time-to-go ``t`` (scalar) and state ``x``."""
         s = self.system
         parts = [jnp.reshape(t, (1,)).astype(x.dtype), s.normalise(x)]
@@ -64,29 +65,29 @@ class ValueModel:
             parts.append(jnp.zeros((s.extra_inputs,), x.dtype))
         return jnp.concatenate(parts)
 
-    def output_scale(self, t):
+    def output_scale(self, t: ArrayLike) -> ArrayLike:
         """``dV/do``: the factor from raw network output to real units at time-to-go ``t``."""
         s = self.system
         scale = s.value_var / s.value_normto
         return t * scale if self.boundary == "exact" else scale
 
-    def value_offset(self, x):
+    def value_offset(self, x: Array) -> Array:
         """The part of ``V`` that does not pass through the network."""
         s = self.system
         if self.boundary == "exact" or s.diff_model:
             return s.boundary_value(x)
         return jnp.asarray(s.value_mean, x.dtype)
 
-    def value_from_output(self, t, x, output):
+    def value_from_output(self, t: ArrayLike, x: Array, output: Array) -> Array:
         """Real-units value from the raw network output ``output`` (scalar)."""
         return output * self.output_scale(t) + self.value_offset(x)
 
-    def value(self, params, t, x):
+    def value(self, params: PyTree, t: ArrayLike, x: Array) -> Array:
         """``V(t, x)``, scalar, real units."""
         output = self.network.apply(params, self.network_input(t, x))[0]
         return self.value_from_output(t, x, output)
 
-    def value_and_grad(self, params, t, x):
+    def value_and_grad(self, params: PyTree, t: ArrayLike, x: Array) -> tuple[Array, Array]:
         """``(V, grad_x V)`` at one ``(t, x)``; the gradient has shape ``(state_dim,)``.
 
         One shared forward/backward pass through the SIREN (see
@@ -106,26 +107,26 @@ class ValueModel:
         return {"system": system_to_dict(self.system), "hidden_features": self.hidden_features,
                 "num_hidden_layers": self.num_hidden_layers, "boundary": self.boundary}
 
-    def fingerprint(self, params) -> str:
+    def fingerprint(self, params: PyTree) -> str:
         """SHA-256 of the model configuration and the parameter values: the identity of a
         policy, recorded with every cached artefact made from it."""
         from reachjax.io import fingerprint
 
         return fingerprint(self.config(), params)
 
-    def policy(self, params, t, x):
+    def policy(self, params: PyTree, t: ArrayLike, x: Array) -> tuple[Array, Array]:
         """Optimal control and disturbance ``(u*, d*)`` from ``grad_x V`` at ``(t, x)``."""
         _, p = self.value_and_grad(params, t, x)
         s = self.system
         return s.optimal_control(x, p), s.optimal_disturbance(x, p)
 
-    def closed_loop_dynamics(self, params, t, x):
+    def closed_loop_dynamics(self, params: PyTree, t: ArrayLike, x: Array) -> Array:
         """``dx/dt`` under the learned policy at time-to-go ``t``."""
         u, d = self.policy(params, t, x)
         return self.system.dynamics(x, u, d)
 
 
-def batched_values(model: ValueModel, params, t, states):
+def batched_values(model: ValueModel | ValueFunction, params: PyTree, t: ArrayLike, states: Array) -> Array:
     """``(n,)`` values of ``(n, state_dim)`` states at one time-to-go ``t``."""
     return jax.vmap(model.value, in_axes=(None, None, 0))(params, t, states)
 
@@ -133,7 +134,8 @@ def batched_values(model: ValueModel, params, t, states):
 _jitted_batched_values = jax.jit(batched_values)
 
 
-def chunked_values(model: ValueModel, params, t, states, chunk: int = 8192):
+def chunked_values(model: ValueModel | ValueFunction, params: PyTree, t: float, states: ArrayLike,
+                   chunk: int = 8192) -> np.ndarray:
     """``(n,)`` float32 numpy values of ``(n, state_dim)`` states in fixed-size jitted chunks.
 
     The last chunk is padded, so one compilation serves any ``n``; memory stays bounded.
@@ -169,22 +171,22 @@ class ValueFunction:
     policy_fn: Any = None
     name: str = "value_function"
 
-    def value(self, params, t, x):
+    def value(self, params: PyTree, t: ArrayLike, x: Array) -> Array:
         """``V(t, x)``, scalar, real units."""
         return self.fn(params, t, x) if self.takes_params else self.fn(t, x)
 
-    def value_and_grad(self, params, t, x):
+    def value_and_grad(self, params: PyTree, t: ArrayLike, x: Array) -> tuple[Array, Array]:
         """``(V, grad_x V)`` at one ``(t, x)`` by autodiff."""
         return jax.value_and_grad(lambda y: self.value(params, t, y))(x)
 
-    def policy(self, params, t, x):
+    def policy(self, params: PyTree, t: ArrayLike, x: Array) -> tuple[Array, Array]:
         """``(u*, d*)``: the explicit policy, or the optimal inputs from ``grad_x V``."""
         if self.policy_fn is not None:
             return self.policy_fn(t, x)
         _, p = self.value_and_grad(params, t, x)
         return self.system.optimal_control(x, p), self.system.optimal_disturbance(x, p)
 
-    def closed_loop_dynamics(self, params, t, x):
+    def closed_loop_dynamics(self, params: PyTree, t: ArrayLike, x: Array) -> Array:
         """``dx/dt`` under the policy at time-to-go ``t``."""
         u, d = self.policy(params, t, x)
         return self.system.dynamics(x, u, d)
@@ -196,7 +198,7 @@ class ValueFunction:
         return {"system": system_to_dict(self.system), "value_function": self.name, "fn": qualname,
                 "policy": None if self.policy_fn is None else getattr(self.policy_fn, "__qualname__", "policy")}
 
-    def fingerprint(self, params) -> str:
+    def fingerprint(self, params: PyTree) -> str:
         """SHA-256 of the configuration and ``params`` (the function's code is named, not hashed)."""
         from reachjax.io import fingerprint
 

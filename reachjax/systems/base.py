@@ -22,6 +22,7 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike, DTypeLike
 
 from reachjax.modes import Mode
 
@@ -30,12 +31,12 @@ MODES = tuple(m.value for m in Mode)
 TARGET_BOUND_MARGIN = 1e-3
 
 
-def wrap_angle(a):
+def wrap_angle(a: ArrayLike) -> jax.Array:
     """Floor-mod wrap to ``[-pi, pi)``: ``mod(a + pi, 2 pi) - pi``."""
     return jnp.mod(a + jnp.pi, 2 * jnp.pi) - jnp.pi
 
 
-def smooth_norm(v):
+def smooth_norm(v: ArrayLike) -> jax.Array:
     """Euclidean norm over the last axis whose gradient is finite (zero) at the origin.
 
     Double-``where`` trick: ``grad`` never sees ``0 / 0``; the value is exact. NaN and
@@ -46,7 +47,7 @@ def smooth_norm(v):
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
 
-def register_static_pytree(cls):
+def register_static_pytree(cls: type) -> type:
     """Register ``cls`` as a pytree with no leaves whose aux data is the instance itself."""
     jax.tree_util.register_pytree_node(cls, lambda s: ((), s), lambda aux, _: aux)
     return cls
@@ -99,26 +100,26 @@ class System(abc.ABC):
 
     # ---- dynamics interface (one unbatched state) --------------------------
     @abc.abstractmethod
-    def dynamics(self, x, u, d):
+    def dynamics(self, x: jax.Array, u: jax.Array, d: jax.Array) -> jax.Array:
         """``dx/dt`` for state ``x`` (state_dim,), control ``u``, disturbance ``d``."""
 
     @abc.abstractmethod
-    def target(self, x):
+    def target(self, x: jax.Array) -> jax.Array:
         """Target function ``l(x)`` (scalar); the target set is ``{l <= 0}``."""
 
-    def avoid_set(self, x):
+    def avoid_set(self, x: jax.Array) -> jax.Array:
         """Avoid function ``g(x)`` (scalar) of reach-avoid problems; no-go set ``{g <= 0}``."""
         raise NotImplementedError(f"{self.name} has no avoid function g (mode {self.mode!r})")
 
     @abc.abstractmethod
-    def hamiltonian(self, x, p):
+    def hamiltonian(self, x: jax.Array, p: jax.Array) -> jax.Array:
         """``H(x, p)`` with optimal control (and disturbance), ``p = grad_x V``."""
 
     @abc.abstractmethod
-    def optimal_control(self, x, p):
+    def optimal_control(self, x: jax.Array, p: jax.Array) -> jax.Array:
         """``u*(x, p)`` (control_dim,): maximises ``p . f`` for avoid, minimises for reach."""
 
-    def optimal_disturbance(self, x, p):
+    def optimal_disturbance(self, x: jax.Array, p: jax.Array) -> jax.Array:
         return jnp.zeros((self.disturbance_dim,), dtype=jnp.result_type(x))
 
     def control_samples(self, num: int, seed: int = 0) -> np.ndarray:
@@ -128,7 +129,7 @@ class System(abc.ABC):
     def disturbance_samples(self, num: int, seed: int = 0) -> np.ndarray:
         return np.zeros((num, self.disturbance_dim))
 
-    def target_lower_bound(self, x, steps_left, dt):
+    def target_lower_bound(self, x: jax.Array, steps_left: jax.Array, dt: float) -> jax.Array | None:
         """Lower bound on ``l`` over the next ``steps_left`` Euler states from ``x``, for ANY
         admissible control, or ``None`` when the system knows none (the default).
 
@@ -163,28 +164,28 @@ class System(abc.ABC):
         """Network input size: time + state + constant extra inputs."""
         return 1 + self.state_dim + self.extra_inputs
 
-    def boundary_value(self, x):
+    def boundary_value(self, x: jax.Array) -> jax.Array:
         """``b(x)`` added to the scaled output by ``diff_model``: ``l`` or ``max(l, -g)``."""
         if self.mode.has_avoid_set:
             return jnp.maximum(self.target(x), -self.avoid_set(x))
         return self.target(x)
 
-    def wrap(self, x):
+    def wrap(self, x: jax.Array) -> jax.Array:
         """Wrap the angle coordinates of one state."""
         if not self.angle_dims:
             return x
         idx = jnp.asarray(self.angle_dims)
         return x.at[idx].set(wrap_angle(x[idx]))
 
-    def normalise(self, x):
+    def normalise(self, x: jax.Array) -> jax.Array:
         """Network input for the state: ``(x - state_mean) / state_var``."""
         return (x - jnp.asarray(self.state_mean, x.dtype)) / jnp.asarray(self.state_var, x.dtype)
 
-    def sample_test_box(self, key, num: int, dtype=jnp.float32):
+    def sample_test_box(self, key: jax.Array, num: int, dtype: DTypeLike = jnp.float32) -> jax.Array:
         """``(num, state_dim)`` uniform samples of the test box (angles in ``[-pi, pi)``)."""
         return _sample_box(self, key, num, jnp.dtype(dtype))
 
-    def in_test_box(self, states) -> np.ndarray:
+    def in_test_box(self, states: ArrayLike) -> np.ndarray:
         """``(n,)`` bool: which of the ``(n, state_dim)`` states lie in the test box (numpy)."""
         lo, hi = np.asarray(self.state_test_range, np.float64).T
         states = np.asarray(states, np.float64)
@@ -197,7 +198,7 @@ class System(abc.ABC):
     def is_avoid(self) -> bool:
         return self.mode is Mode.AVOID
 
-    def violation(self, cost):
+    def violation(self, cost: ArrayLike) -> ArrayLike:
         """Empirically unsafe: avoid ``J <= 0``; reach and reach-avoid ``J >= 0``; NaN unsafe."""
         return self.mode.violation(cost)
 
@@ -214,7 +215,8 @@ def angle_var(alpha: float) -> float:
     return float(alpha * np.pi)
 
 
-def speed_target_bound(target_value, positions, rate, steps_left, dt):
+def speed_target_bound(target_value: jax.Array, positions: jax.Array, rate: float, steps_left: jax.Array,
+                       dt: float) -> jax.Array:
     """``l - rate dt s`` minus a float32 margin: a lower bound on ``l`` over the next ``s``
     Euler states for any control, when ``l`` is 1-Lipschitz in distances that change at
     most at ``rate`` (``positions`` only scale the margin)."""

@@ -42,15 +42,15 @@ class ControlAffineSystem(System):
     control_bounds: ClassVar[tuple] = ((), ())
     disturbance_bounds: ClassVar[tuple] = ((), ())
 
-    def drift(self, x):
+    def drift(self, x: jax.Array) -> jax.Array:
         """``f(x)``, ``(state_dim,)``."""
         raise NotImplementedError(f"{type(self).__name__} must define drift(x)")
 
-    def control_matrix(self, x):
+    def control_matrix(self, x: jax.Array) -> jax.Array:
         """``G(x)``, ``(state_dim, control_dim)``."""
         raise NotImplementedError(f"{type(self).__name__} must define control_matrix(x)")
 
-    def disturbance_matrix(self, x):
+    def disturbance_matrix(self, x: jax.Array) -> jax.Array:
         """``H(x)``, ``(state_dim, disturbance_dim)`` (zero columns by default)."""
         return jnp.zeros((self.state_dim, self.disturbance_dim), x.dtype)
 
@@ -58,23 +58,23 @@ class ControlAffineSystem(System):
         lo, hi = _box(bounds, dim, what)
         return jnp.asarray((lo + hi) / 2, dtype), jnp.asarray((hi - lo) / 2, dtype)
 
-    def dynamics(self, x, u, d):
+    def dynamics(self, x: jax.Array, u: jax.Array, d: jax.Array) -> jax.Array:
         out = self.drift(x) + self.control_matrix(x) @ u
         return out + self.disturbance_matrix(x) @ d if self.disturbance_dim else out
 
-    def optimal_control(self, x, p):
+    def optimal_control(self, x: jax.Array, p: jax.Array) -> jax.Array:
         mid, half = self._halves(self.control_bounds, self.control_dim, "control_bounds", x.dtype)
         c = self.control_matrix(x).T @ p
         return mid + (1.0 if self.mode.control_maximises else -1.0) * half * jnp.sign(c)
 
-    def optimal_disturbance(self, x, p):
+    def optimal_disturbance(self, x: jax.Array, p: jax.Array) -> jax.Array:
         if not self.disturbance_dim:
             return jnp.zeros((0,), x.dtype)
         mid, half = self._halves(self.disturbance_bounds, self.disturbance_dim, "disturbance_bounds", x.dtype)
         c = self.disturbance_matrix(x).T @ p
         return mid - (1.0 if self.mode.control_maximises else -1.0) * half * jnp.sign(c)
 
-    def hamiltonian(self, x, p):
+    def hamiltonian(self, x: jax.Array, p: jax.Array) -> jax.Array:
         return p @ self.dynamics(x, self.optimal_control(x, p), self.optimal_disturbance(x, p))
 
     def control_samples(self, num: int, seed: int = 0) -> np.ndarray:
