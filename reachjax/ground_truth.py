@@ -22,6 +22,10 @@ system.disturbance_samples(3)``. That is exact for dynamics affine in ``(u, d)``
 interval control sets whose samples include the endpoints (dubins3d, air3d: for dubins3d
 it gives ``(|v cos th|, |v sin th|, w)``).
 
+``grid_value_function`` wraps a tube solved on a time grid ``0 .. t_max`` as a
+``(ValueFunction, params)`` pair (``GridInterpolant``: multilinear in ``(t, x)``, periodic
+in angles, clamped outside the box) that ``rollout`` and ``verify`` take like a network.
+
 Compatibility: ``hj_reachability`` 0.7.0 runs unchanged on jax 0.10.2 (no shim needed).
 """
 
@@ -41,10 +45,12 @@ import numpy as np
 
 from reachjax.chunking import chunked_map
 from reachjax.systems import System, system_from_dict, system_to_dict
-from reachjax.value import ValueModel, batched_values
+from reachjax.types import Array, ArrayLike, DTypeLike, PathLike, PyTree
+from reachjax.value import ValueFunction, ValueModel, batched_values
 
-__all__ = ["GroundTruth", "SystemDynamics", "brt_metrics", "cell_weights", "compare", "grid_states",
-           "learned_values_on_grid", "load_ground_truth", "save_ground_truth", "solve_ground_truth", "solve_tube"]
+__all__ = ["GridInterpolant", "GroundTruth", "SystemDynamics", "brt_metrics", "cell_weights", "compare",
+           "grid_states", "grid_value_function", "learned_values_on_grid", "load_ground_truth",
+           "save_ground_truth", "solve_ground_truth", "solve_tube", "tube_times", "tube_value_function"]
 
 ACCURACIES = ("low", "medium", "high", "very_high")
 #: Grids beyond this many points are refused (a 101^3 grid has 1.03e6).
@@ -69,7 +75,11 @@ def _hj():
 
 # ---- lattice --------------------------------------------------------------------------------
 
-def _resolution_tuple(system: System, resolution) -> tuple[int, ...]:
+#: Points per state dim: one int for all dims, or one per dim.
+Resolution = int | tuple[int, ...]
+
+
+def _resolution_tuple(system: System, resolution: Resolution) -> tuple[int, ...]:
     if system.state_dim > MAX_GRID_DIM:
         raise ValueError(f"{system.name} has {system.state_dim} state dimensions; grid ground truth is for "
                          f"at most {MAX_GRID_DIM} (dubins3d, air3d)")
@@ -95,7 +105,7 @@ def _hj_grid(system: System, shape: tuple[int, ...]):
         hj.sets.Box(lo, hi), shape, periodic_dims=tuple(system.angle_dims))
 
 
-def grid_states(system: System, resolution) -> np.ndarray:
+def grid_states(system: System, resolution: Resolution) -> np.ndarray:
     """``(*shape, state_dim)`` grid points of the test box used by ``solve_tube``."""
     return np.asarray(_hj_grid(system, _resolution_tuple(system, resolution)).states)
 
@@ -124,7 +134,7 @@ class SystemDynamics(_DynamicsBase):
     the dynamics as a static jit argument) reuses its compiled code.
     """
 
-    def __init__(self, system: System, num_bound_samples: int = 3):
+    def __init__(self, system: System, num_bound_samples: int = 3) -> None:
         hj = _hj()
         if system.mode not in ("avoid", "reach"):
             raise ValueError(f"grid ground truth supports avoid and reach tubes; "
@@ -155,19 +165,21 @@ class SystemDynamics(_DynamicsBase):
     def __repr__(self):
         return f"SystemDynamics({self.system!r})"
 
-    def __call__(self, state, control, disturbance, time):
+    def __call__(self, state: Array, control: Array, disturbance: Array, time: ArrayLike) -> Array:
         return self.system.dynamics(state, control, disturbance)
 
-    def optimal_control_and_disturbance(self, state, time, grad_value):
+    def optimal_control_and_disturbance(self, state: Array, time: ArrayLike, grad_value: Array
+                                        ) -> tuple[Array, Array]:
         return (self.system.optimal_control(state, grad_value),
                 self.system.optimal_disturbance(state, grad_value))
 
-    def hamiltonian(self, state, time, value, grad_value):
+    def hamiltonian(self, state: Array, time: ArrayLike, value: ArrayLike, grad_value: Array) -> Array:
         # hj's H is ours: V_s + H = 0 in real time s = -(time-to-go); see the module docstring.
         del time, value
         return self.system.hamiltonian(state, grad_value)
 
-    def partial_max_magnitudes(self, state, time, value, grad_value_box):
+    def partial_max_magnitudes(self, state: Array, time: ArrayLike, value: ArrayLike, grad_value_box: object
+                               ) -> Array:
         """``max |f_i(x, u, d)|`` over the bound samples: a bound on ``|dH/dp_i|``."""
         del time, value, grad_value_box
         u = jnp.asarray(self._bound_controls, state.dtype)
@@ -193,7 +205,8 @@ class _MinWithTarget:
 
 # ---- solving ----------------------------------------------------------------------------------
 
-def solve_tube(system: System, resolution, times, *, accuracy: str = "very_high"):
+def solve_tube(system: System, resolution: Resolution, times: ArrayLike, *, accuracy: str = "very_high"
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Tube values on the test-box grid at each time-to-go in ``times``.
 
     Args:
@@ -262,7 +275,7 @@ class GroundTruth:
         return float(np.sum(self.weights * (self.values <= 0)))
 
 
-def solve_ground_truth(system: System, resolution, *, accuracy: str = "very_high") -> GroundTruth:
+def solve_ground_truth(system: System, resolution: Resolution, *, accuracy: str = "very_high") -> GroundTruth:
     """Grid tube of ``system`` at ``T = system.t_max`` over its test box (see ``solve_tube``)."""
     start = _time.perf_counter()
     states, values = solve_tube(system, resolution, [system.t_max], accuracy=accuracy)
@@ -270,7 +283,125 @@ def solve_ground_truth(system: System, resolution, *, accuracy: str = "very_high
                        solve_seconds=_time.perf_counter() - start)
 
 
-def save_ground_truth(gt: GroundTruth, path) -> Path:
+# ---- the grid tube as a value function ----------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class GridInterpolant:
+    """``V(values, t, x)``: multilinear interpolation of tube values in ``(t, x)``; hashes by value.
+
+    Same lattice as ``solve_tube``: non-periodic dim ``i`` has ``shape[i]`` points from
+    ``lower[i]`` to the box's high face; a periodic (angle) dim has ``shape[i]`` points over
+    ``[lo, hi)`` (hj's periodic grids exclude the endpoint) and wraps around. Outside the box
+    (and outside ``[0, times[-1]]`` in ``t``) the value is clamped to the nearest face, so its
+    gradient across that face is 0 there. Differentiable in ``x`` (the gradient of the
+    interpolant, piecewise constant per cell) and in ``values``; jittable.
+
+    Attributes:
+        lower: first grid coordinate of each state dim (the box's low face).
+        spacing: grid step of each state dim.
+        shape: points per state dim.
+        periodic: per state dim, whether it wraps.
+        times: increasing times-to-go (s) of the value slices, ``times[0] = 0``.
+    """
+
+    lower: tuple[float, ...]
+    spacing: tuple[float, ...]
+    shape: tuple[int, ...]
+    periodic: tuple[bool, ...]
+    times: tuple[float, ...]
+
+    @classmethod
+    def for_system(cls, system: System, shape: tuple[int, ...], times: ArrayLike) -> GridInterpolant:
+        """The interpolant of ``solve_tube(system, shape, times)`` values (times incl. 0)."""
+        times = tuple(float(t) for t in np.asarray(times, dtype=np.float64).reshape(-1))
+        if len(times) < 2 or times[0] != 0.0 or np.any(np.diff(times) <= 0):
+            raise ValueError(f"times must be increasing times-to-go starting at 0, at least two; got {times}")
+        lower, spacing, periodic = [], [], []
+        for i, ((lo, hi), n) in enumerate(zip(system.state_test_range, shape)):
+            wraps = i in system.angle_dims
+            lower.append(float(lo))
+            spacing.append((float(hi) - float(lo)) / (n if wraps else n - 1))
+            periodic.append(wraps)
+        return cls(tuple(lower), tuple(spacing), tuple(int(n) for n in shape), tuple(periodic), times)
+
+    def __call__(self, values: Array, t: ArrayLike, x: Array) -> Array:
+        """Scalar ``V(t, x)`` from ``values`` ``(len(times), *shape)``, ``t`` scalar (s), ``x`` ``(d,)``."""
+        times = jnp.asarray(self.times, x.dtype)
+        t = jnp.asarray(t, x.dtype)
+        k0 = jnp.clip(jnp.searchsorted(times, t, side="right") - 1, 0, len(self.times) - 2)
+        wt = jnp.clip((t - times[k0]) / (times[k0 + 1] - times[k0]), 0.0, 1.0)
+        axes = [(k0, k0 + 1, wt)]
+        for i, n in enumerate(self.shape):
+            s = (x[i] - self.lower[i]) / self.spacing[i]
+            if self.periodic[i]:
+                s = jnp.mod(s, n)
+                base = jnp.floor(s)
+                i0 = base.astype(jnp.int32) % n
+                axes.append((i0, (i0 + 1) % n, s - base))
+            else:
+                s = jnp.clip(s, 0.0, n - 1.0)
+                i0 = jnp.clip(jnp.floor(s), 0, n - 2).astype(jnp.int32)
+                axes.append((i0, i0 + 1, s - i0))
+        total = jnp.zeros((), x.dtype)
+        for corner in itertools.product((0, 1), repeat=len(axes)):
+            index = tuple(hi if c else lo for c, (lo, hi, _) in zip(corner, axes))
+            weight = functools.reduce(jnp.multiply, [w if c else 1.0 - w for c, (_, _, w) in zip(corner, axes)])
+            total = total + weight * values[index].astype(x.dtype)
+        return total
+
+
+def tube_times(t_max: float, time_step: float) -> np.ndarray:
+    """Uniform times-to-go ``0, ..., t_max`` (s) with steps of at most ``time_step``."""
+    if not (math.isfinite(t_max) and t_max > 0 and math.isfinite(time_step) and time_step > 0):
+        raise ValueError(f"t_max and time_step must be positive; got {t_max!r}, {time_step!r}")
+    return np.linspace(0.0, t_max, max(1, math.ceil(t_max / time_step - 1e-9)) + 1)
+
+
+def tube_value_function(system: System, values: np.ndarray, times: ArrayLike, *,
+                        dtype: DTypeLike = np.float32) -> tuple[ValueFunction, Array]:
+    """``(ValueFunction, params)`` interpolating tube values already solved (``solve_tube``).
+
+    Args:
+        system: the solved problem.
+        values: ``(len(times), *shape)`` tube values on the ``solve_tube`` grid.
+        times: their times-to-go (s), increasing from 0.
+        dtype: dtype of ``params``.
+
+    Returns:
+        a ``ValueFunction`` whose ``fn`` is a ``GridInterpolant`` (equal grids hash equal,
+        so compiled rollouts are reused) and ``params``: the ``values`` as a JAX array.
+    """
+    values = np.asarray(values)
+    interpolant = GridInterpolant.for_system(system, tuple(values.shape[1:]), times)
+    if values.shape != (len(interpolant.times), *interpolant.shape) or len(interpolant.shape) != system.state_dim:
+        raise ValueError(f"values of shape {values.shape} do not match {len(interpolant.times)} times and "
+                         f"the {system.state_dim}-dimensional state of {system.name}")
+    name = f"grid {'x'.join(map(str, interpolant.shape))} tube"
+    return ValueFunction(system, interpolant, name=name), jnp.asarray(values, dtype)
+
+
+def grid_value_function(system: System, resolution: Resolution, *, time_step: float = 0.02,
+                        accuracy: str = "very_high",
+                        dtype: DTypeLike = np.float32) -> tuple[ValueFunction, Array]:
+    """The grid tube as a certifiable value function: ``(ValueFunction, params)``.
+
+    Solves the tube (``solve_tube``) at the times-to-go ``tube_times(system.t_max, time_step)``
+    and interpolates multilinearly in ``(t, x)`` (``GridInterpolant``): pass the pair wherever
+    a ``(model, params)`` policy goes (``verify``, ``rollout``, ``early_exit_rollout``).
+
+    Args:
+        system: an avoid or reach system of at most 4 state dims.
+        resolution: points per state dim, an int for all or one per dim.
+        time_step: largest step (s) of the solved time grid.
+        accuracy: ``hj.SolverSettings.with_accuracy`` preset.
+        dtype: dtype of ``params`` (the ``(num_times, *shape)`` value array).
+    """
+    times = tube_times(system.t_max, time_step)
+    _, values = solve_tube(system, resolution, times, accuracy=accuracy)
+    return tube_value_function(system, values, times, dtype=dtype)
+
+
+def save_ground_truth(gt: GroundTruth, path: PathLike) -> Path:
     """Write ``states``, ``values``, ``system`` (JSON) and ``resolution`` to an npz, atomically."""
     from reachjax.io import atomic_save_npz
 
@@ -283,7 +414,7 @@ def save_ground_truth(gt: GroundTruth, path) -> Path:
                            accuracy=np.asarray(gt.accuracy), solve_seconds=np.asarray(gt.solve_seconds))
 
 
-def load_ground_truth(path) -> GroundTruth:
+def load_ground_truth(path: PathLike) -> GroundTruth:
     """Inverse of ``save_ground_truth``; checks shapes against the stored resolution."""
     from reachjax.io import load_npz
 
@@ -309,7 +440,8 @@ def _ratio(num: float, den: float) -> float:
     return float(num / den) if den > 0 else float("nan")
 
 
-def brt_metrics(learned_values, gt_values, mode: str, *, weights=None) -> dict:
+def brt_metrics(learned_values: ArrayLike, gt_values: ArrayLike, mode: str, *,
+                weights: ArrayLike | None = None) -> dict:
     """Compare a learned tube with the grid one on the same points; all sets are ``{V <= 0}``.
 
     Args:
@@ -380,7 +512,8 @@ def _check_compatible(model_system: System, gt_system: System):
         raise ValueError(f"model system differs from the ground truth's (model, grid): {diff}")
 
 
-def learned_values_on_grid(model: ValueModel, params, gt: GroundTruth, *, chunk_size: int = 65536) -> np.ndarray:
+def learned_values_on_grid(model: ValueModel | ValueFunction, params: PyTree, gt: GroundTruth, *,
+                           chunk_size: int = 65536) -> np.ndarray:
     """``V(x, T)`` of the model at the ground-truth grid states, float32, in fixed-size chunks."""
     flat = np.asarray(gt.states, dtype=np.float32).reshape(-1, gt.system.state_dim)
     chunk_size = max(1, min(int(chunk_size), flat.shape[0]))
@@ -389,7 +522,8 @@ def learned_values_on_grid(model: ValueModel, params, gt: GroundTruth, *, chunk_
     return out.reshape(gt.shape)
 
 
-def compare(model: ValueModel, params, gt: GroundTruth, *, chunk_size: int = 65536) -> dict:
+def compare(model: ValueModel | ValueFunction, params: PyTree, gt: GroundTruth, *,
+            chunk_size: int = 65536) -> dict:
     """``brt_metrics`` of the model's tube at ``t = T`` against the grid (volume-weighted)."""
     _check_compatible(model.system, gt.system)
     learned = learned_values_on_grid(model, params, gt, chunk_size=chunk_size)
