@@ -14,6 +14,7 @@ from reachjax.certificates import (
     scenario_epsilon,
 )
 from reachjax.early_exit import early_exit_rollout
+from reachjax.falsify import Falsification, FalsifySettings, falsify
 from reachjax.ground_truth import compare, grid_value_function, solve_ground_truth
 from reachjax.loading import load_value_model
 from reachjax.modes import Mode
@@ -30,7 +31,7 @@ except _metadata.PackageNotFoundError:  # a source checkout run with PYTHONPATH=
     __version__ = "0.1.0"
 
 __all__ = [
-    "Verification", "load_verification",
+    "Verification", "load_verification", "falsify", "FalsifySettings", "Falsification",
     "check_system", "compare", "conformal_epsilon", "ControlAffineSystem", "cost_labels", "early_exit_rollout",
     "grid_value_function", "iterative_sample_size", "load_value_model", "make_system", "max_violations",
     "min_samples", "Mode",

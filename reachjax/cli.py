@@ -161,6 +161,7 @@ def _run_certify(args):
 
 
 def _add_verify_parser(sub):
+    from reachjax.falsify import FALSIFY_METHODS
     from reachjax.verification import FINAL_CERTIFICATES
 
     p = sub.add_parser("verify", help="certify a learned tube and recover the safe set",
@@ -194,12 +195,18 @@ def _add_verify_parser(sub):
     p.add_argument("--force", action="store_true",
                    help="replace the results in a non-empty --out; also allows --n above "
                         f"{MAX_ROLLOUTS:,}")
+    p.add_argument("--falsify-budget", type=int, default=0, metavar="N",
+                   help="after the certificate, search the learned set for counterexamples with N more "
+                        "rollouts (reachjax.falsify; default 0: no search)")
+    p.add_argument("--falsify-method", choices=FALSIFY_METHODS, default="gradient",
+                   help="search method of --falsify-budget (default gradient)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(run=_run_verify)
 
 
 def _run_verify(args):
     from reachjax.certificates import iterative_sample_size
+    from reachjax.falsify import FalsifySettings
     from reachjax.io import check_output_dir, directory_lock
     from reachjax.rollout import RolloutSettings
     from reachjax.verification import VerifySettings, save_results, verify
@@ -207,7 +214,10 @@ def _run_verify(args):
     settings = VerifySettings(n=args.n, epsilon=args.epsilon, beta=args.beta, seed=args.seed,
                               volume_samples=args.volume_samples, selection=args.selection,
                               iterative_rounds=args.iterative_rounds, early_exit=not args.no_early_exit)
-    planned = settings.n + settings.iterative_rounds * int(iterative_sample_size(settings.epsilon, settings.beta))
+    falsify = (FalsifySettings(budget=args.falsify_budget, method=args.falsify_method, seed=args.seed)
+               if args.falsify_budget else None)
+    planned = (settings.n + settings.iterative_rounds * int(iterative_sample_size(settings.epsilon, settings.beta))
+               + args.falsify_budget)
     if planned > MAX_ROLLOUTS and not args.force:
         raise ValueError(f"this verification plans {planned:,} rollouts, more than {MAX_ROLLOUTS:,}; "
                          "pass --force if that is meant")
@@ -223,14 +233,16 @@ def _run_verify(args):
               f"{settings.iterative_rounds} iterative rounds){_estimate(policy, rollout_settings, planned)}",
               file=sys.stderr)
         results = verify(policy, settings, rollout_settings=rollout_settings, progress=not args.no_progress,
-                         cache_dir=out / ".rollouts", cache_block=args.save_every, return_samples=True)
+                         cache_dir=out / ".rollouts", cache_block=args.save_every, return_samples=True,
+                         falsify=falsify)
         system = policy[0].system
         results["settings"].update({"system": system.name, "mode": system.mode, "checkpoint": str(args.checkpoint),
                                     "angle_alpha_factor": getattr(system, "angle_alpha_factor", None)})
         path = save_results(results, out)
         if not args.no_figures:
             draw_figures(lambda plotting: plotting.verification_figures(results, out))
-    summary = {key: results[key] for key in ("learned_volume", "certified", "iterative_baseline")}
+    summary = {key: results[key] for key in ("learned_volume", "certified", "iterative_baseline", "falsification")
+               if key in results}
     summary["results"] = str(path)
     _print_json(summary)
 

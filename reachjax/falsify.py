@@ -56,12 +56,12 @@ from reachjax.rollout import (
 )
 from reachjax.sampling import SetSampler
 from reachjax.systems.base import System, register_static_pytree, wrap_angle
+from reachjax.types import PathLike, PyTree
 from reachjax.value import chunked_values
 
 __all__ = ["FALSIFY_METHODS", "FalsifySettings", "Falsification", "HeldControl", "falsify",
            "violation_times"]
 
-PyTree = Any
 #: Search methods of ``FalsifySettings.method``.
 FALSIFY_METHODS = ("gradient", "finite_difference", "cross_entropy", "uniform")
 #: Random stream of the falsifier's draws (distinct from ``verification``'s streams).
@@ -80,6 +80,11 @@ class FalsifySettings:
         batch: parallel searches (gradient, finite difference) or population size.
         step_size: initial step in box-normalised units (the box is ``[-1, 1]^d``).
         max_steps: steps of one search before it restarts from a fresh sample.
+        keep_value: descent steps never lower the set value ``sign * V`` (they move along its
+            level sets toward lower cost: suits learned sets that are wrong where ``V`` is
+            optimistic, as DeepReach tubes near their boundary); False takes the plain
+            descent step and slides along the boundary only where that step leaves the set
+            (suits violations deep inside the set).
         perturbation: finite-difference offset ``c``, box-normalised units.
         elite_fraction: cross-entropy: fraction of a generation that refits the Gaussian.
         min_spread: cross-entropy: floor of the Gaussian's standard deviation.
@@ -92,6 +97,7 @@ class FalsifySettings:
     batch: int = 64
     step_size: float = 0.05
     max_steps: int = 16
+    keep_value: bool = True
     perturbation: float = 0.01
     elite_fraction: float = 0.125
     min_spread: float = 0.02
@@ -174,6 +180,17 @@ class Falsification:
     system: System
     wall_s: float
 
+    def separated(self, distance: float = 0.05) -> int:
+        """Counterexamples at least ``distance`` apart (box-normalised, greedy in found order):
+        a count of distinct regions that a clustered population search does not inflate."""
+        center, half = _box(self.system)
+        z = (self.states - center) / half
+        kept: list[np.ndarray] = []
+        for row in z:
+            if all(np.linalg.norm(row - other) >= distance for other in kept):
+                kept.append(row)
+        return len(kept)
+
     @property
     def per_thousand(self) -> float:
         """Confirmed counterexamples per 1,000 simulated trajectories."""
@@ -185,6 +202,7 @@ class Falsification:
         worst = (float(np.nanmin(mode.sign * self.costs)) * mode.sign) if len(self.costs) else None
         out = {"method": self.settings.method, "delta": self.settings.delta, "budget": self.settings.budget,
                "rollouts": self.rollouts, "counterexamples": len(self.states),
+               "separated_counterexamples": self.separated(),
                "per_1000_rollouts": self.per_thousand, "candidates": self.candidates,
                "unconfirmed": self.unconfirmed, "worst_cost": worst, "wall_time_s": self.wall_s,
                "settings": dataclasses.asdict(self.settings)}
@@ -194,7 +212,7 @@ class Falsification:
             out["in_certified_set"] = int(np.sum(inside))
         return out
 
-    def save(self, out_dir, *, prefix: str = "") -> Path:
+    def save(self, out_dir: PathLike, *, prefix: str = "") -> Path:
         """Write ``<prefix>counterexamples.npz`` and ``<prefix>falsification.json`` atomically."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -242,33 +260,43 @@ def _problem(model, params, set_model, set_params, times, dt, t_top, delta):
     return objective, in_set, set_score
 
 
-def _descent_move(system, in_set, set_score, z, step, gradient, max_step):
+def _descent_move(system, in_set, set_score, z, step, gradient, max_step, keep_value):
     """One projected step of normalised descent; returns ``(z, step)``.
 
-    The direction ``-gradient / norm`` loses its component across the boundary of
-    ``S_delta`` (along the gradient of the oriented set value ``sign * V``) when it points
-    out of the set, so a search at the boundary slides along it; the step then backtracks
-    (halving, up to ``_BACKTRACK`` times) until the point stays in ``S_delta``. A full step
-    grows the next one by 1.5 (up to ``max_step``), a shortened step sets it to the length
-    taken, a rejected step keeps ``z`` and halves it.
+    Directions: ``-gradient / norm`` (plain) and the same without its component that lowers
+    the oriented set value ``sign * V`` (tangent: along the level sets of ``V``). Each is
+    backtracked (halving, up to ``_BACKTRACK`` times) until the point stays in ``S_delta``.
+    ``keep_value`` takes the tangent step always; otherwise the longer admissible step is
+    taken (the plain one on ties), so the search slides along the boundary only where the
+    plain step leaves the set. A full step grows the next one by 1.5 (up to ``max_step``), a
+    shortened step sets it to the length taken, a rejected step keeps ``z`` and halves it.
     """
     def unit(v):
         norm = jnp.linalg.norm(v, axis=-1, keepdims=True)
         return jnp.where(norm > 0, v / jnp.where(norm > 0, norm, 1.0), 0.0)
 
-    direction = unit(-gradient)
+    plain = unit(-gradient)
     normal = unit(jax.vmap(jax.grad(set_score))(z))
-    across = jnp.sum(direction * normal, axis=-1, keepdims=True)
-    direction = unit(direction - jnp.minimum(across, 0.0) * normal)
+    across = jnp.sum(plain * normal, axis=-1, keepdims=True)
+    tangent = unit(plain - jnp.minimum(across, 0.0) * normal)
     fractions = 0.5 ** jnp.arange(_BACKTRACK, dtype=z.dtype)
-    trials = _project_box(system, z[:, None, :] + (step[:, None, None] * fractions[None, :, None])
-                          * direction[:, None, :])
-    ok = jax.vmap(jax.vmap(in_set))(trials)
-    first = jnp.argmax(ok, axis=1)
-    chosen = jnp.take_along_axis(trials, first[:, None, None], axis=1)[:, 0]
-    moved = jnp.any(ok, axis=1)
-    step = jnp.where(first == 0, jnp.minimum(1.5 * step, max_step), step * fractions[first])
-    return jnp.where(moved[:, None], chosen, z), jnp.where(moved, step, step / 2)
+
+    def backtrack(direction):
+        trials = _project_box(system, z[:, None, :] + (step[:, None, None] * fractions[None, :, None])
+                              * direction[:, None, :])
+        ok = jax.vmap(jax.vmap(in_set))(trials)
+        first = jnp.where(jnp.any(ok, axis=1), jnp.argmax(ok, axis=1), _BACKTRACK)
+        return jnp.take_along_axis(trials, jnp.minimum(first, _BACKTRACK - 1)[:, None, None], axis=1)[:, 0], first
+
+    plain_z, plain_first = backtrack(plain)
+    tangent_z, tangent_first = backtrack(tangent)
+    use_tangent = jnp.full(plain_first.shape, True) if keep_value else tangent_first < plain_first
+    first = jnp.where(use_tangent, tangent_first, plain_first)
+    chosen = jnp.where(use_tangent[:, None], tangent_z, plain_z)
+    moved = first < _BACKTRACK
+    taken = step * fractions[jnp.minimum(first, _BACKTRACK - 1)]
+    step = jnp.where(first == 0, jnp.minimum(1.5 * step, max_step), jnp.where(moved, taken, step / 2))
+    return jnp.where(moved[:, None], chosen, z), step
 
 
 def _draw_from_pool(pool, cursor, flags):
@@ -302,7 +330,7 @@ def _descent_search(model, params, set_model, set_params, pool, times, dt, t_top
         grad, value, points, inside = evaluate(z, k)
         violated = system.mode.violation(system.mode.sign * value) & inside
         z, step = _descent_move(system, in_set, set_score, z, step, jnp.where(jnp.isfinite(grad), grad, 0.0),
-                                10 * step0)
+                                10 * step0, settings.keep_value)
         stalled = step < step0 / 64  # stuck at the boundary of S_delta (or a corner of the box)
         restart = jnp.any(violated, axis=1) | (age + 1 >= settings.max_steps) | stalled
         fresh, cursor = _draw_from_pool(pool, cursor, restart)

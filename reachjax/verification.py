@@ -22,6 +22,8 @@ import numpy as np
 
 from reachjax import certificates, recovery
 from reachjax.early_exit import early_exit_rollout
+from reachjax.falsify import Falsification, FalsifySettings
+from reachjax.falsify import falsify as run_falsifier
 from reachjax.io import atomic_write_json, package_versions, validate_states
 from reachjax.rollout import RolloutSettings, rollout
 from reachjax.sampling import SetSampler
@@ -246,7 +248,7 @@ def _sample_size_curves(values, violations, uniform_values, settings, mode) -> d
 def verify(policy, settings: VerifySettings, *, set_value=None,
            rollout_settings: RolloutSettings = RolloutSettings(), progress: bool = True,
            box_rollouts=None, cache_dir=None, cache_block: int = 4096,
-           return_samples: bool = False) -> Verification:
+           return_samples: bool = False, falsify: FalsifySettings | None = None) -> Verification:
     """Run the whole recovery; returns a JSON-ready results dict (see module docstring).
 
     Args:
@@ -268,6 +270,11 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
         cache_dir: save the violation flags there in blocks of ``cache_block`` states
             (``RolloutCache``) and reuse those of an interrupted run: the results equal an
             uninterrupted run's.
+        falsify: also search ``S_delta`` for counterexamples (``reachjax.falsify``) after
+            the certificate, on the falsifier's own random stream: adds the
+            ``falsification`` section (counterexamples in the learned and certified sets,
+            their rate against the sweep's uniform rate) and ``Verification.counterexamples``.
+            The searched states are chosen adaptively, so they never enter the certificate.
     """
     started = time.time()
     cache = None if cache_dir is None else RolloutCache(cache_dir, cache_block)
@@ -343,7 +350,24 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
     if return_samples:
         result.samples = {"states": states, "values": values, "violations": violations,
                           "uniform_values": uniform_values}
+    if falsify is not None:
+        found = run_falsifier(policy, falsify, set_value=set_value, rollout_settings=rollout_settings)
+        level = certified.get("level") if certified.get("certified") else None
+        result["falsification"] = falsification_section(found, level, k, settings.n)
+        result.counterexamples = found
+        result["wall_time_s"] = time.time() - started
     return result
+
+
+def falsification_section(found: Falsification, certified_level: float | None, k: int, n: int) -> dict:
+    """The ``falsification`` section: ``found.summary`` with the uniform rate of the sweep's
+    ``k`` violations in ``n`` i.i.d. samples of ``S_0`` and the falsifier's rate over it."""
+    out = found.summary(certified_level)
+    out["uniform_per_1000_rollouts"] = 1000.0 * k / n
+    out["ratio_to_uniform"] = out["per_1000_rollouts"] / out["uniform_per_1000_rollouts"] if k else None
+    if certified_level is None:
+        out["in_certified_set"] = 0  # nothing certified: the certified set is empty
+    return out
 
 
 def _sweep_samples(box, sampler, roll, settings, mode, learned_volume, nonfinite, keep_states):
@@ -375,6 +399,7 @@ class Verification(dict):
     and, with ``return_samples=True``, the sweep's samples in ``samples``."""
 
     samples: dict | None = None
+    counterexamples: Falsification | None = None
 
     def save(self, out_dir, *, prefix: str = "") -> Path:
         """Write ``results.json`` (strict JSON, with ``schema_version``) and, when there are
@@ -389,6 +414,9 @@ def save_results(results: dict, out_dir, *, prefix: str = "") -> Path:
     from reachjax.io import atomic_save_npz
 
     samples = getattr(results, "samples", None)
+    found = getattr(results, "counterexamples", None)
+    if found is not None:
+        found.save(out_dir, prefix=prefix)
     if samples is not None:
         atomic_save_npz(Path(out_dir) / f"{prefix}samples.npz",
                         **{k: np.asarray(v) for k, v in samples.items() if v is not None})

@@ -1,0 +1,135 @@
+"""Counterexamples per rollout: the falsifier's methods against uniform sampling of ``S_0``.
+
+Case ``multivehicle``: the shipped DeepReach checkpoint, ``S_0 = {V >= 0}``, dt 0.0025,
+T = 1. Each method of ``reachjax.falsify`` (gradient with the control held, finite
+differences, cross-entropy, uniform) runs at the same budget of simulated trajectories for
+each seed, interleaved; uniform sampling also runs once at a larger budget for a precise
+rate, with an exact Clopper-Pearson interval. Every counterexample is re-checked with the
+plain rollout (``unconfirmed`` must be 0).
+
+Case ``dubins3d``: the shipped expert avoid checkpoint; the gradient falsifier's
+counterexamples are located in the hj-reachability grid tube (``solve_ground_truth``): each
+must lie in the grid BRT (``V_grid <= 0``) or within one grid cell of it (the smallest grid
+value over the 27 points ``x + {-1, 0, 1}^3 h`` is ``<= 0``).
+
+Usage: ``python -m benchmarks.falsification [--out PATH] [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from reachjax import recovery
+from reachjax.falsify import FalsifySettings, falsify
+from reachjax.ground_truth import GridInterpolant, solve_ground_truth
+from reachjax.io import atomic_write_json
+from reachjax.loading import load_value_model
+
+CHECKPOINTS = Path(__file__).resolve().parents[2] / "shared" / "deepreach_checkpoints"
+METHODS = ("gradient", "finite_difference", "cross_entropy", "uniform")
+
+
+def multivehicle_case(budget: int, seeds: list[int], uniform_budget: int, batch: int) -> dict:
+    policy = load_value_model(CHECKPOINTS / "multivehicle_avoid.pth")
+    runs = []
+    for seed, method in itertools.product(seeds, METHODS):  # interleaved: every method per seed
+        r = falsify(policy, FalsifySettings(budget=budget, method=method, batch=batch, seed=seed))
+        runs.append({"seed": seed, **r.summary()})
+        print(f"multivehicle {method} seed {seed}: {len(r.states)} counterexamples in {r.rollouts} "
+              f"rollouts ({r.per_thousand:.2f} per 1000), unconfirmed {r.unconfirmed}, {r.wall_s:.0f} s", flush=True)
+    wide = falsify(policy, FalsifySettings(budget=uniform_budget, method="uniform", seed=1000))
+    rate = recovery.volume_fraction(np.arange(uniform_budget) < len(wide.states), None)
+    per_method = {}
+    for method in METHODS:
+        mine = [r for r in runs if r["method"] == method]
+        found, rolled = sum(r["counterexamples"] for r in mine), sum(r["rollouts"] for r in mine)
+        per_1000 = 1000 * found / rolled
+        per_method[method] = {
+            "counterexamples": found, "rollouts": rolled, "per_1000_rollouts": per_1000,
+            "per_1000_by_seed": [r["per_1000_rollouts"] for r in mine],
+            "wall_s_by_seed": [r["wall_time_s"] for r in mine],
+            "unconfirmed": sum(r["unconfirmed"] for r in mine),
+            "worst_cost": min((r["worst_cost"] for r in mine if r["worst_cost"] is not None), default=None),
+            "ratio_to_uniform_rate": per_1000 / (1000 * rate["estimate"]) if rate["estimate"] else None}
+    print(f"multivehicle uniform rate {1000 * rate['estimate']:.3f} per 1000 "
+          f"[{1000 * rate['low']:.3f}, {1000 * rate['high']:.3f}] from {uniform_budget} rollouts", flush=True)
+    return {"checkpoint": "multivehicle_avoid.pth", "delta": 0.0, "budget": budget, "batch": batch,
+            "seeds": seeds, "runs": runs, "methods": per_method,
+            "uniform_rate": {"per_1000": 1000 * rate["estimate"], "low_per_1000": 1000 * rate["low"],
+                             "high_per_1000": 1000 * rate["high"], "violations": len(wide.states),
+                             "rollouts": uniform_budget, "confidence": rate["confidence"]}}
+
+
+def dubins3d_case(budget: int, resolution: int, batch: int) -> dict:
+    policy = load_value_model(CHECKPOINTS / "dubins3d_expert_avoid.pth")
+    system = policy[0].system
+    found = falsify(policy, FalsifySettings(budget=budget, method="gradient", batch=batch, seed=0))
+    gt = solve_ground_truth(system, resolution)
+    agreement = grid_agreement(gt, found.states)
+    print(f"dubins3d: {len(found.states)} counterexamples; in grid BRT {agreement['in_grid_brt']}, "
+          f"within one cell {agreement['within_one_cell']}", flush=True)
+    return {"checkpoint": "dubins3d_expert_avoid.pth", "budget": budget, "grid_resolution": resolution,
+            "falsification": found.summary(), **agreement}
+
+
+def grid_agreement(gt, states) -> dict:
+    """Counts of ``states`` in the grid BRT and within one grid cell of it (avoid tube)."""
+    system = gt.system
+    target = jax.vmap(system.target)(jnp.asarray(gt.states.reshape(-1, system.state_dim), jnp.float32))
+    values = jnp.asarray(np.stack([np.asarray(target).reshape(gt.shape), gt.values]), jnp.float32)
+    interpolant = GridInterpolant.for_system(system, gt.shape, [0.0, system.t_max])
+    offsets = np.array(list(itertools.product((-1, 0, 1), repeat=system.state_dim)), np.float32)
+    spacing = np.asarray(interpolant.spacing, np.float32)
+    t_top = np.float32(system.t_max)
+    at = jax.jit(jax.vmap(lambda x: interpolant(values, t_top, x)))
+    states = np.asarray(states, np.float32).reshape(-1, system.state_dim)
+    if not len(states):
+        return {"counterexamples": 0, "in_grid_brt": 0, "within_one_cell": 0, "grid_values": []}
+    own = np.asarray(at(jnp.asarray(states)))
+    around = np.asarray(at(jnp.asarray((states[:, None, :] + offsets * spacing).reshape(-1, system.state_dim))))
+    nearest = around.reshape(len(states), -1).min(axis=1)
+    return {"counterexamples": int(len(states)), "in_grid_brt": int(np.sum(own <= 0)),
+            "within_one_cell": int(np.sum(nearest <= 0)), "grid_values": own.tolist()}
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "falsification.json")
+    parser.add_argument("--budget", type=int, default=4096, help="trajectories per method and seed")
+    parser.add_argument("--seeds", default="0,1")
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--uniform-budget", type=int, default=30_000)
+    parser.add_argument("--dubins-budget", type=int, default=2048)
+    parser.add_argument("--resolution", type=int, default=101, help="dubins3d grid points per dimension")
+    parser.add_argument("--quick", action="store_true", help="budget 256, one seed, small grid")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.budget, args.seeds, args.uniform_budget, args.dubins_budget, args.resolution = 256, "0", 2048, 256, 41
+    start = time.time()
+    report = {
+        "benchmark": "falsification",
+        "multivehicle": multivehicle_case(args.budget, [int(s) for s in args.seeds.split(",")],
+                                          args.uniform_budget, args.batch),
+        "dubins3d": dubins3d_case(args.dubins_budget, args.resolution, args.batch),
+        "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                    "cpu_count": os.cpu_count(), "jax": jax.__version__, "device": str(jax.devices()[0]),
+                    "python": sys.version.split()[0]},
+        "seconds": round(time.time() - start, 1),
+    }
+    atomic_write_json(args.out, report)
+    print(f"wrote {args.out}")
+    return report
+
+
+if __name__ == "__main__":
+    main()

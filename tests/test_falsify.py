@@ -1,0 +1,139 @@
+"""The falsifier: counterexamples in S_delta, each re-checked, deterministic, never in the certificate."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import reachjax as rj
+from reachjax.falsify import FALSIFY_METHODS, FalsifySettings, HeldControl, falsify, violation_times
+from reachjax.rollout import RolloutSettings, rollout, rollout_one, time_to_go_schedule
+
+SYSTEM = rj.make_system("dubins3d")
+ROLL = RolloutSettings(dt=0.0025, horizon=0.5, chunk_size=256)
+
+
+def _distance(t, x):  # an optimistic "value": the distance to the obstacle, blind to the heading
+    del t
+    return SYSTEM.target(x)
+
+
+#: V = l: the set {V >= 0} is everything outside the obstacle; the policy (grad l has no
+#: heading component, so the turn rate is 0) drives straight, into the obstacle when aimed at it.
+TOY = (rj.ValueFunction(SYSTEM, _distance, takes_params=False, name="distance"), None)
+
+
+def _straight_line_hit_time(x, dt, steps):
+    """First Euler step at which a car driving straight is within the obstacle (numpy)."""
+    p = np.array(x[:2], np.float64)
+    for k in range(steps + 1):
+        if np.hypot(*p) - SYSTEM.radius <= 0:
+            return k * dt
+        p = p + dt * SYSTEM.velocity * np.array([np.cos(x[2]), np.sin(x[2])])
+    return None
+
+
+@pytest.fixture(scope="module")
+def searches():
+    # keep_value=False: the toy's violations lie deep inside the set (see FalsifySettings)
+    return {m: falsify(TOY, FalsifySettings(budget=256, method=m, batch=32, seed=0, keep_value=False),
+                       rollout_settings=ROLL)
+            for m in FALSIFY_METHODS}
+
+
+@pytest.mark.parametrize("method", FALSIFY_METHODS)
+def test_every_counterexample_is_in_the_set_and_violates_under_a_plain_rollout(searches, method):
+    found = searches[method]
+    assert len(found.states) > 0 and found.unconfirmed == 0
+    assert np.all(np.asarray([SYSTEM.target(x) for x in found.states]) >= 0)  # inside {V >= 0}
+    again = rollout(*TOY, found.states, ROLL)
+    assert np.all(again["unsafe"]) and np.allclose(again["costs"], found.costs)
+    assert len(np.unique(found.states, axis=0)) == len(found.states)  # deduplicated
+    assert np.all(np.diff(found.found_at) >= 0) and found.found_at[-1] <= found.rollouts <= 256
+
+
+def test_violation_times_are_the_first_step_inside_the_obstacle(searches):
+    found = searches["gradient"]
+    steps = ROLL.num_steps(0.5)
+    expected = [_straight_line_hit_time(x, ROLL.dt, steps) for x in found.states]
+    assert None not in expected
+    assert np.allclose(found.times, expected, atol=1e-6)
+    assert np.allclose(violation_times(TOY, found.states, ROLL), found.times)
+
+
+def test_the_gradient_search_finds_more_per_rollout_than_uniform_sampling(searches):
+    assert searches["gradient"].per_thousand > 1.5 * searches["uniform"].per_thousand > 0
+
+
+def test_the_search_is_deterministic_for_a_seed_and_changes_with_it(searches):
+    again = falsify(TOY, FalsifySettings(budget=256, method="gradient", batch=32, seed=0, keep_value=False),
+                    rollout_settings=ROLL)
+    other = falsify(TOY, FalsifySettings(budget=256, method="gradient", batch=32, seed=1, keep_value=False),
+                    rollout_settings=ROLL)
+    assert np.array_equal(again.states, searches["gradient"].states)
+    assert not np.array_equal(other.states[:5], again.states[:5])
+
+
+def test_held_control_rollout_has_the_plain_rollouts_costs():
+    import jax
+    import jax.numpy as jnp
+
+    model, params = rj.load_value_model(_ckpt())
+    states = np.asarray(model.system.sample_test_box(jax.random.PRNGKey(0), 16))
+    settings = RolloutSettings(dt=0.01, horizon=0.3)
+    times = jnp.asarray(time_to_go_schedule(0.3, 0.01, 30))
+    with jax.default_matmul_precision("highest"):
+        held = jax.vmap(lambda x: rollout_one(HeldControl(model), params, x, times, np.float32(0.01))[0])(states)
+        grads = jax.vmap(jax.grad(lambda x: rollout_one(HeldControl(model), params, x, times,
+                                                        np.float32(0.01))[0]))(jnp.asarray(states))
+    assert np.allclose(np.asarray(held), rollout(model, params, states, settings)["costs"], atol=1e-6)
+    assert np.all(np.isfinite(np.asarray(grads))) and np.any(np.asarray(grads) != 0)
+
+
+def _ckpt():
+    from conftest import shared_path
+
+    return shared_path("deepreach_checkpoints", "dubins3d_expert_avoid.pth")
+
+
+@pytest.mark.parametrize("field,value", [("method", "newton"), ("budget", 0), ("batch", -1), ("step_size", 0.0),
+                                         ("elite_fraction", 1.5), ("delta", float("nan"))])
+def test_bad_settings_name_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        FalsifySettings(**{field: value})
+
+
+def test_a_budget_below_one_iteration_is_refused():
+    with pytest.raises(ValueError, match="budget=10 is smaller than one iteration"):
+        FalsifySettings(budget=10, batch=32)
+
+
+def test_verify_reports_falsification_and_leaves_the_certificate_untouched(tmp_path):
+    settings = rj.VerifySettings(n=2000, epsilon=0.2, beta=0.01, volume_samples=20_000, iterative_rounds=0)
+    plain = rj.verify(TOY, settings, rollout_settings=ROLL, progress=False)
+    searched = rj.verify(TOY, settings, rollout_settings=ROLL, progress=False,
+                         falsify=FalsifySettings(budget=128, batch=32))
+    for key in ("learned_volume", "learned_set", "sweep", "certified", "procedures"):
+        assert searched[key] == plain[key]
+    section = searched["falsification"]
+    assert section["counterexamples"] == len(searched.counterexamples.states) > 0
+    assert section["uniform_per_1000_rollouts"] == pytest.approx(1000 * plain["learned_set"]["k"] / 2000)
+    level = plain["certified"]["level"] if plain["certified"]["certified"] else None
+    expected = 0 if level is None else int(np.sum(searched.counterexamples.values >= level))
+    assert section["in_certified_set"] == expected
+    searched.save(tmp_path)
+    with np.load(tmp_path / "counterexamples.npz") as data:
+        assert np.array_equal(data["states"], searched.counterexamples.states)
+    assert rj.load_verification(tmp_path)["falsification"]["counterexamples"] == section["counterexamples"]
+
+
+@pytest.mark.slow
+def test_multivehicle_counterexamples_in_the_learned_set_recheck(shared):
+    policy = rj.load_value_model(shared("deepreach_checkpoints", "multivehicle_avoid.pth"))
+    found = falsify(policy, FalsifySettings(budget=512, batch=64, seed=1))
+    assert len(found.states) >= 2 and found.unconfirmed == 0
+    again = rollout(*policy, found.states)
+    assert np.all(again["unsafe"]) and np.all(again["costs"] <= 0)
+    values = np.asarray(rj.value.chunked_values(policy[0], policy[1], 1.0, found.states))
+    assert np.all(values >= 0)
+    assert dataclasses.asdict(found.settings)["budget"] == 512
