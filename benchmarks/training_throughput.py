@@ -52,17 +52,32 @@ def step_flops(in_features: int, hidden: int, layers: int, points: int) -> float
     return 6 * 2 * points * (layers * hidden ** 2 + in_features * hidden + hidden)
 
 
-def _candidates(system, model, params, t, x):
-    opt = optax.adam(2e-5)
+def adam_step(loss_fn, params, lr: float = 2e-5):
+    """Jitted Adam step on ``loss_fn(params)`` from ``params``: a thunk returning ``(params, opt_state, loss)``."""
+    opt = optax.adam(lr)
     opt_state = opt.init(params)
 
-    def adam_step(loss_fn):
-        @jax.jit
-        def step(p, o):
-            loss, grads = jax.value_and_grad(loss_fn)(p)
-            updates, o = opt.update(grads, o, p)
-            return optax.apply_updates(p, updates), o, loss
-        return lambda: step(params, opt_state)
+    @jax.jit
+    def step(p, o):
+        loss, grads = jax.value_and_grad(loss_fn)(p)
+        updates, o = opt.update(grads, o, p)
+        return optax.apply_updates(p, updates), o, loss
+
+    return lambda: step(params, opt_state)
+
+
+def ours_step(system, model, params, t, x):
+    """The ``fused`` candidate: ``losses.pde_loss`` (hand-written fused backward) + Adam, one step."""
+    return adam_step(lambda p: losses.pde_loss(system, (model, p), t, x, mode="fused"), params)
+
+
+def workload_batch(system, points: int):
+    """The collocation batch ``(t, x)`` every candidate of a workload is timed on."""
+    settings = training.TrainSettings(numpoints=points, num_src_samples=points // 16, pretrain_iters=0, counter_end=1)
+    return training.sample_batch(system, settings, jax.random.PRNGKey(1), 1)
+
+
+def _candidates(system, model, params, t, x):
 
     def plain_value(p, ti, xi):  # the SIREN as first written: jnp.sin after each hidden layer
         z = model.network_input(ti, xi)
@@ -85,11 +100,11 @@ def _candidates(system, model, params, t, x):
     state = training.init_train_state(model, settings)._replace(step=jnp.int32(1))
     train_step = training.make_train_step(model, settings)
     return {
-        "fused": adam_step(lambda p: losses.pde_loss(system, (model, p), t, x, mode="fused")),
+        "fused": ours_step(system, model, params, t, x),
         "train_step": lambda: train_step(state),
-        "reverse": adam_step(lambda p: losses.pde_loss(system, (model, p), t, x, mode="reverse")),
-        "forward": adam_step(lambda p: losses.pde_loss(system, (model, p), t, x, mode="forward")),
-        "baseline": adam_step(baseline_loss),
+        "reverse": adam_step(lambda p: losses.pde_loss(system, (model, p), t, x, mode="reverse"), params),
+        "forward": adam_step(lambda p: losses.pde_loss(system, (model, p), t, x, mode="forward"), params),
+        "baseline": adam_step(baseline_loss, params),
     }
 
 
@@ -103,9 +118,7 @@ def bench_workload(hidden: int, layers: int, points: int, repeats: int) -> dict:
     system = make_system("dubins3d", "avoid")
     model = ValueModel(system, hidden, layers)
     params = model.init(jax.random.PRNGKey(0))
-    t, x = training.sample_batch(system, training.TrainSettings(numpoints=points, num_src_samples=points // 16,
-                                                                pretrain_iters=0, counter_end=1),
-                                 jax.random.PRNGKey(1), 1)
+    t, x = workload_batch(system, points)
     fns = _candidates(system, model, params, t, x)
     a = jax.random.normal(jax.random.PRNGKey(2), (points, hidden), jnp.float32)
     b = jax.random.normal(jax.random.PRNGKey(3), (hidden, hidden), jnp.float32)
