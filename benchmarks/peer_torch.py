@@ -13,13 +13,13 @@ so that a shared machine's load hits both alike:
   ``_torch_deepreach.Dubins3DTrainStep`` (``create_graph=True`` double backpropagation),
   same initial weights and collocation batch;
 - float32 matrix products at the same shapes (``(B, 512) x (512, 512)``, ``(N, H) x (H, H)``):
-  ``jnp.dot`` (XLA), numpy's BLAS and ``torch.matmul``; the *best GEMM rate* is the largest
-  of their median rates.
+  ``jnp.dot`` (XLA), numpy's BLAS and ``torch.matmul``, interleaved, at least 5 blocks each;
+  a library's rate is its fastest block and the *best GEMM rate* the largest of those.
 
 Reported per workload: per-repeat timings, median and min-max of trajectories/s or
 points/s for both; ``ours / torch`` (the headline: median and min-max of the per-pair
 ratios); ``ours / best GEMM`` and ``ours / XLA dot`` (achieved matrix-product FLOP rate over
-the product rate, FLOPs counted as in ``rollout_throughput`` and ``training_throughput``).
+the product rate, per repeat; FLOPs counted as in ``rollout_throughput`` and ``training_throughput``).
 Fidelity is asserted, not just recorded: the PyTorch rollout's costs must match ours (and
 the original simulator's reference costs, at the full horizon) to 1e-4 on at least 99% of
 the states with at least 99.9% of the safe/unsafe labels agreeing, and the two training
@@ -105,11 +105,12 @@ def _interleave(fns: dict, repeats: int, settle_s: float = 0.0):
 
 # ---- matrix products -----------------------------------------------------------------------------
 
-def gemm_rates(shape, repeats: int, block_s: float = 0.25) -> dict:
+def gemm_rates(shape, repeats: int, block_s: float = 0.5) -> dict:
     """GFLOP/s of float32 ``(m, k) x (k, n)`` for XLA, numpy's BLAS and torch, interleaved.
 
-    Each timed block repeats the product until it lasts about ``block_s`` (calibrated once);
-    the best rate is the largest median.
+    Each timed block repeats the product until it lasts about ``block_s`` (calibrated once).
+    A library's rate is its fastest block (other processes only ever slow a block down); the
+    best rate is the largest of those. Medians and spreads are recorded too.
     """
     import torch
 
@@ -141,9 +142,9 @@ def gemm_rates(shape, repeats: int, block_s: float = 0.25) -> dict:
     rates = {name: [calls[name] * flops / s / 1e9 for s in wall[name]] for name in once}
     out = {"shape": [[m, k], [k, n]], "calls_per_block": calls,
            "gflop_per_s": {name: _spread(r) for name, r in rates.items()}}
-    best = max(once, key=lambda name: statistics.median(rates[name]))
+    best = max(once, key=lambda name: max(rates[name]))
     out["best"] = best
-    out["best_gflop_per_s"] = statistics.median(rates[best])
+    out["best_gflop_per_s"] = max(rates[best])
     return out
 
 
@@ -242,7 +243,7 @@ def bench_training(hidden: int, layers: int, points: int, repeats: int, lr: floa
 
 def _ratios(entry: dict, gemm: dict) -> None:
     """Add ``<candidate>_over_best_gemm`` and ``<candidate>_over_xla_dot`` (median, min-max) to ``entry``."""
-    best, xla = gemm["best_gflop_per_s"], gemm["gflop_per_s"]["xla_dot"]["median"]
+    best, xla = gemm["best_gflop_per_s"], gemm["gflop_per_s"]["xla_dot"]["max"]
     entry["gemm"] = gemm
     for name, cand in entry["candidates"].items():
         rates = cand["gflop_per_s"]["all"]
@@ -307,7 +308,7 @@ def main(argv=None) -> dict | None:
     rollouts = []
     for batch in (int(b) for b in args.batch_sizes.split(",")):
         r = bench_rollout(model, params, torch_net, batch, args.steps, dt, args.repeats)
-        _ratios(r, gemm_rates((batch, hidden, hidden), args.repeats))
+        _ratios(r, gemm_rates((batch, hidden, hidden), max(args.repeats, 5)))
         rollouts.append(r)
         c = r["candidates"]
         print(f"rollout B={batch}: ours {c['ours']['traj_per_s']['median']:.1f} traj/s, torch "
@@ -319,7 +320,7 @@ def main(argv=None) -> dict | None:
         shape, n = item.split("@")
         layers, width = (int(v) for v in shape.split("x"))
         r = bench_training(width, layers, int(n), args.repeats)
-        _ratios(r, gemm_rates((int(n), width, width), args.repeats))
+        _ratios(r, gemm_rates((int(n), width, width), max(args.repeats, 5)))
         trainings.append(r)
         c = r["candidates"]
         print(f"training {r['workload']}: ours {c['ours']['points_per_s']['median'] / 1e3:.1f}k pts/s, torch "
