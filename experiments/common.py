@@ -19,8 +19,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments import counterexamples
 from reachjax import outlier_adjusted, recovery
 from reachjax.cli import draw_figures
+from reachjax.falsify import FalsifySettings
 from reachjax.io import atomic_write_json, directory_lock, to_json
 from reachjax.loading import load_value_model
 from reachjax.rollout import RolloutSettings
@@ -56,6 +58,9 @@ class Study:
     train_overrides: tuple = ()
     checkpoint: str | None = None
     rollout: RolloutSettings = RolloutSettings()
+    falsify: FalsifySettings | None = None
+    pairwise_resolution: tuple[int, int, int] | None = None
+    falsifier_labels: bool = False
 
 
 def _cached(path: Path, settings: dict, compute):
@@ -109,7 +114,8 @@ def slice_fields(model, param_sets, spec: SliceSpec):
 
 #: What a study derives from its policy: recomputed when the policy changes.
 POLICY_ARTEFACTS = ("labels.npz", "labels.partial.npz", "retrain", "baseline", "adjusted", "results.json",
-                    "figure_data.npz", "fig4_brt_slice.png", "fig5_volumes.png")
+                    "figure_data.npz", "fig4_brt_slice.png", "fig5_volumes.png", "pairwise_proofs.json",
+                    "pairwise_brt.npz", "fig7_counterexample.png")
 
 
 def forget_other_policy(out: Path, policy_id: str, checkpoint) -> None:
@@ -165,6 +171,14 @@ def _run_study(study: Study, out: Path, progress: bool) -> dict:
                "samples_and_first_round_from_labels": box_rollouts is not None, **(extra or {})}
         return _cached(out / name / "summary.json", key, compute)
 
+    def falsified(name, set_value, results):
+        if study.falsify is None or results.get("empty_set"):
+            return None
+        key = {**common, "falsify": dataclasses.asdict(study.falsify), "set": name,
+               "certified_level": counterexamples.certified_level(results)}
+        return _cached(out / name / "falsification.json", key, lambda: counterexamples.falsification(
+            study, policy, set_value, results, out / name))
+
     # The cost labels are i.i.d. uniform test-box rollouts under the original policy: for the
     # original tube they double as sweep samples (those inside S_0) and as the iterative
     # baseline's first (whole-box) round. Not for the adjusted tube, which is fitted to them.
@@ -175,25 +189,72 @@ def _run_study(study: Study, out: Path, progress: bool) -> dict:
     laps("labels")
     baseline = verified("baseline", None, study.verify, (box_states, box_unsafe))
     laps("verify_baseline")
-    adjusted_params, history = outlier_adjusted.retrain(policy[0], policy[1], labels, study.retrain,
+    baseline_found = falsified("baseline", None, baseline)
+    laps("falsify_baseline")
+    refit_labels = labels
+    if study.falsifier_labels and baseline_found is not None:
+        found = np.load(out / "baseline" / "counterexamples.npz")
+        # the same total rollouts: the falsifier's budget replaces as many uniform labels
+        refit_labels = outlier_adjusted.with_extra_labels(labels, found["states"], found["costs"],
+                                                          replace_last=study.falsify.budget)
+    adjusted_params, history = outlier_adjusted.retrain(policy[0], policy[1], refit_labels, study.retrain,
                                                         out / "retrain", progress=progress)
     laps("retrain")
     # the iterative method is the baseline's alternative, run on the original tube only
     adjusted = verified("adjusted", (policy[0], adjusted_params),
                         dataclasses.replace(study.verify, iterative_rounds=0),
-                        extra={"retrain": dataclasses.asdict(study.retrain)})
+                        extra={"retrain": dataclasses.asdict(study.retrain),
+                               **({"falsifier_labels": True} if study.falsifier_labels else {})})
     laps("verify_adjusted")
+    adjusted_found = falsified("adjusted", (policy[0], adjusted_params), adjusted)
+    laps("falsify_adjusted")
+    proofs = _pairwise(study, policy, adjusted_params, baseline, adjusted, out, common)
+    laps("pairwise_proofs")
     figures = _study_figures(study, policy, adjusted_params, baseline, adjusted, out) or {}
+    figures.update(counterexamples.counterexample_figure(study, policy, baseline, out, slice_fields, study.slice)
+                   or {})
     laps("figures")
     difference = _paired_difference(study, policy, adjusted_params, baseline, adjusted)
     summary = _summary(study, baseline, adjusted, time.time() - started, difference)
+    summary["falsification"] = {"baseline": _strip_key(baseline_found), "adjusted": _strip_key(adjusted_found)}
+    summary["pairwise_proofs"] = _proof_summary(proofs)
     summary["step_seconds"] = laps.seconds
     results = {"study": study.name, "summary": summary, "baseline": _strip(baseline),
                "adjusted": _strip(adjusted), "retrain_history": history, "figures": figures,
+               "falsification": {"baseline": baseline_found, "adjusted": adjusted_found}, "pairwise_proofs": proofs,
                "settings": {**common, "retrain": dataclasses.asdict(study.retrain)}}
     atomic_write_json(out / "results.json", results)
     print_summary(summary)
     return results
+
+
+def _pairwise(study, policy, adjusted_params, baseline, adjusted, out, common):
+    """Pairwise proofs of unsafety (multivehicle), cached; skipped with a message naming the
+    ``groundtruth`` extra when hj-reachability is missing."""
+    if study.pairwise_resolution is None:
+        return None
+    key = {**common, "resolution": list(study.pairwise_resolution), "falsify": dataclasses.asdict(study.falsify)
+           if study.falsify else None, "levels": [counterexamples.certified_level(r) for r in (baseline, adjusted)]}
+    try:
+        return _cached(out / "pairwise_proofs.json", key, lambda: counterexamples.pairwise_proofs(
+            study, policy, adjusted_params, baseline, adjusted, out, study.pairwise_resolution))
+    except ImportError as err:
+        print(f"warning: pairwise proofs skipped ({err}); the other results are saved", file=sys.stderr)
+        return {"skipped": str(err)}
+
+
+def _strip_key(section):
+    return None if section is None else {k: v for k, v in section.items() if k not in ("study_settings", "settings")}
+
+
+def _proof_summary(proofs):
+    if not proofs or "skipped" in proofs:
+        return proofs
+    volumes = {name: (None if v is None else {"box": v["box"], "of_set": v["of_set"], "level": v["level"]})
+               for name, v in proofs["volumes"].items()}
+    return {"margin": proofs["margin"], "volumes": volumes, "check": proofs["check"],
+            "counterexamples_proven": proofs["counterexamples_proven"],
+            "counterexamples_checked": proofs["counterexamples_checked"]}
 
 
 class _Laps:
@@ -318,6 +379,19 @@ def print_summary(s: dict) -> None:
     if it.get("rounds"):
         lines.append(f"iterative baseline: volume {it['volume']:.4f} after {it['rounds']} rounds, "
                      f"final round clean: {it['final_round_clean']}")
+    for name, f in (s.get("falsification") or {}).items():
+        if f:
+            uniform = f["uniform_per_1000_rollouts"]
+            lines.append(f"{name} falsifier ({f['method']}): {f['counterexamples']} counterexamples in "
+                         f"{f['rollouts']:,} rollouts ({f['per_1000_rollouts']:.2f} per 1000; uniform sampling "
+                         f"{uniform:.2f}), {f['in_certified_set']} inside the certified set")
+    proofs = s.get("pairwise_proofs")
+    if proofs and "skipped" not in proofs:
+        for name, v in proofs["volumes"].items():
+            if v is not None:
+                b = v["box"]
+                lines.append(f"provably unsafe part of {name}: {b['estimate']:.2e} of the box "
+                             f"[{b['low']:.2e}, {b['high']:.2e}] (margin {proofs['margin']:.3f})")
     steps = ", ".join(f"{k} {v:.0f}" for k, v in s.get("step_seconds", {}).items())
     lines.append(f"wall time {s['wall_time_s']:.0f} s" + (f" ({steps}; cached steps ~0)" if steps else ""))
     print("\n".join(lines))
@@ -331,11 +405,21 @@ def study_main(build, argv=None):
     parser.add_argument("--checkpoint", default=None,
                         help="start from this DeepReach .pth or reachjax run instead of the default")
     parser.add_argument("--seed", type=int, default=None, help="seed of the verifications (default: the preset's)")
+    parser.add_argument("--no-falsify", action="store_true", help="skip the counterexample search")
+    parser.add_argument("--falsifier-labels", action="store_true",
+                        help="refit on the falsifier's counterexamples too, in place of as many uniform labels")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     study = build(args.preset, checkpoint=args.checkpoint)
     if args.seed is not None:
         study = dataclasses.replace(study, verify=dataclasses.replace(study.verify, seed=args.seed))
+    if study.falsify is not None:
+        study = dataclasses.replace(study, falsify=None if args.no_falsify else dataclasses.replace(
+            study.falsify, seed=study.verify.seed))
+    if args.falsifier_labels:
+        if study.falsify is None:
+            parser.error("--falsifier-labels needs the falsifier (drop --no-falsify)")
+        study = dataclasses.replace(study, falsifier_labels=True)
     out = args.out or str(REPO_ROOT / "runs" / (study.name if args.preset != "smoke"
                                                  else f"{study.name}_smoke"))
     try:

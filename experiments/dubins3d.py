@@ -16,7 +16,7 @@ def build(preset: str, checkpoint: str | None = None) -> Study:
         slice=SliceSpec(dims=(0, 1), state=(0.0, 0.0, 0.0)), checkpoint=checkpoint,
         train_preset="paper" if preset == "paper" else "quick",
         train_overrides=presets.SMOKE_TRAIN if preset == "smoke" else (),
-        rollout=presets.rollout_settings(preset))
+        rollout=presets.rollout_settings(preset), falsify=presets.falsify_settings(preset))
 
 
 if __name__ == "__main__":

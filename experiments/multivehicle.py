@@ -26,7 +26,8 @@ def build(preset: str, checkpoint: str | None = None) -> Study:
         slice=SliceSpec(dims=(0, 1), state=state), checkpoint=checkpoint,
         train_preset="paper" if preset == "paper" else "quick",
         train_overrides=presets.SMOKE_TRAIN if preset == "smoke" else (),
-        rollout=presets.rollout_settings(preset))
+        rollout=presets.rollout_settings(preset), falsify=presets.falsify_settings(preset),
+        pairwise_resolution=presets.pairwise_resolution(preset))
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from reachjax.certificates import iterative_sample_size
+from reachjax.falsify import FalsifySettings
 from reachjax.outlier_adjusted import RetrainSettings
 from reachjax.rollout import RolloutSettings
 from reachjax.verification import VerifySettings
@@ -70,3 +71,15 @@ def _check(preset: str) -> str:
     if preset not in STUDY_PRESETS:
         raise ValueError(f"unknown preset {preset!r}; expected one of {STUDY_PRESETS}")
     return preset
+
+
+def falsify_settings(preset: str, seed: int = 0) -> FalsifySettings:
+    """Falsifier budget of ``preset`` (run on each tube after its certificate)."""
+    base = {"smoke": dict(budget=64, batch=16), "quick": dict(budget=4096, batch=64),
+            "paper": dict(budget=65_536, batch=1024)}[_check(preset)]
+    return FalsifySettings(**base, seed=seed)
+
+
+def pairwise_resolution(preset: str) -> tuple[int, int, int]:
+    """Grid of the multi-vehicle pair tube (``reachjax.pairwise``) for ``preset``."""
+    return {"smoke": (21, 21, 16), "quick": (61, 61, 48), "paper": (101, 101, 80)}[_check(preset)]

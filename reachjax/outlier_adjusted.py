@@ -128,6 +128,26 @@ def cost_labels(model: ValueModel | ValueFunction, params: PyTree, settings: Ret
     return data
 
 
+def with_extra_labels(labels: dict, states: ArrayLike, costs: ArrayLike, *, replace_last: int = 0) -> dict:
+    """Cost labels with ``(m, d)`` extra ``states`` and their ``(m,)`` rollout ``costs``
+    (e.g. the falsifier's counterexamples) added to the training split.
+
+    ``replace_last`` drops that many uniform training labels first (the last ones), so a
+    comparison at the same total rollouts is possible. The validation split stays uniform:
+    checkpoint selection keeps judging recoverable volume on i.i.d. states.
+    """
+    states = np.asarray(states, np.float32).reshape(-1, np.shape(labels["train_states"])[1])
+    costs = np.asarray(costs, np.float32).reshape(-1)
+    if costs.shape != (states.shape[0],):
+        raise ValueError(f"costs must have one entry per extra state; got {costs.shape} for {states.shape[0]}")
+    keep = len(labels["train_states"]) - int(replace_last)
+    if not (isinstance(replace_last, (int, np.integer)) and 0 <= replace_last and keep >= 1):
+        raise ValueError(f"replace_last must be an integer in [0, {len(labels['train_states']) - 1}]; "
+                         f"got {replace_last!r}")
+    return {**labels, "train_states": np.concatenate([labels["train_states"][:keep], states]),
+            "train_costs": np.concatenate([labels["train_costs"][:keep], costs])}
+
+
 def _load_labels(path: Path, meta: dict) -> dict:
     with np.load(path, allow_pickle=False) as data:
         stored = json.loads(str(data["meta"]))

@@ -30,8 +30,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -46,7 +48,8 @@ from reachjax.systems.dubins_pair import DubinsPair
 from reachjax.systems.multivehicle import PAIRS, MultiVehicle
 from reachjax.types import Array, ArrayLike, PyTree
 
-__all__ = ["PairwiseBRT", "check_proofs", "pair_states", "proven_unsafe_volume", "solve_pairwise_brt"]
+__all__ = ["PairwiseBRT", "check_proofs", "load_pairwise_brt", "pair_states", "proven_unsafe_volume",
+           "save_pairwise_brt", "solve_pairwise_brt"]
 
 
 def pair_states(states: ArrayLike) -> Array:
@@ -213,3 +216,25 @@ def check_proofs(brt: PairwiseBRT, policy: tuple[object, PyTree], states: ArrayL
             "largest_learned_policy_cost": float(np.max(nine["costs"])),
             "largest_evasive_pair_cost": float(np.max(pair_out["costs"]))}
 
+
+
+def save_pairwise_brt(brt: PairwiseBRT, path) -> Path:
+    """Write the pair tube and its margin to ``path`` (npz, atomically)."""
+    from reachjax.io import atomic_save_npz
+    from reachjax.systems import system_to_dict
+
+    meta = {"system": system_to_dict(brt.system), "margin": brt.margin, "margin_detail": brt.margin_detail,
+            "solve_seconds": brt.solve_seconds}
+    return atomic_save_npz(Path(path), values=brt.values, times=brt.times, meta=np.asarray(json.dumps(meta)))
+
+
+def load_pairwise_brt(path) -> PairwiseBRT:
+    """Read back ``save_pairwise_brt``'s file."""
+    from reachjax.systems import system_from_dict
+
+    with np.load(Path(path), allow_pickle=False) as data:
+        meta = json.loads(str(data["meta"]))
+        system = system_from_dict(meta["system"])
+        return PairwiseBRT(system=system, pair=DubinsPair.of(system), values=data["values"], times=data["times"],
+                           margin=float(meta["margin"]), margin_detail=meta["margin_detail"],
+                           solve_seconds=float(meta["solve_seconds"]))

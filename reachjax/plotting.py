@@ -214,6 +214,52 @@ def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path=None, 
     return _finish(fig, path)
 
 
+def plot_counterexample_slice(x_grid, y_grid, values, path=None, *, levels, point, others=None,
+                              proven=None, labels=("x", "y"), title="", sign=1.0, ax=None):
+    """A 2D slice through a counterexample: the learned and certified sets, the counterexample,
+    and (optionally) other counterexamples projected onto the slice and a provably unsafe region.
+
+    Args:
+        x_grid, y_grid: 1D axes of the slice (the other coordinates are the counterexample's).
+        values: ``(len(y), len(x))`` oriented values ``sign * V`` on the slice.
+        levels: ``{name: level}`` of sets ``{values >= level}`` to outline (e.g. the learned
+            set at 0 and the certified set; ``inf`` draws nothing for that name).
+        point: ``(2,)`` the counterexample's slice coordinates; ``others``: ``(m, 2)``
+            projections of further counterexamples (not on the slice).
+        proven: optional ``(len(y), len(x))`` bool: provably unsafe slice states (hatched).
+    """
+    _pyplot()  # the plots extra, or an error naming it
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    fig, ax = _figure(ax, figsize=(5, 5))
+    handles = []
+    colors = (BASELINE_COLOR, ADJUSTED_COLOR, "tab:purple", "tab:olive")
+    for (name, level), color in zip(levels.items(), colors):
+        if np.isfinite(level) and np.nanmin(values) < level < np.nanmax(values):
+            ax.contour(x_grid, y_grid, values, levels=[level], colors=[color])
+            handles.append(Line2D([], [], color=color, label=f"{name} ({'V >=' if sign > 0 else 'V <='} "
+                                                              f"{sign * level:.3g})"))
+        else:
+            handles.append(Line2D([], [], color=color, label=f"{name}: no boundary in this slice"))
+    if proven is not None and np.any(proven):
+        ax.contourf(x_grid, y_grid, np.asarray(proven, float), levels=[0.5, 1.5], colors="none", hatches=["xx"])
+        handles.append(Patch(facecolor="none", edgecolor="k", hatch="xx", label="provably unsafe"))
+    if others is not None and len(others):
+        others = np.asarray(others)
+        ax.scatter(others[:, 0], others[:, 1], s=8, c="tab:red", alpha=0.35, linewidths=0)
+        handles.append(Line2D([], [], ls="", marker="o", ms=3, color="tab:red", alpha=0.5,
+                              label="other counterexamples (projected)"))
+    ax.scatter([point[0]], [point[1]], s=90, marker="*", c="tab:red", edgecolors="k", zorder=5)
+    handles.append(Line2D([], [], ls="", marker="*", ms=10, color="tab:red", markeredgecolor="k",
+                          label="counterexample (on this slice)"))
+    ax.set_xlabel(labels[0])
+    ax.set_ylabel(labels[1])
+    ax.legend(handles=handles, fontsize=7, loc="best")
+    ax.set_title(title)
+    return _finish(fig, path)
+
+
 def plot_volume_bars(volumes, path=None, *, title="", ax=None):
     """Certified safe volumes as bars: ``{"baseline": v0, "outlier-adjusted": v1, ...}``."""
     _pyplot()  # the plots extra, or an error naming it

@@ -39,7 +39,20 @@ def test_study_smoke_pipeline(name, tmp_path):
     assert s["baseline"]["volume"] == (base_cert["volume"] if base_cert["certified"] else 0.0)
     assert s["n"] == study.verify.n and s["epsilon"] == study.verify.epsilon
     steps = s["step_seconds"]
-    assert list(steps) == ["train", "labels", "verify_baseline", "retrain", "verify_adjusted", "figures"]
+    assert list(steps) == ["train", "labels", "verify_baseline", "falsify_baseline", "retrain", "verify_adjusted",
+                           "falsify_adjusted", "pairwise_proofs", "figures"]
+    for part in ("baseline", "adjusted"):  # the falsifier's section beside each certificate
+        section = saved["falsification"][part]
+        if section is not None:
+            with np.load(out / part / "counterexamples.npz") as found:
+                assert section["counterexamples"] == len(found["states"])
+            assert section["rollouts"] == study.falsify.budget and section["unconfirmed"] == 0
+    if saved["falsification"]["baseline"] and saved["falsification"]["baseline"]["counterexamples"]:
+        assert (out / "fig7_counterexample.png").read_bytes()[:8] == PNG
+    if name == "multivehicle":
+        proofs = saved["pairwise_proofs"]
+        assert proofs["check"]["learned_policy_unsafe"] == proofs["check"]["checked"]
+        assert proofs["volumes"]["learned_set"]["box"]["total"] == study.verify.volume_samples
     assert 0 <= sum(steps.values()) <= s["wall_time_s"] + 0.5
     # the data behind the slice figure is the policy's value on the slice
     model, params = policy_for(study, out, progress=False)
