@@ -56,6 +56,7 @@ def multivehicle_case(budget: int, seeds: list[int], uniform_budget: int, batch:
         per_1000 = 1000 * found / rolled
         per_method[method] = {
             "counterexamples": found, "rollouts": rolled, "per_1000_rollouts": per_1000,
+            "separated_counterexamples": sum(r["separated_counterexamples"] for r in mine),
             "per_1000_by_seed": [r["per_1000_rollouts"] for r in mine],
             "wall_s_by_seed": [r["wall_time_s"] for r in mine],
             "unconfirmed": sum(r["unconfirmed"] for r in mine),
