@@ -26,12 +26,11 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from reachjax import recovery
 from reachjax.falsify import FalsifySettings, falsify
-from reachjax.ground_truth import GridInterpolant, solve_ground_truth
+from reachjax.ground_truth import grid_brt_agreement, solve_ground_truth
 from reachjax.io import atomic_write_json
 from reachjax.loading import load_value_model
 
@@ -76,31 +75,11 @@ def dubins3d_case(budget: int, resolution: int, batch: int) -> dict:
     system = policy[0].system
     found = falsify(policy, FalsifySettings(budget=budget, method="gradient", batch=batch, seed=0))
     gt = solve_ground_truth(system, resolution)
-    agreement = grid_agreement(gt, found.states)
+    agreement = grid_brt_agreement(gt, found.states)
     print(f"dubins3d: {len(found.states)} counterexamples; in grid BRT {agreement['in_grid_brt']}, "
           f"within one cell {agreement['within_one_cell']}", flush=True)
     return {"checkpoint": "dubins3d_expert_avoid.pth", "budget": budget, "grid_resolution": resolution,
             "falsification": found.summary(), **agreement}
-
-
-def grid_agreement(gt, states) -> dict:
-    """Counts of ``states`` in the grid BRT and within one grid cell of it (avoid tube)."""
-    system = gt.system
-    target = jax.vmap(system.target)(jnp.asarray(gt.states.reshape(-1, system.state_dim), jnp.float32))
-    values = jnp.asarray(np.stack([np.asarray(target).reshape(gt.shape), gt.values]), jnp.float32)
-    interpolant = GridInterpolant.for_system(system, gt.shape, [0.0, system.t_max])
-    offsets = np.array(list(itertools.product((-1, 0, 1), repeat=system.state_dim)), np.float32)
-    spacing = np.asarray(interpolant.spacing, np.float32)
-    t_top = np.float32(system.t_max)
-    at = jax.jit(jax.vmap(lambda x: interpolant(values, t_top, x)))
-    states = np.asarray(states, np.float32).reshape(-1, system.state_dim)
-    if not len(states):
-        return {"counterexamples": 0, "in_grid_brt": 0, "within_one_cell": 0, "grid_values": []}
-    own = np.asarray(at(jnp.asarray(states)))
-    around = np.asarray(at(jnp.asarray((states[:, None, :] + offsets * spacing).reshape(-1, system.state_dim))))
-    nearest = around.reshape(len(states), -1).min(axis=1)
-    return {"counterexamples": int(len(states)), "in_grid_brt": int(np.sum(own <= 0)),
-            "within_one_cell": int(np.sum(nearest <= 0)), "grid_values": own.tolist()}
 
 
 def main(argv=None) -> dict:

@@ -49,7 +49,7 @@ from reachjax.types import Array, ArrayLike, DTypeLike, PathLike, PyTree
 from reachjax.value import ValueFunction, ValueModel, batched_values
 
 __all__ = ["GridInterpolant", "GroundTruth", "SystemDynamics", "brt_metrics", "cell_weights", "compare",
-           "grid_states", "grid_value_function", "learned_values_on_grid", "load_ground_truth",
+           "grid_brt_agreement", "grid_states", "grid_value_function", "learned_values_on_grid", "load_ground_truth",
            "save_ground_truth", "solve_ground_truth", "solve_tube", "tube_times", "tube_value_function"]
 
 ACCURACIES = ("low", "medium", "high", "very_high")
@@ -399,6 +399,33 @@ def grid_value_function(system: System, resolution: Resolution, *, time_step: fl
     times = tube_times(system.t_max, time_step)
     _, values = solve_tube(system, resolution, times, accuracy=accuracy)
     return tube_value_function(system, values, times, dtype=dtype)
+
+
+def grid_brt_agreement(gt: GroundTruth, states: ArrayLike) -> dict:
+    """Where states the learned tube got wrong lie in the grid tube (avoid: its BRT ``V <= 0``).
+
+    Each ``(m, d)`` state counts as ``in_grid_brt`` when the grid value interpolated at ``T``
+    is ``<= 0`` (reach: ``>= 0``, outside the grid's reach set) and ``within_one_cell`` when
+    some point of ``x + {-1, 0, 1}^d h`` (``h`` the grid spacing) is: the grid's resolution.
+
+    Returns dict: ``counterexamples``, ``in_grid_brt``, ``within_one_cell``, ``grid_values``.
+    """
+    system = gt.system
+    target = jax.vmap(system.target)(jnp.asarray(gt.states.reshape(-1, system.state_dim), jnp.float32))
+    values = jnp.asarray(np.stack([np.asarray(target).reshape(gt.shape), gt.values]), jnp.float32)
+    interpolant = GridInterpolant.for_system(system, gt.shape, [0.0, system.t_max])
+    offsets = np.array(list(itertools.product((-1, 0, 1), repeat=system.state_dim)), np.float32)
+    spacing = np.asarray(interpolant.spacing, np.float32)
+    t_top, sign = np.float32(system.t_max), system.mode.sign
+    at = jax.jit(jax.vmap(lambda x: interpolant(values, t_top, x)))
+    states = np.asarray(states, np.float32).reshape(-1, system.state_dim)
+    if not len(states):
+        return {"counterexamples": 0, "in_grid_brt": 0, "within_one_cell": 0, "grid_values": []}
+    own = np.asarray(at(jnp.asarray(states)))
+    around = np.asarray(at(jnp.asarray((states[:, None, :] + offsets * spacing).reshape(-1, system.state_dim))))
+    nearest = (sign * around).reshape(len(states), -1).min(axis=1)
+    return {"counterexamples": int(len(states)), "in_grid_brt": int(np.sum(sign * own <= 0)),
+            "within_one_cell": int(np.sum(nearest <= 0)), "grid_values": own.tolist()}
 
 
 def save_ground_truth(gt: GroundTruth, path: PathLike) -> Path:

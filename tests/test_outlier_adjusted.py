@@ -127,3 +127,20 @@ def test_retrain_improves_score_and_resumes_identically(tmp_path):
         oa.retrain(model, other, labels, settings, tmp_path / "b")
     for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(resumed)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_extra_labels_replace_the_last_uniform_training_labels_and_keep_validation():
+    rng = np.random.default_rng(0)
+    labels = {"train_states": rng.normal(size=(10, 3)).astype(np.float32), "train_costs": np.arange(10.0),
+              "val_states": rng.normal(size=(4, 3)).astype(np.float32), "val_costs": np.arange(4.0)}
+    extra = rng.normal(size=(3, 3)).astype(np.float32)
+    out = oa.with_extra_labels(labels, extra, [-1.0, -2.0, -3.0], replace_last=3)
+    assert len(out["train_states"]) == 10  # the same total: three uniform labels gave way
+    np.testing.assert_array_equal(out["train_states"][:7], labels["train_states"][:7])
+    np.testing.assert_array_equal(out["train_states"][7:], extra)
+    np.testing.assert_array_equal(out["train_costs"][7:], [-1.0, -2.0, -3.0])
+    assert out["val_states"] is labels["val_states"] and out["val_costs"] is labels["val_costs"]
+    with pytest.raises(ValueError, match="replace_last"):
+        oa.with_extra_labels(labels, extra, [0.0, 0.0, 0.0], replace_last=10)
+    with pytest.raises(ValueError, match="one entry per extra state"):
+        oa.with_extra_labels(labels, extra, [0.0])

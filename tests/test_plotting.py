@@ -75,3 +75,20 @@ def test_figures_for_notebooks_draw_into_given_axes_and_return_the_figure():
     assert [round(b.get_height(), 3) for b in ax.patches] == [0.1, 0.4]
     assert isinstance(plotting.plot_beta_density(1000, 3, 1e-3), Figure)
     assert matplotlib.get_backend() == backend                      # the library never switches it
+
+
+def test_counterexample_slice_names_the_sets_the_point_and_the_proven_region(tmp_path, captured):
+    xs = ys = np.linspace(-1.0, 1.0, 41)
+    gx, gy = np.meshgrid(xs, ys)
+    oriented = 1.0 - np.hypot(gx, gy)
+    proven = np.hypot(gx - 0.8, gy) < 0.2
+    plotting.plot_counterexample_slice(xs, ys, oriented, tmp_path / "c.png",
+                                       levels={"learned set": 0.0, "certified set": 0.3}, point=(0.5, 0.1),
+                                       others=np.array([[0.2, 0.2], [-0.3, 0.1]]), proven=proven)
+    texts = [t for t, _ in captured[0]]
+    assert texts == ["learned set (V >= 0)", "certified set (V >= 0.3)", "provably unsafe",
+                     "other counterexamples (projected)", "counterexample (on this slice)"]
+    plotting.plot_counterexample_slice(xs, ys, oriented, tmp_path / "d.png",
+                                       levels={"learned set": 0.0, "certified set": np.inf}, point=(0.5, 0.1))
+    assert [t for t, _ in captured[1]] == ["learned set (V >= 0)", "certified set: no boundary in this slice",
+                                           "counterexample (on this slice)"]
