@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -50,12 +51,14 @@ from reachjax.rollout import (
     warn_nonfinite,
     wrap_states,
 )
-from reachjax.value import ValueModel, chunked_values
+from reachjax.systems.base import System
+from reachjax.types import Array, ArrayLike, PyTree
+from reachjax.value import ValueFunction, ValueModel, chunked_values
 
 __all__ = ["advance_slots", "early_exit_rollout", "outcome_decided", "target_lower_bound"]
 
 
-def outcome_decided(system, cost, worst, target_bound=None):
+def outcome_decided(system: System, cost: Array, worst: Array, target_bound: Array | None = None) -> Array:
     """Whether the violation flag is already fixed by the running ``(cost, worst)``.
 
     ``worst`` is the running ``max_j -g(x_j)`` (reach-avoid only; ignored otherwise).
@@ -70,13 +73,14 @@ def outcome_decided(system, cost, worst, target_bound=None):
     return decided
 
 
-def target_lower_bound(system, x, steps_left, dt):
+def target_lower_bound(system: System, x: Array, steps_left: ArrayLike, dt: ArrayLike) -> Array | None:
     """``system.target_lower_bound(x, steps_left, dt)``: a lower bound on ``l`` over the
     next ``steps_left`` Euler states for any admissible control, or ``None``."""
     return system.target_lower_bound(x, steps_left, dt)
 
 
-def advance_slots(model, params, x, k, cost, worst, fresh, prune, times, dt, *, block_steps):
+def advance_slots(model: ValueModel | ValueFunction, params: PyTree, x: Array, k: Array, cost: Array, worst: Array,
+                  fresh: Array, prune: bool, times: Array, dt: ArrayLike, *, block_steps: int) -> tuple:
     """Advance every undecided, unfinished slot ``block_steps`` steps (one batch, any size).
 
     ``fresh`` marks slots just refilled: their running cost starts from their state.
@@ -208,11 +212,12 @@ def _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps):
     return slots, min_slots
 
 
-def early_exit_rollout(model: ValueModel, params, states, settings: RolloutSettings = RolloutSettings(),
+def early_exit_rollout(model: ValueModel | ValueFunction, params: PyTree, states: ArrayLike,
+                       settings: RolloutSettings = RolloutSettings(),
                        *, prune_unreachable: bool = False, block_steps: int = 8,
                        num_slots: int | None = None, min_slots: int | None = None,
-                       values: bool = True, progress: bool = False, advance=None,
-                       slot_granule: int = 1):
+                       values: bool = True, progress: bool = False, advance: Callable | None = None,
+                       slot_granule: int = 1) -> dict[str, np.ndarray]:
     """Violation flags of many rollouts, retiring each trajectory as soon as its flag is decided.
 
     Args:

@@ -56,7 +56,7 @@ from reachjax.rollout import (
 )
 from reachjax.sampling import SetSampler
 from reachjax.systems.base import System, register_static_pytree, wrap_angle
-from reachjax.types import PathLike, PyTree
+from reachjax.types import ArrayLike, PathLike, PyTree
 from reachjax.value import chunked_values
 
 __all__ = ["FALSIFY_METHODS", "FalsifySettings", "Falsification", "HeldControl", "falsify",
@@ -487,7 +487,7 @@ def _violation_steps(model, params, states, times, dt):
     return jax.vmap(one)(states)
 
 
-def violation_times(policy: tuple[Any, PyTree], states, rollout_settings: RolloutSettings = RolloutSettings()
+def violation_times(policy: tuple[Any, PyTree], states: ArrayLike, rollout_settings: RolloutSettings = RolloutSettings()
                     ) -> np.ndarray:
     """``(n,)`` seconds from the start at which each trajectory violates.
 

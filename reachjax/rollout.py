@@ -24,8 +24,9 @@ import numpy as np
 
 from reachjax.chunking import chunked_map, clip_chunk
 from reachjax.io import validate_states
-from reachjax.systems.base import register_static_pytree
-from reachjax.value import ValueModel
+from reachjax.systems.base import System, register_static_pytree
+from reachjax.types import Array, ArrayLike, PyTree
+from reachjax.value import ValueFunction, ValueModel
 
 
 @register_static_pytree
@@ -79,7 +80,7 @@ def time_to_go_schedule(horizon: float, dt: float, num_steps: int) -> np.ndarray
     return (horizon - dt * np.arange(num_steps, dtype=np.float64)).astype(np.float32)
 
 
-def running_cost_init(system, x):
+def running_cost_init(system: System, x: Array) -> tuple[Array, Array]:
     """Initial ``(cost, worst_avoid)`` of the cost functional at the first state (cost NaN
     if the state is not finite)."""
     l0 = system.target(x)
@@ -88,7 +89,7 @@ def running_cost_init(system, x):
     return jnp.where(jnp.all(jnp.isfinite(x)), cost, jnp.nan), worst
 
 
-def running_cost_update(system, cost, worst, x):
+def running_cost_update(system: System, cost: Array, worst: Array, x: Array) -> tuple[Array, Array]:
     """Cost functional after one more state ``x``: returns the new ``(cost, worst_avoid)``.
 
     A non-finite ``x`` makes the cost NaN (a violation in every mode, and NaN survives every
@@ -105,7 +106,7 @@ def running_cost_update(system, cost, worst, x):
     return jnp.where(finite, new_cost, stuck), jnp.where(finite, new_worst, worst)
 
 
-def warn_nonfinite(nonfinite, what: str = "trajectories") -> None:
+def warn_nonfinite(nonfinite: ArrayLike, what: str = "trajectories") -> None:
     """Warn when any of the ``nonfinite`` flags is set (those count as violations)."""
     count = int(np.sum(nonfinite))
     if count:
@@ -115,7 +116,8 @@ def warn_nonfinite(nonfinite, what: str = "trajectories") -> None:
                       "they are counted as violations", RuntimeWarning, stacklevel=3)
 
 
-def euler_step(model: ValueModel, params, x, step, t_go, dt):
+def euler_step(model: ValueModel | ValueFunction, params: PyTree, x: Array, step: ArrayLike, t_go: ArrayLike,
+               dt: ArrayLike) -> Array:
     """One closed-loop step for one state: diffrax Euler on the step-index clock, then wrap.
 
     ``step`` is the step index ``k`` (the clock runs from ``k`` to ``k + 1`` with the vector
@@ -126,7 +128,8 @@ def euler_step(model: ValueModel, params, x, step, t_go, dt):
     return model.system.wrap(x_next)
 
 
-def rollout_one(model: ValueModel, params, x0, times, dt: float):
+def rollout_one(model: ValueModel | ValueFunction, params: PyTree, x0: Array, times: Array,
+                dt: ArrayLike) -> tuple[Array, Array]:
     """Roll one state out; returns ``(cost, final_state)``.
 
     Args:
@@ -152,7 +155,7 @@ def rollout_one(model: ValueModel, params, x0, times, dt: float):
 
 
 @jax.jit
-def wrap_states(system, states):
+def wrap_states(system: System, states: Array) -> Array:
     """``(n, state_dim)`` states with angles wrapped (jitted once per system)."""
     return jax.vmap(system.wrap)(states)
 
@@ -165,8 +168,8 @@ def _rollout_chunk(model, params, states, times, dt, horizon):
     return values, costs
 
 
-def rollout(model: ValueModel, params, states, settings: RolloutSettings = RolloutSettings(),
-            *, progress: bool = False):
+def rollout(model: ValueModel | ValueFunction, params: PyTree, states: ArrayLike,
+            settings: RolloutSettings = RolloutSettings(), *, progress: bool = False) -> dict[str, np.ndarray]:
     """Values at ``t = horizon`` and rollout costs of many states, in fixed-size chunks.
 
     Args:

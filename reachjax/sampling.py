@@ -13,7 +13,8 @@ import jax
 import numpy as np
 
 from reachjax import recovery
-from reachjax.value import ValueModel
+from reachjax.types import Array, PyTree
+from reachjax.value import ValueFunction, ValueModel
 
 __all__ = ["SetSampler"]
 
@@ -35,10 +36,11 @@ class SetSampler:
         batch: states per draw (fixed, so one compiled function serves every draw).
     """
 
-    def __init__(self, model: ValueModel, params, key, t: float, batch: int = 8192):
+    def __init__(self, model: ValueModel | ValueFunction, params: PyTree, key: Array, t: float,
+                 batch: int = 8192) -> None:
         self.model, self.params, self.key, self.t, self.batch = model, params, key, t, batch
 
-    def draw(self, index: int):
+    def draw(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """``(states (batch, d), values (batch,))`` of batch ``index`` as numpy arrays."""
         states, values = _draw_with_values(self.model, self.params,
                                            jax.random.fold_in(self.key, index),
@@ -50,7 +52,7 @@ class SetSampler:
         out = [self.draw(i)[1] for i in range(math.ceil(num / self.batch))]
         return np.concatenate(out)[:num]
 
-    def inside(self, delta: float, num: int, max_draws: int):
+    def inside(self, delta: float, num: int, max_draws: int) -> tuple[np.ndarray, np.ndarray]:
         """``num`` i.i.d. uniform samples of ``S_delta`` by rejection: ``(states, values)``.
 
         Raises ValueError stating the estimated volume when ``max_draws`` uniform

@@ -16,6 +16,7 @@ import dataclasses
 import functools
 import time
 from pathlib import Path
+from typing import Callable
 
 import jax
 import numpy as np
@@ -27,6 +28,7 @@ from reachjax.falsify import falsify as run_falsifier
 from reachjax.io import atomic_write_json, package_versions, validate_states
 from reachjax.rollout import RolloutSettings, rollout
 from reachjax.sampling import SetSampler
+from reachjax.types import ArrayLike, PathLike
 from reachjax.value import chunked_values
 
 #: Independent random streams of one verification run.
@@ -107,13 +109,13 @@ class RolloutCache:
         block: states per block (per saved file).
     """
 
-    def __init__(self, directory, block: int = 4096):
+    def __init__(self, directory: PathLike, block: int = 4096) -> None:
         if not (isinstance(block, int) and block > 0):
             raise ValueError(f"block must be a positive integer; got {block!r}")
         self.directory, self.block = Path(directory), block
         self.directory.mkdir(parents=True, exist_ok=True)
 
-    def flags(self, compute, key: str, states: np.ndarray, progress: bool):
+    def flags(self, compute: Callable, key: str, states: np.ndarray, progress: bool) -> tuple[np.ndarray, np.ndarray]:
         """``(unsafe, nonfinite)`` of ``states``, ``compute(block) -> (unsafe, nonfinite)`` per
         missing block."""
         from reachjax.io import atomic_save_npz, fingerprint
@@ -184,7 +186,7 @@ def _draw_budget(settings, n, volume):
     return int(settings.max_draw_factor * n / max(volume, 1.0 / settings.volume_samples)) + 1
 
 
-def sweep_rows(sweep, num_uniform: int | None = None, confidence: float = 0.95) -> list[dict]:
+def sweep_rows(sweep: dict, num_uniform: int | None = None, confidence: float = 0.95) -> list[dict]:
     """One ``{level, k, n, epsilon, volume}`` dict per level of a ``recovery.level_sweep``;
     with ``num_uniform`` (the uniform samples behind the volumes) also the exact two-sided
     ``volume_low`` / ``volume_high`` at ``confidence``."""
@@ -203,7 +205,8 @@ def sweep_rows(sweep, num_uniform: int | None = None, confidence: float = 0.95) 
 COMPARED_PROCEDURES = ("sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni")
 
 
-def with_volume_interval(certificate, uniform_values, mode, epsilon=None):
+def with_volume_interval(certificate: dict | None, uniform_values: ArrayLike, mode: str,
+                         epsilon: float | None = None) -> dict | None:
     """``certificate`` plus ``volume_interval`` (exact, 95%) and, when it passed a target,
     ``margin``: the target ``epsilon`` minus the epsilon reached (how much it passed by)."""
     if certificate is None:
@@ -224,7 +227,7 @@ def _compare_procedures(values, violations, uniform_values, settings, mode) -> d
             for name in COMPARED_PROCEDURES}
 
 
-def volume_sample_values(value, settings: VerifySettings, horizon: float) -> np.ndarray:
+def volume_sample_values(value: tuple, settings: VerifySettings, horizon: float) -> np.ndarray:
     """``(volume_samples,)`` learned values at the uniform test-box states ``verify`` measures
     volumes with: the same states for every value function at one seed, so the volumes of two
     tubes can be compared point by point (``recovery.paired_volume_difference``)."""
@@ -245,9 +248,9 @@ def _sample_size_curves(values, violations, uniform_values, settings, mode) -> d
     return curves
 
 
-def verify(policy, settings: VerifySettings, *, set_value=None,
+def verify(policy: tuple, settings: VerifySettings, *, set_value: tuple | None = None,
            rollout_settings: RolloutSettings = RolloutSettings(), progress: bool = True,
-           box_rollouts=None, cache_dir=None, cache_block: int = 4096,
+           box_rollouts: tuple | None = None, cache_dir: PathLike | None = None, cache_block: int = 4096,
            return_samples: bool = False, falsify: FalsifySettings | None = None) -> Verification:
     """Run the whole recovery; returns a JSON-ready results dict (see module docstring).
 
@@ -350,13 +353,19 @@ def verify(policy, settings: VerifySettings, *, set_value=None,
     if return_samples:
         result.samples = {"states": states, "values": values, "violations": violations,
                           "uniform_values": uniform_values}
-    if falsify is not None:
-        found = run_falsifier(policy, falsify, set_value=set_value, rollout_settings=rollout_settings)
-        level = certified.get("level") if certified.get("certified") else None
-        result["falsification"] = falsification_section(found, level, k, settings.n)
-        result.counterexamples = found
+    if falsify is not None:  # after the certificate, on its own stream: never among its samples
+        _add_falsification(result, policy, falsify, set_value, rollout_settings)
         result["wall_time_s"] = time.time() - started
     return result
+
+
+def _add_falsification(result: Verification, policy, falsify, set_value, rollout_settings) -> None:
+    found = run_falsifier(policy, falsify, set_value=set_value, rollout_settings=rollout_settings)
+    certified = result["certified"]
+    level = certified.get("level") if certified.get("certified") else None
+    learned = result["learned_set"]
+    result["falsification"] = falsification_section(found, level, learned["k"], learned["n"])
+    result.counterexamples = found
 
 
 def falsification_section(found: Falsification, certified_level: float | None, k: int, n: int) -> dict:
@@ -401,14 +410,14 @@ class Verification(dict):
     samples: dict | None = None
     counterexamples: Falsification | None = None
 
-    def save(self, out_dir, *, prefix: str = "") -> Path:
+    def save(self, out_dir: PathLike, *, prefix: str = "") -> Path:
         """Write ``results.json`` (strict JSON, with ``schema_version``) and, when there are
         samples, ``samples.npz``, each atomically, into ``out_dir``; returns the JSON's path.
         Figures are separate (``plotting.verification_figures``), drawn after this."""
         return save_results(self, out_dir, prefix=prefix)
 
 
-def save_results(results: dict, out_dir, *, prefix: str = "") -> Path:
+def save_results(results: dict, out_dir: PathLike, *, prefix: str = "") -> Path:
     """Write ``results`` (a ``verify`` result) as strict JSON to ``out_dir/<prefix>results.json``
     and its samples (if any) to ``<prefix>samples.npz``, atomically; returns the JSON's path."""
     from reachjax.io import atomic_save_npz
@@ -423,7 +432,7 @@ def save_results(results: dict, out_dir, *, prefix: str = "") -> Path:
     return atomic_write_json(Path(out_dir) / f"{prefix}results.json", {"schema_version": SCHEMA_VERSION, **results})
 
 
-def load_verification(out_dir, *, prefix: str = "") -> Verification:
+def load_verification(out_dir: PathLike, *, prefix: str = "") -> Verification:
     """Read back what ``Verification.save`` wrote (``samples`` too when ``samples.npz`` is there)."""
     import json
 

@@ -26,9 +26,9 @@ def test_verification_defaults_state_their_cost():
 
 #: Public names whose modules (verification, rollout, early_exit) are being edited elsewhere:
 #: hinted later. A name hinted since must leave this set (checked below).
-HINTS_PENDING = {"early_exit_rollout", "load_verification", "rollout", "save_results", "verify", "Verification"}
+HINTS_PENDING: set[str] = set()
 #: Modules of those names: their other public functions are exempt for the same reason.
-HINTS_PENDING_MODULES = {"reachjax.early_exit", "reachjax.rollout", "reachjax.verification"}
+HINTS_PENDING_MODULES: set[str] = set()
 
 
 def _unhinted(fn) -> list[str]:
