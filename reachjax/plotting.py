@@ -235,13 +235,16 @@ def plot_counterexample_slice(x_grid, y_grid, values, path=None, *, levels, poin
     fig, ax = _figure(ax, figsize=(5, 5))
     handles = []
     colors = (BASELINE_COLOR, ADJUSTED_COLOR, "tab:purple", "tab:olive")
+    low, high = np.nanmin(values), np.nanmax(values)
     for (name, level), color in zip(levels.items(), colors):
-        if np.isfinite(level) and np.nanmin(values) < level < np.nanmax(values):
+        if np.isfinite(level) and low < level < high:
+            ax.contourf(x_grid, y_grid, values, levels=[level, high], colors=[color], alpha=0.12)
             ax.contour(x_grid, y_grid, values, levels=[level], colors=[color])
             handles.append(Line2D([], [], color=color, label=f"{name} ({'V >=' if sign > 0 else 'V <='} "
                                                               f"{sign * level:.3g})"))
         else:
-            handles.append(Line2D([], [], color=color, label=f"{name}: no boundary in this slice"))
+            where = "all of this slice" if np.isfinite(level) and level <= low else "none of this slice"
+            handles.append(Line2D([], [], color=color, label=f"{name}: {where}"))
     if proven is not None and np.any(proven):
         ax.contourf(x_grid, y_grid, np.asarray(proven, float), levels=[0.5, 1.5], colors="none", hatches=["xx"])
         handles.append(Patch(facecolor="none", edgecolor="k", hatch="xx", label="provably unsafe"))

@@ -90,5 +90,8 @@ def test_counterexample_slice_names_the_sets_the_point_and_the_proven_region(tmp
                      "other counterexamples (projected)", "counterexample (on this slice)"]
     plotting.plot_counterexample_slice(xs, ys, oriented, tmp_path / "d.png",
                                        levels={"learned set": 0.0, "certified set": np.inf}, point=(0.5, 0.1))
-    assert [t for t, _ in captured[1]] == ["learned set (V >= 0)", "certified set: no boundary in this slice",
+    assert [t for t, _ in captured[1]] == ["learned set (V >= 0)", "certified set: none of this slice",
                                            "counterexample (on this slice)"]
+    plotting.plot_counterexample_slice(xs, ys, oriented, tmp_path / "e.png", levels={"learned set": -5.0},
+                                       point=(0.5, 0.1))
+    assert [t for t, _ in captured[2]][0] == "learned set: all of this slice"
