@@ -70,16 +70,23 @@ def multivehicle_case(budget: int, seeds: list[int], uniform_budget: int, batch:
                              "rollouts": uniform_budget, "confidence": rate["confidence"]}}
 
 
-def dubins3d_case(budget: int, resolution: int, batch: int) -> dict:
-    policy = load_value_model(CHECKPOINTS / "dubins3d_expert_avoid.pth")
-    system = policy[0].system
-    found = falsify(policy, FalsifySettings(budget=budget, method="gradient", batch=batch, seed=0))
-    gt = solve_ground_truth(system, resolution)
-    agreement = grid_brt_agreement(gt, found.states)
-    print(f"dubins3d: {len(found.states)} counterexamples; in grid BRT {agreement['in_grid_brt']}, "
-          f"within one cell {agreement['within_one_cell']}", flush=True)
-    return {"checkpoint": "dubins3d_expert_avoid.pth", "budget": budget, "grid_resolution": resolution,
-            "falsification": found.summary(), **agreement}
+def dubins3d_case(budget: int, resolution: int, batch: int) -> list[dict]:
+    """Counterexamples of the expert (near-optimal) and the poor policy against the grid BRT."""
+    rows, grids = [], {}
+    for checkpoint, delta in (("dubins3d_expert_avoid.pth", 0.0), ("dubins3d_expert_avoid.pth", -0.05),
+                              ("dubins3d_poor_avoid.pth", 0.0)):
+        policy = load_value_model(CHECKPOINTS / checkpoint)
+        system = policy[0].system
+        if system not in grids:
+            grids[system] = solve_ground_truth(system, resolution)
+        for method in ("gradient", "uniform"):
+            found = falsify(policy, FalsifySettings(budget=budget, method=method, batch=batch, delta=delta))
+            agreement = grid_brt_agreement(grids[system], found.states)
+            print(f"dubins3d {checkpoint} delta {delta} {method}: {len(found.states)} counterexamples; in grid "
+                  f"BRT {agreement['in_grid_brt']}, within one cell {agreement['within_one_cell']}", flush=True)
+            rows.append({"checkpoint": checkpoint, "delta": delta, "method": method, "budget": budget,
+                         "grid_resolution": resolution, "falsification": found.summary(), **agreement})
+    return rows
 
 
 def main(argv=None) -> dict:

@@ -137,3 +137,17 @@ def test_multivehicle_counterexamples_in_the_learned_set_recheck(shared):
     values = np.asarray(rj.value.chunked_values(policy[0], policy[1], 1.0, found.states))
     assert np.all(values >= 0)
     assert dataclasses.asdict(found.settings)["budget"] == 512
+
+
+@pytest.mark.slow
+def test_dubins3d_expert_counterexamples_lie_in_the_grid_brt(shared):
+    """Near the learned boundary (delta = -0.05, where the expert tube holds violators) every
+    counterexample of the near-optimal expert policy is in the grid BRT, within one cell."""
+    from reachjax.ground_truth import grid_brt_agreement, solve_ground_truth
+
+    policy = rj.load_value_model(shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth"))
+    found = falsify(policy, FalsifySettings(budget=512, batch=64, delta=-0.05))
+    agreement = grid_brt_agreement(solve_ground_truth(policy[0].system, 51), found.states)
+    assert agreement["counterexamples"] == len(found.states) >= 2
+    assert agreement["within_one_cell"] == len(found.states)
+    assert np.all(found.values >= -0.05)
