@@ -12,13 +12,14 @@ counterexamples are located in the hj-reachability grid tube (``solve_ground_tru
 must lie in the grid BRT (``V_grid <= 0``) or within one grid cell of it (the smallest grid
 value over the 27 points ``x + {-1, 0, 1}^3 h`` is ``<= 0``).
 
-Usage: ``python -m benchmarks.falsification [--out PATH] [--quick]``.
+Usage: ``python -m benchmarks.falsification [--out PATH] [--cases multivehicle,dubins3d] [--quick]``.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import os
 import platform
 import sys
@@ -98,21 +99,27 @@ def main(argv=None) -> dict:
     parser.add_argument("--uniform-budget", type=int, default=30_000)
     parser.add_argument("--dubins-budget", type=int, default=2048)
     parser.add_argument("--resolution", type=int, default=101, help="dubins3d grid points per dimension")
+    parser.add_argument("--cases", default="multivehicle,dubins3d",
+                        help="cases to run; the others' results in an existing --out are kept")
     parser.add_argument("--quick", action="store_true", help="budget 256, one seed, small grid")
     args = parser.parse_args(argv)
     if args.quick:
         args.budget, args.seeds, args.uniform_budget, args.dubins_budget, args.resolution = 256, "0", 2048, 256, 41
     start = time.time()
-    report = {
+    cases = args.cases.split(",")
+    report = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    if "multivehicle" in cases:
+        report["multivehicle"] = multivehicle_case(args.budget, [int(s) for s in args.seeds.split(",")],
+                                                   args.uniform_budget, args.batch)
+    if "dubins3d" in cases:
+        report["dubins3d"] = dubins3d_case(args.dubins_budget, args.resolution, args.batch)
+    report.update({
         "benchmark": "falsification",
-        "multivehicle": multivehicle_case(args.budget, [int(s) for s in args.seeds.split(",")],
-                                          args.uniform_budget, args.batch),
-        "dubins3d": dubins3d_case(args.dubins_budget, args.resolution, args.batch),
         "machine": {"platform": platform.platform(), "processor": platform.processor(),
                     "cpu_count": os.cpu_count(), "jax": jax.__version__, "device": str(jax.devices()[0]),
                     "python": sys.version.split()[0]},
         "seconds": round(time.time() - start, 1),
-    }
+    })
     atomic_write_json(args.out, report)
     print(f"wrote {args.out}")
     return report
