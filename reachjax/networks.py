@@ -160,7 +160,32 @@ def _dot(a, b):
     return jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST)
 
 
-_batched_pass = jax.vmap(_siren_pass, in_axes=(None, 0))
+def _batched_pass(params, inputs, precision=jax.lax.Precision.HIGHEST):
+    """``_siren_pass`` over a batch ``(n, in_features)``, written batch-major.
+
+    Every product keeps the points on the leading axis (``a W`` forward, ``u W^T`` down
+    the input-gradient chain), so XLA needs no feature-major ``(hidden, n)`` products
+    and no transposes of the saved activations (``vmap`` of ``_siren_pass`` produced
+    both for ``delta = W u``). Same values, in the same order of operations.
+    """
+    layers = params["params"]
+    num_layers = len(layers)
+    a, hs, cs = inputs, [inputs], []
+    for i in range(num_layers - 1):
+        layer = layers[f"dense_{i}"]
+        z = jnp.dot(a, layer["kernel"], precision=precision) + layer["bias"]
+        a, cos_z = sincos(OMEGA_0 * z)
+        hs.append(a)
+        cs.append(cos_z)
+    last = layers[f"dense_{num_layers - 1}"]
+    out = jnp.dot(a, last["kernel"][:, 0], precision=precision) + last["bias"][0]
+    delta, deltas, us = jnp.broadcast_to(last["kernel"][:, 0], a.shape), [], []
+    for i in range(num_layers - 2, -1, -1):
+        u = delta * (OMEGA_0 * cs[i])
+        deltas.append(delta)
+        us.append(u)
+        delta = jnp.dot(u, layers[f"dense_{i}"]["kernel"].T, precision=precision)
+    return out, delta, (hs, cs, deltas[::-1], us[::-1])
 
 
 @jax.custom_vjp
