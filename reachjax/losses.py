@@ -21,19 +21,21 @@ Their speeds are measured by ``benchmarks/training_throughput.py``.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import CustomVJPPrimal
 
 from reachjax.networks import siren_and_input_grad
 from reachjax.systems.base import System
 from reachjax.value import ValueModel
 
 __all__ = [
-    "DERIVATIVE_MODES", "Derivatives", "as_value_fn", "batch_derivatives", "boundary_loss", "hjb_residual",
-    "pde_loss", "pde_residuals", "pointwise_residual", "siren_and_input_grad", "update_boundary_weight",
+    "DERIVATIVE_MODES", "Derivatives", "as_value_fn", "batch_derivatives", "boundary_loss", "fused_chunk_size",
+    "hjb_residual", "pde_loss", "pde_residuals", "pointwise_residual", "siren_and_input_grad", "update_boundary_weight",
     "value_and_derivatives",
 ]
 
@@ -147,9 +149,88 @@ def pde_residuals(system: System, value: ValueLike, t, x, *, mode: str = "auto")
     return jax.vmap(lambda di, xi: hjb_residual(system, di, xi))(d, x)
 
 
-def pde_loss(system: System, value: ValueLike, t, x, *, mode: str = "auto"):
-    """``L_pde = sum_i |r(t_i, x_i)|`` over a batch (see ``batch_derivatives`` for ``mode``)."""
+def fused_chunk_size(hidden_features: int) -> int | None:
+    """Points per chunk of ``pde_loss``'s fused gradient: ``None`` (the whole batch) off the CPU.
+
+    On the CPU, about ``2**18 / hidden_features`` points (a multiple of 64, at least 256): one
+    chunk's ``(points, hidden)`` activations and their adjoints stay in the core caches between
+    the passes that produce and consume them, where the whole batch's would go through memory.
+    """
+    if jax.default_backend() != "cpu":
+        return None
+    return max(256, (2 ** 18 // max(int(hidden_features), 1)) // 64 * 64)
+
+
+def pde_loss(system: System, value: ValueLike, t, x, *, mode: str = "auto", chunk_size: int | None = -1):
+    """``L_pde = sum_i |r(t_i, x_i)|`` over a batch (see ``batch_derivatives`` for ``mode``).
+
+    With ``mode="fused"`` on a ``(ValueModel, params)`` pair (``"auto"`` picks it) the value is
+    the same as unchunked, and reverse-mode derivatives are computed chunk by chunk: each chunk
+    of ``chunk_size`` points runs its forward pass, input-gradient chain and backward pass
+    before the next starts (the loss is a sum of per-point terms, so its gradient is the sum
+    of the chunks' gradients). ``chunk_size=-1`` picks ``fused_chunk_size``; ``None`` runs
+    the whole batch at once.
+    """
+    if mode == "auto":
+        mode = "fused" if _is_model_pair(value) else "reverse"
+    if mode == "fused" and _is_model_pair(value):
+        model, params = value
+        chunk = fused_chunk_size(model.hidden_features) if chunk_size == -1 else chunk_size
+        if chunk is not None and chunk < t.shape[0]:
+            return _chunked_fused_loss(system, model, int(chunk), params, t, x)
     return jnp.sum(jnp.abs(pde_residuals(system, value, t, x, mode=mode)))
+
+
+def _fused_abs_residuals(system, model, params, t, x):
+    return jnp.abs(pde_residuals(system, (model, params), t, x, mode="fused"))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))
+def _chunked_fused_loss(system, model, chunk, params, t, x):
+    return jnp.sum(_fused_abs_residuals(system, model, params, t, x))
+
+
+def _chunked_fused_loss_fwd(system, model, chunk, params, t, x):
+    """Per-point ``|r|`` and the gradients, chunk by chunk (a ``scan``, then the remainder)."""
+    wrt_tx = t.perturbed or x.perturbed  # the training step differentiates only the parameters
+    params = jax.tree.map(lambda leaf: leaf.value, params, is_leaf=lambda leaf: isinstance(leaf, CustomVJPPrimal))
+    t, x = t.value, x.value
+
+    def chunk_pass(tc, xc):
+        if wrt_tx:
+            r, vjp = jax.vjp(lambda p, a, b: _fused_abs_residuals(system, model, p, a, b), params, tc, xc)
+            return r, vjp(jnp.ones_like(r))
+        r, vjp = jax.vjp(lambda p: _fused_abs_residuals(system, model, p, tc, xc), params)
+        return r, (vjp(jnp.ones_like(r))[0], None, None)
+
+    n = t.shape[0]
+    k = n // chunk
+
+    def body(g_params, txc):
+        r, (gp, gt, gx) = chunk_pass(*txc)
+        return jax.tree.map(jnp.add, g_params, gp), (r, gt, gx)
+
+    head = (t[:k * chunk].reshape(k, chunk), x[:k * chunk].reshape(k, chunk, *x.shape[1:]))
+    g_params, (r, gt, gx) = jax.lax.scan(body, jax.tree.map(jnp.zeros_like, params), head)
+    rs, gts, gxs = [r.reshape(-1)], [gt], [gx]
+    if k * chunk < n:
+        r, (gp, gt, gx) = chunk_pass(t[k * chunk:], x[k * chunk:])
+        g_params = jax.tree.map(jnp.add, g_params, gp)
+        rs.append(r)
+        gts.append(gt)
+        gxs.append(gx)
+    g_t = jnp.concatenate([g.reshape(-1) for g in gts]) if wrt_tx else None
+    g_x = jnp.concatenate([g.reshape(-1, *x.shape[1:]) for g in gxs]) if wrt_tx else None
+    return jnp.sum(jnp.concatenate(rs)), (g_params, g_t, g_x)
+
+
+def _chunked_fused_loss_bwd(system, model, chunk, res, ct):
+    g_params, g_t, g_x = res
+    scale = lambda g: None if g is None else ct * g  # noqa: E731
+    return jax.tree.map(scale, g_params), scale(g_t), scale(g_x)
+
+
+_chunked_fused_loss.defvjp(_chunked_fused_loss_fwd, _chunked_fused_loss_bwd, symbolic_zeros=True)
 
 
 def boundary_loss(system: System, value: ValueLike, t, x):
