@@ -152,13 +152,14 @@ def pde_residuals(system: System, value: ValueLike, t, x, *, mode: str = "auto")
 def fused_chunk_size(hidden_features: int) -> int | None:
     """Points per chunk of ``pde_loss``'s fused gradient: ``None`` (the whole batch) off the CPU.
 
-    On the CPU, about ``2**18 / hidden_features`` points (a multiple of 64, at least 256): one
-    chunk's ``(points, hidden)`` activations and their adjoints stay in the core caches between
-    the passes that produce and consume them, where the whole batch's would go through memory.
+    On the CPU, ``2**17 / hidden_features`` points (a multiple of 64, at least 512; 1024 for a
+    width of 128, 512 for 512): one chunk's ``(points, hidden)`` activations and their adjoints
+    stay in the core caches between the passes that produce and consume them, where the whole
+    batch's would go through memory (chosen by ``benchmarks.training_throughput`` timings).
     """
     if jax.default_backend() != "cpu":
         return None
-    return max(256, (2 ** 18 // max(int(hidden_features), 1)) // 64 * 64)
+    return max(512, (2 ** 17 // max(int(hidden_features), 1)) // 64 * 64)
 
 
 def pde_loss(system: System, value: ValueLike, t, x, *, mode: str = "auto", chunk_size: int | None = -1):

@@ -273,3 +273,26 @@ def test_exact_boundary_holds_by_construction(name):
     np.testing.assert_array_equal(np.asarray(v0), np.asarray(b))
     assert float(bc_exact) < 1e-5  # 0 up to XLA evaluating b(x) in two fusions (an ulp or so)
     assert float(bc_soft) > 0.0  # while a soft model generally misses it
+
+
+def test_chunked_fused_gradient_equals_the_whole_batch():
+    """``pde_loss``'s chunked fused gradient (chunks plus a remainder) equals the unchunked one."""
+    system = make_system("dubins3d")
+    model = ValueModel(system, 16, 2)
+    params = model.init(jax.random.PRNGKey(3))
+    t, x = _batch_for(system, n=70, seed=5)
+    if jax.default_backend() == "cpu":
+        assert losses.fused_chunk_size(512) == 512 and losses.fused_chunk_size(128) == 1024
+
+    @jax.jit
+    def compute(params, t, x):
+        def run(chunk):
+            loss = lambda p, a, b: losses.pde_loss(system, (model, p), a, b, chunk_size=chunk)  # noqa: E731
+            return (jax.value_and_grad(loss)(params, t, x),
+                    jax.value_and_grad(loss, argnums=(0, 1, 2))(params, t, x), loss(params, t, x))
+        return run(None), run(32)
+
+    whole, chunked = compute(params, t, x)
+    for got, ref in zip(jax.tree.leaves(chunked), jax.tree.leaves(whole)):
+        scale = float(jnp.max(jnp.abs(ref))) + 1e-12
+        np.testing.assert_allclose(np.asarray(got) / scale, np.asarray(ref) / scale, atol=1e-6)
