@@ -231,14 +231,16 @@ def _siren_vmapped_fwd(params, inputs):
 _siren_vmapped.defvjp(_siren_vmapped_fwd, networks._siren_bwd)
 
 
-def _train_fn(hidden: int, layers: int, points: int, options=None, siren=None):
-    """Compiled Adam step; ``siren`` swaps the batched network pass (``losses.siren_and_input_grad``)."""
+def _train_fn(hidden: int, layers: int, points: int, options=None, siren=None, chunk_size=-1):
+    """Compiled Adam step; ``siren`` swaps the batched network pass (``losses.siren_and_input_grad``),
+    ``chunk_size`` is ``pde_loss``'s (``None``: the whole batch in one pass)."""
     system, model, params, t, x = _training_parts(hidden, layers, points)
     opt = optax.adam(2e-5)
     state = opt.init(params)
 
     def step(p, o):
-        loss, grads = jax.value_and_grad(lambda q: losses.pde_loss(system, (model, q), t, x, mode="fused"))(p)
+        loss, grads = jax.value_and_grad(
+            lambda q: losses.pde_loss(system, (model, q), t, x, mode="fused", chunk_size=chunk_size))(p)
         updates, o = opt.update(grads, o, p)
         return optax.apply_updates(p, updates), o, loss
 
@@ -310,6 +312,7 @@ def rollout_candidates(batch: int, steps: int, rounds: int) -> dict:
 
 def training_candidates(hidden: int, layers: int, points: int, rounds: int) -> dict:
     fns = {"baseline": _train_fn(hidden, layers, points),
+           "whole batch in one pass (pde_loss chunk_size=None)": _train_fn(hidden, layers, points, chunk_size=None),
            "vmapped pass (feature-major input-gradient products)": _train_fn(hidden, layers, points,
                                                                               siren=_siren_vmapped)}
     for name, options in OPTION_CANDIDATES.items():

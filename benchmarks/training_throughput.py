@@ -4,8 +4,9 @@ For each workload (SIREN width x depth, batch size) it times, in the same proces
 interleaved round-robin so that a shared machine's load hits every candidate alike:
 
 - ``fused``: ours: ``losses.pde_loss`` on a ``(ValueModel, params)`` pair (batched SIREN
-  pass with the input gradient and a hand-written parameter backward pass) + Adam: one
-  full step on the plain HJB-VI loss;
+  pass with the input gradient and a hand-written parameter backward pass, the gradient
+  computed in chunks of ``losses.fused_chunk_size`` points) + Adam: one full step on the
+  plain HJB-VI loss;
 - ``train_step``: ``training.make_train_step`` (sampling, PDE + boundary loss, adaptive weight, Adam);
 - ``reverse`` / ``forward``: autodiff of ``model.value`` (``networks.fast_sin``) for the input
   derivatives (reverse over reverse / forward then reverse);

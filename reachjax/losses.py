@@ -14,7 +14,9 @@ callable ``value_fn(t, x) -> V`` or a ``(ValueModel, params)`` pair; ``dV/dt`` a
 
 On a ``(ValueModel, params)`` pair ``pde_loss`` runs ``networks.siren_and_input_grad``
 (one pass giving the network output and its input gradient, with a hand-written
-parameter backward pass); ``mode="reverse"`` (autodiff, reverse over reverse) and
+parameter backward pass), and on the CPU its gradient chunk by chunk (``fused_chunk_size``:
+each chunk's forward and backward passes run while its activations are still in cache);
+``mode="reverse"`` (autodiff, reverse over reverse) and
 ``mode="forward"`` (a ``vmap``ped ``jvp``) compute the same and are kept for checks.
 Their speeds are measured by ``benchmarks/training_throughput.py``.
 """
