@@ -27,8 +27,10 @@ from __future__ import annotations
 
 import argparse
 import functools
+import os
 import statistics
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +39,7 @@ import numpy as np
 from benchmarks.peer_torch import REFERENCE
 from benchmarks.rollout_throughput import CHECKPOINT
 from reachjax import networks
+from reachjax.io import atomic_write_json
 from reachjax.loading import load_value_model
 from reachjax.rollout import (
     _rollout_chunk,
@@ -129,6 +132,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--steps", type=int, default=100, help="Euler steps of dt 0.0025")
     parser.add_argument("--rounds", type=int, default=10)
     parser.add_argument("--variants", default="perstep:128,outer:128,batched:256")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="JSON path (default benchmarks/results/rollout_subbatch_B<batch>.json)")
     args = parser.parse_args(argv)
     model, params = load_value_model(CHECKPOINT)
     dt, horizon = np.float32(0.0025), np.float32(args.steps * 0.0025)
@@ -156,6 +161,11 @@ def main(argv=None) -> dict:
                         "max_abs_cost_diff": float(np.max(diff)), "costs_differing": int(np.sum(diff > 0))}
         print(f"B={args.batch} {name:14s} {statistics.median(wall[name]):.3f} s/call  default/variant "
               f"{_spread(ratios)}  max |cost diff| {np.max(diff):.2e} ({int(np.sum(diff > 0))} differ)", flush=True)
+    out = args.out or Path(__file__).parent / "results" / f"rollout_subbatch_B{args.batch}.json"
+    atomic_write_json(out, {"benchmark": "rollout_subbatch", "batch": args.batch, "steps": args.steps,
+                            "rounds": args.rounds, "variants": report,
+                            "machine": {"cpu_count": os.cpu_count(), "jax": jax.__version__}})
+    print(f"wrote {out}")
     return report
 
 
