@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
-import sys
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
+from benchmarks._machine import machine_facts
 from reachjax.early_exit import early_exit_rollout
 from reachjax.io import atomic_write_json
 from reachjax.rollout import RolloutSettings, rollout
@@ -127,10 +126,7 @@ def main(argv=None) -> dict:
         "benchmark": "early_exit", "dt": args.dt, "horizon": args.horizon,
         "timing": "one timed call per variant after compile + warm-up on other states",
         "results": results,
-        "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                    "cpu_count": os.cpu_count(), "jax": jax.__version__, "device": str(jax.devices()[0]),
-                    "python": sys.version.split()[0], "loadavg_before": load_before,
-                    "loadavg_after": os.getloadavg()},
+        "machine": machine_facts(load_before),
         "seconds": round(time.time() - start, 1),
     }
     atomic_write_json(args.out, report)

@@ -20,15 +20,12 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import os
-import platform
-import sys
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 
+from benchmarks._machine import machine_facts
 from reachjax import recovery
 from reachjax.falsify import FalsifySettings, falsify
 from reachjax.ground_truth import grid_brt_agreement, solve_ground_truth
@@ -115,9 +112,7 @@ def main(argv=None) -> dict:
         report["dubins3d"] = dubins3d_case(args.dubins_budget, args.resolution, args.batch)
     report.update({
         "benchmark": "falsification",
-        "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                    "cpu_count": os.cpu_count(), "jax": jax.__version__, "device": str(jax.devices()[0]),
-                    "python": sys.version.split()[0]},
+        "machine": machine_facts(),
         "seconds": round(time.time() - start, 1),
     })
     atomic_write_json(args.out, report)

@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
-import sys
 import time
 from pathlib import Path
 
@@ -36,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks._machine import machine_facts
 from reachjax.io import atomic_write_json
 from reachjax.rollout import RolloutSettings, rollout, time_to_go_schedule
 from reachjax.systems import make_system
@@ -223,10 +222,7 @@ def main(argv=None) -> dict:
         "headline_flop_ratio_cpu_time": {str(r["batch"]): r["candidates"]["rollout"]["flop_ratio_cpu_time"]
                                          for r in results},
         "anchors": ANCHORS, "results": results,
-        "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                    "cpu_count": os.cpu_count(), "jax": jax.__version__, "device": str(jax.devices()[0]),
-                    "python": sys.version.split()[0], "loadavg_before": load_before,
-                    "loadavg_after": os.getloadavg()},
+        "machine": machine_facts(load_before),
         "seconds": round(time.time() - start, 1),
     }
     atomic_write_json(args.out, report)

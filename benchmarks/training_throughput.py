@@ -26,9 +26,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -36,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from benchmarks._machine import machine_facts
 from reachjax import losses, training
 from reachjax.io import atomic_write_json
 from reachjax.networks import OMEGA_0
@@ -188,9 +187,7 @@ def main(argv=None) -> dict:
         "flop_count": "matrix products only: 6 x 2 x N x (L H^2 + in H + H) per step",
         "timing": f"median of {args.repeats} interleaved repeats after compile + warm-up",
         "anchors_points_per_s": ANCHORS, "results": results,
-        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
-                    "jax": jax.__version__, "device": str(jax.devices()[0]), "python": sys.version.split()[0],
-                    "loadavg_before": load_before, "loadavg_after": os.getloadavg()},
+        "machine": machine_facts(load_before),
         "seconds": round(time.time() - start, 1),
     }
     atomic_write_json(args.out, report)

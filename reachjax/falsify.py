@@ -47,11 +47,10 @@ import numpy as np
 from reachjax.io import atomic_save_npz, atomic_write_json
 from reachjax.rollout import (
     RolloutSettings,
-    euler_step,
+    closed_loop_step,
     rollout,
     rollout_one,
     running_cost_init,
-    running_cost_update,
     time_to_go_schedule,
 )
 from reachjax.sampling import SetSampler
@@ -185,10 +184,10 @@ class Falsification:
         a count of distinct regions that a clustered population search does not inflate."""
         center, half = _box(self.system)
         z = (self.states - center) / half
-        kept: list[np.ndarray] = []
+        kept = np.zeros((0, z.shape[1]))
         for row in z:
-            if all(np.linalg.norm(row - other) >= distance for other in kept):
-                kept.append(row)
+            if not len(kept) or np.min(np.linalg.norm(kept - row, axis=1)) >= distance:
+                kept = np.vstack([kept, row])
         return len(kept)
 
     @property
@@ -467,18 +466,16 @@ def _confirm(policy, points, violated, settings: FalsifySettings, rollout_settin
 @jax.jit
 def _violation_steps(model, params, states, times, dt):
     system = model.system
+    step = closed_loop_step(model, params, dt)
 
     def one(x0):
-        def step(carry, inputs):
-            x, cost, worst = carry
-            k, t_go = inputs
-            x = euler_step(model, params, x, k, t_go, dt)
-            cost, worst = running_cost_update(system, cost, worst, x)
-            return (x, cost, worst), cost
+        def traced(carry, inputs):  # the rollout's step, keeping each running cost
+            carry = step(carry, inputs)
+            return carry, carry[1]
 
         cost0, worst0 = running_cost_init(system, x0)
         steps = jnp.arange(times.shape[0], dtype=x0.dtype)
-        _, costs = jax.lax.scan(step, (x0, cost0, worst0), (steps, times))
+        _, costs = jax.lax.scan(traced, (x0, cost0, worst0), (steps, times))
         costs = jnp.concatenate([cost0[None], costs])
         if system.mode.sign > 0:  # avoid: the first state in the target set
             return jnp.argmax(system.mode.violation(costs))

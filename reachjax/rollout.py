@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Callable
 
 import diffrax
 import jax
@@ -139,6 +140,16 @@ def rollout_one(model: ValueModel | ValueFunction, params: PyTree, x0: Array, ti
         times: ``(K,)`` time-to-go at each step (see ``time_to_go_schedule``).
         dt: Euler step, seconds.
     """
+    step = closed_loop_step(model, params, dt)
+    cost0, worst0 = running_cost_init(model.system, x0)
+    steps = jnp.arange(times.shape[0], dtype=x0.dtype)
+    (x_final, cost, _), _ = jax.lax.scan(lambda c, i: (step(c, i), None), (x0, cost0, worst0), (steps, times))
+    return cost, x_final
+
+
+def closed_loop_step(model: ValueModel | ValueFunction, params: PyTree, dt: ArrayLike) -> Callable:
+    """The rollout's scan body for one state: ``step((x, cost, worst), (k, t_go)) -> (x, cost,
+    worst)``, one Euler step under the policy and the running cost functional after it."""
     system = model.system
 
     def step(carry, inputs):
@@ -146,12 +157,9 @@ def rollout_one(model: ValueModel | ValueFunction, params: PyTree, x0: Array, ti
         k, t_go = inputs
         x_next = euler_step(model, params, x, k, t_go, dt)
         cost, worst = running_cost_update(system, cost, worst, x_next)
-        return (x_next, cost, worst), None
+        return x_next, cost, worst
 
-    cost0, worst0 = running_cost_init(system, x0)
-    steps = jnp.arange(times.shape[0], dtype=x0.dtype)
-    (x_final, cost, _), _ = jax.lax.scan(step, (x0, cost0, worst0), (steps, times))
-    return cost, x_final
+    return step
 
 
 @jax.jit
