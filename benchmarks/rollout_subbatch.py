@@ -99,15 +99,16 @@ def perstep(model, params, states, times, dt, horizon, sub):
     return _values(model, params, horizon, states), _scan_steps(model, states, times, substep, sub)
 
 
-@functools.partial(jax.jit, static_argnums=(6,))
-def batched(model, params, states, times, dt, horizon, sub):
-    """As ``perstep``, with the batch-major input-gradient pass and the Euler update written out."""
+@functools.partial(jax.jit, static_argnums=(6, 7))
+def batched(model, params, states, times, dt, horizon, sub, matmul=None):
+    """As ``perstep``, with the batch-major input-gradient pass and the Euler update written out;
+    ``matmul`` as in ``networks._batched_pass`` (``jnp.dot`` when None)."""
     system = model.system
 
     def substep(carry, k, t_go):
         x, cost, worst = carry
         inputs = jax.vmap(model.network_input, in_axes=(None, 0))(t_go, x)
-        _, g, _ = networks._batched_pass(params, inputs)
+        _, g, _ = networks._batched_pass(params, inputs, matmul=matmul)
         p = (g[:, 1:1 + system.state_dim] / jnp.asarray(system.state_var, x.dtype)) * model.output_scale(t_go)
         p = p + jax.vmap(jax.grad(model.value_offset))(x)
         f = jax.vmap(system.dynamics)(x, jax.vmap(system.optimal_control)(x, p),
