@@ -35,7 +35,7 @@ def pairwise_proofs(study, policy, adjusted_params, baseline: dict, adjusted: di
     falsifier's counterexamples are provably unsafe."""
     import jax
 
-    from reachjax.pairwise import check_proofs, proven_unsafe_volume, save_pairwise_brt, solve_pairwise_brt
+    from reachjax.pairwise import check_proofs, proven_unsafe_volumes, save_pairwise_brt, solve_pairwise_brt
 
     brt = solve_pairwise_brt(study.system, tuple(resolution), dt=study.rollout.dt)
     save_pairwise_brt(brt, out / "pairwise_brt.npz")
@@ -43,9 +43,9 @@ def pairwise_proofs(study, policy, adjusted_params, baseline: dict, adjusted: di
     sets = {"learned_set": ((model, params), 0.0),
             "baseline_certified": ((model, params), certified_level(baseline)),
             "adjusted_certified": ((model, adjusted_params), certified_level(adjusted))}
-    volumes = {name: (proven_unsafe_volume(brt, value, level=level, num=study.verify.volume_samples,
-                                           seed=study.verify.seed) if level is not None else None)
-               for name, (value, level) in sets.items()}
+    measured = proven_unsafe_volumes(brt, {name: s for name, s in sets.items() if s[1] is not None},
+                                     num=study.verify.volume_samples, seed=study.verify.seed)
+    volumes = {name: measured.get(name) for name in sets}
     box = np.asarray(study.system.sample_test_box(jax.random.PRNGKey(study.verify.seed + 17), 8192))
     proven = box[brt.proven_unsafe(box)]
     counterexamples = _counterexamples(out / "baseline")

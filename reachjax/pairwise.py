@@ -33,6 +33,7 @@ import functools
 import json
 import math
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 import jax
@@ -49,6 +50,7 @@ from reachjax.systems.multivehicle import PAIRS, MultiVehicle
 from reachjax.types import Array, ArrayLike, PyTree
 
 __all__ = ["PairwiseBRT", "check_proofs", "load_pairwise_brt", "pair_states", "proven_unsafe_volume",
+           "proven_unsafe_volumes",
            "save_pairwise_brt", "solve_pairwise_brt"]
 
 
@@ -173,25 +175,39 @@ def proven_unsafe_volume(brt: PairwiseBRT, set_value: tuple, *, level: float = 0
         (fraction of the set proven unsafe), each ``{estimate, low, high, count, total}``,
         and ``examples`` (states, learned values, pair values).
     """
-    model, params = set_value
-    mode = model.system.mode
-    sampler = SetSampler(model, params, jax.random.fold_in(jax.random.PRNGKey(seed), 11), model.system.t_max)
-    states, values = [], []
-    for i in range(math.ceil(num / sampler.batch)):
-        x, v = sampler.draw(i)
-        states.append(x)
-        values.append(v)
-    states, values = np.concatenate(states)[:num], np.concatenate(values)[:num]
-    in_set = mode.in_safe_set(values, level)
-    proven = brt.proven_unsafe(states)
-    both = in_set & proven
-    pick = np.flatnonzero(both)[:examples]
-    return {"level": float(level), "margin": brt.margin,
+    return proven_unsafe_volumes(brt, {"set": (set_value, level)}, num=num, seed=seed, confidence=confidence,
+                                 examples=examples)["set"]
+
+
+def proven_unsafe_volumes(brt: PairwiseBRT, sets: Mapping[str, tuple[tuple, float]], *, num: int = 200_000,
+                          seed: int = 0, confidence: float = 0.95, examples: int = 5) -> dict[str, dict]:
+    """``proven_unsafe_volume`` of several sets ``{name: ((model, params), level)}`` on the same
+    ``num`` uniform samples: the states are drawn and checked against the pair tube once, the
+    learned values computed once per value function (sets that share one differ only in
+    level). Returns ``{name: report}``, each as ``proven_unsafe_volume`` returns it."""
+    states, proven, values_of, reports = None, None, {}, {}
+    for name, (set_value, level) in sets.items():
+        model, params = set_value
+        key = (id(model), id(params))
+        if key not in values_of:
+            sampler = SetSampler(model, params, jax.random.fold_in(jax.random.PRNGKey(seed), 11), model.system.t_max)
+            draws = [sampler.draw(i) for i in range(math.ceil(num / sampler.batch))]
+            values_of[key] = np.concatenate([v for _, v in draws])[:num]
+            if states is None:  # the draws depend on the key only: the same states for every set
+                states = np.concatenate([x for x, _ in draws])[:num]
+                proven = brt.proven_unsafe(states)
+        values = values_of[key]
+        in_set = model.system.mode.in_safe_set(values, level)
+        both = in_set & proven
+        pick = np.flatnonzero(both)[:examples]
+        reports[name] = {
+            "level": float(level), "margin": brt.margin,
             "box": recovery.volume_fraction(both, None, confidence=confidence),
             "of_set": (recovery.volume_fraction(proven[in_set], None, confidence=confidence) if in_set.any()
                        else None),
             "examples": {"states": states[pick].tolist(), "values": values[pick].tolist(),
                          "pair_values": brt.pair_values(states[pick]).tolist()}}
+    return reports
 
 
 def check_proofs(brt: PairwiseBRT, policy: tuple[object, PyTree], states: ArrayLike,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import reachjax as rj
-from reachjax.pairwise import check_proofs, pair_states, proven_unsafe_volume, solve_pairwise_brt
+from reachjax.pairwise import check_proofs, pair_states, proven_unsafe_volume, proven_unsafe_volumes, solve_pairwise_brt
 from reachjax.systems import DubinsPair, check_system
 
 MV = rj.make_system("multivehicle")
@@ -85,3 +85,8 @@ def test_proven_unsafe_states_violate_under_the_learned_and_the_most_evasive_pol
     assert box["low"] <= box["estimate"] <= box["high"] and of_set["total"] > 15_000
     assert box["count"] == of_set["count"]  # both count the set's samples that are proven unsafe
     assert len(report["examples"]["states"]) == min(5, box["count"])
+    # several sets on one draw: each report as the single-set call gives it
+    both = proven_unsafe_volumes(brt, {"learned": (policy, 0.0), "tighter": (policy, 0.05)}, num=20_000)
+    assert both["learned"] == report
+    assert both["tighter"] == proven_unsafe_volume(brt, policy, level=0.05, num=20_000)
+    assert both["tighter"]["of_set"]["total"] < of_set["total"]
