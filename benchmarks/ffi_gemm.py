@@ -103,16 +103,12 @@ def gemm_pointers(wanted=("openblas", "mkl")) -> dict[str, int]:
 
 
 def ffi_matmul(handle: ctypes.CDLL, name: str, pointer: int):
-    """``matmul(a, w, transpose)`` through the handler pointed at ``pointer``, registered as
-    ``reachjax_sgemm_<name>`` (the pointer is read when the call runs, so one target per library
-    keeps its own copy of the handler: a fresh load of the library)."""
+    """``matmul(a, w, transpose)`` (``a w`` or ``a w^T``) through the handler of ``handle``
+    pointed at the ``sgemm`` at ``pointer``, registered as the FFI target ``reachjax_sgemm_<name>``
+    (one library per process: the pointer is the handler's one global)."""
     target = f"reachjax_sgemm_{name}"
-    copy = Path(handle._name).with_name(f"lib{target}.so")
-    shutil.copyfile(handle._name, copy)
-    own = ctypes.CDLL(str(copy))
-    own.reachjax_set_sgemm.argtypes = [ctypes.c_void_p]
-    own.reachjax_set_sgemm(pointer)
-    jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(own.ReachjaxFfiSgemm), platform="cpu")
+    handle.reachjax_set_sgemm(pointer)
+    jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(handle.ReachjaxFfiSgemm), platform="cpu")
 
     def matmul(a, w, transpose):
         n = w.shape[0] if transpose else w.shape[1]
