@@ -17,3 +17,19 @@ def machine_facts(load_before: tuple[float, float, float] | None = None) -> dict
     if load_before is not None:
         facts.update(loadavg_before=load_before, loadavg_after=os.getloadavg())
     return facts
+
+
+def write_report(out, report: dict, *, started: float | None = None,
+                 load_before: tuple[float, float, float] | None = None) -> dict:
+    """Add the machine facts (and ``seconds`` since ``started``, a ``time.time()``) to ``report``,
+    write it to ``out`` atomically and say so; returns ``report``."""
+    import time
+
+    from reachjax.io import atomic_write_json
+
+    report["machine"] = machine_facts(load_before)
+    if started is not None:
+        report["seconds"] = round(time.time() - started, 1)
+    atomic_write_json(out, report)
+    print(f"wrote {out}")
+    return report

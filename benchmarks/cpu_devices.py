@@ -105,8 +105,7 @@ def main(argv=None) -> dict:
         args.rounds, args.steps, args.workloads = 1, 20, "rollout:256,training:128x4000"
     import numpy as np
 
-    from benchmarks._machine import machine_facts
-    from reachjax.io import atomic_write_json
+    from benchmarks._machine import write_report
 
     load, results = os.getloadavg(), {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -130,11 +129,8 @@ def main(argv=None) -> dict:
                   f"{statistics.median(seconds[2]):.3f} s, one/two {statistics.median(ratio):.3f} "
                   f"({min(ratio):.3f}-{max(ratio):.3f})" + (f", costs differing {differ}" if differ else ""),
                   flush=True)
-    report = {"benchmark": "cpu_devices", "rounds": args.rounds, "steps": args.steps, "results": results,
-              "machine": machine_facts(load)}
-    atomic_write_json(args.out, report)
-    print(f"wrote {args.out}")
-    return report
+    return write_report(args.out, {"benchmark": "cpu_devices", "rounds": args.rounds, "steps": args.steps,
+                                   "results": results}, load_before=load)
 
 
 if __name__ == "__main__":

@@ -26,9 +26,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from benchmarks._machine import machine_facts
+from benchmarks._machine import write_report
 from reachjax.early_exit import early_exit_rollout
-from reachjax.io import atomic_write_json
 from reachjax.rollout import RolloutSettings, rollout
 from reachjax.systems import make_system
 from reachjax.value import ValueModel
@@ -126,12 +125,8 @@ def main(argv=None) -> dict:
         "benchmark": "early_exit", "dt": args.dt, "horizon": args.horizon,
         "timing": "one timed call per variant after compile + warm-up on other states",
         "results": results,
-        "machine": machine_facts(load_before),
-        "seconds": round(time.time() - start, 1),
     }
-    atomic_write_json(args.out, report)
-    print(f"wrote {args.out}")
-    return report
+    return write_report(args.out, report, started=start, load_before=load_before)
 
 
 if __name__ == "__main__":

@@ -25,11 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks._machine import machine_facts
+from benchmarks._machine import write_report
 from reachjax import recovery
 from reachjax.falsify import FalsifySettings, falsify
 from reachjax.ground_truth import grid_brt_agreement, solve_ground_truth
-from reachjax.io import atomic_write_json
 from reachjax.loading import load_value_model
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "shared" / "deepreach_checkpoints"
@@ -110,14 +109,8 @@ def main(argv=None) -> dict:
                                                    args.uniform_budget, args.batch)
     if "dubins3d" in cases:
         report["dubins3d"] = dubins3d_case(args.dubins_budget, args.resolution, args.batch)
-    report.update({
-        "benchmark": "falsification",
-        "machine": machine_facts(),
-        "seconds": round(time.time() - start, 1),
-    })
-    atomic_write_json(args.out, report)
-    print(f"wrote {args.out}")
-    return report
+    report["benchmark"] = "falsification"
+    return write_report(args.out, report, started=start)
 
 
 if __name__ == "__main__":

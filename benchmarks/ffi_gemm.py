@@ -52,11 +52,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks._machine import machine_facts  # noqa: E402
+from benchmarks._machine import write_report  # noqa: E402
 from benchmarks.peer_torch import REFERENCE, torch_available  # noqa: E402
 from benchmarks.rollout_subbatch import batched  # noqa: E402
 from benchmarks.rollout_throughput import CHECKPOINT  # noqa: E402
-from reachjax.io import atomic_write_json  # noqa: E402
 from reachjax.loading import load_value_model  # noqa: E402
 from reachjax.rollout import _rollout_chunk, time_to_go_schedule, wrap_states  # noqa: E402
 
@@ -242,11 +241,8 @@ def main(argv=None) -> dict | None:
                        "--batch-sizes", args.batch_sizes, "--steps", str(args.steps), "--rounds", str(args.rounds)]
                 subprocess.run(cmd, check=True)
                 libraries[gemm] = json.loads(part.read_text())["libraries"][gemm]
-    report = {"benchmark": "ffi_gemm", "steps": args.steps, "rounds": args.rounds, "chain_length": CHAIN,
-              "libraries": libraries, "machine": machine_facts(load)}
-    atomic_write_json(args.out, report)
-    print(f"wrote {args.out}")
-    return report
+    return write_report(args.out, {"benchmark": "ffi_gemm", "steps": args.steps, "rounds": args.rounds,
+                                   "chain_length": CHAIN, "libraries": libraries}, load_before=load)
 
 
 if __name__ == "__main__":

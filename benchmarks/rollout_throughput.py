@@ -34,8 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks._machine import machine_facts
-from reachjax.io import atomic_write_json
+from benchmarks._machine import write_report
 from reachjax.rollout import RolloutSettings, rollout, time_to_go_schedule
 from reachjax.systems import make_system
 from reachjax.value import ValueModel
@@ -222,12 +221,8 @@ def main(argv=None) -> dict:
         "headline_flop_ratio_cpu_time": {str(r["batch"]): r["candidates"]["rollout"]["flop_ratio_cpu_time"]
                                          for r in results},
         "anchors": ANCHORS, "results": results,
-        "machine": machine_facts(load_before),
-        "seconds": round(time.time() - start, 1),
     }
-    atomic_write_json(args.out, report)
-    print(f"wrote {args.out}")
-    return report
+    return write_report(args.out, report, started=start, load_before=load_before)
 
 
 if __name__ == "__main__":

@@ -34,9 +34,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from benchmarks._machine import machine_facts
+from benchmarks._machine import write_report
 from reachjax import losses, training
-from reachjax.io import atomic_write_json
 from reachjax.networks import OMEGA_0
 from reachjax.systems import make_system
 from reachjax.value import ValueModel
@@ -187,12 +186,8 @@ def main(argv=None) -> dict:
         "flop_count": "matrix products only: 6 x 2 x N x (L H^2 + in H + H) per step",
         "timing": f"median of {args.repeats} interleaved repeats after compile + warm-up",
         "anchors_points_per_s": ANCHORS, "results": results,
-        "machine": machine_facts(load_before),
-        "seconds": round(time.time() - start, 1),
     }
-    atomic_write_json(args.out, report)
-    print(f"wrote {args.out}")
-    return report
+    return write_report(args.out, report, started=start, load_before=load_before)
 
 
 if __name__ == "__main__":
