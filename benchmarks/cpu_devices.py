@@ -84,11 +84,6 @@ def worker(devices: int, workload: str, steps: int, costs_path: str) -> dict:
     return {"seconds": _fastest(lambda: jax.block_until_ready(step()))}
 
 
-def _spread(values) -> dict:
-    return {"median": statistics.median(values), "min": min(values), "max": max(values),
-            "all": [round(v, 4) for v in values]}
-
-
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--rounds", type=int, default=4)
@@ -106,6 +101,7 @@ def main(argv=None) -> dict:
     import numpy as np
 
     from benchmarks._machine import write_report
+    from benchmarks._timing import spread
 
     load, results = os.getloadavg(), {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -123,8 +119,8 @@ def main(argv=None) -> dict:
                 if costs:
                     differ.append(int(np.sum(costs[1] != costs[2])))
             ratio = [a / b for a, b in zip(seconds[1], seconds[2])]
-            results[workload] = {"one_device_s": _spread(seconds[1]), "two_devices_s": _spread(seconds[2]),
-                                 "one_over_two": _spread(ratio), **({"costs_differing": differ} if differ else {})}
+            results[workload] = {"one_device_s": spread(seconds[1]), "two_devices_s": spread(seconds[2]),
+                                 "one_over_two": spread(ratio), **({"costs_differing": differ} if differ else {})}
             print(f"{workload:18s} 1 device {statistics.median(seconds[1]):.3f} s, 2 devices "
                   f"{statistics.median(seconds[2]):.3f} s, one/two {statistics.median(ratio):.3f} "
                   f"({min(ratio):.3f}-{max(ratio):.3f})" + (f", costs differing {differ}" if differ else ""),

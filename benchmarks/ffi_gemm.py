@@ -41,11 +41,9 @@ import ctypes  # noqa: E402
 import functools  # noqa: E402
 import json  # noqa: E402
 import shutil  # noqa: E402
-import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
-import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import jax  # noqa: E402
@@ -53,6 +51,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks._machine import write_report  # noqa: E402
+from benchmarks._timing import interleave, spread  # noqa: E402
 from benchmarks.peer_torch import REFERENCE, torch_available  # noqa: E402
 from benchmarks.rollout_subbatch import batched  # noqa: E402
 from benchmarks.rollout_throughput import CHECKPOINT  # noqa: E402
@@ -129,21 +128,6 @@ def _chain(matmul, transpose: bool):
     return run
 
 
-def _interleaved(fns: dict, rounds: int) -> dict[str, list[float]]:
-    wall = {name: [] for name in fns}
-    for _ in range(rounds):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn())
-            wall[name].append(time.perf_counter() - t0)
-    return wall
-
-
-def _spread(values) -> dict:
-    return {"median": statistics.median(values), "min": min(values), "max": max(values),
-            "all": [round(v, 4) for v in values]}
-
-
 def chain_rates(matmuls: dict, batch: int, rounds: int) -> dict:
     """GFLOP/s (fastest round) of a chain of ``sin(h W)`` / ``sin(h W^T)`` products per GEMM,
     with the largest difference of one product from XLA's."""
@@ -158,9 +142,9 @@ def chain_rates(matmuls: dict, batch: int, rounds: int) -> dict:
             diffs[key] = float(jnp.max(jnp.abs(jax.jit(mm, static_argnums=2)(h, w, transpose)
                                                - _xla(h, w, transpose))))
             fns[key]()
-    wall = _interleaved(fns, rounds)
+    wall = interleave(fns, rounds)[0]
     flop = 2.0 * batch * 512 * 512 * CHAIN
-    return {key: {"gflop_per_s": flop / min(wall[key]) / 1e9, "seconds": _spread(wall[key]),
+    return {key: {"gflop_per_s": flop / min(wall[key]) / 1e9, "seconds": spread(wall[key]),
                   "max_abs_diff_from_xla": diffs[key]} for key in fns}
 
 
@@ -175,12 +159,12 @@ def rollout_variants(matmuls: dict, batch: int, steps: int, rounds: int) -> dict
         fns[name] = functools.partial(batched, model, params, states, times, dt, horizon, batch,
                                       None if name == "xla" else mm)
     costs = {name: np.asarray(jax.block_until_ready(fn())[1], np.float64) for name, fn in fns.items()}
-    wall = _interleaved(fns, rounds)
+    wall = interleave(fns, rounds)[0]
     out = {}
     for name in fns:
         diff = np.abs(costs[name] - costs["default"])
-        out[name] = {"seconds": _spread(wall[name]),
-                     "xla_over_variant": _spread([a / b for a, b in zip(wall["xla"], wall[name])]),
+        out[name] = {"seconds": spread(wall[name]),
+                     "xla_over_variant": spread([a / b for a, b in zip(wall["xla"], wall[name])]),
                      "max_abs_cost_diff_from_default": float(np.max(diff)),
                      "costs_differing_from_default": int(np.sum(diff > 0))}
     return out

@@ -42,7 +42,6 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # read when libgomp loads (
 import argparse  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
-import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -51,6 +50,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from benchmarks._timing import calibrated_blocks, interleave, spread, timed  # noqa: E402
 from benchmarks.rollout_throughput import CHECKPOINT, state_step_flops  # noqa: E402
 from benchmarks.training_throughput import WORKLOADS, ours_step, step_flops, workload_batch  # noqa: E402
 from reachjax.io import atomic_write_json  # noqa: E402
@@ -75,34 +75,6 @@ def torch_available() -> bool:
     return True
 
 
-# ---- timing helpers ----------------------------------------------------------------------------
-
-def _time(fn):
-    w0, c0 = time.perf_counter(), time.process_time()
-    out = jax.block_until_ready(fn())
-    return time.perf_counter() - w0, time.process_time() - c0, out
-
-
-def _spread(values) -> dict:
-    return {"median": statistics.median(values), "min": min(values), "max": max(values),
-            "all": [float(f"{v:.6g}") for v in values]}
-
-
-def _interleave(fns: dict, repeats: int, settle_s: float = 0.0):
-    """``repeats`` rounds of every candidate in turn; per-candidate wall / CPU seconds and last outputs."""
-    wall = {name: [] for name in fns}
-    cpu = {name: [] for name in fns}
-    last = {}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            if settle_s:
-                time.sleep(settle_s)  # lets the previous library's idle worker threads go to sleep
-            w, c, last[name] = _time(fn)
-            wall[name].append(w)
-            cpu[name].append(c)
-    return wall, cpu, last
-
-
 # ---- matrix products -----------------------------------------------------------------------------
 
 def gemm_rates(shape, repeats: int, block_s: float = 0.5) -> dict:
@@ -123,25 +95,12 @@ def gemm_rates(shape, repeats: int, block_s: float = 0.5) -> dict:
     tc, c = torch.empty((m, n)), np.empty((m, n), np.float32)
     once = {"xla_dot": lambda: dot(ja, jb), "numpy": lambda: np.matmul(a, b, out=c),
             "torch": lambda: torch.matmul(ta, tb, out=tc)}
-    calls = {}
-    for name, fn in once.items():
-        jax.block_until_ready(fn())  # compile / warm up
-        w = min(_time(fn)[0] for _ in range(3))
-        calls[name] = max(1, round(block_s / max(w, 1e-6)))
-
-    def block(fn, count):
-        def run():
-            out = None
-            for _ in range(count):
-                out = fn()
-            return out
-        return run
-
-    wall, _, _ = _interleave({name: block(fn, calls[name]) for name, fn in once.items()}, repeats, settle_s=0.2)
+    blocks, calls = calibrated_blocks(once, block_s)
+    wall, _, _ = interleave(blocks, repeats, settle_s=0.2)
     flops = 2 * m * k * n
     rates = {name: [calls[name] * flops / s / 1e9 for s in wall[name]] for name in once}
     out = {"shape": [[m, k], [k, n]], "calls_per_block": calls,
-           "gflop_per_s": {name: _spread(r) for name, r in rates.items()}}
+           "gflop_per_s": {name: spread(r) for name, r in rates.items()}}
     best = max(once, key=lambda name: max(rates[name]))
     out["best"] = best
     out["best_gflop_per_s"] = max(rates[best])
@@ -186,16 +145,16 @@ def bench_rollout(model, params, torch_net, batch: int, steps: int, dt: float, r
                torch_net, states, times, dt=dt, state_mean=system.state_mean, state_var=system.state_var,
                value_scale=system.value_var / system.value_normto, velocity=system.velocity,
                omega_max=system.omega_max, radius=system.radius)}
-    warm = {name: round(_time(fn)[0], 3) for name, fn in fns.items()}  # compile + first call
-    wall, cpu, last = _interleave(fns, repeats)
+    warm = {name: round(timed(fn)[0], 3) for name, fn in fns.items()}  # compile + first call
+    wall, cpu, last = interleave(fns, repeats)
     flops = batch * steps * state_step_flops(model.in_features, model.hidden_features, model.num_hidden_layers)
     out = {"batch": batch, "steps": steps, "dt": dt, "flop_per_call": flops,
            "compile_and_first_call_s": warm, "candidates": {}}
     for name in fns:
-        out["candidates"][name] = {"seconds": _spread(wall[name]), "cpu_seconds": _spread(cpu[name]),
-                                   "traj_per_s": _spread([batch / s for s in wall[name]]),
-                                   "gflop_per_s": _spread([flops / s / 1e9 for s in wall[name]])}
-    out["ours_over_torch"] = _spread([t / o for o, t in zip(wall["ours"], wall["torch"])])
+        out["candidates"][name] = {"seconds": spread(wall[name]), "cpu_seconds": spread(cpu[name]),
+                                   "traj_per_s": spread([batch / s for s in wall[name]]),
+                                   "gflop_per_s": spread([flops / s / 1e9 for s in wall[name]])}
+    out["ours_over_torch"] = spread([t / o for o, t in zip(wall["ours"], wall["torch"])])
     out["fidelity"] = {"torch_vs_ours": _agreement(system, last["ours"], last["torch"])}
     _check(f"B={batch}", out["fidelity"]["torch_vs_ours"])
     if reference is not None and math.isclose(horizon, system.t_max):
@@ -225,17 +184,17 @@ def bench_training(hidden: int, layers: int, points: int, repeats: int, lr: floa
     torch_step()
     rel = abs(torch_loss - ours_loss) / max(abs(ours_loss), 1e-30)
     assert rel <= LOSS_RTOL, f"{layers}x{hidden}@{points}: loss {torch_loss} (torch) vs {ours_loss} (ours)"
-    wall, cpu, _ = _interleave({"ours": ours, "torch": torch_step}, repeats)
+    wall, cpu, _ = interleave({"ours": ours, "torch": torch_step}, repeats)
     flops = step_flops(model.in_features, hidden, layers, points)
     out = {"workload": f"{layers}x{hidden}@{points}", "hidden": hidden, "layers": layers, "points": points,
            "flop_per_step": flops, "first_step_loss": {"ours": ours_loss, "torch": torch_loss, "rel_diff": rel},
            "candidates": {}}
     for name in ("ours", "torch"):
-        out["candidates"][name] = {"step_ms": _spread([s * 1e3 for s in wall[name]]),
-                                   "cpu_ms": _spread([s * 1e3 for s in cpu[name]]),
-                                   "points_per_s": _spread([points / s for s in wall[name]]),
-                                   "gflop_per_s": _spread([flops / s / 1e9 for s in wall[name]])}
-    out["ours_over_torch"] = _spread([t / o for o, t in zip(wall["ours"], wall["torch"])])
+        out["candidates"][name] = {"step_ms": spread([s * 1e3 for s in wall[name]]),
+                                   "cpu_ms": spread([s * 1e3 for s in cpu[name]]),
+                                   "points_per_s": spread([points / s for s in wall[name]]),
+                                   "gflop_per_s": spread([flops / s / 1e9 for s in wall[name]])}
+    out["ours_over_torch"] = spread([t / o for o, t in zip(wall["ours"], wall["torch"])])
     return out
 
 
@@ -247,8 +206,8 @@ def _ratios(entry: dict, gemm: dict) -> None:
     entry["gemm"] = gemm
     for name, cand in entry["candidates"].items():
         rates = cand["gflop_per_s"]["all"]
-        entry[f"{name}_over_best_gemm"] = _spread([r / best for r in rates])
-        entry[f"{name}_over_xla_dot"] = _spread([r / xla for r in rates])
+        entry[f"{name}_over_best_gemm"] = spread([r / best for r in rates])
+        entry[f"{name}_over_xla_dot"] = spread([r / xla for r in rates])
 
 
 def _cpu_model() -> str:

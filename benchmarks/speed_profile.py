@@ -41,6 +41,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
+from benchmarks._timing import calibrated_blocks, interleave, spread  # noqa: E402
 from benchmarks.rollout_throughput import CHECKPOINT, state_step_flops  # noqa: E402
 from benchmarks.training_throughput import step_flops, workload_batch  # noqa: E402
 from reachjax import losses, networks  # noqa: E402
@@ -64,31 +65,9 @@ OPTION_CANDIDATES = {
 }
 
 
-def _spread(values) -> dict:
-    return {"median": statistics.median(values), "min": min(values), "max": max(values),
-            "all": [float(f"{v:.5g}") for v in values]}
-
-
-def _wall(fn) -> float:
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    return time.perf_counter() - t0
-
-
-def interleave(fns: dict, rounds: int, settle_s: float = 0.0) -> dict:
-    """``rounds`` rounds of every candidate in turn; per-candidate wall seconds."""
-    times = {name: [] for name in fns}
-    for _ in range(rounds):
-        for name, fn in fns.items():
-            if settle_s:
-                time.sleep(settle_s)
-            times[name].append(_wall(fn))
-    return times
-
-
 def ratio_table(times: dict, baseline: str) -> dict:
     base = times[baseline]
-    return {name: {"seconds": _spread(t), "speedup_vs_baseline": _spread([b / c for b, c in zip(base, t)])}
+    return {name: {"seconds": spread(t), "speedup_vs_baseline": spread([b / c for b, c in zip(base, t)])}
             for name, t in times.items()}
 
 
@@ -130,20 +109,8 @@ def gemm_forms(m: int, k: int, n: int, rounds: int, block_s: float = 0.3) -> dic
             x1, x2 = torch.from_numpy(ta), torch.from_numpy(tb)
             x1, x2 = (x1.T if tra else x1), (x2.T if trb else x2)
             cands["torch"] = lambda x1=x1, x2=x2: torch.matmul(x1, x2)
-        calls = {}
-        for label, c in cands.items():
-            jax.block_until_ready(c())
-            calls[label] = max(1, round(block_s / max(min(_wall(c) for _ in range(2)), 1e-6)))
-
-        def block(c, count):
-            def run():
-                r = None
-                for _ in range(count):
-                    r = c()
-                return r
-            return run
-
-        times = interleave({label: block(c, calls[label]) for label, c in cands.items()}, rounds, settle_s=0.1)
+        blocks, calls = calibrated_blocks(cands, block_s, probes=2)
+        times = interleave(blocks, rounds, settle_s=0.1)[0]
         rates = {label: [calls[label] * flops / s / 1e9 for s in t] for label, t in times.items()}
         out["forms"][form] = {label: {"best_gflop_per_s": max(r), "median_gflop_per_s": statistics.median(r)}
                               for label, r in rates.items()}
@@ -191,16 +158,16 @@ def profile_rollout(batch: int, steps: int, rounds: int) -> dict:
     fns = {"rollout": _rollout_fn(model, params, batch, steps), "gemm_chain": _rollout_gemm_chain(batch, hidden, steps)}
     for fn in fns.values():
         jax.block_until_ready(fn())
-    times = interleave(fns, rounds)
+    times = interleave(fns, rounds)[0]
     step_flops_ = batch * state_step_flops(model.in_features, hidden, model.num_hidden_layers)
     chain_flops = batch * 6 * 2 * hidden ** 2
     full = [s / steps for s in times["rollout"]]
     gemm = [s / steps for s in times["gemm_chain"]]
     return {"batch": batch, "steps": steps, "flop_per_step": step_flops_,
-            "step_ms": _spread([s * 1e3 for s in full]), "gemm_chain_step_ms": _spread([s * 1e3 for s in gemm]),
-            "gemm_share": _spread([g / f for f, g in zip(full, gemm)]),
-            "step_gflop_per_s": _spread([step_flops_ / s / 1e9 for s in full]),
-            "gemm_chain_gflop_per_s": _spread([chain_flops / s / 1e9 for s in gemm])}
+            "step_ms": spread([s * 1e3 for s in full]), "gemm_chain_step_ms": spread([s * 1e3 for s in gemm]),
+            "gemm_share": spread([g / f for f, g in zip(full, gemm)]),
+            "step_gflop_per_s": spread([step_flops_ / s / 1e9 for s in full]),
+            "gemm_chain_gflop_per_s": spread([chain_flops / s / 1e9 for s in gemm])}
 
 
 # ---- training step -------------------------------------------------------------------------------
@@ -276,15 +243,15 @@ def profile_training(hidden: int, layers: int, points: int, rounds: int) -> dict
     fns = {"train_step": _train_fn(hidden, layers, points), "gemm_set": _training_gemm_set(hidden, layers, points)}
     for fn in fns.values():
         jax.block_until_ready(fn())
-    times = interleave(fns, rounds)
+    times = interleave(fns, rounds)[0]
     flops = step_flops(4, hidden, layers, points)
     gemm_flops = 6 * layers * 2 * points * hidden ** 2
     return {"workload": f"{layers}x{hidden}@{points}", "flop_per_step": flops,
-            "step_ms": _spread([s * 1e3 for s in times["train_step"]]),
-            "gemm_set_ms": _spread([s * 1e3 for s in times["gemm_set"]]),
-            "gemm_share": _spread([g / f for f, g in zip(times["train_step"], times["gemm_set"])]),
-            "step_gflop_per_s": _spread([flops / s / 1e9 for s in times["train_step"]]),
-            "gemm_set_gflop_per_s": _spread([gemm_flops / s / 1e9 for s in times["gemm_set"]])}
+            "step_ms": spread([s * 1e3 for s in times["train_step"]]),
+            "gemm_set_ms": spread([s * 1e3 for s in times["gemm_set"]]),
+            "gemm_share": spread([g / f for f, g in zip(times["train_step"], times["gemm_set"])]),
+            "step_gflop_per_s": spread([flops / s / 1e9 for s in times["train_step"]]),
+            "gemm_set_gflop_per_s": spread([gemm_flops / s / 1e9 for s in times["gemm_set"]])}
 
 
 # ---- candidates ----------------------------------------------------------------------------------
@@ -296,7 +263,7 @@ def _max_diff(a, b) -> float:
 
 def _compare(fns: dict, rounds: int) -> dict:
     outs = {name: jax.block_until_ready(fn()) for name, fn in fns.items()}
-    table = ratio_table(interleave(fns, rounds), "baseline")
+    table = ratio_table(interleave(fns, rounds)[0], "baseline")
     for name in fns:
         table[name]["max_abs_output_diff"] = _max_diff(outs[name], outs["baseline"])
     return table
