@@ -160,28 +160,23 @@ def _dot(a, b):
     return jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST)
 
 
-def _batched_pass(params, inputs, precision=jax.lax.Precision.HIGHEST, matmul=None):
+def _batched_pass(params, inputs, precision=jax.lax.Precision.HIGHEST):
     """``_siren_pass`` over a batch ``(n, in_features)``, written batch-major.
 
     Every product keeps the points on the leading axis (``a W`` forward, ``u W^T`` down
     the input-gradient chain), so XLA needs no feature-major ``(hidden, n)`` products
     and no transposes of the saved activations (``vmap`` of ``_siren_pass`` produced
     both for ``delta = W u``). Same values, in the same order of operations.
-    ``matmul(a, w, transpose)`` (``a w``, or ``a w^T``) computes the ``(hidden, hidden)``
-    products; ``jnp.dot`` by default (the benchmarks swap in other GEMMs).
     """
-    def xla(a, w, transpose):
+    def product(a, w, transpose):
         return jnp.dot(a, w.T if transpose else w, precision=precision)
-
-    def product(i, a, w, transpose):  # layer 0's kernel is (in_features, hidden)
-        return (matmul or xla)(a, w, transpose) if i else xla(a, w, transpose)
 
     layers = params["params"]
     num_layers = len(layers)
     a, hs, cs = inputs, [inputs], []
     for i in range(num_layers - 1):
         layer = layers[f"dense_{i}"]
-        z = product(i, a, layer["kernel"], False) + layer["bias"]
+        z = product(a, layer["kernel"], False) + layer["bias"]
         a, cos_z = sincos(OMEGA_0 * z)
         hs.append(a)
         cs.append(cos_z)
@@ -192,7 +187,7 @@ def _batched_pass(params, inputs, precision=jax.lax.Precision.HIGHEST, matmul=No
         u = delta * (OMEGA_0 * cs[i])
         deltas.append(delta)
         us.append(u)
-        delta = product(i, u, layers[f"dense_{i}"]["kernel"], True)
+        delta = product(u, layers[f"dense_{i}"]["kernel"], True)
     return out, delta, (hs, cs, deltas[::-1], us[::-1])
 
 

@@ -82,20 +82,3 @@ def test_value_conventions():
         ValueModel(system, boundary="hard")
 
 
-def test_batched_pass_takes_the_hidden_products_from_matmul():
-    params = networks.init_siren(jax.random.PRNGKey(3), 4, hidden_features=16, num_hidden_layers=2)
-    inputs = jax.random.normal(jax.random.PRNGKey(4), (5, 4))
-    calls = []
-
-    def matmul(a, w, transpose):
-        calls.append((a.shape, w.shape, transpose))
-        return jnp.dot(a, w.T if transpose else w, precision=jax.lax.Precision.HIGHEST)
-
-    out, grad, _ = networks._batched_pass(params, inputs)
-    out_mm, grad_mm, _ = networks._batched_pass(params, inputs, matmul=matmul)
-    np.testing.assert_array_equal(out_mm, out)
-    np.testing.assert_array_equal(grad_mm, grad)
-    # the (hidden, hidden) products only: 2 forward, 2 down the input-gradient chain
-    assert sorted(calls) == sorted([((5, 16), (16, 16), False)] * 2 + [((5, 16), (16, 16), True)] * 2)
-    _, grad_zero, _ = networks._batched_pass(params, inputs, matmul=lambda a, w, t: jnp.zeros_like(a))
-    assert not np.allclose(grad_zero, grad)
