@@ -4,16 +4,18 @@
 multivehicle_avoid.pth``) when it is there, else trains the quick preset.
 """
 
+from pathlib import Path
+
 import numpy as np
 
 from experiments import presets
-from experiments.common import SHARED_CHECKPOINTS, SliceSpec, Study, study_main
+from experiments.common import SliceSpec, Study, study_main
 from reachjax.loading import system_from_settings
 from reachjax.systems import make_system
 
 
 def build(preset: str, checkpoint: str | None = None) -> Study:
-    shipped = SHARED_CHECKPOINTS / "multivehicle_avoid.pth"
+    shipped = Path(__file__).resolve().parents[2] / "shared" / "deepreach_checkpoints" / "multivehicle_avoid.pth"
     if checkpoint is None and preset != "smoke" and shipped.exists():
         checkpoint = str(shipped)
     # ego car free in (x1, y1); others at (-0.4, 0) and (0.4, 0); headings pi/2, pi/4, 3pi/4

@@ -21,7 +21,9 @@ SMOKE_TRAIN = (("numpoints", 256), ("pretrain_iters", 5), ("counter_end", 10), (
 #: ``min_samples(1e-3, 1e-16)`` samples even with no violation. Multivehicle: the original
 #: tube's samples are the labels inside S_0, so its n needs no rollouts beyond the labels for
 #: the baseline. The smaller networks roll out faster and get larger n.
-_ONE_ROUND = int(iterative_sample_size(1e-3, 1e-16))
+#: the quick preset's target and confidence
+QUICK_EPSILON, QUICK_BETA = 1e-3, 1e-16
+_ONE_ROUND = int(iterative_sample_size(QUICK_EPSILON, QUICK_BETA))
 QUICK_SIZES = {
     "multivehicle": dict(n=60_000, num_labels=_ONE_ROUND),
     "dubins3d": dict(n=1_000_000, num_labels=_ONE_ROUND),
@@ -41,7 +43,7 @@ def verify_settings(preset: str, study: str, **overrides) -> VerifySettings:
     base = {
         "smoke": dict(n=200, epsilon=0.1, beta=0.01, volume_samples=4096, iterative_rounds=1,
                       sample_size_fractions=(0.5, 1.0)),
-        "quick": dict(n=_quick_size(study, "n"), epsilon=1e-3, beta=1e-16, volume_samples=200_000,
+        "quick": dict(n=_quick_size(study, "n"), epsilon=QUICK_EPSILON, beta=QUICK_BETA, volume_samples=200_000,
                       iterative_rounds=1),
         "paper": dict(n=3_684_118, epsilon=1e-4, beta=1e-16, volume_samples=1_000_000,
                       iterative_rounds=5),

@@ -106,13 +106,13 @@ def _run_rollout(args):
 
     settings = RolloutSettings(dt=args.dt, horizon=args.horizon, chunk_size=args.chunk_size)
     check_output_file(args.out, inputs=(args.states, args.checkpoint))
-    model, params = _load_model(args.checkpoint, system_from_args(args))
-    states = load_states(args.states, model.system.state_dim)
-    outside = int(np.sum(~model.system.in_test_box(states)))
+    value = _load_model(args.checkpoint, system_from_args(args))
+    states = load_states(args.states, value.system.state_dim)
+    outside = int(np.sum(~value.system.in_test_box(states)))
     if outside:
-        print(f"warning: {outside} of {len(states)} states lie outside the test box of {model.system.name}, "
+        print(f"warning: {outside} of {len(states)} states lie outside the test box of {value.system.name}, "
               "where the value function was not trained", file=sys.stderr)
-    result = rollout(model, params, states, settings, progress=not args.no_progress)
+    result = rollout(value, states, settings, progress=not args.no_progress)
     atomic_save_npz(args.out, states=states, values=result["values"], costs=result["costs"],
                     unsafe=result["unsafe"])  # a NaN cost marks a non-finite trajectory
     print(json.dumps({"n": int(states.shape[0]), "unsafe": int(np.sum(result["unsafe"])),
@@ -208,8 +208,10 @@ def _run_verify(args):
     from reachjax.certificates import iterative_sample_size
     from reachjax.falsify import FalsifySettings
     from reachjax.io import check_output_dir, directory_lock
+    from reachjax.plotting import draw_figures
+    from reachjax.result_files import save_verification
     from reachjax.rollout import RolloutSettings
-    from reachjax.verification import VerifySettings, save_results, verify
+    from reachjax.verification import VerifySettings, verify
 
     settings = VerifySettings(n=args.n, epsilon=args.epsilon, beta=args.beta, seed=args.seed,
                               volume_samples=args.volume_samples, selection=args.selection,
@@ -234,17 +236,28 @@ def _run_verify(args):
               file=sys.stderr)
         results = verify(policy, settings, rollout_settings=rollout_settings, progress=not args.no_progress,
                          cache_dir=out / ".rollouts", cache_block=args.save_every, return_samples=True,
-                         falsify=falsify)
-        system = policy[0].system
-        results["settings"].update({"system": system.name, "mode": system.mode, "checkpoint": str(args.checkpoint),
-                                    "angle_alpha_factor": getattr(system, "angle_alpha_factor", None)})
-        path = save_results(results, out)
+                         falsify=falsify, provenance=checkpoint_provenance(args.checkpoint))
+        path = save_verification(results, out)
         if not args.no_figures:
             draw_figures(lambda plotting: plotting.verification_figures(results, out))
-    summary = {key: results[key] for key in ("learned_volume", "certified", "iterative_baseline", "falsification")
-               if key in results}
-    summary["results"] = str(path)
-    _print_json(summary)
+    _print_json({"learned_volume": results.learned_volume.to_json(), "certificate": results.certificate.to_json(),
+                 "baseline": None if results.baseline is None else results.baseline.to_json(),
+                 "falsification": results.falsification, "results": str(path)})
+
+
+def checkpoint_provenance(checkpoint) -> dict:
+    """The checkpoint's path and the SHA-256 of its content (of every file, for a run directory)."""
+    import hashlib
+
+    path = Path(checkpoint)
+    digest = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for file in files:
+        digest.update(str(file.relative_to(path) if path.is_dir() else file.name).encode())
+        with open(file, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+    return {"checkpoint": str(checkpoint), "checkpoint_sha256": digest.hexdigest()}
 
 
 def _estimate(policy, rollout_settings, planned: int) -> str:
@@ -257,14 +270,13 @@ def _estimate(policy, rollout_settings, planned: int) -> str:
 
     from reachjax.rollout import rollout
 
-    model, params = policy
     batch = rollout_settings.chunk_size
     if planned <= 10 * batch:
         return ""
-    states = np.asarray(model.system.sample_test_box(jax.random.PRNGKey(12345), batch))
-    rollout(model, params, states, rollout_settings)  # compiles the batch shape the run uses
+    states = np.asarray(policy.system.sample_test_box(jax.random.PRNGKey(12345), batch))
+    rollout(policy, states, rollout_settings)  # compiles the batch shape the run uses
     start = time.perf_counter()
-    rollout(model, params, states, rollout_settings)
+    rollout(policy, states, rollout_settings)
     per_rollout = (time.perf_counter() - start) / batch
     seconds = planned * per_rollout
     took = f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min"
@@ -278,17 +290,6 @@ def _clear_verify_outputs(out: Path) -> None:
     for path in [out / "results.json", *out.glob("fig*.png")]:
         path.unlink(missing_ok=True)
     shutil.rmtree(out / ".rollouts", ignore_errors=True)
-
-
-def draw_figures(draw):
-    """``draw(reachjax.plotting)``, or a warning naming the ``plots`` extra without matplotlib."""
-    try:
-        from reachjax import plotting
-
-        return draw(plotting)
-    except ImportError as err:
-        print(f"warning: no figures drawn ({err}); results are saved", file=sys.stderr)
-        return None
 
 
 # ---------------------------------------------------------------------------- train
@@ -400,10 +401,10 @@ def _run_compare(args):
         if not hasattr(system, "angle_alpha_factor"):
             raise ValueError(f"{system.name} has no angle_alpha_factor")
         system = dataclasses.replace(system, angle_alpha_factor=args.angle_alpha_factor)
-    model, params = _load_model(args.checkpoint, system)
-    metrics = compare(model, params, gt, chunk_size=args.chunk_size)
+    value = _load_model(args.checkpoint, system)
+    metrics = compare(value, gt, chunk_size=args.chunk_size)
     _print_json({"checkpoint": str(args.checkpoint), "ground_truth": str(args.ground_truth),
-                 "system": system_to_dict(model.system), **metrics})
+                 "system": system_to_dict(value.system), **metrics})
 
 
 # ---------------------------------------------------------------------------- entry point

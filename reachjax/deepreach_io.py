@@ -304,7 +304,7 @@ def load_deepreach_params(path, *, in_features: int | None = None) -> dict:
 
 
 def load_deepreach_model(path, system):
-    """``(ValueModel, params)`` for a DeepReach ``.pth`` interpreted with ``system``.
+    """The ``NeuralValue`` of a DeepReach ``.pth`` interpreted with ``system``.
 
     The SIREN width and depth are read off the checkpoint; the first layer must take
     ``system.input_dim`` inputs.
@@ -318,4 +318,4 @@ def load_deepreach_model(path, system):
     _, hidden, num_hidden = siren_shape(params)
     params = {"params": {name: {k: jnp.asarray(v) for k, v in layer.items()}
                          for name, layer in params["params"].items()}}
-    return ValueModel(system, hidden, num_hidden), params
+    return ValueModel(system, hidden, num_hidden).bind(params)

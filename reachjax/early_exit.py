@@ -52,8 +52,8 @@ from reachjax.rollout import (
     wrap_states,
 )
 from reachjax.systems.base import System
-from reachjax.types import Array, ArrayLike, PyTree
-from reachjax.value import ValueFunction, ValueModel, chunked_values
+from reachjax.types import Array, ArrayLike
+from reachjax.value import Value, as_value, chunked_values
 
 __all__ = ["advance_slots", "early_exit_rollout", "outcome_decided", "target_lower_bound"]
 
@@ -79,8 +79,8 @@ def target_lower_bound(system: System, x: Array, steps_left: ArrayLike, dt: Arra
     return system.target_lower_bound(x, steps_left, dt)
 
 
-def advance_slots(model: ValueModel | ValueFunction, params: PyTree, x: Array, k: Array, cost: Array, worst: Array,
-                  fresh: Array, prune: bool, times: Array, dt: ArrayLike, *, block_steps: int) -> tuple:
+def advance_slots(value: Value, x: Array, k: Array, cost: Array, worst: Array, fresh: Array, prune: bool,
+                  times: Array, dt: ArrayLike, *, block_steps: int) -> tuple:
     """Advance every undecided, unfinished slot ``block_steps`` steps (one batch, any size).
 
     ``fresh`` marks slots just refilled: their running cost starts from their state.
@@ -88,12 +88,12 @@ def advance_slots(model: ValueModel | ValueFunction, params: PyTree, x: Array, k
     Slots with ``k >= K`` (finished or empty) or a decided outcome stay frozen.
     Returns ``(x, k, cost, worst, done)``.
     """
-    system = model.system
+    system = value.system
     num_steps = times.shape[0]
     c0, w0 = jax.vmap(functools.partial(running_cost_init, system))(x)
     cost = jnp.where(fresh, c0, cost)
     worst = jnp.where(fresh, w0, worst)
-    step = jax.vmap(euler_step, in_axes=(None, None, 0, 0, 0, None))
+    step = jax.vmap(euler_step, in_axes=(None, 0, 0, 0, None))
     update = jax.vmap(functools.partial(running_cost_update, system))
 
     def decided(x, k, cost, worst):
@@ -107,7 +107,7 @@ def advance_slots(model: ValueModel | ValueFunction, params: PyTree, x: Array, k
         x, k, cost, worst = carry
         running = (k < num_steps) & ~decided(x, k, cost, worst)
         t_go = times[jnp.minimum(k, num_steps - 1)]
-        x_next = step(model, params, x, k.astype(x.dtype), t_go, dt)
+        x_next = step(value, x, k.astype(x.dtype), t_go, dt)
         c_next, w_next = update(cost, worst, x_next)
         x = jnp.where(running[:, None], x_next, x)
         cost = jnp.where(running, c_next, cost)
@@ -212,8 +212,7 @@ def _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps):
     return slots, min_slots
 
 
-def early_exit_rollout(model: ValueModel | ValueFunction, params: PyTree, states: ArrayLike,
-                       settings: RolloutSettings = RolloutSettings(),
+def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSettings = RolloutSettings(),
                        *, prune_unreachable: bool = False, block_steps: int = 8,
                        num_slots: int | None = None, min_slots: int | None = None,
                        values: bool = True, progress: bool = False, advance: Callable | None = None,
@@ -221,8 +220,7 @@ def early_exit_rollout(model: ValueModel | ValueFunction, params: PyTree, states
     """Violation flags of many rollouts, retiring each trajectory as soon as its flag is decided.
 
     Args:
-        model: value model (system + architecture).
-        params: network parameters.
+        value: the value function (an ``rj.Value``) whose policy drives the system.
         states: ``(n, state_dim)`` initial states; angles are wrapped first.
         settings: step and horizon as for ``rollout``; ``chunk_size`` is the default slot count.
 
@@ -248,7 +246,7 @@ def early_exit_rollout(model: ValueModel | ValueFunction, params: PyTree, states
         progress: tqdm bar over retired trajectories.
         advance: replacement for the compiled block function (used by
             ``reachjax.parallel`` to shard the slots over devices); called as
-            ``advance(model, params, x, k, cost, worst, fresh, prune, times, dt, block_steps=...)``
+            ``advance(value, x, k, cost, worst, fresh, prune, times, dt, block_steps=...)``
             with numpy arrays of ``num_slots`` rows (fewer after shrinking).
         slot_granule: pool sizes stay multiples of this (the device count when sharded).
 
@@ -265,7 +263,8 @@ def early_exit_rollout(model: ValueModel | ValueFunction, params: PyTree, states
         Also ``"state_steps"`` (int): slot-steps computed, including idle slots,
         and ``"full_state_steps"``: ``n * K``, what ``rollout`` computes (without padding).
     """
-    system = model.system
+    value = as_value(value)
+    system = value.system
     states = validate_states(states, system.state_dim)
     if num_slots is None and min_slots is None and slot_granule == 1:  # few states: no huge pool
         num_slots = clip_chunk(settings.chunk_size, len(states))
@@ -296,7 +295,7 @@ def early_exit_rollout(model: ValueModel | ValueFunction, params: PyTree, states
                 break
             if next_index == n:
                 _shrink(pool, min_slots, slot_granule)
-            out = advance(model, params, pool.x, pool.k, pool.cost, pool.worst, pool.fresh,
+            out = advance(value, pool.x, pool.k, pool.cost, pool.worst, pool.fresh,
                           np.bool_(prune_unreachable), times, dt, block_steps=block_steps)
             pool.x, pool.k, pool.cost, pool.worst, pool.done = (np.array(a) for a in out)
             state_steps += pool.size * block_steps
@@ -309,5 +308,5 @@ def early_exit_rollout(model: ValueModel | ValueFunction, params: PyTree, states
               "cost_bounds": outcomes.bounds, "steps": outcomes.steps,
               "state_steps": state_steps, "full_state_steps": n * num_steps}
     if values:
-        result["values"] = chunked_values(model, params, horizon, states, slots)
+        result["values"] = chunked_values(value, horizon, states, slots)
     return result

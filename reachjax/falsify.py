@@ -38,7 +38,6 @@ import functools
 import math
 import time
 from pathlib import Path
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -54,9 +53,9 @@ from reachjax.rollout import (
     time_to_go_schedule,
 )
 from reachjax.sampling import SetSampler
-from reachjax.systems.base import System, register_static_pytree, wrap_angle
-from reachjax.types import ArrayLike, PathLike, PyTree
-from reachjax.value import chunked_values
+from reachjax.systems.base import System, wrap_angle
+from reachjax.types import ArrayLike, PathLike
+from reachjax.value import HeldControl, Value, as_value, chunked_values, same_problem
 
 __all__ = ["FALSIFY_METHODS", "FalsifySettings", "Falsification", "HeldControl", "falsify",
            "violation_times"]
@@ -130,27 +129,6 @@ class FalsifySettings:
     @property
     def iterations(self) -> int:
         return self.budget // self.rollouts_per_iteration
-
-
-@register_static_pytree
-@dataclasses.dataclass(frozen=True)
-class HeldControl:
-    """A policy whose controls carry no derivative: ``u = policy(stop_gradient(x))``.
-
-    Same trajectories as ``base``; ``jax.grad`` of a rollout cost through it is the
-    derivative along the held control sequence (the bang-bang policy's own derivative is
-    zero almost everywhere).
-    """
-
-    base: Any
-
-    @property
-    def system(self) -> System:
-        return self.base.system
-
-    def closed_loop_dynamics(self, params: PyTree, t: jax.Array, x: jax.Array) -> jax.Array:
-        u, d = self.base.policy(params, t, jax.lax.stop_gradient(x))
-        return self.system.dynamics(x, u, d)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -238,23 +216,23 @@ def _project_box(system: System, z: jax.Array) -> jax.Array:
 
 # ---- the searches (one jitted scan each) -----------------------------------------------------
 
-def _problem(model, params, set_model, set_params, times, dt, t_top, delta):
+def _problem(policy, set_value, times, dt, t_top, delta):
     """``(objective, in_set, set_score)`` on box-normalised states ``z`` (one state each)."""
-    system = set_model.system
+    system = set_value.system
     center, half = (jnp.asarray(a) for a in _box(system))
 
     def to_state(z):
         return center + half * z
 
     def objective(z):  # oriented cost, derivative along the held control
-        cost, _ = rollout_one(HeldControl(model), params, to_state(z), times, dt)
+        cost, _ = rollout_one(HeldControl(policy), to_state(z), times, dt)
         return system.mode.sign * cost
 
     def set_score(z):  # oriented set value: S_delta is {set_score >= sign * delta}
-        return system.mode.sign * set_model.value(set_params, t_top, to_state(z))
+        return system.mode.sign * set_value.value(t_top, to_state(z))
 
     def in_set(z):
-        return system.mode.in_safe_set(set_model.value(set_params, t_top, to_state(z)), delta)
+        return system.mode.in_safe_set(set_value.value(t_top, to_state(z)), delta)
 
     return objective, in_set, set_score
 
@@ -305,11 +283,10 @@ def _draw_from_pool(pool, cursor, flags):
 
 
 @functools.partial(jax.jit, static_argnames=("settings",))
-def _descent_search(model, params, set_model, set_params, pool, times, dt, t_top, *, settings):
+def _descent_search(policy, set_value, pool, times, dt, t_top, *, settings):
     """Gradient or finite-difference descent; ``(points (I, B, P, d), violated (I, B, P))``."""
-    system = set_model.system
-    objective, in_set, set_score = _problem(model, params, set_model, set_params, times, dt, t_top,
-                                            settings.delta)
+    system = set_value.system
+    objective, in_set, set_score = _problem(policy, set_value, times, dt, t_top, settings.delta)
     step0 = jnp.float32(settings.step_size)
     key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), STREAM_FALSIFY)
 
@@ -344,10 +321,10 @@ def _descent_search(model, params, set_model, set_params, pool, times, dt, t_top
 
 
 @functools.partial(jax.jit, static_argnames=("settings",))
-def _cross_entropy_search(model, params, set_model, set_params, pool, times, dt, t_top, *, settings):
+def _cross_entropy_search(policy, set_value, pool, times, dt, t_top, *, settings):
     """Cross-entropy population search; ``(points (I, B, 1, d), violated (I, B, 1))``."""
-    system = set_model.system
-    objective, in_set, _ = _problem(model, params, set_model, set_params, times, dt, t_top, settings.delta)
+    system = set_value.system
+    objective, in_set, _ = _problem(policy, set_value, times, dt, t_top, settings.delta)
     b = settings.batch
     elites = max(2, math.ceil(settings.elite_fraction * b))
     key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), STREAM_FALSIFY)
@@ -373,15 +350,15 @@ def _cross_entropy_search(model, params, set_model, set_params, pool, times, dt,
 
 # ---- public entry points ---------------------------------------------------------------------
 
-def falsify(policy: tuple[Any, PyTree], settings: FalsifySettings = FalsifySettings(), *,
-            set_value: tuple[Any, PyTree] | None = None,
+def falsify(policy: Value, settings: FalsifySettings = FalsifySettings(), *,
+            set_value: Value | None = None,
             rollout_settings: RolloutSettings = RolloutSettings()) -> Falsification:
     """Search ``S_delta`` for counterexamples and confirm each with a plain rollout.
 
     Args:
-        policy: ``(ValueModel or ValueFunction, params)`` whose policy is rolled out.
+        policy: the value function (an ``rj.Value``) whose policy is rolled out.
         settings: method, budget in trajectories, level ``delta``, seed.
-        set_value: ``(value model, params)`` defining ``S_delta``; default ``policy``.
+        set_value: the value function defining ``S_delta``; default ``policy``.
         rollout_settings: the same Euler step and horizon as certification.
 
     Returns:
@@ -389,18 +366,16 @@ def falsify(policy: tuple[Any, PyTree], settings: FalsifySettings = FalsifySetti
         values, costs and violation times, and the trajectories simulated.
     """
     started = time.perf_counter()
-    set_value = policy if set_value is None else set_value
-    (model, params), (set_model, set_params) = policy, set_value
-    system = set_model.system
-    if model.system.state_dim != system.state_dim:
-        raise ValueError(f"policy and set_value belong to different systems: {model.system.name} "
-                         f"and {system.name}")
+    policy = as_value(policy, "policy")
+    set_value = policy if set_value is None else as_value(set_value, "set_value")
+    same_problem(policy, set_value)
+    system = set_value.system
     horizon = rollout_settings.resolve_horizon(system.t_max)
     pool = _uniform_pool(set_value, settings, horizon, settings.budget + settings.batch)
     center, half = _box(system)
     if settings.method == "uniform":
         states = pool[:settings.budget]
-        checked = rollout(model, params, states, rollout_settings)
+        checked = rollout(policy, states, rollout_settings)
         keep = checked["unsafe"]
         found = _Found(states[keep], np.flatnonzero(keep) + 1, checked["costs"][keep], candidates=int(keep.sum()))
     else:
@@ -408,12 +383,11 @@ def falsify(policy: tuple[Any, PyTree], settings: FalsifySettings = FalsifySetti
         times = jnp.asarray(time_to_go_schedule(horizon, rollout_settings.dt, num_steps))
         search = _cross_entropy_search if settings.method == "cross_entropy" else _descent_search
         with jax.default_matmul_precision("highest"):
-            points, violated = search(model, params, set_model, set_params,
-                                      jnp.asarray((pool - center) / half, jnp.float32), times,
+            points, violated = search(policy, set_value, jnp.asarray((pool - center) / half, jnp.float32), times,
                                       np.float32(rollout_settings.dt), np.float32(horizon), settings=settings)
         found = _confirm(policy, center + half * np.asarray(points, np.float64), np.asarray(violated),
                          settings, rollout_settings)
-    values = np.asarray(chunked_values(set_model, set_params, horizon, found.states)) if len(found.states) \
+    values = np.asarray(chunked_values(set_value, horizon, found.states)) if len(found.states) \
         else np.zeros((0,), np.float32)
     inside = system.mode.in_safe_set(values, settings.delta)  # re-checked at float32 from the plain values
     states = found.states[inside]
@@ -428,9 +402,9 @@ def falsify(policy: tuple[Any, PyTree], settings: FalsifySettings = FalsifySetti
 
 def _uniform_pool(set_value, settings: FalsifySettings, horizon: float, size: int) -> np.ndarray:
     """``(size, d)`` i.i.d. uniform states of ``S_delta`` from the falsifier's own stream."""
-    sampler = SetSampler(*set_value, jax.random.fold_in(jax.random.PRNGKey(settings.seed), STREAM_FALSIFY),
+    sampler = SetSampler(set_value, jax.random.fold_in(jax.random.PRNGKey(settings.seed), STREAM_FALSIFY),
                          horizon)
-    mode = set_value[0].system.mode
+    mode = set_value.system.mode
     fraction = float(np.mean(mode.in_safe_set(sampler.values(sampler.batch), settings.delta)))
     max_draws = int(20 * size / max(fraction, 1.0 / sampler.batch)) + sampler.batch
     states, _ = sampler.inside(settings.delta, size, max_draws)
@@ -458,15 +432,15 @@ def _confirm(policy, points, violated, settings: FalsifySettings, rollout_settin
     states, seen_at = states[first], seen_at[first]
     if not len(states):
         return _Found(states, seen_at, np.zeros((0,), np.float32), candidates=0)
-    checked = rollout(*policy, states, rollout_settings)
+    checked = rollout(policy, states, rollout_settings)
     keep = checked["unsafe"]
     return _Found(states[keep], seen_at[keep], checked["costs"][keep], candidates=len(states))
 
 
 @jax.jit
-def _violation_steps(model, params, states, times, dt):
-    system = model.system
-    step = closed_loop_step(model, params, dt)
+def _violation_steps(policy, states, times, dt):
+    system = policy.system
+    step = closed_loop_step(policy, dt)
 
     def one(x0):
         def traced(carry, inputs):  # the rollout's step, keeping each running cost
@@ -484,7 +458,7 @@ def _violation_steps(model, params, states, times, dt):
     return jax.vmap(one)(states)
 
 
-def violation_times(policy: tuple[Any, PyTree], states: ArrayLike, rollout_settings: RolloutSettings = RolloutSettings()
+def violation_times(policy: Value, states: ArrayLike, rollout_settings: RolloutSettings = RolloutSettings()
                     ) -> np.ndarray:
     """``(n,)`` seconds from the start at which each trajectory violates.
 
@@ -492,12 +466,12 @@ def violation_times(policy: tuple[Any, PyTree], states: ArrayLike, rollout_setti
     reach-avoid: the step at which the running cost reaches its final value (the closest
     approach to the target), which is where the violation is decided.
     """
-    model, params = policy
-    states = np.asarray(states, np.float32).reshape(-1, model.system.state_dim)
+    system = as_value(policy, "policy").system
+    states = np.asarray(states, np.float32).reshape(-1, system.state_dim)
     if not len(states):
         return np.zeros((0,), np.float32)
-    horizon = rollout_settings.resolve_horizon(model.system.t_max)
+    horizon = rollout_settings.resolve_horizon(system.t_max)
     times = jnp.asarray(time_to_go_schedule(horizon, rollout_settings.dt, rollout_settings.num_steps(horizon)))
     with jax.default_matmul_precision("highest"):
-        steps = _violation_steps(model, params, jnp.asarray(states), times, np.float32(rollout_settings.dt))
+        steps = _violation_steps(policy, jnp.asarray(states), times, np.float32(rollout_settings.dt))
     return (np.asarray(steps, np.float64) * rollout_settings.dt).astype(np.float32)

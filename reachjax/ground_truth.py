@@ -45,8 +45,8 @@ import numpy as np
 
 from reachjax.chunking import chunked_map
 from reachjax.systems import System, system_from_dict, system_to_dict
-from reachjax.types import Array, ArrayLike, DTypeLike, PathLike, PyTree
-from reachjax.value import ValueFunction, ValueModel, batched_values
+from reachjax.types import Array, ArrayLike, DTypeLike, PathLike
+from reachjax.value import Value, ValueFunction, as_value, batched_values
 
 __all__ = ["GridInterpolant", "GroundTruth", "SystemDynamics", "brt_metrics", "cell_weights", "compare",
            "grid_brt_agreement", "grid_states", "grid_value_function", "learned_values_on_grid", "load_ground_truth",
@@ -358,8 +358,8 @@ def tube_times(t_max: float, time_step: float) -> np.ndarray:
 
 
 def tube_value_function(system: System, values: np.ndarray, times: ArrayLike, *,
-                        dtype: DTypeLike = np.float32) -> tuple[ValueFunction, Array]:
-    """``(ValueFunction, params)`` interpolating tube values already solved (``solve_tube``).
+                        dtype: DTypeLike = np.float32) -> ValueFunction:
+    """The ``ValueFunction`` interpolating tube values already solved (``solve_tube``).
 
     Args:
         system: the solved problem.
@@ -369,7 +369,7 @@ def tube_value_function(system: System, values: np.ndarray, times: ArrayLike, *,
 
     Returns:
         a ``ValueFunction`` whose ``fn`` is a ``GridInterpolant`` (equal grids hash equal,
-        so compiled rollouts are reused) and ``params``: the ``values`` as a JAX array.
+        so compiled rollouts are reused) and whose ``params`` are the ``values`` as a JAX array.
     """
     values = np.asarray(values)
     interpolant = GridInterpolant.for_system(system, tuple(values.shape[1:]), times)
@@ -377,17 +377,17 @@ def tube_value_function(system: System, values: np.ndarray, times: ArrayLike, *,
         raise ValueError(f"values of shape {values.shape} do not match {len(interpolant.times)} times and "
                          f"the {system.state_dim}-dimensional state of {system.name}")
     name = f"grid {'x'.join(map(str, interpolant.shape))} tube"
-    return ValueFunction(system, interpolant, name=name), jnp.asarray(values, dtype)
+    return ValueFunction(system, interpolant, jnp.asarray(values, dtype), name=name)
 
 
 def grid_value_function(system: System, resolution: Resolution, *, time_step: float = 0.02,
                         accuracy: str = "very_high",
-                        dtype: DTypeLike = np.float32) -> tuple[ValueFunction, Array]:
-    """The grid tube as a certifiable value function: ``(ValueFunction, params)``.
+                        dtype: DTypeLike = np.float32) -> ValueFunction:
+    """The grid tube as a certifiable value function (a ``ValueFunction``).
 
     Solves the tube (``solve_tube``) at the times-to-go ``tube_times(system.t_max, time_step)``
-    and interpolates multilinearly in ``(t, x)`` (``GridInterpolant``): pass the pair wherever
-    a ``(model, params)`` policy goes (``verify``, ``rollout``, ``early_exit_rollout``).
+    and interpolates multilinearly in ``(t, x)`` (``GridInterpolant``): pass it wherever a
+    value goes (``verify``, ``rollout``, ``early_exit_rollout``).
 
     Args:
         system: an avoid or reach system of at most 4 state dims.
@@ -539,21 +539,20 @@ def _check_compatible(model_system: System, gt_system: System):
         raise ValueError(f"model system differs from the ground truth's (model, grid): {diff}")
 
 
-def learned_values_on_grid(model: ValueModel | ValueFunction, params: PyTree, gt: GroundTruth, *,
-                           chunk_size: int = 65536) -> np.ndarray:
-    """``V(x, T)`` of the model at the ground-truth grid states, float32, in fixed-size chunks."""
+def learned_values_on_grid(value: Value, gt: GroundTruth, *, chunk_size: int = 65536) -> np.ndarray:
+    """``V(x, T)`` of ``value`` at the ground-truth grid states, float32, in fixed-size chunks."""
     flat = np.asarray(gt.states, dtype=np.float32).reshape(-1, gt.system.state_dim)
     chunk_size = max(1, min(int(chunk_size), flat.shape[0]))
-    fn = jax.jit(lambda p, x: batched_values(model, p, jnp.float32(gt.system.t_max), x))
-    out = chunked_map(lambda block: fn(params, jnp.asarray(block)), flat, chunk_size)
+    fn = jax.jit(lambda v, x: batched_values(v, jnp.float32(gt.system.t_max), x))
+    out = chunked_map(lambda block: fn(value, jnp.asarray(block)), flat, chunk_size)
     return out.reshape(gt.shape)
 
 
-def compare(model: ValueModel | ValueFunction, params: PyTree, gt: GroundTruth, *,
-            chunk_size: int = 65536) -> dict:
-    """``brt_metrics`` of the model's tube at ``t = T`` against the grid (volume-weighted)."""
-    _check_compatible(model.system, gt.system)
-    learned = learned_values_on_grid(model, params, gt, chunk_size=chunk_size)
+def compare(value: Value, gt: GroundTruth, *, chunk_size: int = 65536) -> dict:
+    """``brt_metrics`` of the tube of ``value`` at ``t = T`` against the grid (volume-weighted)."""
+    value = as_value(value)
+    _check_compatible(value.system, gt.system)
+    learned = learned_values_on_grid(value, gt, chunk_size=chunk_size)
     if not np.all(np.isfinite(learned)):
         raise FloatingPointError("learned values on the grid are not finite")
     metrics = brt_metrics(learned, gt.values, gt.system.mode, weights=gt.weights)

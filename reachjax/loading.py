@@ -15,8 +15,8 @@ import warnings
 from pathlib import Path
 
 from reachjax.systems import System, make_system, system_to_dict
-from reachjax.types import PathLike, PyTree
-from reachjax.value import ValueModel
+from reachjax.types import PathLike
+from reachjax.value import NeuralValue
 
 __all__ = ["CheckpointSettingsError", "checkpoint_settings", "load_value_model", "system_from_settings"]
 
@@ -94,9 +94,9 @@ def check_system_against_settings(system: System, settings: dict, source: PathLi
                 f"(load it with that {field}, or pass system=None to use the settings)")
 
 
-def load_value_model(path: PathLike, system: System | None = None) -> tuple[ValueModel, PyTree]:
-    """``(ValueModel, params)`` from a reachjax run directory (or one of its
-    ``checkpoints/<step>`` folders) or a DeepReach ``.pth`` file.
+def load_value_model(path: PathLike, system: System | None = None) -> NeuralValue:
+    """The ``NeuralValue`` (SIREN and parameters) of a reachjax run directory (or one of its
+    ``checkpoints/<step>`` folders) or of a DeepReach ``.pth`` file.
 
     A ``.pth`` is read with its settings file when there is one (module docstring): the
     system comes from it when ``system`` is None, and a given ``system`` must agree with it
@@ -126,7 +126,7 @@ def load_value_model(path: PathLike, system: System | None = None) -> tuple[Valu
         return loaded
     from reachjax.training import load_trained
 
-    model, params = load_trained(path)
-    if system is not None and system != model.system:
-        raise ValueError(f"{path} was trained for {system_to_dict(model.system)}, not {system_to_dict(system)}")
-    return model, params
+    value = load_trained(path)
+    if system is not None and system != value.system:
+        raise ValueError(f"{path} was trained for {system_to_dict(value.system)}, not {system_to_dict(system)}")
+    return value

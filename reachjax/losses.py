@@ -8,11 +8,11 @@ SPEC section 3, with ``t`` the time-to-go and ``V`` in real units:
   with ``b = system.boundary_value`` (``l``, or ``max(l, -g)`` for reach-avoid);
 - ``adj_rel_grads``: ``w <- 0.9 w + 0.1 mean|grad L_pde| / mean|grad L_bc|`` when ``L_pde > 0.01``.
 
-Every formula is written for one ``(t, x)`` and ``vmap``ped. A value is either a
-callable ``value_fn(t, x) -> V`` or a ``(ValueModel, params)`` pair; ``dV/dt`` and
-``grad_x V`` come from autodiff of the real-units value (``value_and_derivatives``).
+Every formula is written for one ``(t, x)`` and ``vmap``ped. A value is an ``rj.Value``
+(``value.value(t, x) -> V``); ``dV/dt`` and ``grad_x V`` come from autodiff of the
+real-units value (``value_and_derivatives``).
 
-On a ``(ValueModel, params)`` pair ``pde_loss`` runs ``networks.siren_and_input_grad``
+On a ``NeuralValue`` (a SIREN with its parameters) ``pde_loss`` runs ``networks.siren_and_input_grad``
 (one pass giving the network output and its input gradient, with a hand-written
 parameter backward pass), and on the CPU its gradient chunk by chunk (``fused_chunk_size``:
 each chunk's forward and backward passes run while its activations are still in cache);
@@ -24,7 +24,7 @@ Their speeds are measured by ``benchmarks/training_throughput.py``.
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -33,10 +33,10 @@ from jax.custom_derivatives import CustomVJPPrimal
 
 from reachjax.networks import siren_and_input_grad
 from reachjax.systems.base import System
-from reachjax.value import ValueModel
+from reachjax.value import NeuralValue, Value, as_value
 
 __all__ = [
-    "DERIVATIVE_MODES", "Derivatives", "as_value_fn", "batch_derivatives", "boundary_loss", "fused_chunk_size",
+    "DERIVATIVE_MODES", "Derivatives", "batch_derivatives", "boundary_loss", "fused_chunk_size",
     "hjb_residual", "pde_loss", "pde_residuals", "pointwise_residual", "siren_and_input_grad", "update_boundary_weight",
     "value_and_derivatives",
 ]
@@ -44,23 +44,10 @@ __all__ = [
 #: How ``value_and_derivatives`` differentiates with respect to ``(t, x)``.
 DERIVATIVE_MODES = ("auto", "fused", "reverse", "forward")
 
-ValueLike = Callable | tuple  # value_fn(t, x) -> V, or (ValueModel, params)
-
-
-def _is_model_pair(value) -> bool:
-    return isinstance(value, tuple) and len(value) == 2 and isinstance(value[0], ValueModel)
+def _is_neural(value) -> bool:
+    return isinstance(value, NeuralValue)
 
 # ---------------------------------------------------------------------------- values
-
-
-def as_value_fn(value: ValueLike) -> Callable:
-    """``value_fn(t, x) -> V`` from a callable or a ``(ValueModel, params)`` pair."""
-    if callable(value):
-        return value
-    if _is_model_pair(value):
-        model, params = value
-        return lambda t, x: model.value(params, t, x)
-    raise TypeError(f"value must be a callable value_fn(t, x) or a (ValueModel, params) pair; got {type(value)}")
 
 
 class Derivatives(NamedTuple):
@@ -71,17 +58,17 @@ class Derivatives(NamedTuple):
     dvdx: Any
 
 
-def value_and_derivatives(value: ValueLike, t, x, *, mode: str = "reverse") -> Derivatives:
+def value_and_derivatives(value: Value, t, x, *, mode: str = "reverse") -> Derivatives:
     """``V(t, x)`` with its time and state derivatives at one point, sharing the forward pass.
 
     Args:
-        value: ``value_fn(t, x)`` or ``(ValueModel, params)``.
+        value: an ``rj.Value``.
         t: scalar time-to-go.
         x: ``(state_dim,)`` state.
         mode: ``"reverse"`` (one backward pass) or ``"forward"`` (``1 + state_dim``
             tangents pushed together by a ``vmap``ped ``jvp``).
     """
-    fn = as_value_fn(value)
+    fn = as_value(value).value
     t = jnp.asarray(t, x.dtype)
     if mode == "reverse":
         v, (dvdt, dvdx) = jax.value_and_grad(fn, argnums=(0, 1))(t, x)
@@ -97,22 +84,23 @@ def value_and_derivatives(value: ValueLike, t, x, *, mode: str = "reverse") -> D
     raise ValueError(f"mode must be 'reverse' or 'forward' for one point; got {mode!r}")
 
 
-def batch_derivatives(value: ValueLike, t, x, *, mode: str = "auto") -> Derivatives:
+def batch_derivatives(value: Value, t, x, *, mode: str = "auto") -> Derivatives:
     """``value_and_derivatives`` over a batch: ``t`` (n,), ``x`` (n, state_dim).
 
-    ``mode="fused"`` (what ``"auto"`` picks for a ``(ValueModel, params)`` pair) runs the
+    ``mode="fused"`` (what ``"auto"`` picks for a ``NeuralValue``) runs the
     SIREN once over the batch with ``siren_and_input_grad``, whose hand-written backward
     pass for the parameters does 6 matrix products per hidden layer and few elementwise
     passes; ``"reverse"`` / ``"forward"`` ``vmap`` the autodiff of ``value_and_derivatives``
-    (``"auto"`` picks ``"reverse"`` for a callable).
+    (``"auto"`` picks ``"reverse"`` for any other value).
     """
+    value = as_value(value)
     if mode == "auto":
-        mode = "fused" if _is_model_pair(value) else "reverse"
+        mode = "fused" if _is_neural(value) else "reverse"
     if mode != "fused":
         return jax.vmap(lambda ti, xi: value_and_derivatives(value, ti, xi, mode=mode))(t, x)
-    if not _is_model_pair(value):
-        raise ValueError("mode='fused' needs a (ValueModel, params) pair, not a callable")
-    model, params = value
+    if not _is_neural(value):
+        raise ValueError(f"mode='fused' needs a NeuralValue (a SIREN with its parameters); got {type(value).__name__}")
+    model, params = value.model, value.params
     t = jnp.asarray(t, x.dtype)
     inputs = jax.vmap(model.network_input)(t, x)
     out, grad_in = siren_and_input_grad(params, inputs)
@@ -140,12 +128,12 @@ def hjb_residual(system: System, d: Derivatives, x):
     return r
 
 
-def pointwise_residual(system: System, value: ValueLike, t, x, *, mode: str = "reverse"):
+def pointwise_residual(system: System, value: Value, t, x, *, mode: str = "reverse"):
     """``hjb_residual`` of ``value`` at one ``(t, x)``."""
     return hjb_residual(system, value_and_derivatives(value, t, x, mode=mode), x)
 
 
-def pde_residuals(system: System, value: ValueLike, t, x, *, mode: str = "auto"):
+def pde_residuals(system: System, value: Value, t, x, *, mode: str = "auto"):
     """``(n,)`` residuals ``r(t_i, x_i)`` of a batch: ``t`` (n,), ``x`` (n, state_dim)."""
     d = batch_derivatives(value, t, x, mode=mode)
     return jax.vmap(lambda di, xi: hjb_residual(system, di, xi))(d, x)
@@ -164,10 +152,10 @@ def fused_chunk_size(hidden_features: int) -> int | None:
     return max(512, (2 ** 17 // max(int(hidden_features), 1)) // 64 * 64)
 
 
-def pde_loss(system: System, value: ValueLike, t, x, *, mode: str = "auto", chunk_size: int | None = -1):
+def pde_loss(system: System, value: Value, t, x, *, mode: str = "auto", chunk_size: int | None = -1):
     """``L_pde = sum_i |r(t_i, x_i)|`` over a batch (see ``batch_derivatives`` for ``mode``).
 
-    With ``mode="fused"`` on a ``(ValueModel, params)`` pair (``"auto"`` picks it) the value is
+    With ``mode="fused"`` on a ``NeuralValue`` (``"auto"`` picks it) the value is
     the same as unchunked, and reverse-mode derivatives are computed chunk by chunk: each chunk
     of ``chunk_size`` points runs its forward pass, input-gradient chain and backward pass
     before the next starts (the loss is a sum of per-point terms, so its gradient is the sum
@@ -175,9 +163,9 @@ def pde_loss(system: System, value: ValueLike, t, x, *, mode: str = "auto", chun
     the whole batch at once.
     """
     if mode == "auto":
-        mode = "fused" if _is_model_pair(value) else "reverse"
-    if mode == "fused" and _is_model_pair(value):
-        model, params = value
+        mode = "fused" if _is_neural(value) else "reverse"
+    if mode == "fused" and _is_neural(value):
+        model, params = value.model, value.params
         chunk = fused_chunk_size(model.hidden_features) if chunk_size == -1 else chunk_size
         if chunk is not None and chunk < t.shape[0]:
             return _chunked_fused_loss(system, model, int(chunk), params, t, x)
@@ -185,7 +173,7 @@ def pde_loss(system: System, value: ValueLike, t, x, *, mode: str = "auto", chun
 
 
 def _fused_abs_residuals(system, model, params, t, x):
-    return jnp.abs(pde_residuals(system, (model, params), t, x, mode="fused"))
+    return jnp.abs(pde_residuals(system, model.bind(params), t, x, mode="fused"))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))
@@ -236,10 +224,10 @@ def _chunked_fused_loss_bwd(system, model, chunk, res, ct):
 _chunked_fused_loss.defvjp(_chunked_fused_loss_fwd, _chunked_fused_loss_bwd, symbolic_zeros=True)
 
 
-def boundary_loss(system: System, value: ValueLike, t, x):
+def boundary_loss(system: System, value: Value, t, x):
     """``L_bc = sum over rows with t == 0 of |V(0, x) - b(x)|``; ``t`` (n,), ``x`` (n, state_dim)."""
-    fn = as_value_fn(value)
-    err = jax.vmap(lambda ti, xi: fn(ti, xi) - system.boundary_value(xi))(t, x)
+    value = as_value(value)
+    err = jax.vmap(lambda ti, xi: value.value(ti, xi) - system.boundary_value(xi))(t, x)
     return jnp.sum(jnp.where(t == 0, jnp.abs(err), 0.0))
 
 

@@ -59,8 +59,28 @@ class Mode(enum.StrEnum):
         """Avoid: the control maximises ``V`` (and the disturbance minimises); else the reverse."""
         return self is Mode.AVOID
 
+    def orient(self, values: ArrayLike):
+        """Oriented scores ``s = sign * V`` as a float64 numpy array (``S_delta`` is always
+        ``s >= orient(delta)``); a NaN value is a ValueError (neither inside nor outside)."""
+        import numpy as np
+
+        v = np.asarray(values, dtype=np.float64)
+        if np.any(np.isnan(v)):
+            raise ValueError("values must not contain NaN (a NaN value is neither inside nor outside)")
+        return self.sign * v
+
     def in_safe_set(self, values: ArrayLike, delta: float = 0.0) -> ArrayLike:
-        """Membership of ``S_delta``: avoid ``V >= delta``; reach and reach-avoid ``V <= delta``."""
+        """Membership of ``S_delta``: avoid ``V >= delta``; reach and reach-avoid ``V <= delta``.
+
+        The one membership rule: host values (numpy, lists, scalars) are compared in float64
+        (a float32 value and a float64 level compare exactly); JAX arrays inside ``jit``
+        compare in their own dtype."""
+        import numpy as np
+
+        try:
+            values, delta = np.asarray(values, np.float64), np.float64(delta)
+        except TypeError:  # a JAX tracer (inside jit): compared by JAX in its own dtype
+            pass
         return values >= delta if self is Mode.AVOID else values <= delta
 
     def violation(self, cost: ArrayLike) -> ArrayLike:

@@ -27,7 +27,7 @@ from reachjax.rollout import RolloutSettings, rollout
 from reachjax.runner import LoopSettings, run_steps
 from reachjax.systems import system_to_dict
 from reachjax.types import Array, ArrayLike, PathLike, PyTree
-from reachjax.value import ValueFunction, ValueModel, batched_values
+from reachjax.value import NeuralValue, Value, as_value, batched_values
 
 #: Checkpoint-selection criteria of ``retrain`` (see ``RetrainSettings.selection``).
 CHECKPOINT_SELECTIONS = ("max_unsafe_value", "recoverable_volume")
@@ -80,7 +80,7 @@ class RetrainSettings:
                 raise ValueError(f"{name} must be a positive integer; got {value!r}")
 
 
-def cost_labels(model: ValueModel | ValueFunction, params: PyTree, settings: RetrainSettings, path: PathLike,
+def cost_labels(value: Value, settings: RetrainSettings, path: PathLike,
                 rollout_settings: RolloutSettings = RolloutSettings(), *, progress: bool = False,
                 block: int = 8192) -> dict:
     """Uniform states and their rollout costs, cached in ``path`` (npz) across reruns.
@@ -90,14 +90,16 @@ def cost_labels(model: ValueModel | ValueFunction, params: PyTree, settings: Ret
     ``block`` states at a time and the costs done so far are saved (atomically) to
     ``<path>.partial.npz`` after each block, so an interrupted collection resumes there.
     """
+    value = as_value(value)
+    system = value.system
     path = Path(path)
     meta = {"num_labels": settings.num_labels, "validation_fraction": settings.validation_fraction,
             "seed": settings.seed, "dt": rollout_settings.dt, "horizon": rollout_settings.horizon,
-            "system": model.system.name, "mode": model.system.mode, "policy": model.fingerprint(params)}
+            "system": system.name, "mode": system.mode, "policy": value.fingerprint()}
     if path.exists():
         return _load_labels(path, meta)
     key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 7)
-    states = np.asarray(model.system.sample_test_box(key, settings.num_labels))
+    states = np.asarray(system.sample_test_box(key, settings.num_labels))
     partial = path.with_name(path.name.removesuffix(".npz") + ".partial.npz")
     costs = np.full((settings.num_labels,), np.nan, np.float32)
     done = 0
@@ -108,11 +110,11 @@ def cost_labels(model: ValueModel | ValueFunction, params: PyTree, settings: Ret
     bar = None
     if progress and done < settings.num_labels:
         from tqdm.auto import tqdm
-        bar = tqdm(total=settings.num_labels, initial=done, desc=f"cost labels ({model.system.name})",
+        bar = tqdm(total=settings.num_labels, initial=done, desc=f"cost labels ({system.name})",
                    unit="rollout")
     while done < settings.num_labels:
         stop = min(done + block, settings.num_labels)
-        costs[done:stop] = rollout(model, params, states[done:stop], rollout_settings)["costs"]
+        costs[done:stop] = rollout(value, states[done:stop], rollout_settings)["costs"]
         if bar is not None:
             bar.update(stop - done)
         done = stop
@@ -162,13 +164,12 @@ def error_weights(values: ArrayLike, costs: ArrayLike, mode: str, conservative_w
     return jnp.where(Mode.parse(mode).conservative(values, costs), conservative_weight, 1.0)
 
 
-def weighted_mse(model: ValueModel | ValueFunction, params: PyTree, states: Array, costs: Array,
-                 conservative_weight: float) -> Array:
+def weighted_mse(value: Value, states: Array, costs: Array, conservative_weight: float) -> Array:
     """``(1/n) sum_i w_i (V(x_i, T) - J(x_i))^2`` (SPEC 7); rows with a NaN cost add 0."""
-    values = batched_values(model, params, model.system.t_max, states)
+    values = batched_values(value, value.system.t_max, states)
     finite = jnp.isfinite(costs)  # a NaN label (non-finite rollout) is unsafe, but has no target value
     costs = jnp.where(finite, costs, 0.0)
-    w = jax.lax.stop_gradient(error_weights(values, costs, model.system.mode, conservative_weight))
+    w = jax.lax.stop_gradient(error_weights(values, costs, value.system.mode, conservative_weight))
     return jnp.mean(jnp.where(finite, w * jnp.square(values - costs), 0.0))
 
 
@@ -213,11 +214,23 @@ class RetrainState(NamedTuple):
     key: Any
 
 
-def make_retrain_step(model: ValueModel | ValueFunction, optimizer: optax.GradientTransformation,
+def trainable(value: Value) -> tuple[PyTree, Callable[[PyTree], Value]]:
+    """``(params, rebuild)``: what the refit optimises (a ``NeuralValue``'s parameter tree, or
+    any other value's pytree leaves) and the function that puts new ones back into ``value``."""
+    if isinstance(value, NeuralValue):
+        return value.params, value.with_params
+    leaves, treedef = jax.tree.flatten(value)
+    if not leaves:
+        raise ValueError(f"{type(value).__name__} has no parameters (pytree leaves) to refit")
+    return leaves, treedef.unflatten
+
+
+def make_retrain_step(rebuild: Callable[[PyTree], Value], optimizer: optax.GradientTransformation,
                       settings: RetrainSettings, train_states: ArrayLike, train_costs: ArrayLike
                       ) -> Callable[[RetrainState], tuple[RetrainState, dict]]:
     """Jitted ``step(state) -> (state, metrics)``: a minibatch of ``batch_size`` labels drawn
-    without replacement from ``fold_in(key, step)``, one Adam step on ``weighted_mse``."""
+    without replacement from ``fold_in(key, step)``, one Adam step on ``weighted_mse`` of
+    ``rebuild(params)``."""
     train_states, train_costs = jnp.asarray(train_states), jnp.asarray(train_costs)
     n_train = train_states.shape[0]
     batch = min(settings.batch_size, n_train)
@@ -226,7 +239,7 @@ def make_retrain_step(model: ValueModel | ValueFunction, optimizer: optax.Gradie
     def step(state: RetrainState):
         idx = jax.random.choice(jax.random.fold_in(state.key, state.step), n_train, (batch,), replace=False)
         loss, grads = jax.value_and_grad(lambda p: weighted_mse(
-            model, p, train_states[idx], train_costs[idx], settings.conservative_weight))(state.params)
+            rebuild(p), train_states[idx], train_costs[idx], settings.conservative_weight))(state.params)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         state = state._replace(step=state.step + 1, params=optax.apply_updates(state.params, updates),
                                opt_state=opt_state)
@@ -243,20 +256,32 @@ def _history(rows) -> list[dict]:
 HISTORY_KEYS = ("step", "loss", "validation_score", "max_unsafe_value", "recoverable_fraction")
 
 
-def retrain(model: ValueModel | ValueFunction, params: PyTree, labels: dict, settings: RetrainSettings,
-            out_dir: PathLike, *, progress: bool = False) -> tuple[PyTree, list[dict]]:
-    """Refit ``V(., T)`` from ``params``; returns ``(best_params, history)``.
+@dataclasses.dataclass(frozen=True)
+class Refit:
+    """What ``retrain`` returns: the refit value function (the best checkpoint by the
+    validation criterion) and one history row per evaluation (``HISTORY_KEYS``)."""
+
+    value: Value
+    history: list[dict]
+
+
+def retrain(value: Value, labels: dict, settings: RetrainSettings, out_dir: PathLike, *,
+            progress: bool = False) -> Refit:
+    """Refit ``V(., T)`` of ``value`` on the cost labels; returns a ``Refit``.
 
     Resumable (``reachjax.runner``): orbax checkpoints of the optimiser state and of the
     best parameters so far are written every ``eval_every`` steps under ``out_dir``;
     rerunning the same call continues from the last one and ends with the same parameters.
     ``history`` holds one row per evaluation (``HISTORY_KEYS``), also in ``history.json``.
     """
+    value = as_value(value)
     out = Path(out_dir)
     optimizer = optax.adam(settings.lr)
-    mode, t_max = model.system.mode, model.system.t_max
+    system = value.system
+    mode, t_max = system.mode, system.t_max
+    params, rebuild = trainable(value)
     val_x, val_j = jnp.asarray(labels["val_states"]), np.asarray(labels["val_costs"])
-    values_fn = jax.jit(lambda p, x: batched_values(model, p, t_max, x))
+    values_fn = jax.jit(lambda p, x: batched_values(rebuild(p), t_max, x))
 
     def evaluate(state, metrics):
         v = np.asarray(values_fn(state.params, val_x))
@@ -269,19 +294,19 @@ def retrain(model: ValueModel | ValueFunction, params: PyTree, labels: dict, set
     start = jnp.asarray(selection_score(values_fn(params, val_x), val_j, mode, settings.selection), jnp.float32)
     state = RetrainState(jnp.asarray(0), params, optimizer.init(params), params, start,
                          jax.random.PRNGKey(settings.seed + 1))
-    config = run_config(system_to_dict(model.system), {**dataclasses.asdict(settings),
+    config = run_config(system_to_dict(system), {**dataclasses.asdict(settings),
                         "num_train": int(len(labels["train_states"])), "num_val": int(val_x.shape[0])},
-                        policy=model.fingerprint(params), labels=fingerprint(labels),
+                        policy=value.fingerprint(), labels=fingerprint(labels),
                         x64=bool(jax.config.jax_enable_x64))
     loop = LoopSettings(settings.num_steps, settings.eval_every, settings.eval_every, keep_checkpoints=2)
     ran = _steps_to_run(out, settings)
-    state, _ = run_steps(make_retrain_step(model, optimizer, settings, labels["train_states"], labels["train_costs"]),
+    state, _ = run_steps(make_retrain_step(rebuild, optimizer, settings, labels["train_states"], labels["train_costs"]),
                          state, out, config=config, loop=loop, resume=True, resumable=("num_steps",),
                          kind="refit", evaluate=evaluate, progress=progress, desc="retrain")
     history = _history(read_jsonl(out / "metrics.jsonl"))
     if ran or not (out / "history.json").exists():
         atomic_write_json(out / "history.json", history)
-    return state.best_params, history
+    return Refit(rebuild(state.best_params), history)
 
 
 def _steps_to_run(out: Path, settings: RetrainSettings) -> bool:

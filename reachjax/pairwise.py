@@ -40,14 +40,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax import recovery
 from reachjax.ground_truth import GridInterpolant, solve_tube, tube_times, tube_value_function
 from reachjax.rollout import RolloutSettings, rollout
 from reachjax.sampling import SetSampler
 from reachjax.systems.base import wrap_angle
 from reachjax.systems.dubins_pair import DubinsPair
 from reachjax.systems.multivehicle import PAIRS, MultiVehicle
-from reachjax.types import Array, ArrayLike, PyTree
+from reachjax.types import Array, ArrayLike
+from reachjax.value import Value, ValueFunction
+from reachjax.volumes import volume_fraction
 
 __all__ = ["PairwiseBRT", "check_proofs", "load_pairwise_brt", "pair_states", "proven_unsafe_volume",
            "proven_unsafe_volumes",
@@ -92,8 +93,8 @@ class PairwiseBRT:
     def interpolant(self) -> GridInterpolant:
         return GridInterpolant.for_system(self.pair, tuple(self.values.shape[1:]), self.times)
 
-    def value_function(self) -> tuple:
-        """``(ValueFunction, params)`` of the pair tube (its policy is the most evasive one)."""
+    def value_function(self) -> ValueFunction:
+        """The pair tube as a value function (its policy is the most evasive one)."""
         return tube_value_function(self.pair, self.values, self.times)
 
     def pair_values(self, states: ArrayLike) -> np.ndarray:
@@ -157,13 +158,13 @@ def solve_pairwise_brt(system: MultiVehicle, resolution: tuple[int, int, int] = 
                        solve_seconds=time.perf_counter() - started)
 
 
-def proven_unsafe_volume(brt: PairwiseBRT, set_value: tuple, *, level: float = 0.0, num: int = 200_000,
+def proven_unsafe_volume(brt: PairwiseBRT, set_value: Value, *, level: float = 0.0, num: int = 200_000,
                          seed: int = 0, confidence: float = 0.95, examples: int = 5) -> dict:
     """Volume of ``S_level = {V >= level}`` that is provably unsafe, with exact intervals.
 
     Args:
         brt: the pair tube (``solve_pairwise_brt``).
-        set_value: ``(value model, params)`` of the learned tube.
+        set_value: the learned tube (an ``rj.Value``).
         level: the set's level (0: the learned set; the certified level for the certified set).
         num: uniform test-box samples.
         seed: their random stream.
@@ -179,38 +180,37 @@ def proven_unsafe_volume(brt: PairwiseBRT, set_value: tuple, *, level: float = 0
                                  examples=examples)["set"]
 
 
-def proven_unsafe_volumes(brt: PairwiseBRT, sets: Mapping[str, tuple[tuple, float]], *, num: int = 200_000,
+def proven_unsafe_volumes(brt: PairwiseBRT, sets: Mapping[str, tuple[Value, float]], *, num: int = 200_000,
                           seed: int = 0, confidence: float = 0.95, examples: int = 5) -> dict[str, dict]:
-    """``proven_unsafe_volume`` of several sets ``{name: ((model, params), level)}`` on the same
+    """``proven_unsafe_volume`` of several sets ``{name: (value, level)}`` on the same
     ``num`` uniform samples: the states are drawn and checked against the pair tube once, the
     learned values computed once per value function (sets that share one differ only in
     level). Returns ``{name: report}``, each as ``proven_unsafe_volume`` returns it."""
     states, proven, values_of, reports = None, None, {}, {}
     for name, (set_value, level) in sets.items():
-        model, params = set_value
-        key = (id(model), id(params))
+        key = id(set_value)
         if key not in values_of:
-            sampler = SetSampler(model, params, jax.random.fold_in(jax.random.PRNGKey(seed), 11), model.system.t_max)
+            sampler = SetSampler(set_value, jax.random.fold_in(jax.random.PRNGKey(seed), 11), set_value.system.t_max)
             draws = [sampler.draw(i) for i in range(math.ceil(num / sampler.batch))]
             values_of[key] = np.concatenate([v for _, v in draws])[:num]
             if states is None:  # the draws depend on the key only: the same states for every set
                 states = np.concatenate([x for x, _ in draws])[:num]
                 proven = brt.proven_unsafe(states)
         values = values_of[key]
-        in_set = model.system.mode.in_safe_set(values, level)
+        in_set = set_value.system.mode.in_safe_set(values, level)
         both = in_set & proven
         pick = np.flatnonzero(both)[:examples]
         reports[name] = {
             "level": float(level), "margin": brt.margin,
-            "box": recovery.volume_fraction(both, None, confidence=confidence),
-            "of_set": (recovery.volume_fraction(proven[in_set], None, confidence=confidence) if in_set.any()
+            "box": volume_fraction(both, confidence=confidence).to_json(),
+            "of_set": (volume_fraction(proven[in_set], confidence=confidence).to_json() if in_set.any()
                        else None),
             "examples": {"states": states[pick].tolist(), "values": values[pick].tolist(),
                          "pair_values": brt.pair_values(states[pick]).tolist()}}
     return reports
 
 
-def check_proofs(brt: PairwiseBRT, policy: tuple[object, PyTree], states: ArrayLike,
+def check_proofs(brt: PairwiseBRT, policy: Value, states: ArrayLike,
                  rollout_settings: RolloutSettings = RolloutSettings()) -> dict:
     """Roll provably unsafe states out two ways; both must violate for the margin to hold.
 
@@ -221,12 +221,11 @@ def check_proofs(brt: PairwiseBRT, policy: tuple[object, PyTree], states: ArrayL
     states = np.asarray(states, np.float32).reshape(-1, 9)
     if not len(states):
         return {"checked": 0, "learned_policy_unsafe": 0, "evasive_pair_unsafe": 0}
-    nine = rollout(*policy, states, rollout_settings)
+    nine = rollout(policy, states, rollout_settings)
     pv = brt.pair_values(states)
     deepest = np.nanargmin(np.where(np.isnan(pv), np.inf, pv), axis=1)
     rel = np.asarray(pair_states(states))[np.arange(len(states)), deepest]
-    vf, params = brt.value_function()
-    pair_out = rollout(vf, params, rel, rollout_settings)
+    pair_out = rollout(brt.value_function(), rel, rollout_settings)
     return {"checked": int(len(states)), "learned_policy_unsafe": int(nine["unsafe"].sum()),
             "evasive_pair_unsafe": int(pair_out["unsafe"].sum()),
             "largest_learned_policy_cost": float(np.max(nine["costs"])),

@@ -32,7 +32,7 @@ from reachjax.chunking import chunked_map
 from reachjax.early_exit import advance_slots, early_exit_rollout
 from reachjax.io import validate_states
 from reachjax.rollout import RolloutSettings, rollout_one, time_to_go_schedule, wrap_states
-from reachjax.value import ValueModel
+from reachjax.value import Value, as_value
 
 __all__ = ["AXIS", "device_mesh", "distributed_count", "in_level_set", "initialize_distributed",
            "sample_and_count", "sharded_early_exit_rollout", "sharded_rollout"]
@@ -106,12 +106,12 @@ def _schedule(system, settings):
 
 # ---- per-device programs -----------------------------------------------------------------
 
-def _device_values(model, params, states, horizon):
-    return jax.vmap(model.value, in_axes=(None, None, 0))(params, horizon, states)
+def _device_values(value, states, horizon):
+    return jax.vmap(value.value, in_axes=(None, 0))(horizon, states)
 
 
-def _device_costs(model, params, states, times, dt):
-    costs, _ = jax.vmap(rollout_one, in_axes=(None, None, 0, None, None))(model, params, states, times, dt)
+def _device_costs(value, states, times, dt):
+    costs, _ = jax.vmap(rollout_one, in_axes=(None, 0, None, None))(value, states, times, dt)
     return costs
 
 
@@ -125,49 +125,47 @@ def _shard(mesh, fn, in_specs, out_specs):
 
 
 @functools.partial(jax.jit, static_argnames=("mesh",))
-def _sharded_values(model, params, states, horizon, *, mesh):
-    return _shard(mesh, functools.partial(_device_values, model),
-                  (P(), P(AXIS), P()), P(AXIS))(params, states, horizon)
+def _sharded_values(value, states, horizon, *, mesh):
+    return _shard(mesh, _device_values, (P(), P(AXIS), P()), P(AXIS))(value, states, horizon)
 
 
 @functools.partial(jax.jit, static_argnames=("mesh",))
-def _sharded_costs(model, params, states, times, dt, *, mesh):
-    return _shard(mesh, functools.partial(_device_costs, model),
-                  (P(), P(AXIS), P(), P()), P(AXIS))(params, states, times, dt)
+def _sharded_costs(value, states, times, dt, *, mesh):
+    return _shard(mesh, _device_costs, (P(), P(AXIS), P(), P()), P(AXIS))(value, states, times, dt)
 
 
 @functools.partial(jax.jit, static_argnames=("mesh",))
-def _sharded_sample(model, params, key, indices, horizon, *, mesh):
+def _sharded_sample(value, key, indices, horizon, *, mesh):
     """States drawn from ``fold_in(key, index)``, the same wrapped as ``rollout`` wraps its
     input (wrapping is not bitwise idempotent), and values ``V(T, x)`` of the wrapped states."""
-    def device(params, key, indices, horizon):
-        states = _device_sample(model.system, key, indices)
-        wrapped = jax.vmap(model.system.wrap)(states)
-        return states, wrapped, _device_values(model, params, wrapped, horizon)
+    def device(value, key, indices, horizon):
+        states = _device_sample(value.system, key, indices)
+        wrapped = jax.vmap(value.system.wrap)(states)
+        return states, wrapped, _device_values(value, wrapped, horizon)
 
     row = P(AXIS)
-    return _shard(mesh, device, (P(), P(), row, P()), (row, row, row))(params, key, indices, horizon)
+    return _shard(mesh, device, (P(), P(), row, P()), (row, row, row))(value, key, indices, horizon)
 
 
 
 
 
 @functools.partial(jax.jit, static_argnames=("mesh",))
-def _sharded_count(model, costs, valid, *, mesh):
+def _sharded_count(system, costs, valid, *, mesh):
     """Number of violations among the ``valid`` rows, summed over the mesh (``psum``)."""
     def device(costs, valid):
-        local = jnp.sum(model.system.violation(costs) & valid, dtype=jnp.int32)
+        local = jnp.sum(system.violation(costs) & valid, dtype=jnp.int32)
         return jax.lax.psum(local, AXIS)
 
     return _shard(mesh, device, (P(AXIS), P(AXIS)), P())(costs, valid)
 
 
 @functools.partial(jax.jit, static_argnames=("mesh", "block_steps"))
-def _sharded_advance(model, params, x, k, cost, worst, fresh, prune, times, dt, *, mesh, block_steps):
-    device = functools.partial(advance_slots, model, block_steps=block_steps)
+def _sharded_advance(value, x, k, cost, worst, fresh, prune, times, dt, *, mesh, block_steps):
+    device = functools.partial(advance_slots, block_steps=block_steps)
     row = P(AXIS)
     return _shard(mesh, device, (P(), row, row, row, row, row, P(), P(), P()), (row,) * 5)(
-        params, x, k, cost, worst, fresh, prune, times, dt)
+        value, x, k, cost, worst, fresh, prune, times, dt)
 
 
 # ---- public API ------------------------------------------------------------------------
@@ -176,13 +174,13 @@ def _blocks(n, size):
     return range(0, max(n, 0), size)
 
 
-def sharded_rollout(model: ValueModel, params, states, settings: RolloutSettings = RolloutSettings(),
+def sharded_rollout(value: Value, states, settings: RolloutSettings = RolloutSettings(),
                     *, per_device_chunk: int | None = None, mesh: Mesh | None = None,
                     progress: bool = False):
     """``rollout`` sharded over the devices of ``mesh``; the same dict of numpy arrays.
 
     Args:
-        model, params, states, settings: as for ``reachjax.rollout.rollout``.
+        value, states, settings: as for ``reachjax.rollout.rollout``.
 
     Other arguments:
         per_device_chunk: states per device per call (default ``settings.chunk_size``);
@@ -194,7 +192,8 @@ def sharded_rollout(model: ValueModel, params, states, settings: RolloutSettings
     Returns:
         dict of numpy arrays ``values`` (n,), ``costs`` (n,), ``unsafe`` (n,) bool.
     """
-    system = model.system
+    value = as_value(value)
+    system = value.system
     states = validate_states(states, system.state_dim)
     mesh = device_mesh() if mesh is None else mesh
     chunk = _check_chunk(per_device_chunk, settings)
@@ -202,12 +201,12 @@ def sharded_rollout(model: ValueModel, params, states, settings: RolloutSettings
     size = chunk * mesh.size
     n = states.shape[0]
     states = np.asarray(wrap_states(system, states)) if n else states
-    rep_params, rep_times = _replicate(params, mesh), _global(times, mesh, P())
+    rep_value, rep_times = _replicate(value, mesh), _global(times, mesh, P())
 
     def block(x):
         x = _global(x, mesh, P(AXIS))
-        v = _sharded_values(model, rep_params, x, horizon, mesh=mesh)
-        c = _sharded_costs(model, rep_params, x, rep_times, dt, mesh=mesh)
+        v = _sharded_values(rep_value, x, horizon, mesh=mesh)
+        c = _sharded_costs(rep_value, x, rep_times, dt, mesh=mesh)
         return _to_host(v), _to_host(c)
 
     with jax.default_matmul_precision("highest"):
@@ -217,7 +216,7 @@ def sharded_rollout(model: ValueModel, params, states, settings: RolloutSettings
             "nonfinite": np.isnan(costs)}
 
 
-def sharded_early_exit_rollout(model: ValueModel, params, states,
+def sharded_early_exit_rollout(value: Value, states,
                                settings: RolloutSettings = RolloutSettings(), *,
                                per_device_slots: int | None = None, mesh: Mesh | None = None,
                                **kwargs):
@@ -232,10 +231,10 @@ def sharded_early_exit_rollout(model: ValueModel, params, states,
     row = P(AXIS)
     replicated = {}
 
-    def advance(model, params, x, k, cost, worst, fresh, prune, times, dt, *, block_steps):
-        if "params" not in replicated:
-            replicated.update(params=_replicate(params, mesh), times=_global(np.asarray(times), mesh, P()))
-        out = _sharded_advance(model, replicated["params"],
+    def advance(value, x, k, cost, worst, fresh, prune, times, dt, *, block_steps):
+        if "value" not in replicated:
+            replicated.update(value=_replicate(value, mesh), times=_global(np.asarray(times), mesh, P()))
+        out = _sharded_advance(replicated["value"],
                                *(_global(a, mesh, row) for a in (x, k, cost, worst, fresh)),
                                _global(prune, mesh, P()), replicated["times"], _global(dt, mesh, P()),
                                mesh=mesh, block_steps=block_steps)
@@ -244,7 +243,7 @@ def sharded_early_exit_rollout(model: ValueModel, params, states,
     kwargs.setdefault("values", False)
     if "min_slots" in kwargs and kwargs["min_slots"] is not None:
         kwargs["min_slots"] *= mesh.size
-    result = early_exit_rollout(model, params, states, settings, num_slots=slots, advance=advance,
+    result = early_exit_rollout(value, states, settings, num_slots=slots, advance=advance,
                                 slot_granule=mesh.size, **kwargs)
     return result
 
@@ -254,7 +253,7 @@ def in_level_set(system, values, delta):
     return system.mode.in_safe_set(np.asarray(values), delta)
 
 
-def sample_and_count(model: ValueModel, params, key, n: int,
+def sample_and_count(value: Value, key, n: int,
                      settings: RolloutSettings = RolloutSettings(), *,
                      per_device_chunk: int | None = None, mesh: Mesh | None = None,
                      delta: float | None = None, early_exit: bool = False,
@@ -268,7 +267,7 @@ def sample_and_count(model: ValueModel, params, key, n: int,
     index order, are kept (rejection sampling). Nothing depends on the device count.
 
     Args:
-        model, params: value model and parameters.
+        value: the value function (an ``rj.Value``).
         key: base PRNG key.
         n: number of rollouts (accepted samples).
         settings: rollout step and horizon.
@@ -292,12 +291,13 @@ def sample_and_count(model: ValueModel, params, key, n: int,
         raise ValueError(f"n must be a non-negative integer; got {n!r}")
     if prune_unreachable and not early_exit:
         raise ValueError("prune_unreachable needs early_exit=True")
-    system = model.system
+    value = as_value(value)
+    system = value.system
     mesh = device_mesh() if mesh is None else mesh
     chunk = _check_chunk(per_device_chunk, settings)
     horizon, times, dt = _schedule(system, settings)
     size = chunk * mesh.size
-    rep_params = _replicate(params, mesh)
+    rep_value = _replicate(value, mesh)
     if jax.dtypes.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
         key = jax.random.key_data(key)  # typed key -> raw threefry key data
     rep_key = _replicate(key, mesh)
@@ -306,7 +306,7 @@ def sample_and_count(model: ValueModel, params, key, n: int,
 
     def draw(start):
         indices = np.arange(start, start + size, dtype=np.uint32)
-        return indices, _sharded_sample(model, rep_params, rep_key, _global(indices, mesh, P(AXIS)),
+        return indices, _sharded_sample(rep_value, rep_key, _global(indices, mesh, P(AXIS)),
                                         horizon, mesh=mesh)
 
     names = ("indices", "states", "values", "costs")
@@ -317,9 +317,9 @@ def sample_and_count(model: ValueModel, params, key, n: int,
             for start in _blocks(n, size):
                 indices, (states, wrapped, values) = draw(start_index + start)
                 m = min(size, n - start)
-                costs = _sharded_costs(model, rep_params, wrapped, rep_times, dt, mesh=mesh)
+                costs = _sharded_costs(rep_value, wrapped, rep_times, dt, mesh=mesh)
                 valid = _global(np.arange(size) < m, mesh, P(AXIS))
-                k += int(_to_host(_sharded_count(model, costs, valid, mesh=mesh)))
+                k += int(_to_host(_sharded_count(system, costs, valid, mesh=mesh)))
                 num_candidates += m
                 if return_arrays:
                     parts.append((indices[:m], _to_host(states)[:m], _to_host(values)[:m],
@@ -348,11 +348,11 @@ def sample_and_count(model: ValueModel, params, key, n: int,
             start += size
     arrays = _concat(parts, names[:3], system.state_dim)
     if early_exit:
-        out = sharded_early_exit_rollout(model, params, arrays["states"], settings,
+        out = sharded_early_exit_rollout(value, arrays["states"], settings,
                                          per_device_slots=chunk, mesh=mesh,
                                          prune_unreachable=prune_unreachable)
     else:
-        out = sharded_rollout(model, params, arrays["states"], settings, per_device_chunk=chunk, mesh=mesh)
+        out = sharded_rollout(value, arrays["states"], settings, per_device_chunk=chunk, mesh=mesh)
     result = {"n": int(n), "k": int(out["unsafe"].sum()), "num_candidates": num_candidates}
     if return_arrays:
         result.update(arrays, costs=out["costs"], unsafe=out["unsafe"])
@@ -367,7 +367,7 @@ def _concat(parts, names, state_dim):
     return {name: np.concatenate(column) for name, column in zip(names, zip(*parts))}
 
 
-def distributed_count(model: ValueModel, params, key, n: int,
+def distributed_count(value: Value, key, n: int,
                       settings: RolloutSettings = RolloutSettings(), *, out=None, **kwargs):
     """``sample_and_count`` over every device of every process; process 0 writes ``out``.
 
@@ -376,7 +376,7 @@ def distributed_count(model: ValueModel, params, key, n: int,
     ``n``, ``k``, ``num_candidates``; it is written atomically, by process 0 only.
     Returns the ``sample_and_count`` dict on every process.
     """
-    result = sample_and_count(model, params, key, n, settings, mesh=device_mesh(), **kwargs)
+    result = sample_and_count(value, key, n, settings, mesh=device_mesh(), **kwargs)
     if out is not None and jax.process_index() == 0:
         from reachjax.io import atomic_save_npz
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from reachjax.io import atomic_write_bytes
+from reachjax.results import Verification
 
 BASELINE_COLOR = "0.45"
 ADJUSTED_COLOR = "tab:blue"
@@ -52,22 +53,42 @@ def _save(fig, path) -> Path:
     return atomic_write_bytes(path, buffer.getvalue())
 
 
-def verification_figures(results: dict, out_dir, *, prefix: str = "") -> dict[str, Path]:
-    """Figs. 1-3 (SPEC 8) of a ``verify`` result into ``out_dir``; returns their paths."""
+def draw_figures(draw):
+    """``draw(reachjax.plotting)``; without matplotlib (the ``plots`` extra) a warning naming the
+    extra on stderr and None: results are never lost to a missing plotting extra."""
+    import sys
+
+    try:
+        _pyplot()
+        return draw(sys.modules[__name__])
+    except ImportError as err:
+        print(f"warning: no figures drawn ({err}); results are saved", file=sys.stderr)
+        return None
+
+
+def verification_figures(result: Verification, out_dir, *, prefix: str = "") -> dict[str, Path]:
+    """Figs. 1-3 (SPEC 8) of a ``Verification`` into ``out_dir``; returns their paths (none for an
+    empty learned set, which has no samples to plot)."""
+    if result.learned_set is None:
+        return {}
     out = Path(out_dir)
-    eps = results["settings"]["epsilon"]
-    sweep = {key: [row[key] for row in results["sweep"]] for key in ("volume", "k", "epsilon")}
-    curves = results["sample_size_curves"]
+    eps = result.settings["epsilon"]
+    sweep = {"volume": [r.volume for r in result.sweep], "k": [r.k for r in result.sweep],
+             "epsilon": [r.epsilon for r in result.sweep]}
+    curves = result.sample_size_curves
+    baseline = result.baseline
+    marker = (None if baseline is None or baseline.epsilon is None or baseline.volume is None
+              else {"volume": baseline.volume.estimate, "epsilon": baseline.epsilon})
+    learned = result.learned_set
     return {
         "figure_1": plot_sweep(
-            sweep, out / f"{prefix}fig1_sweep.png", epsilon_target=eps, baseline=results.get("iterative_baseline"),
-            title=f"{results['system']} ({results['mode']}): N = {results['learned_set']['n']:,}"),
+            sweep, out / f"{prefix}fig1_sweep.png", epsilon_target=eps, baseline=marker,
+            title=f"{result.system} ({result.mode}): N = {learned.n:,}"),
         "figure_2": plot_sample_sizes(
             curves, {"n": [int(n) for n in curves], "volume": [c["best_volume"] or 0.0 for c in curves.values()]},
             out / f"{prefix}fig2_sample_sizes.png", epsilon_target=eps),
-        "figure_3": plot_beta_density(
-            results["learned_set"]["n"], results["learned_set"]["k"], results["settings"]["beta"],
-            out / f"{prefix}fig3_beta_density.png"),
+        "figure_3": plot_beta_density(learned.n, learned.k, result.settings["beta"],
+                                      out / f"{prefix}fig3_beta_density.png"),
     }
 
 

@@ -26,8 +26,8 @@ import numpy as np
 from reachjax.chunking import chunked_map, clip_chunk
 from reachjax.io import validate_states
 from reachjax.systems.base import System, register_static_pytree
-from reachjax.types import Array, ArrayLike, PyTree
-from reachjax.value import ValueFunction, ValueModel
+from reachjax.types import Array, ArrayLike
+from reachjax.value import Value, as_value, closed_loop_dynamics
 
 
 @register_static_pytree
@@ -83,11 +83,19 @@ def time_to_go_schedule(horizon: float, dt: float, num_steps: int) -> np.ndarray
 
 def running_cost_init(system: System, x: Array) -> tuple[Array, Array]:
     """Initial ``(cost, worst_avoid)`` of the cost functional at the first state (cost NaN
-    if the state is not finite)."""
-    l0 = system.target(x)
-    worst = -system.avoid_set(x) if system.mode.has_avoid_set else jnp.zeros_like(l0)
+    if the state is not finite). The target (and avoid) function must return a scalar."""
+    l0 = scalar_output(system.target(x), f"{type(system).__name__}.target(x)")
+    worst = (-scalar_output(system.avoid_set(x), f"{type(system).__name__}.avoid_set(x)")
+             if system.mode.has_avoid_set else jnp.zeros_like(l0))
     cost = jnp.maximum(l0, worst) if system.mode.has_avoid_set else l0
     return jnp.where(jnp.all(jnp.isfinite(x)), cost, jnp.nan), worst
+
+
+def scalar_output(out: Array, what: str) -> Array:
+    """``out`` when it is a scalar (checked at trace time); else a ValueError naming ``what``."""
+    if jnp.shape(out) != ():
+        raise ValueError(f"{what} must return a scalar; got shape {jnp.shape(out)}")
+    return out
 
 
 def running_cost_update(system: System, cost: Array, worst: Array, x: Array) -> tuple[Array, Array]:
@@ -117,45 +125,42 @@ def warn_nonfinite(nonfinite: ArrayLike, what: str = "trajectories") -> None:
                       "they are counted as violations", RuntimeWarning, stacklevel=3)
 
 
-def euler_step(model: ValueModel | ValueFunction, params: PyTree, x: Array, step: ArrayLike, t_go: ArrayLike,
-               dt: ArrayLike) -> Array:
+def euler_step(value: Value, x: Array, step: ArrayLike, t_go: ArrayLike, dt: ArrayLike) -> Array:
     """One closed-loop step for one state: diffrax Euler on the step-index clock, then wrap.
 
     ``step`` is the step index ``k`` (the clock runs from ``k`` to ``k + 1`` with the vector
     field scaled by ``dt``, so the update is exactly ``x + dt f``); ``t_go`` the time-to-go.
     """
-    term = diffrax.ODETerm(lambda _, y, t: dt * model.closed_loop_dynamics(params, t, y))
+    term = diffrax.ODETerm(lambda _, y, t: dt * closed_loop_dynamics(value, t, y))
     x_next, _, _, _, _ = diffrax.Euler().step(term, step, step + 1.0, x, t_go, None, made_jump=False)
-    return model.system.wrap(x_next)
+    return value.system.wrap(x_next)
 
 
-def rollout_one(model: ValueModel | ValueFunction, params: PyTree, x0: Array, times: Array,
-                dt: ArrayLike) -> tuple[Array, Array]:
+def rollout_one(value: Value, x0: Array, times: Array, dt: ArrayLike) -> tuple[Array, Array]:
     """Roll one state out; returns ``(cost, final_state)``.
 
     Args:
-        model: value model whose policy drives the system.
-        params: network parameters.
+        value: the value function whose policy drives the system.
         x0: ``(state_dim,)`` initial state (wrapped).
         times: ``(K,)`` time-to-go at each step (see ``time_to_go_schedule``).
         dt: Euler step, seconds.
     """
-    step = closed_loop_step(model, params, dt)
-    cost0, worst0 = running_cost_init(model.system, x0)
+    step = closed_loop_step(value, dt)
+    cost0, worst0 = running_cost_init(value.system, x0)
     steps = jnp.arange(times.shape[0], dtype=x0.dtype)
     (x_final, cost, _), _ = jax.lax.scan(lambda c, i: (step(c, i), None), (x0, cost0, worst0), (steps, times))
     return cost, x_final
 
 
-def closed_loop_step(model: ValueModel | ValueFunction, params: PyTree, dt: ArrayLike) -> Callable:
+def closed_loop_step(value: Value, dt: ArrayLike) -> Callable:
     """The rollout's scan body for one state: ``step((x, cost, worst), (k, t_go)) -> (x, cost,
     worst)``, one Euler step under the policy and the running cost functional after it."""
-    system = model.system
+    system = value.system
 
     def step(carry, inputs):
         x, cost, worst = carry
         k, t_go = inputs
-        x_next = euler_step(model, params, x, k, t_go, dt)
+        x_next = euler_step(value, x, k, t_go, dt)
         cost, worst = running_cost_update(system, cost, worst, x_next)
         return x_next, cost, worst
 
@@ -169,20 +174,18 @@ def wrap_states(system: System, states: Array) -> Array:
 
 
 @jax.jit
-def _rollout_chunk(model, params, states, times, dt, horizon):
-    values = jax.vmap(model.value, in_axes=(None, None, 0))(params, horizon, states)
-    costs, _ = jax.vmap(rollout_one, in_axes=(None, None, 0, None, None))(
-        model, params, states, times, dt)
+def _rollout_chunk(value, states, times, dt, horizon):
+    values = jax.vmap(value.value, in_axes=(None, 0))(horizon, states)
+    costs, _ = jax.vmap(rollout_one, in_axes=(None, 0, None, None))(value, states, times, dt)
     return values, costs
 
 
-def rollout(model: ValueModel | ValueFunction, params: PyTree, states: ArrayLike,
-            settings: RolloutSettings = RolloutSettings(), *, progress: bool = False) -> dict[str, np.ndarray]:
+def rollout(value: Value, states: ArrayLike, settings: RolloutSettings = RolloutSettings(), *,
+            progress: bool = False) -> dict[str, np.ndarray]:
     """Values at ``t = horizon`` and rollout costs of many states, in fixed-size chunks.
 
     Args:
-        model: value model (system + architecture).
-        params: network parameters (flax tree).
+        value: the value function (an ``rj.Value``) whose policy drives the system.
         states: ``(n, state_dim)`` initial states; angles are wrapped first.
         settings: step, horizon and chunk size.
         progress: show a tqdm progress bar over chunks.
@@ -191,7 +194,8 @@ def rollout(model: ValueModel | ValueFunction, params: PyTree, states: ArrayLike
         dict of numpy arrays ``values`` (n,), ``costs`` (n,), ``unsafe`` (n,) bool,
         ``nonfinite`` (n,) bool (a non-finite state along the way: cost NaN, unsafe).
     """
-    system = model.system
+    value = as_value(value)
+    system = value.system
     states = validate_states(states, system.state_dim)
     horizon = settings.resolve_horizon(system.t_max)
     num_steps = settings.num_steps(horizon)
@@ -199,7 +203,7 @@ def rollout(model: ValueModel | ValueFunction, params: PyTree, states: ArrayLike
     dt, t_top = np.float32(settings.dt), np.float32(horizon)
 
     def block(x):
-        return _rollout_chunk(model, params, wrap_states(system, jnp.asarray(x)), times, dt, t_top)
+        return _rollout_chunk(value, wrap_states(system, jnp.asarray(x)), times, dt, t_top)
 
     with jax.default_matmul_precision("highest"):
         values, costs = chunked_map(block, states, clip_chunk(settings.chunk_size, len(states)), progress=progress,

@@ -12,17 +12,17 @@ import math
 import jax
 import numpy as np
 
-from reachjax import recovery
-from reachjax.types import Array, PyTree
-from reachjax.value import ValueFunction, ValueModel
+from reachjax.types import Array
+from reachjax.value import Value, as_value
+from reachjax.volumes import rejection_sample
 
 __all__ = ["SetSampler"]
 
 
-@functools.partial(jax.jit, static_argnums=(0, 4))
-def _draw_with_values(model: ValueModel, params, key, t, num: int):
-    states = model.system.sample_test_box(key, num)
-    values = jax.vmap(model.value, in_axes=(None, None, 0))(params, t, states)
+@functools.partial(jax.jit, static_argnums=(3,))
+def _draw_with_values(value: Value, key, t, num: int):
+    states = value.system.sample_test_box(key, num)
+    values = jax.vmap(value.value, in_axes=(None, 0))(t, states)
     return states, values
 
 
@@ -30,20 +30,18 @@ class SetSampler:
     """Uniform test-box draws with their learned values, in fixed-size batches.
 
     Args:
-        model, params: the value function that defines ``S_delta``.
+        value: the value function (an ``rj.Value``) that defines ``S_delta``.
         key: base key of this stream; batch ``i`` uses ``fold_in(key, i)``.
         t: time-to-go of the tube (the horizon).
         batch: states per draw (fixed, so one compiled function serves every draw).
     """
 
-    def __init__(self, model: ValueModel | ValueFunction, params: PyTree, key: Array, t: float,
-                 batch: int = 8192) -> None:
-        self.model, self.params, self.key, self.t, self.batch = model, params, key, t, batch
+    def __init__(self, value: Value, key: Array, t: float, batch: int = 8192) -> None:
+        self.value, self.key, self.t, self.batch = as_value(value), key, t, batch
 
     def draw(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """``(states (batch, d), values (batch,))`` of batch ``index`` as numpy arrays."""
-        states, values = _draw_with_values(self.model, self.params,
-                                           jax.random.fold_in(self.key, index),
+        states, values = _draw_with_values(self.value, jax.random.fold_in(self.key, index),
                                            np.float32(self.t), self.batch)
         return np.asarray(states), np.asarray(values)
 
@@ -68,6 +66,6 @@ class SetSampler:
         def value_fn(states):
             return cache["values"]
 
-        got = recovery.rejection_sample(sample_uniform, value_fn, delta, self.model.system.mode,
+        got = rejection_sample(sample_uniform, value_fn, delta, self.value.system.mode,
                                         num, max_draws=max_draws, batch=self.batch)
         return got.states, got.values.astype(np.float32)

@@ -29,8 +29,8 @@ from reachjax.modes import Mode
 from reachjax.runner import LoopSettings, TrainingDiverged, run_steps
 from reachjax.systems import SYSTEMS, System, system_from_dict, system_to_dict
 from reachjax.systems.base import register_static_pytree
-from reachjax.types import Array, ArrayLike, PathLike, PyTree
-from reachjax.value import BOUNDARIES, ValueModel
+from reachjax.types import Array, ArrayLike, PathLike
+from reachjax.value import BOUNDARIES, NeuralValue, ValueModel
 
 __all__ = ["RunDirectoryError", "TRAIN_PRESETS", "TrainResult", "TrainSettings", "TrainState", "TrainingDiverged",
            "curriculum_horizon", "init_train_state", "load_trained", "make_optimizer", "make_train_step",
@@ -218,7 +218,7 @@ def _build_train_step(model: ValueModel, settings: TrainSettings, optimizer):
     def bc_value_and_grad(params, t, x):
         if not soft or t.shape[0] == 0:
             return zero, jax.tree.map(jnp.zeros_like, params)
-        return jax.value_and_grad(lambda p: losses.boundary_loss(system, (model, p), t, x))(params)
+        return jax.value_and_grad(lambda p: losses.boundary_loss(system, model.bind(p), t, x))(params)
 
     def pretrain(state, t, x):
         loss_bc, g_bc = bc_value_and_grad(state.params, t, x)
@@ -226,7 +226,7 @@ def _build_train_step(model: ValueModel, settings: TrainSettings, optimizer):
         return zero, loss_bc, state.w_bc, grads
 
     def curriculum(state, t, x):
-        loss_pde, g_pde = jax.value_and_grad(lambda p: losses.pde_loss(system, (model, p), t, x))(state.params)
+        loss_pde, g_pde = jax.value_and_grad(lambda p: losses.pde_loss(system, model.bind(p), t, x))(state.params)
         loss_bc, g_bc = bc_value_and_grad(state.params, t[t.shape[0] - n_src:], x[x.shape[0] - n_src:])
         w = state.w_bc
         if soft and settings.adj_rel_grads:
@@ -255,9 +255,18 @@ def _global_norm(tree):
     return jnp.sqrt(sum(jnp.sum(jnp.square(leaf)) for leaf in jax.tree.leaves(tree)))
 
 
-class TrainResult(NamedTuple):
-    params: Any
-    model: ValueModel
+@dataclasses.dataclass(frozen=True)
+class TrainResult:
+    """What ``train`` returns.
+
+    Attributes:
+        value: the trained value function (a ``NeuralValue``: architecture and parameters).
+        step: training steps done.
+        metrics_path: the run's ``metrics.jsonl``.
+        last_metrics: the metrics of the last step, or None.
+    """
+
+    value: NeuralValue
     step: int
     metrics_path: Path
     last_metrics: dict | None = None
@@ -292,7 +301,7 @@ def train(system: System, settings: TrainSettings, out_dir: PathLike, *, resume:
                             config=config, loop=loop, resume=resume, resumable=RESUMABLE_FIELDS,
                             progress=progress, desc=f"train {system.name}", max_steps=max_steps,
                             annotate=lambda m: {"pretrain": m["step"] < settings.pretrain_iters})
-    return TrainResult(state.params, model, int(state.step), out / "metrics.jsonl", last)
+    return TrainResult(model.bind(state.params), int(state.step), out / "metrics.jsonl", last)
 
 
 def _run_dir_and_step(path: Path) -> tuple[Path, int | None]:
@@ -304,8 +313,8 @@ def _run_dir_and_step(path: Path) -> tuple[Path, int | None]:
                             "checkpoints/<step> folders")
 
 
-def load_trained(out_dir_or_checkpoint: PathLike) -> tuple[ValueModel, PyTree]:
-    """``(ValueModel, params)`` of a run directory (its latest checkpoint) or of ``OUT/checkpoints/<step>``."""
+def load_trained(out_dir_or_checkpoint: PathLike) -> NeuralValue:
+    """The value function of a run directory (its latest checkpoint) or of ``OUT/checkpoints/<step>``."""
     run_dir, step = _run_dir_and_step(Path(out_dir_or_checkpoint))
     try:
         config = json.loads((run_dir / "config.json").read_text())
@@ -324,4 +333,4 @@ def load_trained(out_dir_or_checkpoint: PathLike) -> tuple[ValueModel, PyTree]:
         params = store.restore(step, like)["params"]
     finally:
         store.close()
-    return model, params
+    return model.bind(params)

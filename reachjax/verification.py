@@ -1,6 +1,6 @@
 """The verification pipeline: learned-set volume, rollouts from the set, certificates.
 
-Wires ``value`` + ``rollout`` (JAX) to ``recovery`` and ``certificates`` (float64,
+Wires ``value`` + ``rollout`` (JAX) to ``procedures`` and ``certificates`` (float64,
 host). The set ``S_delta`` comes from the *set* value function and the violations
 from rollouts of the *policy* value function; they coincide unless the set was
 outlier-adjusted (SPEC 7), where the policy stays the original one.
@@ -15,30 +15,30 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from pathlib import Path
-from typing import Callable
 
 import jax
 import numpy as np
 
-from reachjax import certificates, recovery
+from reachjax import certificates
 from reachjax.early_exit import early_exit_rollout
 from reachjax.falsify import Falsification, FalsifySettings
 from reachjax.falsify import falsify as run_falsifier
-from reachjax.io import atomic_write_json, package_versions, validate_states
+from reachjax.io import validate_states
+from reachjax.iterative import iterative_baseline
+from reachjax.procedures import FINAL_CERTIFICATES, Samples, certify, largest_volume_at, level_sweep
+from reachjax.provenance import provenance_of
+from reachjax.results import Certificate, LearnedSet, SweepRow, Verification, Volume
 from reachjax.rollout import RolloutSettings, rollout
+from reachjax.rollout_cache import RolloutCache
 from reachjax.sampling import SetSampler
-from reachjax.types import ArrayLike, PathLike
-from reachjax.value import chunked_values
+from reachjax.types import PathLike
+from reachjax.value import Value, as_value, chunked_values, same_problem
+from reachjax.volumes import volume_of
 
 #: Independent random streams of one verification run.
 STREAM_VOLUME, STREAM_SAMPLES, STREAM_RECERTIFY, STREAM_ITERATIVE = 1, 2, 3, 100
-#: Valid final-certificate procedures after the level sweep (``VerifySettings.selection``).
-FINAL_CERTIFICATES = recovery.FINAL_CERTIFICATES
-
-
-class EmptySetError(ValueError):
-    """The learned set holds none of the uniform volume samples: nothing can be sampled."""
+#: Valid procedures run side by side on the same samples as diagnostics (``Verification.diagnostics``).
+DIAGNOSTIC_PROCEDURES = ("sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,13 +50,14 @@ class VerifySettings:
         epsilon: target bound on the unsafe fraction.
         beta: the certificate holds with confidence ``1 - beta``.
         volume_samples: uniform test-box samples for volumes (paper: 1e6).
-        selection: valid final-certificate procedure (``recovery.certify_after_sweep``):
-            ``"auto"`` (default, ``recovery.auto_certificate_method``: at ``beta <= 1e-6``
+        selection: valid final-certificate procedure (``reachjax.procedures.certify``):
+            ``"auto"`` (default, ``procedures.auto_certificate_method``: at ``beta <= 1e-6``
             the larger of a sequence test and Bonferroni at ``beta / 2`` each; otherwise
             ``adaptive_sequence`` when ``n`` is at least 4 times the fewest samples that can
             certify, else ``fixed_sequence``; docs/results.md has the measured power),
             ``"sequence_or_bonferroni"``, ``"fixed_sequence"``, ``"adaptive_sequence"``,
-            ``"split"``, ``"bonferroni"`` or ``"recertify"`` (``n`` more rollouts).
+            ``"split"``, ``"bonferroni"``, ``"best_of"`` (the largest of four procedures at
+            ``beta / 4`` each) or ``"recertify"`` (``n`` more rollouts).
         iterative_rounds: rounds of the ICRA 2023 baseline (0 disables it), each of
             ``certificates.iterative_sample_size(epsilon, beta)`` rollouts on top of ``n``
             (75,683 at ``epsilon = 1e-3``, ``beta = 1e-16``).
@@ -99,60 +100,135 @@ class VerifySettings:
             raise ValueError(f"selection must be one of {FINAL_CERTIFICATES}; got {self.selection!r}")
 
 
-class RolloutCache:
-    """Violation flags saved block by block under ``directory``, so an interrupted ``verify``
-    resumes where it stopped. Each block file is named by a fingerprint of the policy, the
-    rollout settings and the block's states: a block is reused only for exactly that work.
+def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None = None,
+           rollout_settings: RolloutSettings = RolloutSettings(), progress: bool = True,
+           box_rollouts: tuple | None = None, cache_dir: PathLike | None = None, cache_block: int = 4096,
+           return_samples: bool = False, falsify: FalsifySettings | None = None,
+           provenance: dict | None = None) -> Verification:
+    """Certify the learned set of ``set_value`` under the rollouts of ``policy``.
 
     Args:
-        directory: where the block files go (created).
-        block: states per block (per saved file).
+        policy: the value function (an ``rj.Value``) whose policy drives the rollouts.
+        settings: sample sizes, target ``epsilon``, ``beta``, selection procedure.
+        set_value: the value function defining ``S_delta``; default ``policy`` (it must
+            belong to the same system and mode).
+        rollout_settings: Euler step, horizon, chunk size.
+        box_rollouts: optional ``(states (m, d), unsafe (m,))``: i.i.d. uniform test-box
+            states already rolled out under ``policy`` (e.g. the outlier-adjusted cost
+            labels), drawn independently of everything else here *and of* ``set_value``
+            (never pass the states a set was fitted on). Those inside ``S_0``, in order,
+            are the first of the ``n`` sweep samples; fresh draws fill up the rest. The
+            iterative baseline's first (whole-box) round uses the first of them.
+        return_samples: keep the sweep's samples on the result (``Verification.samples``),
+            saved as ``samples.npz``.
+        cache_dir: save the violation flags there in blocks of ``cache_block`` states
+            (``RolloutCache``) and reuse those of an interrupted run.
+        falsify: also search ``S_delta`` for counterexamples (``reachjax.falsify``) after the
+            certificate, on the falsifier's own random stream (never among its samples).
+        provenance: entries added to the result's provenance (e.g. the checkpoint's path and hash).
+
+    Returns:
+        a ``Verification``; an empty learned set gives one with nothing certified and
+        ``empty_note`` saying why.
     """
+    started = time.time()
+    run = _Run.start(policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block)
+    uniform_values = run.uniform_values = volume_sample_values(run.set_value, settings, run.horizon)
+    learned_volume = volume_of(uniform_values, 0.0, run.mode)
+    info = {**provenance_of(run.policy), **(provenance or {})}
+    if learned_volume.count == 0:
+        return _empty(run, settings, rollout_settings, learned_volume, info, started)
+    box = _box_rollouts(box_rollouts, run.set_value, run.horizon)
+    nonfinite = {"count": 0}  # among the sweep's fresh rollouts (given ones count as flagged)
+    values, violations, states, reused = _sweep_samples(box, run.sampler(STREAM_SAMPLES), run.roll, settings,
+                                                        run.mode, learned_volume.estimate, nonfinite, return_samples)
+    samples = Samples.from_values(values, violations, uniform_values, settings.beta, run.mode)
+    sweep = level_sweep(samples)
+    options = {"draw_and_rollout_fn": lambda delta, n, r: run.fresh(box, delta, n, STREAM_RECERTIFY)} \
+        if settings.selection == "recertify" else {}
+    k = int(np.sum(violations))
+    result = Verification(
+        system=run.system.name, mode=run.mode, settings=_settings_json(settings, rollout_settings, run.horizon),
+        learned_volume=learned_volume,
+        learned_set=LearnedSet(k, settings.n, float(certificates.scenario_epsilon(k, settings.n, settings.beta)),
+                               settings.beta, nonfinite["count"], int(reused)),
+        sweep=sweep_rows(sweep, len(uniform_values)),
+        certificate=certify(samples, settings.epsilon, settings.selection, **options),
+        per_level_selection=largest_volume_at(sweep, samples, settings.epsilon),
+        diagnostics={name: certify(samples, settings.epsilon, name) for name in DIAGNOSTIC_PROCEDURES},
+        baseline=_baseline(run, box, settings, uniform_values), sample_size_curves=_curves(samples, settings),
+        falsification=None, provenance=info, timings={},
+        samples=({"states": states, "values": values, "violations": violations, "uniform_values": uniform_values}
+                 if return_samples else None))
+    if falsify is not None:  # after the certificate, on its own stream: never among its samples
+        result = _with_falsification(result, run, falsify, rollout_settings)
+    return result.replace(timings={"wall_time_s": time.time() - started})
 
-    def __init__(self, directory: PathLike, block: int = 4096) -> None:
-        if not (isinstance(block, int) and block > 0):
-            raise ValueError(f"block must be a positive integer; got {block!r}")
-        self.directory, self.block = Path(directory), block
-        self.directory.mkdir(parents=True, exist_ok=True)
 
-    def flags(self, compute: Callable, key: str, states: np.ndarray, progress: bool) -> tuple[np.ndarray, np.ndarray]:
-        """``(unsafe, nonfinite)`` of ``states``, ``compute(block) -> (unsafe, nonfinite)`` per
-        missing block."""
-        from reachjax.io import atomic_save_npz, fingerprint
+class _Run:
+    """The pieces one verification shares: values, system, horizon, samplers and rollouts."""
 
-        parts = []
-        starts = range(0, len(states), self.block)
-        if progress:
-            from tqdm.auto import tqdm
-            starts = tqdm(starts, desc="rollout blocks", unit="block")
-        for start in starts:
-            block = states[start:start + self.block]
-            path = self.directory / f"{fingerprint(key, block)}.npz"
-            if path.is_file():
-                with np.load(path, allow_pickle=False) as data:
-                    parts.append((data["unsafe"], data["nonfinite"]))
-                continue
-            unsafe, nonfinite = compute(block)
-            atomic_save_npz(path, unsafe=unsafe, nonfinite=nonfinite)
-            parts.append((unsafe, nonfinite))
-        if not parts:
-            return np.zeros((0,), bool), np.zeros((0,), bool)
-        return tuple(np.concatenate(column) for column in zip(*parts))
+    @classmethod
+    def start(cls, policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block) -> _Run:
+        run = cls()
+        run.policy = as_value(policy, "policy")
+        run.set_value = run.policy if set_value is None else as_value(set_value, "set_value")
+        same_problem(run.policy, run.set_value)
+        run.system, run.mode = run.set_value.system, run.set_value.system.mode
+        run.settings, run.horizon = settings, rollout_settings.resolve_horizon(run.system.t_max)
+        run.key = jax.random.PRNGKey(settings.seed)
+        cache = None if cache_dir is None else RolloutCache(cache_dir, cache_block)
+        run.roll = functools.partial(_rollout_violations, run.policy, rollout_settings=rollout_settings,
+                                     progress=progress, early_exit=settings.early_exit, cache=cache,
+                                     policy_id="" if cache is None else run.policy.fingerprint())
+        return run
+
+    def sampler(self, stream: int) -> SetSampler:
+        return SetSampler(self.set_value, jax.random.fold_in(self.key, stream), self.horizon)
+
+    def fresh(self, box, delta: float, n: int, stream: int):
+        """``(values, violations)`` of ``n`` fresh draws from ``S_delta`` on ``stream``, rolled out."""
+        if box is not None and stream == STREAM_ITERATIVE and np.isinf(delta) and len(box[0]) >= n:
+            return box[0][:n], box[1][:n]  # whole-box round: the given uniform rollouts
+        volume = float(np.mean(self.mode.in_safe_set(self.uniform_values, delta)))
+        x, v = self.sampler(stream).inside(delta, n, _draw_budget(self.settings, n, volume))
+        return v, self.roll(x)
+
+
+def _settings_json(settings: VerifySettings, rollout_settings: RolloutSettings, horizon: float) -> dict:
+    return {**dataclasses.asdict(settings), "dt": rollout_settings.dt, "horizon": horizon,
+            "chunk_size": rollout_settings.chunk_size}
+
+
+def _baseline(run: _Run, box, settings: VerifySettings, uniform_values):
+    if settings.iterative_rounds == 0:
+        return None
+    return iterative_baseline(lambda delta, n, r: run.fresh(box, delta, n, STREAM_ITERATIVE + r), run.mode,
+                              settings.epsilon, settings.beta, rounds=settings.iterative_rounds,
+                              uniform_values=uniform_values)
+
+
+def _empty(run, settings, rollout_settings, learned_volume: Volume, info, started) -> Verification:
+    note = (f"the learned set ({run.mode.set_name()}) holds none of {learned_volume.total:,} uniform test-box "
+            f"samples: estimated volume 0 ({learned_volume.confidence:.0%} upper bound {learned_volume.high:.3g}); "
+            "nothing can be sampled from it or certified")
+    nothing = Certificate.nothing(settings.selection, settings.beta, learned_volume.total, note=note)
+    return Verification(run.system.name, run.mode, _settings_json(settings, rollout_settings, run.horizon),
+                        learned_volume, None, (), nothing, None, {}, None, {}, None, info,
+                        {"wall_time_s": time.time() - started}, empty_note=note)
 
 
 def _rollout_violations(policy, states, rollout_settings, progress, early_exit=False, nonfinite=None,
                         cache: RolloutCache | None = None, policy_id: str = ""):
     """``(n,)`` violation flags of rollouts under ``policy`` (full or early-exit: same flags);
     the count of non-finite trajectories is added to ``nonfinite["count"]`` when given."""
-    model, params = policy
-
     def compute(x, progress=progress):
         if early_exit:
-            out = early_exit_rollout(model, params, x, rollout_settings,
-                                     prune_unreachable=model.system.has_target_bound, values=False,
+            out = early_exit_rollout(policy, x, rollout_settings,
+                                     prune_unreachable=policy.system.has_target_bound, values=False,
                                      progress=progress)
         else:
-            out = rollout(model, params, x, rollout_settings, progress=progress)
+            out = rollout(policy, x, rollout_settings, progress=progress)
         return out["unsafe"], out["nonfinite"]
 
     if cache is None:
@@ -165,7 +241,7 @@ def _rollout_violations(policy, states, rollout_settings, progress, early_exit=F
     return unsafe
 
 
-def _box_rollouts(box_rollouts, set_model, set_params, horizon):
+def _box_rollouts(box_rollouts, set_value, horizon):
     """``(values, unsafe, states)`` of the given uniform rollouts (values under the set), or None."""
     if box_rollouts is None:
         return None
@@ -173,12 +249,18 @@ def _box_rollouts(box_rollouts, set_model, set_params, horizon):
         states, unsafe = box_rollouts
     except (TypeError, ValueError):
         raise ValueError("box_rollouts must be a pair (states (m, d), unsafe (m,))") from None
-    states = validate_states(states, set_model.system.state_dim, "box_rollouts states")
+    system = set_value.system
+    states = validate_states(states, system.state_dim, "box_rollouts states")
+    outside = ~system.in_test_box(states)
+    if outside.any():
+        raise ValueError(f"box_rollouts states must lie in the test box of {system.name} (they are uniform test-box "
+                         f"draws); {int(outside.sum())} of {len(states)} lie outside (first row "
+                         f"{int(np.flatnonzero(outside)[0])})")
     unsafe = np.asarray(unsafe)
     if unsafe.shape != (states.shape[0],) or unsafe.dtype != bool:
         raise ValueError(f"box_rollouts unsafe flags must be a bool array of shape "
                          f"({states.shape[0]},); got {unsafe.dtype} {unsafe.shape}")
-    return np.asarray(chunked_values(set_model, set_params, horizon, states)), unsafe, states
+    return np.asarray(chunked_values(set_value, horizon, states)), unsafe, states
 
 
 def _draw_budget(settings, n, volume):
@@ -186,186 +268,46 @@ def _draw_budget(settings, n, volume):
     return int(settings.max_draw_factor * n / max(volume, 1.0 / settings.volume_samples)) + 1
 
 
-def sweep_rows(sweep: dict, num_uniform: int | None = None, confidence: float = 0.95) -> list[dict]:
-    """One ``{level, k, n, epsilon, volume}`` dict per level of a ``recovery.level_sweep``;
-    with ``num_uniform`` (the uniform samples behind the volumes) also the exact two-sided
-    ``volume_low`` / ``volume_high`` at ``confidence``."""
-    rows = [{"level": float(lv), "k": int(k), "n": int(n), "epsilon": float(e), "volume": float(v)}
-            for lv, k, n, e, v in zip(sweep["level"], sweep["k"], sweep["n"], sweep["epsilon"],
-                                      sweep["volume"])]
+def sweep_rows(sweep, num_uniform: int | None = None, confidence: float = 0.95) -> tuple[SweepRow, ...]:
+    """One ``SweepRow`` per level of a ``procedures.level_sweep``; with ``num_uniform`` (the
+    uniform samples behind the volumes) also the exact two-sided volume interval at ``confidence``."""
+    rows = [SweepRow(float(lv), int(k), int(n), float(e), float(v))
+            for lv, k, n, e, v in zip(sweep.level, sweep.k, sweep.n, sweep.epsilon, sweep.volume)]
     if num_uniform and rows:
-        counts = np.rint(np.asarray(sweep["volume"]) * num_uniform).astype(np.int64)
+        counts = np.rint(np.asarray(sweep.volume) * num_uniform).astype(np.int64)
         low, high = certificates.clopper_pearson_interval(counts, num_uniform, confidence)
-        for row, lo, hi in zip(rows, np.atleast_1d(low), np.atleast_1d(high)):
-            row["volume_low"], row["volume_high"] = float(lo), float(hi)
-    return rows
+        rows = [dataclasses.replace(row, volume_low=float(lo), volume_high=float(hi))
+                for row, lo, hi in zip(rows, np.atleast_1d(low), np.atleast_1d(high))]
+    return tuple(rows)
 
 
-#: Valid procedures reported side by side in ``results["procedures"]`` (host-side, no rollouts).
-COMPARED_PROCEDURES = ("sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni")
-
-
-def with_volume_interval(certificate: dict | None, uniform_values: ArrayLike, mode: str,
-                         epsilon: float | None = None) -> dict | None:
-    """``certificate`` plus ``volume_interval`` (exact, 95%) and, when it passed a target,
-    ``margin``: the target ``epsilon`` minus the epsilon reached (how much it passed by)."""
-    if certificate is None:
-        return None
-    out = dict(certificate)
-    level = out.get("level") if out.get("certified", True) is not False else None
-    out["volume_interval"] = recovery.volume_interval(uniform_values, level, mode)
-    reached = out.get("epsilon_level", out.get("epsilon"))
-    if epsilon is not None and out.get("certified") and reached is not None:
-        out["margin"] = float(epsilon - reached)
-    return out
-
-
-def _compare_procedures(values, violations, uniform_values, settings, mode) -> dict:
-    return {name: with_volume_interval(recovery.certify_after_sweep(
-                values, violations, uniform_values, settings.beta, mode, settings.epsilon, method=name),
-                uniform_values, mode, settings.epsilon)
-            for name in COMPARED_PROCEDURES}
-
-
-def volume_sample_values(value: tuple, settings: VerifySettings, horizon: float) -> np.ndarray:
+def volume_sample_values(value: Value, settings: VerifySettings, horizon: float) -> np.ndarray:
     """``(volume_samples,)`` learned values at the uniform test-box states ``verify`` measures
     volumes with: the same states for every value function at one seed, so the volumes of two
-    tubes can be compared point by point (``recovery.paired_volume_difference``)."""
-    model, params = value
+    tubes can be compared point by point (``volumes.paired_volume_difference``)."""
     key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), STREAM_VOLUME)
-    return SetSampler(model, params, key, horizon).values(settings.volume_samples)
+    return SetSampler(value, key, horizon).values(settings.volume_samples)
 
 
-def _sample_size_curves(values, violations, uniform_values, settings, mode) -> dict:
+def _curves(samples: Samples, settings: VerifySettings) -> dict:
     """Fig. 2 data: the level sweep of each prefix ``sample_size_fractions`` of the samples."""
     curves = {}
     for fraction in settings.sample_size_fractions:
         m = max(1, int(round(fraction * settings.n)))
-        curve = recovery.level_sweep(values[:m], violations[:m], uniform_values, settings.beta, mode)
-        best = recovery.largest_volume_at(curve, settings.epsilon)
-        curves[str(m)] = {"volume": curve["volume"].tolist(), "epsilon": curve["epsilon"].tolist(),
-                          "best_volume": None if best is None else best["volume"]}
+        part = samples.part(0, m)
+        curve = level_sweep(part)
+        best = largest_volume_at(curve, part, settings.epsilon)
+        curves[str(m)] = {"volume": curve.volume.tolist(), "epsilon": curve.epsilon.tolist(),
+                          "best_volume": None if best is None else best.volume.estimate}
     return curves
 
 
-def verify(policy: tuple, settings: VerifySettings, *, set_value: tuple | None = None,
-           rollout_settings: RolloutSettings = RolloutSettings(), progress: bool = True,
-           box_rollouts: tuple | None = None, cache_dir: PathLike | None = None, cache_block: int = 4096,
-           return_samples: bool = False, falsify: FalsifySettings | None = None) -> Verification:
-    """Run the whole recovery; returns a JSON-ready results dict (see module docstring).
-
-    Args:
-        policy: ``(ValueModel, params)`` whose gradient drives the rollouts.
-        settings: sample sizes, target ``epsilon``, ``beta``, selection procedure.
-        set_value: ``(ValueModel, params)`` defining ``S_delta``; default ``policy``.
-        rollout_settings: Euler step, horizon, chunk size.
-        box_rollouts: optional ``(states (m, d), unsafe (m,))``: i.i.d. uniform test-box
-            states already rolled out under ``policy`` (e.g. the outlier-adjusted cost
-            labels), drawn independently of everything else here *and of* ``set_value``
-            (never pass the states a set was fitted on). Those inside ``S_0``, in order,
-            are the first of the ``n`` sweep samples (uniform on the box and kept when
-            inside ``S_0`` is rejection sampling, so they are i.i.d. uniform on ``S_0``);
-            fresh draws fill up the rest. The iterative baseline's first round, which
-            samples the whole box, uses the first of them when there are enough.
-        return_samples: keep the sweep's samples on the result (``Verification.samples``:
-            ``states`` (N, d), ``values`` (N,), ``violations`` (N,), ``uniform_values`` (M,)),
-            saved as ``samples.npz`` by ``Verification.save``.
-        cache_dir: save the violation flags there in blocks of ``cache_block`` states
-            (``RolloutCache``) and reuse those of an interrupted run: the results equal an
-            uninterrupted run's.
-        falsify: also search ``S_delta`` for counterexamples (``reachjax.falsify``) after
-            the certificate, on the falsifier's own random stream: adds the
-            ``falsification`` section (counterexamples in the learned and certified sets,
-            their rate against the sweep's uniform rate) and ``Verification.counterexamples``.
-            The searched states are chosen adaptively, so they never enter the certificate.
-    """
-    started = time.time()
-    cache = None if cache_dir is None else RolloutCache(cache_dir, cache_block)
-    roll = functools.partial(_rollout_violations, policy, rollout_settings=rollout_settings, progress=progress,
-                             early_exit=settings.early_exit, cache=cache,
-                             policy_id="" if cache is None else policy[0].fingerprint(policy[1]))
-    set_model, set_params = set_value if set_value is not None else policy
-    system = set_model.system
-    mode = system.mode
-    horizon = rollout_settings.resolve_horizon(system.t_max)
-    key = jax.random.PRNGKey(settings.seed)
-
-    def sampler(stream):
-        return SetSampler(set_model, set_params, jax.random.fold_in(key, stream), horizon)
-
-    uniform_values = volume_sample_values(set_value or policy, settings, horizon)
-    learned = recovery.volume_fraction(uniform_values, 0.0, mode)
-    if learned["count"] == 0:
-        raise EmptySetError(
-            f"the learned set ({mode.set_name()}) holds none of "
-            f"{learned['total']:,} uniform test-box samples: estimated volume 0 "
-            f"({learned['confidence']:.0%} upper bound {learned['high']:.3g}); "
-            "nothing can be sampled from it or certified")
-
-    def volume_at(delta):
-        return recovery.volume_fraction(uniform_values, delta, mode)["estimate"]
-
-    box = _box_rollouts(box_rollouts, set_model, set_params, horizon)
-    nonfinite = {"count": 0}  # among the sweep's fresh rollouts (given ones count as flagged)
-    values, violations, states, reused = _sweep_samples(box, sampler(STREAM_SAMPLES), roll, settings, mode,
-                                                        learned["estimate"], nonfinite, return_samples)
-    sweep = recovery.level_sweep(values, violations, uniform_values, settings.beta, mode)
-    per_level = recovery.largest_volume_at(sweep, settings.epsilon)
-
-    def fresh_draw_and_rollout(delta, n, stream):
-        if box is not None and stream == STREAM_ITERATIVE and np.isinf(delta) and len(box[0]) >= n:
-            return box[0][:n], box[1][:n]  # whole-box round: the given uniform rollouts
-        x, v = sampler(stream).inside(delta, n, _draw_budget(settings, n, volume_at(delta)))
-        return v, roll(x)
-
-    certified = with_volume_interval(recovery.certify_after_sweep(
-        values, violations, uniform_values, settings.beta, mode, settings.epsilon,
-        method=settings.selection,
-        draw_and_rollout_fn=lambda delta, n, r: fresh_draw_and_rollout(delta, n, STREAM_RECERTIFY)),
-        uniform_values, mode, settings.epsilon)
-    baseline = None
-    if settings.iterative_rounds > 0:
-        baseline = recovery.iterative_baseline(
-            lambda delta, n, r: fresh_draw_and_rollout(delta, n, STREAM_ITERATIVE + r),
-            mode, settings.epsilon, settings.beta, rounds=settings.iterative_rounds,
-            uniform_values=uniform_values)
-    curves = _sample_size_curves(values, violations, uniform_values, settings, mode)
-    k = int(np.sum(violations))
-    result = Verification({
-        "system": system.name, "mode": mode,
-        "learned_volume": learned,
-        "samples_from_box_rollouts": int(reused),
-        "learned_set": {"level": 0.0, "k": k, "n": settings.n, "nonfinite": nonfinite["count"],
-                        "epsilon": float(certificates.scenario_epsilon(k, settings.n, settings.beta)),
-                        "beta": settings.beta,
-                        "conformal": certificates.certificate_summary(settings.n, k, settings.beta)},
-        "sweep": sweep_rows(sweep, len(uniform_values)),
-        "per_level_selection": with_volume_interval(per_level, uniform_values, mode),
-        "certified": certified,
-        "procedures": _compare_procedures(values, violations, uniform_values, settings, mode),
-        "iterative_baseline": with_volume_interval(baseline, uniform_values, mode),
-        "sample_size_curves": curves,
-        "settings": {**dataclasses.asdict(settings), "dt": rollout_settings.dt,
-                     "horizon": horizon, "chunk_size": rollout_settings.chunk_size,
-                     "versions": package_versions()},
-        "wall_time_s": time.time() - started,
-    })
-    if return_samples:
-        result.samples = {"states": states, "values": values, "violations": violations,
-                          "uniform_values": uniform_values}
-    if falsify is not None:  # after the certificate, on its own stream: never among its samples
-        _add_falsification(result, policy, falsify, set_value, rollout_settings)
-        result["wall_time_s"] = time.time() - started
-    return result
-
-
-def _add_falsification(result: Verification, policy, falsify, set_value, rollout_settings) -> None:
-    found = run_falsifier(policy, falsify, set_value=set_value, rollout_settings=rollout_settings)
-    certified = result["certified"]
-    level = certified.get("level") if certified.get("certified") else None
-    learned = result["learned_set"]
-    result["falsification"] = falsification_section(found, level, learned["k"], learned["n"])
-    result.counterexamples = found
+def _with_falsification(result: Verification, run: _Run, falsify: FalsifySettings, rollout_settings) -> Verification:
+    found = run_falsifier(run.policy, falsify, set_value=run.set_value, rollout_settings=rollout_settings)
+    cert = result.certificate
+    section = falsification_section(found, cert.level if cert.certified else None, result.learned_set.k,
+                                    result.learned_set.n)
+    return result.replace(falsification=section, counterexamples=found)
 
 
 def falsification_section(found: Falsification, certified_level: float | None, k: int, n: int) -> dict:
@@ -385,7 +327,7 @@ def _sweep_samples(box, sampler, roll, settings, mode, learned_volume, nonfinite
     values, violations = np.zeros((0,), np.float32), np.zeros((0,), bool)
     states = []
     if box is not None:  # the given uniform rollouts that fall inside S_0 come first
-        first = np.flatnonzero(recovery.inside(box[0], 0.0, mode))[:settings.n]
+        first = np.flatnonzero(mode.in_safe_set(box[0], 0.0))[:settings.n]
         values, violations = box[0][first], box[1][first]
         states.append(box[2][first])
     reused = values.size
@@ -397,59 +339,3 @@ def _sweep_samples(box, sampler, roll, settings, mode, learned_volume, nonfinite
         violations = np.concatenate([violations, np.asarray(fresh, bool)])
         states.append(fresh_states)
     return values, violations, (np.concatenate(states) if keep_states else None), reused
-
-
-#: Version of the ``results.json`` layout (docs/results-schema.md).
-SCHEMA_VERSION = 1
-
-
-class Verification(dict):
-    """What ``verify`` returns: the ``results.json`` content as a dict (docs/results-schema.md),
-    and, with ``return_samples=True``, the sweep's samples in ``samples``."""
-
-    samples: dict | None = None
-    counterexamples: Falsification | None = None
-
-    def save(self, out_dir: PathLike, *, prefix: str = "") -> Path:
-        """Write ``results.json`` (strict JSON, with ``schema_version``) and, when there are
-        samples, ``samples.npz``, each atomically, into ``out_dir``; returns the JSON's path.
-        Figures are separate (``plotting.verification_figures``), drawn after this."""
-        return save_results(self, out_dir, prefix=prefix)
-
-
-def save_results(results: dict, out_dir: PathLike, *, prefix: str = "") -> Path:
-    """Write ``results`` (a ``verify`` result) as strict JSON to ``out_dir/<prefix>results.json``
-    and its samples (if any) to ``<prefix>samples.npz``, atomically; returns the JSON's path."""
-    from reachjax.io import atomic_save_npz
-
-    samples = getattr(results, "samples", None)
-    found = getattr(results, "counterexamples", None)
-    if found is not None:
-        found.save(out_dir, prefix=prefix)
-    if samples is not None:
-        atomic_save_npz(Path(out_dir) / f"{prefix}samples.npz",
-                        **{k: np.asarray(v) for k, v in samples.items() if v is not None})
-    return atomic_write_json(Path(out_dir) / f"{prefix}results.json", {"schema_version": SCHEMA_VERSION, **results})
-
-
-def load_verification(out_dir: PathLike, *, prefix: str = "") -> Verification:
-    """Read back what ``Verification.save`` wrote (``samples`` too when ``samples.npz`` is there)."""
-    import json
-
-    from reachjax.io import load_npz
-
-    out = Path(out_dir)
-    path = out / f"{prefix}results.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"no {path.name} in {out}")
-    try:
-        result = Verification(json.loads(path.read_text()))
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path} is not valid JSON ({err})") from None
-    if result.get("schema_version", SCHEMA_VERSION) > SCHEMA_VERSION:
-        raise ValueError(f"{path} has schema_version {result['schema_version']}; this reachjax reads up to "
-                         f"{SCHEMA_VERSION}")
-    samples = out / f"{prefix}samples.npz"
-    if samples.is_file():
-        result.samples = load_npz(samples, what="samples file")
-    return result

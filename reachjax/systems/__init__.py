@@ -49,6 +49,49 @@ def system_to_dict(system: System) -> dict:
                                     for k, v in fields.items()}}
 
 
+#: Revision of the rollout and dynamics code: part of every cached artefact's key.
+DYNAMICS_REVISION = 2
+
+
+def system_identity(system: System) -> dict:
+    """Everything that decides a system's behaviour, for cache keys: its class (module and
+    qualified name), every dataclass field and every class-level data attribute (ClassVars
+    such as input bounds, the test box, normalisation), the rollout/dynamics revision and the
+    package version."""
+    import dataclasses
+    import importlib.metadata
+
+    cls = type(system)
+    fields = {f.name for f in dataclasses.fields(system)}
+    class_data = {}
+    for klass in reversed(cls.__mro__):
+        if klass is object:
+            continue
+        for name, attr in vars(klass).items():
+            if name.startswith("_") or name in fields:
+                continue
+            if isinstance(attr, (bool, int, float, str, tuple, type(None))):
+                class_data[name] = attr
+    try:
+        version = importlib.metadata.version("reachjax")
+    except importlib.metadata.PackageNotFoundError:
+        version = "source"
+    methods = {}
+    for klass in reversed(cls.__mro__):
+        for name, attr in vars(klass).items():
+            fn = attr.fget if isinstance(attr, property) else attr
+            if isinstance(fn, (staticmethod, classmethod)):
+                fn = fn.__func__
+            if callable(fn) and hasattr(fn, "__code__"):
+                methods[name] = fn  # the subclass's own definition wins
+    from reachjax.io import code_fingerprint
+
+    code = code_fingerprint(tuple(methods[k] for k in sorted(methods)), f"{cls.__qualname__} methods")
+    return {"class": f"{cls.__module__}.{cls.__qualname__}", **system_to_dict(system), "code": code,
+            "class_data": {k: list(v) if isinstance(v, tuple) else v for k, v in sorted(class_data.items())},
+            "dynamics_revision": DYNAMICS_REVISION, "reachjax": version}
+
+
 def system_from_dict(data: dict) -> System:
     """Rebuild a system from ``system_to_dict`` output."""
     if not isinstance(data, dict):
@@ -67,5 +110,5 @@ __all__ = [
     "ControlAffineSystem", "DubinsPair", "Mode", "MultiVehicle", "RocketLanding", "RocketLandingNoGo", "SYSTEMS",
     "System",
     "SystemCheckError", "check_system", "make_system", "register_system", "smooth_norm", "system_from_dict",
-    "system_to_dict", "wrap_angle",
+    "system_identity", "system_to_dict", "wrap_angle",
 ]

@@ -1,0 +1,53 @@
+"""Violation flags saved block by block, so an interrupted ``verify`` resumes where it stopped."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from reachjax.types import PathLike
+
+__all__ = ["RolloutCache"]
+
+
+class RolloutCache:
+    """Violation flags saved block by block under ``directory``, so an interrupted ``verify``
+    resumes where it stopped. Each block file is named by a fingerprint of the policy, the
+    rollout settings and the block's states: a block is reused only for exactly that work.
+
+    Args:
+        directory: where the block files go (created).
+        block: states per block (per saved file).
+    """
+
+    def __init__(self, directory: PathLike, block: int = 4096) -> None:
+        if not (isinstance(block, int) and block > 0):
+            raise ValueError(f"block must be a positive integer; got {block!r}")
+        self.directory, self.block = Path(directory), block
+        self.directory.mkdir(parents=True, exist_ok=True)
+
+    def flags(self, compute: Callable, key: str, states: np.ndarray, progress: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``(unsafe, nonfinite)`` of ``states``, ``compute(block) -> (unsafe, nonfinite)`` per
+        missing block."""
+        from reachjax.io import atomic_save_npz, fingerprint
+
+        parts = []
+        starts = range(0, len(states), self.block)
+        if progress:
+            from tqdm.auto import tqdm
+            starts = tqdm(starts, desc="rollout blocks", unit="block")
+        for start in starts:
+            block = states[start:start + self.block]
+            path = self.directory / f"{fingerprint(key, block)}.npz"
+            if path.is_file():
+                with np.load(path, allow_pickle=False) as data:
+                    parts.append((data["unsafe"], data["nonfinite"]))
+                continue
+            unsafe, nonfinite = compute(block)
+            atomic_save_npz(path, unsafe=unsafe, nonfinite=nonfinite)
+            parts.append((unsafe, nonfinite))
+        if not parts:
+            return np.zeros((0,), bool), np.zeros((0,), bool)
+        return tuple(np.concatenate(column) for column in zip(*parts))
