@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import enum
 
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["Mode"]
 
@@ -59,7 +59,7 @@ class Mode(enum.StrEnum):
         """Avoid: the control maximises ``V`` (and the disturbance minimises); else the reverse."""
         return self is Mode.AVOID
 
-    def orient(self, values: ArrayLike):
+    def orient(self, values: ArrayLike) -> NDArray:
         """Oriented scores ``s = sign * V`` as a float64 numpy array (``S_delta`` is always
         ``s >= orient(delta)``); a NaN value is a ValueError (neither inside nor outside)."""
         import numpy as np

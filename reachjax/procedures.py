@@ -14,8 +14,10 @@ import dataclasses
 import functools
 import inspect
 import math
+from typing import Callable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from reachjax.certificates import max_violations, min_samples, scenario_epsilon
 from reachjax.modes import Mode
@@ -24,10 +26,12 @@ from reachjax.results import Certificate, Volume
 __all__ = [
     "AUTO_ADAPTIVE_MIN_RATIO", "AUTO_FALLBACK_MAX_BETA", "FINAL_CERTIFICATES", "PROCEDURES", "PROCEDURES_REVISION",
     "SPLIT_SELECT_FRACTION", "Samples", "Sweep", "adaptive_sequence", "auto_certificate_method", "best_of",
-    "bonferroni", "certify", "fixed_sequence", "largest_volume_at", "level_grid", "level_sweep", "recertify",
-    "sequence_or_bonferroni", "split", "why_not_certified",
+    "bonferroni", "certify", "certify_level", "fixed_sequence", "largest_volume_at", "level_grid", "level_sweep",
+    "recertify", "sequence_or_bonferroni", "split", "why_not_certified",
 ]
 
+#: ``draw_and_rollout_fn(level, n, round_index) -> (values (n,), violations (n,) bool)``: fresh samples of S_level.
+DrawFn = Callable[[float, int, int], tuple[ArrayLike, ArrayLike]]
 #: Share of the N samples that ``split`` and ``adaptive_sequence`` spend on choosing.
 SPLIT_SELECT_FRACTION = 0.25
 #: ``"auto"`` runs ``adaptive_sequence`` when N is at least this many times ``min_samples(eps, beta)``.
@@ -64,7 +68,8 @@ class Samples:
     base: float = 0.0
 
     @classmethod
-    def from_values(cls, sample_values, violations, uniform_values, beta: float, mode: str | Mode, *,
+    def from_values(cls, sample_values: ArrayLike, violations: ArrayLike, uniform_values: ArrayLike, beta: float,
+                    mode: str | Mode, *,
                     base_level: float = 0.0) -> Samples:
         """Validate ``sample_values`` (N,) V, ``violations`` (N,) bool and ``uniform_values``
         (M,) V at uniform test-box states; every sample must lie in ``S_base_level``."""
@@ -107,7 +112,7 @@ class Samples:
             return Volume.empty(self.uniform.size)
         return Volume.of(int(_count_at_least(self.uniform, t)), int(self.uniform.size))
 
-    def rows(self, t, beta: float | None = None) -> dict:
+    def rows(self, t: ArrayLike, beta: float | None = None) -> dict:
         """``k``, ``n``, ``epsilon`` (at ``beta``, default the samples') and ``volume`` fraction
         of the sets of oriented levels ``t`` (vectorised)."""
         t = np.asarray(t, dtype=np.float64)
@@ -241,7 +246,7 @@ def _sequence(samples: Samples, t: np.ndarray, epsilon: float, method: str, **de
     return samples.certificate(method, float(t[j]), r, j, epsilon=epsilon, **details)
 
 
-def fixed_sequence(samples: Samples, epsilon: float, *, levels=None, num: int = 32,
+def fixed_sequence(samples: Samples, epsilon: float, *, levels: ArrayLike | None = None, num: int = 32,
                    start_rate: float = 0.5) -> Certificate:
     """Fixed-sequence test of H_j: "unsafe fraction of S_j > epsilon", each at full beta, in
     the pre-set order of ``levels`` (V units; default ``num`` grid levels from the smallest
@@ -260,7 +265,7 @@ def fixed_sequence(samples: Samples, epsilon: float, *, levels=None, num: int = 
     return _sequence(samples, t, epsilon, "fixed_sequence", grid_size=int(t.size))
 
 
-def bonferroni(samples: Samples, epsilon: float, *, levels=None, num: int = 32) -> Certificate:
+def bonferroni(samples: Samples, epsilon: float, *, levels: ArrayLike | None = None, num: int = 32) -> Certificate:
     """Every level of a fixed grid of G levels gets beta / G, so all G bounds hold together
     and the largest-volume level with epsilon_j <= target is reported with its own epsilon_j."""
     t = level_grid(samples, num=num) if levels is None else _oriented_levels(samples, levels)
@@ -373,28 +378,39 @@ def best_of(samples: Samples, epsilon: float) -> Certificate:
                    beta_each=part.beta)
 
 
-def recertify(samples: Samples, epsilon: float, *, draw_and_rollout_fn, n_fresh: int | None = None) -> Certificate:
-    """Pick the per-level winner on these samples, then certify it on ``n_fresh`` (default N)
-    FRESH samples from ``draw_and_rollout_fn(level, n, round_index) -> (values, violations)``
-    drawn uniformly from S_level: valid for any level chosen on other data."""
-    pick = largest_volume_at(level_sweep(samples), samples, epsilon)
-    method = "recertify"
-    if pick is None:
-        return samples.nothing(method, epsilon)
-    n = samples.n if n_fresh is None else int(n_fresh)
-    values, viol = draw_and_rollout_fn(pick.level, n, 1)
-    values, viol = np.asarray(values, np.float64).reshape(-1), np.asarray(viol)
-    if values.shape != (n,) or viol.shape != (n,) or viol.dtype != bool:
-        raise ValueError(f"draw_and_rollout_fn must return ({n},) values and ({n},) bool violations")
-    if not np.all(samples.mode.in_safe_set(values, pick.level)):
-        raise ValueError(f"draw_and_rollout_fn returned states outside S_level (level={pick.level!r})")
+def certify_level(level: float, draw_and_rollout_fn: DrawFn, mode: str | Mode, n: int, beta: float, epsilon: float,
+                  *, uniform_values: ArrayLike | None = None, round_index: int = 0) -> Certificate:
+    """Certify ``S_level`` on ``n`` FRESH samples from ``draw_and_rollout_fn(level, n, round_index)
+    -> (values (n,), violations (n,) bool)`` drawn uniformly from it: valid for any level chosen
+    on other data. Certified iff ``scenario_epsilon(k, n, beta) <= epsilon``."""
+    from reachjax.iterative import draw_checked
+    from reachjax.volumes import volume_of
+
+    mode = Mode.parse(mode)
+    n = int(n)
+    _, viol = draw_checked(draw_and_rollout_fn, float(level), n, round_index, mode)
     k = int(viol.sum())
-    eps = float(scenario_epsilon(k, n, samples.beta))
+    eps = float(scenario_epsilon(k, n, beta))
+    volume = (volume_of(uniform_values, level, mode) if uniform_values is not None else Volume.empty(0))
     if eps > epsilon:
-        return samples.nothing(method, epsilon, epsilon_level=eps, k_fresh=k, n_fresh=n)
-    t = float(samples.mode.orient(pick.level))
-    return Certificate(method, True, pick.level, k, n, eps, samples.beta, samples.volume(t), epsilon_level=eps,
+        return Certificate("recertify", False, None, None, None, None, float(beta), Volume.empty(volume.total),
+                           epsilon_level=eps, details={"k_fresh": k, "n_fresh": n, "level_tested": float(level)},
+                           note=why_not_certified(n, epsilon, beta))
+    return Certificate("recertify", True, float(level), k, n, eps, float(beta), volume, epsilon_level=eps,
                        margin=float(epsilon - eps), details={"n_fresh": n})
+
+
+def recertify(samples: Samples, epsilon: float, *, draw_and_rollout_fn: DrawFn, n_fresh: int | None = None
+              ) -> Certificate:
+    """Pick the per-level winner on these samples, then certify it on ``n_fresh`` (default N)
+    FRESH samples (``certify_level``)."""
+    pick = largest_volume_at(level_sweep(samples), samples, epsilon)
+    if pick is None:
+        return samples.nothing("recertify", epsilon)
+    n = samples.n if n_fresh is None else int(n_fresh)
+    t = float(samples.mode.orient(pick.level))
+    cert = certify_level(pick.level, draw_and_rollout_fn, samples.mode, n, samples.beta, epsilon, round_index=1)
+    return dataclasses.replace(cert, volume=samples.volume(t if cert.certified else None))
 
 
 #: The valid final procedures by name.

@@ -25,7 +25,7 @@ from reachjax.falsify import Falsification, FalsifySettings
 from reachjax.falsify import falsify as run_falsifier
 from reachjax.io import validate_states
 from reachjax.iterative import iterative_baseline
-from reachjax.procedures import FINAL_CERTIFICATES, Samples, certify, largest_volume_at, level_sweep
+from reachjax.procedures import FINAL_CERTIFICATES, Samples, Sweep, certify, largest_volume_at, level_sweep
 from reachjax.provenance import provenance_of
 from reachjax.results import Certificate, LearnedSet, SweepRow, Verification, Volume
 from reachjax.rollout import RolloutSettings, rollout
@@ -268,7 +268,7 @@ def _draw_budget(settings, n, volume):
     return int(settings.max_draw_factor * n / max(volume, 1.0 / settings.volume_samples)) + 1
 
 
-def sweep_rows(sweep, num_uniform: int | None = None, confidence: float = 0.95) -> tuple[SweepRow, ...]:
+def sweep_rows(sweep: Sweep, num_uniform: int | None = None, confidence: float = 0.95) -> tuple[SweepRow, ...]:
     """One ``SweepRow`` per level of a ``procedures.level_sweep``; with ``num_uniform`` (the
     uniform samples behind the volumes) also the exact two-sided volume interval at ``confidence``."""
     rows = [SweepRow(float(lv), int(k), int(n), float(e), float(v))

@@ -55,7 +55,7 @@ def _callables(name: str, obj) -> list[tuple[str, object]]:
             continue
         fn = member.__func__ if isinstance(member, (staticmethod, classmethod)) else member
         fn = fn.fget if isinstance(fn, property) else fn
-        if inspect.isfunction(fn):
+        if inspect.isfunction(fn) and fn.__module__ != "typing":  # a Protocol's generated __init__
             out.append((f"{name}.{attr}", fn))
     return out
 

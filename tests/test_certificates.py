@@ -315,11 +315,11 @@ def test_bad_inputs(call, match):
 
 
 def test_no_jax_import():
-    """certificates and recovery are pure numpy/scipy: no jax import anywhere in them."""
+    """certificates and the certificate procedures are pure numpy/scipy: no jax import anywhere in them."""
     import ast
     from pathlib import Path
 
-    for name in ("certificates.py", "recovery.py"):
+    for name in ("certificates.py", "procedures.py", "volumes.py", "iterative.py", "results.py"):
         tree = ast.parse((Path(C.__file__).parent / name).read_text())
         mods = [a.name for node in ast.walk(tree) if isinstance(node, ast.Import)
                 for a in node.names]

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reachjax import recovery
+from reachjax import volumes
 from reachjax.modes import Mode
 from reachjax.systems import make_system
 
@@ -17,7 +17,7 @@ def test_parse_accepts_only_the_canonical_spellings():
     with pytest.raises(ValueError, match="reach_avoid"):
         make_system("rocket_landing_nogo", "reach-avoid")
     with pytest.raises(ValueError, match="mode must be one of"):
-        recovery.inside(np.zeros(2), 0.0, "reach-avoid")
+        volumes.volume_of(np.zeros(2), 0.0, "reach-avoid")
 
 
 def test_mode_equals_and_hashes_like_its_string():
@@ -56,4 +56,14 @@ def test_nan_costs_are_violations_in_every_mode():
     for name, mode in (("dubins3d", "avoid"), ("dubins3d", "reach"), ("rocket_landing_nogo", "reach_avoid")):
         system = make_system(name, mode)
         assert bool(system.violation(np.float32(np.nan)))
-        assert bool(recovery.violations_from_cost(np.array([np.nan]), mode)[0])
+        assert bool(Mode.parse(mode).violation(np.array([np.nan]))[0])
+
+
+def test_one_membership_rule_compares_in_float64():
+    """A float32 value and a level one float64 step above it: every caller agrees it is outside."""
+    value = np.float32(0.3)
+    level = np.nextafter(np.float64(value), np.inf)
+    assert not Mode.AVOID.in_safe_set(np.array([value]), level)[0]
+    assert Mode.REACH.in_safe_set(np.array([value]), level)[0]
+    assert volumes.volume_of(np.array([value]), level, "avoid").count == 0
+    assert not Mode.AVOID.in_safe_set(jnp.array([value]), level)[0]  # a concrete JAX array too

@@ -1,6 +1,7 @@
 """Verification pipeline and the verify command on the shipped DeepReach checkpoints."""
 
 import json
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -23,17 +24,19 @@ def test_verify_end_to_end_on_multivehicle(tmp_path, shared, capsys):
             "--chunk-size", "64", "--no-progress"]
     assert cli_main(args) == 0
     results = json.loads((tmp_path / "results.json").read_text())
+    assert results["schema_version"] == 2
     # the paper's learned set {V >= 0} has volume 0.81
     vol = results["learned_volume"]
     assert abs(vol["estimate"] - 0.81) < 0.02 and vol["low"] < vol["estimate"] < vol["high"]
     for key in ("level", "k", "n", "epsilon", "volume"):
         assert all(key in row for row in results["sweep"])
     for key in ("level", "k", "n", "epsilon", "beta", "volume", "method"):
-        assert key in results["certified"]
+        assert key in results["certificate"]
     for key in ("level", "volume", "epsilon", "rounds", "final_round_clean"):
-        assert key in results["iterative_baseline"]
-    assert results["settings"]["seed"] == 3 and results["settings"]["versions"]["jax"]
-    assert results["settings"]["checkpoint"] == ckpt
+        assert key in results["baseline"]
+    assert results["settings"]["seed"] == 3 and results["provenance"]["versions"]["jax"]
+    assert results["provenance"]["checkpoint"] == ckpt and len(results["provenance"]["checkpoint_sha256"]) == 64
+    assert results["provenance"]["cpu"] and results["provenance"]["backend"] == "cpu"
     for fig in ("fig1_sweep.png", "fig2_sample_sizes.png", "fig3_beta_density.png"):
         assert (tmp_path / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # sweep: fewer violators inside as the set shrinks, exact per-level epsilon
@@ -41,6 +44,8 @@ def test_verify_end_to_end_on_multivehicle(tmp_path, shared, capsys):
     vols = [row["volume"] for row in results["sweep"]]
     assert ks == sorted(ks) and vols == sorted(vols)
     assert results["sweep"][-1]["n"] == 64 and results["sweep"][-1]["k"] == results["learned_set"]["k"]
+    assert set(results["diagnostics"]) == {"sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split",
+                                           "bonferroni"}
 
 
 def test_verify_samples_lie_in_set_and_violations_match_rollouts(shared):
@@ -50,14 +55,14 @@ def test_verify_samples_lie_in_set_and_violations_match_rollouts(shared):
                               sample_size_fractions=(1.0,), seed=1)
     results = verify(policy, settings, rollout_settings=RolloutSettings(dt=0.02, chunk_size=48),
                      progress=False)
-    learned = results["learned_volume"]["estimate"]
+    learned = results.learned_volume.estimate
     assert 0.15 < learned < 0.26  # grid ground truth of the reach BRT: 0.198
-    top = results["sweep"][-1]
-    assert top["level"] == 0.0 and top["n"] == 48
-    base = results["iterative_baseline"]
-    assert base["rounds"] <= 2 and isinstance(base["final_round_clean"], bool)
-    if not base["final_round_clean"]:
-        assert base["epsilon"] != base["epsilon"]  # NaN: never re-tested, no certificate
+    top = results.sweep[-1]
+    assert top.level == 0.0 and top.n == 48
+    base = results.baseline
+    assert base.rounds <= 2 and isinstance(base.final_round_clean, bool)
+    if not base.final_round_clean:
+        assert base.epsilon is None  # never re-tested, no certificate
 
 
 def _dubins_reach(shared):
@@ -74,14 +79,14 @@ def test_verify_early_exit_gives_identical_results(shared):
     fast = verify(policy, settings, rollout_settings=rs, progress=False)
     full = verify(policy, VerifySettings(**{**settings.__dict__, "early_exit": False}), rollout_settings=rs,
                   progress=False)
-    assert fast["sweep"] == full["sweep"] and fast["certified"] == full["certified"]
-    assert json.dumps(fast["iterative_baseline"]) == json.dumps(full["iterative_baseline"])  # NaN-safe
-    assert fast["learned_set"]["k"] == full["learned_set"]["k"]
+    assert fast.sweep == full.sweep and fast.certificate == full.certificate
+    assert fast.baseline == full.baseline
+    assert fast.learned_set.k == full.learned_set.k
 
 
 def test_verify_reuses_given_box_rollouts_for_the_iterative_first_round(shared):
     policy = _dubins_reach(shared)
-    system = policy[0].system
+    system = policy.system
     settings = VerifySettings(n=16, epsilon=0.3, beta=0.05, volume_samples=4096, iterative_rounds=1,
                               sample_size_fractions=(1.0,))
     rs = RolloutSettings(dt=0.02, chunk_size=16)
@@ -90,25 +95,25 @@ def test_verify_reuses_given_box_rollouts_for_the_iterative_first_round(shared):
     # flags deliberately not the rollouts' own: every state "unsafe" -> round 0 counts all of them
     out = verify(policy, settings, rollout_settings=rs, progress=False,
                  box_rollouts=(states, np.ones(m, bool)))
-    base = out["iterative_baseline"]
-    assert base["n"] == 27 and base["k_per_round"] == [27]
+    base = out.baseline
+    assert base.n == 27 and base.k_per_round == (27,)
     # the level moves just beyond the most extreme of the first 27 states' values (reach: min V)
-    values = chunked_values(policy[0], policy[1], 1.0, states[:27])
-    assert base["level"] == np.nextafter(float(np.min(values)), -np.inf)
+    values = chunked_values(policy, 1.0, states[:27])
+    assert base.level == np.nextafter(float(np.min(values)), -np.inf)
     # too few given states: the round is drawn and rolled out afresh
     fresh = verify(policy, settings, rollout_settings=rs, progress=False,
                    box_rollouts=(states[:10], np.ones(10, bool)))
-    assert fresh["iterative_baseline"]["k_per_round"][0] < 27
+    assert fresh.baseline.k_per_round[0] < 27
 
 
 def test_verify_takes_sweep_samples_from_given_box_rollouts_inside_the_set(shared, monkeypatch):
     policy = _dubins_reach(shared)
-    system = policy[0].system
+    system = policy.system
     settings = VerifySettings(n=16, epsilon=0.3, beta=0.05, volume_samples=4096, iterative_rounds=0,
                               sample_size_fractions=(1.0,))
     rs = RolloutSettings(dt=0.02, chunk_size=16)
     states = np.asarray(system.sample_test_box(jax.random.PRNGKey(9), 400))
-    inside = np.flatnonzero(chunked_values(policy[0], policy[1], 1.0, states) <= 0.0)
+    inside = np.flatnonzero(chunked_values(policy, 1.0, states) <= 0.0)
     assert inside.size >= 16  # reach set: about a fifth of the box
 
     def no_rollouts(*args, **kwargs):
@@ -119,15 +124,15 @@ def test_verify_takes_sweep_samples_from_given_box_rollouts_inside_the_set(share
         out = verify(policy, settings, rollout_settings=rs, progress=False,
                      box_rollouts=(states, np.ones(400, bool)))
     # flags deliberately all "unsafe": the sweep counts exactly the given ones
-    assert out["samples_from_box_rollouts"] == 16 and out["learned_set"]["k"] == 16
+    assert out.learned_set.samples_from_box_rollouts == 16 and out.learned_set.k == 16
     # too few inside: the given ones first, fresh draws fill up; the fresh part is the same
     # draws whatever the given flags say, so the counts differ by exactly the reused ones
     few = inside[5] + 1
     runs = [verify(policy, settings, rollout_settings=rs, progress=False,
                    box_rollouts=(states[:few], np.full(few, flag))) for flag in (True, False)]
-    assert [r["samples_from_box_rollouts"] for r in runs] == [6, 6]
-    assert runs[0]["learned_set"]["k"] - runs[1]["learned_set"]["k"] == 6
-    assert runs[0]["learned_set"]["n"] == runs[1]["learned_set"]["n"] == 16
+    assert [r.learned_set.samples_from_box_rollouts for r in runs] == [6, 6]
+    assert runs[0].learned_set.k - runs[1].learned_set.k == 6
+    assert runs[0].learned_set.n == runs[1].learned_set.n == 16
     with pytest.raises(ValueError, match="box_rollouts unsafe flags must be a bool array"):
         verify(policy, settings, rollout_settings=rs, progress=False,
                box_rollouts=(states, np.ones(399, bool)))
@@ -195,7 +200,7 @@ def test_verify_killed_at_three_points_resumes_to_the_uninterrupted_results(tmp_
 
     def load(out):
         results = json.loads((out / "results.json").read_text())
-        results.pop("wall_time_s")
+        results.pop("timings")
         return results
 
     reference = tmp_path / "ref"
@@ -223,12 +228,101 @@ def test_verification_result_saves_and_loads_with_its_samples(tmp_path, shared):
     result = verify(policy, settings, rollout_settings=RolloutSettings(dt=0.05, chunk_size=64), progress=False,
                     return_samples=True)
     assert isinstance(result, rj.Verification) and result.samples["states"].shape == (64, 3)
-    assert result.samples["violations"].sum() == result["learned_set"]["k"]
+    assert result.samples["violations"].sum() == result.learned_set.k
     assert np.all(result.samples["values"] >= 0)  # every sweep sample lies in {V >= 0}
-    result.save(tmp_path)
+    rj.save_verification(result, tmp_path)
     back = rj.load_verification(tmp_path)
-    assert back["schema_version"] == 1 and back["certified"] == json.loads(json.dumps(result["certified"]))
+    assert back.certificate == result.certificate and back.to_json() == json.loads(json.dumps(result.to_json()))
     for key, value in result.samples.items():
         np.testing.assert_array_equal(back.samples[key], value)
     with pytest.raises(FileNotFoundError):
         rj.load_verification(tmp_path / "nothing")
+
+
+def test_verify_refuses_inputs_that_do_not_belong_together(shared):
+    reach = _dubins_reach(shared)
+    avoid = load_deepreach_model(shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth"),
+                                 make_system("dubins3d", "avoid", angle_alpha_factor=1.2))
+    air = rj_value_function(make_system("air3d"))
+    settings = VerifySettings(n=16, epsilon=0.3, beta=0.05, volume_samples=1024, iterative_rounds=0)
+    for policy, set_value in ((avoid, reach), (avoid, air)):
+        with pytest.raises(ValueError, match="must belong to one problem"):
+            verify(policy, settings, set_value=set_value, progress=False)
+    with pytest.raises(ValueError, match="rj.Value"):
+        verify((reach.model, reach.params), settings, progress=False)
+    outside = np.full((4, 3), 5.0, np.float32)
+    with pytest.raises(ValueError, match="must lie in the test box"):
+        verify(reach, settings, progress=False, box_rollouts=(outside, np.zeros(4, bool)))
+
+
+def rj_value_function(system):
+    from reachjax.value import ValueFunction
+
+    return ValueFunction(system, lambda t, x: x[0], takes_params=False, name="plane")
+
+
+def test_an_empty_learned_set_is_a_verification_with_nothing_certified():
+    from reachjax.value import ValueFunction
+
+    system = make_system("dubins3d", "avoid")
+    never = ValueFunction(system, lambda t, x: -1.0 - x[0] ** 2, takes_params=False, name="never safe")
+    result = verify(never, VerifySettings(n=16, epsilon=0.3, beta=0.05, volume_samples=512, iterative_rounds=0),
+                    progress=False)
+    assert result.empty and "estimated volume 0" in result.empty_note
+    assert not result.certificate.certified and result.certificate.volume.estimate == 0.0
+    assert result.learned_set is None and result.certificate.note == result.empty_note
+
+
+SCHEMA1 = Path(__file__).parent / "data" / "schema1"
+
+
+def test_a_results_file_of_schema_1_loads_as_a_verification():
+    import reachjax as rj
+
+    old = json.loads((SCHEMA1 / "results.json").read_text())
+    back = rj.load_verification(SCHEMA1)
+    cert = old["certified"]
+    assert back.certificate.certified == cert["certified"] and back.certificate.level == cert["level"]
+    assert (back.certificate.k, back.certificate.n, back.certificate.epsilon) == (cert["k"], cert["n"],
+                                                                                cert["epsilon"])
+    assert back.certificate.volume.estimate == cert["volume_interval"]["estimate"] == cert["volume"]
+    assert back.learned_set.k == old["learned_set"]["k"] and back.learned_volume.count == old["learned_volume"]["count"]
+    assert set(back.diagnostics) == set(old["procedures"])
+    assert back.baseline.k_per_round == tuple(old["iterative_baseline"]["k_per_round"])
+    assert back.per_level_selection is not None and not back.per_level_selection.valid
+    assert len(back.sweep) == len(old["sweep"]) and back.sweep[0].k == old["sweep"][0]["k"]
+    # and it writes as schema 2, which reads back to the same object
+    again = rj.Verification.from_json(json.loads(json.dumps(back.to_json())))
+    assert again.certificate == back.certificate and again.to_json() == json.loads(json.dumps(back.to_json()))
+
+
+@pytest.mark.parametrize("edit,match", [
+    (lambda d: d.update(schema_version=-1), "schema_version -1"),
+    (lambda d: d.update(schema_version=3), "schema_version 3"),
+    (lambda d: d.update(schema_version="2"), "schema_version '2'"),
+    (lambda d: d.pop("certified"), "not a schema-1 results file"),
+])
+def test_tampered_results_files_are_refused_naming_the_file(tmp_path, edit, match):
+    import reachjax as rj
+
+    data = json.loads((SCHEMA1 / "results.json").read_text())
+    edit(data)
+    (tmp_path / "results.json").write_text(json.dumps(data))
+    with pytest.raises(ValueError, match=match) as err:
+        rj.load_verification(tmp_path)
+    assert str(tmp_path) in str(err.value)
+
+
+def test_non_standard_json_and_deep_nesting_are_refused(tmp_path):
+    import reachjax as rj
+
+    text = (SCHEMA1 / "results.json").read_text().replace('"epsilon": 0.05', '"epsilon": NaN', 1)
+    (tmp_path / "results.json").write_text(text)
+    with pytest.raises(ValueError, match="non-standard JSON number NaN"):
+        rj.load_verification(tmp_path)
+    (tmp_path / "results.json").write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ValueError, match="results.json"):
+        rj.load_verification(tmp_path)
+    (tmp_path / "results.json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match="JSON object"):
+        rj.load_verification(tmp_path)

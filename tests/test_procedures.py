@@ -1,5 +1,6 @@
-"""Safe-set recovery (SPEC 6): sweep exactness, sampling, and statistical validity by
-simulation on a synthetic 1-D system whose unsafe fraction of every level set is known."""
+"""Certificates after the sweep (SPEC 6): sweep exactness, volumes, sampling, the iterative
+baseline, and statistical validity by simulation on a synthetic 1-D system whose unsafe
+fraction of every level set is known."""
 
 from __future__ import annotations
 
@@ -8,11 +9,18 @@ import math
 import numpy as np
 import pytest
 
-from reachjax import recovery as R
+from reachjax import procedures as P
 from reachjax.certificates import clopper_pearson_interval, min_samples, scenario_epsilon
+from reachjax.iterative import iterative_baseline
+from reachjax.modes import Mode
+from reachjax.volumes import paired_volume_difference, rejection_sample, volume_fraction, volume_of
 
 BETA = 0.05
 REPS = 2000
+
+
+def samples(values, violations, uniform, beta=BETA, mode="avoid", **kw):
+    return P.Samples.from_values(values, violations, uniform, beta, mode, **kw)
 
 
 def upper_limit(rate, reps=REPS, beta=BETA):
@@ -23,24 +31,24 @@ def upper_limit(rate, reps=REPS, beta=BETA):
 # ------------------------------------------------------------------------- conventions
 def test_orientation_and_violations():
     v = np.array([-1.0, 0.0, 2.0])
-    assert list(R.inside(v, 0.0, "avoid")) == [False, True, True]        # V >= delta
-    assert list(R.inside(v, 0.0, "reach")) == [True, True, False]        # V <= delta
-    assert list(R.inside(v, 0.0, "reach_avoid")) == [True, True, False]
-    assert np.array_equal(R.orient(v, "reach"), -v)
-    assert list(R.violations_from_cost(v, "avoid")) == [True, True, False]   # J <= 0
-    assert list(R.violations_from_cost(v, "reach")) == [False, True, True]   # J >= 0
+    assert list(Mode.AVOID.in_safe_set(v, 0.0)) == [False, True, True]        # V >= delta
+    assert list(Mode.REACH.in_safe_set(v, 0.0)) == [True, True, False]        # V <= delta
+    assert list(Mode.REACH_AVOID.in_safe_set(v, 0.0)) == [True, True, False]
+    assert np.array_equal(Mode.REACH.orient(v), -v)
+    assert list(Mode.AVOID.violation(v)) == [True, True, False]   # J <= 0
+    assert list(Mode.REACH.violation(v)) == [False, True, True]   # J >= 0
     with pytest.raises(ValueError, match="mode must be one of"):
-        R.orient(v, "avoidance")
+        Mode.parse("avoidance")
     with pytest.raises(ValueError, match="NaN"):
-        R.inside(np.array([np.nan]), 0.0, "avoid")
+        Mode.AVOID.orient(np.array([np.nan]))
 
 
 def test_volume_fraction_and_ci_coverage():
-    vol = R.volume_fraction(np.array([0.5, -0.2, 0.1, 0.9]), 0.0, "avoid")
-    assert vol["estimate"] == 0.75 and vol["count"] == 3 and vol["total"] == 4
+    vol = volume_of(np.array([0.5, -0.2, 0.1, 0.9]), 0.0, "avoid")
+    assert vol.estimate == 0.75 and vol.count == 3 and vol.total == 4
     low, high = clopper_pearson_interval(3, 4, 0.95)
-    assert (vol["low"], vol["high"]) == (low, high)
-    assert R.volume_fraction(np.array([True, False]))["estimate"] == 0.5
+    assert (vol.low, vol.high) == (low, high)
+    assert volume_fraction(np.array([True, False])).estimate == 0.5
     # exact CP interval covers the truth at >= 95% (quick check, vectorised)
     rng = np.random.default_rng(0)
     p, m = 0.3, 200
@@ -57,20 +65,20 @@ def _uniform_sampler(seed=0):
 
 
 def test_rejection_sample_returns_exactly_n_inside():
-    out = R.rejection_sample(_uniform_sampler(), lambda x: x[:, 0], 0.8, "avoid", 500,
-                             max_draws=100_000, batch=1000)
+    out = rejection_sample(_uniform_sampler(), lambda x: x[:, 0], 0.8, "avoid", 500,
+                           max_draws=100_000, batch=1000)
     assert out.states.shape == (500, 1) and out.values.shape == (500,)
     assert np.all(out.values >= 0.8) and np.array_equal(out.values, out.states[:, 0])
-    assert out.draws % 1000 == 0 and out.volume["low"] <= 0.2 <= out.volume["high"]
-    reach = R.rejection_sample(_uniform_sampler(1), lambda x: x[:, 0], 0.1, "reach", 50,
-                               max_draws=10_000, batch=64)
+    assert out.draws % 1000 == 0 and out.volume.low <= 0.2 <= out.volume.high
+    reach = rejection_sample(_uniform_sampler(1), lambda x: x[:, 0], 0.1, "reach", 50,
+                             max_draws=10_000, batch=64)
     assert np.all(reach.values <= 0.1) and reach.values.shape == (50,)
 
 
 def test_rejection_sample_budget_error_states_volume():
     with pytest.raises(ValueError) as err:
-        R.rejection_sample(_uniform_sampler(), lambda x: x[:, 0], 0.999, "avoid", 1000,
-                           max_draws=50_000, batch=4096)
+        rejection_sample(_uniform_sampler(), lambda x: x[:, 0], 0.999, "avoid", 1000,
+                         max_draws=50_000, batch=4096)
     msg = str(err.value)
     assert "estimated volume of S_delta" in msg and "upper bound" in msg
     assert "draws would be needed" in msg and "max_draws=50000" in msg
@@ -94,22 +102,21 @@ def _brute_force_rows(s, viol, u, t0):
 @pytest.mark.parametrize("seed", range(6))
 def test_level_sweep_matches_brute_force(mode, seed):
     rng = np.random.default_rng(seed)
-    sign = R.mode_sign(mode)
+    sign = Mode.parse(mode).sign
     n = int(rng.integers(20, 80))
     # integer-valued scores force ties among violators and with safe samples
     s = rng.integers(0, 15, n).astype(float) if seed % 2 else rng.random(n)
     viol = rng.random(n) < 0.3
     u = np.concatenate([rng.integers(-3, 15, 300).astype(float), rng.random(300) * 15])
-    sweep = R.level_sweep(sign * s, viol, sign * u, 0.1, mode, base_level=0.0)
+    sweep = P.level_sweep(samples(sign * s, viol, sign * u, 0.1, mode, base_level=0.0))
     rows = _brute_force_rows(s, viol, u, 0.0)
-    assert sorted(rows) == list(sweep["k"])          # every achievable k, each once
-    for k, n_k, lev, t, eps, vol in zip(sweep["k"], sweep["n"], sweep["level"],
-                                        sweep["oriented_level"], sweep["epsilon"],
-                                        sweep["volume"]):
-        inside = R.inside(sign * s, lev, mode)
+    assert sorted(rows) == list(sweep.k)          # every achievable k, each once
+    for k, n_k, lev, t, eps, vol in zip(sweep.k, sweep.n, sweep.level, sweep.oriented_level, sweep.epsilon,
+                                        sweep.volume):
+        inside = Mode.parse(mode).in_safe_set(sign * s, lev)
         assert np.sum(inside & viol) == k and np.sum(inside) == n_k
         assert t == rows[k] and lev == sign * t
-        assert vol == np.mean(R.inside(sign * u, lev, mode))
+        assert vol == np.mean(Mode.parse(mode).in_safe_set(sign * u, lev))
         assert eps == scenario_epsilon(int(k), int(n_k), 0.1)
         if k < viol.sum():                           # one float further includes a violator
             assert np.sum(viol & (s >= np.nextafter(t, -np.inf))) > k
@@ -118,19 +125,20 @@ def test_level_sweep_matches_brute_force(mode, seed):
 def test_level_sweep_checks_and_max_levels():
     rng = np.random.default_rng(1)
     s, viol = rng.random(500), rng.random(500) < 0.2
-    full = R.level_sweep(s, viol, rng.random(1000), 0.05, "avoid")
-    assert full["k"][0] == 0 and full["k"][-1] == viol.sum() and full["n"][-1] == 500
-    few = R.level_sweep(s, viol, rng.random(1000), 0.05, "avoid", max_levels=10)
-    assert len(few["k"]) == 10 and few["k"][0] == 0 and few["k"][-1] == viol.sum()
+    batch = samples(s, viol, rng.random(1000), 0.05)
+    full = P.level_sweep(batch)
+    assert full.k[0] == 0 and full.k[-1] == viol.sum() and full.n[-1] == 500
+    few = P.level_sweep(samples(s, viol, rng.random(1000), 0.05), max_levels=10)
+    assert len(few.k) == 10 and few.k[0] == 0 and few.k[-1] == viol.sum()
     with pytest.raises(ValueError, match="S_base"):
-        R.level_sweep(s - 0.5, viol, rng.random(10), 0.05, "avoid")
+        samples(s - 0.5, viol, rng.random(10), 0.05)
     with pytest.raises(ValueError, match="boolean"):
-        R.level_sweep(s, viol.astype(int), rng.random(10), 0.05, "avoid")
-    pick = R.largest_volume_at(full, 0.3)
-    ok = full["epsilon"] <= 0.3
-    assert pick["volume"] == full["volume"][ok].max()
-    assert pick["method"] == "per_level (not valid after selection)"
-    assert R.largest_volume_at(full, 1e-9) is None
+        samples(s, viol.astype(int), rng.random(10), 0.05)
+    pick = P.largest_volume_at(full, batch, 0.3)
+    ok = full.epsilon <= 0.3
+    assert pick.volume.estimate == full.volume[ok].max()
+    assert pick.method == "per_level" and not pick.valid
+    assert P.largest_volume_at(full, batch, 1e-9) is None
 
 
 # --------------------------------------------------------------- statistical validity
@@ -164,22 +172,27 @@ def _simulate(q, p_true, n, target, procedures, seed):
         viol = rng.random(n) < q(x)
         for name, proc in procedures.items():
             c = proc(x, viol, target)
-            if c is not None and c["level"] is not None:
+            if c is not None and c.level is not None:
                 certified[name] += 1
-                miss[name] += c["epsilon"] < p_true(c["level"])
+                miss[name] += c.epsilon < p_true(c.level)
     return ({k: v / REPS for k, v in miss.items()}, {k: v / REPS for k, v in certified.items()})
 
 
 def _naive(x, viol, target):
-    return R.largest_volume_at(R.level_sweep(x, viol, U_VALUES, BETA, "avoid"), target)
+    batch = samples(x, viol, U_VALUES)
+    return P.largest_volume_at(P.level_sweep(batch), batch, target)
 
 
 def _fixed_sequence(x, viol, target):
-    return R.fixed_sequence_certificate(x, viol, U_VALUES, BETA, "avoid", target)
+    return P.fixed_sequence(samples(x, viol, U_VALUES), target)
 
 
 def _bonferroni(x, viol, target):
-    return R.bonferroni_certificate(x, viol, U_VALUES, BETA, "avoid", target)
+    return P.bonferroni(samples(x, viol, U_VALUES), target)
+
+
+def _best_of(x, viol, target):
+    return P.best_of(samples(x, viol, U_VALUES), target)
 
 
 def test_single_level_certificate_is_valid():
@@ -219,8 +232,8 @@ def test_valid_procedures_hold_with_boundary_risk():
 
 
 def _split(x, viol, target):
-    c = R.split_certificate(x, viol, U_VALUES, BETA, "avoid", target)
-    return c if c["certified"] else None
+    c = P.split(samples(x, viol, U_VALUES), target)
+    return c if c.certified else None
 
 
 def _interior(lo=0.85, hi=0.95, q_in=0.3, q_out=0.002):
@@ -250,32 +263,32 @@ def test_split_certificate_mechanics():
     rng = np.random.default_rng(4)
     x = rng.random(4000)
     viol = (x < 0.2) & (rng.random(4000) < 0.5)                 # unsafe only near the edge
-    c = R.split_certificate(x, viol, U_VALUES, BETA, "avoid", 0.01)
-    assert c["certified"] and c["n_select"] == 1000 and c["n_test"] == 3000
-    test = x[1000:] >= c["level"]
-    assert c["n"] == test.sum() and c["k"] == (test & viol[1000:]).sum()
-    assert c["epsilon_level"] == scenario_epsilon(c["k"], c["n"], BETA) <= 0.01
-    assert c["volume"] == np.mean(U_VALUES >= c["level"])
-    assert R.certify_after_sweep(x, viol, U_VALUES, BETA, "avoid", 0.01, method="split") == c
+    c = P.split(samples(x, viol, U_VALUES), 0.01)
+    assert c.certified and c.details["n_select"] == 1000 and c.details["n_test"] == 3000
+    test = x[1000:] >= c.level
+    assert c.n == test.sum() and c.k == (test & viol[1000:]).sum()
+    assert c.epsilon_level == scenario_epsilon(c.k, c.n, BETA) <= 0.01
+    assert c.volume.estimate == np.mean(U_VALUES >= c.level)
+    assert P.certify(samples(x, viol, U_VALUES), 0.01, "split") == c
     # the test part alone decides: flags flipped in the selection part change nothing there
     flipped = viol.copy()
     flipped[:1000] = False
-    other = R.split_certificate(x, flipped, U_VALUES, BETA, "avoid", 0.01)
-    if other["level"] == c["level"]:
-        assert other["k"] == c["k"]
-    assert not R.split_certificate(x, viol, U_VALUES, BETA, "avoid", 1e-6)["certified"]
+    other = P.split(samples(x, flipped, U_VALUES), 0.01)
+    if other.level == c.level:
+        assert other.k == c.k
+    assert not P.split(samples(x, viol, U_VALUES), 1e-6).certified
     with pytest.raises(ValueError, match="select_fraction"):
-        R.split_certificate(x, viol, U_VALUES, BETA, "avoid", 0.01, select_fraction=1.0)
+        P.split(samples(x, viol, U_VALUES), 0.01, select_fraction=1.0)
 
 
 def test_volume_interval_and_paired_difference():
-    v = R.volume_interval(U_VALUES, 0.5, "avoid")
-    assert v["low"] < v["estimate"] == np.mean(U_VALUES >= 0.5) < v["high"]
-    assert R.volume_interval(U_VALUES, None, "avoid")["high"] == 0.0
+    v = volume_of(U_VALUES, 0.5, "avoid")
+    assert v.low < v.estimate == np.mean(U_VALUES >= 0.5) < v.high
+    assert volume_of(U_VALUES, None, "avoid").high == 0.0
     rng = np.random.default_rng(0)
     u = rng.random(100_000)
     a, b = u >= 0.5, u >= 0.4                     # B contains A: the difference is 0.1
-    d = R.paired_volume_difference(a, b)
+    d = paired_volume_difference(a, b)
     share = np.mean(b & ~a)                       # about 0.1
     assert d["estimate"] == share and d["low"] < share < d["high"]
     assert d["high"] - d["low"] == pytest.approx(2 * 1.959964 * math.sqrt(share * (1 - share) / u.size), rel=1e-4)
@@ -288,22 +301,21 @@ def test_fixed_sequence_mechanics():
     rng = np.random.default_rng(4)
     x = rng.random(2000)
     viol = (x < 0.2) & (rng.random(2000) < 0.5)                 # unsafe only near the edge
-    c = R.fixed_sequence_certificate(x, viol, U_VALUES, BETA, "avoid", 0.01)
-    assert c["certified"] and c["method"] == "fixed_sequence" and c["epsilon"] == 0.01
-    assert c["epsilon_level"] <= 0.01 and c["level"] >= 0.0
-    grid = R.level_grid(U_VALUES, "avoid", num=32, min_fraction=0.2)
+    c = P.fixed_sequence(samples(x, viol, U_VALUES), 0.01)
+    assert c.certified and c.method == "fixed_sequence" and c.epsilon == 0.01
+    assert c.epsilon_level <= 0.01 and c.level >= 0.0
+    grid = P.level_grid(samples(x, viol, U_VALUES), num=32, min_fraction=0.2)   # oriented levels
     assert np.all(np.diff(grid) < 0) and grid[-1] == 0.0      # smallest set first
-    none = R.fixed_sequence_certificate(x, viol, U_VALUES, BETA, "avoid", 1e-6)
-    assert not none["certified"] and none["level"] is None and none["volume"] == 0.0
-    via = R.certify_after_sweep(x, viol, U_VALUES, BETA, "avoid", 0.01)     # default method
+    none = P.fixed_sequence(samples(x, viol, U_VALUES), 1e-6)
+    assert not none.certified and none.level is None and none.volume.estimate == 0.0
+    via = P.certify(samples(x, viol, U_VALUES), 0.01, "fixed_sequence")
     assert via == c
-    b = R.bonferroni_certificate(x, viol, U_VALUES, BETA, "avoid", 0.01)
-    assert b["beta_per_level"] == BETA / b["grid_size"] and b["epsilon"] <= 0.01
-    assert b["epsilon"] == scenario_epsilon(b["k"], b["n"], BETA / b["grid_size"])
+    b = P.bonferroni(samples(x, viol, U_VALUES), 0.01)
+    assert b.details["beta_per_level"] == BETA / b.details["grid_size"] and b.epsilon <= 0.01
+    assert b.epsilon == scenario_epsilon(b.k, b.n, BETA / b.details["grid_size"])
     # reach mode mirrors avoid mode exactly
-    cr = R.fixed_sequence_certificate(-x, viol, -U_VALUES, BETA, "reach", 0.01,
-                                      base_level=-0.0)
-    assert cr["level"] == -c["level"] and cr["k"] == c["k"] and cr["n"] == c["n"]
+    cr = P.fixed_sequence(samples(-x, viol, -U_VALUES, mode="reach", base_level=-0.0), 0.01)
+    assert cr.level == -c.level and cr.k == c.k and cr.n == c.n
 
 
 def test_fixed_sequence_grid_starts_where_a_clean_set_can_pass_when_n_is_small():
@@ -314,10 +326,10 @@ def test_fixed_sequence_grid_starts_where_a_clean_set_can_pass_when_n_is_small()
     rng = np.random.default_rng(5)
     x = rng.random(n)
     viol = x < 0.05                                              # unsafe only at the edge
-    c = R.fixed_sequence_certificate(x, viol, U_VALUES, beta, "avoid", eps)
-    assert c["certified"] and c["k"] == 0 and c["n"] >= min_samples(eps, beta)
-    assert c["epsilon_level"] <= eps and 0.86 <= c["n"] / n <= 0.951
-    assert c["grid_size"] > 2
+    c = P.fixed_sequence(samples(x, viol, U_VALUES, beta), eps)
+    assert c.certified and c.k == 0 and c.n >= min_samples(eps, beta)
+    assert c.epsilon_level <= eps and 0.86 <= c.n / n <= 0.951
+    assert c.details["grid_size"] > 2
 
 
 # ------------------------------------------------------------ fresh-sample recertification
@@ -333,24 +345,23 @@ def _draw_fn(unsafe_below, seed=0):
 
 
 def test_recertify():
-    c = R.recertify(0.3, _draw_fn(0.2), "avoid", 1000, 1e-3, uniform_values=U_VALUES)
-    assert c["k"] == 0 and c["epsilon"] == scenario_epsilon(0, 1000, 1e-3)
+    c = P.certify_level(0.3, _draw_fn(0.2), "avoid", 1000, 1e-3, 0.02, uniform_values=U_VALUES)
+    assert c.k == 0 and c.epsilon == scenario_epsilon(0, 1000, 1e-3)
     rng = np.random.default_rng(8)
     x = rng.random(1000)
     viol = x < 0.2
-    c2 = R.certify_after_sweep(x, viol, U_VALUES, 1e-3, "avoid", 0.02, method="recertify",
-                               draw_and_rollout_fn=_draw_fn(0.2, 1))
-    assert c2["method"] == "recertified on fresh samples" and 0.15 < c2["level"] < 0.2
-    assert c2["n"] == 1000 and c2["epsilon"] == scenario_epsilon(c2["k"], 1000, 1e-3)
+    c2 = P.certify(samples(x, viol, U_VALUES, 1e-3), 0.02, "recertify", draw_and_rollout_fn=_draw_fn(0.2, 1))
+    assert c2.method == "recertify" and 0.15 < c2.level < 0.2
+    assert c2.n == 1000 and c2.epsilon == scenario_epsilon(c2.k, 1000, 1e-3)
 
 
 def test_recertify_with_a_failing_fresh_epsilon_is_not_certified():
     # a level whose fresh samples are 20% unsafe cannot meet a 2% target
-    c = R.recertify(0.0, _draw_fn(0.2), "avoid", 1000, 1e-3, epsilon=0.02, uniform_values=U_VALUES)
-    assert c["k"] > 100 and c["epsilon"] > 0.02 and c["certified"] is False
-    ok = R.recertify(0.3, _draw_fn(0.2), "avoid", 1000, 1e-3, epsilon=0.02, uniform_values=U_VALUES)
-    assert ok["certified"] is True and ok["epsilon"] <= 0.02
-    assert R.recertify(0.3, _draw_fn(0.2), "avoid", 1000, 1e-3)["certified"] is None  # no target, no claim
+    c = P.certify_level(0.0, _draw_fn(0.2), "avoid", 1000, 1e-3, 0.02, uniform_values=U_VALUES)
+    assert c.details["k_fresh"] > 100 and c.epsilon_level > 0.02 and c.certified is False
+    assert c.level is None and c.volume.estimate == 0.0 and "at most" in c.note
+    ok = P.certify_level(0.3, _draw_fn(0.2), "avoid", 1000, 1e-3, 0.02, uniform_values=U_VALUES)
+    assert ok.certified is True and ok.epsilon <= 0.02
 
 
 # --------------------------------------------------------------------- iterative baseline
@@ -365,15 +376,14 @@ def test_iterative_baseline_clean_and_excludes_violator():
             x = np.where(x < 0.2, np.minimum(x, 0.15), x)
             x[0] = 0.1999
         return x, x < 0.2
-    out = R.iterative_baseline(draw, "avoid", 1e-3, 1e-16, n=5000)
+    out = iterative_baseline(draw, "avoid", 1e-3, 1e-16, n=5000)
     assert seen[0] == -np.inf and seen[1] == np.nextafter(0.1999, np.inf)
-    assert out["final_round_clean"] and out["epsilon"] == scenario_epsilon(0, 5000, 1e-16)
-    assert out["k_per_round"][-1] == 0 and out["rounds"] == len(out["k_per_round"]) <= 5
-    assert out["k_per_round"][0] > 0 and out["level"] > 0.1999    # violator excluded
-    assert out["method"] == "iterative (ICRA 2023)"
-    default_n = R.iterative_baseline(lambda lv, n, r: (np.full(n, 1.0), np.zeros(n, bool)),
-                                     "avoid", 1e-3, 1e-16)
-    assert default_n["n"] == 75683 and default_n["rounds"] == 1
+    assert out.final_round_clean and out.epsilon == scenario_epsilon(0, 5000, 1e-16)
+    assert out.k_per_round[-1] == 0 and out.rounds == len(out.k_per_round) <= 5
+    assert out.k_per_round[0] > 0 and out.level > 0.1999    # violator excluded
+    assert out.method == "iterative (ICRA 2023)"
+    default_n = iterative_baseline(lambda lv, n, r: (np.full(n, 1.0), np.zeros(n, bool)), "avoid", 1e-3, 1e-16)
+    assert default_n.n == 75683 and default_n.rounds == 1
 
 
 def test_iterative_baseline_reports_untested_final_level():
@@ -381,7 +391,44 @@ def test_iterative_baseline_reports_untested_final_level():
         rng = np.random.default_rng(r)
         v = rng.uniform(-1.0, min(level, 1.0), n)
         return v, rng.random(n) < 0.5
-    out = R.iterative_baseline(draw, "reach", 1e-2, 1e-3, rounds=2, n=100)
-    assert not out["final_round_clean"] and math.isnan(out["epsilon"])
-    assert out["rounds"] == 2 and all(k > 0 for k in out["k_per_round"])
-    assert "never re-tested" in out["note"] and out["beta_union"] == 2e-3
+    out = iterative_baseline(draw, "reach", 1e-2, 1e-3, rounds=2, n=100)
+    assert not out.final_round_clean and out.epsilon is None
+    assert out.rounds == 2 and all(k > 0 for k in out.k_per_round)
+    assert "never re-tested" in out.note and out.beta_union == 2e-3
+
+
+# ----------------------------------------------------------------- new in the typed core
+def test_options_a_procedure_ignores_are_refused():
+    x = np.random.default_rng(1).random(500)
+    batch = samples(x, x < 0.01, U_VALUES)
+    with pytest.raises(ValueError, match="takes no option levels"):
+        P.certify(batch, 0.05, "split", levels=[0.5])
+    with pytest.raises(ValueError, match="takes no option start_rate"):
+        P.certify(batch, 0.05, "adaptive_sequence", start_rate=0.5)
+    with pytest.raises(ValueError, match="method must be one of"):
+        P.certify(batch, 0.05, "per_level")
+
+
+def test_nothing_certified_says_what_would():
+    x = np.random.default_rng(2).random(200)
+    none = P.certify(samples(x, np.zeros(200, bool), U_VALUES, 1e-6), 1e-4, "fixed_sequence")
+    need = min_samples(1e-4, 1e-6)
+    assert not none.certified and f"{need:,}" in none.note and "there were 200" in none.note
+    assert none.volume.estimate == 0.0 and none.volume.total == U_VALUES.size
+
+
+@pytest.mark.slow
+def test_best_of_is_valid_where_a_post_hoc_best_of_the_diagnostics_is_not():
+    """The best of the valid procedures at full beta undercovers on flat risk (selection over
+    procedures); ``best_of``, which runs each at beta / L, does not."""
+    q, p = _flat(0.1)
+
+    def post_hoc(x, viol, target):
+        batch = samples(x, viol, U_VALUES)
+        found = [P.PROCEDURES[m](batch, target) for m in P.BEST_OF]
+        best = max(found, key=lambda c: c.volume.estimate if c.certified else -1)
+        return best if best.certified else None
+
+    miss, _ = _simulate(q, p, 300, 0.095, {"best_of": _best_of, "post_hoc": post_hoc}, 6)
+    assert miss["best_of"] <= upper_limit(BETA), miss
+    assert miss["post_hoc"] > miss["best_of"], miss

@@ -1,4 +1,5 @@
-"""Smoke tests: every study's whole pipeline with a tiny network and tiny n; resume."""
+"""The study pipeline (``reachjax.study``): every study's whole pipeline with a tiny network
+and tiny n; resume; fresh seeds."""
 
 import json
 import os
@@ -7,8 +8,8 @@ import numpy as np
 import pytest
 
 from experiments import dubins3d, multivehicle, rocket_landing, rocket_landing_nogo
-from experiments.common import policy_for, run_study, slice_fields
-from reachjax.io import to_json
+from reachjax.study import policy_for, run_study
+from reachjax.study_steps import slice_fields
 
 STUDIES = {"multivehicle": multivehicle, "rocket_landing": rocket_landing,
            "rocket_landing_nogo": rocket_landing_nogo, "dubins3d": dubins3d}
@@ -22,21 +23,23 @@ def test_study_smoke_pipeline(name, tmp_path):
     out = tmp_path / name
     results = run_study(study, out, progress=False)
     for part in ("baseline", "adjusted"):
-        if results[part].get("empty_set"):  # a tiny net may learn an empty set: said, not hidden
-            assert "estimated volume 0" in results[part]["certified"]["note"]
-            assert results[part]["certified"]["volume"] == 0.0
+        verification = getattr(results, part)
+        if verification.empty:  # a tiny net may learn an empty set: said, not hidden
+            assert "estimated volume 0" in verification.certificate.note
+            assert verification.certificate.volume.estimate == 0.0
             assert not (out / part / "results.json").exists()
             continue
         for fig in ("fig1_sweep.png", "fig2_sample_sizes.png", "fig3_beta_density.png"):
             assert (out / part / fig).read_bytes()[:8] == PNG
         on_disk = json.loads((out / part / "results.json").read_text())
-        assert on_disk["certified"] == results[part]["certified"]
+        assert on_disk["certificate"] == json.loads(json.dumps(verification.certificate.to_json()))
     for fig in ("fig4_brt_slice.png", "fig5_volumes.png"):
         assert (out / fig).read_bytes()[:8] == PNG
     saved = json.loads((out / "results.json").read_text())
     s = saved["summary"]
-    base_cert = saved["baseline"]["certified"]
-    assert s["baseline"]["volume"] == (base_cert["volume"] if base_cert["certified"] else 0.0)
+    base_cert = saved["baseline"]["certificate"]
+    assert s["baseline"]["volume"] == (base_cert["volume"]["estimate"] if base_cert["certified"] else 0.0)
+    assert s["provenance"]["cpu"] and len(s["checksums"]["labels"]) == len(s["checksums"]["refit_parameters"]) == 64
     assert s["n"] == study.verify.n and s["epsilon"] == study.verify.epsilon
     steps = s["step_seconds"]
     assert list(steps) == ["train", "labels", "verify_baseline", "falsify_baseline", "retrain", "verify_adjusted",
@@ -55,8 +58,8 @@ def test_study_smoke_pipeline(name, tmp_path):
         assert proofs["volumes"]["learned_set"]["box"]["total"] == study.verify.volume_samples
     assert 0 <= sum(steps.values()) <= s["wall_time_s"] + 0.5
     # the data behind the slice figure is the policy's value on the slice
-    model, params = policy_for(study, out, progress=False)
-    _, _, (values,), _, _ = slice_fields(model, [params], study.slice)
+    policy = policy_for(study, out, progress=False)
+    _, _, (values,), _, _ = slice_fields([policy], study.slice)
     np.testing.assert_allclose(np.load(out / "figure_data.npz")["baseline_values"], values, atol=1e-6)
 
 
@@ -71,9 +74,10 @@ def test_study_rerun_resumes_without_recomputing(tmp_path):
     again = run_study(study, out, progress=False)
     assert {p: os.stat(out / p).st_mtime_ns for p in stamps} == stamps
     assert sorted(os.listdir(out / "train" / "checkpoints")) == steps
-    assert again["summary"]["baseline"] == json.loads((out / "results.json").read_text())["summary"]["baseline"]
+    assert json.loads(json.dumps(again.summary()["baseline"])) == json.loads(
+        (out / "results.json").read_text())["summary"]["baseline"]
     # nothing recomputed: the rerun's labels, verifications and refit take no time
-    cached = again["summary"]["step_seconds"]
+    cached = again.step_seconds
     assert max(cached[k] for k in ("labels", "verify_baseline", "retrain", "verify_adjusted")) < 5.0
 
 
@@ -109,13 +113,31 @@ def test_rerun_with_another_policy_gives_that_policys_fresh_results(tmp_path, sh
     assert "the policy differs from the one its results came from" in capsys.readouterr().out
     fresh = run_study(dubins3d.build("smoke", checkpoint=poor), tmp_path / "e", progress=False)
     for part in ("baseline", "adjusted"):
-        a, b = dict(again[part]), dict(fresh[part])
+        a, b = getattr(again, part).to_json(), getattr(fresh, part).to_json()
         for r in (a, b):
-            r.pop("wall_time_s", None)
-            r["settings"].pop("versions", None)
-        assert to_json(a) == to_json(b)  # NaN (an uncertified iterative epsilon) as null
-    assert again["retrain_history"] == fresh["retrain_history"]
+            r.pop("timings")
+        assert a == b
+    assert again.retrain_history == fresh.retrain_history
     for name in ("labels.npz",):
         with np.load(tmp_path / "d" / name) as x, np.load(tmp_path / "e" / name) as y:
             for key in x.files:
                 np.testing.assert_array_equal(x[key], y[key])
+
+
+def test_a_seed_derives_every_random_stream():
+    study = dubins3d.build("smoke")
+    fresh = study.with_seed(2)
+    assert (fresh.verify.seed, fresh.retrain.seed, fresh.falsify.seed) == (2, 2, 2)
+    assert (study.verify.seed, study.retrain.seed) == (0, 0)
+
+
+@pytest.mark.slow
+def test_seeds_0_and_2_give_different_cost_labels(tmp_path):
+    from reachjax import outlier_adjusted
+
+    study = dubins3d.build("smoke")
+    policy = policy_for(study, tmp_path / "train", progress=False)
+    labels = [outlier_adjusted.cost_labels(policy, study.with_seed(seed).retrain, tmp_path / f"labels{seed}.npz",
+                                           study.rollout) for seed in (0, 2)]
+    assert not np.array_equal(labels[0]["train_states"], labels[1]["train_states"])
+    assert labels[0]["train_states"].shape == labels[1]["train_states"].shape
