@@ -4,7 +4,8 @@ A DeepReach ``.pth`` holds tensors only. Its system and normalisation are read f
 settings file when one is present: ``<file>.json`` beside it, or ``settings.json`` in its
 folder keyed by the file name (the format of the shipped checkpoints). A given system that
 disagrees with those settings is refused, naming the field; without settings the loader
-warns that the given system's normalisation is assumed.
+warns that the given system's normalisation is assumed. ``pretrained:NAME`` names a shipped
+network (``reachjax.zoo``).
 """
 
 from __future__ import annotations
@@ -17,8 +18,9 @@ from pathlib import Path
 from reachjax.systems import System, make_system, system_to_dict
 from reachjax.types import PathLike, PyTree
 from reachjax.value import ValueModel
+from reachjax.zoo import pretrained_path, resolve_checkpoint
 
-__all__ = ["CheckpointSettingsError", "checkpoint_settings", "load_value_model", "system_from_settings"]
+__all__ = ["CheckpointSettingsError", "checkpoint_settings", "load_value_model", "pretrained", "system_from_settings"]
 
 #: Settings-file names of system fields that reachjax spells otherwise.
 _ALIASES = {"goal_radius": "radius", "collision_radius": "radius"}
@@ -32,7 +34,7 @@ class CheckpointSettingsError(ValueError):
 
 def checkpoint_settings(path: PathLike) -> tuple[dict, Path] | None:
     """``(settings, settings_file)`` of a DeepReach ``.pth``, or ``None`` when there is none."""
-    path = Path(path)
+    path = resolve_checkpoint(path)
     for candidate, key in ((path.with_name(path.name + ".json"), None), (path.with_suffix(".json"), None),
                            (path.parent / "settings.json", path.name)):
         if not candidate.is_file():
@@ -50,6 +52,7 @@ def checkpoint_settings(path: PathLike) -> tuple[dict, Path] | None:
 def system_from_settings(path: PathLike) -> System | None:
     """The system a DeepReach ``.pth`` was trained for, from its settings file (``None``
     without one): registry name, mode and every system field the settings give."""
+    path = resolve_checkpoint(path)
     found = checkpoint_settings(path)
     if found is None:
         return None
@@ -102,9 +105,10 @@ def load_value_model(path: PathLike, system: System | None = None) -> tuple[Valu
     system comes from it when ``system`` is None, and a given ``system`` must agree with it
     (``CheckpointSettingsError`` names the field). Without settings ``system`` is required and
     a warning names the normalisation assumed. The SIREN size is read from the tensors. For a
-    run directory, ``system`` (if given) must equal the one it was trained for.
+    run directory, ``system`` (if given) must equal the one it was trained for. ``path`` may be
+    ``pretrained:NAME`` for a shipped network (``reachjax.zoo.pretrained_names()``).
     """
-    path = Path(path)
+    path = resolve_checkpoint(path)
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     if path.is_file():
@@ -130,3 +134,9 @@ def load_value_model(path: PathLike, system: System | None = None) -> tuple[Valu
     if system is not None and system != model.system:
         raise ValueError(f"{path} was trained for {system_to_dict(model.system)}, not {system_to_dict(system)}")
     return model, params
+
+
+def pretrained(name: str) -> tuple[ValueModel, PyTree]:
+    """The shipped DeepReach network ``name`` (one of ``pretrained_names()``), loaded with its
+    settings: ``load_value_model(pretrained_path(name))``."""
+    return load_value_model(pretrained_path(name))

@@ -1,0 +1,81 @@
+"""The DeepReach networks shipped as package data: names, files, loading, ``pretrained:NAME``."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+import reachjax as rj
+from reachjax.cli import main
+from reachjax.loading import load_value_model, system_from_settings
+from reachjax.zoo import pretrained_dir, resolve_checkpoint
+
+NAMES = ("multivehicle_avoid", "dubins3d_expert_avoid", "dubins3d_expert_reach", "dubins3d_poor_avoid")
+
+
+def test_names_files_settings_and_licence_ship_with_the_package():
+    assert rj.pretrained_names() == NAMES
+    folder = pretrained_dir()
+    assert folder.is_relative_to(rj.__path__[0]) and folder.name == "deepreach_checkpoints"
+    settings = json.loads((folder / "settings.json").read_text())
+    assert {k for k in settings if not k.startswith("_")} == {f"{name}.pth" for name in NAMES}
+    assert sorted(p.name for p in folder.glob("*.pth")) == sorted(f"{name}.pth" for name in NAMES)
+    assert "MIT License" in (folder / "LICENSE").read_text()
+    for name in NAMES:
+        path = rj.pretrained_path(name)
+        assert path == folder / f"{name}.pth" and path.stat().st_size > 3_000_000
+
+
+def test_pretrained_is_load_value_model_of_the_shipped_file():
+    model, params = rj.pretrained("dubins3d_poor_avoid")
+    ref_model, ref_params = load_value_model(rj.pretrained_path("dubins3d_poor_avoid"))
+    assert model == ref_model and model.system.angle_alpha_factor == 1.0  # from settings.json
+    assert jax.tree.structure(params) == jax.tree.structure(ref_params)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(ref_params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_pretrained_spelling_is_a_checkpoint_path():
+    path = rj.pretrained_path("dubins3d_expert_reach")
+    assert resolve_checkpoint("pretrained:dubins3d_expert_reach") == path
+    assert resolve_checkpoint(str(path)) == path
+    model, _ = load_value_model("pretrained:dubins3d_expert_reach")
+    assert model.system == system_from_settings(path) and str(model.system.mode) == "reach"
+    assert system_from_settings("pretrained:dubins3d_expert_reach") == model.system
+
+
+@pytest.mark.parametrize("call", [rj.pretrained, rj.pretrained_path, lambda n: load_value_model(f"pretrained:{n}")])
+def test_an_unknown_name_lists_the_valid_ones(call):
+    with pytest.raises(ValueError, match="unknown pretrained network 'nope'; expected one of: " + ", ".join(NAMES)):
+        call("nope")
+
+
+def test_command_line_lists_and_accepts_pretrained_names(tmp_path, capsys):
+    assert main(["pretrained"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split("\t") for line in lines] == [[n, str(rj.pretrained_path(n))] for n in NAMES]
+    with pytest.raises(SystemExit) as info:  # an argument error, before any work
+        main(["verify", "--system", "dubins3d", "--checkpoint", "pretrained:nope", "--n", "10", "--epsilon", "0.1",
+              "--beta", "0.1", "--out", str(tmp_path / "v")])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--checkpoint: unknown pretrained network 'nope'" in err and "multivehicle_avoid" in err
+    assert not (tmp_path / "v").exists()
+    shipped = rj.pretrained_path("dubins3d_expert_avoid")  # never an output, under either spelling
+    before = shipped.read_bytes()
+    np.savez(tmp_path / "in.npz", states=np.zeros((2, 3), np.float32))
+    assert main(["rollout", "--system", "dubins3d", "--checkpoint", "pretrained:dubins3d_expert_avoid",
+                 "--states", str(tmp_path / "in.npz"), "--out", str(shipped)]) == 2
+    assert "is also an input" in capsys.readouterr().err and shipped.read_bytes() == before
+
+
+def test_multivehicle_study_starts_from_the_shipped_network():
+    from experiments import multivehicle
+
+    study = multivehicle.build("quick")
+    assert study.checkpoint == "pretrained:multivehicle_avoid"
+    assert study.system == system_from_settings(rj.pretrained_path("multivehicle_avoid"))
+    assert multivehicle.build("smoke").checkpoint is None
