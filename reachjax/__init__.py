@@ -2,28 +2,35 @@
 
 The public API (``import reachjax as rj``); ``reachjax.plotting`` (needs the ``plots``
 extra) and the modules themselves stay importable for everything else.
+
+Names are imported on first use (``rj.verify`` imports ``reachjax.verification``), so that
+``python -m reachjax --help`` and ``certify`` start without JAX.
 """
 
+import sys as _sys
+import types as _types
+from importlib import import_module as _import_module
 from importlib import metadata as _metadata
 
-from reachjax.certificates import (
-    conformal_epsilon,
-    iterative_sample_size,
-    max_violations,
-    min_samples,
-    scenario_epsilon,
-)
-from reachjax.early_exit import early_exit_rollout
-from reachjax.falsify import Falsification, FalsifySettings, falsify
-from reachjax.ground_truth import compare, grid_value_function, solve_ground_truth
-from reachjax.loading import load_value_model
-from reachjax.modes import Mode
-from reachjax.outlier_adjusted import RetrainSettings, cost_labels, retrain
-from reachjax.rollout import RolloutSettings, rollout
-from reachjax.systems import ControlAffineSystem, System, check_system, make_system, register_system
-from reachjax.training import TrainSettings, train
-from reachjax.value import ValueFunction, ValueModel
-from reachjax.verification import Verification, VerifySettings, load_verification, save_results, verify
+#: Public name -> the module defining it, imported on first access.
+_EXPORTS = {
+    **dict.fromkeys(("conformal_epsilon", "iterative_sample_size", "max_violations", "min_samples",
+                     "scenario_epsilon"), "reachjax.certificates"),
+    "early_exit_rollout": "reachjax.early_exit",
+    **dict.fromkeys(("Falsification", "FalsifySettings", "falsify"), "reachjax.falsify"),
+    **dict.fromkeys(("compare", "grid_value_function", "solve_ground_truth"), "reachjax.ground_truth"),
+    **dict.fromkeys(("load_value_model", "pretrained"), "reachjax.loading"),
+    "Mode": "reachjax.modes",
+    **dict.fromkeys(("RetrainSettings", "cost_labels", "retrain"), "reachjax.outlier_adjusted"),
+    **dict.fromkeys(("RolloutSettings", "rollout"), "reachjax.rollout"),
+    **dict.fromkeys(("ControlAffineSystem", "System", "check_system", "make_system", "register_system"),
+                    "reachjax.systems"),
+    **dict.fromkeys(("TrainSettings", "train"), "reachjax.training"),
+    **dict.fromkeys(("ValueFunction", "ValueModel"), "reachjax.value"),
+    **dict.fromkeys(("Verification", "VerifySettings", "load_verification", "save_results", "verify"),
+                    "reachjax.verification"),
+    **dict.fromkeys(("pretrained_names", "pretrained_path"), "reachjax.zoo"),
+}
 
 try:
     __version__ = _metadata.version("reachjax")
@@ -34,8 +41,42 @@ __all__ = [
     "Verification", "load_verification", "falsify", "FalsifySettings", "Falsification",
     "check_system", "compare", "conformal_epsilon", "ControlAffineSystem", "cost_labels", "early_exit_rollout",
     "grid_value_function", "iterative_sample_size", "load_value_model", "make_system", "max_violations",
-    "min_samples", "Mode",
+    "min_samples", "Mode", "pretrained", "pretrained_names", "pretrained_path",
     "register_system", "retrain", "RetrainSettings", "rollout", "RolloutSettings", "save_results",
     "scenario_epsilon", "solve_ground_truth", "System", "train", "TrainSettings", "ValueFunction", "ValueModel",
     "verify", "VerifySettings", "__version__",
 ]
+
+
+def __getattr__(name: str):
+    """A public name from its module, or a submodule (``rj.value``), imported on first access."""
+    if name in _EXPORTS:
+        value = getattr(_import_module(_EXPORTS[name]), name)
+    elif not name.startswith("__"):
+        try:
+            value = _import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as err:
+            if err.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})
+
+
+class _Package(_types.ModuleType):
+    """Keeps ``rj.rollout`` and ``rj.falsify`` the functions: importing the submodules of the
+    same names would otherwise set those attributes to the modules."""
+
+    def __setattr__(self, name: str, value) -> None:
+        if isinstance(value, _types.ModuleType) and name in _EXPORTS and _EXPORTS[name] == value.__name__:
+            return
+        super().__setattr__(name, value)
+
+
+_sys.modules[__name__].__class__ = _Package

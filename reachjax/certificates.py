@@ -32,7 +32,6 @@ from fractions import Fraction
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy import special as sc
-from scipy import stats
 
 __all__ = [
     "scenario_epsilon", "max_violations", "min_samples", "iterative_sample_size",
@@ -391,6 +390,8 @@ def _unit(name, x):
 
 def safe_fraction_pdf(x: ArrayLike, k: ArrayLike, n: ArrayLike) -> float | np.ndarray:
     """Density of Beta(n - k, k + 1) at x in [0, 1] (k < n)."""
+    from scipy import stats  # about 1 s to import: kept out of ``python -m reachjax certify``
+
     kf, nf = _law(k, n)
     return _out(stats.beta.pdf(_unit("x", x), nf - kf, kf + 1), x, k, n)
 

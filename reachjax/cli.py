@@ -1,8 +1,11 @@
-"""Command line: ``python -m reachjax {rollout,certify,verify,train,ground-truth,compare} ...``.
+"""Command line: ``python -m reachjax {rollout,certify,verify,train,ground-truth,compare,pretrained} ...``.
 
 The only module that parses arguments, prints results and chooses exit codes: every
 command wires public library functions (which take and return Python values) and
 saves what they return. A user error is one ``error:`` line and exit status 2.
+
+Parsing, ``--help``, ``certify`` and argument errors import no JAX: each command imports
+what it needs, and the choices below are plain copies (a test pins them to the library's).
 """
 
 from __future__ import annotations
@@ -14,20 +17,46 @@ import math
 import sys
 from pathlib import Path
 
-from reachjax.systems import SYSTEMS
-
 __all__ = ["build_parser", "main"]
 
 #: Rollouts a single ``verify`` plans at most without ``--force`` (the paper's N is 3.7e6).
 MAX_ROLLOUTS = 100_000_000
 
+#: ``reachjax.systems.SYSTEMS`` (the shipped systems), without importing JAX.
+SYSTEM_NAMES = ("air3d", "dubins3d", "dubins_pair", "multivehicle", "rocket_landing", "rocket_landing_nogo")
+#: ``reachjax.verification.FINAL_CERTIFICATES``.
+FINAL_CERTIFICATES = ("auto", "sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni",
+                      "recertify")
+#: ``reachjax.falsify.FALSIFY_METHODS``.
+FALSIFY_METHODS = ("gradient", "finite_difference", "cross_entropy", "uniform")
+#: ``reachjax.training.TRAIN_PRESETS``.
+TRAIN_PRESETS = ("quick", "paper")
+#: ``reachjax.value.BOUNDARIES``.
+BOUNDARIES = ("soft", "exact")
+#: ``reachjax.ground_truth.ACCURACIES``.
+ACCURACIES = ("low", "medium", "high", "very_high")
+
 
 # ---------------------------------------------------------------------------- shared options
+
+CHECKPOINT_HELP = ("DeepReach .pth file, a reachjax training run directory, or pretrained:NAME for a network "
+                   "shipped with reachjax (see 'python -m reachjax pretrained')")
+
+
+def _checkpoint(text: str) -> str:
+    """``--checkpoint`` as given; a ``pretrained:NAME`` must name a shipped network."""
+    from reachjax.zoo import resolve_checkpoint
+
+    try:
+        resolve_checkpoint(text)
+    except (ValueError, FileNotFoundError) as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return text
 
 
 def add_system_arguments(parser: argparse.ArgumentParser, *, checkpoint: bool = True) -> None:
     """``--system``, ``--mode``, ``--angle-alpha-factor`` and (optionally) ``--checkpoint``."""
-    parser.add_argument("--system", required=True, choices=sorted(SYSTEMS),
+    parser.add_argument("--system", required=True, choices=SYSTEM_NAMES,
                         help="reachability problem (paper parameters as defaults)")
     parser.add_argument("--mode", default=None, choices=["avoid", "reach", "reach_avoid"],
                         help="problem type; default: the system's first supported mode")
@@ -35,8 +64,7 @@ def add_system_arguments(parser: argparse.ArgumentParser, *, checkpoint: bool = 
                         help="angles are normalised by A*pi in the network input "
                              "(DeepReach 'expert' models: 1.2, 'poor': 1.0); default: system's")
     if checkpoint:
-        parser.add_argument("--checkpoint", required=True, metavar="PATH",
-                            help="DeepReach .pth file or a reachjax training run directory")
+        parser.add_argument("--checkpoint", required=True, metavar="PATH", type=_checkpoint, help=CHECKPOINT_HELP)
 
 
 def system_from_args(args):
@@ -50,8 +78,9 @@ def system_from_args(args):
 
 def _load_model(path, system):
     from reachjax.loading import load_value_model
+    from reachjax.zoo import resolve_checkpoint
 
-    path = Path(path)
+    path = resolve_checkpoint(path)
     if not path.exists():
         raise FileNotFoundError(f"--checkpoint {path} does not exist")
     # a .pth needs the command line's system; a run directory knows its own
@@ -105,7 +134,9 @@ def _run_rollout(args):
     from reachjax.rollout import RolloutSettings, rollout
 
     settings = RolloutSettings(dt=args.dt, horizon=args.horizon, chunk_size=args.chunk_size)
-    check_output_file(args.out, inputs=(args.states, args.checkpoint))
+    from reachjax.zoo import resolve_checkpoint
+
+    check_output_file(args.out, inputs=(args.states, resolve_checkpoint(args.checkpoint)))
     model, params = _load_model(args.checkpoint, system_from_args(args))
     states = load_states(args.states, model.system.state_dim)
     outside = int(np.sum(~model.system.in_test_box(states)))
@@ -161,9 +192,6 @@ def _run_certify(args):
 
 
 def _add_verify_parser(sub):
-    from reachjax.falsify import FALSIFY_METHODS
-    from reachjax.verification import FINAL_CERTIFICATES
-
     p = sub.add_parser("verify", help="certify a learned tube and recover the safe set",
                        description="Sample N states from the learned safe set, roll them out, "
                                    "and certify (robust scenario / conformal, SPEC 5-6); writes "
@@ -295,13 +323,10 @@ def draw_figures(draw):
 
 
 def _add_train_parser(sub):
-    from reachjax.training import TRAIN_PRESETS
-    from reachjax.value import BOUNDARIES
-
     p = sub.add_parser("train", help="train a DeepReach value network (HJB-VI, SPEC 3)",
                        description="Train a SIREN value function self-supervised on the HJB "
                                    "variational inequality; orbax checkpoints in --out, resumable.")
-    p.add_argument("--system", required=True, choices=sorted(SYSTEMS), help="system to train")
+    p.add_argument("--system", required=True, choices=SYSTEM_NAMES, help="system to train")
     p.add_argument("--mode", default=None, choices=["avoid", "reach", "reach_avoid"],
                    help="problem type (default: the system's)")
     p.add_argument("--boundary", choices=BOUNDARIES, default=None,
@@ -344,8 +369,6 @@ def _parse_resolution(text: str):
 
 
 def _add_ground_truth_parser(sub):
-    from reachjax.ground_truth import ACCURACIES
-
     p = sub.add_parser("ground-truth", help="grid BRT of a low-dimensional system (hj_reachability)",
                        description="Solve the tube at T = t_max on a grid over the test box and save an npz "
                                    "(states, values, system, resolution).")
@@ -380,8 +403,7 @@ def _add_compare_parser(sub):
     p = sub.add_parser("compare", help="IoU / false-safe metrics of a learned tube against a grid ground truth",
                        description="Evaluate the checkpoint at t = T on the ground-truth grid and print JSON "
                                    "metrics; the system comes from the ground-truth file.")
-    p.add_argument("--checkpoint", required=True, metavar="PATH",
-                   help="DeepReach .pth file or a reachjax training run directory")
+    p.add_argument("--checkpoint", required=True, metavar="PATH", type=_checkpoint, help=CHECKPOINT_HELP)
     p.add_argument("--ground-truth", required=True, metavar="FILE.npz", help="npz written by 'ground-truth'")
     p.add_argument("--angle-alpha-factor", type=float, default=None, metavar="A",
                    help="angle normalisation of a .pth network (1.0 for the 'poor' Dubins model); "
@@ -406,6 +428,23 @@ def _run_compare(args):
                  "system": system_to_dict(model.system), **metrics})
 
 
+# ---------------------------------------------------------------------------- pretrained
+
+
+def _add_pretrained_parser(sub):
+    p = sub.add_parser("pretrained", help="list the DeepReach networks shipped with reachjax",
+                       description="Print each shipped network's name and file, one per line; pass "
+                                   "--checkpoint pretrained:NAME (or the file) to the other commands.")
+    p.set_defaults(run=_run_pretrained)
+
+
+def _run_pretrained(args):
+    from reachjax.zoo import pretrained_names, pretrained_path
+
+    for name in pretrained_names():
+        print(f"{name}\t{pretrained_path(name)}")
+
+
 # ---------------------------------------------------------------------------- entry point
 
 
@@ -418,20 +457,25 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"reachjax {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_rollout_parser, _add_certify_parser, _add_verify_parser, _add_train_parser,
-                _add_ground_truth_parser, _add_compare_parser):
+                _add_ground_truth_parser, _add_compare_parser, _add_pretrained_parser):
         add(sub)
     return parser
 
 
+def _training_diverged() -> tuple[type[BaseException], ...]:
+    """``(reachjax.runner.TrainingDiverged,)`` once a command has imported it, else ``()``
+    (evaluated when an exception is matched, so that parsing imports no JAX)."""
+    runner = sys.modules.get("reachjax.runner")
+    return (runner.TrainingDiverged,) if runner is not None else ()
+
+
 def main(argv=None) -> int:
     """Run one command; returns the exit status (0 ok, 1 training diverged, 2 user error)."""
-    from reachjax.runner import TrainingDiverged
-
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         status = args.run(args)
-    except TrainingDiverged as err:
+    except _training_diverged() as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     except (ValueError, FileNotFoundError, ImportError) as err:

@@ -1,0 +1,100 @@
+"""``python -m reachjax --help``, ``certify`` and argument errors start without JAX."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import reachjax as rj
+import reachjax.rollout  # noqa: F401  (the submodule, for the shadowing test)
+from reachjax import cli
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+HEAVY = ("jax", "jaxlib", "flax", "optax", "diffrax", "orbax", "scipy.stats")
+
+#: Each command line run in one fresh interpreter; afterwards no heavy module may be loaded.
+COMMANDS = [
+    ["--help"], ["--version"], ["certify", "--n", "1000", "--k", "3", "--beta", "1e-6"],
+    ["certify", "--n", "ten", "--k", "3", "--beta", "1e-6"],
+    ["verify", "--system", "unicycle", "--checkpoint", "x.pth"],
+    ["rollout", "--system", "dubins3d", "--checkpoint", "pretrained:nope", "--states", "a.npz", "--out", "b.npz"],
+    ["train", "--system", "dubins3d"], ["pretrained"],
+]
+PROBE = f"""
+import contextlib, io, json, sys
+from reachjax.cli import main
+runs = []
+for argv in {COMMANDS!r}:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(argv)
+        except SystemExit as exit:
+            code = exit.code
+    runs.append([code, out.getvalue(), err.getvalue()])
+heavy = sorted(m for m in sys.modules if m in {HEAVY!r} or m.split(".")[0] in {HEAVY!r})
+print(json.dumps({{"runs": runs, "heavy": heavy}}))
+"""
+
+
+def _heavy(names) -> list[str]:
+    return sorted(n for n in names if n in HEAVY or n.split(".")[0] in HEAVY)
+
+
+def test_help_certify_and_argument_errors_import_no_jax():
+    done = subprocess.run([sys.executable, "-c", PROBE], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    report = json.loads(done.stdout)
+    assert report["heavy"] == []
+    (help_, version, certify, bad_n, bad_system, bad_name, missing, listed) = report["runs"]
+    assert help_[0] == 0 and "certify" in help_[1] and "pretrained" in help_[1]
+    assert version[0] == 0 and version[1].strip() == f"reachjax {rj.__version__}"
+    assert certify[0] == 0 and json.loads(certify[1])["epsilon"] == float(rj.scenario_epsilon(3, 1000, 1e-6))
+    assert bad_n[0] == 2 and bad_n[2].strip() == "error: --n must be an integer count; got 'ten'"
+    assert bad_system[0] == 2 and "invalid choice: 'unicycle'" in bad_system[2]
+    assert bad_name[0] == 2 and "unknown pretrained network 'nope'" in bad_name[2]
+    assert missing[0] == 2 and "--out" in missing[2]
+    assert listed[0] == 0 and [line.split("\t")[0] for line in listed[1].splitlines()] == list(rj.pretrained_names())
+
+
+def test_python_dash_m_help_imports_no_jax():
+    done = subprocess.run([sys.executable, "-X", "importtime", "-m", "reachjax", "--help"], cwd=REPO_ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and "usage: python -m reachjax" in done.stdout, done.stderr
+    imported = [line.rsplit("|", 1)[-1].strip() for line in done.stderr.splitlines() if line.startswith("import time:")]
+    assert "reachjax.cli" in imported and _heavy(imported) == []
+
+
+def test_the_probe_would_see_jax():
+    assert _heavy(["jax._src.core", "numpy", "orbax.checkpoint", "scipy.special"]) == ["jax._src.core",
+                                                                                       "orbax.checkpoint"]
+
+
+def test_command_line_choices_are_the_librarys():
+    from reachjax.falsify import FALSIFY_METHODS
+    from reachjax.ground_truth import ACCURACIES
+    from reachjax.systems import SYSTEMS
+    from reachjax.training import TRAIN_PRESETS
+    from reachjax.value import BOUNDARIES
+    from reachjax.verification import FINAL_CERTIFICATES
+
+    assert cli.SYSTEM_NAMES == tuple(sorted(name for name, cls in SYSTEMS.items() if cls.__module__.startswith(
+        "reachjax.systems.")))
+    assert (cli.FINAL_CERTIFICATES, cli.FALSIFY_METHODS, cli.TRAIN_PRESETS, cli.BOUNDARIES, cli.ACCURACIES) == (
+        FINAL_CERTIFICATES, FALSIFY_METHODS, TRAIN_PRESETS, BOUNDARIES, ACCURACIES)
+
+
+def test_every_public_name_resolves_lazily_and_star_imports():
+    namespace: dict = {}
+    exec("from reachjax import *", namespace)
+    assert all(namespace[name] is getattr(rj, name) for name in rj.__all__)
+    assert rj.value.__name__ == "reachjax.value"  # a submodule by attribute, as before
+
+
+def test_importing_a_submodule_does_not_shadow_its_public_function(monkeypatch):
+    module = sys.modules["reachjax.rollout"]
+    monkeypatch.delitem(vars(rj), "rollout")
+    rj.rollout = module  # what the import system does when it first loads reachjax.rollout
+    assert rj.rollout is module.rollout and callable(rj.rollout)
