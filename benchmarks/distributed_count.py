@@ -24,7 +24,9 @@ import os
 import time
 from pathlib import Path
 
-CHECKPOINT = Path(__file__).resolve().parents[2] / "shared" / "deepreach_checkpoints" / "multivehicle_avoid.pth"
+from reachjax.zoo import pretrained_path
+
+CHECKPOINT = pretrained_path("multivehicle_avoid")
 
 
 def main(argv=None) -> dict:

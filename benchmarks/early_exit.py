@@ -31,8 +31,7 @@ from reachjax.early_exit import early_exit_rollout
 from reachjax.rollout import RolloutSettings, rollout
 from reachjax.systems import make_system
 from reachjax.value import ValueModel
-
-CHECKPOINTS = Path(__file__).resolve().parents[2] / "shared" / "deepreach_checkpoints"
+from reachjax.zoo import pretrained_path
 
 
 def load_case(name: str, rocket_checkpoint: str | None):
@@ -40,7 +39,7 @@ def load_case(name: str, rocket_checkpoint: str | None):
         from reachjax.deepreach_io import load_deepreach_model
 
         system = make_system("dubins3d", "reach", angle_alpha_factor=1.2)
-        model, params = load_deepreach_model(CHECKPOINTS / "dubins3d_expert_reach.pth", system)
+        model, params = load_deepreach_model(pretrained_path("dubins3d_expert_reach"), system)
         return model, params, "dubins3d_expert_reach.pth"
     system = make_system(name)
     if name == "rocket_landing" and rocket_checkpoint:

@@ -30,13 +30,13 @@ from reachjax import recovery
 from reachjax.falsify import FalsifySettings, falsify
 from reachjax.ground_truth import grid_brt_agreement, solve_ground_truth
 from reachjax.loading import load_value_model
+from reachjax.zoo import pretrained_path
 
-CHECKPOINTS = Path(__file__).resolve().parents[2] / "shared" / "deepreach_checkpoints"
 METHODS = ("gradient", "finite_difference", "cross_entropy", "uniform")
 
 
 def multivehicle_case(budget: int, seeds: list[int], uniform_budget: int, batch: int) -> dict:
-    policy = load_value_model(CHECKPOINTS / "multivehicle_avoid.pth")
+    policy = load_value_model(pretrained_path("multivehicle_avoid"))
     runs = []
     for seed, method in itertools.product(seeds, METHODS):  # interleaved: every method per seed
         r = falsify(policy, FalsifySettings(budget=budget, method=method, batch=batch, seed=seed))
@@ -72,7 +72,7 @@ def dubins3d_case(budget: int, resolution: int, batch: int) -> list[dict]:
     rows, grids = [], {}
     for checkpoint, delta in (("dubins3d_expert_avoid.pth", 0.0), ("dubins3d_expert_avoid.pth", -0.05),
                               ("dubins3d_poor_avoid.pth", 0.0)):
-        policy = load_value_model(CHECKPOINTS / checkpoint)
+        policy = load_value_model(pretrained_path(checkpoint.removesuffix(".pth")))
         system = policy[0].system
         if system not in grids:
             grids[system] = solve_ground_truth(system, resolution)

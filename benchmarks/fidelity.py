@@ -16,8 +16,9 @@ from reachjax.deepreach_io import load_deepreach_model
 from reachjax.io import atomic_write_json
 from reachjax.rollout import RolloutSettings, rollout
 from reachjax.systems import make_system
+from reachjax.zoo import pretrained_path
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
+REFERENCE = Path(__file__).resolve().parents[1] / "tests" / "data" / "reference"
 CASES = {  # reference file -> (checkpoint, system, mode, angle alpha)
     "dubins3d_expert_avoid": ("dubins3d_expert_avoid", "dubins3d", "avoid", 1.2),
     "dubins3d_expert_reach": ("dubins3d_expert_reach", "dubins3d", "reach", 1.2),
@@ -33,9 +34,9 @@ def main(argv=None):
     args = parser.parse_args(argv)
     report = {}
     for ref, (ckpt, name, mode, alpha) in CASES.items():
-        data = np.load(SHARED / "reference" / f"{ref}_rollouts.npz")
+        data = np.load(REFERENCE / f"{ref}_rollouts.npz")
         system = make_system(name, mode, angle_alpha_factor=alpha)
-        model, params = load_deepreach_model(SHARED / "deepreach_checkpoints" / f"{ckpt}.pth", system)
+        model, params = load_deepreach_model(pretrained_path(ckpt), system)
         states = data["states"][: args.n]
         start = time.time()
         out = rollout(model, params, states, RolloutSettings(chunk_size=512))

@@ -59,7 +59,7 @@ from reachjax.rollout import RolloutSettings, rollout, time_to_go_schedule  # no
 from reachjax.systems import make_system  # noqa: E402
 from reachjax.value import ValueModel  # noqa: E402
 
-REFERENCE = CHECKPOINT.parents[1] / "reference" / "multivehicle_rollouts.npz"
+REFERENCE = Path(__file__).resolve().parents[1] / "tests" / "data" / "reference" / "multivehicle_rollouts.npz"
 NOTICE = ("peer_torch: skipped, torch is not installed (install the optional extra: "
           "pip install -e '.[bench-torch]'); nothing measured, no JSON written")
 #: fidelity bars (SPEC's for the reference simulator): cost tolerance, share within it, label agreement

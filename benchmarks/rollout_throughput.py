@@ -38,8 +38,9 @@ from benchmarks._machine import write_report
 from reachjax.rollout import RolloutSettings, rollout, time_to_go_schedule
 from reachjax.systems import make_system
 from reachjax.value import ValueModel
+from reachjax.zoo import pretrained_path
 
-CHECKPOINT = Path(__file__).resolve().parents[2] / "shared" / "deepreach_checkpoints" / "multivehicle_avoid.pth"
+CHECKPOINT = pretrained_path("multivehicle_avoid")
 #: Measured on one of these 2-core machines (from the issue), trajectories per second.
 ANCHORS = {"pytorch_simulator": {"256": 110, "2048": 160}, "straightforward_jax": {"256-2048": "96-101"},
            "matmul_gflop_per_s": 360, "roofline_traj_per_s": 280}

@@ -32,7 +32,6 @@ from reachjax.value import batched_values
 from reachjax.verification import EmptySetError, VerifySettings, save_results, verify, volume_sample_values
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-SHARED_CHECKPOINTS = REPO_ROOT.parent / "shared" / "deepreach_checkpoints"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,21 +1,20 @@
 """9D multi-vehicle collision avoidance (paper Sec. 5.1); ``make multivehicle``.
 
-``quick`` starts from the shared DeepReach model (``../shared/deepreach_checkpoints/
-multivehicle_avoid.pth``) when it is there, else trains the quick preset.
+``quick`` and ``paper`` start from the DeepReach model shipped with reachjax
+(``pretrained:multivehicle_avoid``); ``smoke`` trains a tiny network.
 """
 
 import numpy as np
 
 from experiments import presets
-from experiments.common import SHARED_CHECKPOINTS, SliceSpec, Study, study_main
+from experiments.common import SliceSpec, Study, study_main
 from reachjax.loading import system_from_settings
 from reachjax.systems import make_system
 
 
 def build(preset: str, checkpoint: str | None = None) -> Study:
-    shipped = SHARED_CHECKPOINTS / "multivehicle_avoid.pth"
-    if checkpoint is None and preset != "smoke" and shipped.exists():
-        checkpoint = str(shipped)
+    if checkpoint is None and preset != "smoke":
+        checkpoint = "pretrained:multivehicle_avoid"
     # ego car free in (x1, y1); others at (-0.4, 0) and (0.4, 0); headings pi/2, pi/4, 3pi/4
     state = (0.0, 0.0, -0.4, 0.0, 0.4, 0.0, np.pi / 2, np.pi / 4, 3 * np.pi / 4)
     return Study(

@@ -1,4 +1,4 @@
-"""Shared test helpers: locating ../shared (fail loudly when absent)."""
+"""Shared test helpers: the vendored reference rollouts in ``tests/data`` (fail loudly when absent)."""
 
 from __future__ import annotations
 
@@ -7,20 +7,14 @@ from pathlib import Path
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-SHARED_DIR = REPO_ROOT.parent / "shared"
+DATA_DIR = Path(__file__).resolve().parent / "data"
 
 
-def shared_path(*parts: str) -> Path:
-    """Path inside ``../shared``; fails the test (never skips) when it is missing."""
-    path = SHARED_DIR.joinpath(*parts)
-    if not path.exists():
-        pytest.fail(
-            f"required shared file {path} is missing: the tests need ../shared "
-            "(SPEC, DeepReach checkpoints, reference rollouts) beside the repository root",
-            pytrace=False)
+def reference_path(name: str) -> Path:
+    """``tests/data/reference/<name>_rollouts.npz``: the original simulator's rollouts of the shipped
+    network ``name`` (``multivehicle`` for ``multivehicle_avoid``); fails the test (never skips) when missing."""
+    path = DATA_DIR / "reference" / f"{name}_rollouts.npz"
+    if not path.is_file():
+        pytest.fail(f"vendored reference rollouts {path} are missing (see tests/data/reference/README.md)",
+                    pytrace=False)
     return path
-
-
-@pytest.fixture(scope="session")
-def shared():
-    return shared_path

@@ -15,8 +15,8 @@ from reachjax.cli import main
 DUBINS = ["--system", "dubins3d", "--mode", "avoid"]
 
 
-def _ckpt(shared, name="dubins3d_expert_avoid.pth"):
-    return str(shared("deepreach_checkpoints", name))
+def _ckpt(name="dubins3d_expert_avoid"):
+    return f"pretrained:{name}"  # a shipped network (reachjax.zoo)
 
 
 def _one_line_error(capsys, *fragments):
@@ -28,11 +28,11 @@ def _one_line_error(capsys, *fragments):
     return err
 
 
-def test_out_equal_to_the_states_is_refused_and_the_input_is_intact(tmp_path, shared, capsys):
+def test_out_equal_to_the_states_is_refused_and_the_input_is_intact(tmp_path, capsys):
     states = tmp_path / "x.npz"
     np.savez(states, states=np.zeros((4, 3), np.float32) + 0.5)
     before = states.read_bytes()
-    args = ["rollout", *DUBINS, "--checkpoint", _ckpt(shared), "--states", str(states), "--no-progress"]
+    args = ["rollout", *DUBINS, "--checkpoint", _ckpt(), "--states", str(states), "--no-progress"]
     assert main([*args, "--out", str(states)]) == 2
     _one_line_error(capsys, "is also an input")
     assert states.read_bytes() == before
@@ -52,7 +52,7 @@ def test_out_equal_to_the_states_is_refused_and_the_input_is_intact(tmp_path, sh
     ("pickle", "pickled objects are refused"),
     ("nostates", "has no ['states'] array"),
 ])
-def test_bad_states_files_are_one_line_errors(tmp_path, shared, capsys, content, fragment):
+def test_bad_states_files_are_one_line_errors(tmp_path, capsys, content, fragment):
     path = tmp_path / "in.npz"
     if content == "npy":
         with open(path, "wb") as f:
@@ -63,14 +63,14 @@ def test_bad_states_files_are_one_line_errors(tmp_path, shared, capsys, content,
         np.savez(path, other=np.zeros(3))
     else:
         path.write_bytes(content)
-    assert main(["rollout", *DUBINS, "--checkpoint", _ckpt(shared), "--states", str(path),
+    assert main(["rollout", *DUBINS, "--checkpoint", _ckpt(), "--states", str(path),
                  "--out", str(tmp_path / "o.npz"), "--no-progress"]) == 2
     _one_line_error(capsys, fragment)
 
 
-def test_states_outside_the_test_box_are_counted_and_warned(tmp_path, shared, capsys):
+def test_states_outside_the_test_box_are_counted_and_warned(tmp_path, capsys):
     np.savez(tmp_path / "in.npz", states=np.array([[0.5, 0.5, 0.0], [3.0, 0.0, 0.0]], np.float32))
-    assert main(["rollout", *DUBINS, "--checkpoint", _ckpt(shared), "--states", str(tmp_path / "in.npz"),
+    assert main(["rollout", *DUBINS, "--checkpoint", _ckpt(), "--states", str(tmp_path / "in.npz"),
                  "--out", str(tmp_path / "o.npz"), "--no-progress", "--dt", "0.05"]) == 0
     captured = capsys.readouterr()
     assert "1 of 2 states lie outside the test box" in captured.err
@@ -85,8 +85,8 @@ def test_states_outside_the_test_box_are_counted_and_warned(tmp_path, shared, ca
     (["--angle-alpha-factor", "0"], "angle_alpha_factor must be a positive finite number"),
     (["--angle-alpha-factor", "nan"], "angle_alpha_factor must be a positive finite number"),
 ])
-def test_verify_arguments_are_validated_before_any_work(tmp_path, shared, capsys, extra, fragment):
-    args = ["verify", *DUBINS, "--checkpoint", _ckpt(shared), "--n", "10", "--epsilon", "0.1", "--beta", "0.1",
+def test_verify_arguments_are_validated_before_any_work(tmp_path, capsys, extra, fragment):
+    args = ["verify", *DUBINS, "--checkpoint", _ckpt(), "--n", "10", "--epsilon", "0.1", "--beta", "0.1",
             "--out", str(tmp_path / "v"), "--no-progress"]
     # later flags win: each case overrides one of the valid ones
     assert main([*args, *extra]) == 2
@@ -98,11 +98,11 @@ def test_certify_needs_at_least_one_rollout(capsys):
     _one_line_error(capsys, "--n must be at least 1")
 
 
-def test_verify_refuses_a_non_empty_out_and_a_locked_one(tmp_path, shared, capsys):
+def test_verify_refuses_a_non_empty_out_and_a_locked_one(tmp_path, capsys):
     out = tmp_path / "v"
     out.mkdir()
     (out / "results.json").write_text("{}")
-    args = ["verify", *DUBINS, "--checkpoint", _ckpt(shared), "--n", "10", "--epsilon", "0.1", "--beta", "0.1",
+    args = ["verify", *DUBINS, "--checkpoint", _ckpt(), "--n", "10", "--epsilon", "0.1", "--beta", "0.1",
             "--out", str(out), "--no-progress"]
     assert main(args) == 2
     _one_line_error(capsys, "already holds results", "--resume", "--force")
@@ -116,10 +116,10 @@ def test_verify_refuses_a_non_empty_out_and_a_locked_one(tmp_path, shared, capsy
         holder.wait()
 
 
-def test_crafted_ground_truth_and_run_config_are_one_line_errors(tmp_path, shared, capsys):
+def test_crafted_ground_truth_and_run_config_are_one_line_errors(tmp_path, capsys):
     np.savez(tmp_path / "gt.npz", states=np.zeros((2, 2, 2, 3)), values=np.zeros((2, 2, 2)),
              system=np.asarray(json.dumps({"name": "dubins3d", "wings": 2})), resolution=np.array([2, 2, 2]))
-    assert main(["compare", "--checkpoint", _ckpt(shared), "--ground-truth", str(tmp_path / "gt.npz")]) == 2
+    assert main(["compare", "--checkpoint", _ckpt(), "--ground-truth", str(tmp_path / "gt.npz")]) == 2
     _one_line_error(capsys, "does not fit the system")
     run = tmp_path / "run"
     (run / "checkpoints" / "3").mkdir(parents=True)
@@ -145,11 +145,11 @@ def test_version(capsys):
 
 
 @pytest.mark.slow
-def test_verify_without_matplotlib_saves_the_results_and_names_the_extra(tmp_path, shared, capsys, monkeypatch):
+def test_verify_without_matplotlib_saves_the_results_and_names_the_extra(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "matplotlib", None)          # as if the plots extra were absent
     monkeypatch.setitem(sys.modules, "matplotlib.pyplot", None)
     out = tmp_path / "v"
-    assert main(["verify", *DUBINS, "--checkpoint", _ckpt(shared), "--n", "40", "--epsilon", "0.2", "--beta", "0.1",
+    assert main(["verify", *DUBINS, "--checkpoint", _ckpt(), "--n", "40", "--epsilon", "0.2", "--beta", "0.1",
                  "--volume-samples", "4000", "--iterative-rounds", "0", "--dt", "0.05", "--chunk-size", "64",
                  "--out", str(out), "--no-progress"]) == 0
     err = capsys.readouterr().err

@@ -21,6 +21,7 @@ from reachjax.deepreach_io import (
     load_state_dict,
     siren_params_from_state_dict,
 )
+from reachjax.zoo import pretrained_dir, pretrained_path
 
 CHECKPOINTS = {  # name -> (state dim, storage key of net.net.4.0.bias)
     "multivehicle_avoid.pth": (9, "9"),
@@ -30,19 +31,9 @@ CHECKPOINTS = {  # name -> (state dim, storage key of net.net.4.0.bias)
 }
 
 
-def shared_dir() -> Path:
-    path = Path(__file__).resolve().parents[1].parent / "shared"
-    if not (path / "deepreach_checkpoints").is_dir():
-        pytest.fail(f"shared data folder missing: expected {path / 'deepreach_checkpoints'} (the checkpoints "
-                    "ship there; these tests must not be skipped)")
-    return path
-
-
 def ckpt(name: str) -> Path:
-    path = shared_dir() / "deepreach_checkpoints" / name
-    if not path.is_file():
-        pytest.fail(f"shipped checkpoint missing: {path}")
-    return path
+    """A shipped checkpoint (package data) by file name."""
+    return pretrained_path(name.removesuffix(".pth"))
 
 
 # ---------------------------------------------------------------- shipped checkpoints
@@ -93,7 +84,7 @@ def _siren(params, x):
 @pytest.mark.parametrize("name", ["dubins3d_expert_avoid.pth", "multivehicle_avoid.pth"])
 def test_value_at_t0_matches_boundary(name):
     """At t = 0 a trained DeepReach net reproduces l(x); a kernel-orientation bug would not."""
-    cfg = json.loads((shared_dir() / "deepreach_checkpoints" / "settings.json").read_text())[name]
+    cfg = json.loads((pretrained_dir() / "settings.json").read_text())[name]
     n = len(cfg["state_mean"])
     x = np.random.default_rng(0).uniform(-1.0, 1.0, (256, n))
     x[:, 2 if n == 3 else 6:] *= np.pi
@@ -443,14 +434,14 @@ def test_storage_and_pickle_size_limits(tmp_path, monkeypatch):
         load_state_dict(ok)
 
 
-def test_loading_with_the_wrong_normalisation_is_refused_naming_the_field(shared, tmp_path):
+def test_loading_with_the_wrong_normalisation_is_refused_naming_the_field(tmp_path):
     import shutil
     import warnings
 
     from reachjax.loading import CheckpointSettingsError, load_value_model
     from reachjax.systems import make_system
 
-    poor = shared("deepreach_checkpoints", "dubins3d_poor_avoid.pth")
+    poor = pretrained_path("dubins3d_poor_avoid")
     with pytest.raises(CheckpointSettingsError, match=r"angle_alpha_factor is 1.0 in .*settings.json.*has 1.2"):
         load_value_model(poor, make_system("dubins3d"))        # the default angle factor is 1.2
     model, _ = load_value_model(poor)                          # the system from the settings file

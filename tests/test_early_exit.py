@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import reference_path
 
 from reachjax import early_exit as ee
 from reachjax.deepreach_io import load_deepreach_model
@@ -15,6 +16,7 @@ from reachjax.systems import SYSTEMS, System, make_system
 from reachjax.systems.base import register_static_pytree
 from reachjax.systems.dubins3d import Dubins3D
 from reachjax.value import ValueModel
+from reachjax.zoo import pretrained_path
 
 ALL = [(name, mode) for name, cls in SYSTEMS.items() for mode in cls.modes]
 
@@ -38,10 +40,10 @@ def _check_against_rollout(model, params, states, settings, full=None, **kwargs)
 @pytest.mark.parametrize("checkpoint,mode", [("dubins3d_expert_reach", "reach"),
                                              ("dubins3d_expert_avoid", "avoid")])
 @pytest.mark.slow
-def test_shipped_dubins_checkpoints_same_outcomes(checkpoint, mode, shared):
+def test_shipped_dubins_checkpoints_same_outcomes(checkpoint, mode):
     system = make_system("dubins3d", mode, angle_alpha_factor=1.2)
-    model, params = load_deepreach_model(shared("deepreach_checkpoints", f"{checkpoint}.pth"), system)
-    states = np.load(shared("reference", f"{checkpoint}_rollouts.npz"))["states"][:40]
+    model, params = load_deepreach_model(pretrained_path(checkpoint), system)
+    states = np.load(reference_path(checkpoint))["states"][:40]
     settings = RolloutSettings(chunk_size=16, horizon=0.5)
     full, out = _check_against_rollout(model, params, states, settings, prune_unreachable=True)
     assert 0 < full["unsafe"].mean() < 1  # both outcomes occur

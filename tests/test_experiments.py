@@ -9,6 +9,7 @@ import pytest
 from experiments import dubins3d, multivehicle, rocket_landing, rocket_landing_nogo
 from experiments.common import policy_for, run_study, slice_fields
 from reachjax.io import to_json
+from reachjax.zoo import pretrained_path
 
 STUDIES = {"multivehicle": multivehicle, "rocket_landing": rocket_landing,
            "rocket_landing_nogo": rocket_landing_nogo, "dubins3d": dubins3d}
@@ -100,10 +101,10 @@ def test_presets_reject_unknown_study():
 
 
 @pytest.mark.slow
-def test_rerun_with_another_policy_gives_that_policys_fresh_results(tmp_path, shared, capsys):
+def test_rerun_with_another_policy_gives_that_policys_fresh_results(tmp_path, capsys):
     """The same --out with a second checkpoint used to reuse the first one's labels and refit."""
-    expert = str(shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth"))
-    poor = str(shared("deepreach_checkpoints", "dubins3d_poor_avoid.pth"))
+    expert = str(pretrained_path("dubins3d_expert_avoid"))
+    poor = str(pretrained_path("dubins3d_poor_avoid"))
     run_study(dubins3d.build("smoke", checkpoint=expert), tmp_path / "d", progress=False)
     again = run_study(dubins3d.build("smoke", checkpoint=poor), tmp_path / "d", progress=False)
     assert "the policy differs from the one its results came from" in capsys.readouterr().out

@@ -8,6 +8,7 @@ import pytest
 import reachjax as rj
 from reachjax.falsify import FALSIFY_METHODS, FalsifySettings, HeldControl, falsify, violation_times
 from reachjax.rollout import RolloutSettings, rollout, rollout_one, time_to_go_schedule
+from reachjax.zoo import pretrained_path
 
 SYSTEM = rj.make_system("dubins3d")
 ROLL = RolloutSettings(dt=0.0025, horizon=0.5, chunk_size=256)
@@ -91,9 +92,7 @@ def test_held_control_rollout_has_the_plain_rollouts_costs():
 
 
 def _ckpt():
-    from conftest import shared_path
-
-    return shared_path("deepreach_checkpoints", "dubins3d_expert_avoid.pth")
+    return pretrained_path("dubins3d_expert_avoid")
 
 
 @pytest.mark.parametrize("field,value", [("method", "newton"), ("budget", 0), ("batch", -1), ("step_size", 0.0),
@@ -128,8 +127,8 @@ def test_verify_reports_falsification_and_leaves_the_certificate_untouched(tmp_p
 
 
 @pytest.mark.slow
-def test_multivehicle_counterexamples_in_the_learned_set_recheck(shared):
-    policy = rj.load_value_model(shared("deepreach_checkpoints", "multivehicle_avoid.pth"))
+def test_multivehicle_counterexamples_in_the_learned_set_recheck():
+    policy = rj.load_value_model(pretrained_path("multivehicle_avoid"))
     found = falsify(policy, FalsifySettings(budget=512, batch=64, seed=1))
     assert len(found.states) >= 2 and found.unconfirmed == 0
     again = rollout(*policy, found.states)
@@ -140,12 +139,12 @@ def test_multivehicle_counterexamples_in_the_learned_set_recheck(shared):
 
 
 @pytest.mark.slow
-def test_dubins3d_expert_counterexamples_lie_in_the_grid_brt(shared):
+def test_dubins3d_expert_counterexamples_lie_in_the_grid_brt():
     """Near the learned boundary (delta = -0.05, where the expert tube holds violators) every
     counterexample of the near-optimal expert policy is in the grid BRT, within one cell."""
     from reachjax.ground_truth import grid_brt_agreement, solve_ground_truth
 
-    policy = rj.load_value_model(shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth"))
+    policy = rj.load_value_model(pretrained_path("dubins3d_expert_avoid"))
     found = falsify(policy, FalsifySettings(budget=512, batch=64, delta=-0.05))
     agreement = grid_brt_agreement(solve_ground_truth(policy[0].system, 51), found.states)
     assert agreement["counterexamples"] == len(found.states) >= 2

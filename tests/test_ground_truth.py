@@ -4,7 +4,7 @@ Needs the optional ``hj-reachability`` package (``pip install -e .[groundtruth]`
 it the solver tests fail with an ImportError naming it. Grids are coarse (31^3, 41^3) so the
 module runs in about a minute on two cores; each distinct (system, grid shape, number of
 output times) compiles once (~10 s), so the solves are shared through module-scoped fixtures.
-The DeepReach checkpoints come from ``../shared`` (the ``shared`` fixture fails when absent).
+The DeepReach checkpoints are the shipped ones (``reachjax.zoo``).
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import pytest
 from reachjax import ground_truth as G
 from reachjax.loading import load_value_model
 from reachjax.systems import make_system, system_to_dict
+from reachjax.zoo import pretrained_path
 
 #: dubins3d avoid BRT volume fraction (v 0.6, w 1.1, R 0.25, T 1, test box) on a 101^3
 #: very_high grid (0.07443); 41^3 .. 61^3 give 0.0741 .. 0.0745.
@@ -326,8 +327,8 @@ def test_cell_weights_trapezoid_in_space_uniform_in_angle():
 
 # ---- shipped DeepReach checkpoint -------------------------------------------------------------------
 
-def test_expert_avoid_checkpoint_matches_grid(avoid_gt31, shared):
-    path = shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth")
+def test_expert_avoid_checkpoint_matches_grid(avoid_gt31):
+    path = pretrained_path("dubins3d_expert_avoid")
     model, params = load_value_model(path, avoid_gt31.system)
     m = G.compare(model, params, avoid_gt31, chunk_size=8192)
     # Measured: IoU 0.936 (41^3), 0.948 (51^3), 0.955 (101^3); false-safe <= 0.06% of the grid BRT.
@@ -371,7 +372,7 @@ def test_save_load_roundtrip(tmp_path):
         G.save_ground_truth(gt, tmp_path / "gt.txt")
 
 
-def test_command_line_ground_truth_then_compare(tmp_path, capsys, shared):
+def test_command_line_ground_truth_then_compare(tmp_path, capsys):
     from reachjax.cli import main
 
     out = tmp_path / "gt.npz"
@@ -384,7 +385,7 @@ def test_command_line_ground_truth_then_compare(tmp_path, capsys, shared):
     assert gt.brt_fraction == pytest.approx(summary["grid_brt_fraction"])
 
     # the alpha recorded in the file (1.0, as for the 'poor' model) is overridden for the expert network
-    ckpt = str(shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth"))
+    ckpt = str(pretrained_path("dubins3d_expert_avoid"))
     assert main(["compare", "--checkpoint", ckpt, "--ground-truth", str(out), "--angle-alpha-factor", "1.2"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["system"]["angle_alpha_factor"] == 1.2 and printed["resolution"] == [15, 15, 12]

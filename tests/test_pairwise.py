@@ -8,6 +8,7 @@ import pytest
 import reachjax as rj
 from reachjax.pairwise import check_proofs, pair_states, proven_unsafe_volume, proven_unsafe_volumes, solve_pairwise_brt
 from reachjax.systems import DubinsPair, check_system
+from reachjax.zoo import pretrained_path
 
 MV = rj.make_system("multivehicle")
 PAIR = DubinsPair.of(MV)
@@ -69,8 +70,8 @@ def test_the_margin_covers_the_measured_grid_error_and_the_euler_allowance(brt):
 
 
 @pytest.mark.slow
-def test_proven_unsafe_states_violate_under_the_learned_and_the_most_evasive_policy(brt, shared):
-    policy = rj.load_value_model(shared("deepreach_checkpoints", "multivehicle_avoid.pth"))
+def test_proven_unsafe_states_violate_under_the_learned_and_the_most_evasive_policy(brt):
+    policy = rj.load_value_model(pretrained_path("multivehicle_avoid"))
     x = _states(8192, seed=5)
     proven = brt.proven_unsafe(x)
     assert 0.02 < proven.mean() < 0.3

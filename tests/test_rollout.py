@@ -7,12 +7,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import reference_path
 
 from reachjax.cli import main as cli_main
 from reachjax.deepreach_io import load_deepreach_model
 from reachjax.rollout import RolloutSettings, rollout
 from reachjax.systems import make_system
 from reachjax.value import ValueModel
+from reachjax.zoo import pretrained_path
 
 rollout_mod = importlib.import_module("reachjax.rollout")  # the module (rj.rollout is the function)
 
@@ -27,11 +29,11 @@ REFERENCE = {
 
 @pytest.mark.slow
 @pytest.mark.parametrize("reference", sorted(REFERENCE))
-def test_fidelity_against_original_simulator(reference, shared):
+def test_fidelity_against_original_simulator(reference):
     checkpoint, name, mode, alpha, n = REFERENCE[reference]
-    data = np.load(shared("reference", f"{reference}_rollouts.npz"))
+    data = np.load(reference_path(reference))
     system = make_system(name, mode, angle_alpha_factor=alpha)
-    model, params = load_deepreach_model(shared("deepreach_checkpoints", f"{checkpoint}.pth"), system)
+    model, params = load_deepreach_model(pretrained_path(checkpoint), system)
     assert float(data["dt"]) == 0.0025 and float(data["t"]) == 1.0
     out = rollout(model, params, data["states"][:n], RolloutSettings(chunk_size=256))
     ref_costs, ref_values = data["costs"][:n], data["values"][:n]
@@ -151,10 +153,10 @@ def test_bad_rollout_inputs():
             RolloutSettings(dt=dt)
 
 
-def test_cli_rollout_roundtrip_and_errors(tmp_path, shared, capsys):
-    ref = np.load(shared("reference", "dubins3d_expert_avoid_rollouts.npz"))
+def test_cli_rollout_roundtrip_and_errors(tmp_path, capsys):
+    ref = np.load(reference_path("dubins3d_expert_avoid"))
     np.savez(tmp_path / "in.npz", states=ref["states"][:8])
-    ckpt = str(shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth"))
+    ckpt = str(pretrained_path("dubins3d_expert_avoid"))
     base = ["rollout", "--system", "dubins3d", "--mode", "avoid", "--angle-alpha-factor", "1.2",
             "--checkpoint", ckpt, "--no-progress", "--chunk-size", "8"]
     args = base + ["--states", str(tmp_path / "in.npz"), "--out", str(tmp_path / "out.npz")]
@@ -170,7 +172,7 @@ def test_cli_rollout_roundtrip_and_errors(tmp_path, shared, capsys):
                             str(tmp_path / "o.npz")]) == 2
     assert "shape (n, 3)" in capsys.readouterr().err
     # a checkpoint whose layer shapes do not fit the system
-    mv = str(shared("deepreach_checkpoints", "multivehicle_avoid.pth"))
+    mv = str(pretrained_path("multivehicle_avoid"))
     bad_ckpt = [a if a != ckpt else mv for a in args]
     assert cli_main(bad_ckpt) == 2
     assert "expects 10 inputs" in capsys.readouterr().err

@@ -12,11 +12,12 @@ from reachjax.rollout import RolloutSettings
 from reachjax.systems import make_system
 from reachjax.value import chunked_values
 from reachjax.verification import VerifySettings, verify
+from reachjax.zoo import pretrained_path
 
 
 @pytest.mark.slow
-def test_verify_end_to_end_on_multivehicle(tmp_path, shared, capsys):
-    ckpt = str(shared("deepreach_checkpoints", "multivehicle_avoid.pth"))
+def test_verify_end_to_end_on_multivehicle(tmp_path, capsys):
+    ckpt = str(pretrained_path("multivehicle_avoid"))
     args = ["verify", "--system", "multivehicle", "--checkpoint", ckpt, "--n", "64",
             "--epsilon", "0.2", "--beta", "0.01", "--out", str(tmp_path), "--seed", "3",
             "--volume-samples", "40000", "--iterative-rounds", "1", "--dt", "0.02",
@@ -43,9 +44,9 @@ def test_verify_end_to_end_on_multivehicle(tmp_path, shared, capsys):
     assert results["sweep"][-1]["n"] == 64 and results["sweep"][-1]["k"] == results["learned_set"]["k"]
 
 
-def test_verify_samples_lie_in_set_and_violations_match_rollouts(shared):
+def test_verify_samples_lie_in_set_and_violations_match_rollouts():
     system = make_system("dubins3d", "reach", angle_alpha_factor=1.2)
-    policy = load_deepreach_model(shared("deepreach_checkpoints", "dubins3d_expert_reach.pth"), system)
+    policy = load_deepreach_model(pretrained_path("dubins3d_expert_reach"), system)
     settings = VerifySettings(n=48, epsilon=0.3, beta=0.05, volume_samples=8192, iterative_rounds=2,
                               sample_size_fractions=(1.0,), seed=1)
     results = verify(policy, settings, rollout_settings=RolloutSettings(dt=0.02, chunk_size=48),
@@ -60,14 +61,14 @@ def test_verify_samples_lie_in_set_and_violations_match_rollouts(shared):
         assert base["epsilon"] != base["epsilon"]  # NaN: never re-tested, no certificate
 
 
-def _dubins_reach(shared):
+def _dubins_reach():
     system = make_system("dubins3d", "reach", angle_alpha_factor=1.2)
-    return load_deepreach_model(shared("deepreach_checkpoints", "dubins3d_expert_reach.pth"), system)
+    return load_deepreach_model(pretrained_path("dubins3d_expert_reach"), system)
 
 
 @pytest.mark.slow
-def test_verify_early_exit_gives_identical_results(shared):
-    policy = _dubins_reach(shared)
+def test_verify_early_exit_gives_identical_results():
+    policy = _dubins_reach()
     settings = VerifySettings(n=96, epsilon=0.3, beta=0.05, volume_samples=4096, iterative_rounds=1,
                               sample_size_fractions=(1.0,), seed=2)
     rs = RolloutSettings(dt=0.02, chunk_size=32)
@@ -79,8 +80,8 @@ def test_verify_early_exit_gives_identical_results(shared):
     assert fast["learned_set"]["k"] == full["learned_set"]["k"]
 
 
-def test_verify_reuses_given_box_rollouts_for_the_iterative_first_round(shared):
-    policy = _dubins_reach(shared)
+def test_verify_reuses_given_box_rollouts_for_the_iterative_first_round():
+    policy = _dubins_reach()
     system = policy[0].system
     settings = VerifySettings(n=16, epsilon=0.3, beta=0.05, volume_samples=4096, iterative_rounds=1,
                               sample_size_fractions=(1.0,))
@@ -101,8 +102,8 @@ def test_verify_reuses_given_box_rollouts_for_the_iterative_first_round(shared):
     assert fresh["iterative_baseline"]["k_per_round"][0] < 27
 
 
-def test_verify_takes_sweep_samples_from_given_box_rollouts_inside_the_set(shared, monkeypatch):
-    policy = _dubins_reach(shared)
+def test_verify_takes_sweep_samples_from_given_box_rollouts_inside_the_set(monkeypatch):
+    policy = _dubins_reach()
     system = policy[0].system
     settings = VerifySettings(n=16, epsilon=0.3, beta=0.05, volume_samples=4096, iterative_rounds=0,
                               sample_size_fractions=(1.0,))
@@ -169,14 +170,14 @@ def test_certify_counts_parse_exactly_above_two_to_the_53(capsys):
 
 
 @pytest.mark.slow
-def test_verify_killed_at_three_points_resumes_to_the_uninterrupted_results(tmp_path, shared):
+def test_verify_killed_at_three_points_resumes_to_the_uninterrupted_results(tmp_path):
     import os
     import signal
     import subprocess
     import sys
     import time
 
-    ckpt = str(shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth"))
+    ckpt = str(pretrained_path("dubins3d_expert_avoid"))
 
     def command(out, *extra):
         return [sys.executable, "-m", "reachjax", "verify", "--system", "dubins3d", "--mode", "avoid",
@@ -213,11 +214,11 @@ def test_verify_killed_at_three_points_resumes_to_the_uninterrupted_results(tmp_
 
 
 @pytest.mark.slow
-def test_verification_result_saves_and_loads_with_its_samples(tmp_path, shared):
+def test_verification_result_saves_and_loads_with_its_samples(tmp_path):
     import reachjax as rj
 
     system = make_system("dubins3d", "avoid")
-    policy = rj.load_value_model(shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth"), system)
+    policy = rj.load_value_model(pretrained_path("dubins3d_expert_avoid"), system)
     settings = VerifySettings(n=64, epsilon=0.3, beta=0.05, volume_samples=4096, iterative_rounds=0,
                               sample_size_fractions=(1.0,))
     result = verify(policy, settings, rollout_settings=RolloutSettings(dt=0.05, chunk_size=64), progress=False,
