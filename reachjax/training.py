@@ -16,6 +16,7 @@ import dataclasses
 import functools
 import json
 import math
+import warnings
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -127,13 +128,20 @@ _QUICK["rocket_landing_nogo"] = dict(_QUICK["rocket_landing"], pretrain_iters=75
 
 
 def preset_settings(system_name: str, mode: str | None = None, preset: str = "quick") -> TrainSettings:
-    """Named settings for a system: ``"paper"`` (GPU scale, SPEC 3) or ``"quick"`` (two CPU cores)."""
+    """Named settings for a system: ``"paper"`` (GPU scale, SPEC 3) or ``"quick"`` (two CPU cores).
+
+    A system without presets of its own (one registered by a user) gets the multivehicle
+    sizes, with a warning naming the systems that have presets."""
     if system_name not in SYSTEMS:
         raise ValueError(f"unknown system {system_name!r}; expected one of {sorted(SYSTEMS)}")
     if preset not in TRAIN_PRESETS:
         raise ValueError(f"unknown preset {preset!r}; expected one of {list(TRAIN_PRESETS)}")
     if mode is not None and Mode.parse(mode) not in SYSTEMS[system_name].modes:
         raise ValueError(f"{system_name} supports mode in {SYSTEMS[system_name].modes}; got {mode!r}")
+    if system_name not in _QUICK:
+        warnings.warn(f"preset_settings: {system_name!r} has no {preset!r} preset of its own; using generic sizes "
+                      f"(the multivehicle {preset} preset). Systems with presets: {', '.join(sorted(_QUICK))}; "
+                      "pass a TrainSettings to size the network and the sampler for it", UserWarning, stacklevel=2)
     if preset == "paper":
         return TrainSettings(**(_PAPER_DUBINS if system_name == "dubins3d" else _PAPER))
     # systems registered by users train at the multivehicle quick sizes
@@ -280,9 +288,15 @@ def train(system: System, settings: TrainSettings, out_dir: PathLike, *, resume:
             (as if killed; for tests).
 
     Raises ``TrainingDiverged`` naming the first step with a non-finite loss or gradient;
-    checkpoints never hold such a state.
+    checkpoints never hold such a state. Warns when ``num_steps`` is at most ``pretrain_iters``
+    (nothing would be trained past pretraining).
     """
     out = Path(out_dir)
+    if settings.num_steps <= settings.pretrain_iters:
+        warnings.warn(f"num_steps ({settings.num_steps}, --steps on the command line) is at most pretrain_iters "
+                      f"({settings.pretrain_iters}): the run is all pretraining (boundary loss at t = 0) and "
+                      "never trains the HJB residual; give more total steps than pretraining steps",
+                      UserWarning, stacklevel=2)
     model = settings.value_model(system)
     config = run_config(system_to_dict(system), dataclasses.asdict(settings),
                         x64=bool(jax.config.jax_enable_x64))

@@ -5,12 +5,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import reference_path
 
 from reachjax import training
 from reachjax.cli import main as cli_main
@@ -29,18 +29,11 @@ from reachjax.training import (
     train,
 )
 from reachjax.value import batched_values
+from reachjax.zoo import pretrained_path
 
 TINY = TrainSettings(numpoints=64, pretrain_iters=3, counter_end=4, num_steps=8, num_src_samples=8, lr=1e-3,
                      hidden_features=16, num_hidden_layers=1, checkpoint_every=3, log_every=2, seed=1)
 SYSTEM = make_system("dubins3d", "avoid")
-
-
-def shared_dir() -> Path:
-    path = Path(__file__).resolve().parents[2] / "shared"
-    if not (path / "deepreach_checkpoints").is_dir():
-        pytest.fail(f"shared data folder missing: expected {path / 'deepreach_checkpoints'} (the checkpoints "
-                    "ship there; these tests must not be skipped)")
-    return path
 
 
 def leaves_equal(a, b) -> bool:
@@ -178,19 +171,14 @@ def test_load_trained_and_value_model(runs):
 
 
 def test_load_value_model_from_deepreach_pth(tmp_path):
-    path = shared_dir() / "deepreach_checkpoints" / "dubins3d_expert_avoid.pth"
-    if not path.is_file():
-        pytest.fail(f"shipped checkpoint missing: {path}")
+    path = pretrained_path("dubins3d_expert_avoid")
     alone = tmp_path / path.name  # without the settings file beside it, nothing tells the system
     shutil.copy(path, alone)
     with pytest.raises(ValueError, match="system"):
         load_value_model(alone)
     model, params = load_value_model(path, system=SYSTEM)
     assert (model.hidden_features, model.num_hidden_layers, model.boundary) == (512, 3, "soft")
-    ref = shared_dir() / "reference" / "dubins3d_expert_avoid_rollouts.npz"
-    if not ref.is_file():
-        pytest.fail(f"shipped reference missing: {ref}")
-    data = np.load(ref)
+    data = np.load(reference_path("dubins3d_expert_avoid"))
     states, values = data["states"][:256], data["values"][:256]
     ours = jax.jit(lambda p, x: batched_values(model, p, jnp.float32(1.0), x))(params, jnp.asarray(states))
     np.testing.assert_allclose(np.asarray(ours), values, atol=1e-4)
@@ -270,3 +258,57 @@ def test_a_second_concurrent_run_into_one_directory_is_refused(tmp_path):
     with directory_lock(tmp_path):  # the holder is gone: a stale lock is taken over
         assert (tmp_path / ".lock").read_text() == str(os.getpid())
     assert not (tmp_path / ".lock").exists()
+
+
+class _Stop(Exception):
+    """Raised by a stand-in for the training loop: the checks before it have run."""
+
+
+def _stop(*args, **kwargs):
+    raise _Stop
+
+
+def _pretraining_warnings(record) -> list[str]:
+    return [str(w.message) for w in record if "pretrain_iters" in str(w.message)]
+
+
+def test_a_run_that_is_all_pretraining_is_warned_naming_both_numbers(tmp_path, monkeypatch):
+    import warnings
+
+    for piece in ("make_train_step", "init_train_state"):  # no network, no training: the warning comes first
+        monkeypatch.setattr(training, piece, lambda *args, **kwargs: None)
+    monkeypatch.setattr(training, "run_steps", _stop)
+    with pytest.warns(UserWarning, match=r"num_steps \(3, --steps on the command line\) is at most "
+                                         r"pretrain_iters \(3\).*never trains the HJB residual"):
+        with pytest.raises(_Stop):
+            train(SYSTEM, dataclasses.replace(TINY, num_steps=3), tmp_path / "a", progress=False)
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        with pytest.raises(_Stop):
+            train(SYSTEM, dataclasses.replace(TINY, num_steps=4), tmp_path / "b", progress=False)
+    assert _pretraining_warnings(record) == []  # one step past pretraining: no warning
+    with pytest.warns(UserWarning, match=r"num_steps \(300, --steps .*pretrain_iters \(500\)"):
+        with pytest.raises(_Stop):  # the quick dubins3d preset pretrains 500 steps
+            cli_main(["train", "--system", "dubins3d", "--steps", "300", "--out", str(tmp_path / "c"), "--no-progress"])
+
+
+def test_presets_of_a_system_without_its_own_are_generic_and_say_so(monkeypatch):
+    import warnings
+
+    from reachjax.systems import SYSTEMS
+
+    monkeypatch.setitem(SYSTEMS, "my_system", Dubins3D)  # as register_system would
+    for name in ("my_system", "dubins_pair"):
+        for preset in ("quick", "paper"):
+            with pytest.warns(UserWarning, match=f"'{name}' has no '{preset}' preset of its own; using generic sizes "
+                                                 r"\(the multivehicle .*Systems with presets: air3d, dubins3d, "
+                                                 "multivehicle, rocket_landing, rocket_landing_nogo"):
+                generic = preset_settings(name, None, preset)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                assert generic == preset_settings("multivehicle", None, preset)
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        for name in ("dubins3d", "air3d", "multivehicle", "rocket_landing", "rocket_landing_nogo"):
+            preset_settings(name, None, "quick"), preset_settings(name, None, "paper")
+    assert [str(w.message) for w in record if "preset" in str(w.message)] == []
