@@ -1,10 +1,8 @@
 """9D multi-vehicle collision avoidance (paper Sec. 5.1); ``make multivehicle``.
 
-``quick`` starts from the shared DeepReach model (``../shared/deepreach_checkpoints/
-multivehicle_avoid.pth``) when it is there, else trains the quick preset.
+``quick`` and ``paper`` start from the DeepReach model shipped with reachjax
+(``pretrained:multivehicle_avoid``); ``smoke`` trains a tiny network.
 """
-
-from pathlib import Path
 
 import numpy as np
 
@@ -15,9 +13,8 @@ from reachjax.systems import make_system
 
 
 def build(preset: str, checkpoint: str | None = None) -> Study:
-    shipped = Path(__file__).resolve().parents[2] / "shared" / "deepreach_checkpoints" / "multivehicle_avoid.pth"
-    if checkpoint is None and preset != "smoke" and shipped.exists():
-        checkpoint = str(shipped)
+    if checkpoint is None and preset != "smoke":
+        checkpoint = "pretrained:multivehicle_avoid"
     # ego car free in (x1, y1); others at (-0.4, 0) and (0.4, 0); headings pi/2, pi/4, 3pi/4
     state = (0.0, 0.0, -0.4, 0.0, 0.4, 0.0, np.pi / 2, np.pi / 4, 3 * np.pi / 4)
     return Study(
