@@ -6,9 +6,12 @@ every JSON file of the project is strict (``allow_nan=False``). Keys keep their 
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import socket
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -175,50 +178,71 @@ class DirectoryLocked(ValueError):
 class directory_lock:
     """``with directory_lock(path):`` refuses a second concurrent run into one directory.
 
-    Creates ``path/.lock`` (exclusively) holding the owner's PID and removes it on exit. A
-    lock whose PID is no longer alive (a killed run) is taken over.
+    Holds an exclusive ``fcntl.flock`` on ``path/.lock``, which records the holder's PID, host
+    and start time for the refusal message. The kernel releases the lock when its holder exits
+    or is killed, so a lock file left by a killed run is simply taken over. The file is removed
+    on exit. (``flock`` excludes processes of one host; on a network file system, runs on two
+    hosts may not exclude each other.)
     """
 
     def __init__(self, path):
         self.path = Path(path) / ".lock"
+        self._fd = None
 
     def __enter__(self):
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        for _ in range(2):
+        folder = self.path.parent
+        if folder.exists() and not folder.is_dir():
+            raise ValueError(f"{folder} exists and is not a directory")
+        folder.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
             try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                holder = _lock_holder(self.path)
-                if holder is not None and _alive(holder):
-                    raise DirectoryLocked(f"{self.path.parent} is in use by another run (PID {holder}); "
-                                          "wait for it or choose another output directory") from None
-                self.path.unlink(missing_ok=True)  # stale: its process is gone
-                continue
-            with os.fdopen(fd, "w") as f:
-                f.write(str(os.getpid()))
-            return self
-        raise DirectoryLocked(f"could not lock {self.path.parent}")
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = _lock_record(fd)
+                os.close(fd)
+                raise DirectoryLocked(f"{folder} is in use by another run ({holder}); wait for it or choose "
+                                      "another output directory") from None
+            except BaseException:
+                os.close(fd)
+                raise
+            if _same_file(fd, self.path):
+                break
+            os.close(fd)  # its holder removed that file after we opened it: lock the new one
+        record = {"pid": os.getpid(), "host": socket.gethostname(),
+                  "since": time.strftime("%Y-%m-%d %H:%M:%S %z")}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(record).encode(), 0)
+        self._fd = fd
+        return self
 
     def __exit__(self, *exc):
-        if _lock_holder(self.path) == os.getpid():
-            self.path.unlink(missing_ok=True)
+        fd, self._fd = self._fd, None
+        if fd is None:
+            return
+        try:
+            if _same_file(fd, self.path):
+                self.path.unlink()  # still locked: a waiter on this file retries on a new one
+        finally:
+            os.close(fd)  # releases the lock
 
 
-def _lock_holder(path: Path) -> int | None:
+def _same_file(fd: int, path: Path) -> bool:
     try:
-        return int(path.read_text().strip())
-    except (OSError, ValueError):
-        return None
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+        st = os.stat(path)
+    except FileNotFoundError:
         return False
-    except PermissionError:
-        return True
-    return True
+    own = os.fstat(fd)
+    return (st.st_dev, st.st_ino) == (own.st_dev, own.st_ino)
+
+
+def _lock_record(fd: int) -> str:
+    """``held by pid P on host H since T`` from a lock file's record."""
+    try:
+        record = json.loads(os.pread(fd, 4096, 0))
+        return f"held by pid {int(record['pid'])} on host {record['host']} since {record['since']}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "held by a process that has not recorded itself yet"
 
 
 def check_output_file(path, *, inputs=(), name: str = "--out") -> Path:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -24,3 +27,23 @@ def shared_path(*parts: str) -> Path:
 @pytest.fixture(scope="session")
 def shared():
     return shared_path
+
+
+@contextlib.contextmanager
+def _lock_held_by_another_process(folder):
+    """``directory_lock(folder)`` held by a child process (yields it) until the block ends."""
+    worker = Path(__file__).with_name("io_worker.py")
+    holder = subprocess.Popen([sys.executable, str(worker), "hold", str(folder)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        yield holder
+    finally:
+        holder.kill()
+        holder.wait()
+        holder.stdout.close()
+
+
+@pytest.fixture
+def lock_held_by_another_process():
+    """``with lock_held_by_another_process(folder) as holder:`` (a ``Popen``) holds the lock."""
+    return _lock_held_by_another_process

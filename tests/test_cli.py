@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 
 import numpy as np
@@ -98,7 +97,7 @@ def test_certify_needs_at_least_one_rollout(capsys):
     _one_line_error(capsys, "--n must be at least 1")
 
 
-def test_verify_refuses_a_non_empty_out_and_a_locked_one(tmp_path, shared, capsys):
+def test_verify_refuses_a_non_empty_out_and_a_locked_one(tmp_path, shared, capsys, lock_held_by_another_process):
     out = tmp_path / "v"
     out.mkdir()
     (out / "results.json").write_text("{}")
@@ -106,14 +105,9 @@ def test_verify_refuses_a_non_empty_out_and_a_locked_one(tmp_path, shared, capsy
             "--out", str(out), "--no-progress"]
     assert main(args) == 2
     _one_line_error(capsys, "already holds results", "--resume", "--force")
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
-    try:
-        (out / ".lock").write_text(str(holder.pid))
+    with lock_held_by_another_process(out) as holder:
         assert main([*args, "--resume"]) == 2
-        _one_line_error(capsys, f"in use by another run (PID {holder.pid})")
-    finally:
-        holder.kill()
-        holder.wait()
+        _one_line_error(capsys, f"in use by another run (held by pid {holder.pid} on host")
 
 
 def test_crafted_ground_truth_and_run_config_are_one_line_errors(tmp_path, shared, capsys):

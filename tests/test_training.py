@@ -252,21 +252,15 @@ def test_resume_refuses_another_x64_setting_and_fewer_steps(runs):
         train(SYSTEM, TINY, longer, progress=False, resume=True)
 
 
-def test_a_second_concurrent_run_into_one_directory_is_refused(tmp_path):
+def test_a_second_concurrent_run_into_one_directory_is_refused(tmp_path, lock_held_by_another_process):
     import os
-    import subprocess
-    import sys
 
     from reachjax.io import DirectoryLocked, directory_lock
 
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
-    try:
-        (tmp_path / ".lock").write_text(str(holder.pid))
-        with pytest.raises(DirectoryLocked, match=f"PID {holder.pid}"):
+    with lock_held_by_another_process(tmp_path) as holder:
+        with pytest.raises(DirectoryLocked, match=f"held by pid {holder.pid} on host"):
             train(SYSTEM, TINY, tmp_path, progress=False)
-    finally:
-        holder.kill()
-        holder.wait()
-    with directory_lock(tmp_path):  # the holder is gone: a stale lock is taken over
-        assert (tmp_path / ".lock").read_text() == str(os.getpid())
+    assert (tmp_path / ".lock").exists()  # the killed holder left its lock file
+    with directory_lock(tmp_path):  # the holder is gone: its lock is taken over
+        assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
     assert not (tmp_path / ".lock").exists()
