@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import math
 import os
 import socket
 import tempfile
@@ -142,27 +143,85 @@ def validate_states(states, state_dim: int, name: str = "states") -> np.ndarray:
     return arr.astype(np.float32, copy=False)
 
 
-def load_npz(path, required=(), *, what: str = "npz file") -> dict:
+#: Limits on an untrusted ``.npz`` (``load_npz``), checked on the zip directory, the file's
+#: size and every array's ``.npy`` header before anything is decompressed. Raise them with
+#: ``load_npz(..., max_bytes=, max_ratio=)``.
+MAX_NPZ_BYTES = 2 << 30           # all arrays of one file together, decompressed
+MAX_NPZ_RATIO = 100               # decompressed bytes per byte of file ...
+NPZ_RATIO_FREE_BYTES = 16 << 20   # ... once the arrays exceed this
+
+
+class _NpzRefused(ValueError):
+    """A well-formed ``.npz`` beyond a limit."""
+
+
+def load_npz(path, required=(), *, what: str = "npz file", max_bytes: int = MAX_NPZ_BYTES,
+             max_ratio: float = MAX_NPZ_RATIO) -> dict:
     """The arrays of an ``.npz`` file (no pickles), or a clear ValueError: missing, not an npz
-    (a ``.npy``, an empty or a garbage file), or lacking one of ``required``."""
+    (a ``.npy``, an empty or a garbage file), lacking one of ``required``, or inflating beyond
+    ``max_bytes`` (or ``max_ratio`` times the file's size, past ``NPZ_RATIO_FREE_BYTES``),
+    refused before decompressing."""
+    import struct
     import zipfile
+    import zlib
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what} {path} does not exist")
     try:
-        data = np.load(path, allow_pickle=False)
-        if not isinstance(data, np.lib.npyio.NpzFile):
-            raise ValueError("it holds a single array (.npy), not named arrays")
-        with data:
-            arrays = {name: data[name] for name in data.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        with open(path, "rb") as fh:
+            if fh.read(6) == b"\x93NUMPY":
+                raise ValueError("it holds a single array (.npy), not named arrays")
+            fh.seek(0)
+            with zipfile.ZipFile(fh) as archive:
+                members = _npz_members(archive, os.fstat(fh.fileno()).st_size, max_bytes, max_ratio)
+                arrays = {}
+                for name, info in members:
+                    with archive.open(info) as f:
+                        arrays[name] = np.lib.format.read_array(f, allow_pickle=False)
+    except _NpzRefused as err:
+        raise ValueError(f"{what} {path} {err}") from None
+    except (OSError, ValueError, EOFError, KeyError, NotImplementedError, RuntimeError, struct.error,
+            zipfile.BadZipFile, zlib.error) as err:
         reason = "pickled objects are refused" if "allow_pickle" in str(err) else str(err) or type(err).__name__
         raise ValueError(f"{what} {path} is not a readable .npz file ({reason})") from None
     missing = [name for name in required if name not in arrays]
     if missing:
         raise ValueError(f"{what} {path} has no {missing} array(s) (found {sorted(arrays)})")
     return arrays
+
+
+def _npz_members(archive, file_bytes: int, max_bytes: int, max_ratio: float) -> list:
+    """``(name, ZipInfo)`` of each array, after checking the limits from the zip directory (whose
+    sizes bound what ``zipfile`` inflates) and each ``.npy`` header (which sizes numpy's buffer)."""
+    members, total = [], 0
+    for info in archive.infolist():
+        if not info.filename.endswith(".npy"):
+            raise ValueError(f"member {info.filename!r} is not a .npy array")
+        total += info.file_size
+    if total > max_bytes:
+        raise _NpzRefused(f"holds arrays of {total:,} bytes, beyond the limit of {max_bytes:,} bytes; "
+                          "refused before decompressing")
+    if total > NPZ_RATIO_FREE_BYTES and total > max_ratio * file_bytes:
+        raise _NpzRefused(f"would inflate to {total:,} bytes from {file_bytes:,} ({total / file_bytes:,.0f}-fold; "
+                          f"limit {max_ratio:g}-fold beyond {NPZ_RATIO_FREE_BYTES:,} bytes); refused before "
+                          "decompressing")
+    for info in archive.infolist():
+        name = info.filename[:-4]
+        with archive.open(info) as f:
+            version = np.lib.format.read_magic(f)
+            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+                np.lib.format.read_array_header_2_0  # 3.0 differs from 2.0 only in the text's encoding
+            shape, _, dtype = read_header(f)
+            offset = f.tell()
+        if dtype.hasobject:
+            raise ValueError(f"array {name!r} holds Python objects: pickled objects are refused")
+        nbytes = math.prod(shape) * dtype.itemsize
+        if offset + nbytes > info.file_size:
+            raise ValueError(f"array {name!r} declares shape {shape} ({nbytes:,} bytes) but its member holds "
+                             f"{info.file_size - offset:,}")
+        members.append((name, info))
+    return members
 
 
 def load_states(path, state_dim: int) -> np.ndarray:

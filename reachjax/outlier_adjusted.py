@@ -21,7 +21,7 @@ import numpy as np
 import optax
 
 from reachjax.checkpoints import run_config
-from reachjax.io import atomic_save_npz, atomic_write_json, fingerprint, read_jsonl
+from reachjax.io import atomic_save_npz, atomic_write_json, fingerprint, load_npz, read_jsonl
 from reachjax.modes import Mode
 from reachjax.rollout import RolloutSettings, rollout
 from reachjax.runner import LoopSettings, run_steps
@@ -149,12 +149,15 @@ def with_extra_labels(labels: dict, states: ArrayLike, costs: ArrayLike, *, repl
 
 
 def _load_labels(path: Path, meta: dict) -> dict:
-    with np.load(path, allow_pickle=False) as data:
+    data = load_npz(path, ("meta",), what="cost labels file")  # bounded: never inflates a crafted file
+    try:
         stored = json.loads(str(data["meta"]))
-        if stored != meta:
-            raise ValueError(f"{path} holds labels made with {stored}, not {meta}; "
-                             "remove it or use another output directory")
-        return {k: data[k] for k in data.files if k != "meta"}
+    except json.JSONDecodeError as err:
+        raise ValueError(f"cost labels file {path} has an unreadable 'meta' entry ({err})") from None
+    if stored != meta:
+        raise ValueError(f"{path} holds labels made with {stored}, not {meta}; "
+                         "remove it or use another output directory")
+    return {k: v for k, v in data.items() if k != "meta"}
 
 
 def error_weights(values: ArrayLike, costs: ArrayLike, mode: str, conservative_weight: float) -> Array:

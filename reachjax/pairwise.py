@@ -246,11 +246,12 @@ def save_pairwise_brt(brt: PairwiseBRT, path) -> Path:
 
 def load_pairwise_brt(path) -> PairwiseBRT:
     """Read back ``save_pairwise_brt``'s file."""
+    from reachjax.io import load_npz
     from reachjax.systems import system_from_dict
 
-    with np.load(Path(path), allow_pickle=False) as data:
-        meta = json.loads(str(data["meta"]))
-        system = system_from_dict(meta["system"])
-        return PairwiseBRT(system=system, pair=DubinsPair.of(system), values=data["values"], times=data["times"],
-                           margin=float(meta["margin"]), margin_detail=meta["margin_detail"],
-                           solve_seconds=float(meta["solve_seconds"]))
+    data = load_npz(path, ("values", "times", "meta"), what="pairwise BRT file")
+    meta = json.loads(str(data["meta"]))
+    system = system_from_dict(meta["system"])
+    return PairwiseBRT(system=system, pair=DubinsPair.of(system), values=data["values"], times=data["times"],
+                       margin=float(meta["margin"]), margin_detail=meta["margin_detail"],
+                       solve_seconds=float(meta["solve_seconds"]))

@@ -7,7 +7,8 @@ beside ``LOG`` (a wall-clock START), then at ``START + r * PERIOD`` take
 ``FOLDER/inside`` exclusively (an overlap fails that) and append ``round enter exit``
 (monotonic ns) to ``LOG``, or ``round overlap``. Odd rounds begin on a stale lock file.
 ``hold FOLDER``: take the lock, print ``locked``, sleep until killed.
-``load FILE.npz``: ``load_npz`` it; print the error (or ``loaded``) and the peak RSS in KiB.
+``load FILE.npz``: ``load_npz`` it; print the error (or ``loaded``) and the peak RSS in KiB
+(``ru_maxrss``) of the loading process.
 """
 
 from __future__ import annotations
@@ -71,7 +72,11 @@ def main(argv) -> int:
         lock.__enter__()
         print("locked", flush=True)
         time.sleep(600)
-    elif argv[0] == "load":
+    elif argv[0] == "load":  # measured in a child of this small process: Linux keeps the peak RSS
+        import subprocess  # of the forked parent's memory (here pytest's, with JAX) across exec
+
+        return subprocess.run([sys.executable, __file__, "load-here", argv[1]]).returncode
+    elif argv[0] == "load-here":
         try:
             io.load_npz(argv[1])
             print("loaded")
