@@ -117,7 +117,7 @@ class RolloutCache:
 
     def flags(self, compute: Callable, key: str, states: np.ndarray, progress: bool) -> tuple[np.ndarray, np.ndarray]:
         """``(unsafe, nonfinite)`` of ``states``, ``compute(block) -> (unsafe, nonfinite)`` per
-        missing block."""
+        missing block; a damaged block file is recomputed (with a warning) and replaced."""
         from reachjax.io import atomic_save_npz, fingerprint
 
         parts = []
@@ -128,9 +128,9 @@ class RolloutCache:
         for start in starts:
             block = states[start:start + self.block]
             path = self.directory / f"{fingerprint(key, block)}.npz"
-            if path.is_file():
-                with np.load(path, allow_pickle=False) as data:
-                    parts.append((data["unsafe"], data["nonfinite"]))
+            saved = _saved_block(path, len(block))
+            if saved is not None:
+                parts.append(saved)
                 continue
             unsafe, nonfinite = compute(block)
             atomic_save_npz(path, unsafe=unsafe, nonfinite=nonfinite)
@@ -138,6 +138,28 @@ class RolloutCache:
         if not parts:
             return np.zeros((0,), bool), np.zeros((0,), bool)
         return tuple(np.concatenate(column) for column in zip(*parts))
+
+
+def _saved_block(path: Path, n: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """A cached block's ``(unsafe, nonfinite)``, or None when it is missing or damaged (truncated,
+    empty, not an npz, arrays missing or not ``(n,)`` bool): then it is warned about and redone."""
+    from reachjax.io import load_npz
+
+    if not path.is_file():
+        return None
+    try:
+        data = load_npz(path, ("unsafe", "nonfinite"), what="rollout cache block")
+        for name in ("unsafe", "nonfinite"):
+            if data[name].shape != (n,) or data[name].dtype != bool:
+                raise ValueError(f"'{name}' is {data[name].dtype} {data[name].shape}, not bool ({n},)")
+    except ValueError as err:
+        import warnings
+
+        reason = str(err).removeprefix(f"rollout cache block {path} ")
+        warnings.warn(f"rollout cache block {path} is damaged ({reason}); its rollouts are done again",
+                      RuntimeWarning, stacklevel=3)
+        return None
+    return data["unsafe"], data["nonfinite"]
 
 
 def _rollout_violations(policy, states, rollout_settings, progress, early_exit=False, nonfinite=None,

@@ -232,3 +232,51 @@ def test_verification_result_saves_and_loads_with_its_samples(tmp_path, shared):
         np.testing.assert_array_equal(back.samples[key], value)
     with pytest.raises(FileNotFoundError):
         rj.load_verification(tmp_path / "nothing")
+
+
+def _cached_flags(directory, states, calls):
+    from reachjax.verification import RolloutCache
+
+    def compute(block):
+        calls.append(len(block))
+        return block[:, 0] > 0.5, block[:, 1] > 0.9
+
+    return RolloutCache(directory, block=4).flags(compute, "policy|settings", states, progress=False)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "garbage", "wrong_length", "wrong_dtype", "no_array"])
+def test_resume_over_a_damaged_block_recomputes_it(tmp_path, damage):
+    import re
+    import warnings
+
+    from reachjax.io import atomic_save_npz, fingerprint, load_npz
+
+    states = np.random.default_rng(0).random((10, 3)).astype(np.float32)
+    reference = _cached_flags(tmp_path / "ref", states, [])
+    _cached_flags(tmp_path / "run", states, [])  # blocks of 4, 4 and 2 states saved
+    path = tmp_path / "run" / f"{fingerprint('policy|settings', states[4:8])}.npz"
+    good = load_npz(path)
+    if damage == "truncated":
+        path.write_bytes(path.read_bytes()[:path.stat().st_size // 2])
+    elif damage == "empty":
+        path.write_bytes(b"")
+    elif damage == "garbage":
+        path.write_bytes(b"\x00garbage" * 50)
+    elif damage == "wrong_length":
+        atomic_save_npz(path, unsafe=np.zeros(3, bool), nonfinite=np.zeros(3, bool))
+    elif damage == "wrong_dtype":
+        atomic_save_npz(path, unsafe=np.zeros(4, np.float32), nonfinite=np.zeros(4, bool))
+    else:
+        atomic_save_npz(path, unsafe=np.zeros(4, bool))
+    calls = []
+    with pytest.warns(RuntimeWarning, match=f"rollout cache block {re.escape(str(path))} is damaged"):
+        resumed = _cached_flags(tmp_path / "run", states, calls)
+    assert calls == [4]  # only the damaged block is rolled out again
+    for got, want in zip(resumed, reference):
+        np.testing.assert_array_equal(got, want)
+    assert {k: v.tolist() for k, v in load_npz(path).items()} == {k: v.tolist() for k, v in good.items()}
+    calls = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        again = _cached_flags(tmp_path / "run", states, calls)
+    assert calls == [] and all(np.array_equal(a, b) for a, b in zip(again, reference))
