@@ -7,13 +7,15 @@ object a line) and ``checkpoints/<step>/`` (orbax); ``reachjax.runner`` writes t
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import jax
 
 from reachjax.io import package_versions, to_json
 
-__all__ = ["CheckpointStore", "RunDirectoryError", "check_run_dir", "config_differences", "run_config"]
+__all__ = ["CheckpointDamaged", "CheckpointStore", "RunDirectoryError", "check_run_dir", "config_differences",
+           "run_config"]
 
 
 class CheckpointStore:
@@ -52,6 +54,57 @@ class CheckpointStore:
         restored = self._manager.restore(int(step), args=self._ocp.args.StandardRestore(abstract))
         return type(like)(**restored) if hasattr(like, "_asdict") else restored
 
+    def restore_latest(self, like) -> tuple[int, object]:
+        """``(step, state)`` of the newest checkpoint that can be read. A damaged one (unreadable
+        metadata or arrays) is skipped with a warning naming it; none readable raises
+        ``CheckpointDamaged``."""
+        damaged = []
+        for step in reversed(self.steps()):
+            try:
+                state = self._restore_quietly(step, like)
+            except Exception as err:  # orbax and tensorstore raise bare Exceptions
+                damaged.append(f"step {step} ({_first_line(err)})")
+                continue
+            if damaged:
+                import warnings
+
+                warnings.warn(f"damaged checkpoint {', '.join(damaged)} in {self.directory}; using the previous "
+                              f"good one, step {step}", RuntimeWarning, stacklevel=2)
+            return step, state
+        raise CheckpointDamaged(f"no checkpoint in {self.directory} can be read: {'; '.join(damaged) or 'none saved'}")
+
+    def restore_step(self, step: int, like):
+        """Checkpoint ``step`` as ``restore`` does, or ``CheckpointDamaged`` naming it."""
+        try:
+            return self._restore_quietly(step, like)
+        except Exception as err:  # orbax and tensorstore raise bare Exceptions
+            raise CheckpointDamaged(f"checkpoint step {step} in {self.directory} cannot be read "
+                                    f"({_first_line(err)})") from None
+
+    def _restore_quietly(self, step: int, like):
+        import logging
+
+        absl = logging.getLogger("absl")  # orbax logs each parse failure before raising it
+        level, hook = absl.level, sys.unraisablehook
+        absl.setLevel(logging.CRITICAL)
+        _ignore_closed_loop_callbacks()  # kept after a failure: late callbacks come after it
+        try:
+            state = self.restore(step, like)
+        finally:
+            absl.setLevel(level)
+        sys.unraisablehook = hook
+        return state
+
+    def set_aside(self, step: int) -> Path:
+        """Rename checkpoint ``step`` to ``<step>.damaged`` (kept for inspection, no longer a step)."""
+        target = self.directory / f"{step}.damaged"
+        n = 1
+        while target.exists():
+            target, n = self.directory / f"{step}.damaged.{n}", n + 1
+        (self.directory / str(step)).rename(target)
+        self._manager.reload()
+        return target
+
     def wait(self) -> None:
         self._manager.wait_until_finished()
 
@@ -64,6 +117,32 @@ class CheckpointStore:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class CheckpointDamaged(ValueError):
+    """A checkpoint (or every checkpoint) of a run directory cannot be read."""
+
+
+def _ignore_closed_loop_callbacks() -> None:
+    """When a restore fails, tensorstore reads still in flight call back into the event loop
+    orbax has closed, each reporting ``RuntimeError('Event loop is closed')`` as unraisable:
+    drop exactly those reports (every other one still reaches the previous hook)."""
+    previous = sys.unraisablehook
+    if getattr(previous, "drops_closed_loop_callbacks", False):
+        return
+
+    def hook(unraisable):
+        err = unraisable.exc_value
+        if not (isinstance(err, RuntimeError) and str(err) == "Event loop is closed"):
+            previous(unraisable)
+
+    hook.drops_closed_loop_callbacks = True
+    sys.unraisablehook = hook
+
+
+def _first_line(err: BaseException, limit: int = 300) -> str:
+    text = (str(err).strip().splitlines() or [type(err).__name__])[0]
+    return text if len(text) <= limit else text[:limit] + " ..."
 
 
 # ---------------------------------------------------------------------------- run directories

@@ -105,8 +105,10 @@ def _run_locked(step_fn, state, out, *, config, loop, resume, resumable, kind, e
     if latest is not None and latest > loop.num_steps:
         raise RunDirectoryError(f"{out} holds a {kind} at step {latest}, beyond the {loop.num_steps} steps asked "
                                 "for; ask for at least as many steps, or choose another --out")
-    if latest is not None:
-        state = store.restore(latest, state)
+    if latest is not None:  # a damaged newest checkpoint: resume from the previous good one
+        restored, state = store.restore_latest(state)
+        for damaged in [step for step in store.steps() if step > restored]:
+            store.set_aside(damaged)
     start = int(jax.device_get(_steps_done(state)))
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "config.json", config)

@@ -317,11 +317,13 @@ def load_trained(out_dir_or_checkpoint: PathLike) -> tuple[ValueModel, PyTree]:
     model = settings.value_model(system)
     store = CheckpointStore(run_dir / "checkpoints")
     try:
-        step = store.latest_step() if step is None else step
-        if step is None:
+        if store.latest_step() is None:
             raise FileNotFoundError(f"{run_dir} has no checkpoints yet")
         like = jax.eval_shape(lambda: init_train_state(model, settings)._asdict())
-        params = store.restore(step, like)["params"]
+        if step is None:  # the newest that can be read (a damaged one is warned about)
+            params = store.restore_latest(like)[1]["params"]
+        else:
+            params = store.restore_step(step, like)["params"]
     finally:
         store.close()
     return model, params

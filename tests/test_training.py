@@ -264,3 +264,52 @@ def test_a_second_concurrent_run_into_one_directory_is_refused(tmp_path, lock_he
     with directory_lock(tmp_path):  # the holder is gone: its lock is taken over
         assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
     assert not (tmp_path / ".lock").exists()
+
+
+def _counter_run(out, resume=False):
+    from reachjax.runner import LoopSettings, run_steps
+
+    @jax.jit
+    def step(state):
+        noise = jax.random.normal(jax.random.fold_in(state["key"], state["step"]), (4,))
+        new = {"step": state["step"] + 1, "key": state["key"], "x": state["x"] + noise}
+        return new, {"step": state["step"], "loss": jnp.sum(new["x"])}
+
+    state = {"step": jnp.int32(0), "key": jax.random.PRNGKey(0), "x": jnp.zeros(4)}
+    return run_steps(step, state, out, config={"run": "counter"}, resume=resume,
+                     loop=LoopSettings(num_steps=6, checkpoint_every=2, log_every=1))[0]
+
+
+def _garble(checkpoint: Path) -> None:
+    for data in checkpoint.glob("default/**/d/*"):
+        data.write_bytes(b"bit rot")
+
+
+def test_a_damaged_checkpoint_falls_back_to_the_previous_good_one(tmp_path, capfd):
+    import gc
+
+    from reachjax.checkpoints import CheckpointDamaged, CheckpointStore
+
+    reference = _counter_run(tmp_path / "ref")
+    shutil.copytree(tmp_path / "ref", tmp_path / "run")
+    _garble(tmp_path / "run" / "checkpoints" / "6")
+    with pytest.warns(RuntimeWarning, match=r"damaged checkpoint step 6 \(.+\) in .+; using the previous good one, "
+                                            r"step 4"):
+        resumed = _counter_run(tmp_path / "run", resume=True)  # steps 5 and 6 are redone
+    assert leaves_equal(resumed, reference)
+    assert (tmp_path / "run" / "checkpoints" / "6.damaged").is_dir()  # set aside, not deleted
+    store = CheckpointStore(tmp_path / "run" / "checkpoints")
+    try:
+        assert store.steps() == [2, 4, 6]
+        assert leaves_equal(store.restore_latest(reference)[1], reference)  # the new step 6 is good
+        for step in (2, 4, 6):
+            _garble(tmp_path / "run" / "checkpoints" / str(step))
+        with pytest.raises(CheckpointDamaged, match=r"checkpoint step 4 in .+ cannot be read"):
+            store.restore_step(4, reference)
+        with pytest.raises(CheckpointDamaged, match=r"no checkpoint in .+ can be read: step 6 \(.+; step 4 .+; step 2"):
+            store.restore_latest(reference)
+    finally:
+        store.close()
+    gc.collect()
+    err = capfd.readouterr().err
+    assert "Traceback" not in err and "Event loop is closed" not in err and "ERROR:absl" not in err, err
