@@ -70,6 +70,16 @@ def _positive_float(name):
     return parse
 
 
+def _count(name):
+    """argparse type: an integer count written as ``200000`` or ``1e6`` (``_parse_count``)."""
+    def parse(text):
+        try:
+            return _parse_count(text, name)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+    return parse
+
+
 def _print_json(data) -> None:
     from reachjax.io import to_json
 
@@ -94,6 +104,8 @@ def _add_rollout_parser(sub):
                    help="time-to-go of the initial states, seconds (default: system's t_max, 1.0)")
     p.add_argument("--chunk-size", type=int, default=1024,
                    help="trajectories per compiled batch; bounds memory (default 1024)")
+    p.add_argument("--force", action="store_true",
+                   help="allow more Euler steps than the limits of reachjax.limits")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(run=_run_rollout)
 
@@ -102,12 +114,14 @@ def _run_rollout(args):
     import numpy as np
 
     from reachjax.io import atomic_save_npz, check_output_file, load_states
+    from reachjax.limits import check_rollout_work
     from reachjax.rollout import RolloutSettings, rollout
 
     settings = RolloutSettings(dt=args.dt, horizon=args.horizon, chunk_size=args.chunk_size)
     check_output_file(args.out, inputs=(args.states, args.checkpoint))
     model, params = _load_model(args.checkpoint, system_from_args(args))
     states = load_states(args.states, model.system.state_dim)
+    check_rollout_work(len(states), settings.resolve_horizon(model.system.t_max), settings.dt, force=args.force)
     outside = int(np.sum(~model.system.in_test_box(states)))
     if outside:
         print(f"warning: {outside} of {len(states)} states lie outside the test box of {model.system.name}, "
@@ -174,7 +188,7 @@ def _add_verify_parser(sub):
     p.add_argument("--beta", type=float, required=True, help="confidence parameter in (0, 1)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--volume-samples", type=int, default=200_000,
+    p.add_argument("--volume-samples", type=_count("--volume-samples"), default=200_000,
                    help="uniform test-box samples for volumes (default 200000; paper 1e6)")
     p.add_argument("--selection", choices=FINAL_CERTIFICATES, default="auto",
                    help="valid final certificate after the sweep (default auto: at beta <= 1e-6 the "
@@ -194,7 +208,7 @@ def _add_verify_parser(sub):
                    help="rollouts per saved block of an interruptible run (default 4096)")
     p.add_argument("--force", action="store_true",
                    help="replace the results in a non-empty --out; also allows --n above "
-                        f"{MAX_ROLLOUTS:,}")
+                        f"{MAX_ROLLOUTS:,} and work beyond the limits of reachjax.limits")
     p.add_argument("--falsify-budget", type=int, default=0, metavar="N",
                    help="after the certificate, search the learned set for counterexamples with N more "
                         "rollouts (reachjax.falsify; default 0: no search)")
@@ -208,6 +222,7 @@ def _run_verify(args):
     from reachjax.certificates import iterative_sample_size
     from reachjax.falsify import FalsifySettings
     from reachjax.io import check_output_dir, directory_lock
+    from reachjax.limits import check_rollout_work, check_volume_samples
     from reachjax.rollout import RolloutSettings
     from reachjax.verification import VerifySettings, save_results, verify
 
@@ -221,9 +236,12 @@ def _run_verify(args):
     if planned > MAX_ROLLOUTS and not args.force:
         raise ValueError(f"this verification plans {planned:,} rollouts, more than {MAX_ROLLOUTS:,}; "
                          "pass --force if that is meant")
+    check_volume_samples(settings.volume_samples, force=args.force)
     rollout_settings = RolloutSettings(dt=args.dt, chunk_size=args.chunk_size)
     out = check_output_dir(args.out, resume=args.resume, force=args.force)
     policy = _load_model(args.checkpoint, system_from_args(args))
+    check_rollout_work(planned, rollout_settings.resolve_horizon(policy[0].system.t_max), rollout_settings.dt,
+                       force=args.force)
     with directory_lock(out):
         for stale in out.glob(".*.tmp"):  # half-written files of a killed run (each write is atomic)
             stale.unlink(missing_ok=True)
@@ -319,6 +337,8 @@ def _run_train(args) -> int:
     from reachjax.systems import make_system
     from reachjax.training import preset_settings, train
 
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out {args.out} exists and is not a directory (a run directory is expected)")
     system = make_system(args.system, args.mode)
     settings = preset_settings(args.system, system.mode, args.preset)
     overrides = {k: v for k, v in (("boundary", args.boundary), ("num_steps", args.steps), ("seed", args.seed))
@@ -409,6 +429,16 @@ def _run_compare(args):
 # ---------------------------------------------------------------------------- entry point
 
 
+def _os_error(err: OSError) -> str:
+    """``No space left on device: PATH (ENOSPC)``: one line naming the file where known."""
+    import errno
+
+    what = err.strerror or str(err) or type(err).__name__
+    where = f": {err.filename}" if err.filename else ""
+    code = f" ({errno.errorcode[err.errno]})" if err.errno in errno.errorcode else ""
+    return f"{what}{where}{code}".replace("\n", " ")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m reachjax",
@@ -436,6 +466,9 @@ def main(argv=None) -> int:
         return 1
     except (ValueError, FileNotFoundError, ImportError) as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # a full disk, a refused permission: nothing half-written is left
+        print(f"error: {_os_error(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"interrupted: what was done is saved; rerun with --resume to continue ({args.command})",

@@ -57,6 +57,8 @@ ACCURACIES = ("low", "medium", "high", "very_high")
 MAX_GRID_POINTS = 50_000_000
 #: Dense grids are for low-dimensional systems (dubins3d, air3d); 6D and 9D are out of reach.
 MAX_GRID_DIM = 4
+#: Most values (solved times x grid points, 4 bytes each) of one tube; ``max_values`` raises it.
+MAX_TUBE_VALUES = 500_000_000
 
 
 try:  # optional dependency: the rest of reachjax works without it
@@ -83,10 +85,16 @@ def _resolution_tuple(system: System, resolution: Resolution) -> tuple[int, ...]
     if system.state_dim > MAX_GRID_DIM:
         raise ValueError(f"{system.name} has {system.state_dim} state dimensions; grid ground truth is for "
                          f"at most {MAX_GRID_DIM} (dubins3d, air3d)")
-    if isinstance(resolution, (int, np.integer)) and not isinstance(resolution, bool):
+    def integer(n):
+        return isinstance(n, (int, np.integer)) and not isinstance(n, (bool, np.bool_))
+
+    if integer(resolution):
         shape = (int(resolution),) * system.state_dim
-    else:
+    elif isinstance(resolution, (tuple, list, np.ndarray)) and all(integer(n) for n in resolution):
         shape = tuple(int(n) for n in resolution)
+    else:
+        raise ValueError(f"resolution must be an integer (points per dimension) or {system.state_dim} integers; "
+                         f"got {resolution!r}")
     if len(shape) != system.state_dim:
         raise ValueError(f"resolution needs one entry per state dimension of {system.name} "
                          f"({system.state_dim}); got {resolution!r}")
@@ -205,8 +213,8 @@ class _MinWithTarget:
 
 # ---- solving ----------------------------------------------------------------------------------
 
-def solve_tube(system: System, resolution: Resolution, times: ArrayLike, *, accuracy: str = "very_high"
-               ) -> tuple[np.ndarray, np.ndarray]:
+def solve_tube(system: System, resolution: Resolution, times: ArrayLike, *, accuracy: str = "very_high",
+               max_values: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Tube values on the test-box grid at each time-to-go in ``times``.
 
     Args:
@@ -214,6 +222,8 @@ def solve_tube(system: System, resolution: Resolution, times: ArrayLike, *, accu
         resolution: points per dimension, an int for all dims or one per dim.
         times: increasing times-to-go ``>= 0`` (a leading 0 is added if missing).
         accuracy: ``hj.SolverSettings.with_accuracy`` preset.
+        max_values: most tube values (times x grid points) to solve for; default
+            ``MAX_TUBE_VALUES``.
 
     Returns:
         ``(states, values)``: ``(*shape, d)`` grid states and ``(len(times), *shape)``
@@ -224,6 +234,7 @@ def solve_tube(system: System, resolution: Resolution, times: ArrayLike, *, accu
         raise ValueError(f"accuracy must be one of {ACCURACIES}; got {accuracy!r}")
     shape = _resolution_tuple(system, resolution)
     times = np.asarray(times, dtype=np.float64).reshape(-1)
+    _check_tube_size(shape, times.size + 1, max_values, f"solving {times.size} times-to-go on a {shape} grid")
     if times.size == 0 or np.any(times < 0) or np.any(np.diff(times) <= 0):
         raise ValueError(f"times must be increasing times-to-go >= 0; got {times}")
     prepend = times[0] > 0
@@ -352,9 +363,24 @@ class GridInterpolant:
 
 def tube_times(t_max: float, time_step: float) -> np.ndarray:
     """Uniform times-to-go ``0, ..., t_max`` (s) with steps of at most ``time_step``."""
+    return np.linspace(0.0, t_max, _num_tube_times(t_max, time_step))
+
+
+def _num_tube_times(t_max: float, time_step: float) -> int:
     if not (math.isfinite(t_max) and t_max > 0 and math.isfinite(time_step) and time_step > 0):
         raise ValueError(f"t_max and time_step must be positive; got {t_max!r}, {time_step!r}")
-    return np.linspace(0.0, t_max, max(1, math.ceil(t_max / time_step - 1e-9)) + 1)
+    return max(1, math.ceil(t_max / time_step - 1e-9)) + 1
+
+
+def _check_tube_size(shape: tuple[int, ...], num_times: int, max_values: int | None, what: str) -> None:
+    """Refuse a tube of more than ``max_values`` (default ``MAX_TUBE_VALUES``) values, with the estimate."""
+    limit = MAX_TUBE_VALUES if max_values is None else max_values
+    points = math.prod(shape)
+    total = num_times * points
+    if total > limit:
+        raise ValueError(f"{what} gives {num_times:,} solved times x {points:,} grid points = {total:.3g} tube "
+                         f"values (about {4 * total / 1e9:.3g} GB as float32), more than max_values={limit:,}; "
+                         "use fewer times or pass a larger max_values")
 
 
 def tube_value_function(system: System, values: np.ndarray, times: ArrayLike, *,
@@ -381,8 +407,8 @@ def tube_value_function(system: System, values: np.ndarray, times: ArrayLike, *,
 
 
 def grid_value_function(system: System, resolution: Resolution, *, time_step: float = 0.02,
-                        accuracy: str = "very_high",
-                        dtype: DTypeLike = np.float32) -> tuple[ValueFunction, Array]:
+                        accuracy: str = "very_high", dtype: DTypeLike = np.float32,
+                        max_values: int | None = None) -> tuple[ValueFunction, Array]:
     """The grid tube as a certifiable value function: ``(ValueFunction, params)``.
 
     Solves the tube (``solve_tube``) at the times-to-go ``tube_times(system.t_max, time_step)``
@@ -395,9 +421,14 @@ def grid_value_function(system: System, resolution: Resolution, *, time_step: fl
         time_step: largest step (s) of the solved time grid.
         accuracy: ``hj.SolverSettings.with_accuracy`` preset.
         dtype: dtype of ``params`` (the ``(num_times, *shape)`` value array).
+        max_values: most tube values (times x grid points); default ``MAX_TUBE_VALUES``
+            (refused before solving, with the estimate).
     """
+    num_times = _num_tube_times(system.t_max, time_step)
+    _check_tube_size(_resolution_tuple(system, resolution), num_times, max_values,
+                     f"time_step={time_step:g} over t_max={system.t_max:g} s")
     times = tube_times(system.t_max, time_step)
-    _, values = solve_tube(system, resolution, times, accuracy=accuracy)
+    _, values = solve_tube(system, resolution, times, accuracy=accuracy, max_values=max_values)
     return tube_value_function(system, values, times, dtype=dtype)
 
 

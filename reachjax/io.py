@@ -35,9 +35,11 @@ def _atomic_write(path, write) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(err, OSError) and err.errno is not None and err.filename is None:  # name the file
+            raise OSError(err.errno, err.strerror, str(path)) from err
         raise
     return path
 
@@ -73,6 +75,35 @@ def to_json(obj):
     if obj is None or isinstance(obj, (bool, int, float, str)):
         return obj
     raise TypeError(f"cannot serialise {type(obj).__name__} to JSON")
+
+
+def read_json_object(path, *, what: str = "JSON file") -> dict:
+    """The JSON object in ``path``, strictly: ``NaN`` / ``Infinity`` tokens, a top level that is
+    not an object, nesting too deep to parse and text that is not UTF-8 are ValueErrors
+    naming the file."""
+    path = Path(path)
+
+    def refuse(token):
+        raise _JsonToken(token)
+
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"), parse_constant=refuse)
+    except _JsonToken as err:
+        raise ValueError(f"{what} {path} holds the token {err}, which is not JSON (reachjax writes null "
+                         "for a non-finite number)") from None
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{what} {path} is not UTF-8 text ({err.reason} at byte {err.start})") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{what} {path} is not valid JSON ({err})") from None
+    except RecursionError:
+        raise ValueError(f"{what} {path} nests too deeply to be read") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{what} {path} must hold a JSON object at the top level, not a {type(data).__name__}")
+    return data
+
+
+class _JsonToken(ValueError):
+    """``NaN``, ``Infinity`` or ``-Infinity`` in a file read as strict JSON."""
 
 
 def read_jsonl(path) -> list[dict]:

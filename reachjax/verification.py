@@ -456,20 +456,19 @@ def save_results(results: dict, out_dir: PathLike, *, prefix: str = "") -> Path:
 
 def load_verification(out_dir: PathLike, *, prefix: str = "") -> Verification:
     """Read back what ``Verification.save`` wrote (``samples`` too when ``samples.npz`` is there)."""
-    import json
-
-    from reachjax.io import load_npz
+    from reachjax.io import load_npz, read_json_object
 
     out = Path(out_dir)
     path = out / f"{prefix}results.json"
     if not path.is_file():
         raise FileNotFoundError(f"no {path.name} in {out}")
-    try:
-        result = Verification(json.loads(path.read_text()))
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path} is not valid JSON ({err})") from None
-    if result.get("schema_version", SCHEMA_VERSION) > SCHEMA_VERSION:
-        raise ValueError(f"{path} has schema_version {result['schema_version']}; this reachjax reads up to "
+    result = Verification(read_json_object(path, what="results file"))
+    version = result.get("schema_version", SCHEMA_VERSION)
+    if not (type(version) is int and 1 <= version):
+        raise ValueError(f"results file {path} has schema_version {version!r}; expected an integer from 1 to "
+                         f"{SCHEMA_VERSION}")
+    if version > SCHEMA_VERSION:
+        raise ValueError(f"results file {path} has schema_version {version}; this reachjax reads up to "
                          f"{SCHEMA_VERSION}")
     samples = out / f"{prefix}samples.npz"
     if samples.is_file():

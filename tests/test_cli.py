@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import sys
@@ -152,3 +153,53 @@ def test_verify_without_matplotlib_saves_the_results_and_names_the_extra(tmp_pat
     assert results["learned_set"]["n"] == 40 and not list(out.glob("*.png"))
     with np.load(out / "samples.npz") as samples:
         assert samples["states"].shape == (40, 3) and samples["violations"].sum() == results["learned_set"]["k"]
+
+
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EACCES])
+def test_a_full_disk_or_a_refused_write_is_a_one_line_error(tmp_path, shared, capsys, monkeypatch, code):
+    np.savez(tmp_path / "in.npz", states=np.full((2, 3), 0.5, np.float32))
+
+    def fail(fd):
+        raise OSError(code, os.strerror(code))
+
+    monkeypatch.setattr(os, "fsync", fail)  # the moment the result is made durable
+    out = tmp_path / "o.npz"
+    assert main(["rollout", *DUBINS, "--checkpoint", _ckpt(shared), "--states", str(tmp_path / "in.npz"),
+                 "--out", str(out), "--no-progress", "--dt", "0.05"]) == 2
+    _one_line_error(capsys, os.strerror(code), str(out), errno.errorcode[code])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.npz"]  # no partial output, no temporary
+
+
+def test_train_into_an_existing_file_is_a_one_line_error(tmp_path, capsys):
+    (tmp_path / "run").write_text("notes")
+    assert main(["train", "--system", "dubins3d", "--out", str(tmp_path / "run"), "--steps", "1",
+                 "--no-progress"]) == 2
+    _one_line_error(capsys, f"--out {tmp_path / 'run'} exists and is not a directory")
+    assert (tmp_path / "run").read_text() == "notes"
+
+
+@pytest.mark.parametrize("extra,fragments", [
+    (["--volume-samples", "1e11"], ["--volume-samples 100,000,000,000", "about 400 GB", "more than 100,000,000",
+                                    "--force"]),
+    (["--dt", "1e-9"], ["--dt 1e-09 over a horizon of 1 s plans 1,000,000,000 Euler steps per rollout",
+                        "the limits are 1,000,000 per rollout", "--force"]),
+])
+def test_verify_refuses_unbounded_work_with_an_estimate(tmp_path, shared, capsys, extra, fragments):
+    args = ["verify", *DUBINS, "--checkpoint", _ckpt(shared), "--n", "10", "--epsilon", "0.1", "--beta", "0.1",
+            "--out", str(tmp_path / "v"), "--no-progress", "--iterative-rounds", "0"]
+    assert main([*args, *extra]) == 2
+    _one_line_error(capsys, *fragments)
+    assert not (tmp_path / "v").exists() or not any((tmp_path / "v").iterdir())
+
+
+def test_rollout_refuses_unbounded_work_unless_forced(tmp_path, shared, capsys):
+    from reachjax import limits
+
+    np.savez(tmp_path / "in.npz", states=np.full((3, 3), 0.5, np.float32))
+    args = ["rollout", *DUBINS, "--checkpoint", _ckpt(shared), "--states", str(tmp_path / "in.npz"),
+            "--out", str(tmp_path / "o.npz"), "--no-progress"]
+    assert main([*args, "--dt", "1e-9"]) == 2
+    _one_line_error(capsys, "1,000,000,000 Euler steps per rollout, 3e+09 for the 3 rollouts")
+    with pytest.raises(limits.WorkLimitExceeded):
+        limits.check_rollout_work(limits.MAX_EULER_STEPS // 400 + 1, 1.0, 0.0025)  # in all, at the usual dt
+    assert limits.check_rollout_work(10 ** 9, 1.0, 0.0025, force=True) == 4 * 10 ** 11

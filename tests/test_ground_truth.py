@@ -390,3 +390,22 @@ def test_command_line_ground_truth_then_compare(tmp_path, capsys, shared):
     assert printed["system"]["angle_alpha_factor"] == 1.2 and printed["resolution"] == [15, 15, 12]
     assert 0.5 < printed["iou"] <= 1.0, printed
     assert main(["compare", "--checkpoint", str(tmp_path / "missing.pth"), "--ground-truth", str(out)]) == 2
+
+
+@pytest.mark.parametrize("resolution", [51.0, (51.0, 51, 51), True, "51", None])
+def test_a_resolution_that_is_not_integers_is_a_clear_error(resolution):
+    with pytest.raises(ValueError, match=r"resolution must be an integer \(points per dimension\) or 3 integers; "
+                                         r"got "):
+        G.grid_states(make_system("dubins3d", "avoid"), resolution)
+
+
+def test_a_tiny_time_step_is_refused_with_an_estimate_before_solving():
+    system = make_system("dubins3d", "avoid")
+    with pytest.raises(ValueError, match=r"time_step=1e-07 over t_max=1 s gives 10,000,001 solved times x "
+                                         r"132,651 grid points = 1.33e\+12 tube values \(about 5.31e\+03 GB as "
+                                         r"float32\), more than max_values=500,000,000"):
+        G.grid_value_function(system, 51, time_step=1e-7)
+    with pytest.raises(ValueError, match="more than max_values=1,000"):  # the limit is an argument
+        G.grid_value_function(system, 9, time_step=0.5, max_values=1_000)
+    with pytest.raises(ValueError, match="more than max_values=1,000"):
+        G.solve_tube(system, 9, [0.5, 1.0], max_values=1_000)

@@ -280,3 +280,27 @@ def test_resume_over_a_damaged_block_recomputes_it(tmp_path, damage):
         warnings.simplefilter("error")
         again = _cached_flags(tmp_path / "run", states, calls)
     assert calls == [] and all(np.array_equal(a, b) for a, b in zip(again, reference))
+
+
+@pytest.mark.parametrize("text,fragment", [
+    ('{"schema_version": 1, "certified": NaN}', "holds the token NaN"),
+    ('{"schema_version": 1, "epsilon": -Infinity}', "holds the token -Infinity"),
+    ('{"schema_version": -1}', "schema_version -1; expected an integer from 1 to 1"),
+    ('{"schema_version": "1"}', "schema_version '1'; expected an integer from 1 to 1"),
+    ('{"schema_version": 1.5}', "schema_version 1.5; expected an integer from 1 to 1"),
+    ('{"schema_version": true}', "schema_version True; expected an integer from 1 to 1"),
+    ('{"schema_version": 7}', "schema_version 7; this reachjax reads up to 1"),
+    ('[["schema_version", 1]]', "must hold a JSON object at the top level, not a list"),
+    ("[" * 100_000 + "]" * 100_000, "nests too deeply"),
+    ('{"schema_version": 1', "is not valid JSON"),
+    (b"\xff\xfe{}", "is not UTF-8 text"),
+])
+def test_tampered_results_files_are_clear_errors_naming_the_file(tmp_path, text, fragment):
+    from reachjax.verification import load_verification
+
+    path = tmp_path / "results.json"
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    with pytest.raises(ValueError) as info:
+        load_verification(tmp_path)
+    message = str(info.value)
+    assert message.startswith(f"results file {path} ") and fragment in message and "\n" not in message, message
