@@ -90,3 +90,16 @@ def test_proven_unsafe_states_violate_under_the_learned_and_the_most_evasive_pol
     assert both["learned"] == report
     assert both["tighter"] == proven_unsafe_volume(brt, policy, level=0.05, num=20_000)
     assert both["tighter"]["of_set"]["total"] < of_set["total"]
+
+
+def test_a_pairwise_brt_file_reads_back(tmp_path):
+    from reachjax.pairwise import PairwiseBRT, load_pairwise_brt, save_pairwise_brt
+
+    system = rj.make_system("multivehicle", "avoid")
+    brt = PairwiseBRT(system=system, pair=DubinsPair.of(system), values=np.arange(2 * 5 * 5 * 5, dtype=np.float32)
+                      .reshape(2, 5, 5, 5), times=np.array([0.0, 1.0]), margin=0.01, margin_detail={"grid": 0.01},
+                      solve_seconds=1.5)
+    back = load_pairwise_brt(save_pairwise_brt(brt, tmp_path / "brt.npz"))
+    np.testing.assert_array_equal(back.values, brt.values)
+    np.testing.assert_array_equal(back.times, brt.times)
+    assert (back.system, back.margin, back.margin_detail, back.solve_seconds) == (system, 0.01, {"grid": 0.01}, 1.5)
