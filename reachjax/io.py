@@ -6,9 +6,13 @@ every JSON file of the project is strict (``allow_nan=False``). Keys keep their 
 
 from __future__ import annotations
 
+import fcntl
 import json
+import math
 import os
+import socket
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -31,9 +35,11 @@ def _atomic_write(path, write) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(err, OSError) and err.errno is not None and err.filename is None:  # name the file
+            raise OSError(err.errno, err.strerror, str(path)) from err
         raise
     return path
 
@@ -69,6 +75,35 @@ def to_json(obj):
     if obj is None or isinstance(obj, (bool, int, float, str)):
         return obj
     raise TypeError(f"cannot serialise {type(obj).__name__} to JSON")
+
+
+def read_json_object(path, *, what: str = "JSON file") -> dict:
+    """The JSON object in ``path``, strictly: ``NaN`` / ``Infinity`` tokens, a top level that is
+    not an object, nesting too deep to parse and text that is not UTF-8 are ValueErrors
+    naming the file."""
+    path = Path(path)
+
+    def refuse(token):
+        raise _JsonToken(token)
+
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"), parse_constant=refuse)
+    except _JsonToken as err:
+        raise ValueError(f"{what} {path} holds the token {err}, which is not JSON (reachjax writes null "
+                         "for a non-finite number)") from None
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{what} {path} is not UTF-8 text ({err.reason} at byte {err.start})") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{what} {path} is not valid JSON ({err})") from None
+    except RecursionError:
+        raise ValueError(f"{what} {path} nests too deeply to be read") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{what} {path} must hold a JSON object at the top level, not a {type(data).__name__}")
+    return data
+
+
+class _JsonToken(ValueError):
+    """``NaN``, ``Infinity`` or ``-Infinity`` in a file read as strict JSON."""
 
 
 def read_jsonl(path) -> list[dict]:
@@ -265,27 +300,85 @@ def validate_states(states, state_dim: int, name: str = "states") -> np.ndarray:
     return arr.astype(np.float32, copy=False)
 
 
-def load_npz(path, required=(), *, what: str = "npz file") -> dict:
+#: Limits on an untrusted ``.npz`` (``load_npz``), checked on the zip directory, the file's
+#: size and every array's ``.npy`` header before anything is decompressed. Raise them with
+#: ``load_npz(..., max_bytes=, max_ratio=)``.
+MAX_NPZ_BYTES = 2 << 30           # all arrays of one file together, decompressed
+MAX_NPZ_RATIO = 100               # decompressed bytes per byte of file ...
+NPZ_RATIO_FREE_BYTES = 16 << 20   # ... once the arrays exceed this
+
+
+class _NpzRefused(ValueError):
+    """A well-formed ``.npz`` beyond a limit."""
+
+
+def load_npz(path, required=(), *, what: str = "npz file", max_bytes: int = MAX_NPZ_BYTES,
+             max_ratio: float = MAX_NPZ_RATIO) -> dict:
     """The arrays of an ``.npz`` file (no pickles), or a clear ValueError: missing, not an npz
-    (a ``.npy``, an empty or a garbage file), or lacking one of ``required``."""
+    (a ``.npy``, an empty or a garbage file), lacking one of ``required``, or inflating beyond
+    ``max_bytes`` (or ``max_ratio`` times the file's size, past ``NPZ_RATIO_FREE_BYTES``),
+    refused before decompressing."""
+    import struct
     import zipfile
+    import zlib
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what} {path} does not exist")
     try:
-        data = np.load(path, allow_pickle=False)
-        if not isinstance(data, np.lib.npyio.NpzFile):
-            raise ValueError("it holds a single array (.npy), not named arrays")
-        with data:
-            arrays = {name: data[name] for name in data.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        with open(path, "rb") as fh:
+            if fh.read(6) == b"\x93NUMPY":
+                raise ValueError("it holds a single array (.npy), not named arrays")
+            fh.seek(0)
+            with zipfile.ZipFile(fh) as archive:
+                members = _npz_members(archive, os.fstat(fh.fileno()).st_size, max_bytes, max_ratio)
+                arrays = {}
+                for name, info in members:
+                    with archive.open(info) as f:
+                        arrays[name] = np.lib.format.read_array(f, allow_pickle=False)
+    except _NpzRefused as err:
+        raise ValueError(f"{what} {path} {err}") from None
+    except (OSError, ValueError, EOFError, KeyError, NotImplementedError, RuntimeError, struct.error,
+            zipfile.BadZipFile, zlib.error) as err:
         reason = "pickled objects are refused" if "allow_pickle" in str(err) else str(err) or type(err).__name__
         raise ValueError(f"{what} {path} is not a readable .npz file ({reason})") from None
     missing = [name for name in required if name not in arrays]
     if missing:
         raise ValueError(f"{what} {path} has no {missing} array(s) (found {sorted(arrays)})")
     return arrays
+
+
+def _npz_members(archive, file_bytes: int, max_bytes: int, max_ratio: float) -> list:
+    """``(name, ZipInfo)`` of each array, after checking the limits from the zip directory (whose
+    sizes bound what ``zipfile`` inflates) and each ``.npy`` header (which sizes numpy's buffer)."""
+    members, total = [], 0
+    for info in archive.infolist():
+        if not info.filename.endswith(".npy"):
+            raise ValueError(f"member {info.filename!r} is not a .npy array")
+        total += info.file_size
+    if total > max_bytes:
+        raise _NpzRefused(f"holds arrays of {total:,} bytes, beyond the limit of {max_bytes:,} bytes; "
+                          "refused before decompressing")
+    if total > NPZ_RATIO_FREE_BYTES and total > max_ratio * file_bytes:
+        raise _NpzRefused(f"would inflate to {total:,} bytes from {file_bytes:,} ({total / file_bytes:,.0f}-fold; "
+                          f"limit {max_ratio:g}-fold beyond {NPZ_RATIO_FREE_BYTES:,} bytes); refused before "
+                          "decompressing")
+    for info in archive.infolist():
+        name = info.filename[:-4]
+        with archive.open(info) as f:
+            version = np.lib.format.read_magic(f)
+            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+                np.lib.format.read_array_header_2_0  # 3.0 differs from 2.0 only in the text's encoding
+            shape, _, dtype = read_header(f)
+            offset = f.tell()
+        if dtype.hasobject:
+            raise ValueError(f"array {name!r} holds Python objects: pickled objects are refused")
+        nbytes = math.prod(shape) * dtype.itemsize
+        if offset + nbytes > info.file_size:
+            raise ValueError(f"array {name!r} declares shape {shape} ({nbytes:,} bytes) but its member holds "
+                             f"{info.file_size - offset:,}")
+        members.append((name, info))
+    return members
 
 
 def load_states(path, state_dim: int) -> np.ndarray:
@@ -301,50 +394,71 @@ class DirectoryLocked(ValueError):
 class directory_lock:
     """``with directory_lock(path):`` refuses a second concurrent run into one directory.
 
-    Creates ``path/.lock`` (exclusively) holding the owner's PID and removes it on exit. A
-    lock whose PID is no longer alive (a killed run) is taken over.
+    Holds an exclusive ``fcntl.flock`` on ``path/.lock``, which records the holder's PID, host
+    and start time for the refusal message. The kernel releases the lock when its holder exits
+    or is killed, so a lock file left by a killed run is simply taken over. The file is removed
+    on exit. (``flock`` excludes processes of one host; on a network file system, runs on two
+    hosts may not exclude each other.)
     """
 
     def __init__(self, path):
         self.path = Path(path) / ".lock"
+        self._fd = None
 
     def __enter__(self):
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        for _ in range(2):
+        folder = self.path.parent
+        if folder.exists() and not folder.is_dir():
+            raise ValueError(f"{folder} exists and is not a directory")
+        folder.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
             try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                holder = _lock_holder(self.path)
-                if holder is not None and _alive(holder):
-                    raise DirectoryLocked(f"{self.path.parent} is in use by another run (PID {holder}); "
-                                          "wait for it or choose another output directory") from None
-                self.path.unlink(missing_ok=True)  # stale: its process is gone
-                continue
-            with os.fdopen(fd, "w") as f:
-                f.write(str(os.getpid()))
-            return self
-        raise DirectoryLocked(f"could not lock {self.path.parent}")
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = _lock_record(fd)
+                os.close(fd)
+                raise DirectoryLocked(f"{folder} is in use by another run ({holder}); wait for it or choose "
+                                      "another output directory") from None
+            except BaseException:
+                os.close(fd)
+                raise
+            if _same_file(fd, self.path):
+                break
+            os.close(fd)  # its holder removed that file after we opened it: lock the new one
+        record = {"pid": os.getpid(), "host": socket.gethostname(),
+                  "since": time.strftime("%Y-%m-%d %H:%M:%S %z")}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(record).encode(), 0)
+        self._fd = fd
+        return self
 
     def __exit__(self, *exc):
-        if _lock_holder(self.path) == os.getpid():
-            self.path.unlink(missing_ok=True)
+        fd, self._fd = self._fd, None
+        if fd is None:
+            return
+        try:
+            if _same_file(fd, self.path):
+                self.path.unlink()  # still locked: a waiter on this file retries on a new one
+        finally:
+            os.close(fd)  # releases the lock
 
 
-def _lock_holder(path: Path) -> int | None:
+def _same_file(fd: int, path: Path) -> bool:
     try:
-        return int(path.read_text().strip())
-    except (OSError, ValueError):
-        return None
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+        st = os.stat(path)
+    except FileNotFoundError:
         return False
-    except PermissionError:
-        return True
-    return True
+    own = os.fstat(fd)
+    return (st.st_dev, st.st_ino) == (own.st_dev, own.st_ino)
+
+
+def _lock_record(fd: int) -> str:
+    """``held by pid P on host H since T`` from a lock file's record."""
+    try:
+        record = json.loads(os.pread(fd, 4096, 0))
+        return f"held by pid {int(record['pid'])} on host {record['host']} since {record['since']}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "held by a process that has not recorded itself yet"
 
 
 def check_output_file(path, *, inputs=(), name: str = "--out") -> Path:

@@ -18,6 +18,7 @@ from pathlib import Path
 from reachjax.systems import System, make_system, system_to_dict
 from reachjax.types import PathLike
 from reachjax.value import NeuralValue
+from reachjax.zoo import pretrained_path, resolve_checkpoint
 
 __all__ = ["CheckpointSettingsError", "checkpoint_settings", "load_value_model", "pretrained", "system_from_settings"]
 

@@ -3,7 +3,6 @@ read strictly (a tampered or foreign file is a ValueError naming it)."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -31,26 +30,16 @@ def save_verification(result: Verification, out_dir: PathLike, *, prefix: str = 
     return atomic_write_json(out / f"{prefix}results.json", result.to_json())
 
 
-def _refuse_constant(token: str):
-    raise ValueError(f"non-standard JSON number {token}")
-
-
 def load_verification(out_dir: PathLike, *, prefix: str = "") -> Verification:
     """Read back what ``save_verification`` wrote (schema 2, or a schema-1 file of an earlier
     reachjax), with ``samples`` when ``samples.npz`` is there."""
-    from reachjax.io import load_npz
+    from reachjax.io import load_npz, read_json_object
 
     out = Path(out_dir)
     path = out / f"{prefix}results.json" if out.is_dir() or not out.name.endswith(".json") else out
     if not path.is_file():
         raise FileNotFoundError(f"no {path.name} in {path.parent}")
-    try:
-        data = json.loads(path.read_text(), parse_constant=_refuse_constant)
-    except (json.JSONDecodeError, UnicodeDecodeError, ValueError) as err:
-        raise ValueError(f"{path} is not valid strict JSON ({err})") from None
-    except RecursionError:
-        raise ValueError(f"{path} nests too deeply to be a results file") from None
-    result = Verification.from_json(data, source=str(path))
+    result = Verification.from_json(read_json_object(path, what="results file"), source=f"results file {path}")
     samples = path.parent / f"{prefix}samples.npz"
     if samples.is_file():
         result = result.replace(samples=load_npz(samples, what="samples file"))

@@ -309,8 +309,10 @@ class Verification:
         if not isinstance(data, Mapping):
             raise ValueError(f"{source}: a results file holds a JSON object; got {type(data).__name__}")
         version = data.get("schema_version", 1)
-        if isinstance(version, bool) or not isinstance(version, int) or version not in READABLE_SCHEMAS:
-            raise ValueError(f"{source} has schema_version {version!r}; this reachjax reads {READABLE_SCHEMAS}")
+        if type(version) is not int or version < 1:
+            raise ValueError(f"{source} has schema_version {version!r}; expected an integer from 1 to {SCHEMA_VERSION}")
+        if version not in READABLE_SCHEMAS:
+            raise ValueError(f"{source} has schema_version {version}; this reachjax reads up to {SCHEMA_VERSION}")
         try:
             return (_from_v2 if version == 2 else _from_v1)(data)
         except (KeyError, TypeError, ValueError) as err:

@@ -5,7 +5,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reachjax import networks
 from reachjax.networks import Siren, fast_sin, init_siren, sincos, siren_shape
 from reachjax.systems import SYSTEMS, make_system
 from reachjax.value import ValueModel

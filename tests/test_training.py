@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -240,23 +241,17 @@ def test_resume_refuses_another_x64_setting_and_fewer_steps(runs):
         train(SYSTEM, TINY, longer, progress=False, resume=True)
 
 
-def test_a_second_concurrent_run_into_one_directory_is_refused(tmp_path):
+def test_a_second_concurrent_run_into_one_directory_is_refused(tmp_path, lock_held_by_another_process):
     import os
-    import subprocess
-    import sys
 
     from reachjax.io import DirectoryLocked, directory_lock
 
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
-    try:
-        (tmp_path / ".lock").write_text(str(holder.pid))
-        with pytest.raises(DirectoryLocked, match=f"PID {holder.pid}"):
+    with lock_held_by_another_process(tmp_path) as holder:
+        with pytest.raises(DirectoryLocked, match=f"held by pid {holder.pid} on host"):
             train(SYSTEM, TINY, tmp_path, progress=False)
-    finally:
-        holder.kill()
-        holder.wait()
-    with directory_lock(tmp_path):  # the holder is gone: a stale lock is taken over
-        assert (tmp_path / ".lock").read_text() == str(os.getpid())
+    assert (tmp_path / ".lock").exists()  # the killed holder left its lock file
+    with directory_lock(tmp_path):  # the holder is gone: its lock is taken over
+        assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
     assert not (tmp_path / ".lock").exists()
 
 
@@ -312,3 +307,52 @@ def test_presets_of_a_system_without_its_own_are_generic_and_say_so(monkeypatch)
         for name in ("dubins3d", "air3d", "multivehicle", "rocket_landing", "rocket_landing_nogo"):
             preset_settings(name, None, "quick"), preset_settings(name, None, "paper")
     assert [str(w.message) for w in record if "preset" in str(w.message)] == []
+
+
+def _counter_run(out, resume=False):
+    from reachjax.runner import LoopSettings, run_steps
+
+    @jax.jit
+    def step(state):
+        noise = jax.random.normal(jax.random.fold_in(state["key"], state["step"]), (4,))
+        new = {"step": state["step"] + 1, "key": state["key"], "x": state["x"] + noise}
+        return new, {"step": state["step"], "loss": jnp.sum(new["x"])}
+
+    state = {"step": jnp.int32(0), "key": jax.random.PRNGKey(0), "x": jnp.zeros(4)}
+    return run_steps(step, state, out, config={"run": "counter"}, resume=resume,
+                     loop=LoopSettings(num_steps=6, checkpoint_every=2, log_every=1))[0]
+
+
+def _garble(checkpoint: Path) -> None:
+    for data in checkpoint.glob("default/**/d/*"):
+        data.write_bytes(b"bit rot")
+
+
+def test_a_damaged_checkpoint_falls_back_to_the_previous_good_one(tmp_path, capfd):
+    import gc
+
+    from reachjax.checkpoints import CheckpointDamaged, CheckpointStore
+
+    reference = _counter_run(tmp_path / "ref")
+    shutil.copytree(tmp_path / "ref", tmp_path / "run")
+    _garble(tmp_path / "run" / "checkpoints" / "6")
+    with pytest.warns(RuntimeWarning, match=r"damaged checkpoint step 6 \(.+\) in .+; using the previous good one, "
+                                            r"step 4"):
+        resumed = _counter_run(tmp_path / "run", resume=True)  # steps 5 and 6 are redone
+    assert leaves_equal(resumed, reference)
+    assert (tmp_path / "run" / "checkpoints" / "6.damaged").is_dir()  # set aside, not deleted
+    store = CheckpointStore(tmp_path / "run" / "checkpoints")
+    try:
+        assert store.steps() == [2, 4, 6]
+        assert leaves_equal(store.restore_latest(reference)[1], reference)  # the new step 6 is good
+        for step in (2, 4, 6):
+            _garble(tmp_path / "run" / "checkpoints" / str(step))
+        with pytest.raises(CheckpointDamaged, match=r"checkpoint step 4 in .+ cannot be read"):
+            store.restore_step(4, reference)
+        with pytest.raises(CheckpointDamaged, match=r"no checkpoint in .+ can be read: step 6 \(.+; step 4 .+; step 2"):
+            store.restore_latest(reference)
+    finally:
+        store.close()
+    gc.collect()
+    err = capfd.readouterr().err
+    assert "Traceback" not in err and "Event loop is closed" not in err and "ERROR:absl" not in err, err

@@ -298,8 +298,8 @@ def test_a_results_file_of_schema_1_loads_as_a_verification():
 
 
 @pytest.mark.parametrize("edit,match", [
-    (lambda d: d.update(schema_version=-1), "schema_version -1"),
-    (lambda d: d.update(schema_version=3), "schema_version 3"),
+    (lambda d: d.update(schema_version=-1), "schema_version -1; expected an integer from 1 to 2"),
+    (lambda d: d.update(schema_version=3), "schema_version 3; this reachjax reads up to 2"),
     (lambda d: d.update(schema_version="2"), "schema_version '2'"),
     (lambda d: d.pop("certified"), "not a schema-1 results file"),
 ])
@@ -319,7 +319,7 @@ def test_non_standard_json_and_deep_nesting_are_refused(tmp_path):
 
     text = (SCHEMA1 / "results.json").read_text().replace('"epsilon": 0.05', '"epsilon": NaN', 1)
     (tmp_path / "results.json").write_text(text)
-    with pytest.raises(ValueError, match="non-standard JSON number NaN"):
+    with pytest.raises(ValueError, match="holds the token NaN"):
         rj.load_verification(tmp_path)
     (tmp_path / "results.json").write_text("[" * 100_000 + "]" * 100_000)
     with pytest.raises(ValueError, match="results.json"):
@@ -327,3 +327,73 @@ def test_non_standard_json_and_deep_nesting_are_refused(tmp_path):
     (tmp_path / "results.json").write_text("[1, 2]")
     with pytest.raises(ValueError, match="JSON object"):
         rj.load_verification(tmp_path)
+def _cached_flags(directory, states, calls):
+    from reachjax.rollout_cache import RolloutCache
+
+    def compute(block):
+        calls.append(len(block))
+        return block[:, 0] > 0.5, block[:, 1] > 0.9
+
+    return RolloutCache(directory, block=4).flags(compute, "policy|settings", states, progress=False)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "garbage", "wrong_length", "wrong_dtype", "no_array"])
+def test_resume_over_a_damaged_block_recomputes_it(tmp_path, damage):
+    import re
+    import warnings
+
+    from reachjax.io import atomic_save_npz, fingerprint, load_npz
+
+    states = np.random.default_rng(0).random((10, 3)).astype(np.float32)
+    reference = _cached_flags(tmp_path / "ref", states, [])
+    _cached_flags(tmp_path / "run", states, [])  # blocks of 4, 4 and 2 states saved
+    path = tmp_path / "run" / f"{fingerprint('policy|settings', states[4:8])}.npz"
+    good = load_npz(path)
+    if damage == "truncated":
+        path.write_bytes(path.read_bytes()[:path.stat().st_size // 2])
+    elif damage == "empty":
+        path.write_bytes(b"")
+    elif damage == "garbage":
+        path.write_bytes(b"\x00garbage" * 50)
+    elif damage == "wrong_length":
+        atomic_save_npz(path, unsafe=np.zeros(3, bool), nonfinite=np.zeros(3, bool))
+    elif damage == "wrong_dtype":
+        atomic_save_npz(path, unsafe=np.zeros(4, np.float32), nonfinite=np.zeros(4, bool))
+    else:
+        atomic_save_npz(path, unsafe=np.zeros(4, bool))
+    calls = []
+    with pytest.warns(RuntimeWarning, match=f"rollout cache block {re.escape(str(path))} is damaged"):
+        resumed = _cached_flags(tmp_path / "run", states, calls)
+    assert calls == [4]  # only the damaged block is rolled out again
+    for got, want in zip(resumed, reference):
+        np.testing.assert_array_equal(got, want)
+    assert {k: v.tolist() for k, v in load_npz(path).items()} == {k: v.tolist() for k, v in good.items()}
+    calls = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        again = _cached_flags(tmp_path / "run", states, calls)
+    assert calls == [] and all(np.array_equal(a, b) for a, b in zip(again, reference))
+
+
+@pytest.mark.parametrize("text,fragment", [
+    ('{"schema_version": 1, "certified": NaN}', "holds the token NaN"),
+    ('{"schema_version": 1, "epsilon": -Infinity}', "holds the token -Infinity"),
+    ('{"schema_version": -1}', "schema_version -1; expected an integer from 1 to 2"),
+    ('{"schema_version": "1"}', "schema_version '1'; expected an integer from 1 to 2"),
+    ('{"schema_version": 1.5}', "schema_version 1.5; expected an integer from 1 to 2"),
+    ('{"schema_version": true}', "schema_version True; expected an integer from 1 to 2"),
+    ('{"schema_version": 7}', "schema_version 7; this reachjax reads up to 2"),
+    ('[["schema_version", 1]]', "must hold a JSON object at the top level, not a list"),
+    ("[" * 100_000 + "]" * 100_000, "nests too deeply"),
+    ('{"schema_version": 1', "is not valid JSON"),
+    (b"\xff\xfe{}", "is not UTF-8 text"),
+])
+def test_tampered_results_files_are_clear_errors_naming_the_file(tmp_path, text, fragment):
+    from reachjax.result_files import load_verification
+
+    path = tmp_path / "results.json"
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    with pytest.raises(ValueError) as info:
+        load_verification(tmp_path)
+    message = str(info.value)
+    assert message.startswith(f"results file {path} ") and fragment in message and "\n" not in message, message
