@@ -24,9 +24,9 @@ MAX_ROLLOUTS = 100_000_000
 
 #: ``reachjax.systems.SYSTEMS`` (the shipped systems), without importing JAX.
 SYSTEM_NAMES = ("air3d", "dubins3d", "dubins_pair", "multivehicle", "rocket_landing", "rocket_landing_nogo")
-#: ``reachjax.verification.FINAL_CERTIFICATES``.
+#: ``reachjax.procedures.FINAL_CERTIFICATES``.
 FINAL_CERTIFICATES = ("auto", "sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni",
-                      "recertify")
+                      "best_of", "recertify")
 #: ``reachjax.falsify.FALSIFY_METHODS``.
 FALSIFY_METHODS = ("gradient", "finite_difference", "cross_entropy", "uniform")
 #: ``reachjax.training.TRAIN_PRESETS``.

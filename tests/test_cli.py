@@ -156,7 +156,7 @@ def test_verify_without_matplotlib_saves_the_results_and_names_the_extra(tmp_pat
 
 
 @pytest.mark.parametrize("code", [errno.ENOSPC, errno.EACCES])
-def test_a_full_disk_or_a_refused_write_is_a_one_line_error(tmp_path, shared, capsys, monkeypatch, code):
+def test_a_full_disk_or_a_refused_write_is_a_one_line_error(tmp_path, capsys, monkeypatch, code):
     np.savez(tmp_path / "in.npz", states=np.full((2, 3), 0.5, np.float32))
 
     def fail(fd):
@@ -164,7 +164,7 @@ def test_a_full_disk_or_a_refused_write_is_a_one_line_error(tmp_path, shared, ca
 
     monkeypatch.setattr(os, "fsync", fail)  # the moment the result is made durable
     out = tmp_path / "o.npz"
-    assert main(["rollout", *DUBINS, "--checkpoint", _ckpt(shared), "--states", str(tmp_path / "in.npz"),
+    assert main(["rollout", *DUBINS, "--checkpoint", _ckpt(), "--states", str(tmp_path / "in.npz"),
                  "--out", str(out), "--no-progress", "--dt", "0.05"]) == 2
     _one_line_error(capsys, os.strerror(code), str(out), errno.errorcode[code])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.npz"]  # no partial output, no temporary
@@ -184,19 +184,19 @@ def test_train_into_an_existing_file_is_a_one_line_error(tmp_path, capsys):
     (["--dt", "1e-9"], ["--dt 1e-09 over a horizon of 1 s plans 1,000,000,000 Euler steps per rollout",
                         "the limits are 1,000,000 per rollout", "--force"]),
 ])
-def test_verify_refuses_unbounded_work_with_an_estimate(tmp_path, shared, capsys, extra, fragments):
-    args = ["verify", *DUBINS, "--checkpoint", _ckpt(shared), "--n", "10", "--epsilon", "0.1", "--beta", "0.1",
+def test_verify_refuses_unbounded_work_with_an_estimate(tmp_path, capsys, extra, fragments):
+    args = ["verify", *DUBINS, "--checkpoint", _ckpt(), "--n", "10", "--epsilon", "0.1", "--beta", "0.1",
             "--out", str(tmp_path / "v"), "--no-progress", "--iterative-rounds", "0"]
     assert main([*args, *extra]) == 2
     _one_line_error(capsys, *fragments)
     assert not (tmp_path / "v").exists() or not any((tmp_path / "v").iterdir())
 
 
-def test_rollout_refuses_unbounded_work_unless_forced(tmp_path, shared, capsys):
+def test_rollout_refuses_unbounded_work_unless_forced(tmp_path, capsys):
     from reachjax import limits
 
     np.savez(tmp_path / "in.npz", states=np.full((3, 3), 0.5, np.float32))
-    args = ["rollout", *DUBINS, "--checkpoint", _ckpt(shared), "--states", str(tmp_path / "in.npz"),
+    args = ["rollout", *DUBINS, "--checkpoint", _ckpt(), "--states", str(tmp_path / "in.npz"),
             "--out", str(tmp_path / "o.npz"), "--no-progress"]
     assert main([*args, "--dt", "1e-9"]) == 2
     _one_line_error(capsys, "1,000,000,000 Euler steps per rollout, 3e+09 for the 3 rollouts")

@@ -169,11 +169,12 @@ def test_every_loader_of_npz_input_bounds_it(tmp_path):
     from reachjax.ground_truth import load_ground_truth
     from reachjax.outlier_adjusted import _load_labels
     from reachjax.pairwise import load_pairwise_brt
-    from reachjax.verification import load_verification
+    from reachjax.result_files import load_verification
 
     bomb = tmp_path / "samples.npz"
     _deflate_bomb(bomb, chunks=2)  # 32 MiB of zeros in 33 KB
-    (tmp_path / "results.json").write_text('{"schema_version": 1}')
+    schema1 = Path(__file__).parent / "data" / "schema1" / "results.json"
+    (tmp_path / "results.json").write_text(schema1.read_text())  # a valid results file beside the bomb
     loaders = {"--states file": lambda p: io.load_states(p, 3), "ground-truth file": load_ground_truth,
                "pairwise BRT file": load_pairwise_brt, "cost labels file": lambda p: _load_labels(p, {}),
                "samples file": lambda p: load_verification(p.parent)}

@@ -30,11 +30,12 @@ def test_names_files_settings_and_licence_ship_with_the_package():
 
 
 def test_pretrained_is_load_value_model_of_the_shipped_file():
-    model, params = rj.pretrained("dubins3d_poor_avoid")
-    ref_model, ref_params = load_value_model(rj.pretrained_path("dubins3d_poor_avoid"))
-    assert model == ref_model and model.system.angle_alpha_factor == 1.0  # from settings.json
-    assert jax.tree.structure(params) == jax.tree.structure(ref_params)
-    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(ref_params)):
+    value = rj.pretrained("dubins3d_poor_avoid")
+    ref = load_value_model(rj.pretrained_path("dubins3d_poor_avoid"))
+    assert value.model == ref.model and value.system.angle_alpha_factor == 1.0  # from settings.json
+    assert value.fingerprint() == ref.fingerprint()
+    assert jax.tree.structure(value.params) == jax.tree.structure(ref.params)
+    for a, b in zip(jax.tree.leaves(value.params), jax.tree.leaves(ref.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
@@ -42,9 +43,9 @@ def test_pretrained_spelling_is_a_checkpoint_path():
     path = rj.pretrained_path("dubins3d_expert_reach")
     assert resolve_checkpoint("pretrained:dubins3d_expert_reach") == path
     assert resolve_checkpoint(str(path)) == path
-    model, _ = load_value_model("pretrained:dubins3d_expert_reach")
-    assert model.system == system_from_settings(path) and str(model.system.mode) == "reach"
-    assert system_from_settings("pretrained:dubins3d_expert_reach") == model.system
+    value = load_value_model("pretrained:dubins3d_expert_reach")
+    assert value.system == system_from_settings(path) and str(value.system.mode) == "reach"
+    assert system_from_settings("pretrained:dubins3d_expert_reach") == value.system
 
 
 @pytest.mark.parametrize("call", [rj.pretrained, rj.pretrained_path, lambda n: load_value_model(f"pretrained:{n}")])

@@ -78,7 +78,7 @@ def test_command_line_choices_are_the_librarys():
     from reachjax.systems import SYSTEMS
     from reachjax.training import TRAIN_PRESETS
     from reachjax.value import BOUNDARIES
-    from reachjax.verification import FINAL_CERTIFICATES
+    from reachjax.procedures import FINAL_CERTIFICATES
 
     assert cli.SYSTEM_NAMES == tuple(sorted(name for name, cls in SYSTEMS.items() if cls.__module__.startswith(
         "reachjax.systems.")))
