@@ -197,6 +197,30 @@ def _shrink(pool: _SlotPool, min_slots: int, granule: int) -> None:
         live, half = pool.owner >= 0, half // 2
 
 
+def _run_pool(advance, pool: _SlotPool, outcomes: _Outcomes, states, system, num_steps, block_steps, min_slots,
+              slot_granule, progress) -> int:
+    """Retire, refill and advance the pool until every state is retired; returns the slot-steps run."""
+    n, next_index, state_steps = len(states), 0, 0
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=n, desc=f"early-exit rollouts ({system.name})", unit="traj")
+    while outcomes.retired < n:
+        count = outcomes.retire(pool, system, num_steps)
+        if bar is not None and count:
+            bar.update(count)
+        next_index = _refill(pool, states, next_index)
+        if outcomes.retired >= n:
+            break
+        if next_index == n:
+            _shrink(pool, min_slots, slot_granule)
+        pool.x, pool.k, pool.cost, pool.worst, pool.done = (np.array(a) for a in advance(pool))
+        state_steps += pool.size * block_steps
+    if bar is not None:
+        bar.close()
+    return state_steps
+
+
 def _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps):
     if not (isinstance(block_steps, int) and block_steps > 0):
         raise ValueError(f"block_steps must be a positive integer; got {block_steps!r}")
@@ -225,15 +249,13 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
         settings: step and horizon as for ``rollout``; ``chunk_size`` is the default slot count.
 
     Other arguments:
-        prune_unreachable: also retire a trajectory once it provably cannot enter the
-            target in the time left, for any admissible control (``System.target_lower_bound``,
-            with a float32 rounding margin): avoid trajectories are then safe, reach and
-            reach-avoid ones unsafe. Large savings on reach problems; a ValueError
-            for systems without a known bound. A policy that would turn the state
-            non-finite later (no admissible control does) is not seen on a pruned
-            trajectory; without pruning such trajectories are violations.
-        block_steps: Euler steps between retire/refill rounds (one compiled scan).
-            Small values waste less compute on decided slots, large ones sync less.
+        prune_unreachable: also retire a trajectory once it provably cannot enter the target in
+            the time left, for any admissible control (``System.target_lower_bound``, with a
+            float32 rounding margin): avoid trajectories are then safe, reach and reach-avoid ones
+            unsafe (a ValueError for systems without a known bound). A policy that would turn the
+            state non-finite later is not seen on a pruned trajectory (unpruned, it is a violation).
+        block_steps: Euler steps between retire/refill rounds (one compiled scan): small values
+            waste less compute on decided slots, large ones sync less.
         num_slots: trajectories integrated together (the batch); default
             ``settings.chunk_size``. Equal to ``chunk_size`` the numbers match ``rollout``.
         min_slots: once the queue is empty, halve the pool whenever at most half of it
@@ -259,9 +281,8 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
         (equal to ``J`` where ``complete``);
         ``steps`` (int32): Euler steps integrated;
         ``nonfinite`` (bool): a state turned NaN or inf (cost NaN, counted unsafe);
-        ``values`` (if ``values``): ``V(T, x0)``.
-        Also ``"state_steps"`` (int): slot-steps computed, including idle slots,
-        and ``"full_state_steps"``: ``n * K``, what ``rollout`` computes (without padding).
+        ``values`` (if ``values``): ``V(T, x0)``; ``"state_steps"`` (int): slot-steps computed, idle
+        slots included; ``"full_state_steps"``: ``n * K``, what ``rollout`` computes.
     """
     value = as_value(value)
     system = value.system
@@ -280,27 +301,11 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
     states = np.asarray(wrap_states(system, states)) if n else states
     pool = _SlotPool.empty(slots, system.state_dim, num_steps)
     outcomes = _Outcomes(n)
-    next_index, state_steps = 0, 0
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=n, desc=f"early-exit rollouts ({system.name})", unit="traj")
     with jax.default_matmul_precision("highest"):
-        while outcomes.retired < n:
-            count = outcomes.retire(pool, system, num_steps)
-            if bar is not None and count:
-                bar.update(count)
-            next_index = _refill(pool, states, next_index)
-            if outcomes.retired >= n:
-                break
-            if next_index == n:
-                _shrink(pool, min_slots, slot_granule)
-            out = advance(value, pool.x, pool.k, pool.cost, pool.worst, pool.fresh,
-                          np.bool_(prune_unreachable), times, dt, block_steps=block_steps)
-            pool.x, pool.k, pool.cost, pool.worst, pool.done = (np.array(a) for a in out)
-            state_steps += pool.size * block_steps
-    if bar is not None:
-        bar.close()
+        state_steps = _run_pool(lambda pool: advance(value, pool.x, pool.k, pool.cost, pool.worst, pool.fresh,
+                                                     np.bool_(prune_unreachable), times, dt, block_steps=block_steps),
+                                pool, outcomes, states, system, num_steps, block_steps, min_slots, slot_granule,
+                                progress)
     nonfinite = np.isnan(outcomes.bounds)
     warn_nonfinite(nonfinite)
     result = {"unsafe": outcomes.unsafe, "complete": outcomes.complete, "nonfinite": nonfinite,

@@ -34,7 +34,7 @@ from reachjax.io import validate_states
 from reachjax.rollout import RolloutSettings, rollout_one, time_to_go_schedule, wrap_states
 from reachjax.value import Value, as_value
 
-__all__ = ["AXIS", "device_mesh", "distributed_count", "in_level_set", "initialize_distributed",
+__all__ = ["AXIS", "device_mesh", "distributed_count", "initialize_distributed",
            "sample_and_count", "sharded_early_exit_rollout", "sharded_rollout"]
 
 #: Name of the single mesh axis.
@@ -248,11 +248,6 @@ def sharded_early_exit_rollout(value: Value, states,
     return result
 
 
-def in_level_set(system, values, delta):
-    """Membership of ``S_delta``: avoid ``V >= delta``; reach and reach-avoid ``V <= delta``."""
-    return system.mode.in_safe_set(np.asarray(values), delta)
-
-
 def sample_and_count(value: Value, key, n: int,
                      settings: RolloutSettings = RolloutSettings(), *,
                      per_device_chunk: int | None = None, mesh: Mesh | None = None,
@@ -263,7 +258,7 @@ def sample_and_count(value: Value, key, n: int,
 
     Sample ``i`` (global index, from ``start_index``) is the test-box draw of
     ``jax.random.fold_in(key, i)``; with ``delta`` the candidates are filtered to
-    ``S_delta`` (``in_level_set`` of ``V(T, x)``) and the first ``n`` accepted, in
+    ``S_delta`` (``Mode.in_safe_set`` of ``V(T, x)``) and the first ``n`` accepted, in
     index order, are kept (rejection sampling). Nothing depends on the device count.
 
     Args:
@@ -309,44 +304,10 @@ def sample_and_count(value: Value, key, n: int,
         return indices, _sharded_sample(rep_value, rep_key, _global(indices, mesh, P(AXIS)),
                                         horizon, mesh=mesh)
 
-    names = ("indices", "states", "values", "costs")
-    k, num_candidates, accepted, parts = 0, 0, 0, []
     with jax.default_matmul_precision("highest"):
         if plain:
-            rep_times = _global(times, mesh, P())
-            for start in _blocks(n, size):
-                indices, (states, wrapped, values) = draw(start_index + start)
-                m = min(size, n - start)
-                costs = _sharded_costs(rep_value, wrapped, rep_times, dt, mesh=mesh)
-                valid = _global(np.arange(size) < m, mesh, P(AXIS))
-                k += int(_to_host(_sharded_count(system, costs, valid, mesh=mesh)))
-                num_candidates += m
-                if return_arrays:
-                    parts.append((indices[:m], _to_host(states)[:m], _to_host(values)[:m],
-                                  _to_host(costs)[:m]))
-            result = {"n": int(n), "k": k, "num_candidates": num_candidates}
-            if return_arrays:
-                arrays = _concat(parts, names, system.state_dim)
-                result.update(arrays, unsafe=np.asarray(system.violation(arrays["costs"])))
-            return result
-
-        # candidates (filtered by delta) gathered to the host, then rolled out
-        start = start_index
-        while accepted < n:
-            if num_candidates >= max_candidates:
-                raise ValueError(f"only {accepted} of {n} samples fell in S_delta (delta={delta}) "
-                                 f"after {num_candidates} candidates")
-            indices, (states, _, values) = draw(start)
-            states, values = _to_host(states), _to_host(values)
-            keep = np.ones((size,), bool) if delta is None else in_level_set(system, values, delta)
-            keep &= np.cumsum(keep) <= n - accepted
-            taken = int(keep.sum())
-            # candidates examined: the whole block, or up to the n-th acceptance
-            num_candidates += size if accepted + taken < n else int(np.flatnonzero(keep)[-1]) + 1
-            parts.append((indices[keep], states[keep], values[keep]))
-            accepted += taken
-            start += size
-    arrays = _concat(parts, names[:3], system.state_dim)
+            return _count_uniform(rep_value, system, draw, n, size, start_index, times, dt, mesh, return_arrays)
+        arrays, num_candidates = _candidates_in_set(system, draw, n, size, start_index, delta, max_candidates)
     if early_exit:
         out = sharded_early_exit_rollout(value, arrays["states"], settings,
                                          per_device_slots=chunk, mesh=mesh,
@@ -357,6 +318,50 @@ def sample_and_count(value: Value, key, n: int,
     if return_arrays:
         result.update(arrays, costs=out["costs"], unsafe=out["unsafe"])
     return result
+
+
+_NAMES = ("indices", "states", "values", "costs")
+
+
+def _count_uniform(rep_value, system, draw, n, size, start_index, times, dt, mesh, return_arrays) -> dict:
+    """``sample_and_count`` of the whole test box: every draw rolled out, violations summed on the mesh."""
+    rep_times = _global(times, mesh, P())
+    k, num_candidates, parts = 0, 0, []
+    for start in _blocks(n, size):
+        indices, (states, wrapped, values) = draw(start_index + start)
+        m = min(size, n - start)
+        costs = _sharded_costs(rep_value, wrapped, rep_times, dt, mesh=mesh)
+        valid = _global(np.arange(size) < m, mesh, P(AXIS))
+        k += int(_to_host(_sharded_count(system, costs, valid, mesh=mesh)))
+        num_candidates += m
+        if return_arrays:
+            parts.append((indices[:m], _to_host(states)[:m], _to_host(values)[:m], _to_host(costs)[:m]))
+    result = {"n": int(n), "k": k, "num_candidates": num_candidates}
+    if return_arrays:
+        arrays = _concat(parts, _NAMES, system.state_dim)
+        result.update(arrays, unsafe=np.asarray(system.violation(arrays["costs"])))
+    return result
+
+
+def _candidates_in_set(system, draw, n, size, start_index, delta, max_candidates):
+    """The first ``n`` draws inside ``S_delta`` (all draws with ``delta`` None), gathered to the host,
+    in index order: ``(arrays, candidates examined)``."""
+    num_candidates, accepted, parts, start = 0, 0, [], start_index
+    while accepted < n:
+        if num_candidates >= max_candidates:
+            raise ValueError(f"only {accepted} of {n} samples fell in S_delta (delta={delta}) "
+                             f"after {num_candidates} candidates")
+        indices, (states, _, values) = draw(start)
+        states, values = _to_host(states), _to_host(values)
+        keep = np.ones((size,), bool) if delta is None else system.mode.in_safe_set(values, delta)
+        keep &= np.cumsum(keep) <= n - accepted
+        taken = int(keep.sum())
+        # candidates examined: the whole block, or up to the n-th acceptance
+        num_candidates += size if accepted + taken < n else int(np.flatnonzero(keep)[-1]) + 1
+        parts.append((indices[keep], states[keep], values[keep]))
+        accepted += taken
+        start += size
+    return _concat(parts, _NAMES[:3], system.state_dim), num_candidates
 
 
 def _concat(parts, names, state_dim):

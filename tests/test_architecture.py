@@ -122,4 +122,4 @@ def test_no_function_needs_scrolling():
     longest = max(((node.end_lineno - node.lineno + 1, f"{name}:{node.name}")
                    for name, path in MODULES.items() for node in ast.walk(ast.parse(path.read_text()))
                    if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))))
-    assert longest[0] < 110, f"longest function {longest[1]} has {longest[0]} lines"
+    assert longest[0] <= 80, f"longest function {longest[1]} has {longest[0]} lines"
