@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+from typing import Callable
 
 import jax
 import numpy as np
@@ -25,6 +26,7 @@ from reachjax.falsify import Falsification, FalsifySettings
 from reachjax.falsify import falsify as run_falsifier
 from reachjax.io import validate_states
 from reachjax.iterative import iterative_baseline
+from reachjax.modes import Mode
 from reachjax.procedures import FINAL_CERTIFICATES, Samples, Sweep, certify, largest_volume_at, level_sweep
 from reachjax.provenance import provenance_of
 from reachjax.results import Certificate, LearnedSet, SweepRow, Verification, Volume
@@ -165,23 +167,37 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
     return result.replace(timings={"wall_time_s": time.time() - started})
 
 
+@dataclasses.dataclass
 class _Run:
     """The pieces one verification shares: values, system, horizon, samplers and rollouts."""
 
+    policy: Value
+    set_value: Value
+    settings: VerifySettings
+    horizon: float
+    key: jax.Array
+    roll: Callable
+    uniform_values: np.ndarray | None = None
+
+    @property
+    def system(self):
+        return self.set_value.system
+
+    @property
+    def mode(self) -> Mode:
+        return self.set_value.system.mode
+
     @classmethod
     def start(cls, policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block) -> _Run:
-        run = cls()
-        run.policy = as_value(policy, "policy")
-        run.set_value = run.policy if set_value is None else as_value(set_value, "set_value")
-        same_problem(run.policy, run.set_value)
-        run.system, run.mode = run.set_value.system, run.set_value.system.mode
-        run.settings, run.horizon = settings, rollout_settings.resolve_horizon(run.system.t_max)
-        run.key = jax.random.PRNGKey(settings.seed)
+        policy = as_value(policy, "policy")
+        set_value = policy if set_value is None else as_value(set_value, "set_value")
+        same_problem(policy, set_value)
         cache = None if cache_dir is None else RolloutCache(cache_dir, cache_block)
-        run.roll = functools.partial(_rollout_violations, run.policy, rollout_settings=rollout_settings,
-                                     progress=progress, early_exit=settings.early_exit, cache=cache,
-                                     policy_id="" if cache is None else run.policy.fingerprint())
-        return run
+        roll = functools.partial(_rollout_violations, policy, rollout_settings=rollout_settings, progress=progress,
+                                 early_exit=settings.early_exit, cache=cache,
+                                 policy_id="" if cache is None else policy.fingerprint())
+        return cls(policy, set_value, settings, rollout_settings.resolve_horizon(set_value.system.t_max),
+                   jax.random.PRNGKey(settings.seed), roll)
 
     def sampler(self, stream: int) -> SetSampler:
         return SetSampler(self.set_value, jax.random.fold_in(self.key, stream), self.horizon)
