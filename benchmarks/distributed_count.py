@@ -59,19 +59,19 @@ def main(argv=None) -> dict:
     if CHECKPOINT.exists():
         from reachjax.deepreach_io import load_deepreach_model
 
-        model, params = load_deepreach_model(CHECKPOINT, system)
+        value = load_deepreach_model(CHECKPOINT, system)
     else:
         model = ValueModel(system, 512, 3)
-        params = model.init(jax.random.PRNGKey(0))
+        value = model.bind(model.init(jax.random.PRNGKey(0)))
     settings = RolloutSettings(horizon=args.horizon, chunk_size=args.per_device_chunk)
     key = jax.random.PRNGKey(args.seed)
     kwargs = dict(per_device_chunk=args.per_device_chunk, early_exit=args.early_exit,
                   return_arrays=args.samples_out is not None)
     # compile on a small stream (other indices), then time the real one
-    parallel.distributed_count(model, params, key, args.per_device_chunk, settings, start_index=2 ** 31,
+    parallel.distributed_count(value, key, args.per_device_chunk, settings, start_index=2 ** 31,
                                **kwargs)
     t0 = time.perf_counter()
-    result = parallel.distributed_count(model, params, key, args.n, settings, out=args.samples_out, **kwargs)
+    result = parallel.distributed_count(value, key, args.n, settings, out=args.samples_out, **kwargs)
     seconds = time.perf_counter() - t0
     report = {"benchmark": "distributed_count", "system": "multivehicle avoid", "n": result["n"],
               "k": result["k"], "seconds": seconds, "traj_per_s": args.n / seconds,

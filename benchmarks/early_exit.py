@@ -40,16 +40,14 @@ def load_case(name: str, rocket_checkpoint: str | None):
         from reachjax.deepreach_io import load_deepreach_model
 
         system = make_system("dubins3d", "reach", angle_alpha_factor=1.2)
-        model, params = load_deepreach_model(CHECKPOINTS / "dubins3d_expert_reach.pth", system)
-        return model, params, "dubins3d_expert_reach.pth"
+        return load_deepreach_model(CHECKPOINTS / "dubins3d_expert_reach.pth", system), "dubins3d_expert_reach.pth"
     system = make_system(name)
     if name == "rocket_landing" and rocket_checkpoint:
         from reachjax.loading import load_value_model
 
-        model, params = load_value_model(Path(rocket_checkpoint), system=system)
-        return model, params, str(rocket_checkpoint)
+        return load_value_model(Path(rocket_checkpoint), system=system), str(rocket_checkpoint)
     model = ValueModel(system, 512, 3)
-    return model, model.init(jax.random.PRNGKey(0)), "random DeepReach init (PRNGKey(0))"
+    return model.bind(model.init(jax.random.PRNGKey(0))), "random DeepReach init (PRNGKey(0))"
 
 
 def _timed(fn):
@@ -59,26 +57,26 @@ def _timed(fn):
 
 
 def bench_case(name, n, slots, settings, rocket_checkpoint, block_steps):
-    model, params, source = load_case(name, rocket_checkpoint)
-    system = model.system
+    value, source = load_case(name, rocket_checkpoint)
+    system = value.system
     states = np.asarray(system.sample_test_box(jax.random.PRNGKey(1), n))
     warm = np.asarray(system.sample_test_box(jax.random.PRNGKey(2), slots))
     run_settings = RolloutSettings(dt=settings.dt, horizon=settings.horizon, chunk_size=slots)
     min_slots = max(slots // 16, 1)
     variants = {
-        "rollout": lambda s: rollout(model, params, s, run_settings),
-        "early_exit": lambda s: early_exit_rollout(model, params, s, run_settings, block_steps=block_steps),
-        "early_exit_prune": lambda s: early_exit_rollout(model, params, s, run_settings,
+        "rollout": lambda s: rollout(value, s, run_settings),
+        "early_exit": lambda s: early_exit_rollout(value, s, run_settings, block_steps=block_steps),
+        "early_exit_prune": lambda s: early_exit_rollout(value, s, run_settings,
                                                          block_steps=block_steps, prune_unreachable=True),
         "early_exit_prune_shrink": lambda s: early_exit_rollout(
-            model, params, s, run_settings, block_steps=block_steps, prune_unreachable=True,
+            value, s, run_settings, block_steps=block_steps, prune_unreachable=True,
             min_slots=min_slots),
     }
     for fn in variants.values():  # compile and warm up
         fn(warm)
     size = slots // 2
     while size >= min_slots:  # every pool size the shrinking variant may use
-        early_exit_rollout(model, params, warm[:size], run_settings, num_slots=size, block_steps=block_steps,
+        early_exit_rollout(value, warm[:size], run_settings, num_slots=size, block_steps=block_steps,
                            prune_unreachable=True, values=False)
         size //= 2
     timed = {name_: _timed(lambda: fn(states)) for name_, fn in variants.items()}

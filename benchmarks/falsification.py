@@ -26,10 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks._machine import write_report
-from reachjax import recovery
 from reachjax.falsify import FalsifySettings, falsify
 from reachjax.ground_truth import grid_brt_agreement, solve_ground_truth
 from reachjax.loading import load_value_model
+from reachjax.volumes import volume_fraction
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "shared" / "deepreach_checkpoints"
 METHODS = ("gradient", "finite_difference", "cross_entropy", "uniform")
@@ -44,7 +44,7 @@ def multivehicle_case(budget: int, seeds: list[int], uniform_budget: int, batch:
         print(f"multivehicle {method} seed {seed}: {len(r.states)} counterexamples in {r.rollouts} "
               f"rollouts ({r.per_thousand:.2f} per 1000), unconfirmed {r.unconfirmed}, {r.wall_s:.0f} s", flush=True)
     wide = falsify(policy, FalsifySettings(budget=uniform_budget, method="uniform", seed=1000))
-    rate = recovery.volume_fraction(np.arange(uniform_budget) < len(wide.states), None)
+    rate = volume_fraction(np.arange(uniform_budget) < len(wide.states)).to_json()
     per_method = {}
     for method in METHODS:
         mine = [r for r in runs if r["method"] == method]
@@ -73,7 +73,7 @@ def dubins3d_case(budget: int, resolution: int, batch: int) -> list[dict]:
     for checkpoint, delta in (("dubins3d_expert_avoid.pth", 0.0), ("dubins3d_expert_avoid.pth", -0.05),
                               ("dubins3d_poor_avoid.pth", 0.0)):
         policy = load_value_model(CHECKPOINTS / checkpoint)
-        system = policy[0].system
+        system = policy.system
         if system not in grids:
             grids[system] = solve_ground_truth(system, resolution)
         for method in ("gradient", "uniform"):

@@ -35,10 +35,10 @@ def main(argv=None):
     for ref, (ckpt, name, mode, alpha) in CASES.items():
         data = np.load(SHARED / "reference" / f"{ref}_rollouts.npz")
         system = make_system(name, mode, angle_alpha_factor=alpha)
-        model, params = load_deepreach_model(SHARED / "deepreach_checkpoints" / f"{ckpt}.pth", system)
+        value = load_deepreach_model(SHARED / "deepreach_checkpoints" / f"{ckpt}.pth", system)
         states = data["states"][: args.n]
         start = time.time()
-        out = rollout(model, params, states, RolloutSettings(chunk_size=512))
+        out = rollout(value, states, RolloutSettings(chunk_size=512))
         n = states.shape[0]
         ref_unsafe = np.asarray(system.violation(data["costs"][:n]))
         report[ref] = {

@@ -131,16 +131,16 @@ def _check(name: str, agreement: dict) -> None:
     assert ok, f"{name}: the PyTorch rollout does not reproduce the costs ({agreement})"
 
 
-def bench_rollout(model, params, torch_net, batch: int, steps: int, dt: float, repeats: int) -> dict:
+def bench_rollout(value, torch_net, batch: int, steps: int, dt: float, repeats: int) -> dict:
     from benchmarks import _torch_deepreach as td
 
-    system = model.system
+    model, system = value.model, value.system
     horizon = steps * dt
     states, reference = _rollout_states(system, batch)
     states = np.asarray(jax.vmap(system.wrap)(jnp.asarray(states)))
     times = time_to_go_schedule(horizon, dt, steps)
     settings = RolloutSettings(dt=dt, horizon=horizon, chunk_size=batch)
-    fns = {"ours": lambda: rollout(model, params, states, settings)["costs"],
+    fns = {"ours": lambda: rollout(value, states, settings)["costs"],
            "torch": lambda: td.multivehicle_rollout(
                torch_net, states, times, dt=dt, state_mean=system.state_mean, state_var=system.state_var,
                value_scale=system.value_var / system.value_normto, velocity=system.velocity,
@@ -261,12 +261,12 @@ def main(argv=None) -> dict | None:
     dt = 0.0025
     machine = machine_facts()
     machine["loadavg_before"], start = os.getloadavg(), time.time()
-    model, params = load_value_model(CHECKPOINT)
+    value = load_value_model(CHECKPOINT)
     torch_net = load_siren(CHECKPOINT)
-    hidden = model.hidden_features
+    hidden = value.model.hidden_features
     rollouts = []
     for batch in (int(b) for b in args.batch_sizes.split(",")):
-        r = bench_rollout(model, params, torch_net, batch, args.steps, dt, args.repeats)
+        r = bench_rollout(value, torch_net, batch, args.steps, dt, args.repeats)
         _ratios(r, gemm_rates((batch, hidden, hidden), max(args.repeats, 5)))
         rollouts.append(r)
         c = r["candidates"]

@@ -129,14 +129,13 @@ def load_model():
     if CHECKPOINT.exists():
         from reachjax.deepreach_io import load_deepreach_model
 
-        model, params = load_deepreach_model(CHECKPOINT, system)
-        return model, params, str(CHECKPOINT.name)
+        return load_deepreach_model(CHECKPOINT, system), str(CHECKPOINT.name)
     model = ValueModel(system, 512, 3)
-    return model, model.init(jax.random.PRNGKey(0)), "random DeepReach init (checkpoint not found)"
+    return model.bind(model.init(jax.random.PRNGKey(0))), "random DeepReach init (checkpoint not found)"
 
 
-def bench_batch(model, params, batch: int, settings: RolloutSettings, repeats: int) -> dict:
-    system = model.system
+def bench_batch(value, batch: int, settings: RolloutSettings, repeats: int) -> dict:
+    model, params, system = value.model, value.params, value.system
     horizon = settings.resolve_horizon(system.t_max)
     steps = settings.num_steps(horizon)
     states = np.asarray(system.sample_test_box(jax.random.PRNGKey(batch), batch))
@@ -145,7 +144,7 @@ def bench_batch(model, params, batch: int, settings: RolloutSettings, repeats: i
     wrapped = jax.vmap(system.wrap)(jnp.asarray(states))
     base = baseline_rollout(model)
     hidden = model.hidden_features
-    fns = {"rollout": lambda: rollout(model, params, states, settings)["costs"],
+    fns = {"rollout": lambda: rollout(value, states, settings)["costs"],
            "baseline": lambda: base(params, wrapped, times, jnp.float32(settings.dt)),
            "matmul": _matmul_chain(batch, hidden, 3 * steps)}
     compile_s = {name: round(_time(fn)[0], 3) for name, fn in fns.items()}  # compile + warm-up
@@ -198,11 +197,11 @@ def main(argv=None) -> dict:
     if args.quick:
         args.batch_sizes, args.horizon, args.repeats = "256", 0.1, 1
     settings = RolloutSettings(dt=args.dt, horizon=args.horizon)
-    model, params, source = load_model()
+    value, source = load_model()
     load_before, start = os.getloadavg(), time.time()
     results = []
     for batch in (int(b) for b in args.batch_sizes.split(",")):
-        r = bench_batch(model, params, batch, settings, args.repeats)
+        r = bench_batch(value, batch, settings, args.repeats)
         results.append(r)
         c = r["candidates"]
         print(f"B={batch}: rollout {c['rollout']['traj_per_s']:.1f} traj/s "
@@ -212,7 +211,7 @@ def main(argv=None) -> dict:
               flush=True)
     report = {
         "benchmark": "rollout_throughput", "system": "multivehicle avoid", "network": source,
-        "dt": args.dt, "horizon": settings.resolve_horizon(model.system.t_max),
+        "dt": args.dt, "horizon": settings.resolve_horizon(value.system.t_max),
         "flop_count": "per state-step 4 x (in 512 + 3 512^2 + 512), in = 10: forward + input-gradient pass; "
                       "matrix products only",
         "timing": f"min of {args.repeats} interleaved repeats after compile + warm-up; wall clock and "

@@ -123,10 +123,10 @@ def gemm_forms(m: int, k: int, n: int, rounds: int, block_s: float = 0.3) -> dic
 
 # ---- rollout step --------------------------------------------------------------------------------
 
-def _rollout_fn(model, params, batch: int, steps: int, options=None):
-    states = model.system.sample_test_box(jax.random.PRNGKey(batch), batch)
+def _rollout_fn(value, batch: int, steps: int, options=None):
+    states = value.system.sample_test_box(jax.random.PRNGKey(batch), batch)
     times = jnp.asarray(time_to_go_schedule(steps * 0.0025, 0.0025, steps))
-    args = (model, params, jax.vmap(model.system.wrap)(states), times, np.float32(0.0025),
+    args = (value, jax.vmap(value.system.wrap)(states), times, np.float32(0.0025),
             np.float32(steps * 0.0025))
     with jax.default_matmul_precision("highest"):
         compiled = _rollout_chunk.lower(*args).compile(compiler_options=options or {})
@@ -153,9 +153,10 @@ def _rollout_gemm_chain(batch: int, hidden: int, steps: int):
 
 
 def profile_rollout(batch: int, steps: int, rounds: int) -> dict:
-    model, params = load_value_model(CHECKPOINT)
+    value = load_value_model(CHECKPOINT)
+    model = value.model
     hidden = model.hidden_features
-    fns = {"rollout": _rollout_fn(model, params, batch, steps), "gemm_chain": _rollout_gemm_chain(batch, hidden, steps)}
+    fns = {"rollout": _rollout_fn(value, batch, steps), "gemm_chain": _rollout_gemm_chain(batch, hidden, steps)}
     for fn in fns.values():
         jax.block_until_ready(fn())
     times = interleave(fns, rounds)[0]
@@ -207,7 +208,7 @@ def _train_fn(hidden: int, layers: int, points: int, options=None, siren=None, c
 
     def step(p, o):
         loss, grads = jax.value_and_grad(
-            lambda q: losses.pde_loss(system, (model, q), t, x, mode="fused", chunk_size=chunk_size))(p)
+            lambda q: losses.pde_loss(system, model.bind(q), t, x, mode="fused", chunk_size=chunk_size))(p)
         updates, o = opt.update(grads, o, p)
         return optax.apply_updates(p, updates), o, loss
 
@@ -270,10 +271,10 @@ def _compare(fns: dict, rounds: int) -> dict:
 
 
 def rollout_candidates(batch: int, steps: int, rounds: int) -> dict:
-    model, params = load_value_model(CHECKPOINT)
-    fns = {"baseline": _rollout_fn(model, params, batch, steps)}
+    value = load_value_model(CHECKPOINT)
+    fns = {"baseline": _rollout_fn(value, batch, steps)}
     for name, options in OPTION_CANDIDATES.items():
-        fns[name] = _rollout_fn(model, params, batch, steps, options)
+        fns[name] = _rollout_fn(value, batch, steps, options)
     return {"batch": batch, "steps": steps, "output": "costs", "table": _compare(fns, rounds)}
 
 

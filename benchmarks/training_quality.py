@@ -58,7 +58,7 @@ def dubins3d_case(runs: Path, resolution: int) -> dict:
     for boundary in ("soft", "exact"):
         settings = dataclasses.replace(preset_settings("dubins3d", "avoid", "quick"), boundary=boundary)
         result, info = _train(system, settings, runs / f"dubins3d_quick_{boundary}")
-        metrics = ground_truth.compare(result.model, result.params, gt)
+        metrics = ground_truth.compare(result.value, gt)
         out["ground_truth"]["grid_brt_fraction"] = metrics["grid_brt_fraction"]
         out[boundary] = {**info, **{k: metrics[k] for k in (
             "iou", "learned_brt_fraction", "grid_brt_fraction", "volume_error", "false_safe_fraction_of_box",
@@ -71,11 +71,11 @@ def multivehicle_case(runs: Path, num_rollouts: int) -> dict:
     system = make_system("multivehicle")
     settings = preset_settings("multivehicle", None, "quick")
     result, info = _train(system, settings, runs / "multivehicle_quick")
-    sampler = SetSampler(result.model, result.params, jax.random.PRNGKey(11), system.t_max)
+    sampler = SetSampler(result.value, jax.random.PRNGKey(11), system.t_max)
     volume = float(np.mean(sampler.values(200_000) >= 0))
     states, _ = sampler.inside(0.0, num_rollouts, max_draws=100 * num_rollouts)
     start = time.perf_counter()
-    unsafe = rollout(result.model, result.params, states, progress=True)["unsafe"]
+    unsafe = rollout(result.value, states, progress=True)["unsafe"]
     out = {**info, "learned_volume": volume, "rollouts": num_rollouts, "violations": int(unsafe.sum()),
            "violation_rate": float(unsafe.mean()), "rollout_s": round(time.perf_counter() - start, 1)}
     print(f"multivehicle: {out}", flush=True)

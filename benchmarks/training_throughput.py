@@ -3,12 +3,12 @@
 For each workload (SIREN width x depth, batch size) it times, in the same process and
 interleaved round-robin so that a shared machine's load hits every candidate alike:
 
-- ``fused``: ours: ``losses.pde_loss`` on a ``(ValueModel, params)`` pair (batched SIREN
+- ``fused``: ours: ``losses.pde_loss`` on a ``NeuralValue`` (``model.bind(params)``; batched SIREN
   pass with the input gradient and a hand-written parameter backward pass, the gradient
   computed in chunks of ``losses.fused_chunk_size`` points) + Adam: one full step on the
   plain HJB-VI loss;
 - ``train_step``: ``training.make_train_step`` (sampling, PDE + boundary loss, adaptive weight, Adam);
-- ``reverse`` / ``forward``: autodiff of ``model.value`` (``networks.fast_sin``) for the input
+- ``reverse`` / ``forward``: autodiff of ``NeuralValue.value`` (``networks.fast_sin``) for the input
   derivatives (reverse over reverse / forward then reverse);
 - ``baseline``: the straightforward JAX step: ``jit(grad(sum(vmap(residual))))`` with
   ``jax.grad`` for the input derivatives of a SIREN with ``jnp.sin`` (as first written);
@@ -67,7 +67,7 @@ def adam_step(loss_fn, params, lr: float = 2e-5):
 
 def ours_step(system, model, params, t, x):
     """The ``fused`` candidate: ``losses.pde_loss`` (hand-written fused backward) + Adam, one step."""
-    return adam_step(lambda p: losses.pde_loss(system, (model, p), t, x, mode="fused"), params)
+    return adam_step(lambda p: losses.pde_loss(system, model.bind(p), t, x, mode="fused"), params)
 
 
 def workload_batch(system, points: int):
@@ -101,8 +101,8 @@ def _candidates(system, model, params, t, x):
     return {
         "fused": ours_step(system, model, params, t, x),
         "train_step": lambda: train_step(state),
-        "reverse": adam_step(lambda p: losses.pde_loss(system, (model, p), t, x, mode="reverse"), params),
-        "forward": adam_step(lambda p: losses.pde_loss(system, (model, p), t, x, mode="forward"), params),
+        "reverse": adam_step(lambda p: losses.pde_loss(system, model.bind(p), t, x, mode="reverse"), params),
+        "forward": adam_step(lambda p: losses.pde_loss(system, model.bind(p), t, x, mode="forward"), params),
         "baseline": adam_step(baseline_loss, params),
     }
 

@@ -77,15 +77,15 @@ def main(argv=None) -> int:
         system = make_system(name, mode)
         model = ValueModel(system, hidden_features=32, num_hidden_layers=2)
         tag = f"{name}_{mode}"
-        params = load_params(args.params, tag)
-        out = parallel.distributed_count(model, params, key, 45, settings, delta=delta)
-        for field, value in out.items():
-            results[f"{tag}/{field}"] = np.asarray(value)
-        counts = parallel.distributed_count(model, params, key, 45, settings, delta=delta,
+        value = model.bind(load_params(args.params, tag))
+        out = parallel.distributed_count(value, key, 45, settings, delta=delta)
+        for field, array in out.items():
+            results[f"{tag}/{field}"] = np.asarray(array)
+        counts = parallel.distributed_count(value, key, 45, settings, delta=delta,
                                             return_arrays=False)
         results[f"{tag}/k_counts_only"] = np.int64(counts["k"])
         if delta is not None:  # the early-exit path (once: each path is one more compilation)
-            ee = parallel.sample_and_count(model, params, key, 45, settings, delta=delta, early_exit=True,
+            ee = parallel.sample_and_count(value, key, 45, settings, delta=delta, early_exit=True,
                                            prune_unreachable=True)
             results[f"{tag}/k_early_exit"] = np.int64(ee["k"])
             results[f"{tag}/unsafe_early_exit"] = ee["unsafe"]

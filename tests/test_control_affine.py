@@ -152,14 +152,14 @@ def test_verify_an_analytic_value_function_on_a_user_system_certifies_the_closed
     assert rj.make_system("corridor") == system
     value = rj.ValueFunction(system, _corridor_value, takes_params=False, name="closed form")
     settings = rj.VerifySettings(n=2000, epsilon=0.01, beta=1e-6, volume_samples=40_000, iterative_rounds=0)
-    results = rj.verify((value, None), settings, rollout_settings=rj.RolloutSettings(dt=0.01), progress=False)
-    assert results["learned_set"]["k"] == 0                     # the closed form is exact: no violation
-    cert = results["certified"]
-    interval = cert["volume_interval"]
-    assert cert["certified"] and interval["low"] <= 1.75 / 3 <= interval["high"]
-    assert abs(cert["volume"] - 1.75 / 3) < 0.01
+    results = rj.verify(value, settings, rollout_settings=rj.RolloutSettings(dt=0.01), progress=False)
+    assert results.learned_set.k == 0                           # the closed form is exact: no violation
+    cert = results.certificate
+    interval = cert.volume
+    assert cert.certified and interval.low <= 1.75 / 3 <= interval.high
+    assert abs(cert.volume.estimate - 1.75 / 3) < 0.01
     # the same value function as an explicit policy gives the same flags
-    flags = rj.rollout(value, None, np.array([[1.0], [1.3], [-2.0], [-1.2]], np.float32),
+    flags = rj.rollout(value, np.array([[1.0], [1.3], [-2.0], [-1.2]], np.float32),
                        rj.RolloutSettings(dt=0.01))["unsafe"]
     assert flags.tolist() == [True, False, False, True]
 
@@ -182,18 +182,19 @@ def test_a_flax_mlp_that_is_not_a_siren_rolls_out_refits_and_verifies(tmp_path):
     def value(params, t, x):  # a learned V of another architecture: l(x) plus a small network term
         return system.target(x) + 0.1 * mlp.apply(params, jnp.concatenate([jnp.reshape(t, (1,)), x]))
 
-    fn = rj.ValueFunction(system, value, name="mlp")
+    fn = rj.ValueFunction(system, value, params, name="mlp")
     states = np.asarray(system.sample_test_box(jax.random.PRNGKey(1), 32))
-    out = rj.rollout(fn, params, states, rj.RolloutSettings(dt=0.02))
+    out = rj.rollout(fn, states, rj.RolloutSettings(dt=0.02))
     assert out["costs"].shape == (32,) and np.isfinite(out["costs"]).all()
-    early = rj.early_exit_rollout(fn, params, states, rj.RolloutSettings(dt=0.02))
+    early = rj.early_exit_rollout(fn, states, rj.RolloutSettings(dt=0.02))
     np.testing.assert_array_equal(early["unsafe"], out["unsafe"])
     settings = RetrainSettings(num_labels=64, num_steps=4, batch_size=16, eval_every=2, lr=1e-3)
-    labels = rj.cost_labels(fn, params, settings, tmp_path / "labels.npz", rj.RolloutSettings(dt=0.02))
-    refit, history = rj.retrain(fn, params, labels, settings, tmp_path / "refit")
-    assert [h["step"] for h in history] == [2, 4]
-    assert jax.tree.structure(refit) == jax.tree.structure(params)
-    results = rj.verify((fn, params), rj.VerifySettings(n=50, epsilon=0.3, beta=0.05, volume_samples=2000,
-                                                        iterative_rounds=0), set_value=(fn, refit),
+    labels = rj.cost_labels(fn, settings, tmp_path / "labels.npz", rj.RolloutSettings(dt=0.02))
+    refit = rj.retrain(fn, labels, settings, tmp_path / "refit")
+    assert [h["step"] for h in refit.history] == [2, 4]
+    assert jax.tree.structure(refit.value) == jax.tree.structure(fn)
+    assert jax.tree.structure(refit.value.params) == jax.tree.structure(params)
+    results = rj.verify(fn, rj.VerifySettings(n=50, epsilon=0.3, beta=0.05, volume_samples=2000,
+                                              iterative_rounds=0), set_value=refit.value,
                         rollout_settings=rj.RolloutSettings(dt=0.02), progress=False)
-    assert results["learned_set"]["n"] == 50
+    assert results.learned_set.n == 50

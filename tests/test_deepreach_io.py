@@ -453,8 +453,8 @@ def test_loading_with_the_wrong_normalisation_is_refused_naming_the_field(shared
     poor = shared("deepreach_checkpoints", "dubins3d_poor_avoid.pth")
     with pytest.raises(CheckpointSettingsError, match=r"angle_alpha_factor is 1.0 in .*settings.json.*has 1.2"):
         load_value_model(poor, make_system("dubins3d"))        # the default angle factor is 1.2
-    model, _ = load_value_model(poor)                          # the system from the settings file
-    assert model.system == make_system("dubins3d", "avoid", angle_alpha_factor=1.0)
+    value = load_value_model(poor)                             # the system from the settings file
+    assert value.system == make_system("dubins3d", "avoid", angle_alpha_factor=1.0)
     with pytest.raises(CheckpointSettingsError, match="mode is 'avoid'"):
         load_value_model(poor, make_system("dubins3d", "reach", angle_alpha_factor=1.0))
     # without a settings file: the given normalisation is assumed, and said
@@ -468,4 +468,4 @@ def test_loading_with_the_wrong_normalisation_is_refused_naming_the_field(shared
     (tmp_path / "poor.pth.json").write_text('{"system": "dubins3d", "mode": "avoid", "angle_alpha_factor": 1.0}')
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert load_value_model(alone)[0].system.angle_alpha_factor == 1.0
+        assert load_value_model(alone).system.angle_alpha_factor == 1.0

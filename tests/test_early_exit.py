@@ -19,9 +19,9 @@ from reachjax.value import ValueModel
 ALL = [(name, mode) for name, cls in SYSTEMS.items() for mode in cls.modes]
 
 
-def _check_against_rollout(model, params, states, settings, full=None, **kwargs):
-    full = rollout(model, params, states, settings) if full is None else full
-    out = early_exit_rollout(model, params, states, settings, **kwargs)
+def _check_against_rollout(value, states, settings, full=None, **kwargs):
+    full = rollout(value, states, settings) if full is None else full
+    out = early_exit_rollout(value, states, settings, **kwargs)
     np.testing.assert_array_equal(out["unsafe"], full["unsafe"])
     done = out["complete"]
     # trajectories that ran to the horizon: bitwise the same cost (same batch shape)
@@ -31,7 +31,7 @@ def _check_against_rollout(model, params, states, settings, full=None, **kwargs)
     assert np.all(np.isnan(out["costs"][~done]))
     # the cost at retirement bounds the full cost from above (running minimum)
     assert np.all(out["cost_bounds"] >= full["costs"] - 1e-6 * (kwargs.get("min_slots") is not None))
-    assert np.all(out["steps"] <= settings.num_steps(settings.resolve_horizon(model.system.t_max)))
+    assert np.all(out["steps"] <= settings.num_steps(settings.resolve_horizon(value.system.t_max)))
     return full, out
 
 
@@ -40,13 +40,13 @@ def _check_against_rollout(model, params, states, settings, full=None, **kwargs)
 @pytest.mark.slow
 def test_shipped_dubins_checkpoints_same_outcomes(checkpoint, mode, shared):
     system = make_system("dubins3d", mode, angle_alpha_factor=1.2)
-    model, params = load_deepreach_model(shared("deepreach_checkpoints", f"{checkpoint}.pth"), system)
+    value = load_deepreach_model(shared("deepreach_checkpoints", f"{checkpoint}.pth"), system)
     states = np.load(shared("reference", f"{checkpoint}_rollouts.npz"))["states"][:40]
     settings = RolloutSettings(chunk_size=16, horizon=0.5)
-    full, out = _check_against_rollout(model, params, states, settings, prune_unreachable=True)
+    full, out = _check_against_rollout(value, states, settings, prune_unreachable=True)
     assert 0 < full["unsafe"].mean() < 1  # both outcomes occur
     assert out["steps"].sum() < 0.8 * 40 * 200  # the early exit saved work
-    _check_against_rollout(model, params, states, settings, full)
+    _check_against_rollout(value, states, settings, full)
 
 
 @pytest.mark.slow
@@ -54,14 +54,14 @@ def test_shipped_dubins_checkpoints_same_outcomes(checkpoint, mode, shared):
 def test_random_networks_same_outcomes_every_system(name, mode):
     system = make_system(name, mode)
     model = ValueModel(system, hidden_features=32, num_hidden_layers=2)
-    params = model.init(jax.random.PRNGKey(11))
+    value = model.bind(model.init(jax.random.PRNGKey(11)))
     states = np.asarray(system.sample_test_box(jax.random.PRNGKey(12), 70))
     settings = RolloutSettings(dt=0.01, horizon=0.4 if name != "air3d" else 0.5, chunk_size=16)
-    full, out = _check_against_rollout(model, params, states, settings, block_steps=3)
+    full, out = _check_against_rollout(value, states, settings, block_steps=3)
     assert out["complete"].sum() < 70 or mode == "avoid"
-    _check_against_rollout(model, params, states, settings, full, block_steps=3, prune_unreachable=True)
+    _check_against_rollout(value, states, settings, full, block_steps=3, prune_unreachable=True)
     if name == "dubins3d":  # shrinking the pool at the tail (other batch shapes) keeps the flags
-        _check_against_rollout(model, params, states, settings, full, block_steps=3, min_slots=2)
+        _check_against_rollout(value, states, settings, full, block_steps=3, min_slots=2)
 
 
 @pytest.mark.slow
@@ -69,13 +69,13 @@ def test_reach_avoid_decides_on_no_go_and_on_target():
     """rocket_landing_nogo with a random net and a shortened horizon: both early decisions occur."""
     system = make_system("rocket_landing_nogo")
     model = ValueModel(system, hidden_features=32, num_hidden_layers=2)
-    params = model.init(jax.random.PRNGKey(3))
+    value = model.bind(model.init(jax.random.PRNGKey(3)))
     # start inside the wall (decided unsafe at once), on the pad (safe at once), and in the open
     states = np.array([[-25.0, 50.0, 0, 0, 0, 0], [0.0, 15.0, 0, 0, 0, 0], [100.0, 140.0, 0, 0, 0, 0],
                        [-60.0, 60.0, 0, 150.0, -20.0, 0]], np.float32)
     states = np.concatenate([states, np.asarray(system.sample_test_box(jax.random.PRNGKey(4), 28))])
     settings = RolloutSettings(dt=0.01, horizon=0.5, chunk_size=8)
-    full, out = _check_against_rollout(model, params, states, settings, block_steps=2)
+    full, out = _check_against_rollout(value, states, settings, block_steps=2)
     assert out["steps"][0] == 0 and out["unsafe"][0]       # in the wall: worst >= 0 at k = 0
     assert out["steps"][1] == 0 and not out["unsafe"][1]   # on the pad: cost < 0 at k = 0
     assert out["complete"][2]                               # undecided without the bound
@@ -158,14 +158,15 @@ def test_early_exit_rejects_bad_arguments():
     system = make_system("dubins3d", "reach", t_max=0.05)
     model = ValueModel(system, hidden_features=8, num_hidden_layers=1)
     params = model.init(jax.random.PRNGKey(0))
+    value = model.bind(params)
     states = np.zeros((3, 3), np.float32) + 0.5
     settings = RolloutSettings(dt=0.01, chunk_size=4)
     for kwargs, match in [(dict(block_steps=0), "block_steps"), (dict(num_slots=0), "num_slots"),
                           (dict(min_slots=5), "min_slots"), (dict(min_slots=0), "min_slots")]:
         with pytest.raises(ValueError, match=match):
-            early_exit_rollout(model, params, states, settings, **kwargs)
+            early_exit_rollout(value, states, settings, **kwargs)
     with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
-        early_exit_rollout(model, params, np.zeros((2, 4)), settings)
+        early_exit_rollout(value, np.zeros((2, 4)), settings)
 
     @register_static_pytree
     @dataclasses.dataclass(frozen=True)
@@ -175,8 +176,8 @@ def test_early_exit_rejects_bad_arguments():
 
     model2 = ValueModel(Unbounded(mode="reach", t_max=0.05), hidden_features=8, num_hidden_layers=1)
     with pytest.raises(ValueError, match="no speed bound"):
-        early_exit_rollout(model2, params, states, settings, prune_unreachable=True)
-    out = early_exit_rollout(model, params, np.zeros((0, 3)), settings)
+        early_exit_rollout(model2.bind(params), states, settings, prune_unreachable=True)
+    out = early_exit_rollout(value, np.zeros((0, 3)), settings)
     assert out["unsafe"].shape == (0,) and out["values"].shape == (0,)
 
 
@@ -184,9 +185,9 @@ def test_equal_new_system_does_not_recompile():
     def run():
         system = make_system("dubins3d", "reach", t_max=0.05)
         model = ValueModel(system, hidden_features=8, num_hidden_layers=1)
-        params = model.init(jax.random.PRNGKey(0))
+        value = model.bind(model.init(jax.random.PRNGKey(0)))
         states = np.zeros((5, 3), np.float32) + 0.5
-        return early_exit_rollout(model, params, states, RolloutSettings(dt=0.01, chunk_size=4))
+        return early_exit_rollout(value, states, RolloutSettings(dt=0.01, chunk_size=4))
 
     run()
     size = ee._advance._cache_size()

@@ -20,7 +20,7 @@ def _distance(t, x):  # an optimistic "value": the distance to the obstacle, bli
 
 #: V = l: the set {V >= 0} is everything outside the obstacle; the policy (grad l has no
 #: heading component, so the turn rate is 0) drives straight, into the obstacle when aimed at it.
-TOY = (rj.ValueFunction(SYSTEM, _distance, takes_params=False, name="distance"), None)
+TOY = rj.ValueFunction(SYSTEM, _distance, takes_params=False, name="distance")
 
 
 def _straight_line_hit_time(x, dt, steps):
@@ -46,7 +46,7 @@ def test_every_counterexample_is_in_the_set_and_violates_under_a_plain_rollout(s
     found = searches[method]
     assert len(found.states) > 0 and found.unconfirmed == 0
     assert np.all(np.asarray([SYSTEM.target(x) for x in found.states]) >= 0)  # inside {V >= 0}
-    again = rollout(*TOY, found.states, ROLL)
+    again = rollout(TOY, found.states, ROLL)
     assert np.all(again["unsafe"]) and np.allclose(again["costs"], found.costs)
     assert len(np.unique(found.states, axis=0)) == len(found.states)  # deduplicated
     assert np.all(np.diff(found.found_at) >= 0) and found.found_at[-1] <= found.rollouts <= 256
@@ -78,15 +78,15 @@ def test_held_control_rollout_has_the_plain_rollouts_costs():
     import jax
     import jax.numpy as jnp
 
-    model, params = rj.load_value_model(_ckpt())
-    states = np.asarray(model.system.sample_test_box(jax.random.PRNGKey(0), 16))
+    value = rj.load_value_model(_ckpt())
+    states = np.asarray(value.system.sample_test_box(jax.random.PRNGKey(0), 16))
     settings = RolloutSettings(dt=0.01, horizon=0.3)
     times = jnp.asarray(time_to_go_schedule(0.3, 0.01, 30))
     with jax.default_matmul_precision("highest"):
-        held = jax.vmap(lambda x: rollout_one(HeldControl(model), params, x, times, np.float32(0.01))[0])(states)
-        grads = jax.vmap(jax.grad(lambda x: rollout_one(HeldControl(model), params, x, times,
+        held = jax.vmap(lambda x: rollout_one(HeldControl(value), x, times, np.float32(0.01))[0])(states)
+        grads = jax.vmap(jax.grad(lambda x: rollout_one(HeldControl(value), x, times,
                                                         np.float32(0.01))[0]))(jnp.asarray(states))
-    assert np.allclose(np.asarray(held), rollout(model, params, states, settings)["costs"], atol=1e-6)
+    assert np.allclose(np.asarray(held), rollout(value, states, settings)["costs"], atol=1e-6)
     assert np.all(np.isfinite(np.asarray(grads))) and np.any(np.asarray(grads) != 0)
 
 
@@ -113,18 +113,18 @@ def test_verify_reports_falsification_and_leaves_the_certificate_untouched(tmp_p
     plain = rj.verify(TOY, settings, rollout_settings=ROLL, progress=False)
     searched = rj.verify(TOY, settings, rollout_settings=ROLL, progress=False,
                          falsify=FalsifySettings(budget=128, batch=32))
-    for key in ("learned_volume", "learned_set", "sweep", "certified", "procedures"):
-        assert searched[key] == plain[key]
-    section = searched["falsification"]
+    for key in ("learned_volume", "learned_set", "sweep", "certificate", "per_level_selection", "diagnostics"):
+        assert getattr(searched, key) == getattr(plain, key)
+    section = searched.falsification
     assert section["counterexamples"] == len(searched.counterexamples.states) > 0
-    assert section["uniform_per_1000_rollouts"] == pytest.approx(1000 * plain["learned_set"]["k"] / 2000)
-    level = plain["certified"]["level"] if plain["certified"]["certified"] else None
+    assert section["uniform_per_1000_rollouts"] == pytest.approx(1000 * plain.learned_set.k / 2000)
+    level = plain.certificate.level if plain.certificate.certified else None
     expected = 0 if level is None else int(np.sum(searched.counterexamples.values >= level))
     assert section["in_certified_set"] == expected
-    searched.save(tmp_path)
+    rj.save_verification(searched, tmp_path)
     with np.load(tmp_path / "counterexamples.npz") as data:
         assert np.array_equal(data["states"], searched.counterexamples.states)
-    assert rj.load_verification(tmp_path)["falsification"]["counterexamples"] == section["counterexamples"]
+    assert rj.load_verification(tmp_path).falsification["counterexamples"] == section["counterexamples"]
 
 
 @pytest.mark.slow
@@ -132,9 +132,9 @@ def test_multivehicle_counterexamples_in_the_learned_set_recheck(shared):
     policy = rj.load_value_model(shared("deepreach_checkpoints", "multivehicle_avoid.pth"))
     found = falsify(policy, FalsifySettings(budget=512, batch=64, seed=1))
     assert len(found.states) >= 2 and found.unconfirmed == 0
-    again = rollout(*policy, found.states)
+    again = rollout(policy, found.states)
     assert np.all(again["unsafe"]) and np.all(again["costs"] <= 0)
-    values = np.asarray(rj.value.chunked_values(policy[0], policy[1], 1.0, found.states))
+    values = np.asarray(rj.value.chunked_values(policy, 1.0, found.states))
     assert np.all(values >= 0)
     assert dataclasses.asdict(found.settings)["budget"] == 512
 
@@ -147,7 +147,7 @@ def test_dubins3d_expert_counterexamples_lie_in_the_grid_brt(shared):
 
     policy = rj.load_value_model(shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth"))
     found = falsify(policy, FalsifySettings(budget=512, batch=64, delta=-0.05))
-    agreement = grid_brt_agreement(solve_ground_truth(policy[0].system, 51), found.states)
+    agreement = grid_brt_agreement(solve_ground_truth(policy.system, 51), found.states)
     assert agreement["counterexamples"] == len(found.states) >= 2
     assert agreement["within_one_cell"] == len(found.states)
     assert np.all(found.values >= -0.05)

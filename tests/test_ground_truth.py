@@ -20,6 +20,7 @@ import pytest
 from reachjax import ground_truth as G
 from reachjax.loading import load_value_model
 from reachjax.systems import make_system, system_to_dict
+from reachjax.value import ValueModel
 
 #: dubins3d avoid BRT volume fraction (v 0.6, w 1.1, R 0.25, T 1, test box) on a 101^3
 #: very_high grid (0.07443); 41^3 .. 61^3 give 0.0741 .. 0.0745.
@@ -174,7 +175,7 @@ def test_air3d_solves():
 
 @pytest.fixture(scope="module")
 def grid_vf():
-    """The 31^3 dubins3d avoid tube at 21 times-to-go as ``(ValueFunction, params)``."""
+    """The 31^3 dubins3d avoid tube at 21 times-to-go as a ``ValueFunction`` (values in its params)."""
     return G.grid_value_function(make_system("dubins3d", "avoid"), 31, time_step=0.05)
 
 
@@ -204,7 +205,8 @@ def test_interpolant_lattice_is_the_solver_grid_and_exact_on_affine_data():
 
 
 def test_grid_value_function_reproduces_solve_tube_at_nodes_and_solved_times(grid_vf):
-    vf, params = grid_vf
+    vf = grid_vf
+    params = vf.params
     system = vf.system
     assert params.dtype == jnp.float32 and params.shape == (21, 31, 31, 31)
     assert vf.fn.times[0] == 0.0 and vf.fn.times[-1] == system.t_max
@@ -212,42 +214,43 @@ def test_grid_value_function_reproduces_solve_tube_at_nodes_and_solved_times(gri
     states, values = G.solve_tube(system, 31, vf.fn.times)  # an independent solve on the same times
     np.testing.assert_array_equal(np.asarray(params), values)
     flat = jnp.asarray(states.reshape(-1, 3), jnp.float32)
-    at = jax.jit(jax.vmap(vf.value, in_axes=(None, None, 0)))
+    at = jax.jit(jax.vmap(lambda v, t, x: v.value(t, x), in_axes=(None, None, 0)))
     for k in (0, 1, 10, 20):
-        got = np.asarray(at(params, np.float32(vf.fn.times[k]), flat)).reshape(values.shape[1:])
+        got = np.asarray(at(vf, np.float32(vf.fn.times[k]), flat)).reshape(values.shape[1:])
         np.testing.assert_allclose(got, values[k], rtol=0, atol=2e-6)
     # halfway between two solved times: the mean of the two slices (linear in t)
-    mid = np.asarray(at(params, np.float32(0.125), flat)).reshape(values.shape[1:])
+    mid = np.asarray(at(vf, np.float32(0.125), flat)).reshape(values.shape[1:])
     np.testing.assert_allclose(mid, 0.5 * (values[2] + values[3]), atol=2e-6)
 
 
 def test_grid_value_function_is_periodic_in_the_heading_and_differentiable(grid_vf):
-    vf, params = grid_vf
+    vf = grid_vf
     x = np.asarray(vf.system.sample_test_box(jax.random.PRNGKey(4), 512))
-    value_and_grad = jax.jit(jax.vmap(vf.value_and_grad, in_axes=(None, None, 0)))
-    v, g = value_and_grad(params, 0.63, jnp.asarray(x))
+    value_and_grad = jax.jit(jax.vmap(lambda v, t, x: v.value_and_grad(t, x), in_axes=(None, None, 0)))
+    v, g = value_and_grad(vf, 0.63, jnp.asarray(x))
     for shift in (2 * np.pi, -2 * np.pi):
-        vs, gs = value_and_grad(params, 0.63, jnp.asarray(x + np.float32([0, 0, shift])))
+        vs, gs = value_and_grad(vf, 0.63, jnp.asarray(x + np.float32([0, 0, shift])))
         np.testing.assert_allclose(vs, v, atol=1e-5)
         np.testing.assert_allclose(gs, g, atol=2e-4)
     # continuous across the seam theta = pi ~ -pi (the cell between the last node and the first)
     seam = np.stack([x[:, 0], x[:, 1], np.full(len(x), np.pi - 1e-4, np.float32)], -1)
     across = seam * np.float32([1, 1, -1])
-    np.testing.assert_allclose(value_and_grad(params, 0.63, jnp.asarray(seam))[0],
-                               value_and_grad(params, 0.63, jnp.asarray(across))[0], atol=1e-3)
+    np.testing.assert_allclose(value_and_grad(vf, 0.63, jnp.asarray(seam))[0],
+                               value_and_grad(vf, 0.63, jnp.asarray(across))[0], atol=1e-3)
     # the gradient is that of the multilinear interpolant (central differences inside a cell)
     h = 1e-3
     for i in range(3):
         e = np.zeros(3, np.float32)
         e[i] = h
-        fd = (value_and_grad(params, 0.63, jnp.asarray(x + e))[0] - value_and_grad(params, 0.63, jnp.asarray(x - e))[0])
+        fd = (value_and_grad(vf, 0.63, jnp.asarray(x + e))[0] - value_and_grad(vf, 0.63, jnp.asarray(x - e))[0])
         close = np.abs(np.asarray(fd) / (2 * h) - np.asarray(g[:, i])) < 2e-2
         assert close.mean() > 0.97, (i, close.mean())  # pairs straddling a cell face differ
     # an equal system gives an equal (equally hashed) value function: compiled code is reused
-    again, _ = G.tube_value_function(make_system("dubins3d", "avoid"), np.asarray(params), vf.fn.times)
-    assert again == vf and hash(again) == hash(vf)
+    again = G.tube_value_function(make_system("dubins3d", "avoid"), np.asarray(vf.params), vf.fn.times)
+    same, ours = jax.tree.structure(again), jax.tree.structure(vf)
+    assert same == ours and hash(same) == hash(ours) and again.fingerprint() == vf.fingerprint()
     before = value_and_grad._cache_size()
-    value_and_grad(params * 1.0, 0.63, jnp.asarray(x))
+    value_and_grad(jax.tree.map(lambda a: a * 1.0, again), 0.63, jnp.asarray(x))
     assert value_and_grad._cache_size() == before, "new values recompiled: params must not be baked in"
 
 
@@ -258,18 +261,18 @@ def test_verify_certifies_the_grid_tube(grid_vf, avoid_gt31):
     reach game's tube a volume of 0.80)."""
     import reachjax as rj
 
-    vf, params = grid_vf
+    vf = grid_vf
     settings = rj.VerifySettings(n=3000, epsilon=0.01, beta=1e-6, volume_samples=50_000, iterative_rounds=0)
-    results = rj.verify((vf, params), settings, rollout_settings=rj.RolloutSettings(dt=0.0025),
+    results = rj.verify(vf, settings, rollout_settings=rj.RolloutSettings(dt=0.0025),
                         progress=False, return_samples=True)
     safe_fraction = 1.0 - avoid_gt31.brt_fraction
-    volume = results["learned_volume"]
-    assert abs(volume["estimate"] - safe_fraction) < 0.005, (volume, safe_fraction)
-    assert results["learned_set"]["k"] <= 9, results["learned_set"]
+    volume = results.learned_volume
+    assert abs(volume.estimate - safe_fraction) < 0.005, (volume, safe_fraction)
+    assert results.learned_set.k <= 9, results.learned_set
     values, violations = results.samples["values"], results.samples["violations"]
     assert not np.any(violations[values >= 0.1]), values[violations]
-    cert = results["certified"]
-    assert cert["certified"] and abs(cert["volume"] - safe_fraction) < 0.01, cert
+    cert = results.certificate
+    assert cert.certified and abs(cert.volume.estimate - safe_fraction) < 0.01, cert
 
 
 # ---- metrics ------------------------------------------------------------------------------------------
@@ -328,8 +331,8 @@ def test_cell_weights_trapezoid_in_space_uniform_in_angle():
 
 def test_expert_avoid_checkpoint_matches_grid(avoid_gt31, shared):
     path = shared("deepreach_checkpoints", "dubins3d_expert_avoid.pth")
-    model, params = load_value_model(path, avoid_gt31.system)
-    m = G.compare(model, params, avoid_gt31, chunk_size=8192)
+    value = load_value_model(path, avoid_gt31.system)
+    m = G.compare(value, avoid_gt31, chunk_size=8192)
     # Measured: IoU 0.936 (41^3), 0.948 (51^3), 0.955 (101^3); false-safe <= 0.06% of the grid BRT.
     # The grid of the opposite game (reach: control minimising) has IoU 0.37 with this one.
     assert m["iou"] > 0.88, m
@@ -340,9 +343,9 @@ def test_expert_avoid_checkpoint_matches_grid(avoid_gt31, shared):
 def test_compare_refuses_a_model_of_another_problem(avoid_gt31):
     # refused before the network is evaluated, so no parameters are needed
     with pytest.raises(ValueError, match="mode"):
-        G.compare(G.ValueModel(make_system("dubins3d", "reach")), None, avoid_gt31)
+        G.compare(ValueModel(make_system("dubins3d", "reach")).bind(None), avoid_gt31)
     with pytest.raises(ValueError, match="velocity"):
-        G.compare(G.ValueModel(make_system("dubins3d", "avoid", velocity=0.8)), None, avoid_gt31)
+        G.compare(ValueModel(make_system("dubins3d", "avoid", velocity=0.8)).bind(None), avoid_gt31)
     G._check_compatible(make_system("dubins3d", "avoid", angle_alpha_factor=1.0), avoid_gt31.system)
 
 

@@ -13,7 +13,7 @@ import pytest
 from reachjax import losses
 from reachjax.systems import SYSTEMS, System, make_system
 from reachjax.systems.base import register_static_pytree
-from reachjax.value import ValueModel
+from reachjax.value import ValueFunction, ValueModel
 
 
 @register_static_pytree
@@ -66,6 +66,11 @@ class Line1D(System):
         return -jnp.sign(p)
 
 
+def as_value(system, fn):
+    """A callable ``fn(t, x)`` as an ``rj.Value`` of ``system``."""
+    return ValueFunction(system, fn, takes_params=False)
+
+
 def exact_value(system: Line1D):
     c, r, w = system.speed, system.radius, system.wall
 
@@ -73,7 +78,7 @@ def exact_value(system: Line1D):
         v = jnp.maximum(jnp.abs(x[0]) - c * t, 0.0) - r
         return jnp.maximum(v, x[0] - w) if system.mode == "reach_avoid" else v
 
-    return value
+    return as_value(system, value)
 
 
 def away_from_kinks(system: Line1D, t, x, margin=0.05):
@@ -110,8 +115,8 @@ def test_residual_detects_wrong_values(mode):
     """The boundary function alone (V = l, no propagation) violates the VI for t > 0."""
     system = Line1D(mode=mode)
     t, x = random_batch()
-    wrong = lambda ti, xi: system.boundary_value(xi)
-    flipped = lambda ti, xi: exact_value(system)(-ti, xi)  # V increasing with time-to-go
+    wrong = as_value(system, lambda ti, xi: system.boundary_value(xi))
+    flipped = as_value(system, lambda ti, xi: exact_value(system).value(-ti, xi))  # V increasing with time-to-go
     for value in (wrong, flipped):
         r = np.abs(np.asarray(jax.jit(lambda t, x: losses.pde_residuals(system, value, t, x))(t, x)))
         assert np.mean(r > 0.5) > 0.3
@@ -120,7 +125,7 @@ def test_residual_detects_wrong_values(mode):
 def test_pointwise_residual_formula():
     """One point by hand: reach-avoid residual = min(max(V_t - H, V - l), V + g)."""
     system = Line1D(mode="reach_avoid", speed=0.5)
-    v = lambda t, x: 2.0 * t + 3.0 * x[0] - 1.0  # V_t = 2, p = 3, H = -1.5
+    v = as_value(system, lambda t, x: 2.0 * t + 3.0 * x[0] - 1.0)  # V_t = 2, p = 3, H = -1.5
     t, x = 0.5, jnp.array([0.2])
     val = 2.0 * 0.5 + 0.6 - 1.0
     expected = min(max(2.0 + 1.5, val - (0.2 - 0.25)), val + (2.0 - 0.2))
@@ -132,26 +137,28 @@ def test_pointwise_residual_formula():
 
 
 @pytest.mark.slow
-def test_model_pair_and_callable_give_the_same_losses():
+def test_neural_value_and_function_give_the_same_losses():
     system = Line1D(mode="reach_avoid")
     model = ValueModel(system, 32, 2)
     params = model.init(jax.random.PRNGKey(3))
     t, x = (jnp.asarray(a) for a in random_batch(64, seed=1))
     t = t.at[:8].set(0.0)
-    as_callable = lambda ti, xi: model.value(params, ti, xi)
+    as_callable = as_value(system, lambda ti, xi: model.raw_value(params, ti, xi))
 
     @jax.jit
     def both(t, x):
         return [(losses.pde_residuals(system, v, t, x), losses.boundary_loss(system, v, t, x))
-                for v in ((model, params), as_callable)]
+                for v in (model.bind(params), as_callable)]
 
     (r_pair, bc_pair), (r_fn, bc_fn) = both(t, x)
     np.testing.assert_allclose(r_pair, r_fn, rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(bc_pair, bc_fn, rtol=1e-5)
     assert float(bc_fn) > 0
-    with pytest.raises(TypeError, match="callable"):
+    with pytest.raises(ValueError, match="rj.Value"):
         losses.pde_loss(system, params, t, x)
-    with pytest.raises(ValueError, match="pair"):
+    with pytest.raises(ValueError, match="bind"):
+        losses.pde_loss(system, (model, params), t, x)
+    with pytest.raises(ValueError, match="NeuralValue"):
         losses.batch_derivatives(as_callable, t, x, mode="fused")
 
 
@@ -167,7 +174,7 @@ def _batch_for(system, n=12, seed=0):
                          + [("dubins3d", "exact"), ("rocket_landing_nogo", "exact")])
 @pytest.mark.slow
 def test_derivatives_match_jax_grad_of_model_value(name, boundary):
-    """Fused, forward and reverse input derivatives equal ``jax.grad`` of ``model.value``."""
+    """Fused, forward and reverse input derivatives equal ``jax.grad`` of ``model.raw_value``."""
     system = make_system(name)
     model = ValueModel(system, 32, 2, boundary)
     params = model.init(jax.random.PRNGKey(1))
@@ -175,9 +182,9 @@ def test_derivatives_match_jax_grad_of_model_value(name, boundary):
 
     @jax.jit
     def compute(params, t, x):
-        ref_v = jax.vmap(model.value, (None, 0, 0))(params, t, x)
-        ref_t, ref_x = jax.vmap(jax.grad(model.value, argnums=(1, 2)), (None, 0, 0))(params, t, x)
-        return (ref_v, ref_t, ref_x), {m: losses.batch_derivatives((model, params), t, x, mode=m) for m in MODES}
+        ref_v = jax.vmap(model.raw_value, (None, 0, 0))(params, t, x)
+        ref_t, ref_x = jax.vmap(jax.grad(model.raw_value, argnums=(1, 2)), (None, 0, 0))(params, t, x)
+        return (ref_v, ref_t, ref_x), {m: losses.batch_derivatives(model.bind(params), t, x, mode=m) for m in MODES}
 
     (ref_v, ref_t, ref_x), ours = compute(params, t, x)
     for mode, d in ours.items():
@@ -190,7 +197,7 @@ def test_derivatives_match_jax_grad_of_model_value(name, boundary):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["dubins3d", "rocket_landing_nogo"])
 def test_parameter_gradients_match_autodiff(name):
-    """The hand-written backward pass of the fused path equals autodiff through ``model.value``."""
+    """The hand-written backward pass of the fused path equals autodiff through ``model.raw_value``."""
     system = make_system(name)
     model = ValueModel(system, 16, 2)
     params = model.init(jax.random.PRNGKey(2))
@@ -198,8 +205,8 @@ def test_parameter_gradients_match_autodiff(name):
 
     @jax.jit
     def compute(params):
-        ref = jax.grad(lambda p: losses.pde_loss(system, lambda a, b: model.value(p, a, b), t, x))(params)
-        return ref, {m: jax.grad(lambda p: losses.pde_loss(system, (model, p), t, x, mode=m))(params)
+        ref = jax.grad(lambda p: losses.pde_loss(system, ValueFunction(system, model.raw_value, p), t, x))(params)
+        return ref, {m: jax.grad(lambda p: losses.pde_loss(system, model.bind(p), t, x, mode=m))(params)
                      for m in ("fused", "forward")}
 
     ref, ours = compute(params)
@@ -231,12 +238,12 @@ def test_fused_gradient_wrt_inputs():
 
 def test_boundary_loss_counts_only_t_zero_rows():
     system = Line1D(mode="reach_avoid")
-    value = lambda t, x: system.boundary_value(x) + 1.0 + t  # |V - b| = 1 at t = 0
+    value = as_value(system, lambda t, x: system.boundary_value(x) + 1.0 + t)  # |V - b| = 1 at t = 0
     t = jnp.array([0.0, 0.3, 0.0, 1.0, 0.0])
     x = jnp.array([[0.1], [2.5], [2.5], [-1.0], [-3.0]])
     assert float(losses.boundary_loss(system, value, t, x)) == pytest.approx(3.0)
     # b = max(l, -g) for reach-avoid: at x = 2.5, l = 2.25, -g = 0.5
-    exact = lambda t, x: jnp.maximum(jnp.abs(x[0]) - 0.25, x[0] - 2.0)
+    exact = as_value(system, lambda t, x: jnp.maximum(jnp.abs(x[0]) - 0.25, x[0] - 2.0))
     assert float(losses.boundary_loss(system, exact, t, x)) == pytest.approx(0.0, abs=1e-7)
 
 
@@ -265,9 +272,9 @@ def test_exact_boundary_holds_by_construction(name):
 
     @jax.jit
     def compute(params, x):
-        v0 = jax.vmap(model.value, (None, 0, 0))(params, t0, x)
-        return (v0, jax.vmap(system.boundary_value)(x), losses.boundary_loss(system, (model, params), t0, x),
-                losses.boundary_loss(system, (soft, params), t0, x))
+        v0 = jax.vmap(model.raw_value, (None, 0, 0))(params, t0, x)
+        return (v0, jax.vmap(system.boundary_value)(x), losses.boundary_loss(system, model.bind(params), t0, x),
+                losses.boundary_loss(system, soft.bind(params), t0, x))
 
     v0, b, bc_exact, bc_soft = compute(params, x)
     np.testing.assert_array_equal(np.asarray(v0), np.asarray(b))
@@ -287,7 +294,7 @@ def test_chunked_fused_gradient_equals_the_whole_batch():
     @jax.jit
     def compute(params, t, x):
         def run(chunk):
-            loss = lambda p, a, b: losses.pde_loss(system, (model, p), a, b, chunk_size=chunk)  # noqa: E731
+            loss = lambda p, a, b: losses.pde_loss(system, model.bind(p), a, b, chunk_size=chunk)  # noqa: E731
             return (jax.value_and_grad(loss)(params, t, x),
                     jax.value_and_grad(loss, argnums=(0, 1, 2))(params, t, x), loss(params, t, x))
         return run(None), run(32)

@@ -5,7 +5,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reachjax import networks
 from reachjax.networks import Siren, fast_sin, init_siren, sincos, siren_shape
 from reachjax.systems import SYSTEMS, make_system
 from reachjax.value import ValueModel
@@ -59,8 +58,8 @@ def test_shared_pass_gradient_equals_autodiff(name, boundary):
     params = model.init(jax.random.PRNGKey(2))
     xs = system.sample_test_box(jax.random.PRNGKey(3), 16)
     t = jnp.float32(0.6)
-    v, g = jax.jit(jax.vmap(model.value_and_grad, in_axes=(None, None, 0)))(params, t, xs)
-    v_ref, g_ref = jax.vmap(jax.value_and_grad(model.value, argnums=2), in_axes=(None, None, 0))(params, t, xs)
+    v, g = jax.jit(jax.vmap(lambda value, x: value.value_and_grad(t, x), in_axes=(None, 0)))(model.bind(params), xs)
+    v_ref, g_ref = jax.vmap(jax.value_and_grad(model.raw_value, argnums=2), in_axes=(None, None, 0))(params, t, xs)
     np.testing.assert_allclose(v, v_ref, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(g, g_ref, rtol=1e-4, atol=1e-4 * float(np.abs(g_ref).max()))
 
@@ -75,7 +74,7 @@ def test_value_conventions():
     np.testing.assert_allclose(model.value_from_output(0.3, x, 0.01), 0.01 / 0.02 + system.target(x), rtol=1e-6)
     exact = ValueModel(system, hidden_features=8, num_hidden_layers=1, boundary="exact")
     params = exact.init(jax.random.PRNGKey(0))
-    np.testing.assert_allclose(exact.value(params, 0.0, x), system.target(x), rtol=1e-6)
+    np.testing.assert_allclose(exact.bind(params).value(0.0, x), system.target(x), rtol=1e-6)
     dub = ValueModel(make_system("dubins3d"), hidden_features=8, num_hidden_layers=1)
     np.testing.assert_allclose(dub.value_from_output(1.0, jnp.zeros(3), 0.01), 0.01 * 0.5 / 0.02 + 0.25)
     with pytest.raises(ValueError, match="boundary must be one of"):

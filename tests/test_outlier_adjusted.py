@@ -26,11 +26,11 @@ def test_weighted_mse_by_hand():
     model = ValueModel(system, hidden_features=8, num_hidden_layers=1)
     params = model.init(jax.random.PRNGKey(0))
     x = system.sample_test_box(jax.random.PRNGKey(1), 6)
-    v = jax.vmap(model.value, in_axes=(None, None, 0))(params, 1.0, x)
+    v = jax.vmap(model.raw_value, in_axes=(None, None, 0))(params, 1.0, x)
     j = v + jnp.array([0.1, -0.2, 0.3, -0.4, 0.0, 0.5])
     w = np.where(np.asarray(v) < np.asarray(j), 1e-3, 1.0)
     expected = np.mean(w * (np.asarray(v) - np.asarray(j)) ** 2)
-    np.testing.assert_allclose(oa.weighted_mse(model, params, x, j, 1e-3), expected, rtol=1e-5)
+    np.testing.assert_allclose(oa.weighted_mse(model.bind(params), x, j, 1e-3), expected, rtol=1e-5)
 
 
 def test_validation_score():
@@ -58,47 +58,47 @@ def test_settings_errors():
 def _setup(tmp_path):
     system = make_system("dubins3d", "avoid", t_max=0.05)
     model = ValueModel(system, hidden_features=16, num_hidden_layers=1)
-    params = model.init(jax.random.PRNGKey(0))
+    value = model.bind(model.init(jax.random.PRNGKey(0)))
     settings = oa.RetrainSettings(num_labels=120, num_steps=20, batch_size=32, eval_every=5, lr=1e-3)
-    labels = oa.cost_labels(model, params, settings, tmp_path / "labels.npz", RolloutSettings(dt=0.01))
-    return model, params, settings, labels
+    labels = oa.cost_labels(value, settings, tmp_path / "labels.npz", RolloutSettings(dt=0.01))
+    return value, settings, labels
 
 
 def test_labels_cached_and_refused_when_settings_differ(tmp_path, monkeypatch):
-    model, params, settings, labels = _setup(tmp_path)
+    value, settings, labels = _setup(tmp_path)
     assert labels["train_states"].shape == (96, 3) and labels["val_costs"].shape == (24,)
     monkeypatch.setattr(oa, "rollout", lambda *a, **k: pytest.fail("cached labels were recomputed"))
-    again = oa.cost_labels(model, params, settings, tmp_path / "labels.npz", RolloutSettings(dt=0.01))
+    again = oa.cost_labels(value, settings, tmp_path / "labels.npz", RolloutSettings(dt=0.01))
     np.testing.assert_array_equal(again["train_costs"], labels["train_costs"])  # no recompute
     with pytest.raises(ValueError, match="holds labels made with"):
-        oa.cost_labels(model, params, oa.RetrainSettings(num_labels=130), tmp_path / "labels.npz",
+        oa.cost_labels(value, oa.RetrainSettings(num_labels=130), tmp_path / "labels.npz",
                        RolloutSettings(dt=0.01))
     # another policy (same shapes, other weights) is refused too: labels are keyed on the policy
-    other = jax.tree.map(lambda w: w + 1e-3, params)
+    other = jax.tree.map(lambda w: w + 1e-3, value)
     with pytest.raises(ValueError, match="holds labels made with"):
-        oa.cost_labels(model, other, settings, tmp_path / "labels.npz", RolloutSettings(dt=0.01))
+        oa.cost_labels(other, settings, tmp_path / "labels.npz", RolloutSettings(dt=0.01))
 
 
 def test_interrupted_label_collection_resumes_where_it_stopped(tmp_path, monkeypatch):
-    model, params, settings, labels = _setup(tmp_path)  # 120 labels in one go
+    value, settings, labels = _setup(tmp_path)  # 120 labels in one go
     calls = []
     real = oa.rollout
 
-    def flaky(model_, params_, states, rs):
+    def flaky(value_, states, rs):
         calls.append(len(states))
         if len(calls) == 3:
             raise KeyboardInterrupt  # killed during the third block
-        return real(model_, params_, states, rs)
+        return real(value_, states, rs)
 
     monkeypatch.setattr(oa, "rollout", flaky)
     path = tmp_path / "b" / "labels.npz"
     path.parent.mkdir()
     with pytest.raises(KeyboardInterrupt):
-        oa.cost_labels(model, params, settings, path, RolloutSettings(dt=0.01), block=50)
+        oa.cost_labels(value, settings, path, RolloutSettings(dt=0.01), block=50)
     assert not path.exists() and (tmp_path / "b" / "labels.partial.npz").exists()
     calls.clear()
-    monkeypatch.setattr(oa, "rollout", lambda *a: (calls.append(len(a[2])), real(*a))[1])
-    resumed = oa.cost_labels(model, params, settings, path, RolloutSettings(dt=0.01), block=50)
+    monkeypatch.setattr(oa, "rollout", lambda *a: (calls.append(len(a[1])), real(*a))[1])
+    resumed = oa.cost_labels(value, settings, path, RolloutSettings(dt=0.01), block=50)
     assert calls == [20]  # only the last block is rolled out again
     for key in labels:
         np.testing.assert_array_equal(resumed[key], labels[key])
@@ -107,24 +107,27 @@ def test_interrupted_label_collection_resumes_where_it_stopped(tmp_path, monkeyp
 
 @pytest.mark.slow
 def test_retrain_improves_score_and_resumes_identically(tmp_path):
-    model, params, settings, labels = _setup(tmp_path)
-    full, history = oa.retrain(model, params, labels, settings, tmp_path / "a")
+    value, settings, labels = _setup(tmp_path)
+    refit = oa.retrain(value, labels, settings, tmp_path / "a")
+    full, history = refit.value, refit.history
+    assert isinstance(refit, oa.Refit) and full.model == value.model
     assert [h["step"] for h in history] == [5, 10, 15, 20]
     start = oa.validation_score(
-        jax.vmap(model.value, in_axes=(None, None, 0))(params, model.system.t_max, labels["val_states"]),
+        jax.vmap(value.value, in_axes=(None, 0))(value.system.t_max, labels["val_states"]),
         labels["val_costs"], "avoid")
     assert min(h["validation_score"] for h in history) <= start
     # interrupted after 10 steps, then rerun with the same call: same result
     half = oa.RetrainSettings(**{**settings.__dict__, "num_steps": 10})
-    oa.retrain(model, params, labels, half, tmp_path / "b")
+    oa.retrain(value, labels, half, tmp_path / "b")
     with pytest.raises(ValueError, match="holds a refit made with"):
-        oa.retrain(model, params, labels, dataclasses.replace(settings, lr=2e-3), tmp_path / "a")
-    resumed, history_b = oa.retrain(model, params, labels, settings, tmp_path / "b")
+        oa.retrain(value, labels, dataclasses.replace(settings, lr=2e-3), tmp_path / "a")
+    refit_b = oa.retrain(value, labels, settings, tmp_path / "b")
+    resumed, history_b = refit_b.value, refit_b.history
     assert history_b == history
     # a refit directory of another policy is refused, not resumed
-    other = jax.tree.map(lambda w: w * 1.01, params)
+    other = jax.tree.map(lambda w: w * 1.01, value)
     with pytest.raises(ValueError, match=r"holds a refit made with other settings.*policy"):
-        oa.retrain(model, other, labels, settings, tmp_path / "b")
+        oa.retrain(other, labels, settings, tmp_path / "b")
     for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(resumed)):
         np.testing.assert_array_equal(a, b)
 

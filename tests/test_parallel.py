@@ -108,63 +108,63 @@ def test_results_independent_of_device_and_process_count(worker_results):
 def small():
     system = make_system("dubins3d", "reach")
     model = ValueModel(system, hidden_features=32, num_hidden_layers=2)
-    params = model.init(jax.random.PRNGKey(1))
-    return model, params, RolloutSettings(dt=0.01, horizon=0.3, chunk_size=8)
+    value = model.bind(model.init(jax.random.PRNGKey(1)))
+    return value, RolloutSettings(dt=0.01, horizon=0.3, chunk_size=8)
 
 
 def test_sharded_paths_match_rollout_bitwise(small):
-    model, params, settings = small
-    system = model.system
+    value, settings = small
+    system = value.system
     key = jax.random.PRNGKey(7)
-    out = sample_and_count(model, params, key, 45, settings)
+    out = sample_and_count(value, key, 45, settings)
     expected_states = np.stack([np.asarray(system.sample_test_box(jax.random.fold_in(key, i), 1)[0])
                                 for i in range(45)])
     np.testing.assert_array_equal(out["states"], expected_states)
     np.testing.assert_array_equal(out["indices"], np.arange(45))
-    full = rollout(model, params, out["states"], settings)
+    full = rollout(value, out["states"], settings)
     for name in ("values", "costs", "unsafe"):
         np.testing.assert_array_equal(out[name], full[name])
     assert out["k"] == int(full["unsafe"].sum()) and 0 < out["k"] < 45
-    sharded = sharded_rollout(model, params, out["states"], settings, per_device_chunk=8)
+    sharded = sharded_rollout(value, out["states"], settings, per_device_chunk=8)
     for name in ("values", "costs", "unsafe"):
         np.testing.assert_array_equal(sharded[name], full[name])
-    exits = sharded_early_exit_rollout(model, params, out["states"], settings, prune_unreachable=True)
-    plain = early_exit_rollout(model, params, out["states"], settings, prune_unreachable=True)
+    exits = sharded_early_exit_rollout(value, out["states"], settings, prune_unreachable=True)
+    plain = early_exit_rollout(value, out["states"], settings, prune_unreachable=True)
     for name in ("unsafe", "steps", "cost_bounds"):
         np.testing.assert_array_equal(exits[name], plain[name])
     np.testing.assert_array_equal(exits["unsafe"], full["unsafe"])
     # a continued stream: samples 45.. equal the tail of a longer run
-    more = sample_and_count(model, params, key, 60, settings)
-    tail = sample_and_count(model, params, key, 15, settings, start_index=45)
+    more = sample_and_count(value, key, 60, settings)
+    tail = sample_and_count(value, key, 15, settings, start_index=45)
     np.testing.assert_array_equal(tail["costs"], more["costs"][45:])
     assert out["k"] + tail["k"] == more["k"]
 
 
 def test_rejection_sampling_of_level_set(small):
-    model, params, settings = small
+    value, settings = small
     key = jax.random.PRNGKey(3)
     delta = 0.0
-    out = sample_and_count(model, params, key, 20, settings, delta=delta)
-    cand = sample_and_count(model, params, key, out["num_candidates"], settings)
-    inside = in_level_set(model.system, cand["values"], delta)
+    out = sample_and_count(value, key, 20, settings, delta=delta)
+    cand = sample_and_count(value, key, out["num_candidates"], settings)
+    inside = in_level_set(value.system, cand["values"], delta)
     assert inside[-1] and inside.sum() == 20 and out["num_candidates"] > 20  # first 20 accepted, in order
     np.testing.assert_array_equal(out["indices"], np.flatnonzero(inside))
     np.testing.assert_array_equal(out["costs"], cand["costs"][inside])
     assert out["k"] == int(cand["unsafe"][inside].sum())
     with pytest.raises(ValueError, match="fell in S_delta"):
-        sample_and_count(model, params, key, 5, settings, delta=-1e9, max_candidates=50)
+        sample_and_count(value, key, 5, settings, delta=-1e9, max_candidates=50)
 
 
 def test_bad_arguments(small):
-    model, params, settings = small
+    value, settings = small
     with pytest.raises(ValueError, match="per_device_chunk"):
-        sharded_rollout(model, params, np.zeros((3, 3)), settings, per_device_chunk=0)
+        sharded_rollout(value, np.zeros((3, 3)), settings, per_device_chunk=0)
     with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
-        sharded_rollout(model, params, np.zeros((3, 4)), settings)
+        sharded_rollout(value, np.zeros((3, 4)), settings)
     with pytest.raises(ValueError, match="non-negative"):
-        sample_and_count(model, params, jax.random.PRNGKey(0), -1, settings)
+        sample_and_count(value, jax.random.PRNGKey(0), -1, settings)
     with pytest.raises(ValueError, match="early_exit"):
-        sample_and_count(model, params, jax.random.PRNGKey(0), 3, settings, prune_unreachable=True)
+        sample_and_count(value, jax.random.PRNGKey(0), 3, settings, prune_unreachable=True)
     assert device_mesh().axis_names == ("batch",)
-    empty = sample_and_count(model, params, jax.random.PRNGKey(0), 0, settings)
+    empty = sample_and_count(value, jax.random.PRNGKey(0), 0, settings)
     assert empty["k"] == 0 and empty["states"].shape == (0, 3)

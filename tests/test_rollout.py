@@ -31,9 +31,9 @@ def test_fidelity_against_original_simulator(reference, shared):
     checkpoint, name, mode, alpha, n = REFERENCE[reference]
     data = np.load(shared("reference", f"{reference}_rollouts.npz"))
     system = make_system(name, mode, angle_alpha_factor=alpha)
-    model, params = load_deepreach_model(shared("deepreach_checkpoints", f"{checkpoint}.pth"), system)
+    value = load_deepreach_model(shared("deepreach_checkpoints", f"{checkpoint}.pth"), system)
     assert float(data["dt"]) == 0.0025 and float(data["t"]) == 1.0
-    out = rollout(model, params, data["states"][:n], RolloutSettings(chunk_size=256))
+    out = rollout(value, data["states"][:n], RolloutSettings(chunk_size=256))
     ref_costs, ref_values = data["costs"][:n], data["values"][:n]
     assert np.all(np.abs(out["values"] - ref_values) <= 1e-5)
     assert np.mean(np.abs(out["costs"] - ref_costs) <= 1e-4) >= 0.99
@@ -43,7 +43,7 @@ def test_fidelity_against_original_simulator(reference, shared):
 def _numpy_rollout(model, params, x0, dt, steps):
     """Independent loop: explicit Euler with jax.grad for the policy, numpy for the rest."""
     system = model.system
-    grad = jax.jit(jax.grad(model.value, argnums=2))
+    grad = jax.jit(jax.grad(model.raw_value, argnums=2))
     x = np.asarray(system.wrap(jnp.asarray(x0)), np.float32)
     ls, gs = [float(system.target(x))], [float(system.avoid_set(x))] if system.mode == "reach_avoid" else []
     for k in range(steps):
@@ -70,7 +70,7 @@ def test_cost_functional_matches_independent_loop(name, mode):
     params = model.init(jax.random.PRNGKey(0))
     states = system.sample_test_box(jax.random.PRNGKey(1), 4)
     dt, steps = 0.01, 10
-    out = rollout(model, params, states, RolloutSettings(dt=dt, chunk_size=4))
+    out = rollout(model.bind(params), states, RolloutSettings(dt=dt, chunk_size=4))
     expected = [_numpy_rollout(model, params, x, dt, steps) for x in np.asarray(states)]
     np.testing.assert_allclose(out["costs"], expected, rtol=1e-4, atol=1e-5)
     assert np.array_equal(out["unsafe"], np.asarray(system.violation(np.asarray(expected))))
@@ -100,16 +100,16 @@ def test_reach_avoid_cost_counts_no_go_before_target():
 def test_chunk_size_does_not_change_results():
     system = make_system("dubins3d", "avoid", t_max=0.05)
     model = ValueModel(system, hidden_features=16, num_hidden_layers=1)
-    params = model.init(jax.random.PRNGKey(2))
+    value = model.bind(model.init(jax.random.PRNGKey(2)))
     states = np.asarray(system.sample_test_box(jax.random.PRNGKey(3), 23))
-    a = rollout(model, params, states, RolloutSettings(dt=0.01, chunk_size=5))
-    b = rollout(model, params, states, RolloutSettings(dt=0.01, chunk_size=64))
+    a = rollout(value, states, RolloutSettings(dt=0.01, chunk_size=5))
+    b = rollout(value, states, RolloutSettings(dt=0.01, chunk_size=64))
     # different batch shapes may round matmuls differently (float32 ulps), nothing more
     np.testing.assert_allclose(a["values"], b["values"], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(a["costs"], b["costs"], rtol=1e-6, atol=1e-6)
     np.testing.assert_array_equal(a["unsafe"], b["unsafe"])
     # the same chunk shape gives bitwise the same numbers wherever a state sits in the queue
-    c = rollout(model, params, states[::-1], RolloutSettings(dt=0.01, chunk_size=5))
+    c = rollout(value, states[::-1], RolloutSettings(dt=0.01, chunk_size=5))
     np.testing.assert_array_equal(c["costs"][::-1][:20], a["costs"][:20])
 
 
@@ -117,9 +117,9 @@ def test_equal_new_system_does_not_recompile():
     def run():
         system = make_system("dubins3d", "reach", velocity=0.6, t_max=0.05)
         model = ValueModel(system, hidden_features=8, num_hidden_layers=1)
-        params = model.init(jax.random.PRNGKey(0))
+        value = model.bind(model.init(jax.random.PRNGKey(0)))
         states = np.zeros((3, 3), np.float32) + 0.5
-        return rollout(model, params, states, RolloutSettings(dt=0.01, chunk_size=4))
+        return rollout(value, states, RolloutSettings(dt=0.01, chunk_size=4))
 
     run()
     size = rollout_mod._rollout_chunk._cache_size()
@@ -130,20 +130,22 @@ def test_equal_new_system_does_not_recompile():
 def test_bad_rollout_inputs():
     system = make_system("dubins3d")
     model = ValueModel(system, hidden_features=8, num_hidden_layers=1)
-    params = model.init(jax.random.PRNGKey(0))
+    value = model.bind(model.init(jax.random.PRNGKey(0)))
+    with pytest.raises(ValueError, match="bind"):  # the old (model, params) pair
+        rollout((model, value.params), np.zeros((5, 3)))
     with pytest.raises(ValueError, match=r"shape \(n, 3\).*\(5, 4\)"):
-        rollout(model, params, np.zeros((5, 4)))
+        rollout(value, np.zeros((5, 4)))
     with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
-        rollout(model, params, np.zeros(3))
+        rollout(value, np.zeros(3))
     bad = np.zeros((4, 3))
     bad[2, 1] = np.nan
     with pytest.raises(ValueError, match=r"NaN or inf in 1 rows \(first: \[2\]\)"):
-        rollout(model, params, bad)
+        rollout(value, bad)
     bad[2, 1] = np.inf
     with pytest.raises(ValueError, match="NaN or inf"):
-        rollout(model, params, bad)
+        rollout(value, bad)
     with pytest.raises(ValueError, match="does not divide the horizon"):
-        rollout(model, params, np.zeros((2, 3)), RolloutSettings(dt=0.003))
+        rollout(value, np.zeros((2, 3)), RolloutSettings(dt=0.003))
     with pytest.raises(ValueError, match="does not divide the horizon"):
         RolloutSettings(dt=0.3, horizon=1.0)
     for dt in (0.0, -0.01, float("nan")):
@@ -188,19 +190,19 @@ def test_nonfinite_trajectories_are_violations_in_every_mode(name, mode):
 
     system = make_system(name, mode)
     model = ValueModel(system, hidden_features=8, num_hidden_layers=1)
-    params = jax.tree.map(lambda w: w * jnp.nan, model.init(jax.random.PRNGKey(0)))
+    value = model.bind(jax.tree.map(lambda w: w * jnp.nan, model.init(jax.random.PRNGKey(0))))
     states = np.asarray(system.sample_test_box(jax.random.PRNGKey(1), 16))
     settings = RolloutSettings(dt=0.05, horizon=0.5, chunk_size=8)
     # decided at the first state (avoid: inside the obstacle; reach: inside the target): kept
     decided_at_start = np.asarray(system.mode.decided(*jax.vmap(running_cost_init, (None, 0))(system, states)))
     assert (~decided_at_start).sum() >= 8
     with pytest.warns(RuntimeWarning, match=f"{(~decided_at_start).sum()} of 16 trajectories became non-finite"):
-        full = rollout(model, params, states, settings)
+        full = rollout(value, states, settings)
     np.testing.assert_array_equal(full["nonfinite"], ~decided_at_start)
     assert full["unsafe"][~decided_at_start].all() and np.isnan(full["costs"][~decided_at_start]).all()
     assert not np.isnan(full["costs"][decided_at_start]).any()
     with pytest.warns(RuntimeWarning, match="non-finite"):
-        early = early_exit_rollout(model, params, states, settings)
+        early = early_exit_rollout(value, states, settings)
     np.testing.assert_array_equal(early["unsafe"], full["unsafe"])
     np.testing.assert_array_equal(early["nonfinite"], full["nonfinite"])
     assert early["steps"].max() <= 1  # decided at the first step
@@ -208,18 +210,18 @@ def test_nonfinite_trajectories_are_violations_in_every_mode(name, mode):
 
 def test_states_that_overflow_float32_or_are_complex_are_refused():
     model = ValueModel(make_system("dubins3d"), hidden_features=8, num_hidden_layers=1)
-    params = model.init(jax.random.PRNGKey(0))
+    value = model.bind(model.init(jax.random.PRNGKey(0)))
     with pytest.raises(ValueError, match="overflows float32"):
-        rollout(model, params, np.array([[1e30, 0.0, 0.0], [1e39, 0.0, 0.0]]))
+        rollout(value, np.array([[1e30, 0.0, 0.0], [1e39, 0.0, 0.0]]))
     with pytest.raises(ValueError, match="real numbers"):
-        rollout(model, params, np.zeros((2, 3), complex))
+        rollout(value, np.zeros((2, 3), complex))
 
 
 def test_horizon_beyond_the_trained_one_needs_extrapolate():
     model = ValueModel(make_system("dubins3d"), hidden_features=8, num_hidden_layers=1)
-    params = model.init(jax.random.PRNGKey(0))
+    value = model.bind(model.init(jax.random.PRNGKey(0)))
     x = np.zeros((1, 3), np.float32) + 0.5
     with pytest.raises(ValueError, match="exceeds the system's t_max 1.0"):
-        rollout(model, params, x, RolloutSettings(dt=0.5, horizon=5.0))
-    out = rollout(model, params, x, RolloutSettings(dt=0.5, horizon=5.0, extrapolate=True))
+        rollout(value, x, RolloutSettings(dt=0.5, horizon=5.0))
+    out = rollout(value, x, RolloutSettings(dt=0.5, horizon=5.0, extrapolate=True))
     assert np.isfinite(out["costs"]).all()

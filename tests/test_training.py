@@ -121,8 +121,8 @@ def test_resume_gives_the_same_parameters(runs):
     full, part, resumed = runs["full"], runs["part"], runs["resumed"]
     assert (full.step, part.step, resumed.step) == (8, 5, 8)
     assert runs["ckpt_steps_after_kill"] == [3]  # the kill lost steps 3 and 4: they are redone
-    assert not leaves_equal(part.params, full.params)
-    assert leaves_equal(resumed.params, full.params)
+    assert not leaves_equal(part.value.params, full.value.params)
+    assert leaves_equal(resumed.value.params, full.value.params)
     keys = ("step", "loss", "loss_pde", "loss_bc", "w_bc", "horizon")
     rec_full = [{k: r[k] for k in keys} for r in read_jsonl(full.metrics_path)]
     rec_resumed = [{k: r[k] for k in keys} for r in read_jsonl(resumed.metrics_path)]
@@ -135,7 +135,7 @@ def test_resume_gives_the_same_parameters(runs):
     assert config["versions"]["jax"] == jax.__version__
     # resuming a finished run is a no-op
     again = train(SYSTEM, TINY, runs["root"] / "full", progress=False, resume=True)
-    assert again.step == 8 and leaves_equal(again.params, full.params)
+    assert again.step == 8 and leaves_equal(again.value.params, full.value.params)
 
 
 @pytest.mark.slow
@@ -164,13 +164,15 @@ def test_run_directory_rules(runs, capsys):
 @pytest.mark.slow
 def test_load_trained_and_value_model(runs):
     out = runs["root"] / "full"
-    model, params = load_trained(out)
+    value = load_trained(out)
+    model, params = value.model, value.params
     assert (model.hidden_features, model.num_hidden_layers, model.system) == (16, 1, SYSTEM)
-    assert leaves_equal(params, runs["full"].params)
-    model6, params6 = load_trained(out / "checkpoints" / "6")
-    assert not leaves_equal(params6, params)
-    m2, p2 = load_value_model(out)
-    assert m2 == model and leaves_equal(p2, params)
+    assert leaves_equal(params, runs["full"].value.params)
+    assert runs["full"].value.model == model
+    assert not leaves_equal(load_trained(out / "checkpoints" / "6").params, params)
+    v2 = load_value_model(out)
+    assert v2.model == model and leaves_equal(v2.params, params)
+    assert v2.fingerprint() == value.fingerprint()
     with pytest.raises(ValueError, match="trained for"):
         load_value_model(out, system=make_system("dubins3d", "reach"))
     with pytest.raises(FileNotFoundError):
@@ -185,14 +187,15 @@ def test_load_value_model_from_deepreach_pth(tmp_path):
     shutil.copy(path, alone)
     with pytest.raises(ValueError, match="system"):
         load_value_model(alone)
-    model, params = load_value_model(path, system=SYSTEM)
+    value = load_value_model(path, system=SYSTEM)
+    model = value.model
     assert (model.hidden_features, model.num_hidden_layers, model.boundary) == (512, 3, "soft")
     ref = shared_dir() / "reference" / "dubins3d_expert_avoid_rollouts.npz"
     if not ref.is_file():
         pytest.fail(f"shipped reference missing: {ref}")
     data = np.load(ref)
     states, values = data["states"][:256], data["values"][:256]
-    ours = jax.jit(lambda p, x: batched_values(model, p, jnp.float32(1.0), x))(params, jnp.asarray(states))
+    ours = jax.jit(lambda v, x: batched_values(v, jnp.float32(1.0), x))(value, jnp.asarray(states))
     np.testing.assert_allclose(np.asarray(ours), values, atol=1e-4)
 
 
@@ -216,8 +219,8 @@ def test_nan_stops_naming_the_step_and_keeps_the_last_good_checkpoint(tmp_path):
     assert info.value.step == 3 and "last good checkpoint: step 3" in str(info.value)
     steps = sorted(int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit())
     assert steps == [3]
-    _, params = load_trained(out)
-    assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree.leaves(params))
+    value = load_trained(out)
+    assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree.leaves(value.params))
     assert all(np.isfinite(r["loss"]) for r in read_jsonl(out / "metrics.jsonl"))
 
 
@@ -227,14 +230,14 @@ def test_exact_boundary_training(tmp_path):
     out = tmp_path / "exact"
     first = train(SYSTEM, st, out, progress=False, max_steps=3)
     init = training.init_train_state(st.value_model(SYSTEM), st).params
-    assert leaves_equal(first.params, init)  # pretraining does nothing without a boundary loss
+    assert leaves_equal(first.value.params, init)  # pretraining does nothing without a boundary loss
     done = train(SYSTEM, st, out, progress=False, resume=True)
-    assert done.step == 8 and not leaves_equal(done.params, init)
+    assert done.step == 8 and not leaves_equal(done.value.params, init)
     records = read_jsonl(done.metrics_path)
     assert all(r["loss_bc"] == 0.0 for r in records) and records[-1]["loss_pde"] > 0
-    model, params = load_trained(out)
+    value = load_trained(out)
     x = SYSTEM.sample_test_box(jax.random.PRNGKey(0), 32)
-    np.testing.assert_array_equal(np.asarray(batched_values(model, params, 0.0, x)),
+    np.testing.assert_array_equal(np.asarray(batched_values(value, 0.0, x)),
                                   np.asarray(jax.vmap(SYSTEM.target)(x)))
 
 
