@@ -75,10 +75,10 @@ def test_the_probe_would_see_jax():
 def test_command_line_choices_are_the_librarys():
     from reachjax.falsify import FALSIFY_METHODS
     from reachjax.ground_truth import ACCURACIES
+    from reachjax.procedures import FINAL_CERTIFICATES
     from reachjax.systems import SYSTEMS
     from reachjax.training import TRAIN_PRESETS
     from reachjax.value import BOUNDARIES
-    from reachjax.procedures import FINAL_CERTIFICATES
 
     assert cli.SYSTEM_NAMES == tuple(sorted(name for name, cls in SYSTEMS.items() if cls.__module__.startswith(
         "reachjax.systems.")))
