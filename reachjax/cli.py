@@ -249,7 +249,7 @@ def _add_verify_parser(sub):
 def _run_verify(args):
     from reachjax.certificates import iterative_sample_size
     from reachjax.falsify import FalsifySettings
-    from reachjax.io import check_output_dir, directory_lock
+    from reachjax.io import check_output_dir, directory_lock, record_outputs
     from reachjax.limits import check_rollout_work, check_volume_samples
     from reachjax.plotting import draw_figures
     from reachjax.result_files import save_verification
@@ -284,8 +284,11 @@ def _run_verify(args):
                          cache_dir=out / ".rollouts", cache_block=args.save_every, return_samples=True,
                          falsify=falsify, provenance=checkpoint_provenance(args.checkpoint))
         path = save_verification(results, out)
+        written = [path, *(out / name for name in ("samples.npz", "counterexamples.npz", "falsification.json")
+                           if (out / name).is_file())]
         if not args.no_figures:
-            draw_figures(lambda plotting: plotting.verification_figures(results, out))
+            written += (draw_figures(lambda plotting: plotting.verification_figures(results, out)) or {}).values()
+        record_outputs(out, written)
     _print_json({"learned_volume": results.learned_volume.to_json(), "certificate": results.certificate.to_json(),
                  "baseline": None if results.baseline is None else results.baseline.to_json(),
                  "falsification": results.falsification, "results": str(path)})
@@ -331,12 +334,19 @@ def _estimate(policy, rollout_settings, planned: int) -> str:
     return f"; at most about {took} at {1 / per_rollout:,.0f} rollouts/s (timed on one batch)"
 
 
+#: What ``verify`` writes into ``--out`` (also removed from directories written before manifests).
+VERIFY_OUTPUTS = ("results.json", "samples.npz", "counterexamples.npz", "falsification.json", "fig1_sweep.png",
+                  "fig2_sample_sizes.png", "fig3_beta_density.png")
+
+
 def _clear_verify_outputs(out: Path) -> None:
-    """Remove a previous run's outputs, so a killed run can never leave old beside new."""
+    """Remove exactly a previous run's outputs (its manifest, and reachjax's own file names),
+    so old results never sit beside new ones and a user's other files are left alone."""
     import shutil
 
-    for path in [out / "results.json", *out.glob("fig*.png")]:
-        path.unlink(missing_ok=True)
+    from reachjax.io import remove_recorded_outputs
+
+    remove_recorded_outputs(out, VERIFY_OUTPUTS)
     shutil.rmtree(out / ".rollouts", ignore_errors=True)
 
 

@@ -77,6 +77,47 @@ def to_json(obj):
     raise TypeError(f"cannot serialise {type(obj).__name__} to JSON")
 
 
+#: The file in an output directory that lists what reachjax wrote there.
+MANIFEST = ".reachjax-outputs.json"
+
+
+def record_outputs(directory, paths) -> Path:
+    """Add ``paths`` (files reachjax wrote in ``directory``) to the directory's manifest."""
+    directory = Path(directory)
+    manifest = directory / MANIFEST
+    names = set(_manifest_names(manifest))
+    names.update(str(Path(p).resolve().relative_to(directory.resolve())) for p in paths)
+    return atomic_write_json(manifest, {"written_by": "reachjax", "files": sorted(names)})
+
+
+def _manifest_names(manifest: Path) -> list[str]:
+    if not manifest.is_file():
+        return []
+    try:
+        data = json.loads(manifest.read_text())
+        return [str(n) for n in data["files"] if isinstance(n, str)]
+    except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError):
+        return []
+
+
+def remove_recorded_outputs(directory, known=()) -> list[Path]:
+    """Delete exactly the files the manifest of ``directory`` lists, and the ``known`` names
+    (reachjax's own file names, for directories written before manifests), then the manifest;
+    never any other file. Names that would leave the directory are ignored. Returns the paths
+    removed."""
+    directory = Path(directory)
+    root = directory.resolve()
+    removed = []
+    for name in {*_manifest_names(directory / MANIFEST), *known}:
+        path = (directory / name)
+        if not path.resolve().is_relative_to(root) or path.is_symlink() or not path.is_file():
+            continue
+        path.unlink()
+        removed.append(path)
+    (directory / MANIFEST).unlink(missing_ok=True)
+    return removed
+
+
 def read_json_object(path, *, what: str = "JSON file") -> dict:
     """The JSON object in ``path``, strictly: ``NaN`` / ``Infinity`` tokens, a top level that is
     not an object, nesting too deep to parse and text that is not UTF-8 are ValueErrors

@@ -282,7 +282,9 @@ class _Pipeline:
 
     def falsified(self, name, policy, set_value, result: Verification):
         study = self.study
-        if study.falsify is None or result.empty:
+        if study.falsify is None or result.empty:  # no search now: no earlier search's files either
+            for stale in ("counterexamples.npz", "falsification.json"):
+                (self.out / name / stale).unlink(missing_ok=True)
             return None
         key = {**self.common, "falsify": dataclasses.asdict(study.falsify), "set": name,
                "set_value": set_value.fingerprint(), "certified_level": result.certificate.level}

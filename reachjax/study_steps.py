@@ -147,6 +147,7 @@ def study_figures(study, policy: Value, adjusted: Value, baseline: Verification,
         return {"brt_slice": fig4.name, "volume_bars": bars.name, "data": "figure_data.npz"}
 
     figures = draw_figures(draw) or {}
+    (out / "fig7_counterexample.png").unlink(missing_ok=True)  # drawn again from this run's search, if any
     if baseline_found is not None:
         figures.update(counterexample_figure(study, policy, baseline, out) or {})
     return figures

@@ -203,3 +203,22 @@ def test_rollout_refuses_unbounded_work_unless_forced(tmp_path, capsys):
     with pytest.raises(limits.WorkLimitExceeded):
         limits.check_rollout_work(limits.MAX_EULER_STEPS // 400 + 1, 1.0, 0.0025)  # in all, at the usual dt
     assert limits.check_rollout_work(10 ** 9, 1.0, 0.0025, force=True) == 4 * 10 ** 11
+
+
+def test_force_removes_exactly_what_reachjax_wrote(tmp_path, capsys):
+    out = tmp_path / "v"
+    args = ["verify", *DUBINS, "--checkpoint", _ckpt(), "--n", "40", "--epsilon", "0.3", "--beta", "0.1",
+            "--volume-samples", "2048", "--iterative-rounds", "0", "--dt", "0.05", "--chunk-size", "64",
+            "--falsify-budget", "64", "--falsify-method", "uniform", "--out", str(out), "--no-progress"]
+    assert main(args) == 0
+    capsys.readouterr()
+    assert (out / "counterexamples.npz").is_file() and (out / "fig1_sweep.png").is_file()
+    (out / "fig_thesis.png").write_bytes(b"a user's figure")
+    (out / "notes.txt").write_text("mine")
+    at = args.index("--falsify-budget")
+    no_falsify = args[:at] + args[at + 4:]
+    assert main([*no_falsify, "--force", "--no-figures"]) == 0
+    assert (out / "fig_thesis.png").read_bytes() == b"a user's figure" and (out / "notes.txt").read_text() == "mine"
+    assert not (out / "counterexamples.npz").exists() and not (out / "falsification.json").exists()
+    assert not (out / "fig1_sweep.png").exists()  # this run drew no figures: none of the old ones remain
+    assert (out / "results.json").is_file() and json.loads((out / "results.json").read_text())["falsification"] is None
