@@ -6,6 +6,12 @@ saves what they return. A user error is one ``error:`` line and exit status 2.
 
 Parsing, ``--help``, ``certify`` and argument errors import no JAX: each command imports
 what it needs, and the choices below are plain copies (a test pins them to the library's).
+
+``--system`` takes a shipped name, a name an installed package registers (entry-point group
+``reachjax.systems``) or an import path ``package.module:ClassName``; a class that is not
+shipped is checked with ``reachjax.check_system`` before use. ``verify``, ``rollout`` and
+``compare`` read the system a checkpoint records (a training run's ``config.json``, a DeepReach
+``settings.json``) when ``--system`` is omitted; a flag that contradicts it is an error.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ __all__ = ["build_parser", "main"]
 #: Rollouts a single ``verify`` plans at most without ``--force`` (the paper's N is 3.7e6).
 MAX_ROLLOUTS = 100_000_000
 
-#: ``reachjax.systems.SYSTEMS`` (the shipped systems), without importing JAX.
+#: ``reachjax.systems.SHIPPED_SYSTEMS`` (the shipped systems), without importing JAX.
 SYSTEM_NAMES = ("air3d", "dubins3d", "dubins_pair", "multivehicle", "rocket_landing", "rocket_landing_nogo")
 #: ``reachjax.procedures.FINAL_CERTIFICATES``.
 FINAL_CERTIFICATES = ("auto", "sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni",
@@ -35,6 +41,10 @@ TRAIN_PRESETS = ("quick", "paper")
 BOUNDARIES = ("soft", "exact")
 #: ``reachjax.ground_truth.ACCURACIES``.
 ACCURACIES = ("low", "medium", "high", "very_high")
+#: ``reachjax.systems.ENTRY_POINT_GROUP``.
+ENTRY_POINT_GROUP = "reachjax.systems"
+#: ``reachjax.modes.Mode`` values.
+MODES = ("avoid", "reach", "reach_avoid")
 
 
 # ---------------------------------------------------------------------------- shared options
@@ -54,26 +64,148 @@ def _checkpoint(text: str) -> str:
     return text
 
 
+SYSTEM_HELP = (f"reachability problem: a shipped system ({', '.join(SYSTEM_NAMES)}; paper parameters as "
+               "defaults), a name an installed package registers (entry points 'reachjax.systems'), or your "
+               "own System subclass as package.module:ClassName (checked with reachjax.check_system)")
+
+
 def add_system_arguments(parser: argparse.ArgumentParser, *, checkpoint: bool = True) -> None:
     """``--system``, ``--mode``, ``--angle-alpha-factor`` and (optionally) ``--checkpoint``."""
-    parser.add_argument("--system", required=True, choices=SYSTEM_NAMES,
-                        help="reachability problem (paper parameters as defaults)")
-    parser.add_argument("--mode", default=None, choices=["avoid", "reach", "reach_avoid"],
-                        help="problem type; default: the system's first supported mode")
+    recorded = "; default: the one the checkpoint records" if checkpoint else ""
+    parser.add_argument("--system", default=None, metavar="NAME|MODULE:CLASS",
+                        help=SYSTEM_HELP + (recorded + " (required for a .pth without settings)" if checkpoint
+                                            else " (required)"))
+    parser.add_argument("--mode", default=None, choices=MODES,
+                        help="problem type; default: " + ("the checkpoint's, else " if checkpoint else "")
+                             + "the system's first supported mode")
     parser.add_argument("--angle-alpha-factor", type=float, default=None, metavar="A",
                         help="angles are normalised by A*pi in the network input "
-                             "(DeepReach 'expert' models: 1.2, 'poor': 1.0); default: system's")
+                             "(DeepReach 'expert' models: 1.2, 'poor': 1.0); default: "
+                             + ("the checkpoint's, else " if checkpoint else "") + "the system's")
     if checkpoint:
         parser.add_argument("--checkpoint", required=True, metavar="PATH", type=_checkpoint, help=CHECKPOINT_HELP)
 
 
-def system_from_args(args):
-    from reachjax.systems import make_system
+def check_system_arguments(args) -> None:
+    """Refuse an unknown ``--system`` name, a malformed import path and a non-positive
+    ``--angle-alpha-factor`` (one line each), without importing JAX."""
+    spec = getattr(args, "system", None)
+    if spec is not None:
+        module, sep, qualname = spec.partition(":")
+        if sep:
+            if not all(part.isidentifier() for part in module.split(".") + qualname.split(".")):
+                raise ValueError(f"--system {spec!r} is not an import path; write package.module:ClassName")
+        elif spec not in SYSTEM_NAMES and spec not in _installed_system_names():
+            installed = sorted(set(_installed_system_names()) - set(SYSTEM_NAMES))
+            raise ValueError(f"--system: unknown system {spec!r}; shipped systems: {', '.join(SYSTEM_NAMES)}"
+                             + (f"; installed: {', '.join(installed)}" if installed else "")
+                             + "; or give your own System subclass as package.module:ClassName")
+    alpha = getattr(args, "angle_alpha_factor", None)
+    if alpha is not None and not (math.isfinite(alpha) and alpha > 0):
+        raise ValueError("--angle-alpha-factor: angle_alpha_factor must be a positive finite number (angles are "
+                         f"normalised by angle_alpha_factor * pi); got {alpha}")
 
+
+def _installed_system_names() -> tuple[str, ...]:
+    from importlib.metadata import entry_points
+
+    return tuple(ep.name for ep in entry_points(group=ENTRY_POINT_GROUP))
+
+
+def _system_class(spec: str):
+    from reachjax.systems import system_class
+
+    try:
+        return system_class(spec)
+    except ValueError as err:
+        raise ValueError(f"--system {err}" if str(err).startswith(spec) else f"--system {spec}: {err}") from None
+
+
+def _checked(system, spec: str):
+    """``system``, after ``check_system`` when its class is not shipped with reachjax."""
+    from reachjax.systems import check_system, import_path, is_shipped
+
+    if is_shipped(type(system)):
+        return system
+    try:
+        check_system(system)
+    except Exception as err:  # noqa: BLE001 (a user's class may fail anywhere: one line naming it)
+        first = (str(err).strip().splitlines() or [""])[0]
+        raise ValueError(f"{spec or import_path(type(system))} fails reachjax.check_system: "
+                         f"{type(err).__name__}: {first}") from None
+    return system
+
+
+def system_from_args(args):
+    """The system ``--system`` / ``--mode`` / ``--angle-alpha-factor`` describe (checked)."""
+    import dataclasses as dc
+
+    from reachjax.systems import Mode
+
+    if args.system is None:
+        raise ValueError(f"--system is required here (one of {', '.join(SYSTEM_NAMES)}, or "
+                         "package.module:ClassName)")
+    cls = _system_class(args.system)
     params = {}
-    if args.angle_alpha_factor is not None:
+    if args.mode is not None:
+        params["mode"] = Mode.parse(args.mode)
+    if getattr(args, "angle_alpha_factor", None) is not None:
+        if "angle_alpha_factor" not in {f.name for f in dc.fields(cls)}:
+            raise ValueError(f"--angle-alpha-factor: {args.system} has no angle_alpha_factor")
         params["angle_alpha_factor"] = args.angle_alpha_factor
-    return make_system(args.system, args.mode, **params)
+    try:
+        system = cls(**params)
+    except TypeError as err:  # a user class whose fields have no defaults
+        raise ValueError(f"--system {args.system} cannot be built from the command line: {err}") from None
+    return _checked(system, args.system)
+
+
+def _describe(system) -> str:
+    from reachjax.systems import import_path, is_shipped
+
+    return system.name if is_shipped(type(system)) else import_path(type(system))
+
+
+def check_flags_against(args, system, where, *, flags=("system", "mode", "angle_alpha_factor")) -> None:
+    """A ``--system``, ``--mode`` or ``--angle-alpha-factor`` that contradicts ``system`` (what
+    ``where`` records) is an error naming the flag and both values."""
+    from reachjax.systems import Mode
+
+    spec = getattr(args, "system", None)
+    if "system" in flags and spec is not None and _system_class(spec) is not type(system):
+        raise ValueError(f"--system {spec} contradicts {where}, which records the system {_describe(system)}; "
+                         "omit --system to use it")
+    mode = getattr(args, "mode", None)
+    if "mode" in flags and mode is not None and Mode.parse(mode) is not Mode.parse(system.mode):
+        raise ValueError(f"--mode {mode} contradicts {where}, which records mode {Mode.parse(system.mode)}; "
+                         "omit --mode to use it")
+    alpha = getattr(args, "angle_alpha_factor", None)
+    if "angle_alpha_factor" in flags and alpha is not None:
+        ours = getattr(system, "angle_alpha_factor", None)
+        if ours is None or not math.isclose(float(alpha), float(ours), rel_tol=1e-6, abs_tol=1e-9):
+            raise ValueError(f"--angle-alpha-factor {alpha:g} contradicts {where}, which records "
+                             + ("no angle_alpha_factor" if ours is None else f"angle_alpha_factor {ours:g}")
+                             + "; omit --angle-alpha-factor to use it")
+
+
+def checkpoint_system(args):
+    """The system of ``--checkpoint``: the one it records (the flags must agree with it), or,
+    for a DeepReach ``.pth`` without settings, the one the flags describe."""
+    from reachjax.loading import recorded_system
+    from reachjax.zoo import resolve_checkpoint
+
+    path = resolve_checkpoint(args.checkpoint)
+    if not path.exists():
+        raise FileNotFoundError(f"--checkpoint {path} does not exist")
+    found = recorded_system(path)
+    if found is None:
+        if args.system is None:
+            raise ValueError(f"--checkpoint {path} is a DeepReach .pth without a settings file, which does not "
+                             "record its system; pass --system (and --mode, --angle-alpha-factor)")
+        return system_from_args(args)
+    system, where = found
+    check_flags_against(args, system, where)
+    return _checked(system, None)
 
 
 def _load_model(path, system):
@@ -83,7 +215,7 @@ def _load_model(path, system):
     path = resolve_checkpoint(path)
     if not path.exists():
         raise FileNotFoundError(f"--checkpoint {path} does not exist")
-    # a .pth needs the command line's system; a run directory knows its own
+    # a .pth is read with the given system; a run directory knows its own
     return load_value_model(path, system if path.is_file() else None)
 
 
@@ -150,7 +282,7 @@ def _run_rollout(args):
     from reachjax.zoo import resolve_checkpoint
 
     check_output_file(args.out, inputs=(args.states, resolve_checkpoint(args.checkpoint)))
-    value = _load_model(args.checkpoint, system_from_args(args))
+    value = _load_model(args.checkpoint, checkpoint_system(args))
     states = load_states(args.states, value.system.state_dim)
     check_rollout_work(len(states), settings.resolve_horizon(value.system.t_max), settings.dt, force=args.force)
     outside = int(np.sum(~value.system.in_test_box(states)))
@@ -269,7 +401,7 @@ def _run_verify(args):
     check_volume_samples(settings.volume_samples, force=args.force)
     rollout_settings = RolloutSettings(dt=args.dt, chunk_size=args.chunk_size)
     out = check_output_dir(args.out, resume=args.resume, force=args.force)
-    policy = _load_model(args.checkpoint, system_from_args(args))
+    policy = _load_model(args.checkpoint, checkpoint_system(args))
     check_rollout_work(planned, rollout_settings.resolve_horizon(policy.system.t_max), rollout_settings.dt,
                        force=args.force)
     with directory_lock(out):
@@ -286,6 +418,9 @@ def _run_verify(args):
         path = save_verification(results, out)
         if not args.no_figures:
             draw_figures(lambda plotting: plotting.verification_figures(results, out))
+    if not results.certificate.certified:  # say why, and what would certify
+        print(f"verify: nothing certified: {results.certificate.note or results.empty_note or 'no note'}",
+              file=sys.stderr)
     _print_json({"learned_volume": results.learned_volume.to_json(), "certificate": results.certificate.to_json(),
                  "baseline": None if results.baseline is None else results.baseline.to_json(),
                  "falsification": results.falsification, "results": str(path)})
@@ -347,12 +482,16 @@ def _add_train_parser(sub):
     p = sub.add_parser("train", help="train a DeepReach value network (HJB-VI, SPEC 3)",
                        description="Train a SIREN value function self-supervised on the HJB "
                                    "variational inequality; orbax checkpoints in --out, resumable.")
-    p.add_argument("--system", required=True, choices=SYSTEM_NAMES, help="system to train")
-    p.add_argument("--mode", default=None, choices=["avoid", "reach", "reach_avoid"],
+    p.add_argument("--system", required=True, metavar="NAME|MODULE:CLASS", help=SYSTEM_HELP)
+    p.add_argument("--mode", default=None, choices=MODES,
                    help="problem type (default: the system's)")
     p.add_argument("--boundary", choices=BOUNDARIES, default=None,
                    help="soft: DeepReach boundary loss (default); exact: V(0, x) = b(x) built in")
     p.add_argument("--preset", choices=TRAIN_PRESETS, default="quick", help="quick (2 CPU cores) or paper (GPU)")
+    p.add_argument("--config", type=Path, default=None, metavar="SETTINGS.toml|json",
+                   help="TrainSettings fields (numpoints, pretrain_iters, counter_end, num_steps, num_src_samples, "
+                        "lr, adj_rel_grads, hidden_features, num_hidden_layers, boundary, checkpoint_every, "
+                        "log_every, keep_checkpoints, seed) over the preset's; the flags here override the file")
     p.add_argument("--out", required=True, type=Path, help="run directory")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--steps", type=int, default=None, help="total steps (overrides the preset's num_steps)")
@@ -361,20 +500,92 @@ def _add_train_parser(sub):
     p.set_defaults(run=_run_train)
 
 
+def read_settings_file(path) -> dict:
+    """The table of a ``.toml`` or ``.json`` settings file (no JAX)."""
+    path = Path(path)
+    if path.suffix.lower() not in (".toml", ".json"):
+        raise ValueError(f"--config {path}: a settings file ends in .toml or .json")
+    if not path.is_file():
+        raise FileNotFoundError(f"--config {path} does not exist or is not a file")
+    text = path.read_bytes().decode("utf-8", errors="replace")
+    if path.suffix.lower() == ".toml":
+        import tomllib
+
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as err:
+            raise ValueError(f"--config {path} is not valid TOML ({err})".replace("\n", " ")) from None
+    else:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"--config {path} is not valid JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"--config {path} must hold a table of settings; got {type(data).__name__}")
+    return data
+
+
+def settings_from_file(cls, data: dict, path) -> dict:
+    """``data`` checked against the fields of the dataclass ``cls``: unknown keys refused by name,
+    each value of its field's type (an int where a float is expected is fine)."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = [k for k in data if k not in fields]
+    if unknown:
+        raise ValueError(f"--config {path}: unknown setting{'s' if len(unknown) > 1 else ''} "
+                         f"{', '.join(map(repr, unknown))}; {cls.__name__} fields: {', '.join(fields)}")
+    out = {}
+    for key, value in data.items():
+        default = fields[key].default
+        if isinstance(default, bool):
+            ok, kind = isinstance(value, bool), "true or false"
+        elif isinstance(default, int):
+            ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
+        elif isinstance(default, float):
+            ok, kind = isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
+            value = float(value) if ok else value
+        else:
+            ok, kind = isinstance(value, type(default)), f"a {type(default).__name__}"
+        if not ok:
+            raise ValueError(f"--config {path}: {key} must be {kind}; got {value!r}")
+        out[key] = value
+    return out
+
+
+def train_settings_from_args(args, system):
+    """The preset's settings, then ``--config``, then the flags."""
+    import warnings
+
+    from reachjax.systems import SYSTEMS
+    from reachjax.training import TrainSettings, preset_settings
+
+    from_file = settings_from_file(TrainSettings, read_settings_file(args.config), args.config) if args.config else {}
+    own = SYSTEMS.get(system.name) is type(system)
+    with warnings.catch_warnings():
+        if args.config is not None:  # the file sizes the run: the preset's generic-size warning is moot
+            warnings.simplefilter("ignore", UserWarning)
+        elif not own:
+            print(f"warning: {_describe(system)} has no {args.preset!r} preset of its own; using generic sizes "
+                  f"(the multivehicle {args.preset} preset); size the network and the sampler with --config FILE",
+                  file=sys.stderr)
+        settings = (preset_settings(system.name, system.mode, args.preset) if own
+                    else preset_settings("multivehicle", None, args.preset))
+    overrides = {k: v for k, v in (("boundary", args.boundary), ("num_steps", args.steps), ("seed", args.seed))
+                 if v is not None}
+    return dataclasses.replace(settings, **{**from_file, **overrides})
+
+
 def _run_train(args) -> int:
-    from reachjax.systems import make_system
-    from reachjax.training import preset_settings, train
+    from reachjax.training import train
 
     if args.out.exists() and not args.out.is_dir():
         raise ValueError(f"--out {args.out} exists and is not a directory (a run directory is expected)")
-    system = make_system(args.system, args.mode)
-    settings = preset_settings(args.system, system.mode, args.preset)
-    overrides = {k: v for k, v in (("boundary", args.boundary), ("num_steps", args.steps), ("seed", args.seed))
-                 if v is not None}
-    settings = dataclasses.replace(settings, **overrides)
+    if args.config is not None:  # a bad file is refused before JAX is imported
+        read_settings_file(args.config)
+    system = system_from_args(args)
+    settings = train_settings_from_args(args, system)
     result = train(system, settings, args.out, resume=args.resume, progress=not args.no_progress)
     m = result.last_metrics or {}
-    print(f"trained {system.name} ({system.mode}) to step {result.step} in {args.out}"
+    print(f"trained {_describe(system)} ({system.mode}) to step {result.step} in {args.out}"
           + (f": loss {m['loss']:.6g} (pde {m['loss_pde']:.6g}, bc {m['loss_bc']:.6g}, w_bc {m['w_bc']:.4g})"
              if m else ""))
     return 0
@@ -407,12 +618,15 @@ def _add_ground_truth_parser(sub):
 
 
 def _run_ground_truth(args):
+    if args.system is None:
+        raise ValueError(f"ground-truth needs --system (one of {', '.join(SYSTEM_NAMES)}, or "
+                         "package.module:ClassName)")
     from reachjax.ground_truth import save_ground_truth, solve_ground_truth
     from reachjax.io import check_output_file
     from reachjax.systems import system_to_dict
 
     check_output_file(args.out)
-    system = system_from_args(args)
+    system = system_from_args(args)  # --system is required here
     if args.t_max is not None:
         system = dataclasses.replace(system, t_max=args.t_max)
     gt = solve_ground_truth(system, args.resolution, accuracy=args.accuracy)
@@ -428,24 +642,40 @@ def _add_compare_parser(sub):
                                    "metrics; the system comes from the ground-truth file.")
     p.add_argument("--checkpoint", required=True, metavar="PATH", type=_checkpoint, help=CHECKPOINT_HELP)
     p.add_argument("--ground-truth", required=True, metavar="FILE.npz", help="npz written by 'ground-truth'")
+    p.add_argument("--system", default=None, metavar="NAME|MODULE:CLASS",
+                   help="optional: must be the system of the ground-truth file and of the checkpoint")
+    p.add_argument("--mode", default=None, choices=MODES,
+                   help="optional: must be the mode of the ground-truth file and of the checkpoint")
     p.add_argument("--angle-alpha-factor", type=float, default=None, metavar="A",
-                   help="angle normalisation of a .pth network (1.0 for the 'poor' Dubins model); "
-                        "default: the one recorded in the ground-truth file")
+                   help="angle normalisation of a .pth network without settings (1.0 for the 'poor' Dubins "
+                        "model); default: the checkpoint's, else the one recorded in the ground-truth file")
     p.add_argument("--chunk-size", type=int, default=65536, help="states per compiled batch")
     p.set_defaults(run=_run_compare)
 
 
 def _run_compare(args):
     from reachjax.ground_truth import compare, load_ground_truth
+    from reachjax.loading import recorded_system
     from reachjax.systems import system_to_dict
+    from reachjax.zoo import resolve_checkpoint
 
     gt = load_ground_truth(args.ground_truth)
     system = gt.system
-    if args.angle_alpha_factor is not None:
+    check_flags_against(args, system, f"--ground-truth {args.ground_truth}", flags=("system", "mode"))
+    path = resolve_checkpoint(args.checkpoint)
+    if not path.exists():
+        raise FileNotFoundError(f"--checkpoint {path} does not exist")
+    found = recorded_system(path)
+    if found is not None:  # the network's normalisation is the checkpoint's
+        recorded, where = found
+        check_flags_against(args, recorded, where)
+        if hasattr(system, "angle_alpha_factor") and hasattr(recorded, "angle_alpha_factor"):
+            system = dataclasses.replace(system, angle_alpha_factor=recorded.angle_alpha_factor)
+    elif args.angle_alpha_factor is not None:
         if not hasattr(system, "angle_alpha_factor"):
-            raise ValueError(f"{system.name} has no angle_alpha_factor")
+            raise ValueError(f"--angle-alpha-factor: {system.name} has no angle_alpha_factor")
         system = dataclasses.replace(system, angle_alpha_factor=args.angle_alpha_factor)
-    value = _load_model(args.checkpoint, system)
+    value = _load_model(args.checkpoint, _checked(system, None))
     metrics = compare(value, gt, chunk_size=args.chunk_size)
     _print_json({"checkpoint": str(args.checkpoint), "ground_truth": str(args.ground_truth),
                  "system": system_to_dict(value.system), **metrics})
@@ -507,6 +737,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        check_system_arguments(args)
         status = args.run(args)
     except _training_diverged() as err:
         print(f"error: {err}", file=sys.stderr)

@@ -5,7 +5,9 @@ settings file when one is present: ``<file>.json`` beside it, or ``settings.json
 folder keyed by the file name (the format of the shipped checkpoints). A given system that
 disagrees with those settings is refused, naming the field; without settings the loader
 warns that the given system's normalisation is assumed. ``pretrained:NAME`` names a shipped
-network (``reachjax.zoo``).
+network (``reachjax.zoo``). A training run records its system in ``config.json`` (by registry
+name, and by import path for a system not shipped with reachjax); ``recorded_system`` reads
+what either kind of checkpoint records.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ from reachjax.types import PathLike
 from reachjax.value import NeuralValue
 from reachjax.zoo import pretrained_path, resolve_checkpoint
 
-__all__ = ["CheckpointSettingsError", "checkpoint_settings", "load_value_model", "pretrained", "system_from_settings"]
+__all__ = ["CheckpointSettingsError", "checkpoint_settings", "load_value_model", "pretrained", "recorded_system",
+           "run_system", "system_from_settings"]
 
 #: Settings-file names of system fields that reachjax spells otherwise.
 _ALIASES = {"goal_radius": "radius", "collision_radius": "radius"}
@@ -65,6 +68,40 @@ def system_from_settings(path: PathLike) -> System | None:
     system = make_system(settings["system"], settings.get("mode"), **params)
     check_system_against_settings(system, settings, source, Path(path).name)
     return system
+
+
+def run_system(run_dir: PathLike) -> System:
+    """The system a reachjax training run (or one of its ``checkpoints/<step>`` folders) was
+    trained for, rebuilt from its ``config.json`` (a user system from its import path)."""
+    from reachjax.systems import system_from_dict
+    from reachjax.training import _run_dir_and_step
+
+    run, _ = _run_dir_and_step(Path(run_dir))
+    config_file = run / "config.json"
+    try:
+        config = json.loads(config_file.read_text())
+        described = config["system"]
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"{config_file} is not a reachjax training config ({type(err).__name__}: {err})") from None
+    try:
+        return system_from_dict(described)
+    except ValueError as err:
+        raise ValueError(f"{config_file}: its system cannot be rebuilt: {err}") from None
+
+
+def recorded_system(path: PathLike) -> tuple[System, Path] | None:
+    """``(system, where)``: the system a checkpoint records and the file that records it (a
+    run's ``config.json``, a DeepReach ``.pth``'s settings file), or ``None`` for a ``.pth``
+    without settings."""
+    path = resolve_checkpoint(path)
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    if path.is_dir():
+        from reachjax.training import _run_dir_and_step
+
+        return run_system(path), _run_dir_and_step(path)[0] / "config.json"
+    found = checkpoint_settings(path)
+    return None if found is None else (system_from_settings(path), found[1])
 
 
 def _differs(a, b) -> bool:
