@@ -400,8 +400,9 @@ def _run_verify(args):
                          "pass --force if that is meant")
     check_volume_samples(settings.volume_samples, force=args.force)
     rollout_settings = RolloutSettings(dt=args.dt, chunk_size=args.chunk_size)
+    system = checkpoint_system(args)  # a contradicting flag is refused before --out is made
     out = check_output_dir(args.out, resume=args.resume, force=args.force)
-    policy = _load_model(args.checkpoint, checkpoint_system(args))
+    policy = _load_model(args.checkpoint, system)
     check_rollout_work(planned, rollout_settings.resolve_horizon(policy.system.t_max), rollout_settings.dt,
                        force=args.force)
     with directory_lock(out):

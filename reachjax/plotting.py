@@ -3,7 +3,8 @@
 Each function takes plain arrays/dicts (what ``results.json`` holds) and an optional
 ``ax`` to draw into. With a ``path`` it writes one PNG atomically and returns the path;
 with ``path=None`` it returns the matplotlib ``Figure`` (for a notebook: it shows inline).
-``verification_figures`` draws Figs. 1-3 of a ``verify`` result. The library never
+``verification_figures`` draws Figs. 1-3 of a ``verify`` result; ``plot_value_slice`` draws
+level sets of any value function (an ``rj.Value``) on a 2D slice. The library never
 changes the matplotlib backend. Colours follow the paper: baseline grey, outlier-adjusted blue. Needs the
 ``plots`` extra (``pip install 'reachjax[plots]'``).
 """
@@ -179,7 +180,8 @@ def plot_beta_density(n, k, beta, path=None, *, ax=None):
 
 
 def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path=None, *, levels,
-                   labels=("x", "y"), title="", target_values=None, avoid_values=None, sign=1.0, ax=None):
+                   labels=("x", "y"), title="", target_values=None, avoid_values=None, sign=1.0, ax=None,
+                   legend_labels=("baseline", "outlier-adjusted")):
     """Figs. 4-6: the certified safe set boundary in one 2D slice, baseline against adjusted.
 
     Args:
@@ -192,7 +194,12 @@ def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path=None, 
         avoid_values: optional ``g`` on the slice (reach-avoid); ``{g < 0}`` is hatched red.
         sign: ``values = sign * V`` (+1 avoid, -1 reach); the legend names each set in V
             units (``V >= level`` or ``V <= level``).
+        labels: the axis labels.
+        legend_labels: ``(first, second)`` names of the two value functions' sets in the legend
+            (default ``("baseline", "outlier-adjusted")``), each followed by its set or
+            ``: nothing certified``.
     """
+    first, second = legend_labels
     _pyplot()  # the plots extra, or an error naming it
     from matplotlib.lines import Line2D
 
@@ -206,15 +213,15 @@ def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path=None, 
         ax.contourf(x_grid, y_grid, baseline_values, levels=[base_level, np.nanmax(baseline_values)],
                     colors=[BASELINE_COLOR], alpha=0.25)
         ax.contour(x_grid, y_grid, baseline_values, levels=[base_level], colors=[BASELINE_COLOR])
-        handles.append(Line2D([], [], color=BASELINE_COLOR, label=f"baseline ({set_name(base_level)})"))
+        handles.append(Line2D([], [], color=BASELINE_COLOR, label=f"{first} ({set_name(base_level)})"))
     else:
-        handles.append(Line2D([], [], color=BASELINE_COLOR, label="baseline: nothing certified"))
+        handles.append(Line2D([], [], color=BASELINE_COLOR, label=f"{first}: nothing certified"))
     if adjusted_values is not None:
         if np.isfinite(adj_level) and np.nanmin(adjusted_values) < adj_level < np.nanmax(adjusted_values):
             ax.contour(x_grid, y_grid, adjusted_values, levels=[adj_level], colors=[ADJUSTED_COLOR])
-            label = f"outlier-adjusted ({set_name(adj_level)})"
+            label = f"{second} ({set_name(adj_level)})"
         else:
-            label = "outlier-adjusted: " + ("nothing certified" if not np.isfinite(adj_level)
+            label = f"{second}: " + ("nothing certified" if not np.isfinite(adj_level)
                                             else "no boundary in this slice")
         handles.append(Line2D([], [], color=ADJUSTED_COLOR, label=label))
     if target_values is not None:
@@ -232,6 +239,129 @@ def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path=None, 
     ax.set_aspect("auto")
     ax.legend(handles=handles, fontsize=8, loc="best")
     ax.set_title(title)
+    return _finish(fig, path)
+
+
+#: Line colours of ``plot_value_slice``, one per level, cycled.
+LEVEL_COLORS = (ADJUSTED_COLOR, BASELINE_COLOR, "tab:orange", "tab:green", "tab:purple", "tab:brown")
+
+
+def _slice_state(system, dims, fixed) -> np.ndarray:
+    """The full state of the slice: ``fixed`` for the coordinates not in ``dims``."""
+    n = system.state_dim
+    lo, hi = np.asarray(system.state_test_range, np.float64).T
+    state = (lo + hi) / 2
+    others = [d for d in range(n) if d not in dims]
+    if fixed is None:
+        return state
+    if isinstance(fixed, dict):
+        names = list(system.state_names)
+        for key, v in fixed.items():
+            index = names.index(key) if isinstance(key, str) and key in names else key
+            if not isinstance(index, (int, np.integer)) or not 0 <= index < n:
+                raise ValueError(f"fixed names a coordinate {key!r} that {system.name} does not have "
+                                 f"(indices 0..{n - 1}{', or ' + ', '.join(names) if names else ''})")
+            state[index] = float(v)
+        return state
+    values = np.asarray(fixed, np.float64).reshape(-1)
+    if values.shape == (n,):
+        state[others] = values[others]
+    elif values.shape == (len(others),):
+        state[others] = values
+    else:
+        raise ValueError(f"fixed must give the {len(others)} coordinates off the slice (or a whole state of "
+                         f"{n}); got {values.shape[0]} values")
+    return state
+
+
+def value_slice(value, dims, fixed=None, *, resolution: int = 121, t=None):
+    """``(x_axis, y_axis, values)``: ``V(t, x)`` (``t`` defaults to ``system.t_max``) on a
+    ``resolution``-square grid over the test box in the coordinates ``dims``, the other
+    coordinates fixed (``fixed``: see ``plot_value_slice``); ``values`` is ``(len(y), len(x))``."""
+    from reachjax.value import as_value, chunked_values
+
+    value = as_value(value)
+    system = value.system
+    dims = tuple(int(d) for d in dims)
+    if len(dims) != 2 or dims[0] == dims[1] or not all(0 <= d < system.state_dim for d in dims):
+        raise ValueError(f"dims must be two different coordinates of the {system.state_dim} of {system.name}; "
+                         f"got {dims}")
+    if not (isinstance(resolution, (int, np.integer)) and resolution >= 2):
+        raise ValueError(f"resolution must be an integer of at least 2; got {resolution!r}")
+    (i, j), state = dims, _slice_state(system, dims, fixed)
+    lo, hi = np.asarray(system.state_test_range, np.float64).T
+    xs, ys = np.linspace(lo[i], hi[i], resolution), np.linspace(lo[j], hi[j], resolution)
+    grid = np.tile(state, (resolution * resolution, 1))
+    gx, gy = np.meshgrid(xs, ys)
+    grid[:, i], grid[:, j] = gx.ravel(), gy.ravel()
+    values = chunked_values(value, system.t_max if t is None else float(t), grid)
+    return xs, ys, np.asarray(values, np.float64).reshape(resolution, resolution)
+
+
+def plot_value_slice(value, dims, fixed=None, *, levels, labels=None, path=None, resolution=121, ax=None,
+                     t=None, title="", axis_labels=None, target=False):
+    """Level sets of any value function on a 2D slice of the test box.
+
+    ``V(t, x)`` at ``t = system.t_max`` (or ``t``) over the coordinates ``dims`` of the test box,
+    the others fixed, with one contour line per level and a legend entry per line.
+
+    Args:
+        value: an ``rj.Value`` (a trained network, ``rj.pretrained(...)``, a ``ValueFunction``).
+        dims: ``(i, j)``: the coordinates along the x and y axes.
+        fixed: the other coordinates: a sequence of them (in order), a whole state (its ``dims``
+            entries ignored) or a dict ``{index or state name: value}``; unspecified ones (and
+            all with ``None``) sit at the centre of the test box.
+        levels: a level or a sequence of levels of V to draw.
+        labels: legend labels, one per level (default ``"V = level"``); a level the slice does
+            not cross gets ``" (not in this slice)"`` after its label.
+        path: write a PNG there (returns the path); without one, returns the Figure.
+        resolution: grid points per axis.
+        axis_labels: the axis labels (default: the system's ``state_names``).
+        target: also draw the target boundary ``l = 0`` (dashed).
+    """
+    _pyplot()  # the plots extra, or an error naming it
+    from matplotlib.lines import Line2D
+
+    levels = [float(v) for v in np.atleast_1d(np.asarray(levels, np.float64))]
+    if not levels:
+        raise ValueError("levels must hold at least one level of V")
+    if labels is None:
+        labels = [f"V = {v:g}" for v in levels]
+    elif isinstance(labels, str) or len(labels) != len(levels):
+        raise ValueError(f"labels must be a sequence of {len(levels)} legend labels, one per level; got {labels!r}")
+    from reachjax.value import as_value
+
+    value = as_value(value)
+    xs, ys, values = value_slice(value, dims, fixed, resolution=resolution, t=t)
+    system = value.system
+    i, j = (int(d) for d in dims)
+    names = system.state_names
+    if axis_labels is None:
+        axis_labels = (names[i] if len(names) > i else f"x{i}", names[j] if len(names) > j else f"x{j}")
+    fig, ax = _figure(ax, figsize=(5, 5))
+    low, high = np.nanmin(values), np.nanmax(values)
+    handles = []
+    for k, (level, label) in enumerate(zip(levels, labels)):
+        color = LEVEL_COLORS[k % len(LEVEL_COLORS)]
+        if np.isfinite(level) and low < level < high:
+            ax.contour(xs, ys, values, levels=[level], colors=[color])
+        else:
+            label = f"{label} (not in this slice)"
+        handles.append(Line2D([], [], color=color, label=str(label)))
+    if target:
+        import jax
+
+        gx, gy = np.meshgrid(xs, ys)
+        states = np.tile(_slice_state(system, (i, j), fixed), (gx.size, 1))
+        states[:, i], states[:, j] = gx.ravel(), gy.ravel()
+        l_values = np.asarray(jax.vmap(system.target)(np.asarray(states, np.float32))).reshape(values.shape)
+        if np.nanmin(l_values) < 0 < np.nanmax(l_values):
+            ax.contour(xs, ys, l_values, levels=[0.0], colors="k", linestyles="--")
+        handles.append(Line2D([], [], color="k", ls="--", label="target boundary l = 0"))
+    ax.set_xlabel(axis_labels[0])
+    ax.set_ylabel(axis_labels[1])
+    ax.legend(handles=handles, fontsize=8, loc="best")
+    ax.set_title(title or f"{system.name} ({system.mode}): V at t = {system.t_max if t is None else t:g}")
     return _finish(fig, path)
 
 

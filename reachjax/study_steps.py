@@ -124,6 +124,10 @@ def _oriented_level(result: Verification, sign: float) -> float:
     return sign * cert.level if cert.certified else np.inf
 
 
+#: The names of the two certified sets in Figs. 4-5 (legend labels and bars).
+SET_NAMES = ("baseline", "outlier-adjusted")
+
+
 def study_figures(study, policy: Value, adjusted: Value, baseline: Verification, adjusted_result: Verification,
                   out: Path, baseline_found) -> dict:
     """Figs. 4-5 (the certified sets on the slice, the volumes) and Fig. 7 (a counterexample)."""
@@ -139,10 +143,11 @@ def study_figures(study, policy: Value, adjusted: Value, baseline: Verification,
     def draw(plotting):  # oriented units: the certified set is always {s >= level}
         fig4 = plotting.plot_brt_slice(
             xs, ys, sign * v_base, sign * v_adj, out / "fig4_brt_slice.png", levels=levels, labels=labels,
-            target_values=target, avoid_values=avoid, sign=sign, title=f"{study.name}: certified safe sets (slice)")
+            target_values=target, avoid_values=avoid, sign=sign, legend_labels=SET_NAMES,
+            title=f"{study.name}: certified safe sets (slice)")
         bars = plotting.plot_volume_bars(
-            {"baseline": baseline.certificate.volume.estimate,
-             "outlier-adjusted": adjusted_result.certificate.volume.estimate},
+            {SET_NAMES[0]: baseline.certificate.volume.estimate,
+             SET_NAMES[1]: adjusted_result.certificate.volume.estimate},
             out / "fig5_volumes.png", title=f"eps = {study.verify.epsilon:g}, beta = {study.verify.beta:g}")
         return {"brt_slice": fig4.name, "volume_bars": bars.name, "data": "figure_data.npz"}
 

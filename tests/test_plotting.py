@@ -95,3 +95,51 @@ def test_counterexample_slice_names_the_sets_the_point_and_the_proven_region(tmp
     plotting.plot_counterexample_slice(xs, ys, oriented, tmp_path / "e.png", levels={"learned set": -5.0},
                                        point=(0.5, 0.1))
     assert [t for t, _ in captured[2]][0] == "learned set: all of this slice"
+
+
+def test_brt_slice_legend_labels_are_free(tmp_path, captured):
+    xs = ys = np.linspace(-1.0, 1.0, 21)
+    gx, gy = np.meshgrid(xs, ys)
+    oriented = 1.0 - np.hypot(gx, gy)
+    plotting.plot_brt_slice(xs, ys, oriented, oriented, tmp_path / "s.png", levels=(0.2, np.inf),
+                            legend_labels=("analytic V", "trained network"))
+    assert [t for t, _ in captured[0]] == ["analytic V (V >= 0.2)", "trained network: nothing certified"]
+
+
+def _cone(system):
+    """``V(t, x) = |x_0 - 0.2| - 0.1 t``: a value function of any system, in one line."""
+    import reachjax as rj
+
+    return rj.ValueFunction(system, lambda t, x: abs(x[0] - 0.2) - 0.1 * t, takes_params=False, name="cone")
+
+
+def test_value_slice_draws_any_value_with_free_labels(tmp_path, captured):
+    import reachjax as rj
+
+    system = rj.make_system("dubins3d", "avoid")
+    value = _cone(system)
+    xs, ys, values = plotting.value_slice(value, (0, 1), [0.5], resolution=11)
+    assert values.shape == (11, 11) and xs[0] == -1.0 and ys[-1] == 1.0
+    np.testing.assert_allclose(values[3], np.abs(xs - 0.2) - 0.1 * system.t_max, atol=1e-6)  # V at t = t_max
+    path = plotting.plot_value_slice(value, (0, 1), {"theta": 0.5}, levels=[0.1, 0.3, 5.0], resolution=11,
+                                     labels=["learned set", "certified set", "far away"], path=tmp_path / "v.png",
+                                     target=True)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    texts = [t for t, _ in captured[0]]
+    assert texts == ["learned set", "certified set", "far away (not in this slice)", "target boundary l = 0"]
+    fig = plotting.plot_value_slice(value, (1, 0), None, levels=0.4, resolution=5)  # default labels, no path
+    assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == ["V = 0.4"]
+    assert (fig.axes[0].get_xlabel(), fig.axes[0].get_ylabel()) == ("y", "x")
+
+
+@pytest.mark.parametrize("kwargs,fragment", [
+    (dict(dims=(0, 0), fixed=None, levels=0.0), "dims must be two different coordinates"),
+    (dict(dims=(0, 1), fixed=[1.0, 2.0], levels=0.0), "fixed must give the 1 coordinates off the slice"),
+    (dict(dims=(0, 1), fixed={"phi": 1.0}, levels=0.0), "fixed names a coordinate 'phi'"),
+    (dict(dims=(0, 1), fixed=None, levels=[0.0, 1.0], labels=["one"]), "labels must be a sequence of 2"),
+])
+def test_value_slice_refuses_bad_slices(kwargs, fragment):
+    import reachjax as rj
+
+    with pytest.raises(ValueError, match=fragment):
+        plotting.plot_value_slice(_cone(rj.make_system("dubins3d", "avoid")), resolution=5, **kwargs)

@@ -18,7 +18,9 @@ HEAVY = ("jax", "jaxlib", "flax", "optax", "diffrax", "orbax", "scipy.stats")
 COMMANDS = [
     ["--help"], ["--version"], ["certify", "--n", "1000", "--k", "3", "--beta", "1e-6"],
     ["certify", "--n", "ten", "--k", "3", "--beta", "1e-6"],
-    ["verify", "--system", "unicycle", "--checkpoint", "x.pth"],
+    ["verify", "--system", "unicycle", "--checkpoint", "x.pth", "--n", "10", "--epsilon", "0.1", "--beta", "0.1",
+     "--out", "never"],
+    ["rollout", "--system", "my.module:", "--checkpoint", "x.pth", "--states", "a.npz", "--out", "b.npz"],
     ["rollout", "--system", "dubins3d", "--checkpoint", "pretrained:nope", "--states", "a.npz", "--out", "b.npz"],
     ["train", "--system", "dubins3d"], ["pretrained"],
 ]
@@ -48,12 +50,17 @@ def test_help_certify_and_argument_errors_import_no_jax():
     assert done.returncode == 0, done.stderr
     report = json.loads(done.stdout)
     assert report["heavy"] == []
-    (help_, version, certify, bad_n, bad_system, bad_name, missing, listed) = report["runs"]
+    (help_, version, certify, bad_n, bad_system, bad_path, bad_name, missing, listed) = report["runs"]
     assert help_[0] == 0 and "certify" in help_[1] and "pretrained" in help_[1]
+    assert not (REPO_ROOT / "never").exists()
     assert version[0] == 0 and version[1].strip() == f"reachjax {rj.__version__}"
     assert certify[0] == 0 and json.loads(certify[1])["epsilon"] == float(rj.scenario_epsilon(3, 1000, 1e-6))
     assert bad_n[0] == 2 and bad_n[2].strip() == "error: --n must be an integer count; got 'ten'"
-    assert bad_system[0] == 2 and "invalid choice: 'unicycle'" in bad_system[2]
+    assert bad_system[0] == 2 and bad_system[2].strip() == (
+        "error: --system: unknown system 'unicycle'; shipped systems: air3d, dubins3d, dubins_pair, multivehicle, "
+        "rocket_landing, rocket_landing_nogo; or give your own System subclass as package.module:ClassName")
+    assert bad_path[0] == 2 and bad_path[2].strip() == ("error: --system 'my.module:' is not an import path; "
+                                                        "write package.module:ClassName")
     assert bad_name[0] == 2 and "unknown pretrained network 'nope'" in bad_name[2]
     assert missing[0] == 2 and "--out" in missing[2]
     assert listed[0] == 0 and [line.split("\t")[0] for line in listed[1].splitlines()] == list(rj.pretrained_names())
@@ -75,13 +82,15 @@ def test_the_probe_would_see_jax():
 def test_command_line_choices_are_the_librarys():
     from reachjax.falsify import FALSIFY_METHODS
     from reachjax.ground_truth import ACCURACIES
-    from reachjax.systems import SYSTEMS
+    from reachjax.modes import Mode
+    from reachjax.systems import ENTRY_POINT_GROUP, SHIPPED_SYSTEMS, SYSTEMS
     from reachjax.training import TRAIN_PRESETS
     from reachjax.value import BOUNDARIES
     from reachjax.procedures import FINAL_CERTIFICATES
 
-    assert cli.SYSTEM_NAMES == tuple(sorted(name for name, cls in SYSTEMS.items() if cls.__module__.startswith(
-        "reachjax.systems.")))
+    assert cli.SYSTEM_NAMES == SHIPPED_SYSTEMS == tuple(sorted(
+        name for name, cls in SYSTEMS.items() if cls.__module__.startswith("reachjax.systems.")))
+    assert cli.ENTRY_POINT_GROUP == ENTRY_POINT_GROUP and cli.MODES == tuple(m.value for m in Mode)
     assert (cli.FINAL_CERTIFICATES, cli.FALSIFY_METHODS, cli.TRAIN_PRESETS, cli.BOUNDARIES, cli.ACCURACIES) == (
         FINAL_CERTIFICATES, FALSIFY_METHODS, TRAIN_PRESETS, BOUNDARIES, ACCURACIES)
 
