@@ -203,3 +203,15 @@ def test_rollout_refuses_unbounded_work_unless_forced(tmp_path, capsys):
     with pytest.raises(limits.WorkLimitExceeded):
         limits.check_rollout_work(limits.MAX_EULER_STEPS // 400 + 1, 1.0, 0.0025)  # in all, at the usual dt
     assert limits.check_rollout_work(10 ** 9, 1.0, 0.0025, force=True) == 4 * 10 ** 11
+
+
+def test_verify_says_why_nothing_was_certified(tmp_path, capsys):
+    # the system is read from the shipped network's settings; 20 rollouts cannot certify epsilon = 1e-4
+    assert main(["verify", "--checkpoint", _ckpt(), "--n", "20", "--epsilon", "1e-4", "--beta", "1e-6",
+                 "--iterative-rounds", "0", "--volume-samples", "1000", "--dt", "0.05", "--no-figures",
+                 "--no-progress", "--out", str(tmp_path / "v")]) == 0
+    captured = capsys.readouterr()
+    printed = json.loads(captured.out)
+    note = printed["certificate"]["note"]
+    assert not printed["certificate"]["certified"] and "needs at least 138,149 samples" in note, note
+    assert f"verify: nothing certified: {note}" in captured.err.splitlines()

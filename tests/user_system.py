@@ -54,11 +54,20 @@ class Drift2D(ControlAffineSystem):
         return smooth_norm(x) - self.radius
 
 
+@dataclasses.dataclass(frozen=True)
+class WrongHamiltonian(Drift2D):
+    """``Drift2D`` whose Hamiltonian forgets the control term: ``check_system`` refuses it."""
+
+    def hamiltonian(self, x, p):
+        return p @ self.drift(x)
+
+
 class NotASystem:
     """A class that is not a ``reachjax.systems.System``."""
 
 
-try:  # subclassing may register the pytree already
-    register_static_pytree(Drift2D)
-except ValueError:
-    pass
+for _cls in (Drift2D, WrongHamiltonian):
+    try:  # subclassing may register the pytree already
+        register_static_pytree(_cls)
+    except ValueError:
+        pass

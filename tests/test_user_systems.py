@@ -1,0 +1,226 @@
+"""User systems on the command line: ``--system package.module:Class``, entry points, systems
+read from checkpoints, contradicting flags, ``train --config``."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import shutil
+import subprocess
+import sys
+from argparse import Namespace
+from pathlib import Path
+
+import pytest
+
+import reachjax as rj
+import reachjax.systems as systems
+from reachjax import cli
+from reachjax.cli import main
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+USER = "tests.user_system:Drift2D"
+
+
+@pytest.fixture(autouse=True)
+def importable(monkeypatch):
+    """``tests.user_system`` importable as from the repository root (``python -m reachjax`` there)."""
+    monkeypatch.syspath_prepend(str(REPO_ROOT))
+    monkeypatch.setattr(systems, "SYSTEMS", dict(systems.SYSTEMS))  # registrations stay in the test
+
+
+def _one_line_error(capsys, *fragments):
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and len(err.splitlines()) == 1, err
+    for fragment in fragments:
+        assert fragment in err, err
+    assert "Traceback" not in err
+    return err
+
+
+@pytest.mark.parametrize("spec,fragments", [
+    ("tests.no_such_module:Drift2D", ["--system tests.no_such_module:Drift2D: no module named "
+                                      "'tests.no_such_module'"]),
+    ("tests.user_system:Drift3D", ["--system tests.user_system:Drift3D: tests.user_system has no attribute "
+                                   "'Drift3D'"]),
+    ("tests.user_system:NotASystem", ["not a reachjax.systems.System subclass"]),
+    ("reachjax.systems:System", ["is abstract: it does not define dynamics"]),
+    ("tests.user_system:WrongHamiltonian", ["tests.user_system:WrongHamiltonian fails reachjax.check_system",
+                                            "hamiltonian vs optimal inputs"]),
+])
+def test_a_bad_import_path_is_a_one_line_error(tmp_path, capsys, spec, fragments):
+    assert main(["ground-truth", "--system", spec, "--resolution", "5", "--out", str(tmp_path / "g.npz")]) == 2
+    _one_line_error(capsys, *fragments)
+    assert not (tmp_path / "g.npz").exists()
+
+
+def test_ground_truth_needs_a_system(tmp_path, capsys):
+    assert main(["ground-truth", "--resolution", "5", "--out", str(tmp_path / "g.npz")]) == 2
+    _one_line_error(capsys, "ground-truth needs --system", "package.module:ClassName")
+
+
+def test_a_user_system_is_described_by_its_import_path():
+    system = rj.make_system(USER, "reach", wind=0.1)
+    described = systems.system_to_dict(system)
+    assert described == {"name": "drift2d", "import_path": USER, "mode": "reach", "speed": 0.5, "wind": 0.1,
+                         "radius": 0.3, "t_max": 0.5}
+    assert systems.system_from_dict(json.loads(json.dumps(described))) == system
+    assert "import_path" not in systems.system_to_dict(rj.make_system("dubins3d"))  # shipped: by name alone
+    with pytest.raises(ValueError, match="no module named 'tests.gone'"):
+        systems.system_from_dict({**described, "import_path": "tests.gone:Drift2D"})
+
+
+def _entry_points(*eps):
+    def entry_points(**selection):
+        return [ep for ep in eps if all(getattr(ep, k) == v for k, v in selection.items())]
+    return entry_points
+
+
+def test_installed_packages_register_systems_through_entry_points(monkeypatch, capsys):
+    group = systems.ENTRY_POINT_GROUP
+    eps = (importlib.metadata.EntryPoint("drift", USER, group),
+           importlib.metadata.EntryPoint("broken", "tests.user_system:Missing", group),
+           importlib.metadata.EntryPoint("other", "tests.user_system:Drift2D", "some.other.group"))
+    loaded = []
+    real_load = importlib.metadata.EntryPoint.load
+    monkeypatch.setattr(importlib.metadata.EntryPoint, "load", lambda ep: loaded.append(ep.name) or real_load(ep))
+    monkeypatch.setattr(importlib.metadata, "entry_points", _entry_points(*eps))
+    assert systems.installed_system_names() == ("broken", "drift") and loaded == []   # listed, not loaded
+    cli.check_system_arguments(Namespace(system="drift"))                            # known to the command line
+    system = rj.make_system("drift", "reach")
+    assert type(system).__name__ == "Drift2D" and system.mode == "reach" and loaded == ["drift"]
+    assert systems.SYSTEMS["drift"] is type(system)
+    rj.make_system("drift")
+    assert loaded == ["drift"]                                                         # loaded once
+    with pytest.raises(ValueError, match=r"system 'broken' \(entry point 'tests.user_system:Missing' of group "
+                                         r"'reachjax.systems'\) cannot be loaded: AttributeError"):
+        rj.make_system("broken")
+    with pytest.raises(ValueError, match="unknown system 'other'; shipped systems: air3d.*; registered or "
+                                         "installed: broken, drift; or give your own System subclass"):
+        rj.make_system("other")
+    with pytest.raises(ValueError, match="installed: broken, drift; or give"):
+        cli.check_system_arguments(Namespace(system="other"))
+
+
+def _train_args(tmp_path, config, *extra):
+    parser = cli.build_parser()
+    return parser.parse_args(["train", "--system", "dubins3d", "--config", str(config),
+                              "--out", str(tmp_path / "run"), *extra])
+
+
+@pytest.mark.parametrize("suffix", [".toml", ".json"])
+def test_train_config_sets_every_setting_and_flags_override_it(tmp_path, suffix):
+    values = {"numpoints": 512, "pretrain_iters": 3, "counter_end": 7, "num_steps": 20, "num_src_samples": 16,
+              "lr": 1e-3, "adj_rel_grads": False, "hidden_features": 24, "num_hidden_layers": 2,
+              "boundary": "soft", "checkpoint_every": 5, "log_every": 2, "keep_checkpoints": 1, "seed": 4}
+    assert set(values) == {f.name for f in __import__("dataclasses").fields(rj.TrainSettings)}
+    config = tmp_path / f"settings{suffix}"
+    if suffix == ".json":
+        config.write_text(json.dumps(values))
+    else:
+        config.write_text("".join(f"{k} = {json.dumps(v)}\n" for k, v in values.items()))
+    system = rj.make_system("dubins3d")
+    settings = cli.train_settings_from_args(_train_args(tmp_path, config), system)
+    assert settings == rj.TrainSettings(**values)
+    flagged = cli.train_settings_from_args(_train_args(tmp_path, config, "--steps", "30", "--seed", "9",
+                                                       "--boundary", "exact"), system)
+    assert (flagged.num_steps, flagged.seed, flagged.boundary, flagged.numpoints) == (30, 9, "exact", 512)
+
+
+@pytest.mark.parametrize("content,fragments", [
+    ("numpoints = 512\nwidht = 64\n", ["--config", "unknown setting 'widht'", "TrainSettings fields: numpoints"]),
+    ("numpoints = 1.5\n", ["numpoints must be an integer; got 1.5"]),
+    ("adj_rel_grads = 1\n", ["adj_rel_grads must be true or false; got 1"]),
+    ("numpoints = \n", ["is not valid TOML"]),
+    ("numpoints = 16\nnum_src_samples = 32\n", ["num_src_samples (32) exceeds numpoints (16)"]),
+])
+def test_a_bad_train_config_is_a_one_line_error_before_training(tmp_path, capsys, content, fragments):
+    config = tmp_path / "bad.toml"
+    config.write_text(content)
+    assert main(["train", "--system", "dubins3d", "--config", str(config), "--out", str(tmp_path / "run"),
+                 "--no-progress"]) == 2
+    _one_line_error(capsys, *fragments)
+    assert not (tmp_path / "run").exists()
+
+
+def test_train_config_must_be_toml_or_json(tmp_path, capsys):
+    (tmp_path / "s.yaml").write_text("numpoints: 3\n")
+    assert main(["train", "--system", "dubins3d", "--config", str(tmp_path / "s.yaml"),
+                 "--out", str(tmp_path / "run")]) == 2
+    _one_line_error(capsys, "a settings file ends in .toml or .json")
+
+
+@pytest.mark.parametrize("flags,fragments", [
+    (["--mode", "reach"], ["--mode reach contradicts", "settings.json, which records mode avoid"]),
+    (["--system", "air3d"], ["--system air3d contradicts", "which records the system dubins3d"]),
+    (["--angle-alpha-factor", "1.0"], ["--angle-alpha-factor 1 contradicts", "angle_alpha_factor 1.2"]),
+    (["--system", USER], [f"--system {USER} contradicts"]),
+])
+def test_flags_that_contradict_a_checkpoints_settings_are_one_line_errors(tmp_path, capsys, flags, fragments):
+    import numpy as np
+
+    np.savez(tmp_path / "in.npz", states=np.zeros((2, 3), np.float32))
+    assert main(["rollout", *flags, "--checkpoint", "pretrained:dubins3d_expert_avoid", "--states",
+                 str(tmp_path / "in.npz"), "--out", str(tmp_path / "o.npz"), "--no-progress"]) == 2
+    _one_line_error(capsys, *fragments)
+    assert not (tmp_path / "o.npz").exists()
+
+
+def test_a_pth_without_settings_still_needs_the_system(tmp_path, capsys):
+    import numpy as np
+
+    shutil.copy(rj.pretrained_path("dubins3d_expert_avoid"), tmp_path / "bare.pth")
+    np.savez(tmp_path / "in.npz", states=np.zeros((2, 3), np.float32))
+    assert main(["rollout", "--checkpoint", str(tmp_path / "bare.pth"), "--states", str(tmp_path / "in.npz"),
+                 "--out", str(tmp_path / "o.npz"), "--no-progress"]) == 2
+    _one_line_error(capsys, "is a DeepReach .pth without a settings file", "pass --system")
+
+
+TINY = """numpoints = 256
+pretrain_iters = 4
+counter_end = 10
+num_steps = 16
+num_src_samples = 32
+lr = 1e-3
+hidden_features = 16
+num_hidden_layers = 1
+boundary = "exact"
+checkpoint_every = 8
+log_every = 4
+"""
+
+
+@pytest.mark.slow
+def test_a_user_system_trains_and_verifies_from_the_command_line(tmp_path, capsys):
+    (tmp_path / "tiny.toml").write_text(TINY)
+    run = tmp_path / "RUN"
+    done = subprocess.run([sys.executable, "-m", "reachjax", "train", "--system", USER, "--config",
+                           str(tmp_path / "tiny.toml"), "--out", str(run), "--no-progress"],
+                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert f"trained {USER} (avoid) to step 16" in done.stdout
+    config = json.loads((run / "config.json").read_text())
+    assert config["system"]["import_path"] == USER and config["settings"]["hidden_features"] == 16
+    value = rj.load_value_model(run)                     # rebuilt from the import path
+    assert type(value.system).__name__ == "Drift2D" and value.system == rj.make_system(USER)
+
+    verify = ["verify", "--checkpoint", str(run), "--n", "50", "--epsilon", "0.2", "--beta", "0.1",
+              "--iterative-rounds", "0", "--volume-samples", "1000", "--dt", "0.05", "--no-figures",
+              "--no-progress"]
+    assert main([*verify, "--mode", "reach", "--out", str(tmp_path / "v0")]) == 2
+    _one_line_error(capsys, "--mode reach contradicts", "config.json, which records mode avoid")
+    assert not (tmp_path / "v0").exists()
+    assert main([*verify, "--system", "dubins3d", "--out", str(tmp_path / "v0")]) == 2
+    _one_line_error(capsys, "--system dubins3d contradicts", f"records the system {USER}")
+    assert main([*verify, "--out", str(tmp_path / "v1")]) == 0           # the system read from the run
+    printed = json.loads(capsys.readouterr().out)
+    results = json.loads((tmp_path / "v1" / "results.json").read_text())
+    assert printed["results"] == str(tmp_path / "v1" / "results.json") and results["system"] == "drift2d"
+    assert main([*verify, "--system", USER, "--mode", "avoid", "--out", str(tmp_path / "v2")]) == 0  # agreeing
+    capsys.readouterr()
+    import numpy as np
+
+    np.savez(tmp_path / "in.npz", states=np.array([[0.9, 0.9], [0.0, 0.1]], np.float32))
+    assert main(["rollout", "--checkpoint", str(run), "--states", str(tmp_path / "in.npz"), "--out",
+                 str(tmp_path / "o.npz"), "--dt", "0.05", "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["n"] == 2
