@@ -143,3 +143,33 @@ def test_value_slice_refuses_bad_slices(kwargs, fragment):
 
     with pytest.raises(ValueError, match=fragment):
         plotting.plot_value_slice(_cone(rj.make_system("dubins3d", "avoid")), resolution=5, **kwargs)
+
+
+def test_study_fig4_names_the_sets_by_the_studys_labels(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    import reachjax as rj
+    from reachjax.study import SliceSpec
+    from reachjax.study_steps import SET_NAMES, study_figures
+
+    system = rj.make_system("dubins3d", "avoid")
+    study = SimpleNamespace(system=system, name="toy", slice=SliceSpec((0, 1), (0.0, 0.0, 0.0), resolution=11),
+                            verify=SimpleNamespace(epsilon=0.01, beta=1e-3))
+
+    def result(certified, level, volume):
+        cert = SimpleNamespace(certified=certified, level=level, volume=SimpleNamespace(estimate=volume))
+        return SimpleNamespace(certificate=cert)
+
+    legends = {}
+    real_save = plotting._save
+
+    def save(fig, path):  # Fig. 5 (bars) has no legend
+        legend = fig.axes[0].get_legend()
+        legends[path.name] = [t.get_text() for t in legend.get_texts()] if legend else None
+        return real_save(fig, path)
+
+    monkeypatch.setattr(plotting, "_save", save)
+    figures = study_figures(study, _cone(system), _cone(system), result(True, 0.3, 0.4), result(False, None, 0.0),
+                            tmp_path, None)
+    assert figures["brt_slice"] == "fig4_brt_slice.png" and (tmp_path / "fig4_brt_slice.png").is_file()
+    assert legends["fig4_brt_slice.png"][:2] == [f"{SET_NAMES[0]} (V >= 0.3)", f"{SET_NAMES[1]}: nothing certified"]

@@ -2,6 +2,7 @@
 
 import importlib
 import json
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -171,10 +172,14 @@ def test_cli_rollout_roundtrip_and_errors(tmp_path, capsys):
     assert cli_main(base + ["--states", str(tmp_path / "bad.npz"), "--out",
                             str(tmp_path / "o.npz")]) == 2
     assert "shape (n, 3)" in capsys.readouterr().err
-    # a checkpoint whose layer shapes do not fit the system
+    # a checkpoint whose settings record another system
     mv = str(pretrained_path("multivehicle_avoid"))
     bad_ckpt = [a if a != ckpt else mv for a in args]
     assert cli_main(bad_ckpt) == 2
+    assert "--system dubins3d contradicts" in capsys.readouterr().err
+    # a checkpoint without settings whose layer shapes do not fit the system
+    shutil.copy(mv, tmp_path / "bare.pth")
+    assert cli_main([a if a != ckpt else str(tmp_path / "bare.pth") for a in args]) == 2
     assert "expects 10 inputs" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli_main(args + ["--dt", "-1"])

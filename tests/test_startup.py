@@ -83,10 +83,10 @@ def test_command_line_choices_are_the_librarys():
     from reachjax.falsify import FALSIFY_METHODS
     from reachjax.ground_truth import ACCURACIES
     from reachjax.modes import Mode
+    from reachjax.procedures import FINAL_CERTIFICATES
     from reachjax.systems import ENTRY_POINT_GROUP, SHIPPED_SYSTEMS, SYSTEMS
     from reachjax.training import TRAIN_PRESETS
     from reachjax.value import BOUNDARIES
-    from reachjax.procedures import FINAL_CERTIFICATES
 
     assert cli.SYSTEM_NAMES == SHIPPED_SYSTEMS == tuple(sorted(
         name for name, cls in SYSTEMS.items() if cls.__module__.startswith("reachjax.systems.")))
