@@ -70,14 +70,22 @@ def system_from_settings(path: PathLike) -> System | None:
     return system
 
 
+def _run_config_file(path: Path) -> Path:
+    """``config.json`` of a run directory or of the run of a ``checkpoints/<step>`` folder."""
+    if (path / "config.json").is_file():
+        return path / "config.json"
+    if path.name.isdigit() and path.parent.name == "checkpoints" and (path.parent.parent / "config.json").is_file():
+        return path.parent.parent / "config.json"
+    raise FileNotFoundError(f"{path} is neither a run directory (with config.json) nor one of its "
+                            "checkpoints/<step> folders")
+
+
 def run_system(run_dir: PathLike) -> System:
     """The system a reachjax training run (or one of its ``checkpoints/<step>`` folders) was
     trained for, rebuilt from its ``config.json`` (a user system from its import path)."""
     from reachjax.systems import system_from_dict
-    from reachjax.training import _run_dir_and_step
 
-    run, _ = _run_dir_and_step(Path(run_dir))
-    config_file = run / "config.json"
+    config_file = _run_config_file(Path(run_dir))
     try:
         config = json.loads(config_file.read_text())
         described = config["system"]
@@ -97,9 +105,7 @@ def recorded_system(path: PathLike) -> tuple[System, Path] | None:
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     if path.is_dir():
-        from reachjax.training import _run_dir_and_step
-
-        return run_system(path), _run_dir_and_step(path)[0] / "config.json"
+        return run_system(path), _run_config_file(path)
     found = checkpoint_settings(path)
     return None if found is None else (system_from_settings(path), found[1])
 

@@ -224,3 +224,31 @@ def test_a_user_system_trains_and_verifies_from_the_command_line(tmp_path, capsy
     assert main(["rollout", "--checkpoint", str(run), "--states", str(tmp_path / "in.npz"), "--out",
                  str(tmp_path / "o.npz"), "--dt", "0.05", "--no-progress"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["n"] == 2
+
+
+def test_a_run_whose_import_path_no_longer_imports_is_a_one_line_error(tmp_path, capsys):
+    import numpy as np
+
+    run = tmp_path / "run"
+    (run / "checkpoints" / "3").mkdir(parents=True)
+    described = {**systems.system_to_dict(rj.make_system(USER)), "import_path": "tests.moved_away:Drift2D"}
+    (run / "config.json").write_text(json.dumps({"system": described, "settings": {}}))
+    np.savez(tmp_path / "in.npz", states=np.zeros((2, 2), np.float32))
+    assert main(["rollout", "--checkpoint", str(run), "--states", str(tmp_path / "in.npz"),
+                 "--out", str(tmp_path / "o.npz")]) == 2
+    _one_line_error(capsys, "config.json: its system cannot be rebuilt", "no module named 'tests.moved_away'")
+
+
+def test_compare_flags_must_agree_with_the_ground_truth_file(tmp_path, capsys):
+    import numpy as np
+
+    system = rj.make_system("dubins3d", "avoid")
+    np.savez(tmp_path / "gt.npz", states=np.zeros((2, 2, 2, 3)), values=np.zeros((2, 2, 2)),
+             system=np.asarray(json.dumps(systems.system_to_dict(system))), resolution=np.array([2, 2, 2]))
+    args = ["compare", "--checkpoint", "pretrained:dubins3d_expert_avoid", "--ground-truth", str(tmp_path / "gt.npz")]
+    assert main([*args, "--mode", "reach"]) == 2
+    _one_line_error(capsys, f"--mode reach contradicts --ground-truth {tmp_path / 'gt.npz'}, which records mode avoid")
+    assert main([*args, "--system", "air3d"]) == 2
+    _one_line_error(capsys, "--system air3d contradicts --ground-truth", "records the system dubins3d")
+    assert main([*args, "--angle-alpha-factor", "1.0"]) == 2        # the network's own settings say 1.2
+    _one_line_error(capsys, "--angle-alpha-factor 1 contradicts", "settings.json, which records angle_alpha_factor 1.2")
