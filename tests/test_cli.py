@@ -222,3 +222,13 @@ def test_force_removes_exactly_what_reachjax_wrote(tmp_path, capsys):
     assert not (out / "counterexamples.npz").exists() and not (out / "falsification.json").exists()
     assert not (out / "fig1_sweep.png").exists()  # this run drew no figures: none of the old ones remain
     assert (out / "results.json").is_file() and json.loads((out / "results.json").read_text())["falsification"] is None
+def test_verify_says_why_nothing_was_certified(tmp_path, capsys):
+    # the system is read from the shipped network's settings; 20 rollouts cannot certify epsilon = 1e-4
+    assert main(["verify", "--checkpoint", _ckpt(), "--n", "20", "--epsilon", "1e-4", "--beta", "1e-6",
+                 "--iterative-rounds", "0", "--volume-samples", "1000", "--dt", "0.05", "--no-figures",
+                 "--no-progress", "--out", str(tmp_path / "v")]) == 0
+    captured = capsys.readouterr()
+    printed = json.loads(captured.out)
+    note = printed["certificate"]["note"]
+    assert not printed["certificate"]["certified"] and "needs at least 138,149 samples" in note, note
+    assert f"verify: nothing certified: {note}" in captured.err.splitlines()
