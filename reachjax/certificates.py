@@ -38,7 +38,9 @@ __all__ = [
     "scenario_epsilon", "max_violations", "min_samples", "iterative_sample_size",
     "safe_fraction_params", "safe_fraction_mean", "safe_fraction_pdf", "safe_fraction_cdf",
     "safe_fraction_quantile", "conformal_epsilon", "conformal_discard_count",
-    "clopper_pearson_interval", "certificate_summary", "BETA_MIN",
+    "clopper_pearson_interval", "wilson_interval", "paired_difference_interval", "PAIRED_INTERVALS",
+    "certificate_summary",
+    "BETA_MIN",
 ]
 
 BETA_MIN = 1e-300                     # smallest supported beta (Q stays a normal float64)
@@ -457,6 +459,131 @@ def clopper_pearson_interval(x: ArrayLike, n: ArrayLike, confidence: float = 0.9
     high = _tail_root(xf, nf, half, "eps")
     low = _tail_root(nf - xf, nf, half, "w")
     return _out(low, x, n, confidence), _out(high, x, n, confidence)
+
+
+def wilson_interval(x: ArrayLike, n: ArrayLike, confidence: float = 0.95
+                    ) -> tuple[float | np.ndarray, float | np.ndarray]:
+    """Two-sided Wilson score interval ``(low, high)`` for a binomial fraction ``x / n``.
+
+    The roots in ``p`` of ``(x/n - p)^2 = z^2 p (1 - p) / n``, ``z`` the normal
+    ``(1 + confidence) / 2`` quantile. Written without cancellation: with
+    ``A = x + z^2/2`` and ``B = z sqrt(x (n - x) / n + z^2/4)``, ``low = x^2 / (n (A + B))``
+    (exactly 0 at ``x = 0``) and ``high = 1 - low(n - x)``.
+    """
+    xf, nf = _pair(x, n)
+    if np.any(nf < 1):
+        raise ValueError("n must be >= 1 for a confidence interval")
+    c = float(_prob("confidence", confidence))
+    z = float(stats.norm.isf((1.0 - c) / 2.0))
+
+    def lower(s):
+        a = s + z * z / 2
+        b = z * np.sqrt(s * (nf - s) / nf + z * z / 4)
+        return s * s / (nf * (a + b))
+
+    low, high = lower(xf), 1.0 - lower(nf - xf)
+    return _out(low, x, n), _out(high, x, n)
+
+
+PAIRED_INTERVALS = ("tango", "newcombe")
+
+
+def paired_difference_interval(n11: ArrayLike, n10: ArrayLike, n01: ArrayLike, n00: ArrayLike,
+                               confidence: float = 0.95, *, method: str = "tango"
+                               ) -> tuple[float | np.ndarray, float | np.ndarray]:
+    """Score interval ``(low, high)`` for the difference of two paired proportions.
+
+    ``n`` items are classified twice; ``n10`` are "yes" in the first classification and
+    "no" in the second, ``n01`` the reverse, ``n11`` / ``n00`` agree. The difference is
+    ``theta = p1 - p2 = (n10 - n01) / n`` with ``p1 = (n11 + n10) / n``, ``p2 = (n11 + n01) / n``.
+
+    ``method="tango"`` (default): Tango's (1998, Stat. Med. 17:891) asymptotic score interval,
+    the ``theta`` with ``|T(theta)| <= z`` for
+
+        T(theta) = (n10 - n01 - n theta) / sqrt(n (2 q(theta) + theta (1 - theta))),
+
+    ``q(theta)`` the maximum-likelihood ``P(01)`` under the constraint
+    ``P(10) - P(01) = theta`` (the non-negative root of ``2 n q^2 + B q + C = 0``,
+    ``B = -n10 - n01 + (2 n - n10 + n01) theta``, ``C = -n01 theta (1 - theta)``; for
+    ``theta < 0`` by the symmetry ``T(theta; n10, n01) = -T(-theta; n01, n10)``). The bounds
+    are bracketed by bisection to ``2**-60`` and the outer end of each bracket is returned.
+    With no discordant item the interval is ``+- z^2 / (n + z^2)``.
+
+    ``method="newcombe"``: Newcombe's hybrid score interval (method 10 of Newcombe 1998,
+    Stat. Med. 17:2635): with ``(l_i, u_i)`` the Wilson intervals of ``p_i``,
+    ``low = theta - sqrt((p1 - l1)^2 - 2 phi (p1 - l1)(u2 - p2) + (u2 - p2)^2)`` and
+    ``high = theta + sqrt((u1 - p1)^2 - 2 phi (u1 - p1)(p2 - l2) + (p2 - l2)^2)``, where
+    ``phi = (n11 n00 - n10 n01 - n/2) / sqrt(e f g h)`` when ``n11 n00 - n10 n01 > n/2`` (the
+    correction Newcombe gives for his method 11), ``(n11 n00 - n10 n01) / sqrt(e f g h)`` when
+    negative, else 0 (``e, f, g, h`` the margins; ``phi = 0`` when one is 0). Without the
+    correction ``phi = 1`` when ``n10 = n01 = 0`` and the width is 0 at ``p1 = 1/2``.
+
+    Both are approximate. Exact coverage at ``n = 200`` and Monte Carlo at ``2,000``
+    (``benchmarks/interval_coverage.py``) put Tango's closer to the nominal level on nested
+    sets with few discordant items, where Newcombe's behaves like the Wald interval.
+    Counts broadcast (ints or integral floats, ``n >= 1``); float64 throughout.
+    """
+    c11, c10, c01, c00 = (_counts(name, v) for name, v in
+                          (("n11", n11), ("n10", n10), ("n01", n01), ("n00", n00)))
+    c11, c10, c01, c00 = np.broadcast_arrays(c11, c10, c01, c00)
+    n = c11 + c10 + c01 + c00
+    if np.any(n < 1):
+        raise ValueError("paired_difference_interval needs n = n11 + n10 + n01 + n00 >= 1")
+    if method not in PAIRED_INTERVALS:
+        raise ValueError(f"method must be one of {PAIRED_INTERVALS}; got method={method!r}")
+    c = float(_prob("confidence", confidence))
+    inputs = (n11, n10, n01, n00)
+    if method == "tango":
+        low, high = _tango(c10, c01, n, float(stats.norm.isf((1.0 - c) / 2.0)))
+        return _out(low, *inputs), _out(high, *inputs)
+    x1, x2 = c11 + c10, c11 + c01
+    l1, u1 = (np.asarray(b, np.float64) for b in wilson_interval(x1, n, c))
+    l2, u2 = (np.asarray(b, np.float64) for b in wilson_interval(x2, n, c))
+    p1, p2 = x1 / n, x2 / n
+    theta = (c10 - c01) / n
+    margins = (c11 + c10) * (c01 + c00) * (c11 + c01) * (c10 + c00)
+    cross = c11 * c00 - c10 * c01
+    adjusted = np.where(cross > n / 2, cross - n / 2, np.where(cross < 0, cross, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        phi = np.where(margins > 0, adjusted / np.sqrt(margins), 0.0)
+    phi = np.clip(phi, -1.0, 1.0)
+    dl1, du1, dl2, du2 = p1 - l1, u1 - p1, p2 - l2, u2 - p2
+    below = np.sqrt(np.maximum(dl1 * dl1 - 2 * phi * dl1 * du2 + du2 * du2, 0.0))
+    above = np.sqrt(np.maximum(du1 * du1 - 2 * phi * du1 * dl2 + dl2 * dl2, 0.0))
+    low, high = np.maximum(theta - below, -1.0), np.minimum(theta + above, 1.0)
+    return _out(low, *inputs), _out(high, *inputs)
+
+
+def _tango_statistic(b, c, n, theta):
+    """Tango's score statistic ``T(theta)`` (``b = n10``, ``c = n01``); for ``theta < 0`` through
+    ``T(theta; b, c) = -T(-theta; c, b)``, so the constrained root is always the non-negative one."""
+    neg = theta < 0
+    b, c, t = np.where(neg, c, b), np.where(neg, b, c), np.abs(theta)
+    big_b = -b - c + (2 * n - b + c) * t
+    big_c = -c * t * (1 - t)                                  # <= 0: one non-negative root
+    q = (-big_b + np.sqrt(np.maximum(big_b * big_b - 8 * n * big_c, 0.0))) / (4 * n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        stat = (b - c - n * t) / np.sqrt(n * (2 * q + t * (1 - t)))
+    return np.where(neg, -stat, stat)
+
+
+def _tango(b, c, n, z):
+    """``(low, high)`` of Tango's score interval by bisection on either side of the estimate
+    (``T`` falls with ``theta``). Each end is the outer end of its final bracket (where
+    ``|T| > z``, or +-1), so the returned interval contains the exact one."""
+    est = (b - c) / n
+    lo_u, hi_u = est.copy(), np.ones(est.shape)       # upper end: T(lo_u) >= -z > T(hi_u)
+    lo_l, hi_l = -np.ones(est.shape), est.copy()      # lower end: T(lo_l) > z >= T(hi_l)
+    for _ in range(62):
+        mid = 0.5 * (lo_u + hi_u)
+        with np.errstate(invalid="ignore"):
+            out = _tango_statistic(b, c, n, mid) < -z
+        hi_u, lo_u = np.where(out, mid, hi_u), np.where(out, lo_u, mid)
+        mid = 0.5 * (lo_l + hi_l)
+        with np.errstate(invalid="ignore"):
+            out = _tango_statistic(b, c, n, mid) > z
+        lo_l, hi_l = np.where(out, mid, lo_l), np.where(out, hi_l, mid)
+    return lo_l, hi_u
 
 
 def certificate_summary(n: int, k: int, beta: float) -> dict:

@@ -18,7 +18,13 @@ from typing import NamedTuple
 
 import numpy as np
 
-from reachjax.certificates import clopper_pearson_interval, iterative_sample_size, min_samples, scenario_epsilon
+from reachjax.certificates import (
+    clopper_pearson_interval,
+    iterative_sample_size,
+    min_samples,
+    paired_difference_interval,
+    scenario_epsilon,
+)
 from reachjax.modes import Mode
 
 __all__ = [
@@ -483,21 +489,23 @@ def volume_interval(uniform_values, level, mode: str, *, confidence: float = 0.9
 
 
 def paired_volume_difference(inside_a, inside_b, *, confidence: float = 0.95) -> dict:
-    """``vol(B) - vol(A)`` of two sets from membership flags on the SAME uniform points, with a
-    Wald interval for paired proportions (it uses the discordant counts ``n_ab`` in A only
-    and ``n_ba`` in B only: ``d = (n_ba - n_ab) / n``, ``var = (n_ab + n_ba - n d^2) / n^2``)."""
-    from scipy.stats import norm
-
+    """``vol(B) - vol(A)`` of two sets from membership flags on the SAME uniform points, with
+    Tango's score interval for paired proportions (``certificates.paired_difference_interval``;
+    it uses the discordant counts ``n_ab`` in A only and ``n_ba`` in B only,
+    ``d = (n_ba - n_ab) / n``). Its width is positive even when no point is discordant
+    (``+- z^2 / (n + z^2)``). Approximate (a score interval): its coverage is measured in
+    ``benchmarks/interval_coverage.py``."""
     a, b = _flags("inside_a", inside_a), _flags("inside_b", inside_b)
     if a.shape != b.shape or a.size == 0:
         raise ValueError(f"inside_a and inside_b must be non-empty and of one shape; got {a.shape}, {b.shape}")
     n = a.size
     only_a, only_b = int(np.sum(a & ~b)), int(np.sum(b & ~a))
+    both = int(np.sum(a & b))
     d = (only_b - only_a) / n
-    half = float(norm.isf((1 - confidence) / 2)) * math.sqrt(max(only_a + only_b - n * d * d, 0.0)) / n
-    return {"estimate": d, "low": d - half, "high": d + half, "confidence": float(confidence),
+    low, high = paired_difference_interval(both, only_b, only_a, n - both - only_a - only_b, confidence)
+    return {"estimate": d, "low": float(low), "high": float(high), "confidence": float(confidence),
             "only_first": only_a, "only_second": only_b, "total": n,
-            "method": "Wald interval for paired proportions (same uniform points)"}
+            "method": "Tango score interval for paired proportions (same uniform points)"}
 
 
 def _draw(draw_and_rollout_fn, level, n, r, mode):

@@ -274,6 +274,173 @@ def test_clopper_pearson():
     assert C.clopper_pearson_interval(10, 10)[1] == 1.0
 
 
+# ------------------------------------------------- score intervals (paired differences)
+Z95 = mp.sqrt(2) * mp.erfinv(mp.mpf("0.95"))          # two-sided 95% normal quantile, 60 digits
+
+
+def mp_bisect(f, lo, hi, iters=220):
+    """Root of a decreasing f on [lo, hi] by bisection in mpmath (f(lo) > 0 > f(hi))."""
+    lo, hi = mp.mpf(lo), mp.mpf(hi)
+    for _ in range(iters):
+        mid = (lo + hi) / 2
+        if f(mid) > 0:
+            lo = mid
+        else:
+            hi = mid
+    return (lo + hi) / 2
+
+
+def mp_wilson(x, n):
+    """Wilson bounds as the roots of (x/n - p)^2 = z^2 p (1 - p) / n, found by bisection."""
+    x, n = mp.mpf(x), mp.mpf(n)
+    p = x / n
+    g = lambda q: (p - q) ** 2 - Z95 ** 2 * q * (1 - q) / n  # noqa: E731
+    low = mp.mpf(0) if x == 0 else mp_bisect(lambda q: g(q) if q < p else -g(q), 0, p)
+    high = mp.mpf(1) if x == n else mp_bisect(lambda q: -g(q), p, 1)
+    return low, high
+
+
+def mp_tango(n11, n10, n01, n00):
+    """Tango's interval from its definition: the restricted MLE of P(01) maximises the
+    multinomial likelihood under P(10) - P(01) = theta (found by bisection on the derivative
+    of the profile log-likelihood, not by the closed-form root), then |T(theta)| = z."""
+    b, c = mp.mpf(n10), mp.mpf(n01)
+    n = mp.mpf(n11 + n10 + n01 + n00)
+    m = n - b - c
+
+    def q_hat(theta):
+        lo, hi = max(mp.mpf(0), -theta), (1 - theta) / 2
+
+        def score(q):  # d/dq log L, decreasing in q
+            out = -2 * m / (1 - 2 * q - theta) if m else mp.mpf(0)
+            if b:
+                out += b / (q + theta) if q + theta > 0 else mp.inf
+            if c:
+                out += c / q if q > 0 else mp.inf
+            return out
+        eps = mp.mpf(10) ** -(mp.mp.dps - 8)
+        if score(lo + eps) <= 0:
+            return lo
+        if score(hi - eps) >= 0:
+            return hi
+        return mp_bisect(score, lo + eps, hi - eps, 90)
+
+    def stat(theta):
+        return (b - c - n * theta) / mp.sqrt(n * (2 * q_hat(theta) + theta * (1 - theta)))
+
+    est = (b - c) / n
+    with mp.workdps(40):
+        low = mp.mpf(-1) if est == -1 else mp_bisect(lambda t: stat(t) - Z95, -1 + mp.mpf(10) ** -30, est, 90)
+        high = mp.mpf(1) if est == 1 else mp_bisect(lambda t: stat(t) + Z95, est, 1 - mp.mpf(10) ** -30, 90)
+    return low, high
+
+
+def mp_newcombe(n11, n10, n01, n00):
+    """Newcombe's method 10 in mpmath, with the correlation corrected as the docstring says."""
+    n = n11 + n10 + n01 + n00
+    l1, u1 = mp_wilson(n11 + n10, n)
+    l2, u2 = mp_wilson(n11 + n01, n)
+    p1, p2 = mp.mpf(n11 + n10) / n, mp.mpf(n11 + n01) / n
+    margins = (n11 + n10) * (n01 + n00) * (n11 + n01) * (n10 + n00)
+    cross = n11 * n00 - n10 * n01
+    adj = cross - mp.mpf(n) / 2 if cross > mp.mpf(n) / 2 else (cross if cross < 0 else 0)
+    phi = adj / mp.sqrt(margins) if margins else mp.mpf(0)
+    theta = p1 - p2
+    below = mp.sqrt((p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2)
+    above = mp.sqrt((u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2)
+    return max(theta - below, -1), min(theta + above, 1)
+
+
+TABLES = [(36, 12, 2, 0), (1, 1, 7, 12), (10, 3, 9, 2), (0, 5, 0, 0), (120, 0, 0, 80), (100, 0, 0, 100),
+          (0, 0, 0, 7), (150, 30, 0, 20), (121_200, 32_200, 0, 46_600), (99_000, 3, 1, 100_996)]
+
+
+def test_wilson_interval_matches_the_roots_of_the_score_equation():
+    rng = np.random.default_rng(3)
+    cases = [(0, 1), (1, 1), (0, 200), (200, 200), (7, 200), (100, 200), (3, 200_000)]
+    cases += [(int(x), int(n)) for n in rng.integers(1, 10**6, 6) for x in rng.integers(0, n + 1, 2)]
+    for x, n in cases:
+        low, high = C.wilson_interval(x, n, 0.95)
+        ref_low, ref_high = mp_wilson(x, n)
+        assert abs(low - float(ref_low)) <= 1e-15 * max(1.0, float(ref_low) * 1e3)
+        assert abs(high - float(ref_high)) <= 1e-15 * 1e3
+    assert C.wilson_interval(0, 10) == (0.0, pytest.approx(0.2775327998628893, rel=1e-14))
+
+
+@pytest.mark.parametrize("table", TABLES)
+def test_tango_interval_matches_an_independent_high_precision_solution(table):
+    low, high = C.paired_difference_interval(*table)
+    ref_low, ref_high = (float(v) for v in mp_tango(*table))
+    width = max(ref_high - ref_low, 1e-300)
+    # the ends are rounded outwards: never inside the exact interval, and within 1e-9 of its width
+    assert low <= ref_low + 1e-15 and high >= ref_high - 1e-15
+    assert ref_low - low <= 1e-9 * width + 1e-15 and high - ref_high <= 1e-9 * width + 1e-15
+
+
+@pytest.mark.parametrize("table", TABLES)
+def test_newcombe_interval_matches_an_independent_high_precision_computation(table):
+    low, high = C.paired_difference_interval(*table, method="newcombe")
+    ref_low, ref_high = (float(v) for v in mp_newcombe(*table))
+    assert low == pytest.approx(ref_low, rel=1e-9, abs=1e-13)
+    assert high == pytest.approx(ref_high, rel=1e-9, abs=1e-13)
+
+
+def test_newcombe_interval_reproduces_the_published_example():
+    # Newcombe (1998), Stat. Med. 17:2635, example (a): 36, 12, 2, 0; method 10: 0.0569 to 0.3404
+    low, high = C.paired_difference_interval(36, 12, 2, 0, method="newcombe")
+    assert (round(low, 4), round(high, 4)) == (0.0569, 0.3404)
+
+
+@pytest.mark.parametrize("method", C.PAIRED_INTERVALS)
+@pytest.mark.parametrize("n11,n00", [(0, 200), (100, 100), (120, 80), (200, 0), (100_000, 100_000), (1, 0)])
+def test_no_discordant_point_gives_a_positive_width(method, n11, n00):
+    low, high = C.paired_difference_interval(n11, 0, 0, n00, method=method)
+    assert low < 0.0 < high
+    n = n11 + n00
+    z2 = float(Z95) ** 2
+    if method == "tango":  # closed form at b = c = 0: |theta| <= z^2 / (n + z^2)
+        assert high == pytest.approx(z2 / (n + z2), rel=1e-12) and low == -high
+    else:
+        assert high - low > 0.1 / n
+
+
+def _exact_coverage(m, pi, method):
+    """Exact coverage of the interval at a table size m: every table, weighted by its
+    multinomial probability (written independently of the benchmark)."""
+    a, b, c = np.meshgrid(*(np.arange(m + 1),) * 3, indexing="ij")
+    keep = a + b + c <= m
+    t = np.stack([a[keep], b[keep], c[keep], m - a[keep] - b[keep] - c[keep]], axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        logp = sc.gammaln(m + 1) - sc.gammaln(t + 1).sum(1) + np.where(t > 0, t * np.log(pi), 0.0).sum(1)
+    if method == "wald":
+        d = (t[:, 1] - t[:, 2]) / m
+        half = 1.959963984540054 * np.sqrt(np.maximum(t[:, 1] + t[:, 2] - m * d * d, 0)) / m
+        low, high = d - half, d + half
+    else:
+        low, high = C.paired_difference_interval(*t.T, method=method)
+    theta = pi[1] - pi[2]
+    return float(np.exp(logp)[(low <= theta) & (theta <= high)].sum())
+
+
+def test_score_interval_coverage_on_small_tables():
+    """Nested sets with a small difference: the Wald interval (zero width without a
+    discordant point) misses far more than 5%; Tango's stays near 95%."""
+    for pi in ((0.6, 0.02, 0.0, 0.38), (0.6, 0.005, 0.0, 0.395), (0.4, 0.1, 0.1, 0.4), (0.606, 0.161, 0.0, 0.233)):
+        tango = _exact_coverage(60, pi, "tango")
+        assert tango >= 0.93, (pi, tango)
+    assert _exact_coverage(60, (0.6, 0.005, 0.0, 0.395), "wald") < 0.3       # P(no discordant) = 0.74
+    assert _exact_coverage(60, (0.6, 0.02, 0.0, 0.38), "wald") < 0.75
+
+
+def test_bad_paired_inputs():
+    with pytest.raises(ValueError, match="method must be one of"):
+        C.paired_difference_interval(1, 2, 3, 4, method="wald")
+    with pytest.raises(ValueError, match="n = n11"):
+        C.paired_difference_interval(0, 0, 0, 0)
+    with pytest.raises(ValueError, match="^n10 must be integers"):
+        C.paired_difference_interval(1, -2, 3, 4)
+
+
 def test_certificate_summary_json():
     s = C.certificate_summary(3684118, 731, 1e-16)
     assert set(s) == {"n", "k", "beta", "epsilon", "safety", "conformal_alpha",

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from reachjax import certificates as C
 from reachjax import recovery as R
 from reachjax.certificates import clopper_pearson_interval, min_samples, scenario_epsilon
 
@@ -278,8 +279,14 @@ def test_volume_interval_and_paired_difference():
     d = R.paired_volume_difference(a, b)
     share = np.mean(b & ~a)                       # about 0.1
     assert d["estimate"] == share and d["low"] < share < d["high"]
-    assert d["high"] - d["low"] == pytest.approx(2 * 1.959964 * math.sqrt(share * (1 - share) / u.size), rel=1e-4)
+    n11, n10 = int(np.sum(a & b)), int(np.sum(b & ~a))
+    assert (d["low"], d["high"]) == C.paired_difference_interval(n11, n10, 0, u.size - n11 - n10)   # Tango's
+    # at about 10,000 discordant points the score interval is close to the Wald one
+    assert d["high"] - d["low"] == pytest.approx(2 * 1.959964 * math.sqrt(share * (1 - share) / u.size), rel=2e-2)
     assert d["only_first"] == 0 and d["only_second"] == np.sum(b & ~a)
+    same = R.paired_volume_difference(a, a)          # no discordant point: still a positive width
+    assert same["estimate"] == 0.0 and same["low"] < 0.0 < same["high"]
+    assert same["high"] == pytest.approx(1.959964 ** 2 / (u.size + 1.959964 ** 2), rel=1e-5)
     # paired beats unpaired: the interval is much narrower than from two independent samples
     assert d["high"] - d["low"] < 0.5 * 2 * 1.96 * math.sqrt(2 * 0.25 / u.size)
 
