@@ -415,7 +415,7 @@ def falsify(policy: tuple[Any, PyTree], settings: FalsifySettings = FalsifySetti
                          settings, rollout_settings)
     values = np.asarray(chunked_values(set_model, set_params, horizon, found.states)) if len(found.states) \
         else np.zeros((0,), np.float32)
-    inside = system.mode.in_safe_set(values, settings.delta)  # re-checked at float32 from the plain values
+    inside = system.mode.in_safe_set(values, settings.delta)  # re-checked in float64 from the plain values
     states = found.states[inside]
     return Falsification(
         states=states, values=values[inside], costs=found.costs[inside],

@@ -12,13 +12,20 @@ reach_avoid    ``V <= delta``          ``J >= 0``              ``V > J``
 
 Everything is also written on oriented scores ``s = sign * V`` (``sign`` +1 for avoid,
 -1 otherwise), for which the safe set is always ``s >= sign * delta``. The methods
-work on numpy and JAX arrays alike; this module imports neither.
+work on numpy and JAX arrays alike; this module imports numpy, never JAX.
+
+Membership has one rule (``Mode.in_safe_set``): the value and the level are compared as
+real numbers, i.e. in float64 (the value is widened, never the level rounded to the
+value's precision). Every caller uses it: ``recovery.inside``, the falsifier's counts,
+the pairwise volumes, the studies' paired difference.
 """
 
 from __future__ import annotations
 
 import enum
+import sys
 
+import numpy as np
 from numpy.typing import ArrayLike
 
 __all__ = ["Mode"]
@@ -60,8 +67,26 @@ class Mode(enum.StrEnum):
         return self is Mode.AVOID
 
     def in_safe_set(self, values: ArrayLike, delta: float = 0.0) -> ArrayLike:
-        """Membership of ``S_delta``: avoid ``V >= delta``; reach and reach-avoid ``V <= delta``."""
-        return values >= delta if self is Mode.AVOID else values <= delta
+        """Membership of ``S_delta``: avoid ``V >= delta``; reach and reach-avoid ``V <= delta``.
+
+        The comparison is exact, as between real numbers: numpy (and Python) values are
+        compared in float64 (a float32 ``V`` is widened exactly, the level is never rounded
+        to float32), giving a numpy bool array. A JAX array (also inside ``jit``) is compared
+        in its own dtype against the level rounded *towards the set's interior* (avoid:
+        the smallest representable value ``>= delta``; reach: the largest ``<= delta``), which
+        is the same exact comparison for every value of that dtype. ``delta`` is a Python
+        or numpy scalar (a host number, not a traced value).
+        """
+        level = float(delta)
+        if level != level:
+            raise ValueError("delta must not be NaN")
+        jax = sys.modules.get("jax")
+        if jax is not None and isinstance(values, jax.Array):
+            return self._compare(values, _representable(level, values.dtype, up=self is Mode.AVOID))
+        return self._compare(np.asarray(values, dtype=np.float64), level)
+
+    def _compare(self, values, level):
+        return values >= level if self is Mode.AVOID else values <= level
 
     def violation(self, cost: ArrayLike) -> ArrayLike:
         """Empirically unsafe rollout: avoid ``J <= 0``; reach and reach-avoid ``J >= 0``; a NaN
@@ -88,3 +113,20 @@ class Mode(enum.StrEnum):
     def set_name(self, delta: float = 0.0) -> str:
         """``"V >= 0"`` or ``"V <= 0"``: the safe set in words."""
         return f"V {'>=' if self is Mode.AVOID else '<='} {delta:g}"
+
+
+def _representable(level: float, dtype, *, up: bool):
+    """The value of ``dtype`` nearest ``level`` on one side: the smallest ``>= level``
+    (``up``) or the largest ``<= level``. For a value ``v`` of that dtype, ``v >= level``
+    iff ``v >= result`` (``up``), and ``v <= level`` iff ``v <= result`` (not ``up``)."""
+    dtype = np.dtype(dtype)
+    if not np.issubdtype(dtype, np.floating):
+        return level
+    with np.errstate(over="ignore"):
+        r = dtype.type(level)
+    if up and float(r) < level:
+        r = np.nextafter(r, dtype.type(np.inf))
+    elif not up and float(r) > level:
+        r = np.nextafter(r, dtype.type(-np.inf))
+    return r
+

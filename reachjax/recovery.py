@@ -50,8 +50,10 @@ def orient(values, mode: str) -> np.ndarray:
 
 
 def inside(values, delta, mode: str) -> np.ndarray:
-    """Boolean mask of values inside S_delta (avoid V >= delta, reach V <= delta)."""
-    return orient(values, mode) >= orient(delta, mode)
+    """Boolean mask of values inside S_delta (avoid V >= delta, reach V <= delta): the one
+    membership rule ``Mode.in_safe_set`` (float64); NaN values are refused."""
+    v = orient(values, mode) * mode_sign(mode)          # validates: float64, no NaN
+    return np.asarray(Mode.parse(mode).in_safe_set(v, delta))
 
 
 def violations_from_cost(cost, mode: str) -> np.ndarray:

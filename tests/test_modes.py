@@ -57,3 +57,72 @@ def test_nan_costs_are_violations_in_every_mode():
         system = make_system(name, mode)
         assert bool(system.violation(np.float32(np.nan)))
         assert bool(recovery.violations_from_cost(np.array([np.nan]), mode)[0])
+
+
+# ------------------------------------------------------------------ one membership rule
+def _boundary_case(mode):
+    """float32 values and a level one float64 step beyond one of them (outside the set)."""
+    v = np.array([-0.3, 0.1, 0.25, 0.7], np.float32)
+    edge = np.float64(v[1])
+    level = np.nextafter(edge, np.inf if mode == "avoid" else -np.inf)
+    assert np.float32(level) == v[1]  # in float32 the level IS the value: a float32 rule says inside
+    expected = (v.astype(np.float64) >= level) if mode == "avoid" else (v.astype(np.float64) <= level)
+    assert not expected[1]
+    return v, float(level), expected
+
+
+@pytest.mark.parametrize("mode", ["avoid", "reach", "reach_avoid"])
+def test_a_level_one_float64_step_beyond_a_float32_value_has_one_membership_everywhere(mode, monkeypatch):
+    import types
+
+    import jax
+
+    from experiments import common
+    from reachjax import pairwise, parallel
+    from reachjax.falsify import Falsification, FalsifySettings
+
+    v, level, expected = _boundary_case(mode)
+    m = Mode.parse(mode)
+    system = make_system("dubins3d", "reach" if mode == "reach_avoid" else mode)
+    checks = {
+        "Mode.in_safe_set (numpy)": m.in_safe_set(v, level),
+        "Mode.in_safe_set (jax)": m.in_safe_set(jnp.asarray(v), level),
+        "Mode.in_safe_set (jit)": jax.jit(lambda x: m.in_safe_set(x, level))(jnp.asarray(v)),
+        "recovery.inside": recovery.inside(v, level, mode),
+        "parallel.in_level_set": parallel.in_level_set(types.SimpleNamespace(mode=m), v, level),
+    }
+    for name, got in checks.items():
+        np.testing.assert_array_equal(np.asarray(got), expected, err_msg=name)
+    assert recovery.volume_fraction(v, level, mode)["count"] == expected.sum()
+
+    # the falsifier's count of counterexamples inside the certified set
+    found = Falsification(states=np.zeros((4, 3), np.float32), values=v, costs=np.zeros(4, np.float32),
+                          times=np.zeros(4, np.float32), found_at=np.arange(4), rollouts=4, candidates=4,
+                          unconfirmed=0, settings=FalsifySettings(), system=system, wall_s=0.0)
+    assert found.summary(certified_level=level)["in_certified_set"] == expected.sum()
+
+    # the pairwise volumes: every state proven unsafe, so the proven share of the box is the set's
+    class Sampler:
+        batch = 4
+
+        def __init__(self, *args):
+            pass
+
+        def draw(self, i):
+            return np.zeros((4, 9), np.float32), v
+
+    monkeypatch.setattr(pairwise, "SetSampler", Sampler)
+    brt = types.SimpleNamespace(margin=0.1, proven_unsafe=lambda s: np.ones(len(s), bool),
+                                pair_values=lambda s: np.zeros((len(s), 3)))
+    model = types.SimpleNamespace(system=types.SimpleNamespace(mode=m, t_max=1.0))
+    report = pairwise.proven_unsafe_volumes(brt, {"set": ((model, None), level)}, num=4)["set"]
+    assert report["box"]["count"] == expected.sum()
+
+    # the studies' paired difference: the same values under a level and under level +- 1 ulp of float32
+    monkeypatch.setattr(common, "volume_sample_values", lambda value, settings, horizon: v)
+    study = types.SimpleNamespace(rollout=types.SimpleNamespace(resolve_horizon=lambda t: t),
+                                  system=types.SimpleNamespace(mode=m, t_max=1.0), verify=None)
+    cert = {"certified": {"certified": True, "level": level}}
+    at_value = {"certified": {"certified": True, "level": float(v[1])}}
+    d = common._paired_difference(study, (None, "a"), "b", cert, at_value)
+    assert (d["only_first"], d["only_second"]) == (0, 1)   # only the boundary point differs
