@@ -25,8 +25,10 @@ The gradient and finite-difference searches restart a search from a fresh unifor
 of ``S_delta`` as soon as it finds a counterexample (so counterexamples come from
 independent searches) or after ``max_steps`` steps without one. The budget counts
 trajectories simulated (a held-control gradient is one trajectory plus its backward pass;
-``wall_s`` records the time). Every counterexample is re-checked with the plain full
-``rollout`` that certification uses and deduplicated; only confirmed states are reported.
+``wall_s`` records the time). Every counterexample is deduplicated and re-checked twice:
+with the plain full ``rollout`` and with the path the certificate's flags come from
+(``early_exit_rollout``, pruning where the system has a speed bound, as ``verify`` does);
+only states that both confirm are reported.
 Falsified states are chosen by an adaptive search, so they are not i.i.d. samples of the
 set and never enter a certificate.
 """
@@ -44,6 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from reachjax.early_exit import early_exit_rollout
 from reachjax.io import atomic_save_npz, atomic_write_json
 from reachjax.rollout import (
     RolloutSettings,
@@ -158,12 +161,14 @@ class Falsification:
     """Confirmed, deduplicated counterexamples of one search.
 
     Attributes:
-        states: ``(m, state_dim)`` initial states in ``S_delta`` whose plain rollout violates.
+        states: ``(m, state_dim)`` initial states in ``S_delta`` whose plain rollout and
+            early-exit rollout (the certificate's path) both violate.
         values: ``(m,)`` set values ``V(x, T)``; ``costs``: ``(m,)`` rollout costs.
         times: ``(m,)`` seconds from the start to the violation (``violation_times``).
         found_at: ``(m,)`` trajectories simulated when each was first found.
         rollouts: trajectories simulated by the search; ``candidates``: distinct violating
-            states the search saw; ``unconfirmed``: those the plain rollout did not confirm.
+            states the search saw; ``unconfirmed``: those not confirmed by both rollout paths
+            or no longer inside ``S_delta``.
         settings: the search settings; ``system``: the problem; ``wall_s``: seconds.
     """
 
@@ -376,7 +381,8 @@ def _cross_entropy_search(model, params, set_model, set_params, pool, times, dt,
 def falsify(policy: tuple[Any, PyTree], settings: FalsifySettings = FalsifySettings(), *,
             set_value: tuple[Any, PyTree] | None = None,
             rollout_settings: RolloutSettings = RolloutSettings()) -> Falsification:
-    """Search ``S_delta`` for counterexamples and confirm each with a plain rollout.
+    """Search ``S_delta`` for counterexamples and confirm each with a plain rollout and with
+    the certificate's early-exit rollout path.
 
     Args:
         policy: ``(ValueModel or ValueFunction, params)`` whose policy is rolled out.
@@ -400,9 +406,10 @@ def falsify(policy: tuple[Any, PyTree], settings: FalsifySettings = FalsifySetti
     center, half = _box(system)
     if settings.method == "uniform":
         states = pool[:settings.budget]
-        checked = rollout(model, params, states, rollout_settings)
-        keep = checked["unsafe"]
-        found = _Found(states[keep], np.flatnonzero(keep) + 1, checked["costs"][keep], candidates=int(keep.sum()))
+        plain = rollout(model, params, states, rollout_settings)
+        seen = plain["unsafe"]
+        keep = seen & _certificate_path_unsafe(policy, states, rollout_settings)
+        found = _Found(states[keep], np.flatnonzero(keep) + 1, plain["costs"][keep], candidates=int(seen.sum()))
     else:
         num_steps = rollout_settings.num_steps(horizon)
         times = jnp.asarray(time_to_go_schedule(horizon, rollout_settings.dt, num_steps))
@@ -447,7 +454,7 @@ class _Found:
 
 def _confirm(policy, points, violated, settings: FalsifySettings, rollout_settings) -> _Found:
     """Deduplicate the violating states the search saw (first sighting kept) and keep those
-    the plain rollout confirms."""
+    that both the plain rollout and the certificate's early-exit path confirm."""
     d = points.shape[-1]
     per_iteration = settings.rollouts_per_iteration
     iteration = np.broadcast_to(np.arange(points.shape[0])[:, None, None], violated.shape)
@@ -459,8 +466,20 @@ def _confirm(policy, points, violated, settings: FalsifySettings, rollout_settin
     if not len(states):
         return _Found(states, seen_at, np.zeros((0,), np.float32), candidates=0)
     checked = rollout(*policy, states, rollout_settings)
-    keep = checked["unsafe"]
+    keep = checked["unsafe"] & _certificate_path_unsafe(policy, states, rollout_settings)
     return _Found(states[keep], seen_at[keep], checked["costs"][keep], candidates=len(states))
+
+
+def _certificate_path_unsafe(policy, states, rollout_settings) -> np.ndarray:
+    """``(n,)`` violation flags from the rollout path the certificate's flags come from:
+    ``early_exit_rollout`` with ``prune_unreachable`` wherever the system has a speed bound
+    (as ``verification`` rolls out its samples)."""
+    model, params = policy
+    if not len(states):
+        return np.zeros((0,), bool)
+    out = early_exit_rollout(model, params, states, rollout_settings,
+                             prune_unreachable=model.system.has_target_bound, values=False)
+    return np.asarray(out["unsafe"], bool)
 
 
 @jax.jit

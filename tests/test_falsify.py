@@ -52,6 +52,43 @@ def test_every_counterexample_is_in_the_set_and_violates_under_a_plain_rollout(s
     assert np.all(np.diff(found.found_at) >= 0) and found.found_at[-1] <= found.rollouts <= 256
 
 
+@pytest.mark.parametrize("method", FALSIFY_METHODS)
+def test_every_counterexample_violates_on_the_certificates_early_exit_path(searches, method):
+    from reachjax.early_exit import early_exit_rollout
+
+    assert SYSTEM.has_target_bound  # so the certificate's path prunes here
+    found = searches[method]
+    out = early_exit_rollout(*TOY, found.states, ROLL, prune_unreachable=True, values=False)
+    assert np.all(out["unsafe"])
+
+
+@pytest.mark.parametrize("method", ["uniform", "gradient"])
+def test_a_state_the_certificates_path_calls_safe_is_not_a_counterexample(method, monkeypatch):
+    """Confirmation needs both paths: where early exit with pruning disagrees with the plain
+    rollout (here forced for every other state), the state is dropped and counted unconfirmed."""
+    import importlib
+
+    F = importlib.import_module("reachjax.falsify")  # the module (``reachjax.falsify`` is the function)
+    real, calls = F.early_exit_rollout, []
+
+    def disagreeing(model, params, states, settings, **kw):
+        calls.append(kw)
+        out = dict(real(model, params, states, settings, **kw))
+        flip = np.arange(len(states)) % 2 == 0
+        out["unsafe"] = out["unsafe"] & ~flip
+        return out
+
+    settings = FalsifySettings(budget=256, method=method, batch=32, seed=0, keep_value=False)
+    honest = falsify(TOY, settings, rollout_settings=ROLL)
+    monkeypatch.setattr(F, "early_exit_rollout", disagreeing)
+    found = falsify(TOY, settings, rollout_settings=ROLL)
+    assert calls and all(kw["prune_unreachable"] is True for kw in calls)
+    assert 0 < len(found.states) < len(honest.states)
+    assert found.candidates == honest.candidates and found.unconfirmed == found.candidates - len(found.states)
+    kept = {tuple(x) for x in found.states}
+    assert kept < {tuple(x) for x in honest.states}
+
+
 def test_violation_times_are_the_first_step_inside_the_obstacle(searches):
     found = searches["gradient"]
     steps = ROLL.num_steps(0.5)
