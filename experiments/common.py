@@ -250,11 +250,11 @@ def _strip_key(section):
 def _proof_summary(proofs):
     if not proofs or "skipped" in proofs:
         return proofs
-    volumes = {name: (None if v is None else {"box": v["box"], "of_set": v["of_set"], "level": v["level"]})
-               for name, v in proofs["volumes"].items()}
+    keys = ("box", "box_trivial", "box_dynamic", "of_set", "of_set_trivial", "of_set_dynamic", "level")
+    volumes = {name: (None if v is None else {k: v.get(k) for k in keys}) for name, v in proofs["volumes"].items()}
     return {"margin": proofs["margin"], "volumes": volumes, "check": proofs["check"],
-            "counterexamples_proven": proofs["counterexamples_proven"],
-            "counterexamples_checked": proofs["counterexamples_checked"]}
+            **{k: proofs.get(k) for k in ("counterexamples_proven", "counterexamples_proven_trivial",
+                                          "counterexamples_proven_dynamic", "counterexamples_checked")}}
 
 
 class _Laps:
@@ -389,9 +389,10 @@ def print_summary(s: dict) -> None:
     if proofs and "skipped" not in proofs:
         for name, v in proofs["volumes"].items():
             if v is not None:
-                b = v["box"]
-                lines.append(f"provably unsafe part of {name}: {b['estimate']:.2e} of the box "
-                             f"[{b['low']:.2e}, {b['high']:.2e}] (margin {proofs['margin']:.3f})")
+                b, dyn = v["box"], v.get("box_dynamic") or {}
+                lines.append(f"grid-certified unsafe part of {name}: {b['estimate']:.2e} of the box "
+                             f"[{b['low']:.2e}, {b['high']:.2e}], of it colliding only later (dynamic) "
+                             f"{dyn.get('estimate', float('nan')):.2e} (margin {proofs['margin']:.3f})")
     steps = ", ".join(f"{k} {v:.0f}" for k, v in s.get("step_seconds", {}).items())
     lines.append(f"wall time {s['wall_time_s']:.0f} s" + (f" ({steps}; cached steps ~0)" if steps else ""))
     print("\n".join(lines))

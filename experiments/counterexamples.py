@@ -1,4 +1,4 @@
-"""Study steps beside the certificate: the falsifier, pairwise proofs (multivehicle), their figure.
+"""Study steps beside the certificate: the falsifier, grid-certified pairwise proofs (multivehicle), their figure.
 
 Each step only wires library functions (``reachjax.falsify``, ``reachjax.pairwise``,
 ``reachjax.plotting``); ``experiments.common`` caches them like the other steps.
@@ -30,14 +30,23 @@ def falsification(study, policy, set_value, results: dict, out: Path) -> dict:
 
 def pairwise_proofs(study, policy, adjusted_params, baseline: dict, adjusted: dict, out: Path,
                     resolution) -> dict:
-    """The pair tube (saved as ``pairwise_brt.npz``), the provably unsafe volume of the learned
-    and certified sets with intervals, a rollout check of the proofs, and how many of the
-    falsifier's counterexamples are provably unsafe."""
+    """The pair tube (saved as ``pairwise_brt.npz``), the grid-certified unsafe volume of the
+    learned and certified sets with intervals, a rollout check of the proofs on the dynamic
+    states nearest the margin, and how many of the falsifier's counterexamples are
+    grid-certified unsafe; every count split into trivial (colliding at ``t = 0``) and dynamic."""
     import jax
 
-    from reachjax.pairwise import check_proofs, proven_unsafe_volumes, save_pairwise_brt, solve_pairwise_brt
+    from reachjax.pairwise import (
+        check_horizon,
+        check_proofs,
+        nearest_the_margin,
+        proven_unsafe_volumes,
+        save_pairwise_brt,
+        solve_pairwise_brt,
+    )
 
     brt = solve_pairwise_brt(study.system, tuple(resolution), dt=study.rollout.dt)
+    check_horizon(brt, study.rollout.resolve_horizon(study.system.t_max), study.rollout.dt)
     save_pairwise_brt(brt, out / "pairwise_brt.npz")
     model, params = policy
     sets = {"learned_set": ((model, params), 0.0),
@@ -47,12 +56,19 @@ def pairwise_proofs(study, policy, adjusted_params, baseline: dict, adjusted: di
                                      num=study.verify.volume_samples, seed=study.verify.seed)
     volumes = {name: measured.get(name) for name in sets}
     box = np.asarray(study.system.sample_test_box(jax.random.PRNGKey(study.verify.seed + 17), 8192))
-    proven = box[brt.proven_unsafe(box)]
+    proven, trivial = brt.proven_unsafe(box), brt.trivial(box)
     counterexamples = _counterexamples(out / "baseline")
+    found = (brt.proven_unsafe(counterexamples) if len(counterexamples) else np.zeros((0,), bool))
+    found_trivial = brt.trivial(counterexamples) if len(counterexamples) else np.zeros((0,), bool)
     return {"margin": brt.margin, "margin_detail": brt.margin_detail, "solve_seconds": brt.solve_seconds,
-            "volumes": volumes, "check": check_proofs(brt, policy, proven[:64], study.rollout),
-            "box_fraction_proven": float(len(proven) / len(box)),
-            "counterexamples_proven": int(brt.proven_unsafe(counterexamples).sum()) if len(counterexamples) else 0,
+            "volumes": volumes,
+            "check": check_proofs(brt, policy, nearest_the_margin(brt, box, 64), study.rollout),
+            "box_fraction_proven": float(proven.mean()),
+            "box_fraction_proven_trivial": float((proven & trivial).mean()),
+            "box_fraction_proven_dynamic": float((proven & ~trivial).mean()),
+            "counterexamples_proven": int(found.sum()),
+            "counterexamples_proven_trivial": int((found & found_trivial).sum()),
+            "counterexamples_proven_dynamic": int((found & ~found_trivial).sum()),
             "counterexamples_checked": int(len(counterexamples))}
 
 
@@ -81,12 +97,14 @@ def counterexample_figure(study, policy, baseline: dict, out: Path, slice_fields
     proven = None
     brt_path = out / "pairwise_brt.npz"
     if brt_path.is_file():
-        from reachjax.pairwise import load_pairwise_brt
+        from reachjax.pairwise import check_horizon, load_pairwise_brt
 
         grid = np.tile(np.asarray(spec.state, np.float32), (len(xs) * len(ys), 1))
         gx, gy = np.meshgrid(xs, ys)
         grid[:, spec.dims[0]], grid[:, spec.dims[1]] = gx.ravel(), gy.ravel()
-        proven = load_pairwise_brt(brt_path).proven_unsafe(grid).reshape(len(ys), len(xs))
+        brt = load_pairwise_brt(brt_path)
+        check_horizon(brt, study.rollout.resolve_horizon(study.system.t_max), study.rollout.dt)
+        proven = brt.proven_unsafe(grid).reshape(len(ys), len(xs))
     level = certified_level(baseline)
     i, j = spec.dims
     names = system.state_names

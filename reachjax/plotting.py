@@ -217,7 +217,7 @@ def plot_brt_slice(x_grid, y_grid, baseline_values, adjusted_values, path=None, 
 def plot_counterexample_slice(x_grid, y_grid, values, path=None, *, levels, point, others=None,
                               proven=None, labels=("x", "y"), title="", sign=1.0, ax=None):
     """A 2D slice through a counterexample: the learned and certified sets, the counterexample,
-    and (optionally) other counterexamples projected onto the slice and a provably unsafe region.
+    and (optionally) other counterexamples projected onto the slice and a grid-certified unsafe region.
 
     Args:
         x_grid, y_grid: 1D axes of the slice (the other coordinates are the counterexample's).
@@ -226,7 +226,7 @@ def plot_counterexample_slice(x_grid, y_grid, values, path=None, *, levels, poin
             set at 0 and the certified set; ``inf`` draws nothing for that name).
         point: ``(2,)`` the counterexample's slice coordinates; ``others``: ``(m, 2)``
             projections of further counterexamples (not on the slice).
-        proven: optional ``(len(y), len(x))`` bool: provably unsafe slice states (hatched).
+        proven: optional ``(len(y), len(x))`` bool: grid-certified unsafe slice states (hatched).
     """
     _pyplot()  # the plots extra, or an error naming it
     from matplotlib.lines import Line2D
@@ -247,7 +247,7 @@ def plot_counterexample_slice(x_grid, y_grid, values, path=None, *, levels, poin
             handles.append(Line2D([], [], color=color, label=f"{name}: {where}"))
     if proven is not None and np.any(proven):
         ax.contourf(x_grid, y_grid, np.asarray(proven, float), levels=[0.5, 1.5], colors="none", hatches=["xx"])
-        handles.append(Patch(facecolor="none", edgecolor="k", hatch="xx", label="provably unsafe"))
+        handles.append(Patch(facecolor="none", edgecolor="k", hatch="xx", label="grid-certified unsafe"))
     if others is not None and len(others):
         others = np.asarray(others)
         ax.scatter(others[:, 0], others[:, 1], s=8, c="tab:red", alpha=0.35, linewidths=0)

@@ -86,7 +86,7 @@ def test_counterexample_slice_names_the_sets_the_point_and_the_proven_region(tmp
                                        levels={"learned set": 0.0, "certified set": 0.3}, point=(0.5, 0.1),
                                        others=np.array([[0.2, 0.2], [-0.3, 0.1]]), proven=proven)
     texts = [t for t, _ in captured[0]]
-    assert texts == ["learned set (V >= 0)", "certified set (V >= 0.3)", "provably unsafe",
+    assert texts == ["learned set (V >= 0)", "certified set (V >= 0.3)", "grid-certified unsafe",
                      "other counterexamples (projected)", "counterexample (on this slice)"]
     plotting.plot_counterexample_slice(xs, ys, oriented, tmp_path / "d.png",
                                        levels={"learned set": 0.0, "certified set": np.inf}, point=(0.5, 0.1))
