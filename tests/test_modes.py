@@ -113,10 +113,11 @@ def test_a_level_one_float64_step_beyond_a_float32_value_has_one_membership_ever
 
     monkeypatch.setattr(pairwise, "SetSampler", Sampler)
     brt = types.SimpleNamespace(margin=0.1, proven_unsafe=lambda s: np.ones(len(s), bool),
+                                trivial=lambda s: np.zeros(len(s), bool), t_max=1.0, margin_detail={},
                                 pair_values=lambda s: np.zeros((len(s), 3)))
     model = types.SimpleNamespace(system=types.SimpleNamespace(mode=m, t_max=1.0))
     report = pairwise.proven_unsafe_volumes(brt, {"set": ((model, None), level)}, num=4)["set"]
-    assert report["box"]["count"] == expected.sum()
+    assert report["box"]["count"] == report["box_dynamic"]["count"] == expected.sum()
 
     # the studies' paired difference: the same values under a level and under level +- 1 ulp of float32
     monkeypatch.setattr(common, "volume_sample_values", lambda value, settings, horizon: v)
