@@ -81,6 +81,9 @@ def volume_fraction(values, delta=None, mode: str = "avoid", *, confidence: floa
     """Fraction of uniform test-box samples inside S_delta, with an exact two-sided
     Clopper-Pearson interval. ``values``: (M,) learned V (with ``delta``) or (M,) bool
     inside-flags (``delta=None``). Returns dict(estimate, low, high, count, total, confidence).
+    The interval is exact for a set fixed before the samples were drawn; for a level chosen
+    from the same samples (a level grid of their quantiles) it is approximate (coverage
+    measured in ``benchmarks/interval_coverage.py``).
     """
     if delta is None:
         flags = _flags("inside flags", values)
