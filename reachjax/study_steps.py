@@ -61,35 +61,50 @@ def _counterexamples(directory: Path) -> np.ndarray:
 def pairwise_proofs(study, policy: Value, adjusted: Value, baseline_result: Verification,
                     adjusted_result: Verification, out: Path) -> dict:
     """The pair tube (saved as ``pairwise_brt.npz``), the grid-certified unsafe volume of the
-    learned and certified sets with intervals, a rollout check of the proofs, and how many of
-    the falsifier's counterexamples the pair tube covers."""
-    from reachjax.pairwise import check_proofs, proven_unsafe_volumes, save_pairwise_brt, solve_pairwise_brt
+    learned and certified sets with intervals, a rollout check of the proofs on the dynamic
+    states nearest the margin, and how many of the falsifier's counterexamples are
+    grid-certified unsafe; every count split into trivial (colliding at ``t = 0``) and dynamic."""
+    from reachjax.pairwise import (
+        check_horizon,
+        check_proofs,
+        nearest_the_margin,
+        proven_unsafe_volumes,
+        save_pairwise_brt,
+        solve_pairwise_brt,
+    )
 
     brt = solve_pairwise_brt(study.system, tuple(study.pairwise_resolution), dt=study.rollout.dt)
+    check_horizon(brt, study.rollout.resolve_horizon(study.system.t_max), study.rollout.dt)
     save_pairwise_brt(brt, out / "pairwise_brt.npz")
     sets = {"learned_set": (policy, 0.0), "baseline_certified": (policy, baseline_result.certificate.level),
             "adjusted_certified": (adjusted, adjusted_result.certificate.level)}
     measured = proven_unsafe_volumes(brt, {name: s for name, s in sets.items() if s[1] is not None},
                                      num=study.verify.volume_samples, seed=study.verify.seed)
     box = np.asarray(study.system.sample_test_box(jax.random.PRNGKey(study.verify.seed + 17), 8192))
-    proven = box[brt.proven_unsafe(box)]
+    proven, trivial = brt.proven_unsafe(box), brt.trivial(box)
     counterexamples = _counterexamples(out / "baseline")
+    found = brt.proven_unsafe(counterexamples) if len(counterexamples) else np.zeros((0,), bool)
+    found_trivial = brt.trivial(counterexamples) if len(counterexamples) else np.zeros((0,), bool)
     return {"margin": brt.margin, "margin_detail": brt.margin_detail, "solve_seconds": brt.solve_seconds,
             "volumes": {name: measured.get(name) for name in sets},
-            "check": check_proofs(brt, policy, proven[:64], study.rollout),
-            "box_fraction_proven": float(len(proven) / len(box)),
-            "counterexamples_proven": int(brt.proven_unsafe(counterexamples).sum()) if len(counterexamples) else 0,
+            "check": check_proofs(brt, policy, nearest_the_margin(brt, box, 64), study.rollout),
+            "box_fraction_proven": float(proven.mean()),
+            "box_fraction_proven_trivial": float((proven & trivial).mean()),
+            "box_fraction_proven_dynamic": float((proven & ~trivial).mean()),
+            "counterexamples_proven": int(found.sum()),
+            "counterexamples_proven_trivial": int((found & found_trivial).sum()),
+            "counterexamples_proven_dynamic": int((found & ~found_trivial).sum()),
             "counterexamples_checked": int(len(counterexamples))}
 
 
 def proof_summary(proofs):
     if not proofs or "skipped" in proofs:
         return proofs
-    volumes = {name: (None if v is None else {"box": v["box"], "of_set": v["of_set"], "level": v["level"]})
-               for name, v in proofs["volumes"].items()}
+    keys = ("box", "box_trivial", "box_dynamic", "of_set", "of_set_trivial", "of_set_dynamic", "level")
+    volumes = {name: (None if v is None else {k: v.get(k) for k in keys}) for name, v in proofs["volumes"].items()}
     return {"margin": proofs["margin"], "volumes": volumes, "check": proofs["check"],
-            "counterexamples_proven": proofs["counterexamples_proven"],
-            "counterexamples_checked": proofs["counterexamples_checked"]}
+            **{k: proofs.get(k) for k in ("counterexamples_proven", "counterexamples_proven_trivial",
+                                          "counterexamples_proven_dynamic", "counterexamples_checked")}}
 
 
 # ---- slices and figures ----------------------------------------------------------------------
@@ -175,10 +190,12 @@ def counterexample_figure(study, policy: Value, baseline: Verification, out: Pat
     xs, ys, (v_base,), _, _ = slice_fields([policy], spec)
     proven = None
     if (out / "pairwise_brt.npz").is_file():
-        from reachjax.pairwise import load_pairwise_brt
+        from reachjax.pairwise import check_horizon, load_pairwise_brt
 
         _, _, grid = slice_states(study.system, spec)
-        proven = load_pairwise_brt(out / "pairwise_brt.npz").proven_unsafe(np.asarray(grid)).reshape(len(ys), len(xs))
+        brt = load_pairwise_brt(out / "pairwise_brt.npz")
+        check_horizon(brt, study.rollout.resolve_horizon(study.system.t_max), study.rollout.dt)
+        proven = brt.proven_unsafe(np.asarray(grid)).reshape(len(ys), len(xs))
     level = baseline.certificate.level if baseline.certificate.certified else None
     i, j = spec.dims
     names = study.system.state_names
@@ -247,9 +264,10 @@ def summary_lines(s: dict) -> list[str]:
     if proofs and "skipped" not in proofs:
         for name, v in proofs["volumes"].items():
             if v is not None:
-                b = v["box"]
+                b, dyn = v["box"], v.get("box_dynamic") or {}
                 lines.append(f"grid-certified unsafe part of {name}: {b['estimate']:.2e} of the box "
-                             f"[{b['low']:.2e}, {b['high']:.2e}] (margin {proofs['margin']:.3f})")
+                             f"[{b['low']:.2e}, {b['high']:.2e}], of it colliding only later (dynamic) "
+                             f"{dyn.get('estimate', float('nan')):.2e} (margin {proofs['margin']:.3f})")
     steps = ", ".join(f"{k} {v:.0f}" for k, v in s.get("step_seconds", {}).items())
     lines.append(f"wall time {s['wall_time_s']:.0f} s" + (f" ({steps}; cached steps ~0)" if steps else ""))
     return lines
