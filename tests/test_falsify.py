@@ -59,7 +59,7 @@ def test_every_counterexample_violates_on_the_certificates_early_exit_path(searc
 
     assert SYSTEM.has_target_bound  # so the certificate's path prunes here
     found = searches[method]
-    out = early_exit_rollout(*TOY, found.states, ROLL, prune_unreachable=True, values=False)
+    out = early_exit_rollout(TOY, found.states, ROLL, prune_unreachable=True, values=False)
     assert np.all(out["unsafe"])
 
 
@@ -72,9 +72,9 @@ def test_a_state_the_certificates_path_calls_safe_is_not_a_counterexample(method
     F = importlib.import_module("reachjax.falsify")  # the module (``reachjax.falsify`` is the function)
     real, calls = F.early_exit_rollout, []
 
-    def disagreeing(model, params, states, settings, **kw):
+    def disagreeing(value, states, settings, **kw):
         calls.append(kw)
-        out = dict(real(model, params, states, settings, **kw))
+        out = dict(real(value, states, settings, **kw))
         flip = np.arange(len(states)) % 2 == 0
         out["unsafe"] = out["unsafe"] & ~flip
         return out

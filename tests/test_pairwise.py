@@ -152,13 +152,13 @@ def test_the_euler_allowance_covers_euler_steps_against_exact_paths_and_its_per_
 
 
 def test_trivial_and_dynamic_counts_add_up_in_every_volume(brt):
-    box_value = (rj.ValueFunction(MV, lambda t, x: jnp.ones(()), takes_params=False, name="one"), None)
+    box_value = rj.ValueFunction(MV, lambda t, x: jnp.ones(()), takes_params=False, name="one")
     report = proven_unsafe_volumes(brt, {"box": (box_value, 0.0)}, num=8192, seed=3)["box"]
     assert report["box"]["count"] == report["box_trivial"]["count"] + report["box_dynamic"]["count"] > 0
     assert report["of_set"]["count"] == report["of_set_trivial"]["count"] + report["of_set_dynamic"]["count"]
     assert report["box_trivial"]["count"] > 0 and report["box_dynamic"]["count"] >= 0
     # the set {l >= 0} excludes every state already in collision: nothing trivial left in it
-    free = (rj.ValueFunction(MV, lambda t, x: MV.target(x), takes_params=False, name="l"), None)
+    free = rj.ValueFunction(MV, lambda t, x: MV.target(x), takes_params=False, name="l")
     report = proven_unsafe_volumes(brt, {"free": (free, 1e-6)}, num=8192, seed=3)["free"]
     assert report["box_trivial"]["count"] == 0 and report["box"]["count"] == report["box_dynamic"]["count"]
     examples = np.asarray(report["examples"]["states"])
@@ -172,11 +172,11 @@ def test_the_pair_tube_is_used_only_at_its_own_horizon(brt):
         check_horizon(brt, 0.5)
     with pytest.raises(ValueError, match="exceeds the dt"):
         check_horizon(brt, 1.0, 0.02)
-    straight = (rj.ValueFunction(MV, lambda t, x: MV.target(x), takes_params=False, name="l"), None)
+    straight = rj.ValueFunction(MV, lambda t, x: MV.target(x), takes_params=False, name="l")
     with pytest.raises(ValueError, match="t_max"):
         check_proofs(brt, straight, _states(4), RolloutSettings(dt=0.01, horizon=0.5))
     short = rj.make_system("multivehicle", t_max=0.5)
-    other = (rj.ValueFunction(short, lambda t, x: short.target(x), takes_params=False, name="l"), None)
+    other = rj.ValueFunction(short, lambda t, x: short.target(x), takes_params=False, name="l")
     with pytest.raises(ValueError, match="t_max"):
         proven_unsafe_volumes(brt, {"s": (other, 0.0)}, num=8)
 
@@ -219,7 +219,7 @@ def test_proofs_are_checked_on_dynamic_states_nearest_the_margin(brt):
     assert np.all(np.diff(depth) <= 0) and depth[0] <= -brt.margin
     others = x[brt.proven_unsafe(x) & ~brt.trivial(x)]
     assert depth[0] >= np.nanmin(brt.pair_values(others), axis=1).max() - 1e-7
-    straight = (rj.ValueFunction(MV, lambda t, x: MV.target(x), takes_params=False, name="l"), None)
+    straight = rj.ValueFunction(MV, lambda t, x: MV.target(x), takes_params=False, name="l")
     checked = check_proofs(brt, straight, sample, RolloutSettings(dt=0.01), search_steps=20)
     assert checked["checked"] == checked["dynamic"] == len(sample) and checked["trivial"] == 0
     for name in ("learned_policy", "evasive_pair", "open_loop"):
