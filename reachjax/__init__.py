@@ -21,6 +21,7 @@ _EXPORTS = {
     **dict.fromkeys(("compare", "grid_value_function", "solve_ground_truth"), "reachjax.ground_truth"),
     **dict.fromkeys(("load_value_model", "pretrained"), "reachjax.loading"),
     "Mode": "reachjax.modes",
+    **dict.fromkeys(("Normalisation", "default_normalisation"), "reachjax.normalisation"),
     **dict.fromkeys(("Refit", "RetrainSettings", "cost_labels", "retrain"), "reachjax.outlier_adjusted"),
     **dict.fromkeys(("PROCEDURES", "Samples", "certify"), "reachjax.procedures"),
     **dict.fromkeys(("load_verification", "save_verification"), "reachjax.result_files"),
@@ -41,10 +42,10 @@ except _metadata.PackageNotFoundError:  # a source checkout run with PYTHONPATH=
 
 __all__ = [
     "PROCEDURES", "Certificate", "ControlAffineSystem", "Falsification", "FalsifySettings", "IterativeBaseline",
-    "LearnedSet", "Mode", "NeuralValue", "Refit", "RetrainSettings", "RolloutSettings", "Samples", "System",
+    "LearnedSet", "Mode", "NeuralValue", "Normalisation", "Refit", "RetrainSettings", "RolloutSettings", "Samples", "System",
     "TrainResult", "TrainSettings", "Value", "ValueBase", "ValueFunction", "ValueModel", "Verification",
     "VerifySettings", "Volume", "__version__", "certify", "check_system", "compare", "conformal_epsilon",
-    "cost_labels", "early_exit_rollout", "falsify", "grid_value_function", "iterative_sample_size",
+    "cost_labels", "default_normalisation", "early_exit_rollout", "falsify", "grid_value_function", "iterative_sample_size",
     "load_value_model", "load_verification", "make_system", "max_violations", "min_samples", "pretrained",
     "pretrained_names", "pretrained_path", "register_system", "retrain", "rollout", "save_verification",
     "scenario_epsilon", "solve_ground_truth", "train", "verify",

@@ -61,8 +61,9 @@ def add_system_arguments(parser: argparse.ArgumentParser, *, checkpoint: bool = 
     parser.add_argument("--mode", default=None, choices=["avoid", "reach", "reach_avoid"],
                         help="problem type; default: the system's first supported mode")
     parser.add_argument("--angle-alpha-factor", type=float, default=None, metavar="A",
-                        help="angles are normalised by A*pi in the network input "
-                             "(DeepReach 'expert' models: 1.2, 'poor': 1.0); default: system's")
+                        help="network normalisation: angles are normalised by A*pi in the network input "
+                             "(DeepReach 'expert' models: 1.2, 'poor': 1.0); default: the checkpoint's "
+                             "settings, else the system's")
     if checkpoint:
         parser.add_argument("--checkpoint", required=True, metavar="PATH", type=_checkpoint, help=CHECKPOINT_HELP)
 
@@ -70,13 +71,22 @@ def add_system_arguments(parser: argparse.ArgumentParser, *, checkpoint: bool = 
 def system_from_args(args):
     from reachjax.systems import make_system
 
-    params = {}
-    if args.angle_alpha_factor is not None:
-        params["angle_alpha_factor"] = args.angle_alpha_factor
-    return make_system(args.system, args.mode, **params)
+    system = make_system(args.system, args.mode)
+    normalisation_from_args(args, system)  # a bad --angle-alpha-factor is refused before any work
+    return system
 
 
-def _load_model(path, system):
+def normalisation_from_args(args, system):
+    """The network normalisation ``--angle-alpha-factor`` asks for (``None`` without the flag:
+    the checkpoint's own, or the system's default)."""
+    if getattr(args, "angle_alpha_factor", None) is None:
+        return None
+    from reachjax.normalisation import default_normalisation
+
+    return default_normalisation(system, angle_alpha_factor=args.angle_alpha_factor)
+
+
+def _load_model(path, system, normalisation=None):
     from reachjax.loading import load_value_model
     from reachjax.zoo import resolve_checkpoint
 
@@ -84,7 +94,7 @@ def _load_model(path, system):
     if not path.exists():
         raise FileNotFoundError(f"--checkpoint {path} does not exist")
     # a .pth needs the command line's system; a run directory knows its own
-    return load_value_model(path, system if path.is_file() else None)
+    return load_value_model(path, system if path.is_file() else None, normalisation=normalisation)
 
 
 def _positive_float(name):
@@ -150,7 +160,8 @@ def _run_rollout(args):
     from reachjax.zoo import resolve_checkpoint
 
     check_output_file(args.out, inputs=(args.states, resolve_checkpoint(args.checkpoint)))
-    value = _load_model(args.checkpoint, system_from_args(args))
+    system = system_from_args(args)
+    value = _load_model(args.checkpoint, system, normalisation_from_args(args, system))
     states = load_states(args.states, value.system.state_dim)
     check_rollout_work(len(states), settings.resolve_horizon(value.system.t_max), settings.dt, force=args.force)
     outside = int(np.sum(~value.system.in_test_box(states)))
@@ -269,7 +280,8 @@ def _run_verify(args):
     check_volume_samples(settings.volume_samples, force=args.force)
     rollout_settings = RolloutSettings(dt=args.dt, chunk_size=args.chunk_size)
     out = check_output_dir(args.out, resume=args.resume, force=args.force)
-    policy = _load_model(args.checkpoint, system_from_args(args))
+    system = system_from_args(args)
+    policy = _load_model(args.checkpoint, system, normalisation_from_args(args, system))
     check_rollout_work(planned, rollout_settings.resolve_horizon(policy.system.t_max), rollout_settings.dt,
                        force=args.force)
     with directory_lock(out):
@@ -429,8 +441,8 @@ def _add_compare_parser(sub):
     p.add_argument("--checkpoint", required=True, metavar="PATH", type=_checkpoint, help=CHECKPOINT_HELP)
     p.add_argument("--ground-truth", required=True, metavar="FILE.npz", help="npz written by 'ground-truth'")
     p.add_argument("--angle-alpha-factor", type=float, default=None, metavar="A",
-                   help="angle normalisation of a .pth network (1.0 for the 'poor' Dubins model); "
-                        "default: the one recorded in the ground-truth file")
+                   help="angle normalisation of the network (1.0 for the 'poor' Dubins model); default: "
+                        "the checkpoint's settings, else the system's")
     p.add_argument("--chunk-size", type=int, default=65536, help="states per compiled batch")
     p.set_defaults(run=_run_compare)
 
@@ -441,14 +453,12 @@ def _run_compare(args):
 
     gt = load_ground_truth(args.ground_truth)
     system = gt.system
-    if args.angle_alpha_factor is not None:
-        if not hasattr(system, "angle_alpha_factor"):
-            raise ValueError(f"{system.name} has no angle_alpha_factor")
-        system = dataclasses.replace(system, angle_alpha_factor=args.angle_alpha_factor)
-    value = _load_model(args.checkpoint, system)
+    value = _load_model(args.checkpoint, system, normalisation_from_args(args, system))
     metrics = compare(value, gt, chunk_size=args.chunk_size)
+    model = getattr(value, "model", None)
     _print_json({"checkpoint": str(args.checkpoint), "ground_truth": str(args.ground_truth),
-                 "system": system_to_dict(value.system), **metrics})
+                 "system": system_to_dict(value.system),
+                 "normalisation": None if model is None else model.normalisation.to_dict(), **metrics})
 
 
 # ---------------------------------------------------------------------------- pretrained

@@ -303,19 +303,21 @@ def load_deepreach_params(path, *, in_features: int | None = None) -> dict:
         raise CheckpointError(f"{path}: {e}") from None
 
 
-def load_deepreach_model(path, system):
-    """The ``NeuralValue`` of a DeepReach ``.pth`` interpreted with ``system``.
+def load_deepreach_model(path, system, normalisation=None):
+    """The ``NeuralValue`` of a DeepReach ``.pth`` interpreted with ``system`` and ``normalisation``
+    (``None``: ``default_normalisation(system)``).
 
     The SIREN width and depth are read off the checkpoint; the first layer must take
-    ``system.input_dim`` inputs.
+    ``1 + state_dim + normalisation.extra_inputs`` inputs.
     """
     import jax.numpy as jnp
 
     from reachjax.networks import siren_shape
     from reachjax.value import ValueModel
 
-    params = load_deepreach_params(path, in_features=system.input_dim)
+    in_features = ValueModel(system, 1, 0, normalisation=normalisation).in_features
+    params = load_deepreach_params(path, in_features=in_features)
     _, hidden, num_hidden = siren_shape(params)
     params = {"params": {name: {k: jnp.asarray(v) for k, v in layer.items()}
                          for name, layer in params["params"].items()}}
-    return ValueModel(system, hidden, num_hidden).bind(params)
+    return ValueModel(system, hidden, num_hidden, normalisation=normalisation).bind(params)

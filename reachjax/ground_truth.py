@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from reachjax.chunking import chunked_map
+from reachjax.normalisation import split_legacy_system_dict
 from reachjax.systems import System, system_from_dict, system_to_dict
 from reachjax.types import Array, ArrayLike, DTypeLike, PathLike
 from reachjax.value import Value, ValueFunction, as_value, batched_values
@@ -480,7 +481,8 @@ def load_ground_truth(path: PathLike) -> GroundTruth:
     data = load_npz(path, ("states", "values", "system", "resolution"), what="ground-truth file")
     try:
         states, values = data["states"], data["values"]
-        system = system_from_dict(json.loads(str(data["system"])))
+        # files written when the network normalisation was part of the system carry angle_alpha_factor
+        system = system_from_dict(split_legacy_system_dict(json.loads(str(data["system"])))[0])
         resolution = tuple(int(n) for n in np.atleast_1d(data["resolution"]))
         accuracy = str(data["accuracy"]) if "accuracy" in data else "unknown"
         seconds = float(data["solve_seconds"]) if "solve_seconds" in data else float("nan")
@@ -557,14 +559,9 @@ def brt_metrics(learned_values: ArrayLike, gt_values: ArrayLike, mode: str, *,
     }
 
 
-#: System fields that only change the network's input normalisation, not the tube.
-_NORMALISATION_FIELDS = ("angle_alpha_factor",)
-
-
 def _check_compatible(model_system: System, gt_system: System):
-    """The model must describe the solved problem (any normalisation is fine)."""
-    strip = lambda s: {k: v for k, v in system_to_dict(s).items() if k not in _NORMALISATION_FIELDS}
-    ours, theirs = strip(model_system), strip(gt_system)
+    """The model must describe the solved problem (its normalisation is the model's own business)."""
+    ours, theirs = system_to_dict(model_system), system_to_dict(gt_system)
     if ours != theirs:
         diff = {k: (ours.get(k), theirs.get(k)) for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k)}
         raise ValueError(f"model system differs from the ground truth's (model, grid): {diff}")

@@ -1,10 +1,12 @@
 """One loader for value functions: a reachjax training run or a DeepReach ``.pth`` file.
 
-A DeepReach ``.pth`` holds tensors only. Its system and normalisation are read from a
-settings file when one is present: ``<file>.json`` beside it, or ``settings.json`` in its
-folder keyed by the file name (the format of the shipped checkpoints). A given system that
-disagrees with those settings is refused, naming the field; without settings the loader
-warns that the given system's normalisation is assumed. ``pretrained:NAME`` names a shipped
+A DeepReach ``.pth`` holds tensors only. Its system and normalisation (``Normalisation``:
+input scaling and value scaling) are read from a settings file when one is present:
+``<file>.json`` beside it, or ``settings.json`` in its folder keyed by the file name (the
+format of the shipped checkpoints). A given system or normalisation that disagrees with
+those settings is refused, naming the field; without settings the loader warns that the
+given (or the system's default) normalisation is assumed. A reachjax run records both in
+its ``config.json``. ``pretrained:NAME`` names a shipped
 network (``reachjax.zoo``).
 """
 
@@ -15,6 +17,7 @@ import math
 import warnings
 from pathlib import Path
 
+from reachjax.normalisation import Normalisation, default_normalisation, normalisation_from_settings
 from reachjax.systems import System, make_system, system_to_dict
 from reachjax.types import PathLike
 from reachjax.value import NeuralValue
@@ -24,8 +27,6 @@ __all__ = ["CheckpointSettingsError", "checkpoint_settings", "load_value_model",
 
 #: Settings-file names of system fields that reachjax spells otherwise.
 _ALIASES = {"goal_radius": "radius", "collision_radius": "radius"}
-#: Settings compared with the system's derived quantities (normalisation and value scaling).
-_DERIVED = ("state_mean", "state_var", "value_mean", "value_var", "value_normto", "diff_model")
 
 
 class CheckpointSettingsError(ValueError):
@@ -63,7 +64,7 @@ def system_from_settings(path: PathLike) -> System | None:
     fields = {_ALIASES.get(k, k): v for k, v in settings.items()}
     params = {k: fields[k] for k in system_to_dict(base) if k not in ("name", "mode") and k in fields}
     system = make_system(settings["system"], settings.get("mode"), **params)
-    check_system_against_settings(system, settings, source, Path(path).name)
+    check_against_settings(system, None, settings, source, Path(path).name)
     return system
 
 
@@ -77,11 +78,16 @@ def _differs(a, b) -> bool:
     return a != b
 
 
-def check_system_against_settings(system: System, settings: dict, source: PathLike, name: str) -> None:
-    """Raise ``CheckpointSettingsError`` naming the first field where ``system`` disagrees
-    with a checkpoint's ``settings`` (system fields and the derived normalisation)."""
-    ours = {**system_to_dict(system), "system": system.name,
-            **{k: getattr(system, k) for k in _DERIVED}}
+def check_against_settings(system: System, normalisation: Normalisation | None, settings: dict, source: PathLike,
+                           name: str) -> None:
+    """Raise ``CheckpointSettingsError`` naming the first field where ``system`` (or, when given,
+    ``normalisation``) disagrees with a checkpoint's ``settings``."""
+    ours = {**system_to_dict(system), "system": system.name}
+    whose = dict.fromkeys(ours, "system")
+    if normalisation is not None:
+        norm = {k: v for k, v in normalisation.to_dict().items() if v is not None}
+        ours.update(norm)
+        whose.update(dict.fromkeys(norm, "normalisation"))
     for key, theirs in settings.items():
         field = _ALIASES.get(key, key)
         if field in ("training", "name") or key.startswith("_") or field not in ours:
@@ -93,47 +99,69 @@ def check_system_against_settings(system: System, settings: dict, source: PathLi
             continue
         if _differs(ours[field], theirs):
             raise CheckpointSettingsError(
-                f"{name}: {field} is {theirs!r} in {source}, but the given system has {ours[field]!r} "
-                f"(load it with that {field}, or pass system=None to use the settings)")
+                f"{name}: {field} is {theirs!r} in {source}, but the given {whose[field]} has {ours[field]!r} "
+                f"(load it with that {field}, or pass {whose[field]}=None to use the settings)")
 
 
-def load_value_model(path: PathLike, system: System | None = None) -> NeuralValue:
-    """The ``NeuralValue`` (SIREN and parameters) of a reachjax run directory (or one of its
-    ``checkpoints/<step>`` folders) or of a DeepReach ``.pth`` file.
+def load_value_model(path: PathLike, system: System | None = None, *,
+                     normalisation: Normalisation | None = None) -> NeuralValue:
+    """The ``NeuralValue`` (SIREN, normalisation and parameters) of a reachjax run directory (or
+    one of its ``checkpoints/<step>`` folders) or of a DeepReach ``.pth`` file.
 
     A ``.pth`` is read with its settings file when there is one (module docstring): the
-    system comes from it when ``system`` is None, and a given ``system`` must agree with it
-    (``CheckpointSettingsError`` names the field). Without settings ``system`` is required and
-    a warning names the normalisation assumed. The SIREN size is read from the tensors. For a
-    run directory, ``system`` (if given) must equal the one it was trained for. ``path`` may be
-    ``pretrained:NAME`` for a shipped network (``reachjax.zoo.pretrained_names()``).
+    system and the normalisation come from it when ``system`` / ``normalisation`` are None,
+    and a given one must agree with it (``CheckpointSettingsError`` names the field). Without
+    settings ``system`` is required and a warning names the normalisation assumed (the given
+    one, or ``default_normalisation(system)``). The SIREN size is read from the tensors. For a
+    run directory, a given ``system`` and ``normalisation`` must equal the ones it was trained
+    with. ``path`` may be ``pretrained:NAME`` for a shipped network
+    (``reachjax.zoo.pretrained_names()``).
     """
     path = resolve_checkpoint(path)
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     if path.is_file():
-        from reachjax.deepreach_io import load_deepreach_model
-
-        found = checkpoint_settings(path)
-        if found is None:
-            if system is None:
-                raise ValueError(f"{path}: a DeepReach checkpoint does not record its system and no settings "
-                                 "file is beside it; pass system=...")
-            warnings.warn(f"{path}: no settings file beside it; assuming the normalisation of the given system "
-                          f"(state_var={tuple(round(v, 6) for v in system.state_var)}, value_var={system.value_var}, "
-                          f"value_normto={system.value_normto})", UserWarning, stacklevel=2)
-        elif system is None:
-            system = system_from_settings(path)
-        loaded = load_deepreach_model(path, system)  # a shape mismatch is reported first, by the tensors
-        if found is not None:
-            check_system_against_settings(system, found[0], found[1], path.name)
-        return loaded
+        return _load_pth(path, system, normalisation)
     from reachjax.training import load_trained
 
     value = load_trained(path)
     if system is not None and system != value.system:
         raise ValueError(f"{path} was trained for {system_to_dict(value.system)}, not {system_to_dict(system)}")
+    if normalisation is not None and normalisation != value.model.normalisation:
+        theirs, ours = value.model.normalisation.to_dict(), normalisation.to_dict()
+        field = next(k for k in theirs if theirs[k] != ours[k])
+        raise ValueError(f"{path}: {field} is {theirs[field]!r} in its config.json, but the given normalisation "
+                         f"has {ours[field]!r} (pass normalisation=None to use the run's)")
     return value
+
+
+def _load_pth(path: Path, system: System | None, normalisation: Normalisation | None) -> NeuralValue:
+    from reachjax.deepreach_io import load_deepreach_model
+
+    found = checkpoint_settings(path)
+    if found is None:
+        if system is None:
+            raise ValueError(f"{path}: a DeepReach checkpoint does not record its system and no settings "
+                             "file is beside it; pass system=...")
+        assumed = normalisation if normalisation is not None else default_normalisation(system)
+        warnings.warn(f"{path}: no settings file beside it; assuming the normalisation "
+                      f"{'given' if normalisation is not None else 'default of ' + system.name} "
+                      f"(state_var={tuple(round(v, 6) for v in assumed.state_var)}, value_var={assumed.value_var}, "
+                      f"value_normto={assumed.value_normto})", UserWarning, stacklevel=3)
+        return load_deepreach_model(path, system, assumed)
+    settings, source = found
+    if system is None:
+        system = system_from_settings(path)
+    recorded = normalisation_from_settings(system, settings)
+    loaded = load_deepreach_model(path, system, normalisation if normalisation is not None else recorded)
+    check_against_settings(system, normalisation, settings, source, path.name)  # after the tensors' shape check
+    if normalisation is not None and recorded is not None and normalisation != recorded:
+        theirs, ours = recorded.to_dict(), normalisation.to_dict()
+        field = next(k for k in theirs if _differs(theirs[k], ours[k]) or (theirs[k] is None) != (ours[k] is None))
+        raise CheckpointSettingsError(f"{path.name}: {field} is {theirs[field]!r} by the settings in {source} (with "
+                                      f"the defaults for what they leave out), but the given normalisation has "
+                                      f"{ours[field]!r} (pass normalisation=None to use the settings)")
+    return loaded
 
 
 def pretrained(name: str) -> NeuralValue:

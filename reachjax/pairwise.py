@@ -246,11 +246,12 @@ def save_pairwise_brt(brt: PairwiseBRT, path) -> Path:
 def load_pairwise_brt(path) -> PairwiseBRT:
     """Read back ``save_pairwise_brt``'s file."""
     from reachjax.io import load_npz
+    from reachjax.normalisation import split_legacy_system_dict
     from reachjax.systems import system_from_dict
 
     data = load_npz(path, ("values", "times", "meta"), what="pairwise BRT file")
     meta = json.loads(str(data["meta"]))
-    system = system_from_dict(meta["system"])
+    system = system_from_dict(split_legacy_system_dict(meta["system"])[0])  # older files: angle_alpha_factor
     return PairwiseBRT(system=system, pair=DubinsPair.of(system), values=data["values"], times=data["times"],
                        margin=float(meta["margin"]), margin_detail=meta["margin_detail"],
                        solve_seconds=float(meta["solve_seconds"]))

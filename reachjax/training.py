@@ -27,6 +27,7 @@ import optax
 from reachjax import losses
 from reachjax.checkpoints import CheckpointStore, RunDirectoryError, run_config
 from reachjax.modes import Mode
+from reachjax.normalisation import Normalisation, default_normalisation, split_legacy_system_dict
 from reachjax.runner import LoopSettings, TrainingDiverged, run_steps
 from reachjax.systems import SYSTEMS, System, system_from_dict, system_to_dict
 from reachjax.systems.base import register_static_pytree
@@ -96,8 +97,10 @@ class TrainSettings:
         if self.boundary not in BOUNDARIES:
             raise ValueError(f"boundary must be one of {BOUNDARIES}; got {self.boundary!r}")
 
-    def value_model(self, system: System) -> ValueModel:
-        return ValueModel(system, self.hidden_features, self.num_hidden_layers, self.boundary)
+    def value_model(self, system: System, normalisation: Normalisation | None = None) -> ValueModel:
+        """The SIREN of these settings for ``system`` (``normalisation`` None: the system's default)."""
+        return ValueModel(system, self.hidden_features, self.num_hidden_layers, self.boundary,
+                          normalisation=normalisation)
 
 
 # Paper (SPEC 3): the shipped Dubins models' settings (settings.json) and the multivehicle
@@ -158,17 +161,20 @@ def curriculum_horizon(step: ArrayLike, settings: TrainSettings, t_max: float) -
     return jnp.float32(t_max) * c.astype(jnp.float32) / settings.counter_end
 
 
-def sample_batch(system: System, settings: TrainSettings, key: Array, step: ArrayLike) -> tuple[Array, Array]:
+def sample_batch(system: System, settings: TrainSettings, key: Array, step: ArrayLike,
+                 normalisation: Normalisation | None = None) -> tuple[Array, Array]:
     """Collocation batch of ``step``: ``t`` (n,), ``x`` (n, state_dim), a pure function of ``(key, step)``.
 
-    States are uniform in the training box ``state_mean +- state_var`` (normalised inputs
-    uniform in ``[-1, 1]``, angles not wrapped, as DeepReach); ``t ~ U[0, horizon]`` and the
-    last ``num_src_samples`` rows get ``t = 0``.
+    States are uniform in the training box ``state_mean +- state_var`` of ``normalisation``
+    (``None``: ``default_normalisation(system)``; normalised inputs uniform in ``[-1, 1]``,
+    angles not wrapped, as DeepReach); ``t ~ U[0, horizon]`` and the last ``num_src_samples``
+    rows get ``t = 0``.
     """
+    norm = normalisation if normalisation is not None else default_normalisation(system)
     n = settings.numpoints
     kx, kt = jax.random.split(jax.random.fold_in(key, step))
     u = jax.random.uniform(kx, (n, system.state_dim), jnp.float32, -1.0, 1.0)
-    x = jnp.asarray(system.state_mean, jnp.float32) + jnp.asarray(system.state_var, jnp.float32) * u
+    x = jnp.asarray(norm.state_mean, jnp.float32) + jnp.asarray(norm.state_var, jnp.float32) * u
     t = jax.random.uniform(kt, (n,), jnp.float32) * curriculum_horizon(step, settings, system.t_max)
     t = jnp.where(jnp.arange(n) >= n - settings.num_src_samples, 0.0, t)
     return t, x
@@ -243,7 +249,7 @@ def _build_train_step(model: ValueModel, settings: TrainSettings, optimizer):
         return loss_pde, loss_bc, w, grads
 
     def step(state: TrainState):
-        t, x = sample_batch(system, settings, state.key, state.step)
+        t, x = sample_batch(system, settings, state.key, state.step, model.normalisation)
         loss_pde, loss_bc, w, grads = jax.lax.cond(state.step < settings.pretrain_iters, pretrain, curriculum,
                                                    state, t, x)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
@@ -280,8 +286,8 @@ class TrainResult:
     last_metrics: dict | None = None
 
 
-def train(system: System, settings: TrainSettings, out_dir: PathLike, *, resume: bool = False, progress: bool = True,
-          max_steps: int | None = None) -> TrainResult:
+def train(system: System, settings: TrainSettings, out_dir: PathLike, *, normalisation: Normalisation | None = None,
+          resume: bool = False, progress: bool = True, max_steps: int | None = None) -> TrainResult:
     """Train (or with ``resume`` continue) a DeepReach value network into ``out_dir``.
 
     Args:
@@ -291,6 +297,8 @@ def train(system: System, settings: TrainSettings, out_dir: PathLike, *, resume:
             while ``resume`` is false.
 
     Other arguments:
+        normalisation: the network's input normalisation and value scaling (``None``:
+            ``default_normalisation(system)``); recorded in the run's ``config.json``.
         resume: continue from the latest checkpoint (start fresh if there is none).
         progress: show a tqdm progress bar.
         max_steps: stop after this many steps of this call, without a final checkpoint
@@ -306,9 +314,9 @@ def train(system: System, settings: TrainSettings, out_dir: PathLike, *, resume:
                       f"({settings.pretrain_iters}): the run is all pretraining (boundary loss at t = 0) and "
                       "never trains the HJB residual; give more total steps than pretraining steps",
                       UserWarning, stacklevel=2)
-    model = settings.value_model(system)
+    model = settings.value_model(system, normalisation)
     config = run_config(system_to_dict(system), dataclasses.asdict(settings),
-                        x64=bool(jax.config.jax_enable_x64))
+                        normalisation=model.normalisation.to_dict(), x64=bool(jax.config.jax_enable_x64))
     loop = LoopSettings(settings.num_steps, settings.checkpoint_every, settings.log_every,
                         settings.keep_checkpoints)
     state, last = run_steps(make_train_step(model, settings), init_train_state(model, settings), out,
@@ -332,12 +340,17 @@ def load_trained(out_dir_or_checkpoint: PathLike) -> NeuralValue:
     run_dir, step = _run_dir_and_step(Path(out_dir_or_checkpoint))
     try:
         config = json.loads((run_dir / "config.json").read_text())
-        system = system_from_dict(config["system"])
+        # a run written when the normalisation was part of the system records its angle_alpha_factor there
+        system_dict, legacy = split_legacy_system_dict(config["system"], SYSTEMS.get(config["system"].get("name")))
+        system = system_from_dict(system_dict)
         settings = TrainSettings(**config["settings"])
-    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        recorded = config.get("normalisation")
+        normalisation = (Normalisation.from_dict(recorded) if recorded is not None
+                         else default_normalisation(system, **legacy))
+    except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as err:
         raise ValueError(f"{run_dir}/config.json is not a reachjax training config ({type(err).__name__}: "
                          f"{err})") from None
-    model = settings.value_model(system)
+    model = settings.value_model(system, normalisation)
     store = CheckpointStore(run_dir / "checkpoints")
     try:
         if store.latest_step() is None:

@@ -2,7 +2,7 @@
 
 SPEC section 1: the network sees ``(t, (x - mean) / var, 0...)`` with ``t`` the raw
 time-to-go; ``V = o * value_var / value_normto + value_mean`` (or ``+ b(x)`` with
-``diff_model``). ``boundary="exact"`` (beyond DeepReach) uses
+``diff_model``), the scaling of the model's ``Normalisation`` (``reachjax.normalisation``). ``boundary="exact"`` (beyond DeepReach) uses
 ``V = b(x) + t * o * value_var / value_normto`` so that ``V(0, x) = b(x)`` holds
 by construction. Every function works on one ``(t, x)``; ``vmap`` to batch.
 """
@@ -18,7 +18,8 @@ import numpy as np
 
 from reachjax.chunking import chunked_map
 from reachjax.networks import Siren, siren_value_and_input_grad
-from reachjax.systems.base import System, register_static_pytree
+from reachjax.normalisation import Normalisation, default_normalisation
+from reachjax.systems.base import System, check_static, register_static_pytree
 from reachjax.types import Array, ArrayLike, PyTree
 
 BOUNDARIES = ("soft", "exact")
@@ -27,23 +28,35 @@ BOUNDARIES = ("soft", "exact")
 @register_static_pytree
 @dataclasses.dataclass(frozen=True)
 class ValueModel:
-    """A system plus the SIREN architecture that represents its value; hashes by value.
+    """A system, how the network sees it, and the SIREN that represents its value; hashes by value.
+
+    ``ValueModel(system, 64, 2, normalisation=rj.default_normalisation(system, angle_alpha_factor=1.0))``.
 
     Attributes:
-        system: the reachability problem (defines normalisation and scaling).
+        system: the reachability problem (physics only).
         hidden_features: SIREN width (512 in DeepReach).
         num_hidden_layers: hidden ``hidden x hidden`` layers (3 in DeepReach).
         boundary: ``"soft"`` (DeepReach, boundary loss) or ``"exact"``.
+        normalisation: input normalisation and value scaling (keyword only); ``None`` (the
+            default) is ``default_normalisation(system)``.
     """
 
     system: System
     hidden_features: int = 512
     num_hidden_layers: int = 3
     boundary: str = "soft"
+    normalisation: Normalisation | None = dataclasses.field(default=None, kw_only=True)
 
     def __post_init__(self):
         if self.boundary not in BOUNDARIES:
             raise ValueError(f"boundary must be one of {BOUNDARIES}; got {self.boundary!r}")
+        check_static(self.system)
+        if self.normalisation is None:
+            object.__setattr__(self, "normalisation", default_normalisation(self.system))
+        if not isinstance(self.normalisation, Normalisation):
+            raise TypeError(f"normalisation must be an rj.Normalisation (or None for the system's default); got "
+                            f"{type(self.normalisation).__name__}")
+        self.normalisation.check_system(self.system)
 
     @property
     def network(self) -> Siren:
@@ -51,7 +64,8 @@ class ValueModel:
 
     @property
     def in_features(self) -> int:
-        return self.system.input_dim
+        """Network input size: time, the state and ``normalisation.extra_inputs`` zeros."""
+        return 1 + self.system.state_dim + self.normalisation.extra_inputs
 
     def init(self, key: Array) -> PyTree:
         """Fresh DeepReach-initialised parameters."""
@@ -59,24 +73,23 @@ class ValueModel:
 
     def network_input(self, t: ArrayLike, x: Array) -> Array:
         """``(in_features,)`` network input for time-to-go ``t`` (scalar) and state ``x``."""
-        s = self.system
-        parts = [jnp.reshape(t, (1,)).astype(x.dtype), s.normalise(x)]
-        if s.extra_inputs:
-            parts.append(jnp.zeros((s.extra_inputs,), x.dtype))
+        n = self.normalisation
+        parts = [jnp.reshape(t, (1,)).astype(x.dtype), n.normalise(x)]
+        if n.extra_inputs:
+            parts.append(jnp.zeros((n.extra_inputs,), x.dtype))
         return jnp.concatenate(parts)
 
     def output_scale(self, t: ArrayLike) -> ArrayLike:
         """``dV/do``: the factor from raw network output to real units at time-to-go ``t``."""
-        s = self.system
-        scale = s.value_var / s.value_normto
+        n = self.normalisation
+        scale = n.value_var / n.value_normto
         return t * scale if self.boundary == "exact" else scale
 
     def value_offset(self, x: Array) -> Array:
         """The part of ``V`` that does not pass through the network."""
-        s = self.system
-        if self.boundary == "exact" or s.diff_model:
-            return s.boundary_value(x)
-        return jnp.asarray(s.value_mean, x.dtype)
+        if self.boundary == "exact" or self.normalisation.diff_model:
+            return self.system.boundary_value(x)
+        return jnp.asarray(self.normalisation.value_mean, x.dtype)
 
     def value_from_output(self, t: ArrayLike, x: Array, output: Array) -> Array:
         """Real-units value from the raw network output ``output`` (scalar)."""
@@ -95,7 +108,7 @@ class ValueModel:
         output, input_grad = siren_value_and_input_grad(params, self.network_input(t, x))
         scale = self.output_scale(t)
         offset, offset_grad = jax.value_and_grad(self.value_offset)(x)
-        state_grad = input_grad[1:1 + s.state_dim] / jnp.asarray(s.state_var, x.dtype)
+        state_grad = input_grad[1:1 + s.state_dim] / jnp.asarray(self.normalisation.state_var, x.dtype)
         return output * scale + offset, state_grad * scale + offset_grad
 
     def bind(self, params: PyTree) -> NeuralValue:
@@ -103,11 +116,12 @@ class ValueModel:
         return NeuralValue(self, params)
 
     def config(self) -> dict:
-        """JSON description of the model: its system and architecture."""
+        """JSON description of the model: its system, normalisation and architecture."""
         from reachjax.systems import system_to_dict
 
-        return {"system": system_to_dict(self.system), "hidden_features": self.hidden_features,
-                "num_hidden_layers": self.num_hidden_layers, "boundary": self.boundary}
+        return {"system": system_to_dict(self.system), "normalisation": self.normalisation.to_dict(),
+                "hidden_features": self.hidden_features, "num_hidden_layers": self.num_hidden_layers,
+                "boundary": self.boundary}
 
 
 class Value(Protocol):
@@ -168,6 +182,7 @@ def as_value(obj: Any, name: str = "value") -> Value:
     if missing or not hasattr(obj, "system"):
         raise ValueError(f"{name} must be an rj.Value (system, value, value_and_grad, policy, fingerprint); got "
                          f"{type(obj).__name__}" + (f" without {', '.join(missing)}" if missing else " without system"))
+    check_static(obj.system, f"the system of {name}")
     return obj
 
 

@@ -1,22 +1,28 @@
 """Base class for reachability systems: one unbatched state at a time.
 
-A system is a frozen dataclass whose fields are all static (floats, ints, strings,
-tuples). It hashes and compares by value and is registered as a pytree with no
-leaves, so it can be passed to ``jax.jit`` either as a plain argument or as a
-static one, and an equal but newly constructed system reuses the compiled code.
+A system is physics only: a frozen dataclass whose fields are all static (floats, ints,
+strings, tuples) and whose methods give the dynamics, the target (and avoid) function and
+the optimal inputs. Every subclass is registered as a pytree with no leaves when it is
+defined (``System.__init_subclass__``), hashes and compares by value, and can be passed
+to ``jax.jit`` either as a plain argument or as a static one; an equal but newly
+constructed system reuses the compiled code. How a network sees the state (DeepReach's
+input normalisation and value scaling) is not the system's business: it belongs to the
+value model (``reachjax.normalisation.Normalisation``).
 
 Subclasses define, for one state ``x`` of shape ``(state_dim,)``:
 ``dynamics(x, u, d)``, ``target(x)`` (``l``), ``hamiltonian(x, p)``,
-``optimal_control(x, p)``, ``optimal_disturbance(x, p)`` and, for reach-avoid
-problems, ``avoid_set(x)`` (``g``). Everything else (ranges, normalisation, value
-scaling, angle coordinates) is data.
+``optimal_control(x, p)``, optionally ``optimal_disturbance(x, p)`` and, for reach-avoid
+problems, ``avoid_set(x)`` (``g``); ``ControlAffineSystem`` derives the dynamics, the
+Hamiltonian and the optimal inputs from ``drift``, ``control_matrix`` and box input bounds.
 """
 
 from __future__ import annotations
 
 import abc
+import contextlib
 import dataclasses
 import functools
+from collections.abc import Iterator
 from typing import ClassVar
 
 import jax
@@ -47,22 +53,85 @@ def smooth_norm(v: ArrayLike) -> jax.Array:
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
 
+_STATIC_PYTREES: set[type] = set()
+
+
 def register_static_pytree(cls: type) -> type:
-    """Register ``cls`` as a pytree with no leaves whose aux data is the instance itself."""
-    jax.tree_util.register_pytree_node(cls, lambda s: ((), s), lambda aux, _: aux)
+    """Register ``cls`` as a pytree with no leaves whose aux data is the instance itself.
+
+    Idempotent: a class registered already (here or by any other call to
+    ``jax.tree_util.register_pytree_node``) is left alone. Every ``System`` subclass is
+    registered when it is defined; this is for other static settings objects.
+    """
+    if cls in _STATIC_PYTREES:
+        return cls
+    try:
+        jax.tree_util.register_pytree_node(cls, lambda s: ((), s), lambda aux, _: aux)
+    except ValueError as err:
+        if "Duplicate" not in str(err):
+            raise
+    _STATIC_PYTREES.add(cls)
     return cls
+
+
+#: Messages of the JAX errors that an unhashable or unregistered system causes under ``jit``.
+_TRACING_ERRORS = ("not a valid JAX type", "Non-hashable static arguments", "as an abstract array",
+                   "unhashable type")
+
+
+def static_hint(system: object) -> str:
+    """One line on what a system must be to pass through ``jax.jit``."""
+    name = type(system).__name__
+    return (f"hint: {name} must be a System subclass written as @dataclasses.dataclass(frozen=True) whose "
+            "fields are hashable (floats, ints, strings, tuples; not lists or arrays); subclassing rj.System "
+            "registers it as a static pytree")
+
+
+def check_static(system: object, what: str = "system") -> None:
+    """Refuse (TypeError with ``static_hint``) a system that cannot be a static jit argument:
+    one that does not hash, or that is not registered as a leaf-less pytree."""
+    try:
+        hash(system)
+    except TypeError as err:
+        raise TypeError(f"{what} {type(system).__name__} is not hashable ({err}); {static_hint(system)}") from None
+    if jax.tree_util.tree_leaves(system):
+        raise TypeError(f"{what} {type(system).__name__} is not registered as a static pytree; "
+                        f"{static_hint(system)}")
+
+
+@contextlib.contextmanager
+def tracing_hint(system: object) -> Iterator[None]:
+    """Re-raise the JAX errors an unhashable or unregistered ``system`` causes under ``jit``
+    with ``static_hint`` appended (other errors pass unchanged)."""
+    try:
+        yield
+    except (TypeError, ValueError) as err:
+        if not any(s in str(err) for s in _TRACING_ERRORS) or "hint:" in str(err):
+            raise
+        raise type(err)(f"{str(err).splitlines()[0]} ({static_hint(system)})") from err
 
 
 @dataclasses.dataclass(frozen=True)
 class System(abc.ABC):
-    """Common data and derived quantities of a reachability problem.
+    """A reachability problem: dynamics, target (and avoid) function, test box, sign conventions.
 
-    Attributes (set by subclasses as dataclass fields or class variables):
-        name: registry name, e.g. ``"dubins3d"``.
-        mode: a ``Mode`` (``"avoid"``, ``"reach"`` or ``"reach_avoid"``; strings are
-            converted), which holds every sign convention.
+    Write a subclass as a plain ``@dataclasses.dataclass(frozen=True)``: it is registered as
+    a static pytree when it is defined. Attributes come in two kinds.
+
+    Class variables (``ClassVar``, the same for every instance; declare them in the class body):
+        name: registry name, e.g. ``"dubins3d"`` (``register_system``, results, messages).
+        state_dim, control_dim, disturbance_dim: sizes of ``x``, ``u`` and ``d``.
+        angle_dims: indices of angle coordinates (wrapped to ``[-pi, pi)`` after every step).
+        state_names: coordinate names, for plots and errors.
+        modes: the modes the class supports (``mode`` must be one of them).
+        state_test_range: ``((lo, hi),) * state_dim``, the box states are tested and sampled
+            in (a class attribute, or a property of the fields when it depends on them).
+
+    Dataclass fields (per instance, constructor arguments; every subclass declares these two):
+        mode: a ``Mode`` (``"avoid"``, ``"reach"`` or ``"reach_avoid"``; strings are converted),
+            which holds every sign convention.
         t_max: horizon ``T`` (time-to-go of the initial-time tube), seconds.
-        angle_alpha_factor: angles are normalised by ``alpha * pi``.
+    and any physical parameters (speeds, radii, input limits such as ``omega_max``).
     """
 
     name: ClassVar[str] = "system"
@@ -71,32 +140,29 @@ class System(abc.ABC):
     disturbance_dim: ClassVar[int] = 0
     #: indices of angle coordinates (wrapped after every step).
     angle_dims: ClassVar[tuple[int, ...]] = ()
-    #: constant-zero network inputs appended after the state (DeepReach rocket).
-    extra_inputs: ClassVar[int] = 0
     #: human-readable coordinate names, for plots and errors.
     state_names: ClassVar[tuple[str, ...]] = ()
+    #: the modes this class supports.
     modes: ClassVar[tuple[str, ...]] = ("avoid",)
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        register_static_pytree(cls)
+
+    def __new__(cls, *args, **kwargs):
+        missing = sorted(getattr(cls, "__abstractmethods__", ()))
+        if missing:
+            raise TypeError(
+                f"{cls.__name__} does not define {', '.join(missing)}: a System subclass defines dynamics, "
+                "target, hamiltonian, optimal_control and state_test_range (or subclass rj.ControlAffineSystem, "
+                "which derives the dynamics, hamiltonian and optimal inputs from drift and control_matrix)")
+        return super().__new__(cls)
 
     # ---- data every subclass defines ---------------------------------------
     @property
     @abc.abstractmethod
     def state_test_range(self) -> tuple[tuple[float, float], ...]:
         """``((lo, hi),) * state_dim``: the box states are tested (and sampled) in."""
-
-    @property
-    @abc.abstractmethod
-    def state_mean(self) -> tuple[float, ...]:
-        """Network input normalisation: centre of the training box."""
-
-    @property
-    @abc.abstractmethod
-    def state_var(self) -> tuple[float, ...]:
-        """Network input normalisation: half-width of the training box."""
-
-    value_mean: ClassVar[float] = 0.25
-    value_var: ClassVar[float] = 0.5
-    value_normto: ClassVar[float] = 0.02
-    diff_model: ClassVar[bool] = False
 
     # ---- dynamics interface (one unbatched state) --------------------------
     @abc.abstractmethod
@@ -109,7 +175,8 @@ class System(abc.ABC):
 
     def avoid_set(self, x: jax.Array) -> jax.Array:
         """Avoid function ``g(x)`` (scalar) of reach-avoid problems; no-go set ``{g <= 0}``."""
-        raise NotImplementedError(f"{self.name} has no avoid function g (mode {self.mode!r})")
+        raise NotImplementedError(f"{type(self).__name__}.avoid_set(x) is not defined: {self.name} has no avoid "
+                                  f"function g (mode {str(self.mode)!r}); reach-avoid systems define it")
 
     @abc.abstractmethod
     def hamiltonian(self, x: jax.Array, p: jax.Array) -> jax.Array:
@@ -120,14 +187,22 @@ class System(abc.ABC):
         """``u*(x, p)`` (control_dim,): maximises ``p . f`` for avoid, minimises for reach."""
 
     def optimal_disturbance(self, x: jax.Array, p: jax.Array) -> jax.Array:
+        """``d*(x, p)`` (disturbance_dim,): plays against the control (none by default)."""
         return jnp.zeros((self.disturbance_dim,), dtype=jnp.result_type(x))
 
     def control_samples(self, num: int, seed: int = 0) -> np.ndarray:
-        """``(num, control_dim)`` admissible controls densely covering the set (for tests)."""
-        raise NotImplementedError
+        """``(num, control_dim)`` admissible controls densely covering the set (for ``check_system``)."""
+        raise NotImplementedError(
+            f"{type(self).__name__}.control_samples(num, seed) is not defined: a System subclass returns "
+            f"(num, control_dim) admissible controls for check_system (ControlAffineSystem derives it)")
 
     def disturbance_samples(self, num: int, seed: int = 0) -> np.ndarray:
-        return np.zeros((num, self.disturbance_dim))
+        """``(num, disturbance_dim)`` admissible disturbances (for ``check_system``)."""
+        if self.disturbance_dim:
+            raise NotImplementedError(
+                f"{type(self).__name__}.disturbance_samples(num, seed) is not defined: a system with a "
+                "disturbance returns (num, disturbance_dim) admissible disturbances for check_system")
+        return np.zeros((num, 0))
 
     def target_lower_bound(self, x: jax.Array, steps_left: jax.Array, dt: float) -> jax.Array | None:
         """Lower bound on ``l`` over the next ``steps_left`` Euler states from ``x``, for ANY
@@ -146,26 +221,21 @@ class System(abc.ABC):
 
     # ---- derived -------------------------------------------------------------
     def __post_init__(self):
+        cls = type(self).__name__
+        for field in ("mode", "t_max"):
+            if not hasattr(self, field):
+                raise TypeError(f"{cls} must declare the dataclass field {field} "
+                                "(e.g. mode: str = 'avoid', t_max: float = 1.0)")
         mode = Mode.parse(self.mode)
         if mode not in self.modes:
-            raise ValueError(
-                f"{self.name} supports mode in {tuple(self.modes)}; got mode={str(mode)!r}"
-            )
+            raise ValueError(f"{self.name} supports mode in {cls}.modes = {tuple(self.modes)} (the ClassVar listing "
+                             f"the modes it supports); got mode={str(mode)!r}")
         object.__setattr__(self, "mode", mode)
         if not (isinstance(self.t_max, (int, float)) and np.isfinite(self.t_max) and self.t_max > 0):
             raise ValueError(f"t_max must be a positive finite number of seconds; got {self.t_max!r}")
-        alpha = getattr(self, "angle_alpha_factor", None)
-        if alpha is not None and not (isinstance(alpha, (int, float)) and np.isfinite(alpha) and alpha > 0):
-            raise ValueError(f"angle_alpha_factor must be a positive finite number (angles are normalised "
-                             f"by angle_alpha_factor * pi); got {alpha!r}")
-
-    @property
-    def input_dim(self) -> int:
-        """Network input size: time + state + constant extra inputs."""
-        return 1 + self.state_dim + self.extra_inputs
 
     def boundary_value(self, x: jax.Array) -> jax.Array:
-        """``b(x)`` added to the scaled output by ``diff_model``: ``l`` or ``max(l, -g)``."""
+        """``b(x) = V(0, x)``: ``l`` for avoid and reach, ``max(l, -g)`` for reach-avoid."""
         if self.mode.has_avoid_set:
             return jnp.maximum(self.target(x), -self.avoid_set(x))
         return self.target(x)
@@ -177,13 +247,11 @@ class System(abc.ABC):
         idx = jnp.asarray(self.angle_dims)
         return x.at[idx].set(wrap_angle(x[idx]))
 
-    def normalise(self, x: jax.Array) -> jax.Array:
-        """Network input for the state: ``(x - state_mean) / state_var``."""
-        return (x - jnp.asarray(self.state_mean, x.dtype)) / jnp.asarray(self.state_var, x.dtype)
-
     def sample_test_box(self, key: jax.Array, num: int, dtype: DTypeLike = jnp.float32) -> jax.Array:
         """``(num, state_dim)`` uniform samples of the test box (angles in ``[-pi, pi)``)."""
-        return _sample_box(self, key, num, jnp.dtype(dtype))
+        check_static(self)
+        with tracing_hint(self):
+            return _sample_box(self, key, num, jnp.dtype(dtype))
 
     def in_test_box(self, states: ArrayLike) -> np.ndarray:
         """``(n,)`` bool: which of the ``(n, state_dim)`` states lie in the test box (numpy)."""
@@ -209,10 +277,6 @@ def _sample_box(system: System, key, num: int, dtype):
     u = jax.random.uniform(key, (num, system.state_dim), dtype=dtype)
     x = jnp.asarray(lo, dtype) + u * jnp.asarray(hi - lo, dtype)
     return jax.vmap(system.wrap)(x)
-
-
-def angle_var(alpha: float) -> float:
-    return float(alpha * np.pi)
 
 
 def speed_target_bound(target_value: jax.Array, positions: jax.Array, rate: float, steps_left: jax.Array,

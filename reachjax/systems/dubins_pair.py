@@ -23,13 +23,16 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.systems.base import System, angle_var, register_static_pytree, smooth_norm, speed_target_bound
+from reachjax.systems.base import smooth_norm, speed_target_bound
+from reachjax.systems.control_affine import ControlAffineSystem
 
 
-@register_static_pytree
 @dataclasses.dataclass(frozen=True)
-class DubinsPair(System):
+class DubinsPair(ControlAffineSystem):
     """State ``(x, y, psi)`` of car ``j`` in the frame of car ``i``; controls ``(w_i, w_j)``.
+
+    Control affine: ``f = (-v + v cos psi, v sin psi, 0)``, ``G = ((y, 0), (-x, 0), (-1, 1))``,
+    control box ``[-w, w]^2`` (``omega_max``); both controls maximise.
 
     Attributes:
         velocity, omega_max, radius, t_max: as in ``MultiVehicle`` (same units).
@@ -42,7 +45,6 @@ class DubinsPair(System):
     velocity: float = 0.6
     omega_max: float = 1.1
     radius: float = 0.25
-    angle_alpha_factor: float = 1.2
     t_max: float = 1.0
     extent: float = 1.6
 
@@ -64,8 +66,7 @@ class DubinsPair(System):
     def of(cls, system, extent: float | None = None) -> DubinsPair:
         """The pair problem of a ``MultiVehicle`` (same speed, turn rate, radius, horizon)."""
         reach = system.radius + 2 * system.velocity * system.t_max
-        return cls(velocity=system.velocity, omega_max=system.omega_max, radius=system.radius,
-                   angle_alpha_factor=system.angle_alpha_factor, t_max=system.t_max,
+        return cls(velocity=system.velocity, omega_max=system.omega_max, radius=system.radius, t_max=system.t_max,
                    extent=float(extent if extent is not None else round(reach + 0.15, 6)))
 
     @property
@@ -73,17 +74,16 @@ class DubinsPair(System):
         return ((-self.extent, self.extent), (-self.extent, self.extent), (-np.pi, np.pi))
 
     @property
-    def state_mean(self):
-        return (0.0, 0.0, 0.0)
+    def control_bounds(self):
+        return (-self.omega_max, -self.omega_max), (self.omega_max, self.omega_max)
 
-    @property
-    def state_var(self):
-        return (self.extent, self.extent, angle_var(self.angle_alpha_factor))
-
-    def dynamics(self, x, u, d):
-        del d
+    def drift(self, x):
         v = self.velocity
-        return jnp.stack([-v + v * jnp.cos(x[2]) + u[0] * x[1], v * jnp.sin(x[2]) - u[0] * x[0], u[1] - u[0]])
+        return jnp.stack([-v + v * jnp.cos(x[2]), v * jnp.sin(x[2]), jnp.zeros_like(x[2])])
+
+    def control_matrix(self, x):
+        zero, one = jnp.zeros_like(x[0]), jnp.ones_like(x[0])
+        return jnp.stack([jnp.stack([x[1], zero]), jnp.stack([-x[0], zero]), jnp.stack([-one, one])])
 
     def target(self, x):
         return smooth_norm(x[:2]) - self.radius
@@ -91,17 +91,6 @@ class DubinsPair(System):
     def target_lower_bound(self, x, steps_left, dt):
         """As Air3D: the rotation part never shrinks ``norm(x, y)``; the rest has norm ``<= 2 v``."""
         return speed_target_bound(self.target(x), x[:2], 2 * self.velocity, steps_left, dt)
-
-    def _switches(self, x, p):
-        return jnp.stack([p[0] * x[1] - p[1] * x[0] - p[2], p[2]])
-
-    def hamiltonian(self, x, p):
-        v = self.velocity
-        drift = v * (jnp.cos(x[2]) - 1.0) * p[0] + v * jnp.sin(x[2]) * p[1]
-        return drift + self.omega_max * jnp.sum(jnp.abs(self._switches(x, p)))
-
-    def optimal_control(self, x, p):
-        return self.omega_max * jnp.sign(self._switches(x, p))
 
     def control_samples(self, num, seed=0):
         per_axis = max(2, round(num ** 0.5))

@@ -9,25 +9,26 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.systems.base import System, angle_var, register_static_pytree, smooth_norm, speed_target_bound
+from reachjax.systems.base import smooth_norm, speed_target_bound
+from reachjax.systems.control_affine import ControlAffineSystem
 
 _NUM_CARS = 3
 PAIRS = tuple(itertools.combinations(range(_NUM_CARS), 2))
 
 
-@register_static_pytree
 @dataclasses.dataclass(frozen=True)
-class MultiVehicle(System):
+class MultiVehicle(ControlAffineSystem):
     """State ``(x1, y1, x2, y2, x3, y3, th1, th2, th3)``; each car is Dubins.
 
-    Target ``l = min over pairs of norm(p_i - p_j) - R``; all controls maximise.
+    Control affine: ``f = (v cos th_i, v sin th_i for each car, 0, 0, 0)``, ``G = (0; I_3)``,
+    control box ``[-w, w]^3`` (``omega_max``). Target ``l = min over pairs of norm(p_i - p_j) -
+    R``; all controls maximise (``u* = w sign(p_th)``).
     """
 
     mode: str = "avoid"
     velocity: float = 0.6
     omega_max: float = 1.1
     radius: float = 0.25
-    angle_alpha_factor: float = 1.2
     t_max: float = 1.0
 
     name: ClassVar[str] = "multivehicle"
@@ -37,23 +38,19 @@ class MultiVehicle(System):
     state_names: ClassVar[tuple[str, ...]] = (
         "x1", "y1", "x2", "y2", "x3", "y3", "theta1", "theta2", "theta3")
     modes: ClassVar[tuple[str, ...]] = ("avoid",)
+    state_test_range: ClassVar[tuple] = ((-1.0, 1.0),) * 6 + ((-np.pi, np.pi),) * 3
 
     @property
-    def state_test_range(self):
-        return ((-1.0, 1.0),) * 6 + ((-np.pi, np.pi),) * 3
+    def control_bounds(self):
+        return (-self.omega_max,) * _NUM_CARS, (self.omega_max,) * _NUM_CARS
 
-    @property
-    def state_mean(self):
-        return (0.0,) * 9
-
-    @property
-    def state_var(self):
-        return (1.0,) * 6 + (angle_var(self.angle_alpha_factor),) * 3
-
-    def dynamics(self, x, u, d):
+    def drift(self, x):
         th = x[6:9]
         vel = self.velocity * jnp.stack([jnp.cos(th), jnp.sin(th)], axis=-1).reshape(-1)
-        return jnp.concatenate([vel, u])
+        return jnp.concatenate([vel, jnp.zeros_like(th)])
+
+    def control_matrix(self, x):
+        return jnp.concatenate([jnp.zeros((6, _NUM_CARS), x.dtype), jnp.eye(_NUM_CARS, dtype=x.dtype)])
 
     def target(self, x):
         pos = x[:6].reshape(_NUM_CARS, 2)
@@ -63,14 +60,6 @@ class MultiVehicle(System):
     def target_lower_bound(self, x, steps_left, dt):
         """Pairwise distances change by at most ``2 v dt`` per step."""
         return speed_target_bound(self.target(x), x[:6], 2 * self.velocity, steps_left, dt)
-
-    def hamiltonian(self, x, p):
-        th = x[6:9]
-        drift = self.velocity * jnp.sum(jnp.cos(th) * p[0:6:2] + jnp.sin(th) * p[1:6:2])
-        return drift + self.omega_max * jnp.sum(jnp.abs(p[6:9]))
-
-    def optimal_control(self, x, p):
-        return self.omega_max * jnp.sign(p[6:9])
 
     def control_samples(self, num, seed=0):
         per_axis = max(2, round(num ** (1 / 3)))

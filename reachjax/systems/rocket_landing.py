@@ -8,12 +8,11 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.systems.base import TARGET_BOUND_MARGIN, System, angle_var, register_static_pytree, smooth_norm
+from reachjax.systems.base import TARGET_BOUND_MARGIN, System, smooth_norm
 
 GRAVITY = 9.81
 
 
-@register_static_pytree
 @dataclasses.dataclass(frozen=True)
 class RocketLanding(System):
     """State ``(px, py, th, vx, vy, om)``, thrust ``u = (u1, u2)`` with ``norm(u) <= u_max``.
@@ -27,33 +26,16 @@ class RocketLanding(System):
     thrust_max: float = 250.0
     pad_half_width: float = 20.0
     pad_height: float = 20.0
-    angle_alpha_factor: float = 1.2
     t_max: float = 1.0
 
     name: ClassVar[str] = "rocket_landing"
     state_dim: ClassVar[int] = 6
     control_dim: ClassVar[int] = 2
     angle_dims: ClassVar[tuple[int, ...]] = (2,)
-    extra_inputs: ClassVar[int] = 1
     state_names: ClassVar[tuple[str, ...]] = ("px", "py", "theta", "vx", "vy", "omega")
     modes: ClassVar[tuple[str, ...]] = ("reach",)
-    value_mean: ClassVar[float] = 0.0
-    value_var: ClassVar[float] = 1.0
-    value_normto: ClassVar[float] = 0.02
-    diff_model: ClassVar[bool] = True
-
-    @property
-    def state_test_range(self):
-        return ((-150.0, 150.0), (10.0, 150.0), (-np.pi, np.pi),
-                (-200.0, 200.0), (-200.0, 200.0), (-10.0, 10.0))
-
-    @property
-    def state_mean(self):
-        return (0.0, 80.0, 0.0, 0.0, 0.0, 0.0)
-
-    @property
-    def state_var(self):
-        return (150.0, 70.0, angle_var(self.angle_alpha_factor), 200.0, 200.0, 10.0)
+    state_test_range: ClassVar[tuple] = ((-150.0, 150.0), (10.0, 150.0), (-np.pi, np.pi),
+                                         (-200.0, 200.0), (-200.0, 200.0), (-10.0, 10.0))
 
     def dynamics(self, x, u, d):
         c, s = jnp.cos(x[2]), jnp.sin(x[2])

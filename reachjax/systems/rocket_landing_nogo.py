@@ -6,7 +6,7 @@ import dataclasses
 
 import jax.numpy as jnp
 
-from reachjax.systems.base import register_static_pytree, smooth_norm
+from reachjax.systems.base import smooth_norm
 from reachjax.systems.rocket_landing import RocketLanding
 
 
@@ -18,13 +18,12 @@ def box_signed_distance(p, lo, hi):
     return smooth_norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q), 0.0)
 
 
-@register_static_pytree
 @dataclasses.dataclass(frozen=True)
 class RocketLandingNoGo(RocketLanding):
     """Reach the pad (``l`` of ``RocketLanding``) while avoiding the ground and a wall.
 
     ``g(x) = min(py, sd_wall(px, py))`` with the wall box
-    ``px in [-30, -20], py in [0, 100]``. No extra network input (input size 7).
+    ``px in [-30, -20], py in [0, 100]``.
     """
 
     mode: str = "reach_avoid"
@@ -32,7 +31,6 @@ class RocketLandingNoGo(RocketLanding):
     wall_y: tuple[float, float] = (0.0, 100.0)
 
     name = "rocket_landing_nogo"
-    extra_inputs = 0
     modes = ("reach_avoid",)
 
     def avoid_set(self, x):
