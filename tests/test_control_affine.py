@@ -11,71 +11,94 @@ import numpy as np
 import pytest
 
 import reachjax as rj
-from reachjax.systems import Air3D, Dubins3D, SystemCheckError
-from reachjax.systems.base import register_static_pytree
+from reachjax.systems import Dubins3D, SystemCheckError
 
 
-@register_static_pytree
-@dataclasses.dataclass(frozen=True)
-class AffineDubins(rj.ControlAffineSystem, Dubins3D):
-    """Dubins3D written as f + G u: the derived H and u* must equal the hand-written ones."""
-
-    name = "affine_dubins"
-    control_bounds: ClassVar[tuple] = ((-1.1,), (1.1,))
-
-    def drift(self, x):
-        return jnp.stack([self.velocity * jnp.cos(x[2]), self.velocity * jnp.sin(x[2]), 0.0 * x[2]])
-
-    def control_matrix(self, x):
-        return jnp.array([[0.0], [0.0], [1.0]], x.dtype)
-
-    dynamics = rj.ControlAffineSystem.dynamics
-    hamiltonian = rj.ControlAffineSystem.hamiltonian
-    optimal_control = rj.ControlAffineSystem.optimal_control
-    control_samples = rj.ControlAffineSystem.control_samples
+# ---- the hand-written forms the shipped systems had before they derived H and u* (the reference)
+def _old_dubins3d(s, x, p):
+    h = s.velocity * (jnp.cos(x[2]) * p[0] + jnp.sin(x[2]) * p[1]) + s.mode.sign * s.omega_max * jnp.abs(p[2])
+    f = lambda u: jnp.stack([s.velocity * jnp.cos(x[2]), s.velocity * jnp.sin(x[2]), u[0]])
+    u = (s.mode.sign * s.omega_max * jnp.sign(p[2]))[None]
+    return h, u, jnp.zeros((0,)), f(u), p[2:3]
 
 
-@register_static_pytree
-@dataclasses.dataclass(frozen=True)
-class AffineAir3D(rj.ControlAffineSystem, Air3D):
-    name = "affine_air3d"
-    control_bounds: ClassVar[tuple] = ((-3.0,), (3.0,))
-    disturbance_bounds: ClassVar[tuple] = ((-3.0,), (3.0,))
-
-    def drift(self, x):
-        v = self.velocity
-        return jnp.stack([-v + v * jnp.cos(x[2]), v * jnp.sin(x[2]), 0.0 * x[2]])
-
-    def control_matrix(self, x):
-        return jnp.stack([x[1], -x[0], -1.0])[:, None]
-
-    def disturbance_matrix(self, x):
-        return jnp.array([[0.0], [0.0], [1.0]], x.dtype)
-
-    dynamics = rj.ControlAffineSystem.dynamics
-    hamiltonian = rj.ControlAffineSystem.hamiltonian
-    optimal_control = rj.ControlAffineSystem.optimal_control
-    optimal_disturbance = rj.ControlAffineSystem.optimal_disturbance
-    control_samples = rj.ControlAffineSystem.control_samples
-    disturbance_samples = rj.ControlAffineSystem.disturbance_samples
+def _old_air3d(s, x, p):
+    v, w = s.velocity, s.omega_max
+    switch = p[0] * x[1] - p[1] * x[0] - p[2]
+    h = w * jnp.abs(switch) - w * jnp.abs(p[2]) + v * (jnp.cos(x[2]) - 1.0) * p[0] + v * jnp.sin(x[2]) * p[1]
+    u, d = (w * jnp.sign(switch))[None], (-w * jnp.sign(p[2]))[None]
+    f = jnp.stack([-v + v * jnp.cos(x[2]) + u[0] * x[1], v * jnp.sin(x[2]) - u[0] * x[0], d[0] - u[0]])
+    return h, u, d, f, jnp.stack([switch, p[2]])
 
 
-@pytest.mark.parametrize("derived,shipped", [(AffineDubins(mode="avoid"), Dubins3D(mode="avoid")),
-                                             (AffineDubins(mode="reach"), Dubins3D(mode="reach")),
-                                             (AffineAir3D(), Air3D())])
-@pytest.mark.slow
-def test_shipped_systems_agree_with_their_derived_control_affine_form(derived, shipped):
-    x = shipped.sample_test_box(jax.random.PRNGKey(0), 512)
-    p = jax.random.normal(jax.random.PRNGKey(1), (512, 3))
-    for method in ("hamiltonian", "optimal_control", "optimal_disturbance"):
-        ours = jax.vmap(getattr(derived, method))(x, p)
-        theirs = jax.vmap(getattr(shipped, method))(x, p)
-        np.testing.assert_allclose(np.asarray(ours), np.asarray(theirs), rtol=1e-5, atol=1e-5, err_msg=method)
-    rj.check_system(derived)
+def _old_dubins_pair(s, x, p):
+    v, w = s.velocity, s.omega_max
+    switches = jnp.stack([p[0] * x[1] - p[1] * x[0] - p[2], p[2]])
+    h = v * (jnp.cos(x[2]) - 1.0) * p[0] + v * jnp.sin(x[2]) * p[1] + w * jnp.sum(jnp.abs(switches))
+    u = w * jnp.sign(switches)
+    f = jnp.stack([-v + v * jnp.cos(x[2]) + u[0] * x[1], v * jnp.sin(x[2]) - u[0] * x[0], u[1] - u[0]])
+    return h, u, jnp.zeros((0,)), f, switches
+
+
+def _old_multivehicle(s, x, p):
+    th = x[6:9]
+    h = s.velocity * jnp.sum(jnp.cos(th) * p[0:6:2] + jnp.sin(th) * p[1:6:2]) + s.omega_max * jnp.sum(jnp.abs(p[6:9]))
+    u = s.omega_max * jnp.sign(p[6:9])
+    f = jnp.concatenate([s.velocity * jnp.stack([jnp.cos(th), jnp.sin(th)], axis=-1).reshape(-1), u])
+    return h, u, jnp.zeros((0,)), f, p[6:9]
+
+
+OLD_FORMS = [("dubins3d", "avoid", _old_dubins3d), ("dubins3d", "reach", _old_dubins3d), ("air3d", "avoid", _old_air3d),
+             ("dubins_pair", "avoid", _old_dubins_pair), ("multivehicle", "avoid", _old_multivehicle)]
+
+
+@pytest.mark.parametrize("name,mode,old", OLD_FORMS, ids=[f"{n}-{m}" for n, m, _ in OLD_FORMS])
+def test_derived_hamiltonian_and_inputs_equal_the_old_hand_written_forms(name, mode, old):
+    system = rj.make_system(name, mode)
+    assert isinstance(system, rj.ControlAffineSystem)
+    for method in ("hamiltonian", "optimal_control", "optimal_disturbance", "dynamics"):
+        assert getattr(type(system), method) is getattr(rj.ControlAffineSystem, method), f"{method} is hand-written"
+    # test-box states, states far outside it, and costates over six orders of magnitude
+    n = 4096
+    x = system.sample_test_box(jax.random.PRNGKey(0), n) * jnp.where(jnp.arange(n) % 4 == 0, 5.0, 1.0)[:, None]
+    p = jax.random.normal(jax.random.PRNGKey(1), (n, system.state_dim)) * 10.0 ** jax.random.randint(
+        jax.random.PRNGKey(2), (n, 1), -3, 3)
+    p = p.at[::7, -1].set(0.0)  # a zero switching function: u* is the box centre either way
+
+    def derived(x, p):
+        u, d = system.optimal_control(x, p), system.optimal_disturbance(x, p)
+        return system.hamiltonian(x, p), u, d, system.dynamics(x, u, d)
+
+    h, u, d, f = jax.jit(jax.vmap(derived))(x, p)
+    h0, u0, d0, f0, switch = jax.jit(jax.vmap(lambda x, p: old(system, x, p)))(x, p)
+    scale = np.asarray(jnp.max(jnp.abs(p), axis=1) * (1 + jnp.max(jnp.abs(x), axis=1)))
+    np.testing.assert_allclose(h, h0, rtol=0, atol=1e-6 * float(scale.max()))
+    assert np.all(np.abs(np.asarray(h) - np.asarray(h0)) <= 1e-6 * scale)
+    # the inputs agree exactly wherever the switching function is not within rounding of zero
+    clear = np.all(np.abs(np.asarray(switch)) > 1e-5 * scale[:, None], axis=1)
+    assert clear.mean() > 0.8
+    np.testing.assert_array_equal(np.asarray(u)[clear], np.asarray(u0)[clear])
+    np.testing.assert_array_equal(np.asarray(d)[clear], np.asarray(d0)[clear])
+    np.testing.assert_allclose(np.asarray(f)[clear], np.asarray(f0)[clear], rtol=1e-6, atol=1e-6)
+    if name in ("dubins3d", "multivehicle"):  # the reference-rollout systems: bitwise the same policy everywhere
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(u0))
+        np.testing.assert_array_equal(np.asarray(f), np.asarray(f0))
+
+
+def test_input_bounds_are_constructor_parameters():
+    fast = rj.make_system("dubins3d", omega_max=2.0)
+    assert fast.control_bounds == ((-2.0,), (2.0,))
+    x, p = jnp.array([0.1, 0.2, 0.3]), jnp.array([0.0, 0.0, -1.0])
+    np.testing.assert_array_equal(fast.optimal_control(x, p), [-2.0])
+    air = rj.make_system("air3d", omega_max=1.5)
+    assert air.control_bounds == air.disturbance_bounds == ((-1.5,), (1.5,))
+    box = Corridor(control_bounds=[[-0.5], [1]])  # a field: stored as nested float tuples, hashable
+    assert box.control_bounds == ((-0.5,), (1.0,)) and hash(box) == hash(Corridor(control_bounds=((-0.5,), (1.0,))))
+    with pytest.raises(ValueError, match=r"control_bounds must be \(\(lo,\) \* 1, \(hi,\) \* 1\) with finite lo <= hi"):
+        Corridor(control_bounds=((1.0,), (-1.0,)))
 
 
 def test_check_system_names_the_mismatch():
-    @register_static_pytree
     @dataclasses.dataclass(frozen=True)
     class WrongSign(Dubins3D):
         name = "wrong_sign"
@@ -86,7 +109,6 @@ def test_check_system_names_the_mismatch():
     with pytest.raises(SystemCheckError, match="wrong_sign: hamiltonian vs optimal inputs by"):
         rj.check_system(WrongSign())
 
-    @register_static_pytree
     @dataclasses.dataclass(frozen=True)
     class LazyControl(Dubins3D):
         name = "lazy_control"
@@ -101,7 +123,6 @@ def test_check_system_names_the_mismatch():
         rj.check_system(LazyControl())
 
 
-@register_static_pytree
 @dataclasses.dataclass(frozen=True)
 class Corridor(rj.ControlAffineSystem):
     """``x' = u + d``, ``|u| <= 1``, ``|d| <= 2``: the disturbance wins at net speed 1.
@@ -114,15 +135,13 @@ class Corridor(rj.ControlAffineSystem):
     mode: str = "avoid"
     radius: float = 0.25
     t_max: float = 1.0
+    control_bounds: tuple = ((-1.0,), (1.0,))
+    disturbance_bounds: tuple = ((-2.0,), (2.0,))
     name: ClassVar[str] = "corridor"
     state_dim: ClassVar[int] = 1
     control_dim: ClassVar[int] = 1
     disturbance_dim: ClassVar[int] = 1
-    control_bounds: ClassVar[tuple] = ((-1.0,), (1.0,))
-    disturbance_bounds: ClassVar[tuple] = ((-2.0,), (2.0,))
-    state_test_range = ((-3.0, 3.0),)
-    state_mean = (0.0,)
-    state_var = (3.0,)
+    state_test_range: ClassVar[tuple] = ((-3.0, 3.0),)
 
     def drift(self, x):
         return jnp.zeros((1,), x.dtype)
@@ -152,14 +171,13 @@ def test_verify_an_analytic_value_function_on_a_user_system_certifies_the_closed
     assert rj.make_system("corridor") == system
     value = rj.ValueFunction(system, _corridor_value, takes_params=False, name="closed form")
     settings = rj.VerifySettings(n=2000, epsilon=0.01, beta=1e-6, volume_samples=40_000, iterative_rounds=0)
-    results = rj.verify((value, None), settings, rollout_settings=rj.RolloutSettings(dt=0.01), progress=False)
-    assert results["learned_set"]["k"] == 0                     # the closed form is exact: no violation
-    cert = results["certified"]
-    interval = cert["volume_interval"]
-    assert cert["certified"] and interval["low"] <= 1.75 / 3 <= interval["high"]
-    assert abs(cert["volume"] - 1.75 / 3) < 0.01
+    results = rj.verify(value, settings, rollout_settings=rj.RolloutSettings(dt=0.01), progress=False)
+    assert results.learned_set.k == 0                           # the closed form is exact: no violation
+    cert = results.certificate
+    assert cert.certified and cert.volume.low <= 1.75 / 3 <= cert.volume.high
+    assert abs(cert.volume.estimate - 1.75 / 3) < 0.01
     # the same value function as an explicit policy gives the same flags
-    flags = rj.rollout(value, None, np.array([[1.0], [1.3], [-2.0], [-1.2]], np.float32),
+    flags = rj.rollout(value, np.array([[1.0], [1.3], [-2.0], [-1.2]], np.float32),
                        rj.RolloutSettings(dt=0.01))["unsafe"]
     assert flags.tolist() == [True, False, False, True]
 

@@ -6,8 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from reachjax.normalisation import default_normalisation
 from reachjax.systems import SYSTEMS, make_system, system_from_dict, system_to_dict, wrap_angle
 from reachjax.systems.rocket_landing_nogo import box_signed_distance
+from reachjax.value import ValueModel
 
 ALL = [(name, mode) for name, cls in SYSTEMS.items() for mode in cls.modes]
 
@@ -95,7 +97,8 @@ def test_rocket_target_and_dynamics_by_hand():
     x = jnp.array([0.0, 50.0, np.pi / 2, 3.0, -4.0, 0.5])
     f = s.dynamics(x, jnp.array([100.0, 50.0]), None)
     np.testing.assert_allclose(f, [3.0, -4.0, 0.5, -50.0, 100 - 9.81, 30.0], atol=1e-4)
-    assert s.input_dim == 8 and make_system("rocket_landing_nogo").input_dim == 7
+    # DeepReach's rocket network takes one constant extra input (the default normalisation's, not the system's)
+    assert ValueModel(s).in_features == 8 and ValueModel(make_system("rocket_landing_nogo")).in_features == 7
 
 
 def test_nogo_wall_signed_distance_and_finite_gradient():
@@ -152,6 +155,6 @@ def test_bad_system_arguments():
 def test_angle_alpha_factor_must_be_positive_and_finite(alpha):
     for name in ("dubins3d", "multivehicle", "rocket_landing"):
         with pytest.raises(ValueError, match="angle_alpha_factor must be a positive finite number"):
-            make_system(name, angle_alpha_factor=alpha)
+            default_normalisation(make_system(name), angle_alpha_factor=alpha)
     with pytest.raises(ValueError, match="t_max must be a positive finite"):
         make_system("dubins3d", t_max=float("inf"))
