@@ -129,7 +129,7 @@ def load_value_model(path: PathLike, system: System | None = None, *,
         raise ValueError(f"{path} was trained for {system_to_dict(value.system)}, not {system_to_dict(system)}")
     if normalisation is not None and normalisation != value.model.normalisation:
         theirs, ours = value.model.normalisation.to_dict(), normalisation.to_dict()
-        field = next(k for k in theirs if theirs[k] != ours[k])
+        field = next(k for k in ("angle_alpha_factor", *theirs) if _differs(theirs[k], ours[k]))
         raise ValueError(f"{path}: {field} is {theirs[field]!r} in its config.json, but the given normalisation "
                          f"has {ours[field]!r} (pass normalisation=None to use the run's)")
     return value
@@ -157,7 +157,7 @@ def _load_pth(path: Path, system: System | None, normalisation: Normalisation | 
     check_against_settings(system, normalisation, settings, source, path.name)  # after the tensors' shape check
     if normalisation is not None and recorded is not None and normalisation != recorded:
         theirs, ours = recorded.to_dict(), normalisation.to_dict()
-        field = next(k for k in theirs if _differs(theirs[k], ours[k]) or (theirs[k] is None) != (ours[k] is None))
+        field = next(k for k in ("angle_alpha_factor", *theirs) if _differs(theirs[k], ours[k]))
         raise CheckpointSettingsError(f"{path.name}: {field} is {theirs[field]!r} by the settings in {source} (with "
                                       f"the defaults for what they leave out), but the given normalisation has "
                                       f"{ours[field]!r} (pass normalisation=None to use the settings)")

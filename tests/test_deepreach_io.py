@@ -439,24 +439,32 @@ def test_loading_with_the_wrong_normalisation_is_refused_naming_the_field(tmp_pa
     import warnings
 
     from reachjax.loading import CheckpointSettingsError, load_value_model
+    from reachjax.normalisation import default_normalisation
     from reachjax.systems import make_system
 
     poor = pretrained_path("dubins3d_poor_avoid")
-    with pytest.raises(CheckpointSettingsError, match=r"angle_alpha_factor is 1.0 in .*settings.json.*has 1.2"):
-        load_value_model(poor, make_system("dubins3d"))        # the default angle factor is 1.2
-    model, _ = load_value_model(poor)                          # the system from the settings file
-    assert model.system == make_system("dubins3d", "avoid", angle_alpha_factor=1.0)
+    system = make_system("dubins3d")
+    with pytest.raises(CheckpointSettingsError, match=r"angle_alpha_factor is 1.0 in .*settings.json.*normalisation "
+                                                      r"has 1.2"):
+        load_value_model(poor, system, normalisation=default_normalisation(system))  # the default factor is 1.2
+    value = load_value_model(poor)                             # system and normalisation from the settings file
+    assert value.system == make_system("dubins3d", "avoid")
+    assert value.model.normalisation == default_normalisation(system, angle_alpha_factor=1.0)
+    assert load_value_model(poor, system).model == value.model  # a given system agrees; the settings normalise
     with pytest.raises(CheckpointSettingsError, match="mode is 'avoid'"):
-        load_value_model(poor, make_system("dubins3d", "reach", angle_alpha_factor=1.0))
+        load_value_model(poor, make_system("dubins3d", "reach"))
     # without a settings file: the given normalisation is assumed, and said
     alone = tmp_path / "poor.pth"
     shutil.copy(poor, alone)
-    with pytest.warns(UserWarning, match="no settings file beside it; assuming the normalisation"):
-        load_value_model(alone, make_system("dubins3d", angle_alpha_factor=1.0))
+    with pytest.warns(UserWarning, match="no settings file beside it; assuming the normalisation given"):
+        load_value_model(alone, system, normalisation=default_normalisation(system, angle_alpha_factor=1.0))
+    with pytest.warns(UserWarning, match=r"assuming the normalisation default of dubins3d \(state_var=\(1.0, 1.0, "
+                                         r"3.769911\)"):
+        load_value_model(alone, system)
     with pytest.raises(ValueError, match="pass system="):
         load_value_model(alone)
     # a <file>.json beside it counts too
     (tmp_path / "poor.pth.json").write_text('{"system": "dubins3d", "mode": "avoid", "angle_alpha_factor": 1.0}')
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert load_value_model(alone)[0].system.angle_alpha_factor == 1.0
+        assert load_value_model(alone).model.normalisation.angle_alpha_factor == 1.0

@@ -344,13 +344,13 @@ def test_compare_refuses_a_model_of_another_problem(avoid_gt31):
         G.compare(G.ValueModel(make_system("dubins3d", "reach")), None, avoid_gt31)
     with pytest.raises(ValueError, match="velocity"):
         G.compare(G.ValueModel(make_system("dubins3d", "avoid", velocity=0.8)), None, avoid_gt31)
-    G._check_compatible(make_system("dubins3d", "avoid", angle_alpha_factor=1.0), avoid_gt31.system)
+    G._check_compatible(make_system("dubins3d", "avoid"), avoid_gt31.system)  # the normalisation is the model's
 
 
 # ---- persistence and command line ---------------------------------------------------------------------
 
 def test_save_load_roundtrip(tmp_path):
-    system = make_system("dubins3d", "reach", angle_alpha_factor=1.0, t_max=0.7)
+    system = make_system("dubins3d", "reach", t_max=0.7)
     states = G.grid_states(system, (5, 6, 7))
     values = np.random.default_rng(0).normal(size=(5, 6, 7)).astype(np.float32)
     gt = G.GroundTruth(states=states, values=values, system=system, accuracy="high", solve_seconds=1.5)
@@ -381,14 +381,14 @@ def test_command_line_ground_truth_then_compare(tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert summary["resolution"] == [15, 15, 12] and 0 < summary["grid_brt_fraction"] < 1
     gt = G.load_ground_truth(out)
-    assert gt.system == make_system("dubins3d", "avoid", angle_alpha_factor=1.0, t_max=0.2)
+    assert gt.system == make_system("dubins3d", "avoid", t_max=0.2)
     assert gt.brt_fraction == pytest.approx(summary["grid_brt_fraction"])
 
-    # the alpha recorded in the file (1.0, as for the 'poor' model) is overridden for the expert network
+    # the grid knows no normalisation: the expert network's comes from its settings, and the flag must agree
     ckpt = str(pretrained_path("dubins3d_expert_avoid"))
     assert main(["compare", "--checkpoint", ckpt, "--ground-truth", str(out), "--angle-alpha-factor", "1.2"]) == 0
     printed = json.loads(capsys.readouterr().out)
-    assert printed["system"]["angle_alpha_factor"] == 1.2 and printed["resolution"] == [15, 15, 12]
+    assert printed["normalisation"]["angle_alpha_factor"] == 1.2 and printed["resolution"] == [15, 15, 12]
     assert 0.5 < printed["iou"] <= 1.0, printed
     assert main(["compare", "--checkpoint", str(tmp_path / "missing.pth"), "--ground-truth", str(out)]) == 2
 

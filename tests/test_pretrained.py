@@ -32,7 +32,7 @@ def test_names_files_settings_and_licence_ship_with_the_package():
 def test_pretrained_is_load_value_model_of_the_shipped_file():
     value = rj.pretrained("dubins3d_poor_avoid")
     ref = load_value_model(rj.pretrained_path("dubins3d_poor_avoid"))
-    assert value.model == ref.model and value.system.angle_alpha_factor == 1.0  # from settings.json
+    assert value.model == ref.model and value.model.normalisation.angle_alpha_factor == 1.0  # from settings.json
     assert value.fingerprint() == ref.fingerprint()
     assert jax.tree.structure(value.params) == jax.tree.structure(ref.params)
     for a, b in zip(jax.tree.leaves(value.params), jax.tree.leaves(ref.params)):

@@ -11,6 +11,8 @@ from conftest import reference_path
 
 from reachjax.cli import main as cli_main
 from reachjax.deepreach_io import load_deepreach_model
+from reachjax.loading import load_value_model
+from reachjax.normalisation import default_normalisation
 from reachjax.rollout import RolloutSettings, rollout
 from reachjax.systems import make_system
 from reachjax.value import ValueModel
@@ -32,10 +34,12 @@ REFERENCE = {
 def test_fidelity_against_original_simulator(reference):
     checkpoint, name, mode, alpha, n = REFERENCE[reference]
     data = np.load(reference_path(reference))
-    system = make_system(name, mode, angle_alpha_factor=alpha)
-    model, params = load_deepreach_model(pretrained_path(checkpoint), system)
+    system = make_system(name, mode)
+    value = load_deepreach_model(pretrained_path(checkpoint), system,
+                                 default_normalisation(system, angle_alpha_factor=alpha))
+    assert value.model == load_value_model(pretrained_path(checkpoint)).model  # as its settings.json says
     assert float(data["dt"]) == 0.0025 and float(data["t"]) == 1.0
-    out = rollout(model, params, data["states"][:n], RolloutSettings(chunk_size=256))
+    out = rollout(value, data["states"][:n], RolloutSettings(chunk_size=256))
     ref_costs, ref_values = data["costs"][:n], data["values"][:n]
     assert np.all(np.abs(out["values"] - ref_values) <= 1e-5)
     assert np.mean(np.abs(out["costs"] - ref_costs) <= 1e-4) >= 0.99

@@ -17,6 +17,7 @@ from reachjax import training
 from reachjax.cli import main as cli_main
 from reachjax.io import read_jsonl
 from reachjax.loading import load_value_model
+from reachjax.normalisation import default_normalisation
 from reachjax.systems import Dubins3D, make_system
 from reachjax.systems.base import register_static_pytree
 from reachjax.training import (
@@ -67,7 +68,8 @@ def test_sampler_is_pure_and_follows_the_curriculum():
     assert t.shape == (2000,) and x.shape == (2000, system.state_dim)
     np.testing.assert_array_equal(t[-300:], 0.0)  # src rows
     assert np.all(t[:-300] > 0) and np.all(t[:-300] <= system.t_max / 4) and t[:-300].max() > 0.2
-    mean, var = np.asarray(system.state_mean), np.asarray(system.state_var)
+    norm = default_normalisation(system)
+    mean, var = np.asarray(norm.state_mean), np.asarray(norm.state_var)
     assert np.all(np.abs(x - mean) <= var * (1 + 1e-6))
     # uniform over the whole training box: angles reach beyond +-pi (alpha = 1.2); py centred on 80
     assert np.abs(x[:, 2]).max() > 1.1 * np.pi and abs(x[:, 1].mean() - 80.0) < 5.0
