@@ -1,0 +1,87 @@
+"""``docs/new_system.md`` at small sizes: a user's double integrator (``examples/double_integrator.py``),
+defined as a plain frozen dataclass, checked, certified with its analytic value, trained and verified,
+with the certified sets' truly unsafe fraction against the analytic truth at most epsilon."""
+
+from __future__ import annotations
+
+import importlib.util
+import inspect
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import reachjax as rj
+from reachjax.losses import pointwise_residual
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "double_integrator.py"
+
+
+def _load_example():
+    if "double_integrator" not in sys.modules:  # a module of its own (dataclasses read its namespace)
+        spec = importlib.util.spec_from_file_location("double_integrator", EXAMPLE)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["double_integrator"] = module
+        spec.loader.exec_module(module)
+    return sys.modules["double_integrator"]
+
+
+di = _load_example()
+EPSILON, BETA = 0.02, 1e-3
+
+
+def test_the_system_is_a_plain_frozen_dataclass_of_at_most_25_lines():
+    source = inspect.getsource(di.DoubleIntegrator)
+    lines = source.splitlines()
+    assert len(lines) <= 25 and lines[0] == "@dataclasses.dataclass(frozen=True)", source
+    assert not any(word in source for word in ("register_static_pytree", "state_mean", "state_var", "normalis"))
+    system = di.SYSTEM
+    assert jax.tree_util.tree_leaves(system) == [] and system == di.DoubleIntegrator()
+    errors = rj.check_system(system)
+    assert max(errors.values()) < 1e-6
+    norm = rj.default_normalisation(system)  # from its test box: centre 0, half-width 1, no angle
+    assert (norm.state_mean, norm.state_var, norm.angle_alpha_factor) == ((0.0, 0.0), (1.0, 1.0), None)
+    assert di.DoubleIntegrator(u_max=2.0).control_bounds == ((-2.0,), (2.0,))  # u_max is a parameter
+
+
+def test_the_analytic_value_solves_the_hjb_variational_inequality():
+    system, value = di.SYSTEM, di.exact()
+    x = system.sample_test_box(jax.random.PRNGKey(0), 2048)
+    t = jax.random.uniform(jax.random.PRNGKey(1), (2048,), minval=0.05, maxval=1.0)
+    residual = jax.vmap(lambda ti, xi: pointwise_residual(system, value, ti, xi))(t, x)
+    assert float(jnp.max(jnp.abs(residual))) < 1e-5  # max(dV/dt - H, V - l) = 0 everywhere
+    np.testing.assert_allclose(jax.vmap(lambda xi: value.value(0.0, xi))(x), jax.vmap(system.target)(x), atol=1e-7)
+    # its optimal policy is the one derived from grad V wherever the cart moves towards the wall
+    towards = np.asarray(x[:, 1] > 0.01)
+    derived = jax.vmap(lambda xi: rj.ValueFunction(system, di.exact_value, takes_params=False).policy(1.0, xi)[0])(x)
+    np.testing.assert_array_equal(np.asarray(derived)[towards], -system.u_max)
+
+
+def test_the_certified_set_of_the_exact_value_is_truly_safe():
+    value = di.exact()
+    result = di.certify(value, 2000, EPSILON, BETA, volume_samples=40_000)
+    row = di.report("exact", result, value)
+    assert row["certified"] and row["k"] <= 5
+    assert row["truly_unsafe_fraction"] <= EPSILON and row["truly_unsafe_fraction"] == 0.0
+    volume = result.certificate.volume
+    assert volume.low <= 17 / 24 <= volume.high  # the safe set holds 17/24 of the box
+
+
+def test_violations_are_those_of_the_euler_closed_loop():
+    k = di.euler_violations(num=10_000)
+    # Euler overshoots the braking distance by about v dt / 2: expected k = n * 3 dt / 34 (8.8 and 1.8)
+    assert 4 <= k[0.01] <= 16 and k[0.002] <= 5 and k[0.01] > k[0.002], k
+
+
+@pytest.mark.slow
+def test_the_whole_example_trains_and_certifies_a_network(tmp_path, capsys):
+    out = di.main(["--quick", "--out", str(tmp_path / "run")])
+    for name in ("exact", "trained"):
+        row = out[name]
+        assert row["certified"], row
+        assert row["truly_unsafe_fraction"] <= EPSILON, row  # against the analytic truth
+    assert out["trained"]["volume"] > 0.5  # a useful set (the truth holds 17/24 = 0.708)
+    assert "check_system" in capsys.readouterr().out
