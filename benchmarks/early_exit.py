@@ -38,7 +38,7 @@ def load_case(name: str, rocket_checkpoint: str | None):
     if name == "dubins3d_reach":
         from reachjax.deepreach_io import load_deepreach_model
 
-        system = make_system("dubins3d", "reach", angle_alpha_factor=1.2)
+        system = make_system("dubins3d", "reach")  # angle_alpha_factor 1.2: the checkpoint's normalisation
         model, params = load_deepreach_model(pretrained_path("dubins3d_expert_reach"), system)
         return model, params, "dubins3d_expert_reach.pth"
     system = make_system(name)

@@ -14,6 +14,7 @@ import numpy as np
 
 from reachjax.deepreach_io import load_deepreach_model
 from reachjax.io import atomic_write_json
+from reachjax.normalisation import default_normalisation
 from reachjax.rollout import RolloutSettings, rollout
 from reachjax.systems import make_system
 from reachjax.zoo import pretrained_path
@@ -35,11 +36,12 @@ def main(argv=None):
     report = {}
     for ref, (ckpt, name, mode, alpha) in CASES.items():
         data = np.load(REFERENCE / f"{ref}_rollouts.npz")
-        system = make_system(name, mode, angle_alpha_factor=alpha)
-        model, params = load_deepreach_model(pretrained_path(ckpt), system)
+        system = make_system(name, mode)
+        value = load_deepreach_model(pretrained_path(ckpt), system,
+                                     default_normalisation(system, angle_alpha_factor=alpha))
         states = data["states"][: args.n]
         start = time.time()
-        out = rollout(model, params, states, RolloutSettings(chunk_size=512))
+        out = rollout(value, states, RolloutSettings(chunk_size=512))
         n = states.shape[0]
         ref_unsafe = np.asarray(system.violation(data["costs"][:n]))
         report[ref] = {

@@ -142,8 +142,9 @@ def bench_rollout(model, params, torch_net, batch: int, steps: int, dt: float, r
     settings = RolloutSettings(dt=dt, horizon=horizon, chunk_size=batch)
     fns = {"ours": lambda: rollout(model, params, states, settings)["costs"],
            "torch": lambda: td.multivehicle_rollout(
-               torch_net, states, times, dt=dt, state_mean=system.state_mean, state_var=system.state_var,
-               value_scale=system.value_var / system.value_normto, velocity=system.velocity,
+               torch_net, states, times, dt=dt, state_mean=model.normalisation.state_mean,
+               state_var=model.normalisation.state_var,
+               value_scale=model.normalisation.value_var / model.normalisation.value_normto, velocity=system.velocity,
                omega_max=system.omega_max, radius=system.radius)}
     warm = {name: round(timed(fn)[0], 3) for name, fn in fns.items()}  # compile + first call
     wall, cpu, last = interleave(fns, repeats)
@@ -174,9 +175,9 @@ def bench_training(hidden: int, layers: int, points: int, repeats: int, lr: floa
     params = model.init(jax.random.PRNGKey(0))
     t, x = workload_batch(system, points)
     torch_step = td.Dubins3DTrainStep(
-        td.siren_from_flax(params), np.asarray(t), np.asarray(x), lr=lr, state_mean=system.state_mean,
-        state_var=system.state_var, value_mean=system.value_mean, value_scale=system.value_var / system.value_normto,
-        velocity=system.velocity, omega_max=system.omega_max, radius=system.radius)
+        td.siren_from_flax(params), np.asarray(t), np.asarray(x), lr=lr, state_mean=model.normalisation.state_mean,
+        state_var=model.normalisation.state_var, value_mean=model.normalisation.value_mean,
+        value_scale=model.normalisation.value_var / model.normalisation.value_normto, velocity=system.velocity, omega_max=system.omega_max, radius=system.radius)
     ours = ours_step(system, model, params, t, x)
     ours_loss = float(ours()[2])  # compile + first call, from the shared initial weights
     torch_loss = torch_step()
