@@ -177,7 +177,8 @@ def bench_training(hidden: int, layers: int, points: int, repeats: int, lr: floa
     torch_step = td.Dubins3DTrainStep(
         td.siren_from_flax(params), np.asarray(t), np.asarray(x), lr=lr, state_mean=model.normalisation.state_mean,
         state_var=model.normalisation.state_var, value_mean=model.normalisation.value_mean,
-        value_scale=model.normalisation.value_var / model.normalisation.value_normto, velocity=system.velocity, omega_max=system.omega_max, radius=system.radius)
+        value_scale=model.normalisation.value_var / model.normalisation.value_normto, velocity=system.velocity,
+        omega_max=system.omega_max, radius=system.radius)
     ours = ours_step(system, model, params, t, x)
     ours_loss = float(ours()[2])  # compile + first call, from the shared initial weights
     torch_loss = torch_step()

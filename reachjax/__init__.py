@@ -42,12 +42,12 @@ except _metadata.PackageNotFoundError:  # a source checkout run with PYTHONPATH=
 
 __all__ = [
     "PROCEDURES", "Certificate", "ControlAffineSystem", "Falsification", "FalsifySettings", "IterativeBaseline",
-    "LearnedSet", "Mode", "NeuralValue", "Normalisation", "Refit", "RetrainSettings", "RolloutSettings", "Samples", "System",
-    "TrainResult", "TrainSettings", "Value", "ValueBase", "ValueFunction", "ValueModel", "Verification",
+    "LearnedSet", "Mode", "NeuralValue", "Normalisation", "Refit", "RetrainSettings", "RolloutSettings", "Samples",
+    "System", "TrainResult", "TrainSettings", "Value", "ValueBase", "ValueFunction", "ValueModel", "Verification",
     "VerifySettings", "Volume", "__version__", "certify", "check_system", "compare", "conformal_epsilon",
-    "cost_labels", "default_normalisation", "early_exit_rollout", "falsify", "grid_value_function", "iterative_sample_size",
-    "load_value_model", "load_verification", "make_system", "max_violations", "min_samples", "pretrained",
-    "pretrained_names", "pretrained_path", "register_system", "retrain", "rollout", "save_verification",
+    "cost_labels", "default_normalisation", "early_exit_rollout", "falsify", "grid_value_function",
+    "iterative_sample_size", "load_value_model", "load_verification", "make_system", "max_violations", "min_samples",
+    "pretrained", "pretrained_names", "pretrained_path", "register_system", "retrain", "rollout", "save_verification",
     "scenario_epsilon", "solve_ground_truth", "train", "verify",
 ]
 

@@ -2,9 +2,9 @@
 
 SPEC section 1: the network sees ``(t, (x - mean) / var, 0...)`` with ``t`` the raw
 time-to-go; ``V = o * value_var / value_normto + value_mean`` (or ``+ b(x)`` with
-``diff_model``), the scaling of the model's ``Normalisation`` (``reachjax.normalisation``). ``boundary="exact"`` (beyond DeepReach) uses
-``V = b(x) + t * o * value_var / value_normto`` so that ``V(0, x) = b(x)`` holds
-by construction. Every function works on one ``(t, x)``; ``vmap`` to batch.
+``diff_model``), the scaling of the model's ``Normalisation`` (``reachjax.normalisation``).
+``boundary="exact"`` (beyond DeepReach) uses ``V = b(x) + t * o * value_var / value_normto``
+so that ``V(0, x) = b(x)`` holds by construction. Every function works on one ``(t, x)``; ``vmap`` to batch.
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ def _check_against_rollout(model, params, states, settings, full=None, **kwargs)
                                              ("dubins3d_expert_avoid", "avoid")])
 @pytest.mark.slow
 def test_shipped_dubins_checkpoints_same_outcomes(checkpoint, mode):
-    system = make_system("dubins3d", mode, angle_alpha_factor=1.2)
+    system = make_system("dubins3d", mode)  # the default normalisation (alpha 1.2) is the checkpoints'
     model, params = load_deepreach_model(pretrained_path(checkpoint), system)
     states = np.load(reference_path(checkpoint))["states"][:40]
     settings = RolloutSettings(chunk_size=16, horizon=0.5)

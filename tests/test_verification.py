@@ -50,7 +50,7 @@ def test_verify_end_to_end_on_multivehicle(tmp_path, capsys):
 
 
 def test_verify_samples_lie_in_set_and_violations_match_rollouts():
-    system = make_system("dubins3d", "reach", angle_alpha_factor=1.2)
+    system = make_system("dubins3d", "reach")
     policy = load_deepreach_model(pretrained_path("dubins3d_expert_reach"), system)
     settings = VerifySettings(n=48, epsilon=0.3, beta=0.05, volume_samples=8192, iterative_rounds=2,
                               sample_size_fractions=(1.0,), seed=1)
@@ -67,7 +67,7 @@ def test_verify_samples_lie_in_set_and_violations_match_rollouts():
 
 
 def _dubins_reach():
-    system = make_system("dubins3d", "reach", angle_alpha_factor=1.2)
+    system = make_system("dubins3d", "reach")
     return load_deepreach_model(pretrained_path("dubins3d_expert_reach"), system)
 
 
@@ -243,7 +243,7 @@ def test_verification_result_saves_and_loads_with_its_samples(tmp_path):
 def test_verify_refuses_inputs_that_do_not_belong_together():
     reach = _dubins_reach()
     avoid = load_deepreach_model(pretrained_path("dubins3d_expert_avoid"),
-                                 make_system("dubins3d", "avoid", angle_alpha_factor=1.2))
+                                 make_system("dubins3d", "avoid"))
     air = rj_value_function(make_system("air3d"))
     settings = VerifySettings(n=16, epsilon=0.3, beta=0.05, volume_samples=1024, iterative_rounds=0)
     for policy, set_value in ((avoid, reach), (avoid, air)):
