@@ -79,9 +79,9 @@ def add_system_arguments(parser: argparse.ArgumentParser, *, checkpoint: bool = 
                         help="problem type; default: " + ("the checkpoint's, else " if checkpoint else "")
                              + "the system's first supported mode")
     parser.add_argument("--angle-alpha-factor", type=float, default=None, metavar="A",
-                        help="angles are normalised by A*pi in the network input "
-                             "(DeepReach 'expert' models: 1.2, 'poor': 1.0); default: "
-                             + ("the checkpoint's, else " if checkpoint else "") + "the system's")
+                        help="network normalisation: angles are normalised by A*pi in the network input "
+                             "(DeepReach 'expert' models: 1.2, 'poor': 1.0); default: the checkpoint's "
+                             "settings, else the system's")
     if checkpoint:
         parser.add_argument("--checkpoint", required=True, metavar="PATH", type=_checkpoint, help=CHECKPOINT_HELP)
 
@@ -138,7 +138,6 @@ def _checked(system, spec: str):
 
 def system_from_args(args):
     """The system ``--system`` / ``--mode`` / ``--angle-alpha-factor`` describe (checked)."""
-    import dataclasses as dc
 
     from reachjax.systems import Mode
 
@@ -149,14 +148,11 @@ def system_from_args(args):
     params = {}
     if args.mode is not None:
         params["mode"] = Mode.parse(args.mode)
-    if getattr(args, "angle_alpha_factor", None) is not None:
-        if "angle_alpha_factor" not in {f.name for f in dc.fields(cls)}:
-            raise ValueError(f"--angle-alpha-factor: {args.system} has no angle_alpha_factor")
-        params["angle_alpha_factor"] = args.angle_alpha_factor
     try:
         system = cls(**params)
     except TypeError as err:  # a user class whose fields have no defaults
         raise ValueError(f"--system {args.system} cannot be built from the command line: {err}") from None
+    normalisation_from_args(args, system)  # a bad --angle-alpha-factor is refused before any work
     return _checked(system, args.system)
 
 
@@ -166,9 +162,10 @@ def _describe(system) -> str:
     return system.name if is_shipped(type(system)) else import_path(type(system))
 
 
-def check_flags_against(args, system, where, *, flags=("system", "mode", "angle_alpha_factor")) -> None:
-    """A ``--system``, ``--mode`` or ``--angle-alpha-factor`` that contradicts ``system`` (what
-    ``where`` records) is an error naming the flag and both values."""
+def check_flags_against(args, system, where, *, flags=("system", "mode")) -> None:
+    """A ``--system`` or ``--mode`` that contradicts ``system`` (what ``where`` records) is an
+    error naming the flag and both values (a contradicting ``--angle-alpha-factor`` is refused by
+    ``load_value_model``, which compares the normalisation with the checkpoint's)."""
     from reachjax.systems import Mode
 
     spec = getattr(args, "system", None)
@@ -179,13 +176,6 @@ def check_flags_against(args, system, where, *, flags=("system", "mode", "angle_
     if "mode" in flags and mode is not None and Mode.parse(mode) is not Mode.parse(system.mode):
         raise ValueError(f"--mode {mode} contradicts {where}, which records mode {Mode.parse(system.mode)}; "
                          "omit --mode to use it")
-    alpha = getattr(args, "angle_alpha_factor", None)
-    if "angle_alpha_factor" in flags and alpha is not None:
-        ours = getattr(system, "angle_alpha_factor", None)
-        if ours is None or not math.isclose(float(alpha), float(ours), rel_tol=1e-6, abs_tol=1e-9):
-            raise ValueError(f"--angle-alpha-factor {alpha:g} contradicts {where}, which records "
-                             + ("no angle_alpha_factor" if ours is None else f"angle_alpha_factor {ours:g}")
-                             + "; omit --angle-alpha-factor to use it")
 
 
 def checkpoint_system(args):
@@ -208,15 +198,25 @@ def checkpoint_system(args):
     return _checked(system, None)
 
 
-def _load_model(path, system):
+def normalisation_from_args(args, system):
+    """The network normalisation ``--angle-alpha-factor`` asks for (``None`` without the flag:
+    the checkpoint's own, or the system's default)."""
+    if getattr(args, "angle_alpha_factor", None) is None:
+        return None
+    from reachjax.normalisation import default_normalisation
+
+    return default_normalisation(system, angle_alpha_factor=args.angle_alpha_factor)
+
+
+def _load_model(path, system, normalisation=None):
     from reachjax.loading import load_value_model
     from reachjax.zoo import resolve_checkpoint
 
     path = resolve_checkpoint(path)
     if not path.exists():
         raise FileNotFoundError(f"--checkpoint {path} does not exist")
-    # a .pth is read with the given system; a run directory knows its own
-    return load_value_model(path, system if path.is_file() else None)
+    # a .pth needs the command line's system; a run directory knows its own
+    return load_value_model(path, system if path.is_file() else None, normalisation=normalisation)
 
 
 def _positive_float(name):
@@ -282,7 +282,8 @@ def _run_rollout(args):
     from reachjax.zoo import resolve_checkpoint
 
     check_output_file(args.out, inputs=(args.states, resolve_checkpoint(args.checkpoint)))
-    value = _load_model(args.checkpoint, checkpoint_system(args))
+    system = checkpoint_system(args)
+    value = _load_model(args.checkpoint, system, normalisation_from_args(args, system))
     states = load_states(args.states, value.system.state_dim)
     check_rollout_work(len(states), settings.resolve_horizon(value.system.t_max), settings.dt, force=args.force)
     outside = int(np.sum(~value.system.in_test_box(states)))
@@ -402,7 +403,7 @@ def _run_verify(args):
     rollout_settings = RolloutSettings(dt=args.dt, chunk_size=args.chunk_size)
     system = checkpoint_system(args)  # a contradicting flag is refused before --out is made
     out = check_output_dir(args.out, resume=args.resume, force=args.force)
-    policy = _load_model(args.checkpoint, system)
+    policy = _load_model(args.checkpoint, system, normalisation_from_args(args, system))
     check_rollout_work(planned, rollout_settings.resolve_horizon(policy.system.t_max), rollout_settings.dt,
                        force=args.force)
     with directory_lock(out):
@@ -658,8 +659,8 @@ def _add_compare_parser(sub):
     p.add_argument("--mode", default=None, choices=MODES,
                    help="optional: must be the mode of the ground-truth file and of the checkpoint")
     p.add_argument("--angle-alpha-factor", type=float, default=None, metavar="A",
-                   help="angle normalisation of a .pth network without settings (1.0 for the 'poor' Dubins "
-                        "model); default: the checkpoint's, else the one recorded in the ground-truth file")
+                   help="angle normalisation of the network (1.0 for the 'poor' Dubins model); default: "
+                        "the checkpoint's settings, else the system's")
     p.add_argument("--chunk-size", type=int, default=65536, help="states per compiled batch")
     p.set_defaults(run=_run_compare)
 
@@ -677,19 +678,15 @@ def _run_compare(args):
     if not path.exists():
         raise FileNotFoundError(f"--checkpoint {path} does not exist")
     found = recorded_system(path)
-    if found is not None:  # the network's normalisation is the checkpoint's
+    if found is not None:  # the checkpoint's own system must be the ground truth's
         recorded, where = found
         check_flags_against(args, recorded, where)
-        if hasattr(system, "angle_alpha_factor") and hasattr(recorded, "angle_alpha_factor"):
-            system = dataclasses.replace(system, angle_alpha_factor=recorded.angle_alpha_factor)
-    elif args.angle_alpha_factor is not None:
-        if not hasattr(system, "angle_alpha_factor"):
-            raise ValueError(f"--angle-alpha-factor: {system.name} has no angle_alpha_factor")
-        system = dataclasses.replace(system, angle_alpha_factor=args.angle_alpha_factor)
-    value = _load_model(args.checkpoint, _checked(system, None))
+    value = _load_model(args.checkpoint, _checked(system, None), normalisation_from_args(args, system))
     metrics = compare(value, gt, chunk_size=args.chunk_size)
+    model = getattr(value, "model", None)
     _print_json({"checkpoint": str(args.checkpoint), "ground_truth": str(args.ground_truth),
-                 "system": system_to_dict(value.system), **metrics})
+                 "system": system_to_dict(value.system),
+                 "normalisation": None if model is None else model.normalisation.to_dict(), **metrics})
 
 
 # ---------------------------------------------------------------------------- pretrained
