@@ -209,14 +209,21 @@ def normalisation_from_args(args, system):
 
 
 def _load_model(path, system, normalisation=None):
-    from reachjax.loading import load_value_model
+    from reachjax.loading import CheckpointSettingsError, load_value_model
     from reachjax.zoo import resolve_checkpoint
 
     path = resolve_checkpoint(path)
     if not path.exists():
         raise FileNotFoundError(f"--checkpoint {path} does not exist")
     # a .pth needs the command line's system; a run directory knows its own
-    return load_value_model(path, system if path.is_file() else None, normalisation=normalisation)
+    try:
+        return load_value_model(path, system if path.is_file() else None, normalisation=normalisation)
+    except CheckpointSettingsError as err:
+        recorded = getattr(err, "recorded", None)
+        if normalisation is None or recorded is None or err.field != "angle_alpha_factor":
+            raise
+        raise ValueError(f"--angle-alpha-factor {normalisation.angle_alpha_factor:g} contradicts {err.source}, which "
+                         f"records angle_alpha_factor {recorded:g}; omit --angle-alpha-factor to use it") from None
 
 
 def _positive_float(name):

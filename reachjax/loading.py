@@ -32,7 +32,12 @@ _ALIASES = {"goal_radius": "radius", "collision_radius": "radius"}
 
 
 class CheckpointSettingsError(ValueError):
-    """A checkpoint's settings file disagrees with the system it is loaded with."""
+    """A checkpoint's settings file disagrees with the system it is loaded with; ``field``,
+    ``recorded`` (the settings' value) and ``source`` (the settings file) say where."""
+
+    def __init__(self, message: str, *, field: str | None = None, recorded=None, source=None) -> None:
+        super().__init__(message)
+        self.field, self.recorded, self.source = field, recorded, source
 
 
 def checkpoint_settings(path: PathLike) -> tuple[dict, Path] | None:
@@ -142,7 +147,8 @@ def check_against_settings(system: System, normalisation: Normalisation | None, 
         if _differs(ours[field], theirs):
             raise CheckpointSettingsError(
                 f"{name}: {field} is {theirs!r} in {source}, but the given {whose[field]} has {ours[field]!r} "
-                f"(load it with that {field}, or pass {whose[field]}=None to use the settings)")
+                f"(load it with that {field}, or pass {whose[field]}=None to use the settings)",
+                field=field, recorded=theirs, source=source)
 
 
 def load_value_model(path: PathLike, system: System | None = None, *,
@@ -202,7 +208,8 @@ def _load_pth(path: Path, system: System | None, normalisation: Normalisation | 
         field = next(k for k in ("angle_alpha_factor", *theirs) if _differs(theirs[k], ours[k]))
         raise CheckpointSettingsError(f"{path.name}: {field} is {theirs[field]!r} by the settings in {source} (with "
                                       f"the defaults for what they leave out), but the given normalisation has "
-                                      f"{ours[field]!r} (pass normalisation=None to use the settings)")
+                                      f"{ours[field]!r} (pass normalisation=None to use the settings)",
+                                      field=field, recorded=theirs[field], source=source)
     return loaded
 
 
