@@ -35,7 +35,8 @@ class CheckpointSettingsError(ValueError):
     """A checkpoint's settings file disagrees with the system it is loaded with; ``field``,
     ``recorded`` (the settings' value) and ``source`` (the settings file) say where."""
 
-    def __init__(self, message: str, *, field: str | None = None, recorded=None, source=None) -> None:
+    def __init__(self, message: str, *, field: str | None = None, recorded: object = None,
+                 source: PathLike | None = None) -> None:
         super().__init__(message)
         self.field, self.recorded, self.source = field, recorded, source
 

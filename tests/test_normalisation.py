@@ -143,7 +143,7 @@ def test_command_line_angle_alpha_factor_sets_the_normalisation(tmp_path, capsys
     args = ["rollout", "--system", "dubins3d", "--checkpoint", "pretrained:dubins3d_poor_avoid", "--states",
             str(states), "--out", str(tmp_path / "out.npz"), "--horizon", "0.01", "--dt", "0.005"]
     assert main([*args, "--angle-alpha-factor", "1.2"]) == 2  # the network was trained at alpha = 1.0
-    assert "angle_alpha_factor is 1.0 in" in capsys.readouterr().err
+    assert "--angle-alpha-factor 1.2 contradicts" in capsys.readouterr().err  # names the flag and the recorded 1
     assert main([*args, "--angle-alpha-factor", "1.0"]) == 0
     assert main([*args, "--angle-alpha-factor", "0"]) == 2
     assert "angle_alpha_factor must be a positive finite number" in capsys.readouterr().err
