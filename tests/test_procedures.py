@@ -164,11 +164,11 @@ def _boundary(a=0.3, hi=0.3, lo=0.01):
     return q, p
 
 
-def _simulate(q, p_true, n, target, procedures, seed):
+def _simulate(q, p_true, n, target, procedures, seed, reps=REPS):
     rng = np.random.default_rng(seed)
     miss = dict.fromkeys(procedures, 0)
     certified = dict.fromkeys(procedures, 0)
-    for _ in range(REPS):
+    for _ in range(reps):
         x = rng.random(n)
         viol = rng.random(n) < q(x)
         for name, proc in procedures.items():
@@ -176,7 +176,7 @@ def _simulate(q, p_true, n, target, procedures, seed):
             if c is not None and c.level is not None:
                 certified[name] += 1
                 miss[name] += c.epsilon < p_true(c.level)
-    return ({k: v / REPS for k, v in miss.items()}, {k: v / REPS for k, v in certified.items()})
+    return ({k: v / reps for k, v in miss.items()}, {k: v / reps for k, v in certified.items()})
 
 
 def _naive(x, viol, target):
@@ -436,6 +436,7 @@ def test_best_of_is_valid_where_a_post_hoc_best_of_the_diagnostics_is_not():
         best = max(found, key=lambda c: c.volume.estimate if c.certified else -1)
         return best if best.certified else None
 
-    miss, _ = _simulate(q, p, 300, 0.095, {"best_of": _best_of, "post_hoc": post_hoc}, 6)
-    assert miss["best_of"] <= upper_limit(BETA), miss
+    reps = 600
+    miss, _ = _simulate(q, p, 300, 0.095, {"best_of": _best_of, "post_hoc": post_hoc}, 6, reps=reps)
+    assert miss["best_of"] <= upper_limit(BETA, reps), miss
     assert miss["post_hoc"] > miss["best_of"], miss
