@@ -19,6 +19,7 @@ Usage: ``python -m benchmarks.early_exit [--out PATH] [--quick]``.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import time
 from pathlib import Path
@@ -78,7 +79,7 @@ def bench_case(name, n, slots, settings, rocket_checkpoint, block_steps):
         early_exit_rollout(value, warm[:size], run_settings, num_slots=size, block_steps=block_steps,
                            prune_unreachable=True, values=False)
         size //= 2
-    timed = {name_: _timed(lambda: fn(states)) for name_, fn in variants.items()}
+    timed = {name_: _timed(functools.partial(fn, states)) for name_, fn in variants.items()}
     full_s, full = timed["rollout"]
     out = {"case": name, "network": source, "n": n, "slots": slots, "block_steps": block_steps,
            "min_slots_shrink": min_slots, "unsafe_fraction": float(full["unsafe"].mean()),

@@ -52,7 +52,7 @@ def _shares(brt, states, margin):
         proven = np.any(brt.pair_values(states) <= -margin, axis=1)
     trivial = brt.trivial(states)
     return {"margin": float(margin), "proven": float(proven.mean()), "trivial": float((proven & trivial).mean()),
-            "dynamic": float((proven & ~trivial).mean()), "states": int(len(states)),
+            "dynamic": float((proven & ~trivial).mean()), "states": len(states),
             "trivial_share_of_proven": float((proven & trivial).sum() / max(proven.sum(), 1))}
 
 

@@ -39,25 +39,25 @@ import os
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # read when libgomp loads (with torch, below)
 
-import argparse  # noqa: E402
-import math  # noqa: E402
-import platform  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import math
+import platform
+import sys
+import time
+from pathlib import Path
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-from benchmarks._timing import calibrated_blocks, interleave, spread, timed  # noqa: E402
-from benchmarks.rollout_throughput import CHECKPOINT, state_step_flops  # noqa: E402
-from benchmarks.training_throughput import WORKLOADS, ours_step, step_flops, workload_batch  # noqa: E402
-from reachjax.io import atomic_write_json  # noqa: E402
-from reachjax.loading import load_value_model  # noqa: E402
-from reachjax.rollout import RolloutSettings, rollout, time_to_go_schedule  # noqa: E402
-from reachjax.systems import make_system  # noqa: E402
-from reachjax.value import ValueModel  # noqa: E402
+from benchmarks._timing import calibrated_blocks, interleave, spread, timed
+from benchmarks.rollout_throughput import CHECKPOINT, state_step_flops
+from benchmarks.training_throughput import WORKLOADS, ours_step, step_flops, workload_batch
+from reachjax.io import atomic_write_json
+from reachjax.loading import load_value_model
+from reachjax.rollout import RolloutSettings, rollout, time_to_go_schedule
+from reachjax.systems import make_system
+from reachjax.value import ValueModel
 
 REFERENCE = Path(__file__).resolve().parents[1] / "tests" / "data" / "reference" / "multivehicle_rollouts.npz"
 NOTICE = ("peer_torch: skipped, torch is not installed (install the optional extra: "

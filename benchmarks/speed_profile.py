@@ -31,25 +31,26 @@ import os
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads libgomp
 
-import argparse  # noqa: E402
-import statistics  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import functools
+import statistics
+import time
+from pathlib import Path
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import optax  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
 
-from benchmarks._timing import calibrated_blocks, interleave, spread  # noqa: E402
-from benchmarks.rollout_throughput import CHECKPOINT, state_step_flops  # noqa: E402
-from benchmarks.training_throughput import step_flops, workload_batch  # noqa: E402
-from reachjax import losses, networks  # noqa: E402
-from reachjax.io import atomic_write_json  # noqa: E402
-from reachjax.loading import load_value_model  # noqa: E402
-from reachjax.rollout import _rollout_chunk, time_to_go_schedule  # noqa: E402
-from reachjax.systems import make_system  # noqa: E402
-from reachjax.value import ValueModel  # noqa: E402
+from benchmarks._timing import calibrated_blocks, interleave, spread
+from benchmarks.rollout_throughput import CHECKPOINT, state_step_flops
+from benchmarks.training_throughput import step_flops, workload_batch
+from reachjax import losses, networks
+from reachjax.io import atomic_write_json
+from reachjax.loading import load_value_model
+from reachjax.rollout import _rollout_chunk, time_to_go_schedule
+from reachjax.systems import make_system
+from reachjax.value import ValueModel
 
 HI = jax.lax.Precision.HIGHEST
 YNN = "xla_cpu_experimental_ynn_fusion_type"
@@ -103,7 +104,7 @@ def gemm_forms(m: int, k: int, n: int, rounds: int, block_s: float = 0.3) -> dic
         cands = {}
         for label, options in (("xla_ynn", {}), ("xla_eigen", {YNN: ""})):
             compiled = jax.jit(fn).lower(*jargs).compile(compiler_options=options)
-            cands[label] = lambda c=compiled: c(*jargs)
+            cands[label] = functools.partial(compiled, *jargs)
         cands["numpy"] = np_fn
         if torch is not None:
             x1, x2 = torch.from_numpy(ta), torch.from_numpy(tb)

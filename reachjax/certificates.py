@@ -34,12 +34,23 @@ from numpy.typing import ArrayLike
 from scipy import special as sc
 
 __all__ = [
-    "scenario_epsilon", "max_violations", "min_samples", "iterative_sample_size",
-    "safe_fraction_params", "safe_fraction_mean", "safe_fraction_pdf", "safe_fraction_cdf",
-    "safe_fraction_quantile", "conformal_epsilon", "conformal_discard_count",
-    "clopper_pearson_interval", "wilson_interval", "paired_difference_interval", "PAIRED_INTERVALS",
-    "certificate_summary",
     "BETA_MIN",
+    "PAIRED_INTERVALS",
+    "certificate_summary",
+    "clopper_pearson_interval",
+    "conformal_discard_count",
+    "conformal_epsilon",
+    "iterative_sample_size",
+    "max_violations",
+    "min_samples",
+    "paired_difference_interval",
+    "safe_fraction_cdf",
+    "safe_fraction_mean",
+    "safe_fraction_params",
+    "safe_fraction_pdf",
+    "safe_fraction_quantile",
+    "scenario_epsilon",
+    "wilson_interval",
 ]
 
 BETA_MIN = 1e-300                     # smallest supported beta (Q stays a normal float64)

@@ -129,7 +129,7 @@ def _checked(system, spec: str):
         return system
     try:
         check_system(system)
-    except Exception as err:  # noqa: BLE001 (a user's class may fail anywhere: one line naming it)
+    except Exception as err:  # a user's class may fail anywhere: one line naming it
         first = (str(err).strip().splitlines() or [""])[0]
         raise ValueError(f"{spec or import_path(type(system))} fails reachjax.check_system: "
                          f"{type(err).__name__}: {first}") from None

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CheckpointError", "load_state_dict", "siren_params_from_state_dict", "load_deepreach_params"]
+__all__ = ["CheckpointError", "load_deepreach_params", "load_state_dict", "siren_params_from_state_dict"]
 
 #: Limits on an untrusted checkpoint, checked before any allocation (each refusal names its limit).
 MAX_PICKLE_BYTES = 64 << 20            # data.pkl, decompressed
@@ -43,7 +43,7 @@ class _Frozen:
 class _Storage(_Frozen):
     """Stand-in for ``torch.<X>Storage``: only carries the numpy dtype of the raw bytes."""
 
-    __slots__ = ("name", "dtype")
+    __slots__ = ("dtype", "name")
 
     def __init__(self, name: str, dtype: str):
         self.name, self.dtype = name, np.dtype(dtype)

@@ -60,8 +60,14 @@ from reachjax.systems.base import System, wrap_angle
 from reachjax.types import ArrayLike, PathLike
 from reachjax.value import HeldControl, Value, as_value, chunked_values, same_problem
 
-__all__ = ["FALSIFY_METHODS", "FalsifySettings", "Falsification", "HeldControl", "falsify",
-           "violation_times"]
+__all__ = [
+    "FALSIFY_METHODS",
+    "Falsification",
+    "FalsifySettings",
+    "HeldControl",
+    "falsify",
+    "violation_times",
+]
 
 #: Search methods of ``FalsifySettings.method``.
 FALSIFY_METHODS = ("gradient", "finite_difference", "cross_entropy", "uniform")
@@ -298,7 +304,7 @@ def _descent_search(policy, set_value, pool, times, dt, t_top, *, settings):
     def evaluate(z, k):  # gradient estimate, oriented costs and the states they belong to
         if settings.method == "gradient":
             value, grad = jax.vmap(jax.value_and_grad(objective))(z)
-            return grad, value[:, None], z[:, None, :], jnp.ones(value.shape + (1,), bool)
+            return grad, value[:, None], z[:, None, :], jnp.ones((*value.shape, 1), bool)
         r = jax.random.rademacher(jax.random.fold_in(key, k), z.shape, z.dtype)
         c = jnp.float32(settings.perturbation)
         points = jnp.stack([_project_box(system, z + c * r), _project_box(system, z - c * r)], axis=1)

@@ -456,7 +456,7 @@ def grid_brt_agreement(gt: GroundTruth, states: ArrayLike) -> dict:
     own = np.asarray(at(jnp.asarray(states)))
     around = np.asarray(at(jnp.asarray((states[:, None, :] + offsets * spacing).reshape(-1, system.state_dim))))
     nearest = (sign * around).reshape(len(states), -1).min(axis=1)
-    return {"counterexamples": int(len(states)), "in_grid_brt": int(np.sum(sign * own <= 0)),
+    return {"counterexamples": len(states), "in_grid_brt": int(np.sum(sign * own <= 0)),
             "within_one_cell": int(np.sum(nearest <= 0)), "grid_values": own.tolist()}
 
 

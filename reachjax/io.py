@@ -268,8 +268,8 @@ def _feed_object(digest, obj, name, seen, depth):
     if isinstance(obj, types.ModuleType):
         digest.update(f"module:{obj.__name__}:{getattr(obj, '__version__', '')}".encode())
         return
-    if isinstance(obj, (np.ndarray, np.generic)) or type(obj).__module__.startswith(("jax", "jaxlib")) \
-            and hasattr(obj, "dtype") and hasattr(obj, "shape"):
+    if isinstance(obj, (np.ndarray, np.generic)) or (type(obj).__module__.startswith(("jax", "jaxlib"))
+            and hasattr(obj, "dtype") and hasattr(obj, "shape")):
         arr = np.ascontiguousarray(np.asarray(obj))
         digest.update(f"array:{arr.dtype.str}{arr.shape}".encode())
         digest.update(arr.tobytes())
@@ -308,7 +308,7 @@ def _feed_object(digest, obj, name, seen, depth):
         for method in ("__call__", "value", "policy"):
             if callable(getattr(cls, method, None)) and isinstance(getattr(cls, method), types.FunctionType):
                 _feed_function(digest, getattr(cls, method), name, seen, depth + 1)
-    elif callable(obj) and isinstance(getattr(type(obj), "__call__", None), types.FunctionType):
+    elif callable(obj) and isinstance(getattr(type(obj), "__call__", None), types.FunctionType):  # noqa: B004 (fetches the method)
         cls = type(obj)
         digest.update(f"callable:{cls.__module__}.{cls.__qualname__}".encode())
         _feed_function(digest, cls.__call__, name, seen, depth + 1)

@@ -217,7 +217,7 @@ def _chunked_fused_loss_fwd(system, model, chunk, params, t, x):
 
 def _chunked_fused_loss_bwd(system, model, chunk, res, ct):
     g_params, g_t, g_x = res
-    scale = lambda g: None if g is None else ct * g  # noqa: E731
+    scale = lambda g: None if g is None else ct * g
     return jax.tree.map(scale, g_params), scale(g_t), scale(g_x)
 
 

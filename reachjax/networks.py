@@ -25,7 +25,7 @@ def sincos(x):
     Max error about 1e-7 for ``|x| < 6000`` (checked in tests).
     """
     dtype = x.dtype
-    c = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    c = lambda v: jnp.asarray(v, dtype)
     q = jnp.round(x * c(2 / jnp.pi))
     r = ((x - q * c(_PIO2_HI)) - q * c(_PIO2_MID)) - q * c(_PIO2_LO)
     r2 = r * r

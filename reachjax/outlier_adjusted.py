@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -122,7 +123,7 @@ def cost_labels(value: Value, settings: RetrainSettings, path: PathLike,
             atomic_save_npz(partial, meta=np.asarray(json.dumps(meta)), done=np.int64(done), costs=costs)
     if bar is not None:
         bar.close()
-    n_val = max(1, int(round(settings.validation_fraction * settings.num_labels)))
+    n_val = max(1, int(round(settings.validation_fraction * settings.num_labels)))  # noqa: RUF046 (round of a numpy<2 or jax scalar is not an int)
     data = {"train_states": states[n_val:], "train_costs": costs[n_val:],
             "val_states": states[:n_val], "val_costs": costs[:n_val]}
     atomic_save_npz(path, meta=np.asarray(json.dumps(meta)), **data)
@@ -298,7 +299,7 @@ def retrain(value: Value, labels: dict, settings: RetrainSettings, out_dir: Path
     state = RetrainState(jnp.asarray(0), params, optimizer.init(params), params, start,
                          jax.random.PRNGKey(settings.seed + 1))
     config = run_config(system_to_dict(system), {**dataclasses.asdict(settings),
-                        "num_train": int(len(labels["train_states"])), "num_val": int(val_x.shape[0])},
+                        "num_train": len(labels["train_states"]), "num_val": int(val_x.shape[0])},
                         policy=value.fingerprint(), labels=fingerprint(labels),
                         x64=bool(jax.config.jax_enable_x64))
     loop = LoopSettings(settings.num_steps, settings.eval_every, settings.eval_every, keep_checkpoints=2)

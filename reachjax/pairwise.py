@@ -151,7 +151,7 @@ def refined_resolution(pair: DubinsPair, resolution: tuple[int, ...], ratio: flo
             raise ValueError(f"refinement {ratio} of resolution {tuple(resolution)} is not a whole number of "
                              f"points in dimension {i} ({m:g}); choose a resolution with (n - 1) (or n, for the "
                              "angle) divisible accordingly")
-        out.append(int(round(m)))
+        out.append(int(round(m)))  # noqa: RUF046 (round of a numpy<2 or jax scalar is not an int)
     return tuple(out)
 
 
@@ -339,7 +339,7 @@ def check_proofs(brt: PairwiseBRT, policy: Value, states: ArrayLike,
     pairs = np.asarray(PAIRS)[deepest]
     escape = open_loop_escape(brt.system, states, pairs, rollout_settings.dt, rollout_settings.num_steps(horizon),
                               steps=search_steps, starts=search_starts, seed=seed)
-    out = {"checked": int(len(states)), "trivial": int(trivial.sum()), "dynamic": int((~trivial).sum())}
+    out = {"checked": len(states), "trivial": int(trivial.sum()), "dynamic": int((~trivial).sum())}
     for name, unsafe, costs in (("learned_policy", nine["unsafe"], nine["costs"]),
                                 ("evasive_pair", pair_out["unsafe"], pair_out["costs"]),
                                 ("open_loop", escape <= 0, escape)):
@@ -387,7 +387,7 @@ def _escape_search(system, x0, dt, key, *, num_steps, steps, starts):
     fixed = jnp.array([[0.0, 0.0], [3.0, 3.0], [3.0, -3.0], [-3.0, 3.0], [-3.0, -3.0]])[:starts]
     random = 2.0 * jax.random.normal(key, (max(starts - fixed.shape[0], 0), num_steps, 2))
     a0 = jnp.concatenate([jnp.broadcast_to(fixed[:, None, :], (fixed.shape[0], num_steps, 2)), random])
-    a0 = jnp.broadcast_to(a0[None], (n,) + a0.shape)                   # (n, starts, K, 2)
+    a0 = jnp.broadcast_to(a0[None], (n, *a0.shape))                   # (n, starts, K, 2)
 
     def cost(a, x):
         return _pair_distance_cost(system, x, w * jnp.tanh(a), dt)

@@ -14,7 +14,7 @@ import dataclasses
 import functools
 import inspect
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -280,7 +280,7 @@ def bonferroni(samples: Samples, epsilon: float, *, levels: ArrayLike | None = N
 
 
 def _selection_size(select_fraction, total: int) -> int:
-    n_a = int(math.floor(float(select_fraction) * total))
+    n_a = math.floor(float(select_fraction) * total)
     if not (0 < select_fraction < 1) or n_a < 1 or n_a >= total:
         raise ValueError(f"select_fraction must leave samples on both sides; got {select_fraction} of {total}")
     return n_a

@@ -94,7 +94,7 @@ def pairwise_proofs(study, policy: Value, adjusted: Value, baseline_result: Veri
             "counterexamples_proven": int(found.sum()),
             "counterexamples_proven_trivial": int((found & found_trivial).sum()),
             "counterexamples_proven_dynamic": int((found & ~found_trivial).sum()),
-            "counterexamples_checked": int(len(counterexamples))}
+            "counterexamples_checked": len(counterexamples)}
 
 
 def proof_summary(proofs):

@@ -17,8 +17,9 @@ import functools
 import json
 import math
 import warnings
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,9 +35,22 @@ from reachjax.systems.base import register_static_pytree
 from reachjax.types import Array, ArrayLike, PathLike
 from reachjax.value import BOUNDARIES, NeuralValue, ValueModel
 
-__all__ = ["RunDirectoryError", "TRAIN_PRESETS", "TrainResult", "TrainSettings", "TrainState", "TrainingDiverged",
-           "curriculum_horizon", "init_train_state", "load_trained", "make_optimizer", "make_train_step",
-           "preset_settings", "sample_batch", "train"]
+__all__ = [
+    "TRAIN_PRESETS",
+    "RunDirectoryError",
+    "TrainResult",
+    "TrainSettings",
+    "TrainState",
+    "TrainingDiverged",
+    "curriculum_horizon",
+    "init_train_state",
+    "load_trained",
+    "make_optimizer",
+    "make_train_step",
+    "preset_settings",
+    "sample_batch",
+    "train",
+]
 
 #: Named training settings of ``preset_settings``.
 TRAIN_PRESETS = ("quick", "paper")

@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import numpy as np
@@ -309,7 +309,7 @@ def _curves(samples: Samples, settings: VerifySettings) -> dict:
     """Fig. 2 data: the level sweep of each prefix ``sample_size_fractions`` of the samples."""
     curves = {}
     for fraction in settings.sample_size_fractions:
-        m = max(1, int(round(fraction * settings.n)))
+        m = max(1, int(round(fraction * settings.n)))  # noqa: RUF046 (round of a numpy<2 or jax scalar is not an int)
         part = samples.part(0, m)
         curve = level_sweep(part)
         best = largest_volume_at(curve, part, settings.epsilon)

@@ -294,7 +294,7 @@ def mp_wilson(x, n):
     """Wilson bounds as the roots of (x/n - p)^2 = z^2 p (1 - p) / n, found by bisection."""
     x, n = mp.mpf(x), mp.mpf(n)
     p = x / n
-    g = lambda q: (p - q) ** 2 - Z95 ** 2 * q * (1 - q) / n  # noqa: E731
+    g = lambda q: (p - q) ** 2 - Z95 ** 2 * q * (1 - q) / n
     low = mp.mpf(0) if x == 0 else mp_bisect(lambda q: g(q) if q < p else -g(q), 0, p)
     high = mp.mpf(1) if x == n else mp_bisect(lambda q: -g(q), p, 1)
     return low, high

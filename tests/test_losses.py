@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import ClassVar
 
 import jax
@@ -118,7 +119,7 @@ def test_residual_detects_wrong_values(mode):
     wrong = as_value(system, lambda ti, xi: system.boundary_value(xi))
     flipped = as_value(system, lambda ti, xi: exact_value(system).value(-ti, xi))  # V increasing with time-to-go
     for value in (wrong, flipped):
-        r = np.abs(np.asarray(jax.jit(lambda t, x: losses.pde_residuals(system, value, t, x))(t, x)))
+        r = np.abs(np.asarray(jax.jit(functools.partial(losses.pde_residuals, system, value))(t, x)))
         assert np.mean(r > 0.5) > 0.3
 
 
@@ -206,8 +207,8 @@ def test_parameter_gradients_match_autodiff(name):
     @jax.jit
     def compute(params):
         ref = jax.grad(lambda p: losses.pde_loss(system, ValueFunction(system, model.raw_value, p), t, x))(params)
-        return ref, {m: jax.grad(lambda p: losses.pde_loss(system, model.bind(p), t, x, mode=m))(params)
-                     for m in ("fused", "forward")}
+        loss = lambda p, mode: losses.pde_loss(system, model.bind(p), t, x, mode=mode)
+        return ref, {m: jax.grad(functools.partial(loss, mode=m))(params) for m in ("fused", "forward")}
 
     ref, ours = compute(params)
     for mode, got in ours.items():
@@ -294,7 +295,7 @@ def test_chunked_fused_gradient_equals_the_whole_batch():
     @jax.jit
     def compute(params, t, x):
         def run(chunk):
-            loss = lambda p, a, b: losses.pde_loss(system, model.bind(p), a, b, chunk_size=chunk)  # noqa: E731
+            loss = lambda p, a, b: losses.pde_loss(system, model.bind(p), a, b, chunk_size=chunk)
             return (jax.value_and_grad(loss)(params, t, x),
                     jax.value_and_grad(loss, argnums=(0, 1, 2))(params, t, x), loss(params, t, x))
         return run(None), run(32)

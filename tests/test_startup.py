@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import reachjax as rj
-import reachjax.rollout  # noqa: F401  (the submodule, for the shadowing test)
+import reachjax.rollout  # the submodule, for the shadowing test
 from reachjax import cli
 
 REPO_ROOT = Path(__file__).resolve().parents[1]

@@ -209,7 +209,7 @@ def _evaluate(system: System, label: str, fn: Callable, x, p):
         return jax.jit(lambda s, xs, ps: jax.vmap(lambda xi, pi: fn(s, xi, pi))(xs, ps))(system, x, p)
     except NotImplementedError as err:
         raise SystemCheckError(f"{system.name}: {str(err).splitlines()[0] or type(err).__name__}") from err
-    except Exception as err:  # noqa: BLE001 - any failure to trace is the method's fault, named here
+    except Exception as err:  # any failure to trace is the method's fault, named here
         first = str(err).strip().splitlines()[0] if str(err).strip() else ""
         raise SystemCheckError(f"{head} fails under jax.jit / vmap on one state: {type(err).__name__}: "
                                f"{first}") from err
