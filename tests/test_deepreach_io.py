@@ -22,6 +22,7 @@ from reachjax.deepreach_io import (
     siren_params_from_state_dict,
 )
 from reachjax.zoo import pretrained_dir, pretrained_path
+import itertools
 
 CHECKPOINTS = {  # name -> (state dim, storage key of net.net.4.0.bias)
     "multivehicle_avoid.pth": (9, "9"),
@@ -343,7 +344,7 @@ def test_missing_file(tmp_path):
 def _net(sizes, prefix="net.net."):
     rng = np.random.default_rng(1)
     sd = {}
-    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+    for i, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
         sd[f"{prefix}{i}.0.weight"] = rng.normal(size=(n_out, n_in)).astype(np.float32)
         sd[f"{prefix}{i}.0.bias"] = rng.normal(size=(n_out,)).astype(np.float32)
     return sd

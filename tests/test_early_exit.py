@@ -77,7 +77,7 @@ def test_reach_avoid_decides_on_no_go_and_on_target():
                        [-60.0, 60.0, 0, 150.0, -20.0, 0]], np.float32)
     states = np.concatenate([states, np.asarray(system.sample_test_box(jax.random.PRNGKey(4), 28))])
     settings = RolloutSettings(dt=0.01, horizon=0.5, chunk_size=8)
-    full, out = _check_against_rollout(value, states, settings, block_steps=2)
+    _full, out = _check_against_rollout(value, states, settings, block_steps=2)
     assert out["steps"][0] == 0 and out["unsafe"][0]       # in the wall: worst >= 0 at k = 0
     assert out["steps"][1] == 0 and not out["unsafe"][1]   # on the pad: cost < 0 at k = 0
     assert out["complete"][2]                               # undecided without the bound

@@ -22,6 +22,7 @@ from reachjax.loading import load_value_model
 from reachjax.systems import make_system, system_to_dict
 from reachjax.value import ValueModel
 from reachjax.zoo import pretrained_path
+import itertools
 
 #: dubins3d avoid BRT volume fraction (v 0.6, w 1.1, R 0.25, T 1, test box) on a 101^3
 #: very_high grid (0.07443); 41^3 .. 61^3 give 0.0741 .. 0.0745.
@@ -138,7 +139,7 @@ def test_tiny_horizon_brt_is_the_disc_and_tube_grows(avoid_tube):
     assert fractions[-1] > 1.3 * fractions[0]
     # Nested BRTs {V(t1) <= 0} in {V(t2) <= 0}. (V itself is non-increasing in t only up to the
     # scheme's smoothing of the cone tip of l deep inside the disc, where V rises by up to 0.01.)
-    for earlier, later in zip(values[:-1], values[1:]):
+    for earlier, later in itertools.pairwise(values):
         assert not np.any((earlier <= 0) & (later > 0))
 
 

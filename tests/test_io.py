@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from reachjax import io
+import itertools
 
 
 def test_atomic_json_is_strict_and_readable_by_others(tmp_path):
@@ -64,7 +65,7 @@ def test_six_processes_racing_for_one_lock_hold_it_one_at_a_time(tmp_path):
     logs.mkdir()
     rounds = 20
     holds = _race(folder, logs, rounds)
-    for (_, exit_a, _), (enter_b, _, _) in zip(holds, holds[1:]):
+    for (_, exit_a, _), (enter_b, _, _) in itertools.pairwise(holds):
         assert enter_b >= exit_a, "two processes held the lock at once"
     per_round = {r for _, _, r in holds}
     assert per_round == set(range(rounds)), "every round (fresh and stale lock) is taken by someone"

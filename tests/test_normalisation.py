@@ -89,7 +89,7 @@ def test_value_model_takes_the_normalisation():
     x = jnp.array([3.0, -1.0, np.pi])
     np.testing.assert_allclose(other.network_input(0.5, x), [0.5, 0.5, -0.5, 0.5, 0.0, 0.0])
     params = other.init(jax.random.PRNGKey(0))
-    value, grad = other.bind(params).value_and_grad(0.5, x)
+    _value, grad = other.bind(params).value_and_grad(0.5, x)
     np.testing.assert_allclose(grad, jax.grad(lambda y: other.bind(params).value(0.5, y))(x), rtol=1e-5, atol=1e-6)
     assert other.config()["normalisation"] == custom.to_dict() and Normalisation.from_dict(custom.to_dict()) == custom
     with pytest.raises(ValueError, match="the normalisation has 2 state coordinates"):

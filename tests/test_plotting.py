@@ -94,7 +94,7 @@ def test_counterexample_slice_names_the_sets_the_point_and_the_proven_region(tmp
                                            "counterexample (on this slice)"]
     plotting.plot_counterexample_slice(xs, ys, oriented, tmp_path / "e.png", levels={"learned set": -5.0},
                                        point=(0.5, 0.1))
-    assert [t for t, _ in captured[2]][0] == "learned set: all of this slice"
+    assert next(t for t, _ in captured[2]) == "learned set: all of this slice"
 
 
 def test_brt_slice_legend_labels_are_free(tmp_path, captured):

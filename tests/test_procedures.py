@@ -215,7 +215,7 @@ def test_naive_selection_fails_and_valid_procedures_hold_flat_risk():
     level is pure selection bias. The naive per-level epsilon undercovers far beyond beta;
     fixed-sequence testing and Bonferroni do not."""
     q, p = _flat(0.1)
-    miss, cert = _simulate(q, p, 300, 0.095, {"naive": _naive, "fs": _fixed_sequence,
+    miss, _cert = _simulate(q, p, 300, 0.095, {"naive": _naive, "fs": _fixed_sequence,
                                               "bonf": _bonferroni}, 1)
     se = math.sqrt(BETA * (1 - BETA) / REPS)
     assert miss["naive"] > BETA + 8 * se, miss          # ~0.14 observed

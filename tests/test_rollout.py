@@ -166,7 +166,7 @@ def test_cli_rollout_roundtrip_and_errors(tmp_path, capsys):
     ckpt = str(pretrained_path("dubins3d_expert_avoid"))
     base = ["rollout", "--system", "dubins3d", "--mode", "avoid", "--angle-alpha-factor", "1.2",
             "--checkpoint", ckpt, "--no-progress", "--chunk-size", "8"]
-    args = base + ["--states", str(tmp_path / "in.npz"), "--out", str(tmp_path / "out.npz")]
+    args = [*base, "--states", str(tmp_path / "in.npz"), "--out", str(tmp_path / "out.npz")]
     assert cli_main(args) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     out = np.load(tmp_path / "out.npz")
@@ -175,8 +175,7 @@ def test_cli_rollout_roundtrip_and_errors(tmp_path, capsys):
     np.testing.assert_allclose(out["values"], ref["values"][:8], atol=1e-5)
     # wrong dimension: multivehicle states into dubins3d
     np.savez(tmp_path / "bad.npz", states=np.zeros((4, 9)))
-    assert cli_main(base + ["--states", str(tmp_path / "bad.npz"), "--out",
-                            str(tmp_path / "o.npz")]) == 2
+    assert cli_main([*base, "--states", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "o.npz")]) == 2
     assert "shape (n, 3)" in capsys.readouterr().err
     # a checkpoint whose settings record another system
     mv = str(pretrained_path("multivehicle_avoid"))
@@ -188,7 +187,7 @@ def test_cli_rollout_roundtrip_and_errors(tmp_path, capsys):
     assert cli_main([a if a != ckpt else str(tmp_path / "bare.pth") for a in args]) == 2
     assert "expects 10 inputs" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        cli_main(args + ["--dt", "-1"])
+        cli_main([*args, "--dt", "-1"])
 
 
 @pytest.mark.parametrize("name,mode", [("dubins3d", "avoid"), ("dubins3d", "reach"),
