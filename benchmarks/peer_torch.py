@@ -155,7 +155,7 @@ def bench_rollout(value, torch_net, batch: int, steps: int, dt: float, repeats: 
         out["candidates"][name] = {"seconds": spread(wall[name]), "cpu_seconds": spread(cpu[name]),
                                    "traj_per_s": spread([batch / s for s in wall[name]]),
                                    "gflop_per_s": spread([flops / s / 1e9 for s in wall[name]])}
-    out["ours_over_torch"] = spread([t / o for o, t in zip(wall["ours"], wall["torch"])])
+    out["ours_over_torch"] = spread([t / o for o, t in zip(wall["ours"], wall["torch"], strict=True)])
     out["fidelity"] = {"torch_vs_ours": _agreement(system, last["ours"], last["torch"])}
     _check(f"B={batch}", out["fidelity"]["torch_vs_ours"])
     if reference is not None and math.isclose(horizon, system.t_max):
@@ -196,7 +196,7 @@ def bench_training(hidden: int, layers: int, points: int, repeats: int, lr: floa
                                    "cpu_ms": spread([s * 1e3 for s in cpu[name]]),
                                    "points_per_s": spread([points / s for s in wall[name]]),
                                    "gflop_per_s": spread([flops / s / 1e9 for s in wall[name]])}
-    out["ours_over_torch"] = spread([t / o for o, t in zip(wall["ours"], wall["torch"])])
+    out["ours_over_torch"] = spread([t / o for o, t in zip(wall["ours"], wall["torch"], strict=True)])
     return out
 
 

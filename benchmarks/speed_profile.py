@@ -68,7 +68,7 @@ OPTION_CANDIDATES = {
 
 def ratio_table(times: dict, baseline: str) -> dict:
     base = times[baseline]
-    return {name: {"seconds": spread(t), "speedup_vs_baseline": spread([b / c for b, c in zip(base, t)])}
+    return {name: {"seconds": spread(t), "speedup_vs_baseline": spread([b / c for b, c in zip(base, t, strict=True)])}
             for name, t in times.items()}
 
 
@@ -167,7 +167,7 @@ def profile_rollout(batch: int, steps: int, rounds: int) -> dict:
     gemm = [s / steps for s in times["gemm_chain"]]
     return {"batch": batch, "steps": steps, "flop_per_step": step_flops_,
             "step_ms": spread([s * 1e3 for s in full]), "gemm_chain_step_ms": spread([s * 1e3 for s in gemm]),
-            "gemm_share": spread([g / f for f, g in zip(full, gemm)]),
+            "gemm_share": spread([g / f for f, g in zip(full, gemm, strict=True)]),
             "step_gflop_per_s": spread([step_flops_ / s / 1e9 for s in full]),
             "gemm_chain_gflop_per_s": spread([chain_flops / s / 1e9 for s in gemm])}
 
@@ -251,7 +251,7 @@ def profile_training(hidden: int, layers: int, points: int, rounds: int) -> dict
     return {"workload": f"{layers}x{hidden}@{points}", "flop_per_step": flops,
             "step_ms": spread([s * 1e3 for s in times["train_step"]]),
             "gemm_set_ms": spread([s * 1e3 for s in times["gemm_set"]]),
-            "gemm_share": spread([g / f for f, g in zip(times["train_step"], times["gemm_set"])]),
+            "gemm_share": spread([g / f for f, g in zip(times["train_step"], times["gemm_set"], strict=True)]),
             "step_gflop_per_s": spread([flops / s / 1e9 for s in times["train_step"]]),
             "gemm_set_gflop_per_s": spread([gemm_flops / s / 1e9 for s in times["gemm_set"]])}
 
@@ -260,7 +260,7 @@ def profile_training(hidden: int, layers: int, points: int, rounds: int) -> dict
 
 def _max_diff(a, b) -> float:
     return max(float(np.max(np.abs(np.asarray(u, np.float64) - np.asarray(v, np.float64))))
-               for u, v in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+               for u, v in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True))
 
 
 def _compare(fns: dict, rounds: int) -> dict:

@@ -54,7 +54,7 @@ def chunked_map(fn: Callable, inputs, chunk_size: int, *, progress: bool = False
         parts = [np.asarray(p) for p in ((result,) if single else result)]
         if outs is None:
             outs = [np.empty((n, *p.shape[1:]), p.dtype) for p in parts]
-        for out, part in zip(outs, parts):
+        for out, part in zip(outs, parts, strict=True):
             out[start:start + m] = part[:m]
     if outs is None:
         outs, single = _empty_outputs(fn, inputs, chunk_size)

@@ -115,7 +115,7 @@ def _rebuild_tensor_v2(storage, storage_offset, size, stride, *_ignored):
     if 0 in size:
         out = np.zeros(size, dtype=storage.dtype)
     else:
-        last = offset + sum((n - 1) * s for n, s in zip(size, stride))
+        last = offset + sum((n - 1) * s for n, s in zip(size, stride, strict=True))
         if last >= storage.size:
             raise CheckpointError(f"tensor (offset {offset}, size {size}, stride {stride}) reads element "
                                   f"{last} past the end of a storage of {storage.size} elements")

@@ -109,7 +109,7 @@ def _resolution_tuple(system: System, resolution: Resolution) -> tuple[int, ...]
 def _hj_grid(system: System, shape: tuple[int, ...]):
     """``hj.Grid`` over the test box; angle dims periodic (``[-pi, pi)``, no endpoint)."""
     hj = _hj()
-    lo, hi = (np.asarray(r, dtype=np.float64) for r in zip(*system.state_test_range))
+    lo, hi = (np.asarray(r, dtype=np.float64) for r in zip(*system.state_test_range, strict=True))
     return hj.Grid.from_lattice_parameters_and_boundary_conditions(
         hj.sets.Box(lo, hi), shape, periodic_dims=tuple(system.angle_dims))
 
@@ -329,7 +329,7 @@ class GridInterpolant:
         if len(times) < 2 or times[0] != 0.0 or np.any(np.diff(times) <= 0):
             raise ValueError(f"times must be increasing times-to-go starting at 0, at least two; got {times}")
         lower, spacing, periodic = [], [], []
-        for i, ((lo, hi), n) in enumerate(zip(system.state_test_range, shape)):
+        for i, ((lo, hi), n) in enumerate(zip(system.state_test_range, shape, strict=True)):
             wraps = i in system.angle_dims
             lower.append(float(lo))
             spacing.append((float(hi) - float(lo)) / (n if wraps else n - 1))
@@ -356,8 +356,9 @@ class GridInterpolant:
                 axes.append((i0, i0 + 1, s - i0))
         total = jnp.zeros((), x.dtype)
         for corner in itertools.product((0, 1), repeat=len(axes)):
-            index = tuple(hi if c else lo for c, (lo, hi, _) in zip(corner, axes))
-            weight = functools.reduce(jnp.multiply, [w if c else 1.0 - w for c, (_, _, w) in zip(corner, axes)])
+            index = tuple(hi if c else lo for c, (lo, hi, _) in zip(corner, axes, strict=True))
+            weight = functools.reduce(jnp.multiply,
+                                      [w if c else 1.0 - w for c, (_, _, w) in zip(corner, axes, strict=True)])
             total = total + weight * values[index].astype(x.dtype)
         return total
 

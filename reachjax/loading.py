@@ -118,7 +118,7 @@ def recorded_system(path: PathLike) -> tuple[System, Path] | None:
 
 def _differs(a, b) -> bool:
     if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
-        return len(a) != len(b) or any(_differs(x, y) for x, y in zip(a, b))
+        return len(a) != len(b) or any(_differs(x, y) for x, y in zip(a, b, strict=True))
     if isinstance(a, bool) or isinstance(b, bool):
         return bool(a) != bool(b)
     if isinstance(a, (int, float)) and isinstance(b, (int, float)):

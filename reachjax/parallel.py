@@ -369,7 +369,7 @@ def _concat(parts, names, state_dim):
              "values": np.zeros((0,), np.float32), "costs": np.zeros((0,), np.float32)}
     if not parts:
         return {name: empty[name] for name in names}
-    return {name: np.concatenate(column) for name, column in zip(names, zip(*parts))}
+    return {name: np.concatenate(column) for name, column in zip(names, zip(*parts, strict=True), strict=True)}
 
 
 def distributed_count(value: Value, key, n: int,

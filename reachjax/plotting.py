@@ -341,7 +341,7 @@ def plot_value_slice(value, dims, fixed=None, *, levels, labels=None, path=None,
     fig, ax = _figure(ax, figsize=(5, 5))
     low, high = np.nanmin(values), np.nanmax(values)
     handles = []
-    for k, (level, label) in enumerate(zip(levels, labels)):
+    for k, (level, label) in enumerate(zip(levels, labels, strict=True)):
         color = LEVEL_COLORS[k % len(LEVEL_COLORS)]
         if np.isfinite(level) and low < level < high:
             ax.contour(xs, ys, values, levels=[level], colors=[color])
@@ -387,7 +387,7 @@ def plot_counterexample_slice(x_grid, y_grid, values, path=None, *, levels, poin
     handles = []
     colors = (BASELINE_COLOR, ADJUSTED_COLOR, "tab:purple", "tab:olive")
     low, high = np.nanmin(values), np.nanmax(values)
-    for (name, level), color in zip(levels.items(), colors):
+    for (name, level), color in zip(levels.items(), colors, strict=False):  # a palette: up to four levels
         if np.isfinite(level) and low < level < high:
             ax.contourf(x_grid, y_grid, values, levels=[level, high], colors=[color], alpha=0.12)
             ax.contour(x_grid, y_grid, values, levels=[level], colors=[color])
@@ -421,7 +421,7 @@ def plot_volume_bars(volumes, path=None, *, title="", ax=None):
     names = list(volumes)
     colors = [ADJUSTED_COLOR if "adjust" in n else BASELINE_COLOR for n in names]
     bars = ax.bar(names, [volumes[n] for n in names], color=colors)
-    for bar, name in zip(bars, names):
+    for bar, name in zip(bars, names, strict=True):
         ax.annotate(f"{volumes[name]:.3f}", (bar.get_x() + bar.get_width() / 2, bar.get_height()),
                     ha="center", va="bottom", fontsize=9)
     ax.set_ylabel("certified safe volume")

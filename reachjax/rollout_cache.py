@@ -50,7 +50,7 @@ class RolloutCache:
             parts.append((unsafe, nonfinite))
         if not parts:
             return np.zeros((0,), bool), np.zeros((0,), bool)
-        return tuple(np.concatenate(column) for column in zip(*parts))
+        return tuple(np.concatenate(column) for column in zip(*parts, strict=True))
 
 
 def _saved_block(path: Path, n: int) -> tuple[np.ndarray, np.ndarray] | None:

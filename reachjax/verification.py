@@ -288,12 +288,12 @@ def sweep_rows(sweep: Sweep, num_uniform: int | None = None, confidence: float =
     """One ``SweepRow`` per level of a ``procedures.level_sweep``; with ``num_uniform`` (the
     uniform samples behind the volumes) also the exact two-sided volume interval at ``confidence``."""
     rows = [SweepRow(float(lv), int(k), int(n), float(e), float(v))
-            for lv, k, n, e, v in zip(sweep.level, sweep.k, sweep.n, sweep.epsilon, sweep.volume)]
+            for lv, k, n, e, v in zip(sweep.level, sweep.k, sweep.n, sweep.epsilon, sweep.volume, strict=True)]
     if num_uniform and rows:
         counts = np.rint(np.asarray(sweep.volume) * num_uniform).astype(np.int64)
         low, high = certificates.clopper_pearson_interval(counts, num_uniform, confidence)
         rows = [dataclasses.replace(row, volume_low=float(lo), volume_high=float(hi))
-                for row, lo, hi in zip(rows, np.atleast_1d(low), np.atleast_1d(high))]
+                for row, lo, hi in zip(rows, np.atleast_1d(low), np.atleast_1d(high), strict=True)]
     return tuple(rows)
 
 

@@ -155,7 +155,7 @@ LEMMA_GRID = [(k, n, b) for (k, n) in [(0, 75683), (10, 75683), (100, 75683), (7
 
 
 def test_lemma1_scenario_equals_conformal():
-    k, n, b = (np.array(x, dtype=float) for x in zip(*LEMMA_GRID))
+    k, n, b = (np.array(x, dtype=float) for x in zip(*LEMMA_GRID, strict=True))
     scen = C.scenario_epsilon(k, n, b)
     conf = C.conformal_epsilon(k, n, b)
     assert np.all(np.abs(scen - conf) <= 1e-12 * scen)
@@ -261,7 +261,7 @@ def test_iterative_sample_size():
     eps = 10 ** rng.uniform(-6, -1, 200)
     beta = 10 ** rng.uniform(-300, -1, 200)
     got = C.iterative_sample_size(eps, beta)
-    for e, b, g in zip(eps, beta, got):
+    for e, b, g in zip(eps, beta, got, strict=True):
         ref = mp.ceil((2 / mp.mpf(e)) * (mp.log(1 / mp.mpf(b)) + 1))
         assert g == int(ref)
 
@@ -437,7 +437,7 @@ def test_bad_paired_inputs():
         C.paired_difference_interval(1, 2, 3, 4, method="wald")
     with pytest.raises(ValueError, match="n = n11"):
         C.paired_difference_interval(0, 0, 0, 0)
-    with pytest.raises(ValueError, match="^n10 must be integers"):
+    with pytest.raises(ValueError, match=r"^n10 must be integers"):
         C.paired_difference_interval(1, -2, 3, 4)
 
 

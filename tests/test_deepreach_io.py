@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import io
+import itertools
 import json
 import pickle
 import struct
@@ -22,7 +23,6 @@ from reachjax.deepreach_io import (
     siren_params_from_state_dict,
 )
 from reachjax.zoo import pretrained_dir, pretrained_path
-import itertools
 
 CHECKPOINTS = {  # name -> (state dim, storage key of net.net.4.0.bias)
     "multivehicle_avoid.pth": (9, "9"),
@@ -226,12 +226,12 @@ def test_synthetic_random_strides(tmp_path, monkeypatch):
         ndim = int(rng.integers(1, 4))
         size = tuple(int(v) for v in rng.integers(1, 5, ndim))
         stride = tuple(int(v) for v in rng.integers(0, 12, ndim))
-        offset = int(rng.integers(0, 500 - sum((n - 1) * st for n, st in zip(size, stride))))
+        offset = int(rng.integers(0, 500 - sum((n - 1) * st for n, st in zip(size, stride, strict=True))))
         cases[f"t{k}"] = ("0", "FloatStorage", 500, offset, size, stride, bool(k % 2))
     sd = load_state_dict(_synthetic(tmp_path, monkeypatch, cases, {"0": base.tobytes()}))
     for name, (_, _, _, offset, size, stride, _) in cases.items():
         index = offset + sum(np.arange(n).reshape((-1,) + (1,) * (len(size) - d - 1)) * st
-                             for d, (n, st) in enumerate(zip(size, stride)))
+                             for d, (n, st) in enumerate(zip(size, stride, strict=True)))
         np.testing.assert_array_equal(sd[name], base[index], err_msg=f"{name}: {cases[name]}")
         assert sd[name].flags.c_contiguous
 
@@ -239,7 +239,7 @@ def test_synthetic_random_strides(tmp_path, monkeypatch):
 def test_storage_too_short(tmp_path, monkeypatch):
     path = _synthetic(tmp_path, monkeypatch, {"w": ("0", "FloatStorage", 16, 0, (4, 4), (4, 1), False)},
                       {"0": np.zeros(15, "<f4").tobytes()})
-    with pytest.raises(CheckpointError, match="synthetic.pth.*storage .* holds 60 bytes.*needs 64"):
+    with pytest.raises(CheckpointError, match=r"synthetic\.pth.*storage .* holds 60 bytes.*needs 64"):
         load_state_dict(path)
 
 
@@ -309,7 +309,7 @@ def test_build_on_stand_in_refused(tmp_path):
 ])
 def test_malformed_pickles(tmp_path, payload):
     path = _write_zip(tmp_path / "bad.pth", {"archive/data.pkl": payload})
-    with pytest.raises(CheckpointError, match="bad.pth"):
+    with pytest.raises(CheckpointError, match=r"bad\.pth"):
         load_state_dict(path)
 
 
@@ -324,18 +324,18 @@ def test_truncated_checkpoint(tmp_path):
 def test_not_a_zip(tmp_path):
     path = tmp_path / "text.pth"
     path.write_text("hello, I am not a checkpoint\n")
-    with pytest.raises(CheckpointError, match="text.pth.*not a PyTorch zip checkpoint"):
+    with pytest.raises(CheckpointError, match=r"text\.pth.*not a PyTorch zip checkpoint"):
         load_state_dict(path)
 
 
 def test_zip_without_data_pkl(tmp_path):
     path = _write_zip(tmp_path / "nopkl.pth", {"archive/version": b"3\n", "archive/data/0": b"\0" * 4})
-    with pytest.raises(CheckpointError, match="data.pkl"):
+    with pytest.raises(CheckpointError, match=r"data\.pkl"):
         load_state_dict(path)
 
 
 def test_missing_file(tmp_path):
-    with pytest.raises(FileNotFoundError, match="nope.pth"):
+    with pytest.raises(FileNotFoundError, match=r"nope\.pth"):
         load_state_dict(tmp_path / "nope.pth")
 
 
@@ -431,7 +431,7 @@ def test_storage_and_pickle_size_limits(tmp_path, monkeypatch):
     ok = _synthetic(tmp_path, monkeypatch, {"w": ("0", "FloatStorage", 4, 0, (4,), (1,), False)},
                     {"0": np.zeros(4, "<f4").tobytes()})
     monkeypatch.setattr(deepreach_io, "MAX_PICKLE_BYTES", 64)
-    with pytest.raises(CheckpointError, match="data.pkl of .* bytes exceeds the limit of 64 bytes"):
+    with pytest.raises(CheckpointError, match=r"data\.pkl of .* bytes exceeds the limit of 64 bytes"):
         load_state_dict(ok)
 
 

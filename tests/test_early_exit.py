@@ -89,7 +89,7 @@ def _brute_force_flags(system, ls, gs):
     if system.mode == "reach_avoid":
         cost = max(ls[0], worst)
     decided = [bool(outcome_decided(system, cost, worst))]
-    for l, g in zip(ls[1:], gs[1:]):
+    for l, g in zip(ls[1:], gs[1:], strict=True):
         if system.mode == "reach_avoid":
             worst = max(worst, -g)
             cost = min(cost, max(l, worst))

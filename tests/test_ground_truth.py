@@ -10,6 +10,7 @@ The DeepReach checkpoints are the shipped ones (``reachjax.zoo``).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 
 import jax
@@ -22,7 +23,6 @@ from reachjax.loading import load_value_model
 from reachjax.systems import make_system, system_to_dict
 from reachjax.value import ValueModel
 from reachjax.zoo import pretrained_path
-import itertools
 
 #: dubins3d avoid BRT volume fraction (v 0.6, w 1.1, R 0.25, T 1, test box) on a 101^3
 #: very_high grid (0.07443); 41^3 .. 61^3 give 0.0741 .. 0.0745.
@@ -37,8 +37,8 @@ def _index(coords, value):
 def _value_at(states, values, point):
     """Value at the grid point nearest ``point`` (per-axis nearest coordinates)."""
     axes = [np.unique(states[..., i]) for i in range(states.shape[-1])]
-    idx = tuple(_index(a, p) for a, p in zip(axes, point))
-    return float(values[idx]), tuple(float(a[i]) for a, i in zip(axes, idx))
+    idx = tuple(_index(a, p) for a, p in zip(axes, point, strict=True))
+    return float(values[idx]), tuple(float(a[i]) for a, i in zip(axes, idx, strict=True))
 
 
 @pytest.fixture(scope="module")
@@ -372,7 +372,7 @@ def test_save_load_roundtrip(tmp_path):
              system=json.dumps(system_to_dict(system)), resolution=np.array([5, 6, 7]))
     with pytest.raises(ValueError, match="resolution"):
         G.load_ground_truth(tmp_path / "bad.npz")
-    with pytest.raises(ValueError, match=".npz"):
+    with pytest.raises(ValueError, match=r"\.npz"):
         G.save_ground_truth(gt, tmp_path / "gt.txt")
 
 

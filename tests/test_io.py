@@ -1,5 +1,6 @@
 """Atomic writers: whole files or nothing, usual permissions, strict JSON."""
 
+import itertools
 import json
 import os
 import re
@@ -15,7 +16,6 @@ import numpy as np
 import pytest
 
 from reachjax import io
-import itertools
 
 
 def test_atomic_json_is_strict_and_readable_by_others(tmp_path):

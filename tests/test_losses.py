@@ -155,7 +155,7 @@ def test_neural_value_and_function_give_the_same_losses():
     np.testing.assert_allclose(r_pair, r_fn, rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(bc_pair, bc_fn, rtol=1e-5)
     assert float(bc_fn) > 0
-    with pytest.raises(ValueError, match="rj.Value"):
+    with pytest.raises(ValueError, match=r"rj\.Value"):
         losses.pde_loss(system, params, t, x)
     with pytest.raises(ValueError, match="bind"):
         losses.pde_loss(system, (model, params), t, x)
@@ -212,7 +212,7 @@ def test_parameter_gradients_match_autodiff(name):
 
     ref, ours = compute(params)
     for mode, got in ours.items():
-        for g, r in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+        for g, r in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):
             scale = float(jnp.max(jnp.abs(r))) + 1e-12
             np.testing.assert_allclose(np.asarray(g) / scale, np.asarray(r) / scale, atol=1e-5, err_msg=mode)
 
@@ -301,6 +301,6 @@ def test_chunked_fused_gradient_equals_the_whole_batch():
         return run(None), run(32)
 
     whole, chunked = compute(params, t, x)
-    for got, ref in zip(jax.tree.leaves(chunked), jax.tree.leaves(whole)):
+    for got, ref in zip(jax.tree.leaves(chunked), jax.tree.leaves(whole), strict=True):
         scale = float(jnp.max(jnp.abs(ref))) + 1e-12
         np.testing.assert_allclose(np.asarray(got) / scale, np.asarray(ref) / scale, atol=1e-6)

@@ -94,7 +94,7 @@ def test_value_model_takes_the_normalisation():
     assert other.config()["normalisation"] == custom.to_dict() and Normalisation.from_dict(custom.to_dict()) == custom
     with pytest.raises(ValueError, match="the normalisation has 2 state coordinates"):
         ValueModel(system, normalisation=Normalisation(state_mean=(0.0, 0.0), state_var=(1.0, 1.0)))
-    with pytest.raises(TypeError, match="normalisation must be an rj.Normalisation"):
+    with pytest.raises(TypeError, match=r"normalisation must be an rj\.Normalisation"):
         ValueModel(system, normalisation={"state_var": (1.0,)})
     for bad, match in [({"state_var": (1.0, 0.0, 1.0)}, "state_var positive"), ({"value_normto": 0.0}, "value_normto"),
                        ({"extra_inputs": -1}, "extra_inputs"), ({"angle_alpha_factor": float("nan")},

@@ -128,7 +128,7 @@ def test_retrain_improves_score_and_resumes_identically(tmp_path):
     other = jax.tree.map(lambda w: w * 1.01, value)
     with pytest.raises(ValueError, match=r"holds a refit made with other settings.*policy"):
         oa.retrain(other, labels, settings, tmp_path / "b")
-    for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(resumed)):
+    for a, b in zip(jax.tree.leaves(full), jax.tree.leaves(resumed), strict=True):
         np.testing.assert_array_equal(a, b)
 
 

@@ -168,7 +168,7 @@ def test_trivial_and_dynamic_counts_add_up_in_every_volume(brt):
 def test_the_pair_tube_is_used_only_at_its_own_horizon(brt):
     check_horizon(brt, 1.0, 0.01)
     check_horizon(brt, 1.0, 0.0025)      # a finer step than the margin's is covered
-    with pytest.raises(ValueError, match="horizon 0.5 must equal the pair tube's t_max 1.0"):
+    with pytest.raises(ValueError, match=r"horizon 0\.5 must equal the pair tube's t_max 1\.0"):
         check_horizon(brt, 0.5)
     with pytest.raises(ValueError, match="exceeds the dt"):
         check_horizon(brt, 1.0, 0.02)

@@ -61,7 +61,7 @@ def _run_workers(tmp_path, tag, devices, num_processes=1):
         for p in procs:
             p.kill()
         pytest.fail(f"{tag}: workers did not finish within {TIMEOUT_S} s")
-    for p, log in zip(procs, logs):
+    for p, log in zip(procs, logs, strict=True):
         assert p.returncode == 0, f"{tag} worker failed:\n{log[-4000:]}"
     with np.load(out) as data:
         return {name: data[name] for name in data.files}

@@ -17,7 +17,7 @@ def captured(monkeypatch):
         legend = fig.axes[0].get_legend()
         seen.append([(t.get_text(), mcolors.to_hex(h.get_edgecolor() if hasattr(h, "get_edgecolor")
                                                    else h.get_color()))
-                     for t, h in zip(legend.get_texts(), legend.legend_handles)])
+                     for t, h in zip(legend.get_texts(), legend.legend_handles, strict=True)])
         return real_save(fig, path)
 
     monkeypatch.setattr(plotting, "_save", save)

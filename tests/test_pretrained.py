@@ -35,7 +35,7 @@ def test_pretrained_is_load_value_model_of_the_shipped_file():
     assert value.model == ref.model and value.model.normalisation.angle_alpha_factor == 1.0  # from settings.json
     assert value.fingerprint() == ref.fingerprint()
     assert jax.tree.structure(value.params) == jax.tree.structure(ref.params)
-    for a, b in zip(jax.tree.leaves(value.params), jax.tree.leaves(ref.params)):
+    for a, b in zip(jax.tree.leaves(value.params), jax.tree.leaves(ref.params), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 

@@ -113,7 +113,7 @@ def test_level_sweep_matches_brute_force(mode, seed):
     rows = _brute_force_rows(s, viol, u, 0.0)
     assert sorted(rows) == list(sweep.k)          # every achievable k, each once
     for k, n_k, lev, t, eps, vol in zip(sweep.k, sweep.n, sweep.level, sweep.oriented_level, sweep.epsilon,
-                                        sweep.volume):
+                                        sweep.volume, strict=True):
         inside = Mode.parse(mode).in_safe_set(sign * s, lev)
         assert np.sum(inside & viol) == k and np.sum(inside) == n_k
         assert t == rows[k] and lev == sign * t

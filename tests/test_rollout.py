@@ -231,7 +231,7 @@ def test_horizon_beyond_the_trained_one_needs_extrapolate():
     model = ValueModel(make_system("dubins3d"), hidden_features=8, num_hidden_layers=1)
     value = model.bind(model.init(jax.random.PRNGKey(0)))
     x = np.zeros((1, 3), np.float32) + 0.5
-    with pytest.raises(ValueError, match="exceeds the system's t_max 1.0"):
+    with pytest.raises(ValueError, match=r"exceeds the system's t_max 1\.0"):
         rollout(value, x, RolloutSettings(dt=0.5, horizon=5.0))
     out = rollout(value, x, RolloutSettings(dt=0.5, horizon=5.0, extrapolate=True))
     assert np.isfinite(out["costs"]).all()

@@ -40,7 +40,7 @@ SYSTEM = make_system("dubins3d", "avoid")
 
 def leaves_equal(a, b) -> bool:
     la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
-    return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+    return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb, strict=True))
 
 
 # ---------------------------------------------------------------------------- sampler
@@ -145,7 +145,7 @@ def test_run_directory_rules(runs, capsys):
         train(SYSTEM, TINY, out, progress=False)
     stray = runs["root"] / "stray"
     (stray / "checkpoints" / "5").mkdir(parents=True)
-    with pytest.raises(RunDirectoryError, match="config.json"):
+    with pytest.raises(RunDirectoryError, match=r"config\.json"):
         train(SYSTEM, TINY, stray, progress=False)
     # more steps is a continuation of the same run, not a different run
     longer = runs["root"] / "longer"

@@ -66,7 +66,7 @@ def test_a_user_system_is_described_by_its_import_path():
                          "radius": 0.3, "t_max": 0.5}
     assert systems.system_from_dict(json.loads(json.dumps(described))) == system
     assert "import_path" not in systems.system_to_dict(rj.make_system("dubins3d"))  # shipped: by name alone
-    with pytest.raises(ValueError, match="no module named 'tests.gone'"):
+    with pytest.raises(ValueError, match=r"no module named 'tests\.gone'"):
         systems.system_from_dict({**described, "import_path": "tests.gone:Drift2D"})
 
 
@@ -95,7 +95,7 @@ def test_installed_packages_register_systems_through_entry_points(monkeypatch, c
     with pytest.raises(ValueError, match=r"system 'broken' \(entry point 'tests.user_system:Missing' of group "
                                          r"'reachjax.systems'\) cannot be loaded: AttributeError"):
         rj.make_system("broken")
-    with pytest.raises(ValueError, match="unknown system 'other'; shipped systems: air3d.*; registered or "
+    with pytest.raises(ValueError, match=r"unknown system 'other'; shipped systems: air3d.*; registered or "
                                          "installed: broken, drift; or give your own System subclass"):
         rj.make_system("other")
     with pytest.raises(ValueError, match="installed: broken, drift; or give"):

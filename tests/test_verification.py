@@ -249,7 +249,7 @@ def test_verify_refuses_inputs_that_do_not_belong_together():
     for policy, set_value in ((avoid, reach), (avoid, air)):
         with pytest.raises(ValueError, match="must belong to one problem"):
             verify(policy, settings, set_value=set_value, progress=False)
-    with pytest.raises(ValueError, match="rj.Value"):
+    with pytest.raises(ValueError, match=r"rj\.Value"):
         verify((reach.model, reach.params), settings, progress=False)
     outside = np.full((4, 3), 5.0, np.float32)
     with pytest.raises(ValueError, match="must lie in the test box"):
@@ -322,7 +322,7 @@ def test_non_standard_json_and_deep_nesting_are_refused(tmp_path):
     with pytest.raises(ValueError, match="holds the token NaN"):
         rj.load_verification(tmp_path)
     (tmp_path / "results.json").write_text("[" * 100_000 + "]" * 100_000)
-    with pytest.raises(ValueError, match="results.json"):
+    with pytest.raises(ValueError, match=r"results\.json"):
         rj.load_verification(tmp_path)
     (tmp_path / "results.json").write_text("[1, 2]")
     with pytest.raises(ValueError, match="JSON object"):
@@ -365,14 +365,14 @@ def test_resume_over_a_damaged_block_recomputes_it(tmp_path, damage):
     with pytest.warns(RuntimeWarning, match=f"rollout cache block {re.escape(str(path))} is damaged"):
         resumed = _cached_flags(tmp_path / "run", states, calls)
     assert calls == [4]  # only the damaged block is rolled out again
-    for got, want in zip(resumed, reference):
+    for got, want in zip(resumed, reference, strict=True):
         np.testing.assert_array_equal(got, want)
     assert {k: v.tolist() for k, v in load_npz(path).items()} == {k: v.tolist() for k, v in good.items()}
     calls = []
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         again = _cached_flags(tmp_path / "run", states, calls)
-    assert calls == [] and all(np.array_equal(a, b) for a, b in zip(again, reference))
+    assert calls == [] and all(np.array_equal(a, b) for a, b in zip(again, reference, strict=True))
 
 
 @pytest.mark.parametrize("text,fragment", [

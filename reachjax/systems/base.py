@@ -273,7 +273,7 @@ class System(abc.ABC):
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
 def _sample_box(system: System, key, num: int, dtype):
-    lo, hi = (np.asarray(r, dtype=np.float64) for r in zip(*system.state_test_range))
+    lo, hi = (np.asarray(r, dtype=np.float64) for r in zip(*system.state_test_range, strict=True))
     u = jax.random.uniform(key, (num, system.state_dim), dtype=dtype)
     x = jnp.asarray(lo, dtype) + u * jnp.asarray(hi - lo, dtype)
     return jax.vmap(system.wrap)(x)

@@ -136,7 +136,7 @@ def _box_samples(bounds, dim, num, seed, what):
     if dim == 0:
         return np.zeros((num, 0))
     lo, hi = _box(bounds, dim, what)
-    corners = np.array(np.meshgrid(*[[a, b] for a, b in zip(lo, hi)], indexing="ij")).reshape(dim, -1).T
+    corners = np.array(np.meshgrid(*[[a, b] for a, b in zip(lo, hi, strict=True)], indexing="ij")).reshape(dim, -1).T
     inner = np.random.default_rng(seed).uniform(lo, hi, (max(num - len(corners), 0), dim))
     return np.concatenate([corners, inner])
 
