@@ -24,11 +24,16 @@ from __future__ import annotations
 
 import enum
 import sys
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["Mode"]
+
+#: A numpy or JAX array (or scalar), compared with operators: numpy's ``ArrayLike`` (which
+#: includes ``str``, ``bytes`` and nested sequences) has no comparison operators, so ``Any``.
+Values = Any
 
 
 class Mode(enum.StrEnum):
@@ -76,7 +81,7 @@ class Mode(enum.StrEnum):
             raise ValueError("values must not contain NaN (a NaN value is neither inside nor outside)")
         return self.sign * v
 
-    def in_safe_set(self, values: ArrayLike, delta: float = 0.0) -> ArrayLike:
+    def in_safe_set(self, values: Values, delta: float = 0.0) -> Values:
         """Membership of ``S_delta``: avoid ``V >= delta``; reach and reach-avoid ``V <= delta``.
 
         The comparison is exact, as between real numbers: numpy (and Python) values are
@@ -98,12 +103,12 @@ class Mode(enum.StrEnum):
     def _compare(self, values, level):
         return values >= level if self is Mode.AVOID else values <= level
 
-    def violation(self, cost: ArrayLike) -> ArrayLike:
+    def violation(self, cost: Values) -> Values:
         """Empirically unsafe rollout: avoid ``J <= 0``; reach and reach-avoid ``J >= 0``; a NaN
         cost (a trajectory that turned non-finite) is unsafe in every mode."""
         return (cost <= 0 if self is Mode.AVOID else cost >= 0) | (cost != cost)
 
-    def decided(self, cost: ArrayLike, worst: ArrayLike) -> ArrayLike:
+    def decided(self, cost: Values, worst: Values) -> Values:
         """Whether a running cost already fixes the violation flag (early exit, SPEC 4).
 
         avoid: ``cost <= 0`` (unsafe for good); reach: ``cost < 0`` (safe for good);
@@ -116,7 +121,7 @@ class Mode(enum.StrEnum):
             return cost < 0
         return (cost < 0) | (worst >= 0)
 
-    def conservative(self, values: ArrayLike, costs: ArrayLike) -> ArrayLike:
+    def conservative(self, values: Values, costs: Values) -> Values:
         """Where ``V`` errs on the safe side of ``J``: avoid ``V < J``; reach ``V > J``."""
         return values < costs if self is Mode.AVOID else values > costs
 

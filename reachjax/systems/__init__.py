@@ -10,6 +10,7 @@ records a system that is not shipped with reachjax by its import path as well, s
 
 import importlib
 import inspect
+from typing import Any
 
 from reachjax.modes import Mode
 from reachjax.systems.air3d import Air3D
@@ -222,7 +223,7 @@ def system_from_dict(data: dict) -> System:
     cls = recorded_system_class(data)
     name = data.pop("name")
     data.pop("import_path", None)
-    params = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+    params: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
     if "mode" in params:
         params["mode"] = Mode.parse(params["mode"])
     try:

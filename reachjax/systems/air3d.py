@@ -22,7 +22,7 @@ class Air3D(ControlAffineSystem):
     minimises.
     """
 
-    mode: str = "avoid"
+    mode: str = "avoid"  # type: ignore[assignment]  # a Mode after __post_init__
     velocity: float = 0.75
     omega_max: float = 3.0
     radius: float = 0.25

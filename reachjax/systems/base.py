@@ -23,7 +23,7 @@ import contextlib
 import dataclasses
 import functools
 from collections.abc import Iterator
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -144,6 +144,10 @@ class System(abc.ABC):
     state_names: ClassVar[tuple[str, ...]] = ()
     #: the modes this class supports.
     modes: ClassVar[tuple[str, ...]] = ("avoid",)
+
+    if TYPE_CHECKING:  # the two fields every subclass declares, for the type checker only (not fields here)
+        mode: Mode  # declared ``mode: str = ...``; a Mode once __post_init__ has parsed it
+        t_max: float
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)

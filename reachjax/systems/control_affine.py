@@ -170,7 +170,7 @@ def _check_declarations(system: System) -> None:
 def _methods(system: System) -> list[tuple[str, Callable, tuple[int, ...]]]:
     """``(label, fn(system, x, p), expected shape)`` of every method ``check_system`` evaluates."""
     n, m, k = system.state_dim, system.control_dim, system.disturbance_dim
-    methods = [("target(x)", lambda s, x, p: s.target(x), ())]
+    methods: list[tuple[str, Callable, tuple[int, ...]]] = [("target(x)", lambda s, x, p: s.target(x), ())]
     if system.mode.has_avoid_set:
         methods.append(("avoid_set(x)", lambda s, x, p: s.avoid_set(x), ()))
     if isinstance(system, ControlAffineSystem):

@@ -21,7 +21,7 @@ class Dubins3D(ControlAffineSystem):
     (``u* = w sign(p_th)``); reach: enter it (``u* = -w sign(p_th)``).
     """
 
-    mode: str = "avoid"
+    mode: str = "avoid"  # type: ignore[assignment]  # a Mode after __post_init__
     velocity: float = 0.6
     omega_max: float = 1.1
     radius: float = 0.25

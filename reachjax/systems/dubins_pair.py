@@ -41,7 +41,7 @@ class DubinsPair(ControlAffineSystem):
             (``norm(r) <= radius + 2 velocity t_max`` suffices).
     """
 
-    mode: str = "avoid"
+    mode: str = "avoid"  # type: ignore[assignment]  # a Mode after __post_init__
     velocity: float = 0.6
     omega_max: float = 1.1
     radius: float = 0.25

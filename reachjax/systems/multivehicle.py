@@ -25,7 +25,7 @@ class MultiVehicle(ControlAffineSystem):
     R``; all controls maximise (``u* = w sign(p_th)``).
     """
 
-    mode: str = "avoid"
+    mode: str = "avoid"  # type: ignore[assignment]  # a Mode after __post_init__
     velocity: float = 0.6
     omega_max: float = 1.1
     radius: float = 0.25

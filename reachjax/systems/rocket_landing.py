@@ -22,7 +22,7 @@ class RocketLanding(System):
     above zero and 1/10 below. The control minimises (reach).
     """
 
-    mode: str = "reach"
+    mode: str = "reach"  # type: ignore[assignment]  # a Mode after __post_init__
     thrust_max: float = 250.0
     pad_half_width: float = 20.0
     pad_height: float = 20.0
