@@ -38,10 +38,12 @@ import json
 import math
 import time as _time
 from pathlib import Path
+from typing import Any, TypeGuard
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpy.typing as npt
 
 from reachjax.chunking import chunked_map
 from reachjax.normalisation import split_legacy_system_dict
@@ -62,6 +64,7 @@ MAX_GRID_DIM = 4
 MAX_TUBE_VALUES = 500_000_000
 
 
+_DynamicsBase: Any  # hj.Dynamics, or object without hj_reachability
 try:  # optional dependency: the rest of reachjax works without it
     import hj_reachability as _hj_module
     _DynamicsBase = _hj_module.Dynamics
@@ -86,7 +89,7 @@ def _resolution_tuple(system: System, resolution: Resolution) -> tuple[int, ...]
     if system.state_dim > MAX_GRID_DIM:
         raise ValueError(f"{system.name} has {system.state_dim} state dimensions; grid ground truth is for "
                          f"at most {MAX_GRID_DIM} (dubins3d, air3d)")
-    def integer(n):
+    def integer(n) -> TypeGuard[int | np.integer]:
         return isinstance(n, (int, np.integer)) and not isinstance(n, (bool, np.bool_))
 
     if integer(resolution):
@@ -214,7 +217,7 @@ class _MinWithTarget:
 
 # ---- solving ----------------------------------------------------------------------------------
 
-def solve_tube(system: System, resolution: Resolution, times: ArrayLike, *, accuracy: str = "very_high",
+def solve_tube(system: System, resolution: Resolution, times: npt.ArrayLike, *, accuracy: str = "very_high",
                max_values: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Tube values on the test-box grid at each time-to-go in ``times``.
 
@@ -323,18 +326,18 @@ class GridInterpolant:
     times: tuple[float, ...]
 
     @classmethod
-    def for_system(cls, system: System, shape: tuple[int, ...], times: ArrayLike) -> GridInterpolant:
+    def for_system(cls, system: System, shape: tuple[int, ...], times: npt.ArrayLike) -> GridInterpolant:
         """The interpolant of ``solve_tube(system, shape, times)`` values (times incl. 0)."""
-        times = tuple(float(t) for t in np.asarray(times, dtype=np.float64).reshape(-1))
-        if len(times) < 2 or times[0] != 0.0 or np.any(np.diff(times) <= 0):
-            raise ValueError(f"times must be increasing times-to-go starting at 0, at least two; got {times}")
+        times_ = tuple(float(t) for t in np.asarray(times, dtype=np.float64).reshape(-1))
+        if len(times_) < 2 or times_[0] != 0.0 or np.any(np.diff(times_) <= 0):
+            raise ValueError(f"times must be increasing times-to-go starting at 0, at least two; got {times_}")
         lower, spacing, periodic = [], [], []
         for i, ((lo, hi), n) in enumerate(zip(system.state_test_range, shape, strict=True)):
             wraps = i in system.angle_dims
             lower.append(float(lo))
             spacing.append((float(hi) - float(lo)) / (n if wraps else n - 1))
             periodic.append(wraps)
-        return cls(tuple(lower), tuple(spacing), tuple(int(n) for n in shape), tuple(periodic), times)
+        return cls(tuple(lower), tuple(spacing), tuple(int(n) for n in shape), tuple(periodic), times_)
 
     def __call__(self, values: Array, t: ArrayLike, x: Array) -> Array:
         """Scalar ``V(t, x)`` from ``values`` ``(len(times), *shape)``, ``t`` scalar (s), ``x`` ``(d,)``."""

@@ -10,7 +10,7 @@ so that ``V(0, x) = b(x)`` holds by construction. Every function works on one ``
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 import jax
 import jax.numpy as jnp
@@ -59,13 +59,18 @@ class ValueModel:
         self.normalisation.check_system(self.system)
 
     @property
+    def _normalisation(self) -> Normalisation:
+        """``normalisation``, never None once ``__post_init__`` has chosen the system's default."""
+        return cast(Normalisation, self.normalisation)
+
+    @property
     def network(self) -> Siren:
         return Siren(self.hidden_features, self.num_hidden_layers)
 
     @property
     def in_features(self) -> int:
         """Network input size: time, the state and ``normalisation.extra_inputs`` zeros."""
-        return 1 + self.system.state_dim + self.normalisation.extra_inputs
+        return 1 + self.system.state_dim + self._normalisation.extra_inputs
 
     def init(self, key: Array) -> PyTree:
         """Fresh DeepReach-initialised parameters."""
@@ -73,7 +78,7 @@ class ValueModel:
 
     def network_input(self, t: ArrayLike, x: Array) -> Array:
         """``(in_features,)`` network input for time-to-go ``t`` (scalar) and state ``x``."""
-        n = self.normalisation
+        n = self._normalisation
         parts = [jnp.reshape(t, (1,)).astype(x.dtype), n.normalise(x)]
         if n.extra_inputs:
             parts.append(jnp.zeros((n.extra_inputs,), x.dtype))
@@ -81,15 +86,15 @@ class ValueModel:
 
     def output_scale(self, t: ArrayLike) -> ArrayLike:
         """``dV/do``: the factor from raw network output to real units at time-to-go ``t``."""
-        n = self.normalisation
+        n = self._normalisation
         scale = n.value_var / n.value_normto
         return t * scale if self.boundary == "exact" else scale
 
     def value_offset(self, x: Array) -> Array:
         """The part of ``V`` that does not pass through the network."""
-        if self.boundary == "exact" or self.normalisation.diff_model:
+        if self.boundary == "exact" or self._normalisation.diff_model:
             return self.system.boundary_value(x)
-        return jnp.asarray(self.normalisation.value_mean, x.dtype)
+        return jnp.asarray(self._normalisation.value_mean, x.dtype)
 
     def value_from_output(self, t: ArrayLike, x: Array, output: Array) -> Array:
         """Real-units value from the raw network output ``output`` (scalar)."""
@@ -108,7 +113,7 @@ class ValueModel:
         output, input_grad = siren_value_and_input_grad(params, self.network_input(t, x))
         scale = self.output_scale(t)
         offset, offset_grad = jax.value_and_grad(self.value_offset)(x)
-        state_grad = input_grad[1:1 + s.state_dim] / jnp.asarray(self.normalisation.state_var, x.dtype)
+        state_grad = input_grad[1:1 + s.state_dim] / jnp.asarray(self._normalisation.state_var, x.dtype)
         return output * scale + offset, state_grad * scale + offset_grad
 
     def bind(self, params: PyTree) -> NeuralValue:
@@ -119,7 +124,7 @@ class ValueModel:
         """JSON description of the model: its system, normalisation and architecture."""
         from reachjax.systems import system_to_dict
 
-        return {"system": system_to_dict(self.system), "normalisation": self.normalisation.to_dict(),
+        return {"system": system_to_dict(self.system), "normalisation": self._normalisation.to_dict(),
                 "hidden_features": self.hidden_features, "num_hidden_layers": self.num_hidden_layers,
                 "boundary": self.boundary}
 
@@ -155,7 +160,9 @@ class ValueBase:
     """Defaults for a ``Value``: ``value_and_grad`` by autodiff of ``value`` and ``policy``
     from ``grad_x V`` through the system's optimal control and disturbance."""
 
-    system: System
+    if TYPE_CHECKING:  # a field or a property of each subclass
+        @property
+        def system(self) -> System: ...
 
     def value(self, t: ArrayLike, x: Array) -> Array:
         raise NotImplementedError(f"{type(self).__name__} must define value(t, x)")
@@ -260,9 +267,9 @@ def chunked_values(value: Value, t: float, states: ArrayLike, chunk: int = 8192)
     The last chunk is padded, so one compilation serves any ``n``; memory stays bounded.
     """
     states = np.asarray(states, np.float32)
-    t = np.float32(t)
+    t32 = np.float32(t)
     with jax.default_matmul_precision("highest"):
-        return chunked_map(lambda block: _jitted_batched_values(value, t, block), states, chunk)
+        return chunked_map(lambda block: _jitted_batched_values(value, t32, block), states, chunk)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -317,7 +324,7 @@ class ValueFunction(ValueBase):
         from reachjax.systems import system_identity
 
         if self.cache_key is not None:
-            code = {"cache_key": self.cache_key}
+            code: dict[str, str | None] = {"cache_key": self.cache_key}
         else:
             code = {"fn": code_fingerprint(self.fn, "fn"),
                     "policy_fn": None if self.policy_fn is None else code_fingerprint(self.policy_fn, "policy_fn")}
