@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import jax
 
@@ -54,7 +55,7 @@ class CheckpointStore:
         restored = self._manager.restore(int(step), args=self._ocp.args.StandardRestore(abstract))
         return type(like)(**restored) if hasattr(like, "_asdict") else restored
 
-    def restore_latest(self, like) -> tuple[int, object]:
+    def restore_latest(self, like) -> tuple[int, Any]:
         """``(step, state)`` of the newest checkpoint that can be read. A damaged one (unreadable
         metadata or arrays) is skipped with a warning naming it; none readable raises
         ``CheckpointDamaged``."""
@@ -136,7 +137,7 @@ def _ignore_closed_loop_callbacks() -> None:
         if not (isinstance(err, RuntimeError) and str(err) == "Event loop is closed"):
             previous(unraisable)
 
-    hook.drops_closed_loop_callbacks = True
+    hook.drops_closed_loop_callbacks = True  # type: ignore[attr-defined]  # a marker on the function
     sys.unraisablehook = hook
 
 

@@ -13,6 +13,7 @@ import pickle
 import re
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -142,7 +143,8 @@ class _RestrictedUnpickler(pickle.Unpickler):
 
     def __init__(self, data: bytes, archive: zipfile.ZipFile, prefix: str, byteorder: str):
         super().__init__(io.BytesIO(data))
-        self._zip, self._prefix, self._byteorder, self._cache = archive, prefix, byteorder, {}
+        self._zip, self._prefix, self._byteorder = archive, prefix, byteorder
+        self._cache: dict[Any, Any] = {}
         self._storage_bytes = 0
         self._elements_left = TENSOR_ELEMENT_SLACK + sum(
             i.file_size for i in archive.infolist() if i.filename.startswith(f"{prefix}data/"))

@@ -166,7 +166,7 @@ def package_versions() -> dict:
     import sys
     from importlib import metadata
 
-    out = {"python": sys.version.split()[0]}
+    out: dict[str, str | None] = {"python": sys.version.split()[0]}
     for name in ("reachjax", "jax", "jaxlib", "flax", "optax", "diffrax", "numpy", "scipy", "orbax-checkpoint"):
         try:
             out[name] = metadata.version(name)

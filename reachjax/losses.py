@@ -24,7 +24,7 @@ Their speeds are measured by ``benchmarks/training_throughput.py``.
 from __future__ import annotations
 
 import functools
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeGuard
 
 import jax
 import jax.numpy as jnp
@@ -44,7 +44,7 @@ __all__ = [
 #: How ``value_and_derivatives`` differentiates with respect to ``(t, x)``.
 DERIVATIVE_MODES = ("auto", "fused", "reverse", "forward")
 
-def _is_neural(value) -> bool:
+def _is_neural(value) -> TypeGuard[NeuralValue]:
     return isinstance(value, NeuralValue)
 
 # ---------------------------------------------------------------------------- values

@@ -301,7 +301,7 @@ def retrain(value: Value, labels: dict, settings: RetrainSettings, out_dir: Path
     config = run_config(system_to_dict(system), {**dataclasses.asdict(settings),
                         "num_train": len(labels["train_states"]), "num_val": int(val_x.shape[0])},
                         policy=value.fingerprint(), labels=fingerprint(labels),
-                        x64=bool(jax.config.jax_enable_x64))
+                        x64=bool(jax.config.read("jax_enable_x64")))
     loop = LoopSettings(settings.num_steps, settings.eval_every, settings.eval_every, keep_checkpoints=2)
     ran = _steps_to_run(out, settings)
     state, _ = run_steps(make_retrain_step(rebuild, optimizer, settings, labels["train_states"], labels["train_costs"]),

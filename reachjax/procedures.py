@@ -15,6 +15,7 @@ import functools
 import inspect
 import math
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -308,7 +309,7 @@ def split(samples: Samples, epsilon: float, *, select_fraction: float = SPLIT_SE
     ok = np.flatnonzero(eps_pred <= epsilon)
     j = ok[np.argmax(pick.volume[ok])] if ok.size else int(np.argmin(eps_pred))
     t = float(pick.oriented_level[j])
-    info = {"select_fraction": float(select_fraction), "n_select": n_a, "n_test": rest.n,
+    info: dict[str, Any] = {"select_fraction": float(select_fraction), "n_select": n_a, "n_test": rest.n,
             "predicted_epsilon": float(eps_pred[j])}
     r = rest.rows(np.array([t]))
     if r["n"][0] == 0:
@@ -407,6 +408,7 @@ def recertify(samples: Samples, epsilon: float, *, draw_and_rollout_fn: DrawFn, 
     pick = largest_volume_at(level_sweep(samples), samples, epsilon)
     if pick is None:
         return samples.nothing("recertify", epsilon)
+    assert pick.level is not None  # a certified set has its level
     n = samples.n if n_fresh is None else int(n_fresh)
     t = float(samples.mode.orient(pick.level))
     cert = certify_level(pick.level, draw_and_rollout_fn, samples.mode, n, samples.beta, epsilon, round_index=1)
@@ -414,9 +416,10 @@ def recertify(samples: Samples, epsilon: float, *, draw_and_rollout_fn: DrawFn, 
 
 
 #: The valid final procedures by name.
-PROCEDURES = {"sequence_or_bonferroni": sequence_or_bonferroni, "fixed_sequence": fixed_sequence,
-              "adaptive_sequence": adaptive_sequence, "split": split, "bonferroni": bonferroni,
-              "best_of": best_of, "recertify": recertify}
+PROCEDURES: dict[str, Callable[..., Certificate]] = {
+    "sequence_or_bonferroni": sequence_or_bonferroni, "fixed_sequence": fixed_sequence,
+    "adaptive_sequence": adaptive_sequence, "split": split, "bonferroni": bonferroni,
+    "best_of": best_of, "recertify": recertify}
 #: What ``VerifySettings.selection`` accepts.
 FINAL_CERTIFICATES = ("auto", *PROCEDURES)
 

@@ -37,7 +37,7 @@ def machine() -> dict:
     devices = jax.devices()
     return {"cpu": cpu_model(), "backend": jax.default_backend(),
             "devices": len(devices), "device_kind": devices[0].device_kind if devices else None,
-            "processes": jax.process_count(), "x64": bool(jax.config.jax_enable_x64),
+            "processes": jax.process_count(), "x64": bool(jax.config.read("jax_enable_x64")),
             "versions": package_versions()}
 
 

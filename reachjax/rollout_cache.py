@@ -50,7 +50,8 @@ class RolloutCache:
             parts.append((unsafe, nonfinite))
         if not parts:
             return np.zeros((0,), bool), np.zeros((0,), bool)
-        return tuple(np.concatenate(column) for column in zip(*parts, strict=True))
+        unsafe, nonfinite = (np.concatenate(column) for column in zip(*parts, strict=True))
+        return unsafe, nonfinite
 
 
 def _saved_block(path: Path, n: int) -> tuple[np.ndarray, np.ndarray] | None:

@@ -120,11 +120,11 @@ class TrainSettings:
 # Paper (SPEC 3): the shipped Dubins models' settings (settings.json) and the multivehicle
 # model's for every other system. Quick: sized for two CPU cores, with the exact boundary
 # (its effect on dubins3d against the grid is measured by benchmarks/training_quality.py).
-_PAPER_DUBINS = dict(numpoints=65000, pretrain_iters=4000, counter_end=4000, num_steps=8000, num_src_samples=1000,
-                     checkpoint_every=1000)
-_PAPER = dict(numpoints=65000, pretrain_iters=60000, counter_end=100000, num_steps=160000, num_src_samples=10000,
-              checkpoint_every=5000)
-_QUICK = {
+_PAPER_DUBINS: dict[str, Any] = dict(numpoints=65000, pretrain_iters=4000, counter_end=4000, num_steps=8000,
+                                     num_src_samples=1000, checkpoint_every=1000)
+_PAPER: dict[str, Any] = dict(numpoints=65000, pretrain_iters=60000, counter_end=100000, num_steps=160000,
+                              num_src_samples=10000, checkpoint_every=5000)
+_QUICK: dict[str, dict[str, Any]] = {
     "dubins3d": dict(numpoints=10000, pretrain_iters=500, counter_end=3000, num_steps=4000, num_src_samples=1000,
                      lr=1e-4, hidden_features=128, num_hidden_layers=3, checkpoint_every=500, log_every=20,
                      boundary="exact"),
@@ -228,7 +228,8 @@ def make_train_step(model: ValueModel, settings: TrainSettings, optimizer: optax
     pretraining, the last ``num_src_samples`` after). With ``boundary="exact"`` there is none.
     """
     if optimizer is None:  # equal models and settings share one compiled step
-        return _cached_train_step(model, dataclasses.replace(settings, **{k: 1 for k in RESUMABLE_FIELDS}))
+        ones: dict[str, Any] = {k: 1 for k in RESUMABLE_FIELDS}
+        return _cached_train_step(model, dataclasses.replace(settings, **ones))
     return _build_train_step(model, settings, optimizer)
 
 
@@ -330,7 +331,7 @@ def train(system: System, settings: TrainSettings, out_dir: PathLike, *, normali
                       UserWarning, stacklevel=2)
     model = settings.value_model(system, normalisation)
     config = run_config(system_to_dict(system), dataclasses.asdict(settings),
-                        normalisation=model.normalisation.to_dict(), x64=bool(jax.config.jax_enable_x64))
+                        normalisation=model._normalisation.to_dict(), x64=bool(jax.config.read("jax_enable_x64")))
     loop = LoopSettings(settings.num_steps, settings.checkpoint_every, settings.log_every,
                         settings.keep_checkpoints)
     state, last = run_steps(make_train_step(model, settings), init_train_state(model, settings), out,
