@@ -25,6 +25,7 @@ test-fast: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy
 
 multivehicle: $(STAMP)
 	$(PY) -m experiments.multivehicle $(STUDY_ARGS)

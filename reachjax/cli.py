@@ -722,7 +722,8 @@ def _os_error(err: OSError) -> str:
 
     what = err.strerror or str(err) or type(err).__name__
     where = f": {err.filename}" if err.filename else ""
-    code = f" ({errno.errorcode[err.errno]})" if err.errno in errno.errorcode else ""
+    name = None if err.errno is None else errno.errorcode.get(err.errno)
+    code = f" ({name})" if name else ""
     return f"{what}{where}{code}".replace("\n", " ")
 
 

@@ -73,7 +73,7 @@ def outcome_decided(system: System, cost: Array, worst: Array, target_bound: Arr
     return decided
 
 
-def target_lower_bound(system: System, x: Array, steps_left: ArrayLike, dt: ArrayLike) -> Array | None:
+def target_lower_bound(system: System, x: Array, steps_left: Array, dt: float) -> Array | None:
     """``system.target_lower_bound(x, steps_left, dt)``: a lower bound on ``l`` over the
     next ``steps_left`` Euler states for any admissible control, or ``None``."""
     return system.target_lower_bound(x, steps_left, dt)

@@ -113,7 +113,8 @@ def recorded_system(path: PathLike) -> tuple[System, Path] | None:
     if path.is_dir():
         return run_system(path), _run_config_file(path)
     found = checkpoint_settings(path)
-    return None if found is None else (system_from_settings(path), found[1])
+    system = None if found is None else system_from_settings(path)
+    return None if found is None or system is None else (system, found[1])
 
 
 def _differs(a, b) -> bool:
@@ -177,7 +178,7 @@ def load_value_model(path: PathLike, system: System | None = None, *,
     if system is not None and system != value.system:
         raise ValueError(f"{path} was trained for {system_to_dict(value.system)}, not {system_to_dict(system)}")
     if normalisation is not None and normalisation != value.model.normalisation:
-        theirs, ours = value.model.normalisation.to_dict(), normalisation.to_dict()
+        theirs, ours = value.model._normalisation.to_dict(), normalisation.to_dict()
         field = next(k for k in ("angle_alpha_factor", *theirs) if _differs(theirs[k], ours[k]))
         raise ValueError(f"{path}: {field} is {theirs[field]!r} in its config.json, but the given normalisation "
                          f"has {ours[field]!r} (pass normalisation=None to use the run's)")
@@ -201,6 +202,7 @@ def _load_pth(path: Path, system: System | None, normalisation: Normalisation | 
     settings, source = found
     if system is None:
         system = system_from_settings(path)
+        assert system is not None  # the settings file was found above
     recorded = normalisation_from_settings(system, settings)
     loaded = load_deepreach_model(path, system, normalisation if normalisation is not None else recorded)
     check_against_settings(system, normalisation, settings, source, path.name)  # after the tensors' shape check

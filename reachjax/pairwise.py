@@ -44,6 +44,7 @@ import math
 import time
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any, cast
 
 import jax
 import jax.numpy as jnp
@@ -286,6 +287,7 @@ def proven_unsafe_volumes(brt: PairwiseBRT, sets: Mapping[str, tuple[Value, floa
                 proven = brt.proven_unsafe(states)
                 trivial = brt.trivial(states)
         values = values_of[key]
+        assert states is not None and proven is not None and trivial is not None  # set by the first draw
         in_set = set_value.system.mode.in_safe_set(values, level)
         both = in_set & proven
         pick = np.concatenate([np.flatnonzero(both & ~trivial), np.flatnonzero(both & trivial)])[:examples]
@@ -339,7 +341,7 @@ def check_proofs(brt: PairwiseBRT, policy: Value, states: ArrayLike,
     pairs = np.asarray(PAIRS)[deepest]
     escape = open_loop_escape(brt.system, states, pairs, rollout_settings.dt, rollout_settings.num_steps(horizon),
                               steps=search_steps, starts=search_starts, seed=seed)
-    out = {"checked": len(states), "trivial": int(trivial.sum()), "dynamic": int((~trivial).sum())}
+    out: dict[str, Any] = {"checked": len(states), "trivial": int(trivial.sum()), "dynamic": int((~trivial).sum())}
     for name, unsafe, costs in (("learned_policy", nine["unsafe"], nine["costs"]),
                                 ("evasive_pair", pair_out["unsafe"], pair_out["costs"]),
                                 ("open_loop", escape <= 0, escape)):
@@ -453,6 +455,7 @@ def load_pairwise_brt(path) -> PairwiseBRT:
     data = load_npz(path, ("values", "times", "meta"), what="pairwise BRT file")
     meta = json.loads(str(data["meta"]))
     system = system_from_dict(split_legacy_system_dict(meta["system"])[0])  # older files: angle_alpha_factor
-    return PairwiseBRT(system=system, pair=DubinsPair.of(system), values=data["values"], times=data["times"],
+    return PairwiseBRT(system=cast(MultiVehicle, system), pair=DubinsPair.of(system), values=data["values"],
+                       times=data["times"],
                        margin=float(meta["margin"]), margin_detail=meta["margin_detail"],
                        solve_seconds=float(meta["solve_seconds"]))

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import os
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -229,7 +230,7 @@ def sharded_early_exit_rollout(value: Value, states,
     mesh = device_mesh() if mesh is None else mesh
     slots = _check_chunk(per_device_slots, settings) * mesh.size
     row = P(AXIS)
-    replicated = {}
+    replicated: dict[str, Any] = {}
 
     def advance(value, x, k, cost, worst, fresh, prune, times, dt, *, block_steps):
         if "value" not in replicated:
@@ -336,7 +337,7 @@ def _count_uniform(rep_value, system, draw, n, size, start_index, times, dt, mes
         num_candidates += m
         if return_arrays:
             parts.append((indices[:m], _to_host(states)[:m], _to_host(values)[:m], _to_host(costs)[:m]))
-    result = {"n": int(n), "k": k, "num_candidates": num_candidates}
+    result: dict[str, Any] = {"n": int(n), "k": k, "num_candidates": num_candidates}
     if return_arrays:
         arrays = _concat(parts, _NAMES, system.state_dim)
         result.update(arrays, unsafe=np.asarray(system.violation(arrays["costs"])))

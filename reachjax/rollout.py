@@ -125,7 +125,7 @@ def warn_nonfinite(nonfinite: ArrayLike, what: str = "trajectories") -> None:
                       "they are counted as violations", RuntimeWarning, stacklevel=3)
 
 
-def euler_step(value: Value, x: Array, step: ArrayLike, t_go: ArrayLike, dt: ArrayLike) -> Array:
+def euler_step(value: Value, x: Array, step: Array | float, t_go: Array | float, dt: ArrayLike) -> Array:
     """One closed-loop step for one state: diffrax Euler on the step-index clock, then wrap.
 
     ``step`` is the step index ``k`` (the clock runs from ``k`` to ``k + 1`` with the vector

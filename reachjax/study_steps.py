@@ -45,9 +45,9 @@ def falsification(study, policy: Value, set_value: Value, result: Verification, 
     """Search the tube's learned set; saves ``counterexamples.npz`` in ``out``; the section."""
     found = falsify(policy, study.falsify, set_value=set_value, rollout_settings=study.rollout)
     found.save(out)
-    cert = result.certificate
-    return falsification_section(found, cert.level if cert.certified else None, result.learned_set.k,
-                                 result.learned_set.n)
+    cert, learned = result.certificate, result.learned_set
+    assert learned is not None  # every verification records its learned set
+    return falsification_section(found, cert.level if cert.certified else None, learned.k, learned.n)
 
 
 def _counterexamples(directory: Path) -> np.ndarray:
@@ -78,7 +78,7 @@ def pairwise_proofs(study, policy: Value, adjusted: Value, baseline_result: Veri
     save_pairwise_brt(brt, out / "pairwise_brt.npz")
     sets = {"learned_set": (policy, 0.0), "baseline_certified": (policy, baseline_result.certificate.level),
             "adjusted_certified": (adjusted, adjusted_result.certificate.level)}
-    measured = proven_unsafe_volumes(brt, {name: s for name, s in sets.items() if s[1] is not None},
+    measured = proven_unsafe_volumes(brt, {name: (v, level) for name, (v, level) in sets.items() if level is not None},
                                      num=study.verify.volume_samples, seed=study.verify.seed)
     box = np.asarray(study.system.sample_test_box(jax.random.PRNGKey(study.verify.seed + 17), 8192))
     proven, trivial = brt.proven_unsafe(box), brt.trivial(box)
@@ -136,7 +136,10 @@ def slice_fields(values: list[Value], spec):
 
 def _oriented_level(result: Verification, sign: float) -> float:
     cert = result.certificate
-    return sign * cert.level if cert.certified else np.inf
+    if not cert.certified:
+        return np.inf
+    assert cert.level is not None  # a certified set has its level
+    return sign * cert.level
 
 
 #: The names of the two certified sets in Figs. 4-5 (legend labels and bars).

@@ -320,9 +320,9 @@ def _curves(samples: Samples, settings: VerifySettings) -> dict:
 
 def _with_falsification(result: Verification, run: _Run, falsify: FalsifySettings, rollout_settings) -> Verification:
     found = run_falsifier(run.policy, falsify, set_value=run.set_value, rollout_settings=rollout_settings)
-    cert = result.certificate
-    section = falsification_section(found, cert.level if cert.certified else None, result.learned_set.k,
-                                    result.learned_set.n)
+    cert, learned = result.certificate, result.learned_set
+    assert learned is not None  # every verification records its learned set
+    section = falsification_section(found, cert.level if cert.certified else None, learned.k, learned.n)
     return result.replace(falsification=section, counterexamples=found)
 
 
