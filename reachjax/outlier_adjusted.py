@@ -11,7 +11,6 @@ The rollouts that certify the new set still use the ORIGINAL policy.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -227,7 +226,7 @@ def trainable(value: Value) -> tuple[PyTree, Callable[[PyTree], Value]]:
     leaves, treedef = jax.tree.flatten(value)
     if not leaves:
         raise ValueError(f"{type(value).__name__} has no parameters (pytree leaves) to refit")
-    return leaves, functools.partial(jax.tree.unflatten, treedef)
+    return leaves, treedef.unflatten  # type: ignore[attr-defined]  # jaxlib's PyTreeDef: untyped here
 
 
 def make_retrain_step(rebuild: Callable[[PyTree], Value], optimizer: optax.GradientTransformation,
