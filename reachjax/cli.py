@@ -129,7 +129,7 @@ def _checked(system, spec: str):
         return system
     try:
         check_system(system)
-    except Exception as err:  # noqa: BLE001 (a user's class may fail anywhere: one line naming it)
+    except Exception as err:  # a user's class may fail anywhere: one line naming it
         first = (str(err).strip().splitlines() or [""])[0]
         raise ValueError(f"{spec or import_path(type(system))} fails reachjax.check_system: "
                          f"{type(err).__name__}: {first}") from None
@@ -722,7 +722,8 @@ def _os_error(err: OSError) -> str:
 
     what = err.strerror or str(err) or type(err).__name__
     where = f": {err.filename}" if err.filename else ""
-    code = f" ({errno.errorcode[err.errno]})" if err.errno in errno.errorcode else ""
+    name = None if err.errno is None else errno.errorcode.get(err.errno)
+    code = f" ({name})" if name else ""
     return f"{what}{where}{code}".replace("\n", " ")
 
 

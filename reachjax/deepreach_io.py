@@ -13,10 +13,11 @@ import pickle
 import re
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-__all__ = ["CheckpointError", "load_state_dict", "siren_params_from_state_dict", "load_deepreach_params"]
+__all__ = ["CheckpointError", "load_deepreach_params", "load_state_dict", "siren_params_from_state_dict"]
 
 #: Limits on an untrusted checkpoint, checked before any allocation (each refusal names its limit).
 MAX_PICKLE_BYTES = 64 << 20            # data.pkl, decompressed
@@ -43,7 +44,7 @@ class _Frozen:
 class _Storage(_Frozen):
     """Stand-in for ``torch.<X>Storage``: only carries the numpy dtype of the raw bytes."""
 
-    __slots__ = ("name", "dtype")
+    __slots__ = ("dtype", "name")
 
     def __init__(self, name: str, dtype: str):
         self.name, self.dtype = name, np.dtype(dtype)
@@ -115,7 +116,7 @@ def _rebuild_tensor_v2(storage, storage_offset, size, stride, *_ignored):
     if 0 in size:
         out = np.zeros(size, dtype=storage.dtype)
     else:
-        last = offset + sum((n - 1) * s for n, s in zip(size, stride))
+        last = offset + sum((n - 1) * s for n, s in zip(size, stride, strict=True))
         if last >= storage.size:
             raise CheckpointError(f"tensor (offset {offset}, size {size}, stride {stride}) reads element "
                                   f"{last} past the end of a storage of {storage.size} elements")
@@ -142,7 +143,8 @@ class _RestrictedUnpickler(pickle.Unpickler):
 
     def __init__(self, data: bytes, archive: zipfile.ZipFile, prefix: str, byteorder: str):
         super().__init__(io.BytesIO(data))
-        self._zip, self._prefix, self._byteorder, self._cache = archive, prefix, byteorder, {}
+        self._zip, self._prefix, self._byteorder = archive, prefix, byteorder
+        self._cache: dict[Any, Any] = {}
         self._storage_bytes = 0
         self._elements_left = TENSOR_ELEMENT_SLACK + sum(
             i.file_size for i in archive.infolist() if i.filename.startswith(f"{prefix}data/"))

@@ -24,7 +24,7 @@ Their speeds are measured by ``benchmarks/training_throughput.py``.
 from __future__ import annotations
 
 import functools
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeGuard
 
 import jax
 import jax.numpy as jnp
@@ -44,7 +44,7 @@ __all__ = [
 #: How ``value_and_derivatives`` differentiates with respect to ``(t, x)``.
 DERIVATIVE_MODES = ("auto", "fused", "reverse", "forward")
 
-def _is_neural(value) -> bool:
+def _is_neural(value) -> TypeGuard[NeuralValue]:
     return isinstance(value, NeuralValue)
 
 # ---------------------------------------------------------------------------- values
@@ -217,7 +217,7 @@ def _chunked_fused_loss_fwd(system, model, chunk, params, t, x):
 
 def _chunked_fused_loss_bwd(system, model, chunk, res, ct):
     g_params, g_t, g_x = res
-    scale = lambda g: None if g is None else ct * g  # noqa: E731
+    scale = lambda g: None if g is None else ct * g
     return jax.tree.map(scale, g_params), scale(g_t), scale(g_x)
 
 

@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -122,7 +123,7 @@ def cost_labels(value: Value, settings: RetrainSettings, path: PathLike,
             atomic_save_npz(partial, meta=np.asarray(json.dumps(meta)), done=np.int64(done), costs=costs)
     if bar is not None:
         bar.close()
-    n_val = max(1, int(round(settings.validation_fraction * settings.num_labels)))
+    n_val = max(1, int(round(settings.validation_fraction * settings.num_labels)))  # noqa: RUF046 (round of a numpy<2 or jax scalar is not an int)
     data = {"train_states": states[n_val:], "train_costs": costs[n_val:],
             "val_states": states[:n_val], "val_costs": costs[:n_val]}
     atomic_save_npz(path, meta=np.asarray(json.dumps(meta)), **data)
@@ -225,7 +226,7 @@ def trainable(value: Value) -> tuple[PyTree, Callable[[PyTree], Value]]:
     leaves, treedef = jax.tree.flatten(value)
     if not leaves:
         raise ValueError(f"{type(value).__name__} has no parameters (pytree leaves) to refit")
-    return leaves, treedef.unflatten
+    return leaves, treedef.unflatten  # type: ignore[attr-defined]  # jaxlib's PyTreeDef: untyped here
 
 
 def make_retrain_step(rebuild: Callable[[PyTree], Value], optimizer: optax.GradientTransformation,
@@ -298,9 +299,9 @@ def retrain(value: Value, labels: dict, settings: RetrainSettings, out_dir: Path
     state = RetrainState(jnp.asarray(0), params, optimizer.init(params), params, start,
                          jax.random.PRNGKey(settings.seed + 1))
     config = run_config(system_to_dict(system), {**dataclasses.asdict(settings),
-                        "num_train": int(len(labels["train_states"])), "num_val": int(val_x.shape[0])},
+                        "num_train": len(labels["train_states"]), "num_val": int(val_x.shape[0])},
                         policy=value.fingerprint(), labels=fingerprint(labels),
-                        x64=bool(jax.config.jax_enable_x64))
+                        x64=bool(jax.config.read("jax_enable_x64")))
     loop = LoopSettings(settings.num_steps, settings.eval_every, settings.eval_every, keep_checkpoints=2)
     ran = _steps_to_run(out, settings)
     state, _ = run_steps(make_retrain_step(rebuild, optimizer, settings, labels["train_states"], labels["train_costs"]),

@@ -44,6 +44,7 @@ import math
 import time
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any, cast
 
 import jax
 import jax.numpy as jnp
@@ -151,7 +152,7 @@ def refined_resolution(pair: DubinsPair, resolution: tuple[int, ...], ratio: flo
             raise ValueError(f"refinement {ratio} of resolution {tuple(resolution)} is not a whole number of "
                              f"points in dimension {i} ({m:g}); choose a resolution with (n - 1) (or n, for the "
                              "angle) divisible accordingly")
-        out.append(int(round(m)))
+        out.append(int(round(m)))  # noqa: RUF046 (round of a numpy<2 or jax scalar is not an int)
     return tuple(out)
 
 
@@ -286,6 +287,7 @@ def proven_unsafe_volumes(brt: PairwiseBRT, sets: Mapping[str, tuple[Value, floa
                 proven = brt.proven_unsafe(states)
                 trivial = brt.trivial(states)
         values = values_of[key]
+        assert states is not None and proven is not None and trivial is not None  # set by the first draw
         in_set = set_value.system.mode.in_safe_set(values, level)
         both = in_set & proven
         pick = np.concatenate([np.flatnonzero(both & ~trivial), np.flatnonzero(both & trivial)])[:examples]
@@ -339,7 +341,7 @@ def check_proofs(brt: PairwiseBRT, policy: Value, states: ArrayLike,
     pairs = np.asarray(PAIRS)[deepest]
     escape = open_loop_escape(brt.system, states, pairs, rollout_settings.dt, rollout_settings.num_steps(horizon),
                               steps=search_steps, starts=search_starts, seed=seed)
-    out = {"checked": int(len(states)), "trivial": int(trivial.sum()), "dynamic": int((~trivial).sum())}
+    out: dict[str, Any] = {"checked": len(states), "trivial": int(trivial.sum()), "dynamic": int((~trivial).sum())}
     for name, unsafe, costs in (("learned_policy", nine["unsafe"], nine["costs"]),
                                 ("evasive_pair", pair_out["unsafe"], pair_out["costs"]),
                                 ("open_loop", escape <= 0, escape)):
@@ -387,7 +389,7 @@ def _escape_search(system, x0, dt, key, *, num_steps, steps, starts):
     fixed = jnp.array([[0.0, 0.0], [3.0, 3.0], [3.0, -3.0], [-3.0, 3.0], [-3.0, -3.0]])[:starts]
     random = 2.0 * jax.random.normal(key, (max(starts - fixed.shape[0], 0), num_steps, 2))
     a0 = jnp.concatenate([jnp.broadcast_to(fixed[:, None, :], (fixed.shape[0], num_steps, 2)), random])
-    a0 = jnp.broadcast_to(a0[None], (n,) + a0.shape)                   # (n, starts, K, 2)
+    a0 = jnp.broadcast_to(a0[None], (n, *a0.shape))                   # (n, starts, K, 2)
 
     def cost(a, x):
         return _pair_distance_cost(system, x, w * jnp.tanh(a), dt)
@@ -453,6 +455,7 @@ def load_pairwise_brt(path) -> PairwiseBRT:
     data = load_npz(path, ("values", "times", "meta"), what="pairwise BRT file")
     meta = json.loads(str(data["meta"]))
     system = system_from_dict(split_legacy_system_dict(meta["system"])[0])  # older files: angle_alpha_factor
-    return PairwiseBRT(system=system, pair=DubinsPair.of(system), values=data["values"], times=data["times"],
+    return PairwiseBRT(system=cast(MultiVehicle, system), pair=DubinsPair.of(system), values=data["values"],
+                       times=data["times"],
                        margin=float(meta["margin"]), margin_detail=meta["margin_detail"],
                        solve_seconds=float(meta["solve_seconds"]))

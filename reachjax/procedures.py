@@ -14,7 +14,8 @@ import dataclasses
 import functools
 import inspect
 import math
-from typing import Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -280,7 +281,7 @@ def bonferroni(samples: Samples, epsilon: float, *, levels: ArrayLike | None = N
 
 
 def _selection_size(select_fraction, total: int) -> int:
-    n_a = int(math.floor(float(select_fraction) * total))
+    n_a = math.floor(float(select_fraction) * total)
     if not (0 < select_fraction < 1) or n_a < 1 or n_a >= total:
         raise ValueError(f"select_fraction must leave samples on both sides; got {select_fraction} of {total}")
     return n_a
@@ -308,7 +309,7 @@ def split(samples: Samples, epsilon: float, *, select_fraction: float = SPLIT_SE
     ok = np.flatnonzero(eps_pred <= epsilon)
     j = ok[np.argmax(pick.volume[ok])] if ok.size else int(np.argmin(eps_pred))
     t = float(pick.oriented_level[j])
-    info = {"select_fraction": float(select_fraction), "n_select": n_a, "n_test": rest.n,
+    info: dict[str, Any] = {"select_fraction": float(select_fraction), "n_select": n_a, "n_test": rest.n,
             "predicted_epsilon": float(eps_pred[j])}
     r = rest.rows(np.array([t]))
     if r["n"][0] == 0:
@@ -407,6 +408,7 @@ def recertify(samples: Samples, epsilon: float, *, draw_and_rollout_fn: DrawFn, 
     pick = largest_volume_at(level_sweep(samples), samples, epsilon)
     if pick is None:
         return samples.nothing("recertify", epsilon)
+    assert pick.level is not None  # a certified set has its level
     n = samples.n if n_fresh is None else int(n_fresh)
     t = float(samples.mode.orient(pick.level))
     cert = certify_level(pick.level, draw_and_rollout_fn, samples.mode, n, samples.beta, epsilon, round_index=1)
@@ -414,9 +416,10 @@ def recertify(samples: Samples, epsilon: float, *, draw_and_rollout_fn: DrawFn, 
 
 
 #: The valid final procedures by name.
-PROCEDURES = {"sequence_or_bonferroni": sequence_or_bonferroni, "fixed_sequence": fixed_sequence,
-              "adaptive_sequence": adaptive_sequence, "split": split, "bonferroni": bonferroni,
-              "best_of": best_of, "recertify": recertify}
+PROCEDURES: dict[str, Callable[..., Certificate]] = {
+    "sequence_or_bonferroni": sequence_or_bonferroni, "fixed_sequence": fixed_sequence,
+    "adaptive_sequence": adaptive_sequence, "split": split, "bonferroni": bonferroni,
+    "best_of": best_of, "recertify": recertify}
 #: What ``VerifySettings.selection`` accepts.
 FINAL_CERTIFICATES = ("auto", *PROCEDURES)
 

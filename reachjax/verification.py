@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import numpy as np
@@ -288,12 +288,12 @@ def sweep_rows(sweep: Sweep, num_uniform: int | None = None, confidence: float =
     """One ``SweepRow`` per level of a ``procedures.level_sweep``; with ``num_uniform`` (the
     uniform samples behind the volumes) also the exact two-sided volume interval at ``confidence``."""
     rows = [SweepRow(float(lv), int(k), int(n), float(e), float(v))
-            for lv, k, n, e, v in zip(sweep.level, sweep.k, sweep.n, sweep.epsilon, sweep.volume)]
+            for lv, k, n, e, v in zip(sweep.level, sweep.k, sweep.n, sweep.epsilon, sweep.volume, strict=True)]
     if num_uniform and rows:
         counts = np.rint(np.asarray(sweep.volume) * num_uniform).astype(np.int64)
         low, high = certificates.clopper_pearson_interval(counts, num_uniform, confidence)
         rows = [dataclasses.replace(row, volume_low=float(lo), volume_high=float(hi))
-                for row, lo, hi in zip(rows, np.atleast_1d(low), np.atleast_1d(high))]
+                for row, lo, hi in zip(rows, np.atleast_1d(low), np.atleast_1d(high), strict=True)]
     return tuple(rows)
 
 
@@ -309,7 +309,7 @@ def _curves(samples: Samples, settings: VerifySettings) -> dict:
     """Fig. 2 data: the level sweep of each prefix ``sample_size_fractions`` of the samples."""
     curves = {}
     for fraction in settings.sample_size_fractions:
-        m = max(1, int(round(fraction * settings.n)))
+        m = max(1, int(round(fraction * settings.n)))  # noqa: RUF046 (round of a numpy<2 or jax scalar is not an int)
         part = samples.part(0, m)
         curve = level_sweep(part)
         best = largest_volume_at(curve, part, settings.epsilon)
@@ -320,9 +320,9 @@ def _curves(samples: Samples, settings: VerifySettings) -> dict:
 
 def _with_falsification(result: Verification, run: _Run, falsify: FalsifySettings, rollout_settings) -> Verification:
     found = run_falsifier(run.policy, falsify, set_value=run.set_value, rollout_settings=rollout_settings)
-    cert = result.certificate
-    section = falsification_section(found, cert.level if cert.certified else None, result.learned_set.k,
-                                    result.learned_set.n)
+    cert, learned = result.certificate, result.learned_set
+    assert learned is not None  # every verification records its learned set
+    section = falsification_section(found, cert.level if cert.certified else None, learned.k, learned.n)
     return result.replace(falsification=section, counterexamples=found)
 
 

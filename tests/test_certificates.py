@@ -155,7 +155,7 @@ LEMMA_GRID = [(k, n, b) for (k, n) in [(0, 75683), (10, 75683), (100, 75683), (7
 
 
 def test_lemma1_scenario_equals_conformal():
-    k, n, b = (np.array(x, dtype=float) for x in zip(*LEMMA_GRID))
+    k, n, b = (np.array(x, dtype=float) for x in zip(*LEMMA_GRID, strict=True))
     scen = C.scenario_epsilon(k, n, b)
     conf = C.conformal_epsilon(k, n, b)
     assert np.all(np.abs(scen - conf) <= 1e-12 * scen)
@@ -261,7 +261,7 @@ def test_iterative_sample_size():
     eps = 10 ** rng.uniform(-6, -1, 200)
     beta = 10 ** rng.uniform(-300, -1, 200)
     got = C.iterative_sample_size(eps, beta)
-    for e, b, g in zip(eps, beta, got):
+    for e, b, g in zip(eps, beta, got, strict=True):
         ref = mp.ceil((2 / mp.mpf(e)) * (mp.log(1 / mp.mpf(b)) + 1))
         assert g == int(ref)
 
@@ -294,7 +294,7 @@ def mp_wilson(x, n):
     """Wilson bounds as the roots of (x/n - p)^2 = z^2 p (1 - p) / n, found by bisection."""
     x, n = mp.mpf(x), mp.mpf(n)
     p = x / n
-    g = lambda q: (p - q) ** 2 - Z95 ** 2 * q * (1 - q) / n  # noqa: E731
+    g = lambda q: (p - q) ** 2 - Z95 ** 2 * q * (1 - q) / n
     low = mp.mpf(0) if x == 0 else mp_bisect(lambda q: g(q) if q < p else -g(q), 0, p)
     high = mp.mpf(1) if x == n else mp_bisect(lambda q: -g(q), p, 1)
     return low, high
@@ -437,7 +437,7 @@ def test_bad_paired_inputs():
         C.paired_difference_interval(1, 2, 3, 4, method="wald")
     with pytest.raises(ValueError, match="n = n11"):
         C.paired_difference_interval(0, 0, 0, 0)
-    with pytest.raises(ValueError, match="^n10 must be integers"):
+    with pytest.raises(ValueError, match=r"^n10 must be integers"):
         C.paired_difference_interval(1, -2, 3, 4)
 
 

@@ -10,6 +10,7 @@ The DeepReach checkpoints are the shipped ones (``reachjax.zoo``).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 
 import jax
@@ -36,8 +37,8 @@ def _index(coords, value):
 def _value_at(states, values, point):
     """Value at the grid point nearest ``point`` (per-axis nearest coordinates)."""
     axes = [np.unique(states[..., i]) for i in range(states.shape[-1])]
-    idx = tuple(_index(a, p) for a, p in zip(axes, point))
-    return float(values[idx]), tuple(float(a[i]) for a, i in zip(axes, idx))
+    idx = tuple(_index(a, p) for a, p in zip(axes, point, strict=True))
+    return float(values[idx]), tuple(float(a[i]) for a, i in zip(axes, idx, strict=True))
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +139,7 @@ def test_tiny_horizon_brt_is_the_disc_and_tube_grows(avoid_tube):
     assert fractions[-1] > 1.3 * fractions[0]
     # Nested BRTs {V(t1) <= 0} in {V(t2) <= 0}. (V itself is non-increasing in t only up to the
     # scheme's smoothing of the cone tip of l deep inside the disc, where V rises by up to 0.01.)
-    for earlier, later in zip(values[:-1], values[1:]):
+    for earlier, later in itertools.pairwise(values):
         assert not np.any((earlier <= 0) & (later > 0))
 
 
@@ -371,7 +372,7 @@ def test_save_load_roundtrip(tmp_path):
              system=json.dumps(system_to_dict(system)), resolution=np.array([5, 6, 7]))
     with pytest.raises(ValueError, match="resolution"):
         G.load_ground_truth(tmp_path / "bad.npz")
-    with pytest.raises(ValueError, match=".npz"):
+    with pytest.raises(ValueError, match=r"\.npz"):
         G.save_ground_truth(gt, tmp_path / "gt.txt")
 
 

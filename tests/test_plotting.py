@@ -17,7 +17,7 @@ def captured(monkeypatch):
         legend = fig.axes[0].get_legend()
         seen.append([(t.get_text(), mcolors.to_hex(h.get_edgecolor() if hasattr(h, "get_edgecolor")
                                                    else h.get_color()))
-                     for t, h in zip(legend.get_texts(), legend.legend_handles)])
+                     for t, h in zip(legend.get_texts(), legend.legend_handles, strict=True)])
         return real_save(fig, path)
 
     monkeypatch.setattr(plotting, "_save", save)
@@ -94,7 +94,7 @@ def test_counterexample_slice_names_the_sets_the_point_and_the_proven_region(tmp
                                            "counterexample (on this slice)"]
     plotting.plot_counterexample_slice(xs, ys, oriented, tmp_path / "e.png", levels={"learned set": -5.0},
                                        point=(0.5, 0.1))
-    assert [t for t, _ in captured[2]][0] == "learned set: all of this slice"
+    assert next(t for t, _ in captured[2]) == "learned set: all of this slice"
 
 
 def test_brt_slice_legend_labels_are_free(tmp_path, captured):

@@ -10,6 +10,7 @@ records a system that is not shipped with reachjax by its import path as well, s
 
 import importlib
 import inspect
+from typing import Any
 
 from reachjax.modes import Mode
 from reachjax.systems.air3d import Air3D
@@ -222,7 +223,7 @@ def system_from_dict(data: dict) -> System:
     cls = recorded_system_class(data)
     name = data.pop("name")
     data.pop("import_path", None)
-    params = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+    params: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
     if "mode" in params:
         params["mode"] = Mode.parse(params["mode"])
     try:
@@ -232,9 +233,30 @@ def system_from_dict(data: dict) -> System:
 
 
 __all__ = [
-    "ControlAffineSystem", "DubinsPair", "ENTRY_POINT_GROUP", "Mode", "MultiVehicle", "RocketLanding",
-    "RocketLandingNoGo", "SHIPPED_SYSTEMS", "SYSTEMS", "System", "SystemCheckError", "check_system",
-    "import_path", "import_system_class", "installed_system_names", "is_shipped", "make_system",
-    "recorded_system_class", "register_system", "smooth_norm", "system_class", "system_from_dict",
-    "system_identity", "system_to_dict", "unknown_system_message", "wrap_angle",
+    "ENTRY_POINT_GROUP",
+    "SHIPPED_SYSTEMS",
+    "SYSTEMS",
+    "ControlAffineSystem",
+    "DubinsPair",
+    "Mode",
+    "MultiVehicle",
+    "RocketLanding",
+    "RocketLandingNoGo",
+    "System",
+    "SystemCheckError",
+    "check_system",
+    "import_path",
+    "import_system_class",
+    "installed_system_names",
+    "is_shipped",
+    "make_system",
+    "recorded_system_class",
+    "register_system",
+    "smooth_norm",
+    "system_class",
+    "system_from_dict",
+    "system_identity",
+    "system_to_dict",
+    "unknown_system_message",
+    "wrap_angle",
 ]

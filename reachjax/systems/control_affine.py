@@ -136,7 +136,7 @@ def _box_samples(bounds, dim, num, seed, what):
     if dim == 0:
         return np.zeros((num, 0))
     lo, hi = _box(bounds, dim, what)
-    corners = np.array(np.meshgrid(*[[a, b] for a, b in zip(lo, hi)], indexing="ij")).reshape(dim, -1).T
+    corners = np.array(np.meshgrid(*[[a, b] for a, b in zip(lo, hi, strict=True)], indexing="ij")).reshape(dim, -1).T
     inner = np.random.default_rng(seed).uniform(lo, hi, (max(num - len(corners), 0), dim))
     return np.concatenate([corners, inner])
 
@@ -170,7 +170,7 @@ def _check_declarations(system: System) -> None:
 def _methods(system: System) -> list[tuple[str, Callable, tuple[int, ...]]]:
     """``(label, fn(system, x, p), expected shape)`` of every method ``check_system`` evaluates."""
     n, m, k = system.state_dim, system.control_dim, system.disturbance_dim
-    methods = [("target(x)", lambda s, x, p: s.target(x), ())]
+    methods: list[tuple[str, Callable, tuple[int, ...]]] = [("target(x)", lambda s, x, p: s.target(x), ())]
     if system.mode.has_avoid_set:
         methods.append(("avoid_set(x)", lambda s, x, p: s.avoid_set(x), ()))
     if isinstance(system, ControlAffineSystem):
@@ -209,7 +209,7 @@ def _evaluate(system: System, label: str, fn: Callable, x, p):
         return jax.jit(lambda s, xs, ps: jax.vmap(lambda xi, pi: fn(s, xi, pi))(xs, ps))(system, x, p)
     except NotImplementedError as err:
         raise SystemCheckError(f"{system.name}: {str(err).splitlines()[0] or type(err).__name__}") from err
-    except Exception as err:  # noqa: BLE001 - any failure to trace is the method's fault, named here
+    except Exception as err:  # any failure to trace is the method's fault, named here
         first = str(err).strip().splitlines()[0] if str(err).strip() else ""
         raise SystemCheckError(f"{head} fails under jax.jit / vmap on one state: {type(err).__name__}: "
                                f"{first}") from err
