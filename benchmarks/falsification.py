@@ -27,7 +27,8 @@ import numpy as np
 
 from benchmarks._machine import write_report
 from reachjax.falsify import FalsifySettings, falsify
-from reachjax.ground_truth import grid_brt_agreement, solve_ground_truth
+from reachjax.grid_metrics import grid_brt_agreement
+from reachjax.ground_truth import solve_ground_truth
 from reachjax.loading import load_value_model
 from reachjax.volumes import volume_fraction
 from reachjax.zoo import pretrained_path

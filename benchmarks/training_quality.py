@@ -26,7 +26,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from reachjax import ground_truth
+from reachjax import grid_metrics, ground_truth
 from reachjax.io import atomic_write_json
 from reachjax.rollout import rollout
 from reachjax.sampling import SetSampler
@@ -58,7 +58,7 @@ def dubins3d_case(runs: Path, resolution: int) -> dict:
     for boundary in ("soft", "exact"):
         settings = dataclasses.replace(preset_settings("dubins3d", "avoid", "quick"), boundary=boundary)
         result, info = _train(system, settings, runs / f"dubins3d_quick_{boundary}")
-        metrics = ground_truth.compare(result.value, gt)
+        metrics = grid_metrics.compare(result.value, gt)
         out["ground_truth"]["grid_brt_fraction"] = metrics["grid_brt_fraction"]
         out[boundary] = {**info, **{k: metrics[k] for k in (
             "iou", "learned_brt_fraction", "grid_brt_fraction", "volume_error", "false_safe_fraction_of_box",

@@ -673,7 +673,8 @@ def _add_compare_parser(sub):
 
 
 def _run_compare(args):
-    from reachjax.ground_truth import compare, load_ground_truth
+    from reachjax.grid_metrics import compare
+    from reachjax.ground_truth import load_ground_truth
     from reachjax.loading import recorded_system
     from reachjax.systems import system_to_dict
     from reachjax.zoo import resolve_checkpoint

@@ -1,4 +1,4 @@
-"""Grid ground truth of reachable tubes with ``hj_reachability``, and metrics of learned tubes against it.
+"""Grid ground truth of reachable tubes with ``hj_reachability``: the adapter, the solver, files.
 
 The solver is StanfordASL's ``hj_reachability`` (the optional ``groundtruth`` extra; only
 this module imports it, and without it everything but the solver still works). Our systems
@@ -22,9 +22,8 @@ system.disturbance_samples(3)``. That is exact for dynamics affine in ``(u, d)``
 interval control sets whose samples include the endpoints (dubins3d, air3d: for dubins3d
 it gives ``(|v cos th|, |v sin th|, w)``).
 
-``grid_value_function`` wraps a tube solved on a time grid ``0 .. t_max`` as a
-``(ValueFunction, params)`` pair (``GridInterpolant``: multilinear in ``(t, x)``, periodic
-in angles, clamped outside the box) that ``rollout`` and ``verify`` take like a network.
+The grid tube as a value function is ``reachjax.grid_value``; metrics of learned tubes
+against a grid solution are ``reachjax.grid_metrics``.
 
 Compatibility: ``hj_reachability`` 0.7.0 runs unchanged on jax 0.10.2 (no shim needed).
 """
@@ -45,15 +44,12 @@ import jax.numpy as jnp
 import numpy as np
 import numpy.typing as npt
 
-from reachjax.chunking import chunked_map
 from reachjax.normalisation import split_legacy_system_dict
 from reachjax.systems import System, system_from_dict, system_to_dict
-from reachjax.types import Array, ArrayLike, DTypeLike, PathLike
-from reachjax.value import Value, ValueFunction, as_value, batched_values
+from reachjax.types import Array, ArrayLike, PathLike
 
-__all__ = ["GridInterpolant", "GroundTruth", "SystemDynamics", "brt_metrics", "cell_weights", "compare",
-           "grid_brt_agreement", "grid_states", "grid_value_function", "learned_values_on_grid", "load_ground_truth",
-           "save_ground_truth", "solve_ground_truth", "solve_tube", "tube_times", "tube_value_function"]
+__all__ = ["ACCURACIES", "GroundTruth", "SystemDynamics", "cell_weights", "check_tube_size", "grid_states",
+           "load_ground_truth", "resolution_tuple", "save_ground_truth", "solve_ground_truth", "solve_tube"]
 
 ACCURACIES = ("low", "medium", "high", "very_high")
 #: Grids beyond this many points are refused (a 101^3 grid has 1.03e6).
@@ -85,7 +81,7 @@ def _hj():
 Resolution = int | tuple[int, ...]
 
 
-def _resolution_tuple(system: System, resolution: Resolution) -> tuple[int, ...]:
+def resolution_tuple(system: System, resolution: Resolution) -> tuple[int, ...]:
     if system.state_dim > MAX_GRID_DIM:
         raise ValueError(f"{system.name} has {system.state_dim} state dimensions; grid ground truth is for "
                          f"at most {MAX_GRID_DIM} (dubins3d, air3d)")
@@ -119,7 +115,7 @@ def _hj_grid(system: System, shape: tuple[int, ...]):
 
 def grid_states(system: System, resolution: Resolution) -> np.ndarray:
     """``(*shape, state_dim)`` grid points of the test box used by ``solve_tube``."""
-    return np.asarray(_hj_grid(system, _resolution_tuple(system, resolution)).states)
+    return np.asarray(_hj_grid(system, resolution_tuple(system, resolution)).states)
 
 
 def cell_weights(system: System, shape: tuple[int, ...]) -> np.ndarray:
@@ -236,9 +232,9 @@ def solve_tube(system: System, resolution: Resolution, times: npt.ArrayLike, *, 
     hj = _hj()
     if accuracy not in ACCURACIES:
         raise ValueError(f"accuracy must be one of {ACCURACIES}; got {accuracy!r}")
-    shape = _resolution_tuple(system, resolution)
+    shape = resolution_tuple(system, resolution)
     times = np.asarray(times, dtype=np.float64).reshape(-1)
-    _check_tube_size(shape, times.size + 1, max_values, f"solving {times.size} times-to-go on a {shape} grid")
+    check_tube_size(shape, times.size + 1, max_values, f"solving {times.size} times-to-go on a {shape} grid")
     if times.size == 0 or np.any(times < 0) or np.any(np.diff(times) <= 0):
         raise ValueError(f"times must be increasing times-to-go >= 0; got {times}")
     prepend = times[0] > 0
@@ -298,86 +294,7 @@ def solve_ground_truth(system: System, resolution: Resolution, *, accuracy: str 
                        solve_seconds=_time.perf_counter() - start)
 
 
-# ---- the grid tube as a value function ----------------------------------------------------------
-
-@dataclasses.dataclass(frozen=True)
-class GridInterpolant:
-    """``V(values, t, x)``: multilinear interpolation of tube values in ``(t, x)``; hashes by value.
-
-    Same lattice as ``solve_tube``: non-periodic dim ``i`` has ``shape[i]`` points from
-    ``lower[i]`` to the box's high face; a periodic (angle) dim has ``shape[i]`` points over
-    ``[lo, hi)`` (hj's periodic grids exclude the endpoint) and wraps around. Outside the box
-    (and outside ``[0, times[-1]]`` in ``t``) the value is clamped to the nearest face, so its
-    gradient across that face is 0 there. Differentiable in ``x`` (the gradient of the
-    interpolant, piecewise constant per cell) and in ``values``; jittable.
-
-    Attributes:
-        lower: first grid coordinate of each state dim (the box's low face).
-        spacing: grid step of each state dim.
-        shape: points per state dim.
-        periodic: per state dim, whether it wraps.
-        times: increasing times-to-go (s) of the value slices, ``times[0] = 0``.
-    """
-
-    lower: tuple[float, ...]
-    spacing: tuple[float, ...]
-    shape: tuple[int, ...]
-    periodic: tuple[bool, ...]
-    times: tuple[float, ...]
-
-    @classmethod
-    def for_system(cls, system: System, shape: tuple[int, ...], times: npt.ArrayLike) -> GridInterpolant:
-        """The interpolant of ``solve_tube(system, shape, times)`` values (times incl. 0)."""
-        times_ = tuple(float(t) for t in np.asarray(times, dtype=np.float64).reshape(-1))
-        if len(times_) < 2 or times_[0] != 0.0 or np.any(np.diff(times_) <= 0):
-            raise ValueError(f"times must be increasing times-to-go starting at 0, at least two; got {times_}")
-        lower, spacing, periodic = [], [], []
-        for i, ((lo, hi), n) in enumerate(zip(system.state_test_range, shape, strict=True)):
-            wraps = i in system.angle_dims
-            lower.append(float(lo))
-            spacing.append((float(hi) - float(lo)) / (n if wraps else n - 1))
-            periodic.append(wraps)
-        return cls(tuple(lower), tuple(spacing), tuple(int(n) for n in shape), tuple(periodic), times_)
-
-    def __call__(self, values: Array, t: ArrayLike, x: Array) -> Array:
-        """Scalar ``V(t, x)`` from ``values`` ``(len(times), *shape)``, ``t`` scalar (s), ``x`` ``(d,)``."""
-        times = jnp.asarray(self.times, x.dtype)
-        t = jnp.asarray(t, x.dtype)
-        k0 = jnp.clip(jnp.searchsorted(times, t, side="right") - 1, 0, len(self.times) - 2)
-        wt = jnp.clip((t - times[k0]) / (times[k0 + 1] - times[k0]), 0.0, 1.0)
-        axes = [(k0, k0 + 1, wt)]
-        for i, n in enumerate(self.shape):
-            s = (x[i] - self.lower[i]) / self.spacing[i]
-            if self.periodic[i]:
-                s = jnp.mod(s, n)
-                base = jnp.floor(s)
-                i0 = base.astype(jnp.int32) % n
-                axes.append((i0, (i0 + 1) % n, s - base))
-            else:
-                s = jnp.clip(s, 0.0, n - 1.0)
-                i0 = jnp.clip(jnp.floor(s), 0, n - 2).astype(jnp.int32)
-                axes.append((i0, i0 + 1, s - i0))
-        total = jnp.zeros((), x.dtype)
-        for corner in itertools.product((0, 1), repeat=len(axes)):
-            index = tuple(hi if c else lo for c, (lo, hi, _) in zip(corner, axes, strict=True))
-            weight = functools.reduce(jnp.multiply,
-                                      [w if c else 1.0 - w for c, (_, _, w) in zip(corner, axes, strict=True)])
-            total = total + weight * values[index].astype(x.dtype)
-        return total
-
-
-def tube_times(t_max: float, time_step: float) -> np.ndarray:
-    """Uniform times-to-go ``0, ..., t_max`` (s) with steps of at most ``time_step``."""
-    return np.linspace(0.0, t_max, _num_tube_times(t_max, time_step))
-
-
-def _num_tube_times(t_max: float, time_step: float) -> int:
-    if not (math.isfinite(t_max) and t_max > 0 and math.isfinite(time_step) and time_step > 0):
-        raise ValueError(f"t_max and time_step must be positive; got {t_max!r}, {time_step!r}")
-    return max(1, math.ceil(t_max / time_step - 1e-9)) + 1
-
-
-def _check_tube_size(shape: tuple[int, ...], num_times: int, max_values: int | None, what: str) -> None:
+def check_tube_size(shape: tuple[int, ...], num_times: int, max_values: int | None, what: str) -> None:
     """Refuse a tube of more than ``max_values`` (default ``MAX_TUBE_VALUES``) values, with the estimate."""
     limit = MAX_TUBE_VALUES if max_values is None else max_values
     points = math.prod(shape)
@@ -386,82 +303,6 @@ def _check_tube_size(shape: tuple[int, ...], num_times: int, max_values: int | N
         raise ValueError(f"{what} gives {num_times:,} solved times x {points:,} grid points = {total:.3g} tube "
                          f"values (about {4 * total / 1e9:.3g} GB as float32), more than max_values={limit:,}; "
                          "use fewer times or pass a larger max_values")
-
-
-def tube_value_function(system: System, values: np.ndarray, times: ArrayLike, *,
-                        dtype: DTypeLike = np.float32) -> ValueFunction:
-    """The ``ValueFunction`` interpolating tube values already solved (``solve_tube``).
-
-    Args:
-        system: the solved problem.
-        values: ``(len(times), *shape)`` tube values on the ``solve_tube`` grid.
-        times: their times-to-go (s), increasing from 0.
-        dtype: dtype of ``params``.
-
-    Returns:
-        a ``ValueFunction`` whose ``fn`` is a ``GridInterpolant`` (equal grids hash equal,
-        so compiled rollouts are reused) and whose ``params`` are the ``values`` as a JAX array.
-    """
-    values = np.asarray(values)
-    interpolant = GridInterpolant.for_system(system, tuple(values.shape[1:]), times)
-    if values.shape != (len(interpolant.times), *interpolant.shape) or len(interpolant.shape) != system.state_dim:
-        raise ValueError(f"values of shape {values.shape} do not match {len(interpolant.times)} times and "
-                         f"the {system.state_dim}-dimensional state of {system.name}")
-    name = f"grid {'x'.join(map(str, interpolant.shape))} tube"
-    return ValueFunction(system, interpolant, jnp.asarray(values, dtype), name=name)
-
-
-def grid_value_function(system: System, resolution: Resolution, *, time_step: float = 0.02,
-                        accuracy: str = "very_high", dtype: DTypeLike = np.float32,
-                        max_values: int | None = None) -> ValueFunction:
-    """The grid tube as a certifiable value function (a ``ValueFunction``).
-
-    Solves the tube (``solve_tube``) at the times-to-go ``tube_times(system.t_max, time_step)``
-    and interpolates multilinearly in ``(t, x)`` (``GridInterpolant``): pass it wherever a
-    value goes (``verify``, ``rollout``, ``early_exit_rollout``).
-
-    Args:
-        system: an avoid or reach system of at most 4 state dims.
-        resolution: points per state dim, an int for all or one per dim.
-        time_step: largest step (s) of the solved time grid.
-        accuracy: ``hj.SolverSettings.with_accuracy`` preset.
-        dtype: dtype of ``params`` (the ``(num_times, *shape)`` value array).
-        max_values: most tube values (times x grid points); default ``MAX_TUBE_VALUES``
-            (refused before solving, with the estimate).
-    """
-    num_times = _num_tube_times(system.t_max, time_step)
-    _check_tube_size(_resolution_tuple(system, resolution), num_times, max_values,
-                     f"time_step={time_step:g} over t_max={system.t_max:g} s")
-    times = tube_times(system.t_max, time_step)
-    _, values = solve_tube(system, resolution, times, accuracy=accuracy, max_values=max_values)
-    return tube_value_function(system, values, times, dtype=dtype)
-
-
-def grid_brt_agreement(gt: GroundTruth, states: ArrayLike) -> dict:
-    """Where states the learned tube got wrong lie in the grid tube (avoid: its BRT ``V <= 0``).
-
-    Each ``(m, d)`` state counts as ``in_grid_brt`` when the grid value interpolated at ``T``
-    is ``<= 0`` (reach: ``>= 0``, outside the grid's reach set) and ``within_one_cell`` when
-    some point of ``x + {-1, 0, 1}^d h`` (``h`` the grid spacing) is: the grid's resolution.
-
-    Returns dict: ``counterexamples``, ``in_grid_brt``, ``within_one_cell``, ``grid_values``.
-    """
-    system = gt.system
-    target = jax.vmap(system.target)(jnp.asarray(gt.states.reshape(-1, system.state_dim), jnp.float32))
-    values = jnp.asarray(np.stack([np.asarray(target).reshape(gt.shape), gt.values]), jnp.float32)
-    interpolant = GridInterpolant.for_system(system, gt.shape, [0.0, system.t_max])
-    offsets = np.array(list(itertools.product((-1, 0, 1), repeat=system.state_dim)), np.float32)
-    spacing = np.asarray(interpolant.spacing, np.float32)
-    t_top, sign = np.float32(system.t_max), system.mode.sign
-    at = jax.jit(jax.vmap(lambda x: interpolant(values, t_top, x)))
-    states = np.asarray(states, np.float32).reshape(-1, system.state_dim)
-    if not len(states):
-        return {"counterexamples": 0, "in_grid_brt": 0, "within_one_cell": 0, "grid_values": []}
-    own = np.asarray(at(jnp.asarray(states)))
-    around = np.asarray(at(jnp.asarray((states[:, None, :] + offsets * spacing).reshape(-1, system.state_dim))))
-    nearest = (sign * around).reshape(len(states), -1).min(axis=1)
-    return {"counterexamples": len(states), "in_grid_brt": int(np.sum(sign * own <= 0)),
-            "within_one_cell": int(np.sum(nearest <= 0)), "grid_values": own.tolist()}
 
 
 def save_ground_truth(gt: GroundTruth, path: PathLike) -> Path:
@@ -496,97 +337,3 @@ def load_ground_truth(path: PathLike) -> GroundTruth:
         raise ValueError(f"{path}: values {values.shape} / states {states.shape} do not match "
                          f"resolution {resolution} of {system.name}")
     return GroundTruth(states=states, values=values, system=system, accuracy=accuracy, solve_seconds=seconds)
-
-
-# ---- metrics ------------------------------------------------------------------------------------
-
-def _ratio(num: float, den: float) -> float:
-    return float(num / den) if den > 0 else float("nan")
-
-
-def brt_metrics(learned_values: ArrayLike, gt_values: ArrayLike, mode: str, *,
-                weights: ArrayLike | None = None) -> dict:
-    """Compare a learned tube with the grid one on the same points; all sets are ``{V <= 0}``.
-
-    Args:
-        learned_values, gt_values: values at the same points (any equal shapes).
-        mode: ``"avoid"`` (the BRT is unsafe) or ``"reach"`` (the BRT is the set we want).
-        weights: optional volume weight of each point (default uniform); normalised to sum 1.
-
-    Returns a dict of floats (``nan`` where a denominator is empty):
-        ``iou``: ``|L & G| / |L | G|`` of the learned and grid BRTs;
-        ``learned_brt_fraction``, ``grid_brt_fraction``: BRT volumes as fractions of the box;
-        ``volume_error``: ``learned_brt_fraction - grid_brt_fraction``;
-        ``false_safe_fraction_of_box``: volume the learned tube wrongly calls safe, as a
-        fraction of the box. Avoid: grid-unsafe (``G``) states outside ``L``; reach: states
-        in ``L`` (claimed reachable) outside ``G``;
-        ``false_safe_fraction_of_grid_brt``: the same volume over ``|G|`` (avoid: the share
-        of the true unsafe set the learned tube misses);
-        ``false_safe_fraction_of_learned_safe_set``: the same volume over the set the
-        learned tube certifies (avoid: ``not L``; reach: ``L``), the rate a scenario
-        verification of ``{V >= 0}`` / ``{V <= 0}`` estimates;
-        ``conservative_fraction_of_box``: the opposite error (learned unsafe / unreachable
-        though the grid says safe / reachable);
-        ``num_points``.
-    """
-    if mode not in ("avoid", "reach"):
-        raise ValueError(f"mode must be 'avoid' or 'reach'; got {mode!r}")
-    learned = np.asarray(learned_values)
-    grid = np.asarray(gt_values)
-    if learned.shape != grid.shape:
-        raise ValueError(f"learned values {learned.shape} and ground truth {grid.shape} differ in shape")
-    if np.isnan(learned).any() or np.isnan(grid).any():
-        raise ValueError("values hold NaN")
-    w = np.ones(grid.shape) if weights is None else np.broadcast_to(np.asarray(weights, np.float64), grid.shape)
-    if np.any(w < 0) or not w.sum() > 0:
-        raise ValueError("weights must be non-negative with a positive sum")
-    w = w / w.sum()
-    in_l, in_g = learned <= 0, grid <= 0
-    vol = lambda mask: float(np.sum(w[mask]))
-    inter, union = vol(in_l & in_g), vol(in_l | in_g)
-    lf, gf = vol(in_l), vol(in_g)
-    if mode == "avoid":
-        false_safe, conservative, certified = vol(in_g & ~in_l), vol(in_l & ~in_g), 1.0 - lf
-    else:
-        false_safe, conservative, certified = vol(in_l & ~in_g), vol(in_g & ~in_l), lf
-    return {
-        "mode": mode,
-        "iou": _ratio(inter, union),
-        "learned_brt_fraction": lf,
-        "grid_brt_fraction": gf,
-        "volume_error": lf - gf,
-        "false_safe_fraction_of_box": false_safe,
-        "false_safe_fraction_of_grid_brt": _ratio(false_safe, gf),
-        "false_safe_fraction_of_learned_safe_set": _ratio(false_safe, certified),
-        "conservative_fraction_of_box": conservative,
-        "num_points": int(grid.size),
-    }
-
-
-def _check_compatible(model_system: System, gt_system: System):
-    """The model must describe the solved problem (its normalisation is the model's own business)."""
-    ours, theirs = system_to_dict(model_system), system_to_dict(gt_system)
-    if ours != theirs:
-        diff = {k: (ours.get(k), theirs.get(k)) for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k)}
-        raise ValueError(f"model system differs from the ground truth's (model, grid): {diff}")
-
-
-def learned_values_on_grid(value: Value, gt: GroundTruth, *, chunk_size: int = 65536) -> np.ndarray:
-    """``V(x, T)`` of ``value`` at the ground-truth grid states, float32, in fixed-size chunks."""
-    flat = np.asarray(gt.states, dtype=np.float32).reshape(-1, gt.system.state_dim)
-    chunk_size = max(1, min(int(chunk_size), flat.shape[0]))
-    fn = jax.jit(lambda v, x: batched_values(v, jnp.float32(gt.system.t_max), x))
-    out = chunked_map(lambda block: fn(value, jnp.asarray(block)), flat, chunk_size)
-    return out.reshape(gt.shape)
-
-
-def compare(value: Value, gt: GroundTruth, *, chunk_size: int = 65536) -> dict:
-    """``brt_metrics`` of the tube of ``value`` at ``t = T`` against the grid (volume-weighted)."""
-    value = as_value(value)
-    _check_compatible(value.system, gt.system)
-    learned = learned_values_on_grid(value, gt, chunk_size=chunk_size)
-    if not np.all(np.isfinite(learned)):
-        raise FloatingPointError("learned values on the grid are not finite")
-    metrics = brt_metrics(learned, gt.values, gt.system.mode, weights=gt.weights)
-    metrics["resolution"] = list(gt.shape)
-    return metrics

@@ -50,7 +50,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.ground_truth import GridInterpolant, solve_tube, tube_times, tube_value_function
+from reachjax.grid_value import GridInterpolant, tube_times, tube_value_function
+from reachjax.ground_truth import solve_tube
 from reachjax.rollout import RolloutSettings, rollout
 from reachjax.sampling import SetSampler
 from reachjax.systems.base import smooth_norm, wrap_angle

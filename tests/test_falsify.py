@@ -179,7 +179,8 @@ def test_multivehicle_counterexamples_in_the_learned_set_recheck():
 def test_dubins3d_expert_counterexamples_lie_in_the_grid_brt():
     """Near the learned boundary (delta = -0.05, where the expert tube holds violators) every
     counterexample of the near-optimal expert policy is in the grid BRT, within one cell."""
-    from reachjax.ground_truth import grid_brt_agreement, solve_ground_truth
+    from reachjax.grid_metrics import grid_brt_agreement
+    from reachjax.ground_truth import solve_ground_truth
 
     policy = rj.load_value_model(pretrained_path("dubins3d_expert_avoid"))
     found = falsify(policy, FalsifySettings(budget=512, batch=64, delta=-0.05))

@@ -18,6 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from reachjax import grid_metrics as GM
+from reachjax import grid_value as GV
 from reachjax import ground_truth as G
 from reachjax.loading import load_value_model
 from reachjax.systems import make_system, system_to_dict
@@ -178,13 +180,13 @@ def test_air3d_solves():
 @pytest.fixture(scope="module")
 def grid_vf():
     """The 31^3 dubins3d avoid tube at 21 times-to-go as a ``ValueFunction`` (values in its params)."""
-    return G.grid_value_function(make_system("dubins3d", "avoid"), 31, time_step=0.05)
+    return GV.grid_value_function(make_system("dubins3d", "avoid"), 31, time_step=0.05)
 
 
 def test_interpolant_lattice_is_the_solver_grid_and_exact_on_affine_data():
     system = make_system("dubins3d", "avoid")
     shape = (7, 9, 8)
-    interp = G.GridInterpolant.for_system(system, shape, [0.0, 0.4, 1.0])
+    interp = GV.GridInterpolant.for_system(system, shape, [0.0, 0.4, 1.0])
     states = G.grid_states(system, shape)  # hj's grid: the angle dim has no endpoint
     for i, n in enumerate(shape):
         coords = np.unique(states[..., i])
@@ -203,7 +205,7 @@ def test_interpolant_lattice_is_the_solver_grid_and_exact_on_affine_data():
     np.testing.assert_allclose(jax.vmap(interp, in_axes=(None, None, 0))(jnp.asarray(values), 2.0, far),
                                [0.3 + 2.0 - 0.5 * 1.0 + 1.5 * -1.0], atol=2e-6)
     with pytest.raises(ValueError, match="starting at 0"):
-        G.GridInterpolant.for_system(system, shape, [0.1, 1.0])
+        GV.GridInterpolant.for_system(system, shape, [0.1, 1.0])
 
 
 def test_grid_value_function_reproduces_solve_tube_at_nodes_and_solved_times(grid_vf):
@@ -248,7 +250,7 @@ def test_grid_value_function_is_periodic_in_the_heading_and_differentiable(grid_
         close = np.abs(np.asarray(fd) / (2 * h) - np.asarray(g[:, i])) < 2e-2
         assert close.mean() > 0.97, (i, close.mean())  # pairs straddling a cell face differ
     # an equal system gives an equal (equally hashed) value function: compiled code is reused
-    again = G.tube_value_function(make_system("dubins3d", "avoid"), np.asarray(vf.params), vf.fn.times)
+    again = GV.tube_value_function(make_system("dubins3d", "avoid"), np.asarray(vf.params), vf.fn.times)
     same, ours = jax.tree.structure(again), jax.tree.structure(vf)
     assert same == ours and hash(same) == hash(ours) and again.fingerprint() == vf.fingerprint()
     before = value_and_grad._cache_size()
@@ -284,7 +286,7 @@ GRID = np.array([-1.0, 1, -1, 1, 1, 1, 1, 1, 1, 2])       # G = {0, 2}
 
 
 def test_brt_metrics_avoid_exact():
-    m = G.brt_metrics(LEARNED, GRID, "avoid")
+    m = GM.brt_metrics(LEARNED, GRID, "avoid")
     assert m["iou"] == pytest.approx(1 / 4)
     assert m["learned_brt_fraction"] == pytest.approx(0.3)
     assert m["grid_brt_fraction"] == pytest.approx(0.2)
@@ -297,7 +299,7 @@ def test_brt_metrics_avoid_exact():
 
 
 def test_brt_metrics_reach_exact():
-    m = G.brt_metrics(LEARNED, GRID, "reach")
+    m = GM.brt_metrics(LEARNED, GRID, "reach")
     assert m["iou"] == pytest.approx(1 / 4)
     assert m["volume_error"] == pytest.approx(0.1)
     assert m["false_safe_fraction_of_box"] == pytest.approx(0.2)  # {1, 4}: claimed reachable, are not
@@ -308,17 +310,17 @@ def test_brt_metrics_reach_exact():
 
 def test_brt_metrics_weights_shapes_and_empty_sets():
     w = np.array([2.0, 1, 1, 1, 1, 1, 1, 1, 1, 0])  # total 10
-    m = G.brt_metrics(LEARNED.reshape(2, 5), GRID.reshape(2, 5), "avoid", weights=w.reshape(2, 5))
+    m = GM.brt_metrics(LEARNED.reshape(2, 5), GRID.reshape(2, 5), "avoid", weights=w.reshape(2, 5))
     assert m["iou"] == pytest.approx(2 / 5)
     assert m["grid_brt_fraction"] == pytest.approx(0.3)
     assert m["false_safe_fraction_of_grid_brt"] == pytest.approx(1 / 3)
-    empty = G.brt_metrics(np.ones(4), np.ones(4), "avoid")
+    empty = GM.brt_metrics(np.ones(4), np.ones(4), "avoid")
     assert np.isnan(empty["iou"]) and np.isnan(empty["false_safe_fraction_of_grid_brt"])
     assert empty["false_safe_fraction_of_box"] == 0.0
     with pytest.raises(ValueError, match="shape"):
-        G.brt_metrics(np.ones(4), np.ones(5), "avoid")
+        GM.brt_metrics(np.ones(4), np.ones(5), "avoid")
     with pytest.raises(ValueError, match="mode"):
-        G.brt_metrics(np.ones(4), np.ones(4), "reach_avoid")
+        GM.brt_metrics(np.ones(4), np.ones(4), "reach_avoid")
 
 
 def test_cell_weights_trapezoid_in_space_uniform_in_angle():
@@ -334,7 +336,7 @@ def test_cell_weights_trapezoid_in_space_uniform_in_angle():
 def test_expert_avoid_checkpoint_matches_grid(avoid_gt31):
     path = pretrained_path("dubins3d_expert_avoid")
     value = load_value_model(path, avoid_gt31.system)
-    m = G.compare(value, avoid_gt31, chunk_size=8192)
+    m = GM.compare(value, avoid_gt31, chunk_size=8192)
     # Measured: IoU 0.936 (41^3), 0.948 (51^3), 0.955 (101^3); false-safe <= 0.06% of the grid BRT.
     # The grid of the opposite game (reach: control minimising) has IoU 0.37 with this one.
     assert m["iou"] > 0.88, m
@@ -345,10 +347,10 @@ def test_expert_avoid_checkpoint_matches_grid(avoid_gt31):
 def test_compare_refuses_a_model_of_another_problem(avoid_gt31):
     # refused before the network is evaluated, so no parameters are needed
     with pytest.raises(ValueError, match="mode"):
-        G.compare(ValueModel(make_system("dubins3d", "reach")).bind(None), avoid_gt31)
+        GM.compare(ValueModel(make_system("dubins3d", "reach")).bind(None), avoid_gt31)
     with pytest.raises(ValueError, match="velocity"):
-        G.compare(ValueModel(make_system("dubins3d", "avoid", velocity=0.8)).bind(None), avoid_gt31)
-    G._check_compatible(make_system("dubins3d", "avoid"), avoid_gt31.system)  # the normalisation is the model's
+        GM.compare(ValueModel(make_system("dubins3d", "avoid", velocity=0.8)).bind(None), avoid_gt31)
+    GM._check_compatible(make_system("dubins3d", "avoid"), avoid_gt31.system)  # the normalisation is the model's
 
 
 # ---- persistence and command line ---------------------------------------------------------------------
@@ -409,8 +411,8 @@ def test_a_tiny_time_step_is_refused_with_an_estimate_before_solving():
     with pytest.raises(ValueError, match=r"time_step=1e-07 over t_max=1 s gives 10,000,001 solved times x "
                                          r"132,651 grid points = 1.33e\+12 tube values \(about 5.31e\+03 GB as "
                                          r"float32\), more than max_values=500,000,000"):
-        G.grid_value_function(system, 51, time_step=1e-7)
+        GV.grid_value_function(system, 51, time_step=1e-7)
     with pytest.raises(ValueError, match="more than max_values=1,000"):  # the limit is an argument
-        G.grid_value_function(system, 9, time_step=0.5, max_values=1_000)
+        GV.grid_value_function(system, 9, time_step=0.5, max_values=1_000)
     with pytest.raises(ValueError, match="more than max_values=1,000"):
         G.solve_tube(system, 9, [0.5, 1.0], max_values=1_000)

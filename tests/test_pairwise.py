@@ -74,7 +74,7 @@ def brt():
 def test_refined_grids_have_exactly_the_refinement_ratio_in_every_dimension():
     assert refined_resolution(PAIR, (61, 61, 48), 1.5) == (91, 91, 72)
     assert refined_resolution(PAIR, (61, 61, 48), 2.25) == (136, 136, 108)
-    from reachjax.ground_truth import GridInterpolant
+    from reachjax.grid_value import GridInterpolant
 
     h = [GridInterpolant.for_system(PAIR, g, [0, 1]).spacing for g in ((61, 61, 48), (91, 91, 72), (136, 136, 108))]
     assert np.allclose(np.array(h[0]) / np.array(h[1]), 1.5) and np.allclose(np.array(h[1]) / np.array(h[2]), 1.5)
