@@ -452,7 +452,7 @@ def checkpoint_provenance(checkpoint) -> dict:
         with open(file, "rb") as f:
             for block in iter(lambda: f.read(1 << 20), b""):
                 digest.update(block)
-    out = {"checkpoint": str(checkpoint), "checkpoint_sha256": digest.hexdigest()}
+    out: dict[str, object] = {"checkpoint": str(checkpoint), "checkpoint_sha256": digest.hexdigest()}
     if path.is_dir():  # a training run (or one of its checkpoints): the step whose weights were loaded
         steps = [int(p.name) for p in (path / "checkpoints").glob("*") if p.name.isdigit()] \
             if (path / "checkpoints").is_dir() else ([int(path.name)] if path.name.isdigit() else [])
