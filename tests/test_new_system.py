@@ -85,3 +85,36 @@ def test_the_whole_example_trains_and_certifies_a_network(tmp_path, capsys):
         assert row["truly_unsafe_fraction"] <= EPSILON, row  # against the analytic truth
     assert out["trained"]["volume"] > 0.5  # a useful set (the truth holds 17/24 = 0.708)
     assert "check_system" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_the_command_line_trains_and_verifies_the_user_system(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from reachjax.loading import load_value_model
+
+    root = Path(__file__).resolve().parents[1]
+    spec = "examples.double_integrator:DoubleIntegrator"
+    (tmp_path / "tiny.toml").write_text("numpoints = 2000\npretrain_iters = 200\ncounter_end = 1300\n"
+                                        "num_steps = 1500\nnum_src_samples = 200\nhidden_features = 32\n"
+                                        "num_hidden_layers = 2\nlr = 1e-3\nboundary = \"exact\"\n"
+                                        "checkpoint_every = 1500\n")
+
+    def cli(*args, check=True):
+        return subprocess.run([sys.executable, "-m", "reachjax", *args], cwd=root, capture_output=True, text=True,
+                              check=check, timeout=600)
+
+    run = tmp_path / "run"
+    cli("train", "--system", spec, "--config", str(tmp_path / "tiny.toml"), "--out", str(run), "--no-progress")
+    common = ["--checkpoint", str(run), "--n", "2000", "--epsilon", str(EPSILON), "--beta", "1e-3",
+              "--iterative-rounds", "0", "--volume-samples", "20000", "--dt", "0.01", "--no-figures", "--no-progress"]
+    cli("verify", *common, "--out", str(tmp_path / "v1"))                      # the system read from the run
+    cli("verify", "--system", spec, *common, "--out", str(tmp_path / "v2"))   # named by import path
+    certs = [json.loads((tmp_path / v / "results.json").read_text())["certificate"] for v in ("v1", "v2")]
+    assert certs[0] == certs[1] and certs[0]["certified"], certs[0]
+    unsafe, inside = di.truly_unsafe_fraction(load_value_model(run), certs[0]["level"])
+    assert inside > 0 and unsafe <= EPSILON, (unsafe, certs[0])
+    wrong = cli("verify", *common, "--mode", "reach", "--out", str(tmp_path / "v3"), check=False)
+    assert wrong.returncode == 2 and "--mode reach contradicts" in wrong.stderr
