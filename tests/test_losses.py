@@ -283,6 +283,7 @@ def test_exact_boundary_holds_by_construction(name):
     assert float(bc_soft) > 0.0  # while a soft model generally misses it
 
 
+@pytest.mark.slow
 def test_chunked_fused_gradient_equals_the_whole_batch():
     """``pde_loss``'s chunked fused gradient (chunks plus a remainder) equals the unchunked one."""
     system = make_system("dubins3d")

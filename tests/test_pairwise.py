@@ -211,6 +211,7 @@ def _approaching(n, seed=0):
     return np.asarray(MV.wrap(jnp.asarray(x)))
 
 
+@pytest.mark.slow
 def test_proofs_are_checked_on_dynamic_states_nearest_the_margin(brt):
     x = np.concatenate([_approaching(512), _states(512, seed=7)])
     sample = nearest_the_margin(brt, x, 8)
