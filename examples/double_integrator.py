@@ -126,6 +126,11 @@ def report(name: str, result: rj.Verification, value: rj.Value) -> dict:
     return row
 
 
+def grid_truth(resolution: int = 101):
+    """The grid solution (hj-reachability, the ``groundtruth`` extra) of the same problem."""
+    return rj.solve_ground_truth(SYSTEM, resolution)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="small sizes (as the test runs them)")
@@ -142,6 +147,15 @@ def main(argv=None) -> dict:
     trained = rj.train(SYSTEM, tiny_training(steps), run_dir, progress=False).value
     out["trained"] = report("trained", certify(trained, n, epsilon, beta), trained)
     print(out["trained"])
+    gt = grid_truth()
+    out["grid"] = {"safe_fraction": 1.0 - gt.brt_fraction, "exact_iou": rj.compare(value, gt)["iou"],
+                   "trained_iou": rj.compare(trained, gt)["iou"]}
+    print("grid truth:", out["grid"])
+    found = rj.falsify(trained, rj.FalsifySettings(budget=512, batch=64), rollout_settings=rj.RolloutSettings(dt=0.01))
+    out["falsifier"] = {"counterexamples": len(found.states), "unconfirmed": found.unconfirmed,
+                        "truly_unsafe": int(np.sum(np.asarray(jax.vmap(lambda x: exact_value(SYSTEM.t_max, x))(
+                            found.states)) <= 0)) if len(found.states) else 0}
+    print("falsifier:", out["falsifier"])
     return out
 
 

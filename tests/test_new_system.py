@@ -84,6 +84,9 @@ def test_the_whole_example_trains_and_certifies_a_network(tmp_path, capsys):
         assert row["certified"], row
         assert row["truly_unsafe_fraction"] <= EPSILON, row  # against the analytic truth
     assert out["trained"]["volume"] > 0.5  # a useful set (the truth holds 17/24 = 0.708)
+    assert abs(out["grid"]["safe_fraction"] - 17 / 24) < 0.01  # the grid solution agrees with the analytic one
+    assert out["grid"]["exact_iou"] > 0.97 and out["grid"]["trained_iou"] > 0.8
+    assert out["falsifier"]["unconfirmed"] == 0  # every counterexample confirmed by a rollout
     assert "check_system" in capsys.readouterr().out
 
 
