@@ -16,7 +16,7 @@ def test_quickstart_notebook_runs(tmp_path, monkeypatch):
     import nbformat
     from nbclient import NotebookClient
 
-    work, site = tmp_path / "work", tmp_path / "site"  # no repository (and no ../shared) around the notebook
+    work, site = tmp_path / "work", tmp_path / "site"  # no repository (and no project data folder) around the notebook
     work.mkdir(), site.mkdir()
     shutil.copy(NOTEBOOK, work / NOTEBOOK.name)
     (site / "reachjax").symlink_to(REPO_ROOT / "reachjax")  # the package under test alone, as installed
