@@ -4,8 +4,9 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PRESET ?= quick
-# SEED=N: the verifications' seed (default: the preset's)
-STUDY_ARGS = --preset $(PRESET) $(if $(SEED),--seed $(SEED) --out runs/$@_seed$(SEED))
+# SEED=N: the seed of every random stream (default: the preset's); REFIT_SEEDS=K: K refits of the same labels
+STUDY_ARGS = --preset $(PRESET) $(if $(SEED),--seed $(SEED) --out runs/$@_seed$(SEED)) \
+	$(if $(REFIT_SEEDS),--refit-seeds $(REFIT_SEEDS))
 
 .PHONY: install test test-fast lint multivehicle rocket rocket-nogo dubins3d bench clean
 

@@ -31,11 +31,18 @@ def study_main(build, argv=None):
     parser.add_argument("--no-falsify", action="store_true", help="skip the counterexample search")
     parser.add_argument("--falsifier-labels", action="store_true",
                         help="refit on the falsifier's counterexamples too, in place of as many uniform labels")
+    parser.add_argument("--refit-seeds", type=int, default=None, metavar="K",
+                        help="refit the same labels K times (refit seeds 0..K-1) and certify each adjusted tube: "
+                             "the adjusted volume's mean and range (default 1)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     study = build(args.preset, checkpoint=args.checkpoint)
     if args.seed is not None:
         study = study.with_seed(args.seed)
+    if args.refit_seeds is not None:
+        if args.refit_seeds < 1:
+            parser.error(f"--refit-seeds must be >= 1; got {args.refit_seeds}")
+        study = dataclasses.replace(study, refit_seeds=args.refit_seeds)
     if args.no_falsify:
         study = dataclasses.replace(study, falsify=None)
     if args.falsifier_labels:

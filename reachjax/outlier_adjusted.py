@@ -46,6 +46,9 @@ class RetrainSettings:
         num_steps: Adam steps; ``batch_size`` labels per step.
         eval_every: steps between validation evaluations (and candidate checkpoints).
         seed: labels and minibatch order derive from it.
+        refit_seed: the refit's own minibatch stream within ``seed`` (the labels stay
+            ``seed``'s): 0 is a study's refit, 1, 2, ... are further refits of the same
+            labels, which measure how much the adjusted tube depends on the training's draw.
         selection: checkpoint-selection criterion on the validation split:
             ``"max_unsafe_value"`` (SPEC 7: minimise ``max {V : J <= 0}``, mirrored for
             reach) or ``"recoverable_volume"`` (maximise the fraction of validation states
@@ -63,10 +66,13 @@ class RetrainSettings:
     eval_every: int = 100
     seed: int = 0
     selection: str = "max_unsafe_value"
+    refit_seed: int = 0
 
     def __post_init__(self):
         if not (isinstance(self.seed, int) and 0 <= self.seed < 2 ** 63 - 1):
             raise ValueError(f"seed must be an integer in [0, 2**63 - 1); got {self.seed!r}")
+        if not (isinstance(self.refit_seed, int) and 0 <= self.refit_seed < 2 ** 31):
+            raise ValueError(f"refit_seed must be an integer in [0, 2**31); got {self.refit_seed!r}")
         if self.selection not in CHECKPOINT_SELECTIONS:
             raise ValueError(f"selection must be one of {CHECKPOINT_SELECTIONS}; got {self.selection!r}")
         if not (isinstance(self.num_labels, int) and self.num_labels >= 10):
@@ -296,8 +302,7 @@ def retrain(value: Value, labels: dict, settings: RetrainSettings, out_dir: Path
                        "recoverable_fraction": recoverable_fraction(v, val_j, mode)}
 
     start = jnp.asarray(selection_score(values_fn(params, val_x), val_j, mode, settings.selection), jnp.float32)
-    state = RetrainState(jnp.asarray(0), params, optimizer.init(params), params, start,
-                         jax.random.PRNGKey(settings.seed + 1))
+    state = RetrainState(jnp.asarray(0), params, optimizer.init(params), params, start, minibatch_key(settings))
     config = run_config(system_to_dict(system), {**dataclasses.asdict(settings),
                         "num_train": len(labels["train_states"]), "num_val": int(val_x.shape[0])},
                         policy=value.fingerprint(), labels=fingerprint(labels),
@@ -311,6 +316,12 @@ def retrain(value: Value, labels: dict, settings: RetrainSettings, out_dir: Path
     if ran or not (out / "history.json").exists():
         atomic_write_json(out / "history.json", history)
     return Refit(rebuild(state.best_params), history)
+
+
+def minibatch_key(settings: RetrainSettings) -> Array:
+    """The refit's minibatch key: from ``seed`` alone for ``refit_seed`` 0, else folded with it."""
+    key = jax.random.PRNGKey(settings.seed + 1)
+    return key if settings.refit_seed == 0 else jax.random.fold_in(key, settings.refit_seed)
 
 
 def _steps_to_run(out: Path, settings: RetrainSettings) -> bool:

@@ -66,6 +66,9 @@ class Study:
         falsify: the counterexample search after each certificate (None: skipped).
         pairwise_resolution: the pair grid of the multivehicle proofs (None: skipped).
         falsifier_labels: refit on the falsifier's counterexamples in place of as many labels.
+        refit_seeds: refits of the same labels (``RetrainSettings.refit_seed`` 0, 1, ...), each
+            with its adjusted certificate: the spread the sampling-only volume interval leaves
+            out. 1: the study's refit alone.
     """
 
     name: str
@@ -80,6 +83,11 @@ class Study:
     falsify: FalsifySettings | None = None
     pairwise_resolution: tuple[int, int, int] | None = None
     falsifier_labels: bool = False
+    refit_seeds: int = 1
+
+    def __post_init__(self):
+        if not (isinstance(self.refit_seeds, int) and self.refit_seeds >= 1):
+            raise ValueError(f"refit_seeds must be an integer >= 1; got {self.refit_seeds!r}")
 
     def with_seed(self, seed: int) -> Study:
         """The same study with every random stream derived from ``seed``: the verifications
@@ -101,6 +109,8 @@ class StudyResult:
         retrain_history: one row per refit evaluation.
         falsification: the falsifier's section per tube (None when skipped).
         pairwise_proofs: the multivehicle proofs (None when skipped).
+        refit_spread: the adjusted certificate per refit seed with their mean and range
+            (``study_steps.refit_spread``; None for one refit seed).
         figures: file names of the figures drawn.
         checksums: SHA-256 of the cost labels and of the refit's parameters (where two
             machines part: labels come from rollouts, the refit from gradient training).
@@ -116,6 +126,7 @@ class StudyResult:
     retrain_history: list
     falsification: Mapping[str, Any]
     pairwise_proofs: Mapping[str, Any] | None
+    refit_spread: Mapping[str, Any] | None
     figures: Mapping[str, str]
     checksums: Mapping[str, str]
     settings: Mapping[str, Any]
@@ -134,6 +145,8 @@ class StudyResult:
                 "iterative_baseline": None if base is None else {
                     "volume": None if base.volume is None else base.volume.estimate, "epsilon": base.epsilon,
                     "rounds": base.rounds, "final_round_clean": base.final_round_clean},
+                "adjusted_spread": None if self.refit_spread is None else {
+                    k: v for k, v in self.refit_spread.items() if k != "rows"},
                 "falsification": dict(self.falsification), "pairwise_proofs": study_steps.proof_summary(
                     self.pairwise_proofs), "checksums": dict(self.checksums), "provenance": dict(self.provenance),
                 "step_seconds": dict(self.step_seconds), "wall_time_s": self.wall_time_s}
@@ -142,7 +155,8 @@ class StudyResult:
         return {"study": self.study, "summary": self.summary(), "baseline": _strip(self.baseline),
                 "adjusted": _strip(self.adjusted), "retrain_history": list(self.retrain_history),
                 "figures": dict(self.figures), "falsification": dict(self.falsification),
-                "pairwise_proofs": self.pairwise_proofs, "settings": dict(self.settings)}
+                "pairwise_proofs": self.pairwise_proofs, "refit_spread": self.refit_spread,
+                "settings": dict(self.settings)}
 
 
 def _strip(result: Verification) -> dict:
@@ -186,7 +200,8 @@ def policy_for(study: Study, out: Path, progress: bool) -> Value:
 
 
 #: What a study derives from its policy: recomputed when the policy changes.
-POLICY_ARTEFACTS = ("labels.npz", "labels.partial.npz", "retrain", "baseline", "adjusted", "results.json",
+POLICY_ARTEFACTS = ("labels.npz", "labels.partial.npz", "retrain", "baseline", "adjusted", "refit_spread",
+                    "results.json",
                     "figure_data.npz", "fig4_brt_slice.png", "fig5_volumes.png", "pairwise_proofs.json",
                     "pairwise_brt.npz", "fig7_counterexample.png")
 
@@ -244,8 +259,8 @@ class _Pipeline:
         self.lap("verify_baseline")
         found = {"baseline": self.falsified("baseline", policy, policy, baseline)}
         self.lap("falsify_baseline")
-        refit = outlier_adjusted.retrain(policy, study_steps.refit_labels(study, labels, out, found["baseline"]),
-                                         study.retrain, out / "retrain", progress=self.progress)
+        refit_labels = study_steps.refit_labels(study, labels, out, found["baseline"])
+        refit = outlier_adjusted.retrain(policy, refit_labels, study.retrain, out / "retrain", progress=self.progress)
         self.lap("retrain")
         # the iterative method is the baseline's alternative, run on the original tube only
         adjusted = self.verified("adjusted", policy, refit.value, dataclasses.replace(study.verify, iterative_rounds=0),
@@ -254,11 +269,13 @@ class _Pipeline:
         self.lap("verify_adjusted")
         found["adjusted"] = self.falsified("adjusted", policy, refit.value, adjusted)
         self.lap("falsify_adjusted")
+        spread = self.spread(policy, refit_labels, refit, adjusted)
+        self.lap("refit_spread")
         proofs = self.pairwise(policy, refit.value, baseline, adjusted)
         self.lap("pairwise_proofs")
         figures = study_steps.study_figures(study, policy, refit.value, baseline, adjusted, out, found["baseline"])
         self.lap("figures")
-        return self.finish(policy, refit, labels, baseline, adjusted, found, proofs, figures)
+        return self.finish(policy, refit, labels, baseline, adjusted, found, proofs, figures, spread)
 
     def verified(self, name, policy, set_value, settings, box=None, extra=None) -> Verification:
         def compute():
@@ -279,6 +296,28 @@ class _Pipeline:
                **(extra or {})}
         (self.out / name).mkdir(parents=True, exist_ok=True)
         return _cached_verification(self.out / name / "summary.json", key, compute)
+
+    def spread(self, policy, refit_labels, refit, adjusted: Verification):
+        """Refit the same labels at ``refit_seed`` 1, 2, ... and certify each adjusted tube as the
+        study's own (no falsifier, no figures): ``study_steps.refit_spread`` of all of them."""
+        study = self.study
+        if study.refit_seeds == 1:
+            shutil.rmtree(self.out / "refit_spread", ignore_errors=True)
+            return None
+        rows = [study_steps.spread_row(0, adjusted, _checksum(refit.value))]
+        settings = dataclasses.replace(study.verify, iterative_rounds=0)
+        for r in range(1, study.refit_seeds):
+            retrain = dataclasses.replace(study.retrain, refit_seed=r)
+            folder = self.out / "refit_spread" / f"refit_seed{r}"
+            other = outlier_adjusted.retrain(policy, refit_labels, retrain, folder / "retrain", progress=self.progress)
+            key = {**self.common, "verify": dataclasses.asdict(settings), "set": f"refit_seed{r}",
+                   "set_value": other.value.fingerprint(), "retrain": dataclasses.asdict(retrain),
+                   "falsifier_labels": study.falsifier_labels}
+            folder.mkdir(parents=True, exist_ok=True)
+            result = _cached_verification(folder / "summary.json", key, lambda v=other.value: verify(
+                policy, settings, set_value=v, rollout_settings=study.rollout, progress=self.progress))
+            rows.append(study_steps.spread_row(r, result, _checksum(other.value)))
+        return study_steps.refit_spread(rows)
 
     def falsified(self, name, policy, set_value, result: Verification):
         study = self.study
@@ -307,14 +346,14 @@ class _Pipeline:
             print(f"warning: pairwise proofs skipped ({err}); the other results are saved", file=sys.stderr)
             return {"skipped": str(err)}
 
-    def finish(self, policy, refit, labels, baseline, adjusted, found, proofs, figures) -> StudyResult:
+    def finish(self, policy, refit, labels, baseline, adjusted, found, proofs, figures, spread) -> StudyResult:
         study = self.study
         members = study_steps.certified_members(study, policy, refit.value, baseline, adjusted)
         result = StudyResult(
             study=study.name, baseline=baseline, adjusted=adjusted,
             adjusted_minus_baseline=paired_volume_difference(*members), retrain_history=refit.history,
             falsification={"baseline": _strip_key(found["baseline"]), "adjusted": _strip_key(found["adjusted"])},
-            pairwise_proofs=proofs, figures=figures or {},
+            pairwise_proofs=proofs, refit_spread=spread, figures=figures or {},
             checksums={"labels": _checksum({k: labels[k] for k in sorted(labels)}),
                        "refit_parameters": _checksum(refit.value)},
             settings={**self.common, "retrain": dataclasses.asdict(study.retrain)}, provenance=machine(),

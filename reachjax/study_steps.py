@@ -231,6 +231,30 @@ def certified_members(study, policy: Value, adjusted: Value, baseline: Verificat
     return members(policy, baseline), members(adjusted, adjusted_result)
 
 
+def spread_row(refit_seed: int, result: Verification, parameters_checksum: str) -> dict:
+    """One refit seed's adjusted certificate (``refit_spread``'s rows)."""
+    cert = result.certificate
+    return {"refit_seed": refit_seed, "certified": cert.certified, "volume": cert.volume.estimate,
+            "volume_interval": [cert.volume.low, cert.volume.high], "level": cert.level, "k": cert.k,
+            "n": cert.n, "method": cert.method, "learned_volume": result.learned_volume.estimate,
+            "refit_parameters": parameters_checksum}
+
+
+def refit_spread(rows: list[dict]) -> dict:
+    """Mean and range of the adjusted certified volume over refits of the same labels.
+
+    Each row's interval covers only the sampling of uniform points for its fixed network;
+    the range is the refit's own variation, which that interval leaves out."""
+    if not rows:
+        raise ValueError("rows must hold at least one refit seed's row")
+    volumes = np.array([row["volume"] for row in rows], np.float64)
+    return {"refit_seeds": [row["refit_seed"] for row in rows], "volumes": volumes.tolist(),
+            "mean": float(volumes.mean()), "min": float(volumes.min()), "max": float(volumes.max()),
+            "note": "each volume's interval covers the sampling of uniform points for its fixed network "
+                    "only; the range over refit seeds is the training's variation",
+            "rows": rows}
+
+
 def summary_lines(s: dict) -> list[str]:
     """The lines ``study.print_summary`` prints."""
     lines = [f"study {s['study']}: epsilon {s['epsilon']:g}, beta {s['beta']:g}, n {s['n']:,} "
@@ -254,6 +278,11 @@ def summary_lines(s: dict) -> list[str]:
     if d:
         lines.append(f"adjusted - baseline volume: {d['estimate']:.4f} (95% paired interval "
                      f"[{d['low']:.4f}, {d['high']:.4f}])")
+    spread = s.get("adjusted_spread")
+    if spread:
+        lines.append(f"adjusted certified volume over {len(spread['volumes'])} refit seeds of the same labels: "
+                     f"mean {spread['mean']:.4f}, range [{spread['min']:.4f}, {spread['max']:.4f}] "
+                     f"(the 95% intervals above cover sampling only)")
     it = s.get("iterative_baseline")
     if it and it.get("rounds"):
         lines.append(f"iterative baseline: volume {it['volume']:.4f} after {it['rounds']} rounds, "

@@ -147,3 +147,25 @@ def test_extra_labels_replace_the_last_uniform_training_labels_and_keep_validati
         oa.with_extra_labels(labels, extra, [0.0, 0.0, 0.0], replace_last=10)
     with pytest.raises(ValueError, match="one entry per extra state"):
         oa.with_extra_labels(labels, extra, [0.0])
+
+
+def test_refit_seed_0_is_the_studys_refit_and_others_are_new_streams():
+    settings = oa.RetrainSettings(seed=4)
+    same = oa.minibatch_key(settings)
+    np.testing.assert_array_equal(same, jax.random.PRNGKey(5))  # the refit's stream before refit_seed existed
+    others = [np.asarray(oa.minibatch_key(dataclasses.replace(settings, refit_seed=r))) for r in (1, 2)]
+    assert not np.array_equal(others[0], same) and not np.array_equal(others[0], others[1])
+    for bad in (-1, 1.5, 2 ** 31):
+        with pytest.raises(ValueError, match="refit_seed must be an integer"):
+            oa.RetrainSettings(refit_seed=bad)
+
+
+def test_refit_spread_is_the_mean_and_range_of_the_rows():
+    from reachjax.study_steps import refit_spread
+
+    rows = [{"refit_seed": r, "volume": v} for r, v in enumerate((0.75, 0.70, 0.80))]
+    spread = refit_spread(rows)
+    assert (spread["min"], spread["max"]) == (0.70, 0.80) and spread["mean"] == pytest.approx(0.75)
+    assert spread["refit_seeds"] == [0, 1, 2] and "sampling of uniform points" in spread["note"]
+    with pytest.raises(ValueError, match="rows must hold at least one"):
+        refit_spread([])

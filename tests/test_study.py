@@ -1,6 +1,7 @@
 """The study pipeline (``reachjax.study``): every study's whole pipeline with a tiny network
 and tiny n; resume; fresh seeds."""
 
+import dataclasses
 import json
 import os
 
@@ -44,7 +45,8 @@ def test_study_smoke_pipeline(name, tmp_path):
     assert s["n"] == study.verify.n and s["epsilon"] == study.verify.epsilon
     steps = s["step_seconds"]
     assert list(steps) == ["train", "labels", "verify_baseline", "falsify_baseline", "retrain", "verify_adjusted",
-                           "falsify_adjusted", "pairwise_proofs", "figures"]
+                           "falsify_adjusted", "refit_spread", "pairwise_proofs", "figures"]
+    assert saved["refit_spread"] is None and s["adjusted_spread"] is None  # one refit seed: no spread
     for part in ("baseline", "adjusted"):  # the falsifier's section beside each certificate
         section = saved["falsification"][part]
         if section is not None:
@@ -142,3 +144,33 @@ def test_seeds_0_and_2_give_different_cost_labels(tmp_path):
                                            study.rollout) for seed in (0, 2)]
     assert not np.array_equal(labels[0]["train_states"], labels[1]["train_states"])
     assert labels[0]["train_states"].shape == labels[1]["train_states"].shape
+
+
+@pytest.mark.slow
+def test_two_smoke_studies_from_nothing_agree_and_refit_seeds_give_the_spread(tmp_path):
+    """Two runs from nothing on one machine give the same adjusted certificate and checksums;
+    refit seeds 0, 1, 2 of the same labels give three refits and their volumes' mean and range."""
+    study = dataclasses.replace(dubins3d.build("smoke"), refit_seeds=3)
+    first, second = (run_study(study, tmp_path / name, progress=False) for name in ("a", "b"))
+    assert first.adjusted.certificate.to_json() == second.adjusted.certificate.to_json()
+    assert first.checksums == second.checksums and first.refit_spread == second.refit_spread
+    saved = json.loads((tmp_path / "a" / "results.json").read_text())
+    assert saved["summary"]["provenance"]["cpu"] == first.provenance["cpu"] != ""
+    spread = saved["refit_spread"]
+    rows = spread["rows"]
+    assert [row["refit_seed"] for row in rows] == spread["refit_seeds"] == [0, 1, 2]
+    assert len({row["refit_parameters"] for row in rows}) == 3  # three different refits
+    assert rows[0]["refit_parameters"] == saved["summary"]["checksums"]["refit_parameters"]
+    assert rows[0]["volume"] == first.adjusted.certificate.volume.estimate
+    volumes = [row["volume"] for row in rows]
+    assert spread["volumes"] == volumes and spread["min"] == min(volumes) and spread["max"] == max(volumes)
+    assert spread["mean"] == pytest.approx(sum(volumes) / 3, rel=1e-12)
+    assert saved["summary"]["adjusted_spread"]["mean"] == spread["mean"]
+    for r in (1, 2):  # each further refit certified as the study's own adjusted tube
+        on_disk = json.loads((tmp_path / "a" / "refit_spread" / f"refit_seed{r}" / "summary.json").read_text())
+        assert on_disk["certificate"]["k"] == rows[r]["k"] and on_disk["study_settings"]["retrain"]["refit_seed"] == r
+
+
+def test_refit_seeds_are_checked():
+    with pytest.raises(ValueError, match="refit_seeds must be an integer >= 1"):
+        dataclasses.replace(dubins3d.build("smoke"), refit_seeds=0)
