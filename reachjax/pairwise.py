@@ -91,6 +91,8 @@ class PairwiseBRT:
         margin_detail: the three grids' errors, the observed order, the factor, the Euler
             allowance and how they were measured.
         solve_seconds: wall time of the three grid solves.
+        fine_values: ``(len(times), *fine_shape)`` the finest grid's tube (its evasive feedback
+            in ``check_proofs``); kept in memory only, not in ``save_pairwise_brt``'s file.
     """
 
     system: MultiVehicle
@@ -100,6 +102,7 @@ class PairwiseBRT:
     margin: float
     margin_detail: dict
     solve_seconds: float = float("nan")
+    fine_values: np.ndarray | None = dataclasses.field(default=None, repr=False)
 
     @property
     def interpolant(self) -> GridInterpolant:
@@ -108,6 +111,10 @@ class PairwiseBRT:
     def value_function(self) -> ValueFunction:
         """The pair tube as a value function (its policy is the most evasive one)."""
         return tube_value_function(self.pair, self.values, self.times)
+
+    def fine_value_function(self) -> ValueFunction | None:
+        """The finest grid's tube as a value function (None when not held, e.g. a loaded file)."""
+        return None if self.fine_values is None else tube_value_function(self.pair, self.fine_values, self.times)
 
     def pair_values(self, states: ArrayLike) -> np.ndarray:
         """``(n, 3)`` pair values ``V_pair(r_ij, T)`` of ``(n, 9)`` states (NaN outside the pair box)."""
@@ -208,7 +215,7 @@ def solve_pairwise_brt(system: MultiVehicle, resolution: tuple[int, int, int] = 
     times = tube_times(system.t_max, time_step)
     _, values = solve_tube(pair, grids[0], times, accuracy=accuracy)
     middle_states, middle = solve_tube(pair, grids[1], [system.t_max], accuracy=accuracy)
-    fine_states, fine = solve_tube(pair, grids[2], [system.t_max], accuracy=accuracy)
+    fine_states, fine = solve_tube(pair, grids[2], times, accuracy=accuracy)  # whole tube: its feedback
     top = [0.0, system.t_max]
     first = _grid_difference(pair, values, times, middle_states, middle[-1], system.t_max, band)
     second = _grid_difference(pair, middle, top, fine_states, fine[-1], system.t_max, band)
@@ -230,7 +237,8 @@ def solve_pairwise_brt(system: MultiVehicle, resolution: tuple[int, int, int] = 
               "accuracy": accuracy,
               "measured": "at t = T, at the finer grid's nodes where either value is <= band"}
     return PairwiseBRT(system=system, pair=pair, values=np.asarray(values, np.float32), times=np.asarray(times),
-                       margin=margin, margin_detail=detail, solve_seconds=time.perf_counter() - started)
+                       margin=margin, margin_detail=detail, solve_seconds=time.perf_counter() - started,
+                       fine_values=np.asarray(fine, np.float32))
 
 
 def check_horizon(brt: PairwiseBRT, horizon: float, dt: float | None = None) -> None:
@@ -311,18 +319,20 @@ def proven_unsafe_volumes(brt: PairwiseBRT, sets: Mapping[str, tuple[Value, floa
 def check_proofs(brt: PairwiseBRT, policy: Value, states: ArrayLike,
                  rollout_settings: RolloutSettings = RolloutSettings(), *, search_steps: int = 60,
                  search_starts: int = 8, seed: int = 0) -> dict:
-    """Roll grid-certified unsafe states out three ways; all must violate for the margin to hold.
+    """Roll grid-certified unsafe states out four ways; all must violate for the margin to hold.
 
     1. the 9D rollout under the learned ``policy``;
     2. the pair whose grid value is lowest, steered by the pair grid's optimal (most evasive)
        feedback;
+    2b. that pair steered by the finest grid's evasive feedback (when ``brt`` holds it);
     3. that pair under open-loop turn rates of both cars chosen by a gradient search that
        maximises the smallest distance over the Euler steps (``open_loop_escape``).
 
     The rollout horizon must be the pair tube's ``t_max`` (``check_horizon``).
 
     Returns dict: ``checked``, ``trivial`` / ``dynamic`` (already colliding at ``t = 0`` or
-    not), ``learned_policy_unsafe``, ``evasive_pair_unsafe``, ``open_loop_unsafe`` (counts),
+    not), ``learned_policy_unsafe``, ``evasive_pair_unsafe``, ``evasive_fine_pair_unsafe``
+    (absent without the finest tube), ``open_loop_unsafe`` (counts),
     each unsafe count also over the dynamic states (``..._dynamic``), and the largest cost
     each found (a cost above 0 is an escape: the proof failed).
     """
@@ -339,13 +349,17 @@ def check_proofs(brt: PairwiseBRT, policy: Value, states: ArrayLike,
     deepest = np.nanargmin(np.where(np.isnan(pv), np.inf, pv), axis=1)
     rel = np.asarray(pair_states(states))[np.arange(len(states)), deepest]
     pair_out = rollout(brt.value_function(), rel, rollout_settings)
+    fine_value = brt.fine_value_function()
+    fine_out = None if fine_value is None else rollout(fine_value, rel, rollout_settings)
     pairs = np.asarray(PAIRS)[deepest]
     escape = open_loop_escape(brt.system, states, pairs, rollout_settings.dt, rollout_settings.num_steps(horizon),
                               steps=search_steps, starts=search_starts, seed=seed)
     out: dict[str, Any] = {"checked": len(states), "trivial": int(trivial.sum()), "dynamic": int((~trivial).sum())}
-    for name, unsafe, costs in (("learned_policy", nine["unsafe"], nine["costs"]),
-                                ("evasive_pair", pair_out["unsafe"], pair_out["costs"]),
-                                ("open_loop", escape <= 0, escape)):
+    ways = [("learned_policy", nine["unsafe"], nine["costs"]), ("evasive_pair", pair_out["unsafe"], pair_out["costs"])]
+    if fine_out is not None:
+        ways.append(("evasive_fine_pair", fine_out["unsafe"], fine_out["costs"]))
+        out["fine_resolution"] = list(brt.fine_values.shape[1:])
+    for name, unsafe, costs in (*ways, ("open_loop", escape <= 0, escape)):
         out[f"{name}_unsafe"] = int(np.sum(unsafe))
         out[f"{name}_unsafe_dynamic"] = int(np.sum(unsafe & ~trivial))
         out[f"largest_{name}_cost"] = float(np.max(costs))

@@ -223,7 +223,8 @@ def test_proofs_are_checked_on_dynamic_states_nearest_the_margin(brt):
     straight = rj.ValueFunction(MV, lambda t, x: MV.target(x), takes_params=False, name="l")
     checked = check_proofs(brt, straight, sample, RolloutSettings(dt=0.01), search_steps=20)
     assert checked["checked"] == checked["dynamic"] == len(sample) and checked["trivial"] == 0
-    for name in ("learned_policy", "evasive_pair", "open_loop"):
+    assert checked["fine_resolution"] == list(brt.fine_values.shape[1:]) == [46, 46, 36]
+    for name in ("learned_policy", "evasive_pair", "evasive_fine_pair", "open_loop"):
         assert checked[f"{name}_unsafe"] == checked[f"{name}_unsafe_dynamic"] == len(sample)
         assert checked[f"largest_{name}_cost"] <= 0
 
@@ -242,7 +243,7 @@ def test_proven_unsafe_states_violate_under_the_learned_and_the_most_evasive_pol
     checked = check_proofs(brt, policy, sample)
     assert checked["checked"] == len(sample) and checked["trivial"] == 16 and checked["dynamic"] == 48
     assert checked["learned_policy_unsafe"] == len(sample) and checked["evasive_pair_unsafe"] == len(sample)
-    assert checked["open_loop_unsafe"] == len(sample)
+    assert checked["evasive_fine_pair_unsafe"] == checked["open_loop_unsafe"] == len(sample)
     report = proven_unsafe_volume(brt, policy, num=20_000)
     box, of_set = report["box"], report["of_set"]
     assert box["low"] <= box["estimate"] <= box["high"] and of_set["total"] > 15_000
