@@ -112,9 +112,11 @@ class PairwiseBRT:
         """The pair tube as a value function (its policy is the most evasive one)."""
         return tube_value_function(self.pair, self.values, self.times)
 
-    def fine_value_function(self) -> ValueFunction | None:
-        """The finest grid's tube as a value function (None when not held, e.g. a loaded file)."""
-        return None if self.fine_values is None else tube_value_function(self.pair, self.fine_values, self.times)
+    def fine_value_function(self) -> ValueFunction:
+        """The finest grid's tube as a value function (a ValueError when not held, e.g. a loaded file)."""
+        if self.fine_values is None:
+            raise ValueError("this PairwiseBRT holds no finest-grid tube (solve_pairwise_brt keeps it; files do not)")
+        return tube_value_function(self.pair, self.fine_values, self.times)
 
     def pair_values(self, states: ArrayLike) -> np.ndarray:
         """``(n, 3)`` pair values ``V_pair(r_ij, T)`` of ``(n, 9)`` states (NaN outside the pair box)."""
@@ -349,8 +351,10 @@ def check_proofs(brt: PairwiseBRT, policy: Value, states: ArrayLike,
     deepest = np.nanargmin(np.where(np.isnan(pv), np.inf, pv), axis=1)
     rel = np.asarray(pair_states(states))[np.arange(len(states)), deepest]
     pair_out = rollout(brt.value_function(), rel, rollout_settings)
-    fine_value = brt.fine_value_function()
-    fine_out = None if fine_value is None else rollout(fine_value, rel, rollout_settings)
+    fine_out, fine_shape = None, []
+    if brt.fine_values is not None:
+        fine_shape = list(brt.fine_values.shape[1:])
+        fine_out = rollout(brt.fine_value_function(), rel, rollout_settings)
     pairs = np.asarray(PAIRS)[deepest]
     escape = open_loop_escape(brt.system, states, pairs, rollout_settings.dt, rollout_settings.num_steps(horizon),
                               steps=search_steps, starts=search_starts, seed=seed)
@@ -358,7 +362,7 @@ def check_proofs(brt: PairwiseBRT, policy: Value, states: ArrayLike,
     ways = [("learned_policy", nine["unsafe"], nine["costs"]), ("evasive_pair", pair_out["unsafe"], pair_out["costs"])]
     if fine_out is not None:
         ways.append(("evasive_fine_pair", fine_out["unsafe"], fine_out["costs"]))
-        out["fine_resolution"] = list(brt.fine_values.shape[1:])
+        out["fine_resolution"] = fine_shape
     for name, unsafe, costs in (*ways, ("open_loop", escape <= 0, escape)):
         out[f"{name}_unsafe"] = int(np.sum(unsafe))
         out[f"{name}_unsafe_dynamic"] = int(np.sum(unsafe & ~trivial))
