@@ -11,6 +11,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from reachjax.cli import devices_arg
 from reachjax.study import SliceSpec, Study, run_study
 
 __all__ = ["SliceSpec", "Study", "study_main"]
@@ -34,6 +35,9 @@ def study_main(build, argv=None):
     parser.add_argument("--refit-seeds", type=int, default=None, metavar="K",
                         help="refit the same labels K times (refit seeds 0..K-1) and certify each adjusted tube: "
                              "the adjusted volume's mean and range (default 1)")
+    parser.add_argument("--devices", default=None, type=devices_arg, metavar="N|all",
+                        help="run verifications, labels and the falsifier's confirmations on the first N local "
+                             "devices or on all (default: the default device); results do not depend on it")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     study = build(args.preset, checkpoint=args.checkpoint)
@@ -43,6 +47,8 @@ def study_main(build, argv=None):
         if args.refit_seeds < 1:
             parser.error(f"--refit-seeds must be >= 1; got {args.refit_seeds}")
         study = dataclasses.replace(study, refit_seeds=args.refit_seeds)
+    if args.devices is not None:
+        study = dataclasses.replace(study, devices=args.devices)
     if args.no_falsify:
         study = dataclasses.replace(study, falsify=None)
     if args.falsifier_labels:

@@ -345,6 +345,19 @@ def _run_certify(args):
 # ---------------------------------------------------------------------------- verify
 
 
+def devices_arg(text: str) -> int | str:
+    """``--devices``'s value: a positive integer or ``all`` (an argparse ``type``)."""
+    if text == "all":
+        return text
+    try:
+        count = int(text)
+    except ValueError:
+        count = 0
+    if count < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer or 'all'; got {text!r}")
+    return count
+
+
 def _add_verify_parser(sub):
     p = sub.add_parser("verify", help="certify a learned tube and recover the safe set",
                        description="Sample N states from the learned safe set, roll them out, "
@@ -382,11 +395,22 @@ def _add_verify_parser(sub):
                         "rollouts (reachjax.falsify; default 0: no search)")
     p.add_argument("--falsify-method", choices=FALSIFY_METHODS, default="gradient",
                    help="search method of --falsify-budget (default gradient)")
+    p.add_argument("--devices", default=None, type=devices_arg, metavar="N|all",
+                   help="run the value passes and rollouts on the first N devices or on all devices of all "
+                        "processes (default: the default device); the results do not depend on it")
+    p.add_argument("--distributed", action="store_true",
+                   help="join a jax.distributed run first (SLURM / Open MPI detected, or REACHJAX_COORDINATOR, "
+                        "REACHJAX_NUM_PROCESSES, REACHJAX_PROCESS_ID); implies --devices all; process 0 writes")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(run=_run_verify)
 
 
 def _run_verify(args):
+    if args.distributed:  # before any JAX work
+        from reachjax.parallel import initialize_distributed
+
+        initialize_distributed()
+        args.devices = "all"
     from reachjax.certificates import iterative_sample_size
     from reachjax.falsify import FalsifySettings
     from reachjax.io import check_output_dir, directory_lock, record_outputs
@@ -409,6 +433,14 @@ def _run_verify(args):
     check_volume_samples(settings.volume_samples, force=args.force)
     rollout_settings = RolloutSettings(dt=args.dt, chunk_size=args.chunk_size)
     system = checkpoint_system(args)  # a contradicting flag is refused before --out is made
+    from reachjax.engine import Engine
+
+    engine = Engine.on(args.devices)
+    if not engine.writes:  # another process of a distributed run: compute, write nothing
+        policy = _load_model(args.checkpoint, system, normalisation_from_args(args, system))
+        verify(policy, settings, rollout_settings=rollout_settings, progress=False, falsify=falsify,
+               cache_dir=Path(args.out) / ".rollouts", cache_block=args.save_every, devices=engine)
+        return
     out = check_output_dir(args.out, resume=args.resume, force=args.force)
     policy = _load_model(args.checkpoint, system, normalisation_from_args(args, system))
     check_rollout_work(planned, rollout_settings.resolve_horizon(policy.system.t_max), rollout_settings.dt,
@@ -423,7 +455,7 @@ def _run_verify(args):
               file=sys.stderr)
         results = verify(policy, settings, rollout_settings=rollout_settings, progress=not args.no_progress,
                          cache_dir=out / ".rollouts", cache_block=args.save_every, return_samples=True,
-                         falsify=falsify, provenance=checkpoint_provenance(args.checkpoint))
+                         falsify=falsify, provenance=checkpoint_provenance(args.checkpoint), devices=engine)
         path = save_verification(results, out)
         written = [path, *(out / name for name in ("samples.npz", "counterexamples.npz", "falsification.json")
                            if (out / name).is_file())]

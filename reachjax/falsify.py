@@ -45,12 +45,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.early_exit import early_exit_rollout
+from reachjax.engine import Engine
 from reachjax.io import atomic_save_npz, atomic_write_json
 from reachjax.rollout import (
     RolloutSettings,
     closed_loop_step,
-    rollout,
     rollout_one,
     running_cost_init,
     time_to_go_schedule,
@@ -58,7 +57,7 @@ from reachjax.rollout import (
 from reachjax.sampling import SetSampler
 from reachjax.systems.base import System, wrap_angle
 from reachjax.types import ArrayLike, PathLike
-from reachjax.value import HeldControl, Value, as_value, chunked_values, same_problem
+from reachjax.value import HeldControl, Value, as_value, same_problem
 
 __all__ = [
     "FALSIFY_METHODS",
@@ -363,7 +362,7 @@ def _cross_entropy_search(policy, set_value, pool, times, dt, t_top, *, settings
 
 def falsify(policy: Value, settings: FalsifySettings = FalsifySettings(), *,
             set_value: Value | None = None,
-            rollout_settings: RolloutSettings = RolloutSettings()) -> Falsification:
+            rollout_settings: RolloutSettings = RolloutSettings(), engine: Engine | None = None) -> Falsification:
     """Search ``S_delta`` for counterexamples and confirm each with a plain rollout and with
     the certificate's early-exit rollout path.
 
@@ -372,24 +371,27 @@ def falsify(policy: Value, settings: FalsifySettings = FalsifySettings(), *,
         settings: method, budget in trajectories, level ``delta``, seed.
         set_value: the value function defining ``S_delta``; default ``policy``.
         rollout_settings: the same Euler step and horizon as certification.
+        engine: where the pool's values and the confirming rollouts run (``reachjax.engine``;
+            default: the default device); the search itself runs on the default device.
 
     Returns:
         a ``Falsification``: confirmed, deduplicated counterexample states with their set
         values, costs and violation times, and the trajectories simulated.
     """
     started = time.perf_counter()
+    engine = Engine() if engine is None else engine
     policy = as_value(policy, "policy")
     set_value = policy if set_value is None else as_value(set_value, "set_value")
     same_problem(policy, set_value)
     system = set_value.system
     horizon = rollout_settings.resolve_horizon(system.t_max)
-    pool = _uniform_pool(set_value, settings, horizon, settings.budget + settings.batch)
+    pool = _uniform_pool(set_value, settings, horizon, settings.budget + settings.batch, engine)
     center, half = _box(system)
     if settings.method == "uniform":
         states = pool[:settings.budget]
-        plain = rollout(policy, states, rollout_settings)
+        plain = engine.rollout(policy, states, rollout_settings)
         seen = plain["unsafe"]
-        keep = seen & _certificate_path_unsafe(policy, states, rollout_settings)
+        keep = seen & _certificate_path_unsafe(policy, states, rollout_settings, engine)
         found = _Found(states[keep], np.flatnonzero(keep) + 1, plain["costs"][keep], candidates=int(seen.sum()))
     else:
         num_steps = rollout_settings.num_steps(horizon)
@@ -399,8 +401,8 @@ def falsify(policy: Value, settings: FalsifySettings = FalsifySettings(), *,
             points, violated = search(policy, set_value, jnp.asarray((pool - center) / half, jnp.float32), times,
                                       np.float32(rollout_settings.dt), np.float32(horizon), settings=settings)
         found = _confirm(policy, center + half * np.asarray(points, np.float64), np.asarray(violated),
-                         settings, rollout_settings)
-    values = np.asarray(chunked_values(set_value, horizon, found.states)) if len(found.states) \
+                         settings, rollout_settings, engine)
+    values = np.asarray(engine.values(set_value, horizon, found.states)) if len(found.states) \
         else np.zeros((0,), np.float32)
     inside = system.mode.in_safe_set(values, settings.delta)  # re-checked in float64 from the plain values
     states = found.states[inside]
@@ -413,10 +415,10 @@ def falsify(policy: Value, settings: FalsifySettings = FalsifySettings(), *,
         system=system, wall_s=time.perf_counter() - started)
 
 
-def _uniform_pool(set_value, settings: FalsifySettings, horizon: float, size: int) -> np.ndarray:
+def _uniform_pool(set_value, settings: FalsifySettings, horizon: float, size: int, engine=None) -> np.ndarray:
     """``(size, d)`` i.i.d. uniform states of ``S_delta`` from the falsifier's own stream."""
     sampler = SetSampler(set_value, jax.random.fold_in(jax.random.PRNGKey(settings.seed), STREAM_FALSIFY),
-                         horizon)
+                         horizon, engine=engine)
     mode = set_value.system.mode
     fraction = float(np.mean(mode.in_safe_set(sampler.values(sampler.batch), settings.delta)))
     max_draws = int(20 * size / max(fraction, 1.0 / sampler.batch)) + sampler.batch
@@ -432,7 +434,7 @@ class _Found:
     candidates: int
 
 
-def _confirm(policy, points, violated, settings: FalsifySettings, rollout_settings) -> _Found:
+def _confirm(policy, points, violated, settings: FalsifySettings, rollout_settings, engine: Engine) -> _Found:
     """Deduplicate the violating states the search saw (first sighting kept) and keep those
     that both the plain rollout and the certificate's early-exit path confirm."""
     d = points.shape[-1]
@@ -445,19 +447,19 @@ def _confirm(policy, points, violated, settings: FalsifySettings, rollout_settin
     states, seen_at = states[first], seen_at[first]
     if not len(states):
         return _Found(states, seen_at, np.zeros((0,), np.float32), candidates=0)
-    checked = rollout(policy, states, rollout_settings)
-    keep = checked["unsafe"] & _certificate_path_unsafe(policy, states, rollout_settings)
+    checked = engine.rollout(policy, states, rollout_settings)
+    keep = checked["unsafe"] & _certificate_path_unsafe(policy, states, rollout_settings, engine)
     return _Found(states[keep], seen_at[keep], checked["costs"][keep], candidates=len(states))
 
 
-def _certificate_path_unsafe(policy, states, rollout_settings) -> np.ndarray:
+def _certificate_path_unsafe(policy, states, rollout_settings, engine: Engine) -> np.ndarray:
     """``(n,)`` violation flags from the rollout path the certificate's flags come from:
     ``early_exit_rollout`` with ``prune_unreachable`` wherever the system has a speed bound
     (as ``verification`` rolls out its samples)."""
     if not len(states):
         return np.zeros((0,), bool)
-    out = early_exit_rollout(policy, states, rollout_settings, prune_unreachable=policy.system.has_target_bound,
-                             values=False)
+    out = engine.early_exit_rollout(policy, states, rollout_settings,
+                                    prune_unreachable=policy.system.has_target_bound, values=False)
     return np.asarray(out["unsafe"], bool)
 
 

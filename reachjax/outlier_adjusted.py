@@ -22,9 +22,10 @@ import numpy as np
 import optax
 
 from reachjax.checkpoints import run_config
+from reachjax.engine import Engine
 from reachjax.io import atomic_save_npz, atomic_write_json, fingerprint, load_npz, read_jsonl
 from reachjax.modes import Mode
-from reachjax.rollout import RolloutSettings, rollout
+from reachjax.rollout import RolloutSettings
 from reachjax.runner import LoopSettings, run_steps
 from reachjax.systems import system_to_dict
 from reachjax.types import Array, ArrayLike, PathLike, PyTree
@@ -89,14 +90,17 @@ class RetrainSettings:
 
 def cost_labels(value: Value, settings: RetrainSettings, path: PathLike,
                 rollout_settings: RolloutSettings = RolloutSettings(), *, progress: bool = False,
-                block: int = 8192) -> dict:
+                block: int = 8192, engine: Engine | None = None) -> dict:
     """Uniform states and their rollout costs, cached in ``path`` (npz) across reruns.
 
     Returns dict with ``train_states, train_costs, val_states, val_costs``. A cached
     file made with other settings is refused rather than silently reused. Rollouts run
     ``block`` states at a time and the costs done so far are saved (atomically) to
     ``<path>.partial.npz`` after each block, so an interrupted collection resumes there.
+    ``engine`` (``reachjax.engine``; default: the default device) runs the rollouts; the
+    costs do not depend on it.
     """
+    engine = Engine() if engine is None else engine
     value = as_value(value)
     system = value.system
     path = Path(path)
@@ -121,7 +125,7 @@ def cost_labels(value: Value, settings: RetrainSettings, path: PathLike,
                    unit="rollout")
     while done < settings.num_labels:
         stop = min(done + block, settings.num_labels)
-        costs[done:stop] = rollout(value, states[done:stop], rollout_settings)["costs"]
+        costs[done:stop] = engine.rollout(value, states[done:stop], rollout_settings)["costs"]
         if bar is not None:
             bar.update(stop - done)
         done = stop

@@ -10,11 +10,11 @@ index, so the samples, costs and counts do not depend on how many devices or
 processes share the work (bitwise, checked in ``tests/test_parallel.py`` with
 1, 2 and 4 simulated CPU devices and with 2 processes).
 
-Multi-process runs (``initialize_distributed`` then ``distributed_count``) are the
-same SPMD programs over a global mesh: each process creates only the shards of
-its own devices (its share of sample indices), counts are reduced with a
-``psum`` over the mesh, and per-sample arrays, when asked for, are gathered with
-``multihost_utils.process_allgather``. Only process 0 writes results.
+Multi-process runs (``initialize_distributed``, then ``verify(..., devices="all")``
+through ``reachjax.engine``, or ``sample_and_count``) are the same SPMD programs over a
+global mesh: each process creates only the shards of its own devices (its share of sample
+indices), counts are reduced with a ``psum`` over the mesh, and per-sample arrays are
+gathered with ``multihost_utils.process_allgather``. Only process 0 writes results.
 """
 
 from __future__ import annotations
@@ -35,8 +35,8 @@ from reachjax.io import validate_states
 from reachjax.rollout import RolloutSettings, rollout_one, time_to_go_schedule, wrap_states
 from reachjax.value import Value, as_value
 
-__all__ = ["AXIS", "device_mesh", "distributed_count", "initialize_distributed",
-           "sample_and_count", "sharded_early_exit_rollout", "sharded_rollout"]
+__all__ = ["AXIS", "device_mesh", "initialize_distributed",
+           "sample_and_count", "sharded_early_exit_rollout", "sharded_rollout", "sharded_values"]
 
 #: Name of the single mesh axis.
 AXIS = "batch"
@@ -217,6 +217,24 @@ def sharded_rollout(value: Value, states, settings: RolloutSettings = RolloutSet
             "nonfinite": np.isnan(costs)}
 
 
+def sharded_values(value: Value, t: float, states, *, per_device_chunk: int = 8192,
+                   mesh: Mesh | None = None) -> np.ndarray:
+    """``(n,)`` float32 values ``V(t, x)`` of ``(n, d)`` states on the devices of ``mesh``, in
+    calls of ``per_device_chunk`` states per device (the last one padded)."""
+    value = as_value(value)
+    states = validate_states(states, value.system.state_dim)
+    if not (isinstance(per_device_chunk, int) and per_device_chunk > 0):
+        raise ValueError(f"per_device_chunk must be a positive integer; got {per_device_chunk!r}")
+    mesh = device_mesh() if mesh is None else mesh
+    rep_value, t32 = _replicate(value, mesh), np.float32(t)
+
+    def block(x):
+        return _to_host(_sharded_values(rep_value, _global(x, mesh, P(AXIS)), t32, mesh=mesh))
+
+    with jax.default_matmul_precision("highest"):
+        return chunked_map(block, states, per_device_chunk * mesh.size)
+
+
 def sharded_early_exit_rollout(value: Value, states,
                                settings: RolloutSettings = RolloutSettings(), *,
                                per_device_slots: int | None = None, mesh: Mesh | None = None,
@@ -372,19 +390,3 @@ def _concat(parts, names, state_dim):
         return {name: empty[name] for name in names}
     return {name: np.concatenate(column) for name, column in zip(names, zip(*parts, strict=True), strict=True)}
 
-
-def distributed_count(value: Value, key, n: int,
-                      settings: RolloutSettings = RolloutSettings(), *, out=None, **kwargs):
-    """``sample_and_count`` over every device of every process; process 0 writes ``out``.
-
-    Call ``initialize_distributed`` first in every process (a single process works
-    too). ``out`` (optional) is an ``.npz`` path for the per-sample arrays plus
-    ``n``, ``k``, ``num_candidates``; it is written atomically, by process 0 only.
-    Returns the ``sample_and_count`` dict on every process.
-    """
-    result = sample_and_count(value, key, n, settings, mesh=device_mesh(), **kwargs)
-    if out is not None and jax.process_index() == 0:
-        from reachjax.io import atomic_save_npz
-
-        atomic_save_npz(out, **{name: np.asarray(value) for name, value in result.items()})
-    return result

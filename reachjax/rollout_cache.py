@@ -1,4 +1,9 @@
-"""Violation flags saved block by block, so an interrupted ``verify`` resumes where it stopped."""
+"""Violation flags saved block by block, so an interrupted ``verify`` resumes where it stopped.
+
+In a ``jax.distributed`` run only process 0 reads and writes the block files; it tells the
+others which blocks are saved (and their flags), so every process takes the same path
+through the sharded rollouts whether or not they share a file system.
+"""
 
 from __future__ import annotations
 
@@ -41,17 +46,40 @@ class RolloutCache:
         for start in starts:
             block = states[start:start + self.block]
             path = self.directory / f"{fingerprint(key, block)}.npz"
-            saved = _saved_block(path, len(block))
+            saved = _agreed(_saved_block(path, len(block)) if _writer() else None, len(block))
             if saved is not None:
                 parts.append(saved)
                 continue
             unsafe, nonfinite = compute(block)
-            atomic_save_npz(path, unsafe=unsafe, nonfinite=nonfinite)
+            if _writer():
+                atomic_save_npz(path, unsafe=unsafe, nonfinite=nonfinite)
             parts.append((unsafe, nonfinite))
         if not parts:
             return np.zeros((0,), bool), np.zeros((0,), bool)
         unsafe, nonfinite = (np.concatenate(column) for column in zip(*parts, strict=True))
         return unsafe, nonfinite
+
+
+def _writer() -> bool:
+    import jax
+
+    return jax.process_index() == 0
+
+
+def _agreed(saved, n: int):
+    """Process 0's ``saved`` block (or None) on every process of a multi-process run."""
+    import jax
+
+    if jax.process_count() == 1:
+        return saved
+    from jax.experimental import multihost_utils
+
+    have = bool(multihost_utils.broadcast_one_to_all(np.int32(saved is not None)))
+    if not have:
+        return None
+    mine = saved if saved is not None else (np.zeros((n,), bool), np.zeros((n,), bool))
+    unsafe, nonfinite = multihost_utils.broadcast_one_to_all(tuple(np.asarray(a, np.uint8) for a in mine))
+    return np.asarray(unsafe, bool), np.asarray(nonfinite, bool)
 
 
 def _saved_block(path: Path, n: int) -> tuple[np.ndarray, np.ndarray] | None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import TYPE_CHECKING
 
 import jax
 import numpy as np
@@ -16,7 +17,15 @@ from reachjax.types import Array
 from reachjax.value import Value, as_value
 from reachjax.volumes import rejection_sample
 
+if TYPE_CHECKING:
+    from reachjax.engine import Engine
+
 __all__ = ["SetSampler"]
+
+
+@functools.partial(jax.jit, static_argnums=(2,))
+def _draw_states(system, key, num: int):
+    return system.sample_test_box(key, num)
 
 
 @functools.partial(jax.jit, static_argnums=(3,))
@@ -34,15 +43,21 @@ class SetSampler:
         key: base key of this stream; batch ``i`` uses ``fold_in(key, i)``.
         t: time-to-go of the tube (the horizon).
         batch: states per draw (fixed, so one compiled function serves every draw).
+        engine: where the values are computed (``reachjax.engine.Engine``; default: the
+            default device); the states and values do not depend on it.
     """
 
-    def __init__(self, value: Value, key: Array, t: float, batch: int = 8192) -> None:
+    def __init__(self, value: Value, key: Array, t: float, batch: int = 8192, engine: Engine | None = None) -> None:
         self.value, self.key, self.t, self.batch = as_value(value), key, t, batch
+        self.engine = engine
 
     def draw(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """``(states (batch, d), values (batch,))`` of batch ``index`` as numpy arrays."""
-        states, values = _draw_with_values(self.value, jax.random.fold_in(self.key, index),
-                                           np.float32(self.t), self.batch)
+        key = jax.random.fold_in(self.key, index)
+        if self.engine is not None and self.engine.sharded:
+            states = np.asarray(_draw_states(self.value.system, key, self.batch))
+            return states, self.engine.values(self.value, self.t, states)
+        states, values = _draw_with_values(self.value, key, np.float32(self.t), self.batch)
         return np.asarray(states), np.asarray(values)
 
     def values(self, num: int) -> np.ndarray:

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from reachjax import outlier_adjusted, study_steps
+from reachjax.engine import Engine
 from reachjax.falsify import FalsifySettings
 from reachjax.io import atomic_write_json, directory_lock, to_json
 from reachjax.loading import load_value_model
@@ -69,6 +70,8 @@ class Study:
         refit_seeds: refits of the same labels (``RetrainSettings.refit_seed`` 0, 1, ...), each
             with its adjusted certificate: the spread the sampling-only volume interval leaves
             out. 1: the study's refit alone.
+        devices: where the verifications, the cost labels and the falsifier's confirmations run
+            (``reachjax.engine.Engine.on``: None, ``n`` or ``"all"``); results do not depend on it.
     """
 
     name: str
@@ -84,6 +87,7 @@ class Study:
     pairwise_resolution: tuple[int, int, int] | None = None
     falsifier_labels: bool = False
     refit_seeds: int = 1
+    devices: int | str | None = None
 
     def __post_init__(self):
         if not (isinstance(self.refit_seeds, int) and self.refit_seeds >= 1):
@@ -245,6 +249,7 @@ class _Pipeline:
     def run(self) -> StudyResult:
         study, out = self.study, self.out
         out.mkdir(parents=True, exist_ok=True)
+        self.engine = Engine.on(study.devices)
         policy = policy_for(study, out, self.progress)
         self.lap("train")
         forget_other_policy(out, policy.fingerprint(), study.checkpoint)
@@ -253,7 +258,7 @@ class _Pipeline:
                        "policy": policy.fingerprint(), "procedures_revision": PROCEDURES_REVISION,
                        "train_preset": study.train_preset, "train_overrides": dict(study.train_overrides)}
         labels = outlier_adjusted.cost_labels(policy, study.retrain, out / "labels.npz", study.rollout,
-                                              progress=self.progress)
+                                              progress=self.progress, engine=self.engine)
         self.lap("labels")
         baseline = self.verified("baseline", policy, policy, study.verify, study_steps.box_rollouts(study, labels))
         self.lap("verify_baseline")
@@ -280,7 +285,7 @@ class _Pipeline:
     def verified(self, name, policy, set_value, settings, box=None, extra=None) -> Verification:
         def compute():
             result = verify(policy, settings, set_value=set_value, rollout_settings=self.study.rollout,
-                            progress=self.progress, box_rollouts=box)
+                            progress=self.progress, box_rollouts=box, devices=self.engine)
             if result.empty:  # a legitimate outcome (paper: no-go baseline = 0), said, not hidden
                 print(f"{self.study.name} {name}: {result.empty_note}")
             else:
@@ -315,7 +320,8 @@ class _Pipeline:
                    "falsifier_labels": study.falsifier_labels}
             folder.mkdir(parents=True, exist_ok=True)
             result = _cached_verification(folder / "summary.json", key, lambda v=other.value: verify(
-                policy, settings, set_value=v, rollout_settings=study.rollout, progress=self.progress))
+                policy, settings, set_value=v, rollout_settings=study.rollout, progress=self.progress,
+                devices=self.engine))
             rows.append(study_steps.spread_row(r, result, _checksum(other.value)))
         return study_steps.refit_spread(rows)
 

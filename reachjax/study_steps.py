@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from reachjax import outlier_adjusted
+from reachjax.engine import Engine
 from reachjax.falsify import falsify
 from reachjax.results import Verification
 from reachjax.systems import System
@@ -43,7 +44,8 @@ def refit_labels(study, labels: dict, out: Path, baseline_found) -> dict:
 
 def falsification(study, policy: Value, set_value: Value, result: Verification, out: Path) -> dict:
     """Search the tube's learned set; saves ``counterexamples.npz`` in ``out``; the section."""
-    found = falsify(policy, study.falsify, set_value=set_value, rollout_settings=study.rollout)
+    found = falsify(policy, study.falsify, set_value=set_value, rollout_settings=study.rollout,
+                    engine=Engine.on(study.devices))
     found.save(out)
     cert, learned = result.certificate, result.learned_set
     assert learned is not None  # every verification records its learned set

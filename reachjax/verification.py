@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 from reachjax import certificates
-from reachjax.early_exit import early_exit_rollout
+from reachjax.engine import Engine
 from reachjax.falsify import Falsification, FalsifySettings
 from reachjax.falsify import falsify as run_falsifier
 from reachjax.io import validate_states
@@ -30,11 +30,11 @@ from reachjax.modes import Mode
 from reachjax.procedures import FINAL_CERTIFICATES, Samples, Sweep, certify, largest_volume_at, level_sweep
 from reachjax.provenance import provenance_of
 from reachjax.results import Certificate, LearnedSet, SweepRow, Verification, Volume
-from reachjax.rollout import RolloutSettings, rollout
+from reachjax.rollout import RolloutSettings
 from reachjax.rollout_cache import RolloutCache
 from reachjax.sampling import SetSampler
 from reachjax.types import PathLike
-from reachjax.value import Value, as_value, chunked_values, same_problem
+from reachjax.value import Value, as_value, same_problem
 from reachjax.volumes import volume_of
 
 #: Independent random streams of one verification run.
@@ -106,7 +106,7 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
            rollout_settings: RolloutSettings = RolloutSettings(), progress: bool = True,
            box_rollouts: tuple | None = None, cache_dir: PathLike | None = None, cache_block: int = 4096,
            return_samples: bool = False, falsify: FalsifySettings | None = None,
-           provenance: dict | None = None) -> Verification:
+           provenance: dict | None = None, devices: int | str | Engine | None = None) -> Verification:
     """Certify the learned set of ``set_value`` under the rollouts of ``policy``.
 
     Args:
@@ -128,19 +128,24 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
         falsify: also search ``S_delta`` for counterexamples (``reachjax.falsify``) after the
             certificate, on the falsifier's own random stream (never among its samples).
         provenance: entries added to the result's provenance (e.g. the checkpoint's path and hash).
+        devices: where the value passes and rollouts run (``reachjax.engine.Engine.on``): None,
+            the default device; ``n``, the first ``n`` of ``jax.devices()``; ``"all"``, every
+            device of every ``jax.distributed`` process. The result does not depend on it; its
+            provenance's ``served_by`` says what served it.
 
     Returns:
         a ``Verification``; an empty learned set gives one with nothing certified and
         ``empty_note`` saying why.
     """
     started = time.time()
-    run = _Run.start(policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block)
-    uniform_values = run.uniform_values = volume_sample_values(run.set_value, settings, run.horizon)
+    engine = devices if isinstance(devices, Engine) else Engine.on(devices)
+    run = _Run.start(policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block, engine)
+    uniform_values = run.uniform_values = volume_sample_values(run.set_value, settings, run.horizon, engine)
     learned_volume = volume_of(uniform_values, 0.0, run.mode)
-    info = {**provenance_of(run.policy), **(provenance or {})}
+    info = {**provenance_of(run.policy), "served_by": engine.describe(), **(provenance or {})}
     if learned_volume.count == 0:
         return _empty(run, settings, rollout_settings, learned_volume, info, started)
-    box = _box_rollouts(box_rollouts, run.set_value, run.horizon)
+    box = _box_rollouts(box_rollouts, run.set_value, run.horizon, engine)
     nonfinite = {"count": 0}  # among the sweep's fresh rollouts (given ones count as flagged)
     values, violations, states, reused = _sweep_samples(box, run.sampler(STREAM_SAMPLES), run.roll, settings,
                                                         run.mode, learned_volume.estimate, nonfinite, return_samples)
@@ -177,6 +182,7 @@ class _Run:
     horizon: float
     key: jax.Array
     roll: Callable
+    engine: Engine
     uniform_values: np.ndarray | None = None
 
     @property
@@ -188,19 +194,19 @@ class _Run:
         return self.set_value.system.mode
 
     @classmethod
-    def start(cls, policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block) -> _Run:
+    def start(cls, policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block, engine) -> _Run:
         policy = as_value(policy, "policy")
         set_value = policy if set_value is None else as_value(set_value, "set_value")
         same_problem(policy, set_value)
         cache = None if cache_dir is None else RolloutCache(cache_dir, cache_block)
         roll = functools.partial(_rollout_violations, policy, rollout_settings=rollout_settings, progress=progress,
-                                 early_exit=settings.early_exit, cache=cache,
+                                 early_exit=settings.early_exit, cache=cache, engine=engine,
                                  policy_id="" if cache is None else policy.fingerprint())
         return cls(policy, set_value, settings, rollout_settings.resolve_horizon(set_value.system.t_max),
-                   jax.random.PRNGKey(settings.seed), roll)
+                   jax.random.PRNGKey(settings.seed), roll, engine)
 
     def sampler(self, stream: int) -> SetSampler:
-        return SetSampler(self.set_value, jax.random.fold_in(self.key, stream), self.horizon)
+        return SetSampler(self.set_value, jax.random.fold_in(self.key, stream), self.horizon, engine=self.engine)
 
     def fresh(self, box, delta: float, n: int, stream: int):
         """``(values, violations)`` of ``n`` fresh draws from ``S_delta`` on ``stream``, rolled out."""
@@ -235,16 +241,17 @@ def _empty(run, settings, rollout_settings, learned_volume: Volume, info, starte
 
 
 def _rollout_violations(policy, states, rollout_settings, progress, early_exit=False, nonfinite=None,
-                        cache: RolloutCache | None = None, policy_id: str = ""):
-    """``(n,)`` violation flags of rollouts under ``policy`` (full or early-exit: same flags);
-    the count of non-finite trajectories is added to ``nonfinite["count"]`` when given."""
+                        cache: RolloutCache | None = None, policy_id: str = "", engine: Engine | None = None):
+    """``(n,)`` violation flags of rollouts under ``policy`` (full or early-exit: same flags) on
+    ``engine``; the count of non-finite trajectories is added to ``nonfinite["count"]`` when given."""
+    engine = Engine() if engine is None else engine
     def compute(x, progress=progress):
         if early_exit:
-            out = early_exit_rollout(policy, x, rollout_settings,
-                                     prune_unreachable=policy.system.has_target_bound, values=False,
-                                     progress=progress)
+            out = engine.early_exit_rollout(policy, x, rollout_settings,
+                                            prune_unreachable=policy.system.has_target_bound, values=False,
+                                            progress=progress)
         else:
-            out = rollout(policy, x, rollout_settings, progress=progress)
+            out = engine.rollout(policy, x, rollout_settings, progress=progress)
         return out["unsafe"], out["nonfinite"]
 
     if cache is None:
@@ -257,7 +264,7 @@ def _rollout_violations(policy, states, rollout_settings, progress, early_exit=F
     return unsafe
 
 
-def _box_rollouts(box_rollouts, set_value, horizon):
+def _box_rollouts(box_rollouts, set_value, horizon, engine: Engine):
     """``(values, unsafe, states)`` of the given uniform rollouts (values under the set), or None."""
     if box_rollouts is None:
         return None
@@ -276,7 +283,7 @@ def _box_rollouts(box_rollouts, set_value, horizon):
     if unsafe.shape != (states.shape[0],) or unsafe.dtype != bool:
         raise ValueError(f"box_rollouts unsafe flags must be a bool array of shape "
                          f"({states.shape[0]},); got {unsafe.dtype} {unsafe.shape}")
-    return np.asarray(chunked_values(set_value, horizon, states)), unsafe, states
+    return np.asarray(engine.values(set_value, horizon, states)), unsafe, states
 
 
 def _draw_budget(settings, n, volume):
@@ -297,12 +304,13 @@ def sweep_rows(sweep: Sweep, num_uniform: int | None = None, confidence: float =
     return tuple(rows)
 
 
-def volume_sample_values(value: Value, settings: VerifySettings, horizon: float) -> np.ndarray:
+def volume_sample_values(value: Value, settings: VerifySettings, horizon: float,
+                         engine: Engine | None = None) -> np.ndarray:
     """``(volume_samples,)`` learned values at the uniform test-box states ``verify`` measures
     volumes with: the same states for every value function at one seed, so the volumes of two
     tubes can be compared point by point (``volumes.paired_volume_difference``)."""
     key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), STREAM_VOLUME)
-    return SetSampler(value, key, horizon).values(settings.volume_samples)
+    return SetSampler(value, key, horizon, engine=engine).values(settings.volume_samples)
 
 
 def _curves(samples: Samples, settings: VerifySettings) -> dict:
@@ -319,7 +327,8 @@ def _curves(samples: Samples, settings: VerifySettings) -> dict:
 
 
 def _with_falsification(result: Verification, run: _Run, falsify: FalsifySettings, rollout_settings) -> Verification:
-    found = run_falsifier(run.policy, falsify, set_value=run.set_value, rollout_settings=rollout_settings)
+    found = run_falsifier(run.policy, falsify, set_value=run.set_value, rollout_settings=rollout_settings,
+                          engine=run.engine)
     cert, learned = result.certificate, result.learned_set
     assert learned is not None  # every verification records its learned set
     section = falsification_section(found, cert.level if cert.certified else None, learned.k, learned.n)

@@ -1,9 +1,11 @@
-"""Worker for tests/test_parallel.py: one process of a (possibly multi-process) sharded count.
+"""Worker for tests/test_parallel.py: one process of a (possibly multi-process) sharded run.
 
 ``python tests/parallel_worker.py --devices D --out OUT.npz [--num-processes P --process-id I
 --port PORT]`` simulates ``D`` CPU devices in this process (the flag must be set before
-jax is imported, hence a separate process), runs the fixed small problems below and,
-on process 0, writes every result array to ``OUT.npz``.
+jax is imported, hence a separate process), runs the fixed small problems below and a
+``verify`` of a shipped dubins3d network on every device (twice: the second resumes from
+the rollout cache that only process 0 writes, under ``CACHE/p<process id>``) and, on
+process 0, writes every result array to ``OUT.npz``.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 
 PROBLEMS = [("air3d", "avoid", 0.0), ("rocket_landing_nogo", "reach_avoid", None)]
 
@@ -43,6 +46,28 @@ def load_params(path, tag):
             if prefix == tag:
                 tree.setdefault(layer, {})[leaf] = jnp.asarray(data[key])
     return {"params": tree}
+
+
+def _verify_everywhere(cache) -> dict:
+    """``verify`` on every device, from nothing and again from its rollout cache: the result's
+    JSON without its provenance and timings, what served it, and the cache's file count."""
+    import json
+
+    import numpy as np
+
+    import reachjax as rj
+
+    value = rj.pretrained("dubins3d_poor_avoid")
+    settings = rj.VerifySettings(n=300, epsilon=0.05, beta=1e-3, volume_samples=4096, iterative_rounds=1, seed=5)
+    out = {}
+    for run in ("fresh", "resumed"):
+        result = rj.verify(value, settings, rollout_settings=rj.RolloutSettings(dt=0.02, chunk_size=64),
+                           progress=False, devices="all", cache_dir=cache, cache_block=128)
+        data = {k: v for k, v in result.to_json().items() if k not in ("provenance", "timings")}
+        out[f"verify/{run}"] = np.asarray(json.dumps(data, sort_keys=True))
+        out[f"verify/{run}_cache_files"] = np.int64(len(list(Path(cache).glob("*.npz"))))
+    out["verify/served_by"] = np.asarray(json.dumps(result.provenance["served_by"], sort_keys=True))
+    return out
 
 
 def main(argv=None) -> int:
@@ -78,17 +103,17 @@ def main(argv=None) -> int:
         model = ValueModel(system, hidden_features=32, num_hidden_layers=2)
         tag = f"{name}_{mode}"
         value = model.bind(load_params(args.params, tag))
-        out = parallel.distributed_count(value, key, 45, settings, delta=delta)
+        out = parallel.sample_and_count(value, key, 45, settings, delta=delta)
         for field, array in out.items():
             results[f"{tag}/{field}"] = np.asarray(array)
-        counts = parallel.distributed_count(value, key, 45, settings, delta=delta,
-                                            return_arrays=False)
+        counts = parallel.sample_and_count(value, key, 45, settings, delta=delta, return_arrays=False)
         results[f"{tag}/k_counts_only"] = np.int64(counts["k"])
         if delta is not None:  # the early-exit path (once: each path is one more compilation)
             ee = parallel.sample_and_count(value, key, 45, settings, delta=delta, early_exit=True,
                                            prune_unreachable=True)
             results[f"{tag}/k_early_exit"] = np.int64(ee["k"])
             results[f"{tag}/unsafe_early_exit"] = ee["unsafe"]
+    results.update(_verify_everywhere(Path(args.out).with_suffix("") / f"p{jax.process_index()}"))
     if jax.process_index() == 0:
         from reachjax.io import atomic_save_npz
 

@@ -64,7 +64,7 @@ def _run_workers(tmp_path, tag, devices, num_processes=1):
     for p, log in zip(procs, logs, strict=True):
         assert p.returncode == 0, f"{tag} worker failed:\n{log[-4000:]}"
     with np.load(out) as data:
-        return {name: data[name] for name in data.files}
+        return {**{name: data[name] for name in data.files}, "cache_root": np.asarray(str(out.with_suffix("")))}
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +90,7 @@ def test_results_independent_of_device_and_process_count(worker_results):
     for tag, res in worker_results.items():
         assert set(res) == set(base), tag
         for name in base:
-            if name in ("device_count", "process_count"):
+            if name in ("device_count", "process_count", "verify/served_by", "cache_root") or name.endswith("_files"):
                 continue
             np.testing.assert_array_equal(res[name], base[name], err_msg=f"{tag}: {name}")
     assert int(worker_results["4 devices"]["device_count"]) == 4
@@ -102,6 +102,27 @@ def test_results_independent_of_device_and_process_count(worker_results):
         assert k == int(base[f"{prefix}/unsafe"].sum()) == int(base[f"{prefix}/k_counts_only"])
     assert int(base["air3d_avoid/k_early_exit"]) == int(base["air3d_avoid/k"])
     np.testing.assert_array_equal(base["air3d_avoid/unsafe_early_exit"], base["air3d_avoid/unsafe"])
+
+
+def test_verify_is_the_same_on_every_device_and_process_count(worker_results):
+    """The whole ``verify`` (samples, early-exit rollouts, sweep, certificates, iterative
+    round) on 1, 2, 4 devices and 2 processes: the same result, saying what served it; a
+    rerun resumes from the cache that only process 0 wrote."""
+    import json
+
+    served = {tag: json.loads(str(res["verify/served_by"])) for tag, res in worker_results.items()}
+    assert [(s["devices"], s["processes"]) for s in served.values()] == [(1, 1), (2, 1), (4, 1), (4, 2)]
+    assert all(s["engine"] == "sharded" for s in served.values())
+    base_json = worker_results["1 device"]["verify/fresh"]
+    base = json.loads(str(base_json))
+    cert = base["certificate"]
+    assert cert["certified"] and cert["k"] >= 1 and base["baseline"]["rounds"] == 1
+    for tag, res in worker_results.items():
+        assert str(res["verify/fresh"]) == str(res["verify/resumed"]) == str(base_json), tag
+        # process 0 wrote the cache (the results come from it); process 1's directory stays empty
+        assert int(res["verify/fresh_cache_files"]) == int(res["verify/resumed_cache_files"]) > 0, tag
+    cache = Path(str(worker_results["2 processes x 2 devices"]["cache_root"]))
+    assert list((cache / "p1").glob("*.npz")) == [] and list((cache / "p0").glob("*.npz"))
 
 
 @pytest.fixture(scope="module")
