@@ -4,9 +4,10 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PRESET ?= quick
-# SEED=N: the seed of every random stream (default: the preset's); REFIT_SEEDS=K: K refits of the same labels
+# SEED=N: the seed of every random stream (default: the preset's); REFIT_SEEDS=K: K refits of the same labels;
+# DEVICES=N|all: run on the first N (or all) local devices
 STUDY_ARGS = --preset $(PRESET) $(if $(SEED),--seed $(SEED) --out runs/$@_seed$(SEED)) \
-	$(if $(REFIT_SEEDS),--refit-seeds $(REFIT_SEEDS))
+	$(if $(REFIT_SEEDS),--refit-seeds $(REFIT_SEEDS)) $(if $(DEVICES),--devices $(DEVICES))
 
 .PHONY: install test test-fast lint multivehicle rocket rocket-nogo dubins3d bench clean
 
