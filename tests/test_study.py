@@ -148,10 +148,12 @@ def test_seeds_0_and_2_give_different_cost_labels(tmp_path):
 
 @pytest.mark.slow
 def test_two_smoke_studies_from_nothing_agree_and_refit_seeds_give_the_spread(tmp_path):
-    """Two runs from nothing on one machine give the same adjusted certificate and checksums;
-    refit seeds 0, 1, 2 of the same labels give three refits and their volumes' mean and range."""
+    """Two runs from nothing on one machine (the second on the sharded engine) give the same
+    adjusted certificate and checksums; refit seeds 0, 1, 2 of the same labels give three
+    refits and their volumes' mean and range."""
     study = dataclasses.replace(dubins3d.build("smoke"), refit_seeds=3)
-    first, second = (run_study(study, tmp_path / name, progress=False) for name in ("a", "b"))
+    first = run_study(study, tmp_path / "a", progress=False)
+    second = run_study(dataclasses.replace(study, devices=1), tmp_path / "b", progress=False)
     assert first.adjusted.certificate.to_json() == second.adjusted.certificate.to_json()
     assert first.checksums == second.checksums and first.refit_spread == second.refit_spread
     saved = json.loads((tmp_path / "a" / "results.json").read_text())
