@@ -17,6 +17,7 @@ _EXPORTS = {
     **dict.fromkeys(("conformal_epsilon", "iterative_sample_size", "max_violations", "min_samples",
                      "scenario_epsilon"), "reachjax.certificates"),
     "early_exit_rollout": "reachjax.early_exit",
+    "Engine": "reachjax.engine",
     **dict.fromkeys(("Falsification", "FalsifySettings", "falsify"), "reachjax.falsify"),
     "compare": "reachjax.grid_metrics",
     "grid_value_function": "reachjax.grid_value",
@@ -43,8 +44,9 @@ except _metadata.PackageNotFoundError:  # a source checkout run with PYTHONPATH=
     __version__ = "0.1.0"
 
 __all__ = [
-    "PROCEDURES", "Certificate", "ControlAffineSystem", "Falsification", "FalsifySettings", "IterativeBaseline",
-    "LearnedSet", "Mode", "NeuralValue", "Normalisation", "Refit", "RetrainSettings", "RolloutSettings", "Samples",
+    "PROCEDURES", "Certificate", "ControlAffineSystem", "Engine", "Falsification", "FalsifySettings",
+    "IterativeBaseline", "LearnedSet", "Mode", "NeuralValue", "Normalisation", "Refit", "RetrainSettings",
+    "RolloutSettings", "Samples",
     "System", "TrainResult", "TrainSettings", "Value", "ValueBase", "ValueFunction", "ValueModel", "Verification",
     "VerifySettings", "Volume", "__version__", "certify", "check_system", "compare", "conformal_epsilon",
     "cost_labels", "default_normalisation", "early_exit_rollout", "falsify", "grid_value_function",

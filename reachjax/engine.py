@@ -23,6 +23,7 @@ from jax.sharding import Mesh
 from reachjax import parallel
 from reachjax.early_exit import early_exit_rollout
 from reachjax.rollout import RolloutSettings, rollout
+from reachjax.types import ArrayLike
 from reachjax.value import Value, chunked_values
 
 __all__ = ["Engine"]
@@ -80,14 +81,14 @@ class Engine:
         return {"engine": "sharded" if self.sharded else "default_device", "devices": self.device_count,
                 "processes": jax.process_count(), "device_kind": devices[0].device_kind}
 
-    def values(self, value: Value, t: float, states) -> np.ndarray:
+    def values(self, value: Value, t: float, states: ArrayLike) -> np.ndarray:
         """``(n,)`` float32 values ``V(t, x)`` of ``(n, d)`` states."""
         if self.mesh is None:
             return chunked_values(value, t, states, self.per_device_chunk or 8192)
         chunk = self.per_device_chunk or -(-8192 // self.device_count)
         return parallel.sharded_values(value, t, states, per_device_chunk=chunk, mesh=self.mesh)
 
-    def rollout(self, value: Value, states, settings: RolloutSettings = RolloutSettings(), *,
+    def rollout(self, value: Value, states: ArrayLike, settings: RolloutSettings = RolloutSettings(), *,
                 progress: bool = False) -> dict:
         """``reachjax.rollout.rollout`` on this engine (``values``, ``costs``, ``unsafe``, ``nonfinite``)."""
         if self.mesh is None:
@@ -95,7 +96,7 @@ class Engine:
         return parallel.sharded_rollout(value, states, settings, per_device_chunk=self.per_device_chunk,
                                         mesh=self.mesh, progress=progress)
 
-    def early_exit_rollout(self, value: Value, states, settings: RolloutSettings = RolloutSettings(),
+    def early_exit_rollout(self, value: Value, states: ArrayLike, settings: RolloutSettings = RolloutSettings(),
                            **kwargs) -> dict:
         """``reachjax.early_exit.early_exit_rollout`` on this engine (the same flags as ``rollout``)."""
         if self.mesh is None:
