@@ -69,7 +69,7 @@ def test_a_state_the_certificates_path_calls_safe_is_not_a_counterexample(method
     rollout (here forced for every other state), the state is dropped and counted unconfirmed."""
     import importlib
 
-    F = importlib.import_module("reachjax.falsify")  # the module (``reachjax.falsify`` is the function)
+    F = importlib.import_module("reachjax.engine")  # the default engine runs the confirmations
     real, calls = F.early_exit_rollout, []
 
     def disagreeing(value, states, settings, **kw):

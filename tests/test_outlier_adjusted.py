@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from reachjax import engine
 from reachjax import outlier_adjusted as oa
 from reachjax.rollout import RolloutSettings
 from reachjax.systems import make_system
@@ -67,7 +68,7 @@ def _setup(tmp_path):
 def test_labels_cached_and_refused_when_settings_differ(tmp_path, monkeypatch):
     value, settings, labels = _setup(tmp_path)
     assert labels["train_states"].shape == (96, 3) and labels["val_costs"].shape == (24,)
-    monkeypatch.setattr(oa, "rollout", lambda *a, **k: pytest.fail("cached labels were recomputed"))
+    monkeypatch.setattr(engine, "rollout", lambda *a, **k: pytest.fail("cached labels were recomputed"))
     again = oa.cost_labels(value, settings, tmp_path / "labels.npz", RolloutSettings(dt=0.01))
     np.testing.assert_array_equal(again["train_costs"], labels["train_costs"])  # no recompute
     with pytest.raises(ValueError, match="holds labels made with"):
@@ -82,22 +83,22 @@ def test_labels_cached_and_refused_when_settings_differ(tmp_path, monkeypatch):
 def test_interrupted_label_collection_resumes_where_it_stopped(tmp_path, monkeypatch):
     value, settings, labels = _setup(tmp_path)  # 120 labels in one go
     calls = []
-    real = oa.rollout
+    real = engine.rollout  # the default engine's rollout (reachjax.engine runs the labels' rollouts)
 
-    def flaky(value_, states, rs):
+    def flaky(value_, states, rs, **kw):
         calls.append(len(states))
         if len(calls) == 3:
             raise KeyboardInterrupt  # killed during the third block
-        return real(value_, states, rs)
+        return real(value_, states, rs, **kw)
 
-    monkeypatch.setattr(oa, "rollout", flaky)
+    monkeypatch.setattr(engine, "rollout", flaky)
     path = tmp_path / "b" / "labels.npz"
     path.parent.mkdir()
     with pytest.raises(KeyboardInterrupt):
         oa.cost_labels(value, settings, path, RolloutSettings(dt=0.01), block=50)
     assert not path.exists() and (tmp_path / "b" / "labels.partial.npz").exists()
     calls.clear()
-    monkeypatch.setattr(oa, "rollout", lambda *a: (calls.append(len(a[1])), real(*a))[1])
+    monkeypatch.setattr(engine, "rollout", lambda *a, **k: (calls.append(len(a[1])), real(*a, **k))[1])
     resumed = oa.cost_labels(value, settings, path, RolloutSettings(dt=0.01), block=50)
     assert calls == [20]  # only the last block is rolled out again
     for key in labels:
