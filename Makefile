@@ -8,7 +8,7 @@ PRESET ?= quick
 STUDY_ARGS = --preset $(PRESET) $(if $(SEED),--seed $(SEED) --out runs/$@_seed$(SEED)) \
 	$(if $(REFIT_SEEDS),--refit-seeds $(REFIT_SEEDS))
 
-.PHONY: install test test-fast lint multivehicle rocket rocket-nogo dubins3d bench clean
+.PHONY: install test test-fast lint multivehicle rocket rocket-nogo dubins3d bench gpu-run clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -42,6 +42,11 @@ dubins3d: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.run_all
+
+# One GPU run (benchmarks/gpu_run.py): no venv, the machine's own python with jax[cuda], torch, ...;
+# GPU_RUN_TINY=1 for the tiny CPU run; OUT=DIR for the output folder
+gpu-run:
+	PYTHONPATH=. $(PYTHON) -m benchmarks.gpu_run
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -68,20 +68,25 @@ def siren_from_state_dict(state_dict) -> SingleBVPNet:
     return net
 
 
-def load_siren(path) -> SingleBVPNet:
-    """``siren_from_state_dict`` of a ``.pth`` file (tensors only: ``weights_only=True``)."""
-    return siren_from_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+def load_siren(path, device: str = "cpu") -> SingleBVPNet:
+    """``siren_from_state_dict`` of a ``.pth`` file (tensors only: ``weights_only=True``), on ``device``."""
+    return siren_from_state_dict(torch.load(path, map_location="cpu", weights_only=True)).to(device)
 
 
-def siren_from_flax(params) -> SingleBVPNet:
-    """A ``SingleBVPNet`` with the weights of reachjax's flax SIREN parameters (kernels transposed)."""
+def siren_from_flax(params, device: str = "cpu") -> SingleBVPNet:
+    """A ``SingleBVPNet`` with the weights of reachjax's flax SIREN parameters (kernels transposed), on ``device``."""
     layers = params["params"]
     state_dict = {}
     for i in range(len(layers)):
         layer = layers[f"dense_{i}"]
         state_dict[f"net.net.{i}.0.weight"] = torch.tensor(np.asarray(layer["kernel"], np.float32).T.copy())
         state_dict[f"net.net.{i}.0.bias"] = torch.tensor(np.asarray(layer["bias"], np.float32))
-    return siren_from_state_dict(state_dict)
+    return siren_from_state_dict(state_dict).to(device)
+
+
+def _device_of(net: nn.Module):
+    """The device holding ``net``'s parameters (every tensor of a loop is made there)."""
+    return next(net.parameters()).device
 
 
 def wrap_angle(a):
@@ -100,6 +105,9 @@ def multivehicle_rollout(net: nn.Module, states, times, *, dt: float, state_mean
                          velocity: float, omega_max: float, radius: float):
     """Costs ``min_k l(x_k)`` of closed-loop rollouts of the three-car system; ``(n,)`` numpy.
 
+    Runs on the device of ``net``'s parameters (CPU or CUDA); the costs come back to the host,
+    which waits for the device.
+
     Args:
         net: the value network (``SingleBVPNet``).
         states: ``(n, 9)`` initial states, angles wrapped.
@@ -109,13 +117,15 @@ def multivehicle_rollout(net: nn.Module, states, times, *, dt: float, state_mean
         value_scale: ``value_var / value_normto`` (``dV/do``).
         velocity, omega_max, radius: the system's parameters.
     """
-    x = torch.from_numpy(np.array(states, np.float32))
+    device = _device_of(net)
+    x = torch.from_numpy(np.array(states, np.float32)).to(device)
     n = x.shape[0]
-    mean = torch.tensor(state_mean, dtype=torch.float32)
-    var = torch.tensor(state_var, dtype=torch.float32)
+    mean = torch.tensor(state_mean, dtype=torch.float32, device=device)
+    var = torch.tensor(state_var, dtype=torch.float32, device=device)
     cost = multivehicle_target(x) - radius
     for t in np.asarray(times, np.float32):
-        coords = torch.cat([torch.full((n, 1), float(t)), (x - mean) / var], dim=1).requires_grad_(True)
+        coords = torch.cat([torch.full((n, 1), float(t), device=device), (x - mean) / var],
+                           dim=1).requires_grad_(True)
         out = net(coords)
         grad = torch.autograd.grad(out.sum(), coords)[0]
         with torch.no_grad():
@@ -126,7 +136,7 @@ def multivehicle_rollout(net: nn.Module, states, times, *, dt: float, state_mean
             x = x + dt * torch.cat([vel, u], dim=1)
             x = torch.cat([x[:, :6], wrap_angle(x[:, 6:9])], dim=1)
             cost = torch.minimum(cost, multivehicle_target(x) - radius)
-    return cost.numpy()
+    return cost.cpu().numpy()
 
 
 class Dubins3DTrainStep:
@@ -134,17 +144,19 @@ class Dubins3DTrainStep:
 
     ``V = o * value_scale + value_mean``; ``dV/dt``, ``dV/dx`` by ``torch.autograd.grad`` with
     ``create_graph=True``; ``H = v (cos th p_x + sin th p_y) + w |p_th|``; loss
-    ``sum |max(dV/dt - H, V - l)|``; ``loss.backward()`` then ``Adam.step()``.
+    ``sum |max(dV/dt - H, V - l)|``; ``loss.backward()`` then ``Adam.step()``. Runs on the
+    device of ``net``'s parameters; a call returns once the step is done there.
     """
 
     def __init__(self, net: nn.Module, t, x, *, lr: float, state_mean, state_var, value_mean: float,
                  value_scale: float, velocity: float, omega_max: float, radius: float):
         self.net = net
         self.opt = torch.optim.Adam(net.parameters(), lr=lr)
-        self.t = torch.from_numpy(np.array(t, np.float32))
-        self.x = torch.from_numpy(np.array(x, np.float32))
-        self.mean = torch.tensor(state_mean, dtype=torch.float32)
-        self.var = torch.tensor(state_var, dtype=torch.float32)
+        self.device = _device_of(net)
+        self.t = torch.from_numpy(np.array(t, np.float32)).to(self.device)
+        self.x = torch.from_numpy(np.array(x, np.float32)).to(self.device)
+        self.mean = torch.tensor(state_mean, dtype=torch.float32, device=self.device)
+        self.var = torch.tensor(state_var, dtype=torch.float32, device=self.device)
         self.value_mean, self.value_scale = value_mean, value_scale
         self.velocity, self.omega_max, self.radius = velocity, omega_max, radius
 
@@ -166,4 +178,6 @@ class Dubins3DTrainStep:
         loss = self.loss()
         loss.backward()
         self.opt.step()
+        if self.device.type == "cuda":  # the Adam update too, not only the loss
+            torch.cuda.synchronize(self.device)
         return float(loss.detach())

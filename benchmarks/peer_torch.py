@@ -126,12 +126,18 @@ def _agreement(system, ours, theirs) -> dict:
             "label_disagreements": int(np.sum(~labels))}
 
 
-def _check(name: str, agreement: dict) -> None:
+def _check(name: str, agreement: dict, enforce: bool = True) -> bool:
+    """Whether ``agreement`` meets the fidelity bars; with ``enforce`` an AssertionError when not."""
     ok = agreement["cost_within_1e-4"] >= WITHIN_SHARE and agreement["label_agreement"] >= LABEL_SHARE
-    assert ok, f"{name}: the PyTorch rollout does not reproduce the costs ({agreement})"
+    assert ok or not enforce, f"{name}: the PyTorch rollout does not reproduce the costs ({agreement})"
+    return ok
 
 
-def bench_rollout(value, torch_net, batch: int, steps: int, dt: float, repeats: int) -> dict:
+def bench_rollout(value, torch_net, batch: int, steps: int, dt: float, repeats: int, *,
+                  enforce: bool = True) -> dict:
+    """Ours against ``multivehicle_rollout`` on ``batch`` states; PyTorch runs where ``torch_net`` lies.
+
+    The fidelity bars are asserted (``enforce``) or only recorded (``fidelity["passed"]``)."""
     from benchmarks import _torch_deepreach as td
 
     model, system = value.model, value.system
@@ -157,17 +163,21 @@ def bench_rollout(value, torch_net, batch: int, steps: int, dt: float, repeats: 
                                    "gflop_per_s": spread([flops / s / 1e9 for s in wall[name]])}
     out["ours_over_torch"] = spread([t / o for o, t in zip(wall["ours"], wall["torch"], strict=True)])
     out["fidelity"] = {"torch_vs_ours": _agreement(system, last["ours"], last["torch"])}
-    _check(f"B={batch}", out["fidelity"]["torch_vs_ours"])
+    passed = _check(f"B={batch}", out["fidelity"]["torch_vs_ours"], enforce)
     if reference is not None and math.isclose(horizon, system.t_max):
         out["fidelity"]["torch_vs_reference"] = _agreement(system, reference, last["torch"])
         out["fidelity"]["ours_vs_reference"] = _agreement(system, reference, last["ours"])
-        _check(f"B={batch} (reference)", out["fidelity"]["torch_vs_reference"])
+        passed &= _check(f"B={batch} (reference)", out["fidelity"]["torch_vs_reference"], enforce)
+    out["fidelity"]["passed"] = passed
     return out
 
 
 # ---- training ---------------------------------------------------------------------------------------
 
-def bench_training(hidden: int, layers: int, points: int, repeats: int, lr: float = 2e-5) -> dict:
+def bench_training(hidden: int, layers: int, points: int, repeats: int, lr: float = 2e-5,
+                   device: str = "cpu", *, enforce: bool = True) -> dict:
+    """Ours against ``Dubins3DTrainStep`` (PyTorch on ``device``) on one workload; the first-step
+    losses must agree (``enforce``: asserted, else only recorded as ``first_step_loss["passed"]``)."""
     from benchmarks import _torch_deepreach as td
 
     system = make_system("dubins3d", "avoid")
@@ -175,8 +185,9 @@ def bench_training(hidden: int, layers: int, points: int, repeats: int, lr: floa
     params = model.init(jax.random.PRNGKey(0))
     t, x = workload_batch(system, points)
     torch_step = td.Dubins3DTrainStep(
-        td.siren_from_flax(params), np.asarray(t), np.asarray(x), lr=lr, state_mean=model.normalisation.state_mean,
-        state_var=model.normalisation.state_var, value_mean=model.normalisation.value_mean,
+        td.siren_from_flax(params, device), np.asarray(t), np.asarray(x), lr=lr,
+        state_mean=model.normalisation.state_mean, state_var=model.normalisation.state_var,
+        value_mean=model.normalisation.value_mean,
         value_scale=model.normalisation.value_var / model.normalisation.value_normto, velocity=system.velocity,
         omega_max=system.omega_max, radius=system.radius)
     ours = ours_step(system, model, params, t, x)
@@ -185,11 +196,13 @@ def bench_training(hidden: int, layers: int, points: int, repeats: int, lr: floa
     jax.block_until_ready(ours())  # a second warm-up call each
     torch_step()
     rel = abs(torch_loss - ours_loss) / max(abs(ours_loss), 1e-30)
-    assert rel <= LOSS_RTOL, f"{layers}x{hidden}@{points}: loss {torch_loss} (torch) vs {ours_loss} (ours)"
+    assert rel <= LOSS_RTOL or not enforce, \
+        f"{layers}x{hidden}@{points}: loss {torch_loss} (torch) vs {ours_loss} (ours)"
     wall, cpu, _ = interleave({"ours": ours, "torch": torch_step}, repeats)
     flops = step_flops(model.in_features, hidden, layers, points)
     out = {"workload": f"{layers}x{hidden}@{points}", "hidden": hidden, "layers": layers, "points": points,
-           "flop_per_step": flops, "first_step_loss": {"ours": ours_loss, "torch": torch_loss, "rel_diff": rel},
+           "flop_per_step": flops, "first_step_loss": {"ours": ours_loss, "torch": torch_loss, "rel_diff": rel,
+                                                    "passed": rel <= LOSS_RTOL},
            "candidates": {}}
     for name in ("ours", "torch"):
         out["candidates"][name] = {"step_ms": spread([s * 1e3 for s in wall[name]]),

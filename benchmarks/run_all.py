@@ -21,8 +21,8 @@ from pathlib import Path
 from reachjax.io import atomic_write_json
 
 HERE = Path(__file__).resolve().parent
-#: long acceptance runs (about 45 minutes on 2 cores), run on their own
-SKIP = {"__init__", "run_all", "training_quality"}
+#: long acceptance runs (about 45 minutes on 2 cores) and the GPU run (``make gpu-run``), run on their own
+SKIP = {"__init__", "run_all", "training_quality", "gpu_run"}
 #: quick settings of scripts that have no ``--quick`` flag.
 QUICK_ARGS = {"training_throughput": ["--repeats", "1", "--workloads", "3x128@4000"],
               "fidelity": ["--n", "64"]}
