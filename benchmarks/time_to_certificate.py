@@ -25,8 +25,9 @@ flags must equal verify's on those states (the certificate depends only on the f
 JSON). Reported: median and min-max of each side's seconds, the per-pair ratios
 ``torch / ours`` (the headline), the early-exit work fraction on the same states (Euler steps
 integrated / ``n K``, and slot-steps computed, idle slots included, / ``n K``) from one more
-``early_exit_rollout`` with verify's settings, and a profile of verify's parts (volume values,
-rejection sampling, rollouts, the rest) from separate untimed calls.
+``early_exit_rollout`` with verify's settings, a profile of verify's parts (volume values,
+rejection sampling, rollouts, the rest) from separate calls outside the timed rounds, and what
+halving the pool at the tail (``min_slots``, which verify does not use) would save.
 
 Without torch (the ``bench-torch`` extra) the script prints a notice, writes nothing and exits 0.
 
@@ -150,10 +151,28 @@ def profile_verify(value, settings: VerifySettings, rollout_settings: RolloutSet
     budget = int(settings.max_draw_factor * settings.n / 0.5) + 1  # ample: S_0 holds about 0.8 of the box
     w, _, _ = timed(lambda: sampler.inside(0.0, settings.n, budget))
     seconds["rejection_sampling"] = w
-    w, _, out = timed(lambda: early_exit_rollout(value, states, rollout_settings,
-                                                 prune_unreachable=value.system.has_target_bound, values=False))
+    prune = value.system.has_target_bound
+    w, _, out = timed(lambda: early_exit_rollout(value, states, rollout_settings, prune_unreachable=prune,
+                                                 values=False))
     seconds["rollouts"] = w
     return seconds, work_fraction(out, num_steps), np.asarray(out["unsafe"])
+
+
+def shrink_what_if(value, rollout_settings: RolloutSettings, states: np.ndarray, num_steps: int,
+                   min_slots: int) -> dict:
+    """The same early-exit rollouts with the pool halved at the tail down to ``min_slots`` (not what
+    verify does): seconds, work and flags, each pool size compiled first on a state decided at once."""
+    slots = rollout_settings.chunk_size  # early_exit_rollout's pool when min_slots is given
+    decided_at_once = np.zeros((1, value.system.state_dim), np.float32)  # all cars at one point: a collision
+    size = slots // 2
+    while size >= min_slots:
+        early_exit_rollout(value, decided_at_once, rollout_settings, num_slots=size, prune_unreachable=True,
+                           values=False)
+        size //= 2
+    w, _, out = timed(lambda: early_exit_rollout(value, states, rollout_settings, prune_unreachable=True,
+                                                 values=False, min_slots=min_slots))
+    return {"min_slots": min_slots, "seconds": w, "work_fraction": work_fraction(out, num_steps),
+            "unsafe": np.asarray(out["unsafe"])}
 
 
 def main(argv=None) -> dict | None:
@@ -220,6 +239,8 @@ def main(argv=None) -> dict | None:
     ratios = [t / o for o, t in zip(wall["ours"], wall["torch"], strict=True)]
 
     parts, work, ee_flags = profile_verify(value, settings, rollout_settings, states, horizon, num_steps)
+    shrink = shrink_what_if(value, rollout_settings, states, num_steps, max(rollout_settings.chunk_size // 16, 1))
+    shrink_flags = shrink.pop("unsafe")
     ours_median = spread(wall["ours"])["median"]
     parts["rest_of_verify"] = ours_median - sum(parts.values())
 
@@ -253,6 +274,10 @@ def main(argv=None) -> dict | None:
                         "level": ours_result.certificate.level, "epsilon": ours_result.certificate.epsilon,
                         "volume": ours_result.certificate.volume.estimate},
         "work_fraction": {**work, "pruning": "distance bound (System.target_lower_bound), verify's default"},
+        "what_if_tail_shrink": {**shrink, "flag_disagreements": int(np.sum(shrink_flags != ee_flags)),
+                                "note": "early_exit_rollout(min_slots=...) on the same states: the pool "
+                                        "halves at the tail; verify does not do this (compare with "
+                                        "verify_profile_seconds.rollouts)"},
         "verify_profile_seconds": {**parts, "note": "separate calls after the timed rounds; rest_of_verify is "
                                                     "the median verify time minus the parts (host work: sweep, "
                                                     "certificates, diagnostics, curves)"},
