@@ -56,13 +56,11 @@ from collections.abc import Callable
 from pathlib import Path
 
 import jax
-import numpy as np
 
 from benchmarks import peer_torch
 from benchmarks._machine import machine_facts
-from benchmarks._timing import interleave, spread, timed
-from benchmarks.rollout_throughput import CHECKPOINT, state_step_flops
-from benchmarks.training_throughput import ours_step, step_flops, workload_batch
+from benchmarks._timing import spread
+from benchmarks.rollout_throughput import CHECKPOINT
 from reachjax.io import atomic_write_json
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "gpu_run"
@@ -152,70 +150,28 @@ def _with_peak(entry: dict, peak_tflops: float | None) -> None:
         cand["fraction_of_peak"] = None if peak_tflops is None else spread([r / 1e3 / peak_tflops for r in rates])
 
 
-def _ours_rollout(value, batch: int, steps: int, repeats: int) -> dict:
-    """Ours alone (no PyTorch): the ``rollout`` part of ``peer_torch.bench_rollout``."""
-    from reachjax.rollout import RolloutSettings, rollout
-
-    model, system = value.model, value.system
-    states = np.asarray(system.sample_test_box(jax.random.PRNGKey(batch), batch), np.float32)
-    settings = RolloutSettings(dt=DT, horizon=steps * DT, chunk_size=batch)
-    fns = {"ours": lambda: rollout(value, states, settings)["costs"]}
-    warm = {"ours": round(timed(fns["ours"])[0], 3)}
-    wall, cpu, _ = interleave(fns, repeats)
-    flops = batch * steps * state_step_flops(model.in_features, model.hidden_features, model.num_hidden_layers)
-    return {"batch": batch, "steps": steps, "dt": DT, "flop_per_call": flops, "compile_and_first_call_s": warm,
-            "candidates": {"ours": {"seconds": spread(wall["ours"]), "cpu_seconds": spread(cpu["ours"]),
-                                    "traj_per_s": spread([batch / s for s in wall["ours"]]),
-                                    "gflop_per_s": spread([flops / s / 1e9 for s in wall["ours"]])}}}
-
-
 def stage_rollout(plan: Plan, anchor: dict, peak_tflops: float | None) -> dict:
     from reachjax.loading import pretrained
 
     value = pretrained("multivehicle_avoid")
+    torch_net = None  # no anchor: ours alone
     if anchor["used"]:
         from benchmarks._torch_deepreach import load_siren
 
-        out = peer_torch.bench_rollout(value, load_siren(CHECKPOINT, anchor["device"]), plan.rollout_batch,
-                                       plan.rollout_steps, DT, plan.rollout_repeats, enforce=False)
-        if not out["fidelity"]["passed"]:  # timings kept, the run marked failed
-            out["checks_failed"] = ["rollout fidelity: the PyTorch costs or labels miss peer_torch's bars"]
-    else:
-        out = _ours_rollout(value, plan.rollout_batch, plan.rollout_steps, plan.rollout_repeats)
+        torch_net = load_siren(CHECKPOINT, anchor["device"])
+    out = peer_torch.bench_rollout(value, torch_net, plan.rollout_batch, plan.rollout_steps, DT,
+                                   plan.rollout_repeats, enforce=False)
+    if anchor["used"] and not out["fidelity"]["passed"]:  # timings kept, the run marked failed
+        out["checks_failed"] = ["rollout fidelity: the PyTorch costs or labels miss peer_torch's bars"]
     _with_peak(out, peak_tflops)
     return out
 
 
-def _ours_training(hidden: int, layers: int, points: int, repeats: int) -> dict:
-    """Ours alone (no PyTorch): the ``ours`` part of ``peer_torch.bench_training``."""
-    from reachjax.systems import make_system
-    from reachjax.value import ValueModel
-
-    system = make_system("dubins3d", "avoid")
-    model = ValueModel(system, hidden, layers)
-    params = model.init(jax.random.PRNGKey(0))
-    t, x = workload_batch(system, points)
-    ours = ours_step(system, model, params, t, x)
-    loss = float(ours()[2])  # compile + first call
-    jax.block_until_ready(ours())
-    wall, cpu, _ = interleave({"ours": ours}, repeats)
-    flops = step_flops(model.in_features, hidden, layers, points)
-    return {"workload": f"{layers}x{hidden}@{points}", "hidden": hidden, "layers": layers, "points": points,
-            "flop_per_step": flops, "first_step_loss": {"ours": loss},
-            "candidates": {"ours": {"step_ms": spread([s * 1e3 for s in wall["ours"]]),
-                                    "cpu_ms": spread([s * 1e3 for s in cpu["ours"]]),
-                                    "points_per_s": spread([points / s for s in wall["ours"]]),
-                                    "gflop_per_s": spread([flops / s / 1e9 for s in wall["ours"]])}}}
-
-
 def stage_training(plan: Plan, anchor: dict, peak_tflops: float | None) -> dict:
     args = (plan.training_hidden, plan.training_layers, plan.training_points, plan.training_repeats)
-    if anchor["used"]:
-        out = peer_torch.bench_training(*args, device=anchor["device"], enforce=False)
-        if not out["first_step_loss"]["passed"]:
-            out["checks_failed"] = [f"training: first-step losses differ by more than {peer_torch.LOSS_RTOL} relative"]
-    else:
-        out = _ours_training(*args)
+    out = peer_torch.bench_training(*args, device=anchor["device"] if anchor["used"] else None, enforce=False)
+    if anchor["used"] and not out["first_step_loss"]["passed"]:
+        out["checks_failed"] = [f"training: first-step losses differ by more than {peer_torch.LOSS_RTOL} relative"]
     _with_peak(out, peak_tflops)
     return out
 

@@ -135,23 +135,25 @@ def _check(name: str, agreement: dict, enforce: bool = True) -> bool:
 
 def bench_rollout(value, torch_net, batch: int, steps: int, dt: float, repeats: int, *,
                   enforce: bool = True) -> dict:
-    """Ours against ``multivehicle_rollout`` on ``batch`` states; PyTorch runs where ``torch_net`` lies.
+    """Ours against ``multivehicle_rollout`` on ``batch`` states; PyTorch runs where ``torch_net`` lies
+    (None: ours alone, no torch needed).
 
     The fidelity bars are asserted (``enforce``) or only recorded (``fidelity["passed"]``)."""
-    from benchmarks import _torch_deepreach as td
-
     model, system = value.model, value.system
     horizon = steps * dt
     states, reference = _rollout_states(system, batch)
     states = np.asarray(jax.vmap(system.wrap)(jnp.asarray(states)))
     times = time_to_go_schedule(horizon, dt, steps)
     settings = RolloutSettings(dt=dt, horizon=horizon, chunk_size=batch)
-    fns = {"ours": lambda: rollout(value, states, settings)["costs"],
-           "torch": lambda: td.multivehicle_rollout(
-               torch_net, states, times, dt=dt, state_mean=model.normalisation.state_mean,
-               state_var=model.normalisation.state_var,
-               value_scale=model.normalisation.value_var / model.normalisation.value_normto, velocity=system.velocity,
-               omega_max=system.omega_max, radius=system.radius)}
+    fns = {"ours": lambda: rollout(value, states, settings)["costs"]}
+    if torch_net is not None:
+        from benchmarks import _torch_deepreach as td
+
+        fns["torch"] = lambda: td.multivehicle_rollout(
+            torch_net, states, times, dt=dt, state_mean=model.normalisation.state_mean,
+            state_var=model.normalisation.state_var,
+            value_scale=model.normalisation.value_var / model.normalisation.value_normto, velocity=system.velocity,
+            omega_max=system.omega_max, radius=system.radius)
     warm = {name: round(timed(fn)[0], 3) for name, fn in fns.items()}  # compile + first call
     wall, cpu, last = interleave(fns, repeats)
     flops = batch * steps * state_step_flops(model.in_features, model.hidden_features, model.num_hidden_layers)
@@ -161,6 +163,8 @@ def bench_rollout(value, torch_net, batch: int, steps: int, dt: float, repeats: 
         out["candidates"][name] = {"seconds": spread(wall[name]), "cpu_seconds": spread(cpu[name]),
                                    "traj_per_s": spread([batch / s for s in wall[name]]),
                                    "gflop_per_s": spread([flops / s / 1e9 for s in wall[name]])}
+    if torch_net is None:
+        return out
     out["ours_over_torch"] = spread([t / o for o, t in zip(wall["ours"], wall["torch"], strict=True)])
     out["fidelity"] = {"torch_vs_ours": _agreement(system, last["ours"], last["torch"])}
     passed = _check(f"B={batch}", out["fidelity"]["torch_vs_ours"], enforce)
@@ -175,42 +179,48 @@ def bench_rollout(value, torch_net, batch: int, steps: int, dt: float, repeats: 
 # ---- training ---------------------------------------------------------------------------------------
 
 def bench_training(hidden: int, layers: int, points: int, repeats: int, lr: float = 2e-5,
-                   device: str = "cpu", *, enforce: bool = True) -> dict:
-    """Ours against ``Dubins3DTrainStep`` (PyTorch on ``device``) on one workload; the first-step
-    losses must agree (``enforce``: asserted, else only recorded as ``first_step_loss["passed"]``)."""
-    from benchmarks import _torch_deepreach as td
-
+                   device: str | None = "cpu", *, enforce: bool = True) -> dict:
+    """Ours against ``Dubins3DTrainStep`` (PyTorch on ``device``; None: ours alone, no torch needed)
+    on one workload; the first-step losses must agree (``enforce``: asserted, else only recorded
+    as ``first_step_loss["passed"]``)."""
     system = make_system("dubins3d", "avoid")
     model = ValueModel(system, hidden, layers)
     params = model.init(jax.random.PRNGKey(0))
     t, x = workload_batch(system, points)
+    ours = ours_step(system, model, params, t, x)
+    ours_loss = float(ours()[2])  # compile + first call, from the shared initial weights
+    jax.block_until_ready(ours())  # a second warm-up call
+    flops = step_flops(model.in_features, hidden, layers, points)
+    out = {"workload": f"{layers}x{hidden}@{points}", "hidden": hidden, "layers": layers, "points": points,
+           "flop_per_step": flops, "first_step_loss": {"ours": ours_loss}, "candidates": {}}
+    if device is None:
+        wall, cpu, _ = interleave({"ours": ours}, repeats)
+        out["candidates"]["ours"] = _step_rates(wall["ours"], cpu["ours"], points, flops)
+        return out
+    from benchmarks import _torch_deepreach as td
+
     torch_step = td.Dubins3DTrainStep(
         td.siren_from_flax(params, device), np.asarray(t), np.asarray(x), lr=lr,
         state_mean=model.normalisation.state_mean, state_var=model.normalisation.state_var,
         value_mean=model.normalisation.value_mean,
         value_scale=model.normalisation.value_var / model.normalisation.value_normto, velocity=system.velocity,
         omega_max=system.omega_max, radius=system.radius)
-    ours = ours_step(system, model, params, t, x)
-    ours_loss = float(ours()[2])  # compile + first call, from the shared initial weights
     torch_loss = torch_step()
-    jax.block_until_ready(ours())  # a second warm-up call each
-    torch_step()
+    torch_step()  # a second warm-up call
     rel = abs(torch_loss - ours_loss) / max(abs(ours_loss), 1e-30)
     assert rel <= LOSS_RTOL or not enforce, \
         f"{layers}x{hidden}@{points}: loss {torch_loss} (torch) vs {ours_loss} (ours)"
     wall, cpu, _ = interleave({"ours": ours, "torch": torch_step}, repeats)
-    flops = step_flops(model.in_features, hidden, layers, points)
-    out = {"workload": f"{layers}x{hidden}@{points}", "hidden": hidden, "layers": layers, "points": points,
-           "flop_per_step": flops, "first_step_loss": {"ours": ours_loss, "torch": torch_loss, "rel_diff": rel,
-                                                    "passed": rel <= LOSS_RTOL},
-           "candidates": {}}
+    out["first_step_loss"].update(torch=torch_loss, rel_diff=rel, passed=rel <= LOSS_RTOL)
     for name in ("ours", "torch"):
-        out["candidates"][name] = {"step_ms": spread([s * 1e3 for s in wall[name]]),
-                                   "cpu_ms": spread([s * 1e3 for s in cpu[name]]),
-                                   "points_per_s": spread([points / s for s in wall[name]]),
-                                   "gflop_per_s": spread([flops / s / 1e9 for s in wall[name]])}
+        out["candidates"][name] = _step_rates(wall[name], cpu[name], points, flops)
     out["ours_over_torch"] = spread([t / o for o, t in zip(wall["ours"], wall["torch"], strict=True)])
     return out
+
+
+def _step_rates(wall, cpu, points: int, flops: float) -> dict:
+    return {"step_ms": spread([s * 1e3 for s in wall]), "cpu_ms": spread([s * 1e3 for s in cpu]),
+            "points_per_s": spread([points / s for s in wall]), "gflop_per_s": spread([flops / s / 1e9 for s in wall])}
 
 
 # ---- report ----------------------------------------------------------------------------------------
