@@ -45,9 +45,11 @@ class Engine:
     per_device_chunk: int | None = None
 
     @classmethod
-    def on(cls, devices: int | str | None = None, *, per_device_chunk: int | None = None) -> Engine:
+    def on(cls, devices: int | str | Engine | None = None, *, per_device_chunk: int | None = None) -> Engine:
         """``None``: the default device; ``n``: the first ``n`` of ``jax.devices()``; ``"all"``:
-        every device of every process."""
+        every device of every process; an ``Engine``: itself."""
+        if isinstance(devices, Engine):
+            return devices
         if devices is None:
             return cls(None, per_device_chunk)
         available = jax.devices()

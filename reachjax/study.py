@@ -178,6 +178,12 @@ def _row(result: Verification) -> dict:
             "diagnostics": {name: c.volume.estimate for name, c in result.diagnostics.items()}}
 
 
+def _spread_row(refit_seed: int, result: Verification, parameters_checksum: str) -> dict:
+    """One refit seed's adjusted certificate (a row of ``refit_spread``)."""
+    return {"refit_seed": refit_seed, **_row(result), "learned_volume": result.learned_volume.estimate,
+            "refit_parameters": parameters_checksum}
+
+
 def _cached_json(path: Path, key: dict, compute):
     """``compute()`` (a JSON-ready dict) unless ``path`` holds one made with the same ``key``."""
     if path.exists():
@@ -274,13 +280,14 @@ class _Pipeline:
         self.lap("verify_adjusted")
         found["adjusted"] = self.falsified("adjusted", policy, refit.value, adjusted)
         self.lap("falsify_adjusted")
-        spread = self.spread(policy, refit_labels, refit, adjusted)
+        refit_checksum = _checksum(refit.value)
+        spread = self.spread(policy, refit_labels, refit_checksum, adjusted)
         self.lap("refit_spread")
         proofs = self.pairwise(policy, refit.value, baseline, adjusted)
         self.lap("pairwise_proofs")
         figures = study_steps.study_figures(study, policy, refit.value, baseline, adjusted, out, found["baseline"])
         self.lap("figures")
-        return self.finish(policy, refit, labels, baseline, adjusted, found, proofs, figures, spread)
+        return self.finish(policy, refit, refit_checksum, labels, baseline, adjusted, found, proofs, figures, spread)
 
     def verified(self, name, policy, set_value, settings, box=None, extra=None) -> Verification:
         def compute():
@@ -302,27 +309,23 @@ class _Pipeline:
         (self.out / name).mkdir(parents=True, exist_ok=True)
         return _cached_verification(self.out / name / "summary.json", key, compute)
 
-    def spread(self, policy, refit_labels, refit, adjusted: Verification):
+    def spread(self, policy, refit_labels, refit_checksum: str, adjusted: Verification):
         """Refit the same labels at ``refit_seed`` 1, 2, ... and certify each adjusted tube as the
-        study's own (no falsifier, no figures): ``study_steps.refit_spread`` of all of them."""
+        study's own (no falsifier): ``study_steps.refit_spread`` of all of them."""
         study = self.study
         if study.refit_seeds == 1:
             shutil.rmtree(self.out / "refit_spread", ignore_errors=True)
             return None
-        rows = [study_steps.spread_row(0, adjusted, _checksum(refit.value))]
+        rows = [_spread_row(0, adjusted, refit_checksum)]
         settings = dataclasses.replace(study.verify, iterative_rounds=0)
         for r in range(1, study.refit_seeds):
             retrain = dataclasses.replace(study.retrain, refit_seed=r)
-            folder = self.out / "refit_spread" / f"refit_seed{r}"
-            other = outlier_adjusted.retrain(policy, refit_labels, retrain, folder / "retrain", progress=self.progress)
-            key = {**self.common, "verify": dataclasses.asdict(settings), "set": f"refit_seed{r}",
-                   "set_value": other.value.fingerprint(), "retrain": dataclasses.asdict(retrain),
-                   "falsifier_labels": study.falsifier_labels}
-            folder.mkdir(parents=True, exist_ok=True)
-            result = _cached_verification(folder / "summary.json", key, lambda v=other.value: verify(
-                policy, settings, set_value=v, rollout_settings=study.rollout, progress=self.progress,
-                devices=self.engine))
-            rows.append(study_steps.spread_row(r, result, _checksum(other.value)))
+            name = f"refit_spread/refit_seed{r}"
+            other = outlier_adjusted.retrain(policy, refit_labels, retrain, self.out / name / "retrain",
+                                             progress=self.progress)
+            result = self.verified(name, policy, other.value, settings, None,
+                                   {"retrain": dataclasses.asdict(retrain), "falsifier_labels": study.falsifier_labels})
+            rows.append(_spread_row(r, result, _checksum(other.value)))
         return study_steps.refit_spread(rows)
 
     def falsified(self, name, policy, set_value, result: Verification):
@@ -334,7 +337,7 @@ class _Pipeline:
         key = {**self.common, "falsify": dataclasses.asdict(study.falsify), "set": name,
                "set_value": set_value.fingerprint(), "certified_level": result.certificate.level}
         return _cached_json(self.out / name / "falsification.json", key, lambda: study_steps.falsification(
-            study, policy, set_value, result, self.out / name))
+            study, policy, set_value, result, self.out / name, self.engine))
 
     def pairwise(self, policy, adjusted_value, baseline, adjusted):
         study = self.study
@@ -352,7 +355,8 @@ class _Pipeline:
             print(f"warning: pairwise proofs skipped ({err}); the other results are saved", file=sys.stderr)
             return {"skipped": str(err)}
 
-    def finish(self, policy, refit, labels, baseline, adjusted, found, proofs, figures, spread) -> StudyResult:
+    def finish(self, policy, refit, refit_checksum, labels, baseline, adjusted, found, proofs, figures,
+               spread) -> StudyResult:
         study = self.study
         members = study_steps.certified_members(study, policy, refit.value, baseline, adjusted)
         result = StudyResult(
@@ -361,7 +365,7 @@ class _Pipeline:
             falsification={"baseline": _strip_key(found["baseline"]), "adjusted": _strip_key(found["adjusted"])},
             pairwise_proofs=proofs, refit_spread=spread, figures=figures or {},
             checksums={"labels": _checksum({k: labels[k] for k in sorted(labels)}),
-                       "refit_parameters": _checksum(refit.value)},
+                       "refit_parameters": refit_checksum},
             settings={**self.common, "retrain": dataclasses.asdict(study.retrain)}, provenance=machine(),
             step_seconds=dict(self.seconds), wall_time_s=time.time() - self.started)
         atomic_write_json(self.out / "results.json", result.to_json())

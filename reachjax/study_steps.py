@@ -42,10 +42,11 @@ def refit_labels(study, labels: dict, out: Path, baseline_found) -> dict:
                                                   replace_last=study.falsify.budget)
 
 
-def falsification(study, policy: Value, set_value: Value, result: Verification, out: Path) -> dict:
-    """Search the tube's learned set; saves ``counterexamples.npz`` in ``out``; the section."""
-    found = falsify(policy, study.falsify, set_value=set_value, rollout_settings=study.rollout,
-                    engine=Engine.on(study.devices))
+def falsification(study, policy: Value, set_value: Value, result: Verification, out: Path,
+                  engine: Engine | None = None) -> dict:
+    """Search the tube's learned set (confirmations on ``engine``); saves ``counterexamples.npz``
+    in ``out``; the section."""
+    found = falsify(policy, study.falsify, set_value=set_value, rollout_settings=study.rollout, engine=engine)
     found.save(out)
     cert, learned = result.certificate, result.learned_set
     assert learned is not None  # every verification records its learned set
@@ -231,15 +232,6 @@ def certified_members(study, policy: Value, adjusted: Value, baseline: Verificat
         return study.system.mode.in_safe_set(values, cert.level)
 
     return members(policy, baseline), members(adjusted, adjusted_result)
-
-
-def spread_row(refit_seed: int, result: Verification, parameters_checksum: str) -> dict:
-    """One refit seed's adjusted certificate (``refit_spread``'s rows)."""
-    cert = result.certificate
-    return {"refit_seed": refit_seed, "certified": cert.certified, "volume": cert.volume.estimate,
-            "volume_interval": [cert.volume.low, cert.volume.high], "level": cert.level, "k": cert.k,
-            "n": cert.n, "method": cert.method, "learned_volume": result.learned_volume.estimate,
-            "refit_parameters": parameters_checksum}
 
 
 def refit_spread(rows: list[dict]) -> dict:

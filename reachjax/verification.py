@@ -138,7 +138,7 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
         ``empty_note`` saying why.
     """
     started = time.time()
-    engine = devices if isinstance(devices, Engine) else Engine.on(devices)
+    engine = Engine.on(devices)
     run = _Run.start(policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block, engine)
     uniform_values = run.uniform_values = volume_sample_values(run.set_value, settings, run.horizon, engine)
     learned_volume = volume_of(uniform_values, 0.0, run.mode)

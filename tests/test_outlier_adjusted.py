@@ -160,13 +160,3 @@ def test_refit_seed_0_is_the_studys_refit_and_others_are_new_streams():
         with pytest.raises(ValueError, match="refit_seed must be an integer"):
             oa.RetrainSettings(refit_seed=bad)
 
-
-def test_refit_spread_is_the_mean_and_range_of_the_rows():
-    from reachjax.study_steps import refit_spread
-
-    rows = [{"refit_seed": r, "volume": v} for r, v in enumerate((0.75, 0.70, 0.80))]
-    spread = refit_spread(rows)
-    assert (spread["min"], spread["max"]) == (0.70, 0.80) and spread["mean"] == pytest.approx(0.75)
-    assert spread["refit_seeds"] == [0, 1, 2] and "sampling of uniform points" in spread["note"]
-    with pytest.raises(ValueError, match="rows must hold at least one"):
-        refit_spread([])

@@ -10,7 +10,7 @@ import pytest
 
 from experiments import dubins3d, multivehicle, rocket_landing, rocket_landing_nogo
 from reachjax.study import policy_for, run_study
-from reachjax.study_steps import slice_fields
+from reachjax.study_steps import refit_spread, slice_fields
 from reachjax.zoo import pretrained_path
 
 STUDIES = {"multivehicle": multivehicle, "rocket_landing": rocket_landing,
@@ -176,3 +176,12 @@ def test_two_smoke_studies_from_nothing_agree_and_refit_seeds_give_the_spread(tm
 def test_refit_seeds_are_checked():
     with pytest.raises(ValueError, match="refit_seeds must be an integer >= 1"):
         dataclasses.replace(dubins3d.build("smoke"), refit_seeds=0)
+
+
+def test_refit_spread_is_the_mean_and_range_of_the_rows():
+    rows = [{"refit_seed": r, "volume": v} for r, v in enumerate((0.75, 0.70, 0.80))]
+    spread = refit_spread(rows)
+    assert (spread["min"], spread["max"]) == (0.70, 0.80) and spread["mean"] == pytest.approx(0.75)
+    assert spread["refit_seeds"] == [0, 1, 2] and "sampling of uniform points" in spread["note"]
+    with pytest.raises(ValueError, match="rows must hold at least one"):
+        refit_spread([])
