@@ -25,7 +25,7 @@ def write_report(out, report: dict, *, started: float | None = None,
     write it to ``out`` atomically and say so; returns ``report``."""
     import time
 
-    from reachjax.io import atomic_write_json
+    from reachjax.util.files import atomic_write_json
 
     report["machine"] = machine_facts(load_before)
     if started is not None:

@@ -9,7 +9,7 @@ MIT licence, for timing against reachjax on the same machine in the same process
   on ``(t, (x - mean) / var)`` with a ``requires_grad`` input, ``torch.autograd.grad`` of the
   summed output, ``dV/dx`` in real units, controls ``omega_max * sign(dV/dtheta_i)``, an Euler
   step, the angle wrap, and the running minimum of the pairwise-distance target;
-- ``Dubins3DTrainStep``: one Adam step on the HJB-VI loss of ``reachjax.losses.pde_loss``
+- ``Dubins3DTrainStep``: one Adam step on the HJB-VI loss of ``reachjax.training.losses.pde_loss``
   (``sum |max(dV/dt - H, V - l)|`` in real units) with ``create_graph=True`` double
   backpropagation, as DeepReach's training loop does.
 
@@ -140,7 +140,7 @@ def multivehicle_rollout(net: nn.Module, states, times, *, dt: float, state_mean
 
 
 class Dubins3DTrainStep:
-    """One Adam step of a SIREN on the dubins3d avoid HJB-VI loss (``reachjax.losses.pde_loss``).
+    """One Adam step of a SIREN on the dubins3d avoid HJB-VI loss (``reachjax.training.losses.pde_loss``).
 
     ``V = o * value_scale + value_mean``; ``dV/dt``, ``dV/dx`` by ``torch.autograd.grad`` with
     ``create_graph=True``; ``H = v (cos th p_x + sin th p_y) + w |p_th|``; loss

@@ -38,8 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-from reachjax import procedures as P
-from reachjax.io import atomic_write_json, package_versions
+from reachjax.certificates import procedures as P
+from reachjax.util.files import atomic_write_json
+from reachjax.util.fingerprint import package_versions
 
 #: (N, epsilon, beta) of each regime: many samples, and sample-starved (N about 1.7 x the
 #: fewest that can certify at all, as in the quick studies).
@@ -57,7 +58,7 @@ def critical_sample_size(eps: float, beta: float, lo: int, hi: int) -> tuple[int
     one set at ``N`` samples still certifies); the tail is at most ``beta``."""
     from scipy import stats
 
-    from reachjax.certificates import max_violations
+    from reachjax.certificates.scenario import max_violations
 
     n = np.arange(int(lo), int(hi) + 1)
     k = np.asarray(max_violations(n, eps, beta))

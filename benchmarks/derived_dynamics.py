@@ -22,9 +22,9 @@ import numpy as np
 
 import reachjax as rj
 from benchmarks._timing import interleave, spread
-from reachjax.io import atomic_write_json
 from reachjax.systems import MultiVehicle
-from reachjax.value import NeuralValue, ValueModel
+from reachjax.util.files import atomic_write_json
+from reachjax.value.base import NeuralValue, ValueModel
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Speed-up of early-exit rollouts (``reachjax.early_exit``) over full rollouts, same batch size.
+"""Speed-up of early-exit rollouts (``reachjax.simulate.early_exit``) over full rollouts, same batch size.
 
 Cases (3x512 SIRENs, dt = 0.0025, T = 1, 400 steps):
 
@@ -28,22 +28,22 @@ import jax
 import numpy as np
 
 from benchmarks._machine import write_report
-from reachjax.early_exit import early_exit_rollout
-from reachjax.rollout import RolloutSettings, rollout
+from reachjax.simulate.early_exit import early_exit_rollout
+from reachjax.simulate.rollouts import RolloutSettings, rollout
 from reachjax.systems import make_system
-from reachjax.value import ValueModel
+from reachjax.value.base import ValueModel
 from reachjax.zoo import pretrained_path
 
 
 def load_case(name: str, rocket_checkpoint: str | None):
     if name == "dubins3d_reach":
-        from reachjax.deepreach_io import load_deepreach_model
+        from reachjax.value.deepreach_io import load_deepreach_model
 
         system = make_system("dubins3d", "reach")  # angle_alpha_factor 1.2: the checkpoint's normalisation
         return load_deepreach_model(pretrained_path("dubins3d_expert_reach"), system), "dubins3d_expert_reach.pth"
     system = make_system(name)
     if name == "rocket_landing" and rocket_checkpoint:
-        from reachjax.loading import load_value_model
+        from reachjax.training.loading import load_value_model
 
         return load_value_model(Path(rocket_checkpoint), system=system), str(rocket_checkpoint)
     model = ValueModel(system, 512, 3)

@@ -1,7 +1,7 @@
 """Counterexamples per rollout: the falsifier's methods against uniform sampling of ``S_0``.
 
 Case ``multivehicle``: the shipped DeepReach checkpoint, ``S_0 = {V >= 0}``, dt 0.0025,
-T = 1. Each method of ``reachjax.falsify`` (gradient with the control held, finite
+T = 1. Each method of ``reachjax.search.falsifier`` (gradient with the control held, finite
 differences, cross-entropy, uniform) runs at the same budget of simulated trajectories for
 each seed, interleaved; uniform sampling also runs once at a larger budget for a precise
 rate, with an exact Clopper-Pearson interval. Every counterexample is re-checked with the
@@ -26,11 +26,11 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks._machine import write_report
-from reachjax.falsify import FalsifySettings, falsify
-from reachjax.grid_metrics import grid_brt_agreement
-from reachjax.ground_truth import solve_ground_truth
-from reachjax.loading import load_value_model
-from reachjax.volumes import volume_fraction
+from reachjax.certificates.volumes import volume_fraction
+from reachjax.grid.metrics import grid_brt_agreement
+from reachjax.grid.solve import solve_ground_truth
+from reachjax.search.falsifier import FalsifySettings, falsify
+from reachjax.training.loading import load_value_model
 from reachjax.zoo import pretrained_path
 
 METHODS = ("gradient", "finite_difference", "cross_entropy", "uniform")

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from reachjax.deepreach_io import load_deepreach_model
-from reachjax.io import atomic_write_json
-from reachjax.normalisation import default_normalisation
-from reachjax.rollout import RolloutSettings, rollout
+from reachjax.simulate.rollouts import RolloutSettings, rollout
 from reachjax.systems import make_system
+from reachjax.util.files import atomic_write_json
+from reachjax.value.deepreach_io import load_deepreach_model
+from reachjax.value.normalisation import default_normalisation
 from reachjax.zoo import pretrained_path
 
 REFERENCE = Path(__file__).resolve().parents[1] / "tests" / "data" / "reference"

@@ -3,7 +3,7 @@
 Stages, in order, each timed and written to the JSON as soon as it ends (a run cut short
 still leaves the stages it finished):
 
-1. ``rollout``: ``benchmarks.peer_torch.bench_rollout``: ``reachjax.rollout.rollout`` of the
+1. ``rollout``: ``benchmarks.peer_torch.bench_rollout``: ``reachjax.simulate.rollouts.rollout`` of the
    shipped 3x512 multivehicle network (dt 0.0025, ``rollout_steps`` Euler steps, ``chunk_size =
    rollout_batch``) against the PyTorch DeepReach loop (``_torch_deepreach.multivehicle_rollout``)
    on the same states and the same card, interleaved, with the fidelity checks of peer_torch;
@@ -61,7 +61,7 @@ from benchmarks import peer_torch
 from benchmarks._machine import machine_facts
 from benchmarks._timing import spread
 from benchmarks.rollout_throughput import CHECKPOINT
-from reachjax.io import atomic_write_json
+from reachjax.util.files import atomic_write_json
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "gpu_run"
 TINY_ENV = "GPU_RUN_TINY"
@@ -151,7 +151,7 @@ def _with_peak(entry: dict, peak_tflops: float | None) -> None:
 
 
 def stage_rollout(plan: Plan, anchor: dict, peak_tflops: float | None) -> dict:
-    from reachjax.loading import pretrained
+    from reachjax.training.loading import pretrained
 
     value = pretrained("multivehicle_avoid")
     torch_net = None  # no anchor: ours alone
@@ -178,7 +178,7 @@ def stage_training(plan: Plan, anchor: dict, peak_tflops: float | None) -> dict:
 
 def verify_rollouts(plan: Plan, iterative_rounds: int) -> int:
     """Rollouts ``verify`` runs: the sweep's ``n`` and each baseline round's sample size."""
-    from reachjax.certificates import iterative_sample_size
+    from reachjax.certificates.scenario import iterative_sample_size
 
     return plan.n + iterative_rounds * int(iterative_sample_size(plan.epsilon, plan.beta))
 
@@ -200,10 +200,10 @@ def planned_rounds(plan: Plan, requested: int, rollout_entry: dict | None, secon
 
 
 def stage_verify(plan: Plan, out_dir: Path, iterative_rounds: int) -> dict:
-    from reachjax.loading import pretrained
+    from reachjax.certificates.files import save_verification
     from reachjax.plotting import draw_figures
-    from reachjax.result_files import save_verification
-    from reachjax.rollout import RolloutSettings
+    from reachjax.simulate.rollouts import RolloutSettings
+    from reachjax.training.loading import pretrained
     from reachjax.verification import VerifySettings, verify
 
     value = pretrained("multivehicle_avoid")

@@ -35,9 +35,9 @@ import numpy as np
 from scipy import special as sc
 from scipy import stats
 
-from reachjax import procedures as P
-from reachjax.certificates import paired_difference_interval
-from reachjax.volumes import volume_of
+from reachjax.certificates import procedures as P
+from reachjax.certificates.scenario import paired_difference_interval
+from reachjax.certificates.volumes import volume_of
 
 CONFIDENCE = 0.95
 #: (name, (pi11, pi10, pi01, pi00)); "10" is in B only (B is the first proportion).

@@ -1,7 +1,7 @@
 """The pairwise margin from measured convergence, and what it certifies for the shipped multivehicle tube.
 
 Solves the pair tube at the quick study's grid and two finer grids (spacing ratio 1.5:
-61 x 61 x 48 -> 91 x 91 x 72 -> 136 x 136 x 108, ``reachjax.pairwise.solve_pairwise_brt``)
+61 x 61 x 48 -> 91 x 91 x 72 -> 136 x 136 x 108, ``reachjax.search.pairwise.solve_pairwise_brt``)
 and reports the two successive grid errors, the observed order ``p``, the factor
 ``r^p' / (r^p' - 1)`` (``p' = min(p, 1)``), the Euler allowance and the margin. Then, on the
 shipped multivehicle checkpoint (dt 0.0025, T = 1):
@@ -29,8 +29,7 @@ import jax
 import numpy as np
 
 from benchmarks._machine import write_report
-from reachjax.loading import load_value_model
-from reachjax.pairwise import (
+from reachjax.search.pairwise import (
     check_horizon,
     check_proofs,
     euler_allowance,
@@ -40,7 +39,8 @@ from reachjax.pairwise import (
     save_pairwise_brt,
     solve_pairwise_brt,
 )
-from reachjax.rollout import RolloutSettings
+from reachjax.simulate.rollouts import RolloutSettings
+from reachjax.training.loading import load_value_model
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "shared" / "deepreach_checkpoints"
 RESOLUTION = (61, 61, 48)

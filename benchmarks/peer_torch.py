@@ -3,7 +3,7 @@
 Times, in one process with the candidates interleaved (ours, PyTorch, ours, PyTorch, ...)
 so that a shared machine's load hits both alike:
 
-- rollouts: ``reachjax.rollout.rollout`` of the shipped 3x512 multivehicle network (dt
+- rollouts: ``reachjax.simulate.rollouts.rollout`` of the shipped 3x512 multivehicle network (dt
   0.0025, 400 steps, ``chunk_size = B``) against ``_torch_deepreach.multivehicle_rollout``
   (the original DeepReach verification loop: forward on ``(t, (x - mean) / var)``,
   ``torch.autograd.grad``, ``omega_max * sign(dV/dtheta)``, Euler, wrap, running minimum of
@@ -53,16 +53,16 @@ import numpy as np
 from benchmarks._timing import calibrated_blocks, interleave, spread, timed
 from benchmarks.rollout_throughput import CHECKPOINT, state_step_flops
 from benchmarks.training_throughput import WORKLOADS, ours_step, step_flops, workload_batch
-from reachjax.io import atomic_write_json
-from reachjax.loading import load_value_model
-from reachjax.rollout import RolloutSettings, rollout, time_to_go_schedule
+from reachjax.simulate.rollouts import RolloutSettings, rollout, time_to_go_schedule
 from reachjax.systems import make_system
-from reachjax.value import ValueModel
+from reachjax.training.loading import load_value_model
+from reachjax.util.files import atomic_write_json
+from reachjax.value.base import ValueModel
 
 REFERENCE = Path(__file__).resolve().parents[1] / "tests" / "data" / "reference" / "multivehicle_rollouts.npz"
 NOTICE = ("peer_torch: skipped, torch is not installed (install the optional extra: "
           "pip install -e '.[bench-torch]'); nothing measured, no JSON written")
-#: fidelity bars (SPEC's for the reference simulator): cost tolerance, share within it, label agreement
+#: fidelity bars (for the reference simulator): cost tolerance, share within it, label agreement
 COST_TOL, WITHIN_SHARE, LABEL_SHARE = 1e-4, 0.99, 0.999
 LOSS_RTOL = 1e-4
 

@@ -4,7 +4,7 @@ For each batch size ``B`` it times, in the same process and interleaved round-ro
 (so a shared machine's load hits every candidate alike), ``B`` rollouts of
 ``K = horizon / dt`` Euler steps (default ``dt = 0.0025``, 400 steps):
 
-- ``rollout``: ``reachjax.rollout.rollout`` with ``chunk_size = B`` (the public call,
+- ``rollout``: ``reachjax.simulate.rollouts.rollout`` with ``chunk_size = B`` (the public call,
   host work included);
 - ``baseline``: the straightforward JAX rollout (previous implementation):
   ``jit(vmap(scan))`` of Euler steps whose policy takes ``jax.grad`` of the flax
@@ -35,9 +35,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks._machine import write_report
-from reachjax.rollout import RolloutSettings, rollout, time_to_go_schedule
+from reachjax.simulate.rollouts import RolloutSettings, rollout, time_to_go_schedule
 from reachjax.systems import make_system
-from reachjax.value import ValueModel
+from reachjax.value.base import ValueModel
 from reachjax.zoo import pretrained_path
 
 CHECKPOINT = pretrained_path("multivehicle_avoid")
@@ -49,7 +49,7 @@ ANCHORS = {"pytorch_simulator": {"256": 110, "2048": 160}, "straightforward_jax"
 # ---- the previous implementation (baseline) ----------------------------------------------
 
 class PlainSiren(nn.Module):
-    """The SIREN of ``reachjax.networks.Siren`` with ``jnp.sin`` (same parameter names)."""
+    """The SIREN of ``reachjax.value.siren.Siren`` with ``jnp.sin`` (same parameter names)."""
 
     hidden_features: int = 512
     num_hidden_layers: int = 3
@@ -128,7 +128,7 @@ def _fresh_wrap_seconds(system, states) -> float:
 def load_model():
     system = make_system("multivehicle")
     if CHECKPOINT.exists():
-        from reachjax.deepreach_io import load_deepreach_model
+        from reachjax.value.deepreach_io import load_deepreach_model
 
         return load_deepreach_model(CHECKPOINT, system), str(CHECKPOINT.name)
     model = ValueModel(system, 512, 3)

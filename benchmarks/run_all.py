@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from reachjax.io import atomic_write_json
+from reachjax.util.files import atomic_write_json
 
 HERE = Path(__file__).resolve().parent
 #: long acceptance runs (about 45 minutes on 2 cores) and the GPU run (``make gpu-run``), run on their own

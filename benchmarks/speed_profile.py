@@ -45,12 +45,13 @@ import optax
 from benchmarks._timing import calibrated_blocks, interleave, spread
 from benchmarks.rollout_throughput import CHECKPOINT, state_step_flops
 from benchmarks.training_throughput import step_flops, workload_batch
-from reachjax import losses, networks
-from reachjax.io import atomic_write_json
-from reachjax.loading import load_value_model
-from reachjax.rollout import _rollout_chunk, time_to_go_schedule
+from reachjax.simulate.rollouts import _rollout_chunk, time_to_go_schedule
 from reachjax.systems import make_system
-from reachjax.value import ValueModel
+from reachjax.training import losses
+from reachjax.training.loading import load_value_model
+from reachjax.util.files import atomic_write_json
+from reachjax.value import siren as networks
+from reachjax.value.base import ValueModel
 
 HI = jax.lax.Precision.HIGHEST
 YNN = "xla_cpu_experimental_ynn_fusion_type"

@@ -52,11 +52,11 @@ from benchmarks._machine import write_report
 from benchmarks._timing import interleave, spread, timed
 from benchmarks.peer_torch import torch_available
 from benchmarks.rollout_throughput import CHECKPOINT
-from reachjax import certificates
-from reachjax.early_exit import early_exit_rollout
-from reachjax.loading import load_value_model
-from reachjax.rollout import RolloutSettings, time_to_go_schedule, wrap_states
-from reachjax.sampling import SetSampler
+from reachjax.certificates import scenario as certificates
+from reachjax.simulate.early_exit import early_exit_rollout
+from reachjax.simulate.rollouts import RolloutSettings, time_to_go_schedule, wrap_states
+from reachjax.simulate.sampling import SetSampler
+from reachjax.training.loading import load_value_model
 from reachjax.verification import STREAM_SAMPLES, STREAM_VOLUME, VerifySettings, verify, volume_sample_values
 
 NOTICE = ("time_to_certificate: skipped, torch is not installed (install the optional extra: "

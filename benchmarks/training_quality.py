@@ -26,12 +26,13 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from reachjax import grid_metrics, ground_truth
-from reachjax.io import atomic_write_json
-from reachjax.rollout import rollout
-from reachjax.sampling import SetSampler
+from reachjax.grid import metrics as grid_metrics
+from reachjax.grid import solve as ground_truth
+from reachjax.simulate.rollouts import rollout
+from reachjax.simulate.sampling import SetSampler
 from reachjax.systems import make_system
-from reachjax.training import preset_settings, train
+from reachjax.training.deepreach import preset_settings, train
+from reachjax.util.files import atomic_write_json
 
 HERE = Path(__file__).resolve().parent
 

@@ -35,10 +35,11 @@ import jax.numpy as jnp
 import optax
 
 from benchmarks._machine import write_report
-from reachjax import losses, training
-from reachjax.networks import OMEGA_0
 from reachjax.systems import make_system
-from reachjax.value import ValueModel
+from reachjax.training import deepreach as training
+from reachjax.training import losses
+from reachjax.value.base import ValueModel
+from reachjax.value.siren import OMEGA_0
 
 WORKLOADS = ((512, 3, 8000), (128, 3, 4000))  # (hidden, hidden layers, points)
 #: Original PyTorch DeepReach and a straightforward JAX step, measured on one of these 2-core

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import reachjax as rj
-from reachjax.value import chunked_values
+from reachjax.value.base import chunked_values
 
 
 @dataclasses.dataclass(frozen=True)

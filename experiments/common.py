@@ -1,7 +1,7 @@
 """The command line every study shares: ``python -m experiments.<study> [--preset P] [--seed S] ...``.
 
-The pipeline itself is ``reachjax.study.run_study``; a study module only builds its
-``reachjax.study.Study`` from presets.
+The pipeline itself is ``reachjax.study.pipeline.run_study``; a study module only builds its
+``reachjax.study.pipeline.Study`` from presets.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from reachjax.cli import devices_arg
-from reachjax.study import SliceSpec, Study, run_study
+from reachjax.study.pipeline import SliceSpec, Study, run_study
 
 __all__ = ["SliceSpec", "Study", "study_main"]
 

@@ -8,8 +8,8 @@ import numpy as np
 
 from experiments import presets
 from experiments.common import SliceSpec, Study, study_main
-from reachjax.loading import system_from_settings
 from reachjax.systems import make_system
+from reachjax.training.loading import system_from_settings
 
 
 def build(preset: str, checkpoint: str | None = None) -> Study:

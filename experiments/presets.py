@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from reachjax.certificates import iterative_sample_size
-from reachjax.falsify import FalsifySettings
-from reachjax.outlier_adjusted import RetrainSettings
-from reachjax.rollout import RolloutSettings
+from reachjax.certificates.scenario import iterative_sample_size
+from reachjax.search.falsifier import FalsifySettings
+from reachjax.simulate.rollouts import RolloutSettings
+from reachjax.training.refit import RetrainSettings
 from reachjax.verification import VerifySettings
 
 STUDY_PRESETS = ("smoke", "quick", "paper")
@@ -83,5 +83,5 @@ def falsify_settings(preset: str, seed: int = 0) -> FalsifySettings:
 
 
 def pairwise_resolution(preset: str) -> tuple[int, int, int]:
-    """Grid of the multi-vehicle pair tube (``reachjax.pairwise``) for ``preset``."""
+    """Grid of the multi-vehicle pair tube (``reachjax.search.pairwise``) for ``preset``."""
     return {"smoke": (21, 21, 16), "quick": (61, 61, 48), "paper": (101, 101, 80)}[_check(preset)]

@@ -6,7 +6,7 @@ from reachjax.systems import make_system
 
 
 def build(preset: str, checkpoint: str | None = None, name: str = "rocket_landing") -> Study:
-    # (px, py) plane at th = 0, vx = 150, vy = -5, om = 0 (SPEC 8)
+    # (px, py) plane at th = 0, vx = 150, vy = -5, om = 0 (docs/method.md §8)
     state = (0.0, 0.0, 0.0, 150.0, -5.0, 0.0)
     return Study(
         name=name, system=make_system(name),

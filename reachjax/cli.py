@@ -30,16 +30,16 @@ MAX_ROLLOUTS = 100_000_000
 
 #: ``reachjax.systems.SHIPPED_SYSTEMS`` (the shipped systems), without importing JAX.
 SYSTEM_NAMES = ("air3d", "dubins3d", "dubins_pair", "multivehicle", "rocket_landing", "rocket_landing_nogo")
-#: ``reachjax.procedures.FINAL_CERTIFICATES``.
+#: ``reachjax.certificates.procedures.FINAL_CERTIFICATES``.
 FINAL_CERTIFICATES = ("auto", "sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni",
                       "best_of", "recertify")
-#: ``reachjax.falsify.FALSIFY_METHODS``.
+#: ``reachjax.search.falsifier.FALSIFY_METHODS``.
 FALSIFY_METHODS = ("gradient", "finite_difference", "cross_entropy", "uniform")
-#: ``reachjax.training.TRAIN_PRESETS``.
+#: ``reachjax.training.deepreach.TRAIN_PRESETS``.
 TRAIN_PRESETS = ("quick", "paper")
-#: ``reachjax.value.BOUNDARIES``.
+#: ``reachjax.value.base.BOUNDARIES``.
 BOUNDARIES = ("soft", "exact")
-#: ``reachjax.ground_truth.ACCURACIES``.
+#: ``reachjax.grid.solve.ACCURACIES``.
 ACCURACIES = ("low", "medium", "high", "very_high")
 #: ``reachjax.systems.ENTRY_POINT_GROUP``.
 ENTRY_POINT_GROUP = "reachjax.systems"
@@ -139,7 +139,7 @@ def _checked(system, spec: str):
 def system_from_args(args):
     """The system ``--system`` / ``--mode`` / ``--angle-alpha-factor`` describe (checked)."""
 
-    from reachjax.systems import Mode
+    from reachjax.modes import Mode
 
     if args.system is None:
         raise ValueError(f"--system is required here (one of {', '.join(SYSTEM_NAMES)}, or "
@@ -166,7 +166,7 @@ def check_flags_against(args, system, where, *, flags=("system", "mode")) -> Non
     """A ``--system`` or ``--mode`` that contradicts ``system`` (what ``where`` records) is an
     error naming the flag and both values (a contradicting ``--angle-alpha-factor`` is refused by
     ``load_value_model``, which compares the normalisation with the checkpoint's)."""
-    from reachjax.systems import Mode
+    from reachjax.modes import Mode
 
     spec = getattr(args, "system", None)
     if "system" in flags and spec is not None and _system_class(spec) is not type(system):
@@ -181,7 +181,7 @@ def check_flags_against(args, system, where, *, flags=("system", "mode")) -> Non
 def checkpoint_system(args):
     """The system of ``--checkpoint``: the one it records (the flags must agree with it), or,
     for a DeepReach ``.pth`` without settings, the one the flags describe."""
-    from reachjax.loading import recorded_system
+    from reachjax.training.loading import recorded_system
     from reachjax.zoo import resolve_checkpoint
 
     path = resolve_checkpoint(args.checkpoint)
@@ -203,13 +203,13 @@ def normalisation_from_args(args, system):
     the checkpoint's own, or the system's default)."""
     if getattr(args, "angle_alpha_factor", None) is None:
         return None
-    from reachjax.normalisation import default_normalisation
+    from reachjax.value.normalisation import default_normalisation
 
     return default_normalisation(system, angle_alpha_factor=args.angle_alpha_factor)
 
 
 def _load_model(path, system, normalisation=None):
-    from reachjax.loading import CheckpointSettingsError, load_value_model
+    from reachjax.training.loading import CheckpointSettingsError, load_value_model
     from reachjax.zoo import resolve_checkpoint
 
     path = resolve_checkpoint(path)
@@ -249,7 +249,7 @@ def _count(name):
 
 
 def _print_json(data) -> None:
-    from reachjax.io import to_json
+    from reachjax.util.files import to_json
 
     print(json.dumps(to_json(data), indent=2))
 
@@ -259,7 +259,7 @@ def _print_json(data) -> None:
 
 def _add_rollout_parser(sub):
     p = sub.add_parser("rollout", help="roll out the learned policy from given initial states",
-                       description="Roll out the learned safety policy (forward Euler, SPEC 4) "
+                       description="Roll out the learned safety policy (forward Euler, docs/method.md §4) "
                                    "and write values, costs and violation flags.")
     add_system_arguments(p)
     p.add_argument("--states", required=True, metavar="IN.npz",
@@ -273,7 +273,7 @@ def _add_rollout_parser(sub):
     p.add_argument("--chunk-size", type=int, default=1024,
                    help="trajectories per compiled batch; bounds memory (default 1024)")
     p.add_argument("--force", action="store_true",
-                   help="allow more Euler steps than the limits of reachjax.limits")
+                   help="allow more Euler steps than the limits of reachjax.util.limits")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(run=_run_rollout)
 
@@ -281,9 +281,10 @@ def _add_rollout_parser(sub):
 def _run_rollout(args):
     import numpy as np
 
-    from reachjax.io import atomic_save_npz, check_output_file, load_states
-    from reachjax.limits import check_rollout_work
-    from reachjax.rollout import RolloutSettings, rollout
+    from reachjax.simulate.rollouts import RolloutSettings, rollout
+    from reachjax.util.files import atomic_save_npz, check_output_file
+    from reachjax.util.limits import check_rollout_work
+    from reachjax.util.safe_load import load_states
 
     settings = RolloutSettings(dt=args.dt, horizon=args.horizon, chunk_size=args.chunk_size)
     from reachjax.zoo import resolve_checkpoint
@@ -311,7 +312,7 @@ def _run_rollout(args):
 
 def _add_certify_parser(sub):
     p = sub.add_parser("certify", help="epsilon from N rollouts with k violations",
-                       description="Robust-scenario / conformal certificate (SPEC 5): prints JSON.")
+                       description="Robust-scenario / conformal certificate (docs/method.md §5): prints JSON.")
     p.add_argument("--n", required=True, help="number of i.i.d. rollouts N (integer >= 1)")
     p.add_argument("--k", required=True, help="number of violations k (integer, 0 <= k <= N)")
     p.add_argument("--beta", required=True, help="confidence parameter beta in (0, 1)")
@@ -332,7 +333,7 @@ def _parse_count(text, name):
 
 
 def _run_certify(args):
-    from reachjax.certificates import certificate_summary
+    from reachjax.certificates.scenario import certificate_summary
 
     beta = float(args.beta)
     n = _parse_count(args.n, "--n")
@@ -361,7 +362,7 @@ def devices_arg(text: str) -> int | str:
 def _add_verify_parser(sub):
     p = sub.add_parser("verify", help="certify a learned tube and recover the safe set",
                        description="Sample N states from the learned safe set, roll them out, "
-                                   "and certify (robust scenario / conformal, SPEC 5-6); writes "
+                                   "and certify (robust scenario / conformal, docs/method.md §5-6); writes "
                                    "DIR/results.json and Figs. 1-3.")
     add_system_arguments(p)
     p.add_argument("--n", type=int, required=True, help="rollouts from the learned set")
@@ -389,10 +390,10 @@ def _add_verify_parser(sub):
                    help="rollouts per saved block of an interruptible run (default 4096)")
     p.add_argument("--force", action="store_true",
                    help="replace the results in a non-empty --out; also allows --n above "
-                        f"{MAX_ROLLOUTS:,} and work beyond the limits of reachjax.limits")
+                        f"{MAX_ROLLOUTS:,} and work beyond the limits of reachjax.util.limits")
     p.add_argument("--falsify-budget", type=int, default=0, metavar="N",
                    help="after the certificate, search the learned set for counterexamples with N more "
-                        "rollouts (reachjax.falsify; default 0: no search)")
+                        "rollouts (reachjax.search.falsifier; default 0: no search)")
     p.add_argument("--falsify-method", choices=FALSIFY_METHODS, default="gradient",
                    help="search method of --falsify-budget (default gradient)")
     p.add_argument("--devices", default=None, type=devices_arg, metavar="N|all",
@@ -407,17 +408,17 @@ def _add_verify_parser(sub):
 
 def _run_verify(args):
     if args.distributed:  # before any JAX work
-        from reachjax.parallel import initialize_distributed
+        from reachjax.simulate.parallel import initialize_distributed
 
         initialize_distributed()
         args.devices = "all"
-    from reachjax.certificates import iterative_sample_size
-    from reachjax.falsify import FalsifySettings
-    from reachjax.io import check_output_dir, directory_lock, record_outputs
-    from reachjax.limits import check_rollout_work, check_volume_samples
+    from reachjax.certificates.files import save_verification
+    from reachjax.certificates.scenario import iterative_sample_size
     from reachjax.plotting import draw_figures
-    from reachjax.result_files import save_verification
-    from reachjax.rollout import RolloutSettings
+    from reachjax.search.falsifier import FalsifySettings
+    from reachjax.simulate.rollouts import RolloutSettings
+    from reachjax.util.files import check_output_dir, directory_lock, record_outputs
+    from reachjax.util.limits import check_rollout_work, check_volume_samples
     from reachjax.verification import VerifySettings, verify
 
     settings = VerifySettings(n=args.n, epsilon=args.epsilon, beta=args.beta, seed=args.seed,
@@ -433,7 +434,7 @@ def _run_verify(args):
     check_volume_samples(settings.volume_samples, force=args.force)
     rollout_settings = RolloutSettings(dt=args.dt, chunk_size=args.chunk_size)
     system = checkpoint_system(args)  # a contradicting flag is refused before --out is made
-    from reachjax.engine import Engine
+    from reachjax.simulate.engine import Engine
 
     engine = Engine.on(args.devices)
     if not engine.writes:  # another process of a distributed run: compute, write nothing
@@ -500,7 +501,7 @@ def _estimate(policy, rollout_settings, planned: int) -> str:
     import jax
     import numpy as np
 
-    from reachjax.rollout import rollout
+    from reachjax.simulate.rollouts import rollout
 
     batch = rollout_settings.chunk_size
     if planned <= 10 * batch:
@@ -525,7 +526,7 @@ def _clear_verify_outputs(out: Path) -> None:
     so old results never sit beside new ones and a user's other files are left alone."""
     import shutil
 
-    from reachjax.io import remove_recorded_outputs
+    from reachjax.util.files import remove_recorded_outputs
 
     remove_recorded_outputs(out, VERIFY_OUTPUTS)
     shutil.rmtree(out / ".rollouts", ignore_errors=True)
@@ -535,7 +536,7 @@ def _clear_verify_outputs(out: Path) -> None:
 
 
 def _add_train_parser(sub):
-    p = sub.add_parser("train", help="train a DeepReach value network (HJB-VI, SPEC 3)",
+    p = sub.add_parser("train", help="train a DeepReach value network (HJB-VI, docs/method.md §3)",
                        description="Train a SIREN value function self-supervised on the HJB "
                                    "variational inequality; orbax checkpoints in --out, resumable.")
     p.add_argument("--system", required=True, metavar="NAME|MODULE:CLASS", help=SYSTEM_HELP)
@@ -612,7 +613,7 @@ def train_settings_from_args(args, system):
     import warnings
 
     from reachjax.systems import SYSTEMS
-    from reachjax.training import TrainSettings, preset_settings
+    from reachjax.training.deepreach import TrainSettings, preset_settings
 
     from_file = settings_from_file(TrainSettings, read_settings_file(args.config), args.config) if args.config else {}
     own = SYSTEMS.get(system.name) is type(system)
@@ -631,7 +632,7 @@ def train_settings_from_args(args, system):
 
 
 def _run_train(args) -> int:
-    from reachjax.training import train
+    from reachjax.training.deepreach import train
 
     if args.out.exists() and not args.out.is_dir():
         raise ValueError(f"--out {args.out} exists and is not a directory (a run directory is expected)")
@@ -677,9 +678,9 @@ def _run_ground_truth(args):
     if args.system is None:
         raise ValueError(f"ground-truth needs --system (one of {', '.join(SYSTEM_NAMES)}, or "
                          "package.module:ClassName)")
-    from reachjax.ground_truth import save_ground_truth, solve_ground_truth
-    from reachjax.io import check_output_file
+    from reachjax.grid.solve import save_ground_truth, solve_ground_truth
     from reachjax.systems import system_to_dict
+    from reachjax.util.files import check_output_file
 
     check_output_file(args.out)
     system = system_from_args(args)  # --system is required here
@@ -710,10 +711,10 @@ def _add_compare_parser(sub):
 
 
 def _run_compare(args):
-    from reachjax.grid_metrics import compare
-    from reachjax.ground_truth import load_ground_truth
-    from reachjax.loading import recorded_system
+    from reachjax.grid.metrics import compare
+    from reachjax.grid.solve import load_ground_truth
     from reachjax.systems import system_to_dict
+    from reachjax.training.loading import recorded_system
     from reachjax.zoo import resolve_checkpoint
 
     gt = load_ground_truth(args.ground_truth)
@@ -780,9 +781,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _training_diverged() -> tuple[type[BaseException], ...]:
-    """``(reachjax.runner.TrainingDiverged,)`` once a command has imported it, else ``()``
+    """``(reachjax.training.runner.TrainingDiverged,)`` once a command has imported it, else ``()``
     (evaluated when an exception is matched, so that parsing imports no JAX)."""
-    runner = sys.modules.get("reachjax.runner")
+    runner = sys.modules.get("reachjax.training.runner")
     return (runner.TrainingDiverged,) if runner is not None else ()
 
 

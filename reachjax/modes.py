@@ -1,6 +1,6 @@
 """The three kinds of reachability problem and their sign conventions, in one place.
 
-SPEC sections 3-6. With ``V`` the learned value at the horizon and ``J`` the rollout cost:
+docs/method.md §3-6. With ``V`` the learned value at the horizon and ``J`` the rollout cost:
 
 =============  ======================  ======================  ==================
 mode           safe set ``S_delta``    empirical violation     conservative error
@@ -109,7 +109,7 @@ class Mode(enum.StrEnum):
         return (cost <= 0 if self is Mode.AVOID else cost >= 0) | (cost != cost)
 
     def decided(self, cost: Values, worst: Values) -> Values:
-        """Whether a running cost already fixes the violation flag (early exit, SPEC 4).
+        """Whether a running cost already fixes the violation flag (early exit, docs/method.md §4).
 
         avoid: ``cost <= 0`` (unsafe for good); reach: ``cost < 0`` (safe for good);
         reach-avoid: ``cost < 0`` (safe) or ``worst >= 0`` (every later term is ``>= 0``).

@@ -1,4 +1,4 @@
-"""Figures of the paper (SPEC 8) from computed data; matplotlib is imported only here.
+"""Figures of the paper (docs/method.md §8) from computed data; matplotlib is imported only here.
 
 Each function takes plain arrays/dicts (what ``results.json`` holds) and an optional
 ``ax`` to draw into. With a ``path`` it writes one PNG atomically and returns the path;
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from reachjax.io import atomic_write_bytes
-from reachjax.results import Verification
+from reachjax.certificates.results import Verification
+from reachjax.util.files import atomic_write_bytes
 
 BASELINE_COLOR = "0.45"
 ADJUSTED_COLOR = "tab:blue"
@@ -68,7 +68,7 @@ def draw_figures(draw):
 
 
 def verification_figures(result: Verification, out_dir, *, prefix: str = "") -> dict[str, Path]:
-    """Figs. 1-3 (SPEC 8) of a ``Verification`` into ``out_dir``; returns their paths (none for an
+    """Figs. 1-3 (docs/method.md §8) of a ``Verification`` into ``out_dir``; returns their paths (none for an
     empty learned set, which has no samples to plot)."""
     if result.learned_set is None:
         return {}
@@ -155,7 +155,7 @@ def plot_beta_density(n, k, beta, path=None, *, ax=None):
     fraction is at least ``1 - epsilon``."""
     from scipy import stats
 
-    from reachjax.certificates import scenario_epsilon
+    from reachjax.certificates.scenario import scenario_epsilon
 
     _pyplot()  # the plots extra, or an error naming it
     a, b = n - k, k + 1
@@ -278,7 +278,7 @@ def value_slice(value, dims, fixed=None, *, resolution: int = 121, t=None):
     """``(x_axis, y_axis, values)``: ``V(t, x)`` (``t`` defaults to ``system.t_max``) on a
     ``resolution``-square grid over the test box in the coordinates ``dims``, the other
     coordinates fixed (``fixed``: see ``plot_value_slice``); ``values`` is ``(len(y), len(x))``."""
-    from reachjax.value import as_value, chunked_values
+    from reachjax.value.base import as_value, chunked_values
 
     value = as_value(value)
     system = value.system
@@ -329,7 +329,7 @@ def plot_value_slice(value, dims, fixed=None, *, levels, labels=None, path=None,
         labels = [f"V = {v:g}" for v in levels]
     elif isinstance(labels, str) or len(labels) != len(levels):
         raise ValueError(f"labels must be a sequence of {len(levels)} legend labels, one per level; got {labels!r}")
-    from reachjax.value import as_value
+    from reachjax.value.base import as_value
 
     value = as_value(value)
     xs, ys, values = value_slice(value, dims, fixed, resolution=resolution, t=t)

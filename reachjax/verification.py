@@ -3,7 +3,7 @@
 Wires ``value`` + ``rollout`` (JAX) to ``procedures`` and ``certificates`` (float64,
 host). The set ``S_delta`` comes from the *set* value function and the violations
 from rollouts of the *policy* value function; they coincide unless the set was
-outlier-adjusted (SPEC 7), where the policy stays the original one.
+outlier-adjusted (docs/method.md §7), where the policy stays the original one.
 
 Randomness: every batch of test-box samples is drawn with
 ``fold_in(fold_in(key(seed), stream), batch_index)``, so results depend only on the
@@ -20,22 +20,22 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
-from reachjax import certificates
-from reachjax.engine import Engine
-from reachjax.falsify import Falsification, FalsifySettings
-from reachjax.falsify import falsify as run_falsifier
-from reachjax.io import validate_states
-from reachjax.iterative import iterative_baseline
+from reachjax.certificates import scenario as certificates
+from reachjax.certificates.iterative import iterative_baseline
+from reachjax.certificates.procedures import FINAL_CERTIFICATES, Samples, Sweep, certify, largest_volume_at, level_sweep
+from reachjax.certificates.results import Certificate, LearnedSet, SweepRow, Verification, Volume
+from reachjax.certificates.volumes import volume_of
 from reachjax.modes import Mode
-from reachjax.procedures import FINAL_CERTIFICATES, Samples, Sweep, certify, largest_volume_at, level_sweep
-from reachjax.provenance import provenance_of
-from reachjax.results import Certificate, LearnedSet, SweepRow, Verification, Volume
-from reachjax.rollout import RolloutSettings
-from reachjax.rollout_cache import RolloutCache
-from reachjax.sampling import SetSampler
+from reachjax.search.falsifier import Falsification, FalsifySettings
+from reachjax.search.falsifier import falsify as run_falsifier
+from reachjax.simulate.cache import RolloutCache
+from reachjax.simulate.engine import Engine
+from reachjax.simulate.rollouts import RolloutSettings
+from reachjax.simulate.sampling import SetSampler
 from reachjax.types import PathLike
-from reachjax.value import Value, as_value, same_problem
-from reachjax.volumes import volume_of
+from reachjax.util.provenance import provenance_of
+from reachjax.util.safe_load import validate_states
+from reachjax.value.base import Value, as_value, same_problem
 
 #: Independent random streams of one verification run.
 STREAM_VOLUME, STREAM_SAMPLES, STREAM_RECERTIFY, STREAM_ITERATIVE = 1, 2, 3, 100
@@ -52,7 +52,7 @@ class VerifySettings:
         epsilon: target bound on the unsafe fraction.
         beta: the certificate holds with confidence ``1 - beta``.
         volume_samples: uniform test-box samples for volumes (paper: 1e6).
-        selection: valid final-certificate procedure (``reachjax.procedures.certify``):
+        selection: valid final-certificate procedure (``reachjax.certificates.procedures.certify``):
             ``"auto"`` (default, ``procedures.auto_certificate_method``: at ``beta <= 1e-6``
             the larger of a sequence test and Bonferroni at ``beta / 2`` each; otherwise
             ``adaptive_sequence`` when ``n`` is at least 4 times the fewest samples that can
@@ -67,7 +67,7 @@ class VerifySettings:
         seed: base of every random stream.
         max_draw_factor: rejection-sampling budget, in multiples of the needed draws
             at the learned volume.
-        early_exit: roll out with ``reachjax.early_exit`` (retire each trajectory once its
+        early_exit: roll out with ``reachjax.simulate.early_exit`` (retire each trajectory once its
             flag is decided, pruning by the system's speed bound where one is known);
             the flags are identical to full rollouts (tested), only faster.
     """
@@ -125,10 +125,10 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
             saved as ``samples.npz``.
         cache_dir: save the violation flags there in blocks of ``cache_block`` states
             (``RolloutCache``) and reuse those of an interrupted run.
-        falsify: also search ``S_delta`` for counterexamples (``reachjax.falsify``) after the
+        falsify: also search ``S_delta`` for counterexamples (``reachjax.search.falsifier``) after the
             certificate, on the falsifier's own random stream (never among its samples).
         provenance: entries added to the result's provenance (e.g. the checkpoint's path and hash).
-        devices: where the value passes and rollouts run (``reachjax.engine.Engine.on``): None,
+        devices: where the value passes and rollouts run (``reachjax.simulate.engine.Engine.on``): None,
             the default device; ``n``, the first ``n`` of ``jax.devices()``; ``"all"``, every
             device of every ``jax.distributed`` process. The result does not depend on it; its
             provenance's ``served_by`` says what served it.

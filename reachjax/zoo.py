@@ -1,6 +1,6 @@
 """Where the DeepReach networks shipped with reachjax lie (package data, MIT licence).
 
-``reachjax.pretrained("multivehicle_avoid")`` (in ``reachjax.loading``) loads one, its system and
+``reachjax.pretrained("multivehicle_avoid")`` (in ``reachjax.training.loading``) loads one, its system and
 normalisation read from the ``settings.json`` beside the ``.pth`` files. Anywhere a checkpoint
 path is taken (``load_value_model``, ``--checkpoint``), ``pretrained:NAME`` names one of them.
 This module needs no JAX.

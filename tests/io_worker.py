@@ -1,4 +1,5 @@
-"""Worker processes for tests/test_io.py, loading only ``reachjax/io.py`` (no JAX: starts fast,
+"""Worker processes for tests/test_io.py, loading only ``reachjax/util/files.py`` and
+``reachjax/util/safe_load.py`` (no JAX: starts fast,
 small memory baseline).
 
 ``python tests/io_worker.py race FOLDER LOG ROUNDS``: touch ``LOG.ready``, wait for ``go``
@@ -19,17 +20,25 @@ import random
 import resource
 import sys
 import time
+import types
 from pathlib import Path
 
 PERIOD, WINDOW = 0.08, 0.05
 
 
-def load_io():
-    path = Path(__file__).resolve().parents[1] / "reachjax" / "io.py"
-    spec = importlib.util.spec_from_file_location("reachjax_io_alone", path)
+def _load_alone(name: str):
+    path = Path(__file__).resolve().parents[1] / "reachjax" / "util" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"reachjax_{name}_alone", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def load_io():
+    """The lock (``files``) and the bounded ``.npz`` reader (``safe_load``), loaded on their own."""
+    files, safe_load = _load_alone("files"), _load_alone("safe_load")
+    return types.SimpleNamespace(directory_lock=files.directory_lock, DirectoryLocked=files.DirectoryLocked,
+                                 load_npz=safe_load.load_npz)
 
 
 def race(io, folder: Path, log: Path, rounds: int) -> None:

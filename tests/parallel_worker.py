@@ -24,7 +24,7 @@ def save_params(path) -> None:
     import numpy as np
 
     from reachjax.systems import make_system
-    from reachjax.value import ValueModel
+    from reachjax.value.base import ValueModel
 
     arrays = {}
     for name, mode, _ in PROBLEMS:
@@ -85,10 +85,10 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from reachjax import parallel
-    from reachjax.rollout import RolloutSettings
+    from reachjax.simulate import parallel
+    from reachjax.simulate.rollouts import RolloutSettings
     from reachjax.systems import make_system
-    from reachjax.value import ValueModel
+    from reachjax.value.base import ValueModel
 
     if args.num_processes > 1:
         parallel.initialize_distributed(f"127.0.0.1:{args.port}", args.num_processes, args.process_id,
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
             results[f"{tag}/unsafe_early_exit"] = ee["unsafe"]
     results.update(_verify_everywhere(Path(args.out).with_suffix("") / f"p{jax.process_index()}"))
     if jax.process_index() == 0:
-        from reachjax.io import atomic_save_npz
+        from reachjax.util.files import atomic_save_npz
 
         atomic_save_npz(args.out, **results)
     return 0

@@ -77,7 +77,7 @@ def test_every_public_callable_has_type_hints():
 def test_public_functions_of_the_public_modules_have_type_hints():
     modules = {getattr(getattr(rj, name), "__module__", None) for name in rj.__all__} - {None}
     modules -= HINTS_PENDING_MODULES
-    assert {"reachjax.grid_metrics", "reachjax.value", "reachjax.certificates"} <= modules
+    assert {"reachjax.grid.metrics", "reachjax.value.base", "reachjax.certificates.scenario"} <= modules
     found = {}
     for module_name in sorted(modules):
         module = importlib.import_module(module_name)

@@ -1,17 +1,40 @@
-"""Guard rails of the package layout, read from the source with ``ast`` (nothing is imported)."""
+"""Guard rails of the package layout, read from the source with ``ast`` (nothing is imported).
+
+Each rule is one test that lists every offender. The packages sit on floors; an import may
+only go down (or stay inside its own package):
+
+    8  __main__
+    7  cli
+    6  study
+    5  verification, plotting
+    4  search, training
+    3  simulate, grid
+    2  value
+    1  certificates, systems
+    0  util, modes, types, zoo
+"""
 
 from __future__ import annotations
 
 import ast
 from pathlib import Path
 
-import pytest
-
 PACKAGE = Path(__file__).resolve().parents[1] / "reachjax"
-#: The command-line layer: the only module that may parse arguments.
-CLI_MODULES = {"reachjax.cli", "reachjax.__main__"}
-#: The only library module that may import matplotlib.
-PLOTTING_MODULES = {"reachjax.plotting"}
+FLOORS = {
+    "util": 0, "modes": 0, "types": 0, "zoo": 0,
+    "certificates": 1, "systems": 1,
+    "value": 2,
+    "simulate": 3, "grid": 3,
+    "search": 4, "training": 4,
+    "verification": 5, "plotting": 5,
+    "study": 6,
+    "__main__": 8, "cli": 7,
+}
+#: Packages that must run without JAX (``python -m reachjax certify`` and ``pretrained``).
+JAX_FREE = {"certificates", "util", "modes", "zoo"}
+#: Modules of a JAX-free package that may need JAX (imported by their module path only).
+JAX_FREE_EXCEPTIONS = {"reachjax.util.chunking"}
+HEAVY = ("jax", "jaxlib", "flax", "optax", "diffrax", "orbax", "hj_reachability", "matplotlib", "torch")
 
 
 def _module_name(path: Path) -> str:
@@ -19,12 +42,15 @@ def _module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def _imports(path: Path) -> list[tuple[str, list[str]]]:
-    """``(module, names)`` of every import in ``path``, anywhere in the file (relative resolved)."""
-    tree = ast.parse(path.read_text())
-    package = _module_name(path).rsplit(".", 1)[0] if path.name != "__init__.py" else _module_name(path)
+MODULES = {_module_name(p): p for p in sorted(PACKAGE.rglob("*.py"))}
+
+
+def _imports(name: str) -> list[tuple[str, list[str]]]:
+    """``(module, names)`` of every import in module ``name``, anywhere in the file (relative resolved)."""
+    path = MODULES[name]
+    package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
     found = []
-    for node in ast.walk(tree):
+    for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             found += [(alias.name, []) for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
@@ -36,18 +62,34 @@ def _imports(path: Path) -> list[tuple[str, list[str]]]:
     return found
 
 
-MODULES = {_module_name(p): p for p in sorted(PACKAGE.rglob("*.py"))}
+def _top_level_imports(name: str) -> list[str]:
+    """Modules imported when module ``name`` is imported (not those imported inside a function)."""
+    found, todo = [], list(ast.parse(MODULES[name].read_text()).body)
+    while todo:
+        node = todo.pop()
+        if isinstance(node, ast.Import):
+            found += [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and not node.level:
+            found.append(node.module or "")
+        elif isinstance(node, (ast.If, ast.Try)):
+            todo += [*node.body, *node.orelse, *getattr(node, "handlers", []), *getattr(node, "finalbody", [])]
+        elif isinstance(node, ast.ExceptHandler):
+            todo += node.body
+    return found
 
 
 def _internal_edges(name: str) -> set[str]:
     """Modules of ``reachjax`` that ``name`` imports (``from reachjax import x`` counts as ``reachjax.x``)."""
     edges = set()
-    for module, names in _imports(MODULES[name]):
-        if not module.startswith("reachjax"):
-            continue
-        targets = [f"{module}.{n}" for n in names if f"{module}.{n}" in MODULES] or [module]
-        edges.update(t for t in targets if t in MODULES and t != name)
+    for module, names in _imports(name):
+        if module.startswith("reachjax"):
+            targets = [f"{module}.{n}" for n in names if f"{module}.{n}" in MODULES] or [module]
+            edges.update(t for t in targets if t in MODULES and t != name)
     return edges
+
+
+def _package(module: str) -> str:
+    return module.split(".")[1] if "." in module else module
 
 
 def _find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
@@ -71,8 +113,18 @@ def _find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
     return None
 
 
-def test_the_module_list_is_complete():
-    assert {"reachjax.cli", "reachjax.modes", "reachjax.runner", "reachjax.systems.base"} <= set(MODULES)
+def test_every_module_sits_in_a_package_on_a_floor():
+    assert {"reachjax.cli", "reachjax.modes", "reachjax.training.runner", "reachjax.systems.base"} <= set(MODULES)
+    homeless = sorted(m for m in MODULES if m != "reachjax" and _package(m) not in FLOORS)
+    assert not homeless, f"modules outside the floors: {homeless}"
+
+
+def test_imports_only_go_down_a_floor():
+    upward = sorted(f"{name} -> {target}" for name in MODULES if name != "reachjax"
+                    for target in _internal_edges(name)
+                    if target != "reachjax" and _package(target) != _package(name)
+                    and FLOORS[_package(target)] >= FLOORS[_package(name)])
+    assert not upward, f"imports up or across a floor: {upward}"
 
 
 def test_import_graph_has_no_cycle():
@@ -88,34 +140,57 @@ def test_cycle_finder_can_fail():
     assert _find_cycle({"a": {"b"}, "b": set()}) is None
 
 
-@pytest.mark.parametrize("name", sorted(MODULES))
-def test_only_the_cli_parses_arguments(name):
-    imported = {module for module, _ in _imports(MODULES[name])}
-    if name not in CLI_MODULES:
-        assert "argparse" not in imported, f"{name} imports argparse: command-line code belongs in reachjax.cli"
-        assert "reachjax.cli" not in imported and not any(
-            m == "reachjax" and "cli" in names for m, names in _imports(MODULES[name])), f"{name} imports the CLI"
+def test_the_jax_free_packages_import_no_jax():
+    offenders = []
+    for name in MODULES:
+        if name == "reachjax" or _package(name) not in JAX_FREE or name in JAX_FREE_EXCEPTIONS:
+            continue
+        for module in _top_level_imports(name):  # JAX inside a function runs only when it is called
+            if module.split(".")[0] in HEAVY:
+                offenders.append(f"{name} imports {module}")
+        for target in _internal_edges(name):
+            if _package(target) not in JAX_FREE or target in JAX_FREE_EXCEPTIONS:
+                offenders.append(f"{name} imports {target}")
+    assert not offenders, f"JAX in a JAX-free package: {sorted(offenders)}"
 
 
-@pytest.mark.parametrize("name", sorted(MODULES))
-def test_only_plotting_imports_matplotlib(name):
-    if name not in PLOTTING_MODULES:
-        bad = sorted(m for m, _ in _imports(MODULES[name]) if m.split(".")[0] == "matplotlib")
-        assert not bad, f"{name} imports {bad}: figures belong in reachjax.plotting"
+def test_package_inits_are_re_export_lists():
+    offenders = []
+    for name, path in MODULES.items():
+        if path.name != "__init__.py" or name == "reachjax":
+            continue
+        for node in ast.parse(path.read_text()).body:
+            docstring = isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant)
+            reexport = (isinstance(node, ast.ImportFrom) and (node.module or "").startswith(name + ".")
+                        and all(a.asname == a.name for a in node.names))
+            if not (docstring or reexport):
+                offenders.append(f"{name}:{node.lineno}")
+    assert not offenders, f"package __init__ lines that are not `from .mod import X as X`: {offenders}"
 
 
-@pytest.mark.parametrize("name", sorted(MODULES))
-def test_library_never_imports_experiments_or_benchmarks(name):
-    bad = sorted(m for m, _ in _imports(MODULES[name]) if m.split(".")[0] in ("experiments", "benchmarks"))
-    assert not bad, f"{name} imports {bad}"
+def test_only_the_cli_parses_arguments():
+    offenders = sorted(name for name in MODULES if _package(name) not in ("cli", "__main__")
+                       for module, names in _imports(name)
+                       if module == "argparse" or module == "reachjax.cli" or (module == "reachjax" and "cli" in names))
+    assert not offenders, f"argument parsing outside reachjax.cli: {offenders}"
 
 
-@pytest.mark.parametrize("name", sorted(MODULES))
-def test_no_private_names_imported_across_modules(name):
-    for module, names in _imports(MODULES[name]):
-        if module.startswith("reachjax"):
-            private = [n for n in names if n.startswith("_") and not n.startswith("__")]
-            assert not private, f"{name} imports private {private} from {module}"
+def test_only_plotting_imports_matplotlib():
+    offenders = sorted(name for name in MODULES if name != "reachjax.plotting"
+                       for module, _ in _imports(name) if module.split(".")[0] == "matplotlib")
+    assert not offenders, f"matplotlib outside reachjax.plotting: {offenders}"
+
+
+def test_library_never_imports_experiments_or_benchmarks():
+    offenders = sorted(f"{name} -> {module}" for name in MODULES for module, _ in _imports(name)
+                       if module.split(".")[0] in ("experiments", "benchmarks"))
+    assert not offenders, offenders
+
+
+def test_no_private_names_imported_across_modules():
+    offenders = sorted(f"{name} imports {n} from {module}" for name in MODULES for module, names in _imports(name)
+                       if module.startswith("reachjax") for n in names if n.startswith("_") and not n.startswith("__"))
+    assert not offenders, offenders
 
 
 def test_no_function_needs_scrolling():

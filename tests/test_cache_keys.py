@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import pytest
 
 import reachjax as rj
-from reachjax.io import UnfingerprintableError
 from reachjax.systems import system_identity
+from reachjax.util.fingerprint import UnfingerprintableError
 
 SETTINGS = rj.VerifySettings(n=64, epsilon=0.3, beta=0.05, volume_samples=2048, iterative_rounds=0,
                              sample_size_fractions=(1.0,))

@@ -1,4 +1,4 @@
-"""Certificates (SPEC 5) against an independent high-precision binomial tail (mpmath)."""
+"""Certificates (docs/method.md §5) against an independent high-precision binomial tail (mpmath)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 from scipy import special as sc
 from scipy import stats
 
-from reachjax import certificates as C
+from reachjax.certificates import scenario as C
 
 mp.mp.dps = 60
 
@@ -486,7 +486,7 @@ def test_no_jax_import():
     import ast
     from pathlib import Path
 
-    for name in ("certificates.py", "procedures.py", "volumes.py", "iterative.py", "results.py"):
+    for name in ("scenario.py", "procedures.py", "volumes.py", "iterative.py", "results.py", "files.py"):
         tree = ast.parse((Path(C.__file__).parent / name).read_text())
         mods = [a.name for node in ast.walk(tree) if isinstance(node, ast.Import)
                 for a in node.names]

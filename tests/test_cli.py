@@ -193,7 +193,7 @@ def test_verify_refuses_unbounded_work_with_an_estimate(tmp_path, capsys, extra,
 
 
 def test_rollout_refuses_unbounded_work_unless_forced(tmp_path, capsys):
-    from reachjax import limits
+    from reachjax.util import limits
 
     np.savez(tmp_path / "in.npz", states=np.full((3, 3), 0.5, np.float32))
     args = ["rollout", *DUBINS, "--checkpoint", _ckpt(), "--states", str(tmp_path / "in.npz"),

@@ -186,7 +186,7 @@ def test_verify_an_analytic_value_function_on_a_user_system_certifies_the_closed
 def test_a_flax_mlp_that_is_not_a_siren_rolls_out_refits_and_verifies(tmp_path):
     import flax.linen as nn
 
-    from reachjax.outlier_adjusted import RetrainSettings
+    from reachjax.training.refit import RetrainSettings
 
     class MLP(nn.Module):
         @nn.compact

@@ -1,4 +1,4 @@
-"""Tests for reachjax.deepreach_io: torch-free, code-free loading of DeepReach checkpoints."""
+"""Tests for reachjax.value.deepreach_io: torch-free, code-free loading of DeepReach checkpoints."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from reachjax.deepreach_io import (
+from reachjax.value.deepreach_io import (
     CheckpointError,
     load_deepreach_params,
     load_state_dict,
@@ -406,7 +406,7 @@ def test_stride_zero_tensors_are_refused_with_bounded_memory(tmp_path, monkeypat
     probe = textwrap.dedent(f"""
         def status(key):
             return int([line for line in open("/proc/self/status") if line.startswith(key)][0].split()[1])
-        from reachjax.deepreach_io import CheckpointError, load_state_dict
+        from reachjax.value.deepreach_io import CheckpointError, load_state_dict
         before = status("VmRSS:")
         try:
             load_state_dict({str(path)!r})
@@ -421,7 +421,7 @@ def test_stride_zero_tensors_are_refused_with_bounded_memory(tmp_path, monkeypat
 
 
 def test_storage_and_pickle_size_limits(tmp_path, monkeypatch):
-    from reachjax import deepreach_io
+    from reachjax.value import deepreach_io
 
     # a storage record claiming 300 MB (a zip bomb would inflate to it) is refused before reading
     path = _synthetic(tmp_path, monkeypatch, {"w": ("0", "FloatStorage", 75_000_000, 0, (10,), (1,), False)},
@@ -439,9 +439,9 @@ def test_loading_with_the_wrong_normalisation_is_refused_naming_the_field(tmp_pa
     import shutil
     import warnings
 
-    from reachjax.loading import CheckpointSettingsError, load_value_model
-    from reachjax.normalisation import default_normalisation
     from reachjax.systems import make_system
+    from reachjax.training.loading import CheckpointSettingsError, load_value_model
+    from reachjax.value.normalisation import default_normalisation
 
     poor = pretrained_path("dubins3d_poor_avoid")
     system = make_system("dubins3d")

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 from conftest import reference_path
 
-from reachjax import early_exit as ee
-from reachjax.deepreach_io import load_deepreach_model
-from reachjax.early_exit import early_exit_rollout, outcome_decided, target_lower_bound
-from reachjax.rollout import RolloutSettings, rollout
+from reachjax.simulate import early_exit as ee
+from reachjax.simulate.early_exit import early_exit_rollout, outcome_decided, target_lower_bound
+from reachjax.simulate.rollouts import RolloutSettings, rollout
 from reachjax.systems import SYSTEMS, System, make_system
 from reachjax.systems.base import register_static_pytree
 from reachjax.systems.dubins3d import Dubins3D
-from reachjax.value import ValueModel
+from reachjax.value.base import ValueModel
+from reachjax.value.deepreach_io import load_deepreach_model
 from reachjax.zoo import pretrained_path
 
 ALL = [(name, mode) for name, cls in SYSTEMS.items() for mode in cls.modes]

@@ -1,4 +1,4 @@
-"""``reachjax.engine``: where verify's work runs. A simulated device count must be set before
+"""``reachjax.simulate.engine``: where verify's work runs. A simulated device count must be set before
 jax is imported, so the multi-device runs are ``python -m reachjax verify`` subprocesses
 (4 simulated CPU devices; 2 processes on loopback through ``--distributed``)."""
 
@@ -16,8 +16,8 @@ import pytest
 
 import reachjax as rj
 from reachjax.cli import devices_arg
-from reachjax.engine import Engine
-from reachjax.value import chunked_values
+from reachjax.simulate.engine import Engine
+from reachjax.value.base import chunked_values
 
 ROOT = Path(__file__).resolve().parents[1]
 VERIFY = ["-m", "reachjax", "verify", "--checkpoint", "pretrained:dubins3d_poor_avoid", "--n", "400",

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import reachjax as rj
-from reachjax.falsify import FALSIFY_METHODS, FalsifySettings, HeldControl, falsify, violation_times
-from reachjax.rollout import RolloutSettings, rollout, rollout_one, time_to_go_schedule
+from reachjax.search.falsifier import FALSIFY_METHODS, FalsifySettings, HeldControl, falsify, violation_times
+from reachjax.simulate.rollouts import RolloutSettings, rollout, rollout_one, time_to_go_schedule
 from reachjax.zoo import pretrained_path
 
 SYSTEM = rj.make_system("dubins3d")
@@ -55,7 +55,7 @@ def test_every_counterexample_is_in_the_set_and_violates_under_a_plain_rollout(s
 
 @pytest.mark.parametrize("method", FALSIFY_METHODS)
 def test_every_counterexample_violates_on_the_certificates_early_exit_path(searches, method):
-    from reachjax.early_exit import early_exit_rollout
+    from reachjax.simulate.early_exit import early_exit_rollout
 
     assert SYSTEM.has_target_bound  # so the certificate's path prunes here
     found = searches[method]
@@ -69,7 +69,7 @@ def test_a_state_the_certificates_path_calls_safe_is_not_a_counterexample(method
     rollout (here forced for every other state), the state is dropped and counted unconfirmed."""
     import importlib
 
-    F = importlib.import_module("reachjax.engine")  # the default engine runs the confirmations
+    F = importlib.import_module("reachjax.simulate.engine")  # the default engine runs the confirmations
     real, calls = F.early_exit_rollout, []
 
     def disagreeing(value, states, settings, **kw):
@@ -179,8 +179,8 @@ def test_multivehicle_counterexamples_in_the_learned_set_recheck():
 def test_dubins3d_expert_counterexamples_lie_in_the_grid_brt():
     """Near the learned boundary (delta = -0.05, where the expert tube holds violators) every
     counterexample of the near-optimal expert policy is in the grid BRT, within one cell."""
-    from reachjax.grid_metrics import grid_brt_agreement
-    from reachjax.ground_truth import solve_ground_truth
+    from reachjax.grid.metrics import grid_brt_agreement
+    from reachjax.grid.solve import solve_ground_truth
 
     policy = rj.load_value_model(pretrained_path("dubins3d_expert_avoid"))
     found = falsify(policy, FalsifySettings(budget=512, batch=64, delta=-0.05))

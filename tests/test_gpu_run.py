@@ -14,12 +14,12 @@ import pytest
 
 from benchmarks import gpu_run
 from benchmarks.time_to_certificate import work_fraction
-from reachjax.certificates import scenario_epsilon
-from reachjax.early_exit import early_exit_rollout
-from reachjax.result_files import load_verification
-from reachjax.rollout import RolloutSettings
+from reachjax.certificates.files import load_verification
+from reachjax.certificates.scenario import scenario_epsilon
+from reachjax.simulate.early_exit import early_exit_rollout
+from reachjax.simulate.rollouts import RolloutSettings
 from reachjax.systems import make_system
-from reachjax.value import ValueModel
+from reachjax.value.base import ValueModel
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 #: what the device runner returns: names of letters, digits and ._- , at most $OUT/a/b/file, 8 files

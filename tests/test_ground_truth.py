@@ -18,12 +18,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reachjax import grid_metrics as GM
-from reachjax import grid_value as GV
-from reachjax import ground_truth as G
-from reachjax.loading import load_value_model
+from reachjax.grid import metrics as GM
+from reachjax.grid import solve as G
+from reachjax.grid import value as GV
 from reachjax.systems import make_system, system_to_dict
-from reachjax.value import ValueModel
+from reachjax.training.loading import load_value_model
+from reachjax.value.base import ValueModel
 from reachjax.zoo import pretrained_path
 
 #: dubins3d avoid BRT volume fraction (v 0.6, w 1.1, R 0.25, T 1, test box) on a 101^3

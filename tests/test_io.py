@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from reachjax import io
+from reachjax.util import files as io
 
 
 def test_atomic_json_is_strict_and_readable_by_others(tmp_path):
@@ -167,10 +167,10 @@ def test_npz_size_limits_and_lying_headers(tmp_path):
 
 
 def test_every_loader_of_npz_input_bounds_it(tmp_path):
-    from reachjax.ground_truth import load_ground_truth
-    from reachjax.outlier_adjusted import _load_labels
-    from reachjax.pairwise import load_pairwise_brt
-    from reachjax.result_files import load_verification
+    from reachjax.certificates.files import load_verification
+    from reachjax.grid.solve import load_ground_truth
+    from reachjax.search.pairwise import load_pairwise_brt
+    from reachjax.training.refit import _load_labels
 
     bomb = tmp_path / "samples.npz"
     _deflate_bomb(bomb, chunks=2)  # 32 MiB of zeros in 33 KB

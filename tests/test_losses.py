@@ -1,4 +1,4 @@
-"""Tests for reachjax.losses: residuals, derivatives, boundary loss and weight, fast sine."""
+"""Tests for reachjax.training.losses: residuals, derivatives, boundary loss and weight, fast sine."""
 
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reachjax import losses
 from reachjax.systems import SYSTEMS, System, make_system
 from reachjax.systems.base import register_static_pytree
-from reachjax.value import ValueFunction, ValueModel
+from reachjax.training import losses
+from reachjax.value.base import ValueFunction, ValueModel
 
 
 @register_static_pytree

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reachjax import volumes
+from reachjax.certificates import volumes
 from reachjax.modes import Mode
 from reachjax.systems import make_system
 
@@ -87,9 +87,10 @@ def test_a_level_one_float64_step_beyond_a_float32_value_has_one_membership_ever
 
     import jax
 
-    from reachjax import pairwise, study_steps
-    from reachjax.falsify import Falsification, FalsifySettings
-    from reachjax.results import Certificate, Volume
+    from reachjax.certificates.results import Certificate, Volume
+    from reachjax.search import pairwise
+    from reachjax.search.falsifier import Falsification, FalsifySettings
+    from reachjax.study import steps as study_steps
 
     v, level, expected = _boundary_case(mode)
     m = Mode.parse(mode)

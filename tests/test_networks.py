@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reachjax.networks import Siren, fast_sin, init_siren, sincos, siren_shape
 from reachjax.systems import SYSTEMS, make_system
-from reachjax.value import ValueModel
+from reachjax.value.base import ValueModel
+from reachjax.value.siren import Siren, fast_sin, init_siren, sincos, siren_shape
 
 
 def test_sincos_accuracy_over_activation_range():
@@ -65,7 +65,7 @@ def test_shared_pass_gradient_equals_autodiff(name, boundary):
 
 
 def test_value_conventions():
-    """SPEC 1: input (t, (x - mean) / var), V = o * var / normto + mean (+ b(x) for diff models)."""
+    """docs/method.md §1: input (t, (x - mean) / var), V = o * var / normto + mean (+ b(x) for diff models)."""
     system = make_system("rocket_landing")
     model = ValueModel(system, hidden_features=8, num_hidden_layers=1)
     x = jnp.array([15.0, 45.0, 0.5, 20.0, -40.0, 2.0])

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import reachjax as rj
-from reachjax.losses import pointwise_residual
+from reachjax.training.losses import pointwise_residual
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "double_integrator.py"
 
@@ -96,7 +96,7 @@ def test_the_command_line_trains_and_verifies_the_user_system(tmp_path):
     import subprocess
     import sys
 
-    from reachjax.loading import load_value_model
+    from reachjax.training.loading import load_value_model
 
     root = Path(__file__).resolve().parents[1]
     spec = "examples.double_integrator:DoubleIntegrator"

@@ -13,13 +13,13 @@ import pytest
 
 import reachjax as rj
 from reachjax.cli import main
-from reachjax.normalisation import Normalisation, default_normalisation, split_legacy_system_dict
 from reachjax.systems import make_system
-from reachjax.training import TrainSettings, load_trained, train
-from reachjax.value import ValueModel
+from reachjax.training.deepreach import TrainSettings, load_trained, train
+from reachjax.value.base import ValueModel
+from reachjax.value.normalisation import Normalisation, default_normalisation, split_legacy_system_dict
 
-A = 1.2 * np.pi  # the shipped systems' angle scaling, alpha = 1.2 (SPEC 2)
-#: The formulas the shipped systems held before the normalisation left them (SPEC 2's table).
+A = 1.2 * np.pi  # the shipped systems' angle scaling, alpha = 1.2 (docs/method.md §2)
+#: The formulas the shipped systems held before the normalisation left them (the table of docs/method.md §2).
 BEFORE = {
     "dubins3d": ((0.0,) * 3, (1.0, 1.0, A), 0.25, 0.5, 0.02, False, 0),
     "air3d": ((0.0,) * 3, (1.0, 1.0, A), 0.25, 0.5, 0.02, False, 0),

@@ -7,11 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reachjax import engine
-from reachjax import outlier_adjusted as oa
-from reachjax.rollout import RolloutSettings
+from reachjax.simulate import engine
+from reachjax.simulate.rollouts import RolloutSettings
 from reachjax.systems import make_system
-from reachjax.value import ValueModel
+from reachjax.training import refit as oa
+from reachjax.value.base import ValueModel
 
 
 def test_error_weights_mirror_for_reach():
@@ -83,7 +83,7 @@ def test_labels_cached_and_refused_when_settings_differ(tmp_path, monkeypatch):
 def test_interrupted_label_collection_resumes_where_it_stopped(tmp_path, monkeypatch):
     value, settings, labels = _setup(tmp_path)  # 120 labels in one go
     calls = []
-    real = engine.rollout  # the default engine's rollout (reachjax.engine runs the labels' rollouts)
+    real = engine.rollout  # the default engine's rollout (reachjax.simulate.engine runs the labels' rollouts)
 
     def flaky(value_, states, rs, **kw):
         calls.append(len(states))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import reachjax as rj
-from reachjax.pairwise import (
+from reachjax.search.pairwise import (
     check_horizon,
     check_proofs,
     euler_allowance,
@@ -18,7 +18,7 @@ from reachjax.pairwise import (
     refined_resolution,
     solve_pairwise_brt,
 )
-from reachjax.rollout import RolloutSettings
+from reachjax.simulate.rollouts import RolloutSettings
 from reachjax.systems import DubinsPair, check_system
 from reachjax.zoo import pretrained_path
 
@@ -74,7 +74,7 @@ def brt():
 def test_refined_grids_have_exactly_the_refinement_ratio_in_every_dimension():
     assert refined_resolution(PAIR, (61, 61, 48), 1.5) == (91, 91, 72)
     assert refined_resolution(PAIR, (61, 61, 48), 2.25) == (136, 136, 108)
-    from reachjax.grid_value import GridInterpolant
+    from reachjax.grid.value import GridInterpolant
 
     h = [GridInterpolant.for_system(PAIR, g, [0, 1]).spacing for g in ((61, 61, 48), (91, 91, 72), (136, 136, 108))]
     assert np.allclose(np.array(h[0]) / np.array(h[1]), 1.5) and np.allclose(np.array(h[1]) / np.array(h[2]), 1.5)
@@ -257,7 +257,7 @@ def test_proven_unsafe_states_violate_under_the_learned_and_the_most_evasive_pol
 
 
 def test_a_pairwise_brt_file_reads_back(tmp_path):
-    from reachjax.pairwise import PairwiseBRT, load_pairwise_brt, save_pairwise_brt
+    from reachjax.search.pairwise import PairwiseBRT, load_pairwise_brt, save_pairwise_brt
 
     system = rj.make_system("multivehicle", "avoid")
     brt = PairwiseBRT(system=system, pair=DubinsPair.of(system), values=np.arange(2 * 5 * 5 * 5, dtype=np.float32)

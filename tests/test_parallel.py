@@ -16,11 +16,11 @@ import jax
 import numpy as np
 import pytest
 
-from reachjax.early_exit import early_exit_rollout
-from reachjax.parallel import device_mesh, sample_and_count, sharded_early_exit_rollout, sharded_rollout
-from reachjax.rollout import RolloutSettings, rollout
+from reachjax.simulate.early_exit import early_exit_rollout
+from reachjax.simulate.parallel import device_mesh, sample_and_count, sharded_early_exit_rollout, sharded_rollout
+from reachjax.simulate.rollouts import RolloutSettings, rollout
 from reachjax.systems import make_system
-from reachjax.value import ValueModel
+from reachjax.value.base import ValueModel
 
 pytestmark = pytest.mark.slow  # every test here runs the pipeline or several processes
 

@@ -149,8 +149,8 @@ def test_study_fig4_names_the_sets_by_the_studys_labels(tmp_path, monkeypatch):
     from types import SimpleNamespace
 
     import reachjax as rj
-    from reachjax.study import SliceSpec
-    from reachjax.study_steps import SET_NAMES, study_figures
+    from reachjax.study.pipeline import SliceSpec
+    from reachjax.study.steps import SET_NAMES, study_figures
 
     system = rj.make_system("dubins3d", "avoid")
     study = SimpleNamespace(system=system, name="toy", slice=SliceSpec((0, 1), (0.0, 0.0, 0.0), resolution=11),

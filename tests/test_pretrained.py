@@ -10,7 +10,7 @@ import pytest
 
 import reachjax as rj
 from reachjax.cli import main
-from reachjax.loading import load_value_model, system_from_settings
+from reachjax.training.loading import load_value_model, system_from_settings
 from reachjax.zoo import pretrained_dir, resolve_checkpoint
 
 NAMES = ("multivehicle_avoid", "dubins3d_expert_avoid", "dubins3d_expert_reach", "dubins3d_poor_avoid")

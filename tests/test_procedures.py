@@ -1,4 +1,4 @@
-"""Certificates after the sweep (SPEC 6): sweep exactness, volumes, sampling, the iterative
+"""Certificates after the sweep (docs/method.md §6): sweep exactness, volumes, sampling, the iterative
 baseline, and statistical validity by simulation on a synthetic 1-D system whose unsafe
 fraction of every level set is known."""
 
@@ -9,12 +9,12 @@ import math
 import numpy as np
 import pytest
 
-from reachjax import certificates as C
-from reachjax import procedures as P
-from reachjax.certificates import clopper_pearson_interval, min_samples, scenario_epsilon
-from reachjax.iterative import iterative_baseline
+from reachjax.certificates import procedures as P
+from reachjax.certificates import scenario as C
+from reachjax.certificates.iterative import iterative_baseline
+from reachjax.certificates.scenario import clopper_pearson_interval, min_samples, scenario_epsilon
+from reachjax.certificates.volumes import paired_volume_difference, rejection_sample, volume_fraction, volume_of
 from reachjax.modes import Mode
-from reachjax.volumes import paired_volume_difference, rejection_sample, volume_fraction, volume_of
 
 BETA = 0.05
 REPS = 2000

@@ -4,7 +4,7 @@ certificates of a fixed network; and what is reproducible on one machine: the re
 import numpy as np
 
 import reachjax as rj
-from reachjax import outlier_adjusted
+from reachjax.training import refit as outlier_adjusted
 
 
 def test_the_certificate_of_a_shipped_network_is_pinned():

@@ -11,15 +11,15 @@ import pytest
 from conftest import reference_path
 
 from reachjax.cli import main as cli_main
-from reachjax.deepreach_io import load_deepreach_model
-from reachjax.loading import load_value_model
-from reachjax.normalisation import default_normalisation
-from reachjax.rollout import RolloutSettings, rollout
+from reachjax.simulate.rollouts import RolloutSettings, rollout
 from reachjax.systems import make_system
-from reachjax.value import ValueModel
+from reachjax.training.loading import load_value_model
+from reachjax.value.base import ValueModel
+from reachjax.value.deepreach_io import load_deepreach_model
+from reachjax.value.normalisation import default_normalisation
 from reachjax.zoo import pretrained_path
 
-rollout_mod = importlib.import_module("reachjax.rollout")  # the module (rj.rollout is the function)
+rollout_mod = importlib.import_module("reachjax.simulate.rollouts")  # the module (rj.rollout is the function)
 
 # reference file -> (checkpoint, system, mode, alpha, states checked)
 REFERENCE = {
@@ -85,7 +85,7 @@ def test_cost_functional_matches_independent_loop(name, mode):
 
 def test_reach_avoid_cost_counts_no_go_before_target():
     """A cost is positive if the trajectory hit the wall, even if it lands afterwards."""
-    from reachjax.rollout import running_cost_init, running_cost_update
+    from reachjax.simulate.rollouts import running_cost_init, running_cost_update
 
     system = make_system("rocket_landing_nogo")
 
@@ -195,8 +195,8 @@ def test_cli_rollout_roundtrip_and_errors(tmp_path, capsys):
 @pytest.mark.slow
 def test_nonfinite_trajectories_are_violations_in_every_mode(name, mode):
     """A policy that turns the state NaN used to 'reach' the target (smooth_norm(NaN) was 0)."""
-    from reachjax.early_exit import early_exit_rollout
-    from reachjax.rollout import running_cost_init
+    from reachjax.simulate.early_exit import early_exit_rollout
+    from reachjax.simulate.rollouts import running_cost_init
 
     system = make_system(name, mode)
     model = ValueModel(system, hidden_features=8, num_hidden_layers=1)

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import reachjax as rj
-import reachjax.rollout  # the submodule, for the shadowing test
+import reachjax.simulate.rollouts  # the submodule, for the shadowing test
 from reachjax import cli
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -80,13 +80,13 @@ def test_the_probe_would_see_jax():
 
 
 def test_command_line_choices_are_the_librarys():
-    from reachjax.falsify import FALSIFY_METHODS
-    from reachjax.ground_truth import ACCURACIES
+    from reachjax.certificates.procedures import FINAL_CERTIFICATES
+    from reachjax.grid.solve import ACCURACIES
     from reachjax.modes import Mode
-    from reachjax.procedures import FINAL_CERTIFICATES
+    from reachjax.search.falsifier import FALSIFY_METHODS
     from reachjax.systems import ENTRY_POINT_GROUP, SHIPPED_SYSTEMS, SYSTEMS
-    from reachjax.training import TRAIN_PRESETS
-    from reachjax.value import BOUNDARIES
+    from reachjax.training.deepreach import TRAIN_PRESETS
+    from reachjax.value.base import BOUNDARIES
 
     assert cli.SYSTEM_NAMES == SHIPPED_SYSTEMS == tuple(sorted(
         name for name, cls in SYSTEMS.items() if cls.__module__.startswith("reachjax.systems.")))
@@ -99,11 +99,11 @@ def test_every_public_name_resolves_lazily_and_star_imports():
     namespace: dict = {}
     exec("from reachjax import *", namespace)
     assert all(namespace[name] is getattr(rj, name) for name in rj.__all__)
-    assert rj.value.__name__ == "reachjax.value"  # a submodule by attribute, as before
+    assert rj.value.__name__ == "reachjax.value.base"  # a submodule by attribute, as before
 
 
 def test_importing_a_submodule_does_not_shadow_its_public_function(monkeypatch):
-    module = sys.modules["reachjax.rollout"]
+    module = sys.modules["reachjax.simulate.rollouts"]
     monkeypatch.delitem(vars(rj), "rollout")
-    rj.rollout = module  # what the import system does when it first loads reachjax.rollout
+    rj.rollout = module  # what the import system does when it first loads reachjax.simulate.rollouts
     assert rj.rollout is module.rollout and callable(rj.rollout)

@@ -1,4 +1,4 @@
-"""The study pipeline (``reachjax.study``): every study's whole pipeline with a tiny network
+"""The study pipeline (``reachjax.study.pipeline``): every study's whole pipeline with a tiny network
 and tiny n; resume; fresh seeds."""
 
 import dataclasses
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from experiments import dubins3d, multivehicle, rocket_landing, rocket_landing_nogo
-from reachjax.study import policy_for, run_study
-from reachjax.study_steps import refit_spread, slice_fields
+from reachjax.study.pipeline import policy_for, run_study
+from reachjax.study.steps import refit_spread, slice_fields
 from reachjax.zoo import pretrained_path
 
 STUDIES = {"multivehicle": multivehicle, "rocket_landing": rocket_landing,
@@ -88,7 +88,7 @@ def test_study_rerun_resumes_without_recomputing(tmp_path):
 def test_quick_sizes_can_certify_the_target(name):
     # each study's quick n can certify eps at beta (k = 0 needs min_samples), and its labels
     # are at least one whole-box round of the iterative baseline they double as
-    from reachjax.certificates import iterative_sample_size, min_samples
+    from reachjax.certificates.scenario import iterative_sample_size, min_samples
 
     study = STUDIES[name].build("quick")
     v = study.verify
@@ -136,7 +136,7 @@ def test_a_seed_derives_every_random_stream():
 
 @pytest.mark.slow
 def test_seeds_0_and_2_give_different_cost_labels(tmp_path):
-    from reachjax import outlier_adjusted
+    from reachjax.training import refit as outlier_adjusted
 
     study = dubins3d.build("smoke")
     policy = policy_for(study, tmp_path / "train", progress=False)

@@ -6,10 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reachjax.normalisation import default_normalisation
 from reachjax.systems import SYSTEMS, make_system, system_from_dict, system_to_dict, wrap_angle
 from reachjax.systems.rocket_landing_nogo import box_signed_distance
-from reachjax.value import ValueModel
+from reachjax.value.base import ValueModel
+from reachjax.value.normalisation import default_normalisation
 
 ALL = [(name, mode) for name, cls in SYSTEMS.items() for mode in cls.modes]
 

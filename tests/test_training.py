@@ -1,4 +1,4 @@
-"""Tests for reachjax.training: curriculum sampler, resumable runs, run-directory rules, loading."""
+"""Tests for reachjax.training.deepreach: curriculum sampler, resumable runs, run-directory rules, loading."""
 
 from __future__ import annotations
 
@@ -13,14 +13,11 @@ import numpy as np
 import pytest
 from conftest import reference_path
 
-from reachjax import training
 from reachjax.cli import main as cli_main
-from reachjax.io import read_jsonl
-from reachjax.loading import load_value_model
-from reachjax.normalisation import default_normalisation
 from reachjax.systems import Dubins3D, make_system
 from reachjax.systems.base import register_static_pytree
-from reachjax.training import (
+from reachjax.training import deepreach as training
+from reachjax.training.deepreach import (
     RunDirectoryError,
     TrainingDiverged,
     TrainSettings,
@@ -30,7 +27,10 @@ from reachjax.training import (
     sample_batch,
     train,
 )
-from reachjax.value import batched_values
+from reachjax.training.loading import load_value_model
+from reachjax.util.safe_load import read_jsonl
+from reachjax.value.base import batched_values
+from reachjax.value.normalisation import default_normalisation
 from reachjax.zoo import pretrained_path
 
 TINY = TrainSettings(numpoints=64, pretrain_iters=3, counter_end=4, num_steps=8, num_src_samples=8, lr=1e-3,
@@ -249,7 +249,7 @@ def test_resume_refuses_another_x64_setting_and_fewer_steps(runs):
 def test_a_second_concurrent_run_into_one_directory_is_refused(tmp_path, lock_held_by_another_process):
     import os
 
-    from reachjax.io import DirectoryLocked, directory_lock
+    from reachjax.util.files import DirectoryLocked, directory_lock
 
     with lock_held_by_another_process(tmp_path) as holder:
         with pytest.raises(DirectoryLocked, match=f"held by pid {holder.pid} on host"):
@@ -315,7 +315,7 @@ def test_presets_of_a_system_without_its_own_are_generic_and_say_so(monkeypatch)
 
 
 def _counter_run(out, resume=False):
-    from reachjax.runner import LoopSettings, run_steps
+    from reachjax.training.runner import LoopSettings, run_steps
 
     @jax.jit
     def step(state):
@@ -336,7 +336,7 @@ def _garble(checkpoint: Path) -> None:
 def test_a_damaged_checkpoint_falls_back_to_the_previous_good_one(tmp_path, capfd):
     import gc
 
-    from reachjax.checkpoints import CheckpointDamaged, CheckpointStore
+    from reachjax.training.checkpoints import CheckpointDamaged, CheckpointStore
 
     reference = _counter_run(tmp_path / "ref")
     shutil.copytree(tmp_path / "ref", tmp_path / "run")

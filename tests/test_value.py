@@ -7,11 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reachjax.rollout import RolloutSettings, rollout
+from reachjax.simulate.rollouts import RolloutSettings, rollout
 from reachjax.systems import make_system
-from reachjax.value import NeuralValue, ValueFunction, ValueModel, as_value
+from reachjax.value.base import NeuralValue, ValueFunction, ValueModel, as_value
 
-rollout_mod = importlib.import_module("reachjax.rollout")
+rollout_mod = importlib.import_module("reachjax.simulate.rollouts")
 SYSTEM = make_system("dubins3d", "reach", t_max=0.05)
 
 

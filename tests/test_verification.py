@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from reachjax.cli import main as cli_main
-from reachjax.deepreach_io import load_deepreach_model
-from reachjax.rollout import RolloutSettings
+from reachjax.simulate.rollouts import RolloutSettings
 from reachjax.systems import make_system
-from reachjax.value import chunked_values
+from reachjax.value.base import chunked_values
+from reachjax.value.deepreach_io import load_deepreach_model
 from reachjax.verification import VerifySettings, verify
 from reachjax.zoo import pretrained_path
 
@@ -257,13 +257,13 @@ def test_verify_refuses_inputs_that_do_not_belong_together():
 
 
 def rj_value_function(system):
-    from reachjax.value import ValueFunction
+    from reachjax.value.base import ValueFunction
 
     return ValueFunction(system, lambda t, x: x[0], takes_params=False, name="plane")
 
 
 def test_an_empty_learned_set_is_a_verification_with_nothing_certified():
-    from reachjax.value import ValueFunction
+    from reachjax.value.base import ValueFunction
 
     system = make_system("dubins3d", "avoid")
     never = ValueFunction(system, lambda t, x: -1.0 - x[0] ** 2, takes_params=False, name="never safe")
@@ -328,7 +328,7 @@ def test_non_standard_json_and_deep_nesting_are_refused(tmp_path):
     with pytest.raises(ValueError, match="JSON object"):
         rj.load_verification(tmp_path)
 def _cached_flags(directory, states, calls):
-    from reachjax.rollout_cache import RolloutCache
+    from reachjax.simulate.cache import RolloutCache
 
     def compute(block):
         calls.append(len(block))
@@ -342,7 +342,9 @@ def test_resume_over_a_damaged_block_recomputes_it(tmp_path, damage):
     import re
     import warnings
 
-    from reachjax.io import atomic_save_npz, fingerprint, load_npz
+    from reachjax.util.files import atomic_save_npz
+    from reachjax.util.fingerprint import fingerprint
+    from reachjax.util.safe_load import load_npz
 
     states = np.random.default_rng(0).random((10, 3)).astype(np.float32)
     reference = _cached_flags(tmp_path / "ref", states, [])
@@ -389,7 +391,7 @@ def test_resume_over_a_damaged_block_recomputes_it(tmp_path, damage):
     (b"\xff\xfe{}", "is not UTF-8 text"),
 ])
 def test_tampered_results_files_are_clear_errors_naming_the_file(tmp_path, text, fragment):
-    from reachjax.result_files import load_verification
+    from reachjax.certificates.files import load_verification
 
     path = tmp_path / "results.json"
     path.write_bytes(text if isinstance(text, bytes) else text.encode())

@@ -7,7 +7,7 @@ defined (``System.__init_subclass__``), hashes and compares by value, and can be
 to ``jax.jit`` either as a plain argument or as a static one; an equal but newly
 constructed system reuses the compiled code. How a network sees the state (DeepReach's
 input normalisation and value scaling) is not the system's business: it belongs to the
-value model (``reachjax.normalisation.Normalisation``).
+value model (``reachjax.value.normalisation.Normalisation``).
 
 Subclasses define, for one state ``x`` of shape ``(state_dim,)``:
 ``dynamics(x, u, d)``, ``target(x)`` (``l``), ``hamiltonian(x, p)``,

@@ -1,0 +1,61 @@
+"""The ICRA 2023 iterative scenario method (docs/method.md §5), the baseline of the studies. numpy only;
+the rollouts come from a callable."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from reachjax.certificates.results import IterativeBaseline
+from reachjax.certificates.scenario import iterative_sample_size, scenario_epsilon
+from reachjax.certificates.volumes import volume_of
+from reachjax.modes import Mode
+
+__all__ = ["iterative_baseline"]
+
+
+def draw_checked(draw_and_rollout_fn, level: float, n: int, round_index: int, mode: Mode):
+    """``draw_and_rollout_fn(level, n, round_index) -> (values (n,), violations (n,) bool)``,
+    checked: the states must lie in ``S_level``."""
+    values, viol = draw_and_rollout_fn(level, n, round_index)
+    values = np.asarray(values, dtype=np.float64).reshape(-1)
+    viol = np.asarray(viol)
+    if viol.dtype != bool or viol.shape != (n,):
+        raise ValueError(f"draw_and_rollout_fn must return ({n},) bool violations; got {viol.dtype} {viol.shape}")
+    if values.shape != (n,):
+        raise ValueError(f"draw_and_rollout_fn must return ({n},) values; got {values.shape}")
+    if not np.all(mode.in_safe_set(values, level)):
+        raise ValueError(f"draw_and_rollout_fn returned states outside S_level (level={level!r})")
+    return values, viol
+
+
+def iterative_baseline(draw_and_rollout_fn, mode: str | Mode, epsilon: float, beta: float, rounds: int = 5, *,
+                       n: int | None = None, uniform_values=None) -> IterativeBaseline:
+    """ICRA 2023 iterative scenario verification.
+
+    Each round r draws ``n`` (default ``iterative_sample_size(epsilon, beta)``) fresh samples
+    via ``draw_and_rollout_fn(level, n, r)`` from S_level, starting from the whole box. With
+    violations the level moves just beyond the most extreme violator (oriented
+    ``nextafter(max s, +inf)``), so that violator is excluded; a clean round stops. The
+    result's ``epsilon`` is ``scenario_epsilon(0, n, beta)`` for a clean final round, else None
+    (the last level was never re-tested). The rounds are sequential tests, so the certificate
+    holds at confidence ``1 - rounds * beta`` (``beta_union``).
+    """
+    mode = Mode.parse(mode)
+    n = int(iterative_sample_size(epsilon, beta)) if n is None else int(n)
+    t, k_per_round, clean = -np.inf, [], False
+    for r in range(int(rounds)):
+        values, viol = draw_checked(draw_and_rollout_fn, float(mode.sign * t), n, r, mode)
+        k_per_round.append(int(viol.sum()))
+        if not viol.any():
+            clean = True
+            break
+        t = float(np.nextafter(np.max(mode.orient(values[viol])), np.inf))
+    level = float(mode.sign * t)
+    note = ("final level passed a clean round of fresh samples" if clean else
+            f"no clean round in {len(k_per_round)} rounds: the final level was never re-tested, so it carries "
+            "no certificate")
+    return IterativeBaseline(
+        level=level, rounds=len(k_per_round), final_round_clean=clean, k_per_round=tuple(k_per_round), n=n,
+        epsilon=float(scenario_epsilon(0, n, beta)) if clean else None, beta=float(beta),
+        beta_union=float(min(1.0, int(rounds) * beta)),
+        volume=None if uniform_values is None else volume_of(uniform_values, level, mode), note=note)

@@ -1,0 +1,138 @@
+"""Metrics of a learned tube against a grid solution (``reachjax.grid.solve``):
+volume-weighted IoU, false-safe and false-unsafe fractions, and agreement on states."""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from reachjax.grid.solve import GroundTruth
+from reachjax.grid.value import GridInterpolant
+from reachjax.systems import System, system_to_dict
+from reachjax.types import ArrayLike
+from reachjax.util.chunking import chunked_map
+from reachjax.value.base import Value, as_value, batched_values
+
+__all__ = ["brt_metrics", "compare", "grid_brt_agreement", "learned_values_on_grid"]
+
+
+def grid_brt_agreement(gt: GroundTruth, states: ArrayLike) -> dict:
+    """Where states the learned tube got wrong lie in the grid tube (avoid: its BRT ``V <= 0``).
+
+    Each ``(m, d)`` state counts as ``in_grid_brt`` when the grid value interpolated at ``T``
+    is ``<= 0`` (reach: ``>= 0``, outside the grid's reach set) and ``within_one_cell`` when
+    some point of ``x + {-1, 0, 1}^d h`` (``h`` the grid spacing) is: the grid's resolution.
+
+    Returns dict: ``counterexamples``, ``in_grid_brt``, ``within_one_cell``, ``grid_values``.
+    """
+    system = gt.system
+    target = jax.vmap(system.target)(jnp.asarray(gt.states.reshape(-1, system.state_dim), jnp.float32))
+    values = jnp.asarray(np.stack([np.asarray(target).reshape(gt.shape), gt.values]), jnp.float32)
+    interpolant = GridInterpolant.for_system(system, gt.shape, [0.0, system.t_max])
+    offsets = np.array(list(itertools.product((-1, 0, 1), repeat=system.state_dim)), np.float32)
+    spacing = np.asarray(interpolant.spacing, np.float32)
+    t_top, sign = np.float32(system.t_max), system.mode.sign
+    at = jax.jit(jax.vmap(lambda x: interpolant(values, t_top, x)))
+    states = np.asarray(states, np.float32).reshape(-1, system.state_dim)
+    if not len(states):
+        return {"counterexamples": 0, "in_grid_brt": 0, "within_one_cell": 0, "grid_values": []}
+    own = np.asarray(at(jnp.asarray(states)))
+    around = np.asarray(at(jnp.asarray((states[:, None, :] + offsets * spacing).reshape(-1, system.state_dim))))
+    nearest = (sign * around).reshape(len(states), -1).min(axis=1)
+    return {"counterexamples": len(states), "in_grid_brt": int(np.sum(sign * own <= 0)),
+            "within_one_cell": int(np.sum(nearest <= 0)), "grid_values": own.tolist()}
+
+
+def _ratio(num: float, den: float) -> float:
+    return float(num / den) if den > 0 else float("nan")
+
+
+def brt_metrics(learned_values: ArrayLike, gt_values: ArrayLike, mode: str, *,
+                weights: ArrayLike | None = None) -> dict:
+    """Compare a learned tube with the grid one on the same points; all sets are ``{V <= 0}``.
+
+    Args:
+        learned_values, gt_values: values at the same points (any equal shapes).
+        mode: ``"avoid"`` (the BRT is unsafe) or ``"reach"`` (the BRT is the set we want).
+        weights: optional volume weight of each point (default uniform); normalised to sum 1.
+
+    Returns a dict of floats (``nan`` where a denominator is empty):
+        ``iou``: ``|L & G| / |L | G|`` of the learned and grid BRTs;
+        ``learned_brt_fraction``, ``grid_brt_fraction``: BRT volumes as fractions of the box;
+        ``volume_error``: ``learned_brt_fraction - grid_brt_fraction``;
+        ``false_safe_fraction_of_box``: volume the learned tube wrongly calls safe, as a
+        fraction of the box. Avoid: grid-unsafe (``G``) states outside ``L``; reach: states
+        in ``L`` (claimed reachable) outside ``G``;
+        ``false_safe_fraction_of_grid_brt``: the same volume over ``|G|`` (avoid: the share
+        of the true unsafe set the learned tube misses);
+        ``false_safe_fraction_of_learned_safe_set``: the same volume over the set the
+        learned tube certifies (avoid: ``not L``; reach: ``L``), the rate a scenario
+        verification of ``{V >= 0}`` / ``{V <= 0}`` estimates;
+        ``conservative_fraction_of_box``: the opposite error (learned unsafe / unreachable
+        though the grid says safe / reachable);
+        ``num_points``.
+    """
+    if mode not in ("avoid", "reach"):
+        raise ValueError(f"mode must be 'avoid' or 'reach'; got {mode!r}")
+    learned = np.asarray(learned_values)
+    grid = np.asarray(gt_values)
+    if learned.shape != grid.shape:
+        raise ValueError(f"learned values {learned.shape} and ground truth {grid.shape} differ in shape")
+    if np.isnan(learned).any() or np.isnan(grid).any():
+        raise ValueError("values hold NaN")
+    w = np.ones(grid.shape) if weights is None else np.broadcast_to(np.asarray(weights, np.float64), grid.shape)
+    if np.any(w < 0) or not w.sum() > 0:
+        raise ValueError("weights must be non-negative with a positive sum")
+    w = w / w.sum()
+    in_l, in_g = learned <= 0, grid <= 0
+    vol = lambda mask: float(np.sum(w[mask]))
+    inter, union = vol(in_l & in_g), vol(in_l | in_g)
+    lf, gf = vol(in_l), vol(in_g)
+    if mode == "avoid":
+        false_safe, conservative, certified = vol(in_g & ~in_l), vol(in_l & ~in_g), 1.0 - lf
+    else:
+        false_safe, conservative, certified = vol(in_l & ~in_g), vol(in_g & ~in_l), lf
+    return {
+        "mode": mode,
+        "iou": _ratio(inter, union),
+        "learned_brt_fraction": lf,
+        "grid_brt_fraction": gf,
+        "volume_error": lf - gf,
+        "false_safe_fraction_of_box": false_safe,
+        "false_safe_fraction_of_grid_brt": _ratio(false_safe, gf),
+        "false_safe_fraction_of_learned_safe_set": _ratio(false_safe, certified),
+        "conservative_fraction_of_box": conservative,
+        "num_points": int(grid.size),
+    }
+
+
+def _check_compatible(model_system: System, gt_system: System):
+    """The model must describe the solved problem (its normalisation is the model's own business)."""
+    ours, theirs = system_to_dict(model_system), system_to_dict(gt_system)
+    if ours != theirs:
+        diff = {k: (ours.get(k), theirs.get(k)) for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k)}
+        raise ValueError(f"model system differs from the ground truth's (model, grid): {diff}")
+
+
+def learned_values_on_grid(value: Value, gt: GroundTruth, *, chunk_size: int = 65536) -> np.ndarray:
+    """``V(x, T)`` of ``value`` at the ground-truth grid states, float32, in fixed-size chunks."""
+    flat = np.asarray(gt.states, dtype=np.float32).reshape(-1, gt.system.state_dim)
+    chunk_size = max(1, min(int(chunk_size), flat.shape[0]))
+    fn = jax.jit(lambda v, x: batched_values(v, jnp.float32(gt.system.t_max), x))
+    out = chunked_map(lambda block: fn(value, jnp.asarray(block)), flat, chunk_size)
+    return out.reshape(gt.shape)
+
+
+def compare(value: Value, gt: GroundTruth, *, chunk_size: int = 65536) -> dict:
+    """``brt_metrics`` of the tube of ``value`` at ``t = T`` against the grid (volume-weighted)."""
+    value = as_value(value)
+    _check_compatible(value.system, gt.system)
+    learned = learned_values_on_grid(value, gt, chunk_size=chunk_size)
+    if not np.all(np.isfinite(learned)):
+        raise FloatingPointError("learned values on the grid are not finite")
+    metrics = brt_metrics(learned, gt.values, gt.system.mode, weights=gt.weights)
+    metrics["resolution"] = list(gt.shape)
+    return metrics

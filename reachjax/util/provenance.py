@@ -1,0 +1,46 @@
+"""Where and with what a result was computed: recorded with every verification and study.
+
+Sampling, rollouts and the certificates of a fixed network are bitwise reproducible across
+machines with the same package versions (XLA CPU rows are independent of the batch); training,
+the outlier-adjusted refit and the gradient falsifier are not (float rounding of gradient
+sums differs between CPU back ends), so a result records the machine it came from.
+"""
+
+from __future__ import annotations
+
+import platform
+from functools import lru_cache
+
+__all__ = ["cpu_model", "machine", "provenance_of"]
+
+
+@lru_cache(maxsize=1)
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` on Linux, else ``platform.processor()``)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def machine() -> dict:
+    """CPU model, XLA backend, device kinds and counts, jax/jaxlib versions, the x64 flag, and
+    the package versions (``io.package_versions``)."""
+    import jax
+
+    from reachjax.util.fingerprint import package_versions
+
+    devices = jax.devices()
+    return {"cpu": cpu_model(), "backend": jax.default_backend(),
+            "devices": len(devices), "device_kind": devices[0].device_kind if devices else None,
+            "processes": jax.process_count(), "x64": bool(jax.config.read("jax_enable_x64")),
+            "versions": package_versions()}
+
+
+def provenance_of(policy) -> dict:
+    """``machine()`` plus the fingerprint of the value function whose policy was rolled out."""
+    return {**machine(), "policy_fingerprint": policy.fingerprint()}
