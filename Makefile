@@ -9,7 +9,7 @@ PRESET ?= quick
 STUDY_ARGS = --preset $(PRESET) $(if $(SEED),--seed $(SEED) --out runs/$@_seed$(SEED)) \
 	$(if $(REFIT_SEEDS),--refit-seeds $(REFIT_SEEDS)) $(if $(DEVICES),--devices $(DEVICES))
 
-.PHONY: install test test-fast lint multivehicle rocket rocket-nogo dubins3d bench gpu-run clean
+.PHONY: install test test-fast lint docs multivehicle rocket rocket-nogo dubins3d bench gpu-run clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,15 @@ test-fast: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/mypy
+
+# the documentation site into site/ (mkdocs.yml, strict: a broken link or reference fails)
+DOCS_STAMP := $(VENV)/.docs-installed
+$(DOCS_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet -e ".[docs]"
+	touch $(DOCS_STAMP)
+
+docs: $(DOCS_STAMP)
+	NO_MKDOCS_2_WARNING=1 $(PY) -m mkdocs build --strict
 
 multivehicle: $(STAMP)
 	$(PY) -m experiments.multivehicle $(STUDY_ARGS)
@@ -50,4 +59,4 @@ gpu-run:
 	PYTHONPATH=. $(PYTHON) -m benchmarks.gpu_run
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs site .pytest_cache
