@@ -3,6 +3,12 @@ site_description: Hamilton-Jacobi reachability with neural value functions in JA
 docs_dir: docs
 site_dir: site
 strict: true
+# every kind of broken link is a warning, so that strict mode fails the build on it
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
 
 theme:
   name: material
