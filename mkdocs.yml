@@ -70,7 +70,7 @@ plugins:
             show_root_heading: true
             show_root_full_path: true
             members_order: source
-            filters: ["!^_"]
+            filters: public
             show_if_no_docstring: false
             heading_level: 2
             merge_init_into_class: true
