@@ -217,7 +217,7 @@ POLICY_ARTEFACTS = ("labels.npz", "labels.partial.npz", "retrain", "baseline", "
                     "pairwise_brt.npz", "fig7_counterexample.png")
 
 
-def forget_other_policy(out: Path, policy_id: str, checkpoint) -> None:
+def forget_other_policy(out: Path, policy_id: str, checkpoint: str | None) -> None:
     """Remove what ``out`` holds from another policy (saying so) and record this one in
     ``out/policy.json``: a study never mixes the artefacts of two policies."""
     record = out / "policy.json"
@@ -233,7 +233,7 @@ def forget_other_policy(out: Path, policy_id: str, checkpoint) -> None:
     atomic_write_json(record, {"fingerprint": policy_id, "checkpoint": checkpoint})
 
 
-def run_study(study: Study, out_dir, *, progress: bool = True) -> StudyResult:
+def run_study(study: Study, out_dir: str | Path, *, progress: bool = True) -> StudyResult:
     """Run (or resume) the whole study into ``out_dir``: ``results.json`` and Figs. 1-7.
 
     A second concurrent run into the same ``out_dir`` is refused (``io.directory_lock``)."""
