@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import reachjax as rj
-import reachjax.simulate.rollouts  # the submodule, for the shadowing test
+import reachjax.simulate.rollouts  # loaded, for the shadowing test
 from reachjax import cli
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -99,11 +99,15 @@ def test_every_public_name_resolves_lazily_and_star_imports():
     namespace: dict = {}
     exec("from reachjax import *", namespace)
     assert all(namespace[name] is getattr(rj, name) for name in rj.__all__)
-    assert rj.value.__name__ == "reachjax.value.base"  # a submodule by attribute, as before
+    assert rj.value.__name__ == "reachjax.value"  # a sub-package by attribute
 
 
-def test_importing_a_submodule_does_not_shadow_its_public_function(monkeypatch):
-    module = sys.modules["reachjax.simulate.rollouts"]
-    monkeypatch.delitem(vars(rj), "rollout")
-    rj.rollout = module  # what the import system does when it first loads reachjax.simulate.rollouts
-    assert rj.rollout is module.rollout and callable(rj.rollout)
+def test_no_sub_package_or_module_shadows_a_public_name():
+    """Importing ``reachjax.x`` sets the attribute ``rj.x``: no sub-package or top-level module
+    may share a name with a public function or class (``rj.rollout`` stays the function)."""
+    children = {p.stem if p.suffix == ".py" else p.name for p in Path(rj.__file__).parent.iterdir()
+                if (p.suffix == ".py" and p.stem != "__init__") or (p / "__init__.py").is_file()}
+    assert {"simulate", "certificates", "value", "cli"} <= children
+    assert not children & set(rj.__all__), sorted(children & set(rj.__all__))
+    assert "reachjax.simulate.rollouts" in sys.modules  # loaded at the top of this file
+    assert callable(rj.rollout) and rj.rollout.__module__ == "reachjax.simulate.rollouts"

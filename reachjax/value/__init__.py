@@ -9,6 +9,8 @@ from reachjax.value.base import ValueBase as ValueBase
 from reachjax.value.base import ValueFunction as ValueFunction
 from reachjax.value.base import ValueModel as ValueModel
 from reachjax.value.base import as_value as as_value
+from reachjax.value.base import batched_values as batched_values
+from reachjax.value.base import chunked_values as chunked_values
 from reachjax.value.deepreach_io import CheckpointError as CheckpointError
 from reachjax.value.deepreach_io import load_deepreach_model as load_deepreach_model
 from reachjax.value.normalisation import Normalisation as Normalisation
