@@ -62,7 +62,8 @@ def main(argv=None):
     for fn in fns.values():  # compile
         fn()
     wall, cpu, last = interleave(fns, args.rounds)
-    same = {k: bool(np.array_equal(last["derived"][k], last["hand_written"][k])) for k in ("values", "costs")}
+    same = {k: bool(np.array_equal(getattr(last["derived"], k), getattr(last["hand_written"], k)))
+            for k in ("values", "costs")}
     report = {"n": args.n, "rounds": args.rounds, "bitwise_equal": same,
               "wall_s": {k: spread(v) for k, v in wall.items()}, "cpu_s": {k: spread(v) for k, v in cpu.items()},
               "derived_over_hand_written_median_wall": float(np.median(wall["derived"]) /

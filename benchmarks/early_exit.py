@@ -82,16 +82,16 @@ def bench_case(name, n, slots, settings, rocket_checkpoint, block_steps):
     timed = {name_: _timed(functools.partial(fn, states)) for name_, fn in variants.items()}
     full_s, full = timed["rollout"]
     out = {"case": name, "network": source, "n": n, "slots": slots, "block_steps": block_steps,
-           "min_slots_shrink": min_slots, "unsafe_fraction": float(full["unsafe"].mean()),
+           "min_slots_shrink": min_slots, "unsafe_fraction": float(full.unsafe.mean()),
            "rollout_s": full_s, "rollout_traj_per_s": n / full_s, "variants": {}}
     for vname, (secs, res) in timed.items():
         if vname == "rollout":
             continue
         out["variants"][vname] = {
             "seconds": secs, "traj_per_s": n / secs, "speedup": full_s / secs,
-            "identical_unsafe": bool(np.array_equal(res["unsafe"], full["unsafe"])),
-            "work_fraction": res["state_steps"] / res["full_state_steps"],
-            "mean_steps": float(res["steps"].mean()), "complete_fraction": float(res["complete"].mean())}
+            "identical_unsafe": bool(np.array_equal(res.unsafe, full.unsafe)),
+            "work_fraction": res.slot_steps / res.full_steps,
+            "mean_steps": float(res.steps.mean()), "complete_fraction": float(res.complete.mean())}
     return out
 
 

@@ -46,12 +46,12 @@ def main(argv=None):
         ref_unsafe = np.asarray(system.violation(data["costs"][:n]))
         report[ref] = {
             "n": n, "seconds": time.time() - start,
-            "label_agreement": float(np.mean(out["unsafe"] == ref_unsafe)),
-            "label_disagreements": int(np.sum(out["unsafe"] != ref_unsafe)),
-            "cost_within_1e-4": float(np.mean(np.abs(out["costs"] - data["costs"][:n]) <= 1e-4)),
-            "max_abs_cost_error": float(np.max(np.abs(out["costs"] - data["costs"][:n]))),
-            "max_abs_value_error": float(np.max(np.abs(out["values"] - data["values"][:n]))),
-            "unsafe_fraction": float(np.mean(out["unsafe"])),
+            "label_agreement": float(np.mean(out.unsafe == ref_unsafe)),
+            "label_disagreements": int(np.sum(out.unsafe != ref_unsafe)),
+            "cost_within_1e-4": float(np.mean(np.abs(out.costs - data["costs"][:n]) <= 1e-4)),
+            "max_abs_cost_error": float(np.max(np.abs(out.costs - data["costs"][:n]))),
+            "max_abs_value_error": float(np.max(np.abs(out.values - data["values"][:n]))),
+            "unsafe_fraction": float(np.mean(out.unsafe)),
             "reference_unsafe_fraction": float(np.mean(ref_unsafe)),
         }
         print(ref, report[ref], flush=True)

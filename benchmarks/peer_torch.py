@@ -145,7 +145,7 @@ def bench_rollout(value, torch_net, batch: int, steps: int, dt: float, repeats: 
     states = np.asarray(jax.vmap(system.wrap)(jnp.asarray(states)))
     times = time_to_go_schedule(horizon, dt, steps)
     settings = RolloutSettings(dt=dt, horizon=horizon, chunk_size=batch)
-    fns = {"ours": lambda: rollout(value, states, settings)["costs"]}
+    fns = {"ours": lambda: rollout(value, states, settings).costs}
     if torch_net is not None:
         from benchmarks import _torch_deepreach as td
 

@@ -145,7 +145,7 @@ def bench_batch(value, batch: int, settings: RolloutSettings, repeats: int) -> d
     wrapped = jax.vmap(system.wrap)(jnp.asarray(states))
     base = baseline_rollout(model)
     hidden = model.hidden_features
-    fns = {"rollout": lambda: rollout(value, states, settings)["costs"],
+    fns = {"rollout": lambda: rollout(value, states, settings).costs,
            "baseline": lambda: base(params, wrapped, times, jnp.float32(settings.dt)),
            "matmul": _matmul_chain(batch, hidden, 3 * steps)}
     compile_s = {name: round(_time(fn)[0], 3) for name, fn in fns.items()}  # compile + warm-up

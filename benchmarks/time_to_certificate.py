@@ -54,7 +54,7 @@ from benchmarks.peer_torch import torch_available
 from benchmarks.rollout_throughput import CHECKPOINT
 from reachjax.certificates import scenario as certificates
 from reachjax.simulate.early_exit import early_exit_rollout
-from reachjax.simulate.rollouts import RolloutSettings, time_to_go_schedule, wrap_states
+from reachjax.simulate.rollouts import Rollouts, RolloutSettings, time_to_go_schedule, wrap_states
 from reachjax.simulate.sampling import SetSampler
 from reachjax.training.loading import load_value_model
 from reachjax.verification import STREAM_SAMPLES, STREAM_VOLUME, VerifySettings, verify, volume_sample_values
@@ -63,19 +63,19 @@ NOTICE = ("time_to_certificate: skipped, torch is not installed (install the opt
           "pip install -e '.[bench-torch]'); nothing measured, no JSON written")
 
 
-def work_fraction(out: dict, num_steps: int) -> dict:
+def work_fraction(out: Rollouts, num_steps: int) -> dict:
     """Early-exit work of an ``early_exit_rollout`` result over ``n`` full rollouts of ``num_steps``:
     ``euler_steps`` (steps integrated per trajectory, summed) and ``slot_steps`` (slot-steps the
     pool computed, idle slots included), each as a fraction of ``n * num_steps``."""
-    n = len(out["steps"])
+    n = len(out.steps)
     full = n * num_steps
-    if out["full_state_steps"] != full:
-        raise ValueError(f"num_steps={num_steps} does not match the rollout's full_state_steps "
-                         f"{out['full_state_steps']} for n={n}")
-    return {"n": n, "full_steps": num_steps, "euler_steps": int(np.sum(out["steps"], dtype=np.int64)),
-            "slot_steps": int(out["state_steps"]),
-            "euler_step_fraction": float(np.sum(out["steps"], dtype=np.int64) / full) if full else 0.0,
-            "slot_step_fraction": float(out["state_steps"] / full) if full else 0.0}
+    if out.full_steps != full:
+        raise ValueError(f"num_steps={num_steps} does not match the rollout's full_steps "
+                         f"{out.full_steps} for n={n}")
+    return {"n": n, "full_steps": num_steps, "euler_steps": int(np.sum(out.steps, dtype=np.int64)),
+            "slot_steps": int(out.slot_steps),
+            "euler_step_fraction": float(np.sum(out.steps, dtype=np.int64) / full) if full else 0.0,
+            "slot_step_fraction": float(out.slot_steps / full) if full else 0.0}
 
 
 def volume_states(value, settings: VerifySettings, horizon: float) -> np.ndarray:
@@ -155,7 +155,7 @@ def profile_verify(value, settings: VerifySettings, rollout_settings: RolloutSet
     w, _, out = timed(lambda: early_exit_rollout(value, states, rollout_settings, prune_unreachable=prune,
                                                  values=False))
     seconds["rollouts"] = w
-    return seconds, work_fraction(out, num_steps), np.asarray(out["unsafe"])
+    return seconds, work_fraction(out, num_steps), np.asarray(out.unsafe)
 
 
 def shrink_what_if(value, rollout_settings: RolloutSettings, states: np.ndarray, num_steps: int,
@@ -172,7 +172,7 @@ def shrink_what_if(value, rollout_settings: RolloutSettings, states: np.ndarray,
     w, _, out = timed(lambda: early_exit_rollout(value, states, rollout_settings, prune_unreachable=True,
                                                  values=False, min_slots=min_slots))
     return {"min_slots": min_slots, "seconds": w, "work_fraction": work_fraction(out, num_steps),
-            "unsafe": np.asarray(out["unsafe"])}
+            "unsafe": np.asarray(out.unsafe)}
 
 
 def main(argv=None) -> dict | None:

@@ -76,7 +76,7 @@ def multivehicle_case(runs: Path, num_rollouts: int) -> dict:
     volume = float(np.mean(sampler.values(200_000) >= 0))
     states, _ = sampler.inside(0.0, num_rollouts, max_draws=100 * num_rollouts)
     start = time.perf_counter()
-    unsafe = rollout(result.value, states, progress=True)["unsafe"]
+    unsafe = rollout(result.value, states, progress=True).unsafe
     out = {**info, "learned_volume": volume, "rollouts": num_rollouts, "violations": int(unsafe.sum()),
            "violation_rate": float(unsafe.mean()), "rollout_s": round(time.perf_counter() - start, 1)}
     print(f"multivehicle: {out}", flush=True)

@@ -99,7 +99,7 @@ def euler_violations(dts=(0.01, 0.002), num: int = 10_000, seed: int = 0) -> dic
     system, value = SYSTEM, exact()
     states = np.asarray(system.sample_test_box(jax.random.PRNGKey(seed), 2 * num))
     states = states[np.asarray(jax.vmap(lambda x: exact_value(system.t_max, x))(states)) >= 0][:num]
-    return {dt: int(rj.rollout(value, states, rj.RolloutSettings(dt=dt))["unsafe"].sum()) for dt in dts}
+    return {dt: int(rj.rollout(value, states, rj.RolloutSettings(dt=dt)).unsafe.sum()) for dt in dts}
 
 
 def certify(value: rj.Value, n: int, epsilon: float, beta: float, dt: float = 0.01,

@@ -299,11 +299,11 @@ def _run_rollout(args):
         print(f"warning: {outside} of {len(states)} states lie outside the test box of {value.system.name}, "
               "where the value function was not trained", file=sys.stderr)
     result = rollout(value, states, settings, progress=not args.no_progress)
-    atomic_save_npz(args.out, states=states, values=result["values"], costs=result["costs"],
-                    unsafe=result["unsafe"])  # a NaN cost marks a non-finite trajectory
-    print(json.dumps({"n": int(states.shape[0]), "unsafe": int(np.sum(result["unsafe"])),
-                      "nonfinite": int(np.sum(result["nonfinite"])), "outside_test_box": outside,
-                      "unsafe_fraction": float(np.mean(result["unsafe"])) if len(states) else 0.0,
+    atomic_save_npz(args.out, states=states, values=result.values, costs=result.costs,
+                    unsafe=result.unsafe)  # a NaN cost marks a non-finite trajectory
+    print(json.dumps({"n": int(states.shape[0]), "unsafe": int(np.sum(result.unsafe)),
+                      "nonfinite": int(np.sum(result.nonfinite)), "outside_test_box": outside,
+                      "unsafe_fraction": float(np.mean(result.unsafe)) if len(states) else 0.0,
                       "out": args.out}))
 
 

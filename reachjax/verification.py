@@ -252,7 +252,7 @@ def _rollout_violations(policy, states, rollout_settings, progress, early_exit=F
                                             progress=progress)
         else:
             out = engine.rollout(policy, x, rollout_settings, progress=progress)
-        return out["unsafe"], out["nonfinite"]
+        return out.unsafe, out.nonfinite
 
     if cache is None:
         unsafe, bad = compute(states)

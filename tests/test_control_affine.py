@@ -178,7 +178,7 @@ def test_verify_an_analytic_value_function_on_a_user_system_certifies_the_closed
     assert abs(cert.volume.estimate - 1.75 / 3) < 0.01
     # the same value function as an explicit policy gives the same flags
     flags = rj.rollout(value, np.array([[1.0], [1.3], [-2.0], [-1.2]], np.float32),
-                       rj.RolloutSettings(dt=0.01))["unsafe"]
+                       rj.RolloutSettings(dt=0.01)).unsafe
     assert flags.tolist() == [True, False, False, True]
 
 
@@ -203,9 +203,9 @@ def test_a_flax_mlp_that_is_not_a_siren_rolls_out_refits_and_verifies(tmp_path):
     fn = rj.ValueFunction(system, value, params, name="mlp")
     states = np.asarray(system.sample_test_box(jax.random.PRNGKey(1), 32))
     out = rj.rollout(fn, states, rj.RolloutSettings(dt=0.02))
-    assert out["costs"].shape == (32,) and np.isfinite(out["costs"]).all()
+    assert out.costs.shape == (32,) and np.isfinite(out.costs).all()
     early = rj.early_exit_rollout(fn, states, rj.RolloutSettings(dt=0.02))
-    np.testing.assert_array_equal(early["unsafe"], out["unsafe"])
+    np.testing.assert_array_equal(early.unsafe, out.unsafe)
     settings = RetrainSettings(num_labels=64, num_steps=4, batch_size=16, eval_every=2, lr=1e-3)
     labels = rj.cost_labels(fn, settings, tmp_path / "labels.npz", rj.RolloutSettings(dt=0.02))
     refit = rj.retrain(fn, labels, settings, tmp_path / "refit")

@@ -24,16 +24,16 @@ ALL = [(name, mode) for name, cls in SYSTEMS.items() for mode in cls.modes]
 def _check_against_rollout(value, states, settings, full=None, **kwargs):
     full = rollout(value, states, settings) if full is None else full
     out = early_exit_rollout(value, states, settings, **kwargs)
-    np.testing.assert_array_equal(out["unsafe"], full["unsafe"])
-    done = out["complete"]
+    np.testing.assert_array_equal(out.unsafe, full.unsafe)
+    done = out.complete
     # trajectories that ran to the horizon: bitwise the same cost (same batch shape)
     if kwargs.get("min_slots") is None:
-        np.testing.assert_array_equal(out["costs"][done], full["costs"][done])
-        np.testing.assert_array_equal(out["values"], full["values"])
-    assert np.all(np.isnan(out["costs"][~done]))
+        np.testing.assert_array_equal(out.costs[done], full.costs[done])
+        np.testing.assert_array_equal(out.values, full.values)
+    assert np.all(np.isnan(out.costs[~done]))
     # the cost at retirement bounds the full cost from above (running minimum)
-    assert np.all(out["cost_bounds"] >= full["costs"] - 1e-6 * (kwargs.get("min_slots") is not None))
-    assert np.all(out["steps"] <= settings.num_steps(settings.resolve_horizon(value.system.t_max)))
+    assert np.all(out.cost_bounds >= full.costs - 1e-6 * (kwargs.get("min_slots") is not None))
+    assert np.all(out.steps <= settings.num_steps(settings.resolve_horizon(value.system.t_max)))
     return full, out
 
 
@@ -46,8 +46,8 @@ def test_shipped_dubins_checkpoints_same_outcomes(checkpoint, mode):
     states = np.load(reference_path(checkpoint))["states"][:40]
     settings = RolloutSettings(chunk_size=16, horizon=0.5)
     full, out = _check_against_rollout(value, states, settings, prune_unreachable=True)
-    assert 0 < full["unsafe"].mean() < 1  # both outcomes occur
-    assert out["steps"].sum() < 0.8 * 40 * 200  # the early exit saved work
+    assert 0 < full.unsafe.mean() < 1  # both outcomes occur
+    assert out.steps.sum() < 0.8 * 40 * 200  # the early exit saved work
     _check_against_rollout(value, states, settings, full)
 
 
@@ -60,7 +60,7 @@ def test_random_networks_same_outcomes_every_system(name, mode):
     states = np.asarray(system.sample_test_box(jax.random.PRNGKey(12), 70))
     settings = RolloutSettings(dt=0.01, horizon=0.4 if name != "air3d" else 0.5, chunk_size=16)
     full, out = _check_against_rollout(value, states, settings, block_steps=3)
-    assert out["complete"].sum() < 70 or mode == "avoid"
+    assert out.complete.sum() < 70 or mode == "avoid"
     _check_against_rollout(value, states, settings, full, block_steps=3, prune_unreachable=True)
     if name == "dubins3d":  # shrinking the pool at the tail (other batch shapes) keeps the flags
         _check_against_rollout(value, states, settings, full, block_steps=3, min_slots=2)
@@ -78,9 +78,9 @@ def test_reach_avoid_decides_on_no_go_and_on_target():
     states = np.concatenate([states, np.asarray(system.sample_test_box(jax.random.PRNGKey(4), 28))])
     settings = RolloutSettings(dt=0.01, horizon=0.5, chunk_size=8)
     _full, out = _check_against_rollout(value, states, settings, block_steps=2)
-    assert out["steps"][0] == 0 and out["unsafe"][0]       # in the wall: worst >= 0 at k = 0
-    assert out["steps"][1] == 0 and not out["unsafe"][1]   # on the pad: cost < 0 at k = 0
-    assert out["complete"][2]                               # undecided without the bound
+    assert out.steps[0] == 0 and out.unsafe[0]       # in the wall: worst >= 0 at k = 0
+    assert out.steps[1] == 0 and not out.unsafe[1]   # on the pad: cost < 0 at k = 0
+    assert out.complete[2]                               # undecided without the bound
 
 
 def _brute_force_flags(system, ls, gs):
@@ -180,7 +180,7 @@ def test_early_exit_rejects_bad_arguments():
     with pytest.raises(ValueError, match="no speed bound"):
         early_exit_rollout(model2.bind(params), states, settings, prune_unreachable=True)
     out = early_exit_rollout(value, np.zeros((0, 3)), settings)
-    assert out["unsafe"].shape == (0,) and out["values"].shape == (0,)
+    assert out.unsafe.shape == (0,) and out.values.shape == (0,)
 
 
 def test_equal_new_system_does_not_recompile():

@@ -48,7 +48,7 @@ def test_every_counterexample_is_in_the_set_and_violates_under_a_plain_rollout(s
     assert len(found.states) > 0 and found.unconfirmed == 0
     assert np.all(np.asarray([SYSTEM.target(x) for x in found.states]) >= 0)  # inside {V >= 0}
     again = rollout(TOY, found.states, ROLL)
-    assert np.all(again["unsafe"]) and np.allclose(again["costs"], found.costs)
+    assert np.all(again.unsafe) and np.allclose(again.costs, found.costs)
     assert len(np.unique(found.states, axis=0)) == len(found.states)  # deduplicated
     assert np.all(np.diff(found.found_at) >= 0) and found.found_at[-1] <= found.rollouts <= 256
 
@@ -60,7 +60,7 @@ def test_every_counterexample_violates_on_the_certificates_early_exit_path(searc
     assert SYSTEM.has_target_bound  # so the certificate's path prunes here
     found = searches[method]
     out = early_exit_rollout(TOY, found.states, ROLL, prune_unreachable=True, values=False)
-    assert np.all(out["unsafe"])
+    assert np.all(out.unsafe)
 
 
 @pytest.mark.parametrize("method", ["uniform", "gradient"])
@@ -74,10 +74,9 @@ def test_a_state_the_certificates_path_calls_safe_is_not_a_counterexample(method
 
     def disagreeing(value, states, settings, **kw):
         calls.append(kw)
-        out = dict(real(value, states, settings, **kw))
+        out = real(value, states, settings, **kw)
         flip = np.arange(len(states)) % 2 == 0
-        out["unsafe"] = out["unsafe"] & ~flip
-        return out
+        return dataclasses.replace(out, unsafe=out.unsafe & ~flip)
 
     settings = FalsifySettings(budget=256, method=method, batch=32, seed=0, keep_value=False)
     honest = falsify(TOY, settings, rollout_settings=ROLL)
@@ -124,7 +123,7 @@ def test_held_control_rollout_has_the_plain_rollouts_costs():
         held = jax.vmap(lambda x: rollout_one(HeldControl(value), x, times, np.float32(0.01))[0])(states)
         grads = jax.vmap(jax.grad(lambda x: rollout_one(HeldControl(value), x, times,
                                                         np.float32(0.01))[0]))(jnp.asarray(states))
-    assert np.allclose(np.asarray(held), rollout(value, states, settings)["costs"], atol=1e-6)
+    assert np.allclose(np.asarray(held), rollout(value, states, settings).costs, atol=1e-6)
     assert np.all(np.isfinite(np.asarray(grads))) and np.any(np.asarray(grads) != 0)
 
 
@@ -169,7 +168,7 @@ def test_multivehicle_counterexamples_in_the_learned_set_recheck():
     found = falsify(policy, FalsifySettings(budget=512, batch=64, seed=1))
     assert len(found.states) >= 2 and found.unconfirmed == 0
     again = rollout(policy, found.states)
-    assert np.all(again["unsafe"]) and np.all(again["costs"] <= 0)
+    assert np.all(again.unsafe) and np.all(again.costs <= 0)
     values = np.asarray(rj.value.chunked_values(policy, 1.0, found.states))
     assert np.all(values >= 0)
     assert dataclasses.asdict(found.settings)["budget"] == 512

@@ -17,7 +17,7 @@ from benchmarks.time_to_certificate import work_fraction
 from reachjax.certificates.files import load_verification
 from reachjax.certificates.scenario import scenario_epsilon
 from reachjax.simulate.early_exit import early_exit_rollout
-from reachjax.simulate.rollouts import RolloutSettings
+from reachjax.simulate.rollouts import Rollouts, RolloutSettings
 from reachjax.systems import make_system
 from reachjax.value.base import ValueModel
 
@@ -73,18 +73,20 @@ def test_work_fraction_counts_steps_of_an_early_exit_rollout():
     out = early_exit_rollout(value, states, settings, prune_unreachable=True, values=False, block_steps=4)
     work = work_fraction(out, 50)
     assert work["n"] == 16 and work["full_steps"] == 50
-    assert work["euler_steps"] == int(out["steps"].sum())
-    assert work["euler_step_fraction"] == pytest.approx(out["steps"].sum() / 800)
-    assert work["slot_step_fraction"] == pytest.approx(out["state_steps"] / 800)
+    assert work["euler_steps"] == int(out.steps.sum())
+    assert work["euler_step_fraction"] == pytest.approx(out.steps.sum() / 800)
+    assert work["slot_step_fraction"] == pytest.approx(out.slot_steps / 800)
     assert 0 < work["euler_step_fraction"] < 1  # some trajectories integrate, some retire early
     assert work["euler_step_fraction"] <= work["slot_step_fraction"]  # idle slots count in slot-steps only
-    assert np.all(out["steps"][out["complete"]] == 50)
+    assert np.all(out.steps[out.complete] == 50)
     with pytest.raises(ValueError, match="num_steps=400"):
         work_fraction(out, 400)
 
 
 def test_work_fraction_by_hand():
-    out = {"steps": np.array([400, 100, 0, 300], np.int32), "state_steps": 1200, "full_state_steps": 1600}
+    flags = np.zeros((4,), bool)
+    out = Rollouts(values=None, costs=np.zeros((4,), np.float32), unsafe=flags, nonfinite=flags,
+                   steps=np.array([400, 100, 0, 300], np.int32), slot_steps=1200, full_steps=1600)
     assert work_fraction(out, 400) == {"n": 4, "full_steps": 400, "euler_steps": 800, "slot_steps": 1200,
                                        "euler_step_fraction": 0.5, "slot_step_fraction": 0.75}
 

@@ -144,16 +144,16 @@ def test_sharded_paths_match_rollout_bitwise(small):
     np.testing.assert_array_equal(out["indices"], np.arange(45))
     full = rollout(value, out["states"], settings)
     for name in ("values", "costs", "unsafe"):
-        np.testing.assert_array_equal(out[name], full[name])
-    assert out["k"] == int(full["unsafe"].sum()) and 0 < out["k"] < 45
+        np.testing.assert_array_equal(out[name], getattr(full, name))
+    assert out["k"] == int(full.unsafe.sum()) and 0 < out["k"] < 45
     sharded = sharded_rollout(value, out["states"], settings, per_device_chunk=8)
     for name in ("values", "costs", "unsafe"):
-        np.testing.assert_array_equal(sharded[name], full[name])
+        np.testing.assert_array_equal(getattr(sharded, name), getattr(full, name))
     exits = sharded_early_exit_rollout(value, out["states"], settings, prune_unreachable=True)
     plain = early_exit_rollout(value, out["states"], settings, prune_unreachable=True)
     for name in ("unsafe", "steps", "cost_bounds"):
-        np.testing.assert_array_equal(exits[name], plain[name])
-    np.testing.assert_array_equal(exits["unsafe"], full["unsafe"])
+        np.testing.assert_array_equal(getattr(exits, name), getattr(plain, name))
+    np.testing.assert_array_equal(exits.unsafe, full.unsafe)
     # a continued stream: samples 45.. equal the tail of a longer run
     more = sample_and_count(value, key, 60, settings)
     tail = sample_and_count(value, key, 15, settings, start_index=45)

@@ -42,9 +42,9 @@ def test_fidelity_against_original_simulator(reference):
     assert float(data["dt"]) == 0.0025 and float(data["t"]) == 1.0
     out = rollout(value, data["states"][:n], RolloutSettings(chunk_size=256))
     ref_costs, ref_values = data["costs"][:n], data["values"][:n]
-    assert np.all(np.abs(out["values"] - ref_values) <= 1e-5)
-    assert np.mean(np.abs(out["costs"] - ref_costs) <= 1e-4) >= 0.99
-    assert np.mean(out["unsafe"] == np.asarray(system.violation(ref_costs))) >= 0.999
+    assert np.all(np.abs(out.values - ref_values) <= 1e-5)
+    assert np.mean(np.abs(out.costs - ref_costs) <= 1e-4) >= 0.99
+    assert np.mean(out.unsafe == np.asarray(system.violation(ref_costs))) >= 0.999
 
 
 def _numpy_rollout(model, params, x0, dt, steps):
@@ -79,8 +79,8 @@ def test_cost_functional_matches_independent_loop(name, mode):
     dt, steps = 0.01, 10
     out = rollout(model.bind(params), states, RolloutSettings(dt=dt, chunk_size=4))
     expected = [_numpy_rollout(model, params, x, dt, steps) for x in np.asarray(states)]
-    np.testing.assert_allclose(out["costs"], expected, rtol=1e-4, atol=1e-5)
-    assert np.array_equal(out["unsafe"], np.asarray(system.violation(np.asarray(expected))))
+    np.testing.assert_allclose(out.costs, expected, rtol=1e-4, atol=1e-5)
+    assert np.array_equal(out.unsafe, np.asarray(system.violation(np.asarray(expected))))
 
 
 def test_reach_avoid_cost_counts_no_go_before_target():
@@ -112,12 +112,12 @@ def test_chunk_size_does_not_change_results():
     a = rollout(value, states, RolloutSettings(dt=0.01, chunk_size=5))
     b = rollout(value, states, RolloutSettings(dt=0.01, chunk_size=64))
     # different batch shapes may round matmuls differently (float32 ulps), nothing more
-    np.testing.assert_allclose(a["values"], b["values"], rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(a["costs"], b["costs"], rtol=1e-6, atol=1e-6)
-    np.testing.assert_array_equal(a["unsafe"], b["unsafe"])
+    np.testing.assert_allclose(a.values, b.values, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(a.costs, b.costs, rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(a.unsafe, b.unsafe)
     # the same chunk shape gives bitwise the same numbers wherever a state sits in the queue
     c = rollout(value, states[::-1], RolloutSettings(dt=0.01, chunk_size=5))
-    np.testing.assert_array_equal(c["costs"][::-1][:20], a["costs"][:20])
+    np.testing.assert_array_equal(c.costs[::-1][:20], a.costs[:20])
 
 
 def test_equal_new_system_does_not_recompile():
@@ -208,14 +208,14 @@ def test_nonfinite_trajectories_are_violations_in_every_mode(name, mode):
     assert (~decided_at_start).sum() >= 8
     with pytest.warns(RuntimeWarning, match=f"{(~decided_at_start).sum()} of 16 trajectories became non-finite"):
         full = rollout(value, states, settings)
-    np.testing.assert_array_equal(full["nonfinite"], ~decided_at_start)
-    assert full["unsafe"][~decided_at_start].all() and np.isnan(full["costs"][~decided_at_start]).all()
-    assert not np.isnan(full["costs"][decided_at_start]).any()
+    np.testing.assert_array_equal(full.nonfinite, ~decided_at_start)
+    assert full.unsafe[~decided_at_start].all() and np.isnan(full.costs[~decided_at_start]).all()
+    assert not np.isnan(full.costs[decided_at_start]).any()
     with pytest.warns(RuntimeWarning, match="non-finite"):
         early = early_exit_rollout(value, states, settings)
-    np.testing.assert_array_equal(early["unsafe"], full["unsafe"])
-    np.testing.assert_array_equal(early["nonfinite"], full["nonfinite"])
-    assert early["steps"].max() <= 1  # decided at the first step
+    np.testing.assert_array_equal(early.unsafe, full.unsafe)
+    np.testing.assert_array_equal(early.nonfinite, full.nonfinite)
+    assert early.steps.max() <= 1  # decided at the first step
 
 
 def test_states_that_overflow_float32_or_are_complex_are_refused():
@@ -234,4 +234,4 @@ def test_horizon_beyond_the_trained_one_needs_extrapolate():
     with pytest.raises(ValueError, match=r"exceeds the system's t_max 1\.0"):
         rollout(value, x, RolloutSettings(dt=0.5, horizon=5.0))
     out = rollout(value, x, RolloutSettings(dt=0.5, horizon=5.0, extrapolate=True))
-    assert np.isfinite(out["costs"]).all()
+    assert np.isfinite(out.costs).all()

@@ -51,7 +51,7 @@ def test_equal_new_neural_value_does_not_recompile():
                         jax.tree.map(jnp.array, params))  # equal, newly built, same parameter values
     second = rollout(fresh, states, settings)
     assert rollout_mod._rollout_chunk._cache_size() == size
-    np.testing.assert_array_equal(first["costs"], second["costs"])
+    np.testing.assert_array_equal(first.costs, second.costs)
 
 
 def test_a_model_params_pair_is_refused():

@@ -390,9 +390,9 @@ def falsify(policy: Value, settings: FalsifySettings = FalsifySettings(), *,
     if settings.method == "uniform":
         states = pool[:settings.budget]
         plain = engine.rollout(policy, states, rollout_settings)
-        seen = plain["unsafe"]
+        seen = plain.unsafe
         keep = seen & _certificate_path_unsafe(policy, states, rollout_settings, engine)
-        found = _Found(states[keep], np.flatnonzero(keep) + 1, plain["costs"][keep], candidates=int(seen.sum()))
+        found = _Found(states[keep], np.flatnonzero(keep) + 1, plain.costs[keep], candidates=int(seen.sum()))
     else:
         num_steps = rollout_settings.num_steps(horizon)
         times = jnp.asarray(time_to_go_schedule(horizon, rollout_settings.dt, num_steps))
@@ -448,8 +448,8 @@ def _confirm(policy, points, violated, settings: FalsifySettings, rollout_settin
     if not len(states):
         return _Found(states, seen_at, np.zeros((0,), np.float32), candidates=0)
     checked = engine.rollout(policy, states, rollout_settings)
-    keep = checked["unsafe"] & _certificate_path_unsafe(policy, states, rollout_settings, engine)
-    return _Found(states[keep], seen_at[keep], checked["costs"][keep], candidates=len(states))
+    keep = checked.unsafe & _certificate_path_unsafe(policy, states, rollout_settings, engine)
+    return _Found(states[keep], seen_at[keep], checked.costs[keep], candidates=len(states))
 
 
 def _certificate_path_unsafe(policy, states, rollout_settings, engine: Engine) -> np.ndarray:
@@ -460,7 +460,7 @@ def _certificate_path_unsafe(policy, states, rollout_settings, engine: Engine) -
         return np.zeros((0,), bool)
     out = engine.early_exit_rollout(policy, states, rollout_settings,
                                     prune_unreachable=policy.system.has_target_bound, values=False)
-    return np.asarray(out["unsafe"], bool)
+    return np.asarray(out.unsafe, bool)
 
 
 @jax.jit

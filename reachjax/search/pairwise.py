@@ -359,9 +359,9 @@ def check_proofs(brt: PairwiseBRT, policy: Value, states: ArrayLike,
     escape = open_loop_escape(brt.system, states, pairs, rollout_settings.dt, rollout_settings.num_steps(horizon),
                               steps=search_steps, starts=search_starts, seed=seed)
     out: dict[str, Any] = {"checked": len(states), "trivial": int(trivial.sum()), "dynamic": int((~trivial).sum())}
-    ways = [("learned_policy", nine["unsafe"], nine["costs"]), ("evasive_pair", pair_out["unsafe"], pair_out["costs"])]
+    ways = [("learned_policy", nine.unsafe, nine.costs), ("evasive_pair", pair_out.unsafe, pair_out.costs)]
     if fine_out is not None:
-        ways.append(("evasive_fine_pair", fine_out["unsafe"], fine_out["costs"]))
+        ways.append(("evasive_fine_pair", fine_out.unsafe, fine_out.costs))
         out["fine_resolution"] = fine_shape
     for name, unsafe, costs in (*ways, ("open_loop", escape <= 0, escape)):
         out[f"{name}_unsafe"] = int(np.sum(unsafe))

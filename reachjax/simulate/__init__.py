@@ -7,6 +7,7 @@ from reachjax.simulate.early_exit import early_exit_rollout as early_exit_rollou
 from reachjax.simulate.engine import Engine as Engine
 from reachjax.simulate.parallel import device_mesh as device_mesh
 from reachjax.simulate.parallel import initialize_distributed as initialize_distributed
+from reachjax.simulate.rollouts import Rollouts as Rollouts
 from reachjax.simulate.rollouts import RolloutSettings as RolloutSettings
 from reachjax.simulate.rollouts import rollout as rollout
 from reachjax.simulate.rollouts import rollout_one as rollout_one

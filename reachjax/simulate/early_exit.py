@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from reachjax.simulate.rollouts import (
+    Rollouts,
     RolloutSettings,
     euler_step,
     running_cost_init,
@@ -200,7 +201,7 @@ def _shrink(pool: _SlotPool, min_slots: int, granule: int) -> None:
 def _run_pool(advance, pool: _SlotPool, outcomes: _Outcomes, states, system, num_steps, block_steps, min_slots,
               slot_granule, progress) -> int:
     """Retire, refill and advance the pool until every state is retired; returns the slot-steps run."""
-    n, next_index, state_steps = len(states), 0, 0
+    n, next_index, slot_steps = len(states), 0, 0
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -215,10 +216,10 @@ def _run_pool(advance, pool: _SlotPool, outcomes: _Outcomes, states, system, num
         if next_index == n:
             _shrink(pool, min_slots, slot_granule)
         pool.x, pool.k, pool.cost, pool.worst, pool.done = (np.array(a) for a in advance(pool))
-        state_steps += pool.size * block_steps
+        slot_steps += pool.size * block_steps
     if bar is not None:
         bar.close()
-    return state_steps
+    return slot_steps
 
 
 def _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps):
@@ -240,7 +241,7 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
                        *, prune_unreachable: bool = False, block_steps: int = 8,
                        num_slots: int | None = None, min_slots: int | None = None,
                        values: bool = True, progress: bool = False, advance: Callable | None = None,
-                       slot_granule: int = 1) -> dict[str, np.ndarray]:
+                       slot_granule: int = 1) -> Rollouts:
     """Violation flags of many rollouts, retiring each trajectory as soon as its flag is decided.
 
     Args:
@@ -273,7 +274,7 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
         slot_granule: pool sizes stay multiples of this (the device count when sharded).
 
     Returns:
-        dict of numpy arrays, ``n`` rows each:
+        ``Rollouts`` of numpy arrays, ``n`` rows each, with every early-exit field set:
         ``unsafe`` (bool, identical to ``rollout``'s);
         ``complete`` (bool): integrated to the horizon (outcome not decided earlier);
         ``costs``: the cost ``J`` where ``complete``, NaN otherwise;
@@ -281,8 +282,8 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
         (equal to ``J`` where ``complete``);
         ``steps`` (int32): Euler steps integrated;
         ``nonfinite`` (bool): a state turned NaN or inf (cost NaN, counted unsafe);
-        ``values`` (if ``values``): ``V(T, x0)``; ``"state_steps"`` (int): slot-steps computed, idle
-        slots included; ``"full_state_steps"``: ``n * K``, what ``rollout`` computes.
+        ``values``: ``V(T, x0)`` (``None`` unless ``values``); ``slot_steps`` (int): slot-steps
+        computed, idle slots included; ``full_steps`` (int): ``n * K``, what ``rollout`` computes.
     """
     value = as_value(value)
     system = value.system
@@ -302,16 +303,14 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
     pool = _SlotPool.empty(slots, system.state_dim, num_steps)
     outcomes = _Outcomes(n)
     with jax.default_matmul_precision("highest"):
-        state_steps = _run_pool(lambda pool: advance(value, pool.x, pool.k, pool.cost, pool.worst, pool.fresh,
+        slot_steps = _run_pool(lambda pool: advance(value, pool.x, pool.k, pool.cost, pool.worst, pool.fresh,
                                                      np.bool_(prune_unreachable), times, dt, block_steps=block_steps),
                                 pool, outcomes, states, system, num_steps, block_steps, min_slots, slot_granule,
                                 progress)
     nonfinite = np.isnan(outcomes.bounds)
     warn_nonfinite(nonfinite)
-    result = {"unsafe": outcomes.unsafe, "complete": outcomes.complete, "nonfinite": nonfinite,
-              "costs": np.where(outcomes.complete, outcomes.bounds, np.float32(np.nan)).astype(np.float32),
-              "cost_bounds": outcomes.bounds, "steps": outcomes.steps,
-              "state_steps": state_steps, "full_state_steps": n * num_steps}
-    if values:
-        result["values"] = chunked_values(value, horizon, states, slots)
-    return result
+    return Rollouts(
+        values=chunked_values(value, horizon, states, slots) if values else None,
+        costs=np.where(outcomes.complete, outcomes.bounds, np.float32(np.nan)).astype(np.float32),
+        unsafe=outcomes.unsafe, nonfinite=nonfinite, complete=outcomes.complete, cost_bounds=outcomes.bounds,
+        steps=outcomes.steps, slot_steps=slot_steps, full_steps=n * num_steps)

@@ -22,7 +22,7 @@ from jax.sharding import Mesh
 
 from reachjax.simulate import parallel
 from reachjax.simulate.early_exit import early_exit_rollout
-from reachjax.simulate.rollouts import RolloutSettings, rollout
+from reachjax.simulate.rollouts import Rollouts, RolloutSettings, rollout
 from reachjax.types import ArrayLike
 from reachjax.value.base import Value, chunked_values
 
@@ -91,16 +91,17 @@ class Engine:
         return parallel.sharded_values(value, t, states, per_device_chunk=chunk, mesh=self.mesh)
 
     def rollout(self, value: Value, states: ArrayLike, settings: RolloutSettings = RolloutSettings(), *,
-                progress: bool = False) -> dict:
-        """``reachjax.simulate.rollouts.rollout`` on this engine (``values``, ``costs``, ``unsafe``, ``nonfinite``)."""
+                progress: bool = False) -> Rollouts:
+        """``reachjax.simulate.rollouts.rollout`` on this engine (``Rollouts``)."""
         if self.mesh is None:
             return rollout(value, states, settings, progress=progress)
         return parallel.sharded_rollout(value, states, settings, per_device_chunk=self.per_device_chunk,
                                         mesh=self.mesh, progress=progress)
 
     def early_exit_rollout(self, value: Value, states: ArrayLike, settings: RolloutSettings = RolloutSettings(),
-                           **kwargs) -> dict:
-        """``reachjax.simulate.early_exit.early_exit_rollout`` on this engine (the same flags as ``rollout``)."""
+                           **kwargs) -> Rollouts:
+        """``reachjax.simulate.early_exit.early_exit_rollout`` on this engine (``Rollouts`` with the
+        early-exit fields; the same flags as ``rollout``)."""
         if self.mesh is None:
             return early_exit_rollout(value, states, settings, **kwargs)
         return parallel.sharded_early_exit_rollout(value, states, settings, per_device_slots=self.per_device_chunk,

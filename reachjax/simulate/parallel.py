@@ -30,7 +30,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from reachjax.simulate.early_exit import advance_slots, early_exit_rollout
-from reachjax.simulate.rollouts import RolloutSettings, rollout_one, time_to_go_schedule, wrap_states
+from reachjax.simulate.rollouts import Rollouts, RolloutSettings, rollout_one, time_to_go_schedule, wrap_states
 from reachjax.util.chunking import chunked_map
 from reachjax.util.safe_load import validate_states
 from reachjax.value.base import Value, as_value
@@ -177,8 +177,8 @@ def _blocks(n, size):
 
 def sharded_rollout(value: Value, states, settings: RolloutSettings = RolloutSettings(),
                     *, per_device_chunk: int | None = None, mesh: Mesh | None = None,
-                    progress: bool = False):
-    """``rollout`` sharded over the devices of ``mesh``; the same dict of numpy arrays.
+                    progress: bool = False) -> Rollouts:
+    """``rollout`` sharded over the devices of ``mesh``; the same ``Rollouts`` of numpy arrays.
 
     Args:
         value, states, settings: as for ``reachjax.simulate.rollouts.rollout``.
@@ -191,7 +191,8 @@ def sharded_rollout(value: Value, states, settings: RolloutSettings = RolloutSet
         progress: tqdm bar over calls.
 
     Returns:
-        dict of numpy arrays ``values`` (n,), ``costs`` (n,), ``unsafe`` (n,) bool.
+        ``Rollouts`` of numpy arrays ``values`` (n,), ``costs`` (n,), ``unsafe`` (n,) bool,
+        ``nonfinite`` (n,) bool.
     """
     value = as_value(value)
     system = value.system
@@ -213,8 +214,8 @@ def sharded_rollout(value: Value, states, settings: RolloutSettings = RolloutSet
     with jax.default_matmul_precision("highest"):
         values, costs = chunked_map(block, states, size, progress=progress,
                                     desc=f"sharded rollouts ({system.name})")
-    return {"values": values, "costs": costs, "unsafe": np.asarray(system.violation(costs)),
-            "nonfinite": np.isnan(costs)}
+    return Rollouts(values=values, costs=costs, unsafe=np.asarray(system.violation(costs)),
+                    nonfinite=np.isnan(costs))
 
 
 def sharded_values(value: Value, t: float, states, *, per_device_chunk: int = 8192,
@@ -238,7 +239,7 @@ def sharded_values(value: Value, t: float, states, *, per_device_chunk: int = 81
 def sharded_early_exit_rollout(value: Value, states,
                                settings: RolloutSettings = RolloutSettings(), *,
                                per_device_slots: int | None = None, mesh: Mesh | None = None,
-                               **kwargs):
+                               **kwargs) -> Rollouts:
     """``early_exit_rollout`` with the slot pool split over the devices of ``mesh``.
 
     ``per_device_slots`` (default ``settings.chunk_size``) slots per device; the other
@@ -262,9 +263,8 @@ def sharded_early_exit_rollout(value: Value, states,
     kwargs.setdefault("values", False)
     if "min_slots" in kwargs and kwargs["min_slots"] is not None:
         kwargs["min_slots"] *= mesh.size
-    result = early_exit_rollout(value, states, settings, num_slots=slots, advance=advance,
-                                slot_granule=mesh.size, **kwargs)
-    return result
+    return early_exit_rollout(value, states, settings, num_slots=slots, advance=advance,
+                              slot_granule=mesh.size, **kwargs)
 
 
 def sample_and_count(value: Value, key, n: int,
@@ -333,9 +333,9 @@ def sample_and_count(value: Value, key, n: int,
                                          prune_unreachable=prune_unreachable)
     else:
         out = sharded_rollout(value, arrays["states"], settings, per_device_chunk=chunk, mesh=mesh)
-    result = {"n": int(n), "k": int(out["unsafe"].sum()), "num_candidates": num_candidates}
+    result = {"n": int(n), "k": int(out.unsafe.sum()), "num_candidates": num_candidates}
     if return_arrays:
-        result.update(arrays, costs=out["costs"], unsafe=out["unsafe"])
+        result.update(arrays, costs=out.costs, unsafe=out.unsafe)
     return result
 
 

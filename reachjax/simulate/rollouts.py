@@ -76,6 +76,47 @@ class RolloutSettings:
         return k
 
 
+@dataclasses.dataclass(frozen=True)
+class Rollouts:
+    """Outcomes of ``n`` closed-loop rollouts (``rollout``, ``early_exit_rollout``, the engine).
+
+    A pytree (every field a leaf; ``None`` fields are empty), so it can be returned from
+    jitted code; the library fills it with numpy arrays on the host.
+
+    Attributes:
+        values: ``(n,)`` float32 ``V(T, x0)`` at the horizon, real units; ``None`` when an
+            early-exit rollout was asked not to compute them (``values=False``).
+        costs: ``(n,)`` float32 cost ``J`` of each trajectory (docs/method.md §4); NaN for a
+            trajectory that turned non-finite, and, for early-exit rollouts, where the outcome
+            was decided before the horizon (see ``complete``).
+        unsafe: ``(n,)`` bool violation flags (``System.violation`` of the cost; identical
+            between ``rollout`` and ``early_exit_rollout``).
+        nonfinite: ``(n,)`` bool, a state turned NaN or inf (cost NaN, counted unsafe).
+        complete: early exit only: ``(n,)`` bool, integrated to the horizon (outcome not
+            decided earlier).
+        cost_bounds: early exit only: ``(n,)`` float32 running cost at retirement, an upper
+            bound on ``J`` (equal to ``J`` where ``complete``).
+        steps: early exit only: ``(n,)`` int32 Euler steps integrated per trajectory.
+        slot_steps: early exit only: slot-steps computed (Euler steps times pool slots, idle
+            slots included).
+        full_steps: early exit only: ``n * K``, the Euler steps ``rollout`` computes.
+    """
+
+    values: np.ndarray | None
+    costs: np.ndarray
+    unsafe: np.ndarray
+    nonfinite: np.ndarray
+    complete: np.ndarray | None = None
+    cost_bounds: np.ndarray | None = None
+    steps: np.ndarray | None = None
+    slot_steps: int | None = None
+    full_steps: int | None = None
+
+
+jax.tree_util.register_dataclass(
+    Rollouts, data_fields=[f.name for f in dataclasses.fields(Rollouts)], meta_fields=[])
+
+
 def time_to_go_schedule(horizon: float, dt: float, num_steps: int) -> np.ndarray:
     """``(K,)`` float32 time-to-go ``T - k dt`` at the start of each step (float64 on host)."""
     return (horizon - dt * np.arange(num_steps, dtype=np.float64)).astype(np.float32)
@@ -181,7 +222,7 @@ def _rollout_chunk(value, states, times, dt, horizon):
 
 
 def rollout(value: Value, states: ArrayLike, settings: RolloutSettings = RolloutSettings(), *,
-            progress: bool = False) -> dict[str, np.ndarray]:
+            progress: bool = False) -> Rollouts:
     """Values at ``t = horizon`` and rollout costs of many states, in fixed-size chunks.
 
     Args:
@@ -191,8 +232,9 @@ def rollout(value: Value, states: ArrayLike, settings: RolloutSettings = Rollout
         progress: show a tqdm progress bar over chunks.
 
     Returns:
-        dict of numpy arrays ``values`` (n,), ``costs`` (n,), ``unsafe`` (n,) bool,
-        ``nonfinite`` (n,) bool (a non-finite state along the way: cost NaN, unsafe).
+        ``Rollouts`` of numpy arrays ``values`` (n,), ``costs`` (n,), ``unsafe`` (n,) bool,
+        ``nonfinite`` (n,) bool (a non-finite state along the way: cost NaN, unsafe); the
+        early-exit fields are ``None``.
     """
     value = as_value(value)
     system = value.system
@@ -210,5 +252,4 @@ def rollout(value: Value, states: ArrayLike, settings: RolloutSettings = Rollout
                                     desc=f"rollouts ({system.name})")
     nonfinite = np.isnan(costs)
     warn_nonfinite(nonfinite)
-    return {"values": values, "costs": costs, "unsafe": np.asarray(system.violation(costs)),
-            "nonfinite": nonfinite}
+    return Rollouts(values=values, costs=costs, unsafe=np.asarray(system.violation(costs)), nonfinite=nonfinite)

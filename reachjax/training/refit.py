@@ -127,7 +127,7 @@ def cost_labels(value: Value, settings: RetrainSettings, path: PathLike,
                    unit="rollout")
     while done < settings.num_labels:
         stop = min(done + block, settings.num_labels)
-        costs[done:stop] = engine.rollout(value, states[done:stop], rollout_settings)["costs"]
+        costs[done:stop] = engine.rollout(value, states[done:stop], rollout_settings).costs
         if bar is not None:
             bar.update(stop - done)
         done = stop
