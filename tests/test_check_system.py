@@ -50,7 +50,8 @@ def test_a_plain_frozen_dataclass_is_a_static_pytree_and_passes():
     system = Cart()
     assert jax.tree_util.tree_leaves(system) == [] and hash(system) == hash(Cart())
     errors = _check(Cart)
-    assert set(errors) == {"hamiltonian_vs_optimal_inputs", "control_beaten_by_sample", "disturbance_beaten_by_sample"}
+    assert set(errors.as_dict()) == {"hamiltonian_vs_optimal_inputs", "control_beaten_by_sample",
+                                     "disturbance_beaten_by_sample"}
     # equal systems share compiled code: the system is static aux data of the pytree
     fn = jax.jit(lambda s, x: s.target(x))
     fn(Cart(), jnp.zeros(2))

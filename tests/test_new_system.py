@@ -41,7 +41,7 @@ def test_the_system_is_a_plain_frozen_dataclass_of_at_most_25_lines():
     system = di.SYSTEM
     assert jax.tree_util.tree_leaves(system) == [] and system == di.DoubleIntegrator()
     errors = rj.check_system(system)
-    assert max(errors.values()) < 1e-6
+    assert max(errors.as_dict().values()) < 1e-6
     norm = rj.default_normalisation(system)  # from its test box: centre 0, half-width 1, no angle
     assert (norm.state_mean, norm.state_var, norm.angle_alpha_factor) == ((0.0, 0.0), (1.0, 1.0), None)
     assert di.DoubleIntegrator(u_max=2.0).control_bounds == ((-2.0,), (2.0,))  # u_max is a parameter

@@ -13,6 +13,7 @@ from reachjax.systems.base import System as System
 from reachjax.systems.base import smooth_norm as smooth_norm
 from reachjax.systems.base import wrap_angle as wrap_angle
 from reachjax.systems.control_affine import ControlAffineSystem as ControlAffineSystem
+from reachjax.systems.control_affine import SystemCheck as SystemCheck
 from reachjax.systems.control_affine import SystemCheckError as SystemCheckError
 from reachjax.systems.control_affine import check_system as check_system
 from reachjax.systems.dubins3d import Dubins3D as Dubins3D

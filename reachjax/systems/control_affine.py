@@ -25,7 +25,7 @@ import numpy as np
 
 from reachjax.systems.base import System, check_static, tracing_hint
 
-__all__ = ["ControlAffineSystem", "SystemCheckError", "check_system"]
+__all__ = ["ControlAffineSystem", "SystemCheck", "SystemCheckError", "check_system"]
 
 
 def _box(bounds, dim, what):
@@ -141,6 +141,33 @@ def _box_samples(bounds, dim, num, seed, what):
     return np.concatenate([corners, inner])
 
 
+@dataclasses.dataclass(frozen=True)
+class SystemCheck:
+    """What ``check_system`` measured on a system that passed: the largest relative errors,
+    each ``|error| / (1 + |H|)`` over the sampled states and costates (all at most ``rtol``).
+
+    Attributes:
+        hamiltonian_vs_optimal_inputs: ``|H(x, p) - p . f(x, u*, d*)|``.
+        control_beaten_by_sample: how far the best sampled control beats ``u*`` against ``d*``
+            (0 when none does).
+        disturbance_beaten_by_sample: how far the best sampled disturbance beats ``d*``
+            against ``u*`` (0 when none does).
+    """
+
+    hamiltonian_vs_optimal_inputs: float
+    control_beaten_by_sample: float
+    disturbance_beaten_by_sample: float
+
+    @property
+    def largest(self) -> float:
+        """The largest of the three relative errors."""
+        return max(self.as_dict().values())
+
+    def as_dict(self) -> dict[str, float]:
+        """The errors by name (JSON-ready)."""
+        return dataclasses.asdict(self)
+
+
 class SystemCheckError(ValueError):
     """A system's methods return the wrong shapes or dtypes, non-finite values, cannot be
     traced, or its Hamiltonian and optimal inputs disagree with its dynamics."""
@@ -235,8 +262,9 @@ def _check_samples(system: System, num: int, seed: int) -> tuple[np.ndarray, np.
 
 
 def check_system(system: System, *, num_states: int = 256, num_inputs: int = 64, seed: int = 0,
-                 rtol: float = 1e-4) -> dict:
-    """Check a system before it is trained or verified; returns the largest relative errors.
+                 rtol: float = 1e-4) -> SystemCheck:
+    """Check a system before it is trained or verified; returns the largest relative errors
+    (a ``SystemCheck``).
 
     In order, each failure a one-line ``SystemCheckError`` naming the method (or class
     variable) at fault and, where it applies, the state: the system passes through ``jax.jit``
@@ -264,7 +292,7 @@ def check_system(system: System, *, num_states: int = 256, num_inputs: int = 64,
         return _check_optimality(system, x, p, us, ds, rtol)
 
 
-def _check_optimality(system: System, x, p, us, ds, rtol: float) -> dict:
+def _check_optimality(system: System, x, p, us, ds, rtol: float) -> SystemCheck:
     sign = 1.0 if system.mode.control_maximises else -1.0
 
     def one(x, p):
@@ -287,4 +315,4 @@ def _check_optimality(system: System, x, p, us, ds, rtol: float) -> dict:
                 f"{system.name}: {name.replace('_', ' ')} by {err[worst]:.3g} (relative) at x = "
                 f"{np.asarray(x[worst]).round(4).tolist()}, p = {np.asarray(p[worst]).round(4).tolist()} "
                 f"(H = {h[worst]:.6g}, p . f(x, u*, d*) = {h_opt[worst]:.6g})")
-    return {name: float(err.max()) for name, err in errors.items()}
+    return SystemCheck(**{name: float(err.max()) for name, err in errors.items()})
