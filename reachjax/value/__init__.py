@@ -5,7 +5,6 @@ SIREN itself, input normalisation and the safe import of DeepReach checkpoints.
 from reachjax.value.base import HeldControl as HeldControl
 from reachjax.value.base import NeuralValue as NeuralValue
 from reachjax.value.base import Value as Value
-from reachjax.value.base import ValueBase as ValueBase
 from reachjax.value.base import ValueFunction as ValueFunction
 from reachjax.value.base import ValueModel as ValueModel
 from reachjax.value.base import as_value as as_value

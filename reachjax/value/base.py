@@ -9,8 +9,10 @@ so that ``V(0, x) = b(x)`` holds by construction. Every function works on one ``
 
 from __future__ import annotations
 
+import abc
 import dataclasses
-from typing import TYPE_CHECKING, Any, Protocol, cast
+import functools
+from typing import TYPE_CHECKING, Any, cast
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +25,8 @@ from reachjax.value.normalisation import Normalisation, default_normalisation
 from reachjax.value.siren import Siren, siren_value_and_input_grad
 
 BOUNDARIES = ("soft", "exact")
+#: Field metadata of a ``Value`` field held as static pytree aux data (as ``jax.tree_util.register_dataclass``).
+_STATIC = {"static": True}
 
 
 @register_static_pytree
@@ -129,7 +133,7 @@ class ValueModel:
                 "boundary": self.boundary}
 
 
-class Value(Protocol):
+class Value(abc.ABC):
     """What every pipeline function takes: a value function bundled with its parameters.
 
     ``system`` is the reachability problem; ``value(t, x)`` the scalar ``V`` in real units at
@@ -138,34 +142,40 @@ class Value(Protocol):
     (disturbance_dim,))`` that drive rollouts; ``fingerprint()`` a hex string naming the
     function and its parameters (the key of every cached artefact made from it).
 
-    Implemented by ``NeuralValue`` (a SIREN with its parameters), ``ValueFunction`` (any
-    JAX callable) and the grid tube (``rj.grid_value_function``). A user class subclasses
-    ``ValueBase`` (which derives ``value_and_grad`` and ``policy`` from ``value``) and must be
-    a pytree (e.g. ``jax.tree_util.register_dataclass``) to pass through ``jax.jit``.
+    Kinds: ``NeuralValue`` (a SIREN with its parameters), ``ValueFunction`` (any JAX
+    callable), the grid tube (``rj.grid_value_function``). A user class is a
+    ``@dataclasses.dataclass(frozen=True)`` subclass with a ``system`` (field or property)
+    that defines ``value`` and ``fingerprint``; ``value_and_grad`` (autodiff of ``value``) and
+    ``policy`` (the system's optimal inputs from ``grad_x V``) are derived. Every subclass is
+    registered as a pytree when it is defined, so it passes through ``jax.jit``: its fields
+    are the children (arrays, parameter trees, systems, other values), except fields declared
+    ``dataclasses.field(metadata={"static": True})`` (names, functions, flags; hashable), which
+    are static aux data, as in ``jax.tree_util.register_dataclass``.
     """
-
-    @property
-    def system(self) -> System: ...
-
-    def value(self, t: ArrayLike, x: Array) -> Array: ...
-
-    def value_and_grad(self, t: ArrayLike, x: Array) -> tuple[Array, Array]: ...
-
-    def policy(self, t: ArrayLike, x: Array) -> tuple[Array, Array]: ...
-
-    def fingerprint(self) -> str: ...
-
-
-class ValueBase:
-    """Defaults for a ``Value``: ``value_and_grad`` by autodiff of ``value`` and ``policy``
-    from ``grad_x V`` through the system's optimal control and disturbance."""
 
     if TYPE_CHECKING:  # a field or a property of each subclass
         @property
         def system(self) -> System: ...
 
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        jax.tree_util.register_pytree_with_keys(cls, _flatten_with_keys, functools.partial(_unflatten, cls),
+                                                _flatten)
+
+    def __new__(cls, *args, **kwargs):
+        missing = sorted(getattr(cls, "__abstractmethods__", ()))
+        if missing:
+            raise TypeError(f"{cls.__name__} does not define {', '.join(missing)}: an rj.Value subclass defines "
+                            "value(t, x) and fingerprint() (value_and_grad and policy are derived)")
+        return super().__new__(cls)
+
+    @abc.abstractmethod
     def value(self, t: ArrayLike, x: Array) -> Array:
-        raise NotImplementedError(f"{type(self).__name__} must define value(t, x)")
+        """``V(t, x)``, scalar, real units, at time-to-go ``t`` (seconds) and one state ``x``."""
+
+    @abc.abstractmethod
+    def fingerprint(self) -> str:
+        """Hex digest naming the function and its parameters (keys every cached artefact)."""
 
     def value_and_grad(self, t: ArrayLike, x: Array) -> tuple[Array, Array]:
         """``(V, grad_x V)`` at one ``(t, x)`` by autodiff."""
@@ -175,6 +185,37 @@ class ValueBase:
         """Optimal control and disturbance ``(u*, d*)`` from ``grad_x V`` at ``(t, x)``."""
         _, p = self.value_and_grad(t, x)
         return self.system.optimal_control(x, p), self.system.optimal_disturbance(x, p)
+
+
+@functools.cache
+def _field_names(cls: type) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """``(children, static)`` field names of a ``Value`` dataclass."""
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"{cls.__name__} subclasses rj.Value but is not a dataclass: write it as "
+                        "@dataclasses.dataclass(frozen=True) so that its fields can pass through jax.jit")
+    fields = dataclasses.fields(cls)
+    return (tuple(f.name for f in fields if not f.metadata.get("static", False)),
+            tuple(f.name for f in fields if f.metadata.get("static", False)))
+
+
+def _flatten_with_keys(obj: Value):
+    children, static_names = _field_names(type(obj))
+    return ([(jax.tree_util.GetAttrKey(n), getattr(obj, n)) for n in children],
+            tuple(getattr(obj, n) for n in static_names))
+
+
+def _flatten(obj: Value):
+    children, static_names = _field_names(type(obj))
+    return [getattr(obj, n) for n in children], tuple(getattr(obj, n) for n in static_names)
+
+
+def _unflatten(cls: type, aux: tuple, leaves) -> Value:
+    """Rebuild without ``__init__`` (leaves may be tracers or placeholders during tree ops)."""
+    children, static_names = _field_names(cls)
+    obj: Value = object.__new__(cls)
+    for name, item in (*zip(children, leaves, strict=True), *zip(static_names, aux, strict=True)):
+        object.__setattr__(obj, name, item)
+    return obj
 
 
 _VALUE_METHODS = ("value", "value_and_grad", "policy", "fingerprint")
@@ -212,7 +253,7 @@ def closed_loop_dynamics(value: Value, t: ArrayLike, x: Array) -> Array:
 
 
 @dataclasses.dataclass(frozen=True)
-class NeuralValue(ValueBase):
+class NeuralValue(Value):
     """A SIREN value function with its parameters: a pytree whose leaves are ``params``.
 
     Attributes:
@@ -220,7 +261,7 @@ class NeuralValue(ValueBase):
         params: the flax parameter tree.
     """
 
-    model: ValueModel
+    model: ValueModel = dataclasses.field(metadata=_STATIC)
     params: PyTree
 
     @property
@@ -250,9 +291,6 @@ class NeuralValue(ValueBase):
                            self.params)
 
 
-jax.tree_util.register_dataclass(NeuralValue, data_fields=["params"], meta_fields=["model"])
-
-
 def batched_values(value: Value, t: ArrayLike, states: Array) -> Array:
     """``(n,)`` values of ``(n, state_dim)`` states at one time-to-go ``t``."""
     return jax.vmap(value.value, in_axes=(None, 0))(t, states)
@@ -273,7 +311,7 @@ def chunked_values(value: Value, t: float, states: ArrayLike, chunk: int = 8192)
 
 
 @dataclasses.dataclass(frozen=True)
-class ValueFunction(ValueBase):
+class ValueFunction(Value):
     """Any JAX value function bundled with its system: a ``Value`` in one line.
 
     The policy comes from ``grad_x V`` through the system's optimal control, or from an
@@ -293,13 +331,13 @@ class ValueFunction(ValueBase):
             whose closures hold objects that cannot be hashed).
     """
 
-    system: System
-    fn: Any
+    system: System = dataclasses.field(metadata=_STATIC)
+    fn: Any = dataclasses.field(metadata=_STATIC)
     params: PyTree = None
-    takes_params: bool = True
-    policy_fn: Any = None
-    name: str = "value_function"
-    cache_key: str | None = None
+    takes_params: bool = dataclasses.field(default=True, metadata=_STATIC)
+    policy_fn: Any = dataclasses.field(default=None, metadata=_STATIC)
+    name: str = dataclasses.field(default="value_function", metadata=_STATIC)
+    cache_key: str | None = dataclasses.field(default=None, metadata=_STATIC)
 
     def value(self, t: ArrayLike, x: Array) -> Array:
         """``V(t, x)``, scalar, real units."""
@@ -333,13 +371,8 @@ class ValueFunction(ValueBase):
                            self.params if self.params is not None else {})
 
 
-jax.tree_util.register_dataclass(
-    ValueFunction, data_fields=["params"],
-    meta_fields=["system", "fn", "takes_params", "policy_fn", "name", "cache_key"])
-
-
 @dataclasses.dataclass(frozen=True)
-class HeldControl(ValueBase):
+class HeldControl(Value):
     """``base`` with controls that carry no derivative: ``u = base.policy(stop_gradient(x))``.
 
     Same values and trajectories as ``base``; ``jax.grad`` of a rollout cost through it is the
@@ -364,6 +397,3 @@ class HeldControl(ValueBase):
 
     def fingerprint(self) -> str:
         return self.base.fingerprint()
-
-
-jax.tree_util.register_dataclass(HeldControl, data_fields=["base"], meta_fields=[])
