@@ -440,7 +440,7 @@ def _run_verify(args):
     if not engine.writes:  # another process of a distributed run: compute, write nothing
         policy = _load_model(args.checkpoint, system, normalisation_from_args(args, system))
         verify(policy, settings, rollout_settings=rollout_settings, progress=False, falsify=falsify,
-               cache_dir=Path(args.out) / ".rollouts", cache_block=args.save_every, devices=engine)
+               cache_dir=Path(args.out) / ".rollouts", cache_block=args.save_every, engine=engine)
         return
     out = check_output_dir(args.out, resume=args.resume, force=args.force)
     policy = _load_model(args.checkpoint, system, normalisation_from_args(args, system))
@@ -456,7 +456,7 @@ def _run_verify(args):
               file=sys.stderr)
         results = verify(policy, settings, rollout_settings=rollout_settings, progress=not args.no_progress,
                          cache_dir=out / ".rollouts", cache_block=args.save_every, return_samples=True,
-                         falsify=falsify, provenance=checkpoint_provenance(args.checkpoint), devices=engine)
+                         falsify=falsify, provenance=checkpoint_provenance(args.checkpoint), engine=engine)
         path = save_verification(results, out)
         written = [path, *(out / name for name in ("samples.npz", "counterexamples.npz", "falsification.json")
                            if (out / name).is_file())]

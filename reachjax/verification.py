@@ -106,7 +106,7 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
            rollout_settings: RolloutSettings = RolloutSettings(), progress: bool = True,
            box_rollouts: tuple | None = None, cache_dir: PathLike | None = None, cache_block: int = 4096,
            return_samples: bool = False, falsify: FalsifySettings | None = None,
-           provenance: dict | None = None, devices: int | str | Engine | None = None) -> Verification:
+           provenance: dict | None = None, engine: Engine | None = None) -> Verification:
     """Certify the learned set of ``set_value`` under the rollouts of ``policy``.
 
     Args:
@@ -128,9 +128,9 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
         falsify: also search ``S_delta`` for counterexamples (``reachjax.search.falsifier``) after the
             certificate, on the falsifier's own random stream (never among its samples).
         provenance: entries added to the result's provenance (e.g. the checkpoint's path and hash).
-        devices: where the value passes and rollouts run (``reachjax.simulate.engine.Engine.on``): None,
-            the default device; ``n``, the first ``n`` of ``jax.devices()``; ``"all"``, every
-            device of every ``jax.distributed`` process. The result does not depend on it; its
+        engine: where the value passes and rollouts run (an ``rj.Engine``): None, the default
+            device; ``rj.Engine.on(n)``, the first ``n`` of ``jax.devices()``; ``rj.Engine.on("all")``,
+            every device of every ``jax.distributed`` process. The result does not depend on it; its
             provenance's ``served_by`` says what served it.
 
     Returns:
@@ -138,7 +138,10 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
         ``empty_note`` saying why.
     """
     started = time.time()
-    engine = Engine.on(devices)
+    if engine is not None and not isinstance(engine, Engine):
+        raise TypeError(f"engine must be an rj.Engine (e.g. rj.Engine.on(4) or rj.Engine.on('all')) or None; "
+                        f"got {type(engine).__name__}")
+    engine = Engine() if engine is None else engine
     run = _Run.start(policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block, engine)
     uniform_values = run.uniform_values = volume_sample_values(run.set_value, settings, run.horizon, engine)
     learned_volume = volume_of(uniform_values, 0.0, run.mode)

@@ -62,7 +62,7 @@ def _verify_everywhere(cache) -> dict:
     out = {}
     for run in ("fresh", "resumed"):
         result = rj.verify(value, settings, rollout_settings=rj.RolloutSettings(dt=0.02, chunk_size=64),
-                           progress=False, devices="all", cache_dir=cache, cache_block=128)
+                           progress=False, engine=rj.Engine.on("all"), cache_dir=cache, cache_block=128)
         data = {k: v for k, v in result.to_json().items() if k not in ("provenance", "timings")}
         out[f"verify/{run}"] = np.asarray(json.dumps(data, sort_keys=True))
         out[f"verify/{run}_cache_files"] = np.int64(len(list(Path(cache).glob("*.npz"))))

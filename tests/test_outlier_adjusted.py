@@ -111,7 +111,7 @@ def test_retrain_improves_score_and_resumes_identically(tmp_path):
     value, settings, labels = _setup(tmp_path)
     refit = oa.retrain(value, labels, settings, tmp_path / "a")
     full, history = refit.value, refit.history
-    assert isinstance(refit, oa.Refit) and full.model == value.model
+    assert isinstance(refit, oa.RefitResult) and full.model == value.model
     assert [h["step"] for h in history] == [5, 10, 15, 20]
     start = oa.validation_score(
         jax.vmap(value.value, in_axes=(None, 0))(value.system.t_max, labels["val_states"]),

@@ -254,6 +254,8 @@ def test_verify_refuses_inputs_that_do_not_belong_together():
     outside = np.full((4, 3), 5.0, np.float32)
     with pytest.raises(ValueError, match="must lie in the test box"):
         verify(reach, settings, progress=False, box_rollouts=(outside, np.zeros(4, bool)))
+    with pytest.raises(TypeError, match=r"engine must be an rj\.Engine"):  # where work runs: an Engine, not a count
+        verify(reach, settings, progress=False, engine=4)
 
 
 def rj_value_function(system):

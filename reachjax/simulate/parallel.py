@@ -10,7 +10,7 @@ index, so the samples, costs and counts do not depend on how many devices or
 processes share the work (bitwise, checked in ``tests/test_parallel.py`` with
 1, 2 and 4 simulated CPU devices and with 2 processes).
 
-Multi-process runs (``initialize_distributed``, then ``verify(..., devices="all")``
+Multi-process runs (``initialize_distributed``, then ``verify(..., engine=Engine.on("all"))``
 through ``reachjax.simulate.engine``, or ``sample_and_count``) are the same SPMD programs over a
 global mesh: each process creates only the shards of its own devices (its share of sample
 indices), counts are reduced with a ``psum`` over the mesh, and per-sample arrays are

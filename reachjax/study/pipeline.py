@@ -293,7 +293,7 @@ class _Pipeline:
     def verified(self, name, policy, set_value, settings, box=None, extra=None) -> Verification:
         def compute():
             result = verify(policy, settings, set_value=set_value, rollout_settings=self.study.rollout,
-                            progress=self.progress, box_rollouts=box, devices=self.engine)
+                            progress=self.progress, box_rollouts=box, engine=self.engine)
             if result.empty:  # a legitimate outcome (paper: no-go baseline = 0), said, not hidden
                 print(f"{self.study.name} {name}: {result.empty_note}")
             else:

@@ -273,7 +273,7 @@ HISTORY_KEYS = ("step", "loss", "validation_score", "max_unsafe_value", "recover
 
 
 @dataclasses.dataclass(frozen=True)
-class Refit:
+class RefitResult:
     """What ``retrain`` returns: the refit value function (the best checkpoint by the
     validation criterion) and one history row per evaluation (``HISTORY_KEYS``)."""
 
@@ -282,8 +282,8 @@ class Refit:
 
 
 def retrain(value: Value, labels: dict, settings: RetrainSettings, out_dir: PathLike, *,
-            progress: bool = False) -> Refit:
-    """Refit ``V(., T)`` of ``value`` on the cost labels; returns a ``Refit``.
+            progress: bool = False) -> RefitResult:
+    """Refit ``V(., T)`` of ``value`` on the cost labels; returns a ``RefitResult``.
 
     Resumable (``reachjax.training.runner``): orbax checkpoints of the optimiser state and of the
     best parameters so far are written every ``eval_every`` steps under ``out_dir``;
@@ -321,7 +321,7 @@ def retrain(value: Value, labels: dict, settings: RetrainSettings, out_dir: Path
     history = _history(read_jsonl(out / "metrics.jsonl"))
     if ran or not (out / "history.json").exists():
         atomic_write_json(out / "history.json", history)
-    return Refit(rebuild(state.best_params), history)
+    return RefitResult(rebuild(state.best_params), history)
 
 
 def minibatch_key(settings: RetrainSettings) -> Array:
