@@ -1,5 +1,6 @@
 """Rollouts: fidelity to the original simulator, cost functionals, chunking, recompilation, errors."""
 
+import dataclasses
 import importlib
 import json
 import shutil
@@ -11,7 +12,7 @@ import pytest
 from conftest import reference_path
 
 from reachjax.cli import main as cli_main
-from reachjax.simulate.rollouts import RolloutSettings, rollout
+from reachjax.simulate.rollouts import Rollouts, RolloutSettings, rollout
 from reachjax.systems import make_system
 from reachjax.training.loading import load_value_model
 from reachjax.value.base import ValueModel
@@ -235,3 +236,16 @@ def test_horizon_beyond_the_trained_one_needs_extrapolate():
         rollout(value, x, RolloutSettings(dt=0.5, horizon=5.0))
     out = rollout(value, x, RolloutSettings(dt=0.5, horizon=5.0, extrapolate=True))
     assert np.isfinite(out.costs).all()
+
+
+def test_rollouts_is_a_frozen_pytree_that_jitted_code_can_return():
+    costs = np.array([-1.0, 0.5, np.nan], np.float32)
+    out = Rollouts(values=np.zeros(3, np.float32), costs=costs, unsafe=np.array([False, True, True]),
+                   nonfinite=np.isnan(costs))
+    assert len(jax.tree_util.tree_leaves(out)) == 4  # the unset early-exit fields are empty subtrees
+    back = jax.jit(lambda r: dataclasses.replace(r, costs=r.costs + 1, unsafe=~r.unsafe))(out)
+    assert isinstance(back, Rollouts) and back.complete is None and back.slot_steps is None
+    np.testing.assert_array_equal(back.costs, costs + 1)
+    np.testing.assert_array_equal(back.unsafe, [True, False, False])
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        out.unsafe = out.nonfinite  # type: ignore[misc]
