@@ -299,11 +299,11 @@ def _run_rollout(args):
         print(f"warning: {outside} of {len(states)} states lie outside the test box of {value.system.name}, "
               "where the value function was not trained", file=sys.stderr)
     result = rollout(value, states, settings, progress=not args.no_progress)
-    atomic_save_npz(args.out, states=states, values=result["values"], costs=result["costs"],
-                    unsafe=result["unsafe"])  # a NaN cost marks a non-finite trajectory
-    print(json.dumps({"n": int(states.shape[0]), "unsafe": int(np.sum(result["unsafe"])),
-                      "nonfinite": int(np.sum(result["nonfinite"])), "outside_test_box": outside,
-                      "unsafe_fraction": float(np.mean(result["unsafe"])) if len(states) else 0.0,
+    atomic_save_npz(args.out, states=states, values=result.values, costs=result.costs,
+                    unsafe=result.unsafe)  # a NaN cost marks a non-finite trajectory
+    print(json.dumps({"n": int(states.shape[0]), "unsafe": int(np.sum(result.unsafe)),
+                      "nonfinite": int(np.sum(result.nonfinite)), "outside_test_box": outside,
+                      "unsafe_fraction": float(np.mean(result.unsafe)) if len(states) else 0.0,
                       "out": args.out}))
 
 
@@ -440,7 +440,7 @@ def _run_verify(args):
     if not engine.writes:  # another process of a distributed run: compute, write nothing
         policy = _load_model(args.checkpoint, system, normalisation_from_args(args, system))
         verify(policy, settings, rollout_settings=rollout_settings, progress=False, falsify=falsify,
-               cache_dir=Path(args.out) / ".rollouts", cache_block=args.save_every, devices=engine)
+               cache_dir=Path(args.out) / ".rollouts", cache_block=args.save_every, engine=engine)
         return
     out = check_output_dir(args.out, resume=args.resume, force=args.force)
     policy = _load_model(args.checkpoint, system, normalisation_from_args(args, system))
@@ -456,7 +456,7 @@ def _run_verify(args):
               file=sys.stderr)
         results = verify(policy, settings, rollout_settings=rollout_settings, progress=not args.no_progress,
                          cache_dir=out / ".rollouts", cache_block=args.save_every, return_samples=True,
-                         falsify=falsify, provenance=checkpoint_provenance(args.checkpoint), devices=engine)
+                         falsify=falsify, provenance=checkpoint_provenance(args.checkpoint), engine=engine)
         path = save_verification(results, out)
         written = [path, *(out / name for name in ("samples.npz", "counterexamples.npz", "falsification.json")
                            if (out / name).is_file())]
