@@ -166,7 +166,7 @@ def test_verify_an_analytic_value_function_on_a_user_system_certifies_the_closed
 
     system = Corridor()
     rj.check_system(system)
-    monkeypatch.setattr("reachjax.systems.SYSTEMS", dict(SYSTEMS))  # registered for this test only
+    monkeypatch.setattr("reachjax.systems.registry.SYSTEMS", dict(SYSTEMS))  # registered for this test only
     rj.register_system(Corridor)
     assert rj.make_system("corridor") == system
     value = rj.ValueFunction(system, _corridor_value, takes_params=False, name="closed form")

@@ -17,6 +17,7 @@ import reachjax as rj
 import reachjax.systems as systems
 from reachjax import cli
 from reachjax.cli import main
+from reachjax.systems import registry
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 USER = "tests.user_system:Drift2D"
@@ -26,7 +27,7 @@ USER = "tests.user_system:Drift2D"
 def importable(monkeypatch):
     """``tests.user_system`` importable as from the repository root (``python -m reachjax`` there)."""
     monkeypatch.syspath_prepend(str(REPO_ROOT))
-    monkeypatch.setattr(systems, "SYSTEMS", dict(systems.SYSTEMS))  # registrations stay in the test
+    monkeypatch.setattr(registry, "SYSTEMS", dict(registry.SYSTEMS))  # registrations stay in the test
 
 
 def _one_line_error(capsys, *fragments):
@@ -89,7 +90,7 @@ def test_installed_packages_register_systems_through_entry_points(monkeypatch, c
     cli.check_system_arguments(Namespace(system="drift"))                            # known to the command line
     system = rj.make_system("drift", "reach")
     assert type(system).__name__ == "Drift2D" and system.mode == "reach" and loaded == ["drift"]
-    assert systems.SYSTEMS["drift"] is type(system)
+    assert registry.SYSTEMS["drift"] is type(system)
     rj.make_system("drift")
     assert loaded == ["drift"]                                                         # loaded once
     with pytest.raises(ValueError, match=r"system 'broken' \(entry point 'tests.user_system:Missing' of group "
