@@ -95,3 +95,122 @@ def test_a_function_whose_closure_cannot_be_hashed_needs_a_cache_key(tmp_path):
     keyed = dataclasses.replace(value, cache_key="x0 scaled v1")
     assert isinstance(keyed.fingerprint(), str)
     assert _verify(keyed, tmp_path / "cache").learned_set.n == SETTINGS.n  # cached under the given key
+
+
+# Every part of the code a policy reaches is in its key (docs/method.md §4).
+
+
+def _scale(factor, t, x):
+    return factor * x[0]
+
+
+def test_the_second_of_two_partials_is_in_the_code_fingerprint():
+    from functools import partial
+
+    from reachjax.util.fingerprint import code_fingerprint
+
+    def pair(second):
+        first, other = partial(_scale, 1.0), partial(_scale, second)
+        return lambda t, x: first(t, x) + other(t, x)
+
+    assert code_fingerprint(pair(1.0)) != code_fingerprint(pair(-1.0))
+    assert code_fingerprint((partial(_scale, 1.0), partial(_scale, 2.0))) != code_fingerprint(
+        (partial(_scale, 1.0), partial(_scale, 3.0)))
+
+
+def test_the_instance_behind_the_second_bound_method_and_kwonly_defaults_are_in_the_fingerprint():
+    from reachjax.util.fingerprint import code_fingerprint
+
+    @dataclasses.dataclass(frozen=True)
+    class Gain:
+        k: float
+
+        def apply(self, x):
+            return self.k * x
+
+    def bound(second):
+        return (Gain(1.0).apply, Gain(second).apply)
+
+    assert code_fingerprint(bound(2.0)) != code_fingerprint(bound(5.0))
+
+    def kwonly(second):
+        def fn(t, x, *, a=1.0, b=second):
+            return a * b * x
+        return fn
+
+    assert code_fingerprint(kwonly(2.0)) != code_fingerprint(kwonly(3.0))
+
+
+def _write_module(path, name, text):
+    import importlib
+    import sys
+
+    (path / f"{name}.py").write_text(text)
+    sys.modules.pop(name, None)
+    importlib.invalidate_caches()
+    return importlib.import_module(name)
+
+
+def test_code_reached_through_a_user_module_attribute_is_in_the_fingerprint(tmp_path, monkeypatch):
+    from reachjax.util.fingerprint import code_fingerprint
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    cfg = _write_module(tmp_path, "rj_user_cfg_a", "DIRECTION = 1.0\n")
+
+    def fn(t, x):
+        return cfg.DIRECTION * x[0]
+
+    before = code_fingerprint(fn)
+    cfg = _write_module(tmp_path, "rj_user_cfg_a", "DIRECTION = -1.0\n")
+    assert code_fingerprint(fn) != before
+    helpers = _write_module(tmp_path, "rj_user_helpers_a", "def direction():\n    return 1.0\n")
+
+    def gn(t, x):
+        return helpers.direction() * x[0]
+
+    before = code_fingerprint(gn)
+    helpers = _write_module(tmp_path, "rj_user_helpers_a", "def direction():\n    return -1.0\n")
+    assert code_fingerprint(gn) != before
+
+
+def test_an_array_or_list_class_attribute_is_in_the_system_identity():
+    import numpy as np
+
+    @dataclasses.dataclass(frozen=True)
+    class Geared(Drifting):
+        gain: ClassVar = np.array([2.0])
+        offsets: ClassVar = [0.0, 1.0]
+
+    @dataclasses.dataclass(frozen=True)
+    class Regeared(Drifting):
+        gain: ClassVar = np.array([4.0])
+        offsets: ClassVar = [0.0, 1.0]
+
+    @dataclasses.dataclass(frozen=True)
+    class Reoffset(Drifting):
+        gain: ClassVar = np.array([2.0])
+        offsets: ClassVar = [0.0, 2.0]
+
+    ids = [system_identity(cls())["class_data"] for cls in (Geared, Regeared, Reoffset)]
+    assert ids[0] != ids[1] and ids[0] != ids[2]
+
+
+@pytest.mark.slow
+def test_the_fingerprint_does_not_depend_on_what_the_process_imported():
+    import subprocess
+    import sys
+
+    script = ("import sys\nif sys.argv[1] == 'cli':\n    import reachjax.cli\nimport reachjax as rj\n"
+              "print(rj.pretrained('dubins3d_poor_avoid').fingerprint())\n")
+    runs = {subprocess.run([sys.executable, "-c", script, arg], capture_output=True, text=True, check=True,
+                           env=_env()).stdout for arg in ("plain", "cli")}
+    here = rj.pretrained("dubins3d_poor_avoid").fingerprint()
+    assert runs == {here + "\n"}
+
+
+def _env():
+    import os
+    import pathlib
+
+    root = str(pathlib.Path(__file__).resolve().parents[1])
+    return {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}

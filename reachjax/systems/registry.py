@@ -178,10 +178,15 @@ DYNAMICS_REVISION = 2
 def system_identity(system: System) -> dict:
     """Everything that decides a system's behaviour, for cache keys: its class (module and
     qualified name), every dataclass field and every class-level data attribute (ClassVars
-    such as input bounds, the test box, normalisation), the rollout/dynamics revision and the
-    package version."""
+    such as input bounds, the test box, normalisation; arrays, lists and dicts by the
+    digest of their content), the code of its methods, the rollout/dynamics revision and
+    the package version."""
     import dataclasses
     import importlib.metadata
+
+    import numpy as np
+
+    from reachjax.util.fingerprint import code_fingerprint
 
     cls = type(system)
     fields = {f.name for f in dataclasses.fields(system)}
@@ -194,6 +199,8 @@ def system_identity(system: System) -> dict:
                 continue
             if isinstance(attr, (bool, int, float, str, tuple, type(None))):
                 class_data[name] = attr
+            elif isinstance(attr, (list, dict, set, frozenset, np.ndarray, np.generic)) or _is_jax_array(attr):
+                class_data[name] = {"content": code_fingerprint(attr, f"{cls.__qualname__}.{name}")}
     try:
         version = importlib.metadata.version("reachjax")
     except importlib.metadata.PackageNotFoundError:
@@ -206,12 +213,14 @@ def system_identity(system: System) -> dict:
                 fn = fn.__func__
             if callable(fn) and hasattr(fn, "__code__"):
                 methods[name] = fn  # the subclass's own definition wins
-    from reachjax.util.fingerprint import code_fingerprint
-
     code = code_fingerprint(tuple(methods[k] for k in sorted(methods)), f"{cls.__qualname__} methods")
     return {"class": f"{cls.__module__}.{cls.__qualname__}", **system_to_dict(system), "code": code,
             "class_data": {k: list(v) if isinstance(v, tuple) else v for k, v in sorted(class_data.items())},
             "dynamics_revision": DYNAMICS_REVISION, "reachjax": version}
+
+
+def _is_jax_array(obj) -> bool:
+    return type(obj).__module__.startswith(("jax", "jaxlib")) and hasattr(obj, "dtype") and hasattr(obj, "shape")
 
 
 def system_from_dict(data: dict) -> System:
