@@ -200,8 +200,11 @@ def test_the_fingerprint_does_not_depend_on_what_the_process_imported():
     import subprocess
     import sys
 
+    # what results.json records (provenance_of, in a process that imported the CLI) equals the
+    # API's fingerprint in a plain process and in this one
     script = ("import sys\nif sys.argv[1] == 'cli':\n    import reachjax.cli\nimport reachjax as rj\n"
-              "print(rj.pretrained('dubins3d_poor_avoid').fingerprint())\n")
+              "from reachjax.util.provenance import provenance_of\nv = rj.pretrained('dubins3d_poor_avoid')\n"
+              "print(provenance_of(v)['policy_fingerprint'] if sys.argv[1] == 'cli' else v.fingerprint())\n")
     runs = {subprocess.run([sys.executable, "-c", script, arg], capture_output=True, text=True, check=True,
                            env=_env()).stdout for arg in ("plain", "cli")}
     here = rj.pretrained("dubins3d_poor_avoid").fingerprint()
@@ -214,3 +217,62 @@ def _env():
 
     root = str(pathlib.Path(__file__).resolve().parents[1])
     return {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
+
+
+def _direction_value(system, direction):
+    """A policy whose sign lives in a second partial: +1 pushes states away from the target."""
+    from functools import partial
+
+    base, sign = partial(_scale, 1.0), partial(_scale, direction)
+    return rj.ValueFunction(system, lambda t, x: base(t, x) * 0.0 + sign(t, jnp.array([1.0, 0.0])) * (x[0] + 0.6)
+                            - 0.2, takes_params=False, name="direction")
+
+
+@pytest.mark.slow
+def test_end_to_end_the_second_partial_edited_reruns_into_the_same_cache_equal_to_fresh(tmp_path):
+    system = Drifting()
+    out = _verify(_direction_value(system, 1.0), tmp_path / "cache")
+    inward = _direction_value(system, -1.0)
+    cached = _verify(inward, tmp_path / "cache")
+    fresh = _verify(inward, tmp_path / "fresh")
+    assert _same(cached, fresh) and cached.learned_set.k == fresh.learned_set.k
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 2 and out.to_json() != cached.to_json()
+
+
+def test_end_to_end_an_edited_user_module_reruns_into_the_same_cache_equal_to_fresh(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(tmp_path))
+    _write_module(tmp_path, "rj_user_cfg_b", "OFFSET = 0.0\n")
+
+    def value():
+        import rj_user_cfg_b as cfg
+
+        return rj.ValueFunction(Drifting(), lambda t, x: jnp.sqrt(jnp.sum(jnp.square(x - jnp.array([-0.6, 0.0])))
+                                + 1e-12) - 0.2 - cfg.OFFSET, takes_params=False, name="distance")
+
+    first = _verify(value(), tmp_path / "cache")
+    _write_module(tmp_path, "rj_user_cfg_b", "OFFSET = 0.5\n")
+    cached = _verify(value(), tmp_path / "cache")
+    fresh = _verify(value(), tmp_path / "fresh")
+    assert _same(cached, fresh) and len(list((tmp_path / "cache").glob("*.npz"))) == 2
+    assert first.to_json()["provenance"]["policy_fingerprint"] != cached.to_json()["provenance"]["policy_fingerprint"]
+
+
+def test_end_to_end_an_edited_array_class_attribute_reruns_into_the_same_cache_equal_to_fresh(tmp_path):
+    import numpy as np
+
+    def gusty(gust):
+        @dataclasses.dataclass(frozen=True)
+        class Gusty(Drifting):  # one class name and code, only the array class attribute differs
+            gust: ClassVar = np.array([gust])
+
+            def drift(self, x):
+                return jnp.array([-self.gust[0], 0.0], x.dtype)
+
+        return Gusty()
+
+    calm, windy = gusty(0.0), gusty(1.5)
+    assert system_identity(calm)["class"] == system_identity(windy)["class"]
+    first = _verify(_value(calm, 0.0), tmp_path / "cache")
+    cached = _verify(_value(windy, 0.0), tmp_path / "cache")
+    fresh = _verify(_value(windy, 0.0), tmp_path / "fresh")
+    assert _same(cached, fresh) and cached.learned_set.k > first.learned_set.k
