@@ -260,10 +260,10 @@ def test_end_to_end_an_edited_user_module_reruns_into_the_same_cache_equal_to_fr
 def test_end_to_end_an_edited_array_class_attribute_reruns_into_the_same_cache_equal_to_fresh(tmp_path):
     import numpy as np
 
-    def gusty(gust):
+    def gusty(speed):
         @dataclasses.dataclass(frozen=True)
         class Gusty(Drifting):  # one class name and code, only the array class attribute differs
-            gust: ClassVar = np.array([gust])
+            gust: ClassVar = np.array([speed])
 
             def drift(self, x):
                 return jnp.array([-self.gust[0], 0.0], x.dtype)
