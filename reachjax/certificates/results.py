@@ -21,21 +21,13 @@ import numpy as np
 from reachjax.certificates.scenario import certificate_summary, clopper_pearson_interval
 from reachjax.modes import Mode
 
-__all__ = ["SCHEMA_VERSION", "Certificate", "IterativeBaseline", "LearnedSet", "SweepRow", "Verification",
+__all__ = ["SCHEMA_VERSION", "Certificate", "FieldError", "IterativeBaseline", "LearnedSet", "SweepRow", "Verification",
            "Volume"]
 
 #: Version of the ``results.json`` layout written now (docs/results-schema.md).
 SCHEMA_VERSION = 2
 #: Versions ``Verification.from_json`` reads.
 READABLE_SCHEMAS = (1, 2)
-
-
-def _float(x) -> float | None:
-    return None if x is None or (isinstance(x, float) and math.isnan(x)) else float(x)
-
-
-def _int(x) -> int | None:
-    return None if x is None else int(x)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,10 +61,19 @@ class Volume:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_json(cls, data: Mapping) -> Volume:
-        return cls(float(data["estimate"]), float(data.get("low", data["estimate"])),
-                   float(data.get("high", data["estimate"])), int(data.get("count", 0)),
-                   int(data.get("total", 0)), float(data.get("confidence", 0.95)))
+    def from_json(cls, data: Mapping, path: str = "volume") -> Volume:
+        """Checked: fractions in [0, 1] with ``low <= estimate <= high``, ``0 <= count <= total``
+        and ``estimate == count / total`` (a ``FieldError`` naming the field otherwise)."""
+        keys = ("estimate", "low", "high", "count", "total", "confidence")
+        obj = _Obj(data, path, set(keys), required=keys)
+        estimate, low, high = (obj.num(k, 0.0, 1.0) for k in ("estimate", "low", "high"))
+        total = obj.count("total")
+        count = obj.count("count", hi=total)
+        confidence = obj.num("confidence", 0.0, 1.0, strict_lo=True, strict_hi=True)
+        _check_order(obj, low, estimate, high, "low, estimate, high")
+        if total and abs(estimate - count / total) > 1e-9:
+            raise FieldError(f"field {path}.estimate is {estimate!r}, not count / total = {count}/{total}")
+        return cls(estimate, low, high, count, total, confidence)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,32 +126,65 @@ class Certificate:
         return out
 
     @classmethod
-    def from_json(cls, data: Mapping) -> Certificate:
-        if "volume_interval" in data or not isinstance(data.get("volume"), Mapping):  # schema 1
-            return _certificate_v1(data)
-        return cls(str(data["method"]), bool(data["certified"]), _float(data["level"]), _int(data["k"]),
-                   _int(data["n"]), _float(data["epsilon"]), float(data["beta"]), Volume.from_json(data["volume"]),
-                   bool(data.get("valid", True)), _float(data.get("epsilon_level")), _float(data.get("margin")),
-                   dict(data.get("details") or {}), data.get("note"))
+    def from_json(cls, data: Mapping, path: str = "certificate", schema: int | None = None) -> Certificate:
+        """Checked field by field (``FieldError`` naming the field); ``schema`` 1 reads the
+        earlier layout (``volume`` a float beside ``volume_interval``), None tells by the layout."""
+        if schema is None:
+            schema = 1 if isinstance(data, Mapping) and ("volume_interval" in data
+                                                         or not isinstance(data.get("volume"), Mapping)) else 2
+        if schema == 1:
+            return _certificate_v1(data, path)
+        required = ("method", "certified", "level", "k", "n", "epsilon", "beta", "volume", "valid")
+        obj = _Obj(data, path, {f.name for f in dataclasses.fields(cls)}, required=required)
+        volume = Volume.from_json(data["volume"], obj.child("volume"))
+        return _checked_certificate(obj, obj.text("method"), obj.flag("certified"), volume, obj.flag("valid"),
+                                    obj.mapping("details", default={}), obj.text("note", null=True, default=None))
+
+
+def _checked_certificate(obj: _Obj, method: str, certified: bool, volume: Volume, valid: bool, details: dict,
+                         note: str | None) -> Certificate:
+    level = obj.num("level", null=True, default=None)
+    n = obj.count("n", null=True, default=None)
+    k = obj.count("k", null=True, default=None)
+    _check_kn(obj, k, n)
+    epsilon = obj.num("epsilon", 0.0, 1.0, null=True, default=None)
+    beta = obj.num("beta", 0.0, 1.0, strict_lo=True, strict_hi=True)
+    if certified and None in (level, k, n, epsilon):
+        raise FieldError(f"field {obj.path} is certified but lacks its level, k, n or epsilon")
+    if not certified and level is not None:
+        raise FieldError(f"field {obj.child('level')} is {level!r} on a certificate that certifies nothing; "
+                         "expected null")
+    return Certificate(method, certified, level, k, n, epsilon, beta, volume, valid,
+                       obj.num("epsilon_level", 0.0, 1.0, null=True, default=None),
+                       obj.num("margin", -1.0, 1.0, null=True, default=None), details, note)
 
 
 _V1_CORE = {"level", "k", "n", "epsilon", "beta", "volume", "method", "certified", "volume_interval", "margin",
             "epsilon_level", "note"}
 
 
-def _certificate_v1(data: Mapping) -> Certificate:
-    interval = data.get("volume_interval")
-    certified = bool(data.get("certified", True))
-    volume = (Volume.from_json(interval) if interval else
-              Volume(float(data.get("volume") or 0.0), float(data.get("volume") or 0.0),
-                     float(data.get("volume") or 0.0), 0, 0))
-    method = str(data.get("method", "unknown"))
+def _certificate_v1(data: Mapping, path: str) -> Certificate:
+    """Schema 1's layout; its per-level pick (a diagnostic, ``valid=False``) had no
+    ``certified`` key and holds at its level when it has one; every other one needs it."""
+    if not isinstance(data, Mapping):
+        raise FieldError(f"field {path} is {_show(data)}; expected a JSON object")
+    per_level = path == "per_level_selection" and "certified" not in data
+    obj = _Obj(data, path, set(data), required=("method", "beta") if per_level else ("method", "certified", "beta"))
+    certified = data.get("level") is not None if per_level else obj.flag("certified")
+    if "volume_interval" in data and data["volume_interval"] is not None:
+        volume = Volume.from_json(data["volume_interval"], obj.child("volume_interval"))
+        if obj.num("volume", 0.0, 1.0, null=True, default=None) not in (None, volume.estimate):
+            raise FieldError(f"field {obj.child('volume')} differs from {obj.child('volume_interval')}.estimate")
+    else:
+        fraction = obj.num("volume", 0.0, 1.0, null=True, default=None) or 0.0
+        volume = Volume(fraction, fraction, fraction, 0, 0)
+    method = obj.text("method")
     valid = "not valid" not in method
-    return Certificate(method.split(" (")[0] if not valid else method, certified,
-                       _float(data.get("level")) if certified else None, _int(data.get("k")), _int(data.get("n")),
-                       _float(data.get("epsilon")), float(data.get("beta", float("nan"))), volume, valid,
-                       _float(data.get("epsilon_level")), _float(data.get("margin")),
-                       {k: v for k, v in data.items() if k not in _V1_CORE}, data.get("note"))
+    if not certified:  # schema 1 kept the level of a failed certificate; nothing is claimed there
+        obj = _Obj({k: v for k, v in data.items() if k != "level"}, path, set(data))
+    details = {k: v for k, v in data.items() if k not in _V1_CORE}
+    return _checked_certificate(obj, method.split(" (")[0] if not valid else method, certified, volume, valid,
+                                details, obj.text("note", null=True, default=None))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,14 +214,28 @@ class IterativeBaseline:
         return out
 
     @classmethod
-    def from_json(cls, data: Mapping) -> IterativeBaseline:
-        volume = data.get("volume")
-        if not isinstance(volume, Mapping):  # schema 1: a float and a volume_interval
-            volume = data.get("volume_interval")
-        return cls(float(data["level"]), int(data["rounds"]), bool(data["final_round_clean"]),
-                   tuple(int(k) for k in data["k_per_round"]), int(data["n"]), _float(data.get("epsilon")),
-                   float(data["beta"]), float(data["beta_union"]),
-                   None if volume is None else Volume.from_json(volume), str(data.get("note", "")))
+    def from_json(cls, data: Mapping, path: str = "baseline", schema: int = 2) -> IterativeBaseline:
+        """Checked field by field (``FieldError`` naming the field); ``schema`` 1 holds the
+        volume as a float beside ``volume_interval``."""
+        allowed = {f.name for f in dataclasses.fields(cls)} | ({"volume_interval"} if schema == 1 else set())
+        obj = _Obj(data, path, allowed, required=("level", "rounds", "final_round_clean", "k_per_round", "n",
+                                                  "beta", "beta_union"))
+        volume, where = data.get("volume"), obj.child("volume")
+        if schema == 1:  # a float and a volume_interval
+            obj.num("volume", 0.0, 1.0, null=True, default=None)
+            volume, where = data.get("volume_interval"), obj.child("volume_interval")
+        rounds = obj.count("rounds")
+        per_round = [_Obj({"k": k}, f"{obj.child('k_per_round')}[{i}]", {"k"}).count("k")
+                     for i, k in enumerate(obj.items("k_per_round"))]
+        clean = obj.flag("final_round_clean")
+        epsilon = obj.num("epsilon", 0.0, 1.0, null=True, default=None)
+        if epsilon is not None and not clean:
+            raise FieldError(f"field {obj.child('epsilon')} is {epsilon!r} without a clean final round; expected null")
+        return cls(obj.num("level"), rounds, clean, tuple(per_round), obj.count("n"), epsilon,
+                   obj.num("beta", 0.0, 1.0, strict_lo=True, strict_hi=True),
+                   obj.num("beta_union", 0.0, 1.0, strict_lo=True, strict_hi=True),
+                   None if volume is None else Volume.from_json(volume, where), obj.text("note", default=""),
+                   obj.text("method", default=cls.method))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,10 +257,17 @@ class LearnedSet:
                 "conformal": certificate_summary(self.n, self.k, self.beta)}
 
     @classmethod
-    def from_json(cls, data: Mapping, samples_from_box_rollouts: int = 0) -> LearnedSet:
-        return cls(int(data["k"]), int(data["n"]), float(data["epsilon"]), float(data["beta"]),
-                   int(data.get("nonfinite", 0)), int(data.get("samples_from_box_rollouts",
-                                                               samples_from_box_rollouts)))
+    def from_json(cls, data: Mapping, samples_from_box_rollouts: int = 0, path: str = "learned_set") -> LearnedSet:
+        """Checked field by field (``FieldError`` naming the field)."""
+        allowed = {f.name for f in dataclasses.fields(cls)} | {"level", "conformal"}
+        obj = _Obj(data, path, allowed, required=("k", "n", "epsilon", "beta"))
+        n = obj.count("n", 1)
+        k = obj.count("k", hi=n)
+        obj.num("level", 0.0, 0.0, default=0.0)
+        obj.mapping("conformal", default={})
+        return cls(k, n, obj.num("epsilon", 0.0, 1.0), obj.num("beta", 0.0, 1.0, strict_lo=True, strict_hi=True),
+                   obj.count("nonfinite", hi=k, default=0),
+                   obj.count("samples_from_box_rollouts", hi=n, default=samples_from_box_rollouts))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -232,9 +287,16 @@ class SweepRow:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_json(cls, data: Mapping) -> SweepRow:
-        return cls(float(data["level"]), int(data["k"]), int(data["n"]), float(data["epsilon"]),
-                   float(data["volume"]), _float(data.get("volume_low")), _float(data.get("volume_high")))
+    def from_json(cls, data: Mapping, path: str = "sweep[0]") -> SweepRow:
+        """Checked field by field (``FieldError`` naming the field)."""
+        obj = _Obj(data, path, {f.name for f in dataclasses.fields(cls)},
+                   required=("level", "k", "n", "epsilon", "volume"))
+        n = obj.count("n")
+        k = obj.count("k", hi=n)
+        low, volume, high = (obj.num("volume_low", 0.0, 1.0, null=True, default=None), obj.num("volume", 0.0, 1.0),
+                             obj.num("volume_high", 0.0, 1.0, null=True, default=None))
+        _check_order(obj, low, volume, high, "volume_low, volume, volume_high")
+        return cls(obj.num("level"), k, n, obj.num("epsilon", 0.0, 1.0), volume, low, high)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -315,40 +377,191 @@ class Verification:
             raise ValueError(f"{source} has schema_version {version}; this reachjax reads up to {SCHEMA_VERSION}")
         try:
             return (_from_v2 if version == 2 else _from_v1)(data)
-        except (KeyError, TypeError, ValueError) as err:
+        except FieldError as err:
+            raise ValueError(f"{source} is not a schema-{version} results file: {err}") from None
+        except (KeyError, TypeError, ValueError, OverflowError) as err:
             raise ValueError(f"{source} is not a schema-{version} results file ({type(err).__name__}: {err})") from None
 
 
-def _optional(data, key, parse):
-    value = data.get(key)
-    return None if value is None else parse(value)
+_V2_KEYS = ("schema_version", "system", "mode", "settings", "learned_volume", "learned_set", "sweep", "certificate",
+            "per_level_selection", "diagnostics", "baseline", "sample_size_curves", "falsification", "provenance",
+            "timings", "empty_note")
+_V1_KEYS = ("schema_version", "system", "mode", "settings", "learned_volume", "samples_from_box_rollouts",
+            "learned_set", "sweep", "per_level_selection", "certified", "procedures", "iterative_baseline",
+            "sample_size_curves", "wall_time_s", "falsification", "empty_set")
+
+
+def _mode(obj: _Obj) -> Mode:
+    text = obj.text("mode")
+    try:
+        return Mode.parse(text)
+    except ValueError:
+        raise FieldError(f"field mode is {text!r}; expected one of {', '.join(str(m) for m in Mode)}") from None
+
+
+def _sweep(obj: _Obj) -> tuple[SweepRow, ...]:
+    return tuple(SweepRow.from_json(r, f"sweep[{i}]") for i, r in enumerate(obj.items("sweep", default=())))
+
+
+def _certificates(obj: _Obj, key: str, schema: int) -> dict[str, Certificate]:
+    table = obj.mapping(key, null=True, default={}) or {}
+    return {str(name): Certificate.from_json(c, f"{key}.{name}", schema) for name, c in table.items()
+            if not (schema == 1 and c is None)}
+
+
+def _timings(obj: _Obj) -> dict[str, float]:
+    table = obj.mapping("timings", default={})
+    times = _Obj(table, "timings", set(table))
+    return {str(k): times.num(k, 0.0) for k in table}
 
 
 def _from_v2(data: Mapping) -> Verification:
+    obj = _Obj(data, "", set(_V2_KEYS), required=("system", "mode", "settings", "learned_volume", "certificate"))
+    learned, baseline = data.get("learned_set"), data.get("baseline")
+    per_level = data.get("per_level_selection")
     return Verification(
-        str(data["system"]), Mode.parse(data["mode"]), dict(data["settings"]),
-        Volume.from_json(data["learned_volume"]), _optional(data, "learned_set", LearnedSet.from_json),
-        tuple(SweepRow.from_json(r) for r in data.get("sweep") or ()), Certificate.from_json(data["certificate"]),
-        _optional(data, "per_level_selection", Certificate.from_json),
-        {name: Certificate.from_json(c) for name, c in (data.get("diagnostics") or {}).items()},
-        _optional(data, "baseline", IterativeBaseline.from_json), dict(data.get("sample_size_curves") or {}),
-        data.get("falsification"), dict(data.get("provenance") or {}), dict(data.get("timings") or {}),
-        data.get("empty_note"))
+        obj.text("system"), _mode(obj), obj.mapping("settings"), Volume.from_json(data["learned_volume"],
+                                                                                 "learned_volume"),
+        None if learned is None else LearnedSet.from_json(learned), _sweep(obj),
+        Certificate.from_json(data["certificate"], "certificate", 2),
+        None if per_level is None else Certificate.from_json(per_level, "per_level_selection", 2),
+        _certificates(obj, "diagnostics", 2), None if baseline is None else IterativeBaseline.from_json(baseline),
+        obj.mapping("sample_size_curves", default={}), obj.mapping("falsification", null=True, default=None),
+        obj.mapping("provenance", default={}), _timings(obj), obj.text("empty_note", null=True, default=None))
 
 
 def _from_v1(data: Mapping) -> Verification:
     """The dict layout of schema 1 (``certified``, ``procedures``, ``iterative_baseline``...)."""
-    settings = dict(data.get("settings") or {})
+    obj = _Obj(data, "", set(_V1_KEYS), required=("system", "mode", "learned_volume", "certified"))
+    settings = obj.mapping("settings", default={})
     versions = settings.pop("versions", None)
-    empty = bool(data.get("empty_set"))
-    learned = data["learned_volume"]
+    empty = obj.flag("empty_set", default=False)
+    learned = obj.mapping("learned_volume")
+    box = obj.count("samples_from_box_rollouts", default=0)
+    baseline, per_level = data.get("iterative_baseline"), data.get("per_level_selection")
+    wall = obj.num("wall_time_s", 0.0, default=None)
     return Verification(
-        str(data["system"]), Mode.parse(data["mode"]), settings, Volume.from_json(learned),
-        None if empty else LearnedSet.from_json(data["learned_set"], int(data.get("samples_from_box_rollouts", 0))),
-        tuple(SweepRow.from_json(r) for r in data.get("sweep") or ()), Certificate.from_json(data["certified"]),
-        _optional(data, "per_level_selection", Certificate.from_json),
-        {name: Certificate.from_json(c) for name, c in (data.get("procedures") or {}).items() if c is not None},
-        _optional(data, "iterative_baseline", IterativeBaseline.from_json), dict(data.get("sample_size_curves") or {}),
-        data.get("falsification"), {"versions": versions} if versions else {},
-        {"wall_time_s": float(data["wall_time_s"])} if "wall_time_s" in data else {},
+        obj.text("system"), _mode(obj), settings,
+        Volume.from_json({k: v for k, v in learned.items() if k != "note"}, "learned_volume"),
+        None if empty else LearnedSet.from_json(data.get("learned_set"), box),
+        _sweep(obj), Certificate.from_json(data["certified"], "certified", 1),
+        None if per_level is None else Certificate.from_json(per_level, "per_level_selection", 1),
+        _certificates(obj, "procedures", 1),
+        None if baseline is None else IterativeBaseline.from_json(baseline, "iterative_baseline", 1),
+        obj.mapping("sample_size_curves", default={}), obj.mapping("falsification", null=True, default=None),
+        {"versions": versions} if versions else {}, {} if wall is None else {"wall_time_s": wall},
         learned.get("note") if empty else None)
+
+
+# Strict reading: every field checked for type and range, the file refused by field otherwise.
+
+
+class FieldError(ValueError):
+    """A field of a results file that does not fit its schema (``path`` names it)."""
+
+
+_MISSING = object()
+
+
+class _Obj:
+    """One JSON object of a results file at ``path`` (``"certificate.volume"``), with typed,
+    range-checked getters; unknown keys and (with ``required``) missing ones are refused."""
+
+    def __init__(self, data, path: str, allowed, required=()):
+        if not isinstance(data, Mapping):
+            raise FieldError(f"field {path} is {_show(data)}; expected a JSON object")
+        self.data, self.path = data, path
+        for key in data:
+            if key not in allowed:
+                raise FieldError(f"field {self._at(key)} is not a key of this schema (expected only "
+                                 f"{', '.join(sorted(allowed))})")
+        for key in required:
+            if key not in data:
+                raise FieldError(f"field {self._at(key)} is missing (a required field)")
+
+    def _at(self, key) -> str:
+        return f"{self.path}.{key}" if self.path else str(key)
+
+    def _get(self, key, default):
+        if key not in self.data:
+            if default is _MISSING:
+                raise FieldError(f"field {self._at(key)} is missing (a required field)")
+            return default, True
+        return self.data[key], False
+
+    def _bad(self, key, value, expected) -> FieldError:
+        return FieldError(f"field {self._at(key)} is {_show(value)}; expected {expected}")
+
+    def num(self, key, lo=-math.inf, hi=math.inf, *, null=False, default=_MISSING, strict_lo=False,
+            strict_hi=False) -> float | None:
+        """A finite JSON number in ``[lo, hi]`` (open ends with ``strict_*``); ``null`` allows None."""
+        value, absent = self._get(key, default)
+        if absent or (value is None and null):
+            return value
+        brackets = f"{'(' if strict_lo else '['}{lo}, {hi}{')' if strict_hi else ']'}"
+        expected = f"a finite number in {brackets}" + (" or null" if null else "")
+        if type(value) not in (int, float) or not math.isfinite(value):
+            raise self._bad(key, value, expected)
+        if value < lo or value > hi or (strict_lo and value == lo) or (strict_hi and value == hi):
+            raise self._bad(key, value, expected)
+        return float(value)
+
+    def count(self, key, lo=0, hi=None, *, null=False, default=_MISSING) -> int | None:
+        """A whole JSON number ``>= lo`` (and ``<= hi``); ``null`` allows None."""
+        value, absent = self._get(key, default)
+        if absent or (value is None and null):
+            return value
+        expected = f"an integer >= {lo}" + (f" and <= {hi}" if hi is not None else "") + (" or null" if null else "")
+        if type(value) is float and math.isfinite(value) and value.is_integer() and abs(value) < 2 ** 53:
+            value = int(value)
+        if type(value) is not int or value < lo or (hi is not None and value > hi):
+            raise self._bad(key, value, expected)
+        return value
+
+    def flag(self, key, default=_MISSING) -> bool:
+        value, absent = self._get(key, default)
+        if not absent and type(value) is not bool:
+            raise self._bad(key, value, "true or false")
+        return value
+
+    def text(self, key, *, null=False, default=_MISSING) -> str | None:
+        value, absent = self._get(key, default)
+        if absent or (value is None and null):
+            return value
+        if not isinstance(value, str):
+            raise self._bad(key, value, "a string" + (" or null" if null else ""))
+        return value
+
+    def mapping(self, key, *, null=False, default=_MISSING) -> dict | None:
+        value, absent = self._get(key, default)
+        if absent or (value is None and null):
+            return None if value is None else dict(value)
+        if not isinstance(value, Mapping):
+            raise self._bad(key, value, "a JSON object" + (" or null" if null else ""))
+        return dict(value)
+
+    def items(self, key, default=_MISSING) -> list:
+        value, absent = self._get(key, default)
+        if absent:
+            return list(value or ())
+        if not isinstance(value, list):
+            raise self._bad(key, value, "a JSON list")
+        return value
+
+    def child(self, key) -> str:
+        return self._at(key)
+
+
+def _show(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _check_order(obj: _Obj, low: float | None, mid: float | None, high: float | None, what: str) -> None:
+    if (None not in (low, mid) and low > mid) or (None not in (mid, high) and mid > high):
+        raise FieldError(f"field {obj.path}: {what} are {low!r} <= {mid!r} <= {high!r} out of order")
+
+
+def _check_kn(obj: _Obj, k: int | None, n: int | None) -> None:
+    if k is not None and n is not None and k > n:
+        raise FieldError(f"field {obj.child('k')} is {k}, more than {obj.child('n')} = {n}; expected k <= n")
