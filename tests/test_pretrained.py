@@ -80,3 +80,57 @@ def test_multivehicle_study_starts_from_the_shipped_network():
     assert study.checkpoint == "pretrained:multivehicle_avoid"
     assert study.system == system_from_settings(rj.pretrained_path("multivehicle_avoid"))
     assert multivehicle.build("smoke").checkpoint is None
+
+
+def test_every_packaged_file_has_its_sha256_shipped_and_listed_in_package_data():
+    import hashlib
+    import tomllib
+    from pathlib import Path
+
+    folder = pretrained_dir()
+    lines = (folder / "SHA256SUMS").read_text().splitlines()
+    sums = {name: digest for digest, name in (line.split("  ", 1) for line in lines)}
+    assert set(sums) == {p.name for p in folder.iterdir()} - {"SHA256SUMS"}
+    for name, digest in sums.items():
+        assert hashlib.sha256((folder / name).read_bytes()).hexdigest() == digest
+    pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
+    assert "data/deepreach_checkpoints/SHA256SUMS" in pyproject["tool"]["setuptools"]["package-data"]["reachjax"]
+
+
+@pytest.fixture
+def shipped_copy(tmp_path, monkeypatch):
+    """A copy of the shipped folder standing in for it (``pretrained_dir`` points there)."""
+    import shutil
+
+    import reachjax.zoo as zoo
+
+    copy = tmp_path / "deepreach_checkpoints"
+    shutil.copytree(pretrained_dir(), copy)
+    monkeypatch.setattr(zoo, "pretrained_dir", lambda: copy)
+    return copy
+
+
+def test_a_tampered_shipped_network_is_refused_naming_the_file(shipped_copy):
+    from reachjax.zoo import ShippedFileError
+
+    assert rj.pretrained("dubins3d_poor_avoid").model is not None  # the untouched copy loads
+    pth = shipped_copy / "dubins3d_poor_avoid.pth"
+    data = bytearray(pth.read_bytes())
+    data[-4096] ^= 0x80  # one sign bit in the tensors' storage
+    pth.write_bytes(bytes(data))
+    with pytest.raises(ShippedFileError, match=r"dubins3d_poor_avoid\.pth was changed"):
+        rj.pretrained("dubins3d_poor_avoid")
+    with pytest.raises(ShippedFileError, match=r"dubins3d_poor_avoid\.pth was changed"):
+        load_value_model(pth, rj.make_system("dubins3d", "avoid"))
+
+
+def test_edited_shipped_settings_are_refused_naming_the_file(shipped_copy):
+    from reachjax.zoo import ShippedFileError
+
+    settings = shipped_copy / "settings.json"
+    settings.write_text(settings.read_text().replace('"velocity": 0.6', '"velocity": 0.7', 1))
+    with pytest.raises(ShippedFileError, match=r"settings\.json was changed"):
+        rj.pretrained("dubins3d_expert_avoid")
+    (shipped_copy / "extra.pth").write_bytes(b"x")
+    with pytest.raises(ShippedFileError, match=r"extra\.pth lies in the shipped folder"):
+        load_value_model(shipped_copy / "extra.pth", rj.make_system("dubins3d", "avoid"))

@@ -22,7 +22,7 @@ from reachjax.systems import System, make_system, system_to_dict
 from reachjax.types import PathLike
 from reachjax.value.base import NeuralValue
 from reachjax.value.normalisation import Normalisation, default_normalisation, normalisation_from_settings
-from reachjax.zoo import pretrained_path, resolve_checkpoint
+from reachjax.zoo import check_shipped, pretrained_path, resolve_checkpoint
 
 __all__ = ["CheckpointSettingsError", "checkpoint_settings", "load_value_model", "pretrained", "recorded_system",
            "run_system", "system_from_settings"]
@@ -48,6 +48,7 @@ def checkpoint_settings(path: PathLike) -> tuple[dict, Path] | None:
                            (path.parent / "settings.json", path.name)):
         if not candidate.is_file():
             continue
+        check_shipped(candidate)
         try:
             data = json.loads(candidate.read_text())
         except json.JSONDecodeError as err:
@@ -171,6 +172,7 @@ def load_value_model(path: PathLike, system: System | None = None, *,
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     if path.is_file():
+        check_shipped(path)
         return _load_pth(path, system, normalisation)
     from reachjax.training.deepreach import load_trained
 
