@@ -84,6 +84,15 @@ def add_system_arguments(parser: argparse.ArgumentParser, *, checkpoint: bool = 
                              "settings, else the system's")
     if checkpoint:
         parser.add_argument("--checkpoint", required=True, metavar="PATH", type=_checkpoint, help=CHECKPOINT_HELP)
+        _add_trust_argument(parser)
+
+
+TRUST_HELP = ("import the system that the checkpoint's files name by import path (module:Class); without it "
+              "only shipped names, installed entry points and the --system you give are resolved from files")
+
+
+def _add_trust_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--trust-run", action="store_true", help=TRUST_HELP)
 
 
 def check_system_arguments(args) -> None:
@@ -707,6 +716,7 @@ def _add_compare_parser(sub):
                    help="angle normalisation of the network (1.0 for the 'poor' Dubins model); default: "
                         "the checkpoint's settings, else the system's")
     p.add_argument("--chunk-size", type=int, default=65536, help="states per compiled batch")
+    _add_trust_argument(p)
     p.set_defaults(run=_run_compare)
 
 
@@ -787,13 +797,28 @@ def _training_diverged() -> tuple[type[BaseException], ...]:
     return (runner.TrainingDiverged,) if runner is not None else ()
 
 
+def _consent(args):
+    """Import paths that files record are imported with ``--trust-run``, or when ``--system``
+    gives the same path (``reachjax.systems.allow_recorded_imports``)."""
+    import contextlib
+
+    spec = getattr(args, "system", None)
+    trust, paths = bool(getattr(args, "trust_run", False)), (spec,) if spec and ":" in spec else ()
+    if not (trust or paths):
+        return contextlib.nullcontext()  # the default; imports no JAX
+    from reachjax.systems.registry import allow_recorded_imports
+
+    return allow_recorded_imports(trust=trust, paths=paths)
+
+
 def main(argv=None) -> int:
     """Run one command; returns the exit status (0 ok, 1 training diverged, 2 user error)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         check_system_arguments(args)
-        status = args.run(args)
+        with _consent(args):
+            status = args.run(args)
     except _training_diverged() as err:
         print(f"error: {err}", file=sys.stderr)
         return 1

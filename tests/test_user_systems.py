@@ -66,7 +66,9 @@ def test_a_user_system_is_described_by_its_import_path():
                          "radius": 0.3, "t_max": 0.5}
     assert systems.system_from_dict(json.loads(json.dumps(described))) == system
     assert "import_path" not in systems.system_to_dict(rj.make_system("dubins3d"))  # shipped: by name alone
-    with pytest.raises(ValueError, match=r"no module named 'tests\.gone'"):
+    with pytest.raises(systems.UntrustedImportError, match=r"'tests\.gone:Drift2D' by import path"):
+        systems.system_from_dict({**described, "import_path": "tests.gone:Drift2D"})  # a file's path: no consent
+    with systems.allow_recorded_imports(trust=True), pytest.raises(ValueError, match=r"no module named 'tests\.gone'"):
         systems.system_from_dict({**described, "import_path": "tests.gone:Drift2D"})
 
 
@@ -235,7 +237,7 @@ def test_a_run_whose_import_path_no_longer_imports_is_a_one_line_error(tmp_path,
     (run / "config.json").write_text(json.dumps({"system": described, "settings": {}}))
     np.savez(tmp_path / "in.npz", states=np.zeros((2, 2), np.float32))
     assert main(["rollout", "--checkpoint", str(run), "--states", str(tmp_path / "in.npz"),
-                 "--out", str(tmp_path / "o.npz")]) == 2
+                 "--out", str(tmp_path / "o.npz"), "--trust-run"]) == 2
     _one_line_error(capsys, "config.json: its system cannot be rebuilt", "no module named 'tests.moved_away'")
 
 
@@ -252,3 +254,116 @@ def test_compare_flags_must_agree_with_the_ground_truth_file(tmp_path, capsys):
     _one_line_error(capsys, "--system air3d contradicts --ground-truth", "records the system dubins3d")
     assert main([*args, "--angle-alpha-factor", "1.0"]) == 2        # the network's own settings say 1.2
     _one_line_error(capsys, "--angle-alpha-factor 1 contradicts", "settings.json, which records angle_alpha_factor 1.2")
+
+
+# Data files never make reachjax import code without consent (docs/reliability.md).
+
+EVIL = "import pathlib, os\npathlib.Path(os.environ['RJ_MARKER']).write_text('ran')\n"
+
+
+@pytest.fixture
+def evil(tmp_path, monkeypatch):
+    """A module ``rj_evil_helper`` on the path that leaves a marker file when imported."""
+    import importlib
+
+    name = "rj_evil_helper"
+    (tmp_path / f"{name}.py").write_text(EVIL)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("RJ_MARKER", str(tmp_path / "marker"))
+    monkeypatch.delitem(sys.modules, name, raising=False)
+    importlib.invalidate_caches()
+    yield tmp_path / "marker"
+    sys.modules.pop(name, None)
+
+
+def _evil_run(tmp_path):
+    run = tmp_path / "run"
+    (run / "checkpoints" / "3").mkdir(parents=True)
+    described = {**systems.system_to_dict(rj.make_system(USER)), "import_path": "rj_evil_helper:Drift2D"}
+    (run / "config.json").write_text(json.dumps({"system": described, "settings": {}}))
+    return run
+
+
+def test_a_run_directory_does_not_import_the_module_its_config_names(tmp_path, capsys, evil):
+    import numpy as np
+
+    run = _evil_run(tmp_path)
+    np.savez(tmp_path / "in.npz", states=np.zeros((2, 2), np.float32))
+    rollout = ["rollout", "--checkpoint", str(run), "--states", str(tmp_path / "in.npz"), "--out",
+               str(tmp_path / "o.npz")]
+    assert main(rollout) == 2
+    _one_line_error(capsys, "config.json", "rj_evil_helper:Drift2D", "--trust-run")
+    assert main([*rollout, "--system", "dubins3d"]) == 2
+    capsys.readouterr()
+    for call in (lambda: rj.load_value_model(run), lambda: rj.load_value_model(run, rj.make_system("dubins3d"))):
+        with pytest.raises(systems.UntrustedImportError, match="trust=True"):
+            call()
+    assert not evil.exists()
+    assert main([*rollout, "--trust-run"]) == 2  # consent: imported (the module has no such class)
+    assert evil.exists()
+    _one_line_error(capsys, "rj_evil_helper has no attribute 'Drift2D'")
+
+
+def test_the_same_import_path_on_the_command_line_is_consent(tmp_path, capsys, evil):
+    import numpy as np
+
+    run = _evil_run(tmp_path)
+    np.savez(tmp_path / "in.npz", states=np.zeros((2, 2), np.float32))
+    assert main(["rollout", "--checkpoint", str(run), "--states", str(tmp_path / "in.npz"), "--out",
+                 str(tmp_path / "o.npz"), "--system", "rj_evil_helper:Drift2D"]) == 2
+    assert evil.exists()
+
+
+def test_a_pth_settings_file_does_not_import_the_module_it_names(tmp_path, evil):
+    pth = tmp_path / "net.pth"
+    shutil.copy(rj.pretrained_path("dubins3d_expert_avoid"), pth)
+    (tmp_path / "net.pth.json").write_text(json.dumps({"system": "rj_evil_helper:Dubins3D", "mode": "avoid"}))
+    with pytest.raises(ValueError, match=r"net\.pth\.json.*rj_evil_helper:Dubins3D.*trust=True"):
+        rj.load_value_model(pth)
+    assert not evil.exists()
+    with pytest.raises(ValueError, match="has no attribute 'Dubins3D'"):
+        rj.load_value_model(pth, trust=True)
+    assert evil.exists()
+
+
+def test_a_ground_truth_file_does_not_import_the_module_it_names(tmp_path, evil):
+    import numpy as np
+
+    from reachjax.grid.solve import load_ground_truth
+
+    described = {**systems.system_to_dict(rj.make_system(USER)), "import_path": "rj_evil_helper:Drift2D"}
+    np.savez(tmp_path / "gt.npz", states=np.zeros((2, 2, 2)), values=np.zeros((2, 2)),
+             system=json.dumps(described), resolution=np.array([2, 2]))
+    with pytest.raises(ValueError, match="trust-run"):
+        load_ground_truth(tmp_path / "gt.npz")
+    assert not evil.exists()
+    with systems.allow_recorded_imports(trust=True), pytest.raises(ValueError, match="no attribute 'Drift2D'"):
+        load_ground_truth(tmp_path / "gt.npz")
+    assert evil.exists()
+
+
+@pytest.mark.parametrize("body,fragments", [
+    ("raise RuntimeError('no config here')\n", ["importing rj_broken_user failed: RuntimeError: no config here"]),
+    ("def f(:\n    pass\n", ["importing rj_broken_user failed: SyntaxError", "line 1"]),
+    ("import rj_not_installed_dep\n", ["it imports 'rj_not_installed_dep', which is not installed"]),
+])
+def test_a_user_module_that_fails_at_import_is_a_one_line_error(tmp_path, capsys, monkeypatch, body, fragments):
+    (tmp_path / "rj_broken_user.py").write_text(body)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "rj_broken_user", raising=False)
+    assert main(["ground-truth", "--system", "rj_broken_user:Sys", "--resolution", "5",
+                 "--out", str(tmp_path / "g.npz")]) == 2
+    _one_line_error(capsys, "rj_broken_user:Sys", *fragments)
+    with systems.allow_recorded_imports(trust=True), pytest.raises(ValueError, match="importing rj_broken_user"):
+        systems.system_from_dict({"name": "broken", "import_path": "rj_broken_user:Sys"})
+
+
+def test_an_entry_point_whose_module_fails_at_import_is_a_one_line_error(tmp_path, monkeypatch):
+    (tmp_path / "rj_broken_ep.py").write_text("raise KeyError('missing setting')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "rj_broken_ep", raising=False)
+    ep = importlib.metadata.EntryPoint(name="broken_ep", value="rj_broken_ep:Sys", group=systems.ENTRY_POINT_GROUP)
+    monkeypatch.setattr(importlib.metadata, "entry_points", _entry_points(ep))
+    with pytest.raises(ValueError, match=r"broken_ep.*cannot be loaded: KeyError: 'missing setting'") as err:
+        systems.system_class("broken_ep")
+    assert len(str(err.value).splitlines()) == 1

@@ -22,6 +22,8 @@ from reachjax.systems.registry import DYNAMICS_REVISION as DYNAMICS_REVISION
 from reachjax.systems.registry import ENTRY_POINT_GROUP as ENTRY_POINT_GROUP
 from reachjax.systems.registry import SHIPPED_SYSTEMS as SHIPPED_SYSTEMS
 from reachjax.systems.registry import SYSTEMS as SYSTEMS
+from reachjax.systems.registry import UntrustedImportError as UntrustedImportError
+from reachjax.systems.registry import allow_recorded_imports as allow_recorded_imports
 from reachjax.systems.registry import import_path as import_path
 from reachjax.systems.registry import import_system_class as import_system_class
 from reachjax.systems.registry import installed_system_names as installed_system_names

@@ -6,10 +6,21 @@ systems by name through the entry-point group ``reachjax.systems`` (``name =
 "package.module:ClassName"``), loaded when a name is first looked up. ``system_to_dict``
 records a system that is not shipped with reachjax by its import path as well, so that
 ``system_from_dict`` rebuilds it in another process.
+
+Data files (a run's ``config.json``, a checkpoint's settings, a ground-truth archive) never
+make reachjax import code on their own: an import path recorded in a file is resolved only
+inside ``allow_recorded_imports(trust=True)`` (``trust=True`` in the loaders, ``--trust-run``
+on the command line), when the same path is allowed explicitly (``--system mod:Cls``), or
+when its module is imported in this process already. Registry names and installed entry
+points are resolved from files as always.
 """
 
+import contextlib
+import contextvars
 import importlib
 import inspect
+import sys
+from collections.abc import Iterable, Iterator
 from typing import Any
 
 from reachjax.modes import Mode
@@ -72,13 +83,7 @@ def import_system_class(spec: str) -> type[System]:
     parts = qualname.split(".")
     if not sep or not all(p.isidentifier() for p in module_name.split(".") + parts):
         raise ValueError(f"{spec!r} is not an import path; write package.module:ClassName")
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as err:
-        if err.name is None or not (module_name == err.name or module_name.startswith(err.name + ".")):
-            raise  # the module exists but fails to import one of its own dependencies
-        raise ValueError(f"{spec}: no module named {err.name!r} (is it installed, or on PYTHONPATH / in the "
-                         "current directory?)") from None
+    module = _import_user_module(spec, module_name)
     obj = module
     for i, part in enumerate(parts):
         if not hasattr(obj, part):
@@ -86,6 +91,77 @@ def import_system_class(spec: str) -> type[System]:
             raise ValueError(f"{spec}: {owner} has no attribute {part!r}")
         obj = getattr(obj, part)
     return _check_system_class(obj, spec)
+
+
+def _import_user_module(spec: str, module_name: str):
+    """Import a user's module; any failure is one ``ValueError`` line naming ``spec``."""
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        if err.name is None or not (module_name == err.name or module_name.startswith(err.name + ".")):
+            raise ValueError(f"{spec}: importing {module_name} failed: it imports {err.name!r}, which is not "
+                             "installed") from None
+        raise ValueError(f"{spec}: no module named {err.name!r} (is it installed, or on PYTHONPATH / in the "
+                         "current directory?)") from None
+    except Exception as err:  # a user's module may raise anything at import
+        raise ValueError(f"{spec}: importing {module_name} failed: {import_failure(err)}") from None
+
+
+def import_failure(err: BaseException) -> str:
+    """One line for an exception raised while importing a user's module (a ``SyntaxError``
+    with its file and line)."""
+    if isinstance(err, SyntaxError):
+        return f"SyntaxError: {err.msg} ({err.filename}, line {err.lineno})"
+    first = (str(err).strip().splitlines() or [""])[0]
+    return f"{type(err).__name__}: {first}" if first else type(err).__name__
+
+
+#: ``(trust, allowed import paths)`` for import paths that data files record.
+_RECORDED_IMPORTS: contextvars.ContextVar[tuple[bool, frozenset[str]]] = contextvars.ContextVar(
+    "reachjax_recorded_imports", default=(False, frozenset()))
+
+
+class UntrustedImportError(ValueError):
+    """A data file names a module to import, without the user's consent."""
+
+
+@contextlib.contextmanager
+def allow_recorded_imports(trust: bool = False, paths: Iterable[str] = ()) -> Iterator[None]:
+    """Within the block, import paths that data files record are imported when ``trust``
+    (all of them) or when listed in ``paths`` (``"module:Class"``); nested blocks add up."""
+    if not isinstance(trust, bool):
+        raise ValueError(f"trust must be True or False; got {trust!r}")
+    old_trust, old_paths = _RECORDED_IMPORTS.get()
+    token = _RECORDED_IMPORTS.set((old_trust or trust, old_paths | frozenset(str(p) for p in paths)))
+    try:
+        yield
+    finally:
+        _RECORDED_IMPORTS.reset(token)
+
+
+def recorded_import(path: str) -> type[System]:
+    """The class a data file names by import path: a class registered under that path, one
+    whose module is imported already, or, with consent (``allow_recorded_imports``), an
+    import; ``UntrustedImportError`` otherwise, saying how to consent."""
+    for cls in list(SYSTEMS.values()):
+        if import_path(cls) == path:
+            return cls
+    module_name = str(path).partition(":")[0]
+    trust, allowed = _RECORDED_IMPORTS.get()
+    if not (trust or path in allowed or module_name in sys.modules):
+        raise UntrustedImportError(
+            f"the file names the system {path!r} by import path, and reachjax imports code that a data file "
+            f"names only with your consent: pass trust=True (Python) or --trust-run (command line) if you trust the "
+            f"file, or give that system yourself (--system {path})")
+    return import_system_class(path)
+
+
+def recorded_spec_class(spec: str) -> type[System]:
+    """The class a data file names as ``spec``: a registry name or entry point as
+    ``system_class`` does, an import path through ``recorded_import``."""
+    if isinstance(spec, str) and ":" in spec:
+        return recorded_import(spec)
+    return system_class(spec)
 
 
 def installed_system_names() -> tuple[str, ...]:
@@ -105,8 +181,8 @@ def _entry_point_system(name: str) -> type[System] | None:
         where = f"system {name!r} (entry point {ep.value!r} of group {ENTRY_POINT_GROUP!r})"
         try:
             obj = ep.load()
-        except (ImportError, AttributeError) as err:
-            raise ValueError(f"{where} cannot be loaded: {type(err).__name__}: {err}") from None
+        except Exception as err:  # an installed package's module may raise anything at import
+            raise ValueError(f"{where} cannot be loaded: {import_failure(err)}") from None
         cls = _check_system_class(obj, where)
         SYSTEMS.setdefault(name, cls)
         return cls
@@ -158,17 +234,20 @@ def system_to_dict(system: System) -> dict:
 
 
 def recorded_system_class(data: dict) -> type[System]:
-    """The class a ``system_to_dict`` description names: its ``import_path`` (a class of that
-    path already registered in this process first), else its registry ``name``."""
+    """The class a ``system_to_dict`` description (read from a file) names: its
+    ``import_path`` through ``recorded_import`` (a class of that path registered in this
+    process first), else its registry ``name``."""
     name, path = data.get("name"), data.get("import_path")
     if path is None:
         if name is None:
             raise ValueError("system description needs a 'name' key")
-        return system_class(name)
+        return recorded_spec_class(name)
     registered = SYSTEMS.get(name) if isinstance(name, str) else None
     if registered is not None and import_path(registered) == path:
         return registered  # e.g. a class defined in __main__ and registered there
-    return import_system_class(path)
+    if not isinstance(path, str):
+        raise ValueError(f"system description's import_path is {path!r}; expected 'module:ClassName'")
+    return recorded_import(path)
 
 
 #: Revision of the rollout and dynamics code: part of every cached artefact's key.

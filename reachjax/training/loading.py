@@ -9,6 +9,11 @@ given (or the system's default) normalisation is assumed. A reachjax run records
 its ``config.json`` (its system by registry name, and by import path for a system not shipped
 with reachjax); ``recorded_system`` reads what either kind of checkpoint records.
 ``pretrained:NAME`` names a shipped network (``reachjax.zoo``).
+
+Checkpoints are data: a system recorded by import path (``"module:Class"``) is imported
+only with ``trust=True`` (``--trust-run``), when the given ``system`` is of that class, or
+when its module is imported already (``reachjax.systems.allow_recorded_imports``); shipped
+names and installed entry points need no consent.
 """
 
 from __future__ import annotations
@@ -18,7 +23,8 @@ import math
 import warnings
 from pathlib import Path
 
-from reachjax.systems import System, make_system, system_to_dict
+from reachjax.systems import System, allow_recorded_imports, make_system, system_to_dict
+from reachjax.systems.registry import recorded_spec_class
 from reachjax.types import PathLike
 from reachjax.value.base import NeuralValue
 from reachjax.value.normalisation import Normalisation, default_normalisation, normalisation_from_settings
@@ -59,9 +65,10 @@ def checkpoint_settings(path: PathLike) -> tuple[dict, Path] | None:
     return None
 
 
-def system_from_settings(path: PathLike) -> System | None:
+def system_from_settings(path: PathLike, *, trust: bool = False) -> System | None:
     """The system a DeepReach ``.pth`` was trained for, from its settings file (``None``
-    without one): registry name, mode and every system field the settings give."""
+    without one): registry name, mode and every system field the settings give. A system
+    named by import path is imported only with ``trust`` (module docstring)."""
     path = resolve_checkpoint(path)
     found = checkpoint_settings(path)
     if found is None:
@@ -69,6 +76,11 @@ def system_from_settings(path: PathLike) -> System | None:
     settings, source = found
     if "system" not in settings:
         raise CheckpointSettingsError(f"{source}: the entry for {Path(path).name} names no 'system'")
+    try:
+        with allow_recorded_imports(trust=trust):
+            recorded_spec_class(settings["system"])  # an import path only with consent
+    except ValueError as err:
+        raise CheckpointSettingsError(f"{source}: the entry for {Path(path).name}: {err}") from None
     base = make_system(settings["system"], settings.get("mode"))
     fields = {_ALIASES.get(k, k): v for k, v in settings.items()}
     params = {k: fields[k] for k in system_to_dict(base) if k not in ("name", "mode") and k in fields}
@@ -87,9 +99,10 @@ def _run_config_file(path: Path) -> Path:
                             "checkpoints/<step> folders")
 
 
-def run_system(run_dir: PathLike) -> System:
+def run_system(run_dir: PathLike, *, trust: bool = False) -> System:
     """The system a reachjax training run (or one of its ``checkpoints/<step>`` folders) was
-    trained for, rebuilt from its ``config.json`` (a user system from its import path)."""
+    trained for, rebuilt from its ``config.json`` (a user system from its import path, only
+    with ``trust``: module docstring)."""
     from reachjax.systems import system_from_dict
 
     config_file = _run_config_file(Path(run_dir))
@@ -99,22 +112,23 @@ def run_system(run_dir: PathLike) -> System:
     except (json.JSONDecodeError, KeyError, TypeError) as err:
         raise ValueError(f"{config_file} is not a reachjax training config ({type(err).__name__}: {err})") from None
     try:
-        return system_from_dict(described)
+        with allow_recorded_imports(trust=trust):
+            return system_from_dict(described)
     except ValueError as err:
         raise ValueError(f"{config_file}: its system cannot be rebuilt: {err}") from None
 
 
-def recorded_system(path: PathLike) -> tuple[System, Path] | None:
+def recorded_system(path: PathLike, *, trust: bool = False) -> tuple[System, Path] | None:
     """``(system, where)``: the system a checkpoint records and the file that records it (a
     run's ``config.json``, a DeepReach ``.pth``'s settings file), or ``None`` for a ``.pth``
-    without settings."""
+    without settings. A recorded import path is imported only with ``trust``."""
     path = resolve_checkpoint(path)
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     if path.is_dir():
-        return run_system(path), _run_config_file(path)
+        return run_system(path, trust=trust), _run_config_file(path)
     found = checkpoint_settings(path)
-    system = None if found is None else system_from_settings(path)
+    system = None if found is None else system_from_settings(path, trust=trust)
     return None if found is None or system is None else (system, found[1])
 
 
@@ -155,7 +169,7 @@ def check_against_settings(system: System, normalisation: Normalisation | None, 
 
 
 def load_value_model(path: PathLike, system: System | None = None, *,
-                     normalisation: Normalisation | None = None) -> NeuralValue:
+                     normalisation: Normalisation | None = None, trust: bool = False) -> NeuralValue:
     """The ``NeuralValue`` (SIREN, normalisation and parameters) of a reachjax run directory (or
     one of its ``checkpoints/<step>`` folders) or of a DeepReach ``.pth`` file.
 
@@ -166,17 +180,30 @@ def load_value_model(path: PathLike, system: System | None = None, *,
     one, or ``default_normalisation(system)``). The SIREN size is read from the tensors. For a
     run directory, a given ``system`` and ``normalisation`` must equal the ones it was trained
     with. ``path`` may be ``pretrained:NAME`` for a shipped network
-    (``reachjax.zoo.pretrained_names()``).
+    (``reachjax.zoo.pretrained_names()``). A system the checkpoint records by import path is
+    imported only with ``trust=True`` or when ``system`` is of that class (module docstring);
+    a shipped file whose SHA-256 differs from the packaged one is refused.
     """
-    path = resolve_checkpoint(path)
+    from reachjax.systems import import_path
+
+    allowed = () if system is None else (import_path(type(system)),)
+    with allow_recorded_imports(trust=trust, paths=allowed):
+        return _load_value_model(resolve_checkpoint(path), system, normalisation)
+
+
+def _load_value_model(path: Path, system: System | None, normalisation: Normalisation | None) -> NeuralValue:
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     if path.is_file():
         check_shipped(path)
         return _load_pth(path, system, normalisation)
+    from reachjax.systems import UntrustedImportError
     from reachjax.training.deepreach import load_trained
 
-    value = load_trained(path)
+    try:
+        value = load_trained(path)
+    except UntrustedImportError as err:
+        raise UntrustedImportError(f"{_run_config_file(path)}: {err}") from None
     if system is not None and system != value.system:
         raise ValueError(f"{path} was trained for {system_to_dict(value.system)}, not {system_to_dict(system)}")
     if normalisation is not None and normalisation != value.model.normalisation:
