@@ -257,7 +257,7 @@ class LearnedSet:
                 "conformal": certificate_summary(self.n, self.k, self.beta)}
 
     @classmethod
-    def from_json(cls, data: Mapping, samples_from_box_rollouts: int = 0, path: str = "learned_set") -> LearnedSet:
+    def from_json(cls, data: Any, samples_from_box_rollouts: int = 0, path: str = "learned_set") -> LearnedSet:
         """Checked field by field (``FieldError`` naming the field)."""
         allowed = {f.name for f in dataclasses.fields(cls)} | {"level", "conformal"}
         obj = _Obj(data, path, allowed, required=("k", "n", "epsilon", "beta"))
@@ -493,7 +493,7 @@ class _Obj:
         return FieldError(f"field {self._at(key)} is {_show(value)}; expected {expected}")
 
     def num(self, key, lo=-math.inf, hi=math.inf, *, null=False, default=_MISSING, strict_lo=False,
-            strict_hi=False) -> float | None:
+            strict_hi=False) -> Any:  # None only where null or default allow it
         """A finite JSON number in ``[lo, hi]`` (open ends with ``strict_*``); ``null`` allows None."""
         value, absent = self._get(key, default)
         if absent or (value is None and null):
@@ -506,7 +506,7 @@ class _Obj:
             raise self._bad(key, value, expected)
         return float(value)
 
-    def count(self, key, lo=0, hi=None, *, null=False, default=_MISSING) -> int | None:
+    def count(self, key, lo=0, hi=None, *, null=False, default=_MISSING) -> Any:  # None where null allows it
         """A whole JSON number ``>= lo`` (and ``<= hi``); ``null`` allows None."""
         value, absent = self._get(key, default)
         if absent or (value is None and null):
@@ -518,13 +518,13 @@ class _Obj:
             raise self._bad(key, value, expected)
         return value
 
-    def flag(self, key, default=_MISSING) -> bool:
+    def flag(self, key, default=_MISSING) -> Any:  # None only where null or default allow it
         value, absent = self._get(key, default)
         if not absent and type(value) is not bool:
             raise self._bad(key, value, "true or false")
         return value
 
-    def text(self, key, *, null=False, default=_MISSING) -> str | None:
+    def text(self, key, *, null=False, default=_MISSING) -> Any:  # None only where null or default allow it
         value, absent = self._get(key, default)
         if absent or (value is None and null):
             return value
@@ -532,7 +532,7 @@ class _Obj:
             raise self._bad(key, value, "a string" + (" or null" if null else ""))
         return value
 
-    def mapping(self, key, *, null=False, default=_MISSING) -> dict | None:
+    def mapping(self, key, *, null=False, default=_MISSING) -> Any:  # None only where null or default allow it
         value, absent = self._get(key, default)
         if absent or (value is None and null):
             return None if value is None else dict(value)
@@ -540,7 +540,7 @@ class _Obj:
             raise self._bad(key, value, "a JSON object" + (" or null" if null else ""))
         return dict(value)
 
-    def items(self, key, default=_MISSING) -> list:
+    def items(self, key, default=_MISSING) -> Any:  # None only where null or default allow it
         value, absent = self._get(key, default)
         if absent:
             return list(value or ())
@@ -558,7 +558,7 @@ def _show(value) -> str:
 
 
 def _check_order(obj: _Obj, low: float | None, mid: float | None, high: float | None, what: str) -> None:
-    if (None not in (low, mid) and low > mid) or (None not in (mid, high) and mid > high):
+    if (low is not None and mid is not None and low > mid) or (mid is not None and high is not None and mid > high):
         raise FieldError(f"field {obj.path}: {what} are {low!r} <= {mid!r} <= {high!r} out of order")
 
 

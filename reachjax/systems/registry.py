@@ -269,7 +269,7 @@ def system_identity(system: System) -> dict:
 
     cls = type(system)
     fields = {f.name for f in dataclasses.fields(system)}
-    class_data = {}
+    class_data: dict[str, Any] = {}
     for klass in reversed(cls.__mro__):
         if klass is object:
             continue

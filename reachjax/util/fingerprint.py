@@ -210,17 +210,17 @@ def _feed_instance(digest, obj, name, seen, depth):
 # Modules: installed and standard-library ones by name and version, a user's own by content.
 
 
-def _distributions() -> dict:
+def _distributions() -> dict[str, list[str]]:
     """Top-level import names -> installed distribution names (cached per process)."""
     global _DISTRIBUTIONS
     if _DISTRIBUTIONS is None:
         from importlib import metadata
 
-        _DISTRIBUTIONS = metadata.packages_distributions()
+        _DISTRIBUTIONS = dict(metadata.packages_distributions())
     return _DISTRIBUTIONS
 
 
-_DISTRIBUTIONS: dict | None = None
+_DISTRIBUTIONS: dict[str, list[str]] | None = None
 
 
 def _library_dirs() -> tuple[str, ...]:
@@ -298,8 +298,8 @@ def _feed_module(digest, module, seen) -> None:
         reached = []
         for attr in sorted(vars(mod)):
             value = vars(mod)[attr]
-            other = value if isinstance(value, type(sys)) else sys.modules.get(
-                getattr(value, "__module__", None) if isinstance(getattr(value, "__module__", None), str) else "")
+            owner = getattr(value, "__module__", None)
+            other = value if isinstance(value, type(sys)) else sys.modules.get(owner if isinstance(owner, str) else "")
             if other is not None and other is not mod and module_key(other) is None:
                 reached.append(other)
         stack.extend(reversed(reached))
