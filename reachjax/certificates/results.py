@@ -500,7 +500,7 @@ class _Obj:
             return value
         brackets = f"{'(' if strict_lo else '['}{lo}, {hi}{')' if strict_hi else ']'}"
         expected = f"a finite number in {brackets}" + (" or null" if null else "")
-        if type(value) not in (int, float) or not math.isfinite(value):
+        if not _is_number(value) or not math.isfinite(value):
             raise self._bad(key, value, expected)
         if value < lo or value > hi or (strict_lo and value == lo) or (strict_hi and value == hi):
             raise self._bad(key, value, expected)
@@ -512,7 +512,9 @@ class _Obj:
         if absent or (value is None and null):
             return value
         expected = f"an integer >= {lo}" + (f" and <= {hi}" if hi is not None else "") + (" or null" if null else "")
-        if type(value) is float and math.isfinite(value) and value.is_integer() and abs(value) < 2 ** 53:
+        if isinstance(value, np.integer):  # in memory (a result not yet written)
+            value = int(value)
+        if _is_number(value) and math.isfinite(value) and float(value).is_integer() and abs(value) < 2 ** 53:
             value = int(value)
         if type(value) is not int or value < lo or (hi is not None and value > hi):
             raise self._bad(key, value, expected)
@@ -520,9 +522,9 @@ class _Obj:
 
     def flag(self, key, default=_MISSING) -> Any:  # None only where null or default allow it
         value, absent = self._get(key, default)
-        if not absent and type(value) is not bool:
+        if not absent and not isinstance(value, (bool, np.bool_)):
             raise self._bad(key, value, "true or false")
-        return value
+        return bool(value)
 
     def text(self, key, *, null=False, default=_MISSING) -> Any:  # None only where null or default allow it
         value, absent = self._get(key, default)
@@ -550,6 +552,11 @@ class _Obj:
 
     def child(self, key) -> str:
         return self._at(key)
+
+
+def _is_number(value) -> bool:
+    """A real number that is not a bool: JSON's int and float, and numpy's in memory."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
 
 
 def _show(value) -> str:
