@@ -3,6 +3,7 @@ bound methods and the objects they reach), and of the installed package versions
 
 from __future__ import annotations
 
+import functools
 import json
 
 import numpy as np
@@ -210,19 +211,22 @@ def _feed_instance(digest, obj, name, seen, depth):
 # Modules: installed and standard-library ones by name and version, a user's own by content.
 
 
-def _distributions() -> dict[str, list[str]]:
-    """Top-level import names -> installed distribution names (cached per process)."""
-    global _DISTRIBUTIONS
-    if _DISTRIBUTIONS is None:
-        from importlib import metadata
+@functools.lru_cache(maxsize=1024)
+def _distribution_version(top: str) -> str | None:
+    """``"dist==version"`` of the installed distribution that provides the top-level module
+    ``top`` under that name (its ``top_level.txt`` or file list names it), else ``None``."""
+    from importlib import metadata
 
-        _DISTRIBUTIONS = dict(metadata.packages_distributions())
-    return _DISTRIBUTIONS
+    try:
+        dist = metadata.distribution(top)
+    except (metadata.PackageNotFoundError, ValueError):
+        return None
+    provided = top in (dist.read_text("top_level.txt") or "").split() or any(
+        str(f).split("/")[0].removesuffix(".py") == top for f in dist.files or ())
+    return f"{dist.metadata['Name']}=={dist.version}" if provided else None
 
 
-_DISTRIBUTIONS: dict[str, list[str]] | None = None
-
-
+@functools.lru_cache(maxsize=1)
 def _library_dirs() -> tuple[str, ...]:
     """The standard library's and the site-packages directories of this interpreter."""
     import os
@@ -239,25 +243,24 @@ def module_key(module) -> str | None:
     """``"name:distribution==version"`` for a module of an installed distribution, the
     standard library or the interpreter; ``None`` for a user's own module (one hashed by
     the content of its source file)."""
+    file = getattr(module, "__file__", None)
+    return _module_key(module.__name__, file if isinstance(file, str) else None,
+                       str(getattr(module, "__version__", "")))
+
+
+@functools.lru_cache(maxsize=4096)
+def _module_key(name: str, file: str | None, version: str) -> str | None:
     import os
     import sys
-    from importlib import metadata
 
-    top = module.__name__.partition(".")[0]
-    dists = _distributions().get(top)
-    if dists:
-        versions = []
-        for dist in sorted(dists):
-            try:
-                versions.append(f"{dist}=={metadata.version(dist)}")
-            except metadata.PackageNotFoundError:
-                versions.append(dist)
-        return f"{module.__name__}:{','.join(versions)}"
-    file = getattr(module, "__file__", None)
+    top = name.partition(".")[0]
     if top in sys.builtin_module_names or top in sys.stdlib_module_names or not file:
-        return f"{module.__name__}:python=={sys.version.split()[0]}"
+        return f"{name}:python=={sys.version.split()[0]}"
+    installed = _distribution_version(top)
+    if installed is not None:  # site-packages or an editable install
+        return f"{name}:{installed}"
     if os.path.realpath(file).startswith(_library_dirs()):
-        return f"{module.__name__}:{getattr(module, '__version__', '')}"
+        return f"{name}:{version}"
     return None
 
 
