@@ -239,6 +239,7 @@ def test_end_to_end_the_second_partial_edited_reruns_into_the_same_cache_equal_t
     assert len(list((tmp_path / "cache").glob("*.npz"))) == 2 and out.to_json() != cached.to_json()
 
 
+@pytest.mark.slow
 def test_end_to_end_an_edited_user_module_reruns_into_the_same_cache_equal_to_fresh(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(tmp_path))
     _write_module(tmp_path, "rj_user_cfg_b", "OFFSET = 0.0\n")
@@ -257,6 +258,7 @@ def test_end_to_end_an_edited_user_module_reruns_into_the_same_cache_equal_to_fr
     assert first.to_json()["provenance"]["policy_fingerprint"] != cached.to_json()["provenance"]["policy_fingerprint"]
 
 
+@pytest.mark.slow
 def test_end_to_end_an_edited_array_class_attribute_reruns_into_the_same_cache_equal_to_fresh(tmp_path):
     import numpy as np
 
