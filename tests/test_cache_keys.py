@@ -196,7 +196,7 @@ def test_an_array_or_list_class_attribute_is_in_the_system_identity():
 
 
 @pytest.mark.slow
-def test_the_fingerprint_does_not_depend_on_what_the_process_imported():
+def test_the_fingerprint_does_not_depend_on_what_the_process_imported(tmp_path):
     import subprocess
     import sys
 
@@ -209,6 +209,14 @@ def test_the_fingerprint_does_not_depend_on_what_the_process_imported():
                            env=_env()).stdout for arg in ("plain", "cli")}
     here = rj.pretrained("dubins3d_poor_avoid").fingerprint()
     assert runs == {here + "\n"}
+    # and the results.json a verify writes records that fingerprint
+    from reachjax.cli import main
+
+    out = tmp_path / "v"
+    assert main(["verify", "--checkpoint", "pretrained:dubins3d_poor_avoid", "--n", "10", "--epsilon", "0.3",
+                 "--beta", "0.1", "--volume-samples", "256", "--iterative-rounds", "0", "--dt", "0.05",
+                 "--out", str(out), "--no-progress"]) == 0
+    assert rj.load_verification(out).provenance["policy_fingerprint"] == here
 
 
 def _env():
