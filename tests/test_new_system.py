@@ -113,11 +113,13 @@ def test_the_command_line_trains_and_verifies_the_user_system(tmp_path):
     cli("train", "--system", spec, "--config", str(tmp_path / "tiny.toml"), "--out", str(run), "--no-progress")
     common = ["--checkpoint", str(run), "--n", "2000", "--epsilon", str(EPSILON), "--beta", "1e-3",
               "--iterative-rounds", "0", "--volume-samples", "20000", "--dt", "0.01", "--no-figures", "--no-progress"]
-    cli("verify", *common, "--out", str(tmp_path / "v1"))                      # the system read from the run
+    cli("verify", *common, "--trust-run", "--out", str(tmp_path / "v1"))       # the system read from the run
     cli("verify", "--system", spec, *common, "--out", str(tmp_path / "v2"))   # named by import path
     certs = [json.loads((tmp_path / v / "results.json").read_text())["certificate"] for v in ("v1", "v2")]
     assert certs[0] == certs[1] and certs[0]["certified"], certs[0]
     unsafe, inside = di.truly_unsafe_fraction(load_value_model(run), certs[0]["level"])
     assert inside > 0 and unsafe <= EPSILON, (unsafe, certs[0])
-    wrong = cli("verify", *common, "--mode", "reach", "--out", str(tmp_path / "v3"), check=False)
+    untrusted = cli("verify", *common, "--out", str(tmp_path / "v0"), check=False)  # a file's path: no consent
+    assert untrusted.returncode == 2 and "--trust-run" in untrusted.stderr and not (tmp_path / "v0").exists()
+    wrong = cli("verify", *common, "--trust-run", "--mode", "reach", "--out", str(tmp_path / "v3"), check=False)
     assert wrong.returncode == 2 and "--mode reach contradicts" in wrong.stderr
