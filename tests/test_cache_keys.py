@@ -161,7 +161,11 @@ def test_code_reached_through_a_user_module_attribute_is_in_the_fingerprint(tmp_
         return cfg.DIRECTION * x[0]
 
     before = code_fingerprint(fn)
-    cfg = _write_module(tmp_path, "rj_user_cfg_a", "DIRECTION = -1.0\n")
+    cfg.DIRECTION = -1.0  # set at run time, the file unchanged
+    assert code_fingerprint(fn) != before
+    cfg.DIRECTION = 1.0
+    assert code_fingerprint(fn) == before
+    cfg = _write_module(tmp_path, "rj_user_cfg_a", "DIRECTION = 1.0  # edited\n")
     assert code_fingerprint(fn) != before
     helpers = _write_module(tmp_path, "rj_user_helpers_a", "def direction():\n    return 1.0\n")
 

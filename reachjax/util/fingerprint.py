@@ -56,8 +56,9 @@ def code_fingerprint(fn, name: str = "fn") -> str:
     functions, ``functools.partial``, bound methods, jitted functions, frozen dataclasses and
     callable objects). Modules it reads are keyed by distribution name and version when they
     come from an installed distribution or the standard library, and by the content of their
-    source files (and of the user modules those reach) otherwise, so that an edit to a user's
-    own helper module changes the digest. A change to any of them changes the digest; the
+    source files, the values of their data globals (and the same of the user modules those
+    reach) otherwise, so that an edit to a user's own helper module, or a setting changed
+    in it at run time, changes the digest. A change to any of them changes the digest; the
     digest does not depend on what else the process imported. An address-bearing object
     whose content is unknown raises ``UnfingerprintableError`` naming ``name`` (pass an
     explicit ``cache_key`` then)."""
@@ -301,11 +302,25 @@ def _feed_module(digest, module, seen) -> None:
         reached = []
         for attr in sorted(vars(mod)):
             value = vars(mod)[attr]
+            if not attr.startswith("__") and _is_data(value):  # module state, which code may change at run time
+                digest.update(f"global:{attr}".encode())
+                try:
+                    _feed_object(digest, value, f"{mod.__name__}.{attr}", seen, 1)
+                except UnfingerprintableError:
+                    digest.update(b"opaque")
+                continue
             owner = getattr(value, "__module__", None)
             other = value if isinstance(value, type(sys)) else sys.modules.get(owner if isinstance(owner, str) else "")
             if other is not None and other is not mod and module_key(other) is None:
                 reached.append(other)
         stack.extend(reversed(reached))
+
+
+def _is_data(value) -> bool:
+    """Numbers, strings, arrays and containers: a module's data, as opposed to its code."""
+    return isinstance(value, (type(None), bool, int, float, complex, str, bytes, tuple, list, dict, set, frozenset,
+                              np.ndarray, np.generic)) or (type(value).__module__.startswith(("jax", "jaxlib"))
+                                                           and hasattr(value, "dtype") and hasattr(value, "shape"))
 
 
 def _source_digest(module) -> str:
