@@ -117,7 +117,7 @@ def test_the_command_line_trains_and_verifies_the_user_system(tmp_path):
     cli("verify", "--system", spec, *common, "--out", str(tmp_path / "v2"))   # named by import path
     certs = [json.loads((tmp_path / v / "results.json").read_text())["certificate"] for v in ("v1", "v2")]
     assert certs[0] == certs[1] and certs[0]["certified"], certs[0]
-    unsafe, inside = di.truly_unsafe_fraction(load_value_model(run), certs[0]["level"])
+    unsafe, inside = di.truly_unsafe_fraction(load_value_model(run, trust=True), certs[0]["level"])
     assert inside > 0 and unsafe <= EPSILON, (unsafe, certs[0])
     untrusted = cli("verify", *common, "--out", str(tmp_path / "v0"), check=False)  # a file's path: no consent
     assert untrusted.returncode == 2 and "--trust-run" in untrusted.stderr and not (tmp_path / "v0").exists()
