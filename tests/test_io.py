@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from reachjax.util import files as io
+from reachjax.util import safe_load
 
 
 def test_atomic_json_is_strict_and_readable_by_others(tmp_path):
@@ -140,17 +141,17 @@ def test_an_npz_inflating_to_1_6_gb_is_refused_with_bounded_memory(tmp_path):
     assert out[0].startswith(f"refused: npz file {bomb} would inflate to {size:,} bytes"), out
     assert "limit 100-fold" in out[0]
     with pytest.raises(ValueError, match="refused before decompressing"):
-        io.load_npz(bomb, what="--states file")
+        safe_load.load_npz(bomb, what="--states file")
 
 
 def test_npz_size_limits_and_lying_headers(tmp_path):
     np.savez(tmp_path / "big.npz", states=np.ones((300_000, 3), np.float32))  # 3.6 MB, stored
-    assert io.load_npz(tmp_path / "big.npz")["states"].shape == (300_000, 3)
+    assert safe_load.load_npz(tmp_path / "big.npz")["states"].shape == (300_000, 3)
     with pytest.raises(ValueError, match=r"big.npz holds arrays of 3,600,\d+ bytes, beyond the limit of "
                                          r"1,000,000 bytes"):
-        io.load_npz(tmp_path / "big.npz", max_bytes=1_000_000)
+        safe_load.load_npz(tmp_path / "big.npz", max_bytes=1_000_000)
     np.savez_compressed(tmp_path / "small.npz", flags=np.zeros(1_000_000, bool))  # 1000-fold, but only 1 MB
-    assert io.load_npz(tmp_path / "small.npz")["flags"].shape == (1_000_000,)
+    assert safe_load.load_npz(tmp_path / "small.npz")["flags"].shape == (1_000_000,)
     lying = tmp_path / "lying.npz"  # a header claiming 4 GB in a member of a few bytes
     with zipfile.ZipFile(lying, "w") as zf:
         header = BytesIO()
@@ -159,11 +160,11 @@ def test_npz_size_limits_and_lying_headers(tmp_path):
         zf.writestr("states.npy", header.getvalue() + b"\0" * 8)
     with pytest.raises(ValueError, match=r"lying.npz is not a readable .npz file \(array 'states' declares "
                                          r"shape \(1000000000,\) \(4,000,000,000 bytes\)"):
-        io.load_npz(lying)
+        safe_load.load_npz(lying)
     with zipfile.ZipFile(tmp_path / "other.npz", "w") as zf:
         zf.writestr("notes.txt", b"hello")
     with pytest.raises(ValueError, match=r"member 'notes.txt' is not a .npy array"):
-        io.load_npz(tmp_path / "other.npz")
+        safe_load.load_npz(tmp_path / "other.npz")
 
 
 def test_every_loader_of_npz_input_bounds_it(tmp_path):
@@ -176,7 +177,7 @@ def test_every_loader_of_npz_input_bounds_it(tmp_path):
     _deflate_bomb(bomb, chunks=2)  # 32 MiB of zeros in 33 KB
     schema1 = Path(__file__).parent / "data" / "schema1" / "results.json"
     (tmp_path / "results.json").write_text(schema1.read_text())  # a valid results file beside the bomb
-    loaders = {"--states file": lambda p: io.load_states(p, 3), "ground-truth file": load_ground_truth,
+    loaders = {"--states file": lambda p: safe_load.load_states(p, 3), "ground-truth file": load_ground_truth,
                "pairwise BRT file": load_pairwise_brt, "cost labels file": lambda p: _load_labels(p, {}),
                "samples file": lambda p: load_verification(p.parent)}
     for what, load in loaders.items():
