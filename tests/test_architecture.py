@@ -6,7 +6,7 @@ only go down (or stay inside its own package):
     8  __main__
     7  cli
     6  study
-    5  verification, plotting
+    5  verification, plotting, deploy
     4  search, training
     3  simulate, grid
     2  value
@@ -26,7 +26,7 @@ FLOORS = {
     "value": 2,
     "simulate": 3, "grid": 3,
     "search": 4, "training": 4,
-    "verification": 5, "plotting": 5,
+    "verification": 5, "plotting": 5, "deploy": 5,
     "study": 6,
     "__main__": 8, "cli": 7,
 }
