@@ -114,6 +114,22 @@ class SafetyFilter:
         object.__setattr__(self, "margin", float(self.margin))
         object.__setattr__(self, "alpha", float(self.alpha))
 
+    @classmethod
+    def from_verification(cls, value: Value, verification: Any, **settings) -> SafetyFilter:
+        """The filter of ``verification.certificate`` (an ``rj.Verification``, e.g. from
+        ``rj.load_verification``) around ``value``, which must be the network it certified:
+        same system and mode, and the fingerprint its provenance records (when it records one)."""
+        value = as_value(value, "value")
+        system = value.system
+        if verification.system != system.name or verification.mode != system.mode:
+            raise ValueError(f"the results certify {verification.system} ({verification.mode}); the value function "
+                             f"is of {system.name} ({system.mode})")
+        recorded = (verification.provenance or {}).get("policy_fingerprint")
+        if recorded is not None and recorded != value.fingerprint():
+            raise ValueError(f"the results were computed for the value function with fingerprint {recorded[:16]}..., "
+                             f"not this one ({value.fingerprint()[:16]}...): pass the checkpoint that was verified")
+        return cls(value, verification.certificate, **settings)
+
     @property
     def system(self) -> System:
         return self.value.system
