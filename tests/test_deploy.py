@@ -269,6 +269,7 @@ print("ok", "reachjax" in sys.modules)
     out = np.load(tmp_path / "out.npz")
     lib_u, lib_active, lib_margin = _library(f, t, x, u_nom)
     np.testing.assert_allclose(out["u"], lib_u, atol=1e-5)
+    assert np.mean(out["active"] == lib_active) >= 0.99
     np.testing.assert_allclose(out["margin"], lib_margin, atol=1e-5)
 
 
@@ -305,7 +306,7 @@ def test_a_tampered_artifact_is_refused(artifact, tmp_path):
     (tmp_path / "b").mkdir()
     swapped = _copy(art, tmp_path / "b")
     (swapped / "monitor.stablehlo").write_bytes((swapped / "filter.stablehlo").read_bytes())
-    with pytest.raises(loader.ArtifactError, match="monitor.stablehlo: SHA-256"):
+    with pytest.raises(loader.ArtifactError, match=r"monitor\.stablehlo: SHA-256"):
         loader.load_filter(swapped)
     (swapped / "monitor.stablehlo").unlink()
     with pytest.raises(loader.ArtifactError, match="the monitor module is missing"):
