@@ -427,3 +427,39 @@ def plot_volume_bars(volumes, path=None, *, title="", ax=None):
     ax.set_ylabel("certified safe volume")
     ax.set_title(title or "Certified safe volume")
     return _finish(fig, path)
+
+
+def plot_filter_trajectories(nominal, filtered, path=None, *, radius, goals=None, title="", axes=None):
+    """Car paths of a multi-vehicle loop without (left) and with (right) the safety filter.
+
+    Args:
+        nominal, filtered: ``(m, K + 1, 9)`` trajectories (positions in columns 0-5), one colour each.
+        radius: collision radius; a circle of it marks each car's first colliding position.
+        goals: optional ``(cars, 2)`` goals of the nominal controller (crosses).
+        axes: two axes to draw into.
+    """
+    if axes is None:
+        fig, axes = _pyplot().subplots(1, 2, figsize=(9, 4.4), sharex=True, sharey=True)
+    else:
+        fig = axes[0].get_figure()
+    colors = ("tab:blue", "tab:orange", "tab:green")
+    for ax, paths, name in zip(axes, (nominal, filtered), ("nominal controller", "filtered"), strict=True):
+        for path_i, traj in enumerate(np.asarray(paths)):
+            pos = traj[:, :6].reshape(len(traj), 3, 2)
+            gaps = np.linalg.norm(pos[:, [0, 0, 1]] - pos[:, [1, 2, 2]], axis=2).min(axis=1)
+            hit = int(np.argmax(gaps < radius)) if np.any(gaps < radius) else None
+            for car in range(3):
+                ax.plot(pos[:, car, 0], pos[:, car, 1], color=colors[car], lw=1.0, alpha=0.8,
+                        label=f"car {car + 1}" if path_i == 0 else None)
+                ax.plot(*pos[0, car], "o", color=colors[car], ms=3)
+                if hit is not None:
+                    ax.add_patch(_pyplot().Circle(pos[hit, car], radius / 2, fill=False, color="red", lw=0.8))
+        if goals is not None:
+            g = np.asarray(goals)
+            ax.plot(g[:, 0], g[:, 1], "kx", ms=6, label="goals")
+        ax.set_title(f"{name}{': ' + title if title else ''}", fontsize=9)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x")
+    axes[0].set_ylabel("y")
+    axes[0].legend(fontsize=7, loc="best")
+    return _finish(fig, path)

@@ -143,7 +143,7 @@ def test_the_qp_filter_meets_its_constraint_where_it_can(siren):
     x = _states(128, seed=5)
     u_nom = jax.random.uniform(jax.random.PRNGKey(6), (128, 3), minval=-1.1, maxval=1.1)
     out, (b, r) = jax.jit(lambda f, x, u: (jax.vmap(f.filter, (None, 0, 0))(0.4, x, u),
-                                           jax.vmap(f._constraint, (None, 0))(0.4, x)))(f, x, u_nom)
+                                           jax.vmap(f._constraint, (None, 0))(0.4, x)[:2]))(f, x, u_nom)
     b, r, u = np.asarray(b), np.asarray(r), np.asarray(out.u)
     box_max = np.sum(np.abs(b), axis=1) * SYSTEM.omega_max
     feasible = box_max >= r + 1e-4

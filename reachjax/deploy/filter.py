@@ -156,18 +156,32 @@ class SafetyFilter:
     def filter(self, t: ArrayLike, x: Array, u_nominal: ArrayLike) -> FilterOutput:
         """The input to apply at time-to-go ``t`` (seconds) in state ``x`` (``(state_dim,)``)
         given the nominal ``u_nominal`` (``(control_dim,)``)."""
+        u, active, _ = self.apply(t, x, u_nominal)
+        return FilterOutput(u, active)
+
+    def apply(self, t: ArrayLike, x: Array, u_nominal: ArrayLike) -> tuple[Array, Array, Array]:
+        """``(u, active, d*)`` in one pass through the value function (what ``filter`` and the
+        filtered loop's policy use)."""
         lo, hi = self.control_box(x.dtype)
         u_nom = jnp.clip(jnp.asarray(u_nominal, x.dtype).reshape(lo.shape), lo, hi)
         if self.mode == "switch":
-            active = self.monitor(t, x) < self.margin
-            u_safe, _ = self.value.policy(t, x)
-            return FilterOutput(jnp.clip(jnp.where(active, u_safe, u_nom), lo, hi), active)
-        b, r = self._constraint(t, x)
+            v, u_safe, d = self._value_and_policy(t, x)
+            active = self.sign * (v - self.level) < self.margin
+            return jnp.clip(jnp.where(active, u_safe, u_nom), lo, hi), active, d
+        b, r, d = self._constraint(t, x)
         u, active = box_qp(u_nom, b, r, lo, hi)
-        return FilterOutput(u, active)
+        return u, active, d
 
-    def _constraint(self, t: ArrayLike, x: Array) -> tuple[Array, Array]:
-        """``(b, r)``: the qp constraint ``b . u >= r`` at ``(t, x)``."""
+    def _value_and_policy(self, t: ArrayLike, x: Array) -> tuple[Array, Array, Array]:
+        """``(V, u*, d*)``: one fused pass where the policy is the default one from ``grad_x V``."""
+        if type(self.value).policy is ValueBase.policy:
+            v, p = self.value.value_and_grad(t, x)
+            return v, self.system.optimal_control(x, p), self.system.optimal_disturbance(x, p)
+        u, d = self.value.policy(t, x)
+        return self.value.value(t, x), u, d
+
+    def _constraint(self, t: ArrayLike, x: Array) -> tuple[Array, Array, Array]:
+        """``(b, r, d*)``: the qp constraint ``b . u >= r`` at ``(t, x)`` and the disturbance in it."""
         system: ControlAffineSystem = self.system  # type: ignore[assignment]  # checked in __post_init__
         t = jnp.asarray(t, x.dtype)
         v, (v_t, p) = jax.value_and_grad(self.value.value, argnums=(0, 1))(t, x)
@@ -177,7 +191,7 @@ class SafetyFilter:
         if system.disturbance_dim:
             free = free + p @ (system.disturbance_matrix(x) @ d)
         b = self.sign * (system.control_matrix(x).T @ p)
-        return b, -self.alpha * m - self.sign * free
+        return b, -self.alpha * m - self.sign * free, d
 
     def disturbance(self, t: ArrayLike, x: Array) -> Array:
         """``(disturbance_dim,)`` the worst-case disturbance ``d*`` the certificate assumes."""
@@ -262,11 +276,13 @@ class FilteredPolicy(ValueBase):
         safety_filter: the ``SafetyFilter`` (pytree leaves: its value's).
         nominal: ``nominal(t, x) -> (control_dim,)`` a JAX callable (static; its code is fingerprinted).
         name: recorded in the fingerprint.
+        enabled: False for the nominal loop alone (clipped to the input box, same ``d*``).
     """
 
     safety_filter: SafetyFilter
     nominal: Any
     name: str = "nominal"
+    enabled: bool = True
 
     @property
     def system(self) -> System:
@@ -279,27 +295,33 @@ class FilteredPolicy(ValueBase):
         return self.safety_filter.value.value_and_grad(t, x)
 
     def policy(self, t: ArrayLike, x: Array) -> tuple[Array, Array]:
-        u = self.safety_filter.filter(t, x, self.nominal(t, x)).u
-        return u, self.safety_filter.disturbance(t, x)
+        u, _, d = self.safety_filter.apply(t, x, self.nominal(t, x))
+        if not self.enabled:
+            lo, hi = self.safety_filter.control_box(x.dtype)
+            u = jnp.clip(jnp.asarray(self.nominal(t, x), x.dtype).reshape(lo.shape), lo, hi)
+        return u, d
 
     def fingerprint(self) -> str:
         """SHA-256 of the filter's value, its settings and certificate, and the nominal's code."""
         from reachjax.util.fingerprint import code_fingerprint, fingerprint
 
         return fingerprint({"kind": "safety_filter", "value": self.safety_filter.value.fingerprint(),
-                            "filter": self.safety_filter.config(), "name": self.name,
+                            "filter": self.safety_filter.config(), "name": self.name, "enabled": self.enabled,
                             "nominal": code_fingerprint(self.nominal, "nominal")})
 
 
-jax.tree_util.register_dataclass(FilteredPolicy, data_fields=["safety_filter"], meta_fields=["nominal", "name"])
+jax.tree_util.register_dataclass(FilteredPolicy, data_fields=["safety_filter"],
+                                 meta_fields=["nominal", "name", "enabled"])
 
 
-def filter_policy(safety_filter: SafetyFilter, nominal: Callable, name: str = "nominal") -> FilteredPolicy:
+def filter_policy(safety_filter: SafetyFilter, nominal: Callable, name: str = "nominal", *,
+                  enabled: bool = True) -> FilteredPolicy:
     """The filtered closed loop with ``nominal(t, x) -> u`` as a policy ``verify`` certifies:
-    ``verify(filter_policy(f, nominal), settings, set_value=f.value)``."""
+    ``verify(filter_policy(f, nominal), settings, set_value=f.value)``; ``enabled=False``: the
+    nominal loop alone, for comparison."""
     if not isinstance(safety_filter, SafetyFilter):
         raise TypeError(f"safety_filter must be an rj.deploy.SafetyFilter; got {type(safety_filter).__name__}")
     if not callable(nominal):
         raise TypeError(f"nominal must be a JAX callable nominal(t, x) -> u (control_dim,); got "
                         f"{type(nominal).__name__}")
-    return FilteredPolicy(safety_filter, nominal, name)
+    return FilteredPolicy(safety_filter, nominal, name, bool(enabled))
