@@ -17,7 +17,15 @@ import pytest
 
 import reachjax as rj
 from reachjax.certificates.results import Certificate, Volume
-from reachjax.deploy import SafetyFilter, box_qp, export_filter, filter_policy
+from reachjax.deploy import (
+    SafetyFilter,
+    box_qp,
+    export_filter,
+    filter_policy,
+    rollout_arrays,
+    simulate_exported,
+    simulate_filter,
+)
 from reachjax.simulate.rollouts import RolloutSettings, rollout
 from reachjax.systems import make_system
 from reachjax.value.base import ValueFunction, ValueModel
@@ -186,10 +194,17 @@ def test_the_filtered_loop_is_a_policy_rollouts_and_verify_take(siren):
     assert policy.fingerprint() != other.fingerprint() != siren.fingerprint()
     settings = RolloutSettings(dt=0.05, chunk_size=64)
     x = np.asarray(_states(64, seed=7))
-    out = rollout(policy, x, settings)
-    pure = rollout(siren, x, settings)
-    np.testing.assert_array_equal(out["values"], pure["values"])  # the set's value, at the horizon
-    assert not np.array_equal(out["costs"], pure["costs"])  # a different closed loop
+    values, costs, unsafe = rollout_arrays(rollout(policy, x, settings), "values", "costs", "unsafe")
+    pure_values, pure_costs = rollout_arrays(rollout(siren, x, settings), "values", "costs")
+    np.testing.assert_array_equal(values, pure_values)  # the set's value, at the horizon
+    assert not np.array_equal(costs, pure_costs)  # a different closed loop
+    loop = simulate_filter(policy, x, settings, keep=2)  # the demo's simulator: the same loop
+    np.testing.assert_array_equal(loop.costs, costs)
+    np.testing.assert_array_equal(loop.unsafe, unsafe)
+    assert loop.trajectories.shape == (2, 21, 9) and 0 < loop.intervention_rate()["steps"] < 1
+    alone = simulate_filter(filter_policy(f, _toward_origin, enabled=False), x, settings)
+    assert alone.intervention_rate() == {"steps": 0.0, "trajectories": 0.0}
+    assert alone.collision_rate().k > loop.collision_rate().k
     result = rj.verify(policy, rj.VerifySettings(n=64, epsilon=0.5, beta=1e-2, volume_samples=2000,
                                                  iterative_rounds=0), set_value=siren,
                        rollout_settings=settings, progress=False)
@@ -279,6 +294,45 @@ def _copy(art, tmp_path):
     for p in Path(art.directory).iterdir():
         (target / p.name).write_bytes(p.read_bytes())
     return target
+
+
+@pytest.mark.slow
+@pytest.mark.slow
+def test_the_loop_from_the_artifact_is_the_librarys(artifact):
+    f, art = artifact
+    loaded = _loader().load_filter(art.directory)
+    x = np.asarray(_states(32, seed=11))
+    settings = RolloutSettings(dt=0.05)
+    lib = simulate_filter(filter_policy(f, _toward_origin), x, settings)
+    exported = simulate_exported(loaded.filter, SYSTEM, _toward_origin, x, settings)
+    np.testing.assert_allclose(exported.costs, lib.costs, atol=1e-4)
+    assert np.mean(exported.unsafe == lib.unsafe) >= 0.95
+
+
+@pytest.mark.slow
+def test_the_export_command_builds_the_artifact_of_a_verified_checkpoint(tmp_path, capsys):
+    from reachjax.certificates.files import save_verification
+    from reachjax.certificates.results import Verification
+    from reachjax.cli import main
+
+    value = rj.pretrained("multivehicle_avoid")
+    def results(fingerprint):
+        return Verification("multivehicle", SYSTEM.mode, {}, Volume.of(10, 100), None, (), _certificate(), None, {},
+                            None, {}, None, {"policy_fingerprint": fingerprint}, {})
+    save_verification(results("f" * 64), tmp_path / "other")
+    argv = ["export", "--checkpoint", "pretrained:multivehicle_avoid", "--out", str(tmp_path / "art")]
+    assert main([*argv, "--results", str(tmp_path / "other" / "results.json")]) == 2
+    assert "pass the checkpoint that was verified" in capsys.readouterr().err
+    save_verification(results(value.fingerprint()), tmp_path / "run")
+    assert main([*argv, "--results", str(tmp_path / "run"), "--margin", "0.05"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["certificate"]["level"] == 0.1
+    loaded = _loader().load_filter(tmp_path / "art")
+    assert loaded.certificate["filter"]["margin"] == 0.05
+    assert loaded.certificate["provenance"]["checkpoint"] == "pretrained:multivehicle_avoid"
+    x = np.asarray(_states(16, seed=12))
+    np.testing.assert_allclose(loaded.monitor(0.5, x), np.asarray(jax.vmap(value.value, (None, 0))(0.5, x)) - 0.1,
+                               atol=1e-4)
 
 
 @pytest.mark.slow
