@@ -9,6 +9,9 @@
    filtered loop (Clopper-Pearson intervals), the intervention rate, a figure.
 4. Export the filter, load it with ``reachjax/deploy/loader.py``, compare it with the library on
    10,000 states, time it, and run the same closed loop from the artifact.
+
+``python -m experiments.filter_demo --onnx-probe`` (needs jax2onnx and onnxruntime) reports
+whether jax2onnx converts the SIREN value and its input gradient.
 """
 
 from __future__ import annotations
@@ -97,7 +100,53 @@ def _compare_artifact(f, loaded, num, key) -> dict:
             "filter_seconds_per_1000_states": per_1000}
 
 
+def onnx_probe() -> dict:
+    """Whether jax2onnx converts the SIREN value and its input gradient (checked with onnxruntime)."""
+    import jax2onnx
+    import onnxruntime as ort
+
+    from reachjax.value.base import ValueModel
+    from reachjax.value.siren import _batched_pass
+
+    model = ValueModel(rj.make_system("multivehicle"), 16, 1)
+    value = model.bind(model.init(jax.random.PRNGKey(0)))
+    norm = model.normalisation
+    scale = norm.value_var / norm.value_normto
+
+    def inputs(t, x):
+        mean, var = jnp.asarray(norm.state_mean, x.dtype), jnp.asarray(norm.state_var, x.dtype)
+        return jnp.concatenate([t[:, None], (x - mean) / var], axis=1)
+
+    def batched_value(t, x):  # written for a batch: jax2onnx has no batching rule for flax's Dense
+        return model.network.apply(value.params, inputs(t, x))[:, 0] * scale + norm.value_mean
+
+    def autodiff_gradient(t, x):
+        return jax.grad(lambda y: jnp.sum(batched_value(t, y)))(x)
+
+    def fused_gradient(t, x):  # the library's hand-written backward pass
+        return _batched_pass(value.params, inputs(t, x))[1][:, 1:] / jnp.asarray(norm.state_var, x.dtype) * scale
+
+    x = np.asarray(model.system.sample_test_box(jax.random.PRNGKey(1), 256))
+    t = np.asarray(jax.random.uniform(jax.random.PRNGKey(2), (256,)))
+    reference = {"value": np.asarray(jax.vmap(value.value)(t, x)),
+                 "gradient": np.asarray(jax.vmap(lambda a, b: value.value_and_grad(a, b)[1])(t, x))}
+    out = {"jax2onnx": getattr(jax2onnx, "__version__", None), "onnxruntime": ort.__version__, "states": 256}
+    for name, fn, ref in (("value", batched_value, "value"), ("autodiff_gradient", autodiff_gradient, "gradient"),
+                          ("fused_gradient", fused_gradient, "gradient")):
+        try:
+            onnx_model = jax2onnx.to_onnx(fn, [("B",), ("B", 9)])
+            session = ort.InferenceSession(onnx_model.SerializeToString())
+            got = session.run(None, {i.name: a for i, a in zip(session.get_inputs(), (t, x), strict=True)})[0]
+            out[name] = {"converted": True, "max_abs_diff": float(np.max(np.abs(got - reference[ref])))}
+        except Exception as err:  # the converter's error is the finding
+            out[name] = {"converted": False, "error": f"{type(err).__name__}: {str(err).splitlines()[0]}"}
+    return out
+
+
 def main(argv=None) -> int:
+    if argv is None and sys.argv[1:] == ["--onnx-probe"]:
+        print(json.dumps(onnx_probe(), indent=1))
+        return 0
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=20_000)
     p.add_argument("--epsilon", type=float, default=1e-2)
