@@ -130,8 +130,11 @@ def onnx_probe() -> dict:
     t = np.asarray(jax.random.uniform(jax.random.PRNGKey(2), (256,)))
     reference = {"value": np.asarray(jax.vmap(value.value)(t, x)),
                  "gradient": np.asarray(jax.vmap(lambda a, b: value.value_and_grad(a, b)[1])(t, x))}
-    out = {"jax2onnx": getattr(jax2onnx, "__version__", None), "onnxruntime": ort.__version__, "states": 256}
-    for name, fn, ref in (("value", batched_value, "value"), ("autodiff_gradient", autodiff_gradient, "gradient"),
+    from importlib import metadata
+
+    out = {"jax2onnx": metadata.version("jax2onnx"), "onnxruntime": ort.__version__, "states": 256}
+    for name, fn, ref in (("vmapped_value", jax.vmap(value.value), "value"), ("value", batched_value, "value"),
+                          ("autodiff_gradient", autodiff_gradient, "gradient"),
                           ("fused_gradient", fused_gradient, "gradient")):
         try:
             onnx_model = jax2onnx.to_onnx(fn, [("B",), ("B", 9)])
