@@ -21,6 +21,7 @@ import dataclasses
 import hashlib
 import json
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -54,7 +55,7 @@ class Artifact:
     files: dict
 
 
-def canonical_sha256(data) -> str:
+def canonical_sha256(data: Any) -> str:
     """SHA-256 hex of ``json.dumps(data, sort_keys=True, separators=(",", ":"))`` (the loader's rule)."""
     return hashlib.sha256(json.dumps(data, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 

@@ -148,7 +148,7 @@ class SafetyFilter:
         certified set (for avoid, ``V - level``)."""
         return self.sign * (self.value.value(t, x) - self.level)
 
-    def control_box(self, dtype=jnp.float32) -> tuple[Array, Array]:
+    def control_box(self, dtype: Any = jnp.float32) -> tuple[Array, Array]:
         """``(lo, hi)``, each ``(control_dim,)``: the admissible inputs."""
         lo, hi = control_bounds(self.system)
         return jnp.asarray(lo, dtype), jnp.asarray(hi, dtype)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
@@ -35,7 +36,7 @@ class ArtifactError(ValueError):
     """An artifact that is incomplete, edited or corrupt."""
 
 
-def canonical_sha256(data) -> str:
+def canonical_sha256(data: Any) -> str:
     """SHA-256 hex of the canonical JSON (sorted keys, no spaces)."""
     return hashlib.sha256(json.dumps(data, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
