@@ -159,6 +159,8 @@ def main(argv=None) -> int:
     p.add_argument("--fresh", type=int, default=2000, help="fresh states of the certified set for the rates")
     p.add_argument("--margins", type=lambda text: [float(m) for m in text.split(",")], default=[0.0, 0.1],
                    help="comma-separated switching margins (V units); the last one is exported")
+    p.add_argument("--filter-mode", default="switch", choices=("switch", "qp"))
+    p.add_argument("--alpha", type=float, default=1.0, help="qp: decay rate of the margin, 1/s")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="docs/runs/filter_demo.json")
     p.add_argument("--figure", default="docs/filter_demo.png")
@@ -181,7 +183,7 @@ def main(argv=None) -> int:
     nominal_loop = simulate_filter(filter_policy(base, go_to_goal, enabled=False), fresh, rs, keep=24)
     loops = []
     for margin in args.margins:  # each filtered loop certified by itself, on the same samples (same seed)
-        f = SafetyFilter(value, pure.certificate, mode="switch", margin=margin)
+        f = SafetyFilter(value, pure.certificate, mode=args.filter_mode, margin=margin, alpha=args.alpha)
         t0 = time.time()
         filtered = rj.verify(filter_policy(f, go_to_goal, "go_to_goal"), settings, set_value=value,
                              rollout_settings=rs, progress=False)
@@ -202,7 +204,7 @@ def main(argv=None) -> int:
     shown = (list(np.flatnonzero(nominal_loop.unsafe[:24])) + list(range(24)))[:3]  # collisions of the nominal
     rj.plotting.plot_filter_trajectories(nominal_loop.trajectories[shown], filtered_loop.trajectories[shown],
                                          args.figure, radius=f.system.radius, goals=GOALS,
-                                         title=f"margin {f.margin:g}")
+                                         title=f"{f.mode}, margin {f.margin:g}")
     report = {
         "command": "PYTHONPATH=. python -m experiments.filter_demo " + shlex.join(sys.argv[1:] if argv is None
                                                                                   else argv),
@@ -211,7 +213,7 @@ def main(argv=None) -> int:
         "verify_settings": {"n": args.n, "epsilon": args.epsilon, "beta": args.beta, "seed": args.seed,
                             "volume_samples": args.volume_samples, "selection": settings.selection},
         "nominal": {"controller": "go to goal", "goals": GOALS, "gain": GAIN},
-        "filter": {"mode": "switch", "level": f.level},
+        "filter": {"mode": f.mode, "alpha": f.alpha, "level": f.level},
         "pure_policy_certificate": _cert(pure.certificate),
         "pure_learned_set": dataclasses.asdict(pure.learned_set),
         "fresh_states": args.fresh,
