@@ -27,6 +27,7 @@ nav:
   - Development history: history.md
   - Counterexamples and grid checks: falsification.md
   - Reliability: reliability.md
+  - Deploy a safety filter: deploy.md
   - Scale: scale.md
   - results.json schema: results-schema.md
   - API:
@@ -39,6 +40,7 @@ nav:
       - reachjax.training: api/training.md
       - reachjax.grid: api/grid.md
       - reachjax.search: api/search.md
+      - reachjax.deploy: api/deploy.md
       - reachjax.study: api/study.md
       - reachjax.modes, zoo, types: api/top_level.md
       - reachjax.plotting: api/plotting.md
