@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +18,7 @@ import numpy as np
 from reachjax.certificates.scenario import clopper_pearson_interval
 from reachjax.deploy.filter import FilteredPolicy, SafetyFilter
 from reachjax.simulate.rollouts import (
+    Rollouts,
     RolloutSettings,
     running_cost_init,
     running_cost_update,
@@ -32,10 +32,10 @@ from reachjax.util.safe_load import validate_states
 __all__ = ["ClosedLoop", "Rate", "certified_states", "rollout_arrays", "simulate_exported", "simulate_filter"]
 
 
-def rollout_arrays(out: Any, *names: str) -> tuple[np.ndarray, ...]:
+def rollout_arrays(out: Rollouts, *names: str) -> tuple[np.ndarray, ...]:
     """The arrays ``names`` (``"unsafe"``, ``"costs"``, ``"values"``...) of what ``rollout``
     returns: the one place this package and its tests read rollout results."""
-    return tuple(np.asarray(out[name]) for name in names)
+    return tuple(np.asarray(getattr(out, name)) for name in names)
 
 
 @dataclasses.dataclass(frozen=True)

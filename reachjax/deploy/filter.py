@@ -34,7 +34,7 @@ from reachjax.certificates.results import Certificate
 from reachjax.systems.base import System
 from reachjax.systems.control_affine import ControlAffineSystem
 from reachjax.types import Array, ArrayLike
-from reachjax.value.base import Value, ValueBase, as_value
+from reachjax.value.base import Value, as_value
 
 FILTER_MODES = ("switch", "qp")
 
@@ -174,7 +174,7 @@ class SafetyFilter:
 
     def _value_and_policy(self, t: ArrayLike, x: Array) -> tuple[Array, Array, Array]:
         """``(V, u*, d*)``: one fused pass where the policy is the default one from ``grad_x V``."""
-        if type(self.value).policy is ValueBase.policy:
+        if type(self.value).policy is Value.policy:
             v, p = self.value.value_and_grad(t, x)
             return v, self.system.optimal_control(x, p), self.system.optimal_disturbance(x, p)
         u, d = self.value.policy(t, x)
@@ -268,7 +268,7 @@ def box_qp(u_nom: Array, b: Array, r: ArrayLike, lo: Array, hi: Array) -> tuple[
 
 
 @dataclasses.dataclass(frozen=True)
-class FilteredPolicy(ValueBase):
+class FilteredPolicy(Value):
     """The closed loop a filter deploys, as a ``Value`` for ``verify(..., policy=...)``: the
     value of the filter's set, and the policy ``(filter(t, x, nominal(t, x)).u, d*)``.
 
@@ -280,9 +280,9 @@ class FilteredPolicy(ValueBase):
     """
 
     safety_filter: SafetyFilter
-    nominal: Any
-    name: str = "nominal"
-    enabled: bool = True
+    nominal: Any = dataclasses.field(metadata={"static": True})
+    name: str = dataclasses.field(default="nominal", metadata={"static": True})
+    enabled: bool = dataclasses.field(default=True, metadata={"static": True})
 
     @property
     def system(self) -> System:
@@ -308,10 +308,6 @@ class FilteredPolicy(ValueBase):
         return fingerprint({"kind": "safety_filter", "value": self.safety_filter.value.fingerprint(),
                             "filter": self.safety_filter.config(), "name": self.name, "enabled": self.enabled,
                             "nominal": code_fingerprint(self.nominal, "nominal")})
-
-
-jax.tree_util.register_dataclass(FilteredPolicy, data_fields=["safety_filter"],
-                                 meta_fields=["nominal", "name", "enabled"])
 
 
 def filter_policy(safety_filter: SafetyFilter, nominal: Callable, name: str = "nominal", *,
