@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import logging
 import math
 import sys
 from pathlib import Path
@@ -844,8 +845,22 @@ def _consent(args):
     return allow_recorded_imports(trust=trust, paths=paths)
 
 
+class _StderrHandler(logging.Handler):
+    """The library's warnings as ``warning: ...`` lines on the current ``sys.stderr``."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        print(f"{record.levelname.lower()}: {record.getMessage()}", file=sys.stderr)
+
+
+def _log_to_stderr() -> None:
+    logger = logging.getLogger("reachjax")
+    if not any(isinstance(h, _StderrHandler) for h in logger.handlers):
+        logger.addHandler(_StderrHandler(logging.WARNING))
+
+
 def main(argv=None) -> int:
     """Run one command; returns the exit status (0 ok, 1 training diverged, 2 user error)."""
+    _log_to_stderr()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

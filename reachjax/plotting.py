@@ -57,13 +57,14 @@ def _save(fig, path) -> Path:
 def draw_figures(draw):
     """``draw(reachjax.plotting)``; without matplotlib (the ``plots`` extra) a warning naming the
     extra on stderr and None: results are never lost to a missing plotting extra."""
+    import logging
     import sys
 
     try:
         _pyplot()
         return draw(sys.modules[__name__])
     except ImportError as err:
-        print(f"warning: no figures drawn ({err}); results are saved", file=sys.stderr)
+        logging.getLogger(__name__).warning("no figures drawn (%s); results are saved", err)
         return None
 
 
