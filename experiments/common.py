@@ -11,8 +11,9 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from reachjax.cli import devices_arg
+from reachjax.cli import _parse_count, devices_arg
 from reachjax.study.pipeline import SliceSpec, Study, run_study
+from reachjax.util.limits import check_refit_seeds
 
 __all__ = ["SliceSpec", "Study", "study_main"]
 
@@ -32,7 +33,7 @@ def study_main(build, argv=None):
     parser.add_argument("--no-falsify", action="store_true", help="skip the counterexample search")
     parser.add_argument("--falsifier-labels", action="store_true",
                         help="refit on the falsifier's counterexamples too, in place of as many uniform labels")
-    parser.add_argument("--refit-seeds", type=int, default=None, metavar="K",
+    parser.add_argument("--refit-seeds", default=None, metavar="K",
                         help="refit the same labels K times (refit seeds 0..K-1) and certify each adjusted tube: "
                              "the adjusted volume's mean and range (default 1)")
     parser.add_argument("--devices", default=None, type=devices_arg, metavar="N|all",
@@ -40,13 +41,17 @@ def study_main(build, argv=None):
                              "devices or on all (default: the default device); results do not depend on it")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    refit_seeds = None
+    if args.refit_seeds is not None:  # refused before the study is built
+        try:
+            refit_seeds = check_refit_seeds(_parse_count(args.refit_seeds, "--refit-seeds"), name="--refit-seeds")
+        except ValueError as err:
+            parser.error(str(err))
     study = build(args.preset, checkpoint=args.checkpoint)
     if args.seed is not None:
         study = study.with_seed(args.seed)
     if args.refit_seeds is not None:
-        if args.refit_seeds < 1:
-            parser.error(f"--refit-seeds must be >= 1; got {args.refit_seeds}")
-        study = dataclasses.replace(study, refit_seeds=args.refit_seeds)
+        study = dataclasses.replace(study, refit_seeds=refit_seeds)
     if args.devices is not None:
         study = dataclasses.replace(study, devices=args.devices)
     if args.no_falsify:

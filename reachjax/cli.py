@@ -426,8 +426,8 @@ def _run_verify(args):
                               iterative_rounds=args.iterative_rounds, early_exit=not args.no_early_exit)
     falsify = (FalsifySettings(budget=args.falsify_budget, method=args.falsify_method, seed=args.seed)
                if args.falsify_budget else None)
-    planned = (settings.n + settings.iterative_rounds * int(iterative_sample_size(settings.epsilon, settings.beta))
-               + args.falsify_budget)
+    per_round = int(iterative_sample_size(settings.epsilon, settings.beta)) if settings.iterative_rounds else 0
+    planned = settings.n + settings.iterative_rounds * per_round + args.falsify_budget
     if planned > MAX_ROLLOUTS and not args.force:
         raise ValueError(f"this verification plans {planned:,} rollouts, more than {MAX_ROLLOUTS:,}; "
                          "pass --force if that is meant")
@@ -447,6 +447,7 @@ def _run_verify(args):
     check_rollout_work(planned, rollout_settings.resolve_horizon(policy.system.t_max), rollout_settings.dt,
                        force=args.force)
     with directory_lock(out):
+        check_output_dir(out, resume=args.resume, force=args.force)  # again under the lock: a run may have ended
         for stale in out.glob(".*.tmp"):  # half-written files of a killed run (each write is atomic)
             stale.unlink(missing_ok=True)
         if args.force and not args.resume:
@@ -487,9 +488,9 @@ def checkpoint_provenance(checkpoint) -> dict:
                 digest.update(block)
     out: dict[str, object] = {"checkpoint": str(checkpoint), "checkpoint_sha256": digest.hexdigest()}
     if path.is_dir():  # a training run (or one of its checkpoints): the step whose weights were loaded
-        steps = [int(p.name) for p in (path / "checkpoints").glob("*") if p.name.isdigit()] \
-            if (path / "checkpoints").is_dir() else ([int(path.name)] if path.name.isdigit() else [])
-        out["training_step"] = max(steps) if steps else None
+        from reachjax.training.deepreach import restored_step
+
+        out["training_step"] = restored_step(path)
     return out
 
 

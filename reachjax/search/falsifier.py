@@ -57,6 +57,7 @@ from reachjax.simulate.sampling import SetSampler
 from reachjax.systems.base import System, wrap_angle
 from reachjax.types import ArrayLike, PathLike
 from reachjax.util.files import atomic_save_npz, atomic_write_json
+from reachjax.util.limits import check_falsify_budget
 from reachjax.value.base import HeldControl, Value, as_value, same_problem
 
 __all__ = [
@@ -114,9 +115,11 @@ class FalsifySettings:
             raise ValueError(f"method must be one of {FALSIFY_METHODS}; got method={self.method!r}")
         for name in ("budget", "batch", "max_steps", "seed"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, np.integer)) and value >= (0 if name == "seed" else 1)):
+            if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= (0 if name == "seed" else 1)):
                 raise ValueError(f"{name} must be a {'non-negative' if name == 'seed' else 'positive'} "
                                  f"integer; got {name}={value!r}")
+        if self.seed >= 2 ** 63:
+            raise ValueError(f"seed must be an integer in [0, 2**63); got seed={self.seed!r}")
         for name in ("step_size", "perturbation", "min_spread"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -362,7 +365,8 @@ def _cross_entropy_search(policy, set_value, pool, times, dt, t_top, *, settings
 
 def falsify(policy: Value, settings: FalsifySettings = FalsifySettings(), *,
             set_value: Value | None = None,
-            rollout_settings: RolloutSettings = RolloutSettings(), engine: Engine | None = None) -> Falsification:
+            rollout_settings: RolloutSettings = RolloutSettings(), engine: Engine | None = None,
+            force: bool = False) -> Falsification:
     """Search ``S_delta`` for counterexamples and confirm each with a plain rollout and with
     the certificate's early-exit rollout path.
 
@@ -373,6 +377,8 @@ def falsify(policy: Value, settings: FalsifySettings = FalsifySettings(), *,
         rollout_settings: the same Euler step and horizon as certification.
         engine: where the pool's values and the confirming rollouts run (``reachjax.simulate.engine``;
             default: the default device); the search itself runs on the default device.
+        force: allow a budget past the limits of ``reachjax.util.limits`` (refused by default, with
+            the estimate).
 
     Returns:
         a ``Falsification``: confirmed, deduplicated counterexample states with their set
@@ -385,6 +391,7 @@ def falsify(policy: Value, settings: FalsifySettings = FalsifySettings(), *,
     same_problem(policy, set_value)
     system = set_value.system
     horizon = rollout_settings.resolve_horizon(system.t_max)
+    check_falsify_budget(settings.budget, horizon, rollout_settings.dt, force=force)
     pool = _uniform_pool(set_value, settings, horizon, settings.budget + settings.batch, engine)
     center, half = _box(system)
     if settings.method == "uniform":

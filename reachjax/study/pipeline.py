@@ -35,6 +35,7 @@ from reachjax.training import refit as outlier_adjusted
 from reachjax.training.deepreach import preset_settings, train
 from reachjax.training.loading import load_value_model
 from reachjax.util.files import atomic_write_json, directory_lock, to_json
+from reachjax.util.limits import check_refit_seeds
 from reachjax.util.provenance import machine
 from reachjax.value.base import Value
 from reachjax.verification import VerifySettings, verify
@@ -91,8 +92,7 @@ class Study:
     devices: int | str | None = None
 
     def __post_init__(self):
-        if not (isinstance(self.refit_seeds, int) and self.refit_seeds >= 1):
-            raise ValueError(f"refit_seeds must be an integer >= 1; got {self.refit_seeds!r}")
+        check_refit_seeds(self.refit_seeds)
 
     def with_seed(self, seed: int) -> Study:
         """The same study with every random stream derived from ``seed``: the verifications

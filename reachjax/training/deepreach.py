@@ -48,6 +48,7 @@ __all__ = [
     "make_optimizer",
     "make_train_step",
     "preset_settings",
+    "restored_step",
     "sample_batch",
     "train",
 ]
@@ -55,6 +56,7 @@ __all__ = [
 #: Named training settings of ``preset_settings``.
 TRAIN_PRESETS = ("quick", "paper")
 #: Settings that may change between a run and its resumption (they do not alter the result).
+MAX_INT32 = 2 ** 31 - 1
 RESUMABLE_FIELDS = ("num_steps", "checkpoint_every", "log_every", "keep_checkpoints")
 
 
@@ -104,6 +106,11 @@ class TrainSettings:
                 raise ValueError(f"{name} must be a non-negative integer; got {getattr(self, name)!r}")
         if self.seed >= 2 ** 63:
             raise ValueError(f"seed must be below 2**63; got {self.seed!r}")
+        for name in ("numpoints", "pretrain_iters", "counter_end", "num_steps", "num_src_samples", "hidden_features",
+                     "num_hidden_layers", "checkpoint_every", "log_every", "keep_checkpoints"):
+            if getattr(self, name) > MAX_INT32:  # the step counter and the batch shapes are int32
+                raise ValueError(f"{name} must be at most 2**31 - 1 ({MAX_INT32:,}; the step counter is int32); "
+                                 f"got {getattr(self, name)!r}")
         if self.num_src_samples > self.numpoints:
             raise ValueError(f"num_src_samples ({self.num_src_samples}) exceeds numpoints ({self.numpoints})")
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
@@ -352,6 +359,19 @@ def _run_dir_and_step(path: Path) -> tuple[Path, int | None]:
 
 def load_trained(out_dir_or_checkpoint: PathLike) -> NeuralValue:
     """The value function of a run directory (its latest checkpoint) or of ``OUT/checkpoints/<step>``."""
+    return _load_trained(out_dir_or_checkpoint)[0]
+
+
+def restored_step(out_dir_or_checkpoint: PathLike) -> int:
+    """The training step ``load_trained`` restores: the named ``checkpoints/<step>``, or the
+    newest checkpoint that can be read (a damaged newer one is skipped, as when loading)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # loading the model warned about a damaged one
+        return _load_trained(out_dir_or_checkpoint)[1]
+
+
+def _load_trained(out_dir_or_checkpoint: PathLike) -> tuple[NeuralValue, int]:
+    """``(value, step)``: ``load_trained``'s value function and the step whose weights it holds."""
     run_dir, step = _run_dir_and_step(Path(out_dir_or_checkpoint))
     try:
         config = json.loads((run_dir / "config.json").read_text())
@@ -372,9 +392,9 @@ def load_trained(out_dir_or_checkpoint: PathLike) -> NeuralValue:
             raise FileNotFoundError(f"{run_dir} has no checkpoints yet")
         like = jax.eval_shape(lambda: init_train_state(model, settings)._asdict())
         if step is None:  # the newest that can be read (a damaged one is warned about)
-            params = store.restore_latest(like)[1]["params"]
+            step, restored = store.restore_latest(like)
         else:
-            params = store.restore_step(step, like)["params"]
+            restored = store.restore_step(step, like)
     finally:
         store.close()
-    return model.bind(params)
+    return model.bind(restored["params"]), int(step)

@@ -61,13 +61,15 @@ def atomic_write_json(path, data) -> Path:
 
 
 def to_json(obj):
-    """Plain-JSON copy of ``obj``: numpy to Python, tuples to lists, NaN and inf to None."""
+    """Plain-JSON copy of ``obj``: numpy and JAX arrays to Python, tuples to lists, NaN and inf to None."""
     if isinstance(obj, dict):
         return {str(k): to_json(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [to_json(v) for v in obj]
     if isinstance(obj, np.ndarray):
         return to_json(obj.tolist())
+    if hasattr(obj, "__array__") and hasattr(obj, "dtype") and hasattr(obj, "shape"):  # a JAX array
+        return to_json(np.asarray(obj).tolist())
     if isinstance(obj, np.generic):
         obj = obj.item()
     if isinstance(obj, float) and not np.isfinite(obj):
