@@ -5,11 +5,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import shutil
 import warnings
 
 import jax.numpy as jnp
-import numpy as np
 import pytest
 
 from reachjax.cli import checkpoint_provenance, main

@@ -115,7 +115,8 @@ class FalsifySettings:
             raise ValueError(f"method must be one of {FALSIFY_METHODS}; got method={self.method!r}")
         for name in ("budget", "batch", "max_steps", "seed"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= (0 if name == "seed" else 1)):
+            least = 0 if name == "seed" else 1
+            if isinstance(value, bool) or not (isinstance(value, (int, np.integer)) and value >= least):
                 raise ValueError(f"{name} must be a {'non-negative' if name == 'seed' else 'positive'} "
                                  f"integer; got {name}={value!r}")
         if self.seed >= 2 ** 63:
