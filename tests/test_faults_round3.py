@@ -8,6 +8,7 @@ import json
 import warnings
 
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from reachjax.cli import checkpoint_provenance, main
@@ -160,3 +161,66 @@ def test_study_refuses_refit_seeds_that_are_not_counts():
         check_refit_seeds(10 ** 9)
     fields = {f.name for f in dataclasses.fields(Study)}
     assert "refit_seeds" in fields
+
+
+# ---------------------------------------------------------------------------- compare trusts no grid
+
+
+def _saved_grid(tmp_path, shift=0.0, values=None):
+    from reachjax.grid import solve as G
+
+    system = make_system("dubins3d", "avoid", t_max=0.5)
+    states = G.lattice_states(system, (9, 9, 8)).astype(np.float32)
+    np.testing.assert_allclose(states, G.grid_states(system, (9, 9, 8)), atol=1e-6)  # the solver's own lattice
+    spacing = (system.state_test_range[0][1] - system.state_test_range[0][0]) / 8
+    states[..., 0] += shift * spacing
+    if values is None:
+        values = np.linalg.norm(states[..., :2], axis=-1) - 0.5
+    gt = G.GroundTruth(states=states, values=np.asarray(values, np.float32), system=system)
+    return G.save_ground_truth(gt, tmp_path / f"gt{shift}.npz"), gt
+
+
+def test_a_ground_truth_shifted_by_half_a_cell_is_refused(tmp_path, capsys):
+    from reachjax.grid import solve as G
+    from reachjax.grid.metrics import compare
+
+    good, _ = _saved_grid(tmp_path)
+    assert G.load_ground_truth(good).shape == (9, 9, 8)
+    shifted, raw = _saved_grid(tmp_path, shift=0.5)
+    with pytest.raises(ValueError, match=r"not the 9x9x8 grid of the test box of dubins3d \(dim 0 is off by up to "
+                                         r"0\.5 cells"):
+        G.load_ground_truth(shifted)
+    with pytest.raises(ValueError, match=r"dim 0 is off by up to 0\.5 cells"):
+        compare(load_trained_free_value(), raw)  # the API checks a ground truth it is handed, too
+    assert main(["compare", "--checkpoint", "pretrained:dubins3d_expert_avoid", "--ground-truth", str(shifted)]) == 2
+    _one_line_error(capsys, "off by up to 0.5 cells", "solve it again with 'ground-truth'")
+
+
+@pytest.mark.parametrize("bad", [np.inf, -np.inf, np.nan])
+def test_a_ground_truth_with_non_finite_values_is_refused(tmp_path, bad):
+    from reachjax.grid import solve as G
+
+    values = np.zeros((9, 9, 8), np.float32)
+    values[1, 2, 3] = bad
+    path, _ = _saved_grid(tmp_path, values=values)
+    with pytest.raises(ValueError, match="1 of 648 grid values are NaN or infinite"):
+        G.load_ground_truth(path)
+
+
+def load_trained_free_value():
+    from reachjax.value.base import ValueFunction
+
+    return ValueFunction(make_system("dubins3d", "avoid", t_max=0.5), lambda p, t, x: jnp.linalg.norm(x[:2]) - 0.5)
+
+
+def test_compare_reports_the_tube_and_the_safe_set_iou_by_name():
+    from reachjax.grid.metrics import brt_metrics
+
+    learned = np.array([-1.0, -1.0, 1.0, 1.0, 1.0, -1.0])
+    grid = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0])  # tubes: {0,1,5} vs {0,4,5}; safe: {2,3,4} vs {1,2,3}
+    m = brt_metrics(learned, grid, "avoid")
+    assert m["tube_iou"] == m["iou"] == pytest.approx(2 / 4)
+    assert m["complement_iou"] == pytest.approx(2 / 4)
+    m = brt_metrics(np.array([-1.0, 1.0, 1.0, 1.0]), np.array([-1.0, -1.0, 1.0, 1.0]), "avoid")
+    assert m["tube_iou"] == pytest.approx(1 / 2) and m["complement_iou"] == pytest.approx(2 / 3)
+    assert m["sets"] == {"tube_iou": "unsafe tube (BRT, V <= 0)", "complement_iou": "safe set (V > 0)"}

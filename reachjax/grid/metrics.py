@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.grid.solve import GroundTruth
+from reachjax.grid.solve import GroundTruth, check_ground_truth
 from reachjax.grid.value import GridInterpolant
 from reachjax.systems import System, system_to_dict
 from reachjax.types import ArrayLike
@@ -60,7 +60,11 @@ def brt_metrics(learned_values: ArrayLike, gt_values: ArrayLike, mode: str, *,
         weights: optional volume weight of each point (default uniform); normalised to sum 1.
 
     Returns a dict of floats (``nan`` where a denominator is empty):
-        ``iou``: ``|L & G| / |L | G|`` of the learned and grid BRTs;
+        ``iou``: ``|L & G| / |L | G|`` of the learned and grid BRTs (the tubes ``{V <= 0}``:
+        avoid, the unsafe tube; reach, the reach tube); the same as ``tube_iou``;
+        ``tube_iou``: that IoU, named; ``complement_iou``: the IoU of the complements
+        ``{V > 0}`` (avoid: the safe sets, the ones a verification certifies; reach: the
+        unreachable sets); ``sets``: what the two IoUs compare, in words;
         ``learned_brt_fraction``, ``grid_brt_fraction``: BRT volumes as fractions of the box;
         ``volume_error``: ``learned_brt_fraction - grid_brt_fraction``;
         ``false_safe_fraction_of_box``: volume the learned tube wrongly calls safe, as a
@@ -95,9 +99,15 @@ def brt_metrics(learned_values: ArrayLike, gt_values: ArrayLike, mode: str, *,
         false_safe, conservative, certified = vol(in_g & ~in_l), vol(in_l & ~in_g), 1.0 - lf
     else:
         false_safe, conservative, certified = vol(in_l & ~in_g), vol(in_g & ~in_l), lf
+    tube_iou = _ratio(inter, union)
+    complement_iou = _ratio(vol(~in_l & ~in_g), vol(~in_l | ~in_g))
     return {
         "mode": mode,
-        "iou": _ratio(inter, union),
+        "iou": tube_iou,
+        "tube_iou": tube_iou,
+        "complement_iou": complement_iou,
+        "sets": ({"tube_iou": "unsafe tube (BRT, V <= 0)", "complement_iou": "safe set (V > 0)"} if mode == "avoid"
+                 else {"tube_iou": "reach tube (V <= 0)", "complement_iou": "outside the reach tube (V > 0)"}),
         "learned_brt_fraction": lf,
         "grid_brt_fraction": gf,
         "volume_error": lf - gf,
@@ -130,6 +140,7 @@ def compare(value: Value, gt: GroundTruth, *, chunk_size: int = 65536) -> dict:
     """``brt_metrics`` of the tube of ``value`` at ``t = T`` against the grid (volume-weighted)."""
     value = as_value(value)
     _check_compatible(value.system, gt.system)
+    check_ground_truth(gt)
     learned = learned_values_on_grid(value, gt, chunk_size=chunk_size)
     if not np.all(np.isfinite(learned)):
         raise FloatingPointError("learned values on the grid are not finite")

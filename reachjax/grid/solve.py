@@ -48,7 +48,8 @@ from reachjax.systems import System, system_from_dict, system_to_dict
 from reachjax.types import Array, ArrayLike, PathLike
 from reachjax.value.normalisation import split_legacy_system_dict
 
-__all__ = ["ACCURACIES", "GroundTruth", "SystemDynamics", "cell_weights", "check_tube_size", "grid_states",
+__all__ = ["ACCURACIES", "GroundTruth", "SystemDynamics", "cell_weights", "check_ground_truth", "check_tube_size",
+           "grid_states", "lattice_states",
            "load_ground_truth", "resolution_tuple", "save_ground_truth", "solve_ground_truth", "solve_tube"]
 
 ACCURACIES = ("low", "medium", "high", "very_high")
@@ -305,6 +306,46 @@ def check_tube_size(shape: tuple[int, ...], num_times: int, max_values: int | No
                          "use fewer times or pass a larger max_values")
 
 
+def lattice_states(system: System, shape: tuple[int, ...]) -> np.ndarray:
+    """``(*shape, state_dim)`` float64 grid points of the test box, as ``solve_tube`` lays them out
+    (angle dims periodic without the endpoint), computed without hj_reachability."""
+    axes = [np.linspace(lo, hi, n, endpoint=i not in system.angle_dims)
+            for i, ((lo, hi), n) in enumerate(zip(system.state_test_range, shape, strict=True))]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+
+
+def check_ground_truth(gt: GroundTruth, source: object = "ground truth") -> GroundTruth:
+    """``gt``, after checking that its states are the grid of its system's test box at its
+    resolution (within 1e-3 of a cell in every dim) and that its values are finite; a
+    ``ValueError`` naming ``source`` otherwise (a shifted or foreign grid gives wrong metrics)."""
+    system = gt.system
+    try:
+        shape = resolution_tuple(system, gt.shape) if np.ndim(gt.values) == system.state_dim else None
+    except ValueError as err:
+        raise ValueError(f"{source}: {err}") from None
+    if shape is None or np.shape(gt.states) != (*shape, system.state_dim):
+        raise ValueError(f"{source}: values {np.shape(gt.values)} / states {np.shape(gt.states)} are not a grid "
+                         f"over the {system.state_dim} state dims of {system.name}")
+    states = np.asarray(gt.states, np.float64)
+    if not np.all(np.isfinite(states)):
+        raise ValueError(f"{source}: the grid states hold NaN or infinite coordinates")
+    expected = lattice_states(system, shape)
+    spacing = np.array([(hi - lo) / (n - (i not in system.angle_dims))
+                        for i, ((lo, hi), n) in enumerate(zip(system.state_test_range, shape, strict=True))])
+    off = np.max(np.abs(states - expected).reshape(-1, system.state_dim), axis=0) / spacing
+    if np.any(off > 1e-3):
+        dim = int(np.argmax(off))
+        raise ValueError(f"{source}: the grid states are not the {'x'.join(map(str, shape))} grid of the test box of "
+                         f"{system.name} (dim {dim} is off by up to {off[dim]:.3g} cells, box "
+                         f"{list(system.state_test_range[dim])}); solve it again with 'ground-truth'")
+    values = np.asarray(gt.values)
+    if not np.all(np.isfinite(values)):
+        bad = int(np.sum(~np.isfinite(values)))
+        raise ValueError(f"{source}: {bad} of {values.size} grid values are NaN or infinite; a ground truth "
+                         "holds finite values")
+    return gt
+
+
 def save_ground_truth(gt: GroundTruth, path: PathLike) -> Path:
     """Write ``states``, ``values``, ``system`` (JSON) and ``resolution`` to an npz, atomically."""
     from reachjax.util.files import atomic_save_npz
@@ -336,4 +377,5 @@ def load_ground_truth(path: PathLike) -> GroundTruth:
     if values.shape != resolution or states.shape != (*resolution, system.state_dim):
         raise ValueError(f"{path}: values {values.shape} / states {states.shape} do not match "
                          f"resolution {resolution} of {system.name}")
-    return GroundTruth(states=states, values=values, system=system, accuracy=accuracy, solve_seconds=seconds)
+    gt = GroundTruth(states=states, values=values, system=system, accuracy=accuracy, solve_seconds=seconds)
+    return check_ground_truth(gt, path)
