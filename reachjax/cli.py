@@ -27,6 +27,11 @@ __all__ = ["build_parser", "main"]
 
 #: Rollouts a single ``verify`` plans at most without ``--force`` (the paper's N is 3.7e6).
 MAX_ROLLOUTS = 100_000_000
+#: ``verify``'s iterative rounds without ``--iterative-rounds``; refused where their rollouts
+#: would exceed both ``ITERATIVE_BOUND_FACTOR * --n`` and ``ITERATIVE_BOUND_FLOOR``.
+DEFAULT_ITERATIVE_ROUNDS = 5
+ITERATIVE_BOUND_FACTOR = 10
+ITERATIVE_BOUND_FLOOR = 100_000
 
 #: ``reachjax.systems.SHIPPED_SYSTEMS`` (the shipped systems), without importing JAX.
 SYSTEM_NAMES = ("air3d", "dubins3d", "dubins_pair", "multivehicle", "rocket_landing", "rocket_landing_nogo")
@@ -365,7 +370,7 @@ def _add_verify_parser(sub):
                                    "and certify (robust scenario / conformal, docs/method.md §5-6); writes "
                                    "DIR/results.json and Figs. 1-3.")
     add_system_arguments(p)
-    p.add_argument("--n", type=int, required=True, help="rollouts from the learned set")
+    p.add_argument("--n", type=_count("--n"), required=True, help="rollouts from the learned set (200000 or 2e5)")
     p.add_argument("--epsilon", type=float, required=True, help="target epsilon in (0, 1)")
     p.add_argument("--beta", type=float, required=True, help="confidence parameter in (0, 1)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
@@ -376,9 +381,11 @@ def _add_verify_parser(sub):
                    help="valid final certificate after the sweep (default auto: at beta <= 1e-6 the "
                         "larger of a sequence test and Bonferroni at beta/2 each; else adaptive_sequence "
                         "with n >= 4 min_samples(epsilon, beta), else fixed_sequence)")
-    p.add_argument("--iterative-rounds", type=int, default=5,
+    p.add_argument("--iterative-rounds", type=int, default=None,
                    help="rounds of the ICRA 2023 baseline, each of iterative_sample_size(epsilon, beta) "
-                        "rollouts; 0 skips it (default 5)")
+                        f"rollouts; 0 skips it (default {DEFAULT_ITERATIVE_ROUNDS}, refused without this flag where "
+                        f"they would plan more than {ITERATIVE_BOUND_FACTOR} times --n and "
+                        f"{ITERATIVE_BOUND_FLOOR:,} rollouts)")
     p.add_argument("--dt", type=float, default=0.0025, help="Euler step (default 0.0025)")
     p.add_argument("--chunk-size", type=int, default=1024, help="trajectories per batch")
     p.add_argument("--no-early-exit", action="store_true",
@@ -406,14 +413,82 @@ def _add_verify_parser(sub):
     p.set_defaults(run=_run_verify)
 
 
+def check_verify_arguments(args) -> None:
+    """Refuse out-of-range ``verify`` arguments (one line each) before JAX is imported."""
+    if args.resume and args.force:
+        raise ValueError("--resume and --force contradict each other (--resume continues the run in --out, "
+                         "--force replaces it); pass one of them")
+    for name in ("epsilon", "beta"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and 0 < value < 1):
+            raise ValueError(f"--{name} must be a number in (0, 1); got {value!r}")
+    if args.n < 1:
+        raise ValueError(f"--n must be at least 1 (rollouts from the learned set); got {args.n}")
+    if args.n > MAX_ROLLOUTS and not args.force:
+        raise ValueError(f"--n {args.n:,} is more than {MAX_ROLLOUTS:,} rollouts; pass --force if that is meant")
+    if args.volume_samples < 1:
+        raise ValueError(f"--volume-samples must be at least 1; got {args.volume_samples}")
+    for flag, value, least in (("--iterative-rounds", args.iterative_rounds, 0), ("--chunk-size", args.chunk_size, 1),
+                               ("--save-every", args.save_every, 1), ("--falsify-budget", args.falsify_budget, 0),
+                               ("--seed", args.seed, 0)):
+        if value is not None and value < least:
+            raise ValueError(f"{flag} must be an integer >= {least}; got {value}")
+    if args.seed >= 2 ** 63:
+        raise ValueError(f"--seed must be below 2**63; got {args.seed}")
+    if not (math.isfinite(args.dt) and args.dt > 0):
+        raise ValueError(f"--dt must be a positive finite number of seconds; got {args.dt!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class VerifyPlan:
+    """The rollouts one ``verify`` plans: ``n`` from the learned set, ``rounds`` iterative rounds
+    of ``per_round`` each, ``falsify`` for the counterexample search; ``total`` in all."""
+
+    n: int
+    rounds: int
+    per_round: int
+    falsify: int
+
+    @property
+    def total(self) -> int:
+        return self.n + self.rounds * self.per_round + self.falsify
+
+    def describe(self) -> str:
+        rounds = (f"{self.rounds} iterative rounds of {self.per_round:,}" if self.rounds
+                  else "no iterative rounds")
+        return (f"up to {self.total:,} rollouts ({self.n:,} from the learned set, {rounds}"
+                + (f", {self.falsify:,} for the falsifier" if self.falsify else "") + ")")
+
+
+def plan_verify(args) -> VerifyPlan:
+    """``verify``'s plan from its arguments (no JAX): the default iterative rounds are refused,
+    with the sizes and the flags that settle it, where they would dwarf ``--n``."""
+    from reachjax.certificates.scenario import iterative_sample_size
+
+    rounds = DEFAULT_ITERATIVE_ROUNDS if args.iterative_rounds is None else args.iterative_rounds
+    per_round = int(iterative_sample_size(args.epsilon, args.beta)) if rounds else 0
+    plan = VerifyPlan(args.n, rounds, per_round, args.falsify_budget)
+    baseline = rounds * per_round
+    if args.iterative_rounds is None and baseline > max(ITERATIVE_BOUND_FACTOR * args.n, ITERATIVE_BOUND_FLOOR):
+        raise ValueError(f"the default {rounds} iterative-baseline rounds plan {rounds} x {per_round:,} = "
+                         f"{baseline:,} rollouts at --epsilon {args.epsilon:g} --beta {args.beta:g}, "
+                         f"{baseline / args.n:,.0f} times --n {args.n:,}; pass --iterative-rounds 0 to skip the "
+                         f"baseline, or --iterative-rounds {rounds} (or fewer) to run it")
+    if plan.total > MAX_ROLLOUTS and not args.force:
+        raise ValueError(f"this verification plans {plan.total:,} rollouts, more than {MAX_ROLLOUTS:,}; "
+                         "pass --force if that is meant")
+    return plan
+
+
 def _run_verify(args):
+    check_verify_arguments(args)
+    plan = plan_verify(args)
     if args.distributed:  # before any JAX work
         from reachjax.simulate.parallel import initialize_distributed
 
         initialize_distributed()
         args.devices = "all"
     from reachjax.certificates.files import save_verification
-    from reachjax.certificates.scenario import iterative_sample_size
     from reachjax.plotting import draw_figures
     from reachjax.search.falsifier import FalsifySettings
     from reachjax.simulate.rollouts import RolloutSettings
@@ -423,14 +498,10 @@ def _run_verify(args):
 
     settings = VerifySettings(n=args.n, epsilon=args.epsilon, beta=args.beta, seed=args.seed,
                               volume_samples=args.volume_samples, selection=args.selection,
-                              iterative_rounds=args.iterative_rounds, early_exit=not args.no_early_exit)
+                              iterative_rounds=plan.rounds, early_exit=not args.no_early_exit)
     falsify = (FalsifySettings(budget=args.falsify_budget, method=args.falsify_method, seed=args.seed)
                if args.falsify_budget else None)
-    per_round = int(iterative_sample_size(settings.epsilon, settings.beta)) if settings.iterative_rounds else 0
-    planned = settings.n + settings.iterative_rounds * per_round + args.falsify_budget
-    if planned > MAX_ROLLOUTS and not args.force:
-        raise ValueError(f"this verification plans {planned:,} rollouts, more than {MAX_ROLLOUTS:,}; "
-                         "pass --force if that is meant")
+    planned = plan.total
     check_volume_samples(settings.volume_samples, force=args.force)
     rollout_settings = RolloutSettings(dt=args.dt, chunk_size=args.chunk_size)
     system = checkpoint_system(args)  # a contradicting flag is refused before --out is made
@@ -448,16 +519,17 @@ def _run_verify(args):
                        force=args.force)
     with directory_lock(out):
         check_output_dir(out, resume=args.resume, force=args.force)  # again under the lock: a run may have ended
+        provenance = checkpoint_provenance(args.checkpoint)
+        if args.resume:
+            check_resumed_settings(out, settings, rollout_settings, provenance)
         for stale in out.glob(".*.tmp"):  # half-written files of a killed run (each write is atomic)
             stale.unlink(missing_ok=True)
         if args.force and not args.resume:
             _clear_verify_outputs(out)
-        print(f"verify: up to {planned:,} rollouts ({settings.n:,} from the learned set, "
-              f"{settings.iterative_rounds} iterative rounds){_estimate(policy, rollout_settings, planned)}",
-              file=sys.stderr)
+        print(f"verify: {plan.describe()}{_estimate(policy, rollout_settings, planned)}", file=sys.stderr)
         results = verify(policy, settings, rollout_settings=rollout_settings, progress=not args.no_progress,
                          cache_dir=out / ".rollouts", cache_block=args.save_every, return_samples=True,
-                         falsify=falsify, provenance=checkpoint_provenance(args.checkpoint), devices=engine)
+                         falsify=falsify, provenance=provenance, devices=engine)
         path = save_verification(results, out)
         written = [path, *(out / name for name in ("samples.npz", "counterexamples.npz", "falsification.json")
                            if (out / name).is_file())]
@@ -470,6 +542,35 @@ def _run_verify(args):
     _print_json({"learned_volume": results.learned_volume.to_json(), "certificate": results.certificate.to_json(),
                  "baseline": None if results.baseline is None else results.baseline.to_json(),
                  "falsification": results.falsification, "results": str(path)})
+
+
+#: What a finished run's ``results.json`` records and ``verify --resume`` must repeat.
+RESUMED_SETTINGS = ("n", "epsilon", "beta", "volume_samples", "selection", "iterative_rounds", "seed", "early_exit",
+                    "dt")
+
+
+def check_resumed_settings(out: Path, settings, rollout_settings, provenance: dict) -> None:
+    """Refuse ``--resume`` into a finished run (``out/results.json``) with other settings or
+    another checkpoint: its results would be replaced by a different run's (``--force`` is
+    for that); an unreadable or foreign ``results.json`` is refused too."""
+    path = out / "results.json"
+    if not path.is_file():
+        return  # an interrupted run: its rollout cache is keyed on the policy and the rollout settings
+    try:
+        recorded = json.loads(path.read_text())
+        old = {k: recorded["settings"][k] for k in RESUMED_SETTINGS}
+        old_sha = recorded["provenance"].get("checkpoint_sha256")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        raise ValueError(f"--resume: {path} is not the results.json of a finished verify run; pass --force to "
+                         "replace it") from None
+    new = {**dataclasses.asdict(settings), "dt": rollout_settings.dt, "chunk_size": rollout_settings.chunk_size}
+    changed = [f"{k} {old[k]!r} -> {new[k]!r}" for k in RESUMED_SETTINGS if old[k] != new[k]]
+    if old_sha != provenance.get("checkpoint_sha256"):
+        changed.append("the checkpoint's content (checkpoint_sha256)")
+    if changed:
+        raise ValueError(f"--resume: {out} holds the finished results of a run with other settings "
+                         f"({'; '.join(changed)}); rerun with its settings, or pass --force (without --resume) to "
+                         "replace its results")
 
 
 def checkpoint_provenance(checkpoint) -> dict:
@@ -644,8 +745,10 @@ def _run_train(args) -> int:
     result = train(system, settings, args.out, resume=args.resume, progress=not args.no_progress)
     m = result.last_metrics or {}
     print(f"trained {_describe(system)} ({system.mode}) to step {result.step} in {args.out}"
-          + (f": loss {m['loss']:.6g} (pde {m['loss_pde']:.6g}, bc {m['loss_bc']:.6g}, w_bc {m['w_bc']:.4g})"
-             if m else ""))
+          + (f": loss {m['loss']:.6g} (pde {m['loss_pde']:.6g}, bc {m['loss_bc']:.6g}, w_bc {m['w_bc']:.4g}); "
+             f"per point: HJB residual {m['residual_mean']:.4g} value units/s, boundary error "
+             f"{m['boundary_error_mean']:.4g} value units; horizon reached {m['horizon']:.4g} of "
+             f"{system.t_max:g} s" if m else ""))
     return 0
 
 
@@ -731,6 +834,14 @@ def _run_compare(args):
     value = _load_model(args.checkpoint, _checked(system, None), normalisation_from_args(args, system))
     metrics = compare(value, gt, chunk_size=args.chunk_size)
     model = getattr(value, "model", None)
+    if path.is_dir():  # a short curriculum explains a poor match: say so
+        from reachjax.training.deepreach import trained_horizon
+
+        reached = trained_horizon(path)
+        if reached is not None and reached < system.t_max - 1e-6:
+            metrics["note"] = (f"the run trained up to a horizon of {reached:.4g} s only, short of the ground "
+                               f"truth's T = {system.t_max:g} s (train more steps than pretrain_iters + counter_end)")
+            print(f"warning: {metrics['note']}", file=sys.stderr)
     _print_json({"checkpoint": str(args.checkpoint), "ground_truth": str(args.ground_truth),
                  "system": system_to_dict(value.system),
                  "normalisation": None if model is None else model.normalisation.to_dict(), **metrics})
@@ -767,14 +878,21 @@ def _os_error(err: OSError) -> str:
     return f"{what}{where}{code}".replace("\n", " ")
 
 
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are one ``error:`` line (exit status 2), no usage dump."""
+
+    def error(self, message):
+        self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n".replace("\n", " ").rstrip() + "\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="python -m reachjax",
         description="Neural Hamilton-Jacobi reachability with scenario/conformal guarantees.")
     from reachjax import __version__
 
     parser.add_argument("--version", action="version", version=f"reachjax {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
     for add in (_add_rollout_parser, _add_certify_parser, _add_verify_parser, _add_train_parser,
                 _add_ground_truth_parser, _add_compare_parser, _add_pretrained_parser):
         add(sub)

@@ -58,8 +58,11 @@ class Engine:
         if isinstance(devices, bool) or not isinstance(devices, (int, np.integer)) or devices < 1:
             raise ValueError(f"devices must be a positive integer or 'all'; got {devices!r}")
         if devices > len(available):
+            cpu = available[0].platform == "cpu"
+            hint = (f"; on CPU, split the host into {devices} devices by starting Python with "
+                    f"XLA_FLAGS=--xla_force_host_platform_device_count={devices}" if cpu else "")
             raise ValueError(f"devices={devices} but only {len(available)} are available "
-                             f"({available[0].platform}); pass at most {len(available)} or 'all'")
+                             f"({available[0].platform}); pass at most {len(available)} or 'all'{hint}")
         if jax.process_count() > 1 and devices != len(available):
             raise ValueError(f"a run of {jax.process_count()} processes uses every device: pass devices='all'")
         return cls(parallel.device_mesh(available[:devices]), per_device_chunk)

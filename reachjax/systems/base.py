@@ -22,6 +22,7 @@ import abc
 import contextlib
 import dataclasses
 import functools
+import typing
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, ClassVar
 
@@ -111,6 +112,32 @@ def tracing_hint(system: object) -> Iterator[None]:
         raise type(err)(f"{str(err).splitlines()[0]} ({static_hint(system)})") from err
 
 
+def _is_class_var(annotation: object) -> bool:
+    if isinstance(annotation, str):  # postponed annotations
+        return annotation.replace("typing.", "").startswith("ClassVar")
+    return annotation is typing.ClassVar or typing.get_origin(annotation) is typing.ClassVar
+
+
+def _check_dataclass(cls: type) -> None:
+    """Refuse (``TypeError`` naming the class, its fields and the fix) a ``System`` subclass
+    that declares fields without being a frozen dataclass: its ``__init__`` would be its
+    parent's, which knows none of them."""
+    for klass in cls.__mro__:
+        if klass is System or not issubclass(klass, System):
+            continue
+        fields = [name for name, annotation in vars(klass).get("__annotations__", {}).items()
+                  if not _is_class_var(annotation)]
+        params = vars(klass).get("__dataclass_params__")
+        if fields and params is None:
+            raise TypeError(f"{klass.__name__} declares the field{'s' if len(fields) > 1 else ''} "
+                            f"{', '.join(fields)} but is not a dataclass: write @dataclasses.dataclass(frozen=True) "
+                            f"above class {klass.__name__} (a System is a frozen dataclass; ClassVar annotations "
+                            "are class constants)")
+        if params is not None and not params.frozen:
+            raise TypeError(f"{klass.__name__} is a dataclass that is not frozen: write "
+                            f"@dataclasses.dataclass(frozen=True) above class {klass.__name__}")
+
+
 @dataclasses.dataclass(frozen=True)
 class System(abc.ABC):
     """A reachability problem: dynamics, target (and avoid) function, test box, sign conventions.
@@ -154,6 +181,7 @@ class System(abc.ABC):
         register_static_pytree(cls)
 
     def __new__(cls, *args, **kwargs):
+        _check_dataclass(cls)
         missing = sorted(getattr(cls, "__abstractmethods__", ()))
         if missing:
             raise TypeError(

@@ -16,8 +16,11 @@ import jax
 from reachjax.util.files import to_json
 from reachjax.util.fingerprint import package_versions
 
-__all__ = ["CheckpointDamaged", "CheckpointStore", "RunDirectoryError", "check_run_dir", "config_differences",
-           "run_config"]
+__all__ = ["CheckpointDamaged", "CheckpointStore", "RunDirectoryError", "check_run_dir", "check_system_source",
+           "config_differences", "run_config", "system_source"]
+
+#: ``config.json`` sections that describe a run without defining it (not compared on resume).
+INFORMATIVE_SECTIONS = ("versions", "system_source")
 
 
 class CheckpointStore:
@@ -166,9 +169,10 @@ def run_config(system: dict, settings: dict, **extra) -> dict:
 
 def config_differences(old: dict, new: dict, *, ignore=()) -> list[str]:
     """``"section.key: old in config.json, new now"`` for each entry that differs, in every
-    section but ``versions``; ``ignore`` names ``settings`` keys that may differ."""
+    section but the ``INFORMATIVE_SECTIONS``; ``ignore`` names ``settings`` keys that may differ."""
     diffs = []
-    for section in [s for s in new if s != "versions"] + sorted(set(old) - set(new) - {"versions"}):
+    skip = set(INFORMATIVE_SECTIONS)
+    for section in [s for s in new if s not in skip] + sorted(set(old) - set(new) - skip):
         a, b = old.get(section, {}), new.get(section, {})
         if not (isinstance(a, dict) and isinstance(b, dict)):
             a, b = {"": a}, {"": b}
@@ -202,3 +206,65 @@ def check_run_dir(out: Path, config: dict, store: CheckpointStore, resume: bool,
     if steps and not resume:
         raise RunDirectoryError(f"{out} already holds checkpoints (latest step {steps[-1]}); pass --resume "
                                 "(resume=True) to continue that run, or choose another --out")
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def system_source(cls: type) -> dict | None:
+    """Where a user's system class comes from, for ``config.json``: its ``import_path``, the
+    module's file (absolute) and SHA-256, and ``pythonpath``, the folder that must be on
+    ``PYTHONPATH`` to import it by that path. None for a class shipped with reachjax. Warns
+    (``UserWarning``) for a class no other process can import (defined in ``__main__``, or in
+    a module without a file)."""
+    import warnings
+
+    from reachjax.systems import import_path, is_shipped
+
+    if is_shipped(cls):
+        return None
+    module = sys.modules.get(cls.__module__)
+    file = getattr(module, "__file__", None)
+    where = import_path(cls)
+    if cls.__module__ == "__main__" or file is None or not Path(file).is_file():
+        warnings.warn(f"the run records its system as {where}, which no other process can import (it is defined in "
+                      f"{'a script or notebook' if cls.__module__ == '__main__' else 'a module without a file'}): "
+                      f"loading the run elsewhere needs {cls.__qualname__} defined there and registered first; to "
+                      "load it anywhere, define the class in a module of its own and install it (pip install -e) or "
+                      "put its folder on PYTHONPATH", UserWarning, stacklevel=3)
+        return {"import_path": where, "module_file": None, "module_sha256": None, "pythonpath": None}
+    path = Path(file).resolve()
+    root = path.parent if path.name != "__init__.py" else path.parent.parent
+    for _ in range(cls.__module__.count(".")):  # a package module: the folder above the top package
+        root = root.parent
+    return {"import_path": where, "module_file": str(path), "module_sha256": _sha256(path), "pythonpath": str(root)}
+
+
+def check_system_source(recorded: dict | None, cls: type | None, where: object) -> str | None:
+    """Compare a run's recorded ``system_source`` with the class imported now: a warning line when
+    the module's file differs from the one it was trained with (None when it is the same or
+    nothing is recorded). ``cls`` None: the hint to give when the class cannot be imported."""
+    if not isinstance(recorded, dict) or not recorded.get("import_path"):
+        return None
+    file, root = recorded.get("module_file"), recorded.get("pythonpath")
+    if cls is None:
+        if file is None:
+            return (f"{where} was trained with {recorded['import_path']} defined in a script or notebook; define "
+                    "and register that class before loading the run")
+        return (f"{where} was trained with {recorded['import_path']} from {file} (sha256 "
+                f"{str(recorded.get('module_sha256'))[:12]}...); to load it here, put {root} on PYTHONPATH "
+                "or install that module")
+    module = sys.modules.get(cls.__module__)
+    now = getattr(module, "__file__", None)
+    if file is None or now is None or not Path(now).is_file():
+        return None
+    if _sha256(Path(now)) != recorded.get("module_sha256"):
+        same = Path(now).resolve() == Path(file)
+        return (f"{where} was trained with {recorded['import_path']} from {file} (sha256 "
+                f"{str(recorded.get('module_sha256'))[:12]}...), but {'that file has changed since' if same else now} "
+                f"{'' if same else 'is imported now and differs'}".rstrip()
+                + "; the value function was not trained for this code")
+    return None

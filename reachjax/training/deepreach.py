@@ -29,7 +29,13 @@ from reachjax.modes import Mode
 from reachjax.systems import SYSTEMS, System, system_from_dict, system_to_dict
 from reachjax.systems.base import register_static_pytree
 from reachjax.training import losses
-from reachjax.training.checkpoints import CheckpointStore, RunDirectoryError, run_config
+from reachjax.training.checkpoints import (
+    CheckpointStore,
+    RunDirectoryError,
+    check_system_source,
+    run_config,
+    system_source,
+)
 from reachjax.training.runner import LoopSettings, TrainingDiverged, run_steps
 from reachjax.types import Array, ArrayLike, PathLike
 from reachjax.value.base import BOUNDARIES, NeuralValue, ValueModel
@@ -43,6 +49,7 @@ __all__ = [
     "TrainState",
     "TrainingDiverged",
     "curriculum_horizon",
+    "final_horizon",
     "init_train_state",
     "load_trained",
     "make_optimizer",
@@ -51,6 +58,7 @@ __all__ = [
     "restored_step",
     "sample_batch",
     "train",
+    "trained_horizon",
 ]
 
 #: Named training settings of ``preset_settings``.
@@ -182,6 +190,21 @@ def curriculum_horizon(step: ArrayLike, settings: TrainSettings, t_max: float) -
     return jnp.float32(t_max) * c.astype(jnp.float32) / settings.counter_end
 
 
+def final_horizon(settings: TrainSettings, t_max: float) -> float:
+    """The largest time-to-go a run of ``settings`` trains on: the horizon of its last step."""
+    return float(curriculum_horizon(settings.num_steps - 1, settings, t_max))
+
+
+def trained_horizon(run_dir: PathLike) -> float | None:
+    """The horizon the last logged step of a run directory (or one of its ``checkpoints/<step>``
+    folders) trained on, from its ``metrics.jsonl``; None where nothing is logged."""
+    from reachjax.util.safe_load import read_jsonl
+
+    run, _ = _run_dir_and_step(Path(run_dir))
+    rows = [r for r in read_jsonl(run / "metrics.jsonl") if isinstance(r.get("horizon"), (int, float))]
+    return float(rows[-1]["horizon"]) if rows else None
+
+
 def sample_batch(system: System, settings: TrainSettings, key: Array, step: ArrayLike,
                  normalisation: Normalisation | None = None) -> tuple[Array, Array]:
     """Collocation batch of ``step``: ``t`` (n,), ``x`` (n, state_dim), a pure function of ``(key, step)``.
@@ -276,9 +299,14 @@ def _build_train_step(model: ValueModel, settings: TrainSettings, optimizer):
                                                    state, t, x)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
+        pretraining = state.step < settings.pretrain_iters
+        bc_rows = jnp.where(pretraining, t.shape[0], n_src)  # pretraining: every row has t = 0
         metrics = {"step": state.step, "loss": loss_pde + w * loss_bc, "loss_pde": loss_pde, "loss_bc": loss_bc,
                    "w_bc": w, "horizon": curriculum_horizon(state.step, settings, system.t_max),
-                   "grad_norm": _global_norm(grads)}
+                   "grad_norm": _global_norm(grads),
+                   # the two terms per point, in the value's units: |r| (per second) and |V(0, x) - b(x)|
+                   "residual_mean": loss_pde / t.shape[0],  # 0 while pretraining
+                   "boundary_error_mean": loss_bc / bc_rows}
         return TrainState(state.step + 1, params, opt_state, w, state.key), metrics
 
     return jax.jit(step)
@@ -336,9 +364,18 @@ def train(system: System, settings: TrainSettings, out_dir: PathLike, *, normali
                       f"({settings.pretrain_iters}): the run is all pretraining (boundary loss at t = 0) and "
                       "never trains the HJB residual; give more total steps than pretraining steps",
                       UserWarning, stacklevel=2)
+    elif settings.num_steps < settings.pretrain_iters + settings.counter_end:
+        reached = final_horizon(settings, system.t_max)
+        warnings.warn(f"num_steps ({settings.num_steps}, --steps on the command line) is below pretrain_iters + "
+                      f"counter_end ({settings.pretrain_iters} + {settings.counter_end}): the curriculum stops at a "
+                      f"horizon of {reached:.3g} s of t_max = {system.t_max:g} s, and the value at t = t_max is "
+                      f"never trained; give at least {settings.pretrain_iters + settings.counter_end} steps "
+                      "(each metrics.jsonl line records the horizon reached)", UserWarning, stacklevel=2)
     model = settings.value_model(system, normalisation)
+    source = system_source(type(system))
     config = run_config(system_to_dict(system), dataclasses.asdict(settings),
-                        normalisation=model._normalisation.to_dict(), x64=bool(jax.config.read("jax_enable_x64")))
+                        normalisation=model._normalisation.to_dict(), x64=bool(jax.config.read("jax_enable_x64")),
+                        **({} if source is None else {"system_source": source}))
     loop = LoopSettings(settings.num_steps, settings.checkpoint_every, settings.log_every,
                         settings.keep_checkpoints)
     state, last = run_steps(make_train_step(model, settings), init_train_state(model, settings), out,
@@ -370,6 +407,22 @@ def restored_step(out_dir_or_checkpoint: PathLike) -> int:
         return _load_trained(out_dir_or_checkpoint)[1]
 
 
+def _rebuilt_system(system_dict: dict, source: dict | None, run_dir: Path) -> System:
+    """The run's system from its description; a user class that cannot be imported here is a
+    ``ValueError`` saying where it was (``config.json``'s ``system_source``), and one whose
+    module changed since training is warned about."""
+    try:
+        system = system_from_dict(system_dict)
+    except ValueError as err:
+        hint = check_system_source(source, None, run_dir)
+        raise ValueError(f"{run_dir}/config.json: its system cannot be rebuilt: {err}"
+                         + (f"; {hint}" if hint else "")) from None
+    changed = check_system_source(source, type(system), run_dir)
+    if changed:
+        warnings.warn(changed, UserWarning, stacklevel=4)
+    return system
+
+
 def _load_trained(out_dir_or_checkpoint: PathLike) -> tuple[NeuralValue, int]:
     """``(value, step)``: ``load_trained``'s value function and the step whose weights it holds."""
     run_dir, step = _run_dir_and_step(Path(out_dir_or_checkpoint))
@@ -377,7 +430,7 @@ def _load_trained(out_dir_or_checkpoint: PathLike) -> tuple[NeuralValue, int]:
         config = json.loads((run_dir / "config.json").read_text())
         # a run written when the normalisation was part of the system records its angle_alpha_factor there
         system_dict, legacy = split_legacy_system_dict(config["system"], SYSTEMS.get(config["system"].get("name")))
-        system = system_from_dict(system_dict)
+        system = _rebuilt_system(system_dict, config.get("system_source"), run_dir)
         settings = TrainSettings(**config["settings"])
         recorded = config.get("normalisation")
         normalisation = (Normalisation.from_dict(recorded) if recorded is not None
