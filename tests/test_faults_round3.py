@@ -224,3 +224,201 @@ def test_compare_reports_the_tube_and_the_safe_set_iou_by_name():
     m = brt_metrics(np.array([-1.0, 1.0, 1.0, 1.0]), np.array([-1.0, -1.0, 1.0, 1.0]), "avoid")
     assert m["tube_iou"] == pytest.approx(1 / 2) and m["complement_iou"] == pytest.approx(2 / 3)
     assert m["sets"] == {"tube_iou": "unsafe tube (BRT, V <= 0)", "complement_iou": "safe set (V > 0)"}
+
+
+# ---------------------------------------------------------------------------- command-line frictions
+
+
+def test_a_count_written_with_an_exponent_is_accepted_and_a_bad_one_is_one_line(tmp_path, capsys):
+    from reachjax import cli
+
+    args = cli.build_parser().parse_args(_verify_args(tmp_path / "v", "--n", "1e5"))
+    assert args.n == 100_000
+    with pytest.raises(SystemExit) as exit_:
+        main(_verify_args(tmp_path / "v", "--n", "1.5e0"))
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ") and "usage:" not in err, err
+    assert "--n must be an integer count; got '1.5e0'" in err and "--help" in err
+
+
+PRE_JAX = """
+import contextlib, io, json, sys
+from reachjax.cli import main
+runs = []
+for extra in {cases!r}:
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        code = main({base!r} + extra)
+    runs.append([code, err.getvalue()])
+print(json.dumps({{"runs": runs, "jax": any(m == "jax" or m.startswith("jax.") for m in sys.modules)}}))
+"""
+
+
+def test_verify_range_errors_come_before_jax_is_imported(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    cases = [["--epsilon", "1.5"], ["--beta", "0"], ["--n", "0"], ["--iterative-rounds", "-1"], ["--dt", "-0.1"],
+             ["--seed", "-3"], ["--resume", "--force"], ["--epsilon", "1e-4", "--iterative-rounds", "-0"]]
+    base = ["verify", "--checkpoint", "pretrained:dubins3d_expert_avoid", "--n", "20", "--epsilon", "0.1",
+            "--beta", "0.1", "--out", str(tmp_path / "never")]
+    cases[-1] = ["--epsilon", "1e-4", "--beta", "1e-3"]  # the default rounds past the bound
+    done = subprocess.run([sys.executable, "-c", PRE_JAX.format(cases=cases, base=base)], capture_output=True,
+                          text=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr
+    report = json.loads(done.stdout)
+    assert not report["jax"]
+    errors = [err.strip() for code, err in report["runs"] if code == 2]
+    assert len(errors) == len(cases), report
+    for fragment, err in zip(["--epsilon must be a number in (0, 1); got 1.5", "--beta must be a number in (0, 1)",
+                              "--n must be at least 1", "--iterative-rounds must be an integer >= 0",
+                              "--dt must be a positive finite number", "--seed must be an integer >= 0",
+                              "--resume and --force contradict each other",
+                              "the default 5 iterative-baseline rounds plan 5 x "], errors, strict=True):
+        assert err.startswith("error: ") and fragment in err, (fragment, err)
+    assert "pass --iterative-rounds 0 to skip the baseline, or --iterative-rounds 5" in errors[-1]
+    assert not (tmp_path / "never").exists()
+
+
+def test_default_iterative_rounds_are_planned_from_n():
+    from argparse import Namespace
+
+    from reachjax.certificates.scenario import iterative_sample_size
+    from reachjax.cli import plan_verify
+
+    def args(**kw):
+        return Namespace(**{"n": 20, "epsilon": 1e-4, "beta": 1e-3, "iterative_rounds": None, "falsify_budget": 0,
+                            "force": False, **kw})
+
+    per_round = int(iterative_sample_size(1e-4, 1e-3))
+    with pytest.raises(ValueError, match=rf"plan 5 x {per_round:,} = {5 * per_round:,} rollouts"):
+        plan_verify(args())
+    plan = plan_verify(args(iterative_rounds=5))  # asked for explicitly: run as asked
+    assert (plan.rounds, plan.per_round, plan.total) == (5, per_round, 20 + 5 * per_round)
+    assert plan.describe() == f"up to {20 + 5 * per_round:,} rollouts (20 from the learned set, 5 iterative rounds " \
+                              f"of {per_round:,})"
+    assert plan_verify(args(iterative_rounds=0)).describe() == "up to 20 rollouts (20 from the learned set, no " \
+                                                               "iterative rounds)"
+    small = plan_verify(args(epsilon=0.1, beta=0.1))  # the baseline is small: the default stays
+    assert small.rounds == 5 and small.per_round == int(iterative_sample_size(0.1, 0.1))
+
+
+def test_devices_past_the_cpu_count_name_the_xla_flag():
+    import jax
+
+    from reachjax.simulate.engine import Engine
+
+    n = len(jax.devices()) + 1
+    with pytest.raises(ValueError, match=f"XLA_FLAGS=--xla_force_host_platform_device_count={n}"):
+        Engine.on(n)
+
+
+@pytest.mark.slow
+def test_resume_of_a_finished_run_with_other_settings_is_refused(tmp_path, capsys):
+    out = tmp_path / "v"
+    assert main(_verify_args(out)) == 0
+    before = (out / "results.json").read_text()
+    capsys.readouterr()
+    assert main(_verify_args(out, "--resume", "--epsilon", "0.2")) == 2
+    _one_line_error(capsys, "holds the finished results of a run with other settings (epsilon 0.1 -> 0.2)",
+                    "--force")
+    assert (out / "results.json").read_text() == before
+    assert main(_verify_args(out, "--resume")) == 0  # the same settings: resumes (recertifies from the cache)
+    assert json.loads((out / "results.json").read_text())["settings"]["epsilon"] == 0.1
+
+
+# ---------------------------------------------------------------------------- System subclasses
+
+
+def test_a_system_subclass_without_a_frozen_dataclass_is_a_clear_error():
+    from reachjax.systems.dubins3d import Dubins3D
+
+    class NoDataclass(Dubins3D):
+        gain: float = 2.0
+
+    with pytest.raises(TypeError, match=r"NoDataclass declares the field gain but is not a dataclass: write "
+                                        r"@dataclasses.dataclass\(frozen=True\) above class NoDataclass"):
+        NoDataclass()
+
+    class Constants(Dubins3D):  # ClassVars only: nothing to declare, fine
+        from typing import ClassVar
+        gain: ClassVar[float] = 2.0
+
+    assert Constants().gain == 2.0
+
+    @dataclasses.dataclass(frozen=True)
+    class Fine(Dubins3D):
+        gain: float = 2.0
+
+    assert Fine(gain=3.0).gain == 3.0
+
+
+# ---------------------------------------------------------------------------- training
+
+
+@pytest.mark.slow
+def test_a_short_curriculum_warns_and_the_horizon_reached_is_recorded(tmp_path):
+    from reachjax.training.deepreach import final_horizon, trained_horizon
+
+    short = dataclasses.replace(TINY, pretrain_iters=3, counter_end=10, num_steps=8)
+    assert final_horizon(short, 1.0) == pytest.approx(0.4)  # step 7: 4 of 10 curriculum steps
+    with pytest.warns(UserWarning, match=r"below pretrain_iters \+ counter_end \(3 \+ 10\): the curriculum stops "
+                                         r"at a horizon of 0.4 s of t_max = 1 s"):
+        result = train(SYSTEM, short, tmp_path / "run", progress=False)
+    assert trained_horizon(tmp_path / "run") == pytest.approx(0.4)
+    m = result.last_metrics
+    assert m["horizon"] == pytest.approx(0.4)
+    assert m["residual_mean"] == pytest.approx(m["loss_pde"] / short.numpoints)
+    assert m["boundary_error_mean"] == pytest.approx(m["loss_bc"] / short.num_src_samples)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the full curriculum: no warning
+        train(SYSTEM, dataclasses.replace(short, num_steps=13), tmp_path / "full", progress=False)
+
+
+# ---------------------------------------------------------------------------- a run's user system
+
+
+@pytest.mark.slow
+def test_a_run_records_where_its_user_system_comes_from(tmp_path, monkeypatch):
+    import importlib
+    import sys
+
+    folder = tmp_path / "mods"
+    folder.mkdir()
+    module = folder / "pend_source_probe.py"
+    module.write_text("import dataclasses\nfrom reachjax.systems.dubins3d import Dubins3D\n\n\n"
+                      "@dataclasses.dataclass(frozen=True)\nclass Pend(Dubins3D):\n    pass\n")
+    monkeypatch.syspath_prepend(str(folder))
+    pend = importlib.import_module("pend_source_probe")
+    run = tmp_path / "run"
+    train(pend.Pend(), dataclasses.replace(TINY, num_steps=4, pretrain_iters=1, counter_end=3), run, progress=False)
+    source = json.loads((run / "config.json").read_text())["system_source"]
+    import hashlib
+
+    assert source == {"import_path": "pend_source_probe:Pend", "module_file": str(module.resolve()),
+                      "module_sha256": hashlib.sha256(module.read_bytes()).hexdigest(),
+                      "pythonpath": str(folder.resolve())}
+    assert type(load_trained(run).system) is pend.Pend
+    # elsewhere: the module is not importable; the error says what to put on PYTHONPATH
+    monkeypatch.delitem(sys.modules, "pend_source_probe")
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p != str(folder)])
+    with pytest.raises(ValueError, match=rf"trained with pend_source_probe:Pend from {module.resolve()} \(sha256 "
+                                         rf"[0-9a-f]{{12}}\.\.\.\); to load it here, put {folder.resolve()} on "
+                                         "PYTHONPATH or install that module"):
+        load_trained(run)
+    # the module edited since: loads, with a warning that the network was trained for other code
+    module.write_text(module.read_text() + "\n# edited\n")
+    monkeypatch.syspath_prepend(str(folder))
+    with pytest.warns(UserWarning, match="that file has changed since; the value function was not trained for"):
+        load_trained(run)
+
+
+def test_a_system_defined_in_a_script_warns_that_no_other_process_can_import_it():
+    from reachjax.training.checkpoints import system_source
+
+    assert system_source(type(SYSTEM)) is None  # shipped: the name is enough
+    main_class = type("Scripted", (type(SYSTEM),), {"__module__": "__main__"})
+    with pytest.warns(UserWarning, match="which no other process can import"):
+        assert system_source(main_class)["module_file"] is None

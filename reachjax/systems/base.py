@@ -22,7 +22,6 @@ import abc
 import contextlib
 import dataclasses
 import functools
-import typing
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, ClassVar
 
@@ -113,9 +112,11 @@ def tracing_hint(system: object) -> Iterator[None]:
 
 
 def _is_class_var(annotation: object) -> bool:
-    if isinstance(annotation, str):  # postponed annotations
+    """Whether an annotation (an object, or a string under postponed evaluation) is a ClassVar
+    (by name: the typing objects are not referenced, so that code fingerprints never reach them)."""
+    if isinstance(annotation, str):
         return annotation.replace("typing.", "").startswith("ClassVar")
-    return annotation is typing.ClassVar or typing.get_origin(annotation) is typing.ClassVar
+    return getattr(getattr(annotation, "__origin__", annotation), "_name", None) == "ClassVar"
 
 
 def _check_dataclass(cls: type) -> None:
