@@ -423,18 +423,20 @@ def check_verify_arguments(args) -> None:
         if not (math.isfinite(value) and 0 < value < 1):
             raise ValueError(f"--{name} must be a number in (0, 1); got {value!r}")
     if args.n < 1:
-        raise ValueError(f"--n must be at least 1 (rollouts from the learned set); got {args.n}")
+        raise ValueError(f"--n: n must be a positive integer (rollouts from the learned set); got {args.n}")
     if args.n > MAX_ROLLOUTS and not args.force:
         raise ValueError(f"--n {args.n:,} is more than {MAX_ROLLOUTS:,} rollouts; pass --force if that is meant")
     if args.volume_samples < 1:
-        raise ValueError(f"--volume-samples must be at least 1; got {args.volume_samples}")
-    for flag, value, least in (("--iterative-rounds", args.iterative_rounds, 0), ("--chunk-size", args.chunk_size, 1),
-                               ("--save-every", args.save_every, 1), ("--falsify-budget", args.falsify_budget, 0),
-                               ("--seed", args.seed, 0)):
-        if value is not None and value < least:
+        raise ValueError(f"--volume-samples: volume_samples must be a positive integer; got {args.volume_samples}")
+    if args.iterative_rounds is not None and args.iterative_rounds < 0:
+        raise ValueError(f"--iterative-rounds: iterative_rounds must be a non-negative integer; "
+                         f"got {args.iterative_rounds}")
+    if not 0 <= args.seed < 2 ** 63:
+        raise ValueError(f"--seed: seed must be an integer in [0, 2**63); got {args.seed}")
+    for flag, value, least in (("--chunk-size", args.chunk_size, 1), ("--save-every", args.save_every, 1),
+                               ("--falsify-budget", args.falsify_budget, 0)):
+        if value < least:
             raise ValueError(f"{flag} must be an integer >= {least}; got {value}")
-    if args.seed >= 2 ** 63:
-        raise ValueError(f"--seed must be below 2**63; got {args.seed}")
     if not (math.isfinite(args.dt) and args.dt > 0):
         raise ValueError(f"--dt must be a positive finite number of seconds; got {args.dt!r}")
 

@@ -273,8 +273,9 @@ def test_verify_range_errors_come_before_jax_is_imported(tmp_path):
     errors = [err.strip() for code, err in report["runs"] if code == 2]
     assert len(errors) == len(cases), report
     for fragment, err in zip(["--epsilon must be a number in (0, 1); got 1.5", "--beta must be a number in (0, 1)",
-                              "--n must be at least 1", "--iterative-rounds must be an integer >= 0",
-                              "--dt must be a positive finite number", "--seed must be an integer >= 0",
+                              "--n: n must be a positive integer",
+                              "--iterative-rounds: iterative_rounds must be a non-negative",
+                              "--dt must be a positive finite number", "--seed: seed must be an integer in [0, 2**63)",
                               "--resume and --force contradict each other",
                               "the default 5 iterative-baseline rounds plan 5 x "], errors, strict=True):
         assert err.startswith("error: ") and fragment in err, (fragment, err)
