@@ -823,7 +823,7 @@ def _run_compare(args):
     from reachjax.training.loading import recorded_system
     from reachjax.zoo import resolve_checkpoint
 
-    gt = load_ground_truth(args.ground_truth)
+    gt = load_ground_truth(args.ground_truth, check=False)  # the flags first; compare checks the grid
     system = gt.system
     check_flags_against(args, system, f"--ground-truth {args.ground_truth}", flags=("system", "mode"))
     path = resolve_checkpoint(args.checkpoint)
@@ -834,7 +834,7 @@ def _run_compare(args):
         recorded, where = found
         check_flags_against(args, recorded, where)
     value = _load_model(args.checkpoint, _checked(system, None), normalisation_from_args(args, system))
-    metrics = compare(value, gt, chunk_size=args.chunk_size)
+    metrics = compare(value, gt, chunk_size=args.chunk_size, source=f"--ground-truth {args.ground_truth}")
     model = getattr(value, "model", None)
     if path.is_dir():  # a short curriculum explains a poor match: say so
         from reachjax.training.deepreach import trained_horizon

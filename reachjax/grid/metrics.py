@@ -136,11 +136,13 @@ def learned_values_on_grid(value: Value, gt: GroundTruth, *, chunk_size: int = 6
     return out.reshape(gt.shape)
 
 
-def compare(value: Value, gt: GroundTruth, *, chunk_size: int = 65536) -> dict:
-    """``brt_metrics`` of the tube of ``value`` at ``t = T`` against the grid (volume-weighted)."""
+def compare(value: Value, gt: GroundTruth, *, chunk_size: int = 65536, source: object = "ground truth") -> dict:
+    """``brt_metrics`` of the tube of ``value`` at ``t = T`` against the grid (volume-weighted);
+    a grid that is not its system's test-box lattice, or non-finite values, are refused
+    (``check_ground_truth``, naming ``source``)."""
     value = as_value(value)
     _check_compatible(value.system, gt.system)
-    check_ground_truth(gt)
+    check_ground_truth(gt, source)
     learned = learned_values_on_grid(value, gt, chunk_size=chunk_size)
     if not np.all(np.isfinite(learned)):
         raise FloatingPointError("learned values on the grid are not finite")

@@ -359,8 +359,10 @@ def save_ground_truth(gt: GroundTruth, path: PathLike) -> Path:
                            accuracy=np.asarray(gt.accuracy), solve_seconds=np.asarray(gt.solve_seconds))
 
 
-def load_ground_truth(path: PathLike) -> GroundTruth:
-    """Inverse of ``save_ground_truth``; checks shapes against the stored resolution."""
+def load_ground_truth(path: PathLike, *, check: bool = True) -> GroundTruth:
+    """Inverse of ``save_ground_truth``; checks shapes against the stored resolution and, with
+    ``check``, the grid against the system's test box and the values' finiteness
+    (``check_ground_truth``; ``compare`` checks it again)."""
     from reachjax.util.safe_load import load_npz
 
     path = Path(path)
@@ -378,4 +380,4 @@ def load_ground_truth(path: PathLike) -> GroundTruth:
         raise ValueError(f"{path}: values {values.shape} / states {states.shape} do not match "
                          f"resolution {resolution} of {system.name}")
     gt = GroundTruth(states=states, values=values, system=system, accuracy=accuracy, solve_seconds=seconds)
-    return check_ground_truth(gt, path)
+    return check_ground_truth(gt, path) if check else gt
