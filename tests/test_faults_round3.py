@@ -423,3 +423,30 @@ def test_a_system_defined_in_a_script_warns_that_no_other_process_can_import_it(
     main_class = type("Scripted", (type(SYSTEM),), {"__module__": "__main__"})
     with pytest.warns(UserWarning, match="which no other process can import"):
         assert system_source(main_class)["module_file"] is None
+
+
+# ---------------------------------------------------------------------------- the sharded engine's pool
+
+
+@pytest.mark.slow
+def test_the_sharded_engine_shrinks_its_pool_to_a_small_job(monkeypatch):
+    from reachjax.simulate import parallel
+    from reachjax.simulate.rollouts import RolloutSettings, rollout
+    from reachjax.value.base import ValueFunction
+
+    value = ValueFunction(SYSTEM, lambda p, t, x: jnp.linalg.norm(x[:2]) - 0.3)
+    states = np.asarray(SYSTEM.sample_test_box(__import__("jax").random.PRNGKey(3), 5))
+    settings = RolloutSettings(dt=0.05, chunk_size=65536)
+    mesh = parallel.device_mesh(__import__("jax").devices()[:1])
+    sizes = []
+    real = parallel.chunked_map
+    monkeypatch.setattr(parallel, "chunked_map",
+                        lambda fn, x, size, **kw: sizes.append(size) or real(fn, x, size, **kw))
+    full = parallel.sharded_rollout(value, states, settings, mesh=mesh)
+    assert sizes == [8]  # 5 states: a batch of 8, not of 65,536
+    early = parallel.sharded_early_exit_rollout(value, states, settings, mesh=mesh)
+    steps = settings.num_steps(settings.resolve_horizon(SYSTEM.t_max))
+    assert early["state_steps"] <= 16 * steps  # 8 slots (blocks of steps round up), not 65,536
+    reference = rollout(value, states, RolloutSettings(dt=0.05))
+    np.testing.assert_array_equal(full["unsafe"], reference["unsafe"])
+    np.testing.assert_array_equal(early["unsafe"], reference["unsafe"])

@@ -2,9 +2,10 @@
 
 One mesh axis, ``"batch"``, over every device (``jax.devices()``: all processes'
 devices once ``jax.distributed`` is initialised). Parameters are replicated;
-states are split in per-device blocks of a FIXED size ``per_device_chunk``, so a
-call processes ``per_device_chunk * num_devices`` states and every device always
-runs the same program on a batch of the same shape. Sample ``i`` is drawn from
+states are split in per-device blocks of a FIXED size ``per_device_chunk`` (for a job
+smaller than one call, the smallest power of two holding each device's share: a small
+job is not padded to a huge pool), so a call processes ``per_device_chunk * num_devices``
+states and every device always runs the same program on a batch of the same shape. Sample ``i`` is drawn from
 ``jax.random.fold_in(key, i)`` and states are assigned to blocks by their global
 index, so the samples, costs and counts do not depend on how many devices or
 processes share the work (bitwise, checked in ``tests/test_parallel.py`` with
@@ -31,7 +32,7 @@ from jax.sharding import PartitionSpec as P
 
 from reachjax.simulate.early_exit import advance_slots, early_exit_rollout
 from reachjax.simulate.rollouts import RolloutSettings, rollout_one, time_to_go_schedule, wrap_states
-from reachjax.util.chunking import chunked_map
+from reachjax.util.chunking import chunked_map, clip_chunk
 from reachjax.util.safe_load import validate_states
 from reachjax.value.base import Value, as_value
 
@@ -96,6 +97,13 @@ def _check_chunk(per_device_chunk, settings):
     if not (isinstance(chunk, int) and chunk > 0):
         raise ValueError(f"per_device_chunk must be a positive integer; got {per_device_chunk!r}")
     return chunk
+
+
+def _job_chunk(chunk: int, n: int, mesh: Mesh) -> int:
+    """Per-device batch for ``n`` states: ``chunk``, or the smallest power of two holding each
+    device's share if that is smaller (a small job is not padded to a huge pool; the flags do
+    not depend on the batch size)."""
+    return clip_chunk(chunk, -(-int(n) // mesh.size))
 
 
 def _schedule(system, settings):
@@ -197,10 +205,10 @@ def sharded_rollout(value: Value, states, settings: RolloutSettings = RolloutSet
     system = value.system
     states = validate_states(states, system.state_dim)
     mesh = device_mesh() if mesh is None else mesh
-    chunk = _check_chunk(per_device_chunk, settings)
+    n = states.shape[0]
+    chunk = _job_chunk(_check_chunk(per_device_chunk, settings), n, mesh)
     horizon, times, dt = _schedule(system, settings)
     size = chunk * mesh.size
-    n = states.shape[0]
     states = np.asarray(wrap_states(system, states)) if n else states
     rep_value, rep_times = _replicate(value, mesh), _global(times, mesh, P())
 
@@ -246,7 +254,7 @@ def sharded_early_exit_rollout(value: Value, states,
     host loop on the same (gathered) slot arrays.
     """
     mesh = device_mesh() if mesh is None else mesh
-    slots = _check_chunk(per_device_slots, settings) * mesh.size
+    slots = _job_chunk(_check_chunk(per_device_slots, settings), len(states), mesh) * mesh.size
     row = P(AXIS)
     replicated: dict[str, Any] = {}
 
