@@ -409,6 +409,8 @@ def _add_verify_parser(sub):
     p.add_argument("--distributed", action="store_true",
                    help="join a jax.distributed run first (SLURM / Open MPI detected, or REACHJAX_COORDINATOR, "
                         "REACHJAX_NUM_PROCESSES, REACHJAX_PROCESS_ID); implies --devices all; process 0 writes")
+    p.add_argument("--distributed-timeout", type=_positive_float("--distributed-timeout"), default=300.0,
+                   metavar="S", help="seconds a process other than 0 waits for the coordinator (default 300)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(run=_run_verify)
 
@@ -488,7 +490,8 @@ def _run_verify(args):
     if args.distributed:  # before any JAX work
         from reachjax.simulate.parallel import initialize_distributed
 
-        initialize_distributed()
+        initialize_distributed(timeout_s=args.distributed_timeout,
+                               announce=lambda line: print(f"verify: {line}", file=sys.stderr))
         args.devices = "all"
     from reachjax.certificates.files import save_verification
     from reachjax.plotting import draw_figures

@@ -450,3 +450,32 @@ def test_the_sharded_engine_shrinks_its_pool_to_a_small_job(monkeypatch):
     reference = rollout(value, states, RolloutSettings(dt=0.05))
     np.testing.assert_array_equal(full["unsafe"], reference["unsafe"])
     np.testing.assert_array_equal(early["unsafe"], reference["unsafe"])
+
+
+# ---------------------------------------------------------------------------- --distributed without a coordinator
+
+
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]  # closed again when the block ends: nothing listens there
+
+
+def test_a_process_without_its_coordinator_says_what_it_waits_for_and_times_out(tmp_path, capsys, monkeypatch):
+    import time
+
+    port = _closed_port()
+    monkeypatch.setenv("REACHJAX_COORDINATOR", f"127.0.0.1:{port}")
+    monkeypatch.setenv("REACHJAX_NUM_PROCESSES", "2")
+    monkeypatch.setenv("REACHJAX_PROCESS_ID", "1")
+    started = time.monotonic()
+    assert main(_verify_args(tmp_path / "v", "--distributed", "--distributed-timeout", "1")) == 2
+    assert time.monotonic() - started < 30
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0] == (f"verify: process 1 of 2: waiting up to 1 s for the coordinator (process 0) to listen at "
+                      f"127.0.0.1:{port}")
+    assert err[1] == (f"error: process 1 of 2: no coordinator listened at 127.0.0.1:{port} within 1 s; start "
+                      "process 0 (the coordinator) first, or check REACHJAX_COORDINATOR"), err
+    assert len(err) == 2 and not (tmp_path / "v").exists()

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import os
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -37,7 +38,8 @@ from reachjax.util.safe_load import validate_states
 from reachjax.value.base import Value, as_value
 
 __all__ = ["AXIS", "device_mesh", "initialize_distributed",
-           "sample_and_count", "sharded_early_exit_rollout", "sharded_rollout", "sharded_values"]
+           "sample_and_count", "sharded_early_exit_rollout", "sharded_rollout", "sharded_values",
+           "wait_for_coordinator"]
 
 #: Name of the single mesh axis.
 AXIS = "batch"
@@ -50,13 +52,19 @@ def device_mesh(devices=None) -> Mesh:
 
 
 def initialize_distributed(coordinator_address: str | None = None, num_processes: int | None = None,
-                           process_id: int | None = None, **kwargs) -> None:
+                           process_id: int | None = None, *, timeout_s: float = 300.0,
+                           announce: Callable[[str], None] | None = None, **kwargs) -> None:
     """``jax.distributed.initialize`` for CPU or accelerator clusters; call before any JAX work.
 
     Without arguments JAX detects SLURM (``srun``), Open MPI and other cluster
     environments; otherwise ``REACHJAX_COORDINATOR`` (``host:port``),
     ``REACHJAX_NUM_PROCESSES`` and ``REACHJAX_PROCESS_ID`` fill missing arguments.
     CPU processes exchange collectives over gloo (JAX's CPU default, set explicitly).
+
+    A process other than 0 first waits up to ``timeout_s`` seconds for the coordinator
+    (process 0) to listen at ``coordinator_address``, saying so through ``announce`` (e.g.
+    ``print``), and raises ``TimeoutError`` naming the address when none does (JAX itself
+    would abort the process after its own timeout).
     """
     env = os.environ
     coordinator_address = coordinator_address or env.get("REACHJAX_COORDINATOR")
@@ -64,9 +72,46 @@ def initialize_distributed(coordinator_address: str | None = None, num_processes
         num_processes = int(env["REACHJAX_NUM_PROCESSES"])
     if process_id is None and "REACHJAX_PROCESS_ID" in env:
         process_id = int(env["REACHJAX_PROCESS_ID"])
+    if not (isinstance(timeout_s, (int, float)) and timeout_s > 0):
+        raise ValueError(f"timeout_s must be a positive number of seconds; got {timeout_s!r}")
+    if coordinator_address is not None and process_id:
+        wait_for_coordinator(coordinator_address, timeout_s, process_id, num_processes, announce)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
-                               process_id=process_id, **kwargs)
+    try:
+        jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
+                                   process_id=process_id, initialization_timeout=max(1, int(timeout_s)), **kwargs)
+    except ValueError as err:
+        if "coordinator_address" not in str(err):
+            raise
+        raise ValueError("a distributed run needs its coordinator: no cluster (SLURM, Open MPI) was detected and "
+                         "REACHJAX_COORDINATOR (host:port of process 0) is not set; set REACHJAX_COORDINATOR, "
+                         "REACHJAX_NUM_PROCESSES and REACHJAX_PROCESS_ID") from None
+
+
+def wait_for_coordinator(address: str, timeout_s: float, process_id: int | None = None,
+                         num_processes: int | None = None, announce: Callable[[str], None] | None = None) -> None:
+    """Wait until something listens at ``address`` (``host:port``, the coordinator process 0
+    serves), trying every half second; ``TimeoutError`` naming it after ``timeout_s`` seconds."""
+    import socket
+    import time
+
+    host, sep, port = str(address).rpartition(":")
+    if not (sep and host and port.isdigit()):
+        raise ValueError(f"the coordinator address must be host:port; got {address!r}")
+    who = f"process {process_id}" + (f" of {num_processes}" if num_processes else "")
+    if announce is not None:
+        announce(f"{who}: waiting up to {timeout_s:g} s for the coordinator (process 0) to listen at {address}")
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=1.0):
+                return
+        except OSError:
+            if time.monotonic() >= deadline:
+                break
+            time.sleep(0.5)
+    raise TimeoutError(f"{who}: no coordinator listened at {address} within {timeout_s:g} s; start process 0 "
+                       "(the coordinator) first, or check REACHJAX_COORDINATOR")
 
 
 # ---- host <-> global arrays ------------------------------------------------------------
