@@ -27,8 +27,8 @@ __all__ = ["build_parser", "main"]
 
 #: Rollouts a single ``verify`` plans at most without ``--force`` (the paper's N is 3.7e6).
 MAX_ROLLOUTS = 100_000_000
-#: ``verify``'s iterative rounds without ``--iterative-rounds``; refused where their rollouts
-#: would exceed both ``ITERATIVE_BOUND_FACTOR * --n`` and ``ITERATIVE_BOUND_FLOOR``.
+#: ``verify``'s iterative rounds without ``--iterative-rounds``; reduced (down to none) where
+#: their rollouts would exceed both ``ITERATIVE_BOUND_FACTOR * --n`` and ``ITERATIVE_BOUND_FLOOR``.
 DEFAULT_ITERATIVE_ROUNDS = 5
 ITERATIVE_BOUND_FACTOR = 10
 ITERATIVE_BOUND_FLOOR = 100_000
@@ -383,9 +383,9 @@ def _add_verify_parser(sub):
                         "with n >= 4 min_samples(epsilon, beta), else fixed_sequence)")
     p.add_argument("--iterative-rounds", type=int, default=None,
                    help="rounds of the ICRA 2023 baseline, each of iterative_sample_size(epsilon, beta) "
-                        f"rollouts; 0 skips it (default {DEFAULT_ITERATIVE_ROUNDS}, refused without this flag where "
-                        f"they would plan more than {ITERATIVE_BOUND_FACTOR} times --n and "
-                        f"{ITERATIVE_BOUND_FLOOR:,} rollouts)")
+                        f"rollouts; 0 skips it (default {DEFAULT_ITERATIVE_ROUNDS}, fewer where they would plan "
+                        f"more than {ITERATIVE_BOUND_FACTOR} times --n and {ITERATIVE_BOUND_FLOOR:,} rollouts: "
+                        "verify says so)")
     p.add_argument("--dt", type=float, default=0.0025, help="Euler step (default 0.0025)")
     p.add_argument("--chunk-size", type=int, default=1024, help="trajectories per batch")
     p.add_argument("--no-early-exit", action="store_true",
@@ -446,12 +446,14 @@ def check_verify_arguments(args) -> None:
 @dataclasses.dataclass(frozen=True)
 class VerifyPlan:
     """The rollouts one ``verify`` plans: ``n`` from the learned set, ``rounds`` iterative rounds
-    of ``per_round`` each, ``falsify`` for the counterexample search; ``total`` in all."""
+    of ``per_round`` each, ``falsify`` for the counterexample search; ``total`` in all;
+    ``note`` says why the default rounds were reduced ("" when they were not)."""
 
     n: int
     rounds: int
     per_round: int
     falsify: int
+    note: str = ""
 
     @property
     def total(self) -> int:
@@ -461,23 +463,27 @@ class VerifyPlan:
         rounds = (f"{self.rounds} iterative rounds of {self.per_round:,}" if self.rounds
                   else "no iterative rounds")
         return (f"up to {self.total:,} rollouts ({self.n:,} from the learned set, {rounds}"
-                + (f", {self.falsify:,} for the falsifier" if self.falsify else "") + ")")
+                + (f", {self.falsify:,} for the falsifier" if self.falsify else "") + ")"
+                + (f"; {self.note}" if self.note else ""))
 
 
 def plan_verify(args) -> VerifyPlan:
-    """``verify``'s plan from its arguments (no JAX): the default iterative rounds are refused,
-    with the sizes and the flags that settle it, where they would dwarf ``--n``."""
+    """``verify``'s plan from its arguments (no JAX). Without ``--iterative-rounds`` the baseline
+    is sized from ``--n``: the default rounds, fewer (down to none) where they would plan more
+    than ``ITERATIVE_BOUND_FACTOR * --n`` and ``ITERATIVE_BOUND_FLOOR`` rollouts, saying so."""
     from reachjax.certificates.scenario import iterative_sample_size
 
     rounds = DEFAULT_ITERATIVE_ROUNDS if args.iterative_rounds is None else args.iterative_rounds
     per_round = int(iterative_sample_size(args.epsilon, args.beta)) if rounds else 0
-    plan = VerifyPlan(args.n, rounds, per_round, args.falsify_budget)
-    baseline = rounds * per_round
-    if args.iterative_rounds is None and baseline > max(ITERATIVE_BOUND_FACTOR * args.n, ITERATIVE_BOUND_FLOOR):
-        raise ValueError(f"the default {rounds} iterative-baseline rounds plan {rounds} x {per_round:,} = "
-                         f"{baseline:,} rollouts at --epsilon {args.epsilon:g} --beta {args.beta:g}, "
-                         f"{baseline / args.n:,.0f} times --n {args.n:,}; pass --iterative-rounds 0 to skip the "
-                         f"baseline, or --iterative-rounds {rounds} (or fewer) to run it")
+    note = ""
+    bound = max(ITERATIVE_BOUND_FACTOR * args.n, ITERATIVE_BOUND_FLOOR)
+    if args.iterative_rounds is None and rounds * per_round > bound:
+        fit = min(rounds, bound // per_round)
+        note = (f"the default {rounds} iterative-baseline rounds of {per_round:,} would plan {rounds * per_round:,} "
+                f"rollouts, {rounds * per_round / args.n:,.0f} times --n; reduced to {fit} (at most "
+                f"{bound:,} rollouts), pass --iterative-rounds {rounds} to run them all")
+        rounds = fit
+    plan = VerifyPlan(args.n, rounds, per_round if rounds else 0, args.falsify_budget, note)
     if plan.total > MAX_ROLLOUTS and not args.force:
         raise ValueError(f"this verification plans {plan.total:,} rollouts, more than {MAX_ROLLOUTS:,}; "
                          "pass --force if that is meant")

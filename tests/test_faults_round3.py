@@ -261,10 +261,9 @@ def test_verify_range_errors_come_before_jax_is_imported(tmp_path):
     from pathlib import Path
 
     cases = [["--epsilon", "1.5"], ["--beta", "0"], ["--n", "0"], ["--iterative-rounds", "-1"], ["--dt", "-0.1"],
-             ["--seed", "-3"], ["--resume", "--force"], ["--epsilon", "1e-4", "--iterative-rounds", "-0"]]
+             ["--seed", "-3"], ["--resume", "--force"]]
     base = ["verify", "--checkpoint", "pretrained:dubins3d_expert_avoid", "--n", "20", "--epsilon", "0.1",
             "--beta", "0.1", "--out", str(tmp_path / "never")]
-    cases[-1] = ["--epsilon", "1e-4", "--beta", "1e-3"]  # the default rounds past the bound
     done = subprocess.run([sys.executable, "-c", PRE_JAX.format(cases=cases, base=base)], capture_output=True,
                           text=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
     assert done.returncode == 0, done.stderr
@@ -276,14 +275,12 @@ def test_verify_range_errors_come_before_jax_is_imported(tmp_path):
                               "--n: n must be a positive integer",
                               "--iterative-rounds: iterative_rounds must be a non-negative",
                               "--dt must be a positive finite number", "--seed: seed must be an integer in [0, 2**63)",
-                              "--resume and --force contradict each other",
-                              "the default 5 iterative-baseline rounds plan 5 x "], errors, strict=True):
+                              "--resume and --force contradict each other"], errors, strict=True):
         assert err.startswith("error: ") and fragment in err, (fragment, err)
-    assert "pass --iterative-rounds 0 to skip the baseline, or --iterative-rounds 5" in errors[-1]
     assert not (tmp_path / "never").exists()
 
 
-def test_default_iterative_rounds_are_planned_from_n():
+def test_default_iterative_rounds_are_sized_from_n():
     from argparse import Namespace
 
     from reachjax.certificates.scenario import iterative_sample_size
@@ -294,16 +291,21 @@ def test_default_iterative_rounds_are_planned_from_n():
                             "force": False, **kw})
 
     per_round = int(iterative_sample_size(1e-4, 1e-3))
-    with pytest.raises(ValueError, match=rf"plan 5 x {per_round:,} = {5 * per_round:,} rollouts"):
-        plan_verify(args())
+    assert per_round > 100_000
+    plan = plan_verify(args())  # 5 rounds would be ~70,000 times --n: none, and it says so
+    assert (plan.rounds, plan.total) == (0, 20)
+    assert plan.describe() == (f"up to 20 rollouts (20 from the learned set, no iterative rounds); the default 5 "
+                               f"iterative-baseline rounds of {per_round:,} would plan {5 * per_round:,} rollouts, "
+                               f"{5 * per_round / 20:,.0f} times --n; reduced to 0 (at most 100,000 rollouts), pass "
+                               "--iterative-rounds 5 to run them all")
+    plan = plan_verify(args(n=60_000))  # bound 600,000: four rounds fit
+    assert plan.rounds == 600_000 // per_round and "reduced to" in plan.note
     plan = plan_verify(args(iterative_rounds=5))  # asked for explicitly: run as asked
-    assert (plan.rounds, plan.per_round, plan.total) == (5, per_round, 20 + 5 * per_round)
+    assert (plan.rounds, plan.per_round, plan.total, plan.note) == (5, per_round, 20 + 5 * per_round, "")
     assert plan.describe() == f"up to {20 + 5 * per_round:,} rollouts (20 from the learned set, 5 iterative rounds " \
                               f"of {per_round:,})"
-    assert plan_verify(args(iterative_rounds=0)).describe() == "up to 20 rollouts (20 from the learned set, no " \
-                                                               "iterative rounds)"
     small = plan_verify(args(epsilon=0.1, beta=0.1))  # the baseline is small: the default stays
-    assert small.rounds == 5 and small.per_round == int(iterative_sample_size(0.1, 0.1))
+    assert small.rounds == 5 and small.per_round == int(iterative_sample_size(0.1, 0.1)) and not small.note
 
 
 def test_devices_past_the_cpu_count_name_the_xla_flag():
