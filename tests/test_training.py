@@ -269,7 +269,7 @@ def _stop(*args, **kwargs):
 
 
 def _pretraining_warnings(record) -> list[str]:
-    return [str(w.message) for w in record if "pretrain_iters" in str(w.message)]
+    return [str(w.message) for w in record if "is at most pretrain_iters" in str(w.message)]
 
 
 def test_a_run_that_is_all_pretraining_is_warned_naming_both_numbers(tmp_path, monkeypatch):
