@@ -86,7 +86,7 @@ def test_verify_checks_the_output_directory_again_under_the_lock(tmp_path, capsy
 def test_iterative_sizes_are_not_computed_without_rounds(tmp_path, capsys):
     assert main(_verify_args(tmp_path / "v", "--epsilon", "1e-320")) == 2
     err = capsys.readouterr().err  # planned without the baseline's size; the certificate then says why
-    assert "verify: up to 10 rollouts (10 from the learned set, 0 iterative rounds)" in err, err
+    assert "verify: up to 10 rollouts (10 from the learned set, no iterative rounds)" in err, err
     assert "OverflowError" not in err and "Traceback" not in err and "error: min_samples" in err, err
 
 
