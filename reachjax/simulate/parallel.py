@@ -2,9 +2,9 @@
 
 One mesh axis, ``"batch"``, over every device (``jax.devices()``: all processes'
 devices once ``jax.distributed`` is initialised). Parameters are replicated;
-states are split in per-device blocks of a FIXED size ``per_device_chunk`` (for a job
-smaller than one call, the smallest power of two holding each device's share: a small
-job is not padded to a huge pool), so a call processes ``per_device_chunk * num_devices``
+states are split in per-device blocks of a FIXED size ``per_device_chunk`` (in a
+single-process run, for a job smaller than one call, the smallest power of two holding
+each device's share: a small job is not padded to a huge pool), so a call processes ``per_device_chunk * num_devices``
 states and every device always runs the same program on a batch of the same shape. Sample ``i`` is drawn from
 ``jax.random.fold_in(key, i)`` and states are assigned to blocks by their global
 index, so the samples, costs and counts do not depend on how many devices or
@@ -147,7 +147,10 @@ def _check_chunk(per_device_chunk, settings):
 def _job_chunk(chunk: int, n: int, mesh: Mesh) -> int:
     """Per-device batch for ``n`` states: ``chunk``, or the smallest power of two holding each
     device's share if that is smaller (a small job is not padded to a huge pool; the flags do
-    not depend on the batch size)."""
+    not depend on the batch size). A multi-process run keeps ``chunk``: its processes may hold
+    different shares of a job, and every process must run the same shapes."""
+    if jax.process_count() > 1:
+        return chunk
     return clip_chunk(chunk, -(-int(n) // mesh.size))
 
 
