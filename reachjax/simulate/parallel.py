@@ -2,9 +2,10 @@
 
 One mesh axis, ``"batch"``, over every device (``jax.devices()``: all processes'
 devices once ``jax.distributed`` is initialised). Parameters are replicated;
-states are split in per-device blocks of a FIXED size ``per_device_chunk``, so a
-call processes ``per_device_chunk * num_devices`` states and every device always
-runs the same program on a batch of the same shape. Sample ``i`` is drawn from
+states are split in per-device blocks of a FIXED size ``per_device_chunk`` (in a
+single-process run, for a job smaller than one call, the smallest power of two holding
+each device's share: a small job is not padded to a huge pool), so a call processes ``per_device_chunk * num_devices``
+states and every device always runs the same program on a batch of the same shape. Sample ``i`` is drawn from
 ``jax.random.fold_in(key, i)`` and states are assigned to blocks by their global
 index, so the samples, costs and counts do not depend on how many devices or
 processes share the work (bitwise, checked in ``tests/test_parallel.py`` with
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import os
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -31,12 +33,13 @@ from jax.sharding import PartitionSpec as P
 
 from reachjax.simulate.early_exit import advance_slots, early_exit_rollout
 from reachjax.simulate.rollouts import Rollouts, RolloutSettings, rollout_one, time_to_go_schedule, wrap_states
-from reachjax.util.chunking import chunked_map
+from reachjax.util.chunking import chunked_map, clip_chunk
 from reachjax.util.safe_load import validate_states
 from reachjax.value.base import Value, as_value
 
 __all__ = ["AXIS", "device_mesh", "initialize_distributed",
-           "sample_and_count", "sharded_early_exit_rollout", "sharded_rollout", "sharded_values"]
+           "sample_and_count", "sharded_early_exit_rollout", "sharded_rollout", "sharded_values",
+           "wait_for_coordinator"]
 
 #: Name of the single mesh axis.
 AXIS = "batch"
@@ -49,13 +52,19 @@ def device_mesh(devices=None) -> Mesh:
 
 
 def initialize_distributed(coordinator_address: str | None = None, num_processes: int | None = None,
-                           process_id: int | None = None, **kwargs) -> None:
+                           process_id: int | None = None, *, timeout_s: float = 300.0,
+                           announce: Callable[[str], None] | None = None, **kwargs) -> None:
     """``jax.distributed.initialize`` for CPU or accelerator clusters; call before any JAX work.
 
     Without arguments JAX detects SLURM (``srun``), Open MPI and other cluster
     environments; otherwise ``REACHJAX_COORDINATOR`` (``host:port``),
     ``REACHJAX_NUM_PROCESSES`` and ``REACHJAX_PROCESS_ID`` fill missing arguments.
     CPU processes exchange collectives over gloo (JAX's CPU default, set explicitly).
+
+    A process other than 0 first waits up to ``timeout_s`` seconds for the coordinator
+    (process 0) to listen at ``coordinator_address``, saying so through ``announce`` (e.g.
+    ``print``), and raises ``TimeoutError`` naming the address when none does (JAX itself
+    would abort the process after its own timeout).
     """
     env = os.environ
     coordinator_address = coordinator_address or env.get("REACHJAX_COORDINATOR")
@@ -63,9 +72,46 @@ def initialize_distributed(coordinator_address: str | None = None, num_processes
         num_processes = int(env["REACHJAX_NUM_PROCESSES"])
     if process_id is None and "REACHJAX_PROCESS_ID" in env:
         process_id = int(env["REACHJAX_PROCESS_ID"])
+    if not (isinstance(timeout_s, (int, float)) and timeout_s > 0):
+        raise ValueError(f"timeout_s must be a positive number of seconds; got {timeout_s!r}")
+    if coordinator_address is not None and process_id:
+        wait_for_coordinator(coordinator_address, timeout_s, process_id, num_processes, announce)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
-                               process_id=process_id, **kwargs)
+    try:
+        jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
+                                   process_id=process_id, initialization_timeout=max(1, int(timeout_s)), **kwargs)
+    except ValueError as err:
+        if "coordinator_address" not in str(err):
+            raise
+        raise ValueError("a distributed run needs its coordinator: no cluster (SLURM, Open MPI) was detected and "
+                         "REACHJAX_COORDINATOR (host:port of process 0) is not set; set REACHJAX_COORDINATOR, "
+                         "REACHJAX_NUM_PROCESSES and REACHJAX_PROCESS_ID") from None
+
+
+def wait_for_coordinator(address: str, timeout_s: float, process_id: int | None = None,
+                         num_processes: int | None = None, announce: Callable[[str], None] | None = None) -> None:
+    """Wait until something listens at ``address`` (``host:port``, the coordinator process 0
+    serves), trying every half second; ``TimeoutError`` naming it after ``timeout_s`` seconds."""
+    import socket
+    import time
+
+    host, sep, port = str(address).rpartition(":")
+    if not (sep and host and port.isdigit()):
+        raise ValueError(f"the coordinator address must be host:port; got {address!r}")
+    who = f"process {process_id}" + (f" of {num_processes}" if num_processes else "")
+    if announce is not None:
+        announce(f"{who}: waiting up to {timeout_s:g} s for the coordinator (process 0) to listen at {address}")
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=1.0):
+                return
+        except OSError:
+            if time.monotonic() >= deadline:
+                break
+            time.sleep(0.5)
+    raise TimeoutError(f"{who}: no coordinator listened at {address} within {timeout_s:g} s; start process 0 "
+                       "(the coordinator) first, or check REACHJAX_COORDINATOR")
 
 
 # ---- host <-> global arrays ------------------------------------------------------------
@@ -96,6 +142,16 @@ def _check_chunk(per_device_chunk, settings):
     if not (isinstance(chunk, int) and chunk > 0):
         raise ValueError(f"per_device_chunk must be a positive integer; got {per_device_chunk!r}")
     return chunk
+
+
+def _job_chunk(chunk: int, n: int, mesh: Mesh) -> int:
+    """Per-device batch for ``n`` states: ``chunk``, or the smallest power of two holding each
+    device's share if that is smaller (a small job is not padded to a huge pool; the flags do
+    not depend on the batch size). A multi-process run keeps ``chunk``: its processes may hold
+    different shares of a job, and every process must run the same shapes."""
+    if jax.process_count() > 1:
+        return chunk
+    return clip_chunk(chunk, -(-int(n) // mesh.size))
 
 
 def _schedule(system, settings):
@@ -198,10 +254,10 @@ def sharded_rollout(value: Value, states, settings: RolloutSettings = RolloutSet
     system = value.system
     states = validate_states(states, system.state_dim)
     mesh = device_mesh() if mesh is None else mesh
-    chunk = _check_chunk(per_device_chunk, settings)
+    n = states.shape[0]
+    chunk = _job_chunk(_check_chunk(per_device_chunk, settings), n, mesh)
     horizon, times, dt = _schedule(system, settings)
     size = chunk * mesh.size
-    n = states.shape[0]
     states = np.asarray(wrap_states(system, states)) if n else states
     rep_value, rep_times = _replicate(value, mesh), _global(times, mesh, P())
 
@@ -247,7 +303,7 @@ def sharded_early_exit_rollout(value: Value, states,
     host loop on the same (gathered) slot arrays.
     """
     mesh = device_mesh() if mesh is None else mesh
-    slots = _check_chunk(per_device_slots, settings) * mesh.size
+    slots = _job_chunk(_check_chunk(per_device_slots, settings), len(states), mesh) * mesh.size
     row = P(AXIS)
     replicated: dict[str, Any] = {}
 
