@@ -414,7 +414,10 @@ def test_a_run_records_where_its_user_system_comes_from(tmp_path, monkeypatch):
     # the module edited since: loads, with a warning that the network was trained for other code
     module.write_text(module.read_text() + "\n# edited\n")
     monkeypatch.syspath_prepend(str(folder))
-    with pytest.warns(UserWarning, match="that file has changed since; the value function was not trained for"):
+    from reachjax.systems import allow_recorded_imports
+
+    with allow_recorded_imports(trust=True), pytest.warns(  # the user consents to the recorded import path
+            UserWarning, match="that file has changed since; the value function was not trained for"):
         load_trained(run)
 
 
