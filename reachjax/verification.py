@@ -6,8 +6,8 @@ from rollouts of the *policy* value function; they coincide unless the set was
 outlier-adjusted (docs/method.md §7), where the policy stays the original one.
 
 Randomness: every batch of test-box samples is drawn with
-``fold_in(fold_in(key(seed), stream), batch_index)``, so results depend only on the
-seed and the settings.
+``fold_in(stream_key(seed, stream), batch_index)`` (``reachjax.util.streams``), so results
+depend only on the seed and the settings.
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ import functools
 import time
 from collections.abc import Callable
 
-import jax
 import numpy as np
 
 from reachjax.certificates import scenario as certificates
@@ -35,10 +34,12 @@ from reachjax.simulate.sampling import SetSampler
 from reachjax.types import PathLike
 from reachjax.util.provenance import provenance_of
 from reachjax.util.safe_load import validate_states
+from reachjax.util.streams import Stream, stream_key
 from reachjax.value.base import Value, as_value, same_problem
 
-#: Independent random streams of one verification run.
-STREAM_VOLUME, STREAM_SAMPLES, STREAM_RECERTIFY, STREAM_ITERATIVE = 1, 2, 3, 100
+#: Independent random streams of one verification run (``reachjax.util.streams.Stream``).
+STREAM_VOLUME, STREAM_SAMPLES, STREAM_RECERTIFY, STREAM_ITERATIVE = (
+    Stream.VOLUME, Stream.SAMPLES, Stream.RECERTIFY, Stream.ITERATIVE)
 #: Valid procedures run side by side on the same samples as diagnostics (``Verification.diagnostics``).
 DIAGNOSTIC_PROCEDURES = ("sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni")
 
@@ -180,7 +181,7 @@ class _Run:
     set_value: Value
     settings: VerifySettings
     horizon: float
-    key: jax.Array
+    seed: int
     roll: Callable
     engine: Engine
     uniform_values: np.ndarray | None = None
@@ -203,17 +204,18 @@ class _Run:
                                  early_exit=settings.early_exit, cache=cache, engine=engine,
                                  policy_id="" if cache is None else policy.fingerprint())
         return cls(policy, set_value, settings, rollout_settings.resolve_horizon(set_value.system.t_max),
-                   jax.random.PRNGKey(settings.seed), roll, engine)
+                   settings.seed, roll, engine)
 
-    def sampler(self, stream: int) -> SetSampler:
-        return SetSampler(self.set_value, jax.random.fold_in(self.key, stream), self.horizon, engine=self.engine)
+    def sampler(self, stream: Stream, *sub: int) -> SetSampler:
+        return SetSampler(self.set_value, stream_key(self.seed, stream, *sub), self.horizon, engine=self.engine)
 
-    def fresh(self, box, delta: float, n: int, stream: int):
-        """``(values, violations)`` of ``n`` fresh draws from ``S_delta`` on ``stream``, rolled out."""
+    def fresh(self, box, delta: float, n: int, stream: Stream, *sub: int):
+        """``(values, violations)`` of ``n`` fresh draws from ``S_delta`` on ``stream`` (branched by
+        ``sub``), rolled out."""
         if box is not None and stream == STREAM_ITERATIVE and np.isinf(delta) and len(box[0]) >= n:
             return box[0][:n], box[1][:n]  # whole-box round: the given uniform rollouts
         volume = float(np.mean(self.mode.in_safe_set(self.uniform_values, delta)))
-        x, v = self.sampler(stream).inside(delta, n, _draw_budget(self.settings, n, volume))
+        x, v = self.sampler(stream, *sub).inside(delta, n, _draw_budget(self.settings, n, volume))
         return v, self.roll(x)
 
 
@@ -225,7 +227,7 @@ def _settings_json(settings: VerifySettings, rollout_settings: RolloutSettings, 
 def _baseline(run: _Run, box, settings: VerifySettings, uniform_values):
     if settings.iterative_rounds == 0:
         return None
-    return iterative_baseline(lambda delta, n, r: run.fresh(box, delta, n, STREAM_ITERATIVE + r), run.mode,
+    return iterative_baseline(lambda delta, n, r: run.fresh(box, delta, n, STREAM_ITERATIVE, r), run.mode,
                               settings.epsilon, settings.beta, rounds=settings.iterative_rounds,
                               uniform_values=uniform_values)
 
@@ -309,8 +311,8 @@ def volume_sample_values(value: Value, settings: VerifySettings, horizon: float,
     """``(volume_samples,)`` learned values at the uniform test-box states ``verify`` measures
     volumes with: the same states for every value function at one seed, so the volumes of two
     tubes can be compared point by point (``volumes.paired_volume_difference``)."""
-    key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), STREAM_VOLUME)
-    return SetSampler(value, key, horizon, engine=engine).values(settings.volume_samples)
+    sampler = SetSampler(value, stream_key(settings.seed, STREAM_VOLUME), horizon, engine=engine)
+    return sampler.values(settings.volume_samples)
 
 
 def _curves(samples: Samples, settings: VerifySettings) -> dict:

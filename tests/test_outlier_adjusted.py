@@ -11,6 +11,7 @@ from reachjax.simulate import engine
 from reachjax.simulate.rollouts import RolloutSettings
 from reachjax.systems import make_system
 from reachjax.training import refit as oa
+from reachjax.util.streams import Stream, stream_key
 from reachjax.value.base import ValueModel
 
 
@@ -153,7 +154,8 @@ def test_extra_labels_replace_the_last_uniform_training_labels_and_keep_validati
 def test_refit_seed_0_is_the_studys_refit_and_others_are_new_streams():
     settings = oa.RetrainSettings(seed=4)
     same = oa.minibatch_key(settings)
-    np.testing.assert_array_equal(same, jax.random.PRNGKey(5))  # the refit's stream before refit_seed existed
+    np.testing.assert_array_equal(same, stream_key(4, Stream.REFIT_MINIBATCH))  # seed 4's own stream
+    assert not np.array_equal(same, jax.random.PRNGKey(5))  # not seed 5's root key (the old seed + 1)
     others = [np.asarray(oa.minibatch_key(dataclasses.replace(settings, refit_seed=r))) for r in (1, 2)]
     assert not np.array_equal(others[0], same) and not np.array_equal(others[0], others[1])
     for bad in (-1, 1.5, 2 ** 31):

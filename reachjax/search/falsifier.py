@@ -57,6 +57,7 @@ from reachjax.simulate.sampling import SetSampler
 from reachjax.systems.base import System, wrap_angle
 from reachjax.types import ArrayLike, PathLike
 from reachjax.util.files import atomic_save_npz, atomic_write_json
+from reachjax.util.streams import Stream, stream_key
 from reachjax.value.base import HeldControl, Value, as_value, same_problem
 
 __all__ = [
@@ -70,8 +71,8 @@ __all__ = [
 
 #: Search methods of ``FalsifySettings.method``.
 FALSIFY_METHODS = ("gradient", "finite_difference", "cross_entropy", "uniform")
-#: Random stream of the falsifier's draws (distinct from ``verification``'s streams).
-STREAM_FALSIFY = 7
+#: Random stream of the falsifier's draws (``reachjax.util.streams``: distinct from every other).
+STREAM_FALSIFY = Stream.FALSIFY
 _BACKTRACK = 6  # step fractions 1, 1/2, ..., 1/32 tried when projecting onto S_delta
 
 
@@ -298,7 +299,7 @@ def _descent_search(policy, set_value, pool, times, dt, t_top, *, settings):
     system = set_value.system
     objective, in_set, set_score = _problem(policy, set_value, times, dt, t_top, settings.delta)
     step0 = jnp.float32(settings.step_size)
-    key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), STREAM_FALSIFY)
+    key = stream_key(settings.seed, STREAM_FALSIFY)
 
     def evaluate(z, k):  # gradient estimate, oriented costs and the states they belong to
         if settings.method == "gradient":
@@ -337,7 +338,7 @@ def _cross_entropy_search(policy, set_value, pool, times, dt, t_top, *, settings
     objective, in_set, _ = _problem(policy, set_value, times, dt, t_top, settings.delta)
     b = settings.batch
     elites = max(2, math.ceil(settings.elite_fraction * b))
-    key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), STREAM_FALSIFY)
+    key = stream_key(settings.seed, STREAM_FALSIFY)
 
     def body(carry, k):
         population, cursor = carry
@@ -417,7 +418,7 @@ def falsify(policy: Value, settings: FalsifySettings = FalsifySettings(), *,
 
 def _uniform_pool(set_value, settings: FalsifySettings, horizon: float, size: int, engine=None) -> np.ndarray:
     """``(size, d)`` i.i.d. uniform states of ``S_delta`` from the falsifier's own stream."""
-    sampler = SetSampler(set_value, jax.random.fold_in(jax.random.PRNGKey(settings.seed), STREAM_FALSIFY),
+    sampler = SetSampler(set_value, stream_key(settings.seed, STREAM_FALSIFY),
                          horizon, engine=engine)
     mode = set_value.system.mode
     fraction = float(np.mean(mode.in_safe_set(sampler.values(sampler.batch), settings.delta)))

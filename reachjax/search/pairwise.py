@@ -59,6 +59,7 @@ from reachjax.systems.base import smooth_norm, wrap_angle
 from reachjax.systems.dubins_pair import DubinsPair
 from reachjax.systems.multivehicle import PAIRS, MultiVehicle
 from reachjax.types import Array, ArrayLike
+from reachjax.util.streams import Stream, stream_key
 from reachjax.value.base import Value, ValueFunction
 
 __all__ = ["PairwiseBRT", "check_horizon", "check_proofs", "euler_allowance", "load_pairwise_brt",
@@ -290,7 +291,7 @@ def proven_unsafe_volumes(brt: PairwiseBRT, sets: Mapping[str, tuple[Value, floa
         check_horizon(brt, set_value.system.t_max)
         key = id(set_value)
         if key not in values_of:
-            sampler = SetSampler(set_value, jax.random.fold_in(jax.random.PRNGKey(seed), 11), set_value.system.t_max)
+            sampler = SetSampler(set_value, stream_key(seed, Stream.PROOF_VOLUME), set_value.system.t_max)
             draws = [sampler.draw(i) for i in range(math.ceil(num / sampler.batch))]
             values_of[key] = np.concatenate([v for _, v in draws])[:num]
             if states is None:  # the draws depend on the key only: the same states for every set

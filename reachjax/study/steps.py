@@ -16,6 +16,7 @@ from reachjax.search.falsifier import falsify
 from reachjax.simulate.engine import Engine
 from reachjax.systems import System
 from reachjax.training import refit as outlier_adjusted
+from reachjax.util.streams import Stream, stream_key
 from reachjax.value.base import Value, batched_values
 from reachjax.verification import falsification_section, volume_sample_values
 
@@ -83,7 +84,7 @@ def pairwise_proofs(study, policy: Value, adjusted: Value, baseline_result: Veri
             "adjusted_certified": (adjusted, adjusted_result.certificate.level)}
     measured = proven_unsafe_volumes(brt, {name: (v, level) for name, (v, level) in sets.items() if level is not None},
                                      num=study.verify.volume_samples, seed=study.verify.seed)
-    box = np.asarray(study.system.sample_test_box(jax.random.PRNGKey(study.verify.seed + 17), 8192))
+    box = np.asarray(study.system.sample_test_box(stream_key(study.verify.seed, Stream.PROOF_CHECK_BOX), 8192))
     proven, trivial = brt.proven_unsafe(box), brt.trivial(box)
     counterexamples = _counterexamples(out / "baseline")
     found = brt.proven_unsafe(counterexamples) if len(counterexamples) else np.zeros((0,), bool)

@@ -32,6 +32,7 @@ from reachjax.training import losses
 from reachjax.training.checkpoints import CheckpointStore, RunDirectoryError, run_config
 from reachjax.training.runner import LoopSettings, TrainingDiverged, run_steps
 from reachjax.types import Array, ArrayLike, PathLike
+from reachjax.util.streams import Stream, stream_key
 from reachjax.value.base import BOUNDARIES, NeuralValue, ValueModel
 from reachjax.value.normalisation import Normalisation, default_normalisation, split_legacy_system_dict
 
@@ -213,7 +214,7 @@ def make_optimizer(settings: TrainSettings) -> optax.GradientTransformation:
 
 
 def init_train_state(model: ValueModel, settings: TrainSettings) -> TrainState:
-    init_key, data_key = jax.random.split(jax.random.PRNGKey(settings.seed))
+    init_key, data_key = stream_key(settings.seed, Stream.TRAIN_INIT), stream_key(settings.seed, Stream.TRAIN_DATA)
     params = model.init(init_key)
     return TrainState(jnp.int32(0), params, make_optimizer(settings).init(params), jnp.float32(1.0), data_key)
 

@@ -31,6 +31,7 @@ from reachjax.types import Array, ArrayLike, PathLike, PyTree
 from reachjax.util.files import atomic_save_npz, atomic_write_json
 from reachjax.util.fingerprint import fingerprint
 from reachjax.util.safe_load import load_npz, read_jsonl
+from reachjax.util.streams import Stream, stream_key
 from reachjax.value.base import NeuralValue, Value, as_value, batched_values
 
 #: Checkpoint-selection criteria of ``retrain`` (see ``RetrainSettings.selection``).
@@ -111,8 +112,7 @@ def cost_labels(value: Value, settings: RetrainSettings, path: PathLike,
             "system": system.name, "mode": system.mode, "policy": value.fingerprint()}
     if path.exists():
         return _load_labels(path, meta)
-    key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 7)
-    states = np.asarray(system.sample_test_box(key, settings.num_labels))
+    states = np.asarray(system.sample_test_box(stream_key(settings.seed, Stream.LABELS), settings.num_labels))
     partial = path.with_name(path.name.removesuffix(".npz") + ".partial.npz")
     costs = np.full((settings.num_labels,), np.nan, np.float32)
     done = 0
@@ -325,9 +325,10 @@ def retrain(value: Value, labels: dict, settings: RetrainSettings, out_dir: Path
 
 
 def minibatch_key(settings: RetrainSettings) -> Array:
-    """The refit's minibatch key: from ``seed`` alone for ``refit_seed`` 0, else folded with it."""
-    key = jax.random.PRNGKey(settings.seed + 1)
-    return key if settings.refit_seed == 0 else jax.random.fold_in(key, settings.refit_seed)
+    """The refit's minibatch key: ``Stream.REFIT_MINIBATCH`` of ``seed``, branched by ``refit_seed``
+    when it is not 0 (``reachjax.util.streams``: never another seed's stream)."""
+    sub = () if settings.refit_seed == 0 else (settings.refit_seed,)
+    return stream_key(settings.seed, Stream.REFIT_MINIBATCH, *sub)
 
 
 def _steps_to_run(out: Path, settings: RetrainSettings) -> bool:
