@@ -23,12 +23,18 @@ SMOKE_TRAIN = (("numpoints", 256), ("pretrain_iters", 5), ("counter_end", 10), (
 #: the baseline. The smaller networks roll out faster and get larger n.
 #: the quick preset's target and confidence
 QUICK_EPSILON, QUICK_BETA = 1e-3, 1e-16
+#: one round of the iterative baseline: the exact k = 0 size, 36,823 at (1e-3, 1e-16)
 _ONE_ROUND = int(iterative_sample_size(QUICK_EPSILON, QUICK_BETA))
+#: labels of the refit (at least one whole-box iterative round, which they double as)
+_LABELS = 75_000
+#: the iterative baseline's cap on rounds: it repeats until a round of fresh samples is clean
+#: (ICRA 2023), each round moving the level past the worst violator of the one before
+ITERATIVE_ROUNDS = 10
 QUICK_SIZES = {
-    "multivehicle": dict(n=60_000, num_labels=_ONE_ROUND),
-    "dubins3d": dict(n=1_000_000, num_labels=_ONE_ROUND),
+    "multivehicle": dict(n=60_000, num_labels=_LABELS),
+    "dubins3d": dict(n=1_000_000, num_labels=_LABELS),
     "rocket_landing": dict(n=200_000, num_labels=150_000),
-    "rocket_landing_nogo": dict(n=150_000, num_labels=_ONE_ROUND),
+    "rocket_landing_nogo": dict(n=150_000, num_labels=_LABELS),
 }
 
 
@@ -44,9 +50,9 @@ def verify_settings(preset: str, study: str, **overrides) -> VerifySettings:
         "smoke": dict(n=200, epsilon=0.1, beta=0.01, volume_samples=4096, iterative_rounds=1,
                       sample_size_fractions=(0.5, 1.0)),
         "quick": dict(n=_quick_size(study, "n"), epsilon=QUICK_EPSILON, beta=QUICK_BETA, volume_samples=200_000,
-                      iterative_rounds=1),
+                      iterative_rounds=ITERATIVE_ROUNDS),
         "paper": dict(n=3_684_118, epsilon=1e-4, beta=1e-16, volume_samples=1_000_000,
-                      iterative_rounds=5),
+                      iterative_rounds=ITERATIVE_ROUNDS),
     }[_check(preset)]
     return VerifySettings(**{**base, **overrides})
 

@@ -255,15 +255,38 @@ def test_inverses_misc():
         assert C.min_samples(eps, beta) == int(exact)
 
 
-def test_iterative_sample_size():
-    assert C.iterative_sample_size(1e-3, 1e-16) == 75683
+def test_iterative_sample_size_is_the_exact_per_round_size():
+    """Smallest N with (1 - eps)^N <= beta, against mpmath (and min_samples at k = 0)."""
+    assert C.iterative_sample_size(1e-3, 1e-16) == 36823 == C.min_samples(1e-3, 1e-16)
+    assert C.iterative_sample_size(1e-5, 1e-16) == 3_684_118  # the paper's N for its grey point
+    assert C.iterative_sample_size(0.5, 0.25) == 2  # (1/2)^2 = 1/4 exactly: the boundary counts
     rng = np.random.default_rng(11)
     eps = 10 ** rng.uniform(-6, -1, 200)
     beta = 10 ** rng.uniform(-300, -1, 200)
     got = C.iterative_sample_size(eps, beta)
+    assert got.dtype == np.int64
     for e, b, g in zip(eps, beta, got, strict=True):
-        ref = mp.ceil((2 / mp.mpf(e)) * (mp.log(1 / mp.mpf(b)) + 1))
+        ref = mp.ceil(mp.log(mp.mpf(b)) / mp.log1p(-mp.mpf(e)))
         assert g == int(ref)
+        assert (1 - mp.mpf(e)) ** int(g) <= mp.mpf(b) < (1 - mp.mpf(e)) ** (int(g) - 1)
+
+
+def test_iterative_sample_size_of_a_tiny_epsilon_is_a_correct_huge_integer():
+    with mp.workdps(400):
+        for e in (1e-320, 5e-324, 1e-200):
+            got = C.iterative_sample_size(e, 1e-16)
+            assert isinstance(got, int) and got == int(mp.ceil(mp.log(mp.mpf(1e-16)) / mp.log1p(-mp.mpf(e))))
+    with pytest.raises(ValueError, match="exceeds int64"):
+        C.iterative_sample_size([1e-3, 1e-320], 1e-16)
+
+
+def test_the_papers_grey_point_is_the_exact_bound_at_its_n():
+    """The iterative method's grey point (99.999% safe) is epsilon(0, 3,684,118, 1e-16) = 1 - 1e-16^(1/N)."""
+    got = C.scenario_epsilon(0, 3_684_118, 1e-16)
+    with mp.workdps(50):
+        exact = -mp.expm1(mp.log(mp.mpf(1e-16)) / 3_684_118)
+    assert float(exact) <= got <= float(exact) * (1 + 1e-12)  # the exact bound, never below it
+    assert 1e-5 * (1 - 1e-6) < got <= 1e-5  # 99.999% at the N the paper drew per round
 
 
 def test_clopper_pearson():

@@ -53,11 +53,11 @@ def test_full_run_refuses_off_a_gpu(tmp_path, monkeypatch):
 def test_baseline_rounds_dropped_when_they_overrun_the_budget():
     plan = gpu_run.FULL
     per_round = gpu_run.verify_rollouts(plan, 1) - plan.n
-    assert per_round == 756_828  # iterative_sample_size(1e-4, 1e-16)
+    assert per_round == 368_396  # iterative_sample_size(1e-4, 1e-16)
     # stage 1 at 400 steps and 20,000 trajectories/s: the sweep alone needs about 184 s
     entry = {"candidates": {"ours": {"traj_per_s": {"median": 20_000.0}}}}
     assert gpu_run.planned_rounds(plan, 2, entry, 1000.0)[0] == 2
-    rounds, why = gpu_run.planned_rounds(plan, 2, entry, 230.0)  # one round (+38 s) fits, two (+76 s) do not
+    rounds, why = gpu_run.planned_rounds(plan, 2, entry, 210.0)  # one round (+18 s) fits, two (+37 s) do not
     assert rounds == 1 and "1 of 2" in why
     assert gpu_run.planned_rounds(plan, 2, entry, 100.0)[0] == 0
     assert gpu_run.planned_rounds(plan, 2, {"error": "boom"}, 1000.0)[0] == 0

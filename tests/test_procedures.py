@@ -390,7 +390,7 @@ def test_iterative_baseline_clean_and_excludes_violator():
     assert out.k_per_round[0] > 0 and out.level > 0.1999    # violator excluded
     assert out.method == "iterative (ICRA 2023)"
     default_n = iterative_baseline(lambda lv, n, r: (np.full(n, 1.0), np.zeros(n, bool)), "avoid", 1e-3, 1e-16)
-    assert default_n.n == 75683 and default_n.rounds == 1
+    assert default_n.n == 36823 and default_n.rounds == 1  # the exact k = 0 size at (1e-3, 1e-16)
 
 
 def test_iterative_baseline_reports_untested_final_level():

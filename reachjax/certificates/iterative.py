@@ -30,7 +30,7 @@ def draw_checked(draw_and_rollout_fn, level: float, n: int, round_index: int, mo
 
 def iterative_baseline(draw_and_rollout_fn, mode: str | Mode, epsilon: float, beta: float, rounds: int = 5, *,
                        n: int | None = None, uniform_values=None) -> IterativeBaseline:
-    """ICRA 2023 iterative scenario verification.
+    """ICRA 2023 iterative scenario verification: repeat until a round is clean, at most ``rounds``.
 
     Each round r draws ``n`` (default ``iterative_sample_size(epsilon, beta)``) fresh samples
     via ``draw_and_rollout_fn(level, n, r)`` from S_level, starting from the whole box. With
@@ -38,7 +38,8 @@ def iterative_baseline(draw_and_rollout_fn, mode: str | Mode, epsilon: float, be
     ``nextafter(max s, +inf)``), so that violator is excluded; a clean round stops. The
     result's ``epsilon`` is ``scenario_epsilon(0, n, beta)`` for a clean final round, else None
     (the last level was never re-tested). The rounds are sequential tests, so the certificate
-    holds at confidence ``1 - rounds * beta`` (``beta_union``).
+    holds at confidence ``1 - rounds * beta`` (``beta_union``): the method's rounds are its cap, so a study
+    sizes ``rounds`` for the method to reach a clean round (experiments/presets.py).
     """
     mode = Mode.parse(mode)
     n = int(iterative_sample_size(epsilon, beta)) if n is None else int(n)

@@ -355,23 +355,44 @@ def min_samples(epsilon: ArrayLike, beta: ArrayLike, k: ArrayLike = 0) -> int | 
 
 
 def iterative_sample_size(epsilon: ArrayLike, beta: ArrayLike) -> int | np.ndarray:
-    """ICRA 2023 per-round N = ceil((2/eps)(ln(1/beta) + 1)); 75683 at (1e-3, 1e-16).
+    """ICRA 2023 per-round N: the smallest N with ``(1 - eps)^N <= beta``, i.e.
+    ``ceil(ln beta / ln(1 - eps))`` (docs/method.md §5): a clean round of N i.i.d. samples then
+    bounds the violation rate by ``eps`` at confidence ``1 - beta``. It equals
+    ``min_samples(eps, beta, k=0)``; 36,823 at (1e-3, 1e-16), 3,684,118 at (1e-5, 1e-16).
 
-    Evaluated exactly for the given float64 values (60-digit decimal arithmetic), so the
-    ceiling is never off by one through float rounding (the real value is never an integer
-    because ln of a rational != 1 is irrational).
+    Evaluated in decimal arithmetic 60 digits beyond N's own, with ``-ln(1 - eps)`` from its series for small
+    ``eps`` (so a subnormal ``eps`` such as 1e-320 is exact, not lost in ``1 - eps``), and an
+    exact rational check where ``ln beta / ln(1 - eps)`` lies next to an integer (eps 0.5,
+    beta 0.25: N = 2). Scalar inputs give a Python int of any size (about 3.7e321 at
+    eps = 1e-320); array inputs an int64 array, or a ValueError where an N exceeds int64.
     """
     eps = _prob("epsilon", epsilon)
     b = _prob("beta", beta)
     eps, b = np.broadcast_arrays(eps, b)
-    out = np.empty(eps.shape, dtype=np.int64)
-    with localcontext() as ctx:
-        ctx.prec = 60
-        for idx in np.ndindex(eps.shape):
-            e, bb = Decimal(float(eps[idx])), Decimal(float(b[idx]))
-            x = (Decimal(2) / e) * ((Decimal(1) / bb).ln() + 1)
-            out[idx] = int(x.to_integral_value(rounding="ROUND_CEILING"))
-    return _out(out, epsilon, beta)
+    sizes = [_iterative_size(float(eps[idx]), float(b[idx])) for idx in np.ndindex(eps.shape)]
+    if all(np.ndim(x) == 0 for x in (epsilon, beta)):
+        return sizes[0]
+    if max(sizes, default=0) > np.iinfo(np.int64).max:
+        raise ValueError(f"iterative_sample_size: N exceeds int64 for some epsilon in {epsilon!r}; "
+                         "pass scalars to get it as a Python int")
+    return np.asarray(sizes, dtype=np.int64).reshape(eps.shape)
+
+
+def _iterative_size(eps: float, beta: float) -> int:
+    """Smallest integer N with ``(1 - eps)^N <= beta`` for float64 ``eps, beta`` in (0, 1)."""
+    with localcontext() as ctx:  # 60 digits beyond the integer part of N (up to ~330 digits)
+        ctx.prec = 64 + max(0, math.ceil(-math.log10(eps)))
+        e, bb = Decimal(eps), Decimal(beta)
+        if e < Decimal("1e-12"):  # -ln(1 - e) = e + e^2/2 + e^3/3 + ...: truncation below e^4
+            minus_log = e + e * e / 2 + e * e * e / 3
+        else:
+            minus_log = -(Decimal(1) - e).ln()
+        x = -bb.ln() / minus_log
+        n = int(x.to_integral_value(rounding="ROUND_CEILING"))
+        nearest = int(x.to_integral_value(rounding="ROUND_HALF_EVEN"))
+        if nearest >= 1 and abs(x - nearest) <= Decimal("1e-40") * x and nearest <= 100_000:
+            n = nearest if (1 - Fraction(eps)) ** nearest <= Fraction(beta) else nearest + 1
+    return max(n, 1)
 
 
 # ------------------------------------------------------------------------- conformal (Thm 2)
