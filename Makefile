@@ -6,7 +6,8 @@ STAMP := $(VENV)/.installed
 PRESET ?= quick
 # SEED=N: the seed of every random stream (default: the preset's); REFIT_SEEDS=K: K refits of the same labels;
 # DEVICES=N|all: run on the first N (or all) local devices
-STUDY_ARGS = --preset $(PRESET) $(if $(SEED),--seed $(SEED) --out runs/$@_seed$(SEED)) \
+# PRESET=smoke|quick|paper|paper-eps (paper-eps: the paper's epsilon 1e-4 on a CPU, resumable after every step)
+STUDY_ARGS = --preset $(PRESET) $(if $(SEED),--seed $(SEED) --out runs/$@$(if $(filter-out quick,$(PRESET)),_$(PRESET))_seed$(SEED)) \
 	$(if $(REFIT_SEEDS),--refit-seeds $(REFIT_SEEDS)) $(if $(DEVICES),--devices $(DEVICES))
 
 .PHONY: install test test-fast lint multivehicle rocket rocket-nogo dubins3d bench gpu-run clean

@@ -19,10 +19,16 @@ __all__ = ["SliceSpec", "Study", "study_main"]
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
+def default_out_name(name: str, preset: str) -> str:
+    """``runs/<name>`` for ``quick`` and ``paper``, ``runs/<name>_<preset>`` for the others (so a
+    ``smoke`` or ``paper-eps`` run never resumes into a quick run's directory)."""
+    return name if preset in ("quick", "paper") else f"{name}_{preset}"
+
+
 def study_main(build, argv=None):
-    """Command line of one study: ``--preset quick|paper|smoke``, ``--out``, ``--checkpoint``, ``--seed``."""
+    """Command line of one study: ``--preset quick|paper|paper-eps|smoke``, ``--out``, ``--checkpoint``, ``--seed``."""
     parser = argparse.ArgumentParser(description=build.__doc__)
-    parser.add_argument("--preset", choices=["quick", "paper", "smoke"], default="quick")
+    parser.add_argument("--preset", choices=["quick", "paper", "paper-eps", "smoke"], default="quick")
     parser.add_argument("--out", default=None, help="output directory (default runs/<study>)")
     parser.add_argument("--checkpoint", default=None,
                         help="start from this DeepReach .pth or reachjax run instead of the default")
@@ -55,7 +61,7 @@ def study_main(build, argv=None):
         if study.falsify is None:
             parser.error("--falsifier-labels needs the falsifier (drop --no-falsify)")
         study = dataclasses.replace(study, falsifier_labels=True)
-    out = args.out or str(REPO_ROOT / "runs" / (study.name if args.preset != "smoke" else f"{study.name}_smoke"))
+    out = args.out or str(REPO_ROOT / "runs" / default_out_name(study.name, args.preset))
     try:
         run_study(study, out, progress=not args.no_progress)
     except KeyboardInterrupt:

@@ -1,4 +1,5 @@
-"""Sizes shared by the studies: ``smoke`` (seconds), ``quick`` (2 CPU cores), ``paper`` (GPU)."""
+"""Sizes shared by the studies: ``smoke`` (seconds), ``quick`` (2 CPU cores), ``paper`` (GPU) and
+``paper-eps`` (the paper's epsilon and beta on a CPU: a long run, resumable after every step)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,13 @@ from reachjax.simulate.rollouts import RolloutSettings
 from reachjax.training.refit import RetrainSettings
 from reachjax.verification import VerifySettings
 
-STUDY_PRESETS = ("smoke", "quick", "paper")
+STUDY_PRESETS = ("smoke", "quick", "paper", "paper-eps")
+
+#: ``paper-eps``: the paper's epsilon 1e-4 at beta 1e-16 with n = 1,000,000 rollouts from the
+#: learned set (up to k = 29 violations can still certify epsilon; n = 600,000 would allow 8),
+#: early-exit rollouts, the labels at least one iterative round at epsilon 1e-4 (368,396).
+PAPER_EPS_EPSILON, PAPER_EPS_BETA, PAPER_EPS_N = 1e-4, 1e-16, 1_000_000
+PAPER_EPS_LABELS = 400_000
 
 #: tiny network and sample sizes: the whole pipeline in well under a minute.
 SMOKE_TRAIN = (("numpoints", 256), ("pretrain_iters", 5), ("counter_end", 10), ("num_steps", 20),
@@ -53,6 +60,8 @@ def verify_settings(preset: str, study: str, **overrides) -> VerifySettings:
                       iterative_rounds=ITERATIVE_ROUNDS),
         "paper": dict(n=3_684_118, epsilon=1e-4, beta=1e-16, volume_samples=1_000_000,
                       iterative_rounds=ITERATIVE_ROUNDS),
+        "paper-eps": dict(n=PAPER_EPS_N, epsilon=PAPER_EPS_EPSILON, beta=PAPER_EPS_BETA, volume_samples=1_000_000,
+                          iterative_rounds=ITERATIVE_ROUNDS, early_exit=True),
     }[_check(preset)]
     return VerifySettings(**{**base, **overrides})
 
@@ -67,6 +76,8 @@ def retrain_settings(preset: str, study: str, **overrides) -> RetrainSettings:
                       eval_every=50, lr=2e-5, selection="recoverable_volume"),
         "paper": dict(num_labels=1_000_000, num_steps=20_000, batch_size=65_000, eval_every=500,
                       lr=2e-5, selection="recoverable_volume"),
+        "paper-eps": dict(num_labels=PAPER_EPS_LABELS, num_steps=4_000, batch_size=4096, eval_every=100,
+                          lr=2e-5, selection="recoverable_volume"),
     }[_check(preset)]
     return RetrainSettings(**{**base, **overrides})
 
@@ -84,10 +95,11 @@ def _check(preset: str) -> str:
 def falsify_settings(preset: str, seed: int = 0) -> FalsifySettings:
     """Falsifier budget of ``preset`` (run on each tube after its certificate)."""
     base = {"smoke": dict(budget=64, batch=16), "quick": dict(budget=4096, batch=64),
-            "paper": dict(budget=65_536, batch=1024)}[_check(preset)]
+            "paper": dict(budget=65_536, batch=1024), "paper-eps": dict(budget=4096, batch=64)}[_check(preset)]
     return FalsifySettings(**base, seed=seed)
 
 
 def pairwise_resolution(preset: str) -> tuple[int, int, int]:
     """Grid of the multi-vehicle pair tube (``reachjax.search.pairwise``) for ``preset``."""
-    return {"smoke": (21, 21, 16), "quick": (61, 61, 48), "paper": (101, 101, 80)}[_check(preset)]
+    return {"smoke": (21, 21, 16), "quick": (61, 61, 48), "paper": (101, 101, 80),
+            "paper-eps": (61, 61, 48)}[_check(preset)]

@@ -4,8 +4,10 @@ The labelled data are uniform test-box states with the rollout cost ``J`` under 
 current policy. The value at ``t = T`` is refit with a weighted MSE that barely
 penalises conservative errors (``w = 1e-3`` when ``V < J`` for avoid, ``V > J`` for
 reach), so the few states whose learned value is badly optimistic ("outliers")
-dominate. Checkpoints are selected on a validation proxy for recoverable volume.
-The rollouts that certify the new set still use the ORIGINAL policy.
+dominate. The refit's checkpoints alone compete (the starting network never does), on a
+validation criterion of the certified volume; the refit stops when it has not improved for
+``patience`` evaluations or at its step budget (docs/method_refit.md). The rollouts that
+certify the new set still use the ORIGINAL policy.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from reachjax.util.streams import Stream, stream_key
 from reachjax.value.base import NeuralValue, Value, as_value, batched_values
 
 #: Checkpoint-selection criteria of ``retrain`` (see ``RetrainSettings.selection``).
-CHECKPOINT_SELECTIONS = ("max_unsafe_value", "recoverable_volume")
+CHECKPOINT_SELECTIONS = ("max_unsafe_value", "recoverable_volume", "certified_fraction")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +60,14 @@ class RetrainSettings:
             reach) or ``"recoverable_volume"`` (maximise the fraction of validation states
             strictly beyond that level, i.e. inside the largest level set free of
             empirically unsafe validation states; unlike the method's original score it does not
-            reward shifting every value towards the unsafe side).
+            reward shifting every value towards the unsafe side) or ``"certified_fraction"``
+            (maximise the fraction of validation states inside the largest level set holding at
+            most ``selection_k`` empirically unsafe validation states: the certificate's own
+            shape, a ``k``-th order statistic in place of the single worst violator, of lower
+            variance; ``selection_k = 0`` is ``"recoverable_volume"``).
+        selection_k: the violation budget of ``"certified_fraction"``.
+        patience: stop when this many evaluations in a row did not improve the criterion
+            (None: run all ``num_steps``, then the step budget).
     """
 
     num_labels: int = 20_000
@@ -71,6 +80,8 @@ class RetrainSettings:
     seed: int = 0
     selection: str = "max_unsafe_value"
     refit_seed: int = 0
+    selection_k: int = 0
+    patience: int | None = None
 
     def __post_init__(self):
         if not (isinstance(self.seed, int) and 0 <= self.seed < 2 ** 63 - 1):
@@ -85,6 +96,10 @@ class RetrainSettings:
             raise ValueError(f"validation_fraction must be in (0, 1); got {self.validation_fraction}")
         if not 0 < self.conservative_weight <= 1:
             raise ValueError(f"conservative_weight must be in (0, 1]; got {self.conservative_weight}")
+        if not (isinstance(self.selection_k, int) and self.selection_k >= 0):
+            raise ValueError(f"selection_k must be a non-negative integer; got {self.selection_k!r}")
+        if self.patience is not None and not (isinstance(self.patience, int) and self.patience >= 1):
+            raise ValueError(f"patience must be None or a positive integer (evaluations); got {self.patience!r}")
         for name in ("num_steps", "batch_size", "eval_every"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value > 0):
@@ -212,10 +227,25 @@ def recoverable_fraction(values: ArrayLike, costs: ArrayLike, mode: str) -> floa
     return float(np.mean(oriented > validation_score(values, costs, mode)))
 
 
-def selection_score(values: ArrayLike, costs: ArrayLike, mode: str, selection: str) -> float:
+def certified_fraction(values: ArrayLike, costs: ArrayLike, mode: str, k: int = 0) -> float:
+    """Fraction of validation states strictly beyond the ``(k+1)``-th most extreme empirically
+    unsafe one (to MAXIMISE): the empirical volume of the largest level set holding at most
+    ``k`` unsafe validation states; 1.0 with ``k`` or fewer unsafe states. ``k = 0`` is
+    ``recoverable_fraction``."""
+    mode = Mode.parse(mode)
+    oriented = mode.sign * np.asarray(values)
+    unsafe = np.sort(oriented[mode.violation(np.asarray(costs))])[::-1]
+    if len(unsafe) <= k:
+        return 1.0
+    return float(np.mean(oriented > unsafe[k]))
+
+
+def selection_score(values: ArrayLike, costs: ArrayLike, mode: str, selection: str, k: int = 0) -> float:
     """The ``selection`` criterion as a score to minimise (see ``RetrainSettings``)."""
     if selection == "max_unsafe_value":
         return validation_score(values, costs, mode)
+    if selection == "certified_fraction":
+        return -certified_fraction(values, costs, mode, k)
     return -recoverable_fraction(values, costs, mode)
 
 
@@ -270,23 +300,34 @@ def _history(rows) -> list[dict]:
 
 #: Fields of each ``retrain`` history row (one per evaluation).
 HISTORY_KEYS = ("step", "loss", "validation_score", "max_unsafe_value", "recoverable_fraction")
+#: Why a refit ended (``Refit.stopped``).
+STOP_REASONS = ("patience", "budget")
 
 
 @dataclasses.dataclass(frozen=True)
 class Refit:
-    """What ``retrain`` returns: the refit value function (the best checkpoint by the
-    validation criterion) and one history row per evaluation (``HISTORY_KEYS``)."""
+    """What ``retrain`` returns: the refit value function (the best refit checkpoint by the
+    validation criterion; the starting network is never selected), one history row per
+    evaluation (``HISTORY_KEYS``), the step of the selected checkpoint, the steps run and why
+    the refit ended (``STOP_REASONS``: ``patience`` evaluations without improvement, or the
+    step budget ``num_steps``)."""
 
     value: Value
     history: list[dict]
+    selected_step: int = 0
+    steps_run: int = 0
+    stopped: str = "budget"
 
 
 def retrain(value: Value, labels: dict, settings: RetrainSettings, out_dir: PathLike, *,
             progress: bool = False) -> Refit:
     """Refit ``V(., T)`` of ``value`` on the cost labels; returns a ``Refit``.
 
-    Resumable (``reachjax.training.runner``): orbax checkpoints of the optimiser state and of the
-    best parameters so far are written every ``eval_every`` steps under ``out_dir``;
+    Every ``eval_every`` steps the refit's parameters are scored on the validation split
+    (``settings.selection``); the best refit checkpoint is kept (the starting network does not
+    compete). The refit stops after ``patience`` evaluations without improvement, or at
+    ``num_steps``. Resumable (``reachjax.training.runner``): orbax checkpoints of the optimiser
+    state and of the best parameters so far are written at every evaluation under ``out_dir``;
     rerunning the same call continues from the last one and ends with the same parameters.
     ``history`` holds one row per evaluation (``HISTORY_KEYS``), also in ``history.json``.
     """
@@ -301,27 +342,54 @@ def retrain(value: Value, labels: dict, settings: RetrainSettings, out_dir: Path
 
     def evaluate(state, metrics):
         v = np.asarray(values_fn(state.params, val_x))
-        s = selection_score(v, val_j, mode, settings.selection)
+        s = selection_score(v, val_j, mode, settings.selection, settings.selection_k)
         if np.float32(s) < np.float32(state.best_score):  # float32, as stored in checkpoints
             state = state._replace(best_params=state.params, best_score=jnp.asarray(s, jnp.float32))
         return state, {"validation_score": s, "max_unsafe_value": validation_score(v, val_j, mode),
                        "recoverable_fraction": recoverable_fraction(v, val_j, mode)}
 
-    start = jnp.asarray(selection_score(values_fn(params, val_x), val_j, mode, settings.selection), jnp.float32)
-    state = RetrainState(jnp.asarray(0), params, optimizer.init(params), params, start, minibatch_key(settings))
+    # the start is no candidate: the first evaluation (a refit checkpoint) always replaces it
+    state = RetrainState(jnp.asarray(0), params, optimizer.init(params), params, jnp.asarray(np.inf, jnp.float32),
+                         minibatch_key(settings))
     config = run_config(system_to_dict(system), {**dataclasses.asdict(settings),
                         "num_train": len(labels["train_states"]), "num_val": int(val_x.shape[0])},
                         policy=value.fingerprint(), labels=fingerprint(labels),
                         x64=bool(jax.config.read("jax_enable_x64")))
-    loop = LoopSettings(settings.num_steps, settings.eval_every, settings.eval_every, keep_checkpoints=2)
-    ran = _steps_to_run(out, settings)
-    state, _ = run_steps(make_retrain_step(rebuild, optimizer, settings, labels["train_states"], labels["train_costs"]),
-                         state, out, config=config, loop=loop, resume=True, resumable=("num_steps",),
-                         kind="refit", evaluate=evaluate, progress=progress, desc="retrain")
-    history = _history(read_jsonl(out / "metrics.jsonl"))
-    if ran or not (out / "history.json").exists():
+    step_fn = make_retrain_step(rebuild, optimizer, settings, labels["train_states"], labels["train_costs"])
+    first = _history(read_jsonl(out / "metrics.jsonl"))
+    while True:  # one evaluation at a time, so the patience rule can end the run
+        history = _history(read_jsonl(out / "metrics.jsonl"))
+        done = history[-1]["step"] if history else 0
+        stopped = stop_reason(history, settings)
+        target = done if stopped else min(settings.num_steps, done + settings.eval_every)
+        loop = LoopSettings(target, settings.eval_every, settings.eval_every, keep_checkpoints=2)
+        state, _ = run_steps(step_fn, state, out, config=config, loop=loop, resume=True, resumable=("num_steps",),
+                             kind="refit", evaluate=evaluate, progress=progress, desc="retrain")
+        if stopped:
+            break
+    if history != first or not (out / "history.json").exists():
         atomic_write_json(out / "history.json", history)
-    return Refit(rebuild(state.best_params), history)
+    best = selected_index(history)
+    return Refit(rebuild(state.best_params), history, selected_step=int(history[best]["step"]),
+                 steps_run=int(done), stopped=stopped)
+
+
+def selected_index(history: list[dict]) -> int:
+    """Index of the history row whose checkpoint ``retrain`` keeps: the first with the lowest
+    ``validation_score`` in float32 (as the refit's state compares them)."""
+    if not history:
+        raise ValueError("history must hold at least one evaluation")
+    return int(np.argmin(np.asarray([h["validation_score"] for h in history], np.float32)))
+
+
+def stop_reason(history: list[dict], settings: RetrainSettings) -> str | None:
+    """``"budget"`` once ``num_steps`` ran, ``"patience"`` once the last ``patience`` evaluations
+    did not improve on the best, else None (the refit goes on)."""
+    if history and history[-1]["step"] >= settings.num_steps:
+        return "budget"
+    if history and settings.patience is not None and len(history) - 1 - selected_index(history) >= settings.patience:
+        return "patience"
+    return None
 
 
 def minibatch_key(settings: RetrainSettings) -> Array:
@@ -329,9 +397,3 @@ def minibatch_key(settings: RetrainSettings) -> Array:
     when it is not 0 (``reachjax.util.streams``: never another seed's stream)."""
     sub = () if settings.refit_seed == 0 else (settings.refit_seed,)
     return stream_key(settings.seed, Stream.REFIT_MINIBATCH, *sub)
-
-
-def _steps_to_run(out: Path, settings: RetrainSettings) -> bool:
-    """Whether the refit in ``out`` has steps left (a finished refit is not rewritten)."""
-    done = [r.get("steps_done", 0) for r in read_jsonl(out / "metrics.jsonl")]
-    return max(done, default=0) < settings.num_steps
