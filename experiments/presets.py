@@ -66,18 +66,25 @@ def verify_settings(preset: str, study: str, **overrides) -> VerifySettings:
     return VerifySettings(**{**base, **overrides})
 
 
+#: the refit gate of ``quick`` and ``paper-eps``
+GATE = dict(selection="certified_fraction", selection_k=16, patience=4)
+
+
 def retrain_settings(preset: str, study: str, **overrides) -> RetrainSettings:
     """Outlier-adjustment settings of ``preset`` (``quick`` label count per ``study``)."""
     base = {
         "smoke": dict(num_labels=200, num_steps=10, batch_size=64, eval_every=5, lr=1e-3,
-                      selection="recoverable_volume"),
+                      selection="recoverable_volume", patience=1),
         # the labels double as the iterative baseline's whole-box round: at least its size
-        "quick": dict(num_labels=_quick_size(study, "num_labels"), num_steps=600, batch_size=2048,
-                      eval_every=50, lr=2e-5, selection="recoverable_volume"),
+        # the gate (docs/method_refit.md): refit checkpoints only, certified_fraction at k = 16
+        # (benchmarks/refit_gate_variance.py: about 0.6x the spread of k = 0), until 4 evaluations
+        # without improvement or the budget
+        "quick": dict(num_labels=_quick_size(study, "num_labels"), num_steps=1_200, batch_size=2048,
+                      eval_every=50, lr=2e-5, **GATE),
         "paper": dict(num_labels=1_000_000, num_steps=20_000, batch_size=65_000, eval_every=500,
                       lr=2e-5, selection="recoverable_volume"),
         "paper-eps": dict(num_labels=PAPER_EPS_LABELS, num_steps=4_000, batch_size=4096, eval_every=100,
-                          lr=2e-5, selection="recoverable_volume"),
+                          lr=2e-5, **GATE),
     }[_check(preset)]
     return RetrainSettings(**{**base, **overrides})
 

@@ -109,7 +109,8 @@ class StudyResult:
 
     Attributes:
         study: the study's name.
-        baseline, adjusted: the verifications of the original and the outlier-adjusted tube.
+        baseline, adjusted: the verifications of the original and the outlier-adjusted tube,
+            each at ``beta / 2`` (the two-tube rule: ``summary()["reported"]`` is the larger).
         adjusted_minus_baseline: the paired volume difference on the same uniform points.
         retrain_history: one row per refit evaluation.
         falsification: the falsifier's section per tube (None when skipped).
@@ -147,6 +148,8 @@ class StudyResult:
                 "selection": v["selection"], "learned_volume": self.baseline.learned_volume.estimate,
                 "baseline": _row(self.baseline), "adjusted": _row(self.adjusted),
                 "adjusted_minus_baseline": self.adjusted_minus_baseline,
+                "reported": study_steps.two_tube_choice(self.baseline, self.adjusted, self.settings["beta"]),
+                "refit": self.settings.get("refit"),
                 "iterative_baseline": None if base is None else {
                     "volume": None if base.volume is None else base.volume.estimate, "epsilon": base.epsilon,
                     "rounds": base.rounds, "final_round_clean": base.final_round_clean},
@@ -267,7 +270,9 @@ class _Pipeline:
         labels = outlier_adjusted.cost_labels(policy, study.retrain, out / "labels.npz", study.rollout,
                                               progress=self.progress, engine=self.engine)
         self.lap("labels")
-        baseline = self.verified("baseline", policy, policy, study.verify, study_steps.box_rollouts(study, labels))
+        # the two-tube rule (docs/method_refit.md): each tube certified at beta / 2, the larger reported
+        half = study_steps.half_beta(study.verify)
+        baseline = self.verified("baseline", policy, policy, half, study_steps.box_rollouts(study, labels))
         self.lap("verify_baseline")
         found = {"baseline": self.falsified("baseline", policy, policy, baseline)}
         self.lap("falsify_baseline")
@@ -275,7 +280,7 @@ class _Pipeline:
         refit = outlier_adjusted.retrain(policy, refit_labels, study.retrain, out / "retrain", progress=self.progress)
         self.lap("retrain")
         # the iterative method is the baseline's alternative, run on the original tube only
-        adjusted = self.verified("adjusted", policy, refit.value, dataclasses.replace(study.verify, iterative_rounds=0),
+        adjusted = self.verified("adjusted", policy, refit.value, dataclasses.replace(half, iterative_rounds=0),
                                  None, {"retrain": dataclasses.asdict(study.retrain),
                                         "falsifier_labels": study.falsifier_labels})
         self.lap("verify_adjusted")
@@ -291,9 +296,12 @@ class _Pipeline:
         return self.finish(policy, refit, refit_checksum, labels, baseline, adjusted, found, proofs, figures, spread)
 
     def verified(self, name, policy, set_value, settings, box=None, extra=None) -> Verification:
+        cache = self.out / name / "rollout_cache"  # an interrupted verification resumes its rollouts
+
         def compute():
             result = verify(policy, settings, set_value=set_value, rollout_settings=self.study.rollout,
-                            progress=self.progress, box_rollouts=box, devices=self.engine)
+                            progress=self.progress, box_rollouts=box, devices=self.engine, cache_dir=cache)
+            shutil.rmtree(cache, ignore_errors=True)
             if result.empty:  # a legitimate outcome (paper: no-go baseline = 0), said, not hidden
                 print(f"{self.study.name} {name}: {result.empty_note}")
             else:
@@ -318,7 +326,7 @@ class _Pipeline:
             shutil.rmtree(self.out / "refit_spread", ignore_errors=True)
             return None
         rows = [_spread_row(0, adjusted, refit_checksum)]
-        settings = dataclasses.replace(study.verify, iterative_rounds=0)
+        settings = dataclasses.replace(study_steps.half_beta(study.verify), iterative_rounds=0)
         for r in range(1, study.refit_seeds):
             retrain = dataclasses.replace(study.retrain, refit_seed=r)
             name = f"refit_spread/refit_seed{r}"
@@ -367,7 +375,9 @@ class _Pipeline:
             pairwise_proofs=proofs, refit_spread=spread, figures=figures or {},
             checksums={"labels": _checksum({k: labels[k] for k in sorted(labels)}),
                        "refit_parameters": refit_checksum},
-            settings={**self.common, "retrain": dataclasses.asdict(study.retrain)}, provenance=machine(),
+            settings={**self.common, "retrain": dataclasses.asdict(study.retrain), "beta": study.verify.beta,
+                      "refit": {"selected_step": refit.selected_step, "steps_run": refit.steps_run,
+                                "stopped": refit.stopped}}, provenance=machine(),
             step_seconds=dict(self.seconds), wall_time_s=time.time() - self.started)
         atomic_write_json(self.out / "results.json", result.to_json())
         print_summary(result.summary())

@@ -20,8 +20,26 @@ from reachjax.util.streams import Stream, stream_key
 from reachjax.value.base import Value, batched_values
 from reachjax.verification import falsification_section, volume_sample_values
 
-__all__ = ["box_rollouts", "certified_members", "falsification", "pairwise_proofs", "proof_summary",
-           "refit_labels", "slice_fields", "slice_states", "study_figures", "summary_lines"]
+__all__ = ["box_rollouts", "certified_members", "falsification", "half_beta", "pairwise_proofs", "proof_summary",
+           "refit_labels", "slice_fields", "slice_states", "study_figures", "summary_lines", "two_tube_choice"]
+
+
+def half_beta(settings):
+    """``settings`` at ``beta / 2``: the confidence each tube gets under the two-tube rule."""
+    return dataclasses.replace(settings, beta=settings.beta / 2)
+
+
+def two_tube_choice(baseline: Verification, adjusted: Verification, beta: float) -> dict:
+    """The two-tube rule (docs/method_refit.md): the starting and the refit tube are each
+    certified at ``beta / 2`` on samples independent of everything that chose them, so both
+    certificates hold together with confidence at least ``1 - beta`` (union bound) and the larger
+    certified volume may be reported at ``beta``. Ties go to the starting tube."""
+    base, adj = baseline.certificate, adjusted.certificate
+    pick = "adjusted" if adj.volume.estimate > base.volume.estimate else "baseline"
+    cert = adj if pick == "adjusted" else base
+    return {"tube": pick, "volume": cert.volume.estimate, "volume_interval": [cert.volume.low, cert.volume.high],
+            "level": cert.level, "k": cert.k, "n": cert.n, "beta": beta, "beta_per_tube": beta / 2,
+            "rule": "two_tube_union_bound"}
 
 
 def box_rollouts(study, labels: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -278,6 +296,14 @@ def summary_lines(s: dict) -> list[str]:
         lines.append(f"adjusted certified volume over {len(spread['volumes'])} refit seeds of the same labels: "
                      f"mean {spread['mean']:.4f}, range [{spread['min']:.4f}, {spread['max']:.4f}] "
                      f"(the 95% intervals above cover sampling only)")
+    rep = s.get("reported")
+    if rep:
+        lines.append(f"reported (two-tube rule, each tube at beta/2 = {rep['beta_per_tube']:g}): the {rep['tube']} "
+                     f"tube, volume {rep['volume']:.4f}, valid at beta {rep['beta']:g} by the union bound")
+    refit = s.get("refit")
+    if refit:
+        lines.append(f"refit: checkpoint of step {refit['selected_step']} kept, {refit['steps_run']} steps run, "
+                     f"stopped by {refit['stopped']}")
     it = s.get("iterative_baseline")
     if it and it.get("rounds"):
         lines.append(f"iterative baseline: volume {it['volume']:.4f} after {it['rounds']} rounds, "
