@@ -185,3 +185,52 @@ def test_refit_spread_is_the_mean_and_range_of_the_rows():
     assert spread["refit_seeds"] == [0, 1, 2] and "sampling of uniform points" in spread["note"]
     with pytest.raises(ValueError, match="rows must hold at least one"):
         refit_spread([])
+
+
+def _comparable(summary: dict) -> dict:
+    """A study summary without what depends on the invocation (timings, machine load)."""
+    drop = ("step_seconds", "wall_time_s", "provenance")
+    return json.loads(json.dumps({k: v for k, v in summary.items() if k not in drop}))
+
+
+@pytest.mark.slow
+def test_a_study_interrupted_after_each_step_resumes_to_the_same_result(tmp_path, monkeypatch):
+    """Interrupted right after labels, the baseline verification and the refit (each time
+    resumed from the step before), the study ends with the uninterrupted run's summary; the
+    long ``paper-eps`` preset runs the same steps."""
+    from reachjax.study import pipeline
+
+    study = dataclasses.replace(dubins3d.build("smoke"), falsify=None)
+    whole = run_study(study, tmp_path / "whole", progress=False)
+    real_lap = pipeline._Pipeline.lap
+    for stop in ("labels", "verify_baseline", "retrain"):
+        def lap(self, name, stop=stop):
+            real_lap(self, name)
+            if name == stop:
+                raise KeyboardInterrupt(name)
+
+        monkeypatch.setattr(pipeline._Pipeline, "lap", lap)
+        with pytest.raises(KeyboardInterrupt, match=stop):
+            run_study(study, tmp_path / "cut", progress=False)
+    monkeypatch.setattr(pipeline._Pipeline, "lap", real_lap)
+    resumed = run_study(study, tmp_path / "cut", progress=False)
+    assert _comparable(resumed.summary()) == _comparable(whole.summary())
+    assert resumed.step_seconds["retrain"] < 5.0  # the refit was not run again
+
+
+def test_the_paper_eps_preset_is_the_papers_epsilon_on_a_cpu():
+    from experiments import presets
+    from experiments.common import default_out_name
+    from reachjax.certificates.scenario import iterative_sample_size, max_violations
+
+    for name, module in sorted(STUDIES.items()):
+        study = module.build("paper-eps")
+        v = study.verify
+        assert (v.epsilon, v.beta, v.n, v.early_exit) == (1e-4, 1e-16, 1_000_000, True)
+        assert max_violations(v.n, v.epsilon, v.beta / 2) >= 25  # the two-tube rule's beta / 2 still allows k ~ 29
+        assert study.retrain.num_labels >= iterative_sample_size(v.epsilon, v.beta / 2)
+        assert study.retrain.selection == "certified_fraction" and study.retrain.patience is not None
+        assert study.train_preset == "quick"  # trained on the CPU like quick (or the shipped network)
+        assert default_out_name(name, "paper-eps") == f"{name}_paper-eps"
+    assert max_violations(1_000_000, 1e-4, 1e-16) == 29 and max_violations(600_000, 1e-4, 1e-16) == 8
+    assert "paper-eps" in presets.STUDY_PRESETS
