@@ -1,0 +1,66 @@
+"""The replication's endpoint (reachjax.study.replication) on synthetic run summaries."""
+
+import json
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from reachjax.study.replication import endpoint, read_summaries, seed_row
+
+
+def _summary(seed, base, adjusted):
+    spread = {"volumes": list(adjusted), "mean": float(np.mean(adjusted))} if len(adjusted) > 1 else None
+    return {"seed": seed, "baseline": {"volume": base}, "adjusted": {"volume": adjusted[0]}, "adjusted_spread": spread}
+
+
+def test_endpoint_is_the_paired_t_and_sign_test_of_the_differences():
+    rng = np.random.default_rng(3)
+    base = rng.uniform(0.6, 0.75, 8)
+    adj = base[:, None] + 0.02 + rng.normal(0, 0.01, (8, 3))
+    out = endpoint("multivehicle", [_summary(10 + i, base[i], adj[i]) for i in range(8)])
+    d = adj.mean(axis=1) - base
+    assert out.seeds == tuple(range(10, 18)) and [r.seed for r in out.rows] == list(out.seeds)
+    np.testing.assert_allclose([r.difference for r in out.rows], d, rtol=1e-12)
+    assert out.mean_difference == pytest.approx(d.mean(), rel=1e-12)
+    ref = stats.ttest_1samp(d, 0.0, alternative="greater")
+    assert out.t_p_value == pytest.approx(ref.pvalue, rel=1e-9)
+    se = d.std(ddof=1) / np.sqrt(8)
+    assert out.lower_bound == pytest.approx(d.mean() - stats.t.ppf(0.95, 7) * se, rel=1e-12)
+    assert out.gain_shown and out.sign_positive == 8 and out.sign_p_value == pytest.approx(0.5 ** 8)
+
+
+def test_no_gain_is_reported_as_none_shown_and_bad_input_is_refused(tmp_path):
+    rng = np.random.default_rng(4)
+    rows = [_summary(10 + i, 0.7, [0.7 + rng.normal(0, 0.02)]) for i in range(8)]
+    out = endpoint("dubins3d", rows)
+    assert not out.gain_shown or out.lower_bound > 0
+    assert out.lower_bound < out.mean_difference and out.sign_positive + out.sign_negative == 8
+    assert endpoint("x", [_summary(10 + i, 0.5, [0.5]) for i in range(8)]).gain_shown is False  # all ties
+    with pytest.raises(ValueError, match="at least 8 seeds"):
+        endpoint("x", rows[:7])
+    with pytest.raises(ValueError, match="each seed once"):
+        endpoint("x", rows[:7] + rows[:1])
+    with pytest.raises(ValueError, match=r"results\.json summary"):
+        seed_row({"seed": 1})
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps({"summary": rows[0]}))
+    assert read_summaries([path]) == [rows[0]]
+    path.write_text(json.dumps({"other": 1}))
+    with pytest.raises(ValueError, match="no 'summary'"):
+        read_summaries([path])
+
+
+def test_the_script_reads_the_makefile_run_directories(tmp_path):
+    from benchmarks import replication
+
+    for i in range(8):
+        run = tmp_path / "runs" / f"rocket_seed{10 + i}"
+        run.mkdir(parents=True)
+        (run / "results.json").write_text(json.dumps({"summary": _summary(10 + i, 0.5, [0.52 + 0.001 * i])}))
+    report = replication.main(["--runs", str(tmp_path / "runs"), "--studies", "rocket_landing",
+                               "--out", str(tmp_path / "r.json")])
+    assert report["endpoints"]["rocket_landing"]["gain_shown"] is True
+    assert json.loads((tmp_path / "r.json").read_text())["endpoints"]["rocket_landing"]["seeds"] == list(range(10, 18))
+    with pytest.raises(SystemExit, match="missing run summaries"):
+        replication.main(["--runs", str(tmp_path / "runs"), "--studies", "dubins3d", "--out", str(tmp_path / "s.json")])
