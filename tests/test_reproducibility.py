@@ -17,7 +17,9 @@ def test_the_certificate_of_a_shipped_network_is_pinned():
     cert = result.certificate
     assert (cert.method, cert.level, cert.k, cert.n, cert.volume.count) == ("adaptive_sequence", 0.0, 2, 450, 7592)
     assert result.learned_volume.count == 7592 and result.learned_set.k == 2
-    assert result.baseline.k_per_round == (21,) and result.baseline.level == 0.3008506894111634
+    # iterative: 135 = iterative_sample_size(0.05, 1e-3) samples on the ITERATIVE stream's round 0
+    assert result.baseline.n == 135 and result.baseline.k_per_round == (5,)
+    assert result.baseline.level == -0.005980622023344039
     assert result.provenance["cpu"] and result.provenance["backend"] == "cpu"
 
 
