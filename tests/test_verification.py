@@ -91,20 +91,20 @@ def test_verify_reuses_given_box_rollouts_for_the_iterative_first_round():
     settings = VerifySettings(n=16, epsilon=0.3, beta=0.05, volume_samples=4096, iterative_rounds=1,
                               sample_size_fractions=(1.0,))
     rs = RolloutSettings(dt=0.02, chunk_size=16)
-    m = 40  # the round needs iterative_sample_size(0.3, 0.05) = 27
+    m = 40  # the round needs iterative_sample_size(0.3, 0.05) = 9
     states = np.asarray(system.sample_test_box(jax.random.PRNGKey(9), m))
     # flags deliberately not the rollouts' own: every state "unsafe" -> round 0 counts all of them
     out = verify(policy, settings, rollout_settings=rs, progress=False,
                  box_rollouts=(states, np.ones(m, bool)))
     base = out.baseline
-    assert base.n == 27 and base.k_per_round == (27,)
-    # the level moves just beyond the most extreme of the first 27 states' values (reach: min V)
-    values = chunked_values(policy, 1.0, states[:27])
+    assert base.n == 9 and base.k_per_round == (9,)
+    # the level moves just beyond the most extreme of the first 9 states' values (reach: min V)
+    values = chunked_values(policy, 1.0, states[:9])
     assert base.level == np.nextafter(float(np.min(values)), -np.inf)
     # too few given states: the round is drawn and rolled out afresh
     fresh = verify(policy, settings, rollout_settings=rs, progress=False,
-                   box_rollouts=(states[:10], np.ones(10, bool)))
-    assert fresh.baseline.k_per_round[0] < 27
+                   box_rollouts=(states[:5], np.ones(5, bool)))
+    assert fresh.baseline.k_per_round[0] < 9
 
 
 def test_verify_takes_sweep_samples_from_given_box_rollouts_inside_the_set(monkeypatch):
