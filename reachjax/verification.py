@@ -63,7 +63,7 @@ class VerifySettings:
             ``beta / 4`` each) or ``"recertify"`` (``n`` more rollouts).
         iterative_rounds: rounds of the ICRA 2023 baseline (0 disables it), each of
             ``certificates.iterative_sample_size(epsilon, beta)`` rollouts on top of ``n``
-            (75,683 at ``epsilon = 1e-3``, ``beta = 1e-16``).
+            (36,823 at ``epsilon = 1e-3``, ``beta = 1e-16``).
         sample_size_fractions: prefixes of the ``n`` rollouts used for Fig. 2.
         seed: base of every random stream.
         max_draw_factor: rejection-sampling budget, in multiples of the needed draws

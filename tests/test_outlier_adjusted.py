@@ -162,3 +162,23 @@ def test_refit_seed_0_is_the_studys_refit_and_others_are_new_streams():
         with pytest.raises(ValueError, match="refit_seed must be an integer"):
             oa.RetrainSettings(refit_seed=bad)
 
+
+
+@pytest.mark.slow
+def test_the_start_never_competes_and_patience_ends_the_refit(tmp_path):
+    """With no unsafe validation state every checkpoint ties the start; the old gate kept the
+    start, this one keeps the first refit checkpoint, and with patience 1 stops one evaluation
+    later; a rerun of the finished refit gives the same without a step."""
+    value, settings, labels = _setup(tmp_path)
+    labels = {**labels, "val_costs": np.abs(labels["val_costs"]) + 1.0}  # all safe: every score ties
+    settings = dataclasses.replace(settings, patience=1, selection="certified_fraction", selection_k=2)
+    refit = oa.retrain(value, labels, settings, tmp_path / "r")
+    assert [h["step"] for h in refit.history] == [5, 10]
+    assert (refit.selected_step, refit.steps_run, refit.stopped) == (5, 10, "patience")
+    changed = [not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(refit.value), jax.tree.leaves(value),
+                                                        strict=True)]
+    assert any(changed)  # a refit checkpoint, not the start
+    again = oa.retrain(value, labels, settings, tmp_path / "r")
+    assert again.history == refit.history and again.selected_step == 5
+    for a, b in zip(jax.tree.leaves(again.value), jax.tree.leaves(refit.value), strict=True):
+        np.testing.assert_array_equal(a, b)
