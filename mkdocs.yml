@@ -24,6 +24,7 @@ nav:
   - Library map: library.md
   - Method: method.md
   - Results: results.md
+  - Replication (pre-registered): replication.md
   - Development history: history.md
   - Counterexamples and grid checks: falsification.md
   - Reliability: reliability.md

@@ -76,7 +76,7 @@ def retrain_settings(preset: str, study: str, **overrides) -> RetrainSettings:
         "smoke": dict(num_labels=200, num_steps=10, batch_size=64, eval_every=5, lr=1e-3,
                       selection="recoverable_volume", patience=1),
         # the labels double as the iterative baseline's whole-box round: at least its size
-        # the gate (docs/method_refit.md): refit checkpoints only, certified_fraction at k = 16
+        # the gate (docs/method.md §7): refit checkpoints only, certified_fraction at k = 16
         # (benchmarks/refit_gate_variance.py: about 0.6x the spread of k = 0), until 4 evaluations
         # without improvement or the budget
         "quick": dict(num_labels=_quick_size(study, "num_labels"), num_steps=1_200, batch_size=2048,

@@ -1,4 +1,4 @@
-"""The refit gate (docs/method_refit.md): the criterion, its variance, the stopping rule and the
+"""The refit gate (docs/method.md §7): the criterion, its variance, the stopping rule and the
 validity of the two-tube rule."""
 
 import numpy as np

@@ -270,7 +270,7 @@ class _Pipeline:
         labels = outlier_adjusted.cost_labels(policy, study.retrain, out / "labels.npz", study.rollout,
                                               progress=self.progress, engine=self.engine)
         self.lap("labels")
-        # the two-tube rule (docs/method_refit.md): each tube certified at beta / 2, the larger reported
+        # the two-tube rule (docs/method.md §7): each tube certified at beta / 2, the larger reported
         half = study_steps.half_beta(study.verify)
         baseline = self.verified("baseline", policy, policy, half, study_steps.box_rollouts(study, labels))
         self.lap("verify_baseline")

@@ -30,7 +30,7 @@ def half_beta(settings):
 
 
 def two_tube_choice(baseline: Verification, adjusted: Verification, beta: float) -> dict:
-    """The two-tube rule (docs/method_refit.md): the starting and the refit tube are each
+    """The two-tube rule (docs/method.md §7): the starting and the refit tube are each
     certified at ``beta / 2`` on samples independent of everything that chose them, so both
     certificates hold together with confidence at least ``1 - beta`` (union bound) and the larger
     certified volume may be reported at ``beta``. Ties go to the starting tube."""

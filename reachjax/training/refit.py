@@ -6,7 +6,7 @@ penalises conservative errors (``w = 1e-3`` when ``V < J`` for avoid, ``V > J`` 
 reach), so the few states whose learned value is badly optimistic ("outliers")
 dominate. The refit's checkpoints alone compete (the starting network never does), on a
 validation criterion of the certified volume; the refit stops when it has not improved for
-``patience`` evaluations or at its step budget (docs/method_refit.md). The rollouts that
+``patience`` evaluations or at its step budget (docs/method.md §7). The rollouts that
 certify the new set still use the ORIGINAL policy.
 """
 
