@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import sys
 from pathlib import Path
 
@@ -24,6 +25,20 @@ def default_out_name(name: str, preset: str) -> str:
     """``runs/<name>`` for ``quick`` and ``paper``, ``runs/<name>_<preset>`` for the others (so a
     ``smoke`` or ``paper-eps`` run never resumes into a quick run's directory)."""
     return name if preset in ("quick", "paper") else f"{name}_{preset}"
+
+
+def _log_to_stdout() -> None:
+    """The study's messages (INFO: progress notes and the summary table) on stdout, warnings on stderr."""
+    logger = logging.getLogger("reachjax")
+    if not logger.handlers:
+        out = logging.StreamHandler(sys.stdout)
+        out.addFilter(lambda record: record.levelno < logging.WARNING)
+        err = logging.StreamHandler(sys.stderr)
+        err.setLevel(logging.WARNING)
+        err.setFormatter(logging.Formatter("warning: %(message)s"))
+        logger.addHandler(out)
+        logger.addHandler(err)
+        logger.setLevel(logging.INFO)
 
 
 def study_main(build, argv=None):
@@ -68,6 +83,7 @@ def study_main(build, argv=None):
         study = dataclasses.replace(study, falsifier_labels=True)
     out = args.out or str(REPO_ROOT / "runs" / default_out_name(study.name, args.preset))
     try:
+        _log_to_stdout()
         run_study(study, out, progress=not args.no_progress)
     except KeyboardInterrupt:
         print(f"interrupted: every finished step is saved in {out}; rerun the same command to resume",

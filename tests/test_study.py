@@ -3,6 +3,7 @@ and tiny n; resume; fresh seeds."""
 
 import dataclasses
 import json
+import logging
 import os
 
 import numpy as np
@@ -107,13 +108,14 @@ def test_presets_reject_unknown_study():
 
 
 @pytest.mark.slow
-def test_rerun_with_another_policy_gives_that_policys_fresh_results(tmp_path, capsys):
+def test_rerun_with_another_policy_gives_that_policys_fresh_results(tmp_path, caplog):
     """The same --out with a second checkpoint used to reuse the first one's labels and refit."""
     expert = str(pretrained_path("dubins3d_expert_avoid"))
     poor = str(pretrained_path("dubins3d_poor_avoid"))
     run_study(dubins3d.build("smoke", checkpoint=expert), tmp_path / "d", progress=False)
-    again = run_study(dubins3d.build("smoke", checkpoint=poor), tmp_path / "d", progress=False)
-    assert "the policy differs from the one its results came from" in capsys.readouterr().out
+    with caplog.at_level(logging.INFO, logger="reachjax"):
+        again = run_study(dubins3d.build("smoke", checkpoint=poor), tmp_path / "d", progress=False)
+    assert "the policy differs from the one its results came from" in caplog.text
     fresh = run_study(dubins3d.build("smoke", checkpoint=poor), tmp_path / "e", progress=False)
     for part in ("baseline", "adjusted"):
         a, b = getattr(again, part).to_json(), getattr(fresh, part).to_json()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import shutil
 import time
 from collections.abc import Mapping
@@ -39,6 +40,8 @@ from reachjax.util.limits import check_refit_seeds
 from reachjax.util.provenance import machine
 from reachjax.value.base import Value
 from reachjax.verification import VerifySettings, verify
+
+_log = logging.getLogger(__name__)
 
 __all__ = ["POLICY_ARTEFACTS", "SliceSpec", "Study", "StudyResult", "run_study"]
 
@@ -227,9 +230,9 @@ def forget_other_policy(out: Path, policy_id: str, checkpoint: str | None) -> No
     old = json.loads(record.read_text()) if record.is_file() else None
     present = [name for name in POLICY_ARTEFACTS if (out / name).exists()]
     if present and (old is None or old.get("fingerprint") != policy_id):
-        print(f"{out}: the policy differs from the one its results came from "
-              f"({'unknown' if old is None else old.get('checkpoint') or 'trained'} -> {checkpoint or 'trained'}); "
-              f"recomputing {', '.join(present)}")
+        _log.info("%s: the policy differs from the one its results came from (%s -> %s); recomputing %s",
+                  out, "unknown" if old is None else old.get("checkpoint") or "trained", checkpoint or "trained",
+                  ", ".join(present))
         for name in present:
             path = out / name
             shutil.rmtree(path) if path.is_dir() else path.unlink()
@@ -303,7 +306,7 @@ class _Pipeline:
                             progress=self.progress, box_rollouts=box, engine=self.engine, cache_dir=cache)
             shutil.rmtree(cache, ignore_errors=True)
             if result.empty:  # a legitimate outcome (paper: no-go baseline = 0), said, not hidden
-                print(f"{self.study.name} {name}: {result.empty_note}")
+                _log.info("%s %s: %s", self.study.name, name, result.empty_note)
             else:
                 from reachjax.certificates.files import save_verification
                 from reachjax.plotting import draw_figures
@@ -359,9 +362,7 @@ class _Pipeline:
             return _cached_json(self.out / "pairwise_proofs.json", key, lambda: study_steps.pairwise_proofs(
                 study, policy, adjusted_value, baseline, adjusted, self.out))
         except ImportError as err:
-            import sys
-
-            print(f"warning: pairwise proofs skipped ({err}); the other results are saved", file=sys.stderr)
+            _log.warning("pairwise proofs skipped (%s); the other results are saved", err)
             return {"skipped": str(err)}
 
     def finish(self, policy, refit, refit_checksum, labels, baseline, adjusted, found, proofs, figures,
@@ -380,7 +381,7 @@ class _Pipeline:
                                 "stopped": refit.stopped}}, provenance=machine(),
             step_seconds=dict(self.seconds), wall_time_s=time.time() - self.started)
         atomic_write_json(self.out / "results.json", result.to_json())
-        print_summary(result.summary())
+        _log.info("%s", "\n".join(study_steps.summary_lines(result.summary())))
         return result
 
 
@@ -400,6 +401,6 @@ def _checksum(tree) -> str:
     return digest.hexdigest()
 
 
-def print_summary(s: dict) -> None:
-    """The study's headline numbers as a table on stdout."""
-    print("\n".join(study_steps.summary_lines(s)))
+def summary_table(s: dict) -> str:
+    """The study's headline numbers as a text table (what ``run_study`` logs at INFO)."""
+    return "\n".join(study_steps.summary_lines(s))

@@ -269,7 +269,7 @@ def refit_spread(rows: list[dict]) -> dict:
 
 
 def summary_lines(s: dict) -> list[str]:
-    """The lines ``study.print_summary`` prints."""
+    """The lines of the summary table (``reachjax.study.pipeline.summary_table``)."""
     lines = [f"study {s['study']}: epsilon {s['epsilon']:g}, beta {s['beta']:g}, n {s['n']:,} "
              f"({s['selection']}); learned set volume {s['learned_volume']:.4f}",
              f"{'':12s}{'volume':>10s}{'95% interval':>20s}{'level':>12s}{'k':>8s}{'n':>10s}{'margin':>11s}"
