@@ -77,9 +77,10 @@ def initialize_distributed(coordinator_address: str | None = None, num_processes
     if coordinator_address is not None and process_id:
         wait_for_coordinator(coordinator_address, timeout_s, process_id, num_processes, announce)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    kwargs.setdefault("initialization_timeout", max(1, int(timeout_s)))
     try:
         jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
-                                   process_id=process_id, initialization_timeout=max(1, int(timeout_s)), **kwargs)
+                                   process_id=process_id, **kwargs)
     except ValueError as err:
         if "coordinator_address" not in str(err):
             raise
