@@ -411,6 +411,10 @@ def test_a_run_records_where_its_user_system_comes_from(tmp_path, monkeypatch):
                                          rf"[0-9a-f]{{12}}\.\.\.\); to load it here, put {folder.resolve()} on "
                                          "PYTHONPATH or install that module"):
         load_trained(run)
+    from reachjax.training.loading import run_system  # what verify and rollout read: the same hint
+
+    with pytest.raises(ValueError, match=rf"to load it here, put {folder.resolve()} on PYTHONPATH"):
+        run_system(run, trust=True)
     # the module edited since: loads, with a warning that the network was trained for other code
     module.write_text(module.read_text() + "\n# edited\n")
     monkeypatch.syspath_prepend(str(folder))

@@ -115,7 +115,24 @@ def run_system(run_dir: PathLike, *, trust: bool = False) -> System:
         with allow_recorded_imports(trust=trust):
             return system_from_dict(described)
     except ValueError as err:
-        raise ValueError(f"{config_file}: its system cannot be rebuilt: {err}") from None
+        hint = _missing_module_hint(config.get("system_source"), Path(run_dir))
+        detail = f"{err}; {hint}" if hint else str(err)
+        raise ValueError(f"{config_file}: its system cannot be rebuilt: {detail}") from None
+
+
+def _missing_module_hint(source, where: Path) -> str | None:
+    """Where the run's user system came from and how to make it importable, when its module is
+    not importable here (nothing for shipped systems or an importable module)."""
+    import importlib.util
+
+    from reachjax.training.checkpoints import check_system_source
+
+    module = str((source or {}).get("import_path") or "").partition(":")[0] if isinstance(source, dict) else ""
+    try:
+        findable = bool(module) and importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        findable = False
+    return None if not module or findable else check_system_source(source, None, where)
 
 
 def recorded_system(path: PathLike, *, trust: bool = False) -> tuple[System, Path] | None:
