@@ -18,7 +18,7 @@ def test_every_public_name_imports_and_is_documented():
 
 def test_verification_defaults_state_their_cost():
     doc = inspect.getdoc(rj.VerifySettings)
-    assert "75,683" in doc and '"auto"' in doc
+    assert "36,823" in doc and '"auto"' in doc
     assert rj.VerifySettings(n=10, epsilon=0.1, beta=0.1).selection == "auto"
 
 

@@ -287,19 +287,19 @@ def test_default_iterative_rounds_are_sized_from_n():
     from reachjax.cli import plan_verify
 
     def args(**kw):
-        return Namespace(**{"n": 20, "epsilon": 1e-4, "beta": 1e-3, "iterative_rounds": None, "falsify_budget": 0,
+        return Namespace(**{"n": 20, "epsilon": 1e-5, "beta": 1e-3, "iterative_rounds": None, "falsify_budget": 0,
                             "force": False, **kw})
 
-    per_round = int(iterative_sample_size(1e-4, 1e-3))
+    per_round = int(iterative_sample_size(1e-5, 1e-3))
     assert per_round > 100_000
-    plan = plan_verify(args())  # 5 rounds would be ~70,000 times --n: none, and it says so
+    plan = plan_verify(args())  # 5 rounds would be ~170,000 times --n: none, and it says so
     assert (plan.rounds, plan.total) == (0, 20)
     assert plan.describe() == (f"up to 20 rollouts (20 from the learned set, no iterative rounds); the default 5 "
                                f"iterative-baseline rounds of {per_round:,} would plan {5 * per_round:,} rollouts, "
                                f"{5 * per_round / 20:,.0f} times --n; reduced to 0 (at most 100,000 rollouts), pass "
                                "--iterative-rounds 5 to run them all")
-    plan = plan_verify(args(n=60_000))  # bound 600,000: four rounds fit
-    assert plan.rounds == 600_000 // per_round and "reduced to" in plan.note
+    plan = plan_verify(args(n=300_000))  # bound 3,000,000: four rounds fit
+    assert plan.rounds == 3_000_000 // per_round == 4 and "reduced to" in plan.note
     plan = plan_verify(args(iterative_rounds=5))  # asked for explicitly: run as asked
     assert (plan.rounds, plan.per_round, plan.total, plan.note) == (5, per_round, 20 + 5 * per_round, "")
     assert plan.describe() == f"up to {20 + 5 * per_round:,} rollouts (20 from the learned set, 5 iterative rounds " \

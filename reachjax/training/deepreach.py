@@ -28,6 +28,7 @@ import optax
 from reachjax.modes import Mode
 from reachjax.systems import SYSTEMS, System, system_from_dict, system_to_dict
 from reachjax.systems.base import register_static_pytree
+from reachjax.systems.registry import UntrustedImportError
 from reachjax.training import losses
 from reachjax.training.checkpoints import (
     CheckpointStore,
@@ -416,8 +417,9 @@ def _rebuilt_system(system_dict: dict, source: dict | None, run_dir: Path) -> Sy
         system = system_from_dict(system_dict)
     except ValueError as err:
         hint = check_system_source(source, None, run_dir)
-        raise ValueError(f"{run_dir}/config.json: its system cannot be rebuilt: {err}"
-                         + (f"; {hint}" if hint else "")) from None
+        kind = UntrustedImportError if isinstance(err, UntrustedImportError) else ValueError
+        raise kind(f"{run_dir}/config.json: its system cannot be rebuilt: {err}"
+                   + (f"; {hint}" if hint else "")) from None
     changed = check_system_source(source, type(system), run_dir)
     if changed:
         warnings.warn(changed, UserWarning, stacklevel=4)

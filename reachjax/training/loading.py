@@ -103,7 +103,7 @@ def run_system(run_dir: PathLike, *, trust: bool = False) -> System:
     """The system a reachjax training run (or one of its ``checkpoints/<step>`` folders) was
     trained for, rebuilt from its ``config.json`` (a user system from its import path, only
     with ``trust``: module docstring)."""
-    from reachjax.systems import system_from_dict
+    from reachjax.systems import UntrustedImportError, system_from_dict
 
     config_file = _run_config_file(Path(run_dir))
     try:
@@ -117,7 +117,8 @@ def run_system(run_dir: PathLike, *, trust: bool = False) -> System:
     except ValueError as err:
         hint = _missing_module_hint(config.get("system_source"), Path(run_dir))
         detail = f"{err}; {hint}" if hint else str(err)
-        raise ValueError(f"{config_file}: its system cannot be rebuilt: {detail}") from None
+        kind = UntrustedImportError if isinstance(err, UntrustedImportError) else ValueError
+        raise kind(f"{config_file}: its system cannot be rebuilt: {detail}") from None
 
 
 def _missing_module_hint(source, where: Path) -> str | None:
