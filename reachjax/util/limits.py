@@ -24,13 +24,19 @@ class WorkLimitExceeded(ValueError):
     """A command plans more work than the limits of ``reachjax.util.limits`` allow."""
 
 
+def _planned_steps(trajectories: int, horizon: float, dt: float) -> tuple[int, int, bool]:
+    """``(steps per trajectory, total Euler steps, over a limit)`` of ``trajectories`` of ``horizon / dt``."""
+    steps = max(1, math.ceil(horizon / dt - 1e-9))
+    total = int(trajectories) * steps
+    return steps, total, steps > MAX_STEPS_PER_ROLLOUT or total > MAX_EULER_STEPS
+
+
 def check_rollout_work(rollouts: int, horizon: float, dt: float, *, force: bool = False) -> int:
     """The Euler steps ``rollouts`` trajectories of ``horizon / dt`` steps take; raises
     ``WorkLimitExceeded`` (with the estimate) beyond ``MAX_STEPS_PER_ROLLOUT`` or
     ``MAX_EULER_STEPS`` unless ``force``."""
-    steps = max(1, math.ceil(horizon / dt - 1e-9))
-    total = int(rollouts) * steps
-    if not force and (steps > MAX_STEPS_PER_ROLLOUT or total > MAX_EULER_STEPS):
+    steps, total, over = _planned_steps(rollouts, horizon, dt)
+    if not force and over:
         raise WorkLimitExceeded(
             f"--dt {dt:g} over a horizon of {horizon:g} s plans {steps:,} Euler steps per rollout, {total:.3g} for "
             f"the {int(rollouts):,} rollouts; the limits are {MAX_STEPS_PER_ROLLOUT:,} per rollout and "
@@ -51,9 +57,8 @@ def check_falsify_budget(budget: int, horizon: float, dt: float, *, force: bool 
     """The Euler steps a falsifier ``budget`` of trajectories of ``horizon / dt`` steps takes;
     raises ``WorkLimitExceeded`` (with the estimate and the pool's memory) beyond
     ``MAX_EULER_STEPS`` unless ``force``."""
-    steps = max(1, math.ceil(horizon / dt - 1e-9))
-    total = int(budget) * steps
-    if not force and (steps > MAX_STEPS_PER_ROLLOUT or total > MAX_EULER_STEPS):
+    steps, total, over = _planned_steps(budget, horizon, dt)
+    if not force and over:
         raise WorkLimitExceeded(
             f"falsify budget={int(budget):,} trajectories of {steps:,} Euler steps plans {total:.3g} Euler steps "
             f"(and a pool of {int(budget):,} states held in memory), more than the limit of {MAX_EULER_STEPS:.0e}; "
