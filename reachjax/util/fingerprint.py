@@ -26,8 +26,9 @@ def package_versions() -> dict:
 
 
 def fingerprint(*parts) -> str:
-    """A SHA-256 hex digest of JSON-able ``parts`` and array pytrees (numpy / JAX leaves by
-    dtype, shape and bytes, with the tree structure): equal content, equal fingerprint."""
+    """A SHA-256 hex digest of JSON-able ``parts`` and pytrees holding arrays (numpy / JAX leaves
+    by dtype, shape and bytes, other leaves as JSON, with the tree structure): equal content,
+    equal fingerprint; a float32 and a float64 array of the same values differ."""
     import hashlib
 
     import jax
@@ -35,12 +36,15 @@ def fingerprint(*parts) -> str:
     digest = hashlib.sha256()
     for part in parts:
         leaves, treedef = jax.tree.flatten(part)
-        if leaves and all(hasattr(leaf, "dtype") for leaf in leaves):
+        if any(hasattr(leaf, "dtype") for leaf in leaves):  # arrays by dtype and bytes, even beside scalars
             digest.update(str(treedef).encode())
             for leaf in leaves:
-                arr = np.ascontiguousarray(np.asarray(leaf))
-                digest.update(f"{arr.dtype.str}{arr.shape}".encode())
-                digest.update(arr.tobytes())
+                if hasattr(leaf, "dtype"):
+                    arr = np.ascontiguousarray(np.asarray(leaf))
+                    digest.update(f"{arr.dtype.str}{arr.shape}".encode())
+                    digest.update(arr.tobytes())
+                else:
+                    digest.update(json.dumps(to_json(leaf), sort_keys=True).encode())
         else:
             digest.update(json.dumps(to_json(part), sort_keys=True).encode())
     return digest.hexdigest()
