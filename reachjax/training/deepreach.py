@@ -409,14 +409,15 @@ def restored_step(out_dir_or_checkpoint: PathLike) -> int:
         return _load_trained(out_dir_or_checkpoint)[1]
 
 
-def _rebuilt_system(system_dict: dict, source: dict | None, run_dir: Path) -> System:
-    """The run's system from its description; a user class that cannot be imported here is a
-    ``ValueError`` saying where it was (``config.json``'s ``system_source``), and one whose
-    module changed since training is warned about."""
+def rebuild_run_system(system_dict: dict, source: dict | None, run_dir: Path) -> System:
+    """A run's system from its ``config.json`` description (``system_dict``, recorded
+    ``system_source``): a user class that cannot be imported here is a ``ValueError`` saying
+    where it was trained from and what to put on PYTHONPATH (an ``UntrustedImportError`` stays
+    one), and one whose module changed since training is warned about."""
     try:
         system = system_from_dict(system_dict)
     except ValueError as err:
-        hint = check_system_source(source, None, run_dir)
+        hint = None if _module_findable(source) else check_system_source(source, None, run_dir)
         kind = UntrustedImportError if isinstance(err, UntrustedImportError) else ValueError
         raise kind(f"{run_dir}/config.json: its system cannot be rebuilt: {err}"
                    + (f"; {hint}" if hint else "")) from None
@@ -426,6 +427,17 @@ def _rebuilt_system(system_dict: dict, source: dict | None, run_dir: Path) -> Sy
     return system
 
 
+def _module_findable(source: dict | None) -> bool:
+    """Whether the module of a recorded ``system_source`` can be imported here."""
+    import importlib.util
+
+    module = str(source.get("import_path") or "").partition(":")[0] if isinstance(source, dict) else ""
+    try:
+        return bool(module) and importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
 def _load_trained(out_dir_or_checkpoint: PathLike) -> tuple[NeuralValue, int]:
     """``(value, step)``: ``load_trained``'s value function and the step whose weights it holds."""
     run_dir, step = _run_dir_and_step(Path(out_dir_or_checkpoint))
@@ -433,7 +445,7 @@ def _load_trained(out_dir_or_checkpoint: PathLike) -> tuple[NeuralValue, int]:
         config = json.loads((run_dir / "config.json").read_text())
         # a run written when the normalisation was part of the system records its angle_alpha_factor there
         system_dict, legacy = split_legacy_system_dict(config["system"], SYSTEMS.get(config["system"].get("name")))
-        system = _rebuilt_system(system_dict, config.get("system_source"), run_dir)
+        system = rebuild_run_system(system_dict, config.get("system_source"), run_dir)
         settings = TrainSettings(**config["settings"])
         recorded = config.get("normalisation")
         normalisation = (Normalisation.from_dict(recorded) if recorded is not None

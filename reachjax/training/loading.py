@@ -103,37 +103,16 @@ def run_system(run_dir: PathLike, *, trust: bool = False) -> System:
     """The system a reachjax training run (or one of its ``checkpoints/<step>`` folders) was
     trained for, rebuilt from its ``config.json`` (a user system from its import path, only
     with ``trust``: module docstring)."""
-    from reachjax.systems import UntrustedImportError, system_from_dict
-
     config_file = _run_config_file(Path(run_dir))
     try:
         config = json.loads(config_file.read_text())
         described = config["system"]
     except (json.JSONDecodeError, KeyError, TypeError) as err:
         raise ValueError(f"{config_file} is not a reachjax training config ({type(err).__name__}: {err})") from None
-    try:
-        with allow_recorded_imports(trust=trust):
-            return system_from_dict(described)
-    except ValueError as err:
-        hint = _missing_module_hint(config.get("system_source"), Path(run_dir))
-        detail = f"{err}; {hint}" if hint else str(err)
-        kind = UntrustedImportError if isinstance(err, UntrustedImportError) else ValueError
-        raise kind(f"{config_file}: its system cannot be rebuilt: {detail}") from None
+    from reachjax.training.deepreach import rebuild_run_system
 
-
-def _missing_module_hint(source, where: Path) -> str | None:
-    """Where the run's user system came from and how to make it importable, when its module is
-    not importable here (nothing for shipped systems or an importable module)."""
-    import importlib.util
-
-    from reachjax.training.checkpoints import check_system_source
-
-    module = str((source or {}).get("import_path") or "").partition(":")[0] if isinstance(source, dict) else ""
-    try:
-        findable = bool(module) and importlib.util.find_spec(module) is not None
-    except (ImportError, ValueError):
-        findable = False
-    return None if not module or findable else check_system_source(source, None, where)
+    with allow_recorded_imports(trust=trust):
+        return rebuild_run_system(described, config.get("system_source"), config_file.parent)
 
 
 def recorded_system(path: PathLike, *, trust: bool = False) -> tuple[System, Path] | None:
