@@ -32,7 +32,7 @@ Outputs (few files, at most two folders deep, as the device runner returns them)
 
 ``GPU_RUN_TINY=1`` (or ``--tiny``) runs the same stages at tiny sizes on any backend (the
 CPU smoke run); without it the run refuses to start off a GPU. ``--iterative-rounds R`` adds
-``R`` rounds of the ICRA 2023 baseline to verify (each 756,828 rollouts at this setting; one
+``R`` rounds of the ICRA 2023 baseline to verify (each 368,396 rollouts at this setting; one
 round alone certifies nothing, so the default is 0); rounds that would overrun the budget
 (estimated from stage 1's throughput) are dropped, and the JSON says so.
 

@@ -1,12 +1,5 @@
-"""Reachability systems, one per module, and a by-name registry.
-
-A system is named by its registry name (``"dubins3d"``), or by an import path
-``"package.module:ClassName"`` (any ``System`` subclass). Installed packages register
-systems by name through the entry-point group ``reachjax.systems`` (``name =
-"package.module:ClassName"``), loaded when a name is first looked up. ``system_to_dict``
-records a system that is not shipped with reachjax by its import path as well, so that
-``system_from_dict`` rebuilds it in another process.
-"""
+"""Reachability systems, one per module (the base classes, the shipped systems) and the
+by-name registry (``reachjax.systems.registry``: names, import paths, entry points)."""
 
 from reachjax.systems.air3d import Air3D as Air3D
 from reachjax.systems.base import System as System
