@@ -12,7 +12,7 @@ import logging
 import sys
 from pathlib import Path
 
-from reachjax.cli import _parse_count, devices_arg
+from reachjax.cli import devices_arg, parse_count
 from reachjax.study.pipeline import SliceSpec, Study, run_study
 from reachjax.util.limits import check_refit_seeds
 
@@ -65,7 +65,7 @@ def study_main(build, argv=None):
     refit_seeds = None
     if args.refit_seeds is not None:  # refused before the study is built
         try:
-            refit_seeds = check_refit_seeds(_parse_count(args.refit_seeds, "--refit-seeds"), name="--refit-seeds")
+            refit_seeds = check_refit_seeds(parse_count(args.refit_seeds, "--refit-seeds"), name="--refit-seeds")
         except ValueError as err:
             parser.error(str(err))
     study = build(args.preset, checkpoint=args.checkpoint)

@@ -4,7 +4,7 @@ Each rule is one test that lists every offender. The packages sit on floors; an 
 only go down (or stay inside its own package):
 
     8  __main__
-    7  cli
+    7  cli (reachjax.cli.*)
     6  study
     5  verification, plotting, deploy
     4  search, training
@@ -114,7 +114,7 @@ def _find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 
 def test_every_module_sits_in_a_package_on_a_floor():
-    assert {"reachjax.cli", "reachjax.modes", "reachjax.training.runner", "reachjax.systems.base"} <= set(MODULES)
+    assert {"reachjax.cli", "reachjax.cli.app", "reachjax.modes", "reachjax.training.runner", "reachjax.systems.base"} <= set(MODULES)
     homeless = sorted(m for m in MODULES if m != "reachjax" and _package(m) not in FLOORS)
     assert not homeless, f"modules outside the floors: {homeless}"
 
@@ -169,10 +169,23 @@ def test_package_inits_are_re_export_lists():
 
 
 def test_only_the_cli_parses_arguments():
-    offenders = sorted(name for name in MODULES if _package(name) not in ("cli", "__main__")
+    """Only ``reachjax.cli.*`` imports ``argparse``; only the cli and ``__main__`` import the cli."""
+    offenders = sorted(name for name in MODULES if _package(name) != "cli"
                        for module, names in _imports(name)
-                       if module == "argparse" or module == "reachjax.cli" or (module == "reachjax" and "cli" in names))
+                       if module == "argparse"
+                       or (_package(name) != "__main__"
+                           and (module.startswith("reachjax.cli") or (module == "reachjax" and "cli" in names))))
     assert not offenders, f"argument parsing outside reachjax.cli: {offenders}"
+
+
+def test_the_cli_imports_no_jax_at_module_level():
+    """``--help`` and ``certify`` stay fast: a cli module imports, when it is imported, no heavy
+    library and no reachjax module outside the cli and the JAX-free packages."""
+    offenders = sorted(f"{name} imports {module}" for name in MODULES if _package(name) == "cli"
+                       for module in _top_level_imports(name)
+                       if module.split(".")[0] in HEAVY
+                       or (module.startswith("reachjax.") and _package(module) not in JAX_FREE | {"cli"}))
+    assert not offenders, f"heavy imports at the top of a cli module: {offenders}"
 
 
 def test_only_plotting_imports_matplotlib():
