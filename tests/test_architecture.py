@@ -114,7 +114,8 @@ def _find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 
 def test_every_module_sits_in_a_package_on_a_floor():
-    assert {"reachjax.cli", "reachjax.cli.app", "reachjax.modes", "reachjax.training.runner", "reachjax.systems.base"} <= set(MODULES)
+    assert {"reachjax.cli", "reachjax.cli.app", "reachjax.modes", "reachjax.training.runner",
+            "reachjax.systems.base"} <= set(MODULES)
     homeless = sorted(m for m in MODULES if m != "reachjax" and _package(m) not in FLOORS)
     assert not homeless, f"modules outside the floors: {homeless}"
 

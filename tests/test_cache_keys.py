@@ -10,33 +10,11 @@ import pytest
 import reachjax as rj
 from reachjax.systems import system_identity
 from reachjax.util.fingerprint import UnfingerprintableError
+from tests.toys import Drifting
 
 SETTINGS = rj.VerifySettings(n=64, epsilon=0.3, beta=0.05, volume_samples=2048, iterative_rounds=0,
                              sample_size_fractions=(1.0,))
 ROLL = rj.RolloutSettings(dt=0.05, chunk_size=64)
-
-
-@dataclasses.dataclass(frozen=True)
-class Drifting(rj.ControlAffineSystem):
-    """A point pushed by a wind of speed ``wind`` (a class attribute) towards the target disc."""
-
-    mode: str = "avoid"
-    t_max: float = 1.0
-    name: ClassVar[str] = "drifting"
-    state_dim: ClassVar[int] = 2
-    control_dim: ClassVar[int] = 2
-    state_test_range: ClassVar[tuple] = ((-1.0, 1.0), (-1.0, 1.0))
-    control_bounds: ClassVar[tuple] = ((-0.2, -0.2), (0.2, 0.2))
-    wind: ClassVar[float] = 0.0
-
-    def drift(self, x):
-        return jnp.array([-self.wind, 0.0], x.dtype)
-
-    def control_matrix(self, x):
-        return jnp.eye(2, dtype=x.dtype)
-
-    def target(self, x):
-        return jnp.sqrt(jnp.sum(jnp.square(x - jnp.array([-0.6, 0.0], x.dtype))) + 1e-12) - 0.2
 
 
 def _value(system, offset):

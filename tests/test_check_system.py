@@ -14,32 +14,7 @@ import pytest
 import reachjax as rj
 from reachjax.systems import SystemCheckError
 from reachjax.systems.base import register_static_pytree, tracing_hint
-
-
-@dataclasses.dataclass(frozen=True)
-class Cart(rj.ControlAffineSystem):
-    """``x' = v, v' = u``, ``|u| <= u_max``: avoid ``x >= 0.5``."""
-
-    mode: str = "avoid"
-    u_max: float = 1.0
-    t_max: float = 1.0
-    name: ClassVar[str] = "cart"
-    state_dim: ClassVar[int] = 2
-    control_dim: ClassVar[int] = 1
-    state_test_range: ClassVar[tuple] = ((-1.0, 1.0), (-1.0, 1.0))
-
-    @property
-    def control_bounds(self):
-        return (-self.u_max,), (self.u_max,)
-
-    def drift(self, x):
-        return jnp.stack([x[1], jnp.zeros_like(x[1])])
-
-    def control_matrix(self, x):
-        return jnp.array([[0.0], [1.0]], x.dtype)
-
-    def target(self, x):
-        return 0.5 - x[0]
+from tests.toys import Cart, PlainCart
 
 
 def _check(cls, **fields):
@@ -128,30 +103,6 @@ class Disturbed(Cart):
 def test_a_disturbance_matrix_of_the_wrong_shape_is_named():
     with pytest.raises(SystemCheckError, match=r"Disturbed\.disturbance_matrix\(x\) must return shape \(2, 1\)"):
         _check(Disturbed)
-
-
-@dataclasses.dataclass(frozen=True)
-class PlainCart(rj.System):
-    """A plain ``System``: hand-written dynamics, H and u*, no input samples."""
-
-    mode: str = "avoid"
-    t_max: float = 1.0
-    name: ClassVar[str] = "plain_cart"
-    state_dim: ClassVar[int] = 2
-    control_dim: ClassVar[int] = 1
-    state_test_range: ClassVar[tuple] = ((-1.0, 1.0), (-1.0, 1.0))
-
-    def dynamics(self, x, u, d):
-        return jnp.stack([x[1], u[0]])
-
-    def target(self, x):
-        return 0.5 - x[0]
-
-    def hamiltonian(self, x, p):
-        return p[0] * x[1] + jnp.abs(p[1])
-
-    def optimal_control(self, x, p):
-        return jnp.sign(p[1])[None]
 
 
 class PlainDynamicsTooLong(PlainCart):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -12,6 +11,7 @@ import pytest
 
 import reachjax as rj
 from reachjax.systems import Dubins3D, SystemCheckError
+from tests.toys import Corridor
 
 
 # ---- the hand-written forms the shipped systems had before they derived H and u* (the reference)
@@ -121,39 +121,6 @@ def test_check_system_names_the_mismatch():
 
     with pytest.raises(SystemCheckError, match="control beaten by sample"):
         rj.check_system(LazyControl())
-
-
-@dataclasses.dataclass(frozen=True)
-class Corridor(rj.ControlAffineSystem):
-    """``x' = u + d``, ``|u| <= 1``, ``|d| <= 2``: the disturbance wins at net speed 1.
-
-    Avoid the target ``|x| <= R``. Closed form: ``V(t, x) = max(|x| - t, 0) - R``, so the safe
-    set at ``T = 1`` is ``|x| >= 1 + R``: with ``R = 0.25`` on the box ``[-3, 3]`` it holds
-    ``(3 - 1.25) / 3 = 0.58333`` of the box, and every rollout from it is safe.
-    """
-
-    mode: str = "avoid"
-    radius: float = 0.25
-    t_max: float = 1.0
-    control_bounds: tuple = ((-1.0,), (1.0,))
-    disturbance_bounds: tuple = ((-2.0,), (2.0,))
-    name: ClassVar[str] = "corridor"
-    state_dim: ClassVar[int] = 1
-    control_dim: ClassVar[int] = 1
-    disturbance_dim: ClassVar[int] = 1
-    state_test_range: ClassVar[tuple] = ((-3.0, 3.0),)
-
-    def drift(self, x):
-        return jnp.zeros((1,), x.dtype)
-
-    def control_matrix(self, x):
-        return jnp.ones((1, 1), x.dtype)
-
-    def disturbance_matrix(self, x):
-        return jnp.ones((1, 1), x.dtype)
-
-    def target(self, x):
-        return jnp.abs(x[0]) - self.radius
 
 
 def _corridor_value(t, x):

@@ -6,7 +6,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import reference_path
 
 from reachjax.simulate import early_exit as ee
 from reachjax.simulate.early_exit import early_exit_rollout, outcome_decided, target_lower_bound
@@ -17,6 +16,7 @@ from reachjax.systems.dubins3d import Dubins3D
 from reachjax.value.base import ValueModel
 from reachjax.value.deepreach_io import load_deepreach_model
 from reachjax.zoo import pretrained_path
+from tests.conftest import reference_path
 
 ALL = [(name, mode) for name, cls in SYSTEMS.items() for mode in cls.modes]
 

@@ -2,69 +2,17 @@
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reachjax.systems import SYSTEMS, System, make_system
-from reachjax.systems.base import register_static_pytree
+from reachjax.systems import SYSTEMS, make_system
 from reachjax.training import losses
 from reachjax.value.base import ValueFunction, ValueModel
-
-
-@register_static_pytree
-@dataclasses.dataclass(frozen=True)
-class Line1D(System):
-    """1D test problem with a known value: ``H(x, p) = -c |p|`` in every mode.
-
-    Read as ``x' = u + d`` with ``|u| <= a`` and ``|d| <= a + c``: the disturbance (or, for
-    reach, the control) moves the state towards the origin at net speed ``c``. With
-    ``l = |x| - R`` and ``g = W - x`` (no-go set ``x >= W``), the tubes are
-    ``V = max(|x| - c t, 0) - R`` (avoid, reach) and ``max(that, x - W)`` (reach-avoid).
-    """
-
-    mode: str = "reach"
-    speed: float = 1.0
-    radius: float = 0.25
-    wall: float = 2.0
-    t_max: float = 1.0
-
-    name: ClassVar[str] = "line1d"
-    state_dim: ClassVar[int] = 1
-    control_dim: ClassVar[int] = 1
-    modes: ClassVar[tuple[str, ...]] = ("avoid", "reach", "reach_avoid")
-
-    @property
-    def state_test_range(self):
-        return ((-3.0, 3.0),)
-
-    @property
-    def state_mean(self):
-        return (0.0,)
-
-    @property
-    def state_var(self):
-        return (3.0,)
-
-    def dynamics(self, x, u, d):
-        return -self.speed * jnp.sign(x)
-
-    def target(self, x):
-        return jnp.abs(x[0]) - self.radius
-
-    def avoid_set(self, x):
-        return self.wall - x[0]
-
-    def hamiltonian(self, x, p):
-        return -self.speed * jnp.abs(p[0])
-
-    def optimal_control(self, x, p):
-        return -jnp.sign(p)
+from tests.toys import Line1D
 
 
 def as_value(system, fn):

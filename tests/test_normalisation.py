@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -17,6 +16,7 @@ from reachjax.systems import make_system
 from reachjax.training.deepreach import TrainSettings, load_trained, train
 from reachjax.value.base import ValueModel
 from reachjax.value.normalisation import Normalisation, default_normalisation, split_legacy_system_dict
+from tests.toys import Offset
 
 A = 1.2 * np.pi  # the shipped systems' angle scaling, alpha = 1.2 (docs/method.md §2)
 #: The formulas the shipped systems held before the normalisation left them (the table of docs/method.md §2).
@@ -41,29 +41,6 @@ def test_defaults_reproduce_the_shipped_systems_numbers_exactly(name):
     assert not any(hasattr(system, f) for f in ("state_mean", "state_var", "value_mean", "angle_alpha_factor"))
     poor = default_normalisation(system, angle_alpha_factor=1.0)
     assert poor.state_var == tuple(np.pi if i in system.angle_dims else v for i, v in enumerate(var))
-
-
-@dataclasses.dataclass(frozen=True)
-class Offset(rj.ControlAffineSystem):
-    """A user's system: a box off the origin and one angle."""
-
-    mode: str = "avoid"
-    t_max: float = 1.0
-    name: ClassVar[str] = "offset"
-    state_dim: ClassVar[int] = 3
-    control_dim: ClassVar[int] = 1
-    angle_dims: ClassVar[tuple] = (2,)
-    state_test_range: ClassVar[tuple] = ((0.0, 4.0), (-1.0, 3.0), (-np.pi, np.pi))
-    control_bounds: tuple = ((-1.0,), (1.0,))
-
-    def drift(self, x):
-        return jnp.zeros(3, x.dtype)
-
-    def control_matrix(self, x):
-        return jnp.ones((3, 1), x.dtype)
-
-    def target(self, x):
-        return x[0] - 1.0
 
 
 def test_a_users_system_declares_none_and_gets_its_test_box():

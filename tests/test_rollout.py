@@ -9,7 +9,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import reference_path
 
 from reachjax.cli import main as cli_main
 from reachjax.simulate.rollouts import Rollouts, RolloutSettings, rollout
@@ -19,6 +18,7 @@ from reachjax.value.base import ValueModel
 from reachjax.value.deepreach_io import load_deepreach_model
 from reachjax.value.normalisation import default_normalisation
 from reachjax.zoo import pretrained_path
+from tests.conftest import reference_path
 
 rollout_mod = importlib.import_module("reachjax.simulate.rollouts")  # the module (rj.rollout is the function)
 

@@ -11,7 +11,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import reference_path
 
 from reachjax.cli import main as cli_main
 from reachjax.systems import Dubins3D, make_system
@@ -32,6 +31,7 @@ from reachjax.util.safe_load import read_jsonl
 from reachjax.value.base import batched_values
 from reachjax.value.normalisation import default_normalisation
 from reachjax.zoo import pretrained_path
+from tests.conftest import reference_path
 
 TINY = TrainSettings(numpoints=64, pretrain_iters=3, counter_end=4, num_steps=8, num_src_samples=8, lr=1e-3,
                      hidden_features=16, num_hidden_layers=1, checkpoint_every=3, log_every=2, seed=1)
