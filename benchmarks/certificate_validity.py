@@ -1,6 +1,6 @@
 """Validity and power of the final-certificate procedures on synthetic risk profiles.
 
-Synthetic tube (as in ``tests/test_procedures.py``): learned value ``V(x) = x`` (avoid), test
+Synthetic tube (as in ``tests/certificates/test_procedures.py``): learned value ``V(x) = x`` (avoid), test
 box ``x in [-0.25, 1]``, learned set ``S_0 = [0, 1]``, the level sets ``S_d = [d, 1]``. A
 state is unsafe with probability ``q(x)``, so the true unsafe fraction of ``S_d`` is
 ``p(d) = mean of q over [d, 1]``, known in closed form. Each repetition draws ``N`` i.i.d.

@@ -20,6 +20,7 @@ import ast
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "reachjax"
+TESTS = PACKAGE.parent / "tests"
 FLOORS = {
     "util": 0, "modes": 0, "types": 0, "zoo": 0,
     "certificates": 1, "systems": 1,
@@ -212,3 +213,57 @@ def test_no_function_needs_scrolling():
                    for name, path in MODULES.items() for node in ast.walk(ast.parse(path.read_text()))
                    if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))))
     assert longest[0] <= 80, f"longest function {longest[1]} has {longest[0]} lines"
+
+
+#: Test files of the modules whose tests sit elsewhere by design; and modules with nothing to run.
+TESTED_BY = {"reachjax": "test_api.py", "reachjax.__main__": "test_startup.py"}
+NOTHING_TO_TEST = {"reachjax.types": "type aliases for annotations only"}
+
+
+def _imported_modules(path: Path) -> set[str]:
+    """Every ``reachjax`` module a test file imports, anywhere in the file."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            found |= {node.module} | {f"{node.module}.{alias.name}" for alias in node.names}
+    return found
+
+
+def _reexported_modules(package: str) -> set[str]:
+    return {module for module, _ in _imports(package) if module.startswith(package + ".")}
+
+
+def mirror_offenders(tests: Path) -> list[str]:
+    """Modules of ``reachjax`` without a test file of their name (``tests/<pkg>/test_<mod>.py``,
+    ``tests/test_<mod>.py`` for a top-level module) whose package folder holds no test file that
+    imports them, nor a ``test_<pkg>.py`` testing the package's names they provide."""
+    offenders = []
+    for name in sorted(MODULES):
+        if name in NOTHING_TO_TEST or (name in TESTED_BY and (tests / TESTED_BY[name]).is_file()):
+            continue
+        parts = name.split(".")[1:]
+        if not parts:  # the top-level package: its public names
+            offenders.append(f"{name} (no tests/{TESTED_BY[name]})")
+            continue
+        is_package = MODULES[name].name == "__init__.py"
+        folder = tests / parts[0] if is_package or len(parts) > 1 else tests
+        files = sorted(folder.glob("test_*.py"))
+        if is_package:
+            covered = bool(files)
+        else:
+            own = folder / f"test_{parts[-1]}.py"
+            package_file = folder / f"test_{parts[0]}.py"
+            covered = (own.is_file() or any(name in _imported_modules(f) for f in files)
+                       or (len(parts) > 1 and package_file.is_file() and name in _reexported_modules(
+                           f"reachjax.{parts[0]}")))
+        if not covered:
+            offenders.append(f"{name} (no {folder.relative_to(tests.parent)}/test_{parts[-1]}.py)")
+    return offenders
+
+
+def test_the_tests_mirror_the_package():
+    offenders = mirror_offenders(TESTS)
+    assert not offenders, f"modules without a test file of their name or their package folder's: {offenders}"
+    assert len(mirror_offenders(TESTS / "data")) == len(MODULES) - len(NOTHING_TO_TEST)  # a folder of no tests

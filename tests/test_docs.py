@@ -54,3 +54,31 @@ def test_readme_example_runs(tmp_path):
     learned, certified, k, n = float(line[1]), float(line[2]), int(line[3]), int(line[4])
     assert 0.78 < learned < 0.83 and 0 < certified <= learned + 1e-12 and 0 <= k < n <= 500
     assert "0.000265221986" in out.stdout
+
+
+_TEST_REF = re.compile(r"(?:tests/)?((?:[a-z_]+/)*test_[a-z0-9_]+\.py)(?:::(test_[a-z0-9_]+))?"
+                       r"|(?<![\w.])::(test_[a-z0-9_]+)")
+
+
+def _missing_test_references(text: str, tests: Path) -> list[str]:
+    """``file.py::test_name`` (relative to ``tests``, ``tests/`` optional) and ``::test_name``
+    (in the file cited last) that name no file or no test function there."""
+    missing, last = [], None
+    for m in _TEST_REF.finditer(text):
+        file, name = (m[1], m[2]) if m[1] else (last, m[3])
+        last = file
+        path = tests / file if file else None
+        if path is None or not path.is_file():
+            missing.append(f"{file}::{name}" if name else str(file))
+        elif name and not re.search(rf"^(async )?def {name}\(", path.read_text(), flags=re.M):
+            missing.append(f"{file}::{name}")
+    return missing
+
+
+def test_every_cited_test_file_and_test_exists():
+    tests = ROOT / "tests"
+    missing = {str(p.relative_to(ROOT)): found for p in [README, *sorted(DOCS.rglob("*.md"))]
+               if (found := _missing_test_references(p.read_text(), tests))}
+    assert not missing, f"pages cite tests that do not exist: {missing}"
+    assert _missing_test_references("`test_docs.py::test_nothing`, `cli/test_nope.py`, ::test_docs", tests) == [
+        "test_docs.py::test_nothing", "cli/test_nope.py", "cli/test_nope.py::test_docs"]

@@ -2,7 +2,6 @@
 
 import json
 import re
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -150,31 +149,6 @@ def test_bad_verify_settings(field, value, match):
         VerifySettings(**kwargs)
 
 
-def test_certify_command(capsys):
-    assert cli_main(["certify", "--n", "3684118", "--k", "731", "--beta", "1e-16"]) == 0
-    out = json.loads(capsys.readouterr().out)
-    assert out["epsilon"] == pytest.approx(2.65221987e-4, rel=1e-8)
-    assert out["safety"] == pytest.approx(1 - 2.65221987e-4, rel=1e-12)
-    assert out["conformal_alpha"] == 3684118 - 731 and out["conformal_beta"] == 732
-    for bad in (["--n", "10", "--k", "11", "--beta", "0.1"], ["--n", "10", "--k", "2.5", "--beta", "0.1"],
-                ["--n", "10", "--k", "1", "--beta", "1.5"], ["--n", "-3", "--k", "0", "--beta", "0.1"]):
-        assert cli_main(["certify", *bad]) == 2
-        assert "error:" in capsys.readouterr().err
-
-
-def test_certify_counts_parse_exactly_above_two_to_the_53(capsys):
-    n = 2 ** 53 + 1  # read through a float it became 2**53, which the certificates accept
-    assert cli_main(["certify", "--n", str(n), "--k", "1", "--beta", "1e-9"]) == 2
-    assert str(n) in capsys.readouterr().err  # parsed exactly, then refused by name
-    assert cli_main(["certify", "--n", str(2 ** 53 - 1), "--k", "1", "--beta", "1e-9"]) == 0
-    assert json.loads(capsys.readouterr().out)["n"] == 2 ** 53 - 1
-    assert cli_main(["certify", "--n", "1e7", "--k", "7.0", "--beta", "1e-9"]) == 0
-    assert json.loads(capsys.readouterr().out)["n"] == 10 ** 7
-    for bad in ("nan", "inf", "1e400.5", "9007199254740993.5"):
-        assert cli_main(["certify", "--n", bad, "--k", "0", "--beta", "0.1"]) == 2
-        assert "--n must be an integer count" in capsys.readouterr().err
-
-
 @pytest.mark.slow
 def test_verify_killed_at_three_points_resumes_to_the_uninterrupted_results(tmp_path):
     import os
@@ -219,28 +193,6 @@ def test_verify_killed_at_three_points_resumes_to_the_uninterrupted_results(tmp_
     assert not list(out.glob("*.tmp")) and not list(out.glob(".*.tmp"))
 
 
-@pytest.mark.slow
-def test_verification_result_saves_and_loads_with_its_samples(tmp_path):
-    import reachjax as rj
-
-    system = make_system("dubins3d", "avoid")
-    policy = rj.load_value_model(pretrained_path("dubins3d_expert_avoid"), system)
-    settings = VerifySettings(n=64, epsilon=0.3, beta=0.05, volume_samples=4096, iterative_rounds=0,
-                              sample_size_fractions=(1.0,))
-    result = verify(policy, settings, rollout_settings=RolloutSettings(dt=0.05, chunk_size=64), progress=False,
-                    return_samples=True)
-    assert isinstance(result, rj.Verification) and result.samples["states"].shape == (64, 3)
-    assert result.samples["violations"].sum() == result.learned_set.k
-    assert np.all(result.samples["values"] >= 0)  # every sweep sample lies in {V >= 0}
-    rj.save_verification(result, tmp_path)
-    back = rj.load_verification(tmp_path)
-    assert back.certificate == result.certificate and back.to_json() == json.loads(json.dumps(result.to_json()))
-    for key, value in result.samples.items():
-        np.testing.assert_array_equal(back.samples[key], value)
-    with pytest.raises(FileNotFoundError):
-        rj.load_verification(tmp_path / "nothing")
-
-
 def test_verify_refuses_inputs_that_do_not_belong_together():
     reach = _dubins_reach()
     avoid = load_deepreach_model(pretrained_path("dubins3d_expert_avoid"),
@@ -277,59 +229,6 @@ def test_an_empty_learned_set_is_a_verification_with_nothing_certified():
     assert result.learned_set is None and result.certificate.note == result.empty_note
 
 
-SCHEMA1 = Path(__file__).parent / "data" / "schema1"
-
-
-def test_a_results_file_of_schema_1_loads_as_a_verification():
-    import reachjax as rj
-
-    old = json.loads((SCHEMA1 / "results.json").read_text())
-    back = rj.load_verification(SCHEMA1)
-    cert = old["certified"]
-    assert back.certificate.certified == cert["certified"] and back.certificate.level == cert["level"]
-    assert (back.certificate.k, back.certificate.n, back.certificate.epsilon) == (cert["k"], cert["n"],
-                                                                                cert["epsilon"])
-    assert back.certificate.volume.estimate == cert["volume_interval"]["estimate"] == cert["volume"]
-    assert back.learned_set.k == old["learned_set"]["k"] and back.learned_volume.count == old["learned_volume"]["count"]
-    assert set(back.diagnostics) == set(old["procedures"])
-    assert back.baseline.k_per_round == tuple(old["iterative_baseline"]["k_per_round"])
-    assert back.per_level_selection is not None and not back.per_level_selection.valid
-    assert len(back.sweep) == len(old["sweep"]) and back.sweep[0].k == old["sweep"][0]["k"]
-    # and it writes as schema 2, which reads back to the same object
-    again = rj.Verification.from_json(json.loads(json.dumps(back.to_json())))
-    assert again.certificate == back.certificate and again.to_json() == json.loads(json.dumps(back.to_json()))
-
-
-@pytest.mark.parametrize("edit,match", [
-    (lambda d: d.update(schema_version=-1), "schema_version -1; expected an integer from 1 to 2"),
-    (lambda d: d.update(schema_version=3), "schema_version 3; this reachjax reads up to 2"),
-    (lambda d: d.update(schema_version="2"), "schema_version '2'"),
-    (lambda d: d.pop("certified"), "not a schema-1 results file"),
-])
-def test_tampered_results_files_are_refused_naming_the_file(tmp_path, edit, match):
-    import reachjax as rj
-
-    data = json.loads((SCHEMA1 / "results.json").read_text())
-    edit(data)
-    (tmp_path / "results.json").write_text(json.dumps(data))
-    with pytest.raises(ValueError, match=match) as err:
-        rj.load_verification(tmp_path)
-    assert str(tmp_path) in str(err.value)
-
-
-def test_non_standard_json_and_deep_nesting_are_refused(tmp_path):
-    import reachjax as rj
-
-    text = (SCHEMA1 / "results.json").read_text().replace('"epsilon": 0.05', '"epsilon": NaN', 1)
-    (tmp_path / "results.json").write_text(text)
-    with pytest.raises(ValueError, match="holds the token NaN"):
-        rj.load_verification(tmp_path)
-    (tmp_path / "results.json").write_text("[" * 100_000 + "]" * 100_000)
-    with pytest.raises(ValueError, match=r"results\.json"):
-        rj.load_verification(tmp_path)
-    (tmp_path / "results.json").write_text("[1, 2]")
-    with pytest.raises(ValueError, match="JSON object"):
-        rj.load_verification(tmp_path)
 def _cached_flags(directory, states, calls):
     from reachjax.simulate.cache import RolloutCache
 
@@ -342,7 +241,6 @@ def _cached_flags(directory, states, calls):
 
 @pytest.mark.parametrize("damage", ["truncated", "empty", "garbage", "wrong_length", "wrong_dtype", "no_array"])
 def test_resume_over_a_damaged_block_recomputes_it(tmp_path, damage):
-    import re
     import warnings
 
     from reachjax.util.files import atomic_save_npz
@@ -378,116 +276,3 @@ def test_resume_over_a_damaged_block_recomputes_it(tmp_path, damage):
         warnings.simplefilter("error")
         again = _cached_flags(tmp_path / "run", states, calls)
     assert calls == [] and all(np.array_equal(a, b) for a, b in zip(again, reference, strict=True))
-
-
-@pytest.mark.parametrize("text,fragment", [
-    ('{"schema_version": 1, "certified": NaN}', "holds the token NaN"),
-    ('{"schema_version": 1, "epsilon": -Infinity}', "holds the token -Infinity"),
-    ('{"schema_version": -1}', "schema_version -1; expected an integer from 1 to 2"),
-    ('{"schema_version": "1"}', "schema_version '1'; expected an integer from 1 to 2"),
-    ('{"schema_version": 1.5}', "schema_version 1.5; expected an integer from 1 to 2"),
-    ('{"schema_version": true}', "schema_version True; expected an integer from 1 to 2"),
-    ('{"schema_version": 7}', "schema_version 7; this reachjax reads up to 2"),
-    ('[["schema_version", 1]]', "must hold a JSON object at the top level, not a list"),
-    ("[" * 100_000 + "]" * 100_000, "nests too deeply"),
-    ('{"schema_version": 1', "is not valid JSON"),
-    (b"\xff\xfe{}", "is not UTF-8 text"),
-])
-def test_tampered_results_files_are_clear_errors_naming_the_file(tmp_path, text, fragment):
-    from reachjax.certificates.files import load_verification
-
-    path = tmp_path / "results.json"
-    path.write_bytes(text if isinstance(text, bytes) else text.encode())
-    with pytest.raises(ValueError) as info:
-        load_verification(tmp_path)
-    message = str(info.value)
-    assert message.startswith(f"results file {path} ") and fragment in message and "\n" not in message, message
-
-
-def _schema2():
-    import reachjax as rj
-
-    return json.loads(json.dumps(rj.load_verification(SCHEMA1).to_json()))
-
-
-def _set(path, value):
-    def edit(d):
-        *head, last = path
-        for key in head:
-            d = d[key]
-        d[last] = value
-    return edit
-
-
-def _drop(path):
-    def edit(d):
-        *head, last = path
-        for key in head:
-            d = d[key]
-        del d[last]
-    return edit
-
-
-@pytest.mark.parametrize("edit,field", [
-    (_set(("certificate", "certified"), "false"), "certificate.certified"),
-    (_set(("certificate", "certified"), 1), "certificate.certified"),
-    (_drop(("certificate", "certified")), "certificate.certified"),
-    (_drop(("certificate", "valid")), "certificate.valid"),
-    (_set(("certificate", "k"), 7.9), "certificate.k"),
-    (_set(("certificate", "n"), True), "certificate.n"),
-    (_set(("certificate", "epsilon"), "inf"), "certificate.epsilon"),
-    (_set(("certificate", "epsilon"), "BIG"), "certificate.epsilon"),
-    (_set(("certificate", "epsilon"), 5.0), "certificate.epsilon"),
-    (_set(("certificate", "k"), -3), "certificate.k"),
-    (_set(("certificate", "k"), 301), "certificate.k"),
-    (_set(("certificate", "k"), "BIG"), "certificate.k"),
-    (_set(("certificate", "volume", "estimate"), 1.7), "certificate.volume.estimate"),
-    (_drop(("certificate", "volume", "low")), "certificate.volume.low"),
-    (_set(("certificate", "volume", "low"), 0.95), "certificate.volume"),
-    (_set(("certificate",), "x"), "certificate"),
-    (_set(("certificate", "surprise"), 1), "certificate.surprise"),
-    (_set(("surprise",), 1), "surprise"),
-    (_set(("procedures",), {}), "procedures"),
-    (_set(("certificate", "volume_interval"), {}), "certificate.volume_interval"),
-    (_set(("learned_set", "k"), 400), "learned_set.k"),
-    (_set(("learned_volume", "count"), 4097), "learned_volume.count"),
-    (_set(("sweep", 0, "epsilon"), -0.1), "sweep[0].epsilon"),
-    (_set(("baseline", "rounds"), False), "baseline.rounds"),
-    (_set(("timings", "total_s"), "fast"), "timings.total_s"),
-    (_set(("mode",), "sideways"), "mode"),
-    (_drop(("system",)), "system"),
-])
-def test_a_results_field_that_does_not_fit_is_refused_by_file_and_field(tmp_path, edit, field):
-    import reachjax as rj
-
-    data = _schema2()
-    edit(data)
-    (tmp_path / "results.json").write_text(json.dumps(data).replace('"BIG"', "1e400"))  # JSON's overflow to inf
-    with pytest.raises(ValueError) as err:
-        rj.load_verification(tmp_path)
-    assert str(tmp_path / "results.json") in str(err.value) and f"field {field}" in str(err.value)
-
-
-@pytest.mark.parametrize("edit,field", [
-    (_drop(("certified", "certified")), "certified.certified"),
-    (_set(("certified", "certified"), "false"), "certified.certified"),
-    (_set(("procedures", "split", "k"), 7.5), "procedures.split.k"),
-    (_set(("certificate",), {}), "certificate"),
-])
-def test_a_schema_1_field_that_does_not_fit_is_refused(tmp_path, edit, field):
-    import reachjax as rj
-
-    data = json.loads((SCHEMA1 / "results.json").read_text())
-    edit(data)
-    (tmp_path / "results.json").write_text(json.dumps(data))
-    with pytest.raises(ValueError, match=rf"results\.json.*field {re.escape(field)}"):
-        rj.load_verification(tmp_path)
-
-
-def test_a_whole_number_written_as_a_float_still_reads():
-    import reachjax as rj
-
-    data = _schema2()
-    data["certificate"]["k"], data["certificate"]["n"] = 0.0, 300.0
-    cert = rj.Verification.from_json(data).certificate
-    assert (cert.k, cert.n) == (0, 300) and type(cert.k) is int

@@ -1,0 +1,118 @@
+"""Verification pipeline and the verify command on the shipped DeepReach checkpoints."""
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+SCHEMA1 = Path(__file__).resolve().parents[1] / "data" / "schema1"
+
+
+def test_a_results_file_of_schema_1_loads_as_a_verification():
+    import reachjax as rj
+
+    old = json.loads((SCHEMA1 / "results.json").read_text())
+    back = rj.load_verification(SCHEMA1)
+    cert = old["certified"]
+    assert back.certificate.certified == cert["certified"] and back.certificate.level == cert["level"]
+    assert (back.certificate.k, back.certificate.n, back.certificate.epsilon) == (cert["k"], cert["n"],
+                                                                                cert["epsilon"])
+    assert back.certificate.volume.estimate == cert["volume_interval"]["estimate"] == cert["volume"]
+    assert back.learned_set.k == old["learned_set"]["k"] and back.learned_volume.count == old["learned_volume"]["count"]
+    assert set(back.diagnostics) == set(old["procedures"])
+    assert back.baseline.k_per_round == tuple(old["iterative_baseline"]["k_per_round"])
+    assert back.per_level_selection is not None and not back.per_level_selection.valid
+    assert len(back.sweep) == len(old["sweep"]) and back.sweep[0].k == old["sweep"][0]["k"]
+    # and it writes as schema 2, which reads back to the same object
+    again = rj.Verification.from_json(json.loads(json.dumps(back.to_json())))
+    assert again.certificate == back.certificate and again.to_json() == json.loads(json.dumps(back.to_json()))
+
+
+def _schema2():
+    import reachjax as rj
+
+    return json.loads(json.dumps(rj.load_verification(SCHEMA1).to_json()))
+
+
+def _set(path, value):
+    def edit(d):
+        *head, last = path
+        for key in head:
+            d = d[key]
+        d[last] = value
+    return edit
+
+
+def _drop(path):
+    def edit(d):
+        *head, last = path
+        for key in head:
+            d = d[key]
+        del d[last]
+    return edit
+
+
+@pytest.mark.parametrize("edit,field", [
+    (_set(("certificate", "certified"), "false"), "certificate.certified"),
+    (_set(("certificate", "certified"), 1), "certificate.certified"),
+    (_drop(("certificate", "certified")), "certificate.certified"),
+    (_drop(("certificate", "valid")), "certificate.valid"),
+    (_set(("certificate", "k"), 7.9), "certificate.k"),
+    (_set(("certificate", "n"), True), "certificate.n"),
+    (_set(("certificate", "epsilon"), "inf"), "certificate.epsilon"),
+    (_set(("certificate", "epsilon"), "BIG"), "certificate.epsilon"),
+    (_set(("certificate", "epsilon"), 5.0), "certificate.epsilon"),
+    (_set(("certificate", "k"), -3), "certificate.k"),
+    (_set(("certificate", "k"), 301), "certificate.k"),
+    (_set(("certificate", "k"), "BIG"), "certificate.k"),
+    (_set(("certificate", "volume", "estimate"), 1.7), "certificate.volume.estimate"),
+    (_drop(("certificate", "volume", "low")), "certificate.volume.low"),
+    (_set(("certificate", "volume", "low"), 0.95), "certificate.volume"),
+    (_set(("certificate",), "x"), "certificate"),
+    (_set(("certificate", "surprise"), 1), "certificate.surprise"),
+    (_set(("surprise",), 1), "surprise"),
+    (_set(("procedures",), {}), "procedures"),
+    (_set(("certificate", "volume_interval"), {}), "certificate.volume_interval"),
+    (_set(("learned_set", "k"), 400), "learned_set.k"),
+    (_set(("learned_volume", "count"), 4097), "learned_volume.count"),
+    (_set(("sweep", 0, "epsilon"), -0.1), "sweep[0].epsilon"),
+    (_set(("baseline", "rounds"), False), "baseline.rounds"),
+    (_set(("timings", "total_s"), "fast"), "timings.total_s"),
+    (_set(("mode",), "sideways"), "mode"),
+    (_drop(("system",)), "system"),
+])
+def test_a_results_field_that_does_not_fit_is_refused_by_file_and_field(tmp_path, edit, field):
+    import reachjax as rj
+
+    data = _schema2()
+    edit(data)
+    (tmp_path / "results.json").write_text(json.dumps(data).replace('"BIG"', "1e400"))  # JSON's overflow to inf
+    with pytest.raises(ValueError) as err:
+        rj.load_verification(tmp_path)
+    assert str(tmp_path / "results.json") in str(err.value) and f"field {field}" in str(err.value)
+
+
+@pytest.mark.parametrize("edit,field", [
+    (_drop(("certified", "certified")), "certified.certified"),
+    (_set(("certified", "certified"), "false"), "certified.certified"),
+    (_set(("procedures", "split", "k"), 7.5), "procedures.split.k"),
+    (_set(("certificate",), {}), "certificate"),
+])
+def test_a_schema_1_field_that_does_not_fit_is_refused(tmp_path, edit, field):
+    import reachjax as rj
+
+    data = json.loads((SCHEMA1 / "results.json").read_text())
+    edit(data)
+    (tmp_path / "results.json").write_text(json.dumps(data))
+    with pytest.raises(ValueError, match=rf"results\.json.*field {re.escape(field)}"):
+        rj.load_verification(tmp_path)
+
+
+def test_a_whole_number_written_as_a_float_still_reads():
+    import reachjax as rj
+
+    data = _schema2()
+    data["certificate"]["k"], data["certificate"]["n"] = 0.0, 300.0
+    cert = rj.Verification.from_json(data).certificate
+    assert (cert.k, cert.n) == (0, 300) and type(cert.k) is int

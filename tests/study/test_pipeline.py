@@ -1,0 +1,253 @@
+"""The study pipeline (``reachjax.study.pipeline``): every study's whole pipeline with a tiny network
+and tiny n; resume; fresh seeds."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+
+import numpy as np
+import pytest
+
+from experiments import dubins3d, multivehicle, rocket_landing, rocket_landing_nogo
+from reachjax.study.pipeline import policy_for, run_study
+from reachjax.study.steps import refit_spread, slice_fields
+from reachjax.zoo import pretrained_path
+
+STUDIES = {"multivehicle": multivehicle, "rocket_landing": rocket_landing,
+           "rocket_landing_nogo": rocket_landing_nogo, "dubins3d": dubins3d}
+
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(STUDIES))
+def test_study_smoke_pipeline(name, tmp_path):
+    study = STUDIES[name].build("smoke")
+    out = tmp_path / name
+    results = run_study(study, out, progress=False)
+    for part in ("baseline", "adjusted"):
+        verification = getattr(results, part)
+        if verification.empty:  # a tiny net may learn an empty set: said, not hidden
+            assert "estimated volume 0" in verification.certificate.note
+            assert verification.certificate.volume.estimate == 0.0
+            assert not (out / part / "results.json").exists()
+            continue
+        for fig in ("fig1_sweep.png", "fig2_sample_sizes.png", "fig3_beta_density.png"):
+            assert (out / part / fig).read_bytes()[:8] == PNG
+        on_disk = json.loads((out / part / "results.json").read_text())
+        assert on_disk["certificate"] == json.loads(json.dumps(verification.certificate.to_json()))
+    for fig in ("fig4_brt_slice.png", "fig5_volumes.png"):
+        assert (out / fig).read_bytes()[:8] == PNG
+    saved = json.loads((out / "results.json").read_text())
+    s = saved["summary"]
+    base_cert = saved["baseline"]["certificate"]
+    assert s["baseline"]["volume"] == (base_cert["volume"]["estimate"] if base_cert["certified"] else 0.0)
+    assert s["provenance"]["cpu"] and len(s["checksums"]["labels"]) == len(s["checksums"]["refit_parameters"]) == 64
+    assert s["n"] == study.verify.n and s["epsilon"] == study.verify.epsilon
+    steps = s["step_seconds"]
+    assert list(steps) == ["train", "labels", "verify_baseline", "falsify_baseline", "retrain", "verify_adjusted",
+                           "falsify_adjusted", "refit_spread", "pairwise_proofs", "figures"]
+    assert saved["refit_spread"] is None and s["adjusted_spread"] is None  # one refit seed: no spread
+    for part in ("baseline", "adjusted"):  # the falsifier's section beside each certificate
+        section = saved["falsification"][part]
+        if section is not None:
+            with np.load(out / part / "counterexamples.npz") as found:
+                assert section["counterexamples"] == len(found["states"])
+            assert section["rollouts"] == study.falsify.budget and section["unconfirmed"] == 0
+    if saved["falsification"]["baseline"] and saved["falsification"]["baseline"]["counterexamples"]:
+        assert (out / "fig7_counterexample.png").read_bytes()[:8] == PNG
+    if name == "multivehicle":
+        proofs = saved["pairwise_proofs"]
+        assert proofs["check"]["learned_policy_unsafe"] == proofs["check"]["checked"]
+        assert proofs["volumes"]["learned_set"]["box"]["total"] == study.verify.volume_samples
+    assert 0 <= sum(steps.values()) <= s["wall_time_s"] + 0.5
+    # the data behind the slice figure is the policy's value on the slice
+    policy = policy_for(study, out, progress=False)
+    _, _, (values,), _, _ = slice_fields([policy], study.slice)
+    np.testing.assert_allclose(np.load(out / "figure_data.npz")["baseline_values"], values, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_study_rerun_resumes_without_recomputing(tmp_path):
+    study = dubins3d.build("smoke")
+    out = tmp_path / "d"
+    run_study(study, out, progress=False)
+    stamps = {p: os.stat(out / p).st_mtime_ns for p in
+              ("labels.npz", "baseline/summary.json", "adjusted/summary.json", "retrain/history.json")}
+    steps = sorted(os.listdir(out / "train" / "checkpoints"))
+    again = run_study(study, out, progress=False)
+    assert {p: os.stat(out / p).st_mtime_ns for p in stamps} == stamps
+    assert sorted(os.listdir(out / "train" / "checkpoints")) == steps
+    assert json.loads(json.dumps(again.summary()["baseline"])) == json.loads(
+        (out / "results.json").read_text())["summary"]["baseline"]
+    # nothing recomputed: the rerun's labels, verifications and refit take no time
+    cached = again.step_seconds
+    assert max(cached[k] for k in ("labels", "verify_baseline", "retrain", "verify_adjusted")) < 5.0
+
+
+@pytest.mark.parametrize("name", sorted(STUDIES))
+def test_quick_sizes_can_certify_the_target(name):
+    # each study's quick n can certify eps at beta (k = 0 needs min_samples), and its labels
+    # are at least one whole-box round of the iterative baseline they double as
+    from reachjax.certificates.scenario import iterative_sample_size, min_samples
+
+    study = STUDIES[name].build("quick")
+    v = study.verify
+    assert (v.epsilon, v.beta) == (1e-3, 1e-16)
+    assert v.n >= 1.1 * min_samples(v.epsilon, v.beta)
+    assert study.retrain.num_labels >= iterative_sample_size(v.epsilon, v.beta)
+
+
+def test_presets_reject_unknown_study():
+    from experiments import presets
+
+    with pytest.raises(ValueError, match="unknown study 'unicycle'"):
+        presets.verify_settings("quick", "unicycle")
+    with pytest.raises(ValueError, match="unknown preset"):
+        presets.retrain_settings("fast", "dubins3d")
+
+
+@pytest.mark.slow
+def test_rerun_with_another_policy_gives_that_policys_fresh_results(tmp_path, caplog):
+    """The same --out with a second checkpoint used to reuse the first one's labels and refit."""
+    expert = str(pretrained_path("dubins3d_expert_avoid"))
+    poor = str(pretrained_path("dubins3d_poor_avoid"))
+    run_study(dubins3d.build("smoke", checkpoint=expert), tmp_path / "d", progress=False)
+    with caplog.at_level(logging.INFO, logger="reachjax"):
+        again = run_study(dubins3d.build("smoke", checkpoint=poor), tmp_path / "d", progress=False)
+    assert "the policy differs from the one its results came from" in caplog.text
+    fresh = run_study(dubins3d.build("smoke", checkpoint=poor), tmp_path / "e", progress=False)
+    for part in ("baseline", "adjusted"):
+        a, b = getattr(again, part).to_json(), getattr(fresh, part).to_json()
+        for r in (a, b):
+            r.pop("timings")
+        assert a == b
+    assert again.retrain_history == fresh.retrain_history
+    for name in ("labels.npz",):
+        with np.load(tmp_path / "d" / name) as x, np.load(tmp_path / "e" / name) as y:
+            for key in x.files:
+                np.testing.assert_array_equal(x[key], y[key])
+
+
+def test_a_seed_derives_every_random_stream():
+    study = dubins3d.build("smoke")
+    fresh = study.with_seed(2)
+    assert (fresh.verify.seed, fresh.retrain.seed, fresh.falsify.seed) == (2, 2, 2)
+    assert (study.verify.seed, study.retrain.seed) == (0, 0)
+
+
+@pytest.mark.slow
+def test_seeds_0_and_2_give_different_cost_labels(tmp_path):
+    from reachjax.training import refit as outlier_adjusted
+
+    study = dubins3d.build("smoke")
+    policy = policy_for(study, tmp_path / "train", progress=False)
+    labels = [outlier_adjusted.cost_labels(policy, study.with_seed(seed).retrain, tmp_path / f"labels{seed}.npz",
+                                           study.rollout) for seed in (0, 2)]
+    assert not np.array_equal(labels[0]["train_states"], labels[1]["train_states"])
+    assert labels[0]["train_states"].shape == labels[1]["train_states"].shape
+
+
+@pytest.mark.slow
+def test_two_smoke_studies_from_nothing_agree_and_refit_seeds_give_the_spread(tmp_path):
+    """Two runs from nothing on one machine (the second on the sharded engine) give the same
+    adjusted certificate and checksums; refit seeds 0, 1, 2 of the same labels give three
+    refits and their volumes' mean and range."""
+    study = dataclasses.replace(dubins3d.build("smoke"), refit_seeds=3)
+    first = run_study(study, tmp_path / "a", progress=False)
+    second = run_study(dataclasses.replace(study, devices=1), tmp_path / "b", progress=False)
+    assert first.adjusted.certificate.to_json() == second.adjusted.certificate.to_json()
+    assert first.checksums == second.checksums and first.refit_spread == second.refit_spread
+    saved = json.loads((tmp_path / "a" / "results.json").read_text())
+    assert saved["summary"]["provenance"]["cpu"] == first.provenance["cpu"] != ""
+    spread = saved["refit_spread"]
+    rows = spread["rows"]
+    assert [row["refit_seed"] for row in rows] == spread["refit_seeds"] == [0, 1, 2]
+    assert len({row["refit_parameters"] for row in rows}) == 3  # three different refits
+    assert rows[0]["refit_parameters"] == saved["summary"]["checksums"]["refit_parameters"]
+    assert rows[0]["volume"] == first.adjusted.certificate.volume.estimate
+    volumes = [row["volume"] for row in rows]
+    assert spread["volumes"] == volumes and spread["min"] == min(volumes) and spread["max"] == max(volumes)
+    assert spread["mean"] == pytest.approx(sum(volumes) / 3, rel=1e-12)
+    assert saved["summary"]["adjusted_spread"]["mean"] == spread["mean"]
+    for r in (1, 2):  # each further refit certified as the study's own adjusted tube
+        on_disk = json.loads((tmp_path / "a" / "refit_spread" / f"refit_seed{r}" / "summary.json").read_text())
+        assert on_disk["certificate"]["k"] == rows[r]["k"] and on_disk["study_settings"]["retrain"]["refit_seed"] == r
+
+
+def test_refit_seeds_are_checked():
+    with pytest.raises(ValueError, match="refit_seeds must be an integer >= 1"):
+        dataclasses.replace(dubins3d.build("smoke"), refit_seeds=0)
+
+
+def test_refit_spread_is_the_mean_and_range_of_the_rows():
+    rows = [{"refit_seed": r, "volume": v} for r, v in enumerate((0.75, 0.70, 0.80))]
+    spread = refit_spread(rows)
+    assert (spread["min"], spread["max"]) == (0.70, 0.80) and spread["mean"] == pytest.approx(0.75)
+    assert spread["refit_seeds"] == [0, 1, 2] and "sampling of uniform points" in spread["note"]
+    with pytest.raises(ValueError, match="rows must hold at least one"):
+        refit_spread([])
+
+
+def _comparable(summary: dict) -> dict:
+    """A study summary without what depends on the invocation (timings, machine load)."""
+    drop = ("step_seconds", "wall_time_s", "provenance")
+    return json.loads(json.dumps({k: v for k, v in summary.items() if k not in drop}))
+
+
+@pytest.mark.slow
+def test_a_study_interrupted_after_each_step_resumes_to_the_same_result(tmp_path, monkeypatch):
+    """Interrupted right after labels, the baseline verification and the refit (each time
+    resumed from the step before), the study ends with the uninterrupted run's summary; the
+    long ``paper-eps`` preset runs the same steps."""
+    from reachjax.study import pipeline
+
+    study = dataclasses.replace(dubins3d.build("smoke"), falsify=None)
+    whole = run_study(study, tmp_path / "whole", progress=False)
+    real_lap = pipeline._Pipeline.lap
+    for stop in ("labels", "verify_baseline", "retrain"):
+        def lap(self, name, stop=stop):
+            real_lap(self, name)
+            if name == stop:
+                raise KeyboardInterrupt(name)
+
+        monkeypatch.setattr(pipeline._Pipeline, "lap", lap)
+        with pytest.raises(KeyboardInterrupt, match=stop):
+            run_study(study, tmp_path / "cut", progress=False)
+    monkeypatch.setattr(pipeline._Pipeline, "lap", real_lap)
+    resumed = run_study(study, tmp_path / "cut", progress=False)
+    assert _comparable(resumed.summary()) == _comparable(whole.summary())
+    assert resumed.step_seconds["retrain"] < 5.0  # the refit was not run again
+
+
+def test_the_paper_eps_preset_is_the_papers_epsilon_on_a_cpu():
+    from experiments import presets
+    from experiments.common import default_out_name
+    from reachjax.certificates.scenario import iterative_sample_size, max_violations
+
+    for name, module in sorted(STUDIES.items()):
+        study = module.build("paper-eps")
+        v = study.verify
+        assert (v.epsilon, v.beta, v.n, v.early_exit) == (1e-4, 1e-16, 1_000_000, True)
+        assert max_violations(v.n, v.epsilon, v.beta / 2) >= 25  # the two-tube rule's beta / 2 still allows k ~ 29
+        assert study.retrain.num_labels >= iterative_sample_size(v.epsilon, v.beta / 2)
+        assert study.retrain.selection == "certified_fraction" and study.retrain.patience is not None
+        assert study.train_preset == "quick"  # trained on the CPU like quick (or the shipped network)
+        assert default_out_name(name, "paper-eps") == f"{name}_paper-eps"
+    assert max_violations(1_000_000, 1e-4, 1e-16) == 29 and max_violations(600_000, 1e-4, 1e-16) == 8
+    assert "paper-eps" in presets.STUDY_PRESETS
+
+
+@pytest.mark.parametrize("given", ["1e9", "True", str(2 ** 31 + 1), "0", "2.5"])
+def test_refit_seeds_are_bounded(given, capsys):
+    from experiments.common import study_main
+
+    with pytest.raises(SystemExit) as exit_:
+        study_main(lambda preset, checkpoint=None: pytest.fail("built the study"), ["--refit-seeds", given])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "--refit-seeds" in err and ("at most 100" in err or "integer" in err), err
