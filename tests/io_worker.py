@@ -1,6 +1,6 @@
-"""Worker processes for tests/test_io.py, loading only ``reachjax/util/files.py`` and
-``reachjax/util/safe_load.py`` (no JAX: starts fast,
-small memory baseline).
+"""Worker processes for tests/util/test_files.py and tests/util/test_safe_load.py, loading only
+``reachjax/util/files.py`` and ``reachjax/util/safe_load.py`` (no JAX: starts fast, small memory
+baseline).
 
 ``python tests/io_worker.py race FOLDER LOG ROUNDS``: touch ``LOG.ready``, wait for ``go``
 beside ``LOG`` (a wall-clock START), then at ``START + r * PERIOD`` take

@@ -1,4 +1,4 @@
-"""Worker for tests/test_parallel.py: one process of a (possibly multi-process) sharded run.
+"""Worker for tests/simulate/test_parallel.py: one process of a (possibly multi-process) sharded run.
 
 ``python tests/parallel_worker.py --devices D --out OUT.npz [--num-processes P --process-id I
 --port PORT]`` simulates ``D`` CPU devices in this process (the flag must be set before

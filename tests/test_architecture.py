@@ -267,3 +267,35 @@ def test_the_tests_mirror_the_package():
     offenders = mirror_offenders(TESTS)
     assert not offenders, f"modules without a test file of their name or their package folder's: {offenders}"
     assert len(mirror_offenders(TESTS / "data")) == len(MODULES) - len(NOTHING_TO_TEST)  # a folder of no tests
+
+
+#: Top-level test files of no single module: the package's layout, docs, start-up, examples, benchmarks.
+CROSS_CUTTING_TESTS = {"test_api.py", "test_architecture.py", "test_docs.py", "test_startup.py", "test_notebook.py",
+                       "test_gpu_run.py", "test_reproducibility.py", "test_new_system.py"}
+
+
+def misnamed_test_files(tests: Path) -> list[str]:
+    """Test files not named after a module of their folder's package (``tests/<pkg>/test_<mod>.py``
+    or the package's own ``test_<pkg>.py``; ``tests/test_<mod>.py`` for a top-level module)."""
+    offenders = []
+    for path in sorted(tests.rglob("test_*.py")):
+        folder = path.parent.relative_to(tests).parts
+        stem = path.stem.removeprefix("test_")
+        if not folder:
+            module = MODULES.get(f"reachjax.{stem}")
+            ok = path.name in CROSS_CUTTING_TESTS or (module is not None and module.name != "__init__.py")
+        else:
+            ok = len(folder) == 1 and (stem == folder[0] or f"reachjax.{folder[0]}.{stem}" in MODULES)
+        if not ok:
+            offenders.append(str(path.relative_to(tests)))
+    return offenders
+
+
+def test_every_test_file_is_named_after_what_it_tests(tmp_path):
+    offenders = misnamed_test_files(TESTS)
+    assert not offenders, f"test files named after no module of their folder's package: {offenders}"
+    for name in ("test_cli.py", "test_modes.py", "simulate/test_engine.py", "simulate/test_nope.py",
+                 "systems/test_systems.py", "cli/test_verify.py", "util/sub/test_files.py"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text("")
+    assert misnamed_test_files(tmp_path) == ["simulate/test_nope.py", "test_cli.py", "util/sub/test_files.py"]

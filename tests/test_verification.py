@@ -1,4 +1,4 @@
-"""Verification pipeline and the verify command on the shipped DeepReach checkpoints."""
+"""``reachjax.verification``: the verification pipeline on the shipped DeepReach checkpoints."""
 
 import json
 import re

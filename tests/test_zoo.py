@@ -1,4 +1,5 @@
-"""The DeepReach networks shipped as package data: names, files, loading, ``pretrained:NAME``."""
+"""``reachjax.zoo``: the DeepReach networks shipped as package data: names, files, loading,
+``pretrained:NAME``, their hashes."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Verification pipeline and the verify command on the shipped DeepReach checkpoints."""
+"""``reachjax.certificates.files``: ``results.json`` and ``samples.npz`` written and read back, tampered
+or non-standard files refused naming the file."""
 
 import json
 from pathlib import Path

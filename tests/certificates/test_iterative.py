@@ -1,6 +1,4 @@
-"""Certificates after the sweep (docs/method.md §6): sweep exactness, volumes, sampling, the iterative
-baseline, and statistical validity by simulation on a synthetic 1-D system whose unsafe
-fraction of every level set is known."""
+"""``reachjax.certificates.iterative``: the ICRA 2023 iterative baseline on a synthetic 1-D tube."""
 
 from __future__ import annotations
 

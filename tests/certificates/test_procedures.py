@@ -1,6 +1,5 @@
-"""Certificates after the sweep (docs/method.md §6): sweep exactness, volumes, sampling, the iterative
-baseline, and statistical validity by simulation on a synthetic 1-D system whose unsafe
-fraction of every level set is known."""
+"""Certificates after the sweep (docs/method.md §6): sweep exactness, the final certificates, and
+statistical validity by simulation on a synthetic 1-D system."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Verification pipeline and the verify command on the shipped DeepReach checkpoints."""
+"""``reachjax.certificates.results``: the ``results.json`` format, schema 1 and 2, every field checked
+by file and field name."""
 
 import json
 import re

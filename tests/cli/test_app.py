@@ -1,4 +1,4 @@
-"""The command line as an adversarial user meets it: one-line errors, outputs that cannot destroy inputs."""
+"""``reachjax.cli.app``: ``--version``, and a full disk or a refused write as a one-line error."""
 
 from __future__ import annotations
 

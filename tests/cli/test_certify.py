@@ -1,4 +1,4 @@
-"""The command line as an adversarial user meets it: one-line errors, outputs that cannot destroy inputs."""
+"""``python -m reachjax certify``: exact counts, one-line errors, the JSON it prints."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Tests for reachjax.training.deepreach: curriculum sampler, resumable runs, run-directory rules, loading."""
+"""``reachjax.cli.checkpoints``: the provenance of ``--checkpoint`` names the training step actually
+loaded."""
 
 from __future__ import annotations
 

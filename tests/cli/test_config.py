@@ -1,5 +1,4 @@
-"""User systems on the command line: ``--system package.module:Class``, entry points, systems
-read from checkpoints, contradicting flags, ``train --config``."""
+"""``train --config``: TOML or JSON settings over the preset, the flags over the file, one-line errors."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The command line as an adversarial user meets it: one-line errors, outputs that cannot destroy inputs."""
+"""``python -m reachjax ground-truth`` and ``compare``: the round trip and one-line errors."""
 
 from __future__ import annotations
 

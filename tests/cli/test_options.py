@@ -1,4 +1,4 @@
-"""Round three of "nothing silently wrong": steps, locks, bounds and one-line errors (docs/reliability.md)."""
+"""``reachjax.cli.options``: counts written with an exponent, and a bad one as a one-line error."""
 
 from __future__ import annotations
 

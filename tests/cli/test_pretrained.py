@@ -1,4 +1,4 @@
-"""The DeepReach networks shipped as package data: names, files, loading, ``pretrained:NAME``."""
+"""``python -m reachjax pretrained``: the shipped names, listed and accepted as ``pretrained:NAME``."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The command line as an adversarial user meets it: one-line errors, outputs that cannot destroy inputs."""
+"""``python -m reachjax rollout``: the round trip, states files, the test box, bounded work, outputs that
+cannot destroy inputs."""
 
 from __future__ import annotations
 

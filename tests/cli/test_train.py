@@ -1,4 +1,4 @@
-"""The command line as an adversarial user meets it: one-line errors, outputs that cannot destroy inputs."""
+"""``python -m reachjax train``: an ``--out`` that is a file is a one-line error."""
 
 from __future__ import annotations
 

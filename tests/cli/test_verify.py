@@ -1,4 +1,5 @@
-"""The command line as an adversarial user meets it: one-line errors, outputs that cannot destroy inputs."""
+"""``python -m reachjax verify`` as an adversarial user meets it: arguments checked before any work,
+``--out``, ``--resume`` and ``--force``, bounded work, the plan of rollouts, one-line errors."""
 
 from __future__ import annotations
 

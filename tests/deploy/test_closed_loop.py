@@ -1,6 +1,4 @@
-"""The safety filter (reachjax.deploy): input box, pass-through, the box QP against a brute-force
-grid, the filtered loop as a policy, and the exported artifact (round trip, a process without
-reachjax, tampering refused)."""
+"""``reachjax.deploy.closed_loop``: the filtered loop is a policy that rollouts and verify take."""
 
 from __future__ import annotations
 

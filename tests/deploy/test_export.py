@@ -1,6 +1,4 @@
-"""The safety filter (reachjax.deploy): input box, pass-through, the box QP against a brute-force
-grid, the filtered loop as a policy, and the exported artifact (round trip, a process without
-reachjax, tampering refused)."""
+"""``reachjax.deploy.export``: the exported artifact round trips."""
 
 from __future__ import annotations
 

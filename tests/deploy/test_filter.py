@@ -1,6 +1,5 @@
-"""The safety filter (reachjax.deploy): input box, pass-through, the box QP against a brute-force
-grid, the filtered loop as a policy, and the exported artifact (round trip, a process without
-reachjax, tampering refused)."""
+"""The safety filter (``reachjax.deploy.filter``): input box, pass-through, switching, the box QP
+against a brute-force grid, and its settings."""
 
 from __future__ import annotations
 

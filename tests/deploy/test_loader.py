@@ -1,6 +1,5 @@
-"""The safety filter (reachjax.deploy): input box, pass-through, the box QP against a brute-force
-grid, the filtered loop as a policy, and the exported artifact (round trip, a process without
-reachjax, tampering refused)."""
+"""``reachjax/deploy/loader.py``: the artifact runs where reachjax cannot be imported, gives the
+library's loop, and a tampered artifact is refused."""
 
 from __future__ import annotations
 

@@ -1,11 +1,4 @@
-"""Grid ground truth (hj_reachability) and the metrics of learned tubes against it.
-
-Needs the optional ``hj-reachability`` package (``pip install -e .[groundtruth]``): without
-it the solver tests fail with an ImportError naming it. Grids are coarse (31^3, 41^3) so the
-module runs in about a minute on two cores; each distinct (system, grid shape, number of
-output times) compiles once (~10 s), so the solves are shared through module-scoped fixtures.
-The DeepReach checkpoints are the shipped ones (``reachjax.zoo``).
-"""
+"""``reachjax.grid.metrics``: IoU and false-safe metrics of learned tubes against the grid tube."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
-"""``check_system`` and the errors a user's system meets: each bad input gets a one-line error
-naming the method (or class variable) at fault and the fix."""
+"""``reachjax.systems.base``: static pytrees, frozen dataclasses, and the hint for unhashable or
+unregistered systems."""
 
 from __future__ import annotations
 

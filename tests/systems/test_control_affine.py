@@ -1,4 +1,6 @@
-"""Systems from dynamics alone, their public check, and certifying an analytic value function."""
+"""Systems from dynamics alone (``reachjax.systems.control_affine``): the derived Hamiltonian and
+inputs, ``check_system`` and the one-line errors a user's system meets, and certifying an
+analytic value function."""
 
 from __future__ import annotations
 

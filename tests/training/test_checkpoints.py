@@ -1,4 +1,5 @@
-"""Tests for reachjax.training.deepreach: curriculum sampler, resumable runs, run-directory rules, loading."""
+"""``reachjax.training.checkpoints``: run-directory rules, one run per directory, a damaged
+checkpoint, and where a run's user system comes from."""
 
 from __future__ import annotations
 

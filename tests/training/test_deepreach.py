@@ -1,4 +1,5 @@
-"""Tests for reachjax.training.deepreach: curriculum sampler, resumable runs, run-directory rules, loading."""
+"""``reachjax.training.deepreach``: the curriculum sampler, presets, resumable runs, exact boundaries,
+the horizon reached."""
 
 from __future__ import annotations
 

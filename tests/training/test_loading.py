@@ -1,4 +1,4 @@
-"""Tests for reachjax.training.deepreach: curriculum sampler, resumable runs, run-directory rules, loading."""
+"""``reachjax.training.loading``: a training run or a DeepReach ``.pth`` as a value model."""
 
 from __future__ import annotations
 

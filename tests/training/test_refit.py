@@ -1,4 +1,5 @@
-"""Outlier-adjusted retraining: weights, validation proxy, label caching, resumable refit."""
+"""``reachjax.training.refit``: outlier-adjusted retraining (weights, validation proxy, label caching,
+resumable refit) and the refit gate (docs/method.md §7)."""
 
 import dataclasses
 

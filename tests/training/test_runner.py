@@ -1,4 +1,4 @@
-"""Tests for reachjax.training.deepreach: curriculum sampler, resumable runs, run-directory rules, loading."""
+"""``reachjax.training.runner``: divergence and resume checks of the host loop."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Atomic writers: whole files or nothing, usual permissions, strict JSON."""
+"""``reachjax.util.files``: atomic writers (whole files or nothing, usual permissions, strict JSON) and
+directory locks."""
 
 import itertools
 import json

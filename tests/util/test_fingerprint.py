@@ -1,4 +1,4 @@
-"""Round three of "nothing silently wrong": steps, locks, bounds and one-line errors (docs/reliability.md)."""
+"""``reachjax.util.fingerprint``: a value function with mixed parameters serialises and fingerprints."""
 
 from __future__ import annotations
 

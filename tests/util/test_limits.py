@@ -1,4 +1,4 @@
-"""Round three of "nothing silently wrong": steps, locks, bounds and one-line errors (docs/reliability.md)."""
+"""``reachjax.util.limits``: step counts past int32 and refit seeds that are not counts, refused by name."""
 
 from __future__ import annotations
 

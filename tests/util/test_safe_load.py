@@ -1,4 +1,4 @@
-"""Atomic writers: whole files or nothing, usual permissions, strict JSON."""
+"""``reachjax.util.safe_load``: npz input bounded in size and memory, lying headers refused."""
 
 import re
 import subprocess
