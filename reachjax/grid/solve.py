@@ -5,7 +5,7 @@ this module imports it, and without it everything but the solver still works). O
 already give ``H(x, p)`` with the optimal control and disturbance folded in;
 ``SystemDynamics`` hands that Hamiltonian to the solver unchanged.
 
-Sign convention (checked in ``tests/test_ground_truth.py``). ``hj_reachability`` solves
+Sign convention (checked in ``tests/grid/test_solve.py``). ``hj_reachability`` solves
 ``V_s + H_hj(x, grad V) = 0`` in real time ``s`` from ``s = 0`` back to ``s = -T`` with
 ``H_hj(x, p) = p . f(x, u*, d*)`` (control ``max`` or ``min`` as the game requires).
 With time-to-go ``t = -s`` this reads ``V_t = H_hj``, which is DeepReach's ``dV/dt - H = 0``

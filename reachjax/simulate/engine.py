@@ -6,7 +6,7 @@ and ``Engine.on("all")`` (every device of every ``jax.distributed`` process) run
 work through ``reachjax.simulate.parallel``: states are split by row over a one-axis mesh in blocks
 of a fixed size per device, so every row's numbers are the same whatever the device count
 (on XLA CPU they are bitwise the default path's too: rows do not depend on the batch,
-checked in ``tests/test_engine.py``). In a multi-process run every process executes the
+checked in ``tests/simulate/test_engine.py``). In a multi-process run every process executes the
 same host program on the same (deterministically drawn) states and receives every result;
 ``writes`` is true on process 0 only.
 """

@@ -8,7 +8,7 @@ each device's share: a small job is not padded to a huge pool), so a call proces
 states and every device always runs the same program on a batch of the same shape. Sample ``i`` is drawn from
 ``jax.random.fold_in(key, i)`` and states are assigned to blocks by their global
 index, so the samples, costs and counts do not depend on how many devices or
-processes share the work (bitwise, checked in ``tests/test_parallel.py`` with
+processes share the work (bitwise, checked in ``tests/simulate/test_parallel.py`` with
 1, 2 and 4 simulated CPU devices and with 2 processes).
 
 Multi-process runs (``initialize_distributed``, then ``verify(..., engine=Engine.on("all"))``

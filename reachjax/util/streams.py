@@ -4,7 +4,7 @@ Every random draw of a run comes from ``stream_key(seed, stream, *sub)`` =
 ``fold_in(...fold_in(fold_in(PRNGKey(seed), stream), sub[0])..., sub[-1])``: the seed picks the
 root key, the stream's fixed integer picks an independent branch of it, and ``sub`` (a round,
 a refit seed) branches further. Two seeds never share a stream (``seed + constant`` would:
-seed 2's ``seed + 1`` is seed 3's ``seed + 0``); tests/test_streams.py checks that no key of
+seed 2's ``seed + 1`` is seed 3's ``seed + 0``); tests/util/test_streams.py checks that no key of
 seeds 0..50 equals another. JAX is imported only when a key is made, so this module can be
 named from JAX-free code.
 """
