@@ -16,20 +16,32 @@ import dataclasses
 import functools
 import time
 from collections.abc import Callable
+from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from reachjax.certificates import scenario as certificates
 from reachjax.certificates.iterative import iterative_baseline
 from reachjax.certificates.procedures import FINAL_CERTIFICATES, Samples, Sweep, certify, largest_volume_at, level_sweep
-from reachjax.certificates.results import Certificate, LearnedSet, SweepRow, Verification, Volume
-from reachjax.certificates.volumes import volume_of
+from reachjax.certificates.results import (
+    TUBE_FORMS,
+    Certificate,
+    LearnedSet,
+    SweepRow,
+    TubeCertificate,
+    TubeSlice,
+    Verification,
+    Volume,
+)
+from reachjax.certificates.volumes import rejection_sample, volume_of
 from reachjax.modes import Mode
 from reachjax.search.falsifier import Falsification, FalsifySettings
 from reachjax.search.falsifier import falsify as run_falsifier
 from reachjax.simulate.cache import RolloutCache
 from reachjax.simulate.engine import Engine
-from reachjax.simulate.rollouts import RolloutSettings
+from reachjax.simulate.rollouts import RolloutSettings, time_to_go_schedule
 from reachjax.simulate.sampling import SetSampler
 from reachjax.types import PathLike
 from reachjax.util.provenance import provenance_of
@@ -107,7 +119,8 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
            rollout_settings: RolloutSettings = RolloutSettings(), progress: bool = True,
            box_rollouts: tuple | None = None, cache_dir: PathLike | None = None, cache_block: int = 4096,
            return_samples: bool = False, falsify: FalsifySettings | None = None,
-           provenance: dict | None = None, engine: Engine | None = None) -> Verification:
+           provenance: dict | None = None, engine: Engine | None = None,
+           times: TubeTimes | None = None) -> Verification:
     """Certify the learned set of ``set_value`` under the rollouts of ``policy``.
 
     Args:
@@ -133,6 +146,13 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
             device; ``rj.Engine.on(n)``, the first ``n`` of ``jax.devices()``; ``rj.Engine.on("all")``,
             every device of every ``jax.distributed`` process. The result does not depend on it; its
             provenance's ``served_by`` says what served it.
+        times: None (default): certify the final slice at the horizon. An ``rj.TubeTimes``: certify
+            the whole tube instead (``_verify_tube``; docs/method.md, "Whole-tube certificates"):
+            ``TubeTimes.pooled(t_min, t_max)`` one certificate over uniform (Euler-grid time-to-go,
+            state) pairs, each rolled out for its own time-to-go; ``TubeTimes.per_slice(times)`` one
+            per listed time-to-go at ``beta / m`` each. ``result.tube`` records the form, the times,
+            the correction and (per slice) every slice. No iterative baseline, falsifier or given
+            ``box_rollouts`` then (a ValueError), and ``selection="recertify"`` is refused.
 
     Returns:
         a ``Verification``; an empty learned set gives one with nothing certified and
@@ -144,6 +164,11 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
                         f"got {type(engine).__name__}")
     engine = Engine() if engine is None else engine
     run = _Run.start(policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block, engine)
+    if times is not None:
+        if box_rollouts is not None or falsify is not None:
+            raise ValueError("times: a whole-tube certificate takes neither box_rollouts nor falsify")
+        info = {**provenance_of(run.policy), "served_by": engine.describe(), **(provenance or {})}
+        return _verify_tube(run, times, settings, rollout_settings, return_samples, info, started)
     uniform_values = run.uniform_values = volume_sample_values(run.set_value, settings, run.horizon, engine)
     learned_volume = volume_of(uniform_values, 0.0, run.mode)
     info = {**provenance_of(run.policy), "served_by": engine.describe(), **(provenance or {})}
@@ -246,12 +271,19 @@ def _empty(run, settings, rollout_settings, learned_volume: Volume, info, starte
 
 
 def _rollout_violations(policy, states, rollout_settings, progress, early_exit=False, nonfinite=None,
-                        cache: RolloutCache | None = None, policy_id: str = "", engine: Engine | None = None):
+                        cache: RolloutCache | None = None, policy_id: str = "", engine: Engine | None = None,
+                        tube: bool = False):
     """``(n,)`` violation flags of rollouts under ``policy`` (full or early-exit: same flags) on
-    ``engine``; the count of non-finite trajectories is added to ``nonfinite["count"]`` when given."""
+    ``engine``; the count of non-finite trajectories is added to ``nonfinite["count"]`` when given.
+    With ``tube`` each row is ``(state, steps to go j)``: it runs the last ``j`` Euler steps of the
+    horizon (early-exit slots starting at step ``K - j``)."""
     engine = Engine() if engine is None else engine
     def compute(x, progress=progress):
-        if early_exit:
+        if tube:
+            out = engine.early_exit_rollout(policy, x[:, :-1], rollout_settings, values=False, progress=progress,
+                                            prune_unreachable=early_exit and policy.system.has_target_bound,
+                                            steps_to_go=np.rint(x[:, -1]).astype(np.int64))
+        elif early_exit:
             out = engine.early_exit_rollout(policy, x, rollout_settings,
                                             prune_unreachable=policy.system.has_target_bound, values=False,
                                             progress=progress)
@@ -262,7 +294,7 @@ def _rollout_violations(policy, states, rollout_settings, progress, early_exit=F
     if cache is None:
         unsafe, bad = compute(states)
     else:
-        key = f"{policy_id}|{dataclasses.asdict(rollout_settings)}|early_exit={early_exit}"
+        key = f"{policy_id}|{dataclasses.asdict(rollout_settings)}|early_exit={early_exit}" + ("|tube" if tube else "")
         unsafe, bad = cache.flags(lambda x: compute(x, progress=False), key, np.asarray(states), progress)
     if nonfinite is not None:
         nonfinite["count"] += int(bad.sum())
@@ -369,3 +401,198 @@ def _sweep_samples(box, sampler, roll, settings, mode, learned_volume, nonfinite
         violations = np.concatenate([violations, np.asarray(fresh, bool)])
         states.append(fresh_states)
     return values, violations, (np.concatenate(states) if keep_states else None), reused
+
+
+# ---------------------------------------------------------------------------- whole-tube certificates
+
+
+@dataclasses.dataclass(frozen=True)
+class TubeTimes:
+    """Which times-to-go a whole-tube certificate covers (``verify(..., times=...)``).
+
+    Build one with ``TubeTimes.pooled(t_min, t_max)`` or ``TubeTimes.per_slice(times)``.
+
+    Attributes:
+        form: ``"pooled"``: one certificate over pairs ``(t, x)``, ``t`` uniform over the Euler-grid
+            times-to-go ``t_min, t_min + dt, ..., t_max`` (``t_min`` snapped up to a multiple of
+            ``dt``) and ``x`` uniform in the test box; ``"per_slice"``: one certificate per listed
+            time-to-go, each at ``beta / m`` (Bonferroni over the ``m`` slices).
+        times: pooled: ``(t_min,)`` or ``(t_min, t_max)`` (s; ``t_max`` defaults to the rollout
+            horizon); per_slice: increasing ``t_1 < ... < t_m`` (s), each a multiple of ``dt``.
+    """
+
+    form: str
+    times: tuple[float, ...]
+
+    def __post_init__(self):
+        if self.form not in TUBE_FORMS:
+            raise ValueError(f"form must be one of {TUBE_FORMS}; got {self.form!r}")
+        times = tuple(float(t) for t in self.times)
+        if not times or not all(np.isfinite(t) and t > 0 for t in times) or np.any(np.diff(times) <= 0):
+            raise ValueError(f"times must be increasing positive times-to-go (s); got {self.times!r}")
+        if self.form == "pooled" and len(times) > 2:
+            raise ValueError(f"pooled times are (t_min,) or (t_min, t_max); got {self.times!r}")
+        object.__setattr__(self, "times", times)
+
+    @classmethod
+    def pooled(cls, t_min: float, t_max: float | None = None) -> TubeTimes:
+        """Pairs ``(t, x)`` with ``t`` uniform over the Euler grid of ``[t_min, t_max]`` (s)."""
+        return cls("pooled", (t_min,) if t_max is None else (t_min, t_max))
+
+    @classmethod
+    def per_slice(cls, times) -> TubeTimes:
+        """One certificate per time-to-go of ``times`` (s), Bonferroni over them."""
+        return cls("per_slice", tuple(np.atleast_1d(np.asarray(times, np.float64)).tolist()))
+
+
+@functools.partial(jax.jit, static_argnums=(4,))
+def _draw_pairs(value: Value, key, schedule, first_step, num: int):
+    """``num`` uniform ``(steps to go j, state x)`` with ``j`` in ``[lowest, K]`` and ``V(t_j, x)``, where
+    ``t_j = schedule[K - j]`` is the time-to-go a rollout of ``j`` steps starts at."""
+    k_key, x_key = jax.random.split(key)
+    num_steps = schedule.shape[0]
+    start = jax.random.randint(k_key, (num,), 0, num_steps - first_step + 1)
+    states = value.system.sample_test_box(x_key, num)
+    values = jax.vmap(value.value)(schedule[start], states)
+    return num_steps - start, states, values
+
+
+@dataclasses.dataclass(frozen=True)
+class _PairDraws:
+    """Uniform ``(t, x)`` pairs of a tube in batches ``fold_in(key, i)`` of ``batch``."""
+
+    value: Value
+    key: Any
+    schedule: np.ndarray
+    first_step: int
+    batch: int = 8192
+
+    def draw(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(rows (batch, d + 1): state then steps to go, values (batch,))``."""
+        j, x, v = _draw_pairs(self.value, jax.random.fold_in(self.key, i), jnp.asarray(self.schedule),
+                              self.first_step, self.batch)
+        return np.concatenate([np.asarray(x), np.asarray(j, np.float32)[:, None]], axis=1), np.asarray(v)
+
+    def values(self, num: int) -> np.ndarray:
+        return np.concatenate([self.draw(i)[1] for i in range(-(-num // self.batch))])[:num]
+
+    def inside(self, mode: Mode, num: int, max_draws: int) -> tuple[np.ndarray, np.ndarray]:
+        cache: dict = {}
+
+        def sample(i, size):
+            rows, cache["v"] = self.draw(i)
+            cache["v"] = cache["v"][:size]
+            return rows[:size]
+
+        got = rejection_sample(sample, lambda rows: cache["v"], 0.0, mode, num, max_draws=max_draws,
+                               batch=self.batch)
+        return got.states, got.values.astype(np.float32)
+
+
+def _tube_guarantee(cert: Certificate, tube: TubeCertificate) -> Certificate:
+    return dataclasses.replace(cert, details={**cert.details, "guarantee": tube.guarantee})
+
+
+def _verify_tube(run: _Run, times: TubeTimes, settings: VerifySettings, rollout_settings: RolloutSettings,
+                 return_samples: bool, info: dict, started: float) -> Verification:
+    """``verify``'s whole-tube path: pooled over ``(t, x)`` or per slice (``TubeTimes``)."""
+    if not isinstance(times, TubeTimes):
+        raise TypeError(f"times must be an rj.TubeTimes (TubeTimes.pooled(t_min, t_max) or "
+                        f"TubeTimes.per_slice(times)) or None; got {type(times).__name__}")
+    if settings.selection == "recertify":
+        raise ValueError("times: a whole-tube certificate takes any selection but 'recertify'")
+    run.uniform_values = None
+    if times.form == "pooled":
+        return _verify_pooled(run, times, settings, rollout_settings, return_samples, info, started)
+    return _verify_per_slice(run, times, settings, rollout_settings, return_samples, info, started)
+
+
+def _tube_settings(times: TubeTimes, rollout_settings: RolloutSettings, t_max: float) -> RolloutSettings:
+    top = times.times[-1] if times.form == "per_slice" or len(times.times) == 2 else t_max
+    out = dataclasses.replace(rollout_settings, horizon=float(top))
+    out.resolve_horizon(t_max)
+    return out
+
+
+def _verify_pooled(run, times, settings, rollout_settings, return_samples, info, started) -> Verification:
+    rs = _tube_settings(times, rollout_settings, run.system.t_max)
+    horizon = rs.resolve_horizon(run.system.t_max)
+    num_steps = rs.num_steps(horizon)
+    lowest = max(1, int(np.ceil(times.times[0] / rs.dt - 1e-9)))
+    if lowest > num_steps:
+        raise ValueError(f"times: t_min {times.times[0]} exceeds the tube's top time-to-go {horizon}")
+    schedule = time_to_go_schedule(horizon, rs.dt, num_steps)
+    tube = TubeCertificate("pooled", (round(horizon - rs.dt * (num_steps - lowest), 12), horizon), rs.dt,
+                           num_steps - lowest + 1, "none", settings.beta, settings.beta)
+    volume_draws = _PairDraws(run.set_value, stream_key(run.seed, Stream.TUBE_VOLUME), schedule, lowest)
+    uniform_values = volume_draws.values(settings.volume_samples)
+    learned_volume = volume_of(uniform_values, 0.0, run.mode)
+    if learned_volume.count == 0:
+        return _empty(run, settings, rs, learned_volume, info, started).replace(tube=tube)
+    draws = _PairDraws(run.set_value, stream_key(run.seed, Stream.TUBE_SAMPLES), schedule, lowest)
+    rows, values = draws.inside(run.mode, settings.n, _draw_budget(settings, settings.n, learned_volume.estimate))
+    nonfinite = {"count": 0}
+    violations = np.asarray(run.roll(rows, rollout_settings=rs, nonfinite=nonfinite, tube=True), bool)
+    samples = {"states": rows[:, :-1], "time_to_go": schedule[num_steps - rows[:, -1].astype(np.int64)],
+               "values": values, "violations": violations, "uniform_values": uniform_values}
+    return _tube_result(run, settings, rs, tube, learned_volume, samples, nonfinite["count"], info, started,
+                        return_samples)
+
+
+def _verify_per_slice(run, times, settings, rollout_settings, return_samples, info, started) -> Verification:
+    rs_top = _tube_settings(times, rollout_settings, run.system.t_max)
+    m = len(times.times)
+    beta_each = settings.beta / m
+    slices, last = [], None
+    for i, t in enumerate(times.times):
+        rs = dataclasses.replace(rs_top, horizon=t)
+        rs.num_steps(t)  # dt must divide every listed time-to-go
+        sampler = SetSampler(run.set_value, stream_key(run.seed, Stream.TUBE_SAMPLES, i), t, engine=run.engine)
+        uniform_values = SetSampler(run.set_value, stream_key(run.seed, Stream.TUBE_VOLUME, i), t,
+                                    engine=run.engine).values(settings.volume_samples)
+        learned_volume = volume_of(uniform_values, 0.0, run.mode)
+        if learned_volume.count == 0:
+            nothing = Certificate.nothing(settings.selection, beta_each, learned_volume.total,
+                                          note=f"the learned slice at time-to-go {t:g} is empty")
+            slices.append(TubeSlice(t, nothing, learned_volume, 0, 0))
+            last = None
+            continue
+        x, values = sampler.inside(0.0, settings.n, _draw_budget(settings, settings.n, learned_volume.estimate))
+        nonfinite = {"count": 0}
+        violations = np.asarray(run.roll(x, rollout_settings=rs, nonfinite=nonfinite), bool)
+        cert = certify(Samples.from_values(values, violations, uniform_values, beta_each, run.mode),
+                       settings.epsilon, settings.selection)
+        slices.append(TubeSlice(t, cert, learned_volume, int(violations.sum()), settings.n))
+        last = (rs, learned_volume, {"states": x, "values": values, "violations": violations,
+                                     "uniform_values": uniform_values}, nonfinite["count"])
+    tube = TubeCertificate("per_slice", times.times, rs_top.dt, m, "bonferroni", settings.beta, beta_each)
+    tube = dataclasses.replace(tube, slices=tuple(dataclasses.replace(s, certificate=_tube_guarantee(
+        s.certificate, tube)) for s in slices))
+    if last is None:  # the largest time-to-go's slice is empty
+        return _empty(run, settings, rs_top, slices[-1].learned_volume, info, started).replace(tube=tube)
+    rs, learned_volume, samples, bad = last
+    return _tube_result(run, settings, rs, tube, learned_volume, samples, bad, info, started, return_samples)
+
+
+def _tube_result(run, settings, rs, tube, learned_volume, samples, nonfinite, info, started,
+                 return_samples) -> Verification:
+    """The ``Verification`` of a tube run: its top-level fields from ``samples`` (the pooled pairs,
+    or the largest time-to-go's slice), ``tube`` attached, the guarantee in the certificate's details."""
+    values, violations, uniform_values = samples["values"], samples["violations"], samples["uniform_values"]
+    sample_set = Samples.from_values(values, violations, uniform_values, tube.beta_each, run.mode)
+    sweep = level_sweep(sample_set)
+    k = int(np.sum(violations))
+    settings_json = {**_settings_json(settings, rs, rs.resolve_horizon(run.system.t_max)), "times": {"form": tube.form,
+                                                                                   "times": list(tube.times)}}
+    result = Verification(
+        system=run.system.name, mode=run.mode, settings=settings_json, learned_volume=learned_volume,
+        learned_set=LearnedSet(k, settings.n, float(certificates.scenario_epsilon(k, settings.n, tube.beta_each)),
+                               tube.beta_each, int(nonfinite), 0),
+        sweep=sweep_rows(sweep, len(uniform_values)),
+        certificate=_tube_guarantee(certify(sample_set, settings.epsilon, settings.selection), tube),
+        per_level_selection=largest_volume_at(sweep, sample_set, settings.epsilon),
+        diagnostics={name: certify(sample_set, settings.epsilon, name) for name in DIAGNOSTIC_PROCEDURES},
+        baseline=None, sample_size_curves=_curves(sample_set, settings), falsification=None, provenance=info,
+        timings={"wall_time_s": time.time() - started}, tube=tube,
+        samples=samples if return_samples else None)
+    return result

@@ -21,8 +21,8 @@ import numpy as np
 from reachjax.certificates.scenario import certificate_summary, clopper_pearson_interval
 from reachjax.modes import Mode
 
-__all__ = ["SCHEMA_VERSION", "Certificate", "FieldError", "IterativeBaseline", "LearnedSet", "SweepRow", "Verification",
-           "Volume"]
+__all__ = ["SCHEMA_VERSION", "TUBE_FORMS", "Certificate", "FieldError", "IterativeBaseline", "LearnedSet", "SweepRow",
+           "TubeCertificate", "TubeSlice", "Verification", "Volume"]
 
 #: Version of the ``results.json`` layout written now (docs/results-schema.md).
 SCHEMA_VERSION = 2
@@ -299,6 +299,115 @@ class SweepRow:
         return cls(obj.num("level"), k, n, obj.num("epsilon", 0.0, 1.0), volume, low, high)
 
 
+#: The two forms of a whole-tube certificate (``TubeCertificate.form``).
+TUBE_FORMS = ("pooled", "per_slice")
+
+
+@dataclasses.dataclass(frozen=True)
+class TubeSlice:
+    """One time-to-go slice of a per-slice tube certificate.
+
+    Attributes:
+        time: the slice's time-to-go ``t_i`` (s), a multiple of ``dt``.
+        certificate: the slice's certificate of ``S_level`` of ``V(t_i, .)`` at ``beta / m``.
+        learned_volume: the volume of the learned slice ``S_0`` of ``V(t_i, .)``.
+        learned_k, learned_n: violations among the ``n`` rollouts from the learned slice.
+    """
+
+    time: float
+    certificate: Certificate
+    learned_volume: Volume
+    learned_k: int
+    learned_n: int
+
+    def to_json(self) -> dict:
+        return {"time": self.time, "certificate": self.certificate.to_json(),
+                "learned_volume": self.learned_volume.to_json(), "learned_k": self.learned_k,
+                "learned_n": self.learned_n}
+
+    @classmethod
+    def from_json(cls, data: Mapping, path: str = "tube.slices[0]") -> TubeSlice:
+        """Checked field by field (``FieldError`` naming the field)."""
+        obj = _Obj(data, path, {f.name for f in dataclasses.fields(cls)},
+                   required=tuple(f.name for f in dataclasses.fields(cls)))
+        n = obj.count("learned_n")
+        return cls(obj.num("time", 0.0, strict_lo=True), Certificate.from_json(data["certificate"],
+                                                                               obj.child("certificate"), 2),
+                   Volume.from_json(data["learned_volume"], obj.child("learned_volume")),
+                   obj.count("learned_k", hi=n), n)
+
+
+@dataclasses.dataclass(frozen=True)
+class TubeCertificate:
+    """What a whole-tube ``verify(..., times=...)`` certified (docs/method.md, "Whole-tube certificates").
+
+    Attributes:
+        form: ``"pooled"``: one certificate of the tube ``{(t, x): x in S_level of V(t, .)}`` under
+            the uniform measure on (Euler-grid time-to-go ``t`` in ``[t_min, t_max]``) x (test
+            box), held in ``Verification.certificate``; ``"per_slice"``: one certificate per
+            listed time-to-go (``slices``), each at ``beta / m``.
+        times: pooled: ``(t_min, t_max)`` after snapping ``t_min`` up to the Euler grid;
+            per_slice: ``t_1 < ... < t_m`` (s).
+        dt: the Euler step (s); every time-to-go is a multiple of it.
+        grid_times: pooled: how many Euler-grid times ``t_min, t_min + dt, ..., t_max`` the
+            pairs are drawn from, uniformly; per_slice: ``m``.
+        correction: ``"none"`` (pooled: one test) or ``"bonferroni"`` (per slice: ``beta / m``
+            each, so all ``m`` claims hold together with confidence ``1 - beta``).
+        beta: the family-wise confidence parameter; ``beta_each`` the one each test ran at.
+        slices: per_slice: the ``m`` slices in time order; pooled: empty.
+    """
+
+    form: str
+    times: tuple[float, ...]
+    dt: float
+    grid_times: int
+    correction: str
+    beta: float
+    beta_each: float
+    slices: tuple[TubeSlice, ...] = ()
+
+    def __post_init__(self):
+        if self.form not in TUBE_FORMS:
+            raise ValueError(f"form must be one of {TUBE_FORMS}; got {self.form!r}")
+
+    @property
+    def guarantee(self) -> str:
+        """The claim in words, naming the time-to-go range (what ``results.json`` records too)."""
+        if self.form == "pooled":
+            t_min, t_max = self.times
+            return (f"with confidence at least 1 - beta = 1 - {self.beta:g}: of the pairs (t, x) in the certified "
+                    f"tube (x in S_level of V(t, .)), t uniform over the {self.grid_times} Euler-grid times-to-go "
+                    f"{t_min:g}, {t_min:g} + {self.dt:g}, ..., {t_max:g} s and x uniform in the test box, at most "
+                    "a fraction epsilon violates when rolled out for time-to-go t; this bounds the average over "
+                    "(t, x), not any single slice")
+        times = ", ".join(f"{t:g}" for t in self.times)
+        return (f"with confidence at least 1 - beta = 1 - {self.beta:g} for all {len(self.times)} slices together "
+                f"(Bonferroni: each at beta / {len(self.times)} = {self.beta_each:g}): for each time-to-go t_i in "
+                f"{{{times}}} s, at most a fraction epsilon_i of the certified slice (S_level_i of V(t_i, .)) "
+                "violates when rolled out for time-to-go t_i; nothing is claimed between the listed times")
+
+    def to_json(self) -> dict:
+        return {"form": self.form, "times": list(self.times), "dt": self.dt, "grid_times": self.grid_times,
+                "correction": self.correction, "beta": self.beta, "beta_each": self.beta_each,
+                "slices": [s.to_json() for s in self.slices], "guarantee": self.guarantee}
+
+    @classmethod
+    def from_json(cls, data: Mapping, path: str = "tube") -> TubeCertificate:
+        """Checked field by field (``FieldError`` naming the field)."""
+        keys = ("form", "times", "dt", "grid_times", "correction", "beta", "beta_each", "slices", "guarantee")
+        obj = _Obj(data, path, set(keys), required=keys[:-1])
+        form = obj.text("form")
+        if form not in TUBE_FORMS:
+            raise FieldError(f"field {obj.child('form')} is {form!r}; expected one of {', '.join(TUBE_FORMS)}")
+        times = tuple(_Obj({"t": t}, f"{obj.child('times')}[{i}]", {"t"}).num("t", 0.0, strict_lo=True)
+                      for i, t in enumerate(obj.items("times")))
+        slices = tuple(TubeSlice.from_json(s, f"{obj.child('slices')}[{i}]")
+                       for i, s in enumerate(obj.items("slices")))
+        return cls(form, times, obj.num("dt", 0.0, strict_lo=True), obj.count("grid_times", 1),
+                   obj.text("correction"), obj.num("beta", 0.0, 1.0, strict_lo=True, strict_hi=True),
+                   obj.num("beta_each", 0.0, 1.0, strict_lo=True, strict_hi=True), slices)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Verification:
     """What ``verify`` returns; ``to_json`` is the content of ``results.json``.
@@ -322,6 +431,8 @@ class Verification:
             and the checkpoint it came from.
         timings: wall seconds.
         empty_note: why nothing could be sampled (an empty learned set), else None.
+        tube: a whole-tube certificate (``verify(..., times=...)``), else None; pooled, the
+            top-level fields describe the (t, x) tube; per slice, the largest listed time-to-go.
         samples / counterexamples: in memory only (``samples.npz`` / ``counterexamples.npz``).
     """
 
@@ -340,6 +451,7 @@ class Verification:
     provenance: Mapping[str, Any]
     timings: Mapping[str, float]
     empty_note: str | None = None
+    tube: TubeCertificate | None = None
     samples: Mapping[str, np.ndarray] | None = dataclasses.field(default=None, repr=False)
     counterexamples: Any = dataclasses.field(default=None, repr=False)
 
@@ -363,6 +475,7 @@ class Verification:
             "sample_size_curves": dict(self.sample_size_curves),
             "falsification": None if self.falsification is None else dict(self.falsification),
             "provenance": dict(self.provenance), "timings": dict(self.timings), "empty_note": self.empty_note,
+            **({} if self.tube is None else {"tube": self.tube.to_json()}),
         }
 
     @classmethod
@@ -385,7 +498,7 @@ class Verification:
 
 _V2_KEYS = ("schema_version", "system", "mode", "settings", "learned_volume", "learned_set", "sweep", "certificate",
             "per_level_selection", "diagnostics", "baseline", "sample_size_curves", "falsification", "provenance",
-            "timings", "empty_note")
+            "timings", "empty_note", "tube")
 _V1_KEYS = ("schema_version", "system", "mode", "settings", "learned_volume", "samples_from_box_rollouts",
             "learned_set", "sweep", "per_level_selection", "certified", "procedures", "iterative_baseline",
             "sample_size_curves", "wall_time_s", "falsification", "empty_set")
@@ -418,7 +531,7 @@ def _timings(obj: _Obj) -> dict[str, float]:
 def _from_v2(data: Mapping) -> Verification:
     obj = _Obj(data, "", set(_V2_KEYS), required=("system", "mode", "settings", "learned_volume", "certificate"))
     learned, baseline = data.get("learned_set"), data.get("baseline")
-    per_level = data.get("per_level_selection")
+    per_level, tube = data.get("per_level_selection"), data.get("tube")
     return Verification(
         obj.text("system"), _mode(obj), obj.mapping("settings"), Volume.from_json(data["learned_volume"],
                                                                                  "learned_volume"),
@@ -427,7 +540,8 @@ def _from_v2(data: Mapping) -> Verification:
         None if per_level is None else Certificate.from_json(per_level, "per_level_selection", 2),
         _certificates(obj, "diagnostics", 2), None if baseline is None else IterativeBaseline.from_json(baseline),
         obj.mapping("sample_size_curves", default={}), obj.mapping("falsification", null=True, default=None),
-        obj.mapping("provenance", default={}), _timings(obj), obj.text("empty_note", null=True, default=None))
+        obj.mapping("provenance", default={}), _timings(obj), obj.text("empty_note", null=True, default=None),
+        None if tube is None else TubeCertificate.from_json(tube))
 
 
 def _from_v1(data: Mapping) -> Verification:

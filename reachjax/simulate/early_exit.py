@@ -176,8 +176,9 @@ class _Outcomes:
         return count
 
 
-def _refill(pool: _SlotPool, states: np.ndarray, next_index: int) -> int:
-    """Fill free slots from the queue; returns the new queue position."""
+def _refill(pool: _SlotPool, states: np.ndarray, next_index: int, start: np.ndarray | None = None) -> int:
+    """Fill free slots from the queue (each at its ``start`` step, default 0); returns the new
+    queue position."""
     free = np.flatnonzero(pool.owner < 0)
     take = min(free.size, states.shape[0] - next_index)
     pool.fresh = np.zeros((pool.size,), bool)
@@ -185,7 +186,7 @@ def _refill(pool: _SlotPool, states: np.ndarray, next_index: int) -> int:
         slot_ids = free[:take]
         pool.owner[slot_ids] = np.arange(next_index, next_index + take)
         pool.x[slot_ids] = states[next_index:next_index + take]
-        pool.k[slot_ids] = 0
+        pool.k[slot_ids] = 0 if start is None else start[next_index:next_index + take]
         pool.fresh[slot_ids] = True
     return next_index + take
 
@@ -199,7 +200,7 @@ def _shrink(pool: _SlotPool, min_slots: int, granule: int) -> None:
 
 
 def _run_pool(advance, pool: _SlotPool, outcomes: _Outcomes, states, system, num_steps, block_steps, min_slots,
-              slot_granule, progress) -> int:
+              slot_granule, progress, start=None) -> int:
     """Retire, refill and advance the pool until every state is retired; returns the slot-steps run."""
     n, next_index, slot_steps = len(states), 0, 0
     bar = None
@@ -210,7 +211,7 @@ def _run_pool(advance, pool: _SlotPool, outcomes: _Outcomes, states, system, num
         count = outcomes.retire(pool, system, num_steps)
         if bar is not None and count:
             bar.update(count)
-        next_index = _refill(pool, states, next_index)
+        next_index = _refill(pool, states, next_index, start)
         if outcomes.retired >= n:
             break
         if next_index == n:
@@ -241,7 +242,7 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
                        *, prune_unreachable: bool = False, block_steps: int = 8,
                        num_slots: int | None = None, min_slots: int | None = None,
                        values: bool = True, progress: bool = False, advance: Callable | None = None,
-                       slot_granule: int = 1) -> Rollouts:
+                       slot_granule: int = 1, steps_to_go: ArrayLike | None = None) -> Rollouts:
     """Violation flags of many rollouts, retiring each trajectory as soon as its flag is decided.
 
     Args:
@@ -272,6 +273,11 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
             ``advance(value, x, k, cost, worst, fresh, prune, times, dt, block_steps=...)``
             with numpy arrays of ``num_slots`` rows (fewer after shrinking).
         slot_granule: pool sizes stay multiples of this (the device count when sharded).
+        steps_to_go: optional ``(n,)`` integers in ``[0, K]``: row ``i`` runs only its last
+            ``steps_to_go[i]`` Euler steps (its slot starts at step ``K - steps_to_go[i]``), i.e.
+            from time-to-go ``T - (K - steps_to_go[i]) dt`` down to 0, querying the policy at its own
+            remaining time-to-go: per-row horizons in one compiled pool (whole-tube certificates).
+            Requires ``values=False``; ``steps`` then counts each row's own steps.
 
     Returns:
         ``Rollouts`` of numpy arrays, ``n`` rows each, with every early-exit field set:
@@ -296,6 +302,7 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
     advance = _advance if advance is None else advance
     horizon = settings.resolve_horizon(system.t_max)
     num_steps = settings.num_steps(horizon)
+    start = _start_steps(steps_to_go, len(states), num_steps, values)
     times = jnp.asarray(time_to_go_schedule(horizon, settings.dt, num_steps))
     dt = np.float32(settings.dt)
     n = states.shape[0]
@@ -306,11 +313,28 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
         slot_steps = _run_pool(lambda pool: advance(value, pool.x, pool.k, pool.cost, pool.worst, pool.fresh,
                                                      np.bool_(prune_unreachable), times, dt, block_steps=block_steps),
                                 pool, outcomes, states, system, num_steps, block_steps, min_slots, slot_granule,
-                                progress)
+                                progress, start)
     nonfinite = np.isnan(outcomes.bounds)
     warn_nonfinite(nonfinite)
     return Rollouts(
         values=chunked_values(value, horizon, states, slots) if values else None,
         costs=np.where(outcomes.complete, outcomes.bounds, np.float32(np.nan)).astype(np.float32),
         unsafe=outcomes.unsafe, nonfinite=nonfinite, complete=outcomes.complete, cost_bounds=outcomes.bounds,
-        steps=outcomes.steps, slot_steps=slot_steps, full_steps=n * num_steps)
+        steps=outcomes.steps if start is None else outcomes.steps - start,
+        slot_steps=slot_steps, full_steps=n * num_steps if start is None else int(np.sum(num_steps - start)))
+
+
+def _start_steps(steps_to_go, n: int, num_steps: int, values: bool) -> np.ndarray | None:
+    """``(n,)`` int32 first step of each row (``K - steps_to_go``), or None (every row from 0)."""
+    if steps_to_go is None:
+        return None
+    if values:
+        raise ValueError("steps_to_go: per-row horizons need values=False (V at the common horizon is not "
+                         "each row's value)")
+    steps = np.asarray(steps_to_go)
+    if steps.shape != (n,) or not np.issubdtype(steps.dtype, np.integer):
+        raise ValueError(f"steps_to_go must be an integer array of shape ({n},); got {steps.dtype} {steps.shape}")
+    if n and (steps.min() < 0 or steps.max() > num_steps):
+        raise ValueError(f"steps_to_go must lie in [0, K={num_steps}] (K Euler steps of the horizon); got "
+                         f"{int(steps.min())}..{int(steps.max())}")
+    return (num_steps - steps).astype(np.int32)

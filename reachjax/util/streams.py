@@ -43,6 +43,10 @@ class Stream(enum.IntEnum):
     PROOF_CHECK_BOX = 25
     #: the uniform states of the pairwise proofs' grid-certified volumes
     PROOF_VOLUME = 11
+    #: a whole-tube certificate's draws from the learned tube (``sub``: the slice, per slice)
+    TUBE_SAMPLES = 26
+    #: a whole-tube certificate's uniform (time-to-go, state) or per-slice volume samples
+    TUBE_VOLUME = 27
 
 
 def stream_key(seed: int, stream: Stream, *sub: int) -> Any:
