@@ -14,9 +14,11 @@ from importlib import metadata as _metadata
 _EXPORTS = {
     **dict.fromkeys(("Certificate", "IterativeBaseline", "LearnedSet", "PROCEDURES", "Samples", "SweepRow",
         "Verification", "Volume", "certify", "conformal_epsilon", "iterative_sample_size", "load_verification",
-        "max_violations", "min_samples", "save_verification", "scenario_epsilon",), "reachjax.certificates"),
+        "max_violations", "min_samples", "save_verification", "scenario_epsilon", "TubeCertificate", "TubeSlice",),
+        "reachjax.certificates"),
     **dict.fromkeys(("SafetyFilter", "export_filter", "filter_policy",), "reachjax.deploy"),
-    **dict.fromkeys(("GroundTruth", "compare", "grid_value_function", "solve_ground_truth",), "reachjax.grid"),
+    **dict.fromkeys(("GroundTruth", "compare", "grid_value_function", "solve_ground_truth", "tube_truth_check",),
+        "reachjax.grid"),
     **dict.fromkeys(("Mode",), "reachjax.modes"),
     **dict.fromkeys(("Falsification", "FalsifySettings", "falsify",), "reachjax.search"),
     **dict.fromkeys(("Engine", "RolloutSettings", "Rollouts", "early_exit_rollout", "rollout",), "reachjax.simulate"),
@@ -27,7 +29,7 @@ _EXPORTS = {
         "load_value_model", "pretrained", "retrain", "train",), "reachjax.training"),
     **dict.fromkeys(("NeuralValue", "Normalisation", "Value", "ValueFunction", "ValueModel",
         "default_normalisation",), "reachjax.value"),
-    **dict.fromkeys(("VerifySettings", "verify",), "reachjax.verification"),
+    **dict.fromkeys(("TubeTimes", "VerifySettings", "verify",), "reachjax.verification"),
     **dict.fromkeys(("pretrained_names", "pretrained_path",), "reachjax.zoo"),
 }
 
@@ -63,6 +65,9 @@ __all__ = [
     "SystemCheck",
     "TrainResult",
     "TrainSettings",
+    "TubeCertificate",
+    "TubeSlice",
+    "TubeTimes",
     "Value",
     "ValueFunction",
     "ValueModel",
@@ -98,6 +103,7 @@ __all__ = [
     "scenario_epsilon",
     "solve_ground_truth",
     "train",
+    "tube_truth_check",
     "verify",
 ]
 

@@ -374,6 +374,18 @@ def devices_arg(text: str) -> int | str:
     return count
 
 
+def tube_times_arg(text: str) -> tuple[str, tuple[float, ...]]:
+    """``--times``'s value: ``T_MIN:T`` (pooled) or ``T1,T2,...`` (per slice), as ``(form, times)``."""
+    try:
+        if ":" in text:
+            low, high = text.split(":")
+            return "pooled", (float(low), float(high))
+        return "per_slice", tuple(float(t) for t in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected T_MIN:T (pooled) or T1,T2,... (per slice) in seconds; "
+                                         f"got {text!r}") from None
+
+
 def _add_verify_parser(sub):
     p = sub.add_parser("verify", help="certify a learned tube and recover the safe set",
                        description="Sample N states from the learned safe set, roll them out, "
@@ -421,6 +433,11 @@ def _add_verify_parser(sub):
                         "REACHJAX_NUM_PROCESSES, REACHJAX_PROCESS_ID); implies --devices all; process 0 writes")
     p.add_argument("--distributed-timeout", type=_positive_float("--distributed-timeout"), default=300.0,
                    metavar="S", help="seconds a process other than 0 waits for the coordinator (default 300)")
+    p.add_argument("--times", type=tube_times_arg, default=None, metavar="T_MIN:T|T1,T2,...",
+                   help="certify the whole tube instead of the final slice: T_MIN:T one certificate over "
+                        "(time-to-go, state) pairs, the time-to-go uniform over the Euler grid of [T_MIN, T]; "
+                        "T1,T2,... one certificate per time-to-go at beta/m each (Bonferroni); --n rollouts per "
+                        "certificate, no iterative baseline (docs/method.md)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(run=_run_verify)
 
@@ -451,6 +468,9 @@ def check_verify_arguments(args) -> None:
             raise ValueError(f"{flag} must be an integer >= {least}; got {value}")
     if not (math.isfinite(args.dt) and args.dt > 0):
         raise ValueError(f"--dt must be a positive finite number of seconds; got {args.dt!r}")
+    if getattr(args, "times", None) and (args.falsify_budget or args.iterative_rounds):
+        raise ValueError("--times certifies the whole tube without the falsifier or the iterative baseline; "
+                         "drop --falsify-budget and --iterative-rounds")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -483,6 +503,9 @@ def plan_verify(args) -> VerifyPlan:
     than ``ITERATIVE_BOUND_FACTOR * --n`` and ``ITERATIVE_BOUND_FLOOR`` rollouts, saying so."""
     from reachjax.certificates.scenario import iterative_sample_size
 
+    tube = getattr(args, "times", None)
+    if tube:  # whole tube: --n per certificate, no baseline
+        return VerifyPlan(args.n * (len(tube[1]) if tube[0] == "per_slice" else 1), 0, 0, 0)
     rounds = DEFAULT_ITERATIVE_ROUNDS if args.iterative_rounds is None else args.iterative_rounds
     per_round = int(iterative_sample_size(args.epsilon, args.beta)) if rounds else 0
     note = ""
@@ -515,8 +538,9 @@ def _run_verify(args):
     from reachjax.simulate.rollouts import RolloutSettings
     from reachjax.util.files import check_output_dir, directory_lock, record_outputs
     from reachjax.util.limits import check_rollout_work, check_volume_samples
-    from reachjax.verification import VerifySettings, verify
+    from reachjax.verification import TubeTimes, VerifySettings, verify
 
+    times = None if args.times is None else TubeTimes(*args.times)
     settings = VerifySettings(n=args.n, epsilon=args.epsilon, beta=args.beta, seed=args.seed,
                               volume_samples=args.volume_samples, selection=args.selection,
                               iterative_rounds=plan.rounds, early_exit=not args.no_early_exit)
@@ -532,7 +556,7 @@ def _run_verify(args):
     if not engine.writes:  # another process of a distributed run: compute, write nothing
         policy = _load_model(args.checkpoint, system, normalisation_from_args(args, system))
         verify(policy, settings, rollout_settings=rollout_settings, progress=False, falsify=falsify,
-               cache_dir=Path(args.out) / ".rollouts", cache_block=args.save_every, engine=engine)
+               cache_dir=Path(args.out) / ".rollouts", cache_block=args.save_every, engine=engine, times=times)
         return
     out = check_output_dir(args.out, resume=args.resume, force=args.force)
     policy = _load_model(args.checkpoint, system, normalisation_from_args(args, system))
@@ -550,7 +574,7 @@ def _run_verify(args):
         print(f"verify: {plan.describe()}{_estimate(policy, rollout_settings, planned)}", file=sys.stderr)
         results = verify(policy, settings, rollout_settings=rollout_settings, progress=not args.no_progress,
                          cache_dir=out / ".rollouts", cache_block=args.save_every, return_samples=True,
-                         falsify=falsify, provenance=provenance, engine=engine)
+                         falsify=falsify, provenance=provenance, engine=engine, times=times)
         path = save_verification(results, out)
         written = [path, *(out / name for name in ("samples.npz", "counterexamples.npz", "falsification.json")
                            if (out / name).is_file())]
@@ -560,9 +584,12 @@ def _run_verify(args):
     if not results.certificate.certified:  # say why, and what would certify
         print(f"verify: nothing certified: {results.certificate.note or results.empty_note or 'no note'}",
               file=sys.stderr)
+    if results.tube is not None:
+        print(f"verify: {results.tube.guarantee}", file=sys.stderr)
     _print_json({"learned_volume": results.learned_volume.to_json(), "certificate": results.certificate.to_json(),
                  "baseline": None if results.baseline is None else results.baseline.to_json(),
-                 "falsification": results.falsification, "results": str(path)})
+                 "falsification": results.falsification, "results": str(path),
+                 **({} if results.tube is None else {"tube": results.tube.to_json()})})
 
 
 #: What a finished run's ``results.json`` records and ``verify --resume`` must repeat.

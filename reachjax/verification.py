@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -146,13 +146,9 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
             device; ``rj.Engine.on(n)``, the first ``n`` of ``jax.devices()``; ``rj.Engine.on("all")``,
             every device of every ``jax.distributed`` process. The result does not depend on it; its
             provenance's ``served_by`` says what served it.
-        times: None (default): certify the final slice at the horizon. An ``rj.TubeTimes``: certify
-            the whole tube instead (``_verify_tube``; docs/method.md, "Whole-tube certificates"):
-            ``TubeTimes.pooled(t_min, t_max)`` one certificate over uniform (Euler-grid time-to-go,
-            state) pairs, each rolled out for its own time-to-go; ``TubeTimes.per_slice(times)`` one
-            per listed time-to-go at ``beta / m`` each. ``result.tube`` records the form, the times,
-            the correction and (per slice) every slice. No iterative baseline, falsifier or given
-            ``box_rollouts`` then (a ValueError), and ``selection="recertify"`` is refused.
+        times: None (default): the final slice. An ``rj.TubeTimes``: the whole tube, pooled over
+            (time-to-go, state) or per slice at ``beta / m`` (``result.tube``; no baseline, falsifier,
+            ``box_rollouts`` or ``recertify`` then; docs/method.md, "Whole-tube certificates").
 
     Returns:
         a ``Verification``; an empty learned set gives one with nothing certified and
@@ -164,11 +160,10 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
                         f"got {type(engine).__name__}")
     engine = Engine() if engine is None else engine
     run = _Run.start(policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block, engine)
-    if times is not None:
-        if box_rollouts is not None or falsify is not None:
-            raise ValueError("times: a whole-tube certificate takes neither box_rollouts nor falsify")
-        info = {**provenance_of(run.policy), "served_by": engine.describe(), **(provenance or {})}
-        return _verify_tube(run, times, settings, rollout_settings, return_samples, info, started)
+    if times is not None:  # the whole tube instead of the final slice
+        return _verify_tube(run, times, settings, rollout_settings, return_samples, started, box_rollouts is None
+                            and falsify is None, {**provenance_of(run.policy), "served_by": engine.describe(),
+                                                  **(provenance or {})})
     uniform_values = run.uniform_values = volume_sample_values(run.set_value, settings, run.horizon, engine)
     learned_volume = volume_of(uniform_values, 0.0, run.mode)
     info = {**provenance_of(run.policy), "served_by": engine.describe(), **(provenance or {})}
@@ -440,7 +435,7 @@ class TubeTimes:
         return cls("pooled", (t_min,) if t_max is None else (t_min, t_max))
 
     @classmethod
-    def per_slice(cls, times) -> TubeTimes:
+    def per_slice(cls, times: Sequence[float] | np.ndarray) -> TubeTimes:
         """One certificate per time-to-go of ``times`` (s), Bonferroni over them."""
         return cls("per_slice", tuple(np.atleast_1d(np.asarray(times, np.float64)).tolist()))
 
@@ -494,8 +489,11 @@ def _tube_guarantee(cert: Certificate, tube: TubeCertificate) -> Certificate:
 
 
 def _verify_tube(run: _Run, times: TubeTimes, settings: VerifySettings, rollout_settings: RolloutSettings,
-                 return_samples: bool, info: dict, started: float) -> Verification:
-    """``verify``'s whole-tube path: pooled over ``(t, x)`` or per slice (``TubeTimes``)."""
+                 return_samples: bool, started: float, plain: bool, info: dict) -> Verification:
+    """``verify``'s whole-tube path: pooled over ``(t, x)`` or per slice (``TubeTimes``); ``plain``:
+    neither ``box_rollouts`` nor ``falsify`` was given."""
+    if not plain:
+        raise ValueError("times: a whole-tube certificate takes neither box_rollouts nor falsify")
     if not isinstance(times, TubeTimes):
         raise TypeError(f"times must be an rj.TubeTimes (TubeTimes.pooled(t_min, t_max) or "
                         f"TubeTimes.per_slice(times)) or None; got {type(times).__name__}")

@@ -145,3 +145,24 @@ def test_tube_times_that_do_not_fit_the_rollouts_are_refused():
     with pytest.raises(ValueError, match="exceeds the system's t_max"):
         verify(CLOCK, SETTINGS, rollout_settings=RS, progress=False, times=TubeTimes.pooled(0.1, 2.0))
     assert TubeCertificate("pooled", (0.1, 1.0), 0.05, 19, "none", 0.1, 0.1).guarantee.startswith("with confidence")
+
+
+@pytest.mark.slow
+def test_verify_command_times_flag_records_the_tube(tmp_path, capsys):
+    from reachjax.cli import main as cli_main
+    from reachjax.cli import tube_times_arg
+
+    assert tube_times_arg("0.2:1") == ("pooled", (0.2, 1.0))
+    assert tube_times_arg("0.5,1") == ("per_slice", (0.5, 1.0))
+    args = ["verify", "--system", "dubins3d", "--mode", "avoid", "--checkpoint", "pretrained:dubins3d_expert_avoid",
+            "--n", "24", "--epsilon", "0.3", "--beta", "0.05", "--volume-samples", "2048", "--dt", "0.1",
+            "--chunk-size", "32", "--no-progress", "--no-figures", "--times", "0.5,1.0", "--out", str(tmp_path)]
+    assert cli_main(args) == 0
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["tube"]["form"] == "per_slice" and saved["tube"]["times"] == [0.5, 1.0]
+    assert saved["tube"]["beta_each"] == 0.025 and saved["baseline"] is None
+    assert "beta / 2 = 0.025" in saved["certificate"]["details"]["guarantee"]
+    assert "for all 2 slices together" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli_main([*args[:-2], "--out", str(tmp_path / "b"), "--times", "soon"])
+    assert cli_main([*args[:-2], "--out", str(tmp_path / "c"), "--falsify-budget", "8"]) != 0

@@ -19,6 +19,8 @@ from reachjax.certificates.results import Certificate as Certificate
 from reachjax.certificates.results import IterativeBaseline as IterativeBaseline
 from reachjax.certificates.results import LearnedSet as LearnedSet
 from reachjax.certificates.results import SweepRow as SweepRow
+from reachjax.certificates.results import TubeCertificate as TubeCertificate
+from reachjax.certificates.results import TubeSlice as TubeSlice
 from reachjax.certificates.results import Verification as Verification
 from reachjax.certificates.results import Volume as Volume
 from reachjax.certificates.scenario import certificate_summary as certificate_summary

@@ -2,9 +2,11 @@
 metrics of a learned tube against it.
 """
 
+from reachjax.grid.metrics import SliceTruth as SliceTruth
 from reachjax.grid.metrics import brt_metrics as brt_metrics
 from reachjax.grid.metrics import compare as compare
 from reachjax.grid.metrics import grid_brt_agreement as grid_brt_agreement
+from reachjax.grid.metrics import tube_truth_check as tube_truth_check
 from reachjax.grid.solve import GroundTruth as GroundTruth
 from reachjax.grid.solve import Resolution as Resolution
 from reachjax.grid.solve import load_ground_truth as load_ground_truth

@@ -3,20 +3,25 @@ volume-weighted IoU, false-safe and false-unsafe fractions, and agreement on sta
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from reachjax.certificates.results import Certificate, TubeCertificate, Verification
+from reachjax.certificates.scenario import clopper_pearson_interval
+from reachjax.certificates.volumes import rejection_sample
 from reachjax.grid.solve import GroundTruth, check_ground_truth
 from reachjax.grid.value import GridInterpolant
 from reachjax.systems import System, system_to_dict
 from reachjax.types import ArrayLike
 from reachjax.util.chunking import chunked_map
-from reachjax.value.base import Value, as_value, batched_values
+from reachjax.util.streams import Stream, stream_key
+from reachjax.value.base import Value, as_value, batched_values, chunked_values
 
-__all__ = ["brt_metrics", "compare", "grid_brt_agreement", "learned_values_on_grid"]
+__all__ = ["SliceTruth", "brt_metrics", "compare", "grid_brt_agreement", "learned_values_on_grid", "tube_truth_check"]
 
 
 def grid_brt_agreement(gt: GroundTruth, states: ArrayLike) -> dict:
@@ -149,3 +154,85 @@ def compare(value: Value, gt: GroundTruth, *, chunk_size: int = 65536, source: o
     metrics = brt_metrics(learned, gt.values, gt.system.mode, weights=gt.weights)
     metrics["resolution"] = list(gt.shape)
     return metrics
+
+
+@dataclasses.dataclass(frozen=True)
+class SliceTruth:
+    """How much of one certified slice the grid tube calls unsafe (``tube_truth_check``).
+
+    Attributes:
+        time: the slice's time-to-go (s).
+        level: the certified level; ``epsilon`` the bound the certificate claims there.
+        states: uniform states of the certified slice checked; ``unsafe`` how many of them the grid
+            tube puts outside its safe set (grid value below 0 for avoid, interpolated).
+        fraction: ``unsafe / states``; ``low``, ``high`` its exact two-sided interval at ``confidence``.
+        within: ``low <= epsilon``: the claim is not refuted by the grid at that confidence.
+    """
+
+    time: float
+    level: float
+    epsilon: float
+    states: int
+    unsafe: int
+    fraction: float
+    low: float
+    high: float
+    confidence: float
+    within: bool
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _claims(result: Verification, times: ArrayLike | None) -> list[tuple[float, Certificate]]:
+    tube = result.tube
+    if not isinstance(tube, TubeCertificate):
+        raise ValueError("result must be a whole-tube verification (rj.verify(..., times=...)); its tube is None")
+    if tube.form == "per_slice":
+        return [(s.time, s.certificate) for s in tube.slices if s.certificate.certified]
+    if times is None:
+        raise ValueError("a pooled tube certificate needs the times to check (times=[t1, t2, ...] in seconds)")
+    return [(float(t), result.certificate) for t in np.atleast_1d(times)] if result.certificate.certified else []
+
+
+def tube_truth_check(set_value: Value, grid_tube: Value, result: Verification, *, num: int = 20_000,
+                     seed: int = 0, times: ArrayLike | None = None, confidence: float = 0.95,
+                     max_draws: int = 10_000_000) -> tuple[SliceTruth, ...]:
+    """The grid-unsafe fraction of every certified slice of a whole-tube ``verify`` result.
+
+    Per slice: ``num`` states uniform in the certified set ``S_level`` of ``set_value`` at the
+    slice's time-to-go (rejection from the test box, stream ``Stream.TUBE_CHECK``, sub: the slice),
+    each counted unsafe where ``grid_tube`` (``tube_value_function``, solved at that time) puts it
+    outside its safe set. Every truly unsafe state violates under any policy, so a valid slice
+    certificate keeps this fraction at most its ``epsilon`` up to the sampling interval.
+
+    Args:
+        set_value: the value function the certified sets come from.
+        grid_tube: the grid tube as a value function (``rj.grid.tube_value_function``).
+        result: a ``verify(..., times=...)`` result: per slice, every certified slice is checked;
+            pooled, the certified level at each of ``times`` (the pooled claim is an average over
+            time-to-go, so a single slice may exceed its ``epsilon``).
+        num: states per slice (>= 1).
+
+    Returns:
+        one ``SliceTruth`` per checked slice, in time order (none when nothing is certified).
+    """
+    set_value, grid_tube = as_value(set_value, "set_value"), as_value(grid_tube, "grid_tube")
+    if not (isinstance(num, int) and num >= 1):
+        raise ValueError(f"num must be a positive integer (states per slice); got {num!r}")
+    system, mode = set_value.system, set_value.system.mode
+    out = []
+    for i, (t, cert) in enumerate(_claims(result, times)):
+        assert cert.level is not None and cert.epsilon is not None  # certified
+        key = stream_key(seed, Stream.TUBE_CHECK, i)
+
+        def draw(j, size, key=key):
+            return np.asarray(system.sample_test_box(jax.random.fold_in(key, j), size))
+
+        got = rejection_sample(draw, lambda x, t=t: chunked_values(set_value, t, x), cert.level, mode, num,
+                               max_draws=max_draws, batch=65536)
+        unsafe = int(np.sum(~mode.in_safe_set(chunked_values(grid_tube, t, got.states), 0.0)))
+        low, high = clopper_pearson_interval(unsafe, num, confidence)
+        out.append(SliceTruth(t, float(cert.level), float(cert.epsilon), num, unsafe, unsafe / num, float(low),
+                              float(high), confidence, bool(low <= cert.epsilon)))
+    return tuple(out)

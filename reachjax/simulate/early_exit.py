@@ -273,11 +273,7 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
             ``advance(value, x, k, cost, worst, fresh, prune, times, dt, block_steps=...)``
             with numpy arrays of ``num_slots`` rows (fewer after shrinking).
         slot_granule: pool sizes stay multiples of this (the device count when sharded).
-        steps_to_go: optional ``(n,)`` integers in ``[0, K]``: row ``i`` runs only its last
-            ``steps_to_go[i]`` Euler steps (its slot starts at step ``K - steps_to_go[i]``), i.e.
-            from time-to-go ``T - (K - steps_to_go[i]) dt`` down to 0, querying the policy at its own
-            remaining time-to-go: per-row horizons in one compiled pool (whole-tube certificates).
-            Requires ``values=False``; ``steps`` then counts each row's own steps.
+        steps_to_go: ``(n,)`` ints ``j`` in ``[0, K]``: row i runs only the last ``j[i]`` steps (``values=False``).
 
     Returns:
         ``Rollouts`` of numpy arrays, ``n`` rows each, with every early-exit field set:
@@ -320,8 +316,8 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
         values=chunked_values(value, horizon, states, slots) if values else None,
         costs=np.where(outcomes.complete, outcomes.bounds, np.float32(np.nan)).astype(np.float32),
         unsafe=outcomes.unsafe, nonfinite=nonfinite, complete=outcomes.complete, cost_bounds=outcomes.bounds,
-        steps=outcomes.steps if start is None else outcomes.steps - start,
-        slot_steps=slot_steps, full_steps=n * num_steps if start is None else int(np.sum(num_steps - start)))
+        steps=outcomes.steps - (0 if start is None else start), slot_steps=slot_steps,
+        full_steps=int(np.sum(num_steps - (np.zeros(n, np.int64) if start is None else start))))
 
 
 def _start_steps(steps_to_go, n: int, num_steps: int, values: bool) -> np.ndarray | None:

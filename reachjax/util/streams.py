@@ -47,6 +47,8 @@ class Stream(enum.IntEnum):
     TUBE_SAMPLES = 26
     #: a whole-tube certificate's uniform (time-to-go, state) or per-slice volume samples
     TUBE_VOLUME = 27
+    #: ``grid.metrics.tube_truth_check``'s uniform states of each certified slice (``sub``: the slice)
+    TUBE_CHECK = 28
 
 
 def stream_key(seed: int, stream: Stream, *sub: int) -> Any:
