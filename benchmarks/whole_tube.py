@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -69,8 +70,7 @@ def main(argv=None) -> dict:
     check_s = time.time() - clock
     cert = pooled.certificate
     report = {
-        "command": "python -m benchmarks.whole_tube" + (f" --network {args.network}" if argv is None and
-                                                          args.network != "dubins3d_expert_avoid" else ""),
+        "command": " ".join(["python -m benchmarks.whole_tube", *(sys.argv[1:] if argv is None else argv)]),
         "network": f"pretrained:{args.network}",
         "settings": {"n": args.n, "epsilon": args.epsilon, "beta": args.beta, "volume_samples": args.volume_samples,
                      "dt": args.dt, "slices": slices, "resolution": list(args.resolution), "check": args.check,
