@@ -166,3 +166,21 @@ def test_verify_command_times_flag_records_the_tube(tmp_path, capsys):
     with pytest.raises(SystemExit):
         cli_main([*args[:-2], "--out", str(tmp_path / "b"), "--times", "soon"])
     assert cli_main([*args[:-2], "--out", str(tmp_path / "c"), "--falsify-budget", "8"]) != 0
+
+
+def test_tube_truth_check_counts_the_grid_unsafe_states_of_each_certified_slice():
+    from reachjax.grid.metrics import tube_truth_check
+
+    result = verify(CLOCK, SETTINGS, rollout_settings=RS, progress=False, times=TubeTimes.per_slice([0.25, 0.5]))
+    half = ValueFunction(CLOCK.system, lambda t, x: x[1], takes_params=False, name="unsafe below y = 0")
+    (truth,) = tube_truth_check(CLOCK, half, result, num=2000)  # only the slice at 0.25 is certified
+    assert truth.time == 0.25 and truth.states == 2000 and truth.epsilon == result.tube.slices[0].certificate.epsilon
+    assert 0.45 < truth.fraction < 0.55 and truth.low <= truth.fraction <= truth.high and not truth.within
+    (clean,) = tube_truth_check(CLOCK, CLOCK, result, num=500)
+    assert clean.unsafe == 0 and clean.within
+    pooled = verify(CLOCK, SETTINGS, rollout_settings=RS, progress=False, times=TubeTimes.pooled(0.05, 0.25))
+    with pytest.raises(ValueError, match="needs the times"):
+        tube_truth_check(CLOCK, half, pooled)
+    assert [t.time for t in tube_truth_check(CLOCK, CLOCK, pooled, num=100, times=[0.1, 0.2])] == [0.1, 0.2]
+    with pytest.raises(ValueError, match="whole-tube verification"):
+        tube_truth_check(CLOCK, half, verify(CLOCK, SETTINGS, rollout_settings=RS, progress=False))
