@@ -25,7 +25,10 @@ HERE = Path(__file__).resolve().parent
 SKIP = {"__init__", "run_all", "training_quality", "gpu_run"}
 #: quick settings of scripts that have no ``--quick`` flag.
 QUICK_ARGS = {"training_throughput": ["--repeats", "1", "--workloads", "3x128@4000"],
-              "fidelity": ["--n", "64"]}
+              "fidelity": ["--n", "64"],
+              "whole_tube": ["--n", "300", "--epsilon", "0.1", "--beta", "0.05", "--volume-samples", "8192",
+                             "--resolution", "21", "21", "16", "--check", "2000"],
+              "tube_horizons": ["--n", "128", "--lowest", "90", "--slots", "64"]}
 
 
 def discover() -> list[str]:
