@@ -8,7 +8,9 @@ by its import path ``tests.user_system:Drift2D`` on the command line.
 - ``Drifting``: a point pushed by a class-attribute wind (the rollout-cache keys);
 - ``Corridor``: ``x' = u + d`` on a line, with a closed-form value function;
 - ``Line1D``: a 1-D problem with a known value in every mode (the HJB residuals);
-- ``Offset``: a box off the origin with one angle (the network normalisation).
+- ``Offset``: a box off the origin with one angle (the network normalisation);
+- ``Clock2D``: a clock that violates iff a rollout runs for >= 0.5 s (``CLOCK``: its all-safe
+  value; the whole-tube horizons).
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ import numpy as np
 import reachjax as rj
 from reachjax.systems import System
 from reachjax.systems.base import register_static_pytree
+from reachjax.value.base import ValueFunction
+from tests.user_system import Drift2D
 
 
 @dataclasses.dataclass(frozen=True)
@@ -201,3 +205,29 @@ class Offset(rj.ControlAffineSystem):
 
     def target(self, x):
         return x[0] - 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Clock2D(Drift2D):
+    """``c' = 1`` from ``c`` in ``[0, 0.01]``, avoid ``c >= 0.475``: a rollout violates iff it
+    runs for time-to-go ``t >= 0.5`` (at ``dt = 0.05``), whatever its state."""
+
+    t_max: float = 1.0
+    name: ClassVar[str] = "clock2d"
+
+    @property
+    def state_test_range(self):
+        return ((0.0, 0.01), (-1.0, 1.0))
+
+    def drift(self, x):
+        return jnp.stack([jnp.ones((), x.dtype), jnp.zeros((), x.dtype)])
+
+    def control_matrix(self, x):
+        return jnp.zeros((2, 2), x.dtype)
+
+    def target(self, x):
+        return 0.475 - x[0]
+
+
+register_static_pytree(Clock2D)
+CLOCK = ValueFunction(Clock2D(), lambda t, x: 1.0 + 0.0 * x[0], takes_params=False, name="all safe")

@@ -96,6 +96,18 @@ def positive_float(name: str) -> Callable[[str], float]:
     return parse
 
 
+def tube_times_arg(text: str) -> tuple[str, tuple[float, ...]]:
+    """``--times``'s value: ``T_MIN:T`` (pooled) or ``T1,T2,...`` (per slice), as ``(form, times)``."""
+    try:
+        if ":" in text:
+            low, high = text.split(":")
+            return "pooled", (float(low), float(high))
+        return "per_slice", tuple(float(t) for t in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected T_MIN:T (pooled) or T1,T2,... (per slice) in seconds; "
+                                         f"got {text!r}") from None
+
+
 def devices_arg(text: str) -> int | str:
     """``--devices``'s value: a positive integer or ``all`` (an argparse ``type``)."""
     if text == "all":

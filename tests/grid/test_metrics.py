@@ -9,10 +9,13 @@ import pytest
 from reachjax.cli import main
 from reachjax.grid import metrics as GM
 from reachjax.grid import solve as G
+from reachjax.simulate.rollouts import RolloutSettings
 from reachjax.systems import make_system
 from reachjax.training.loading import load_value_model
-from reachjax.value.base import ValueModel
+from reachjax.value.base import ValueFunction, ValueModel
+from reachjax.verification import TubeTimes, VerifySettings, verify
 from reachjax.zoo import pretrained_path
+from tests.toys import CLOCK
 
 TUBE_TIMES = (0.02, 0.25, 0.5, 1.0)
 
@@ -149,3 +152,28 @@ def test_compare_reports_the_tube_and_the_safe_set_iou_by_name():
     m = brt_metrics(np.array([-1.0, 1.0, 1.0, 1.0]), np.array([-1.0, -1.0, 1.0, 1.0]), "avoid")
     assert m["tube_iou"] == pytest.approx(1 / 2) and m["complement_iou"] == pytest.approx(2 / 3)
     assert m["sets"] == {"tube_iou": "unsafe tube (BRT, V <= 0)", "complement_iou": "safe set (V > 0)"}
+
+
+SETTINGS_CLOCK = VerifySettings(n=400, epsilon=0.3, beta=0.05, volume_samples=4096, iterative_rounds=0,
+                                sample_size_fractions=(1.0,))
+RS_CLOCK = RolloutSettings(dt=0.05, chunk_size=64)
+
+
+def test_tube_truth_check_counts_the_grid_unsafe_states_of_each_certified_slice():
+    from reachjax.grid.metrics import tube_truth_check
+
+    result = verify(CLOCK, SETTINGS_CLOCK, rollout_settings=RS_CLOCK, progress=False,
+                    times=TubeTimes.per_slice([0.25, 0.5]))
+    half = ValueFunction(CLOCK.system, lambda t, x: x[1], takes_params=False, name="unsafe below y = 0")
+    (truth,) = tube_truth_check(CLOCK, half, result, num=2000)  # only the slice at 0.25 is certified
+    assert truth.time == 0.25 and truth.states == 2000 and truth.epsilon == result.tube.slices[0].certificate.epsilon
+    assert 0.45 < truth.fraction < 0.55 and truth.low <= truth.fraction <= truth.high and not truth.within
+    (clean,) = tube_truth_check(CLOCK, CLOCK, result, num=500)
+    assert clean.unsafe == 0 and clean.within
+    pooled = verify(CLOCK, SETTINGS_CLOCK, rollout_settings=RS_CLOCK, progress=False,
+                    times=TubeTimes.pooled(0.05, 0.25))
+    with pytest.raises(ValueError, match="needs the times"):
+        tube_truth_check(CLOCK, half, pooled)
+    assert [t.time for t in tube_truth_check(CLOCK, CLOCK, pooled, num=100, times=[0.1, 0.2])] == [0.1, 0.2]
+    with pytest.raises(ValueError, match="whole-tube verification"):
+        tube_truth_check(CLOCK, half, verify(CLOCK, SETTINGS_CLOCK, rollout_settings=RS_CLOCK, progress=False))

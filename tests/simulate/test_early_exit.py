@@ -13,7 +13,7 @@ from reachjax.simulate.rollouts import RolloutSettings, rollout
 from reachjax.systems import SYSTEMS, System, make_system
 from reachjax.systems.base import register_static_pytree
 from reachjax.systems.dubins3d import Dubins3D
-from reachjax.value.base import ValueModel
+from reachjax.value.base import ValueFunction, ValueModel
 from reachjax.value.deepreach_io import load_deepreach_model
 from reachjax.zoo import pretrained_path
 from tests.conftest import reference_path
@@ -195,3 +195,26 @@ def test_equal_new_system_does_not_recompile():
     size = ee._advance._cache_size()
     run()
     assert ee._advance._cache_size() == size
+
+
+def test_a_row_with_j_steps_to_go_is_bitwise_a_plain_rollout_of_horizon_j_dt():
+    system = make_system("dubins3d", "avoid")
+    # the policy's turn (sign of dV/dtheta = sin(6 t)) flips with the time-to-go it queries
+    policy = ValueFunction(system, lambda t, x: system.target(x) + 0.3 * jnp.sin(6.0 * t) * jnp.sin(x[2]),
+                           takes_params=False, name="time-varying")
+    states = np.asarray(policy.system.sample_test_box(jax.random.PRNGKey(4), 16))
+    top = RolloutSettings(dt=0.05, chunk_size=16)  # K = 20
+    mixed = np.array([1, 7, 20, 3] * 4)
+    out = early_exit_rollout(policy, states, top, values=False, steps_to_go=mixed)
+    assert np.all(out.steps <= mixed) and np.all(out.steps[out.complete] == mixed[out.complete])
+    for j in (1, 3, 7, 20):
+        rows = mixed == j
+        plain = rollout(policy, states[rows], dataclasses.replace(top, horizon=1.0 - 0.05 * (20 - j)))
+        np.testing.assert_array_equal(out.unsafe[rows], plain.unsafe)
+        done = out.complete[rows]
+        assert done.any()  # rows are bitwise independent of the batch on XLA CPU
+        np.testing.assert_array_equal(out.costs[rows][done], plain.costs[done])
+    with pytest.raises(ValueError, match="values=False"):
+        early_exit_rollout(policy, states, top, steps_to_go=mixed)
+    with pytest.raises(ValueError, match=r"in \[0, K=20\]"):
+        early_exit_rollout(policy, states, top, values=False, steps_to_go=mixed + 20)
