@@ -68,10 +68,10 @@ def _setup(tmp_path):
 
 def test_labels_cached_and_refused_when_settings_differ(tmp_path, monkeypatch):
     value, settings, labels = _setup(tmp_path)
-    assert labels["train_states"].shape == (96, 3) and labels["val_costs"].shape == (24,)
+    assert labels.train_states.shape == (96, 3) and labels.val_costs.shape == (24,)
     monkeypatch.setattr(engine, "rollout", lambda *a, **k: pytest.fail("cached labels were recomputed"))
     again = oa.cost_labels(value, settings, tmp_path / "labels.npz", RolloutSettings(dt=0.01))
-    np.testing.assert_array_equal(again["train_costs"], labels["train_costs"])  # no recompute
+    np.testing.assert_array_equal(again.train_costs, labels.train_costs)  # no recompute
     with pytest.raises(ValueError, match="holds labels made with"):
         oa.cost_labels(value, oa.RetrainSettings(num_labels=130), tmp_path / "labels.npz",
                        RolloutSettings(dt=0.01))
@@ -102,8 +102,8 @@ def test_interrupted_label_collection_resumes_where_it_stopped(tmp_path, monkeyp
     monkeypatch.setattr(engine, "rollout", lambda *a, **k: (calls.append(len(a[1])), real(*a, **k))[1])
     resumed = oa.cost_labels(value, settings, path, RolloutSettings(dt=0.01), block=50)
     assert calls == [20]  # only the last block is rolled out again
-    for key in labels:
-        np.testing.assert_array_equal(resumed[key], labels[key])
+    for key in oa.LABEL_FIELDS:
+        np.testing.assert_array_equal(getattr(resumed, key), getattr(labels, key))
     assert not (tmp_path / "b" / "labels.partial.npz").exists()
 
 
@@ -115,8 +115,8 @@ def test_retrain_improves_score_and_resumes_identically(tmp_path):
     assert isinstance(refit, oa.RefitResult) and full.model == value.model
     assert [h["step"] for h in history] == [5, 10, 15, 20]
     start = oa.validation_score(
-        jax.vmap(value.value, in_axes=(None, 0))(value.system.t_max, labels["val_states"]),
-        labels["val_costs"], "avoid")
+        jax.vmap(value.value, in_axes=(None, 0))(value.system.t_max, labels.val_states),
+        labels.val_costs, "avoid")
     assert min(h["validation_score"] for h in history) <= start
     # interrupted after 10 steps, then rerun with the same call: same result
     half = oa.RetrainSettings(**{**settings.__dict__, "num_steps": 10})
@@ -136,15 +136,15 @@ def test_retrain_improves_score_and_resumes_identically(tmp_path):
 
 def test_extra_labels_replace_the_last_uniform_training_labels_and_keep_validation():
     rng = np.random.default_rng(0)
-    labels = {"train_states": rng.normal(size=(10, 3)).astype(np.float32), "train_costs": np.arange(10.0),
-              "val_states": rng.normal(size=(4, 3)).astype(np.float32), "val_costs": np.arange(4.0)}
+    labels = oa.Labels(train_states=rng.normal(size=(10, 3)).astype(np.float32), train_costs=np.arange(10.0),
+                       val_states=rng.normal(size=(4, 3)).astype(np.float32), val_costs=np.arange(4.0))
     extra = rng.normal(size=(3, 3)).astype(np.float32)
     out = oa.with_extra_labels(labels, extra, [-1.0, -2.0, -3.0], replace_last=3)
-    assert len(out["train_states"]) == 10  # the same total: three uniform labels gave way
-    np.testing.assert_array_equal(out["train_states"][:7], labels["train_states"][:7])
-    np.testing.assert_array_equal(out["train_states"][7:], extra)
-    np.testing.assert_array_equal(out["train_costs"][7:], [-1.0, -2.0, -3.0])
-    assert out["val_states"] is labels["val_states"] and out["val_costs"] is labels["val_costs"]
+    assert len(out.train_states) == 10  # the same total: three uniform labels gave way
+    np.testing.assert_array_equal(out.train_states[:7], labels.train_states[:7])
+    np.testing.assert_array_equal(out.train_states[7:], extra)
+    np.testing.assert_array_equal(out.train_costs[7:], [-1.0, -2.0, -3.0])
+    assert out.val_states is labels.val_states and out.val_costs is labels.val_costs
     with pytest.raises(ValueError, match="replace_last"):
         oa.with_extra_labels(labels, extra, [0.0, 0.0, 0.0], replace_last=10)
     with pytest.raises(ValueError, match="one entry per extra state"):
@@ -170,7 +170,7 @@ def test_the_start_never_competes_and_patience_ends_the_refit(tmp_path):
     start, this one keeps the first refit checkpoint, and with patience 1 stops one evaluation
     later; a rerun of the finished refit gives the same without a step."""
     value, settings, labels = _setup(tmp_path)
-    labels = {**labels, "val_costs": np.abs(labels["val_costs"]) + 1.0}  # all safe: every score ties
+    labels = dataclasses.replace(labels, val_costs=np.abs(labels.val_costs) + 1.0)  # all safe: every score ties
     settings = dataclasses.replace(settings, patience=1, selection="certified_fraction", selection_k=2)
     refit = oa.retrain(value, labels, settings, tmp_path / "r")
     assert [h["step"] for h in refit.history] == [5, 10]
@@ -182,3 +182,34 @@ def test_the_start_never_competes_and_patience_ends_the_refit(tmp_path):
     assert again.history == refit.history and again.selected_step == 5
     for a, b in zip(jax.tree.leaves(again.value), jax.tree.leaves(refit.value), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_labels_are_typed_and_a_dict_is_refused_with_the_fix(tmp_path):
+    rng = np.random.default_rng(1)
+    fields = {"train_states": rng.normal(size=(6, 3)).astype(np.float32),
+              "train_costs": np.arange(6.0, dtype=np.float32),
+              "val_states": rng.normal(size=(2, 3)).astype(np.float32), "val_costs": -np.arange(2.0, dtype=np.float32)}
+    labels = oa.Labels.from_dict(fields)
+    assert set(labels.as_dict()) == set(oa.LABEL_FIELDS) and labels.as_dict()["val_costs"] is fields["val_costs"]
+    np.testing.assert_array_equal(labels.states, np.concatenate([fields["val_states"], fields["train_states"]]))
+    np.testing.assert_array_equal(labels.costs, [-0.0, -1.0, 0, 1, 2, 3, 4, 5])  # validation first
+    with pytest.raises(ValueError, match="missing"):
+        oa.Labels.from_dict({"train_states": fields["train_states"]})
+    with pytest.raises(ValueError, match="train_costs"):
+        oa.Labels(fields["train_states"], fields["train_costs"][:3], fields["val_states"], fields["val_costs"])
+    with pytest.raises(TypeError, match=r"Labels\.from_dict"):
+        oa.retrain(None, fields, oa.RetrainSettings(), tmp_path)
+    with pytest.raises(TypeError, match=r"Labels\.from_dict"):
+        oa.with_extra_labels(fields, fields["val_states"], [0.0, 0.0])
+
+
+def test_a_labels_file_of_the_dict_era_still_loads(tmp_path, monkeypatch):
+    value, settings, labels = _setup(tmp_path)  # the file layout: meta + the four arrays by name
+    with np.load(tmp_path / "labels.npz") as stored:
+        assert sorted(stored.files) == sorted(("meta", *oa.LABEL_FIELDS))
+        meta = stored["meta"]
+    np.savez(tmp_path / "old.npz", meta=meta, **{k: getattr(labels, k) for k in oa.LABEL_FIELDS})
+    monkeypatch.setattr(engine, "rollout", lambda *a, **k: pytest.fail("cached labels were recomputed"))
+    again = oa.cost_labels(value, settings, tmp_path / "old.npz", RolloutSettings(dt=0.01))
+    assert isinstance(again, oa.Labels)
+    np.testing.assert_array_equal(again.val_states, labels.val_states)

@@ -144,8 +144,8 @@ def test_seeds_0_and_2_give_different_cost_labels(tmp_path):
     policy = policy_for(study, tmp_path / "train", progress=False)
     labels = [outlier_adjusted.cost_labels(policy, study.with_seed(seed).retrain, tmp_path / f"labels{seed}.npz",
                                            study.rollout) for seed in (0, 2)]
-    assert not np.array_equal(labels[0]["train_states"], labels[1]["train_states"])
-    assert labels[0]["train_states"].shape == labels[1]["train_states"].shape
+    assert not np.array_equal(labels[0].train_states, labels[1].train_states)
+    assert labels[0].train_states.shape == labels[1].train_states.shape
 
 
 @pytest.mark.slow

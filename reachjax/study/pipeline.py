@@ -374,7 +374,7 @@ class _Pipeline:
             adjusted_minus_baseline=paired_volume_difference(*members), retrain_history=refit.history,
             falsification={"baseline": _strip_key(found["baseline"]), "adjusted": _strip_key(found["adjusted"])},
             pairwise_proofs=proofs, refit_spread=spread, figures=figures or {},
-            checksums={"labels": _checksum({k: labels[k] for k in sorted(labels)}),
+            checksums={"labels": _checksum(labels.as_dict()),
                        "refit_parameters": refit_checksum},
             settings={**self.common, "retrain": dataclasses.asdict(study.retrain), "beta": study.verify.beta,
                       "refit": {"selected_step": refit.selected_step, "steps_run": refit.steps_run,

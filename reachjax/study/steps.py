@@ -16,6 +16,7 @@ from reachjax.search.falsifier import falsify
 from reachjax.simulate.engine import Engine
 from reachjax.systems import System
 from reachjax.training import refit as outlier_adjusted
+from reachjax.training.refit import Labels
 from reachjax.util.streams import Stream, stream_key
 from reachjax.value.base import Value, batched_values
 from reachjax.verification import falsification_section, volume_sample_values
@@ -42,16 +43,14 @@ def two_tube_choice(baseline: Verification, adjusted: Verification, beta: float)
             "rule": "two_tube_union_bound"}
 
 
-def box_rollouts(study, labels: dict) -> tuple[np.ndarray, np.ndarray]:
+def box_rollouts(study, labels: Labels) -> tuple[np.ndarray, np.ndarray]:
     """The cost labels as ``verify``'s ``box_rollouts``: i.i.d. uniform test-box rollouts under the
     original policy, so for the original tube they double as sweep samples (those inside
     ``S_0``) and as the iterative baseline's first round. Never for the refit tube."""
-    states = np.concatenate([labels["val_states"], labels["train_states"]])
-    unsafe = np.asarray(study.system.violation(np.concatenate([labels["val_costs"], labels["train_costs"]])))
-    return states, unsafe
+    return labels.states, np.asarray(study.system.violation(labels.costs))
 
 
-def refit_labels(study, labels: dict, out: Path, baseline_found) -> dict:
+def refit_labels(study, labels: Labels, out: Path, baseline_found) -> Labels:
     """The labels of the refit: the cost labels, or with ``falsifier_labels`` the falsifier's
     counterexamples in place of as many uniform labels (the same total rollouts)."""
     if not study.falsifier_labels or baseline_found is None:

@@ -16,6 +16,7 @@ from reachjax.training.loading import pretrained as pretrained
 from reachjax.training.losses import boundary_loss as boundary_loss
 from reachjax.training.losses import hjb_residual as hjb_residual
 from reachjax.training.losses import pde_loss as pde_loss
+from reachjax.training.refit import Labels as Labels
 from reachjax.training.refit import RefitResult as RefitResult
 from reachjax.training.refit import RetrainSettings as RetrainSettings
 from reachjax.training.refit import cost_labels as cost_labels

@@ -106,12 +106,63 @@ class RetrainSettings:
                 raise ValueError(f"{name} must be a positive integer; got {value!r}")
 
 
+#: The arrays of a ``Labels`` (also the entries of its npz file, beside ``meta``).
+LABEL_FIELDS = ("train_states", "train_costs", "val_states", "val_costs")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Labels:
+    """Rollout cost labels of the refit (docs/method.md §7), split into training and validation.
+
+    Attributes:
+        train_states: ``(n_train, d)`` float32 test-box states the refit fits.
+        train_costs: ``(n_train,)`` float32 rollout costs ``J`` of them (units of the value
+            function; NaN where a rollout was non-finite).
+        val_states: ``(n_val, d)`` float32 uniform test-box states of checkpoint selection.
+        val_costs: ``(n_val,)`` float32 rollout costs of them.
+    """
+
+    train_states: np.ndarray
+    train_costs: np.ndarray
+    val_states: np.ndarray
+    val_costs: np.ndarray
+
+    def __post_init__(self):
+        for split in ("train", "val"):
+            states, costs = getattr(self, f"{split}_states"), getattr(self, f"{split}_costs")
+            if np.ndim(states) != 2 or np.shape(costs) != (np.shape(states)[0],):
+                raise ValueError(f"Labels.{split}_states must be (n, d) and {split}_costs (n,); "
+                                 f"got {np.shape(states)} and {np.shape(costs)}")
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        """The four arrays by name (``LABEL_FIELDS``), as in the npz file."""
+        return {name: getattr(self, name) for name in LABEL_FIELDS}
+
+    @classmethod
+    def from_dict(cls, data) -> Labels:
+        """Labels from a mapping with the ``LABEL_FIELDS`` keys (e.g. an older caller's dict)."""
+        missing = [name for name in LABEL_FIELDS if name not in data]
+        if missing:
+            raise ValueError(f"labels need the entries {LABEL_FIELDS}; missing {missing}")
+        return cls(**{name: data[name] for name in LABEL_FIELDS})
+
+    @property
+    def states(self) -> np.ndarray:
+        """``(n_val + n_train, d)``: every labelled state, validation first (the sampling order)."""
+        return np.concatenate([self.val_states, self.train_states])
+
+    @property
+    def costs(self) -> np.ndarray:
+        """``(n_val + n_train,)``: the costs of ``states``."""
+        return np.concatenate([self.val_costs, self.train_costs])
+
+
 def cost_labels(value: Value, settings: RetrainSettings, path: PathLike,
                 rollout_settings: RolloutSettings = RolloutSettings(), *, progress: bool = False,
-                block: int = 8192, engine: Engine | None = None) -> dict:
+                block: int = 8192, engine: Engine | None = None) -> Labels:
     """Uniform states and their rollout costs, cached in ``path`` (npz) across reruns.
 
-    Returns dict with ``train_states, train_costs, val_states, val_costs``. A cached
+    Returns the ``Labels`` (training and validation splits). A cached
     file made with other settings is refused rather than silently reused. Rollouts run
     ``block`` states at a time and the costs done so far are saved (atomically) to
     ``<path>.partial.npz`` after each block, so an interrupted collection resumes there.
@@ -126,7 +177,7 @@ def cost_labels(value: Value, settings: RetrainSettings, path: PathLike,
             "seed": settings.seed, "dt": rollout_settings.dt, "horizon": rollout_settings.horizon,
             "system": system.name, "mode": system.mode, "policy": value.fingerprint()}
     if path.exists():
-        return _load_labels(path, meta)
+        return Labels.from_dict(_load_labels(path, meta))
     states = np.asarray(system.sample_test_box(stream_key(settings.seed, Stream.LABELS), settings.num_labels))
     partial = path.with_name(path.name.removesuffix(".npz") + ".partial.npz")
     costs = np.full((settings.num_labels,), np.nan, np.float32)
@@ -151,14 +202,14 @@ def cost_labels(value: Value, settings: RetrainSettings, path: PathLike,
     if bar is not None:
         bar.close()
     n_val = max(1, int(round(settings.validation_fraction * settings.num_labels)))  # noqa: RUF046 (round of a numpy<2 or jax scalar is not an int)
-    data = {"train_states": states[n_val:], "train_costs": costs[n_val:],
-            "val_states": states[:n_val], "val_costs": costs[:n_val]}
-    atomic_save_npz(path, meta=np.asarray(json.dumps(meta)), **data)
+    labels = Labels(train_states=states[n_val:], train_costs=costs[n_val:],
+                    val_states=states[:n_val], val_costs=costs[:n_val])
+    atomic_save_npz(path, meta=np.asarray(json.dumps(meta)), **labels.as_dict())
     partial.unlink(missing_ok=True)
-    return data
+    return labels
 
 
-def with_extra_labels(labels: dict, states: ArrayLike, costs: ArrayLike, *, replace_last: int = 0) -> dict:
+def with_extra_labels(labels: Labels, states: ArrayLike, costs: ArrayLike, *, replace_last: int = 0) -> Labels:
     """Cost labels with ``(m, d)`` extra ``states`` and their ``(m,)`` rollout ``costs``
     (e.g. the falsifier's counterexamples) added to the training split.
 
@@ -166,16 +217,28 @@ def with_extra_labels(labels: dict, states: ArrayLike, costs: ArrayLike, *, repl
     comparison at the same total rollouts is possible. The validation split stays uniform:
     checkpoint selection keeps judging recoverable volume on i.i.d. states.
     """
-    states = np.asarray(states, np.float32).reshape(-1, np.shape(labels["train_states"])[1])
+    labels = as_labels(labels)
+    states = np.asarray(states, np.float32).reshape(-1, np.shape(labels.train_states)[1])
     costs = np.asarray(costs, np.float32).reshape(-1)
     if costs.shape != (states.shape[0],):
         raise ValueError(f"costs must have one entry per extra state; got {costs.shape} for {states.shape[0]}")
-    keep = len(labels["train_states"]) - int(replace_last)
+    keep = len(labels.train_states) - int(replace_last)
     if not (isinstance(replace_last, (int, np.integer)) and 0 <= replace_last and keep >= 1):
-        raise ValueError(f"replace_last must be an integer in [0, {len(labels['train_states']) - 1}]; "
+        raise ValueError(f"replace_last must be an integer in [0, {len(labels.train_states) - 1}]; "
                          f"got {replace_last!r}")
-    return {**labels, "train_states": np.concatenate([labels["train_states"][:keep], states]),
-            "train_costs": np.concatenate([labels["train_costs"][:keep], costs])}
+    return dataclasses.replace(labels, train_states=np.concatenate([labels.train_states[:keep], states]),
+                               train_costs=np.concatenate([labels.train_costs[:keep], costs]))
+
+
+def as_labels(labels) -> Labels:
+    """``labels`` itself when it is a ``Labels``; a clear TypeError for the old dict form."""
+    if isinstance(labels, Labels):
+        return labels
+    if isinstance(labels, dict):
+        raise TypeError("labels must be a reachjax.training.Labels (what cost_labels returns); got a dict: "
+                        "wrap it with Labels.from_dict(labels)")
+    raise TypeError(f"labels must be a reachjax.training.Labels (what cost_labels returns); "
+                    f"got {type(labels).__name__}")
 
 
 def _load_labels(path: Path, meta: dict) -> dict:
@@ -319,7 +382,7 @@ class RefitResult:
     stopped: str = "budget"
 
 
-def retrain(value: Value, labels: dict, settings: RetrainSettings, out_dir: PathLike, *,
+def retrain(value: Value, labels: Labels, settings: RetrainSettings, out_dir: PathLike, *,
             progress: bool = False) -> RefitResult:
     """Refit ``V(., T)`` of ``value`` on the cost labels; returns a ``RefitResult``.
 
@@ -331,13 +394,13 @@ def retrain(value: Value, labels: dict, settings: RetrainSettings, out_dir: Path
     rerunning the same call continues from the last one and ends with the same parameters.
     ``history`` holds one row per evaluation (``HISTORY_KEYS``), also in ``history.json``.
     """
-    value = as_value(value)
+    labels, value = as_labels(labels), as_value(value)
     out = Path(out_dir)
     optimizer = optax.adam(settings.lr)
     system = value.system
     mode, t_max = system.mode, system.t_max
     params, rebuild = trainable(value)
-    val_x, val_j = jnp.asarray(labels["val_states"]), np.asarray(labels["val_costs"])
+    val_x, val_j = jnp.asarray(labels.val_states), np.asarray(labels.val_costs)
     values_fn = jax.jit(lambda p, x: batched_values(rebuild(p), t_max, x))
 
     def evaluate(state, metrics):
@@ -352,10 +415,10 @@ def retrain(value: Value, labels: dict, settings: RetrainSettings, out_dir: Path
     state = RetrainState(jnp.asarray(0), params, optimizer.init(params), params, jnp.asarray(np.inf, jnp.float32),
                          minibatch_key(settings))
     config = run_config(system_to_dict(system), {**dataclasses.asdict(settings),
-                        "num_train": len(labels["train_states"]), "num_val": int(val_x.shape[0])},
-                        policy=value.fingerprint(), labels=fingerprint(labels),
+                        "num_train": len(labels.train_states), "num_val": int(val_x.shape[0])},
+                        policy=value.fingerprint(), labels=fingerprint(labels.as_dict()),
                         x64=bool(jax.config.read("jax_enable_x64")))
-    step_fn = make_retrain_step(rebuild, optimizer, settings, labels["train_states"], labels["train_costs"])
+    step_fn = make_retrain_step(rebuild, optimizer, settings, labels.train_states, labels.train_costs)
     first = _history(read_jsonl(out / "metrics.jsonl"))
     while True:  # one evaluation at a time, so the patience rule can end the run
         history = _history(read_jsonl(out / "metrics.jsonl"))
