@@ -59,7 +59,7 @@ def dubins3d_case(runs: Path, resolution: int) -> dict:
     for boundary in ("soft", "exact"):
         settings = dataclasses.replace(preset_settings("dubins3d", "avoid", "quick"), boundary=boundary)
         result, info = _train(system, settings, runs / f"dubins3d_quick_{boundary}")
-        metrics = grid_metrics.compare(result.value, gt)
+        metrics = grid_metrics.compare(result.value, gt).to_json()
         out["ground_truth"]["grid_brt_fraction"] = metrics["grid_brt_fraction"]
         out[boundary] = {**info, **{k: metrics[k] for k in (
             "iou", "learned_brt_fraction", "grid_brt_fraction", "volume_error", "false_safe_fraction_of_box",

@@ -148,8 +148,8 @@ def main(argv=None) -> dict:
     out["trained"] = report("trained", certify(trained, n, epsilon, beta), trained)
     print(out["trained"])
     gt = grid_truth()
-    out["grid"] = {"safe_fraction": 1.0 - gt.brt_fraction, "exact_iou": rj.compare(value, gt)["iou"],
-                   "trained_iou": rj.compare(trained, gt)["iou"]}
+    out["grid"] = {"safe_fraction": 1.0 - gt.brt_fraction, "exact_iou": rj.compare(value, gt).iou,
+                   "trained_iou": rj.compare(trained, gt).iou}
     print("grid truth:", out["grid"])
     found = rj.falsify(trained, rj.FalsifySettings(budget=512, batch=64), rollout_settings=rj.RolloutSettings(dt=0.01))
     out["falsifier"] = {"counterexamples": len(found.states), "unconfirmed": found.unconfirmed,

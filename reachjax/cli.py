@@ -854,7 +854,7 @@ def _run_compare(args):
         recorded, where = found
         check_flags_against(args, recorded, where)
     value = _load_model(args.checkpoint, _checked(system, None), normalisation_from_args(args, system))
-    metrics = compare(value, gt, chunk_size=args.chunk_size, source=f"--ground-truth {args.ground_truth}")
+    metrics = compare(value, gt, chunk_size=args.chunk_size, source=f"--ground-truth {args.ground_truth}").to_json()
     model = getattr(value, "model", None)
     if path.is_dir():  # a short curriculum explains a poor match: say so
         from reachjax.training.deepreach import trained_horizon

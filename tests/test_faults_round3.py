@@ -219,11 +219,11 @@ def test_compare_reports_the_tube_and_the_safe_set_iou_by_name():
     learned = np.array([-1.0, -1.0, 1.0, 1.0, 1.0, -1.0])
     grid = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0])  # tubes: {0,1,5} vs {0,4,5}; safe: {2,3,4} vs {1,2,3}
     m = brt_metrics(learned, grid, "avoid")
-    assert m["tube_iou"] == m["iou"] == pytest.approx(2 / 4)
-    assert m["complement_iou"] == pytest.approx(2 / 4)
+    assert m.tube_iou == m.iou == pytest.approx(2 / 4)
+    assert m.complement_iou == pytest.approx(2 / 4)
     m = brt_metrics(np.array([-1.0, 1.0, 1.0, 1.0]), np.array([-1.0, -1.0, 1.0, 1.0]), "avoid")
-    assert m["tube_iou"] == pytest.approx(1 / 2) and m["complement_iou"] == pytest.approx(2 / 3)
-    assert m["sets"] == {"tube_iou": "unsafe tube (BRT, V <= 0)", "complement_iou": "safe set (V > 0)"}
+    assert m.tube_iou == pytest.approx(1 / 2) and m.complement_iou == pytest.approx(2 / 3)
+    assert m.sets == {"tube_iou": "unsafe tube (BRT, V <= 0)", "complement_iou": "safe set (V > 0)"}
 
 
 # ---------------------------------------------------------------------------- command-line frictions

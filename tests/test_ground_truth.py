@@ -287,36 +287,36 @@ GRID = np.array([-1.0, 1, -1, 1, 1, 1, 1, 1, 1, 2])       # G = {0, 2}
 
 def test_brt_metrics_avoid_exact():
     m = GM.brt_metrics(LEARNED, GRID, "avoid")
-    assert m["iou"] == pytest.approx(1 / 4)
-    assert m["learned_brt_fraction"] == pytest.approx(0.3)
-    assert m["grid_brt_fraction"] == pytest.approx(0.2)
-    assert m["volume_error"] == pytest.approx(0.1)
-    assert m["false_safe_fraction_of_box"] == pytest.approx(0.1)  # {2}
-    assert m["false_safe_fraction_of_grid_brt"] == pytest.approx(0.5)
-    assert m["false_safe_fraction_of_learned_safe_set"] == pytest.approx(1 / 7)
-    assert m["conservative_fraction_of_box"] == pytest.approx(0.2)  # {1, 4}
-    assert m["num_points"] == 10
+    assert m.iou == pytest.approx(1 / 4)
+    assert m.learned_brt_fraction == pytest.approx(0.3)
+    assert m.grid_brt_fraction == pytest.approx(0.2)
+    assert m.volume_error == pytest.approx(0.1)
+    assert m.false_safe_fraction_of_box == pytest.approx(0.1)  # {2}
+    assert m.false_safe_fraction_of_grid_brt == pytest.approx(0.5)
+    assert m.false_safe_fraction_of_learned_safe_set == pytest.approx(1 / 7)
+    assert m.conservative_fraction_of_box == pytest.approx(0.2)  # {1, 4}
+    assert m.num_points == 10
 
 
 def test_brt_metrics_reach_exact():
     m = GM.brt_metrics(LEARNED, GRID, "reach")
-    assert m["iou"] == pytest.approx(1 / 4)
-    assert m["volume_error"] == pytest.approx(0.1)
-    assert m["false_safe_fraction_of_box"] == pytest.approx(0.2)  # {1, 4}: claimed reachable, are not
-    assert m["false_safe_fraction_of_grid_brt"] == pytest.approx(1.0)
-    assert m["false_safe_fraction_of_learned_safe_set"] == pytest.approx(2 / 3)
-    assert m["conservative_fraction_of_box"] == pytest.approx(0.1)
+    assert m.iou == pytest.approx(1 / 4)
+    assert m.volume_error == pytest.approx(0.1)
+    assert m.false_safe_fraction_of_box == pytest.approx(0.2)  # {1, 4}: claimed reachable, are not
+    assert m.false_safe_fraction_of_grid_brt == pytest.approx(1.0)
+    assert m.false_safe_fraction_of_learned_safe_set == pytest.approx(2 / 3)
+    assert m.conservative_fraction_of_box == pytest.approx(0.1)
 
 
 def test_brt_metrics_weights_shapes_and_empty_sets():
     w = np.array([2.0, 1, 1, 1, 1, 1, 1, 1, 1, 0])  # total 10
     m = GM.brt_metrics(LEARNED.reshape(2, 5), GRID.reshape(2, 5), "avoid", weights=w.reshape(2, 5))
-    assert m["iou"] == pytest.approx(2 / 5)
-    assert m["grid_brt_fraction"] == pytest.approx(0.3)
-    assert m["false_safe_fraction_of_grid_brt"] == pytest.approx(1 / 3)
+    assert m.iou == pytest.approx(2 / 5)
+    assert m.grid_brt_fraction == pytest.approx(0.3)
+    assert m.false_safe_fraction_of_grid_brt == pytest.approx(1 / 3)
     empty = GM.brt_metrics(np.ones(4), np.ones(4), "avoid")
-    assert np.isnan(empty["iou"]) and np.isnan(empty["false_safe_fraction_of_grid_brt"])
-    assert empty["false_safe_fraction_of_box"] == 0.0
+    assert np.isnan(empty.iou) and np.isnan(empty.false_safe_fraction_of_grid_brt)
+    assert empty.false_safe_fraction_of_box == 0.0
     with pytest.raises(ValueError, match="shape"):
         GM.brt_metrics(np.ones(4), np.ones(5), "avoid")
     with pytest.raises(ValueError, match="mode"):
@@ -339,9 +339,9 @@ def test_expert_avoid_checkpoint_matches_grid(avoid_gt31):
     m = GM.compare(value, avoid_gt31, chunk_size=8192)
     # Measured: IoU 0.936 (41^3), 0.948 (51^3), 0.955 (101^3); false-safe <= 0.06% of the grid BRT.
     # The grid of the opposite game (reach: control minimising) has IoU 0.37 with this one.
-    assert m["iou"] > 0.88, m
-    assert m["false_safe_fraction_of_grid_brt"] < 0.02, m
-    assert abs(m["volume_error"]) < 0.015, m
+    assert m.iou > 0.88, m
+    assert m.false_safe_fraction_of_grid_brt < 0.02, m
+    assert abs(m.volume_error) < 0.015, m
 
 
 def test_compare_refuses_a_model_of_another_problem(avoid_gt31):
@@ -416,3 +416,18 @@ def test_a_tiny_time_step_is_refused_with_an_estimate_before_solving():
         GV.grid_value_function(system, 9, time_step=0.5, max_values=1_000)
     with pytest.raises(ValueError, match="more than max_values=1,000"):
         G.solve_tube(system, 9, [0.5, 1.0], max_values=1_000)
+
+
+def test_tube_metrics_is_typed_and_its_json_keeps_the_old_keys():
+    m = GM.brt_metrics(LEARNED, GRID, "avoid")
+    assert isinstance(m, GM.TubeMetrics) and m.resolution is None
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        m.tube_iou = 1.0  # type: ignore[misc]
+    out = m.to_json()
+    assert list(out) == ["mode", "iou", "tube_iou", "complement_iou", "sets", "learned_brt_fraction",
+                         "grid_brt_fraction", "volume_error", "false_safe_fraction_of_box",
+                         "false_safe_fraction_of_grid_brt", "false_safe_fraction_of_learned_safe_set",
+                         "conservative_fraction_of_box", "num_points"]
+    assert out["iou"] == out["tube_iou"] == pytest.approx(1 / 4) and out["num_points"] == 10
+    assert dataclasses.replace(m, resolution=(2, 5)).to_json()["resolution"] == [2, 5]
+    assert GM.brt_metrics(LEARNED, GRID, "reach").sets["tube_iou"] == "reach tube (V <= 0)"

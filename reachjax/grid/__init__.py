@@ -2,6 +2,7 @@
 metrics of a learned tube against it.
 """
 
+from reachjax.grid.metrics import TubeMetrics as TubeMetrics
 from reachjax.grid.metrics import brt_metrics as brt_metrics
 from reachjax.grid.metrics import compare as compare
 from reachjax.grid.metrics import grid_brt_agreement as grid_brt_agreement

@@ -3,6 +3,7 @@ volume-weighted IoU, false-safe and false-unsafe fractions, and agreement on sta
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import jax
@@ -16,7 +17,72 @@ from reachjax.types import ArrayLike
 from reachjax.util.chunking import chunked_map
 from reachjax.value.base import Value, as_value, batched_values
 
-__all__ = ["brt_metrics", "compare", "grid_brt_agreement", "learned_values_on_grid"]
+__all__ = ["TubeMetrics", "brt_metrics", "compare", "grid_brt_agreement", "learned_values_on_grid"]
+
+#: What the two IoUs of a ``TubeMetrics`` compare, in words, by mode.
+IOU_SETS = {"avoid": {"tube_iou": "unsafe tube (BRT, V <= 0)", "complement_iou": "safe set (V > 0)"},
+            "reach": {"tube_iou": "reach tube (V <= 0)", "complement_iou": "outside the reach tube (V > 0)"}}
+
+
+@dataclasses.dataclass(frozen=True)
+class TubeMetrics:
+    """A learned tube against the grid one on the same points (``brt_metrics``, ``compare``);
+    every set is ``{V <= 0}`` and every fraction a volume fraction of the box (``nan`` where a
+    denominator is empty).
+
+    Attributes:
+        mode: ``"avoid"`` (the BRT is unsafe) or ``"reach"`` (the BRT is the set we want).
+        tube_iou: ``|L & G| / |L | G|`` of the learned and grid tubes ``{V <= 0}`` (avoid: the
+            unsafe tube; reach: the reach tube); ``iou`` is the same number.
+        complement_iou: the IoU of the complements ``{V > 0}`` (avoid: the safe sets, the ones a
+            verification certifies; reach: the unreachable sets); ``sets`` names both in words.
+        learned_brt_fraction, grid_brt_fraction: the tubes' volumes.
+        volume_error: ``learned_brt_fraction - grid_brt_fraction``.
+        false_safe_fraction_of_box: volume the learned tube wrongly calls safe. Avoid: grid-unsafe
+            (``G``) states outside ``L``; reach: states in ``L`` (claimed reachable) outside ``G``.
+        false_safe_fraction_of_grid_brt: the same volume over ``|G|`` (avoid: the share of the
+            true unsafe set the learned tube misses).
+        false_safe_fraction_of_learned_safe_set: the same volume over the set the learned tube
+            certifies (avoid: ``not L``; reach: ``L``), the rate a scenario verification of
+            ``{V >= 0}`` / ``{V <= 0}`` estimates.
+        conservative_fraction_of_box: the opposite error (learned unsafe / unreachable though the
+            grid says safe / reachable).
+        num_points: points compared.
+        resolution: the grid's points per axis (``compare``; None from ``brt_metrics``).
+    """
+
+    mode: str
+    tube_iou: float
+    complement_iou: float
+    learned_brt_fraction: float
+    grid_brt_fraction: float
+    volume_error: float
+    false_safe_fraction_of_box: float
+    false_safe_fraction_of_grid_brt: float
+    false_safe_fraction_of_learned_safe_set: float
+    conservative_fraction_of_box: float
+    num_points: int
+    resolution: tuple[int, ...] | None = None
+
+    @property
+    def iou(self) -> float:
+        """``tube_iou`` (the tubes ``{V <= 0}``)."""
+        return self.tube_iou
+
+    @property
+    def sets(self) -> dict[str, str]:
+        """What ``tube_iou`` and ``complement_iou`` compare, in words."""
+        return dict(IOU_SETS[self.mode])
+
+    def to_json(self) -> dict:
+        """The metrics as a JSON-able dict (``iou`` and ``sets`` included; ``resolution`` when set)."""
+        out = {"mode": self.mode, "iou": self.iou, "tube_iou": self.tube_iou, "complement_iou": self.complement_iou,
+               "sets": self.sets}
+        out.update({f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                    if f.name not in out and f.name != "resolution"})
+        if self.resolution is not None:
+            out["resolution"] = list(self.resolution)
+        return out
 
 
 def grid_brt_agreement(gt: GroundTruth, states: ArrayLike) -> dict:
@@ -51,7 +117,7 @@ def _ratio(num: float, den: float) -> float:
 
 
 def brt_metrics(learned_values: ArrayLike, gt_values: ArrayLike, mode: str, *,
-                weights: ArrayLike | None = None) -> dict:
+                weights: ArrayLike | None = None) -> TubeMetrics:
     """Compare a learned tube with the grid one on the same points; all sets are ``{V <= 0}``.
 
     Args:
@@ -59,25 +125,7 @@ def brt_metrics(learned_values: ArrayLike, gt_values: ArrayLike, mode: str, *,
         mode: ``"avoid"`` (the BRT is unsafe) or ``"reach"`` (the BRT is the set we want).
         weights: optional volume weight of each point (default uniform); normalised to sum 1.
 
-    Returns a dict of floats (``nan`` where a denominator is empty):
-        ``iou``: ``|L & G| / |L | G|`` of the learned and grid BRTs (the tubes ``{V <= 0}``:
-        avoid, the unsafe tube; reach, the reach tube); the same as ``tube_iou``;
-        ``tube_iou``: that IoU, named; ``complement_iou``: the IoU of the complements
-        ``{V > 0}`` (avoid: the safe sets, the ones a verification certifies; reach: the
-        unreachable sets); ``sets``: what the two IoUs compare, in words;
-        ``learned_brt_fraction``, ``grid_brt_fraction``: BRT volumes as fractions of the box;
-        ``volume_error``: ``learned_brt_fraction - grid_brt_fraction``;
-        ``false_safe_fraction_of_box``: volume the learned tube wrongly calls safe, as a
-        fraction of the box. Avoid: grid-unsafe (``G``) states outside ``L``; reach: states
-        in ``L`` (claimed reachable) outside ``G``;
-        ``false_safe_fraction_of_grid_brt``: the same volume over ``|G|`` (avoid: the share
-        of the true unsafe set the learned tube misses);
-        ``false_safe_fraction_of_learned_safe_set``: the same volume over the set the
-        learned tube certifies (avoid: ``not L``; reach: ``L``), the rate a scenario
-        verification of ``{V >= 0}`` / ``{V <= 0}`` estimates;
-        ``conservative_fraction_of_box``: the opposite error (learned unsafe / unreachable
-        though the grid says safe / reachable);
-        ``num_points``.
+    Returns the ``TubeMetrics`` (``resolution`` None).
     """
     if mode not in ("avoid", "reach"):
         raise ValueError(f"mode must be 'avoid' or 'reach'; got {mode!r}")
@@ -101,22 +149,12 @@ def brt_metrics(learned_values: ArrayLike, gt_values: ArrayLike, mode: str, *,
         false_safe, conservative, certified = vol(in_l & ~in_g), vol(in_g & ~in_l), lf
     tube_iou = _ratio(inter, union)
     complement_iou = _ratio(vol(~in_l & ~in_g), vol(~in_l | ~in_g))
-    return {
-        "mode": mode,
-        "iou": tube_iou,
-        "tube_iou": tube_iou,
-        "complement_iou": complement_iou,
-        "sets": ({"tube_iou": "unsafe tube (BRT, V <= 0)", "complement_iou": "safe set (V > 0)"} if mode == "avoid"
-                 else {"tube_iou": "reach tube (V <= 0)", "complement_iou": "outside the reach tube (V > 0)"}),
-        "learned_brt_fraction": lf,
-        "grid_brt_fraction": gf,
-        "volume_error": lf - gf,
-        "false_safe_fraction_of_box": false_safe,
-        "false_safe_fraction_of_grid_brt": _ratio(false_safe, gf),
-        "false_safe_fraction_of_learned_safe_set": _ratio(false_safe, certified),
-        "conservative_fraction_of_box": conservative,
-        "num_points": int(grid.size),
-    }
+    return TubeMetrics(
+        mode=mode, tube_iou=tube_iou, complement_iou=complement_iou, learned_brt_fraction=lf, grid_brt_fraction=gf,
+        volume_error=lf - gf, false_safe_fraction_of_box=false_safe,
+        false_safe_fraction_of_grid_brt=_ratio(false_safe, gf),
+        false_safe_fraction_of_learned_safe_set=_ratio(false_safe, certified),
+        conservative_fraction_of_box=conservative, num_points=int(grid.size))
 
 
 def _check_compatible(model_system: System, gt_system: System):
@@ -136,7 +174,7 @@ def learned_values_on_grid(value: Value, gt: GroundTruth, *, chunk_size: int = 6
     return out.reshape(gt.shape)
 
 
-def compare(value: Value, gt: GroundTruth, *, chunk_size: int = 65536, source: object = "ground truth") -> dict:
+def compare(value: Value, gt: GroundTruth, *, chunk_size: int = 65536, source: object = "ground truth") -> TubeMetrics:
     """``brt_metrics`` of the tube of ``value`` at ``t = T`` against the grid (volume-weighted);
     a grid that is not its system's test-box lattice, or non-finite values, are refused
     (``check_ground_truth``, naming ``source``)."""
@@ -147,5 +185,4 @@ def compare(value: Value, gt: GroundTruth, *, chunk_size: int = 65536, source: o
     if not np.all(np.isfinite(learned)):
         raise FloatingPointError("learned values on the grid are not finite")
     metrics = brt_metrics(learned, gt.values, gt.system.mode, weights=gt.weights)
-    metrics["resolution"] = list(gt.shape)
-    return metrics
+    return dataclasses.replace(metrics, resolution=tuple(int(n) for n in gt.shape))
