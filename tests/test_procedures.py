@@ -30,6 +30,17 @@ def upper_limit(rate, reps=REPS, beta=BETA):
 
 
 # ------------------------------------------------------------------------- conventions
+def test_rows_are_typed_counts_of_each_level_set():
+    s = samples([0.1, 0.5, 0.9, 0.3], np.array([True, False, False, True]), np.linspace(0, 1, 11))
+    r = s.rows([0.0, 0.4, 1.0])
+    assert isinstance(r, P.LevelRows)
+    assert r.t.dtype == r.epsilon.dtype == r.volume.dtype == np.float64 and r.k.dtype == r.n.dtype == np.int64
+    assert r.n.tolist() == [4, 2, 0] and r.k.tolist() == [2, 0, 0]
+    np.testing.assert_allclose(r.volume, [11 / 11, 7 / 11, 1 / 11])  # 0.4, 0.5, ..., 1.0
+    assert r.epsilon[0] == scenario_epsilon(2, 4, BETA) and r.epsilon[1] == scenario_epsilon(0, 2, BETA)
+    assert s.rows([0.4], beta=0.5).epsilon[0] == scenario_epsilon(0, 2, 0.5)
+
+
 def test_orientation_and_violations():
     v = np.array([-1.0, 0.0, 2.0])
     assert list(Mode.AVOID.in_safe_set(v, 0.0)) == [False, True, True]        # V >= delta

@@ -26,7 +26,7 @@ from reachjax.modes import Mode
 
 __all__ = [
     "AUTO_ADAPTIVE_MIN_RATIO", "AUTO_FALLBACK_MAX_BETA", "FINAL_CERTIFICATES", "PROCEDURES", "PROCEDURES_REVISION",
-    "SPLIT_SELECT_FRACTION", "Samples", "Sweep", "adaptive_sequence", "auto_certificate_method", "best_of",
+    "SPLIT_SELECT_FRACTION", "LevelRows", "Samples", "Sweep", "adaptive_sequence", "auto_certificate_method", "best_of",
     "bonferroni", "certify", "certify_level", "fixed_sequence", "largest_volume_at", "level_grid", "level_sweep",
     "recertify", "sequence_or_bonferroni", "split", "why_not_certified",
 ]
@@ -46,6 +46,25 @@ PROCEDURES_REVISION = 3
 def _count_at_least(sorted_scores, t):
     """#{s >= t} for an ascending array (vectorised over t)."""
     return sorted_scores.size - np.searchsorted(sorted_scores, t, side="left")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LevelRows:
+    """The sets of oriented levels ``t`` counted on one ``Samples`` (``Samples.rows``), one entry per level.
+
+    Attributes:
+        t: ``(L,)`` oriented levels (float64; ``x in S`` iff ``s >= t``).
+        k: ``(L,)`` violating samples inside each set (int64).
+        n: ``(L,)`` samples inside each set (int64).
+        epsilon: ``(L,)`` ``scenario_epsilon(k, n, beta)`` (float64; valid for a level fixed alone).
+        volume: ``(L,)`` fraction of the uniform test-box samples inside each set (float64).
+    """
+
+    t: np.ndarray
+    k: np.ndarray
+    n: np.ndarray
+    epsilon: np.ndarray
+    volume: np.ndarray
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -113,21 +132,21 @@ class Samples:
             return Volume.empty(self.uniform.size)
         return Volume.of(int(_count_at_least(self.uniform, t)), int(self.uniform.size))
 
-    def rows(self, t: ArrayLike, beta: float | None = None) -> dict:
+    def rows(self, t: ArrayLike, beta: float | None = None) -> LevelRows:
         """``k``, ``n``, ``epsilon`` (at ``beta``, default the samples') and ``volume`` fraction
         of the sets of oriented levels ``t`` (vectorised)."""
         t = np.asarray(t, dtype=np.float64)
         n = _count_at_least(np.sort(self.scores), t)
         k = _count_at_least(np.sort(self.scores[self.violations]), t)
         eps = np.asarray(scenario_epsilon(k, n, self.beta if beta is None else beta), np.float64).reshape(t.shape)
-        return {"t": t, "k": k.astype(np.int64), "n": n.astype(np.int64), "epsilon": eps,
-                "volume": _count_at_least(self.uniform, t) / self.uniform.size}
+        return LevelRows(t=t, k=k.astype(np.int64), n=n.astype(np.int64), epsilon=eps,
+                         volume=np.asarray(_count_at_least(self.uniform, t) / self.uniform.size, np.float64))
 
-    def certificate(self, method: str, t: float, row: dict, j: int, *, epsilon: float, beta: float | None = None,
+    def certificate(self, method: str, t: float, row: LevelRows, j: int, *, epsilon: float, beta: float | None = None,
                     own_epsilon: bool = False, **details) -> Certificate:
         """The certificate of oriented level ``t`` (row ``j`` of ``rows``) passed at target ``epsilon``."""
-        eps_j = float(row["epsilon"][j])
-        return Certificate(method, True, self.level(t), int(row["k"][j]), int(row["n"][j]),
+        eps_j = float(row.epsilon[j])
+        return Certificate(method, True, self.level(t), int(row.k[j]), int(row.n[j]),
                            eps_j if own_epsilon else float(epsilon), float(self.beta if beta is None else beta),
                            self.volume(t), epsilon_level=eps_j, margin=float(epsilon - eps_j), details=details)
 
@@ -177,7 +196,7 @@ def level_sweep(samples: Samples, *, max_levels: int | None = None) -> Sweep:
     if max_levels is not None and t.size > int(max_levels):
         t = t[np.unique(np.round(np.linspace(0, t.size - 1, max(int(max_levels), 2))).astype(int))]
     r = samples.rows(t)
-    return Sweep(samples.mode.sign * t, t, r["k"], r["n"], r["epsilon"], r["volume"], samples.beta)
+    return Sweep(samples.mode.sign * t, t, r.k, r.n, r.epsilon, r.volume, samples.beta)
 
 
 def largest_volume_at(sweep: Sweep, samples: Samples, epsilon: float) -> Certificate | None:
@@ -238,11 +257,11 @@ def _oriented_levels(samples: Samples, levels) -> np.ndarray:
 def _sequence(samples: Samples, t: np.ndarray, epsilon: float, method: str, **details) -> Certificate:
     """Test the sets of oriented levels ``t`` in order at full beta; certify the last passed."""
     r = samples.rows(t)
-    passed = r["epsilon"] <= epsilon
+    passed = r.epsilon <= epsilon
     first_fail = int(np.argmin(passed)) if not np.all(passed) else passed.size
     details["tested"] = min(first_fail + 1, passed.size)
     if first_fail == 0:
-        return samples.nothing(method, epsilon, epsilon_level=float(r["epsilon"][0]), **details)
+        return samples.nothing(method, epsilon, epsilon_level=float(r.epsilon[0]), **details)
     j = first_fail - 1
     return samples.certificate(method, float(t[j]), r, j, epsilon=epsilon, **details)
 
@@ -272,10 +291,10 @@ def bonferroni(samples: Samples, epsilon: float, *, levels: ArrayLike | None = N
     t = level_grid(samples, num=num) if levels is None else _oriented_levels(samples, levels)
     size = int(t.size)
     r = samples.rows(t, beta=samples.beta / size)
-    ok = np.flatnonzero(r["epsilon"] <= epsilon)
+    ok = np.flatnonzero(r.epsilon <= epsilon)
     if ok.size == 0:
         return samples.nothing("bonferroni", epsilon, grid_size=size)
-    j = ok[np.lexsort((r["epsilon"][ok], -r["volume"][ok]))[0]]
+    j = ok[np.lexsort((r.epsilon[ok], -r.volume[ok]))[0]]
     return samples.certificate("bonferroni", float(t[j]), r, j, epsilon=epsilon, own_epsilon=True,
                                grid_size=size, beta_per_level=samples.beta / size)
 
@@ -312,10 +331,10 @@ def split(samples: Samples, epsilon: float, *, select_fraction: float = SPLIT_SE
     info: dict[str, Any] = {"select_fraction": float(select_fraction), "n_select": n_a, "n_test": rest.n,
             "predicted_epsilon": float(eps_pred[j])}
     r = rest.rows(np.array([t]))
-    if r["n"][0] == 0:
+    if r.n[0] == 0:
         return samples.nothing("split", epsilon, **info)
-    if r["epsilon"][0] > epsilon:
-        return samples.nothing("split", epsilon, epsilon_level=float(r["epsilon"][0]), **info)
+    if r.epsilon[0] > epsilon:
+        return samples.nothing("split", epsilon, epsilon_level=float(r.epsilon[0]), **info)
     return rest.certificate("split", t, r, 0, epsilon=epsilon, **info)
 
 
@@ -328,10 +347,10 @@ def adaptive_sequence(samples: Samples, epsilon: float, *, select_fraction: floa
     first, rest = samples.part(0, n_a), samples.part(n_a)
     t = level_grid(samples, num=num)
     r = first.rows(t)
-    eps_pred = _predicted_epsilon(r["k"], r["n"], rest.n / n_a, samples.beta)
+    eps_pred = _predicted_epsilon(r.k, r.n, rest.n / n_a, samples.beta)
     start = int(np.flatnonzero(eps_pred == eps_pred.min())[-1])
     cert = _sequence(rest, t[start:], epsilon, "adaptive_sequence", select_fraction=float(select_fraction),
-                     n_select=n_a, n_test=rest.n, start_volume=float(rest.rows(t[start:start + 1])["volume"][0]),
+                     n_select=n_a, n_test=rest.n, start_volume=float(rest.rows(t[start:start + 1]).volume[0]),
                      sequence_length=int(t.size - start))
     return cert
 
