@@ -15,14 +15,15 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
 
 from reachjax.certificates import scenario as certificates
 from reachjax.certificates.iterative import iterative_baseline
 from reachjax.certificates.procedures import FINAL_CERTIFICATES, Samples, Sweep, certify, largest_volume_at, level_sweep
-from reachjax.certificates.results import Certificate, LearnedSet, SweepRow, Verification, Volume
+from reachjax.certificates.results import Certificate, LearnedSet, SettingsRecord, SweepRow, Verification, Volume
 from reachjax.certificates.volumes import volume_of
 from reachjax.modes import Mode
 from reachjax.search.falsifier import Falsification, FalsifySettings
@@ -101,6 +102,18 @@ class VerifySettings:
             raise ValueError(f"sample_size_fractions must lie in (0, 1]; got {self.sample_size_fractions!r}")
         if self.selection not in FINAL_CERTIFICATES:
             raise ValueError(f"selection must be one of {FINAL_CERTIFICATES}; got {self.selection!r}")
+
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> VerifySettings:
+        """The settings a ``Verification.settings`` record (or its JSON) was made with: its entries
+        named after fields (a field it lacks takes its default; the other entries are ignored)."""
+        if not isinstance(record, Mapping):
+            raise TypeError(f"record must be a SettingsRecord or a mapping (Verification.settings); "
+                            f"got {type(record).__name__}")
+        values = {f.name: record[f.name] for f in dataclasses.fields(cls) if f.name in record}
+        if "sample_size_fractions" in values:
+            values["sample_size_fractions"] = tuple(values["sample_size_fractions"])
+        return cls(**values)
 
 
 def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None = None,
@@ -222,9 +235,9 @@ class _Run:
         return v, self.roll(x)
 
 
-def _settings_json(settings: VerifySettings, rollout_settings: RolloutSettings, horizon: float) -> dict:
-    return {**dataclasses.asdict(settings), "dt": rollout_settings.dt, "horizon": horizon,
-            "chunk_size": rollout_settings.chunk_size}
+def _settings_json(settings: VerifySettings, rollout_settings: RolloutSettings, horizon: float) -> SettingsRecord:
+    return SettingsRecord({**dataclasses.asdict(settings), "dt": rollout_settings.dt, "horizon": horizon,
+                           "chunk_size": rollout_settings.chunk_size})
 
 
 def _baseline(run: _Run, box, settings: VerifySettings, uniform_values):

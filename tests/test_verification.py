@@ -491,3 +491,39 @@ def test_a_whole_number_written_as_a_float_still_reads():
     data["certificate"]["k"], data["certificate"]["n"] = 0.0, 300.0
     cert = rj.Verification.from_json(data).certificate
     assert (cert.k, cert.n) == (0, 300) and type(cert.k) is int
+
+
+SCHEMA2 = Path(__file__).parent / "data" / "schema2"
+
+
+def test_the_settings_record_gives_back_the_typed_settings_and_keeps_unknown_entries():
+    import reachjax as rj
+    from reachjax.certificates.results import SettingsRecord
+
+    for directory in (SCHEMA1, SCHEMA2):
+        back = rj.load_verification(directory)
+        assert isinstance(back.settings, SettingsRecord)
+        assert rj.VerifySettings.from_record(back.settings) == rj.VerifySettings(
+            n=300, epsilon=0.05, beta=0.01, volume_samples=4096, iterative_rounds=1, sample_size_fractions=(
+                0.0625, 0.25, 1.0))
+        assert rj.RolloutSettings.from_record(back.settings) == rj.RolloutSettings(dt=0.02, horizon=1.0, chunk_size=64)
+        assert (back.settings.epsilon, back.settings.beta, back.settings.n, back.settings.dt) == (0.05, 0.01, 300, 0.02)
+        assert back.settings["checkpoint"] == "checkpoints/dubins3d_expert_avoid.pth"  # an entry of no settings class
+    data = json.loads((SCHEMA2 / "results.json").read_text())
+    assert rj.Verification.from_json(data).to_json() == data  # a schema-2 file writes back byte for byte the same
+    # entries a newer reachjax adds (a disturbance, a time grid) survive the round trip untouched
+    data["settings"].update(disturbance={"kind": "box", "bound": [0.1, 0.2]}, times=[0.0, 0.5, 1.0])
+    again = rj.Verification.from_json(json.loads(json.dumps(rj.Verification.from_json(data).to_json())))
+    assert again.settings["disturbance"] == {"kind": "box", "bound": [0.1, 0.2]} and again.settings["times"] == [
+        0.0, 0.5, 1.0]
+    assert again.settings == data["settings"] and rj.VerifySettings.from_record(again.settings).n == 300
+    record = again.settings.with_entries(n=7)
+    assert record.n == 7 and again.settings.n == 300 and isinstance(record, SettingsRecord)
+    record.to_json()["disturbance"]["kind"] = "edited"
+    assert record["disturbance"]["kind"] == "box"  # to_json is a copy
+    with pytest.raises(ValueError, match=r"settings\.epsilon"):
+        rj.Verification.from_json({**data, "settings": {**data["settings"], "epsilon": "0.05"}})
+    with pytest.raises(KeyError, match="no 'epsilon' entry"):
+        SettingsRecord({"n": 3}).epsilon
+    with pytest.raises(TypeError, match="SettingsRecord or a mapping"):
+        rj.VerifySettings.from_record([("n", 3)])

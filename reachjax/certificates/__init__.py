@@ -8,6 +8,7 @@ from reachjax.certificates.files import save_verification as save_verification
 from reachjax.certificates.iterative import iterative_baseline as iterative_baseline
 from reachjax.certificates.procedures import FINAL_CERTIFICATES as FINAL_CERTIFICATES
 from reachjax.certificates.procedures import PROCEDURES as PROCEDURES
+from reachjax.certificates.procedures import LevelRows as LevelRows
 from reachjax.certificates.procedures import Samples as Samples
 from reachjax.certificates.procedures import Sweep as Sweep
 from reachjax.certificates.procedures import certify as certify
@@ -18,6 +19,7 @@ from reachjax.certificates.results import SCHEMA_VERSION as SCHEMA_VERSION
 from reachjax.certificates.results import Certificate as Certificate
 from reachjax.certificates.results import IterativeBaseline as IterativeBaseline
 from reachjax.certificates.results import LearnedSet as LearnedSet
+from reachjax.certificates.results import SettingsRecord as SettingsRecord
 from reachjax.certificates.results import SweepRow as SweepRow
 from reachjax.certificates.results import Verification as Verification
 from reachjax.certificates.results import Volume as Volume

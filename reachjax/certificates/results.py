@@ -2,18 +2,19 @@
 
 ``Volume`` (a fraction of the test box with its exact interval), ``Certificate`` (one
 procedure's claim about one set), ``IterativeBaseline`` (the ICRA 2023 method),
-``LearnedSet`` (the scenario bound of ``S_0`` itself) and ``Verification`` (everything
-``verify`` returns). Each is a frozen dataclass with ``to_json`` / ``from_json``;
-``Verification.to_json`` adds ``schema_version`` (``SCHEMA_VERSION``), and
-``Verification.from_json`` also reads files of schema 1 (the dict layout before it) and
-refuses any other version by name. numpy only.
+``LearnedSet`` (the scenario bound of ``S_0`` itself), ``SettingsRecord`` (the settings a
+verification ran with) and ``Verification`` (everything ``verify`` returns). Each is a
+frozen dataclass with ``to_json`` / ``from_json``; ``Verification.to_json`` adds
+``schema_version`` (``SCHEMA_VERSION``), and ``Verification.from_json`` also reads files of
+schema 1 (the dict layout before it) and refuses any other version by name. numpy only.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -21,8 +22,8 @@ import numpy as np
 from reachjax.certificates.scenario import certificate_summary, clopper_pearson_interval
 from reachjax.modes import Mode
 
-__all__ = ["SCHEMA_VERSION", "Certificate", "FieldError", "IterativeBaseline", "LearnedSet", "SweepRow", "Verification",
-           "Volume"]
+__all__ = ["ROLLOUT_KEYS", "SCHEMA_VERSION", "Certificate", "FieldError", "IterativeBaseline", "LearnedSet",
+           "SettingsRecord", "SweepRow", "Verification", "Volume"]
 
 #: Version of the ``results.json`` layout written now (docs/results-schema.md).
 SCHEMA_VERSION = 2
@@ -299,18 +300,118 @@ class SweepRow:
         return cls(obj.num("level"), k, n, obj.num("epsilon", 0.0, 1.0), volume, low, high)
 
 
+#: The entries of a ``SettingsRecord`` that come from the ``RolloutSettings`` (the others are the
+#: ``VerifySettings`` fields and whatever else a caller recorded).
+ROLLOUT_KEYS = ("dt", "horizon", "chunk_size")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SettingsRecord(Mapping):
+    """The settings a verification ran with, as ``results.json`` records them (``settings``).
+
+    A read-only mapping of the JSON entries: the ``VerifySettings`` fields, the rollout ``dt``
+    (seconds), ``horizon`` (the resolved horizon, seconds) and ``chunk_size`` (``ROLLOUT_KEYS``),
+    and any other entry, kept as it is (an older file's ``system``, ``checkpoint``, ...; a newer
+    reachjax's additions). The properties read the entries every verification records; the
+    settings objects come back with ``reachjax.verification.VerifySettings.from_record`` and
+    ``reachjax.simulate.RolloutSettings.from_record``. Compares equal to a dict of the same entries.
+    """
+
+    entries: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        if not isinstance(self.entries, Mapping) or not all(isinstance(k, str) for k in self.entries):
+            raise ValueError(f"settings must be a JSON object with string keys; got {_show(self.entries)}")
+        object.__setattr__(self, "entries", dict(self.entries))
+
+    def __getitem__(self, key: str) -> Any:
+        return self.entries[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.entries)
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def __repr__(self) -> str:
+        return f"SettingsRecord({self.entries!r})"
+
+    def _typed(self, key: str, kind: type) -> Any:
+        if key not in self.entries:
+            raise KeyError(f"this settings record has no {key!r} entry (it holds {sorted(self.entries)})")
+        return kind(self.entries[key])
+
+    @property
+    def n(self) -> int:
+        """Rollouts from ``S_0`` for the sweep."""
+        return self._typed("n", int)
+
+    @property
+    def epsilon(self) -> float:
+        """The target bound on the unsafe fraction."""
+        return self._typed("epsilon", float)
+
+    @property
+    def beta(self) -> float:
+        """The confidence parameter."""
+        return self._typed("beta", float)
+
+    @property
+    def selection(self) -> str:
+        """The final-certificate procedure asked for (``"auto"`` or a ``PROCEDURES`` name)."""
+        return self._typed("selection", str)
+
+    @property
+    def seed(self) -> int:
+        """The base of every random stream."""
+        return self._typed("seed", int)
+
+    @property
+    def dt(self) -> float:
+        """The rollouts' Euler step, seconds."""
+        return self._typed("dt", float)
+
+    @property
+    def horizon(self) -> float:
+        """The rollouts' resolved horizon, seconds."""
+        return self._typed("horizon", float)
+
+    def with_entries(self, **entries: Any) -> SettingsRecord:
+        """This record with ``entries`` added (or replaced)."""
+        return SettingsRecord({**self.entries, **entries})
+
+    def to_json(self) -> dict:
+        """The entries as a dict (a deep copy: editing it leaves the record as it was)."""
+        return copy.deepcopy(dict(self.entries))
+
+    @classmethod
+    def from_json(cls, data: Any, path: str = "settings") -> SettingsRecord:
+        """Checked: a JSON object whose recorded ``n``, ``epsilon``, ``beta``, ``dt``, ``horizon``
+        have the right type (a ``FieldError`` naming the field); every entry is kept."""
+        obj = _Obj(data, path, set(data) if isinstance(data, Mapping) else set())
+        for key in ("n", "seed", "chunk_size"):
+            obj.count(key, null=True, default=None)
+        for key in ("epsilon", "beta"):
+            obj.num(key, 0.0, 1.0, strict_lo=True, strict_hi=True, null=True, default=None)
+        for key in ("dt", "horizon"):
+            obj.num(key, 0.0, strict_lo=True, null=True, default=None)
+        obj.text("selection", null=True, default=None)
+        return cls(data)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Verification:
     """What ``verify`` returns; ``to_json`` is the content of ``results.json``.
 
     Attributes:
         system, mode: the problem certified.
-        settings: the verification and rollout settings (JSON of ``VerifySettings`` and
-            ``RolloutSettings``).
+        settings: the verification and rollout settings (a ``SettingsRecord``: the JSON of
+            ``VerifySettings`` and ``RolloutSettings`` with any further entries; a mapping given
+            here is checked and wrapped).
         learned_volume: volume of ``S_0`` from the uniform samples.
         learned_set: the scenario bound of ``S_0`` (None when ``S_0`` is empty).
         sweep: the per-level sweep (Figs. 1-2).
-        certificate: the valid final certificate of ``settings["selection"]``.
+        certificate: the valid final certificate of ``settings.selection``.
         per_level_selection: the paper's per-level pick (``valid=False``: a diagnostic).
         diagnostics: the other valid procedures' results on the same samples, side by side.
             Diagnostics, not certificates: choosing the best of them after the fact is not
@@ -327,7 +428,7 @@ class Verification:
 
     system: str
     mode: Mode
-    settings: Mapping[str, Any]
+    settings: SettingsRecord
     learned_volume: Volume
     learned_set: LearnedSet | None
     sweep: tuple[SweepRow, ...]
@@ -343,6 +444,10 @@ class Verification:
     samples: Mapping[str, np.ndarray] | None = dataclasses.field(default=None, repr=False)
     counterexamples: Any = dataclasses.field(default=None, repr=False)
 
+    def __post_init__(self):
+        if not isinstance(self.settings, SettingsRecord):
+            object.__setattr__(self, "settings", SettingsRecord.from_json(self.settings))
+
     @property
     def empty(self) -> bool:
         """Whether the learned set held none of the uniform samples (nothing to certify)."""
@@ -354,7 +459,7 @@ class Verification:
     def to_json(self) -> dict:
         return {
             "schema_version": SCHEMA_VERSION, "system": self.system, "mode": str(self.mode),
-            "settings": dict(self.settings), "learned_volume": self.learned_volume.to_json(),
+            "settings": self.settings.to_json(), "learned_volume": self.learned_volume.to_json(),
             "learned_set": None if self.learned_set is None else self.learned_set.to_json(),
             "sweep": [row.to_json() for row in self.sweep], "certificate": self.certificate.to_json(),
             "per_level_selection": None if self.per_level_selection is None else self.per_level_selection.to_json(),
@@ -420,8 +525,8 @@ def _from_v2(data: Mapping) -> Verification:
     learned, baseline = data.get("learned_set"), data.get("baseline")
     per_level = data.get("per_level_selection")
     return Verification(
-        obj.text("system"), _mode(obj), obj.mapping("settings"), Volume.from_json(data["learned_volume"],
-                                                                                 "learned_volume"),
+        obj.text("system"), _mode(obj), SettingsRecord.from_json(data["settings"]),
+        Volume.from_json(data["learned_volume"], "learned_volume"),
         None if learned is None else LearnedSet.from_json(learned), _sweep(obj),
         Certificate.from_json(data["certificate"], "certificate", 2),
         None if per_level is None else Certificate.from_json(per_level, "per_level_selection", 2),
@@ -441,7 +546,7 @@ def _from_v1(data: Mapping) -> Verification:
     baseline, per_level = data.get("iterative_baseline"), data.get("per_level_selection")
     wall = obj.num("wall_time_s", 0.0, default=None)
     return Verification(
-        obj.text("system"), _mode(obj), settings,
+        obj.text("system"), _mode(obj), SettingsRecord.from_json(settings),
         Volume.from_json({k: v for k, v in learned.items() if k != "note"}, "learned_volume"),
         None if empty else LearnedSet.from_json(data.get("learned_set"), box),
         _sweep(obj), Certificate.from_json(data["certified"], "certified", 1),

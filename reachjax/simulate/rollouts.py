@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import diffrax
 import jax
@@ -57,6 +58,16 @@ class RolloutSettings:
             raise ValueError(f"chunk_size must be a positive integer; got {self.chunk_size!r}")
         if self.horizon is not None:
             self.num_steps(self.horizon)
+
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> RolloutSettings:
+        """The rollout settings a ``Verification.settings`` record (or its JSON) was made with: its
+        ``dt``, ``horizon`` (the resolved one) and ``chunk_size``; ``extrapolate`` is not recorded
+        (False)."""
+        if not isinstance(record, Mapping) or "dt" not in record:
+            raise TypeError("record must be a SettingsRecord or a mapping with a 'dt' entry (Verification.settings); "
+                            f"got {type(record).__name__}")
+        return cls(dt=record["dt"], horizon=record.get("horizon"), chunk_size=record.get("chunk_size", cls.chunk_size))
 
     def resolve_horizon(self, t_max: float) -> float:
         """The horizon, ``t_max`` by default; beyond ``t_max`` only with ``extrapolate``."""
