@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from experiments import dubins3d, multivehicle, rocket_landing, rocket_landing_nogo
-from reachjax.study.pipeline import policy_for, run_study
+from reachjax.study.pipeline import StudyResult, policy_for, run_study
 from reachjax.study.steps import refit_spread, slice_fields
 from reachjax.zoo import pretrained_path
 
@@ -49,12 +49,15 @@ def test_study_smoke_pipeline(name, tmp_path):
                            "falsify_adjusted", "refit_spread", "pairwise_proofs", "figures"]
     assert saved["refit_spread"] is None and s["adjusted_spread"] is None  # one refit seed: no spread
     for part in ("baseline", "adjusted"):  # the falsifier's section beside each certificate
-        section = saved["falsification"][part]
+        section = saved[part]["falsification"]
         if section is not None:
             with np.load(out / part / "counterexamples.npz") as found:
                 assert section["counterexamples"] == len(found["states"])
             assert section["rollouts"] == study.falsify.budget and section["unconfirmed"] == 0
-    if saved["falsification"]["baseline"] and saved["falsification"]["baseline"]["counterexamples"]:
+    assert "falsification" not in saved and s["falsification"] == {p: saved[p]["falsification"] for p in (
+        "baseline", "adjusted")}  # stored once, in each tube's verification (the summary is its table)
+    assert json.loads(json.dumps(StudyResult.from_json(saved).to_json())) == saved
+    if saved["baseline"]["falsification"] and saved["baseline"]["falsification"]["counterexamples"]:
         assert (out / "fig7_counterexample.png").read_bytes()[:8] == PNG
     if name == "multivehicle":
         proofs = saved["pairwise_proofs"]
@@ -236,3 +239,33 @@ def test_the_paper_eps_preset_is_the_papers_epsilon_on_a_cpu():
         assert default_out_name(name, "paper-eps") == f"{name}_paper-eps"
     assert max_violations(1_000_000, 1e-4, 1e-16) == 29 and max_violations(600_000, 1e-4, 1e-16) == 8
     assert "paper-eps" in presets.STUDY_PRESETS
+
+
+def test_a_study_result_reads_back_what_it_saved_and_the_older_layout():
+    from pathlib import Path
+
+    from reachjax.certificates.results import Verification
+
+    data = json.loads((Path(__file__).parent / "data" / "schema2" / "results.json").read_text())
+    section = data.pop("falsification")
+    base = Verification.from_json({**data, "falsification": None})
+    adjusted = base.replace(falsification=section)
+    result = StudyResult(
+        study="dubins3d", baseline=base, adjusted=adjusted, adjusted_minus_baseline={"estimate": 0.0},
+        retrain_history=[{"step": 5, "loss": 1.0}], pairwise_proofs=None, refit_spread=None,
+        figures={"figure_4": "fig4_brt_slice.png"}, checksums={"labels": "ab", "refit_parameters": "cd"},
+        settings={"beta": 0.02, "verify": {"epsilon": 0.05, "beta": 0.01, "n": 300, "seed": 0, "selection": "auto"}},
+        provenance={"cpu": "x"}, step_seconds={"train": 1.5}, wall_time_s=3.0)
+    saved = json.loads(json.dumps(result.to_json()))
+    assert "falsification" not in saved and saved["adjusted"]["falsification"] == section  # stored once
+    assert saved["summary"]["falsification"] == {"baseline": None, "adjusted": section}
+    back = StudyResult.from_json(saved)
+    assert json.loads(json.dumps(back.to_json())) == saved
+    assert back.adjusted.certificate == adjusted.certificate and back.checksums == result.checksums
+    assert (back.wall_time_s, back.step_seconds, back.retrain_history) == (3.0, {"train": 1.5}, result.retrain_history)
+    # a file of the layout before: the sections at the top level, each verification's null
+    older = {**saved, "falsification": {"baseline": None, "adjusted": section},
+             "adjusted": {**saved["adjusted"], "falsification": None}}
+    assert StudyResult.from_json(older).falsification == {"baseline": None, "adjusted": section}
+    with pytest.raises(ValueError, match=r"lacks \['summary'\]"):
+        StudyResult.from_json({k: v for k, v in saved.items() if k != "summary"})

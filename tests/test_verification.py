@@ -524,6 +524,6 @@ def test_the_settings_record_gives_back_the_typed_settings_and_keeps_unknown_ent
     with pytest.raises(ValueError, match=r"settings\.epsilon"):
         rj.Verification.from_json({**data, "settings": {**data["settings"], "epsilon": "0.05"}})
     with pytest.raises(KeyError, match="no 'epsilon' entry"):
-        SettingsRecord({"n": 3}).epsilon
+        _ = SettingsRecord({"n": 3}).epsilon
     with pytest.raises(TypeError, match="SettingsRecord or a mapping"):
         rj.VerifySettings.from_record([("n", 3)])

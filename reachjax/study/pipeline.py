@@ -116,7 +116,6 @@ class StudyResult:
             each at ``beta / 2`` (the two-tube rule: ``summary()["reported"]`` is the larger).
         adjusted_minus_baseline: the paired volume difference on the same uniform points.
         retrain_history: one row per refit evaluation.
-        falsification: the falsifier's section per tube (None when skipped).
         pairwise_proofs: the multivehicle proofs (None when skipped).
         refit_spread: the adjusted certificate per refit seed with their mean and range
             (``study_steps.refit_spread``; None for one refit seed).
@@ -126,6 +125,9 @@ class StudyResult:
         settings: the study's settings and keys; provenance: the machine.
         step_seconds: wall seconds of each step in this invocation (a cached step takes ~0).
         wall_time_s: the whole invocation.
+
+    The falsifier's section of each tube is that tube's ``Verification.falsification`` (None when
+    skipped); ``falsification`` gathers both.
     """
 
     study: str
@@ -133,7 +135,6 @@ class StudyResult:
     adjusted: Verification
     adjusted_minus_baseline: Mapping[str, Any] | None
     retrain_history: list
-    falsification: Mapping[str, Any]
     pairwise_proofs: Mapping[str, Any] | None
     refit_spread: Mapping[str, Any] | None
     figures: Mapping[str, str]
@@ -142,6 +143,11 @@ class StudyResult:
     provenance: Mapping[str, Any]
     step_seconds: Mapping[str, float]
     wall_time_s: float
+
+    @property
+    def falsification(self) -> dict[str, Any]:
+        """The falsifier's section per tube (``{"baseline": ..., "adjusted": ...}``, None where skipped)."""
+        return {"baseline": self.baseline.falsification, "adjusted": self.adjusted.falsification}
 
     def summary(self) -> dict:
         """The headline numbers: both certificates, the difference, the iterative baseline."""
@@ -158,16 +164,41 @@ class StudyResult:
                     "rounds": base.rounds, "final_round_clean": base.final_round_clean},
                 "adjusted_spread": None if self.refit_spread is None else {
                     k: v for k, v in self.refit_spread.items() if k != "rows"},
-                "falsification": dict(self.falsification), "pairwise_proofs": study_steps.proof_summary(
+                "falsification": self.falsification, "pairwise_proofs": study_steps.proof_summary(
                     self.pairwise_proofs), "checksums": dict(self.checksums), "provenance": dict(self.provenance),
                 "step_seconds": dict(self.step_seconds), "wall_time_s": self.wall_time_s}
 
     def to_json(self) -> dict:
         return {"study": self.study, "summary": self.summary(), "baseline": _strip(self.baseline),
                 "adjusted": _strip(self.adjusted), "retrain_history": list(self.retrain_history),
-                "figures": dict(self.figures), "falsification": dict(self.falsification),
-                "pairwise_proofs": self.pairwise_proofs, "refit_spread": self.refit_spread,
-                "settings": dict(self.settings)}
+                "figures": dict(self.figures), "pairwise_proofs": self.pairwise_proofs,
+                "refit_spread": self.refit_spread, "settings": dict(self.settings)}
+
+    @classmethod
+    def from_json(cls, data: Mapping, *, source: str = "study results") -> StudyResult:
+        """Read what ``to_json`` wrote. The two verifications come back without their sweep and
+        sample-size curves (the file leaves them out); checksums, provenance and timings come from
+        the summary. A file that still holds the falsifier's sections at the top level (written
+        before they moved into each verification) loads too."""
+        keys = ("study", "summary", "baseline", "adjusted")
+        missing = [k for k in keys if not isinstance(data, Mapping) or k not in data]
+        if missing:
+            raise ValueError(f"{source} is not a study's results.json: it lacks {missing}")
+        summary = data["summary"]
+        parts = {part: Verification.from_json(data[part], source=f"{source} ({part})")
+                 for part in ("baseline", "adjusted")}
+        old = data.get("falsification") or {}  # the layout before: the sections beside the verifications
+        for part, result in parts.items():
+            if result.falsification is None and old.get(part) is not None:
+                parts[part] = result.replace(falsification=old[part])
+        return cls(study=str(data["study"]), baseline=parts["baseline"], adjusted=parts["adjusted"],
+                   adjusted_minus_baseline=summary.get("adjusted_minus_baseline"),
+                   retrain_history=list(data.get("retrain_history") or []),
+                   pairwise_proofs=data.get("pairwise_proofs"), refit_spread=data.get("refit_spread"),
+                   figures=dict(data.get("figures") or {}), checksums=dict(summary.get("checksums") or {}),
+                   settings=dict(data.get("settings") or {}), provenance=dict(summary.get("provenance") or {}),
+                   step_seconds=dict(summary.get("step_seconds") or {}),
+                   wall_time_s=float(summary.get("wall_time_s", 0.0)))
 
 
 def _strip(result: Verification) -> dict:
@@ -370,9 +401,9 @@ class _Pipeline:
         study = self.study
         members = study_steps.certified_members(study, policy, refit.value, baseline, adjusted)
         result = StudyResult(
-            study=study.name, baseline=baseline, adjusted=adjusted,
+            study=study.name, baseline=baseline.replace(falsification=_strip_key(found["baseline"])),
+            adjusted=adjusted.replace(falsification=_strip_key(found["adjusted"])),
             adjusted_minus_baseline=paired_volume_difference(*members), retrain_history=refit.history,
-            falsification={"baseline": _strip_key(found["baseline"]), "adjusted": _strip_key(found["adjusted"])},
             pairwise_proofs=proofs, refit_spread=spread, figures=figures or {},
             checksums={"labels": _checksum(labels.as_dict()),
                        "refit_parameters": refit_checksum},
