@@ -110,7 +110,7 @@ def _procedures(eps, beta):
         return P.Samples.from_values(x, v, U_VALUES, beta, "avoid")
 
     def valid(method):
-        return lambda x, v: P.certify(samples(x, v), eps, method)
+        return lambda x, v: P.select_certificate(samples(x, v), eps, method)
 
     def per_level(x, v):
         batch = samples(x, v)

@@ -155,7 +155,7 @@ def _procedure(name, u, x, viol, eps, beta):
         return 0.3
     if name == "grid quantile 16 of 32":
         return float(P.level_grid(P.Samples.from_values(x, viol, u, beta, "avoid"), num=32)[15])
-    c = P.certify(P.Samples.from_values(x, viol, u, beta, "avoid"), eps, name)
+    c = P.select_certificate(P.Samples.from_values(x, viol, u, beta, "avoid"), eps, name)
     return c.level if c.certified else None
 
 

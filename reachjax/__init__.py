@@ -14,7 +14,8 @@ from importlib import metadata as _metadata
 _EXPORTS = {
     **dict.fromkeys(("Certificate", "IterativeBaseline", "LearnedSet", "PROCEDURES", "Samples", "SweepRow",
         "Verification", "Volume", "certify", "conformal_epsilon", "iterative_sample_size", "load_verification",
-        "max_violations", "min_samples", "save_verification", "scenario_epsilon",), "reachjax.certificates"),
+        "max_violations", "min_samples", "save_verification", "scenario_epsilon", "select_certificate",),
+        "reachjax.certificates"),
     **dict.fromkeys(("SafetyFilter", "export_filter", "filter_policy",), "reachjax.deploy"),
     **dict.fromkeys(("GroundTruth", "compare", "grid_value_function", "solve_ground_truth",), "reachjax.grid"),
     **dict.fromkeys(("Mode",), "reachjax.modes"),
@@ -97,6 +98,7 @@ __all__ = [
     "run_study",
     "save_verification",
     "scenario_epsilon",
+    "select_certificate",
     "solve_ground_truth",
     "train",
     "verify",

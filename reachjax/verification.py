@@ -22,7 +22,14 @@ import numpy as np
 
 from reachjax.certificates import scenario as certificates
 from reachjax.certificates.iterative import iterative_baseline
-from reachjax.certificates.procedures import FINAL_CERTIFICATES, Samples, Sweep, certify, largest_volume_at, level_sweep
+from reachjax.certificates.procedures import (
+    FINAL_CERTIFICATES,
+    Samples,
+    Sweep,
+    largest_volume_at,
+    level_sweep,
+    select_certificate,
+)
 from reachjax.certificates.results import Certificate, LearnedSet, SettingsRecord, SweepRow, Verification, Volume
 from reachjax.certificates.volumes import volume_of
 from reachjax.modes import Mode
@@ -54,7 +61,7 @@ class VerifySettings:
         epsilon: target bound on the unsafe fraction.
         beta: the certificate holds with confidence ``1 - beta``.
         volume_samples: uniform test-box samples for volumes (paper: 1e6).
-        selection: valid final-certificate procedure (``reachjax.certificates.procedures.certify``):
+        selection: valid final-certificate procedure (``reachjax.certificates.procedures.select_certificate``):
             ``"auto"`` (default, ``procedures.auto_certificate_method``: at ``beta <= 1e-6``
             the larger of a sequence test and Bonferroni at ``beta / 2`` each; otherwise
             ``adaptive_sequence`` when ``n`` is at least 4 times the fewest samples that can
@@ -177,9 +184,9 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
         learned_set=LearnedSet(k, settings.n, float(certificates.scenario_epsilon(k, settings.n, settings.beta)),
                                settings.beta, nonfinite["count"], int(reused)),
         sweep=sweep_rows(sweep, len(uniform_values)),
-        certificate=certify(samples, settings.epsilon, settings.selection, **options),
+        certificate=select_certificate(samples, settings.epsilon, settings.selection, **options),
         per_level_selection=largest_volume_at(sweep, samples, settings.epsilon),
-        diagnostics={name: certify(samples, settings.epsilon, name) for name in DIAGNOSTIC_PROCEDURES},
+        diagnostics={name: select_certificate(samples, settings.epsilon, name) for name in DIAGNOSTIC_PROCEDURES},
         baseline=_baseline(run, box, settings, uniform_values), sample_size_curves=_curves(samples, settings),
         falsification=None, provenance=info, timings={},
         samples=({"states": states, "values": values, "violations": violations, "uniform_values": uniform_values}

@@ -281,7 +281,7 @@ def test_split_certificate_mechanics():
     assert c.n == test.sum() and c.k == (test & viol[1000:]).sum()
     assert c.epsilon_level == scenario_epsilon(c.k, c.n, BETA) <= 0.01
     assert c.volume.estimate == np.mean(U_VALUES >= c.level)
-    assert P.certify(samples(x, viol, U_VALUES), 0.01, "split") == c
+    assert P.select_certificate(samples(x, viol, U_VALUES), 0.01, "split") == c
     # the test part alone decides: flags flipped in the selection part change nothing there
     flipped = viol.copy()
     flipped[:1000] = False
@@ -326,7 +326,7 @@ def test_fixed_sequence_mechanics():
     assert np.all(np.diff(grid) < 0) and grid[-1] == 0.0      # smallest set first
     none = P.fixed_sequence(samples(x, viol, U_VALUES), 1e-6)
     assert not none.certified and none.level is None and none.volume.estimate == 0.0
-    via = P.certify(samples(x, viol, U_VALUES), 0.01, "fixed_sequence")
+    via = P.select_certificate(samples(x, viol, U_VALUES), 0.01, "fixed_sequence")
     assert via == c
     b = P.bonferroni(samples(x, viol, U_VALUES), 0.01)
     assert b.details["beta_per_level"] == BETA / b.details["grid_size"] and b.epsilon <= 0.01
@@ -368,7 +368,7 @@ def test_recertify():
     rng = np.random.default_rng(8)
     x = rng.random(1000)
     viol = x < 0.2
-    c2 = P.certify(samples(x, viol, U_VALUES, 1e-3), 0.02, "recertify", draw_and_rollout_fn=_draw_fn(0.2, 1))
+    c2 = P.select_certificate(samples(x, viol, U_VALUES, 1e-3), 0.02, "recertify", draw_and_rollout_fn=_draw_fn(0.2, 1))
     assert c2.method == "recertify" and 0.15 < c2.level < 0.2
     assert c2.n == 1000 and c2.epsilon == scenario_epsilon(c2.k, 1000, 1e-3)
 
@@ -420,16 +420,16 @@ def test_options_a_procedure_ignores_are_refused():
     x = np.random.default_rng(1).random(500)
     batch = samples(x, x < 0.01, U_VALUES)
     with pytest.raises(ValueError, match="takes no option levels"):
-        P.certify(batch, 0.05, "split", levels=[0.5])
+        P.select_certificate(batch, 0.05, "split", levels=[0.5])
     with pytest.raises(ValueError, match="takes no option start_rate"):
-        P.certify(batch, 0.05, "adaptive_sequence", start_rate=0.5)
+        P.select_certificate(batch, 0.05, "adaptive_sequence", start_rate=0.5)
     with pytest.raises(ValueError, match="method must be one of"):
-        P.certify(batch, 0.05, "per_level")
+        P.select_certificate(batch, 0.05, "per_level")
 
 
 def test_nothing_certified_says_what_would():
     x = np.random.default_rng(2).random(200)
-    none = P.certify(samples(x, np.zeros(200, bool), U_VALUES, 1e-6), 1e-4, "fixed_sequence")
+    none = P.select_certificate(samples(x, np.zeros(200, bool), U_VALUES, 1e-6), 1e-4, "fixed_sequence")
     need = min_samples(1e-4, 1e-6)
     assert not none.certified and f"{need:,}" in none.note and "there were 200" in none.note
     assert none.volume.estimate == 0.0 and none.volume.total == U_VALUES.size
@@ -451,3 +451,14 @@ def test_best_of_is_valid_where_a_post_hoc_best_of_the_diagnostics_is_not():
     miss, _ = _simulate(q, p, 300, 0.095, {"best_of": _best_of, "post_hoc": post_hoc}, 6, reps=reps)
     assert miss["best_of"] <= upper_limit(BETA, reps), miss
     assert miss["post_hoc"] > miss["best_of"], miss
+
+
+def test_certify_is_a_deprecated_alias_of_select_certificate():
+    import reachjax as rj
+
+    x, viol = np.linspace(0.0, 1.0, 400), np.zeros(400, bool)
+    batch = samples(x, viol, U_VALUES)
+    with pytest.warns(DeprecationWarning, match="select_certificate"):
+        old = P.certify(batch, 0.05, "fixed_sequence")
+    assert old == P.select_certificate(batch, 0.05, "fixed_sequence") and old.certified
+    assert rj.select_certificate is P.select_certificate and "select_certificate" in rj.__all__

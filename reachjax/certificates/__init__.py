@@ -14,6 +14,7 @@ from reachjax.certificates.procedures import Sweep as Sweep
 from reachjax.certificates.procedures import certify as certify
 from reachjax.certificates.procedures import largest_volume_at as largest_volume_at
 from reachjax.certificates.procedures import level_sweep as level_sweep
+from reachjax.certificates.procedures import select_certificate as select_certificate
 from reachjax.certificates.procedures import why_not_certified as why_not_certified
 from reachjax.certificates.results import SCHEMA_VERSION as SCHEMA_VERSION
 from reachjax.certificates.results import Certificate as Certificate

@@ -4,8 +4,9 @@ procedures, each ``procedure(samples, epsilon, **options) -> Certificate``. nump
 ``Samples`` holds one batch of N rollouts from ``S_base``, validated once: oriented scores
 ``s = sign * V`` (``Mode.orient``; ``x in S_delta`` iff ``s >= sign * delta``), violation
 flags in draw order, and the sorted oriented scores of the uniform volume samples. The
-procedures live in ``PROCEDURES``; ``certify`` runs one by name and refuses options it
-does not take. ``"auto"`` resolves to one of them from ``(N, epsilon, beta)`` alone.
+procedures live in ``PROCEDURES``; ``select_certificate`` runs one by name and refuses options
+it does not take (``certify`` is its former, deprecated name). ``"auto"`` resolves to one of
+them from ``(N, epsilon, beta)`` alone.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import dataclasses
 import functools
 import inspect
 import math
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -28,7 +30,7 @@ __all__ = [
     "AUTO_ADAPTIVE_MIN_RATIO", "AUTO_FALLBACK_MAX_BETA", "FINAL_CERTIFICATES", "PROCEDURES", "PROCEDURES_REVISION",
     "SPLIT_SELECT_FRACTION", "LevelRows", "Samples", "Sweep", "adaptive_sequence", "auto_certificate_method", "best_of",
     "bonferroni", "certify", "certify_level", "fixed_sequence", "largest_volume_at", "level_grid", "level_sweep",
-    "recertify", "sequence_or_bonferroni", "split", "why_not_certified",
+    "recertify", "select_certificate", "sequence_or_bonferroni", "split", "why_not_certified",
 ]
 
 #: ``draw_and_rollout_fn(level, n, round_index) -> (values (n,), violations (n,) bool)``: fresh samples of S_level.
@@ -443,9 +445,11 @@ PROCEDURES: dict[str, Callable[..., Certificate]] = {
 FINAL_CERTIFICATES = ("auto", *PROCEDURES)
 
 
-def certify(samples: Samples, epsilon: float, method: str = "auto", **options) -> Certificate:
-    """Run the procedure ``method`` (``"auto"``: ``auto_certificate_method``) on ``samples`` at the
-    target ``epsilon``; an option the procedure does not take is a ValueError naming it."""
+def select_certificate(samples: Samples, epsilon: float, method: str = "auto", **options) -> Certificate:
+    """Run the selection procedure ``method`` (``"auto"``: ``auto_certificate_method``) on
+    ``samples`` at the target ``epsilon``; an option the procedure does not take is a ValueError
+    naming it. (Not ``scenario_epsilon``, the bound of one fixed set, nor the CLI's ``certify``
+    command, which evaluates that bound.)"""
     if method == "auto":
         method = auto_certificate_method(samples.n, epsilon, samples.beta)
     if method not in PROCEDURES:
@@ -457,3 +461,11 @@ def certify(samples: Samples, epsilon: float, method: str = "auto", **options) -
         raise ValueError(f"the {method} procedure takes no option {', '.join(unknown)}; it takes "
                          f"{[p.name for p in accepted] or 'none'}")
     return procedure(samples, epsilon, **options)
+
+
+def certify(samples: Samples, epsilon: float, method: str = "auto", **options) -> Certificate:
+    """Deprecated name of ``select_certificate`` (the same call, with a DeprecationWarning);
+    removed in the next release."""
+    warnings.warn("reachjax certify(samples, ...) is renamed select_certificate(samples, ...); "
+                  "certify will be removed in the next release", DeprecationWarning, stacklevel=2)
+    return select_certificate(samples, epsilon, method, **options)

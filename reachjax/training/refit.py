@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -139,7 +139,7 @@ class Labels:
         return {name: getattr(self, name) for name in LABEL_FIELDS}
 
     @classmethod
-    def from_dict(cls, data) -> Labels:
+    def from_dict(cls, data: Mapping[str, Any]) -> Labels:
         """Labels from a mapping with the ``LABEL_FIELDS`` keys (e.g. an older caller's dict)."""
         missing = [name for name in LABEL_FIELDS if name not in data]
         if missing:
@@ -230,7 +230,7 @@ def with_extra_labels(labels: Labels, states: ArrayLike, costs: ArrayLike, *, re
                                train_costs=np.concatenate([labels.train_costs[:keep], costs]))
 
 
-def as_labels(labels) -> Labels:
+def as_labels(labels: Any) -> Labels:
     """``labels`` itself when it is a ``Labels``; a clear TypeError for the old dict form."""
     if isinstance(labels, Labels):
         return labels
