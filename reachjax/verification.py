@@ -40,6 +40,7 @@ from reachjax.simulate.engine import Engine
 from reachjax.simulate.rollouts import RolloutSettings
 from reachjax.simulate.sampling import SetSampler
 from reachjax.types import PathLike
+from reachjax.util.presets import check_preset, check_study
 from reachjax.util.provenance import provenance_of
 from reachjax.util.safe_load import validate_states
 from reachjax.util.streams import Stream, stream_key
@@ -48,6 +49,19 @@ from reachjax.value.base import Value, as_value, same_problem
 #: Independent random streams of one verification run (``reachjax.util.streams.Stream``).
 STREAM_VOLUME, STREAM_SAMPLES, STREAM_RECERTIFY, STREAM_ITERATIVE = (
     Stream.VOLUME, Stream.SAMPLES, Stream.RECERTIFY, Stream.ITERATIVE)
+#: The ``quick`` preset's target and confidence (``VerifySettings.quick``).
+QUICK_EPSILON, QUICK_BETA = 1e-3, 1e-16
+#: ``quick`` rollouts from the learned set per study, each sized so that its whole study fits 30
+#: minutes on 2 CPU cores (docs/results.md). Multivehicle: the original tube's samples are the
+#: labels inside S_0, so its n needs no rollouts beyond the labels; the smaller networks roll out
+#: faster and get larger n.
+QUICK_N = {"multivehicle": 60_000, "dubins3d": 1_000_000, "rocket_landing": 200_000, "rocket_landing_nogo": 150_000}
+#: ``paper-eps``: the paper's epsilon 1e-4 at beta 1e-16 with n = 1,000,000 rollouts from the
+#: learned set (up to k = 29 violations can still certify epsilon; n = 600,000 would allow 8).
+PAPER_EPS_EPSILON, PAPER_EPS_BETA, PAPER_EPS_N = 1e-4, 1e-16, 1_000_000
+#: The presets' cap on iterative rounds: the method repeats until a round of fresh samples is clean
+#: (ICRA 2023), each round moving the level past the worst violator of the one before.
+ITERATIVE_ROUNDS = 10
 #: Valid procedures run side by side on the same samples as diagnostics (``Verification.diagnostics``).
 DIAGNOSTIC_PROCEDURES = ("sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni")
 
@@ -109,6 +123,43 @@ class VerifySettings:
             raise ValueError(f"sample_size_fractions must lie in (0, 1]; got {self.sample_size_fractions!r}")
         if self.selection not in FINAL_CERTIFICATES:
             raise ValueError(f"selection must be one of {FINAL_CERTIFICATES}; got {self.selection!r}")
+
+    @classmethod
+    def smoke(cls, **overrides: Any) -> VerifySettings:
+        """The ``"smoke"`` study preset: 200 rollouts at epsilon 0.1, beta 0.01 (seconds)."""
+        return cls(**{**dict(n=200, epsilon=0.1, beta=0.01, volume_samples=4096, iterative_rounds=1,
+                             sample_size_fractions=(0.5, 1.0)), **overrides})
+
+    @classmethod
+    def quick(cls, study: str, **overrides: Any) -> VerifySettings:
+        """The ``"quick"`` study preset of ``study`` (a key of ``QUICK_N``): epsilon 1e-3 at beta
+        1e-16 (``QUICK_EPSILON``, ``QUICK_BETA``) with the study's ``n``, sized so that its whole
+        study fits 30 minutes on two CPU cores."""
+        check_study(study, QUICK_N)
+        return cls(**{**dict(n=QUICK_N[study], epsilon=QUICK_EPSILON, beta=QUICK_BETA, volume_samples=200_000,
+                             iterative_rounds=ITERATIVE_ROUNDS), **overrides})
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> VerifySettings:
+        """The ``"paper"`` study preset: the paper's n = 3,684,118 at epsilon 1e-4, beta 1e-16 (GPU scale)."""
+        return cls(**{**dict(n=3_684_118, epsilon=1e-4, beta=1e-16, volume_samples=1_000_000,
+                             iterative_rounds=ITERATIVE_ROUNDS), **overrides})
+
+    @classmethod
+    def paper_eps(cls, **overrides: Any) -> VerifySettings:
+        """The ``"paper-eps"`` study preset: the paper's epsilon and beta with n = ``PAPER_EPS_N`` on a CPU."""
+        return cls(**{**dict(n=PAPER_EPS_N, epsilon=PAPER_EPS_EPSILON, beta=PAPER_EPS_BETA, volume_samples=1_000_000,
+                             iterative_rounds=ITERATIVE_ROUNDS, early_exit=True), **overrides})
+
+    @classmethod
+    def preset(cls, name: str, study: str, **overrides: Any) -> VerifySettings:
+        """The study preset ``name`` (``STUDY_PRESETS``) of ``study`` (a key of ``QUICK_N``, which
+        sizes ``"quick"``), with ``overrides``."""
+        check_study(study, QUICK_N)
+        check_preset(name)
+        if name == "quick":
+            return cls.quick(study, **overrides)
+        return {"smoke": cls.smoke, "paper": cls.paper, "paper-eps": cls.paper_eps}[name](**overrides)
 
     @classmethod
     def from_record(cls, record: Mapping[str, Any]) -> VerifySettings:

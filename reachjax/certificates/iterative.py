@@ -39,7 +39,8 @@ def iterative_baseline(draw_and_rollout_fn, mode: str | Mode, epsilon: float, be
     result's ``epsilon`` is ``scenario_epsilon(0, n, beta)`` for a clean final round, else None
     (the last level was never re-tested). The rounds are sequential tests, so the certificate
     holds at confidence ``1 - rounds * beta`` (``beta_union``): the method's rounds are its cap, so a study
-    sizes ``rounds`` for the method to reach a clean round (experiments/presets.py).
+    sizes ``rounds`` for the method to reach a clean round (``VerifySettings.quick`` and the other
+    presets: ``reachjax.verification.ITERATIVE_ROUNDS``).
     """
     mode = Mode.parse(mode)
     n = int(iterative_sample_size(epsilon, beta)) if n is None else int(n)

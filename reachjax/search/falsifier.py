@@ -40,6 +40,7 @@ import functools
 import math
 import time
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -58,6 +59,7 @@ from reachjax.systems.base import System, wrap_angle
 from reachjax.types import ArrayLike, PathLike
 from reachjax.util.files import atomic_save_npz, atomic_write_json
 from reachjax.util.limits import check_falsify_budget
+from reachjax.util.presets import check_preset
 from reachjax.util.streams import Stream, stream_key
 from reachjax.value.base import HeldControl, Value, as_value, same_problem
 
@@ -133,6 +135,27 @@ class FalsifySettings:
         if self.iterations < 1:
             raise ValueError(f"budget={self.budget} is smaller than one iteration of {self.method} "
                              f"({self.rollouts_per_iteration} trajectories at batch={self.batch})")
+
+    @classmethod
+    def smoke(cls, **overrides: Any) -> FalsifySettings:
+        """The ``"smoke"`` study preset: 64 trajectories in batches of 16."""
+        return cls(**{**dict(budget=64, batch=16), **overrides})
+
+    @classmethod
+    def quick(cls, **overrides: Any) -> FalsifySettings:
+        """The ``"quick"`` (and ``"paper-eps"``) study preset: 4,096 trajectories in batches of 64."""
+        return cls(**{**dict(budget=4096, batch=64), **overrides})
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> FalsifySettings:
+        """The ``"paper"`` study preset: 65,536 trajectories in batches of 1,024."""
+        return cls(**{**dict(budget=65_536, batch=1024), **overrides})
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> FalsifySettings:
+        """The study preset ``name`` (``STUDY_PRESETS``), with ``overrides`` (e.g. ``seed``)."""
+        check_preset(name)
+        return {"smoke": cls.smoke, "quick": cls.quick, "paper": cls.paper, "paper-eps": cls.quick}[name](**overrides)
 
     @property
     def rollouts_per_iteration(self) -> int:

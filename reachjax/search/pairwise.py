@@ -59,12 +59,23 @@ from reachjax.systems.base import smooth_norm, wrap_angle
 from reachjax.systems.dubins_pair import DubinsPair
 from reachjax.systems.multivehicle import PAIRS, MultiVehicle
 from reachjax.types import Array, ArrayLike
+from reachjax.util.presets import check_preset
 from reachjax.util.streams import Stream, stream_key
 from reachjax.value.base import Value, ValueFunction
 
-__all__ = ["PairwiseBRT", "check_horizon", "check_proofs", "euler_allowance", "load_pairwise_brt",
-           "nearest_the_margin", "open_loop_escape", "pair_states", "proven_unsafe_volume", "proven_unsafe_volumes",
-           "refined_resolution", "save_pairwise_brt", "solve_pairwise_brt"]
+__all__ = ["PAIRWISE_RESOLUTIONS", "PairwiseBRT", "check_horizon", "check_proofs", "euler_allowance",
+           "load_pairwise_brt", "nearest_the_margin", "open_loop_escape", "pair_states", "pairwise_resolution",
+           "proven_unsafe_volume", "proven_unsafe_volumes", "refined_resolution", "save_pairwise_brt",
+           "solve_pairwise_brt"]
+
+#: The pair tube's grid (``solve_pairwise_brt``'s ``resolution``) of each study preset.
+PAIRWISE_RESOLUTIONS: dict[str, tuple[int, int, int]] = {
+    "smoke": (21, 21, 16), "quick": (61, 61, 48), "paper": (101, 101, 80), "paper-eps": (61, 61, 48)}
+
+
+def pairwise_resolution(preset: str) -> tuple[int, int, int]:
+    """The pair tube's grid of the study preset ``preset`` (``PAIRWISE_RESOLUTIONS``)."""
+    return PAIRWISE_RESOLUTIONS[check_preset(preset)]
 
 
 def pair_states(states: ArrayLike) -> Array:

@@ -27,6 +27,7 @@ import numpy as np
 from reachjax.systems.base import System, register_static_pytree
 from reachjax.types import Array, ArrayLike
 from reachjax.util.chunking import chunked_map, clip_chunk
+from reachjax.util.presets import check_preset
 from reachjax.util.safe_load import validate_states
 from reachjax.value.base import Value, as_value, closed_loop_dynamics
 
@@ -58,6 +59,16 @@ class RolloutSettings:
             raise ValueError(f"chunk_size must be a positive integer; got {self.chunk_size!r}")
         if self.horizon is not None:
             self.num_steps(self.horizon)
+
+    @classmethod
+    def smoke(cls, **overrides: Any) -> RolloutSettings:
+        """The ``"smoke"`` study preset: a coarse step (0.02 s) in chunks of 128."""
+        return cls(**{**dict(dt=0.02, chunk_size=128), **overrides})
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> RolloutSettings:
+        """The study preset ``name`` (``STUDY_PRESETS``): ``smoke``, else the defaults (the paper's step)."""
+        return cls.smoke(**overrides) if check_preset(name) == "smoke" else cls(**overrides)
 
     @classmethod
     def from_record(cls, record: Mapping[str, Any]) -> RolloutSettings:

@@ -6,7 +6,8 @@ a base key and the step counter: the batch of step ``k`` is drawn with
 uninterrupted one. The host loop (resume, config check, divergence, ``metrics.jsonl``)
 is ``reachjax.training.runner.run_steps``, shared with the outlier-adjusted refit.
 
-Main entry points: ``train``, ``load_trained``, ``preset_settings``; ``make_train_step`` /
+Main entry points: ``train``, ``load_trained``, ``TrainSettings.quick`` / ``.paper`` / ``.smoke``
+(``preset_settings`` looks them up by name); ``make_train_step`` /
 ``init_train_state`` are the directory-free pieces.
 """
 
@@ -44,6 +45,7 @@ from reachjax.value.base import BOUNDARIES, NeuralValue, ValueModel
 from reachjax.value.normalisation import Normalisation, default_normalisation, split_legacy_system_dict
 
 __all__ = [
+    "SMOKE_TRAIN_OVERRIDES",
     "TRAIN_PRESETS",
     "RunDirectoryError",
     "TrainResult",
@@ -63,7 +65,7 @@ __all__ = [
     "trained_horizon",
 ]
 
-#: Named training settings of ``preset_settings``.
+#: Named training settings of ``TrainSettings.preset`` and ``preset_settings``.
 TRAIN_PRESETS = ("quick", "paper")
 #: Settings that may change between a run and its resumption (they do not alter the result).
 MAX_INT32 = 2 ** 31 - 1
@@ -128,6 +130,36 @@ class TrainSettings:
         if self.boundary not in BOUNDARIES:
             raise ValueError(f"boundary must be one of {BOUNDARIES}; got {self.boundary!r}")
 
+    @classmethod
+    def quick(cls, system_name: str, mode: str | None = None, **overrides: Any) -> TrainSettings:
+        """The ``"quick"`` sizes of ``system_name`` (two CPU cores, the exact boundary), with ``overrides``.
+
+        A system without presets of its own (one registered by a user) gets the multivehicle
+        sizes, with a warning naming the systems that have presets."""
+        _check_system_preset(system_name, mode, "quick")
+        return cls(**{**_QUICK.get(system_name, _QUICK["multivehicle"]), **overrides})
+
+    @classmethod
+    def paper(cls, system_name: str, mode: str | None = None, **overrides: Any) -> TrainSettings:
+        """The ``"paper"`` sizes (GPU scale, docs/method.md §3): the shipped Dubins models' for
+        ``dubins3d``, the multivehicle model's for every other system; with ``overrides``."""
+        _check_system_preset(system_name, mode, "paper")
+        return cls(**{**(_PAPER_DUBINS if system_name == "dubins3d" else _PAPER), **overrides})
+
+    @classmethod
+    def smoke(cls, system_name: str, mode: str | None = None, **overrides: Any) -> TrainSettings:
+        """The ``"quick"`` settings shrunk by ``SMOKE_TRAIN_OVERRIDES`` (a tiny network: a whole
+        study in seconds), with ``overrides``."""
+        return cls.quick(system_name, mode, **{**dict(SMOKE_TRAIN_OVERRIDES), **overrides})
+
+    @classmethod
+    def preset(cls, name: str, system_name: str, mode: str | None = None, **overrides: Any) -> TrainSettings:
+        """The named preset ``name`` (one of ``TRAIN_PRESETS``) of ``system_name``, with ``overrides``."""
+        if name not in TRAIN_PRESETS:
+            raise ValueError(f"unknown preset {name!r}; expected one of {list(TRAIN_PRESETS)}")
+        return cls.quick(system_name, mode, **overrides) if name == "quick" else cls.paper(system_name, mode,
+                                                                                           **overrides)
+
     def value_model(self, system: System, normalisation: Normalisation | None = None) -> ValueModel:
         """The SIREN of these settings for ``system`` (``normalisation`` None: the system's default)."""
         return ValueModel(system, self.hidden_features, self.num_hidden_layers, self.boundary,
@@ -161,25 +193,29 @@ _QUICK["rocket_landing_nogo"] = dict(_QUICK["rocket_landing"], pretrain_iters=75
                                      num_steps=6000)
 
 
-def preset_settings(system_name: str, mode: str | None = None, preset: str = "quick") -> TrainSettings:
-    """Named settings for a system: ``"paper"`` (GPU scale, docs/method.md §3) or ``"quick"`` (two CPU cores).
+#: What ``TrainSettings.smoke`` changes in the quick settings (a study's ``train_overrides``).
+SMOKE_TRAIN_OVERRIDES: tuple[tuple[str, Any], ...] = (
+    ("numpoints", 256), ("pretrain_iters", 5), ("counter_end", 10), ("num_steps", 20), ("num_src_samples", 32),
+    ("hidden_features", 16), ("num_hidden_layers", 1), ("checkpoint_every", 10), ("log_every", 5), ("lr", 1e-3))
 
-    A system without presets of its own (one registered by a user) gets the multivehicle
-    sizes, with a warning naming the systems that have presets."""
+
+def _check_system_preset(system_name: str, mode: str | None, preset: str) -> None:
     if system_name not in SYSTEMS:
         raise ValueError(f"unknown system {system_name!r}; expected one of {sorted(SYSTEMS)}")
-    if preset not in TRAIN_PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; expected one of {list(TRAIN_PRESETS)}")
     if mode is not None and Mode.parse(mode) not in SYSTEMS[system_name].modes:
         raise ValueError(f"{system_name} supports mode in {SYSTEMS[system_name].modes}; got {mode!r}")
     if system_name not in _QUICK:
         warnings.warn(f"preset_settings: {system_name!r} has no {preset!r} preset of its own; using generic sizes "
                       f"(the multivehicle {preset} preset). Systems with presets: {', '.join(sorted(_QUICK))}; "
-                      "pass a TrainSettings to size the network and the sampler for it", UserWarning, stacklevel=2)
-    if preset == "paper":
-        return TrainSettings(**(_PAPER_DUBINS if system_name == "dubins3d" else _PAPER))
-    # systems registered by users train at the multivehicle quick sizes
-    return TrainSettings(**_QUICK.get(system_name, _QUICK["multivehicle"]))
+                      "pass a TrainSettings to size the network and the sampler for it", UserWarning, stacklevel=3)
+
+
+def preset_settings(system_name: str, mode: str | None = None, preset: str = "quick") -> TrainSettings:
+    """``TrainSettings.preset(preset, system_name, mode)``: ``"paper"`` (GPU scale) or ``"quick"``
+    (two CPU cores) settings of a system."""
+    if system_name not in SYSTEMS:
+        raise ValueError(f"unknown system {system_name!r}; expected one of {sorted(SYSTEMS)}")
+    return TrainSettings.preset(preset, system_name, mode)
 
 
 # ---------------------------------------------------------------------------- sampler

@@ -32,10 +32,20 @@ from reachjax.training.runner import LoopSettings, run_steps
 from reachjax.types import Array, ArrayLike, PathLike, PyTree
 from reachjax.util.files import atomic_save_npz, atomic_write_json
 from reachjax.util.fingerprint import fingerprint
+from reachjax.util.presets import check_preset, check_study
 from reachjax.util.safe_load import load_npz, read_jsonl
 from reachjax.util.streams import Stream, stream_key
 from reachjax.value.base import NeuralValue, Value, as_value, batched_values
 
+#: The refit gate of the ``quick`` and ``paper-eps`` presets (docs/method.md §7): refit checkpoints
+#: only, ``certified_fraction`` at k = 16 (benchmarks/refit_gate_variance.py: about 0.6x the spread
+#: of k = 0), until 4 evaluations without improvement or the budget.
+GATE: dict[str, Any] = dict(selection="certified_fraction", selection_k=16, patience=4)
+#: ``quick`` labels per study: at least one whole-box iterative round at (1e-3, 1e-16), which they
+#: double as (36,823 rollouts).
+QUICK_LABELS = {"multivehicle": 75_000, "dubins3d": 75_000, "rocket_landing": 150_000, "rocket_landing_nogo": 75_000}
+#: ``paper-eps`` labels: at least one iterative round at epsilon 1e-4 (368,396).
+PAPER_EPS_LABELS = 400_000
 #: Checkpoint-selection criteria of ``retrain`` (see ``RetrainSettings.selection``).
 CHECKPOINT_SELECTIONS = ("max_unsafe_value", "recoverable_volume", "certified_fraction")
 
@@ -104,6 +114,42 @@ class RetrainSettings:
             value = getattr(self, name)
             if not (isinstance(value, int) and value > 0):
                 raise ValueError(f"{name} must be a positive integer; got {value!r}")
+
+    @classmethod
+    def smoke(cls, **overrides: Any) -> RetrainSettings:
+        """The ``"smoke"`` study preset: 200 labels, 10 steps (seconds)."""
+        return cls(**{**dict(num_labels=200, num_steps=10, batch_size=64, eval_every=5, lr=1e-3,
+                             selection="recoverable_volume", patience=1), **overrides})
+
+    @classmethod
+    def quick(cls, study: str, **overrides: Any) -> RetrainSettings:
+        """The ``"quick"`` study preset of ``study`` (a key of ``QUICK_LABELS``): its labels, 1,200
+        steps and the refit gate ``GATE`` (docs/method.md §7)."""
+        check_study(study, QUICK_LABELS)
+        return cls(**{**dict(num_labels=QUICK_LABELS[study], num_steps=1_200, batch_size=2048, eval_every=50,
+                             lr=2e-5, **GATE), **overrides})
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> RetrainSettings:
+        """The ``"paper"`` study preset: 1,000,000 labels, 20,000 steps (GPU scale)."""
+        return cls(**{**dict(num_labels=1_000_000, num_steps=20_000, batch_size=65_000, eval_every=500, lr=2e-5,
+                             selection="recoverable_volume"), **overrides})
+
+    @classmethod
+    def paper_eps(cls, **overrides: Any) -> RetrainSettings:
+        """The ``"paper-eps"`` study preset: ``PAPER_EPS_LABELS`` labels, 4,000 steps and the gate."""
+        return cls(**{**dict(num_labels=PAPER_EPS_LABELS, num_steps=4_000, batch_size=4096, eval_every=100,
+                             lr=2e-5, **GATE), **overrides})
+
+    @classmethod
+    def preset(cls, name: str, study: str, **overrides: Any) -> RetrainSettings:
+        """The study preset ``name`` (``STUDY_PRESETS``) of ``study`` (a key of ``QUICK_LABELS``,
+        which sizes ``"quick"``), with ``overrides``."""
+        check_study(study, QUICK_LABELS)
+        check_preset(name)
+        if name == "quick":
+            return cls.quick(study, **overrides)
+        return {"smoke": cls.smoke, "paper": cls.paper, "paper-eps": cls.paper_eps}[name](**overrides)
 
 
 #: The arrays of a ``Labels`` (also the entries of its npz file, beside ``meta``).
