@@ -104,15 +104,15 @@ def main(argv=None) -> int:
         tag = f"{name}_{mode}"
         value = model.bind(load_params(args.params, tag))
         out = parallel.sample_and_count(value, key, 45, settings, delta=delta)
-        for field, array in out.items():
+        for field, array in out.as_dict().items():
             results[f"{tag}/{field}"] = np.asarray(array)
         counts = parallel.sample_and_count(value, key, 45, settings, delta=delta, return_arrays=False)
-        results[f"{tag}/k_counts_only"] = np.int64(counts["k"])
+        results[f"{tag}/k_counts_only"] = np.int64(counts.k)
         if delta is not None:  # the early-exit path (once: each path is one more compilation)
             ee = parallel.sample_and_count(value, key, 45, settings, delta=delta, early_exit=True,
                                            prune_unreachable=True)
-            results[f"{tag}/k_early_exit"] = np.int64(ee["k"])
-            results[f"{tag}/unsafe_early_exit"] = ee["unsafe"]
+            results[f"{tag}/k_early_exit"] = np.int64(ee.k)
+            results[f"{tag}/unsafe_early_exit"] = ee.unsafe
     results.update(_verify_everywhere(Path(args.out).with_suffix("") / f"p{jax.process_index()}"))
     if jax.process_index() == 0:
         from reachjax.util.files import atomic_save_npz

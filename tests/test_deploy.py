@@ -22,7 +22,6 @@ from reachjax.deploy import (
     box_qp,
     export_filter,
     filter_policy,
-    rollout_arrays,
     simulate_exported,
     simulate_filter,
 )
@@ -194,8 +193,9 @@ def test_the_filtered_loop_is_a_policy_rollouts_and_verify_take(siren):
     assert policy.fingerprint() != other.fingerprint() != siren.fingerprint()
     settings = RolloutSettings(dt=0.05, chunk_size=64)
     x = np.asarray(_states(64, seed=7))
-    values, costs, unsafe = rollout_arrays(rollout(policy, x, settings), "values", "costs", "unsafe")
-    pure_values, pure_costs = rollout_arrays(rollout(siren, x, settings), "values", "costs")
+    filtered, pure = rollout(policy, x, settings), rollout(siren, x, settings)
+    values, costs, unsafe = np.asarray(filtered.values), np.asarray(filtered.costs), np.asarray(filtered.unsafe)
+    pure_values, pure_costs = np.asarray(pure.values), np.asarray(pure.costs)
     np.testing.assert_array_equal(values, pure_values)  # the set's value, at the horizon
     assert not np.array_equal(costs, pure_costs)  # a different closed loop
     loop = simulate_filter(policy, x, settings, keep=2)  # the demo's simulator: the same loop

@@ -140,25 +140,25 @@ def test_sharded_paths_match_rollout_bitwise(small):
     out = sample_and_count(value, key, 45, settings)
     expected_states = np.stack([np.asarray(system.sample_test_box(jax.random.fold_in(key, i), 1)[0])
                                 for i in range(45)])
-    np.testing.assert_array_equal(out["states"], expected_states)
-    np.testing.assert_array_equal(out["indices"], np.arange(45))
-    full = rollout(value, out["states"], settings)
+    np.testing.assert_array_equal(out.states, expected_states)
+    np.testing.assert_array_equal(out.indices, np.arange(45))
+    full = rollout(value, out.states, settings)
     for name in ("values", "costs", "unsafe"):
-        np.testing.assert_array_equal(out[name], getattr(full, name))
-    assert out["k"] == int(full.unsafe.sum()) and 0 < out["k"] < 45
-    sharded = sharded_rollout(value, out["states"], settings, per_device_chunk=8)
+        np.testing.assert_array_equal(getattr(out, name), getattr(full, name))
+    assert out.k == int(full.unsafe.sum()) and 0 < out.k < 45
+    sharded = sharded_rollout(value, out.states, settings, per_device_chunk=8)
     for name in ("values", "costs", "unsafe"):
         np.testing.assert_array_equal(getattr(sharded, name), getattr(full, name))
-    exits = sharded_early_exit_rollout(value, out["states"], settings, prune_unreachable=True)
-    plain = early_exit_rollout(value, out["states"], settings, prune_unreachable=True)
+    exits = sharded_early_exit_rollout(value, out.states, settings, prune_unreachable=True)
+    plain = early_exit_rollout(value, out.states, settings, prune_unreachable=True)
     for name in ("unsafe", "steps", "cost_bounds"):
         np.testing.assert_array_equal(getattr(exits, name), getattr(plain, name))
     np.testing.assert_array_equal(exits.unsafe, full.unsafe)
     # a continued stream: samples 45.. equal the tail of a longer run
     more = sample_and_count(value, key, 60, settings)
     tail = sample_and_count(value, key, 15, settings, start_index=45)
-    np.testing.assert_array_equal(tail["costs"], more["costs"][45:])
-    assert out["k"] + tail["k"] == more["k"]
+    np.testing.assert_array_equal(tail.costs, more.costs[45:])
+    assert out.k + tail.k == more.k
 
 
 def test_rejection_sampling_of_level_set(small):
@@ -166,12 +166,12 @@ def test_rejection_sampling_of_level_set(small):
     key = jax.random.PRNGKey(3)
     delta = 0.0
     out = sample_and_count(value, key, 20, settings, delta=delta)
-    cand = sample_and_count(value, key, out["num_candidates"], settings)
-    inside = value.system.mode.in_safe_set(cand["values"], delta)
-    assert inside[-1] and inside.sum() == 20 and out["num_candidates"] > 20  # first 20 accepted, in order
-    np.testing.assert_array_equal(out["indices"], np.flatnonzero(inside))
-    np.testing.assert_array_equal(out["costs"], cand["costs"][inside])
-    assert out["k"] == int(cand["unsafe"][inside].sum())
+    cand = sample_and_count(value, key, out.num_candidates, settings)
+    inside = value.system.mode.in_safe_set(cand.values, delta)
+    assert inside[-1] and inside.sum() == 20 and out.num_candidates > 20  # first 20 accepted, in order
+    np.testing.assert_array_equal(out.indices, np.flatnonzero(inside))
+    np.testing.assert_array_equal(out.costs, cand.costs[inside])
+    assert out.k == int(cand.unsafe[inside].sum())
     with pytest.raises(ValueError, match="fell in S_delta"):
         sample_and_count(value, key, 5, settings, delta=-1e9, max_candidates=50)
 
@@ -188,4 +188,4 @@ def test_bad_arguments(small):
         sample_and_count(value, jax.random.PRNGKey(0), 3, settings, prune_unreachable=True)
     assert device_mesh().axis_names == ("batch",)
     empty = sample_and_count(value, jax.random.PRNGKey(0), 0, settings)
-    assert empty["k"] == 0 and empty["states"].shape == (0, 3)
+    assert empty.k == 0 and empty.states.shape == (0, 3)

@@ -6,7 +6,6 @@ as a policy ``verify`` certifies, and one exported artifact (StableHLO modules a
 from reachjax.deploy.closed_loop import ClosedLoop as ClosedLoop
 from reachjax.deploy.closed_loop import Rate as Rate
 from reachjax.deploy.closed_loop import certified_states as certified_states
-from reachjax.deploy.closed_loop import rollout_arrays as rollout_arrays
 from reachjax.deploy.closed_loop import simulate_exported as simulate_exported
 from reachjax.deploy.closed_loop import simulate_filter as simulate_filter
 from reachjax.deploy.export import Artifact as Artifact

@@ -18,7 +18,6 @@ import numpy as np
 from reachjax.certificates.scenario import clopper_pearson_interval
 from reachjax.deploy.filter import FilteredPolicy, SafetyFilter
 from reachjax.simulate.rollouts import (
-    Rollouts,
     RolloutSettings,
     running_cost_init,
     running_cost_update,
@@ -29,13 +28,7 @@ from reachjax.systems.base import System
 from reachjax.util.chunking import chunked_map, clip_chunk
 from reachjax.util.safe_load import validate_states
 
-__all__ = ["ClosedLoop", "Rate", "certified_states", "rollout_arrays", "simulate_exported", "simulate_filter"]
-
-
-def rollout_arrays(out: Rollouts, *names: str) -> tuple[np.ndarray, ...]:
-    """The arrays ``names`` (``"unsafe"``, ``"costs"``, ``"values"``...) of what ``rollout``
-    returns: the one place this package and its tests read rollout results."""
-    return tuple(np.asarray(getattr(out, name)) for name in names)
+__all__ = ["ClosedLoop", "Rate", "certified_states", "simulate_exported", "simulate_filter"]
 
 
 @dataclasses.dataclass(frozen=True)

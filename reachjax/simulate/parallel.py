@@ -20,6 +20,7 @@ gathered with ``multihost_utils.process_allgather``. Only process 0 writes resul
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 from collections.abc import Callable
@@ -37,9 +38,17 @@ from reachjax.util.chunking import chunked_map, clip_chunk
 from reachjax.util.safe_load import validate_states
 from reachjax.value.base import Value, as_value
 
-__all__ = ["AXIS", "device_mesh", "initialize_distributed",
-           "sample_and_count", "sharded_early_exit_rollout", "sharded_rollout", "sharded_values",
-           "wait_for_coordinator"]
+__all__ = [
+    "AXIS",
+    "SampleCounts",
+    "device_mesh",
+    "initialize_distributed",
+    "sample_and_count",
+    "sharded_early_exit_rollout",
+    "sharded_rollout",
+    "sharded_values",
+    "wait_for_coordinator",
+]
 
 #: Name of the single mesh axis.
 AXIS = "batch"
@@ -324,6 +333,28 @@ def sharded_early_exit_rollout(value: Value, states,
                               slot_granule=mesh.size, **kwargs)
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class SampleCounts:
+    """What ``sample_and_count`` returns: ``k`` violations among ``n`` rollouts of accepted samples,
+    ``num_candidates`` test-box indices drawn, and (with ``return_arrays``; None otherwise) the
+    per-sample numpy arrays in index order: ``indices`` ``(n,)`` uint32 global sample indices,
+    ``states`` ``(n, d)``, ``values`` ``(n,)`` ``V(T, x)``, ``costs`` ``(n,)`` rollout costs (NaN
+    where an early-exit rollout decided early), ``unsafe`` ``(n,)`` bool."""
+
+    n: int
+    k: int
+    num_candidates: int
+    indices: np.ndarray | None = None
+    states: np.ndarray | None = None
+    values: np.ndarray | None = None
+    costs: np.ndarray | None = None
+    unsafe: np.ndarray | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """The counts and the arrays present, by name (``n``, ``k``, ``num_candidates``, ``indices``, ...)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if getattr(self, f.name) is not None}
+
+
 def sample_and_count(value: Value, key, n: int,
                      settings: RolloutSettings = RolloutSettings(), *,
                      per_device_chunk: int | None = None, mesh: Mesh | None = None,
@@ -355,7 +386,7 @@ def sample_and_count(value: Value, key, n: int,
         max_candidates: give up (ValueError) after this many candidates (default 1000 n + 10^5).
 
     Returns:
-        dict: ``n``, ``k`` (violations), ``num_candidates`` (indices drawn), and, with
+        a ``SampleCounts``: ``n``, ``k`` (violations), ``num_candidates`` (indices drawn), and, with
         ``return_arrays``, numpy ``indices``, ``states``, ``values``, ``costs``, ``unsafe``.
     """
     if not (isinstance(n, (int, np.integer)) and n >= 0):
@@ -390,16 +421,16 @@ def sample_and_count(value: Value, key, n: int,
                                          prune_unreachable=prune_unreachable)
     else:
         out = sharded_rollout(value, arrays["states"], settings, per_device_chunk=chunk, mesh=mesh)
-    result = {"n": int(n), "k": int(out.unsafe.sum()), "num_candidates": num_candidates}
-    if return_arrays:
-        result.update(arrays, costs=out.costs, unsafe=out.unsafe)
-    return result
+    if not return_arrays:
+        return SampleCounts(int(n), int(out.unsafe.sum()), num_candidates)
+    return SampleCounts(int(n), int(out.unsafe.sum()), num_candidates, costs=np.asarray(out.costs),
+                        unsafe=np.asarray(out.unsafe), **arrays)
 
 
 _NAMES = ("indices", "states", "values", "costs")
 
 
-def _count_uniform(rep_value, system, draw, n, size, start_index, times, dt, mesh, return_arrays) -> dict:
+def _count_uniform(rep_value, system, draw, n, size, start_index, times, dt, mesh, return_arrays) -> SampleCounts:
     """``sample_and_count`` of the whole test box: every draw rolled out, violations summed on the mesh."""
     rep_times = _global(times, mesh, P())
     k, num_candidates, parts = 0, 0, []
@@ -412,11 +443,10 @@ def _count_uniform(rep_value, system, draw, n, size, start_index, times, dt, mes
         num_candidates += m
         if return_arrays:
             parts.append((indices[:m], _to_host(states)[:m], _to_host(values)[:m], _to_host(costs)[:m]))
-    result: dict[str, Any] = {"n": int(n), "k": k, "num_candidates": num_candidates}
-    if return_arrays:
-        arrays = _concat(parts, _NAMES, system.state_dim)
-        result.update(arrays, unsafe=np.asarray(system.violation(arrays["costs"])))
-    return result
+    if not return_arrays:
+        return SampleCounts(int(n), k, num_candidates)
+    arrays = _concat(parts, _NAMES, system.state_dim)
+    return SampleCounts(int(n), k, num_candidates, unsafe=np.asarray(system.violation(arrays["costs"])), **arrays)
 
 
 def _candidates_in_set(system, draw, n, size, start_index, delta, max_candidates):
