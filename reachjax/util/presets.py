@@ -7,6 +7,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 __all__ = ["STUDY_PRESETS", "check_preset", "check_study"]
 
 #: The study presets, in order of size.
@@ -20,7 +22,7 @@ def check_preset(preset: str) -> str:
     return preset
 
 
-def check_study(study: str, known) -> str:
+def check_study(study: str, known: Mapping[str, object]) -> str:
     """``study`` itself when ``known`` (a mapping by study name) has it; a ValueError naming them otherwise."""
     if study not in known:
         raise ValueError(f"unknown study {study!r}; expected one of {sorted(known)}")
