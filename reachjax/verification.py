@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
@@ -24,11 +24,19 @@ import numpy as np
 
 from reachjax.certificates import scenario as certificates
 from reachjax.certificates.iterative import iterative_baseline
-from reachjax.certificates.procedures import FINAL_CERTIFICATES, Samples, Sweep, certify, largest_volume_at, level_sweep
+from reachjax.certificates.procedures import (
+    FINAL_CERTIFICATES,
+    Samples,
+    Sweep,
+    largest_volume_at,
+    level_sweep,
+    select_certificate,
+)
 from reachjax.certificates.results import (
     TUBE_FORMS,
     Certificate,
     LearnedSet,
+    SettingsRecord,
     SweepRow,
     TubeCertificate,
     TubeSlice,
@@ -44,6 +52,7 @@ from reachjax.simulate.engine import Engine
 from reachjax.simulate.rollouts import RolloutSettings, time_to_go_schedule
 from reachjax.simulate.sampling import SetSampler
 from reachjax.types import PathLike
+from reachjax.util.presets import check_preset, check_study
 from reachjax.util.provenance import provenance_of
 from reachjax.util.safe_load import validate_states
 from reachjax.util.streams import Stream, stream_key
@@ -52,6 +61,19 @@ from reachjax.value.base import Value, as_value, same_problem
 #: Independent random streams of one verification run (``reachjax.util.streams.Stream``).
 STREAM_VOLUME, STREAM_SAMPLES, STREAM_RECERTIFY, STREAM_ITERATIVE = (
     Stream.VOLUME, Stream.SAMPLES, Stream.RECERTIFY, Stream.ITERATIVE)
+#: The ``quick`` preset's target and confidence (``VerifySettings.quick``).
+QUICK_EPSILON, QUICK_BETA = 1e-3, 1e-16
+#: ``quick`` rollouts from the learned set per study, each sized so that its whole study fits 30
+#: minutes on 2 CPU cores (docs/results.md). Multivehicle: the original tube's samples are the
+#: labels inside S_0, so its n needs no rollouts beyond the labels; the smaller networks roll out
+#: faster and get larger n.
+QUICK_N = {"multivehicle": 60_000, "dubins3d": 1_000_000, "rocket_landing": 200_000, "rocket_landing_nogo": 150_000}
+#: ``paper-eps``: the paper's epsilon 1e-4 at beta 1e-16 with n = 1,000,000 rollouts from the
+#: learned set (up to k = 29 violations can still certify epsilon; n = 600,000 would allow 8).
+PAPER_EPS_EPSILON, PAPER_EPS_BETA, PAPER_EPS_N = 1e-4, 1e-16, 1_000_000
+#: The presets' cap on iterative rounds: the method repeats until a round of fresh samples is clean
+#: (ICRA 2023), each round moving the level past the worst violator of the one before.
+ITERATIVE_ROUNDS = 10
 #: Valid procedures run side by side on the same samples as diagnostics (``Verification.diagnostics``).
 DIAGNOSTIC_PROCEDURES = ("sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni")
 
@@ -65,7 +87,7 @@ class VerifySettings:
         epsilon: target bound on the unsafe fraction.
         beta: the certificate holds with confidence ``1 - beta``.
         volume_samples: uniform test-box samples for volumes (paper: 1e6).
-        selection: valid final-certificate procedure (``reachjax.certificates.procedures.certify``):
+        selection: valid final-certificate procedure (``reachjax.certificates.procedures.select_certificate``):
             ``"auto"`` (default, ``procedures.auto_certificate_method``: at ``beta <= 1e-6``
             the larger of a sequence test and Bonferroni at ``beta / 2`` each; otherwise
             ``adaptive_sequence`` when ``n`` is at least 4 times the fewest samples that can
@@ -113,6 +135,55 @@ class VerifySettings:
             raise ValueError(f"sample_size_fractions must lie in (0, 1]; got {self.sample_size_fractions!r}")
         if self.selection not in FINAL_CERTIFICATES:
             raise ValueError(f"selection must be one of {FINAL_CERTIFICATES}; got {self.selection!r}")
+
+    @classmethod
+    def smoke(cls, **overrides: Any) -> VerifySettings:
+        """The ``"smoke"`` study preset: 200 rollouts at epsilon 0.1, beta 0.01 (seconds)."""
+        return cls(**{**dict(n=200, epsilon=0.1, beta=0.01, volume_samples=4096, iterative_rounds=1,
+                             sample_size_fractions=(0.5, 1.0)), **overrides})
+
+    @classmethod
+    def quick(cls, study: str, **overrides: Any) -> VerifySettings:
+        """The ``"quick"`` study preset of ``study`` (a key of ``QUICK_N``): epsilon 1e-3 at beta
+        1e-16 (``QUICK_EPSILON``, ``QUICK_BETA``) with the study's ``n``, sized so that its whole
+        study fits 30 minutes on two CPU cores."""
+        check_study(study, QUICK_N)
+        return cls(**{**dict(n=QUICK_N[study], epsilon=QUICK_EPSILON, beta=QUICK_BETA, volume_samples=200_000,
+                             iterative_rounds=ITERATIVE_ROUNDS), **overrides})
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> VerifySettings:
+        """The ``"paper"`` study preset: the paper's n = 3,684,118 at epsilon 1e-4, beta 1e-16 (GPU scale)."""
+        return cls(**{**dict(n=3_684_118, epsilon=1e-4, beta=1e-16, volume_samples=1_000_000,
+                             iterative_rounds=ITERATIVE_ROUNDS), **overrides})
+
+    @classmethod
+    def paper_eps(cls, **overrides: Any) -> VerifySettings:
+        """The ``"paper-eps"`` study preset: the paper's epsilon and beta with n = ``PAPER_EPS_N`` on a CPU."""
+        return cls(**{**dict(n=PAPER_EPS_N, epsilon=PAPER_EPS_EPSILON, beta=PAPER_EPS_BETA, volume_samples=1_000_000,
+                             iterative_rounds=ITERATIVE_ROUNDS, early_exit=True), **overrides})
+
+    @classmethod
+    def preset(cls, name: str, study: str, **overrides: Any) -> VerifySettings:
+        """The study preset ``name`` (``STUDY_PRESETS``) of ``study`` (a key of ``QUICK_N``, which
+        sizes ``"quick"``), with ``overrides``."""
+        check_study(study, QUICK_N)
+        check_preset(name)
+        if name == "quick":
+            return cls.quick(study, **overrides)
+        return {"smoke": cls.smoke, "paper": cls.paper, "paper-eps": cls.paper_eps}[name](**overrides)
+
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> VerifySettings:
+        """The settings a ``Verification.settings`` record (or its JSON) was made with: its entries
+        named after fields (a field it lacks takes its default; the other entries are ignored)."""
+        if not isinstance(record, Mapping):
+            raise TypeError(f"record must be a SettingsRecord or a mapping (Verification.settings); "
+                            f"got {type(record).__name__}")
+        values = {f.name: record[f.name] for f in dataclasses.fields(cls) if f.name in record}
+        if "sample_size_fractions" in values:
+            values["sample_size_fractions"] = tuple(values["sample_size_fractions"])
+        return cls(**values)
 
 
 def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None = None,
@@ -184,9 +255,9 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
         learned_set=LearnedSet(k, settings.n, float(certificates.scenario_epsilon(k, settings.n, settings.beta)),
                                settings.beta, nonfinite["count"], int(reused)),
         sweep=sweep_rows(sweep, len(uniform_values)),
-        certificate=certify(samples, settings.epsilon, settings.selection, **options),
+        certificate=select_certificate(samples, settings.epsilon, settings.selection, **options),
         per_level_selection=largest_volume_at(sweep, samples, settings.epsilon),
-        diagnostics={name: certify(samples, settings.epsilon, name) for name in DIAGNOSTIC_PROCEDURES},
+        diagnostics={name: select_certificate(samples, settings.epsilon, name) for name in DIAGNOSTIC_PROCEDURES},
         baseline=_baseline(run, box, settings, uniform_values), sample_size_curves=_curves(samples, settings),
         falsification=None, provenance=info, timings={},
         samples=({"states": states, "values": values, "violations": violations, "uniform_values": uniform_values}
@@ -242,9 +313,9 @@ class _Run:
         return v, self.roll(x)
 
 
-def _settings_json(settings: VerifySettings, rollout_settings: RolloutSettings, horizon: float) -> dict:
-    return {**dataclasses.asdict(settings), "dt": rollout_settings.dt, "horizon": horizon,
-            "chunk_size": rollout_settings.chunk_size}
+def _settings_json(settings: VerifySettings, rollout_settings: RolloutSettings, horizon: float) -> SettingsRecord:
+    return SettingsRecord({**dataclasses.asdict(settings), "dt": rollout_settings.dt, "horizon": horizon,
+                           "chunk_size": rollout_settings.chunk_size})
 
 
 def _baseline(run: _Run, box, settings: VerifySettings, uniform_values):
@@ -558,8 +629,8 @@ def _verify_per_slice(run, times, settings, rollout_settings, return_samples, in
         x, values = sampler.inside(0.0, settings.n, _draw_budget(settings, settings.n, learned_volume.estimate))
         nonfinite = {"count": 0}
         violations = np.asarray(run.roll(x, rollout_settings=rs, nonfinite=nonfinite), bool)
-        cert = certify(Samples.from_values(values, violations, uniform_values, beta_each, run.mode),
-                       settings.epsilon, settings.selection)
+        cert = select_certificate(Samples.from_values(values, violations, uniform_values, beta_each, run.mode),
+                                  settings.epsilon, settings.selection)
         slices.append(TubeSlice(t, cert, learned_volume, int(violations.sum()), settings.n))
         last = (rs, learned_volume, {"states": x, "values": values, "violations": violations,
                                      "uniform_values": uniform_values}, nonfinite["count"])
@@ -580,16 +651,16 @@ def _tube_result(run, settings, rs, tube, learned_volume, samples, nonfinite, in
     sample_set = Samples.from_values(values, violations, uniform_values, tube.beta_each, run.mode)
     sweep = level_sweep(sample_set)
     k = int(np.sum(violations))
-    settings_json = {**_settings_json(settings, rs, rs.resolve_horizon(run.system.t_max)), "times": {"form": tube.form,
-                                                                                   "times": list(tube.times)}}
+    settings_json = _settings_json(settings, rs, rs.resolve_horizon(run.system.t_max)).with_entries(
+        times={"form": tube.form, "times": list(tube.times)})
     result = Verification(
         system=run.system.name, mode=run.mode, settings=settings_json, learned_volume=learned_volume,
         learned_set=LearnedSet(k, settings.n, float(certificates.scenario_epsilon(k, settings.n, tube.beta_each)),
                                tube.beta_each, int(nonfinite), 0),
         sweep=sweep_rows(sweep, len(uniform_values)),
-        certificate=_tube_guarantee(certify(sample_set, settings.epsilon, settings.selection), tube),
+        certificate=_tube_guarantee(select_certificate(sample_set, settings.epsilon, settings.selection), tube),
         per_level_selection=largest_volume_at(sweep, sample_set, settings.epsilon),
-        diagnostics={name: certify(sample_set, settings.epsilon, name) for name in DIAGNOSTIC_PROCEDURES},
+        diagnostics={name: select_certificate(sample_set, settings.epsilon, name) for name in DIAGNOSTIC_PROCEDURES},
         baseline=None, sample_size_curves=_curves(sample_set, settings), falsification=None, provenance=info,
         timings={"wall_time_s": time.time() - started}, tube=tube,
         samples=samples if return_samples else None)
