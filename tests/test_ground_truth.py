@@ -416,3 +416,42 @@ def test_a_tiny_time_step_is_refused_with_an_estimate_before_solving():
         GV.grid_value_function(system, 9, time_step=0.5, max_values=1_000)
     with pytest.raises(ValueError, match="more than max_values=1,000"):
         G.solve_tube(system, 9, [0.5, 1.0], max_values=1_000)
+
+
+def _affine_ground_truth(mode):
+    """A synthetic grid 'solution' ``V(x, T) = x_0 - 0.2`` (multilinear interpolation is exact on it)."""
+    system = make_system("dubins3d", mode)
+    states = G.lattice_states(system, (5, 7, 6))
+    return G.GroundTruth(states=states, values=(states[..., 0] - 0.2).astype(np.float32), system=system)
+
+
+def test_truly_unsafe_fraction_counts_the_grid_brt_by_hand():
+    gt = _affine_ground_truth("avoid")
+    # x_0 = -0.9, 0.05, 0.19 (unsafe: V <= 0), 0.21, 0.9 (safe); y and th off the lattice
+    states = np.array([[-0.9, 0.13, 0.4], [0.05, -0.71, 3.0], [0.19, 0.33, -2.9], [0.21, 0.0, 0.0],
+                       [0.9, 0.5, 1.0]], np.float32)
+    np.testing.assert_allclose(GM.grid_values_at(gt, states), states[:, 0] - 0.2, atol=1e-6)
+    got = GM.truly_unsafe_fraction(gt, states, confidence=0.9)
+    assert (got.count, got.n, got.fraction, got.confidence) == (3, 5, 0.6, 0.9)
+    assert 0 < got.lower < 0.6 < got.upper < 1
+    # closed forms of the exact interval at the extremes: 0 of n -> (0, 1 - (a/2)^(1/n)); n of n -> ((a/2)^(1/n), 1)
+    none = GM.truly_unsafe_fraction(gt, states[3:], confidence=0.9)
+    assert (none.count, none.lower) == (0, 0.0)
+    np.testing.assert_allclose(none.upper, 1 - 0.05 ** (1 / 2), rtol=1e-9)
+    every = GM.truly_unsafe_fraction(gt, states[:3], confidence=0.9)
+    assert (every.count, every.upper) == (3, 1.0)
+    np.testing.assert_allclose(every.lower, 0.05 ** (1 / 3), rtol=1e-9)
+    assert json.loads(json.dumps(got.as_dict()))["count"] == 3
+    # reach: unsafe is outside the reach tube {V <= 0}, i.e. V >= 0
+    reach = GM.truly_unsafe_fraction(_affine_ground_truth("reach"), states)
+    assert reach.count == 2  # x_0 = 0.21, 0.9
+
+
+def test_truly_unsafe_fraction_refuses_bad_states():
+    gt = _affine_ground_truth("avoid")
+    with pytest.raises(ValueError, match=r"states must be an \(m, 3\) array"):
+        GM.truly_unsafe_fraction(gt, np.zeros((4, 2)))
+    with pytest.raises(ValueError, match=r"m >= 1"):
+        GM.truly_unsafe_fraction(gt, np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        GM.truly_unsafe_fraction(gt, np.full((2, 3), np.nan))

@@ -2,9 +2,12 @@
 metrics of a learned tube against it.
 """
 
+from reachjax.grid.metrics import TrulyUnsafe as TrulyUnsafe
 from reachjax.grid.metrics import brt_metrics as brt_metrics
 from reachjax.grid.metrics import compare as compare
 from reachjax.grid.metrics import grid_brt_agreement as grid_brt_agreement
+from reachjax.grid.metrics import grid_values_at as grid_values_at
+from reachjax.grid.metrics import truly_unsafe_fraction as truly_unsafe_fraction
 from reachjax.grid.solve import GroundTruth as GroundTruth
 from reachjax.grid.solve import Resolution as Resolution
 from reachjax.grid.solve import load_ground_truth as load_ground_truth

@@ -3,12 +3,14 @@ volume-weighted IoU, false-safe and false-unsafe fractions, and agreement on sta
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from reachjax.certificates.scenario import clopper_pearson_interval
 from reachjax.grid.solve import GroundTruth, check_ground_truth
 from reachjax.grid.value import GridInterpolant
 from reachjax.systems import System, system_to_dict
@@ -16,7 +18,76 @@ from reachjax.types import ArrayLike
 from reachjax.util.chunking import chunked_map
 from reachjax.value.base import Value, as_value, batched_values
 
-__all__ = ["brt_metrics", "compare", "grid_brt_agreement", "learned_values_on_grid"]
+__all__ = ["TrulyUnsafe", "brt_metrics", "compare", "grid_brt_agreement", "grid_values_at", "learned_values_on_grid",
+           "truly_unsafe_fraction"]
+
+
+def _interpolant_at_horizon(gt: GroundTruth):
+    """``(interpolant, values)``: the grid tube at ``t = 0`` (the target) and ``t = T`` as a
+    ``GridInterpolant`` over those two times."""
+    system = gt.system
+    target = jax.vmap(system.target)(jnp.asarray(gt.states.reshape(-1, system.state_dim), jnp.float32))
+    values = jnp.asarray(np.stack([np.asarray(target).reshape(gt.shape), gt.values]), jnp.float32)
+    return GridInterpolant.for_system(system, gt.shape, [0.0, system.t_max]), values
+
+
+def grid_values_at(gt: GroundTruth, states: ArrayLike) -> np.ndarray:
+    """The grid value ``V(x, T)`` interpolated multilinearly at ``(m, d)`` states: ``(m,)`` float32."""
+    system = gt.system
+    states = np.asarray(states, np.float32).reshape(-1, system.state_dim)
+    if not len(states):
+        return np.zeros((0,), np.float32)
+    interpolant, values = _interpolant_at_horizon(gt)
+    t_top = np.float32(system.t_max)
+    return np.asarray(jax.jit(jax.vmap(lambda x: interpolant(values, t_top, x)))(jnp.asarray(states)))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrulyUnsafe:
+    """How many of ``n`` states the grid game calls unsafe (avoid: in the grid BRT, grid value
+    ``V(x, T) <= 0`` interpolated, i.e. the grid's optimal disturbance wins against every
+    control; reach: outside the grid's reach tube, ``V >= 0``).
+
+    Attributes:
+        count: states the grid calls unsafe; n: states checked.
+        fraction: ``count / n``.
+        lower, upper: two-sided Clopper-Pearson interval of the fraction at ``confidence``.
+        confidence: the interval's confidence level.
+    """
+
+    count: int
+    n: int
+    fraction: float
+    lower: float
+    upper: float
+    confidence: float
+
+    def as_dict(self) -> dict:
+        """The fields by name (JSON-ready)."""
+        return dataclasses.asdict(self)
+
+
+def truly_unsafe_fraction(gt: GroundTruth, states: ArrayLike, *, confidence: float = 0.95) -> TrulyUnsafe:
+    """The fraction of ``states`` that the grid game's truth calls unsafe, with its exact interval.
+
+    Args:
+        gt: the grid solution of the game at ``T = gt.system.t_max`` (``solve_ground_truth``).
+        states: ``(m, state_dim)`` states, e.g. uniform draws of a certified set; ``m >= 1``.
+        confidence: of the two-sided Clopper-Pearson interval, in ``(0, 1)``.
+
+    Returns a ``TrulyUnsafe``: applied to i.i.d. uniform states of a set, its ``fraction``
+    estimates the share of that set's volume inside the grid BRT (avoid) or outside the grid
+    reach tube (reach), and ``[lower, upper]`` covers that share with probability ``confidence``.
+    """
+    states = np.asarray(states, np.float32)
+    if states.ndim != 2 or states.shape[1] != gt.system.state_dim or len(states) < 1:
+        raise ValueError(f"states must be an (m, {gt.system.state_dim}) array with m >= 1; got shape {states.shape}")
+    if not np.all(np.isfinite(states)):
+        raise ValueError("states must be finite")
+    sign = gt.system.mode.sign
+    count = int(np.sum(sign * grid_values_at(gt, states) <= 0))
+    low, high = clopper_pearson_interval(count, len(states), confidence)
+    return TrulyUnsafe(count, len(states), count / len(states), float(low), float(high), float(confidence))
 
 
 def grid_brt_agreement(gt: GroundTruth, states: ArrayLike) -> dict:
@@ -29,9 +100,7 @@ def grid_brt_agreement(gt: GroundTruth, states: ArrayLike) -> dict:
     Returns dict: ``counterexamples``, ``in_grid_brt``, ``within_one_cell``, ``grid_values``.
     """
     system = gt.system
-    target = jax.vmap(system.target)(jnp.asarray(gt.states.reshape(-1, system.state_dim), jnp.float32))
-    values = jnp.asarray(np.stack([np.asarray(target).reshape(gt.shape), gt.values]), jnp.float32)
-    interpolant = GridInterpolant.for_system(system, gt.shape, [0.0, system.t_max])
+    interpolant, values = _interpolant_at_horizon(gt)
     offsets = np.array(list(itertools.product((-1, 0, 1), repeat=system.state_dim)), np.float32)
     spacing = np.asarray(interpolant.spacing, np.float32)
     t_top, sign = np.float32(system.t_max), system.mode.sign

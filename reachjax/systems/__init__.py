@@ -10,6 +10,7 @@ from reachjax.systems.control_affine import SystemCheck as SystemCheck
 from reachjax.systems.control_affine import SystemCheckError as SystemCheckError
 from reachjax.systems.control_affine import check_system as check_system
 from reachjax.systems.dubins3d import Dubins3D as Dubins3D
+from reachjax.systems.dubins3d_wind import Dubins3DWind as Dubins3DWind
 from reachjax.systems.dubins_pair import DubinsPair as DubinsPair
 from reachjax.systems.multivehicle import MultiVehicle as MultiVehicle
 from reachjax.systems.registry import DYNAMICS_REVISION as DYNAMICS_REVISION

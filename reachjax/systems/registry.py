@@ -27,13 +27,14 @@ from reachjax.modes import Mode
 from reachjax.systems.air3d import Air3D
 from reachjax.systems.base import System
 from reachjax.systems.dubins3d import Dubins3D
+from reachjax.systems.dubins3d_wind import Dubins3DWind
 from reachjax.systems.dubins_pair import DubinsPair
 from reachjax.systems.multivehicle import MultiVehicle
 from reachjax.systems.rocket_landing import RocketLanding
 from reachjax.systems.rocket_landing_nogo import RocketLandingNoGo
 
 SYSTEMS: dict[str, type[System]] = {
-    cls.name: cls for cls in (Dubins3D, Air3D, DubinsPair, MultiVehicle, RocketLanding, RocketLandingNoGo)
+    cls.name: cls for cls in (Dubins3D, Dubins3DWind, Air3D, DubinsPair, MultiVehicle, RocketLanding, RocketLandingNoGo)
 }
 #: The systems shipped with reachjax (registry names), in the order of ``sorted``.
 SHIPPED_SYSTEMS: tuple[str, ...] = tuple(sorted(SYSTEMS))
