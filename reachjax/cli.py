@@ -35,7 +35,8 @@ ITERATIVE_BOUND_FACTOR = 10
 ITERATIVE_BOUND_FLOOR = 100_000
 
 #: ``reachjax.systems.SHIPPED_SYSTEMS`` (the shipped systems), without importing JAX.
-SYSTEM_NAMES = ("air3d", "dubins3d", "dubins3d_wind", "dubins_pair", "multivehicle", "rocket_landing", "rocket_landing_nogo")
+SYSTEM_NAMES = ("air3d", "dubins3d", "dubins3d_wind", "dubins_pair", "multivehicle", "rocket_landing",
+                "rocket_landing_nogo")
 #: ``reachjax.certificates.procedures.FINAL_CERTIFICATES``.
 FINAL_CERTIFICATES = ("auto", "sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni",
                       "best_of", "recertify")

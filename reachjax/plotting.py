@@ -464,3 +464,57 @@ def plot_filter_trajectories(nominal, filtered, path=None, *, radius, goals=None
     axes[0].set_ylabel("y")
     axes[0].legend(fontsize=7, loc="best")
     return _finish(fig, path)
+
+
+#: Colours of the disturbance models' certified sets (``plot_disturbed_certificates``).
+DISTURBANCE_COLORS = {"learned": ADJUSTED_COLOR, "adversarial": "tab:red", "sampled": "tab:orange"}
+
+
+def plot_disturbed_certificates(x_grid, y_grid, learned_values, grid_values, levels, path=None, *, tube=(),
+                                labels=("x", "y"), title="", axes=None):
+    """Certified sets of one value under several disturbance models over the grid game's BRT on a
+    2D slice, and (with ``tube``) the certified tube's volume against time-to-go.
+
+    Args:
+        x_grid, y_grid: 1D axes of the slice.
+        learned_values: ``(len(y), len(x))`` learned ``V(T, x)`` on the slice.
+        grid_values: the grid game's ``V(x, T)`` on the same points; ``{<= 0}`` is shaded (its BRT).
+        levels: ``{disturbance model: certified level or None}``; each set ``{V >= level}`` is outlined.
+        tube: rows with ``time``, ``certified_volume``, ``learned_volume``, ``grid_safe_fraction``
+            (a second panel when given).
+        axes: one axes (no tube) or two.
+    """
+    _pyplot()
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    tube = list(tube)
+    fig, axs = _figure(axes, ncols=2 if tube else 1, figsize=(10.5 if tube else 5.5, 5))
+    ax = np.atleast_1d(axs)[0]
+    grid_values = np.asarray(grid_values, np.float64)
+    ax.contourf(x_grid, y_grid, grid_values, levels=[np.nanmin(grid_values) - 1.0, 0.0], colors=["0.6"], alpha=0.5)
+    handles = [Patch(facecolor="0.6", alpha=0.5, label="grid game BRT (V_grid <= 0)")]
+    for name, level in levels.items():
+        color = DISTURBANCE_COLORS.get(name, "k")
+        if level is not None and np.nanmin(learned_values) < level < np.nanmax(learned_values):
+            ax.contour(x_grid, y_grid, learned_values, levels=[level], colors=[color])
+            handles.append(Line2D([], [], color=color, label=f"certified, {name} d (V >= {level:.3g})"))
+        else:
+            what = "nothing certified" if level is None else "no boundary in this slice"
+            handles.append(Line2D([], [], color=color, ls=":", label=f"{name} d: {what}"))
+    ax.set_xlabel(labels[0])
+    ax.set_ylabel(labels[1])
+    ax.legend(handles=handles, fontsize=7, loc="upper right")
+    ax.set_title(title, fontsize=9)
+    if tube:
+        bx = np.atleast_1d(axs)[1]
+        t = [r["time"] for r in tube]
+        bx.plot(t, [r["grid_safe_fraction"] for r in tube], "k--o", label="grid game safe set")
+        bx.plot(t, [r["learned_volume"] for r in tube], "o-", color=BASELINE_COLOR, label="learned set V >= 0")
+        bx.plot(t, [r["certified_volume"] for r in tube], "o-", color=ADJUSTED_COLOR,
+                label="certified slice (learned d, per slice)")
+        bx.set_xlabel("time-to-go t (s)")
+        bx.set_ylabel("volume fraction of the test box")
+        bx.legend(fontsize=7)
+        bx.set_title("tube volume against time-to-go", fontsize=9)
+    return _finish(fig, path)

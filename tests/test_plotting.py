@@ -173,3 +173,19 @@ def test_study_fig4_names_the_sets_by_the_studys_labels(tmp_path, monkeypatch):
                             tmp_path, None)
     assert figures["brt_slice"] == "fig4_brt_slice.png" and (tmp_path / "fig4_brt_slice.png").is_file()
     assert legends["fig4_brt_slice.png"][:2] == [f"{SET_NAMES[0]} (V >= 0.3)", f"{SET_NAMES[1]}: nothing certified"]
+
+
+def test_disturbed_certificates_outline_each_model_over_the_grid_brt(tmp_path, captured):
+    xs = ys = np.linspace(-1.0, 1.0, 41)
+    gx, gy = np.meshgrid(xs, ys)
+    learned = np.hypot(gx, gy) - 0.3
+    tube = [{"time": t, "certified_volume": 0.8 - t / 10, "learned_volume": 0.85, "grid_safe_fraction": 0.9}
+            for t in (0.5, 1.0)]
+    path = plotting.plot_disturbed_certificates(xs, ys, learned, learned + 0.05, {"learned": 0.02,
+                                                "adversarial": 0.1, "sampled": None},
+                                                tmp_path / "d.png", tube=tube)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    texts = [text for text, _ in captured[0]]
+    assert texts == ["grid game BRT (V_grid <= 0)", "certified, learned d (V >= 0.02)",
+                     "certified, adversarial d (V >= 0.1)", "sampled d: nothing certified"]
+    assert captured[0][2][1] == mcolors.to_hex(plotting.DISTURBANCE_COLORS["adversarial"])

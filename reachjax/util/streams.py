@@ -47,6 +47,9 @@ class Stream(enum.IntEnum):
     TUBE_SAMPLES = 26
     #: a whole-tube certificate's uniform (time-to-go, state) or per-slice volume samples
     TUBE_VOLUME = 27
+    #: a disturbed study's uniform states of a certified set checked against the grid game
+    #: (``sub``: the set)
+    TRUTH_CHECK = 40
 
 
 def stream_key(seed: int, stream: Stream, *sub: int) -> Any:

@@ -1,0 +1,80 @@
+"""Disturbed systems against their grid game: ``make air3d`` (Air3D) and ``make dubins3d-wind``.
+
+``python -m experiments.air3d [--system air3d|dubins3d_wind] [--preset quick|smoke] [--seed S] [--out DIR]``
+trains the value (the shortened quick training preset), solves the grid game's truth, certifies
+under each disturbance model, checks every certified set against the grid truth on
+20,000 uniform states (quick), certifies the tube per slice and draws the certified sets over the
+grid BRT; ``DIR/summary.json`` holds the results (``reachjax.study.disturbed``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from experiments import presets
+from experiments.common import REPO_ROOT, _log_to_stdout
+from reachjax.simulate.rollouts import RolloutSettings
+from reachjax.study.disturbed import DISTURBANCE_MODELS, DisturbedStudy, run_disturbed_study
+from reachjax.study.pipeline import SliceSpec
+from reachjax.systems import make_system
+
+#: the figure slice of each system: positions at a fixed heading (rad)
+SLICES = {"air3d": SliceSpec(dims=(0, 1), state=(0.0, 0.0, 2.0)),
+          "dubins3d_wind": SliceSpec(dims=(0, 1), state=(0.0, 0.0, 0.0))}
+#: grid game lattice per preset: points per dim and hj_reachability accuracy
+GRID = {"smoke": (21, "low"), "quick": (51, "high")}
+
+
+def build(preset: str, system: str = "air3d", checkpoint: str | None = None,
+          disturbances: tuple[str, ...] = ("learned",)) -> DisturbedStudy:
+    """The study of ``system`` at ``preset`` (``smoke``: seconds; ``quick``: two CPU cores)."""
+    if system not in SLICES:
+        raise ValueError(f"unknown disturbed study {system!r}; expected one of {sorted(SLICES)}")
+    resolution, accuracy = GRID[preset]
+    return DisturbedStudy(
+        name=system, system=make_system(system, "avoid"), verify=presets.disturbed_verify_settings(preset),
+        disturbances=disturbances,
+        train_overrides=presets.SMOKE_TRAIN if preset == "smoke" else presets.DISTURBED_QUICK_TRAIN,
+        checkpoint=checkpoint, grid_resolution=resolution, grid_accuracy=accuracy,
+        truth_states=500 if preset == "smoke" else 20_000, slice=SLICES[system],
+        tube_fractions=(0.5, 1.0) if preset == "smoke" else (0.25, 0.5, 0.75, 1.0),
+        tube_verify=presets.disturbed_verify_settings(preset, tube=True),
+        rollout=presets.rollout_settings("smoke") if preset == "smoke" else RolloutSettings(dt=0.005))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--system", choices=sorted(SLICES), default="air3d")
+    parser.add_argument("--preset", choices=sorted(GRID), default="quick")
+    parser.add_argument("--seed", type=int, default=None, help="seed of the certificates and the truth check")
+    parser.add_argument("--disturbances", default="learned",
+                        help=f"comma-separated disturbance models, of {', '.join(DISTURBANCE_MODELS)}")
+    parser.add_argument("--checkpoint", default=None, help="certify this run or .pth instead of training")
+    parser.add_argument("--out", default=None, help="output directory (default runs/<system>[_smoke])")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    try:
+        study = build(args.preset, args.system, args.checkpoint, tuple(args.disturbances.split(",")))
+    except ValueError as err:
+        parser.error(str(err))
+    if args.seed is not None:
+        study = study.with_seed(args.seed)
+    out = args.out or str(REPO_ROOT / "runs" / (args.system if args.preset == "quick" else f"{args.system}_smoke"))
+    _log_to_stdout()
+    try:
+        result = run_disturbed_study(study, out, progress=not args.no_progress)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    for row in result.rows:
+        c, u = row.certificate, row.truly_unsafe
+        truth = "-" if u is None else f"{u.count}/{u.n} = {u.fraction:.2e} [{u.lower:.2e}, {u.upper:.2e}]"
+        print(f"{row.disturbance}: certified {c.certified} level {c.level} k {c.k} n {c.n} epsilon {c.epsilon} "
+              f"volume {c.volume.estimate:.4f}; truly unsafe {truth}")
+    print(f"summary: {out}/summary.json")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
