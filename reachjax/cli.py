@@ -413,6 +413,11 @@ def _add_verify_parser(sub):
                         "rollouts (reachjax.search.falsifier; default 0: no search)")
     p.add_argument("--falsify-method", choices=FALSIFY_METHODS, default="gradient",
                    help="search method of --falsify-budget (default gradient)")
+    p.add_argument("--disturbance", choices=("learned", "sampled", "adversarial"), default="learned",
+                   help="who plays the disturbance in every rollout (docs/method.md §13): learned (default, the "
+                        "value's own d*), sampled (uniform in the box, redrawn every Euler step, on the seed's "
+                        "disturbance stream) or adversarial (a per-state search of a disturbance signal); recorded "
+                        "in results.json and the guarantee")
     p.add_argument("--devices", default=None, type=devices_arg, metavar="N|all",
                    help="run the value passes and rollouts on the first N devices or on all devices of all "
                         "processes (default: the default device); the results do not depend on it")
@@ -532,7 +537,8 @@ def _run_verify(args):
     if not engine.writes:  # another process of a distributed run: compute, write nothing
         policy = _load_model(args.checkpoint, system, normalisation_from_args(args, system))
         verify(policy, settings, rollout_settings=rollout_settings, progress=False, falsify=falsify,
-               cache_dir=Path(args.out) / ".rollouts", cache_block=args.save_every, engine=engine)
+               cache_dir=Path(args.out) / ".rollouts", cache_block=args.save_every, engine=engine,
+               disturbance=args.disturbance)
         return
     out = check_output_dir(args.out, resume=args.resume, force=args.force)
     policy = _load_model(args.checkpoint, system, normalisation_from_args(args, system))
@@ -542,7 +548,7 @@ def _run_verify(args):
         check_output_dir(out, resume=args.resume, force=args.force)  # again under the lock: a run may have ended
         provenance = checkpoint_provenance(args.checkpoint)
         if args.resume:
-            check_resumed_settings(out, settings, rollout_settings, provenance)
+            check_resumed_settings(out, settings, rollout_settings, provenance, args.disturbance)
         for stale in out.glob(".*.tmp"):  # half-written files of a killed run (each write is atomic)
             stale.unlink(missing_ok=True)
         if args.force and not args.resume:
@@ -550,7 +556,7 @@ def _run_verify(args):
         print(f"verify: {plan.describe()}{_estimate(policy, rollout_settings, planned)}", file=sys.stderr)
         results = verify(policy, settings, rollout_settings=rollout_settings, progress=not args.no_progress,
                          cache_dir=out / ".rollouts", cache_block=args.save_every, return_samples=True,
-                         falsify=falsify, provenance=provenance, engine=engine)
+                         falsify=falsify, provenance=provenance, engine=engine, disturbance=args.disturbance)
         path = save_verification(results, out)
         written = [path, *(out / name for name in ("samples.npz", "counterexamples.npz", "falsification.json")
                            if (out / name).is_file())]
@@ -570,7 +576,8 @@ RESUMED_SETTINGS = ("n", "epsilon", "beta", "volume_samples", "selection", "iter
                     "dt")
 
 
-def check_resumed_settings(out: Path, settings, rollout_settings, provenance: dict) -> None:
+def check_resumed_settings(out: Path, settings, rollout_settings, provenance: dict,
+                           disturbance: str = "learned") -> None:
     """Refuse ``--resume`` into a finished run (``out/results.json``) with other settings or
     another checkpoint: its results would be replaced by a different run's (``--force`` is
     for that); an unreadable or foreign ``results.json`` is refused too."""
@@ -581,11 +588,15 @@ def check_resumed_settings(out: Path, settings, rollout_settings, provenance: di
         recorded = json.loads(path.read_text())
         old = {k: recorded["settings"][k] for k in RESUMED_SETTINGS}
         old_sha = recorded["provenance"].get("checkpoint_sha256")
+        record = recorded["settings"].get("disturbance") or {}
+        old_disturbance = record.get("requested", record.get("model", "learned"))
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         raise ValueError(f"--resume: {path} is not the results.json of a finished verify run; pass --force to "
                          "replace it") from None
     new = {**dataclasses.asdict(settings), "dt": rollout_settings.dt, "chunk_size": rollout_settings.chunk_size}
     changed = [f"{k} {old[k]!r} -> {new[k]!r}" for k in RESUMED_SETTINGS if old[k] != new[k]]
+    if old_disturbance != disturbance:
+        changed.append(f"disturbance {old_disturbance!r} -> {disturbance!r}")
     if old_sha != provenance.get("checkpoint_sha256"):
         changed.append("the checkpoint's content (checkpoint_sha256)")
     if changed:

@@ -16,6 +16,7 @@ import dataclasses
 import functools
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -25,9 +26,11 @@ from reachjax.certificates.procedures import FINAL_CERTIFICATES, Samples, Sweep,
 from reachjax.certificates.results import Certificate, LearnedSet, SweepRow, Verification, Volume
 from reachjax.certificates.volumes import volume_of
 from reachjax.modes import Mode
+from reachjax.search.adversary import Adversarial, adversarial_rollout, resolve_disturbance
 from reachjax.search.falsifier import Falsification, FalsifySettings
 from reachjax.search.falsifier import falsify as run_falsifier
 from reachjax.simulate.cache import RolloutCache
+from reachjax.simulate.disturbance import DisturbanceModel, LearnedDisturbance, PolicyDisturbance, effective
 from reachjax.simulate.engine import Engine
 from reachjax.simulate.rollouts import RolloutSettings
 from reachjax.simulate.sampling import SetSampler
@@ -41,6 +44,7 @@ from reachjax.value.base import Value, as_value, same_problem
 STREAM_VOLUME, STREAM_SAMPLES, STREAM_RECERTIFY, STREAM_ITERATIVE = (
     Stream.VOLUME, Stream.SAMPLES, Stream.RECERTIFY, Stream.ITERATIVE)
 #: Valid procedures run side by side on the same samples as diagnostics (``Verification.diagnostics``).
+_LEARNED = LearnedDisturbance()
 DIAGNOSTIC_PROCEDURES = ("sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni")
 
 
@@ -103,7 +107,7 @@ class VerifySettings:
             raise ValueError(f"selection must be one of {FINAL_CERTIFICATES}; got {self.selection!r}")
 
 
-def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None = None,
+def verify(policy: Value, settings: VerifySettings, *, disturbance: Any = "learned", set_value: Value | None = None,
            rollout_settings: RolloutSettings = RolloutSettings(), progress: bool = True,
            box_rollouts: tuple | None = None, cache_dir: PathLike | None = None, cache_block: int = 4096,
            return_samples: bool = False, falsify: FalsifySettings | None = None,
@@ -113,6 +117,15 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
     Args:
         policy: the value function (an ``rj.Value``) whose policy drives the rollouts.
         settings: sample sizes, target ``epsilon``, ``beta``, selection procedure.
+        disturbance: who plays the disturbance in every rollout (docs/method.md §13; recorded in
+            ``settings["disturbance"]`` and the guarantee's sentence): ``"learned"`` (default: the
+            value's own ``d*``); ``"sampled"`` (uniform in the box, a fresh draw every Euler step, on
+            ``Stream.DISTURBANCE`` at ``settings.seed``; ``rj.SampledDisturbance(seed, hold_steps)`` holds
+            each draw); ``"adversarial"`` or an ``rj.AdversarySettings`` (a state is a violation if its
+            learned rollout or the searched disturbance signal violates); or a JAX callable
+            ``d(t, x) -> (disturbance_dim,)``, ``t`` the time-to-go (probed, then checked along every
+            rollout: a value outside the box raises a ValueError, it is never clipped). Systems without a
+            disturbance reduce every model to ``"learned"`` (recorded as such).
         set_value: the value function defining ``S_delta``; default ``policy`` (it must
             belong to the same system and mode).
         rollout_settings: Euler step, horizon, chunk size.
@@ -143,7 +156,8 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
         raise TypeError(f"engine must be an rj.Engine (e.g. rj.Engine.on(4) or rj.Engine.on('all')) or None; "
                         f"got {type(engine).__name__}")
     engine = Engine() if engine is None else engine
-    run = _Run.start(policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block, engine)
+    run = _Run.start(policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block, engine,
+                     disturbance)
     uniform_values = run.uniform_values = volume_sample_values(run.set_value, settings, run.horizon, engine)
     learned_volume = volume_of(uniform_values, 0.0, run.mode)
     info = {**provenance_of(run.policy), "served_by": engine.describe(), **(provenance or {})}
@@ -159,7 +173,7 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
         if settings.selection == "recertify" else {}
     k = int(np.sum(violations))
     result = Verification(
-        system=run.system.name, mode=run.mode, settings=_settings_json(settings, rollout_settings, run.horizon),
+        system=run.system.name, mode=run.mode, settings=run.settings_json(rollout_settings),
         learned_volume=learned_volume,
         learned_set=LearnedSet(k, settings.n, float(certificates.scenario_epsilon(k, settings.n, settings.beta)),
                                settings.beta, nonfinite["count"], int(reused)),
@@ -187,6 +201,8 @@ class _Run:
     seed: int
     roll: Callable
     engine: Engine
+    disturbance: DisturbanceModel = _LEARNED
+    disturbance_record: dict | None = None
     uniform_values: np.ndarray | None = None
 
     @property
@@ -198,16 +214,25 @@ class _Run:
         return self.set_value.system.mode
 
     @classmethod
-    def start(cls, policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block, engine) -> _Run:
+    def start(cls, policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block, engine,
+              disturbance="learned") -> _Run:
         policy = as_value(policy, "policy")
         set_value = policy if set_value is None else as_value(set_value, "set_value")
         same_problem(policy, set_value)
+        horizon = rollout_settings.resolve_horizon(set_value.system.t_max)
+        requested = resolve_disturbance(disturbance, settings.seed)
+        model = effective(requested, policy.system)
+        model.check(policy.system, horizon)
         cache = None if cache_dir is None else RolloutCache(cache_dir, cache_block)
         roll = functools.partial(_rollout_violations, policy, rollout_settings=rollout_settings, progress=progress,
                                  early_exit=settings.early_exit, cache=cache, engine=engine,
-                                 policy_id="" if cache is None else policy.fingerprint())
-        return cls(policy, set_value, settings, rollout_settings.resolve_horizon(set_value.system.t_max),
-                   settings.seed, roll, engine)
+                                 policy_id="" if cache is None else policy.fingerprint(), disturbance=model)
+        return cls(policy, set_value, settings, horizon, settings.seed, roll, engine, model,
+                   disturbance_record(requested, model))
+
+    def settings_json(self, rollout_settings: RolloutSettings) -> dict:
+        return {**_settings_json(self.settings, rollout_settings, self.horizon),
+                "disturbance": self.disturbance_record or LearnedDisturbance().describe()}
 
     def sampler(self, stream: Stream, *sub: int) -> SetSampler:
         return SetSampler(self.set_value, stream_key(self.seed, stream, *sub), self.horizon, engine=self.engine)
@@ -240,33 +265,62 @@ def _empty(run, settings, rollout_settings, learned_volume: Volume, info, starte
             f"samples: estimated volume 0 ({learned_volume.confidence:.0%} upper bound {learned_volume.high:.3g}); "
             "nothing can be sampled from it or certified")
     nothing = Certificate.nothing(settings.selection, settings.beta, learned_volume.total, note=note)
-    return Verification(run.system.name, run.mode, _settings_json(settings, rollout_settings, run.horizon),
+    return Verification(run.system.name, run.mode, run.settings_json(rollout_settings),
                         learned_volume, None, (), nothing, None, {}, None, {}, None, info,
                         {"wall_time_s": time.time() - started}, empty_note=note)
 
 
 def _rollout_violations(policy, states, rollout_settings, progress, early_exit=False, nonfinite=None,
-                        cache: RolloutCache | None = None, policy_id: str = "", engine: Engine | None = None):
+                        cache: RolloutCache | None = None, policy_id: str = "", engine: Engine | None = None,
+                        disturbance: DisturbanceModel = _LEARNED):
     """``(n,)`` violation flags of rollouts under ``policy`` (full or early-exit: same flags) on
-    ``engine``; the count of non-finite trajectories is added to ``nonfinite["count"]`` when given."""
+    ``engine`` with ``disturbance`` (adversarial: the learned rollout's flag or the search's);
+    the count of non-finite trajectories is added to ``nonfinite["count"]`` when given."""
     engine = Engine() if engine is None else engine
+    adversary = disturbance if isinstance(disturbance, Adversarial) else None
+    model = None if adversary is not None or disturbance.is_learned else disturbance
+
     def compute(x, progress=progress):
         if early_exit:
             out = engine.early_exit_rollout(policy, x, rollout_settings,
                                             prune_unreachable=policy.system.has_target_bound, values=False,
-                                            progress=progress)
+                                            progress=progress, disturbance=model)
         else:
-            out = engine.rollout(policy, x, rollout_settings, progress=progress)
-        return out.unsafe, out.nonfinite
+            out = engine.rollout(policy, x, rollout_settings, progress=progress, disturbance=model)
+        if adversary is None:
+            return out.unsafe, out.nonfinite
+        found = adversarial_rollout(policy, x, adversary.settings, rollout_settings)
+        return out.unsafe | found.unsafe, out.nonfinite
 
     if cache is None:
         unsafe, bad = compute(states)
     else:
         key = f"{policy_id}|{dataclasses.asdict(rollout_settings)}|early_exit={early_exit}"
+        if not disturbance.is_learned:  # learned: the keys of runs before disturbance models
+            key += f"|disturbance={disturbance_cache_key(disturbance)}"
         unsafe, bad = cache.flags(lambda x: compute(x, progress=False), key, np.asarray(states), progress)
     if nonfinite is not None:
         nonfinite["count"] += int(bad.sum())
     return unsafe
+
+
+def disturbance_record(requested: DisturbanceModel, model: DisturbanceModel) -> dict:
+    """``settings["disturbance"]``: the model's ``describe()``, and ``requested`` where the system
+    (without a disturbance) reduced it to ``learned``."""
+    out = model.describe()
+    if requested.name != model.name:
+        out = {**out, "requested": requested.name, "requested_settings": requested.describe(),
+               "note": "the system has no disturbance: every model reduces to learned"}
+    return out
+
+
+def disturbance_cache_key(model: DisturbanceModel) -> str:
+    """What names ``model`` in a rollout cache key (a user's callable: the hash of its code)."""
+    if isinstance(model, PolicyDisturbance):
+        from reachjax.util.fingerprint import code_fingerprint
+
+        return f"policy:{code_fingerprint(model.fn, 'disturbance')}:{model.tolerance}"
+    return repr(sorted(model.describe().items()))
 
 
 def _box_rollouts(box_rollouts, set_value, horizon, engine: Engine):
@@ -333,7 +387,7 @@ def _curves(samples: Samples, settings: VerifySettings) -> dict:
 
 def _with_falsification(result: Verification, run: _Run, falsify: FalsifySettings, rollout_settings) -> Verification:
     found = run_falsifier(run.policy, falsify, set_value=run.set_value, rollout_settings=rollout_settings,
-                          engine=run.engine)
+                          engine=run.engine, disturbance=run.disturbance)
     cert, learned = result.certificate, result.learned_set
     assert learned is not None  # every verification records its learned set
     section = falsification_section(found, cert.level if cert.certified else None, learned.k, learned.n)

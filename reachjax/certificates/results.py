@@ -351,6 +351,26 @@ class Verification:
     def replace(self, **changes) -> Verification:
         return dataclasses.replace(self, **changes)
 
+    @property
+    def disturbance(self) -> Mapping[str, Any]:
+        """The disturbance model of the rollouts (``settings["disturbance"]``: ``model``, its settings,
+        ``reproducible``); a file that predates the record: the learned ``d*``."""
+        return self.settings.get("disturbance") or {"model": "learned", "reproducible": True}
+
+    def guarantee(self) -> str:
+        """The certificate in one sentence: the set, ``epsilon`` and ``beta``, the time-to-go range of
+        the rollouts and the disturbance model they ran under (docs/method.md §13)."""
+        cert = self.certificate
+        horizon, dt = self.settings.get("horizon"), self.settings.get("dt")
+        span = (f"rollouts of the learned policy from time-to-go {horizon:g} s down to 0 s (Euler steps of {dt:g} s)"
+                if horizon is not None and dt is not None else "rollouts of the learned policy")
+        under = f"{span}, {disturbance_phrase(self.disturbance)}"
+        if not cert.certified or cert.level is None or cert.epsilon is None:
+            return f"Not certified (certified volume 0) under {under}."
+        return (f"With confidence at least 1 - {cert.beta:g}, the unsafe fraction of the set "
+                f"{{{self.mode.set_name(cert.level)}}} (volume {cert.volume.estimate:.4g}) is at most "
+                f"{cert.epsilon:.4g} under {under}.")
+
     def to_json(self) -> dict:
         return {
             "schema_version": SCHEMA_VERSION, "system": self.system, "mode": str(self.mode),
@@ -363,6 +383,7 @@ class Verification:
             "sample_size_curves": dict(self.sample_size_curves),
             "falsification": None if self.falsification is None else dict(self.falsification),
             "provenance": dict(self.provenance), "timings": dict(self.timings), "empty_note": self.empty_note,
+            "guarantee": self.guarantee(),
         }
 
     @classmethod
@@ -385,10 +406,29 @@ class Verification:
 
 _V2_KEYS = ("schema_version", "system", "mode", "settings", "learned_volume", "learned_set", "sweep", "certificate",
             "per_level_selection", "diagnostics", "baseline", "sample_size_curves", "falsification", "provenance",
-            "timings", "empty_note")
+            "timings", "empty_note", "guarantee")
 _V1_KEYS = ("schema_version", "system", "mode", "settings", "learned_volume", "samples_from_box_rollouts",
             "learned_set", "sweep", "per_level_selection", "certified", "procedures", "iterative_baseline",
             "sample_size_curves", "wall_time_s", "falsification", "empty_set")
+
+
+def disturbance_phrase(record: Mapping[str, Any]) -> str:
+    """How a ``Verification.disturbance`` record reads in the guarantee's sentence."""
+    model = record.get("model", "learned")
+    reduced = (f" (the system has no disturbance: the requested {record['requested']!r} reduces to the learned d*)"
+               if record.get("requested") not in (None, model) else "")
+    if model == "sampled":
+        return (f"with the disturbance drawn uniformly from its bounds, redrawn every {record.get('hold_steps', 1)} "
+                f"Euler step(s) (seed {record.get('seed')}); the confidence is over those draws too")
+    if model == "adversarial":
+        return (f"with the disturbance searched per state (a signal of {record.get('segments')} pieces, "
+                f"{record.get('restarts')} restarts x {record.get('iterations')} gradient steps, seed "
+                f"{record.get('seed')}) as well as the learned d*: safe against this search only, a lower bound "
+                "on the worst case, not a proof")
+    if model == "policy":
+        return (f"with the disturbance played by the policy {record.get('callable')} (a user's callable, not "
+                "reproducible from this file)")
+    return f"with the disturbance played by the learned value's own d*(x, grad V){reduced}"
 
 
 def _mode(obj: _Obj) -> Mode:

@@ -1,7 +1,12 @@
-"""Searches in the learned set: the counterexample falsifier and the pairwise grid checks of
-multi-vehicle states.
+"""Searches in the learned set: the counterexample falsifier, the adversarial disturbance search
+and the pairwise grid checks of multi-vehicle states.
 """
 
+from reachjax.search.adversary import Adversarial as Adversarial
+from reachjax.search.adversary import AdversarySearch as AdversarySearch
+from reachjax.search.adversary import AdversarySettings as AdversarySettings
+from reachjax.search.adversary import adversarial_rollout as adversarial_rollout
+from reachjax.search.adversary import signal_rollout as signal_rollout
 from reachjax.search.falsifier import FALSIFY_METHODS as FALSIFY_METHODS
 from reachjax.search.falsifier import Falsification as Falsification
 from reachjax.search.falsifier import FalsifySettings as FalsifySettings

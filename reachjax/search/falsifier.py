@@ -40,15 +40,19 @@ import functools
 import math
 import time
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from reachjax.search.adversary import Adversarial, adversarial_rollout, resolve_disturbance
+from reachjax.simulate.disturbance import DisturbedValue, SignalDisturbance, effective
 from reachjax.simulate.engine import Engine
 from reachjax.simulate.rollouts import (
     RolloutSettings,
     closed_loop_step,
+    rollout_model,
     rollout_one,
     running_cost_init,
     time_to_go_schedule,
@@ -158,6 +162,9 @@ class Falsification:
             states the search saw; ``unconfirmed``: those not confirmed by both rollout paths
             or no longer inside ``S_delta``.
         settings: the search settings; ``system``: the problem; ``wall_s``: seconds.
+        disturbance: the disturbance model's record (``DisturbanceModel.describe``).
+        signals: ``(m, segments, disturbance_dim)`` the disturbance signal that breaks each state
+            (``disturbance="adversarial"`` only; else None).
     """
 
     states: np.ndarray
@@ -171,6 +178,8 @@ class Falsification:
     settings: FalsifySettings
     system: System
     wall_s: float
+    disturbance: dict = dataclasses.field(default_factory=lambda: {"model": "learned", "reproducible": True})
+    signals: np.ndarray | None = None
 
     def separated(self, distance: float = 0.05) -> int:
         """Counterexamples at least ``distance`` apart (box-normalised, greedy in found order):
@@ -197,7 +206,7 @@ class Falsification:
                "separated_counterexamples": self.separated(),
                "per_1000_rollouts": self.per_thousand, "candidates": self.candidates,
                "unconfirmed": self.unconfirmed, "worst_cost": worst, "wall_time_s": self.wall_s,
-               "settings": dataclasses.asdict(self.settings)}
+               "settings": dataclasses.asdict(self.settings), "disturbance": dict(self.disturbance)}
         if certified_level is not None:
             inside = mode.in_safe_set(self.values, certified_level)
             out["certified_level"] = float(certified_level)
@@ -208,8 +217,9 @@ class Falsification:
         """Write ``<prefix>counterexamples.npz`` and ``<prefix>falsification.json`` atomically."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
+        extra = {} if self.signals is None else {"signals": self.signals}
         atomic_save_npz(out / f"{prefix}counterexamples.npz", states=self.states, values=self.values,
-                        costs=self.costs, times=self.times, found_at=self.found_at)
+                        costs=self.costs, times=self.times, found_at=self.found_at, **extra)
         return atomic_write_json(out / f"{prefix}falsification.json", self.summary())
 
 
@@ -231,7 +241,7 @@ def _project_box(system: System, z: jax.Array) -> jax.Array:
 
 # ---- the searches (one jitted scan each) -----------------------------------------------------
 
-def _problem(policy, set_value, times, dt, t_top, delta):
+def _problem(policy, set_value, times, dt, t_top, delta, disturbance=None):
     """``(objective, in_set, set_score)`` on box-normalised states ``z`` (one state each)."""
     system = set_value.system
     center, half = (jnp.asarray(a) for a in _box(system))
@@ -240,7 +250,7 @@ def _problem(policy, set_value, times, dt, t_top, delta):
         return center + half * z
 
     def objective(z):  # oriented cost, derivative along the held control
-        cost, _ = rollout_one(HeldControl(policy), to_state(z), times, dt)
+        cost, _ = rollout_one(HeldControl(policy), to_state(z), times, dt, disturbance)
         return system.mode.sign * cost
 
     def set_score(z):  # oriented set value: S_delta is {set_score >= sign * delta}
@@ -298,10 +308,10 @@ def _draw_from_pool(pool, cursor, flags):
 
 
 @functools.partial(jax.jit, static_argnames=("settings",))
-def _descent_search(policy, set_value, pool, times, dt, t_top, *, settings):
+def _descent_search(policy, set_value, pool, times, dt, t_top, disturbance=None, *, settings):
     """Gradient or finite-difference descent; ``(points (I, B, P, d), violated (I, B, P))``."""
     system = set_value.system
-    objective, in_set, set_score = _problem(policy, set_value, times, dt, t_top, settings.delta)
+    objective, in_set, set_score = _problem(policy, set_value, times, dt, t_top, settings.delta, disturbance)
     step0 = jnp.float32(settings.step_size)
     key = stream_key(settings.seed, STREAM_FALSIFY)
 
@@ -336,10 +346,10 @@ def _descent_search(policy, set_value, pool, times, dt, t_top, *, settings):
 
 
 @functools.partial(jax.jit, static_argnames=("settings",))
-def _cross_entropy_search(policy, set_value, pool, times, dt, t_top, *, settings):
+def _cross_entropy_search(policy, set_value, pool, times, dt, t_top, disturbance=None, *, settings):
     """Cross-entropy population search; ``(points (I, B, 1, d), violated (I, B, 1))``."""
     system = set_value.system
-    objective, in_set, _ = _problem(policy, set_value, times, dt, t_top, settings.delta)
+    objective, in_set, _ = _problem(policy, set_value, times, dt, t_top, settings.delta, disturbance)
     b = settings.batch
     elites = max(2, math.ceil(settings.elite_fraction * b))
     key = stream_key(settings.seed, STREAM_FALSIFY)
@@ -368,7 +378,7 @@ def _cross_entropy_search(policy, set_value, pool, times, dt, t_top, *, settings
 def falsify(policy: Value, settings: FalsifySettings = FalsifySettings(), *,
             set_value: Value | None = None,
             rollout_settings: RolloutSettings = RolloutSettings(), engine: Engine | None = None,
-            force: bool = False) -> Falsification:
+            force: bool = False, disturbance: Any = "learned") -> Falsification:
     """Search ``S_delta`` for counterexamples and confirm each with a plain rollout and with
     the certificate's early-exit rollout path.
 
@@ -381,6 +391,11 @@ def falsify(policy: Value, settings: FalsifySettings = FalsifySettings(), *,
             default: the default device); the search itself runs on the default device.
         force: allow a budget past the limits of ``reachjax.util.limits`` (refused by default, with
             the estimate).
+        disturbance: who plays ``d`` (as for ``verify``): ``"learned"`` (default), ``"sampled"``, a
+            model or a callable ``d(t, x)`` drive the search's and the confirming rollouts;
+            ``"adversarial"`` (or an ``rj.AdversarySettings``) searches a disturbance signal for each of
+            ``budget // rollouts_per_state`` uniform states of ``S_delta`` instead
+            (``reachjax.search.adversary``), confirmed by the plain rollout under the found signal.
 
     Returns:
         a ``Falsification``: confirmed, deduplicated counterexample states with their set
@@ -394,34 +409,62 @@ def falsify(policy: Value, settings: FalsifySettings = FalsifySettings(), *,
     system = set_value.system
     horizon = rollout_settings.resolve_horizon(system.t_max)
     check_falsify_budget(settings.budget, horizon, rollout_settings.dt, force=force)
+    model = effective(resolve_disturbance(disturbance, settings.seed), system)
+    model.check(system, horizon)
     pool = _uniform_pool(set_value, settings, horizon, settings.budget + settings.batch, engine)
-    center, half = _box(system)
-    if settings.method == "uniform":
-        states = pool[:settings.budget]
-        plain = engine.rollout(policy, states, rollout_settings)
-        seen = plain.unsafe
-        keep = seen & _certificate_path_unsafe(policy, states, rollout_settings, engine)
-        found = _Found(states[keep], np.flatnonzero(keep) + 1, plain.costs[keep], candidates=int(seen.sum()))
+    rollouts = settings.iterations * settings.rollouts_per_iteration if settings.method != "uniform" \
+        else settings.budget
+    if isinstance(model, Adversarial):
+        found, rollouts = _adversarial_found(policy, pool, settings, model.settings, rollout_settings)
+    elif settings.method == "uniform":
+        found = _uniform_found(policy, pool[:settings.budget], rollout_settings, engine, model)
     else:
-        num_steps = rollout_settings.num_steps(horizon)
-        times = jnp.asarray(time_to_go_schedule(horizon, rollout_settings.dt, num_steps))
-        search = _cross_entropy_search if settings.method == "cross_entropy" else _descent_search
-        with jax.default_matmul_precision("highest"):
-            points, violated = search(policy, set_value, jnp.asarray((pool - center) / half, jnp.float32), times,
-                                      np.float32(rollout_settings.dt), np.float32(horizon), settings=settings)
-        found = _confirm(policy, center + half * np.asarray(points, np.float64), np.asarray(violated),
-                         settings, rollout_settings, engine)
+        found = _searched(policy, set_value, pool, settings, rollout_settings, horizon, engine, model)
     values = np.asarray(engine.values(set_value, horizon, found.states)) if len(found.states) \
         else np.zeros((0,), np.float32)
     inside = system.mode.in_safe_set(values, settings.delta)  # re-checked in float64 from the plain values
     states = found.states[inside]
+    signals = None if found.signals is None else found.signals[inside]
     return Falsification(
         states=states, values=values[inside], costs=found.costs[inside],
-        times=violation_times(policy, states, rollout_settings), found_at=found.found_at[inside],
-        rollouts=settings.iterations * settings.rollouts_per_iteration if settings.method != "uniform"
-        else settings.budget,
+        times=violation_times(policy, states, rollout_settings, disturbance=None if signals is not None else model,
+                              signals=signals),
+        found_at=found.found_at[inside], rollouts=rollouts,
         candidates=found.candidates, unconfirmed=found.candidates - int(inside.sum()), settings=settings,
-        system=system, wall_s=time.perf_counter() - started)
+        system=system, wall_s=time.perf_counter() - started, disturbance=model.describe(), signals=signals)
+
+
+def _uniform_found(policy, states, rollout_settings, engine: Engine, model) -> _Found:
+    plain = engine.rollout(policy, states, rollout_settings, disturbance=model)
+    seen = plain.unsafe
+    keep = seen & _certificate_path_unsafe(policy, states, rollout_settings, engine, model)
+    return _Found(states[keep], np.flatnonzero(keep) + 1, plain.costs[keep], candidates=int(seen.sum()))
+
+
+def _searched(policy, set_value, pool, settings: FalsifySettings, rollout_settings, horizon, engine, model) -> _Found:
+    """The gradient, finite-difference or cross-entropy search over states, confirmed."""
+    center, half = _box(set_value.system)
+    num_steps = rollout_settings.num_steps(horizon)
+    times = jnp.asarray(time_to_go_schedule(horizon, rollout_settings.dt, num_steps))
+    search = _cross_entropy_search if settings.method == "cross_entropy" else _descent_search
+    bound = None if model.is_learned else model
+    with jax.default_matmul_precision("highest"):
+        points, violated = search(policy, set_value, jnp.asarray((pool - center) / half, jnp.float32), times,
+                                  np.float32(rollout_settings.dt), np.float32(horizon), bound, settings=settings)
+    return _confirm(policy, center + half * np.asarray(points, np.float64), np.asarray(violated),
+                    settings, rollout_settings, engine, model)
+
+
+def _adversarial_found(policy, pool, settings: FalsifySettings, adversary, rollout_settings) -> tuple[_Found, int]:
+    """A disturbance search (``reachjax.search.adversary``) from each of the first
+    ``budget // rollouts_per_state`` pool states; those its found signal breaks, and the rollouts."""
+    count = max(1, settings.budget // adversary.rollouts_per_state)
+    states = pool[:count]
+    out = adversarial_rollout(policy, states, adversary, rollout_settings)
+    keep = out.unsafe
+    found_at = (np.arange(count) + 1) * adversary.rollouts_per_state
+    return _Found(states[keep], found_at[keep], out.costs[keep], candidates=int(keep.sum()),
+                  signals=out.signals[keep]), out.rollouts
 
 
 def _uniform_pool(set_value, settings: FalsifySettings, horizon: float, size: int, engine=None) -> np.ndarray:
@@ -441,9 +484,11 @@ class _Found:
     found_at: np.ndarray
     costs: np.ndarray
     candidates: int
+    signals: np.ndarray | None = None
 
 
-def _confirm(policy, points, violated, settings: FalsifySettings, rollout_settings, engine: Engine) -> _Found:
+def _confirm(policy, points, violated, settings: FalsifySettings, rollout_settings, engine: Engine,
+             model=None) -> _Found:
     """Deduplicate the violating states the search saw (first sighting kept) and keep those
     that both the plain rollout and the certificate's early-exit path confirm."""
     d = points.shape[-1]
@@ -456,28 +501,34 @@ def _confirm(policy, points, violated, settings: FalsifySettings, rollout_settin
     states, seen_at = states[first], seen_at[first]
     if not len(states):
         return _Found(states, seen_at, np.zeros((0,), np.float32), candidates=0)
-    checked = engine.rollout(policy, states, rollout_settings)
-    keep = checked.unsafe & _certificate_path_unsafe(policy, states, rollout_settings, engine)
+    checked = engine.rollout(policy, states, rollout_settings, disturbance=model)
+    keep = checked.unsafe & _certificate_path_unsafe(policy, states, rollout_settings, engine, model)
     return _Found(states[keep], seen_at[keep], checked.costs[keep], candidates=len(states))
 
 
-def _certificate_path_unsafe(policy, states, rollout_settings, engine: Engine) -> np.ndarray:
+def _certificate_path_unsafe(policy, states, rollout_settings, engine: Engine, model=None) -> np.ndarray:
     """``(n,)`` violation flags from the rollout path the certificate's flags come from:
     ``early_exit_rollout`` with ``prune_unreachable`` wherever the system has a speed bound
     (as ``verification`` rolls out its samples)."""
     if not len(states):
         return np.zeros((0,), bool)
     out = engine.early_exit_rollout(policy, states, rollout_settings,
-                                    prune_unreachable=policy.system.has_target_bound, values=False)
+                                    prune_unreachable=policy.system.has_target_bound, values=False,
+                                    disturbance=model)
     return np.asarray(out.unsafe, bool)
 
 
 @jax.jit
-def _violation_steps(policy, states, times, dt):
+def _violation_steps(policy, states, times, dt, disturbance=None, signals=None):
     system = policy.system
-    step = closed_loop_step(policy, dt)
 
-    def one(x0):
+    def one(x0, signal):
+        value = policy if disturbance is None else disturbance.bind(policy, x0, times[0], dt)
+        if signal is not None:
+            value = DisturbedValue(policy, SignalDisturbance(signal.shape[0], times.shape[0]), signal, times[0],
+                                   jnp.asarray(dt, jnp.float32))
+        step = closed_loop_step(value, dt)
+
         def traced(carry, inputs):  # the rollout's step, keeping each running cost
             carry = step(carry, inputs)
             return carry, carry[1]
@@ -490,12 +541,13 @@ def _violation_steps(policy, states, times, dt):
             return jnp.argmax(system.mode.violation(costs))
         return jnp.argmin(jnp.where(jnp.isnan(costs), -jnp.inf, costs))  # closest approach
 
-    return jax.vmap(one)(states)
+    return jax.vmap(one)(states, signals)
 
 
-def violation_times(policy: Value, states: ArrayLike, rollout_settings: RolloutSettings = RolloutSettings()
-                    ) -> np.ndarray:
-    """``(n,)`` seconds from the start at which each trajectory violates.
+def violation_times(policy: Value, states: ArrayLike, rollout_settings: RolloutSettings = RolloutSettings(), *,
+                    disturbance: Any = None, signals: ArrayLike | None = None) -> np.ndarray:
+    """``(n,)`` seconds from the start at which each trajectory violates (under ``disturbance``, as
+    for ``rollout``, or per-state piecewise-constant ``signals`` ``(n, segments, disturbance_dim)``).
 
     Avoid: the first Euler state in the target set (``J`` first ``<= 0``); reach and
     reach-avoid: the step at which the running cost reaches its final value (the closest
@@ -508,5 +560,7 @@ def violation_times(policy: Value, states: ArrayLike, rollout_settings: RolloutS
     horizon = rollout_settings.resolve_horizon(system.t_max)
     times = jnp.asarray(time_to_go_schedule(horizon, rollout_settings.dt, rollout_settings.num_steps(horizon)))
     with jax.default_matmul_precision("highest"):
-        steps = _violation_steps(policy, jnp.asarray(states), times, np.float32(rollout_settings.dt))
+        steps = _violation_steps(policy, jnp.asarray(states), times, np.float32(rollout_settings.dt),
+                                 rollout_model(policy, disturbance),
+                                 None if signals is None else jnp.asarray(signals, jnp.float32))
     return (np.asarray(steps, np.float64) * rollout_settings.dt).astype(np.float32)

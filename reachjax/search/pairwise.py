@@ -53,7 +53,7 @@ import numpy as np
 from reachjax.certificates.volumes import volume_fraction
 from reachjax.grid.solve import solve_tube
 from reachjax.grid.value import GridInterpolant, tube_times, tube_value_function
-from reachjax.simulate.rollouts import RolloutSettings, rollout
+from reachjax.simulate.rollouts import RolloutSettings, rollout, rollout_model
 from reachjax.simulate.sampling import SetSampler
 from reachjax.systems.base import smooth_norm, wrap_angle
 from reachjax.systems.dubins_pair import DubinsPair
@@ -319,12 +319,20 @@ def proven_unsafe_volumes(brt: PairwiseBRT, sets: Mapping[str, tuple[Value, floa
     return reports
 
 
+def _disturbance_name(policy: Value, disturbance: Any) -> str:
+    """The disturbance model the 9D rollout ran under (``learned`` for a system without one)."""
+    model = rollout_model(policy, disturbance)
+    return "learned" if model is None else model.name
+
+
 def check_proofs(brt: PairwiseBRT, policy: Value, states: ArrayLike,
                  rollout_settings: RolloutSettings = RolloutSettings(), *, search_steps: int = 60,
-                 search_starts: int = 8, seed: int = 0) -> dict:
+                 search_starts: int = 8, seed: int = 0, disturbance: Any = "learned") -> dict:
     """Roll grid-certified unsafe states out four ways; all must violate for the margin to hold.
 
-    1. the 9D rollout under the learned ``policy``;
+    1. the 9D rollout under the learned ``policy`` (with ``disturbance`` as for ``rollout``: the
+       multivehicle system has none, so every model reduces to the learned one, recorded in
+       ``disturbance``);
     2. the pair whose grid value is lowest, steered by the pair grid's optimal (most evasive)
        feedback;
     2b. that pair steered by the finest grid's evasive feedback (when ``brt`` holds it);
@@ -347,7 +355,7 @@ def check_proofs(brt: PairwiseBRT, policy: Value, states: ArrayLike,
     if not len(states):
         return empty
     trivial = brt.trivial(states)
-    nine = rollout(policy, states, rollout_settings)
+    nine = rollout(policy, states, rollout_settings, disturbance=disturbance)
     pv = brt.pair_values(states)
     deepest = np.nanargmin(np.where(np.isnan(pv), np.inf, pv), axis=1)
     rel = np.asarray(pair_states(states))[np.arange(len(states)), deepest]
@@ -359,7 +367,8 @@ def check_proofs(brt: PairwiseBRT, policy: Value, states: ArrayLike,
     pairs = np.asarray(PAIRS)[deepest]
     escape = open_loop_escape(brt.system, states, pairs, rollout_settings.dt, rollout_settings.num_steps(horizon),
                               steps=search_steps, starts=search_starts, seed=seed)
-    out: dict[str, Any] = {"checked": len(states), "trivial": int(trivial.sum()), "dynamic": int((~trivial).sum())}
+    out: dict[str, Any] = {"checked": len(states), "trivial": int(trivial.sum()), "dynamic": int((~trivial).sum()),
+                           "disturbance": _disturbance_name(policy, disturbance)}
     ways = [("learned_policy", nine.unsafe, nine.costs), ("evasive_pair", pair_out.unsafe, pair_out.costs)]
     if fine_out is not None:
         ways.append(("evasive_fine_pair", fine_out.unsafe, fine_out.costs))

@@ -35,15 +35,18 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from reachjax.simulate.disturbance import DisturbanceModel, raise_if_left_bounds
 from reachjax.simulate.rollouts import (
     Rollouts,
     RolloutSettings,
     euler_step,
+    rollout_model,
     running_cost_init,
     running_cost_update,
     time_to_go_schedule,
@@ -81,20 +84,31 @@ def target_lower_bound(system: System, x: Array, steps_left: Array, dt: float) -
 
 
 def advance_slots(value: Value, x: Array, k: Array, cost: Array, worst: Array, fresh: Array, prune: bool,
-                  times: Array, dt: ArrayLike, *, block_steps: int) -> tuple:
+                  times: Array, dt: ArrayLike, *, block_steps: int, x0: Array | None = None,
+                  disturbance: DisturbanceModel | None = None) -> tuple:
     """Advance every undecided, unfinished slot ``block_steps`` steps (one batch, any size).
 
     ``fresh`` marks slots just refilled: their running cost starts from their state.
     ``prune`` (bool scalar, traced: one compilation serves both) enables the speed bound.
     Slots with ``k >= K`` (finished or empty) or a decided outcome stay frozen.
-    Returns ``(x, k, cost, worst, done)``.
+    ``disturbance`` (with ``x0``, each slot's initial state, which it is bound to) replaces
+    the learned ``d*``. Returns ``(x, k, cost, worst, done)``.
     """
     system = value.system
     num_steps = times.shape[0]
     c0, w0 = jax.vmap(functools.partial(running_cost_init, system))(x)
     cost = jnp.where(fresh, c0, cost)
     worst = jnp.where(fresh, w0, worst)
-    step = jax.vmap(euler_step, in_axes=(None, 0, 0, 0, None))
+    if disturbance is None:
+        step = jax.vmap(euler_step, in_axes=(None, 0, 0, 0, None))
+    else:
+        def bound_step(value, x, k, t_go, dt, x0):
+            return euler_step(disturbance.bind(value, x0, times[0], dt), x, k, t_go, dt)
+
+        bound_steps = jax.vmap(bound_step, in_axes=(None, 0, 0, 0, None, 0))
+
+        def step(value, x, k, t_go, dt):
+            return bound_steps(value, x, k, t_go, dt, x0)
     update = jax.vmap(functools.partial(running_cost_update, system))
 
     def decided(x, k, cost, worst):
@@ -129,6 +143,7 @@ class _SlotPool:
 
     owner: np.ndarray
     x: np.ndarray
+    x0: np.ndarray
     k: np.ndarray
     cost: np.ndarray
     worst: np.ndarray
@@ -139,6 +154,7 @@ class _SlotPool:
     def empty(cls, slots: int, state_dim: int, num_steps: int) -> _SlotPool:
         # empty slots count as finished (frozen)
         return cls(np.full((slots,), -1, np.int64), np.zeros((slots, state_dim), np.float32),
+                   np.zeros((slots, state_dim), np.float32),
                    np.full((slots,), num_steps, np.int32), np.zeros((slots,), np.float32),
                    np.zeros((slots,), np.float32), np.ones((slots,), bool), np.zeros((slots,), bool))
 
@@ -185,6 +201,7 @@ def _refill(pool: _SlotPool, states: np.ndarray, next_index: int) -> int:
         slot_ids = free[:take]
         pool.owner[slot_ids] = np.arange(next_index, next_index + take)
         pool.x[slot_ids] = states[next_index:next_index + take]
+        pool.x0[slot_ids] = states[next_index:next_index + take]
         pool.k[slot_ids] = 0
         pool.fresh[slot_ids] = True
     return next_index + take
@@ -241,7 +258,7 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
                        *, prune_unreachable: bool = False, block_steps: int = 8,
                        num_slots: int | None = None, min_slots: int | None = None,
                        values: bool = True, progress: bool = False, advance: Callable | None = None,
-                       slot_granule: int = 1) -> Rollouts:
+                       slot_granule: int = 1, disturbance: Any = None) -> Rollouts:
     """Violation flags of many rollouts, retiring each trajectory as soon as its flag is decided.
 
     Args:
@@ -272,6 +289,9 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
             ``advance(value, x, k, cost, worst, fresh, prune, times, dt, block_steps=...)``
             with numpy arrays of ``num_slots`` rows (fewer after shrinking).
         slot_granule: pool sizes stay multiples of this (the device count when sharded).
+        disturbance: who plays ``d`` (as for ``rollout``); None or ``"learned"``: the value's ``d*``.
+            Other models reach ``advance`` as the keywords ``x0`` (each slot's initial state) and
+            ``disturbance``.
 
     Returns:
         ``Rollouts`` of numpy arrays, ``n`` rows each, with every early-exit field set:
@@ -302,12 +322,21 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
     states = np.asarray(wrap_states(system, states)) if n else states
     pool = _SlotPool.empty(slots, system.state_dim, num_steps)
     outcomes = _Outcomes(n)
+    model = rollout_model(value, disturbance)
+    extra = {} if model is None else {"x0": None, "disturbance": model}
+
+    def run(pool):
+        if model is not None:
+            extra["x0"] = pool.x0
+        return advance(value, pool.x, pool.k, pool.cost, pool.worst, pool.fresh, np.bool_(prune_unreachable),
+                       times, dt, block_steps=block_steps, **extra)
+
     with jax.default_matmul_precision("highest"):
-        slot_steps = _run_pool(lambda pool: advance(value, pool.x, pool.k, pool.cost, pool.worst, pool.fresh,
-                                                     np.bool_(prune_unreachable), times, dt, block_steps=block_steps),
-                                pool, outcomes, states, system, num_steps, block_steps, min_slots, slot_granule,
-                                progress)
+        slot_steps = _run_pool(run, pool, outcomes, states, system, num_steps, block_steps, min_slots, slot_granule,
+                               progress)
     nonfinite = np.isnan(outcomes.bounds)
+    if model is not None:
+        raise_if_left_bounds(model, value, states, nonfinite, horizon, settings.dt)
     warn_nonfinite(nonfinite)
     return Rollouts(
         values=chunked_values(value, horizon, states, slots) if values else None,

@@ -94,17 +94,17 @@ class Engine:
         return parallel.sharded_values(value, t, states, per_device_chunk=chunk, mesh=self.mesh)
 
     def rollout(self, value: Value, states: ArrayLike, settings: RolloutSettings = RolloutSettings(), *,
-                progress: bool = False) -> Rollouts:
-        """``reachjax.simulate.rollouts.rollout`` on this engine (``Rollouts``)."""
+                progress: bool = False, disturbance: Any = None) -> Rollouts:
+        """``reachjax.simulate.rollouts.rollout`` on this engine (``Rollouts``); ``disturbance`` as there."""
         if self.mesh is None:
-            return rollout(value, states, settings, progress=progress)
+            return rollout(value, states, settings, progress=progress, disturbance=disturbance)
         return parallel.sharded_rollout(value, states, settings, per_device_chunk=self.per_device_chunk,
-                                        mesh=self.mesh, progress=progress)
+                                        mesh=self.mesh, progress=progress, disturbance=disturbance)
 
     def early_exit_rollout(self, value: Value, states: ArrayLike, settings: RolloutSettings = RolloutSettings(),
                            **kwargs) -> Rollouts:
         """``reachjax.simulate.early_exit.early_exit_rollout`` on this engine (``Rollouts`` with the
-        early-exit fields; the same flags as ``rollout``)."""
+        early-exit fields; the same flags as ``rollout``); ``disturbance`` among ``kwargs``."""
         if self.mesh is None:
             return early_exit_rollout(value, states, settings, **kwargs)
         return parallel.sharded_early_exit_rollout(value, states, settings, per_device_slots=self.per_device_chunk,

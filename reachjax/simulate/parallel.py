@@ -31,8 +31,16 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from reachjax.simulate.disturbance import raise_if_left_bounds
 from reachjax.simulate.early_exit import advance_slots, early_exit_rollout
-from reachjax.simulate.rollouts import Rollouts, RolloutSettings, rollout_one, time_to_go_schedule, wrap_states
+from reachjax.simulate.rollouts import (
+    Rollouts,
+    RolloutSettings,
+    rollout_model,
+    rollout_one,
+    time_to_go_schedule,
+    wrap_states,
+)
 from reachjax.util.chunking import chunked_map, clip_chunk
 from reachjax.util.safe_load import validate_states
 from reachjax.value.base import Value, as_value
@@ -168,8 +176,8 @@ def _device_values(value, states, horizon):
     return jax.vmap(value.value, in_axes=(None, 0))(horizon, states)
 
 
-def _device_costs(value, states, times, dt):
-    costs, _ = jax.vmap(rollout_one, in_axes=(None, 0, None, None))(value, states, times, dt)
+def _device_costs(value, states, times, dt, disturbance=None):
+    costs, _ = jax.vmap(rollout_one, in_axes=(None, 0, None, None, None))(value, states, times, dt, disturbance)
     return costs
 
 
@@ -187,9 +195,10 @@ def _sharded_values(value, states, horizon, *, mesh):
     return _shard(mesh, _device_values, (P(), P(AXIS), P()), P(AXIS))(value, states, horizon)
 
 
-@functools.partial(jax.jit, static_argnames=("mesh",))
-def _sharded_costs(value, states, times, dt, *, mesh):
-    return _shard(mesh, _device_costs, (P(), P(AXIS), P(), P()), P(AXIS))(value, states, times, dt)
+@functools.partial(jax.jit, static_argnames=("mesh", "disturbance"))
+def _sharded_costs(value, states, times, dt, *, mesh, disturbance=None):
+    device = functools.partial(_device_costs, disturbance=disturbance)
+    return _shard(mesh, device, (P(), P(AXIS), P(), P()), P(AXIS))(value, states, times, dt)
 
 
 @functools.partial(jax.jit, static_argnames=("mesh",))
@@ -218,12 +227,15 @@ def _sharded_count(system, costs, valid, *, mesh):
     return _shard(mesh, device, (P(AXIS), P(AXIS)), P())(costs, valid)
 
 
-@functools.partial(jax.jit, static_argnames=("mesh", "block_steps"))
-def _sharded_advance(value, x, k, cost, worst, fresh, prune, times, dt, *, mesh, block_steps):
-    device = functools.partial(advance_slots, block_steps=block_steps)
+@functools.partial(jax.jit, static_argnames=("mesh", "block_steps", "disturbance"))
+def _sharded_advance(value, x, k, cost, worst, fresh, prune, times, dt, x0, *, mesh, block_steps, disturbance=None):
+    def device(value, x, k, cost, worst, fresh, prune, times, dt, x0):
+        return advance_slots(value, x, k, cost, worst, fresh, prune, times, dt, block_steps=block_steps,
+                             x0=x0, disturbance=disturbance)
+
     row = P(AXIS)
-    return _shard(mesh, device, (P(), row, row, row, row, row, P(), P(), P()), (row,) * 5)(
-        value, x, k, cost, worst, fresh, prune, times, dt)
+    return _shard(mesh, device, (P(), row, row, row, row, row, P(), P(), P(), row), (row,) * 5)(
+        value, x, k, cost, worst, fresh, prune, times, dt, x0)
 
 
 # ---- public API ------------------------------------------------------------------------
@@ -234,7 +246,7 @@ def _blocks(n, size):
 
 def sharded_rollout(value: Value, states, settings: RolloutSettings = RolloutSettings(),
                     *, per_device_chunk: int | None = None, mesh: Mesh | None = None,
-                    progress: bool = False) -> Rollouts:
+                    progress: bool = False, disturbance: Any = None) -> Rollouts:
     """``rollout`` sharded over the devices of ``mesh``; the same ``Rollouts`` of numpy arrays.
 
     Args:
@@ -246,6 +258,7 @@ def sharded_rollout(value: Value, states, settings: RolloutSettings = RolloutSet
         mesh: default ``device_mesh()`` (every device of every process). In a
             multi-process run every process passes the same ``states``.
         progress: tqdm bar over calls.
+        disturbance: who plays ``d`` (as for ``rollout``).
 
     Returns:
         ``Rollouts`` of numpy arrays ``values`` (n,), ``costs`` (n,), ``unsafe`` (n,) bool,
@@ -261,16 +274,19 @@ def sharded_rollout(value: Value, states, settings: RolloutSettings = RolloutSet
     size = chunk * mesh.size
     states = np.asarray(wrap_states(system, states)) if n else states
     rep_value, rep_times = _replicate(value, mesh), _global(times, mesh, P())
+    model = rollout_model(value, disturbance)
 
     def block(x):
         x = _global(x, mesh, P(AXIS))
         v = _sharded_values(rep_value, x, horizon, mesh=mesh)
-        c = _sharded_costs(rep_value, x, rep_times, dt, mesh=mesh)
+        c = _sharded_costs(rep_value, x, rep_times, dt, mesh=mesh, disturbance=model)
         return _to_host(v), _to_host(c)
 
     with jax.default_matmul_precision("highest"):
         values, costs = chunked_map(block, states, size, progress=progress,
                                     desc=f"sharded rollouts ({system.name})")
+    if model is not None:
+        raise_if_left_bounds(model, value, states, np.isnan(costs), float(horizon), settings.dt)
     return Rollouts(values=values, costs=costs, unsafe=np.asarray(system.violation(costs)),
                     nonfinite=np.isnan(costs))
 
@@ -308,13 +324,14 @@ def sharded_early_exit_rollout(value: Value, states,
     row = P(AXIS)
     replicated: dict[str, Any] = {}
 
-    def advance(value, x, k, cost, worst, fresh, prune, times, dt, *, block_steps):
+    def advance(value, x, k, cost, worst, fresh, prune, times, dt, *, block_steps, x0=None, disturbance=None):
         if "value" not in replicated:
             replicated.update(value=_replicate(value, mesh), times=_global(np.asarray(times), mesh, P()))
         out = _sharded_advance(replicated["value"],
                                *(_global(a, mesh, row) for a in (x, k, cost, worst, fresh)),
                                _global(prune, mesh, P()), replicated["times"], _global(dt, mesh, P()),
-                               mesh=mesh, block_steps=block_steps)
+                               _global(x if x0 is None else x0, mesh, row),
+                               mesh=mesh, block_steps=block_steps, disturbance=disturbance)
         return tuple(_to_host(a) for a in out)
 
     kwargs.setdefault("values", False)

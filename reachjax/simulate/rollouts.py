@@ -17,12 +17,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
+from typing import Any
 
 import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from reachjax.simulate.disturbance import DisturbanceModel, as_disturbance, effective, raise_if_left_bounds
 from reachjax.systems.base import System, register_static_pytree
 from reachjax.types import Array, ArrayLike
 from reachjax.util.chunking import chunked_map, clip_chunk
@@ -177,7 +179,8 @@ def euler_step(value: Value, x: Array, step: Array | float, t_go: Array | float,
     return value.system.wrap(x_next)
 
 
-def rollout_one(value: Value, x0: Array, times: Array, dt: ArrayLike) -> tuple[Array, Array]:
+def rollout_one(value: Value, x0: Array, times: Array, dt: ArrayLike,
+                disturbance: DisturbanceModel | None = None) -> tuple[Array, Array]:
     """Roll one state out; returns ``(cost, final_state)``.
 
     Args:
@@ -185,7 +188,10 @@ def rollout_one(value: Value, x0: Array, times: Array, dt: ArrayLike) -> tuple[A
         x0: ``(state_dim,)`` initial state (wrapped).
         times: ``(K,)`` time-to-go at each step (see ``time_to_go_schedule``).
         dt: Euler step, seconds.
+        disturbance: who plays ``d`` (``reachjax.simulate.disturbance``); None: the learned ``d*``.
     """
+    if disturbance is not None:
+        value = disturbance.bind(value, x0, times[0], dt)
     step = closed_loop_step(value, dt)
     cost0, worst0 = running_cost_init(value.system, x0)
     steps = jnp.arange(times.shape[0], dtype=x0.dtype)
@@ -215,14 +221,28 @@ def wrap_states(system: System, states: Array) -> Array:
 
 
 @jax.jit
-def _rollout_chunk(value, states, times, dt, horizon):
+def _rollout_chunk(value, states, times, dt, horizon, disturbance=None):
     values = jax.vmap(value.value, in_axes=(None, 0))(horizon, states)
-    costs, _ = jax.vmap(rollout_one, in_axes=(None, 0, None, None))(value, states, times, dt)
+    costs, _ = jax.vmap(rollout_one, in_axes=(None, 0, None, None, None))(value, states, times, dt, disturbance)
     return values, costs
 
 
+def rollout_model(value: Value, disturbance: Any) -> DisturbanceModel | None:
+    """The disturbance model a rollout of ``value`` binds: None for the learned ``d*`` (and for
+    systems without a disturbance), else the checked ``as_disturbance(disturbance)``."""
+    if disturbance is None or value.system.disturbance_dim == 0:
+        return None
+    model = effective(as_disturbance(disturbance), value.system)
+    if model.is_learned:
+        return None
+    if type(model).disturbance is DisturbanceModel.disturbance:
+        raise ValueError(f"disturbance {model.name!r} is a search, not a rollout model: pass it to verify or "
+                         "falsify (reachjax.search.adversary)")
+    return model
+
+
 def rollout(value: Value, states: ArrayLike, settings: RolloutSettings = RolloutSettings(), *,
-            progress: bool = False) -> Rollouts:
+            progress: bool = False, disturbance: Any = None) -> Rollouts:
     """Values at ``t = horizon`` and rollout costs of many states, in fixed-size chunks.
 
     Args:
@@ -230,6 +250,8 @@ def rollout(value: Value, states: ArrayLike, settings: RolloutSettings = Rollout
         states: ``(n, state_dim)`` initial states; angles are wrapped first.
         settings: step, horizon and chunk size.
         progress: show a tqdm progress bar over chunks.
+        disturbance: who plays ``d`` (``reachjax.simulate.disturbance.as_disturbance``: ``"learned"``,
+            ``"sampled"``, a model or a callable ``d(t, x)``); None or ``"learned"``: the value's ``d*``.
 
     Returns:
         ``Rollouts`` of numpy arrays ``values`` (n,), ``costs`` (n,), ``unsafe`` (n,) bool,
@@ -244,12 +266,17 @@ def rollout(value: Value, states: ArrayLike, settings: RolloutSettings = Rollout
     times = jnp.asarray(time_to_go_schedule(horizon, settings.dt, num_steps))
     dt, t_top = np.float32(settings.dt), np.float32(horizon)
 
+    model = rollout_model(value, disturbance)
+
     def block(x):
-        return _rollout_chunk(value, wrap_states(system, jnp.asarray(x)), times, dt, t_top)
+        return _rollout_chunk(value, wrap_states(system, jnp.asarray(x)), times, dt, t_top, model)
 
     with jax.default_matmul_precision("highest"):
         values, costs = chunked_map(block, states, clip_chunk(settings.chunk_size, len(states)), progress=progress,
                                     desc=f"rollouts ({system.name})")
     nonfinite = np.isnan(costs)
+    if model is not None:
+        raise_if_left_bounds(model, value, np.asarray(wrap_states(system, jnp.asarray(states))) if len(states)
+                             else states, nonfinite, horizon, settings.dt)
     warn_nonfinite(nonfinite)
     return Rollouts(values=values, costs=costs, unsafe=np.asarray(system.violation(costs)), nonfinite=nonfinite)

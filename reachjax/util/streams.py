@@ -43,6 +43,10 @@ class Stream(enum.IntEnum):
     PROOF_CHECK_BOX = 25
     #: the uniform states of the pairwise proofs' grid-certified volumes
     PROOF_VOLUME = 11
+    #: the sampled disturbance of rollouts (``sub``: bits of the initial state, then the segment)
+    DISTURBANCE = 26
+    #: the adversarial disturbance search's restarts
+    ADVERSARY = 27
 
 
 def stream_key(seed: int, stream: Stream, *sub: int) -> Any:
