@@ -414,7 +414,7 @@ def _add_verify_parser(sub):
     p.add_argument("--falsify-method", choices=FALSIFY_METHODS, default="gradient",
                    help="search method of --falsify-budget (default gradient)")
     p.add_argument("--disturbance", choices=("learned", "sampled", "adversarial"), default="learned",
-                   help="who plays the disturbance in every rollout (docs/method.md §13): learned (default, the "
+                   help="who plays the disturbance in every rollout (docs/method.md §9): learned (default, the "
                         "value's own d*), sampled (uniform in the box, redrawn every Euler step, on the seed's "
                         "disturbance stream) or adversarial (a per-state search of a disturbance signal); recorded "
                         "in results.json and the guarantee")

@@ -117,15 +117,13 @@ def verify(policy: Value, settings: VerifySettings, *, disturbance: Any = "learn
     Args:
         policy: the value function (an ``rj.Value``) whose policy drives the rollouts.
         settings: sample sizes, target ``epsilon``, ``beta``, selection procedure.
-        disturbance: who plays the disturbance in every rollout (docs/method.md §13; recorded in
-            ``settings["disturbance"]`` and the guarantee's sentence): ``"learned"`` (default: the
-            value's own ``d*``); ``"sampled"`` (uniform in the box, a fresh draw every Euler step, on
-            ``Stream.DISTURBANCE`` at ``settings.seed``; ``rj.SampledDisturbance(seed, hold_steps)`` holds
-            each draw); ``"adversarial"`` or an ``rj.AdversarySettings`` (a state is a violation if its
-            learned rollout or the searched disturbance signal violates); or a JAX callable
-            ``d(t, x) -> (disturbance_dim,)``, ``t`` the time-to-go (probed, then checked along every
-            rollout: a value outside the box raises a ValueError, it is never clipped). Systems without a
-            disturbance reduce every model to ``"learned"`` (recorded as such).
+        disturbance: who plays ``d`` in every rollout (docs/method.md §9; recorded in ``settings["disturbance"]``
+            and ``guarantee()``): ``"learned"`` (default: the value's own ``d*``); ``"sampled"`` (uniform in
+            the box, redrawn every Euler step, on ``Stream.DISTURBANCE`` at ``settings.seed``;
+            ``rj.SampledDisturbance(seed, hold_steps)`` holds draws); ``"adversarial"`` or an
+            ``rj.AdversarySettings`` (a violation if the learned rollout or the searched signal violates); a
+            JAX callable ``d(t, x) -> (disturbance_dim,)``, ``t`` the time-to-go (outside the box: a
+            ValueError, never clipped). Without a disturbance every model is ``"learned"``.
         set_value: the value function defining ``S_delta``; default ``policy`` (it must
             belong to the same system and mode).
         rollout_settings: Euler step, horizon, chunk size.

@@ -359,7 +359,7 @@ class Verification:
 
     def guarantee(self) -> str:
         """The certificate in one sentence: the set, ``epsilon`` and ``beta``, the time-to-go range of
-        the rollouts and the disturbance model they ran under (docs/method.md §13)."""
+        the rollouts and the disturbance model they ran under (docs/method.md §9)."""
         cert = self.certificate
         horizon, dt = self.settings.get("horizon"), self.settings.get("dt")
         span = (f"rollouts of the learned policy from time-to-go {horizon:g} s down to 0 s (Euler steps of {dt:g} s)"

@@ -1,4 +1,4 @@
-"""Disturbance models of a rollout: who plays ``d`` (docs/method.md §13).
+"""Disturbance models of a rollout: who plays ``d`` (docs/method.md §9).
 
 A rollout steps ``x + dt f(x, u, d)`` with the control ``u`` of the learned policy. The
 disturbance (systems with ``disturbance_dim > 0``) is one of:

@@ -239,6 +239,17 @@ def _run_pool(advance, pool: _SlotPool, outcomes: _Outcomes, states, system, num
     return slot_steps
 
 
+def _pool_advance(advance, value, model, prune, times, dt, block_steps) -> Callable:
+    """``run(pool)``: one ``advance`` call on the pool's arrays; a disturbance model other than
+    the learned one gets each slot's initial state as ``x0``."""
+    def run(pool):
+        extra = {} if model is None else {"x0": pool.x0, "disturbance": model}
+        return advance(value, pool.x, pool.k, pool.cost, pool.worst, pool.fresh, prune, times, dt,
+                       block_steps=block_steps, **extra)
+
+    return run
+
+
 def _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps):
     if not (isinstance(block_steps, int) and block_steps > 0):
         raise ValueError(f"block_steps must be a positive integer; got {block_steps!r}")
@@ -289,9 +300,7 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
             ``advance(value, x, k, cost, worst, fresh, prune, times, dt, block_steps=...)``
             with numpy arrays of ``num_slots`` rows (fewer after shrinking).
         slot_granule: pool sizes stay multiples of this (the device count when sharded).
-        disturbance: who plays ``d`` (as for ``rollout``); None or ``"learned"``: the value's ``d*``.
-            Other models reach ``advance`` as the keywords ``x0`` (each slot's initial state) and
-            ``disturbance``.
+        disturbance: who plays ``d``, as for ``rollout`` (``advance`` then gets ``x0=``, ``disturbance=``).
 
     Returns:
         ``Rollouts`` of numpy arrays, ``n`` rows each, with every early-exit field set:
@@ -323,14 +332,7 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
     pool = _SlotPool.empty(slots, system.state_dim, num_steps)
     outcomes = _Outcomes(n)
     model = rollout_model(value, disturbance)
-    extra = {} if model is None else {"x0": None, "disturbance": model}
-
-    def run(pool):
-        if model is not None:
-            extra["x0"] = pool.x0
-        return advance(value, pool.x, pool.k, pool.cost, pool.worst, pool.fresh, np.bool_(prune_unreachable),
-                       times, dt, block_steps=block_steps, **extra)
-
+    run = _pool_advance(advance, value, model, np.bool_(prune_unreachable), times, dt, block_steps)
     with jax.default_matmul_precision("highest"):
         slot_steps = _run_pool(run, pool, outcomes, states, system, num_steps, block_steps, min_slots, slot_granule,
                                progress)
