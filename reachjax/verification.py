@@ -37,9 +37,11 @@ from reachjax.certificates.results import (
 )
 from reachjax.certificates.volumes import rejection_sample, volume_of
 from reachjax.modes import Mode
+from reachjax.search.adversary import Adversarial, adversarial_rollout, resolve_disturbance
 from reachjax.search.falsifier import Falsification, FalsifySettings
 from reachjax.search.falsifier import falsify as run_falsifier
 from reachjax.simulate.cache import RolloutCache
+from reachjax.simulate.disturbance import DisturbanceModel, LearnedDisturbance, PolicyDisturbance, effective
 from reachjax.simulate.engine import Engine
 from reachjax.simulate.rollouts import RolloutSettings, time_to_go_schedule
 from reachjax.simulate.sampling import SetSampler
@@ -53,6 +55,7 @@ from reachjax.value.base import Value, as_value, same_problem
 STREAM_VOLUME, STREAM_SAMPLES, STREAM_RECERTIFY, STREAM_ITERATIVE = (
     Stream.VOLUME, Stream.SAMPLES, Stream.RECERTIFY, Stream.ITERATIVE)
 #: Valid procedures run side by side on the same samples as diagnostics (``Verification.diagnostics``).
+_LEARNED = LearnedDisturbance()
 DIAGNOSTIC_PROCEDURES = ("sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni")
 
 
@@ -115,7 +118,7 @@ class VerifySettings:
             raise ValueError(f"selection must be one of {FINAL_CERTIFICATES}; got {self.selection!r}")
 
 
-def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None = None,
+def verify(policy: Value, settings: VerifySettings, *, disturbance: Any = "learned", set_value: Value | None = None,
            rollout_settings: RolloutSettings = RolloutSettings(), progress: bool = True,
            box_rollouts: tuple | None = None, cache_dir: PathLike | None = None, cache_block: int = 4096,
            return_samples: bool = False, falsify: FalsifySettings | None = None,
@@ -126,6 +129,13 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
     Args:
         policy: the value function (an ``rj.Value``) whose policy drives the rollouts.
         settings: sample sizes, target ``epsilon``, ``beta``, selection procedure.
+        disturbance: who plays ``d`` in every rollout (docs/method.md §9; recorded in ``settings["disturbance"]``
+            and ``guarantee()``): ``"learned"`` (default: the value's own ``d*``); ``"sampled"`` (uniform in
+            the box, redrawn every Euler step, on ``Stream.DISTURBANCE`` at ``settings.seed``;
+            ``rj.SampledDisturbance(seed, hold_steps)`` holds draws); ``"adversarial"`` or an
+            ``rj.AdversarySettings`` (a violation if the learned rollout or the searched signal violates); a
+            JAX callable ``d(t, x) -> (disturbance_dim,)``, ``t`` the time-to-go (outside the box: a
+            ValueError, never clipped). Without a disturbance every model is ``"learned"``.
         set_value: the value function defining ``S_delta``; default ``policy`` (it must
             belong to the same system and mode).
         rollout_settings: Euler step, horizon, chunk size.
@@ -163,10 +173,14 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
         raise TypeError(f"engine must be an rj.Engine (e.g. rj.Engine.on(4) or rj.Engine.on('all')) or None; "
                         f"got {type(engine).__name__}")
     engine = Engine() if engine is None else engine
-    run = _Run.start(policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block, engine)
+    run = _Run.start(policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block, engine,
+                     disturbance)
     if times is not None:
         if box_rollouts is not None or falsify is not None:
             raise ValueError("times: a whole-tube certificate takes neither box_rollouts nor falsify")
+        if isinstance(run.disturbance, Adversarial):
+            raise ValueError("times: a whole-tube certificate takes no adversarial disturbance (its search runs "
+                             "the whole horizon); certify each slice with verify(..., rollout_settings=horizon t)")
         info = {**provenance_of(run.policy), "served_by": engine.describe(), **(provenance or {})}
         return _verify_tube(run, times, settings, rollout_settings, return_samples, info, started)
     uniform_values = run.uniform_values = volume_sample_values(run.set_value, settings, run.horizon, engine)
@@ -184,7 +198,7 @@ def verify(policy: Value, settings: VerifySettings, *, set_value: Value | None =
         if settings.selection == "recertify" else {}
     k = int(np.sum(violations))
     result = Verification(
-        system=run.system.name, mode=run.mode, settings=_settings_json(settings, rollout_settings, run.horizon),
+        system=run.system.name, mode=run.mode, settings=run.settings_json(rollout_settings),
         learned_volume=learned_volume,
         learned_set=LearnedSet(k, settings.n, float(certificates.scenario_epsilon(k, settings.n, settings.beta)),
                                settings.beta, nonfinite["count"], int(reused)),
@@ -212,6 +226,8 @@ class _Run:
     seed: int
     roll: Callable
     engine: Engine
+    disturbance: DisturbanceModel = _LEARNED
+    disturbance_record: dict | None = None
     uniform_values: np.ndarray | None = None
 
     @property
@@ -223,16 +239,25 @@ class _Run:
         return self.set_value.system.mode
 
     @classmethod
-    def start(cls, policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block, engine) -> _Run:
+    def start(cls, policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block, engine,
+              disturbance="learned") -> _Run:
         policy = as_value(policy, "policy")
         set_value = policy if set_value is None else as_value(set_value, "set_value")
         same_problem(policy, set_value)
+        horizon = rollout_settings.resolve_horizon(set_value.system.t_max)
+        requested = resolve_disturbance(disturbance, settings.seed)
+        model = effective(requested, policy.system)
+        model.check(policy.system, horizon)
         cache = None if cache_dir is None else RolloutCache(cache_dir, cache_block)
         roll = functools.partial(_rollout_violations, policy, rollout_settings=rollout_settings, progress=progress,
                                  early_exit=settings.early_exit, cache=cache, engine=engine,
-                                 policy_id="" if cache is None else policy.fingerprint())
-        return cls(policy, set_value, settings, rollout_settings.resolve_horizon(set_value.system.t_max),
-                   settings.seed, roll, engine)
+                                 policy_id="" if cache is None else policy.fingerprint(), disturbance=model)
+        return cls(policy, set_value, settings, horizon, settings.seed, roll, engine, model,
+                   disturbance_record(requested, model))
+
+    def settings_json(self, rollout_settings: RolloutSettings) -> dict:
+        return {**_settings_json(self.settings, rollout_settings, self.horizon),
+                "disturbance": self.disturbance_record or LearnedDisturbance().describe()}
 
     def sampler(self, stream: Stream, *sub: int) -> SetSampler:
         return SetSampler(self.set_value, stream_key(self.seed, stream, *sub), self.horizon, engine=self.engine)
@@ -265,40 +290,68 @@ def _empty(run, settings, rollout_settings, learned_volume: Volume, info, starte
             f"samples: estimated volume 0 ({learned_volume.confidence:.0%} upper bound {learned_volume.high:.3g}); "
             "nothing can be sampled from it or certified")
     nothing = Certificate.nothing(settings.selection, settings.beta, learned_volume.total, note=note)
-    return Verification(run.system.name, run.mode, _settings_json(settings, rollout_settings, run.horizon),
+    return Verification(run.system.name, run.mode, run.settings_json(rollout_settings),
                         learned_volume, None, (), nothing, None, {}, None, {}, None, info,
                         {"wall_time_s": time.time() - started}, empty_note=note)
 
 
 def _rollout_violations(policy, states, rollout_settings, progress, early_exit=False, nonfinite=None,
                         cache: RolloutCache | None = None, policy_id: str = "", engine: Engine | None = None,
-                        tube: bool = False):
+                        disturbance: DisturbanceModel = _LEARNED, tube: bool = False):
     """``(n,)`` violation flags of rollouts under ``policy`` (full or early-exit: same flags) on
-    ``engine``; the count of non-finite trajectories is added to ``nonfinite["count"]`` when given.
+    ``engine`` with ``disturbance`` (adversarial: the learned rollout's flag or the search's);
+    the count of non-finite trajectories is added to ``nonfinite["count"]`` when given.
     With ``tube`` each row is ``(state, steps to go j)``: it runs the last ``j`` Euler steps of the
     horizon (early-exit slots starting at step ``K - j``)."""
     engine = Engine() if engine is None else engine
+    adversary = disturbance if isinstance(disturbance, Adversarial) else None
+    model = None if adversary is not None or disturbance.is_learned else disturbance
+
     def compute(x, progress=progress):
         if tube:
             out = engine.early_exit_rollout(policy, x[:, :-1], rollout_settings, values=False, progress=progress,
                                             prune_unreachable=early_exit and policy.system.has_target_bound,
-                                            steps_to_go=np.rint(x[:, -1]).astype(np.int64))
+                                            steps_to_go=np.rint(x[:, -1]).astype(np.int64), disturbance=model)
         elif early_exit:
             out = engine.early_exit_rollout(policy, x, rollout_settings,
                                             prune_unreachable=policy.system.has_target_bound, values=False,
-                                            progress=progress)
+                                            progress=progress, disturbance=model)
         else:
-            out = engine.rollout(policy, x, rollout_settings, progress=progress)
-        return out.unsafe, out.nonfinite
+            out = engine.rollout(policy, x, rollout_settings, progress=progress, disturbance=model)
+        if adversary is None:
+            return out.unsafe, out.nonfinite
+        found = adversarial_rollout(policy, x, adversary.settings, rollout_settings)
+        return out.unsafe | found.unsafe, out.nonfinite
 
     if cache is None:
         unsafe, bad = compute(states)
     else:
         key = f"{policy_id}|{dataclasses.asdict(rollout_settings)}|early_exit={early_exit}" + ("|tube" if tube else "")
+        if not disturbance.is_learned:  # learned: the keys of runs before disturbance models
+            key += f"|disturbance={disturbance_cache_key(disturbance)}"
         unsafe, bad = cache.flags(lambda x: compute(x, progress=False), key, np.asarray(states), progress)
     if nonfinite is not None:
         nonfinite["count"] += int(bad.sum())
     return unsafe
+
+
+def disturbance_record(requested: DisturbanceModel, model: DisturbanceModel) -> dict:
+    """``settings["disturbance"]``: the model's ``describe()``, and ``requested`` where the system
+    (without a disturbance) reduced it to ``learned``."""
+    out = model.describe()
+    if requested.name != model.name:
+        out = {**out, "requested": requested.name, "requested_settings": requested.describe(),
+               "note": "the system has no disturbance: every model reduces to learned"}
+    return out
+
+
+def disturbance_cache_key(model: DisturbanceModel) -> str:
+    """What names ``model`` in a rollout cache key (a user's callable: the hash of its code)."""
+    if isinstance(model, PolicyDisturbance):
+        from reachjax.util.fingerprint import code_fingerprint
+
+        return f"policy:{code_fingerprint(model.fn, 'disturbance')}:{model.tolerance}"
+    return repr(sorted(model.describe().items()))
 
 
 def _box_rollouts(box_rollouts, set_value, horizon, engine: Engine):
@@ -365,7 +418,7 @@ def _curves(samples: Samples, settings: VerifySettings) -> dict:
 
 def _with_falsification(result: Verification, run: _Run, falsify: FalsifySettings, rollout_settings) -> Verification:
     found = run_falsifier(run.policy, falsify, set_value=run.set_value, rollout_settings=rollout_settings,
-                          engine=run.engine)
+                          engine=run.engine, disturbance=run.disturbance)
     cert, learned = result.certificate, result.learned_set
     assert learned is not None  # every verification records its learned set
     section = falsification_section(found, cert.level if cert.certified else None, learned.k, learned.n)
@@ -582,8 +635,7 @@ def _tube_result(run, settings, rs, tube, learned_volume, samples, nonfinite, in
     sample_set = Samples.from_values(values, violations, uniform_values, tube.beta_each, run.mode)
     sweep = level_sweep(sample_set)
     k = int(np.sum(violations))
-    settings_json = {**_settings_json(settings, rs, rs.resolve_horizon(run.system.t_max)), "times": {"form": tube.form,
-                                                                                   "times": list(tube.times)}}
+    settings_json = {**run.settings_json(rs), "times": {"form": tube.form, "times": list(tube.times)}}
     result = Verification(
         system=run.system.name, mode=run.mode, settings=settings_json, learned_volume=learned_volume,
         learned_set=LearnedSet(k, settings.n, float(certificates.scenario_epsilon(k, settings.n, tube.beta_each)),

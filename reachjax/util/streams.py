@@ -50,6 +50,10 @@ class Stream(enum.IntEnum):
     #: a disturbed study's uniform states of a certified set checked against the grid game
     #: (``sub``: the set)
     TRUTH_CHECK = 40
+    #: the sampled disturbance of rollouts (``sub``: bits of the initial state, then the segment)
+    DISTURBANCE = 28
+    #: the adversarial disturbance search's restarts
+    ADVERSARY = 29
 
 
 def stream_key(seed: int, stream: Stream, *sub: int) -> Any:
