@@ -10,7 +10,7 @@ PRESET ?= quick
 STUDY_ARGS = --preset $(PRESET) $(if $(SEED),--seed $(SEED) --out runs/$@$(if $(filter-out quick,$(PRESET)),_$(PRESET))_seed$(SEED)) \
 	$(if $(REFIT_SEEDS),--refit-seeds $(REFIT_SEEDS)) $(if $(DEVICES),--devices $(DEVICES))
 
-.PHONY: install test test-fast lint docs multivehicle rocket rocket-nogo dubins3d bench gpu-run clean
+.PHONY: install test test-fast lint docs multivehicle rocket rocket-nogo dubins3d air3d dubins3d-wind bench gpu-run clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -50,6 +50,15 @@ rocket-nogo: $(STAMP)
 
 dubins3d: $(STAMP)
 	$(PY) -m experiments.dubins3d $(STUDY_ARGS)
+
+# disturbed systems against their grid game (docs/air3d.md): PRESET=quick|smoke, SEED=N
+AIR3D_ARGS = --preset $(PRESET) $(if $(SEED),--seed $(SEED) --out runs/$@$(if $(filter-out quick,$(PRESET)),_$(PRESET))_seed$(SEED))
+
+air3d: $(STAMP)
+	$(PY) -m experiments.air3d --system air3d $(AIR3D_ARGS)
+
+dubins3d-wind: $(STAMP)
+	$(PY) -m experiments.air3d --system dubins3d_wind $(AIR3D_ARGS)
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.run_all

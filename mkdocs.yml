@@ -25,6 +25,7 @@ nav:
   - Method: method.md
   - Results: results.md
   - Replication (pre-registered): replication.md
+  - Disturbed systems (Air3D): air3d.md
   - Development history: history.md
   - Counterexamples and grid checks: falsification.md
   - Reliability: reliability.md

@@ -14,6 +14,7 @@ import sys
 
 from experiments import presets
 from experiments.common import REPO_ROOT, _log_to_stdout
+from reachjax.search.adversary import AdversarySettings
 from reachjax.simulate.rollouts import RolloutSettings
 from reachjax.study.disturbed import DISTURBANCE_MODELS, DisturbedStudy, run_disturbed_study
 from reachjax.study.pipeline import SliceSpec
@@ -27,7 +28,7 @@ GRID = {"smoke": (21, "low"), "quick": (51, "high")}
 
 
 def build(preset: str, system: str = "air3d", checkpoint: str | None = None,
-          disturbances: tuple[str, ...] = ("learned",)) -> DisturbedStudy:
+          disturbances: tuple[str, ...] = ("learned", "adversarial")) -> DisturbedStudy:
     """The study of ``system`` at ``preset`` (``smoke``: seconds; ``quick``: two CPU cores)."""
     if system not in SLICES:
         raise ValueError(f"unknown disturbed study {system!r}; expected one of {sorted(SLICES)}")
@@ -40,7 +41,8 @@ def build(preset: str, system: str = "air3d", checkpoint: str | None = None,
         truth_states=500 if preset == "smoke" else 20_000, slice=SLICES[system],
         tube_fractions=(0.5, 1.0) if preset == "smoke" else (0.25, 0.5, 0.75, 1.0),
         tube_verify=presets.disturbed_verify_settings(preset, tube=True),
-        rollout=presets.rollout_settings("smoke") if preset == "smoke" else RolloutSettings(dt=0.005))
+        rollout=presets.rollout_settings("smoke") if preset == "smoke" else RolloutSettings(dt=0.005),
+        adversary=AdversarySettings(**presets.DISTURBED_ADVERSARY[preset]))
 
 
 def main(argv=None) -> int:
@@ -48,7 +50,7 @@ def main(argv=None) -> int:
     parser.add_argument("--system", choices=sorted(SLICES), default="air3d")
     parser.add_argument("--preset", choices=sorted(GRID), default="quick")
     parser.add_argument("--seed", type=int, default=None, help="seed of the certificates and the truth check")
-    parser.add_argument("--disturbances", default="learned",
+    parser.add_argument("--disturbances", default="learned,adversarial",
                         help=f"comma-separated disturbance models, of {', '.join(DISTURBANCE_MODELS)}")
     parser.add_argument("--checkpoint", default=None, help="certify this run or .pth instead of training")
     parser.add_argument("--out", default=None, help="output directory (default runs/<system>[_smoke])")

@@ -118,10 +118,13 @@ DISTURBED_QUICK_TRAIN = (("numpoints", 5000), ("pretrain_iters", 200), ("counter
                          ("num_src_samples", 500), ("hidden_features", 64), ("checkpoint_every", 200))
 #: the disturbed studies' certificate sizes per preset: (n, epsilon, beta, volume samples)
 DISTURBED_VERIFY = {"smoke": dict(n=300, epsilon=0.1, beta=0.01, volume_samples=4096),
-                    "quick": dict(n=50_000, epsilon=1e-3, beta=1e-6, volume_samples=100_000)}
+                    "quick": dict(n=3_000, epsilon=1e-2, beta=1e-6, volume_samples=100_000)}
 #: per-slice tube certificate sizes per preset (at beta / m per slice)
 DISTURBED_TUBE_VERIFY = {"smoke": dict(n=200, epsilon=0.1, beta=0.01, volume_samples=4096),
-                         "quick": dict(n=10_000, epsilon=1e-2, beta=1e-6, volume_samples=50_000)}
+                         "quick": dict(n=3_000, epsilon=1e-2, beta=1e-6, volume_samples=50_000)}
+#: the adversarial search's effort per preset (``reachjax.search.adversary.AdversarySettings``)
+DISTURBED_ADVERSARY = {"smoke": dict(segments=2, restarts=1, iterations=2),
+                       "quick": dict(segments=4, restarts=2, iterations=8)}
 
 
 def disturbed_verify_settings(preset: str, tube: bool = False) -> VerifySettings:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import inspect
 import json
 import logging
 import time
@@ -25,6 +24,7 @@ import numpy as np
 from reachjax.certificates.results import Certificate, Verification
 from reachjax.grid.metrics import TrulyUnsafe, grid_values_at, truly_unsafe_fraction
 from reachjax.grid.solve import GroundTruth, solve_tube
+from reachjax.search.adversary import AdversarySettings
 from reachjax.simulate.rollouts import RolloutSettings
 from reachjax.simulate.sampling import SetSampler
 from reachjax.study.pipeline import SliceSpec
@@ -49,6 +49,8 @@ DISTURBANCE_MODELS = ("learned", "sampled", "adversarial")
 
 #: the default figure slice: positions ``(x, y)`` at the centre of the other coordinates
 _POSITION_SLICE = SliceSpec(dims=(0, 1), state=(0.0, 0.0, 0.0))
+#: the default adversarial search: 4 constant pieces, 2 starts, 8 signed-gradient steps per state
+_ADVERSARY = AdversarySettings(segments=4, restarts=2, iterations=8)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +70,7 @@ class DisturbedStudy:
         tube_fractions: per-slice tube certificate at ``t_max * f`` for each ``f`` (learned
             disturbance; empty: none); tube_verify: its sizes (None: ``verify``'s).
         rollout: Euler step of every rollout.
+        adversary: the adversarial search's effort (its seed is the certificate's).
     """
 
     name: str
@@ -83,6 +86,7 @@ class DisturbedStudy:
     tube_fractions: tuple[float, ...] = ()
     tube_verify: VerifySettings | None = None
     rollout: RolloutSettings = RolloutSettings(dt=0.005)
+    adversary: AdversarySettings = _ADVERSARY
 
     def __post_init__(self):
         if self.system.mode != "avoid" or not self.system.disturbance_dim:
@@ -214,10 +218,9 @@ def _grid_tube(study: DisturbedStudy, out: Path) -> tuple[GroundTruth, np.ndarra
 
 def _verify_under(policy: Value, study: DisturbedStudy, disturbance: str, progress: bool, **kwargs) -> Verification:
     """``verify`` with the disturbance model (``learned``: verify's default, the value's own ``d*``)."""
-    if disturbance != "learned":
-        if "disturbance" not in inspect.signature(verify).parameters:
-            raise ValueError(f"disturbance {disturbance!r} needs verify(..., disturbance=...), which this "
-                             "reachjax does not have; certify with disturbances=('learned',)")
+    if disturbance == "adversarial":
+        kwargs["disturbance"] = dataclasses.replace(study.adversary, seed=study.verify.seed)
+    elif disturbance != "learned":
         kwargs["disturbance"] = disturbance
     return verify(policy, kwargs.pop("settings", study.verify), rollout_settings=study.rollout, progress=progress,
                   **kwargs)
