@@ -1,6 +1,7 @@
 """Disturbed systems against their grid game: ``make air3d`` (Air3D) and ``make dubins3d-wind``.
 
-``python -m experiments.air3d [--system air3d|dubins3d_wind] [--preset quick|smoke] [--seed S] [--out DIR]``
+``python -m experiments.air3d [--system air3d|dubins3d_wind] [--preset quick|smoke] [--seed S] [--out DIR]``;
+``python -m experiments.air3d --table SUMMARY.json ...`` prints the results table of docs/results.md.
 trains the value (the shortened quick training preset), solves the grid game's truth, certifies
 under each disturbance model, checks every certified set against the grid truth on
 20,000 uniform states (quick), certifies the tube per slice and draws the certified sets over the
@@ -10,7 +11,9 @@ grid BRT; ``DIR/summary.json`` holds the results (``reachjax.study.disturbed``).
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
 
 from experiments import presets
 from experiments.common import REPO_ROOT, _log_to_stdout
@@ -45,7 +48,31 @@ def build(preset: str, system: str = "air3d", checkpoint: str | None = None,
         adversary=AdversarySettings(**presets.DISTURBED_ADVERSARY[preset]))
 
 
+def table(paths) -> str:
+    """The markdown table of docs/results.md from run summaries (``summary.json`` files)."""
+    lines = ["| system | seed | disturbance | certified level | k / n | epsilon | certified volume | "
+             "truly unsafe (grid) | 95% interval | learned set: truly unsafe |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for path in paths:
+        data = json.loads(Path(path).read_text())
+        seed = data["settings"]["verify"]["seed"]
+        for row in data["rows"]:
+            c, u, l0 = row["certificate"], row["truly_unsafe"], row["learned_set_truly_unsafe"]
+            level = "nothing certified" if not c["certified"] else f"{c['level']:.4f}"
+            counts = "-" if not c["certified"] else f"{c['k']} / {c['n']:,}"
+            eps = "-" if c["epsilon"] is None else f"{c['epsilon']:g}"
+            truth = "-" if u is None else f"{u['count']:,} / {u['n']:,} = {u['fraction']:.2e}"
+            interval = "-" if u is None else f"[{u['lower']:.2e}, {u['upper']:.2e}]"
+            learned = "-" if l0 is None else f"{l0['count']:,} / {l0['n']:,} = {l0['fraction']:.2e}"
+            lines.append(f"| {data['study']} | {seed} | {row['disturbance']} | {level} | {counts} | {eps} | "
+                         f"{c['volume']['estimate']:.4f} | {truth} | {interval} | {learned} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
+    if argv is None and sys.argv[1:2] == ["--table"]:
+        print(table(sys.argv[2:]))
+        return 0
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--system", choices=sorted(SLICES), default="air3d")
     parser.add_argument("--preset", choices=sorted(GRID), default="quick")

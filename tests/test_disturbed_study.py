@@ -22,21 +22,28 @@ def test_smoke_study_trains_solves_certifies_checks_and_draws(tmp_path):
     assert study.tube_times == (0.56, 1.1)  # 0.55 s snapped to the 0.02 s Euler grid and study.system.name == "air3d"
     result = run_disturbed_study(study, tmp_path, progress=False)
     saved = json.loads((tmp_path / "summary.json").read_text())
-    assert saved["study"] == "air3d" and [r["disturbance"] for r in saved["rows"]] == ["learned"]
+    assert saved["study"] == "air3d" and [r["disturbance"] for r in saved["rows"]] == ["learned", "adversarial"]
     assert 0 < saved["grid"]["brt_fraction"] < 1 and saved["grid"]["resolution"] == 21
-    row = result.rows[0]
-    assert row.learned_set_truly_unsafe is not None and row.learned_set_truly_unsafe.n == study.truth_states
-    if row.certificate.certified:
-        u = row.truly_unsafe
-        assert u is not None and u.n == study.truth_states and u.fraction == u.count / u.n
-        assert u.lower <= u.fraction <= u.upper
-        assert saved["rows"][0]["truly_unsafe"] == dataclasses.asdict(u)
+    for i, row in enumerate(result.rows):
+        assert row.learned_set_truly_unsafe is not None and row.learned_set_truly_unsafe.n == study.truth_states
+        if row.certificate.certified:
+            u = row.truly_unsafe
+            assert u is not None and u.n == study.truth_states and u.fraction == u.count / u.n
+            assert u.lower <= u.fraction <= u.upper
+            assert saved["rows"][i]["truly_unsafe"] == dataclasses.asdict(u)
+        else:
+            assert row.truly_unsafe is None
+    learned, adversarial = result.rows
+    # the adversarial flags are the learned rollout's or the search's: never fewer violations
+    assert adversarial.learned_k >= learned.learned_k and adversarial.learned_n == learned.learned_n
+    row = learned
     assert [t["time"] for t in saved["tube"]] == [0.56, 1.1]
     assert all(0 <= t["grid_safe_fraction"] <= 1 for t in saved["tube"])
     assert saved["tube"][-1]["grid_safe_fraction"] == pytest.approx(1 - saved["grid"]["brt_fraction"], abs=1e-9)
     assert "Bonferroni" in saved["tube_guarantee"]
     assert (tmp_path / saved["figures"]["certified_sets"]).read_bytes()[:8] == PNG
-    assert list(saved["step_seconds"]) == ["train", "grid", "verify_learned", "tube", "figures"]
+    assert list(saved["step_seconds"]) == ["train", "grid", "verify_learned", "verify_adversarial", "tube",
+                                         "figures"]
     # a rerun reuses the training run and the grid tube
     again = run_disturbed_study(study, tmp_path, progress=False)
     assert again.step_seconds["grid"] < result.step_seconds["grid"]
