@@ -175,17 +175,20 @@ def verify(policy: Value, settings: VerifySettings, *, disturbance: Any = "learn
     engine = Engine() if engine is None else engine
     run = _Run.start(policy, set_value, settings, rollout_settings, progress, cache_dir, cache_block, engine,
                      disturbance)
+    info = {**provenance_of(run.policy), "served_by": engine.describe(), **(provenance or {})}
     if times is not None:
-        if box_rollouts is not None or falsify is not None:
-            raise ValueError("times: a whole-tube certificate takes neither box_rollouts nor falsify")
-        if isinstance(run.disturbance, Adversarial):
-            raise ValueError("times: a whole-tube certificate takes no adversarial disturbance (its search runs "
-                             "the whole horizon); certify each slice with verify(..., rollout_settings=horizon t)")
-        info = {**provenance_of(run.policy), "served_by": engine.describe(), **(provenance or {})}
+        _check_tube_inputs(run, box_rollouts, falsify)
         return _verify_tube(run, times, settings, rollout_settings, return_samples, info, started)
+    return _verify_final_slice(run, settings, rollout_settings, box_rollouts, return_samples, falsify, info, started)
+
+
+def _verify_final_slice(run: _Run, settings: VerifySettings, rollout_settings: RolloutSettings, box_rollouts,
+                        return_samples: bool, falsify: FalsifySettings | None, info: dict, started: float
+                        ) -> Verification:
+    """``verify`` of the final slice at the horizon (no ``times``)."""
+    engine = run.engine
     uniform_values = run.uniform_values = volume_sample_values(run.set_value, settings, run.horizon, engine)
     learned_volume = volume_of(uniform_values, 0.0, run.mode)
-    info = {**provenance_of(run.policy), "served_by": engine.describe(), **(provenance or {})}
     if learned_volume.count == 0:
         return _empty(run, settings, rollout_settings, learned_volume, info, started)
     box = _box_rollouts(box_rollouts, run.set_value, run.horizon, engine)
@@ -544,6 +547,15 @@ class _PairDraws:
 
 def _tube_guarantee(cert: Certificate, tube: TubeCertificate) -> Certificate:
     return dataclasses.replace(cert, details={**cert.details, "guarantee": tube.guarantee})
+
+
+def _check_tube_inputs(run: _Run, box_rollouts, falsify) -> None:
+    """A whole-tube certificate takes no given box rollouts, no falsifier and no adversarial search."""
+    if box_rollouts is not None or falsify is not None:
+        raise ValueError("times: a whole-tube certificate takes neither box_rollouts nor falsify")
+    if isinstance(run.disturbance, Adversarial):
+        raise ValueError("times: a whole-tube certificate takes no adversarial disturbance (its search runs "
+                         "the whole horizon); certify each slice with verify(..., rollout_settings=horizon t)")
 
 
 def _verify_tube(run: _Run, times: TubeTimes, settings: VerifySettings, rollout_settings: RolloutSettings,

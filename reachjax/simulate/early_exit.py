@@ -251,7 +251,9 @@ def _pool_advance(advance, value, model, prune, times, dt, block_steps) -> Calla
     return run
 
 
-def _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps):
+def _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps, num_states):
+    if num_slots is None and min_slots is None and slot_granule == 1:  # few states: no huge pool
+        num_slots = clip_chunk(settings.chunk_size, num_states)
     if not (isinstance(block_steps, int) and block_steps > 0):
         raise ValueError(f"block_steps must be a positive integer; got {block_steps!r}")
     slots = settings.chunk_size if num_slots is None else num_slots
@@ -302,11 +304,9 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
             ``advance(value, x, k, cost, worst, fresh, prune, times, dt, block_steps=...)``
             with numpy arrays of ``num_slots`` rows (fewer after shrinking).
         slot_granule: pool sizes stay multiples of this (the device count when sharded).
-        steps_to_go: optional ``(n,)`` integers in ``[0, K]``: row ``i`` runs only its last
-            ``steps_to_go[i]`` Euler steps (its slot starts at step ``K - steps_to_go[i]``), i.e.
-            from time-to-go ``T - (K - steps_to_go[i]) dt`` down to 0, querying the policy at its own
-            remaining time-to-go: per-row horizons in one compiled pool (whole-tube certificates).
-            Requires ``values=False``; ``steps`` then counts each row's own steps.
+        steps_to_go: optional ``(n,)`` integers in ``[0, K]``: row ``i`` runs only its last ``steps_to_go[i]``
+            Euler steps (from time-to-go ``steps_to_go[i] dt`` down to 0, the policy queried at its own time-to-go):
+            per-row horizons in one compiled pool (whole-tube certificates). Needs ``values=False``.
         disturbance: who plays ``d``, as for ``rollout`` (``advance`` then gets ``x0=``, ``disturbance=``).
 
     Returns:
@@ -324,9 +324,7 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
     value = as_value(value)
     system = value.system
     states = validate_states(states, system.state_dim)
-    if num_slots is None and min_slots is None and slot_granule == 1:  # few states: no huge pool
-        num_slots = clip_chunk(settings.chunk_size, len(states))
-    slots, min_slots = _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps)
+    slots, min_slots = _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps, len(states))
     if prune_unreachable and not system.has_target_bound:
         raise ValueError(f"prune_unreachable: no speed bound on l is known for {system.name}")
     advance = _advance if advance is None else advance
@@ -348,9 +346,16 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
     if model is not None:
         raise_if_left_bounds(model, value, states, nonfinite, horizon, settings.dt)
     warn_nonfinite(nonfinite)
+    return _early_exit_result(outcomes, nonfinite, start, num_steps, slot_steps,
+                              chunked_values(value, horizon, states, slots) if values else None)
+
+
+def _early_exit_result(outcomes: _Outcomes, nonfinite: np.ndarray, start: np.ndarray | None, num_steps: int,
+                       slot_steps: int, values: np.ndarray | None) -> Rollouts:
+    """The ``Rollouts`` of an early-exit run (steps counted from each row's own start)."""
+    n = len(nonfinite)
     return Rollouts(
-        values=chunked_values(value, horizon, states, slots) if values else None,
-        costs=np.where(outcomes.complete, outcomes.bounds, np.float32(np.nan)).astype(np.float32),
+        values=values, costs=np.where(outcomes.complete, outcomes.bounds, np.float32(np.nan)).astype(np.float32),
         unsafe=outcomes.unsafe, nonfinite=nonfinite, complete=outcomes.complete, cost_bounds=outcomes.bounds,
         steps=outcomes.steps if start is None else outcomes.steps - start,
         slot_steps=slot_steps, full_steps=n * num_steps if start is None else int(np.sum(num_steps - start)))
