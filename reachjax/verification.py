@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -496,7 +496,7 @@ class TubeTimes:
         return cls("pooled", (t_min,) if t_max is None else (t_min, t_max))
 
     @classmethod
-    def per_slice(cls, times) -> TubeTimes:
+    def per_slice(cls, times: Sequence[float] | np.ndarray) -> TubeTimes:
         """One certificate per time-to-go of ``times`` (s), Bonferroni over them."""
         return cls("per_slice", tuple(np.atleast_1d(np.asarray(times, np.float64)).tolist()))
 

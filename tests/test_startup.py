@@ -57,8 +57,9 @@ def test_help_certify_and_argument_errors_import_no_jax():
     assert certify[0] == 0 and json.loads(certify[1])["epsilon"] == float(rj.scenario_epsilon(3, 1000, 1e-6))
     assert bad_n[0] == 2 and bad_n[2].strip() == "error: --n must be an integer count; got 'ten'"
     assert bad_system[0] == 2 and bad_system[2].strip() == (
-        "error: --system: unknown system 'unicycle'; shipped systems: air3d, dubins3d, dubins3d_wind, dubins_pair, multivehicle, "
-        "rocket_landing, rocket_landing_nogo; or give your own System subclass as package.module:ClassName")
+        "error: --system: unknown system 'unicycle'; shipped systems: air3d, dubins3d, dubins3d_wind, dubins_pair, "
+        "multivehicle, rocket_landing, rocket_landing_nogo; or give your own System subclass as "
+        "package.module:ClassName")
     assert bad_path[0] == 2 and bad_path[2].strip() == ("error: --system 'my.module:' is not an import path; "
                                                         "write package.module:ClassName")
     assert bad_name[0] == 2 and "unknown pretrained network 'nope'" in bad_name[2]
