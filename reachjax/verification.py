@@ -156,13 +156,9 @@ def verify(policy: Value, settings: VerifySettings, *, disturbance: Any = "learn
             device; ``rj.Engine.on(n)``, the first ``n`` of ``jax.devices()``; ``rj.Engine.on("all")``,
             every device of every ``jax.distributed`` process. The result does not depend on it; its
             provenance's ``served_by`` says what served it.
-        times: None (default): certify the final slice at the horizon. An ``rj.TubeTimes``: certify
-            the whole tube instead (``_verify_tube``; docs/method.md, "Whole-tube certificates"):
-            ``TubeTimes.pooled(t_min, t_max)`` one certificate over uniform (Euler-grid time-to-go,
-            state) pairs, each rolled out for its own time-to-go; ``TubeTimes.per_slice(times)`` one
-            per listed time-to-go at ``beta / m`` each. ``result.tube`` records the form, the times,
-            the correction and (per slice) every slice. No iterative baseline, falsifier or given
-            ``box_rollouts`` then (a ValueError), and ``selection="recertify"`` is refused.
+        times: None (default): the final slice. An ``rj.TubeTimes``: the whole tube, pooled over
+            (time-to-go, state) or per slice at ``beta / m`` (``result.tube``; no baseline, falsifier,
+            ``box_rollouts`` or ``recertify`` then; docs/method.md, "Whole-tube certificates").
 
     Returns:
         a ``Verification``; an empty learned set gives one with nothing certified and
@@ -177,8 +173,9 @@ def verify(policy: Value, settings: VerifySettings, *, disturbance: Any = "learn
                      disturbance)
     info = {**provenance_of(run.policy), "served_by": engine.describe(), **(provenance or {})}
     if times is not None:
-        _check_tube_inputs(run, box_rollouts, falsify)
-        return _verify_tube(run, times, settings, rollout_settings, return_samples, info, started)
+        _check_tube_inputs(run)
+        return _verify_tube(run, times, settings, rollout_settings, return_samples, started,
+                            box_rollouts is None and falsify is None, info)
     return _verify_final_slice(run, settings, rollout_settings, box_rollouts, return_samples, falsify, info, started)
 
 
@@ -549,18 +546,19 @@ def _tube_guarantee(cert: Certificate, tube: TubeCertificate) -> Certificate:
     return dataclasses.replace(cert, details={**cert.details, "guarantee": tube.guarantee})
 
 
-def _check_tube_inputs(run: _Run, box_rollouts, falsify) -> None:
-    """A whole-tube certificate takes no given box rollouts, no falsifier and no adversarial search."""
-    if box_rollouts is not None or falsify is not None:
-        raise ValueError("times: a whole-tube certificate takes neither box_rollouts nor falsify")
+def _check_tube_inputs(run: _Run) -> None:
+    """A whole-tube certificate takes no adversarial search."""
     if isinstance(run.disturbance, Adversarial):
         raise ValueError("times: a whole-tube certificate takes no adversarial disturbance (its search runs "
                          "the whole horizon); certify each slice with verify(..., rollout_settings=horizon t)")
 
 
 def _verify_tube(run: _Run, times: TubeTimes, settings: VerifySettings, rollout_settings: RolloutSettings,
-                 return_samples: bool, info: dict, started: float) -> Verification:
-    """``verify``'s whole-tube path: pooled over ``(t, x)`` or per slice (``TubeTimes``)."""
+                 return_samples: bool, started: float, plain: bool, info: dict) -> Verification:
+    """``verify``'s whole-tube path: pooled over ``(t, x)`` or per slice (``TubeTimes``); ``plain``:
+    neither ``box_rollouts`` nor ``falsify`` was given."""
+    if not plain:
+        raise ValueError("times: a whole-tube certificate takes neither box_rollouts nor falsify")
     if not isinstance(times, TubeTimes):
         raise TypeError(f"times must be an rj.TubeTimes (TubeTimes.pooled(t_min, t_max) or "
                         f"TubeTimes.per_slice(times)) or None; got {type(times).__name__}")

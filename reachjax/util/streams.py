@@ -47,13 +47,15 @@ class Stream(enum.IntEnum):
     TUBE_SAMPLES = 26
     #: a whole-tube certificate's uniform (time-to-go, state) or per-slice volume samples
     TUBE_VOLUME = 27
+    #: ``grid.metrics.tube_truth_check``'s uniform states of each certified slice (``sub``: the slice)
+    TUBE_CHECK = 28
+    #: the adversarial disturbance search's restarts
+    ADVERSARY = 29
+    #: the sampled disturbance of rollouts (``sub``: bits of the initial state, then the segment)
+    DISTURBANCE = 30
     #: a disturbed study's uniform states of a certified set checked against the grid game
     #: (``sub``: the set)
     TRUTH_CHECK = 40
-    #: the sampled disturbance of rollouts (``sub``: bits of the initial state, then the segment)
-    DISTURBANCE = 28
-    #: the adversarial disturbance search's restarts
-    ADVERSARY = 29
 
 
 def stream_key(seed: int, stream: Stream, *sub: int) -> Any:
