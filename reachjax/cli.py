@@ -566,7 +566,8 @@ def _run_verify(args):
     if not results.certificate.certified:  # say why, and what would certify
         print(f"verify: nothing certified: {results.certificate.note or results.empty_note or 'no note'}",
               file=sys.stderr)
-    _print_json({"learned_volume": results.learned_volume.to_json(), "certificate": results.certificate.to_json(),
+    _print_json({"guarantee": results.guarantee(), "learned_volume": results.learned_volume.to_json(),
+                 "certificate": results.certificate.to_json(),
                  "baseline": None if results.baseline is None else results.baseline.to_json(),
                  "falsification": results.falsification, "results": str(path)})
 

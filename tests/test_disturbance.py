@@ -149,3 +149,12 @@ def test_cli_verify_takes_disturbance():
     with pytest.raises(SystemExit):
         build_parser().parse_args(["verify", "--system", "air3d", "--checkpoint", "x", "--n", "10", "--epsilon",
                                    "0.1", "--beta", "0.01", "--out", "o", "--disturbance", "worst"])
+
+
+def test_the_sharded_engine_takes_the_model():
+    value, model = BlindValue(), rj.SampledDisturbance(seed=3)
+    plain = rollout(value, STATES, DT, disturbance=model)
+    engine = rj.Engine.on(1)  # the sharded path on one device
+    np.testing.assert_array_equal(engine.rollout(value, STATES, DT, disturbance=model).costs, plain.costs)
+    early = engine.early_exit_rollout(value, STATES, DT, disturbance=model, values=False)
+    np.testing.assert_array_equal(early.unsafe, plain.unsafe)
