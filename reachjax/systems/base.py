@@ -239,7 +239,9 @@ class System(abc.ABC):
 
     def target_lower_bound(self, x: jax.Array, steps_left: jax.Array, dt: float) -> jax.Array | None:
         """Lower bound on ``l`` over the next ``steps_left`` Euler states from ``x``, for ANY
-        admissible control, or ``None`` when the system knows none (the default).
+        admissible control and disturbance (every disturbance model of
+        ``reachjax.simulate.disturbance`` stays in the box), or ``None`` when the system knows none
+        (the default).
 
         Used by early exit to retire trajectories that can no longer enter the target.
         One state; ``vmap`` to batch.
