@@ -594,7 +594,8 @@ def _run_verify(args):
               file=sys.stderr)
     if results.tube is not None:
         print(f"verify: {results.tube.guarantee}", file=sys.stderr)
-    _print_json({"learned_volume": results.learned_volume.to_json(), "certificate": results.certificate.to_json(),
+    _print_json({"guarantee": results.guarantee(), "learned_volume": results.learned_volume.to_json(),
+                 "certificate": results.certificate.to_json(),
                  "baseline": None if results.baseline is None else results.baseline.to_json(),
                  "falsification": results.falsification, "results": str(path),
                  **({} if results.tube is None else {"tube": results.tube.to_json()})})
