@@ -10,7 +10,9 @@ by its import path ``tests.user_system:Drift2D`` on the command line.
 - ``Line1D``: a 1-D problem with a known value in every mode (the HJB residuals);
 - ``Offset``: a box off the origin with one angle (the network normalisation);
 - ``Clock2D``: a clock that violates iff a rollout runs for >= 0.5 s (``CLOCK``: its all-safe
-  value; the whole-tube horizons).
+  value; the whole-tube horizons);
+- ``Slide2D`` and ``BlindValue``: a disturbance that breaks every state and a value blind to it
+  (the disturbance models).
 """
 
 from __future__ import annotations
@@ -231,3 +233,49 @@ class Clock2D(Drift2D):
 
 register_static_pytree(Clock2D)
 CLOCK = ValueFunction(Clock2D(), lambda t, x: 1.0 + 0.0 * x[0], takes_params=False, name="all safe")
+
+
+@dataclasses.dataclass(frozen=True)
+class Slide2D(rj.ControlAffineSystem):
+    """``p' = u``, ``q' = d``; fail once ``q >= edge``."""
+
+    mode: str = "avoid"
+    edge: float = 1.2
+    t_max: float = 2.5
+
+    name: ClassVar[str] = "slide2d"
+    state_dim: ClassVar[int] = 2
+    control_dim: ClassVar[int] = 1
+    disturbance_dim: ClassVar[int] = 1
+    state_names: ClassVar[tuple[str, ...]] = ("p", "q")
+    modes: ClassVar[tuple[str, ...]] = ("avoid",)
+    control_bounds: ClassVar[tuple] = ((-1.0,), (1.0,))
+    disturbance_bounds: ClassVar[tuple] = ((-1.0,), (1.0,))
+    state_test_range: ClassVar[tuple] = ((-1.0, 1.0), (-1.0, 1.0))
+    state_mean: ClassVar[tuple] = (0.0, 0.0)
+    state_var: ClassVar[tuple] = (1.0, 1.0)
+
+    def drift(self, x):
+        return jnp.zeros((2,), x.dtype)
+
+    def control_matrix(self, x):
+        return jnp.array([[1.0], [0.0]], x.dtype)
+
+    def disturbance_matrix(self, x):
+        return jnp.array([[0.0], [1.0]], x.dtype)
+
+    def target(self, x):
+        return self.edge - x[1]
+
+
+@dataclasses.dataclass(frozen=True)
+class BlindValue(rj.Value):
+    """``V = 1 - 0.1 p^2``: positive on the box and blind to ``q``."""
+
+    system: Slide2D = dataclasses.field(default_factory=Slide2D, metadata={"static": True})
+
+    def value(self, t, x):
+        return 1.0 - 0.1 * x[0] ** 2 + 0.0 * t
+
+    def fingerprint(self) -> str:
+        return "blind-value-slide2d"

@@ -35,15 +35,18 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from reachjax.simulate.disturbance import DisturbanceModel, raise_if_left_bounds
 from reachjax.simulate.rollouts import (
     Rollouts,
     RolloutSettings,
     euler_step,
+    rollout_model,
     running_cost_init,
     running_cost_update,
     time_to_go_schedule,
@@ -81,20 +84,31 @@ def target_lower_bound(system: System, x: Array, steps_left: Array, dt: float) -
 
 
 def advance_slots(value: Value, x: Array, k: Array, cost: Array, worst: Array, fresh: Array, prune: bool,
-                  times: Array, dt: ArrayLike, *, block_steps: int) -> tuple:
+                  times: Array, dt: ArrayLike, *, block_steps: int, x0: Array | None = None,
+                  disturbance: DisturbanceModel | None = None) -> tuple:
     """Advance every undecided, unfinished slot ``block_steps`` steps (one batch, any size).
 
     ``fresh`` marks slots just refilled: their running cost starts from their state.
     ``prune`` (bool scalar, traced: one compilation serves both) enables the speed bound.
     Slots with ``k >= K`` (finished or empty) or a decided outcome stay frozen.
-    Returns ``(x, k, cost, worst, done)``.
+    ``disturbance`` (with ``x0``, each slot's initial state, which it is bound to) replaces
+    the learned ``d*``. Returns ``(x, k, cost, worst, done)``.
     """
     system = value.system
     num_steps = times.shape[0]
     c0, w0 = jax.vmap(functools.partial(running_cost_init, system))(x)
     cost = jnp.where(fresh, c0, cost)
     worst = jnp.where(fresh, w0, worst)
-    step = jax.vmap(euler_step, in_axes=(None, 0, 0, 0, None))
+    if disturbance is None:
+        step = jax.vmap(euler_step, in_axes=(None, 0, 0, 0, None))
+    else:
+        def bound_step(value, x, k, t_go, dt, x0):
+            return euler_step(disturbance.bind(value, x0, times[0], dt), x, k, t_go, dt)
+
+        bound_steps = jax.vmap(bound_step, in_axes=(None, 0, 0, 0, None, 0))
+
+        def step(value, x, k, t_go, dt):
+            return bound_steps(value, x, k, t_go, dt, x0)
     update = jax.vmap(functools.partial(running_cost_update, system))
 
     def decided(x, k, cost, worst):
@@ -129,6 +143,7 @@ class _SlotPool:
 
     owner: np.ndarray
     x: np.ndarray
+    x0: np.ndarray
     k: np.ndarray
     cost: np.ndarray
     worst: np.ndarray
@@ -139,6 +154,7 @@ class _SlotPool:
     def empty(cls, slots: int, state_dim: int, num_steps: int) -> _SlotPool:
         # empty slots count as finished (frozen)
         return cls(np.full((slots,), -1, np.int64), np.zeros((slots, state_dim), np.float32),
+                   np.zeros((slots, state_dim), np.float32),
                    np.full((slots,), num_steps, np.int32), np.zeros((slots,), np.float32),
                    np.zeros((slots,), np.float32), np.ones((slots,), bool), np.zeros((slots,), bool))
 
@@ -186,6 +202,7 @@ def _refill(pool: _SlotPool, states: np.ndarray, next_index: int, start: np.ndar
         slot_ids = free[:take]
         pool.owner[slot_ids] = np.arange(next_index, next_index + take)
         pool.x[slot_ids] = states[next_index:next_index + take]
+        pool.x0[slot_ids] = states[next_index:next_index + take]
         pool.k[slot_ids] = 0 if start is None else start[next_index:next_index + take]
         pool.fresh[slot_ids] = True
     return next_index + take
@@ -223,7 +240,20 @@ def _run_pool(advance, pool: _SlotPool, outcomes: _Outcomes, states, system, num
     return slot_steps
 
 
-def _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps):
+def _pool_advance(advance, value, model, prune, times, dt, block_steps) -> Callable:
+    """``run(pool)``: one ``advance`` call on the pool's arrays; a disturbance model other than
+    the learned one gets each slot's initial state as ``x0``."""
+    def run(pool):
+        extra = {} if model is None else {"x0": pool.x0, "disturbance": model}
+        return advance(value, pool.x, pool.k, pool.cost, pool.worst, pool.fresh, prune, times, dt,
+                       block_steps=block_steps, **extra)
+
+    return run
+
+
+def _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps, num_states):
+    if num_slots is None and min_slots is None and slot_granule == 1:  # few states: no huge pool
+        num_slots = clip_chunk(settings.chunk_size, num_states)
     if not (isinstance(block_steps, int) and block_steps > 0):
         raise ValueError(f"block_steps must be a positive integer; got {block_steps!r}")
     slots = settings.chunk_size if num_slots is None else num_slots
@@ -242,7 +272,8 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
                        *, prune_unreachable: bool = False, block_steps: int = 8,
                        num_slots: int | None = None, min_slots: int | None = None,
                        values: bool = True, progress: bool = False, advance: Callable | None = None,
-                       slot_granule: int = 1, steps_to_go: ArrayLike | None = None) -> Rollouts:
+                       slot_granule: int = 1, steps_to_go: ArrayLike | None = None,
+                       disturbance: Any = None) -> Rollouts:
     """Violation flags of many rollouts, retiring each trajectory as soon as its flag is decided.
 
     Args:
@@ -274,6 +305,7 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
             with numpy arrays of ``num_slots`` rows (fewer after shrinking).
         slot_granule: pool sizes stay multiples of this (the device count when sharded).
         steps_to_go: ``(n,)`` ints ``j`` in ``[0, K]``: row i runs only the last ``j[i]`` steps (``values=False``).
+        disturbance: who plays ``d``, as for ``rollout`` (``advance`` then gets ``x0=``, ``disturbance=``).
 
     Returns:
         ``Rollouts`` of numpy arrays, ``n`` rows each, with every early-exit field set:
@@ -290,9 +322,7 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
     value = as_value(value)
     system = value.system
     states = validate_states(states, system.state_dim)
-    if num_slots is None and min_slots is None and slot_granule == 1:  # few states: no huge pool
-        num_slots = clip_chunk(settings.chunk_size, len(states))
-    slots, min_slots = _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps)
+    slots, min_slots = _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps, len(states))
     if prune_unreachable and not system.has_target_bound:
         raise ValueError(f"prune_unreachable: no speed bound on l is known for {system.name}")
     advance = _advance if advance is None else advance
@@ -305,16 +335,25 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
     states = np.asarray(wrap_states(system, states)) if n else states
     pool = _SlotPool.empty(slots, system.state_dim, num_steps)
     outcomes = _Outcomes(n)
+    model = rollout_model(value, disturbance)
+    run = _pool_advance(advance, value, model, np.bool_(prune_unreachable), times, dt, block_steps)
     with jax.default_matmul_precision("highest"):
-        slot_steps = _run_pool(lambda pool: advance(value, pool.x, pool.k, pool.cost, pool.worst, pool.fresh,
-                                                     np.bool_(prune_unreachable), times, dt, block_steps=block_steps),
-                                pool, outcomes, states, system, num_steps, block_steps, min_slots, slot_granule,
-                                progress, start)
+        slot_steps = _run_pool(run, pool, outcomes, states, system, num_steps, block_steps, min_slots, slot_granule,
+                               progress, start)
     nonfinite = np.isnan(outcomes.bounds)
+    if model is not None:
+        raise_if_left_bounds(model, value, states, nonfinite, horizon, settings.dt)
     warn_nonfinite(nonfinite)
+    return _early_exit_result(outcomes, nonfinite, start, num_steps, slot_steps,
+                              chunked_values(value, horizon, states, slots) if values else None)
+
+
+def _early_exit_result(outcomes: _Outcomes, nonfinite: np.ndarray, start: np.ndarray | None, num_steps: int,
+                       slot_steps: int, values: np.ndarray | None) -> Rollouts:
+    """The ``Rollouts`` of an early-exit run (steps counted from each row's own start)."""
+    n = len(nonfinite)
     return Rollouts(
-        values=chunked_values(value, horizon, states, slots) if values else None,
-        costs=np.where(outcomes.complete, outcomes.bounds, np.float32(np.nan)).astype(np.float32),
+        values=values, costs=np.where(outcomes.complete, outcomes.bounds, np.float32(np.nan)).astype(np.float32),
         unsafe=outcomes.unsafe, nonfinite=nonfinite, complete=outcomes.complete, cost_bounds=outcomes.bounds,
         steps=outcomes.steps - (0 if start is None else start), slot_steps=slot_steps,
         full_steps=int(np.sum(num_steps - (np.zeros(n, np.int64) if start is None else start))))

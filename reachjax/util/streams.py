@@ -49,6 +49,13 @@ class Stream(enum.IntEnum):
     TUBE_VOLUME = 27
     #: ``grid.metrics.tube_truth_check``'s uniform states of each certified slice (``sub``: the slice)
     TUBE_CHECK = 28
+    #: the adversarial disturbance search's restarts
+    ADVERSARY = 29
+    #: the sampled disturbance of rollouts (``sub``: bits of the initial state, then the segment)
+    DISTURBANCE = 30
+    #: a disturbed study's uniform states of a certified set checked against the grid game
+    #: (``sub``: the set)
+    TRUTH_CHECK = 40
 
 
 def stream_key(seed: int, stream: Stream, *sub: int) -> Any:
