@@ -41,6 +41,8 @@ from reachjax.value.base import Value, as_value, same_problem
 STREAM_VOLUME, STREAM_SAMPLES, STREAM_RECERTIFY, STREAM_ITERATIVE = (
     Stream.VOLUME, Stream.SAMPLES, Stream.RECERTIFY, Stream.ITERATIVE)
 #: Valid procedures run side by side on the same samples as diagnostics (``Verification.diagnostics``).
+#: ``verify``'s early-exit pool halves at the tail down to ``chunk_size / TAIL_SLOTS_DIVISOR`` slots.
+TAIL_SLOTS_DIVISOR = 16
 DIAGNOSTIC_PROCEDURES = ("sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni")
 
 
@@ -69,8 +71,9 @@ class VerifySettings:
         max_draw_factor: rejection-sampling budget, in multiples of the needed draws
             at the learned volume.
         early_exit: roll out with ``reachjax.simulate.early_exit`` (retire each trajectory once its
-            flag is decided, pruning by the system's speed bound where one is known);
-            the flags are identical to full rollouts (tested), only faster.
+            flag is decided, pruning by the system's speed bound where one is known, the pool
+            halving at the tail down to ``tail_slots``); the flags are identical to full
+            rollouts (tested), only faster.
     """
 
     n: int
@@ -254,7 +257,7 @@ def _rollout_violations(policy, states, rollout_settings, progress, early_exit=F
         if early_exit:
             out = engine.early_exit_rollout(policy, x, rollout_settings,
                                             prune_unreachable=policy.system.has_target_bound, values=False,
-                                            progress=progress)
+                                            progress=progress, min_slots=tail_slots(rollout_settings))
         else:
             out = engine.rollout(policy, x, rollout_settings, progress=progress)
         return out.unsafe, out.nonfinite
@@ -267,6 +270,12 @@ def _rollout_violations(policy, states, rollout_settings, progress, early_exit=F
     if nonfinite is not None:
         nonfinite["count"] += int(bad.sum())
     return unsafe
+
+
+def tail_slots(rollout_settings: RolloutSettings) -> int:
+    """The smallest pool ``verify``'s early-exit rollouts shrink to at the tail (``min_slots``):
+    ``chunk_size / 16`` (at least 1), so a few slow trajectories do not hold a full batch."""
+    return max(rollout_settings.chunk_size // TAIL_SLOTS_DIVISOR, 1)
 
 
 def _box_rollouts(box_rollouts, set_value, horizon, engine: Engine):

@@ -195,3 +195,95 @@ def test_equal_new_system_does_not_recompile():
     size = ee._advance._cache_size()
     run()
     assert ee._advance._cache_size() == size
+
+
+# ---- heading-aware prune bounds: no discrete trajectory beats them ---------------------------------
+
+TURNING = [("multivehicle", "avoid"), ("dubins3d", "avoid"), ("dubins3d", "reach"), ("air3d", "avoid"),
+           ("dubins_pair", "avoid")]
+
+
+def _turn_signals(strategy, rng, steps, n, dim, w):
+    """``(steps, n, dim)`` inputs in ``[-w, w]``: constant max turn, bang-bang switching, random."""
+    if strategy == "constant":
+        return np.broadcast_to(w * rng.choice([-1.0, 1.0], (1, n, dim)), (steps, n, dim))
+    if strategy == "bang_bang":
+        period = rng.integers(1, max(steps // 2, 2), (1, n, dim))
+        phase = rng.integers(0, 2, (1, n, dim))
+        return w * np.where(((np.arange(steps)[:, None, None] // period) + phase) % 2 == 0, 1.0, -1.0)
+    return rng.uniform(-w, w, (steps, n, dim))
+
+
+def _discrete_min_target(system, x0, us, ds, dt):
+    """``(steps + 1, n)`` running minimum of ``l`` along forward-Euler trajectories (wrapped)."""
+    @jax.jit
+    def simulate(x0, us, ds):
+        def step(x, inputs):
+            u, d = inputs
+            x = jax.vmap(lambda xx, uu, dd: system.wrap(xx + jnp.float32(dt) * system.dynamics(xx, uu, dd)))(x, u, d)
+            return x, jax.vmap(system.target)(x)
+        _, ls = jax.lax.scan(step, x0, (us, ds))
+        return jnp.minimum.accumulate(jnp.concatenate([jax.vmap(system.target)(x0)[None], ls]), axis=0)
+    return np.asarray(simulate(x0, jnp.asarray(us, jnp.float32), jnp.asarray(ds, jnp.float32)))
+
+
+@pytest.mark.parametrize("name,mode", TURNING)
+@pytest.mark.parametrize("dt,steps", [(0.0025, 400), (0.05, 40)])
+def test_heading_bound_holds_for_turning_controls(name, mode, dt, steps):
+    """Constant max turn, bang-bang and random turn rates (and disturbances): the running minimum
+    of ``l`` over ``s`` Euler steps never falls below ``target_lower_bound(x0, s)``."""
+    system = make_system(name, mode)
+    rng = np.random.default_rng(steps + 10 * len(name) + len(mode))
+    n = 160
+    x0 = np.asarray(system.sample_test_box(jax.random.PRNGKey(steps), n))
+    w = system.omega_max
+    sizes = (1, 7, steps // 4, steps // 2, steps)
+    bounds = {s: np.asarray(jax.vmap(system.target_lower_bound, in_axes=(0, None, None))(
+        jnp.asarray(x0), jnp.int32(s), np.float32(dt))) for s in sizes}
+    slack = np.inf
+    for strategy in ("constant", "bang_bang", "random"):
+        us = _turn_signals(strategy, rng, steps, n, system.control_dim, w)
+        ds = _turn_signals(strategy, rng, steps, n, system.disturbance_dim, w)
+        ls = _discrete_min_target(system, x0, us, ds, dt)
+        for s in sizes:
+            assert np.all(ls[s] >= bounds[s]), (strategy, s, float(np.min(ls[s] - bounds[s])))
+            slack = min(slack, float(np.min(ls[s] - bounds[s])))
+    assert slack < 0.05  # some trajectory comes close: the check can see an unsound bound
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,mode", TURNING)
+def test_heading_bound_beats_the_speed_bound(name, mode):
+    """The heading-aware bound is never below the plain speed bound and well above it on many states."""
+    from reachjax.systems.base import speed_target_bound
+
+    system = make_system(name, mode)
+    x0 = system.sample_test_box(jax.random.PRNGKey(1), 500)
+    s, dt = jnp.int32(400), np.float32(0.0025)
+    new = np.asarray(jax.vmap(system.target_lower_bound, in_axes=(0, None, None))(x0, s, dt))
+    rate = system.velocity * (1 if name == "dubins3d" else 2)
+    dims = 6 if name == "multivehicle" else 2
+    old = np.asarray(jax.vmap(lambda x: speed_target_bound(system.target(x), x[:dims], rate, s, dt))(x0))
+    assert np.all(new >= old - 1e-6)
+    assert np.mean(new > old + 0.1) > 0.2
+
+
+@pytest.mark.slow
+def test_multivehicle_pruning_and_tail_pool_keep_labels_bitwise():
+    """The shipped multivehicle network on reference states: full rollouts, plain early exit and
+    early exit with the heading-aware pruning and a pool halving at the tail give bitwise the same
+    flags (and costs where integrated to the horizon); the pruning saves steps."""
+    from reachjax.training.loading import load_value_model
+
+    value = load_value_model(pretrained_path("multivehicle_avoid"))
+    states = np.load(reference_path("multivehicle"))["states"][:48]
+    settings = RolloutSettings(chunk_size=16)
+    full, plain = _check_against_rollout(value, states, settings)
+    size = ee._advance._cache_size()
+    pruned = early_exit_rollout(value, states, settings, prune_unreachable=True, min_slots=2, values=False)
+    assert ee._advance._cache_size() - size <= 3  # at most one compilation per pool size (16 is cached)
+    np.testing.assert_array_equal(pruned.unsafe, full.unsafe)
+    np.testing.assert_array_equal(pruned.costs[pruned.complete], full.costs[pruned.complete])
+    assert 0 < full.unsafe.sum() < len(states)
+    assert pruned.steps.sum() < 0.8 * plain.steps.sum()  # the heading bound retires safe trajectories early
+    assert pruned.slot_steps < plain.slot_steps

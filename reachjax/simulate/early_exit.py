@@ -260,11 +260,11 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
         num_slots: trajectories integrated together (the batch); default
             ``settings.chunk_size``. Equal to ``chunk_size`` the numbers match ``rollout``.
         min_slots: once the queue is empty, halve the pool whenever at most half of it
-            is live, down to ``min_slots`` (default ``num_slots``: never). Saves the
-            tail where a few slow trajectories hold a full batch; each pool size is
-            one more compilation, and a different batch shape may round matmuls
-            differently on some backends (on XLA CPU rows are bitwise independent of
-            the batch size, checked in the tests).
+            is live, down to ``min_slots`` (default ``num_slots``: never; clipped to the
+            pool when the pool is clipped to few states). Saves the tail where a few slow
+            trajectories hold a full batch; each pool size is one more compilation, and a
+            different batch shape may round matmuls differently on some backends (on XLA
+            CPU rows are bitwise independent of the batch size, checked in the tests).
         values: also return ``V(T, x0)`` (one network pass per state).
         progress: tqdm bar over retired trajectories.
         advance: replacement for the compiled block function (used by
@@ -288,8 +288,9 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
     value = as_value(value)
     system = value.system
     states = validate_states(states, system.state_dim)
-    if num_slots is None and min_slots is None and slot_granule == 1:  # few states: no huge pool
+    if num_slots is None and slot_granule == 1:  # few states: no huge pool
         num_slots = clip_chunk(settings.chunk_size, len(states))
+        min_slots = None if min_slots is None else min(min_slots, num_slots)
     slots, min_slots = _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps)
     if prune_unreachable and not system.has_target_bound:
         raise ValueError(f"prune_unreachable: no speed bound on l is known for {system.name}")

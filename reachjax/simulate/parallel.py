@@ -319,7 +319,7 @@ def sharded_early_exit_rollout(value: Value, states,
 
     kwargs.setdefault("values", False)
     if "min_slots" in kwargs and kwargs["min_slots"] is not None:
-        kwargs["min_slots"] *= mesh.size
+        kwargs["min_slots"] = min(kwargs["min_slots"] * mesh.size, slots)
     return early_exit_rollout(value, states, settings, num_slots=slots, advance=advance,
                               slot_granule=mesh.size, **kwargs)
 

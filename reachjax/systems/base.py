@@ -320,3 +320,56 @@ def speed_target_bound(target_value: jax.Array, positions: jax.Array, rate: floa
     s = steps_left.astype(positions.dtype)
     travel = rate * dt * s * (1 + TARGET_BOUND_MARGIN)
     return target_value - travel - TARGET_BOUND_MARGIN * (1.0 + jnp.max(jnp.abs(positions)))
+
+
+def turn_limited_reach(steps_left: jax.Array, dt: float, velocity: float, omega_max: float,
+                       dtype: DTypeLike) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Where a car at speed ``v`` turning at most ``w`` (rad/s) can be after ``s' <= s`` Euler steps.
+
+    The displacement ``D = dt v sum_{j<s'} (cos th_j, sin th_j)`` has ``|D| <= L = v s' dt`` and,
+    since ``|th_j - th_0| <= j dt w``, a component along the initial heading ``h`` of at least
+    ``m(tau) = (v / w) sin(min(w tau, pi)) - v max(tau - pi / w, 0)`` (``tau = s' dt``; the left
+    Riemann sum of the non-increasing ``v cos(min(w t, pi))`` bounds its integral from above).
+    So ``D`` lies in the disc of centre ``max(m, 0) h`` and radius ``sqrt(L^2 - max(m, 0)^2)``,
+    a radius non-decreasing in ``tau``. Returns ``(reach, radius, travel)`` for ``tau = s dt``:
+    ``reach = max_{tau' <= tau} max(m, 0) = (v / w) sin(min(w tau, pi / 2))`` bounds the centre's
+    distance along ``h``; ``radius`` and ``travel`` (``L``) are inflated by ``TARGET_BOUND_MARGIN``
+    (float32 drift of the headings). Scalars of ``dtype``; ``w > 0``.
+    """
+    tau = steps_left.astype(dtype) * jnp.asarray(dt, dtype)
+    v, w = jnp.asarray(velocity, dtype), jnp.asarray(omega_max, dtype)
+    turned = jnp.minimum(w * tau, jnp.pi)
+    along = jnp.maximum(v / w * jnp.sin(turned) - v * jnp.maximum(tau - jnp.pi / w, 0.0), 0.0)
+    travel = v * tau
+    radius = jnp.sqrt(jnp.maximum((travel - along) * (travel + along), 0.0))
+    reach = v / w * jnp.sin(jnp.minimum(w * tau, jnp.pi / 2))
+    grow = 1 + TARGET_BOUND_MARGIN
+    return reach, radius * grow + TARGET_BOUND_MARGIN * travel, travel * grow
+
+
+def segment_distance(start: jax.Array, direction: jax.Array, length: jax.Array) -> jax.Array:
+    """Distance from the origin to the segment ``{start + mu direction : 0 <= mu <= length}``
+    (``start``, ``direction``: ``(2,)``)."""
+    sq = jnp.sum(jnp.square(direction))
+    mu = jnp.clip(-jnp.dot(start, direction) / jnp.where(sq > 0, sq, 1.0), 0.0, length)
+    return jnp.sqrt(jnp.sum(jnp.square(start + mu * direction)))
+
+
+def relative_heading_closing(psi: jax.Array, steps_left: jax.Array, dt: float, velocity: float,
+                             omega_max: float) -> jax.Array:
+    """Upper bound on how much ``norm(x, y)`` of a relative Dubins state (Air3D, DubinsPair) can
+    shrink over the next ``s`` Euler steps, when the relative heading turns at most ``2 w``.
+
+    Each step is ``r -> A r + dt v (cos psi - 1, sin psi)`` with ``norm(A r) >= norm(r)`` (the
+    rotation part), and the translation has norm ``2 v |sin(psi / 2)|`` with ``|psi_k|`` (wrapped)
+    at most ``min(pi, |psi_0| + 2 w dt k)``; the left sum of that non-decreasing bound is at most
+    its integral, ``(4 v / w) sin(|psi_0| / 2 + w t_1 / 2) sin(w t_1 / 2) + 2 v (tau - t_1)`` with
+    ``t_1 = min(tau, (pi - |psi_0|) / (2 w))``. Inflated by ``TARGET_BOUND_MARGIN``; ``w > 0``.
+    """
+    dtype = psi.dtype
+    tau = steps_left.astype(dtype) * jnp.asarray(dt, dtype)
+    v, w = jnp.asarray(velocity, dtype), jnp.asarray(omega_max, dtype)
+    a = jnp.minimum(jnp.abs(wrap_angle(psi)), jnp.pi)
+    t1 = jnp.clip((jnp.pi - a) / (2 * w), 0.0, tau)
+    closing = 4 * v / w * jnp.sin(a / 2 + w * t1 / 2) * jnp.sin(w * t1 / 2) + 2 * v * (tau - t1)
+    return jnp.minimum(closing, 2 * v * tau) * (1 + TARGET_BOUND_MARGIN)

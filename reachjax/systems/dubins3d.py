@@ -8,7 +8,13 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.systems.base import smooth_norm, speed_target_bound
+from reachjax.systems.base import (
+    TARGET_BOUND_MARGIN,
+    segment_distance,
+    smooth_norm,
+    speed_target_bound,
+    turn_limited_reach,
+)
 from reachjax.systems.control_affine import ControlAffineSystem
 
 
@@ -50,8 +56,16 @@ class Dubins3D(ControlAffineSystem):
         return smooth_norm(x[:2]) - self.radius
 
     def target_lower_bound(self, x, steps_left, dt):
-        """The position moves ``v dt`` per step and ``l`` is 1-Lipschitz in it."""
-        return speed_target_bound(self.target(x), x[:2], self.velocity, steps_left, dt)
+        """The larger of ``norm(p) - L`` (the position moves ``v dt`` per step) and, as the car
+        cannot reverse (``turn_limited_reach``), the distance from the origin to the segment
+        ``p + mu h``, ``0 <= mu <= reach``, minus ``rho``; minus ``R`` and a float32 margin."""
+        speed = speed_target_bound(self.target(x), x[:2], self.velocity, steps_left, dt)
+        if not self.omega_max > 0:
+            return speed
+        heading = jnp.stack([jnp.cos(x[2]), jnp.sin(x[2])])
+        reach, radius, _ = turn_limited_reach(steps_left, dt, self.velocity, self.omega_max, x.dtype)
+        turned = segment_distance(x[:2], heading, reach) - radius - self.radius
+        return jnp.maximum(speed, turned - TARGET_BOUND_MARGIN * (1.0 + jnp.max(jnp.abs(x[:2]))))
 
     def control_samples(self, num, seed=0):
         return np.linspace(-self.omega_max, self.omega_max, num)[:, None]

@@ -23,7 +23,7 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.systems.base import smooth_norm, speed_target_bound
+from reachjax.systems.base import TARGET_BOUND_MARGIN, relative_heading_closing, smooth_norm, speed_target_bound
 from reachjax.systems.control_affine import ControlAffineSystem
 
 
@@ -89,8 +89,13 @@ class DubinsPair(ControlAffineSystem):
         return smooth_norm(x[:2]) - self.radius
 
     def target_lower_bound(self, x, steps_left, dt):
-        """As Air3D: the rotation part never shrinks ``norm(x, y)``; the rest has norm ``<= 2 v``."""
-        return speed_target_bound(self.target(x), x[:2], 2 * self.velocity, steps_left, dt)
+        """The ``u``-rotation part of the Euler step never shrinks ``norm(x, y)``; the rest has
+        norm ``2 v |sin(psi / 2)|`` with ``psi`` turning at most ``2 w``
+        (``relative_heading_closing``); minus a float32 margin."""
+        if not self.omega_max > 0:
+            return speed_target_bound(self.target(x), x[:2], 2 * self.velocity, steps_left, dt)
+        closing = relative_heading_closing(x[2], steps_left, dt, self.velocity, self.omega_max)
+        return self.target(x) - closing - TARGET_BOUND_MARGIN * (1.0 + jnp.max(jnp.abs(x[:2])))
 
     def control_samples(self, num, seed=0):
         per_axis = max(2, round(num ** 0.5))

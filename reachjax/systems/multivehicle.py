@@ -9,7 +9,13 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 
-from reachjax.systems.base import smooth_norm, speed_target_bound
+from reachjax.systems.base import (
+    TARGET_BOUND_MARGIN,
+    segment_distance,
+    smooth_norm,
+    speed_target_bound,
+    turn_limited_reach,
+)
 from reachjax.systems.control_affine import ControlAffineSystem
 
 _NUM_CARS = 3
@@ -58,8 +64,23 @@ class MultiVehicle(ControlAffineSystem):
         return jnp.min(dists) - self.radius
 
     def target_lower_bound(self, x, steps_left, dt):
-        """Pairwise distances change by at most ``2 v dt`` per step."""
-        return speed_target_bound(self.target(x), x[:6], 2 * self.velocity, steps_left, dt)
+        """Per pair the larger of two bounds on ``norm(p_i - p_j)`` over the next ``s`` steps:
+        ``norm(p_i - p_j) - 2 L`` (each car moves ``L = v s dt`` at most) and, since no car can
+        reverse within its turn-rate bound (``turn_limited_reach``: car ``i`` stays in a disc of
+        radius ``rho`` around ``p_i + mu h_i`` for some ``0 <= mu <= reach``, the same ``mu`` for
+        every car), the distance from the origin to the segment ``p_i - p_j + mu (h_i - h_j)``
+        minus ``2 rho``. Minus ``R`` and a float32 margin."""
+        if not self.omega_max > 0:
+            return speed_target_bound(self.target(x), x[:6], 2 * self.velocity, steps_left, dt)
+        pos = x[:6].reshape(_NUM_CARS, 2)
+        heading = jnp.stack([jnp.cos(x[6:9]), jnp.sin(x[6:9])], axis=-1)
+        reach, radius, travel = turn_limited_reach(steps_left, dt, self.velocity, self.omega_max, x.dtype)
+        pair = []
+        for i, j in PAIRS:
+            gap = pos[i] - pos[j]
+            turned = segment_distance(gap, heading[i] - heading[j], reach) - 2 * radius
+            pair.append(jnp.maximum(jnp.sqrt(jnp.sum(jnp.square(gap))) - 2 * travel, turned))
+        return jnp.min(jnp.stack(pair)) - self.radius - TARGET_BOUND_MARGIN * (1.0 + jnp.max(jnp.abs(x[:6])))
 
     def control_samples(self, num, seed=0):
         per_axis = max(2, round(num ** (1 / 3)))
