@@ -139,6 +139,32 @@ def multivehicle_rollout(net: nn.Module, states, times, *, dt: float, state_mean
     return cost.cpu().numpy()
 
 
+def dubins3d_rollout(net: nn.Module, states, times, *, dt: float, state_mean, state_var, value_scale: float,
+                     velocity: float, omega_max: float, radius: float, avoid: bool = True):
+    """Costs ``min_k l(x_k)`` of closed-loop Dubins3D rollouts, as ``multivehicle_rollout``: the
+    control is ``omega_max * sign(dV/dtheta)`` (avoid; its negative for reach), ``l = norm(x, y) - R``."""
+    device = _device_of(net)
+    x = torch.from_numpy(np.array(states, np.float32)).to(device)
+    n = x.shape[0]
+    mean = torch.tensor(state_mean, dtype=torch.float32, device=device)
+    var = torch.tensor(state_var, dtype=torch.float32, device=device)
+    sign = 1.0 if avoid else -1.0
+    cost = torch.linalg.vector_norm(x[:, :2], dim=-1) - radius
+    for t in np.asarray(times, np.float32):
+        coords = torch.cat([torch.full((n, 1), float(t), device=device), (x - mean) / var],
+                           dim=1).requires_grad_(True)
+        out = net(coords)
+        grad = torch.autograd.grad(out.sum(), coords)[0]
+        with torch.no_grad():
+            dvdx = grad[:, 1:] / var * value_scale
+            u = sign * omega_max * torch.sign(dvdx[:, 2:3])
+            th = x[:, 2:3]
+            x = x + dt * torch.cat([velocity * torch.cos(th), velocity * torch.sin(th), u], dim=1)
+            x = torch.cat([x[:, :2], wrap_angle(x[:, 2:3])], dim=1)
+            cost = torch.minimum(cost, torch.linalg.vector_norm(x[:, :2], dim=-1) - radius)
+    return cost.cpu().numpy()
+
+
 class Dubins3DTrainStep:
     """One Adam step of a SIREN on the dubins3d avoid HJB-VI loss (``reachjax.training.losses.pde_loss``).
 

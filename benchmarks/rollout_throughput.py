@@ -13,9 +13,10 @@ For each batch size ``B`` it times, in the same process and interleaved round-ro
   float32 (``3 K`` of ``x W``, then ``3 K`` of ``x W^T``: the forward and input-gradient
   shapes), the machine's reference rate at the rollout's shapes over as long a run.
 
-FLOPs per state-step: forward ``2 (in 512 + 3 512^2 + 512)`` (``in = 10``: time + 9
-states) plus the input-gradient backward pass of the same size, i.e.
-``4 (in 512 + 3 512^2 + 512) = 3.17 MFLOP``; elementwise work is not counted.
+FLOPs per state-step (``benchmarks._roofline.siren_state_step_flops`` of the layer widths
+``10, 512, 512, 512, 512, 1``): the products of the forward pass ``2 (in 512 + 3 512^2 + 512)``
+(``in = 10``: time + 9 states) plus the input-gradient pass of the same size, i.e.
+``4 (in 512 + 3 512^2 + 512) = 3.17 MFLOP``, plus the bias, sine and gradient terms (0.4 %).
 ``flop_ratio`` = achieved rollout FLOP rate / measured matmul rate (the headline;
 ``roofline_traj_per_s`` is the matmul rate divided by the FLOPs of one trajectory).
 
@@ -35,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks._machine import write_report
+from benchmarks._roofline import gemm_chain, siren_state_step_flops
 from reachjax.simulate.rollouts import RolloutSettings, rollout, time_to_go_schedule
 from reachjax.systems import make_system
 from reachjax.value.base import ValueModel
@@ -90,26 +92,15 @@ def baseline_rollout(model: ValueModel):
 # ---- measurement -----------------------------------------------------------------------------
 
 def state_step_flops(in_features: int, hidden: int = 512, layers: int = 3) -> float:
-    return 2 * 2 * (in_features * hidden + layers * hidden ** 2 + hidden)
+    """FLOPs of one state-step (``benchmarks._roofline.siren_state_step_flops``: the products and
+    the bias, sine and gradient terms)."""
+    return siren_state_step_flops((in_features,) + (hidden,) * (layers + 1) + (1,))["total"]
 
 
 def _matmul_chain(batch: int, hidden: int, length: int):
-    """Jitted chain of ``length`` products ``x W`` then ``length`` products ``x W^T``.
-
-    ``W`` is orthogonal (norms stay put: no overflow, no denormals), so the chain is exactly
-    the rollout's ``6 K`` large products (3 forward + 3 input-gradient per step, ``length = 3 K``).
-    """
-    q, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(hidden, hidden)))
-    w = jnp.asarray(q, jnp.float32)
-    x = jax.random.normal(jax.random.PRNGKey(0), (batch, hidden), jnp.float32)
-
-    @jax.jit
-    def run(x, w):
-        hi = jax.lax.Precision.HIGHEST
-        x = jax.lax.scan(lambda c, _: (jnp.dot(c, w, precision=hi), None), x, None, length=length)[0]
-        return jax.lax.scan(lambda c, _: (jnp.dot(c, w.T, precision=hi), None), x, None, length=length)[0]
-
-    return lambda: run(x, w)
+    """``gemm_chain``: ``length`` products ``x W`` then ``length`` products ``x W^T``, exactly the
+    rollout's ``6 K`` large products (3 forward + 3 input-gradient per step, ``length = 3 K``)."""
+    return gemm_chain(batch, hidden, length)[0]
 
 
 def _time(fn):
@@ -213,10 +204,15 @@ def main(argv=None) -> dict:
     report = {
         "benchmark": "rollout_throughput", "system": "multivehicle avoid", "network": source,
         "dt": args.dt, "horizon": settings.resolve_horizon(value.system.t_max),
-        "flop_count": "per state-step 4 x (in 512 + 3 512^2 + 512), in = 10: forward + input-gradient pass; "
-                      "matrix products only",
+        "flop_count": "per state-step benchmarks._roofline.siren_state_step_flops((10, 512, 512, 512, 512, 1)): "
+                      "4 x (in 512 + 3 512^2 + 512) for the products of the forward + input-gradient pass, plus "
+                      "the bias, sine and gradient terms",
         "timing": f"min of {args.repeats} interleaved repeats after compile + warm-up; wall clock and "
                   "process CPU time (robust to other processes' load)",
+        "roofline": {str(r["batch"]): {"rollout_gflop_per_s": r["candidates"]["rollout"]["gflop_per_s"],
+                                       "gemm_gflop_per_s": r["matmul_gflop_per_s"],
+                                       "fraction_of_gemm": r["candidates"]["rollout"]["flop_ratio"]}
+                     for r in results},
         "headline_flop_ratio": {str(r["batch"]): r["candidates"]["rollout"]["flop_ratio"] for r in results},
         "headline_flop_ratio_cpu_time": {str(r["batch"]): r["candidates"]["rollout"]["flop_ratio_cpu_time"]
                                          for r in results},

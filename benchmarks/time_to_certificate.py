@@ -1,12 +1,14 @@
 """Time to a certificate: ``reachjax.verify`` against the authors' full-horizon PyTorch pipeline, same states.
 
-The shipped multivehicle avoid network (3x512 SIREN), dt 0.0025, the full horizon (400
-Euler steps), one process, the two candidates interleaved (ours, PyTorch, ours, PyTorch, ...)
-after a warm-up of each, ``--repeats`` rounds (at least 3 outside ``--quick``):
+The shipped multivehicle avoid network (3x512 SIREN; ``--system dubins3d``: the shipped expert
+Dubins3D avoid network), dt 0.0025, the full horizon (400 Euler steps), one process, the
+candidates interleaved (ours, PyTorch, GEMM reference, ours, ...) after a warm-up of each,
+``--repeats`` rounds (at least 3 outside ``--quick``):
 
 - ours: the whole ``verify`` call, ``VerifySettings(n, epsilon, beta, volume_samples,
-  iterative_rounds=0)`` with its defaults otherwise (``RolloutSettings()``: 1024 slots; early
-  exit with pruning by the distance bound). Included: the volume samples (the network on
+  iterative_rounds=0)`` with its defaults otherwise (``RolloutSettings()``: 1024 slots halving
+  at the tail down to ``tail_slots`` = 64; early exit with pruning by the heading-aware
+  distance bound). Included: the volume samples (the network on
   ``volume_samples`` uniform test-box states), rejection sampling of the ``n`` states from
   ``S_0``, their rollouts, the level sweep, the final certificate, the diagnostic procedures
   and the sample-size curves.
@@ -26,12 +28,15 @@ JSON). Reported: median and min-max of each side's seconds, the per-pair ratios
 ``torch / ours`` (the headline), the early-exit work fraction on the same states (Euler steps
 integrated / ``n K``, and slot-steps computed, idle slots included, / ``n K``) from one more
 ``early_exit_rollout`` with verify's settings, a profile of verify's parts (volume values,
-rejection sampling, rollouts, the rest) from separate calls outside the timed rounds, and what
-halving the pool at the tail (``min_slots``, which verify does not use) would save.
+rejection sampling, rollouts, the rest) from separate calls outside the timed rounds, what
+keeping the full pool to the end would cost, and the roofline: the rollouts' achieved GFLOP/s
+(``benchmarks._roofline``: SIREN forward + input-gradient FLOPs per state-step) beside the best
+same-run rate of a chain of ``(1024, H) x (H, H)`` float32 products, timed in the rounds.
 
 Without torch (the ``bench-torch`` extra) the script prints a notice, writes nothing and exits 0.
 
-Usage: ``python -m benchmarks.time_to_certificate [--out PATH] [--n 4000] [--repeats 3] [--quick]``.
+Usage: ``python -m benchmarks.time_to_certificate [--out PATH] [--n 4000] [--repeats 3] [--quick]
+[--system multivehicle|dubins3d]``.
 """
 
 from __future__ import annotations
@@ -49,15 +54,27 @@ import jax
 import numpy as np
 
 from benchmarks._machine import write_report
+from benchmarks._roofline import gemm_chain, roofline_entry, siren_state_step_flops, siren_widths
 from benchmarks._timing import interleave, spread, timed
 from benchmarks.peer_torch import torch_available
-from benchmarks.rollout_throughput import CHECKPOINT
 from reachjax.certificates import scenario as certificates
 from reachjax.simulate.early_exit import early_exit_rollout
 from reachjax.simulate.rollouts import Rollouts, RolloutSettings, time_to_go_schedule, wrap_states
 from reachjax.simulate.sampling import SetSampler
-from reachjax.training.loading import load_value_model
-from reachjax.verification import STREAM_SAMPLES, STREAM_VOLUME, VerifySettings, verify, volume_sample_values
+from reachjax.systems import make_system
+from reachjax.value.deepreach_io import load_deepreach_model
+from reachjax.verification import (
+    STREAM_SAMPLES,
+    STREAM_VOLUME,
+    VerifySettings,
+    tail_slots,
+    verify,
+    volume_sample_values,
+)
+from reachjax.zoo import pretrained_path
+
+#: ``--system``: the shipped avoid network each benchmark system loads.
+CHECKPOINTS = {"multivehicle": "multivehicle_avoid", "dubins3d": "dubins3d_expert_avoid"}
 
 NOTICE = ("time_to_certificate: skipped, torch is not installed (install the optional extra: "
           "pip install -e '.[bench-torch]'); nothing measured, no JSON written")
@@ -121,7 +138,8 @@ class TorchPipeline:
         times = self.times if times is None else times
         args = dict(state_mean=self.norm.state_mean, state_var=self.norm.state_var, value_scale=self.value_scale,
                     velocity=s.velocity, omega_max=s.omega_max, radius=s.radius)
-        return np.concatenate([td.multivehicle_rollout(self.net, states[i:i + self.batch], times, dt=self.dt, **args)
+        loop = td.multivehicle_rollout if s.name == "multivehicle" else td.dubins3d_rollout
+        return np.concatenate([loop(self.net, states[i:i + self.batch], times, dt=self.dt, **args)
                                for i in range(0, len(states), self.batch)])
 
     def __call__(self) -> dict:
@@ -153,26 +171,30 @@ def profile_verify(value, settings: VerifySettings, rollout_settings: RolloutSet
     seconds["rejection_sampling"] = w
     prune = value.system.has_target_bound
     w, _, out = timed(lambda: early_exit_rollout(value, states, rollout_settings, prune_unreachable=prune,
-                                                 values=False))
+                                                 values=False, min_slots=tail_slots(rollout_settings)))
     seconds["rollouts"] = w
     return seconds, work_fraction(out, num_steps), np.asarray(out.unsafe)
 
 
-def shrink_what_if(value, rollout_settings: RolloutSettings, states: np.ndarray, num_steps: int,
-                   min_slots: int) -> dict:
-    """The same early-exit rollouts with the pool halved at the tail down to ``min_slots`` (not what
-    verify does): seconds, work and flags, each pool size compiled first on a state decided at once."""
-    slots = rollout_settings.chunk_size  # early_exit_rollout's pool when min_slots is given
-    decided_at_once = np.zeros((1, value.system.state_dim), np.float32)  # all cars at one point: a collision
-    size = slots // 2
-    while size >= min_slots:
-        early_exit_rollout(value, decided_at_once, rollout_settings, num_slots=size, prune_unreachable=True,
-                           values=False)
-        size //= 2
+def full_pool_what_if(value, rollout_settings: RolloutSettings, states: np.ndarray, num_steps: int) -> dict:
+    """The same early-exit rollouts with the pool kept at ``chunk_size`` slots to the end (what
+    verify did before the tail shrink): seconds, work and flags."""
     w, _, out = timed(lambda: early_exit_rollout(value, states, rollout_settings, prune_unreachable=True,
-                                                 values=False, min_slots=min_slots))
-    return {"min_slots": min_slots, "seconds": w, "work_fraction": work_fraction(out, num_steps),
+                                                 values=False))
+    return {"min_slots": None, "seconds": w, "work_fraction": work_fraction(out, num_steps),
             "unsafe": np.asarray(out.unsafe)}
+
+
+def roofline(value, parts: dict, work: dict, torch_rollouts_s: float, gemm_gflop_per_s: float) -> dict:
+    """Achieved GFLOP/s of the rollouts (SIREN forward + input-gradient FLOPs per state-step, from
+    the layer widths) beside the same-run GEMM rate: ours by slot-steps computed (idle slots
+    included) and by Euler steps integrated, the PyTorch loop by its full ``n K`` steps."""
+    flops = siren_state_step_flops(siren_widths(value.model))
+    n_k = work["n"] * work["full_steps"]
+    return {"state_step_flops": flops, "gemm_gflop_per_s": gemm_gflop_per_s,
+            "ours_computed": roofline_entry(work["slot_steps"] * flops["total"], parts["rollouts"], gemm_gflop_per_s),
+            "ours_useful": roofline_entry(work["euler_steps"] * flops["total"], parts["rollouts"], gemm_gflop_per_s),
+            "torch_full_horizon": roofline_entry(n_k * flops["total"], torch_rollouts_s, gemm_gflop_per_s)}
 
 
 def main(argv=None) -> dict | None:
@@ -186,6 +208,10 @@ def main(argv=None) -> dict | None:
     parser.add_argument("--torch-batch", type=int, default=2048, help="PyTorch rollout batch")
     parser.add_argument("--torch-threads", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="n 256, 8,192 volume samples, one round")
+    parser.add_argument("--system", choices=sorted(CHECKPOINTS), default="multivehicle",
+                        help="multivehicle (3x512 avoid network) or dubins3d (the expert avoid network)")
+    parser.add_argument("--gemm-steps", type=int, default=100,
+                        help="GEMM reference per round: 2 x 3 x this many (1024, H) x (H, H) products")
     args = parser.parse_args(argv)
     if not torch_available():
         print(NOTICE, flush=True)
@@ -200,7 +226,8 @@ def main(argv=None) -> dict | None:
 
     torch.set_num_threads(args.torch_threads)
     load_before, started = os.getloadavg(), time.time()
-    value = load_value_model(CHECKPOINT)
+    checkpoint = pretrained_path(CHECKPOINTS[args.system])
+    value = load_deepreach_model(checkpoint, make_system(args.system, "avoid"))
     system = value.system
     rollout_settings = RolloutSettings()
     horizon = rollout_settings.resolve_horizon(system.t_max)
@@ -209,7 +236,7 @@ def main(argv=None) -> dict | None:
                               iterative_rounds=0)
 
     vol_states = volume_states(value, settings, horizon)
-    torch_run = TorchPipeline(load_siren(CHECKPOINT), value, vol_states, dt=rollout_settings.dt,
+    torch_run = TorchPipeline(load_siren(checkpoint), value, vol_states, dt=rollout_settings.dt,
                               num_steps=num_steps, beta=args.beta, batch=args.torch_batch)
 
     first: dict[str, np.ndarray] = {}
@@ -230,7 +257,10 @@ def main(argv=None) -> dict | None:
     warm["torch"] = round(timed(lambda: (torch_run.costs(warm_states, torch_run.times[:8]),
                                          torch_run.values(vol_states[:8192])))[0], 2)
 
-    wall, cpu, last = interleave({"ours": ours, "torch": torch_run}, args.repeats)
+    gemm, gemm_flops = gemm_chain(rollout_settings.chunk_size, value.model.hidden_features, 3 * args.gemm_steps)
+    jax.block_until_ready(gemm())  # compile
+    wall, cpu, last = interleave({"ours": ours, "torch": torch_run, "gemm": gemm}, args.repeats)
+    gemm_rate = gemm_flops / min(wall["gemm"]) / 1e9
     ours_result, theirs = last["ours"], last["torch"]
     assert ours_result.samples is not None and ours_result.learned_set is not None
     states = first["states"]
@@ -239,14 +269,14 @@ def main(argv=None) -> dict | None:
     ratios = [t / o for o, t in zip(wall["ours"], wall["torch"], strict=True)]
 
     parts, work, ee_flags = profile_verify(value, settings, rollout_settings, states, horizon, num_steps)
-    shrink = shrink_what_if(value, rollout_settings, states, num_steps, max(rollout_settings.chunk_size // 16, 1))
-    shrink_flags = shrink.pop("unsafe")
+    plain_pool = full_pool_what_if(value, rollout_settings, states, num_steps)
+    plain_flags = plain_pool.pop("unsafe")
     ours_median = spread(wall["ours"])["median"]
     parts["rest_of_verify"] = ours_median - sum(parts.values())
 
     report = {
-        "benchmark": "time_to_certificate", "quick": args.quick, "system": "multivehicle avoid",
-        "network": CHECKPOINT.name, "n": args.n, "epsilon": args.epsilon, "beta": args.beta,
+        "benchmark": "time_to_certificate", "quick": args.quick, "system": f"{args.system} avoid",
+        "network": checkpoint.name, "n": args.n, "epsilon": args.epsilon, "beta": args.beta,
         "volume_samples": args.volume_samples, "dt": rollout_settings.dt, "horizon": horizon, "steps": num_steps,
         "timing": f"{args.repeats} interleaved rounds (ours, torch, ...) after a warm-up of each; median, min, max; "
                   "ratios torch / ours per round",
@@ -274,20 +304,27 @@ def main(argv=None) -> dict | None:
                         "level": ours_result.certificate.level, "epsilon": ours_result.certificate.epsilon,
                         "volume": ours_result.certificate.volume.estimate},
         "work_fraction": {**work, "pruning": "distance bound (System.target_lower_bound), verify's default"},
-        "what_if_tail_shrink": {**shrink, "flag_disagreements": int(np.sum(shrink_flags != ee_flags)),
-                                "note": "early_exit_rollout(min_slots=...) on the same states: the pool "
-                                        "halves at the tail; verify does not do this (compare with "
-                                        "verify_profile_seconds.rollouts)"},
+        "what_if_full_pool": {**plain_pool, "flag_disagreements": int(np.sum(plain_flags != ee_flags)),
+                              "note": "early_exit_rollout without min_slots on the same states: the pool keeps "
+                                      "chunk_size slots to the end (verify halves it at the tail down to "
+                                      f"tail_slots = {tail_slots(rollout_settings)}; compare with "
+                                      "verify_profile_seconds.rollouts)"},
+        "roofline": {**roofline(value, parts, work, spread(torch_run.parts["rollouts"])["median"], gemm_rate),
+                     "gemm": f"best of {args.repeats} interleaved rounds of {6 * args.gemm_steps} float32 "
+                             f"({rollout_settings.chunk_size}, H) x (H, H) products (benchmarks._roofline.gemm_chain)",
+                     "gemm_seconds": spread(wall["gemm"])},
         "verify_profile_seconds": {**parts, "note": "separate calls after the timed rounds; rest_of_verify is "
                                                     "the median verify time minus the parts (host work: sweep, "
                                                     "certificates, diagnostics, curves)"},
     }
     report = write_report(args.out, report, started=started, load_before=load_before)
-    r = report["headline_torch_over_ours"]
+    r, roof = report["headline_torch_over_ours"], report["roofline"]["ours_computed"]
     print(f"n = {args.n}: verify {report['candidates']['ours']['seconds']['median']:.1f} s, torch pipeline "
           f"{report['candidates']['torch']['seconds']['median']:.1f} s; torch / ours {r['median']:.2f} "
           f"({r['min']:.2f}-{r['max']:.2f}); work fraction {work['euler_step_fraction']:.3f} (Euler steps), "
-          f"{work['slot_step_fraction']:.3f} (slot-steps); label disagreements {disagree}", flush=True)
+          f"{work['slot_step_fraction']:.3f} (slot-steps); rollouts {roof['gflop_per_s']:.0f} "
+          f"GFLOP/s = {roof['fraction_of_gemm']:.0%} of the same-run GEMM "
+          f"{gemm_rate:.0f} GFLOP/s; label disagreements {disagree}", flush=True)
     assert disagree == 0, f"the PyTorch loop's violation flags differ from verify's on {disagree} states"
     assert same_states, "verify drew different states between rounds"
     return report

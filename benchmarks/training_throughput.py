@@ -14,10 +14,11 @@ interleaved round-robin so that a shared machine's load hits every candidate ali
   ``jax.grad`` for the input derivatives of a SIREN with ``jnp.sin`` (as first written);
 - ``matmul``: ``jnp.dot`` of ``(N, H) x (H, H)`` float32, as the machine's reference rate.
 
-FLOPs counted for a step are the matrix products only (elementwise work is not counted):
-per point ``6 x 2 x (L H^2 + in H + H)`` for ``L`` hidden ``H x H`` layers, ``in`` inputs and
+FLOPs counted for a step (``benchmarks._roofline.siren_train_point_flops``): per point
+``6 x 2 x (L H^2 + in H + H)`` of products for ``L`` hidden ``H x H`` layers, ``in`` inputs and
 one output: forward, input-gradient pass, and the parameter backward pass of both (two
-products each). ``flop_ratio`` = achieved step FLOP rate / matmul rate.
+products each), plus three times the state-step's bias, sine and gradient terms.
+``flop_ratio`` = achieved step FLOP rate / matmul rate (same run, interleaved).
 
 Usage: ``python benchmarks/training_throughput.py [--out PATH] [--repeats 7]``.
 """
@@ -35,6 +36,7 @@ import jax.numpy as jnp
 import optax
 
 from benchmarks._machine import write_report
+from benchmarks._roofline import siren_train_point_flops
 from reachjax.systems import make_system
 from reachjax.training import deepreach as training
 from reachjax.training import losses
@@ -49,7 +51,8 @@ ANCHORS = {"pytorch_deepreach": {"3x128@4000": 156e3, "3x512@8000": 17.8e3},
 
 
 def step_flops(in_features: int, hidden: int, layers: int, points: int) -> float:
-    return 6 * 2 * points * (layers * hidden ** 2 + in_features * hidden + hidden)
+    """FLOPs of one step on ``points`` points (``benchmarks._roofline.siren_train_point_flops``)."""
+    return points * siren_train_point_flops((in_features,) + (hidden,) * (layers + 1) + (1,))
 
 
 def adam_step(loss_fn, params, lr: float = 2e-5):
@@ -184,7 +187,8 @@ def main(argv=None) -> dict:
               f"fused/baseline {r['speedup_fused_over_baseline']:.2f}x", flush=True)
     report = {
         "benchmark": "training_throughput", "system": "dubins3d avoid", "loss": "plain HJB-VI (L_pde) + Adam",
-        "flop_count": "matrix products only: 6 x 2 x N x (L H^2 + in H + H) per step",
+        "flop_count": "benchmarks._roofline.siren_train_point_flops: 6 x 2 x N x (L H^2 + in H + H) of products "
+                      "per step plus the elementwise terms",
         "timing": f"median of {args.repeats} interleaved repeats after compile + warm-up",
         "anchors_points_per_s": ANCHORS, "results": results,
     }
