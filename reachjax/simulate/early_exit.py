@@ -290,7 +290,8 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
     states = validate_states(states, system.state_dim)
     if num_slots is None and slot_granule == 1:  # few states: no huge pool
         num_slots = clip_chunk(settings.chunk_size, len(states))
-        min_slots = None if min_slots is None else min(min_slots, num_slots)
+        if isinstance(min_slots, int) and 0 < min_slots <= settings.chunk_size:  # else refused below
+            min_slots = min(min_slots, num_slots)
     slots, min_slots = _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps)
     if prune_unreachable and not system.has_target_bound:
         raise ValueError(f"prune_unreachable: no speed bound on l is known for {system.name}")
