@@ -9,10 +9,23 @@ import sys
 import jax
 
 
+def cpu_model() -> str:
+    """The processor's model name (``/proc/cpuinfo``), or ``platform.processor()`` where there is none."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
 def machine_facts(load_before: tuple[float, float, float] | None = None) -> dict:
-    """Platform, processor, cores, jax and its device, Python; with ``load_before`` also the
+    """Platform, processor (and its model name), cores, jax and its device, Python; with ``load_before`` also the
     load averages before the run and now."""
-    facts = {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
+    facts = {"platform": platform.platform(), "processor": platform.processor(), "cpu_model": cpu_model(),
+             "cpu_count": os.cpu_count(),
              "jax": jax.__version__, "device": str(jax.devices()[0]), "python": sys.version.split()[0]}
     if load_before is not None:
         facts.update(loadavg_before=load_before, loadavg_after=os.getloadavg())
