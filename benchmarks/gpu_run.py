@@ -18,9 +18,9 @@ still leaves the stages it finished):
 Float32 throughout with the matrix-product precision explicit: every stage runs inside
 ``jax.default_matmul_precision("highest")`` and PyTorch has TF32 off (``allow_tf32 = False``
 for cuBLAS and cuDNN, ``set_float32_matmul_precision("highest")``); the JSON records both.
-Achieved FLOP rates (matrix products only, counted as ``rollout_throughput.state_step_flops``
-and ``training_throughput.step_flops``) are set against the card's float32 non-tensor peak from
-``PEAK_TFLOPS`` (None for a card not in it).
+Achieved FLOP rates (``benchmarks._roofline``: products plus elementwise terms, as
+``rollout_throughput.state_step_flops`` and ``training_throughput.step_flops``) are set against
+the card's float32 non-tensor peak from ``PEAK_TFLOPS`` (None for a card not in it).
 
 PyTorch runs on ``cuda`` when it has CUDA, else on the CPU; it is the anchor only on the device
 JAX uses (a CPU PyTorch beside a GPU JAX is skipped with a notice), and without torch the
@@ -311,8 +311,8 @@ def main(argv=None) -> dict:
         "peak_float32": peak, "torch_anchor": anchor,
         "precision": {"dtype": "float32", "jax_default_matmul_precision": "highest",
                       "torch": anchor.get("precision")},
-        "flop_count": "matrix products only: rollouts as rollout_throughput.state_step_flops, training as "
-                      "training_throughput.step_flops",
+        "flop_count": "benchmarks._roofline: rollouts as rollout_throughput.state_step_flops, training as "
+                      "training_throughput.step_flops (matrix products plus the SIREN's elementwise terms)",
         "environment": {k: os.environ.get(k) for k in ("XLA_PYTHON_CLIENT_PREALLOCATE", "OMP_WAIT_POLICY")},
         "stage_seconds": {}, "machine": machine_facts(),
     }

@@ -303,7 +303,8 @@ def main(argv=None) -> dict | None:
         "certificate": {"method": ours_result.certificate.method, "certified": ours_result.certificate.certified,
                         "level": ours_result.certificate.level, "epsilon": ours_result.certificate.epsilon,
                         "volume": ours_result.certificate.volume.estimate},
-        "work_fraction": {**work, "pruning": "heading-aware distance bound (System.target_lower_bound), verify's default"},
+        "work_fraction": {**work,
+                          "pruning": "heading-aware distance bound (System.target_lower_bound), verify's default"},
         "what_if_full_pool": {**plain_pool, "flag_disagreements": int(np.sum(plain_flags != ee_flags)),
                               "note": "early_exit_rollout without min_slots on the same states: the pool keeps "
                                       "chunk_size slots to the end (verify halves it at the tail down to "
