@@ -76,8 +76,10 @@ PAPER_EPS_EPSILON, PAPER_EPS_BETA, PAPER_EPS_N = 1e-4, 1e-16, 1_000_000
 #: The presets' cap on iterative rounds: the method repeats until a round of fresh samples is clean
 #: (ICRA 2023), each round moving the level past the worst violator of the one before.
 ITERATIVE_ROUNDS = 10
-#: Valid procedures run side by side on the same samples as diagnostics (``Verification.diagnostics``).
 _LEARNED = LearnedDisturbance()
+#: ``verify``'s early-exit pool halves at the tail down to ``chunk_size / TAIL_SLOTS_DIVISOR`` slots.
+TAIL_SLOTS_DIVISOR = 16
+#: Valid procedures run side by side on the same samples as diagnostics (``Verification.diagnostics``).
 DIAGNOSTIC_PROCEDURES = ("sequence_or_bonferroni", "fixed_sequence", "adaptive_sequence", "split", "bonferroni")
 
 
@@ -106,8 +108,9 @@ class VerifySettings:
         max_draw_factor: rejection-sampling budget, in multiples of the needed draws
             at the learned volume.
         early_exit: roll out with ``reachjax.simulate.early_exit`` (retire each trajectory once its
-            flag is decided, pruning by the system's speed bound where one is known);
-            the flags are identical to full rollouts (tested), only faster.
+            flag is decided, pruning by the system's speed bound where one is known, the pool
+            halving at the tail down to ``tail_slots``); the flags are identical to full
+            rollouts (tested), only faster.
     """
 
     n: int
@@ -386,7 +389,8 @@ def _rollout_violations(policy, states, rollout_settings, progress, early_exit=F
         elif early_exit:
             out = engine.early_exit_rollout(policy, x, rollout_settings,
                                             prune_unreachable=policy.system.has_target_bound, values=False,
-                                            progress=progress, disturbance=model)
+                                            progress=progress, disturbance=model,
+                                            min_slots=tail_slots(rollout_settings))
         else:
             out = engine.rollout(policy, x, rollout_settings, progress=progress, disturbance=model)
         if adversary is None:
@@ -423,6 +427,12 @@ def disturbance_cache_key(model: DisturbanceModel) -> str:
 
         return f"policy:{code_fingerprint(model.fn, 'disturbance')}:{model.tolerance}"
     return repr(sorted(model.describe().items()))
+
+
+def tail_slots(rollout_settings: RolloutSettings) -> int:
+    """The smallest pool ``verify``'s early-exit rollouts shrink to at the tail (``min_slots``):
+    ``chunk_size / 16`` (at least 1), so a few slow trajectories do not hold a full batch."""
+    return max(rollout_settings.chunk_size // TAIL_SLOTS_DIVISOR, 1)
 
 
 def _box_rollouts(box_rollouts, set_value, horizon, engine: Engine):

@@ -271,7 +271,7 @@ def test_the_tests_mirror_the_package():
 
 #: Top-level test files of no single module: the package's layout, docs, start-up, examples, benchmarks.
 CROSS_CUTTING_TESTS = {"test_api.py", "test_architecture.py", "test_docs.py", "test_startup.py", "test_notebook.py",
-                       "test_gpu_run.py", "test_reproducibility.py", "test_new_system.py"}
+                       "test_gpu_run.py", "test_roofline.py", "test_reproducibility.py", "test_new_system.py"}
 
 
 def misnamed_test_files(tests: Path) -> list[str]:

@@ -252,8 +252,10 @@ def _pool_advance(advance, value, model, prune, times, dt, block_steps) -> Calla
 
 
 def _slot_counts(settings, num_slots, min_slots, slot_granule, block_steps, num_states):
-    if num_slots is None and min_slots is None and slot_granule == 1:  # few states: no huge pool
+    if num_slots is None and slot_granule == 1:  # few states: no huge pool
         num_slots = clip_chunk(settings.chunk_size, num_states)
+        if isinstance(min_slots, int) and 0 < min_slots <= settings.chunk_size:  # else refused below
+            min_slots = min(min_slots, num_slots)
     if not (isinstance(block_steps, int) and block_steps > 0):
         raise ValueError(f"block_steps must be a positive integer; got {block_steps!r}")
     slots = settings.chunk_size if num_slots is None else num_slots
@@ -292,11 +294,11 @@ def early_exit_rollout(value: Value, states: ArrayLike, settings: RolloutSetting
         num_slots: trajectories integrated together (the batch); default
             ``settings.chunk_size``. Equal to ``chunk_size`` the numbers match ``rollout``.
         min_slots: once the queue is empty, halve the pool whenever at most half of it
-            is live, down to ``min_slots`` (default ``num_slots``: never). Saves the
-            tail where a few slow trajectories hold a full batch; each pool size is
-            one more compilation, and a different batch shape may round matmuls
-            differently on some backends (on XLA CPU rows are bitwise independent of
-            the batch size, checked in the tests).
+            is live, down to ``min_slots`` (default ``num_slots``: never; clipped to the
+            pool when the pool is clipped to few states). Saves the tail where a few slow
+            trajectories hold a full batch; each pool size is one more compilation, and a
+            different batch shape may round matmuls differently on some backends (on XLA
+            CPU rows are bitwise independent of the batch size, checked in the tests).
         values: also return ``V(T, x0)`` (one network pass per state).
         progress: tqdm bar over retired trajectories.
         advance: replacement for the compiled block function (used by
