@@ -15,37 +15,20 @@ import json
 import sys
 from pathlib import Path
 
-from experiments import presets
 from experiments.common import REPO_ROOT, _log_to_stdout
-from reachjax.search.adversary import AdversarySettings
-from reachjax.simulate.rollouts import RolloutSettings
-from reachjax.study.disturbed import DISTURBANCE_MODELS, DisturbedStudy, run_disturbed_study
-from reachjax.study.pipeline import SliceSpec
-from reachjax.systems import make_system
-
-#: the figure slice of each system: positions at a fixed heading (rad)
-SLICES = {"air3d": SliceSpec(dims=(0, 1), state=(0.0, 0.0, 2.0)),
-          "dubins3d_wind": SliceSpec(dims=(0, 1), state=(0.0, 0.0, 0.0))}
-#: grid game lattice per preset: points per dim and hj_reachability accuracy
-GRID = {"smoke": (21, "low"), "quick": (51, "high")}
+from reachjax.study.disturbed import (
+    DISTURBANCE_MODELS,
+    DISTURBED_PRESETS,
+    DISTURBED_SLICES,
+    DisturbedStudy,
+    run_disturbed_study,
+)
 
 
 def build(preset: str, system: str = "air3d", checkpoint: str | None = None,
           disturbances: tuple[str, ...] = ("learned", "adversarial")) -> DisturbedStudy:
     """The study of ``system`` at ``preset`` (``smoke``: seconds; ``quick``: two CPU cores)."""
-    if system not in SLICES:
-        raise ValueError(f"unknown disturbed study {system!r}; expected one of {sorted(SLICES)}")
-    resolution, accuracy = GRID[preset]
-    return DisturbedStudy(
-        name=system, system=make_system(system, "avoid"), verify=presets.disturbed_verify_settings(preset),
-        disturbances=disturbances,
-        train_overrides=presets.SMOKE_TRAIN if preset == "smoke" else presets.DISTURBED_QUICK_TRAIN,
-        checkpoint=checkpoint, grid_resolution=resolution, grid_accuracy=accuracy,
-        truth_states=500 if preset == "smoke" else 20_000, slice=SLICES[system],
-        tube_fractions=(0.5, 1.0) if preset == "smoke" else (0.25, 0.5, 0.75, 1.0),
-        tube_verify=presets.disturbed_verify_settings(preset, tube=True),
-        rollout=presets.rollout_settings("smoke") if preset == "smoke" else RolloutSettings(dt=0.005),
-        adversary=AdversarySettings(**presets.DISTURBED_ADVERSARY[preset]))
+    return DisturbedStudy.preset(preset, system, checkpoint, disturbances)
 
 
 def table(paths) -> str:
@@ -74,8 +57,8 @@ def main(argv=None) -> int:
         print(table(sys.argv[2:]))
         return 0
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--system", choices=sorted(SLICES), default="air3d")
-    parser.add_argument("--preset", choices=sorted(GRID), default="quick")
+    parser.add_argument("--system", choices=sorted(DISTURBED_SLICES), default="air3d")
+    parser.add_argument("--preset", choices=sorted(DISTURBED_PRESETS), default="quick")
     parser.add_argument("--seed", type=int, default=None, help="seed of the certificates and the truth check")
     parser.add_argument("--disturbances", default="learned,adversarial",
                         help=f"comma-separated disturbance models, of {', '.join(DISTURBANCE_MODELS)}")

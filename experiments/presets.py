@@ -45,26 +45,3 @@ def rollout_settings(preset: str) -> RolloutSettings:
 def falsify_settings(preset: str, seed: int = 0) -> FalsifySettings:
     """``FalsifySettings.preset(preset, seed=seed)``: the falsifier run on each tube after its certificate."""
     return FalsifySettings.preset(preset, seed=seed)
-
-
-#: the disturbed studies (``experiments/air3d.py``): the quick training preset shortened for two
-#: shared CPU cores (a 3x64 SIREN, 5,000 points, 200 pretraining + 1,300 curriculum + 100 steps)
-DISTURBED_QUICK_TRAIN = (("numpoints", 5000), ("pretrain_iters", 200), ("counter_end", 1300), ("num_steps", 1600),
-                         ("num_src_samples", 500), ("hidden_features", 64), ("checkpoint_every", 200))
-#: the disturbed studies' certificate sizes per preset: (n, epsilon, beta, volume samples)
-DISTURBED_VERIFY = {"smoke": dict(n=300, epsilon=0.1, beta=0.01, volume_samples=4096),
-                    "quick": dict(n=3_000, epsilon=1e-2, beta=1e-6, volume_samples=100_000)}
-#: per-slice tube certificate sizes per preset (at beta / m per slice)
-DISTURBED_TUBE_VERIFY = {"smoke": dict(n=200, epsilon=0.1, beta=0.01, volume_samples=4096),
-                         "quick": dict(n=3_000, epsilon=1e-2, beta=1e-6, volume_samples=50_000)}
-#: the adversarial search's effort per preset (``reachjax.search.adversary.AdversarySettings``)
-DISTURBED_ADVERSARY = {"smoke": dict(segments=2, restarts=1, iterations=2),
-                       "quick": dict(segments=4, restarts=2, iterations=8)}
-
-
-def disturbed_verify_settings(preset: str, tube: bool = False) -> VerifySettings:
-    """Certificate (or, with ``tube``, per-slice tube certificate) sizes of a disturbed study."""
-    table = DISTURBED_TUBE_VERIFY if tube else DISTURBED_VERIFY
-    if preset not in table:
-        raise ValueError(f"unknown preset {preset!r} for a disturbed study; expected one of {sorted(table)}")
-    return VerifySettings(**table[preset], iterative_rounds=0, sample_size_fractions=(1.0,))

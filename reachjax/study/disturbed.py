@@ -53,6 +53,27 @@ _POSITION_SLICE = SliceSpec(dims=(0, 1), state=(0.0, 0.0, 0.0))
 _ADVERSARY = AdversarySettings(segments=4, restarts=2, iterations=8)
 
 
+#: the disturbed studies' training: the quick preset shortened for two shared CPU cores (a 3x64
+#: SIREN, 5,000 points, 200 pretraining + 1,300 curriculum + 100 steps)
+DISTURBED_QUICK_TRAIN = (("numpoints", 5000), ("pretrain_iters", 200), ("counter_end", 1300), ("num_steps", 1600),
+                         ("num_src_samples", 500), ("hidden_features", 64), ("checkpoint_every", 200))
+#: per preset: the certificates' and the per-slice tube certificates' sizes (the tube's at beta / m
+#: per slice), the grid game's lattice (points per dim, hj_reachability accuracy), the truth-check
+#: states, the tube's fractions of t_max, and the adversarial search's effort
+DISTURBED_PRESETS: dict[str, dict[str, Any]] = {
+    "smoke": dict(verify=dict(n=300, epsilon=0.1, beta=0.01, volume_samples=4096),
+                  tube_verify=dict(n=200, epsilon=0.1, beta=0.01, volume_samples=4096), grid=(21, "low"),
+                  truth_states=500, tube_fractions=(0.5, 1.0), adversary=dict(segments=2, restarts=1, iterations=2)),
+    "quick": dict(verify=dict(n=3_000, epsilon=1e-2, beta=1e-6, volume_samples=100_000),
+                  tube_verify=dict(n=3_000, epsilon=1e-2, beta=1e-6, volume_samples=50_000), grid=(51, "high"),
+                  truth_states=20_000, tube_fractions=(0.25, 0.5, 0.75, 1.0),
+                  adversary=dict(segments=4, restarts=2, iterations=8)),
+}
+#: the figure slice of each disturbed study: positions at a fixed heading (rad)
+DISTURBED_SLICES = {"air3d": SliceSpec(dims=(0, 1), state=(0.0, 0.0, 2.0)),
+                    "dubins3d_wind": SliceSpec(dims=(0, 1), state=(0.0, 0.0, 0.0))}
+
+
 @dataclasses.dataclass(frozen=True)
 class DisturbedStudy:
     """Everything one disturbed-system study needs (``experiments/air3d.py`` builds it from presets).
@@ -99,6 +120,33 @@ class DisturbedStudy:
         if any(not 0 < f <= 1 for f in self.tube_fractions) or list(self.tube_fractions) != sorted(
                 set(self.tube_fractions)):
             raise ValueError(f"tube_fractions must be increasing fractions in (0, 1]; got {self.tube_fractions!r}")
+
+    @classmethod
+    def preset(cls, preset: str, system: str = "air3d", checkpoint: str | None = None,
+               disturbances: tuple[str, ...] = ("learned", "adversarial")) -> DisturbedStudy:
+        """The study of ``system`` (``"air3d"`` or ``"dubins3d_wind"``) at ``preset`` (``"smoke"``:
+        seconds; ``"quick"``: sized for two CPU cores), the values of ``DISTURBED_PRESETS``."""
+        from reachjax.systems import make_system
+        from reachjax.training.deepreach import SMOKE_TRAIN_OVERRIDES
+
+        if system not in DISTURBED_SLICES:
+            raise ValueError(f"unknown disturbed study {system!r}; expected one of {sorted(DISTURBED_SLICES)}")
+        if preset not in DISTURBED_PRESETS:
+            raise ValueError(f"unknown preset {preset!r} for a disturbed study; expected one of "
+                             f"{sorted(DISTURBED_PRESETS)}")
+        table = DISTURBED_PRESETS[preset]
+
+        def sizes(key):
+            return VerifySettings(**table[key], iterative_rounds=0, sample_size_fractions=(1.0,))
+
+        return cls(
+            name=system, system=make_system(system, "avoid"), verify=sizes("verify"), disturbances=disturbances,
+            train_overrides=SMOKE_TRAIN_OVERRIDES if preset == "smoke" else DISTURBED_QUICK_TRAIN,
+            checkpoint=checkpoint, grid_resolution=table["grid"][0], grid_accuracy=table["grid"][1],
+            truth_states=table["truth_states"], slice=DISTURBED_SLICES[system],
+            tube_fractions=table["tube_fractions"], tube_verify=sizes("tube_verify"),
+            rollout=RolloutSettings.smoke() if preset == "smoke" else RolloutSettings(dt=0.005),
+            adversary=AdversarySettings(**table["adversary"]))
 
     def with_seed(self, seed: int) -> DisturbedStudy:
         """The same study with every certificate and truth-check stream from ``seed``."""

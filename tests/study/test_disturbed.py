@@ -61,3 +61,24 @@ def test_a_study_refuses_a_system_without_disturbance_and_unknown_models():
     with pytest.raises(ValueError, match="unknown disturbed study"):
         air3d.build("smoke", "dubins3d")
     assert np.isclose(air3d.build("quick", "dubins3d_wind").tube_times, (0.25, 0.5, 0.75, 1.0)).all()
+
+
+def test_the_named_presets_hold_the_values_the_committed_runs_used():
+    quick = DisturbedStudy.preset("quick", "dubins3d_wind")
+    assert (quick.verify.n, quick.verify.epsilon, quick.verify.beta, quick.verify.volume_samples) == (
+        3000, 1e-2, 1e-6, 100_000)
+    assert quick.verify.iterative_rounds == 0 and quick.verify.sample_size_fractions == (1.0,)
+    assert quick.tube_verify is not None and quick.tube_verify.volume_samples == 50_000
+    assert (quick.grid_resolution, quick.grid_accuracy, quick.truth_states) == (51, "high", 20_000)
+    assert quick.tube_fractions == (0.25, 0.5, 0.75, 1.0) and quick.rollout.dt == 0.005
+    assert (quick.adversary.segments, quick.adversary.restarts, quick.adversary.iterations) == (4, 2, 8)
+    assert dict(quick.train_overrides)["hidden_features"] == 64 and dict(quick.train_overrides)["num_steps"] == 1600
+    assert quick.slice.state == (0.0, 0.0, 0.0) and DisturbedStudy.preset("smoke").slice.state == (0.0, 0.0, 2.0)
+    smoke = DisturbedStudy.preset("smoke", "air3d", disturbances=("learned",))
+    assert (smoke.verify.n, smoke.grid_resolution, smoke.truth_states, smoke.disturbances) == (
+        300, 21, 500, ("learned",))
+    assert air3d.build("quick", "air3d") == DisturbedStudy.preset("quick", "air3d")
+    with pytest.raises(ValueError, match="unknown preset 'paper'"):
+        DisturbedStudy.preset("paper")
+    with pytest.raises(ValueError, match="unknown disturbed study 'dubins3d'"):
+        DisturbedStudy.preset("quick", "dubins3d")
