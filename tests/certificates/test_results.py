@@ -136,7 +136,9 @@ def test_the_settings_record_gives_back_the_typed_settings_and_keeps_unknown_ent
         assert (back.settings.epsilon, back.settings.beta, back.settings.n, back.settings.dt) == (0.05, 0.01, 300, 0.02)
         assert back.settings["checkpoint"] == "checkpoints/dubins3d_expert_avoid.pth"  # an entry of no settings class
     data = json.loads((SCHEMA2 / "results.json").read_text())
-    assert rj.Verification.from_json(data).to_json() == data  # a schema-2 file writes back byte for byte the same
+    written = rj.Verification.from_json(data).to_json()
+    assert written.pop("guarantee").startswith("With confidence at least 1 - 0.01")  # recomputed, not read
+    assert written == data  # a schema-2 file of before the guarantee key writes back the same otherwise
     # entries a newer reachjax adds (a disturbance, a time grid) survive the round trip untouched
     data["settings"].update(disturbance={"kind": "box", "bound": [0.1, 0.2]}, times=[0.0, 0.5, 1.0])
     again = rj.Verification.from_json(json.loads(json.dumps(rj.Verification.from_json(data).to_json())))
