@@ -16,6 +16,12 @@ def timed(fn: Callable) -> tuple[float, float, object]:
     return time.perf_counter() - w0, time.process_time() - c0, out
 
 
+def warm_timed(fn: Callable) -> tuple[float, float, object]:
+    """``timed`` after one untimed call, so that compilation and first-call caches are excluded."""
+    jax.block_until_ready(fn())
+    return timed(fn)
+
+
 def spread(values) -> dict:
     """Median, min, max and every value (6 significant digits)."""
     return {"median": statistics.median(values), "min": min(values), "max": max(values),

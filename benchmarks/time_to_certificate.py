@@ -55,7 +55,7 @@ import numpy as np
 
 from benchmarks._machine import write_report
 from benchmarks._roofline import gemm_chain, roofline_entry, siren_state_step_flops, siren_widths
-from benchmarks._timing import interleave, spread, timed
+from benchmarks._timing import interleave, spread, timed, warm_timed
 from benchmarks.peer_torch import torch_available
 from reachjax.certificates import scenario as certificates
 from reachjax.simulate.early_exit import early_exit_rollout
@@ -161,17 +161,18 @@ class TorchPipeline:
 
 def profile_verify(value, settings: VerifySettings, rollout_settings: RolloutSettings, states: np.ndarray,
                    horizon: float, num_steps: int) -> tuple[dict, dict, np.ndarray]:
-    """Untimed-by-the-ratio calls of verify's parts: ``(seconds per part, work fraction, early-exit flags)``."""
+    """Warm calls of verify's parts, outside the ratio (each run once untimed first):
+    ``(seconds per part, work fraction, early-exit flags)``."""
     seconds = {}
-    w, _, _ = timed(lambda: volume_sample_values(value, settings, horizon))
+    w, _, _ = warm_timed(lambda: volume_sample_values(value, settings, horizon))
     seconds["volume_values"] = w
     sampler = SetSampler(value, jax.random.fold_in(jax.random.PRNGKey(settings.seed), STREAM_SAMPLES), horizon)
     budget = int(settings.max_draw_factor * settings.n / 0.5) + 1  # ample: S_0 holds about 0.8 of the box
-    w, _, _ = timed(lambda: sampler.inside(0.0, settings.n, budget))
+    w, _, _ = warm_timed(lambda: sampler.inside(0.0, settings.n, budget))
     seconds["rejection_sampling"] = w
     prune = value.system.has_target_bound
-    w, _, out = timed(lambda: early_exit_rollout(value, states, rollout_settings, prune_unreachable=prune,
-                                                 values=False, min_slots=tail_slots(rollout_settings)))
+    w, _, out = warm_timed(lambda: early_exit_rollout(value, states, rollout_settings, prune_unreachable=prune,
+                                                      values=False, min_slots=tail_slots(rollout_settings)))
     seconds["rollouts"] = w
     return seconds, work_fraction(out, num_steps), np.asarray(out.unsafe)
 
@@ -179,8 +180,8 @@ def profile_verify(value, settings: VerifySettings, rollout_settings: RolloutSet
 def full_pool_what_if(value, rollout_settings: RolloutSettings, states: np.ndarray, num_steps: int) -> dict:
     """The same early-exit rollouts with the pool kept at ``chunk_size`` slots to the end (what
     verify did before the tail shrink): seconds, work and flags."""
-    w, _, out = timed(lambda: early_exit_rollout(value, states, rollout_settings, prune_unreachable=True,
-                                                 values=False))
+    w, _, out = warm_timed(lambda: early_exit_rollout(value, states, rollout_settings, prune_unreachable=True,
+                                                      values=False))
     return {"min_slots": None, "seconds": w, "work_fraction": work_fraction(out, num_steps),
             "unsafe": np.asarray(out.unsafe)}
 
@@ -314,7 +315,9 @@ def main(argv=None) -> dict | None:
                      "gemm": f"best of {args.repeats} interleaved rounds of {6 * args.gemm_steps} float32 "
                              f"({rollout_settings.chunk_size}, H) x (H, H) products (benchmarks._roofline.gemm_chain)",
                      "gemm_seconds": spread(wall["gemm"])},
-        "verify_profile_seconds": {**parts, "note": "separate calls after the timed rounds; rest_of_verify is "
+        "verify_profile_seconds": {**parts, "note": "separate warm calls after the timed rounds (each run "
+                                                    "once untimed first, so no compilation is counted); "
+                                                    "rest_of_verify is "
                                                     "the median verify time minus the parts (host work: sweep, "
                                                     "certificates, diagnostics, curves)"},
     }
