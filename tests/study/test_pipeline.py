@@ -126,8 +126,10 @@ def test_rerun_with_another_policy_gives_that_policys_fresh_results(tmp_path, ca
     fresh = run_study(dubins3d.build("smoke", checkpoint=poor), tmp_path / "e", progress=False)
     for part in ("baseline", "adjusted"):
         a, b = getattr(again, part).to_json(), getattr(fresh, part).to_json()
-        for r in (a, b):
+        for r in (a, b):  # wall times are not results
             r.pop("timings")
+            if r.get("falsification"):
+                r["falsification"].pop("wall_time_s")
         assert a == b
     assert again.retrain_history == fresh.retrain_history
     for name in ("labels.npz",):

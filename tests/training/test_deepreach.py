@@ -182,7 +182,7 @@ def test_presets_of_a_system_without_its_own_are_generic_and_say_so(monkeypatch)
         for preset in ("quick", "paper"):
             with pytest.warns(UserWarning, match=f"'{name}' has no '{preset}' preset of its own; using generic sizes "
                                                  r"\(the multivehicle .*Systems with presets: air3d, dubins3d, "
-                                                 "multivehicle, rocket_landing, rocket_landing_nogo"):
+                                                 "dubins3d_wind, multivehicle, rocket_landing, rocket_landing_nogo"):
                 generic = preset_settings(name, None, preset)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
