@@ -104,7 +104,7 @@ def main(argv=None) -> dict:
                   "history": refit.history},
         "baseline": certificate_row(baseline, half.beta), "adjusted": certificate_row(adjusted, half.beta),
         "reported": choice,
-        "seconds": {k: round(v, 1) for k, v in seconds.items()},
+        "step_seconds": {k: round(v, 1) for k, v in seconds.items()},
     }
     report = write_report(args.out, report, started=started)
     print(f"{args.study} seed {args.seed}, labels {report['labels_checksum']}: refit kept step "
