@@ -233,7 +233,12 @@ def _run_pool(advance, pool: _SlotPool, outcomes: _Outcomes, states, system, num
             break
         if next_index == n:
             _shrink(pool, min_slots, slot_granule)
+        k_before = pool.k.copy()
         pool.x, pool.k, pool.cost, pool.worst, pool.done = (np.array(a) for a in advance(pool))
+        # a slot that stopped inside the block was decided there: the check after the block may
+        # round the prune bound differently at its threshold, and a slot reported undecided while
+        # the block keeps it frozen would never retire
+        pool.done |= pool.k < k_before + block_steps
         slot_steps += pool.size * block_steps
     if bar is not None:
         bar.close()

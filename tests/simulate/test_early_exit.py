@@ -310,3 +310,28 @@ def test_multivehicle_pruning_and_tail_pool_keep_labels_bitwise():
     assert 0 < full.unsafe.sum() < len(states)
     assert pruned.steps.sum() < 0.8 * plain.steps.sum()  # the heading bound retires safe trajectories early
     assert pruned.slot_steps < plain.slot_steps
+
+
+@pytest.mark.slow
+def test_a_slot_frozen_inside_a_block_retires_even_if_the_check_after_it_disagrees():
+    """The block's own check and the check after it evaluate the prune bound in two compiled
+    places; at its threshold they can round differently. A slot the block froze (decided) while
+    the check after it said "undecided" used to stay in the pool for ever."""
+    system = make_system("dubins3d", "avoid")
+    model = ValueModel(system, hidden_features=16, num_hidden_layers=1)
+    value = model.bind(model.init(jax.random.PRNGKey(3)))
+    states = np.asarray(system.sample_test_box(jax.random.PRNGKey(4), 40))
+    settings = RolloutSettings(dt=0.01, horizon=0.3, chunk_size=8)
+    full = rollout(value, states, settings)
+    calls = []
+
+    def disagreeing(value, x, k, cost, worst, fresh, prune, times, dt, *, block_steps, **kwargs):
+        x, k_out, cost, worst, done = ee._advance(value, x, k, cost, worst, fresh, prune, times, dt,
+                                                  block_steps=block_steps, **kwargs)
+        calls.append(1)
+        assert len(calls) < 500, "the pool never emptied"
+        return x, k_out, cost, worst, done & (k_out >= times.shape[0])  # decided slots said undecided
+
+    out = early_exit_rollout(value, states, settings, block_steps=4, prune_unreachable=True, advance=disagreeing)
+    np.testing.assert_array_equal(out.unsafe, full.unsafe)
+    assert not out.complete.all()  # some slots were decided early, and they retired
