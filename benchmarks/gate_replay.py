@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import importlib
 import time
 from pathlib import Path
@@ -27,23 +26,12 @@ from pathlib import Path
 import numpy as np
 
 from reachjax.study import steps as study_steps
-from reachjax.study.pipeline import policy_for
+from reachjax.study.pipeline import policy_for, tree_checksum
 from reachjax.training import refit as outlier_adjusted
 from reachjax.verification import verify
 
 STUDIES = {"multivehicle": "experiments.multivehicle", "dubins3d": "experiments.dubins3d",
            "rocket_landing": "experiments.rocket_landing", "rocket_landing_nogo": "experiments.rocket_landing_nogo"}
-
-
-def labels_checksum(labels: outlier_adjusted.Labels) -> str:
-    """The first 12 hex digits of the SHA-256 of the four label arrays (dtype, shape and bytes, in
-    sorted name order), as a study's summary has it."""
-    digest = hashlib.sha256()
-    for _, array in sorted(labels.as_dict().items()):
-        arr = np.ascontiguousarray(np.asarray(array))
-        digest.update(f"{arr.dtype.str}{arr.shape}".encode())
-        digest.update(arr.tobytes())
-    return digest.hexdigest()[:12]
 
 
 def read_labels(path: Path) -> outlier_adjusted.Labels:
@@ -97,7 +85,7 @@ def main(argv=None) -> dict:
     report = {
         "benchmark": "gate_replay", "study": args.study, "preset": args.preset,
         "seed": args.seed, "labels": str(args.labels),
-        "labels_checksum": labels_checksum(labels), "num_train": len(labels.train_costs),
+        "labels_checksum": tree_checksum(labels.as_dict())[:12], "num_train": len(labels.train_costs),
         "num_val": len(labels.val_costs), "retrain_settings": dataclasses.asdict(study.retrain),
         "verify_settings_per_tube": dataclasses.asdict(half),
         "refit": {"selected_step": refit.selected_step, "steps_run": refit.steps_run, "stopped": refit.stopped,

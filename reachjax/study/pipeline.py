@@ -43,7 +43,7 @@ from reachjax.verification import VerifySettings, verify
 
 _log = logging.getLogger(__name__)
 
-__all__ = ["POLICY_ARTEFACTS", "SliceSpec", "Study", "StudyResult", "run_study"]
+__all__ = ["POLICY_ARTEFACTS", "SliceSpec", "Study", "StudyResult", "run_study", "tree_checksum"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -320,7 +320,7 @@ class _Pipeline:
         self.lap("verify_adjusted")
         found["adjusted"] = self.falsified("adjusted", policy, refit.value, adjusted)
         self.lap("falsify_adjusted")
-        refit_checksum = _checksum(refit.value)
+        refit_checksum = tree_checksum(refit.value)
         spread = self.spread(policy, refit_labels, refit_checksum, adjusted)
         self.lap("refit_spread")
         proofs = self.pairwise(policy, refit.value, baseline, adjusted)
@@ -368,7 +368,7 @@ class _Pipeline:
                                              progress=self.progress)
             result = self.verified(name, policy, other.value, settings, None,
                                    {"retrain": dataclasses.asdict(retrain), "falsifier_labels": study.falsifier_labels})
-            rows.append(_spread_row(r, result, _checksum(other.value)))
+            rows.append(_spread_row(r, result, tree_checksum(other.value)))
         return study_steps.refit_spread(rows)
 
     def falsified(self, name, policy, set_value, result: Verification):
@@ -405,7 +405,7 @@ class _Pipeline:
             adjusted=adjusted.replace(falsification=_strip_key(found["adjusted"])),
             adjusted_minus_baseline=paired_volume_difference(*members), retrain_history=refit.history,
             pairwise_proofs=proofs, refit_spread=spread, figures=figures or {},
-            checksums={"labels": _checksum(labels.as_dict()),
+            checksums={"labels": tree_checksum(labels.as_dict()),
                        "refit_parameters": refit_checksum},
             settings={**self.common, "retrain": dataclasses.asdict(study.retrain), "beta": study.verify.beta,
                       "refit": {"selected_step": refit.selected_step, "steps_run": refit.steps_run,
@@ -420,7 +420,7 @@ def _strip_key(section):
     return None if section is None else {k: v for k, v in section.items() if k not in ("study_settings", "settings")}
 
 
-def _checksum(tree) -> str:
+def tree_checksum(tree: Any) -> str:
     """SHA-256 of a pytree's arrays (dtype, shape and bytes, in tree order)."""
     import jax
 
