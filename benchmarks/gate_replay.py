@@ -19,26 +19,30 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
 import time
 from pathlib import Path
 
 import numpy as np
 
+from experiments.targets import STUDY_TARGETS
 from reachjax.study import steps as study_steps
 from reachjax.study.pipeline import policy_for, tree_checksum
 from reachjax.training import refit as outlier_adjusted
+from reachjax.util.safe_load import load_npz
 from reachjax.verification import verify
 
-STUDIES = {"multivehicle": "experiments.multivehicle", "dubins3d": "experiments.dubins3d",
-           "rocket_landing": "experiments.rocket_landing", "rocket_landing_nogo": "experiments.rocket_landing_nogo"}
 
+def read_labels(path: Path) -> tuple[outlier_adjusted.Labels, str | None]:
+    """The four label arrays of a study's ``labels.npz`` and its ``meta`` entry (as stored, or None).
 
-def read_labels(path: Path) -> outlier_adjusted.Labels:
-    """The four label arrays of a study's ``labels.npz`` (no pickled objects are read)."""
-    with np.load(path, allow_pickle=False) as data:
-        arrays = {name: np.asarray(data[name]) for name in outlier_adjusted.LABEL_FIELDS}
-    return outlier_adjusted.Labels.from_dict(arrays)
+    Read with the bounded loader (no pickles, no inflation past its limit). Unlike a study's own
+    labels step, the stored settings are not compared with today's: the point is to replay labels
+    an earlier commit wrote, whose settings may differ. What identifies them is the checksum of
+    the arrays (``tree_checksum``), and the report records it beside the stored ``meta``."""
+    data = load_npz(path, outlier_adjusted.LABEL_FIELDS, what="cost labels file")
+    meta = str(data["meta"]) if "meta" in data else None
+    arrays = {name: np.asarray(data[name]) for name in outlier_adjusted.LABEL_FIELDS}
+    return outlier_adjusted.Labels.from_dict(arrays), meta
 
 
 def certificate_row(result, beta: float) -> dict:
@@ -56,15 +60,15 @@ def main(argv=None) -> dict:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--labels", type=Path, required=True, help="a study's labels.npz")
-    parser.add_argument("--study", choices=sorted(STUDIES), default="multivehicle")
+    parser.add_argument("--study", choices=sorted(STUDY_TARGETS), default="multivehicle")
     parser.add_argument("--preset", choices=["smoke", "quick"], default="quick", help="the study's sizes")
     parser.add_argument("--seed", type=int, default=2, help="the study seed of the certificates' streams")
     parser.add_argument("--work", type=Path, default=Path("runs/gate_replay"), help="refit checkpoints (resumable)")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "gate_replay.json")
     args = parser.parse_args(argv)
     started = time.time()
-    study = importlib.import_module(STUDIES[args.study]).build(args.preset).with_seed(args.seed)
-    labels = read_labels(args.labels)
+    study = STUDY_TARGETS[args.study].build(args.preset).with_seed(args.seed)
+    labels, labels_meta = read_labels(args.labels)
     policy = policy_for(study, args.work, progress=False)
     half = study_steps.half_beta(study.verify)
     seconds = {}
@@ -85,7 +89,8 @@ def main(argv=None) -> dict:
     report = {
         "benchmark": "gate_replay", "study": args.study, "preset": args.preset,
         "seed": args.seed, "labels": str(args.labels),
-        "labels_checksum": tree_checksum(labels.as_dict())[:12], "num_train": len(labels.train_costs),
+        "labels_checksum": tree_checksum(labels.as_dict())[:12], "labels_meta": labels_meta,
+        "num_train": len(labels.train_costs),
         "num_val": len(labels.val_costs), "retrain_settings": dataclasses.asdict(study.retrain),
         "verify_settings_per_tube": dataclasses.asdict(half),
         "refit": {"selected_step": refit.selected_step, "steps_run": refit.steps_run, "stopped": refit.stopped,

@@ -14,13 +14,9 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
+from experiments.targets import STUDY_TARGETS, study_target
 from reachjax.study.replication import endpoint, read_summaries
-
-#: the Makefile targets' output names (``runs/<target>_seed<s>``) of each study
-TARGETS = {"multivehicle": "multivehicle", "dubins3d": "dubins3d", "rocket_landing": "rocket",
-           "rocket_landing_nogo": "rocket-nogo"}
 
 
 def _seeds(text: str) -> list[int]:
@@ -35,14 +31,17 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", default="runs")
     parser.add_argument("--seeds", default="10-17")
-    parser.add_argument("--studies", default=",".join(TARGETS))
+    parser.add_argument("--studies", default=",".join(STUDY_TARGETS))
     parser.add_argument("--out", default="benchmarks/results/replication.json")
     args = parser.parse_args(argv)
     started = time.time()
     results = {}
     for study in args.studies.split(","):
-        target = TARGETS.get(study, study)
-        paths = [Path(args.runs) / f"{target}_seed{s}" / "results.json" for s in _seeds(args.seeds)]
+        try:
+            target = study_target(study)
+        except ValueError as error:
+            raise SystemExit(f"error: --studies: {error}") from None
+        paths = [target.run_dir(args.runs, s) / "results.json" for s in _seeds(args.seeds)]
         missing = [str(p) for p in paths if not p.is_file()]
         if missing:
             raise SystemExit(f"error: missing run summaries for {study}: {', '.join(missing)}")

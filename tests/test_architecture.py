@@ -269,9 +269,11 @@ def test_the_tests_mirror_the_package():
     assert len(mirror_offenders(TESTS / "data")) == len(MODULES) - len(NOTHING_TO_TEST)  # a folder of no tests
 
 
-#: Top-level test files of no single module: the package's layout, docs, start-up, examples, benchmarks.
+#: Top-level test files of no single module: the package's layout, docs, start-up, examples, benchmarks,
+#: the experiments' study table.
 CROSS_CUTTING_TESTS = {"test_api.py", "test_architecture.py", "test_docs.py", "test_startup.py", "test_notebook.py",
-                       "test_gpu_run.py", "test_roofline.py", "test_reproducibility.py", "test_new_system.py"}
+                       "test_gpu_run.py", "test_roofline.py", "test_reproducibility.py", "test_new_system.py",
+                       "test_targets.py"}
 
 
 def misnamed_test_files(tests: Path) -> list[str]:

@@ -11,13 +11,13 @@ import os
 import numpy as np
 import pytest
 
-from experiments import dubins3d, multivehicle, rocket_landing, rocket_landing_nogo
+from experiments import dubins3d
+from experiments.targets import STUDY_TARGETS
 from reachjax.study.pipeline import StudyResult, policy_for, run_study
 from reachjax.study.steps import refit_spread, slice_fields
 from reachjax.zoo import pretrained_path
 
-STUDIES = {"multivehicle": multivehicle, "rocket_landing": rocket_landing,
-           "rocket_landing_nogo": rocket_landing_nogo, "dubins3d": dubins3d}
+STUDIES = STUDY_TARGETS
 
 
 PNG = b"\x89PNG\r\n\x1a\n"

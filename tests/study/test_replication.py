@@ -64,3 +64,5 @@ def test_the_script_reads_the_makefile_run_directories(tmp_path):
     assert json.loads((tmp_path / "r.json").read_text())["endpoints"]["rocket_landing"]["seeds"] == list(range(10, 18))
     with pytest.raises(SystemExit, match="missing run summaries"):
         replication.main(["--runs", str(tmp_path / "runs"), "--studies", "dubins3d", "--out", str(tmp_path / "s.json")])
+    with pytest.raises(SystemExit, match="--studies: study must be one of"):
+        replication.main(["--runs", str(tmp_path / "runs"), "--studies", "rocket", "--out", str(tmp_path / "t.json")])

@@ -286,3 +286,22 @@ def test_a_labels_file_of_the_dict_era_still_loads(tmp_path, monkeypatch):
     again = oa.cost_labels(value, settings, tmp_path / "old.npz", RolloutSettings(dt=0.01))
     assert isinstance(again, oa.Labels)
     np.testing.assert_array_equal(again.val_states, labels.val_states)
+
+
+def test_the_gate_replay_reads_an_earlier_runs_labels_and_reports_their_meta(tmp_path):
+    from benchmarks.gate_replay import read_labels
+    from reachjax.study.pipeline import tree_checksum
+    from reachjax.util.files import atomic_save_npz
+
+    rng = np.random.default_rng(0)
+    arrays = {"train_states": rng.normal(size=(6, 3)), "train_costs": rng.normal(size=6),
+              "val_states": rng.normal(size=(4, 3)), "val_costs": rng.normal(size=4)}
+    path = tmp_path / "labels.npz"
+    atomic_save_npz(path, meta=np.asarray('{"num_labels": 10}'), **arrays)
+    labels, meta = read_labels(path)
+    assert meta == '{"num_labels": 10}'  # reported, not compared with today's settings
+    assert tree_checksum(labels.as_dict()) == tree_checksum(oa.Labels.from_dict(arrays).as_dict())
+    del arrays["val_costs"]
+    atomic_save_npz(path, **arrays)
+    with pytest.raises(ValueError, match="val_costs"):
+        read_labels(path)
