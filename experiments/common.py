@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import shlex
 import sys
 from pathlib import Path
 
@@ -39,6 +40,15 @@ def _log_to_stdout() -> None:
         logger.addHandler(out)
         logger.addHandler(err)
         logger.setLevel(logging.INFO)
+
+
+def _command_line(build, argv) -> str:
+    """``python -m experiments.<study> <arguments>``: what ran, for the study's summary."""
+    module = build.__module__
+    if module == "__main__":  # run as ``python -m experiments.<study>``
+        spec = getattr(sys.modules["__main__"], "__spec__", None)
+        module = spec.name if spec is not None else module
+    return shlex.join(["python", "-m", module, *(sys.argv[1:] if argv is None else argv)])
 
 
 def study_main(build, argv=None):
@@ -84,7 +94,7 @@ def study_main(build, argv=None):
     out = args.out or str(REPO_ROOT / "runs" / default_out_name(study.name, args.preset))
     try:
         _log_to_stdout()
-        run_study(study, out, progress=not args.no_progress)
+        run_study(study, out, progress=not args.no_progress, command=_command_line(build, argv))
     except KeyboardInterrupt:
         print(f"interrupted: every finished step is saved in {out}; rerun the same command to resume",
               file=sys.stderr)

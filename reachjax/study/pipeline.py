@@ -38,6 +38,7 @@ from reachjax.training.loading import load_value_model
 from reachjax.util.files import atomic_write_json, directory_lock, to_json
 from reachjax.util.limits import check_refit_seeds
 from reachjax.util.provenance import machine
+from reachjax.util.safe_load import read_json_object
 from reachjax.value.base import Value
 from reachjax.verification import VerifySettings, verify
 
@@ -125,6 +126,10 @@ class StudyResult:
         settings: the study's settings and keys; provenance: the machine.
         step_seconds: wall seconds of each step in this invocation (a cached step takes ~0).
         wall_time_s: the whole invocation.
+        step_seconds_total: wall seconds of each step summed over every invocation into the
+            same output folder with the same settings (``step_seconds.json``), an interrupted
+            invocation's unfinished step included; invocations: how many there were.
+        command: the command line that ran it (None when called from Python).
 
     The falsifier's section of each tube is that tube's ``Verification.falsification`` (None when
     skipped); ``falsification`` gathers both.
@@ -143,6 +148,9 @@ class StudyResult:
     provenance: Mapping[str, Any]
     step_seconds: Mapping[str, float]
     wall_time_s: float
+    step_seconds_total: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    invocations: int = 1
+    command: str | None = None
 
     @property
     def falsification(self) -> dict[str, Any]:
@@ -166,7 +174,9 @@ class StudyResult:
                     k: v for k, v in self.refit_spread.items() if k != "rows"},
                 "falsification": self.falsification, "pairwise_proofs": study_steps.proof_summary(
                     self.pairwise_proofs), "checksums": dict(self.checksums), "provenance": dict(self.provenance),
-                "step_seconds": dict(self.step_seconds), "wall_time_s": self.wall_time_s}
+                "step_seconds": dict(self.step_seconds), "wall_time_s": self.wall_time_s,
+                "step_seconds_total": dict(self.step_seconds_total), "invocations": self.invocations,
+                "command": self.command}
 
     def to_json(self) -> dict:
         return {"study": self.study, "summary": self.summary(), "baseline": _strip(self.baseline),
@@ -198,7 +208,9 @@ class StudyResult:
                    figures=dict(data.get("figures") or {}), checksums=dict(summary.get("checksums") or {}),
                    settings=dict(data.get("settings") or {}), provenance=dict(summary.get("provenance") or {}),
                    step_seconds=dict(summary.get("step_seconds") or {}),
-                   wall_time_s=float(summary.get("wall_time_s", 0.0)))
+                   wall_time_s=float(summary.get("wall_time_s", 0.0)),
+                   step_seconds_total=dict(summary.get("step_seconds_total") or {}),
+                   invocations=int(summary.get("invocations", 1)), command=summary.get("command"))
 
 
 def _strip(result: Verification) -> dict:
@@ -270,27 +282,80 @@ def forget_other_policy(out: Path, policy_id: str, checkpoint: str | None) -> No
     atomic_write_json(record, {"fingerprint": policy_id, "checkpoint": checkpoint})
 
 
-def run_study(study: Study, out_dir: str | Path, *, progress: bool = True) -> StudyResult:
+#: the study's steps in the order they run (``step_seconds``' keys)
+STEPS = ("train", "labels", "verify_baseline", "falsify_baseline", "retrain", "verify_adjusted",
+         "falsify_adjusted", "refit_spread", "pairwise_proofs", "figures")
+
+
+def run_study(study: Study, out_dir: str | Path, *, progress: bool = True, command: str | None = None) -> StudyResult:
     """Run (or resume) the whole study into ``out_dir``: ``results.json`` and Figs. 1-7.
 
-    A second concurrent run into the same ``out_dir`` is refused (``io.directory_lock``)."""
+    ``command``: the command line recorded in the summary (the study scripts pass theirs). A
+    second concurrent run into the same ``out_dir`` is refused (``io.directory_lock``)."""
     with directory_lock(out_dir):
-        return _Pipeline(study, Path(out_dir), progress).run()
+        return _Pipeline(study, Path(out_dir), progress, command).run()
+
+
+def _settings_key(study: Study) -> str:
+    """SHA-256 of everything in ``study`` that decides its results (all but ``devices``)."""
+    def plain(value):
+        return to_json(dataclasses.asdict(value) if dataclasses.is_dataclass(value) and not isinstance(value, type)
+                       else value)
+
+    kept = [f.name for f in dataclasses.fields(study) if f.name not in ("system", "devices")]
+    record = {"system": system_identity(study.system), **{name: plain(getattr(study, name)) for name in kept}}
+    return hashlib.sha256(json.dumps(record, sort_keys=True, default=str).encode()).hexdigest()
+
+
+class _StepLedger:
+    """Wall seconds per step summed over the invocations into one folder (``step_seconds.json``,
+    written after every step and when an invocation stops inside one), kept while the study's
+    settings stay the same (``key``) and started afresh otherwise."""
+
+    def __init__(self, path: Path, key: str):
+        self.path, self.key = path, key
+        self.steps: dict[str, float] = {}
+        self.invocations = 0
+        if path.is_file():
+            try:
+                stored = read_json_object(path, what="step time ledger")
+                if stored.get("key") == key:
+                    self.steps = {str(k): float(v) for k, v in dict(stored.get("steps") or {}).items()}
+                    self.invocations = int(stored.get("invocations", 0))
+            except (ValueError, TypeError) as err:  # a damaged ledger costs the timings only
+                _log.warning("step times before this invocation are lost: %s", err)
+        self.invocations += 1
+
+    def add(self, name: str, seconds: float) -> None:
+        self.steps[name] = round(self.steps.get(name, 0.0) + seconds, 3)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(self.path, {"key": self.key, "invocations": self.invocations, "steps": self.steps})
 
 
 class _Pipeline:
     """One invocation of a study: its steps, their cache keys and their wall times."""
 
-    def __init__(self, study: Study, out: Path, progress: bool):
-        self.study, self.out, self.progress = study, out, progress
+    def __init__(self, study: Study, out: Path, progress: bool, command: str | None = None):
+        self.study, self.out, self.progress, self.command = study, out, progress, command
         self.started = self.last = time.time()
         self.seconds: dict[str, float] = {}
+        self.ledger = _StepLedger(out / "step_seconds.json", _settings_key(study))
 
     def lap(self, name: str) -> None:
         now = time.time()
-        self.seconds[name], self.last = round(now - self.last, 1), now
+        self.seconds[name] = round(now - self.last, 1)
+        self.ledger.add(name, now - self.last)
+        self.last = now
 
     def run(self) -> StudyResult:
+        try:
+            return self._steps()
+        except BaseException:  # interrupted or failed inside a step: its time so far is kept
+            if len(self.seconds) < len(STEPS):
+                self.ledger.add(STEPS[len(self.seconds)], time.time() - self.last)
+            raise
+
+    def _steps(self) -> StudyResult:
         study, out = self.study, self.out
         out.mkdir(parents=True, exist_ok=True)
         self.engine = Engine.on(study.devices)
@@ -410,7 +475,8 @@ class _Pipeline:
             settings={**self.common, "retrain": dataclasses.asdict(study.retrain), "beta": study.verify.beta,
                       "refit": {"selected_step": refit.selected_step, "steps_run": refit.steps_run,
                                 "stopped": refit.stopped}}, provenance=machine(),
-            step_seconds=dict(self.seconds), wall_time_s=time.time() - self.started)
+            step_seconds=dict(self.seconds), wall_time_s=time.time() - self.started,
+            step_seconds_total=dict(self.ledger.steps), invocations=self.ledger.invocations, command=self.command)
         atomic_write_json(self.out / "results.json", result.to_json())
         _log.info("%s", "\n".join(study_steps.summary_lines(result.summary())))
         return result

@@ -9,9 +9,11 @@ sums differs between CPU back ends), so a result records the machine it came fro
 from __future__ import annotations
 
 import platform
+import subprocess
 from functools import lru_cache
+from pathlib import Path
 
-__all__ = ["cpu_model", "machine", "provenance_of"]
+__all__ = ["cpu_model", "machine", "provenance_of", "source_revision"]
 
 
 @lru_cache(maxsize=1)
@@ -27,9 +29,29 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown"
 
 
+@lru_cache(maxsize=1)
+def source_revision() -> dict | None:
+    """The git commit of the reachjax source that runs (``{"commit": sha, "dirty": bool}``, dirty
+    meaning tracked files differ from it), or None outside a git checkout (an installed wheel: its
+    version is in ``versions``) or without ``git``."""
+    root = Path(__file__).resolve().parents[2]
+    if not (root / ".git").exists():
+        return None
+    try:
+        def git(*args: str) -> str:
+            return subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True,
+                                  timeout=20, check=True).stdout.strip()
+
+        commit = git("rev-parse", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": commit, "dirty": dirty}
+
+
 def machine() -> dict:
-    """CPU model, XLA backend, device kinds and counts, jax/jaxlib versions, the x64 flag, and
-    the package versions (``io.package_versions``)."""
+    """CPU model, XLA backend, device kinds and counts, jax/jaxlib versions, the x64 flag, the
+    package versions (``io.package_versions``) and the source's git revision (``source_revision``)."""
     import jax
 
     from reachjax.util.fingerprint import package_versions
@@ -38,7 +60,7 @@ def machine() -> dict:
     return {"cpu": cpu_model(), "backend": jax.default_backend(),
             "devices": len(devices), "device_kind": devices[0].device_kind if devices else None,
             "processes": jax.process_count(), "x64": bool(jax.config.read("jax_enable_x64")),
-            "versions": package_versions()}
+            "versions": package_versions(), "revision": source_revision()}
 
 
 def provenance_of(policy) -> dict:

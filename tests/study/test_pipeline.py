@@ -7,6 +7,7 @@ import dataclasses
 import json
 import logging
 import os
+import time
 
 import numpy as np
 import pytest
@@ -200,7 +201,7 @@ def test_refit_spread_is_the_mean_and_range_of_the_rows():
 
 def _comparable(summary: dict) -> dict:
     """A study summary without what depends on the invocation (timings, machine load)."""
-    drop = ("step_seconds", "wall_time_s", "provenance")
+    drop = ("step_seconds", "wall_time_s", "provenance", "step_seconds_total", "invocations")
     return json.loads(json.dumps({k: v for k, v in summary.items() if k not in drop}))
 
 
@@ -224,9 +225,27 @@ def test_a_study_interrupted_after_each_step_resumes_to_the_same_result(tmp_path
         with pytest.raises(KeyboardInterrupt, match=stop):
             run_study(study, tmp_path / "cut", progress=False)
     monkeypatch.setattr(pipeline._Pipeline, "lap", real_lap)
+    real_verified = pipeline._Pipeline.verified
+
+    def verified(self, name, *args, **kwargs):  # stopped inside a step, 0.3 s into it
+        if name == "adjusted":
+            time.sleep(0.3)
+            raise KeyboardInterrupt("inside verify_adjusted")
+        return real_verified(self, name, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline._Pipeline, "verified", verified)
+    with pytest.raises(KeyboardInterrupt, match="inside"):
+        run_study(study, tmp_path / "cut", progress=False)
+    monkeypatch.setattr(pipeline._Pipeline, "verified", real_verified)
     resumed = run_study(study, tmp_path / "cut", progress=False)
     assert _comparable(resumed.summary()) == _comparable(whole.summary())
     assert resumed.step_seconds["retrain"] < 5.0  # the refit was not run again
+    # the step times of all five invocations add up, the unfinished step's 0.3 s included
+    total = resumed.summary()["step_seconds_total"]
+    assert resumed.invocations == 5 and list(total) == list(pipeline.STEPS)
+    assert total["retrain"] > resumed.step_seconds["retrain"]  # it ran in the third invocation
+    assert total["verify_adjusted"] >= resumed.step_seconds["verify_adjusted"] + 0.3
+    assert whole.invocations == 1 and whole.step_seconds_total == pytest.approx(whole.step_seconds, abs=0.11)
 
 
 def test_the_paper_eps_preset_is_the_papers_epsilon_on_a_cpu():
@@ -245,6 +264,34 @@ def test_the_paper_eps_preset_is_the_papers_epsilon_on_a_cpu():
         assert default_out_name(name, "paper-eps") == f"{name}_paper-eps"
     assert max_violations(1_000_000, 1e-4, 1e-16) == 29 and max_violations(600_000, 1e-4, 1e-16) == 8
     assert "paper-eps" in presets.STUDY_PRESETS
+
+
+def test_the_step_ledger_starts_afresh_when_the_settings_change_or_the_file_is_damaged(tmp_path, caplog):
+    from reachjax.study.pipeline import _settings_key, _StepLedger
+
+    study = dubins3d.build("smoke")
+    key = _settings_key(study)
+    assert key == _settings_key(dataclasses.replace(study, devices=1))  # where it runs changes no result
+    assert key != _settings_key(study.with_seed(5)) and key != _settings_key(dataclasses.replace(study, refit_seeds=2))
+    path = tmp_path / "step_seconds.json"
+    first = _StepLedger(path, key)
+    first.add("train", 1.25)
+    first.add("train", 0.5)
+    again = _StepLedger(path, key)
+    assert (again.invocations, again.steps) == (2, {"train": 1.75})
+    assert (_StepLedger(path, "other").invocations, _StepLedger(path, "other").steps) == (1, {})
+    path.write_text("{not json")
+    with caplog.at_level(logging.WARNING, logger="reachjax"):
+        damaged = _StepLedger(path, key)
+    assert (damaged.invocations, damaged.steps) == (1, {})
+    assert "step times before this invocation are lost" in caplog.text
+
+
+def test_a_study_script_records_its_command_line():
+    from experiments.common import _command_line
+
+    assert _command_line(dubins3d.build, ["--seed", "3", "--out", "runs/a b"]) == \
+        "python -m experiments.dubins3d --seed 3 --out 'runs/a b'"
 
 
 @pytest.mark.parametrize("given", ["1e9", "True", str(2 ** 31 + 1), "0", "2.5"])
