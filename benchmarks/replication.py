@@ -7,21 +7,44 @@ t-test and the sign test.
 
 Usage: ``python -m benchmarks.replication [--runs runs] [--seeds 10-17]
 [--studies multivehicle,dubins3d,rocket_landing,rocket_landing_nogo]
-[--out benchmarks/results/replication.json]``.
+[--out benchmarks/results/replication.json]``; ``--table docs/runs`` prints the table rows of the
+summaries there (docs/replication.md's table of completed runs) and stops.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 from experiments.targets import STUDY_TARGETS, study_target
-from reachjax.study.replication import endpoint, read_summaries
+from reachjax.study.replication import endpoint, read_summaries, seed_row
 
 
 def _seeds(text: str) -> list[int]:
     lo, _, hi = text.partition("-")
     return list(range(int(lo), int(hi or lo) + 1))
+
+
+def _volume(row: dict) -> str:
+    if row.get("k") is None:  # nothing certified or an empty set
+        return f"{row['volume']:.4f}"
+    return f"{row['volume']:.4f} (k {row['k']} / n {row['n']:,})"
+
+
+def table_row(summary: dict, link: str) -> str:
+    """One run's row of docs/replication.md's table of completed runs (markdown), from its
+    ``results.json`` summary: the starting tube, each refit seed's adjusted tube with their mean,
+    ``D_s``, the two-tube report and the summary's link."""
+    row = seed_row(summary)
+    spread = summary.get("adjusted_spread")
+    adjusted = ", ".join(f"{v:.4f}" for v in row.adjusted)
+    if spread:
+        adjusted += f" (mean {row.adjusted_mean:.4f})"
+    reported = summary.get("reported") or {}
+    pick = {"baseline": "the starting tube", "adjusted": "the refit tube"}.get(reported.get("tube"), "?")
+    return (f"| {summary['study']} | {row.seed} | {_volume(summary['baseline'])} | {adjusted} | "
+            f"{row.difference:+.4f} | {pick}, {reported.get('volume', float('nan')):.4f} | [`{link}`]({link}) |")
 
 
 def main(argv=None) -> dict:
@@ -33,7 +56,20 @@ def main(argv=None) -> dict:
     parser.add_argument("--seeds", default="10-17")
     parser.add_argument("--studies", default=",".join(STUDY_TARGETS))
     parser.add_argument("--out", default="benchmarks/results/replication.json")
+    parser.add_argument("--table", metavar="DIR", default=None,
+                        help="print the markdown rows of the run summaries DIR/<target>_seed<s>.json that exist "
+                             "(docs/runs), with no endpoint, and stop")
     args = parser.parse_args(argv)
+    if args.table is not None:
+        rows = []
+        for study in args.studies.split(","):
+            target = study_target(study)
+            for s in _seeds(args.seeds):
+                path = Path(args.table) / f"{target.make_target}_seed{s}.json"
+                if path.is_file():
+                    rows.append(table_row(read_summaries([path])[0], f"runs/{path.name}"))
+        print("\n".join(rows))
+        return {"rows": rows}
     started = time.time()
     results = {}
     for study in args.studies.split(","):

@@ -66,3 +66,17 @@ def test_the_script_reads_the_makefile_run_directories(tmp_path):
         replication.main(["--runs", str(tmp_path / "runs"), "--studies", "dubins3d", "--out", str(tmp_path / "s.json")])
     with pytest.raises(SystemExit, match="--studies: study must be one of"):
         replication.main(["--runs", str(tmp_path / "runs"), "--studies", "rocket", "--out", str(tmp_path / "t.json")])
+
+
+def test_the_table_rows_come_from_the_summaries_that_exist(tmp_path, capsys):
+    from benchmarks import replication
+
+    summary = {**_summary(12, 0.6, [0.70, 0.74, 0.72]), "study": "multivehicle",
+               "baseline": {"volume": 0.6, "k": 3, "n": 49444},
+               "reported": {"tube": "adjusted", "volume": 0.70}}
+    (tmp_path / "multivehicle_seed12.json").write_text(json.dumps({"summary": summary}))
+    out = replication.main(["--table", str(tmp_path), "--studies", "multivehicle,dubins3d"])
+    assert out["rows"] == ["| multivehicle | 12 | 0.6000 (k 3 / n 49,444) | 0.7000, 0.7400, 0.7200 (mean 0.7200) | "
+                           "+0.1200 | the refit tube, 0.7000 | [`runs/multivehicle_seed12.json`]"
+                           "(runs/multivehicle_seed12.json) |"]
+    assert capsys.readouterr().out.strip() == out["rows"][0]
