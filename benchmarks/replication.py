@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 from experiments.targets import STUDY_TARGETS, study_target
 from reachjax.study.replication import endpoint, read_summaries, seed_row
@@ -65,7 +64,7 @@ def main(argv=None) -> dict:
         for study in args.studies.split(","):
             target = study_target(study)
             for s in _seeds(args.seeds):
-                path = Path(args.table) / f"{target.make_target}_seed{s}.json"
+                path = target.run_dir(args.table, s).with_suffix(".json")  # docs/runs/<target>_seed<s>.json
                 if path.is_file():
                     rows.append(table_row(read_summaries([path])[0], f"runs/{path.name}"))
         print("\n".join(rows))

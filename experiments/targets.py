@@ -12,11 +12,15 @@ from pathlib import Path
 
 @dataclasses.dataclass(frozen=True)
 class StudyTarget:
-    """One study: ``study`` (its name), ``module`` (under ``experiments``), ``make_target``."""
+    """One study: ``study`` (its name, also its module under ``experiments``), ``make_target``."""
 
     study: str
-    module: str
     make_target: str
+
+    @property
+    def module(self) -> str:
+        """The study's module under ``experiments`` (``python -m experiments.<module>``)."""
+        return self.study
 
     def build(self, preset: str):
         """The study at ``preset`` (``experiments.<module>.build(preset)``)."""
@@ -30,10 +34,10 @@ class StudyTarget:
 
 #: the paper's four studies by name, in the order the docs list them
 STUDY_TARGETS = {target.study: target for target in (
-    StudyTarget("multivehicle", "multivehicle", "multivehicle"),
-    StudyTarget("dubins3d", "dubins3d", "dubins3d"),
-    StudyTarget("rocket_landing", "rocket_landing", "rocket"),
-    StudyTarget("rocket_landing_nogo", "rocket_landing_nogo", "rocket-nogo"),
+    StudyTarget("multivehicle", "multivehicle"),
+    StudyTarget("dubins3d", "dubins3d"),
+    StudyTarget("rocket_landing", "rocket"),
+    StudyTarget("rocket_landing_nogo", "rocket-nogo"),
 )}
 
 

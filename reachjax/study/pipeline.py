@@ -36,6 +36,7 @@ from reachjax.training import refit as outlier_adjusted
 from reachjax.training.deepreach import preset_settings, train
 from reachjax.training.loading import load_value_model
 from reachjax.util.files import atomic_write_json, directory_lock, to_json
+from reachjax.util.fingerprint import fingerprint
 from reachjax.util.limits import check_refit_seeds
 from reachjax.util.provenance import machine
 from reachjax.util.safe_load import read_json_object
@@ -303,8 +304,8 @@ def _settings_key(study: Study) -> str:
                        else value)
 
     kept = [f.name for f in dataclasses.fields(study) if f.name not in ("system", "devices")]
-    record = {"system": system_identity(study.system), **{name: plain(getattr(study, name)) for name in kept}}
-    return hashlib.sha256(json.dumps(record, sort_keys=True, default=str).encode()).hexdigest()
+    return fingerprint({"system": system_identity(study.system), **{name: plain(getattr(study, name))
+                                                                    for name in kept}})
 
 
 class _StepLedger:
