@@ -12,13 +12,14 @@ refit's minibatches, the sweep and volume samples and the falsifier.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
 import logging
 import shutil
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -283,11 +284,6 @@ def forget_other_policy(out: Path, policy_id: str, checkpoint: str | None) -> No
     atomic_write_json(record, {"fingerprint": policy_id, "checkpoint": checkpoint})
 
 
-#: the study's steps in the order they run (``step_seconds``' keys)
-STEPS = ("train", "labels", "verify_baseline", "falsify_baseline", "retrain", "verify_adjusted",
-         "falsify_adjusted", "refit_spread", "pairwise_proofs", "figures")
-
-
 def run_study(study: Study, out_dir: str | Path, *, progress: bool = True, command: str | None = None) -> StudyResult:
     """Run (or resume) the whole study into ``out_dir``: ``results.json`` and Figs. 1-7.
 
@@ -338,61 +334,60 @@ class _Pipeline:
 
     def __init__(self, study: Study, out: Path, progress: bool, command: str | None = None):
         self.study, self.out, self.progress, self.command = study, out, progress, command
-        self.started = self.last = time.time()
+        self.started = time.time()
         self.seconds: dict[str, float] = {}
         self.ledger = _StepLedger(out / "step_seconds.json", _settings_key(study))
 
-    def lap(self, name: str) -> None:
-        now = time.time()
-        self.seconds[name] = round(now - self.last, 1)
-        self.ledger.add(name, now - self.last)
-        self.last = now
+    @contextlib.contextmanager
+    def step(self, name: str) -> Iterator[None]:
+        """Time the step ``name``: its wall seconds go to this invocation's ``seconds`` and to the
+        ledger, also when the step stops with an exception (an interrupted step's time is kept)."""
+        start = time.time()
+        try:
+            yield
+        finally:
+            elapsed = time.time() - start
+            self.seconds[name] = round(elapsed, 1)
+            self.ledger.add(name, elapsed)
 
     def run(self) -> StudyResult:
-        try:
-            return self._steps()
-        except BaseException:  # interrupted or failed inside a step: its time so far is kept
-            if len(self.seconds) < len(STEPS):
-                self.ledger.add(STEPS[len(self.seconds)], time.time() - self.last)
-            raise
-
-    def _steps(self) -> StudyResult:
         study, out = self.study, self.out
         out.mkdir(parents=True, exist_ok=True)
         self.engine = Engine.on(study.devices)
-        policy = policy_for(study, out, self.progress)
-        self.lap("train")
+        with self.step("train"):
+            policy = policy_for(study, out, self.progress)
         forget_other_policy(out, policy.fingerprint(), study.checkpoint)
         self.common = {"system": system_identity(study.system), "verify": dataclasses.asdict(study.verify),
                        "rollout": dataclasses.asdict(study.rollout), "checkpoint": study.checkpoint,
                        "policy": policy.fingerprint(), "procedures_revision": PROCEDURES_REVISION,
                        "train_preset": study.train_preset, "train_overrides": dict(study.train_overrides)}
-        labels = outlier_adjusted.cost_labels(policy, study.retrain, out / "labels.npz", study.rollout,
-                                              progress=self.progress, engine=self.engine)
-        self.lap("labels")
+        with self.step("labels"):
+            labels = outlier_adjusted.cost_labels(policy, study.retrain, out / "labels.npz", study.rollout,
+                                                  progress=self.progress, engine=self.engine)
         # the two-tube rule (docs/method.md §7): each tube certified at beta / 2, the larger reported
         half = study_steps.half_beta(study.verify)
-        baseline = self.verified("baseline", policy, policy, half, study_steps.box_rollouts(study, labels))
-        self.lap("verify_baseline")
-        found = {"baseline": self.falsified("baseline", policy, policy, baseline)}
-        self.lap("falsify_baseline")
-        refit_labels = study_steps.refit_labels(study, labels, out, found["baseline"])
-        refit = outlier_adjusted.retrain(policy, refit_labels, study.retrain, out / "retrain", progress=self.progress)
-        self.lap("retrain")
-        # the iterative method is the baseline's alternative, run on the original tube only
-        adjusted = self.verified("adjusted", policy, refit.value, dataclasses.replace(half, iterative_rounds=0),
-                                 None, {"retrain": dataclasses.asdict(study.retrain),
-                                        "falsifier_labels": study.falsifier_labels})
-        self.lap("verify_adjusted")
-        found["adjusted"] = self.falsified("adjusted", policy, refit.value, adjusted)
-        self.lap("falsify_adjusted")
-        refit_checksum = tree_checksum(refit.value)
-        spread = self.spread(policy, refit_labels, refit_checksum, adjusted)
-        self.lap("refit_spread")
-        proofs = self.pairwise(policy, refit.value, baseline, adjusted)
-        self.lap("pairwise_proofs")
-        figures = study_steps.study_figures(study, policy, refit.value, baseline, adjusted, out, found["baseline"])
-        self.lap("figures")
+        with self.step("verify_baseline"):
+            baseline = self.verified("baseline", policy, policy, half, study_steps.box_rollouts(study, labels))
+        with self.step("falsify_baseline"):
+            found = {"baseline": self.falsified("baseline", policy, policy, baseline)}
+        with self.step("retrain"):
+            refit_labels = study_steps.refit_labels(study, labels, out, found["baseline"])
+            refit = outlier_adjusted.retrain(policy, refit_labels, study.retrain, out / "retrain",
+                                             progress=self.progress)
+        with self.step("verify_adjusted"):  # the iterative method is the baseline's alternative only
+            adjusted = self.verified("adjusted", policy, refit.value, dataclasses.replace(half, iterative_rounds=0),
+                                     None, {"retrain": dataclasses.asdict(study.retrain),
+                                            "falsifier_labels": study.falsifier_labels})
+        with self.step("falsify_adjusted"):
+            found["adjusted"] = self.falsified("adjusted", policy, refit.value, adjusted)
+        with self.step("refit_spread"):
+            refit_checksum = tree_checksum(refit.value)
+            spread = self.spread(policy, refit_labels, refit_checksum, adjusted)
+        with self.step("pairwise_proofs"):
+            proofs = self.pairwise(policy, refit.value, baseline, adjusted)
+        with self.step("figures"):
+            figures = study_steps.study_figures(study, policy, refit.value, baseline, adjusted, out,
+                                                found["baseline"])
         return self.finish(policy, refit, refit_checksum, labels, baseline, adjusted, found, proofs, figures, spread)
 
     def verified(self, name, policy, set_value, settings, box=None, extra=None) -> Verification:

@@ -3,6 +3,7 @@ and tiny n; resume; fresh seeds."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -22,6 +23,9 @@ STUDIES = STUDY_TARGETS
 
 
 PNG = b"\x89PNG\r\n\x1a\n"
+#: the study's steps in the order they run: the keys of ``step_seconds`` and ``step_seconds_total``
+STEP_NAMES = ["train", "labels", "verify_baseline", "falsify_baseline", "retrain", "verify_adjusted",
+              "falsify_adjusted", "refit_spread", "pairwise_proofs", "figures"]
 
 
 @pytest.mark.slow
@@ -49,9 +53,7 @@ def test_study_smoke_pipeline(name, tmp_path):
     assert s["baseline"]["volume"] == (base_cert["volume"]["estimate"] if base_cert["certified"] else 0.0)
     assert s["provenance"]["cpu"] and len(s["checksums"]["labels"]) == len(s["checksums"]["refit_parameters"]) == 64
     assert s["n"] == study.verify.n and s["epsilon"] == study.verify.epsilon
-    steps = s["step_seconds"]
-    assert list(steps) == ["train", "labels", "verify_baseline", "falsify_baseline", "retrain", "verify_adjusted",
-                           "falsify_adjusted", "refit_spread", "pairwise_proofs", "figures"]
+    assert list(s["step_seconds"]) == STEP_NAMES
     assert saved["refit_spread"] is None and s["adjusted_spread"] is None  # one refit seed: no spread
     for part in ("baseline", "adjusted"):  # the falsifier's section beside each certificate
         section = saved[part]["falsification"]
@@ -68,7 +70,7 @@ def test_study_smoke_pipeline(name, tmp_path):
         proofs = saved["pairwise_proofs"]
         assert proofs["check"]["learned_policy_unsafe"] == proofs["check"]["checked"]
         assert proofs["volumes"]["learned_set"]["box"]["total"] == study.verify.volume_samples
-    assert 0 <= sum(steps.values()) <= s["wall_time_s"] + 0.5
+    assert 0 <= sum(s["step_seconds"].values()) <= s["wall_time_s"] + 0.5
     # the data behind the slice figure is the policy's value on the slice
     policy = policy_for(study, out, progress=False)
     _, _, (values,), _, _ = slice_fields([policy], study.slice)
@@ -214,17 +216,19 @@ def test_a_study_interrupted_after_each_step_resumes_to_the_same_result(tmp_path
 
     study = dataclasses.replace(dubins3d.build("smoke"), falsify=None)
     whole = run_study(study, tmp_path / "whole", progress=False)
-    real_lap = pipeline._Pipeline.lap
+    real_step = pipeline._Pipeline.step
     for stop in ("labels", "verify_baseline", "retrain"):
-        def lap(self, name, stop=stop):
-            real_lap(self, name)
+        @contextlib.contextmanager
+        def step(self, name, stop=stop):  # interrupted right after the step ``stop`` finished
+            with real_step(self, name):
+                yield
             if name == stop:
                 raise KeyboardInterrupt(name)
 
-        monkeypatch.setattr(pipeline._Pipeline, "lap", lap)
+        monkeypatch.setattr(pipeline._Pipeline, "step", step)
         with pytest.raises(KeyboardInterrupt, match=stop):
             run_study(study, tmp_path / "cut", progress=False)
-    monkeypatch.setattr(pipeline._Pipeline, "lap", real_lap)
+    monkeypatch.setattr(pipeline._Pipeline, "step", real_step)
     real_verified = pipeline._Pipeline.verified
 
     def verified(self, name, *args, **kwargs):  # stopped inside a step, 0.3 s into it
@@ -242,9 +246,10 @@ def test_a_study_interrupted_after_each_step_resumes_to_the_same_result(tmp_path
     assert resumed.step_seconds["retrain"] < 5.0  # the refit was not run again
     # the step times of all five invocations add up, the unfinished step's 0.3 s included
     total = resumed.summary()["step_seconds_total"]
-    assert resumed.invocations == 5 and list(total) == list(pipeline.STEPS)
+    assert resumed.invocations == 5 and list(total) == STEP_NAMES
     assert total["retrain"] > resumed.step_seconds["retrain"]  # it ran in the third invocation
-    assert total["verify_adjusted"] >= resumed.step_seconds["verify_adjusted"] + 0.3
+    # (``step_seconds`` is rounded to 0.1 s, hence the 0.05 s)
+    assert total["verify_adjusted"] >= resumed.step_seconds["verify_adjusted"] - 0.05 + 0.3
     assert whole.invocations == 1 and whole.step_seconds_total == pytest.approx(whole.step_seconds, abs=0.11)
 
 
