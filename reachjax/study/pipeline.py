@@ -293,15 +293,16 @@ def run_study(study: Study, out_dir: str | Path, *, progress: bool = True, comma
         return _Pipeline(study, Path(out_dir), progress, command).run()
 
 
-def _settings_key(study: Study) -> str:
-    """SHA-256 of everything in ``study`` that decides its results (all but ``devices``)."""
+def _settings_key(study: Study, system: dict | None = None) -> str:
+    """SHA-256 of everything in ``study`` that decides its results (all but ``devices``);
+    ``system``: ``system_identity(study.system)`` where the caller has it already."""
     def plain(value):
         return to_json(dataclasses.asdict(value) if dataclasses.is_dataclass(value) and not isinstance(value, type)
                        else value)
 
     kept = [f.name for f in dataclasses.fields(study) if f.name not in ("system", "devices")]
-    return fingerprint({"system": system_identity(study.system), **{name: plain(getattr(study, name))
-                                                                    for name in kept}})
+    identity = system_identity(study.system) if system is None else system
+    return fingerprint({"system": identity, **{name: plain(getattr(study, name)) for name in kept}})
 
 
 class _StepLedger:
@@ -336,7 +337,8 @@ class _Pipeline:
         self.study, self.out, self.progress, self.command = study, out, progress, command
         self.started = time.time()
         self.seconds: dict[str, float] = {}
-        self.ledger = _StepLedger(out / "step_seconds.json", _settings_key(study))
+        self.system = system_identity(study.system)
+        self.ledger = _StepLedger(out / "step_seconds.json", _settings_key(study, self.system))
 
     @contextlib.contextmanager
     def step(self, name: str) -> Iterator[None]:
@@ -357,7 +359,7 @@ class _Pipeline:
         with self.step("train"):
             policy = policy_for(study, out, self.progress)
         forget_other_policy(out, policy.fingerprint(), study.checkpoint)
-        self.common = {"system": system_identity(study.system), "verify": dataclasses.asdict(study.verify),
+        self.common = {"system": self.system, "verify": dataclasses.asdict(study.verify),
                        "rollout": dataclasses.asdict(study.rollout), "checkpoint": study.checkpoint,
                        "policy": policy.fingerprint(), "procedures_revision": PROCEDURES_REVISION,
                        "train_preset": study.train_preset, "train_overrides": dict(study.train_overrides)}

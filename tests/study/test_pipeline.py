@@ -273,11 +273,13 @@ def test_the_paper_eps_preset_is_the_papers_epsilon_on_a_cpu():
 
 def test_the_step_ledger_starts_afresh_when_the_settings_change_or_the_file_is_damaged(tmp_path, caplog):
     from reachjax.study.pipeline import _settings_key, _StepLedger
+    from reachjax.systems import system_identity
 
     study = dubins3d.build("smoke")
     key = _settings_key(study)
     assert key == _settings_key(dataclasses.replace(study, devices=1))  # where it runs changes no result
     assert key != _settings_key(study.with_seed(5)) and key != _settings_key(dataclasses.replace(study, refit_seeds=2))
+    assert key == _settings_key(study, system_identity(study.system))  # the identity passed in is the same
     path = tmp_path / "step_seconds.json"
     first = _StepLedger(path, key)
     first.add("train", 1.25)
