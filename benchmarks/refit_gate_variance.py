@@ -47,7 +47,7 @@ def criterion_spread(values, costs, *, subset: int, repeats: int, ks=KS, seed: i
 
 
 def main(argv=None) -> dict:
-    from benchmarks._machine import write_report
+    from benchmarks._machine import command_line, write_report
     from reachjax.util.provenance import cpu_model
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -63,7 +63,7 @@ def main(argv=None) -> dict:
     for k, row in spread.items():
         print(f"k = {k:2d}: mean {row['mean']:.4f} sd {row['sd']:.4f} [{row['p05']:.4f}, {row['p95']:.4f}] "
               f"(all labels {full[k]:.4f})")
-    report = {"command": "python -m benchmarks.refit_gate_variance " + " ".join(argv or []),
+    report = {"command": command_line("benchmarks.refit_gate_variance", argv),
               "settings": vars(args), "criterion": "certified_fraction(k)",
               "spread": {str(k): row for k, row in spread.items()},
               "all_labels": {str(k): v for k, v in full.items()}, "cpu_model": cpu_model()}

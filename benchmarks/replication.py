@@ -47,7 +47,7 @@ def table_row(summary: dict, link: str) -> str:
 
 
 def main(argv=None) -> dict:
-    from benchmarks._machine import write_report
+    from benchmarks._machine import command_line, write_report
     from reachjax.util.provenance import cpu_model
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -85,7 +85,7 @@ def main(argv=None) -> dict:
         print(f"{study}: mean difference {result.mean_difference:+.4f} (one-sided 95% lower bound "
               f"{result.lower_bound:+.4f}; t-test p {result.t_p_value:.3g}; sign test {result.sign_positive}+ / "
               f"{result.sign_negative}- p {result.sign_p_value:.3g}); gain shown: {result.gain_shown}")
-    report = {"command": "python -m benchmarks.replication " + " ".join(argv or []), "settings": vars(args),
+    report = {"command": command_line("benchmarks.replication", argv), "settings": vars(args),
               "endpoints": results, "cpu_model": cpu_model()}
     return write_report(args.out, report, started=started)
 

@@ -16,14 +16,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 import reachjax as rj
-from benchmarks._machine import write_report
+from benchmarks._machine import command_line, write_report
 from reachjax.grid import solve_tube, tube_value_function
 
 
@@ -70,7 +69,7 @@ def main(argv=None) -> dict:
     check_s = time.time() - clock
     cert = pooled.certificate
     report = {
-        "command": " ".join(["python -m benchmarks.whole_tube", *(sys.argv[1:] if argv is None else argv)]),
+        "command": command_line("benchmarks.whole_tube", argv),
         "network": f"pretrained:{args.network}",
         "settings": {"n": args.n, "epsilon": args.epsilon, "beta": args.beta, "volume_samples": args.volume_samples,
                      "dt": args.dt, "slices": slices, "resolution": list(args.resolution), "check": args.check,

@@ -1,6 +1,7 @@
 """The replication's endpoint (reachjax.study.replication) on synthetic run summaries."""
 
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -61,6 +62,7 @@ def test_the_script_reads_the_makefile_run_directories(tmp_path):
     report = replication.main(["--runs", str(tmp_path / "runs"), "--studies", "rocket_landing",
                                "--out", str(tmp_path / "r.json")])
     assert report["endpoints"]["rocket_landing"]["gain_shown"] is True
+    assert report["command"].endswith("--studies rocket_landing --out " + str(tmp_path / "r.json"))
     assert json.loads((tmp_path / "r.json").read_text())["endpoints"]["rocket_landing"]["seeds"] == list(range(10, 18))
     with pytest.raises(SystemExit, match="missing run summaries"):
         replication.main(["--runs", str(tmp_path / "runs"), "--studies", "dubins3d", "--out", str(tmp_path / "s.json")])
@@ -80,3 +82,12 @@ def test_the_table_rows_come_from_the_summaries_that_exist(tmp_path, capsys):
                            "+0.1200 | the refit tube, 0.7000 | [`runs/multivehicle_seed12.json`]"
                            "(runs/multivehicle_seed12.json) |"]
     assert capsys.readouterr().out.strip() == out["rows"][0]
+
+
+def test_a_report_records_the_command_line_the_process_ran(monkeypatch):
+    from benchmarks._machine import command_line
+
+    monkeypatch.setattr(sys, "argv", ["replication.py", "--seeds", "10-17", "--runs", "my runs"])
+    expected = "python -m benchmarks.replication --seeds 10-17 --runs 'my runs'"
+    assert command_line("benchmarks.replication", None) == expected
+    assert command_line("benchmarks.replication", []) == "python -m benchmarks.replication"
