@@ -9,17 +9,9 @@ import sys
 
 import jax
 
+from reachjax.util.provenance import cpu_model
 
-def cpu_model() -> str:
-    """The processor's model name (``/proc/cpuinfo``), or ``platform.processor()`` where there is none."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
+__all__ = ["command_line", "cpu_model", "machine_facts", "write_report"]
 
 
 def command_line(module: str, argv: list[str] | None) -> str:

@@ -62,6 +62,7 @@ from benchmarks._machine import machine_facts
 from benchmarks._timing import spread
 from benchmarks.rollout_throughput import CHECKPOINT
 from reachjax.util.files import atomic_write_json
+from reachjax.util.provenance import cpu_model
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "gpu_run"
 TINY_ENV = "GPU_RUN_TINY"
@@ -131,7 +132,7 @@ def torch_setup(jax_backend: str) -> dict:
     torch.set_float32_matmul_precision("highest")
     device = "cuda" if torch.cuda.is_available() else "cpu"
     out = {"version": torch.__version__, "device": device,
-           "device_name": torch.cuda.get_device_name(0) if device == "cuda" else peer_torch._cpu_model(),
+           "device_name": torch.cuda.get_device_name(0) if device == "cuda" else cpu_model(),
            "precision": {"cuda.matmul.allow_tf32": torch.backends.cuda.matmul.allow_tf32,
                          "cudnn.allow_tf32": torch.backends.cudnn.allow_tf32,
                          "float32_matmul_precision": torch.get_float32_matmul_precision()}}

@@ -57,6 +57,7 @@ from reachjax.simulate.rollouts import RolloutSettings, rollout, time_to_go_sche
 from reachjax.systems import make_system
 from reachjax.training.loading import load_value_model
 from reachjax.util.files import atomic_write_json
+from reachjax.util.provenance import cpu_model
 from reachjax.value.base import ValueModel
 
 REFERENCE = Path(__file__).resolve().parents[1] / "tests" / "data" / "reference" / "multivehicle_rollouts.npz"
@@ -235,16 +236,6 @@ def _ratios(entry: dict, gemm: dict) -> None:
         entry[f"{name}_over_xla_dot"] = spread([r / xla for r in rates])
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
-
-
 def machine_facts() -> dict:
     import torch
 
@@ -254,7 +245,7 @@ def machine_facts() -> dict:
         blas = {"name": blas.get("name"), "version": blas.get("version")}
     except Exception:  # numpy's config layout differs between versions
         pass
-    return {"cpu_model": _cpu_model(), "cpu_count": os.cpu_count(),
+    return {"cpu_model": cpu_model(), "cpu_count": os.cpu_count(),
             "usable_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
             "platform": platform.platform(), "python": sys.version.split()[0], "jax": jax.__version__,
             "jax_device": str(jax.devices()[0]), "numpy": np.__version__, "numpy_blas": blas,

@@ -294,10 +294,10 @@ def training_candidates(hidden: int, layers: int, points: int, rounds: int) -> d
 # ---- report --------------------------------------------------------------------------------------
 
 def machine() -> dict:
-    from benchmarks.peer_torch import _cpu_model
+    from reachjax.util.provenance import cpu_model
 
     torch = _torch()
-    return {"cpu_model": _cpu_model(), "nproc": os.cpu_count(), "jax": jax.__version__,
+    return {"cpu_model": cpu_model(), "nproc": os.cpu_count(), "jax": jax.__version__,
             "numpy": np.__version__, "torch": None if torch is None else torch.__version__,
             "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
