@@ -107,6 +107,11 @@ class VerifySettings:
         seed: base of every random stream.
         max_draw_factor: rejection-sampling budget, in multiples of the needed draws
             at the learned volume.
+        iterative_min_volume: the iterative baseline draws no round from a level set whose
+            estimated volume (on the ``volume_samples``) is below this fraction of the test box
+            (``certificates.iterative.iterative_baseline``'s ``min_volume``): it could certify
+            at most that volume, and its ``n`` rejection draws would take ``n / volume``
+            uniform draws; 0 draws every round.
         early_exit: roll out with ``reachjax.simulate.early_exit`` (retire each trajectory once its
             flag is decided, pruning by the system's speed bound where one is known, the pool
             halving at the tail down to ``tail_slots``); the flags are identical to full
@@ -123,6 +128,7 @@ class VerifySettings:
     seed: int = 0
     max_draw_factor: float = 20.0
     early_exit: bool = True
+    iterative_min_volume: float = 1e-3
 
     def __post_init__(self):
         for name in ("epsilon", "beta"):
@@ -135,6 +141,8 @@ class VerifySettings:
                 raise ValueError(f"{name} must be a positive integer; got {value!r}")
         if not (isinstance(self.iterative_rounds, (int, np.integer)) and self.iterative_rounds >= 0):
             raise ValueError(f"iterative_rounds must be a non-negative integer; got {self.iterative_rounds!r}")
+        if not (isinstance(self.iterative_min_volume, (int, float)) and 0 <= self.iterative_min_volume < 1):
+            raise ValueError(f"iterative_min_volume must be a number in [0, 1); got {self.iterative_min_volume!r}")
         if not (isinstance(self.seed, (int, np.integer)) and 0 <= self.seed < 2 ** 63):
             raise ValueError(f"seed must be an integer in [0, 2**63); got {self.seed!r}")
         if not all(0 < f <= 1 for f in self.sample_size_fractions):
@@ -356,7 +364,7 @@ def _baseline(run: _Run, box, settings: VerifySettings, uniform_values):
         return None
     return iterative_baseline(lambda delta, n, r: run.fresh(box, delta, n, STREAM_ITERATIVE, r), run.mode,
                               settings.epsilon, settings.beta, rounds=settings.iterative_rounds,
-                              uniform_values=uniform_values)
+                              uniform_values=uniform_values, min_volume=settings.iterative_min_volume)
 
 
 def _empty(run, settings, rollout_settings, learned_volume: Volume, info, started) -> Verification:

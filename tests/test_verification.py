@@ -105,6 +105,10 @@ def test_verify_reuses_given_box_rollouts_for_the_iterative_first_round():
     # the level moves just beyond the most extreme of the first 9 states' values (reach: min V)
     values = chunked_values(policy, 1.0, states[:9])
     assert base.level == np.nextafter(float(np.min(values)), -np.inf)
+    # a second round is not drawn from a set below iterative_min_volume (here: any set but the box)
+    small = verify(policy, dataclasses.replace(settings, iterative_rounds=2, iterative_min_volume=0.999),
+                   rollout_settings=rs, progress=False, box_rollouts=(states, np.ones(m, bool)))
+    assert small.baseline.k_per_round == (9,) and "below min_volume 0.999" in small.baseline.note
     # too few given states: the round is drawn and rolled out afresh
     fresh = verify(policy, settings, rollout_settings=rs, progress=False,
                    box_rollouts=(states[:5], np.ones(5, bool)))

@@ -29,7 +29,7 @@ def draw_checked(draw_and_rollout_fn, level: float, n: int, round_index: int, mo
 
 
 def iterative_baseline(draw_and_rollout_fn, mode: str | Mode, epsilon: float, beta: float, rounds: int = 5, *,
-                       n: int | None = None, uniform_values=None) -> IterativeBaseline:
+                       n: int | None = None, uniform_values=None, min_volume: float = 0.0) -> IterativeBaseline:
     """ICRA 2023 iterative scenario verification: repeat until a round is clean, at most ``rounds``.
 
     Each round r draws ``n`` (default ``iterative_sample_size(epsilon, beta)``) fresh samples
@@ -41,11 +41,27 @@ def iterative_baseline(draw_and_rollout_fn, mode: str | Mode, epsilon: float, be
     holds at confidence ``1 - rounds * beta`` (``beta_union``): the method's rounds are its cap, so a study
     sizes ``rounds`` for the method to reach a clean round (``VerifySettings.quick`` and the other
     presets: ``reachjax.verification.ITERATIVE_ROUNDS``).
+
+    ``min_volume`` (needs ``uniform_values``, the learned values at uniform test-box samples):
+    a round after the first is not drawn when ``S_level``'s estimated volume on them is below
+    it. The levels only move inward, so every later set lies inside this one and the method
+    could certify at most that volume; drawing ``n`` states from it by rejection would take
+    about ``n / volume`` uniform draws. The result then has no clean final round and says why.
+    0 (default) draws every round, the method as published.
     """
     mode = Mode.parse(mode)
     n = int(iterative_sample_size(epsilon, beta)) if n is None else int(n)
-    t, k_per_round, clean = -np.inf, [], False
+    if not (isinstance(min_volume, (int, float)) and 0 <= min_volume < 1):
+        raise ValueError(f"min_volume must be a number in [0, 1); got {min_volume!r}")
+    if min_volume > 0 and uniform_values is None:
+        raise ValueError("min_volume > 0 needs uniform_values (the learned values at uniform test-box samples)")
+    t, k_per_round, clean, small = -np.inf, [], False, None
     for r in range(int(rounds)):
+        if r > 0 and min_volume > 0:
+            small = volume_of(uniform_values, float(mode.sign * t), mode)
+            if small.estimate < min_volume:
+                break
+            small = None
         values, viol = draw_checked(draw_and_rollout_fn, float(mode.sign * t), n, r, mode)
         k_per_round.append(int(viol.sum()))
         if not viol.any():
@@ -53,9 +69,16 @@ def iterative_baseline(draw_and_rollout_fn, mode: str | Mode, epsilon: float, be
             break
         t = float(np.nextafter(np.max(mode.orient(values[viol])), np.inf))
     level = float(mode.sign * t)
-    note = ("final level passed a clean round of fresh samples" if clean else
-            f"no clean round in {len(k_per_round)} rounds: the final level was never re-tested, so it carries "
-            "no certificate")
+    if clean:
+        note = "final level passed a clean round of fresh samples"
+    elif small is not None:
+        note = (f"stopped after {len(k_per_round)} rounds: the next level's set holds {small.count:,} of "
+                f"{small.total:,} uniform test-box samples (estimated volume {small.estimate:.3g}, below "
+                f"min_volume {min_volume:g}); every later level's set lies inside it, so the method could "
+                "certify at most that volume; the final level was never tested, so it carries no certificate")
+    else:
+        note = (f"no clean round in {len(k_per_round)} rounds: the final level was never re-tested, so it carries "
+                "no certificate")
     return IterativeBaseline(
         level=level, rounds=len(k_per_round), final_round_clean=clean, k_per_round=tuple(k_per_round), n=n,
         epsilon=float(scenario_epsilon(0, n, beta)) if clean else None, beta=float(beta),
