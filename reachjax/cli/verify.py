@@ -53,6 +53,9 @@ VERIFY_OPTIONS = (
                 f"rollouts; 0 skips it (default {DEFAULT_ITERATIVE_ROUNDS}, fewer where they would plan "
                 f"more than {ITERATIVE_BOUND_FACTOR} times --n and {ITERATIVE_BOUND_FLOOR:,} rollouts: "
                 "verify says so)"),
+    option("--iterative-min-volume", type=float, default=1e-3,
+           help="draw no iterative round from a level set below this fraction of the test box (it could "
+                "certify at most that volume; default 0.001; 0 draws every round, docs/method.md)"),
     option("--dt", type=float, default=0.0025, help="Euler step (default 0.0025)"),
     option("--chunk-size", type=int, default=1024, help="trajectories per batch"),
     option("--no-early-exit", action="store_true",
@@ -121,6 +124,9 @@ def check_verify_arguments(args) -> None:
     if args.iterative_rounds is not None and args.iterative_rounds < 0:
         raise ValueError(f"--iterative-rounds: iterative_rounds must be a non-negative integer; "
                          f"got {args.iterative_rounds}")
+    if not (math.isfinite(args.iterative_min_volume) and 0 <= args.iterative_min_volume < 1):
+        raise ValueError(f"--iterative-min-volume must be a fraction of the test box in [0, 1); "
+                         f"got {args.iterative_min_volume!r}")
     if not 0 <= args.seed < 2 ** 63:
         raise ValueError(f"--seed: seed must be an integer in [0, 2**63); got {args.seed}")
     for flag, value, least in (("--chunk-size", args.chunk_size, 1), ("--save-every", args.save_every, 1),
@@ -205,7 +211,8 @@ def run_verify(args) -> None:
     times = None if args.times is None else TubeTimes(*args.times)
     settings = VerifySettings(n=args.n, epsilon=args.epsilon, beta=args.beta, seed=args.seed,
                               volume_samples=args.volume_samples, selection=args.selection,
-                              iterative_rounds=plan.rounds, early_exit=not args.no_early_exit)
+                              iterative_rounds=plan.rounds, iterative_min_volume=args.iterative_min_volume,
+                              early_exit=not args.no_early_exit)
     falsify = (FalsifySettings(budget=args.falsify_budget, method=args.falsify_method, seed=args.seed)
                if args.falsify_budget else None)
     planned = plan.total

@@ -30,6 +30,8 @@ def _one_line_error(capsys, *fragments):
 
 @pytest.mark.parametrize("extra,fragment", [
     (["--iterative-rounds", "-3"], "iterative_rounds must be a non-negative integer"),
+    (["--iterative-min-volume", "1.5"], "--iterative-min-volume must be a fraction of the test box in [0, 1)"),
+    (["--iterative-min-volume", "nan"], "--iterative-min-volume must be a fraction of the test box in [0, 1)"),
     (["--seed", str(2 ** 64)], "seed must be an integer in [0, 2**63)"),
     (["--n", "0"], "n must be a positive integer"),
     (["--n", "200000000"], "more than 100,000,000"),
@@ -229,15 +231,17 @@ def test_default_iterative_rounds_are_sized_from_n():
 @pytest.mark.slow
 def test_resume_of_a_finished_run_with_other_settings_is_refused(tmp_path, capsys):
     out = tmp_path / "v"
-    assert main(_verify_args(out)) == 0
+    assert main(_verify_args(out, "--iterative-min-volume", "0.25")) == 0
     before = (out / "results.json").read_text()
     capsys.readouterr()
     assert main(_verify_args(out, "--resume", "--epsilon", "0.2")) == 2
     _single_error_line(capsys, "holds the finished results of a run with other settings (epsilon 0.1 -> 0.2)",
                     "--force")
     assert (out / "results.json").read_text() == before
-    assert main(_verify_args(out, "--resume")) == 0  # the same settings: resumes (recertifies from the cache)
-    assert json.loads((out / "results.json").read_text())["settings"]["epsilon"] == 0.1
+    # the same settings: resumes (recertifies from the cache)
+    assert main(_verify_args(out, "--resume", "--iterative-min-volume", "0.25")) == 0
+    recorded = json.loads((out / "results.json").read_text())["settings"]
+    assert recorded["epsilon"] == 0.1 and recorded["iterative_min_volume"] == 0.25
 
 
 @pytest.mark.slow
