@@ -55,13 +55,13 @@ def iterative_baseline(draw_and_rollout_fn, mode: str | Mode, epsilon: float, be
         raise ValueError(f"min_volume must be a number in [0, 1); got {min_volume!r}")
     if min_volume > 0 and uniform_values is None:
         raise ValueError("min_volume > 0 needs uniform_values (the learned values at uniform test-box samples)")
-    t, k_per_round, clean, small = -np.inf, [], False, None
+    t, k_per_round, clean, stopped = -np.inf, [], False, None
     for r in range(int(rounds)):
         if r > 0 and min_volume > 0:
-            small = volume_of(uniform_values, float(mode.sign * t), mode)
-            if small.estimate < min_volume:
+            ahead = volume_of(uniform_values, float(mode.sign * t), mode)
+            if ahead.estimate < min_volume:
+                stopped = ahead
                 break
-            small = None
         values, viol = draw_checked(draw_and_rollout_fn, float(mode.sign * t), n, r, mode)
         k_per_round.append(int(viol.sum()))
         if not viol.any():
@@ -71,16 +71,19 @@ def iterative_baseline(draw_and_rollout_fn, mode: str | Mode, epsilon: float, be
     level = float(mode.sign * t)
     if clean:
         note = "final level passed a clean round of fresh samples"
-    elif small is not None:
-        note = (f"stopped after {len(k_per_round)} rounds: the next level's set holds {small.count:,} of "
-                f"{small.total:,} uniform test-box samples (estimated volume {small.estimate:.3g}, below "
+    elif stopped is not None:
+        note = (f"stopped after {len(k_per_round)} rounds: the next level's set holds {stopped.count:,} of "
+                f"{stopped.total:,} uniform test-box samples (estimated volume {stopped.estimate:.3g}, below "
                 f"min_volume {min_volume:g}); every later level's set lies inside it, so the method could "
                 "certify at most that volume; the final level was never tested, so it carries no certificate")
     else:
         note = (f"no clean round in {len(k_per_round)} rounds: the final level was never re-tested, so it carries "
                 "no certificate")
+    volume = stopped  # a stop has measured the final level's set already
+    if volume is None and uniform_values is not None:
+        volume = volume_of(uniform_values, level, mode)
     return IterativeBaseline(
         level=level, rounds=len(k_per_round), final_round_clean=clean, k_per_round=tuple(k_per_round), n=n,
         epsilon=float(scenario_epsilon(0, n, beta)) if clean else None, beta=float(beta),
         beta_union=float(min(1.0, int(rounds) * beta)),
-        volume=None if uniform_values is None else volume_of(uniform_values, level, mode), note=note)
+        volume=volume, note=note)
