@@ -59,10 +59,15 @@ def main(argv=None) -> dict:
                         help="print the markdown rows of the run summaries DIR/<target>_seed<s>.json that exist "
                              "(docs/runs), with no endpoint, and stop")
     args = parser.parse_args(argv)
+    targets = {}
+    for study in args.studies.split(","):  # every name checked before any study is read
+        try:
+            targets[study] = study_target(study)
+        except ValueError as error:
+            raise SystemExit(f"error: --studies: {error}") from None
     if args.table is not None:
         rows = []
-        for study in args.studies.split(","):
-            target = study_target(study)
+        for target in targets.values():
             for s in _seeds(args.seeds):
                 path = target.run_dir(args.table, s).with_suffix(".json")  # docs/runs/<target>_seed<s>.json
                 if path.is_file():
@@ -70,17 +75,15 @@ def main(argv=None) -> dict:
         print("\n".join(rows))
         return {"rows": rows}
     started = time.time()
-    results = {}
-    for study in args.studies.split(","):
-        try:
-            target = study_target(study)
-        except ValueError as error:
-            raise SystemExit(f"error: --studies: {error}") from None
-        paths = [target.run_dir(args.runs, s) / "results.json" for s in _seeds(args.seeds)]
-        missing = [str(p) for p in paths if not p.is_file()]
+    paths = {study: [target.run_dir(args.runs, s) / "results.json" for s in _seeds(args.seeds)]
+             for study, target in targets.items()}
+    for study, study_paths in paths.items():  # every summary found before any endpoint is printed
+        missing = [str(p) for p in study_paths if not p.is_file()]
         if missing:
             raise SystemExit(f"error: missing run summaries for {study}: {', '.join(missing)}")
-        result = endpoint(study, read_summaries(paths))
+    results = {}
+    for study, study_paths in paths.items():
+        result = endpoint(study, read_summaries(study_paths))
         results[study] = result.to_json()
         print(f"{study}: mean difference {result.mean_difference:+.4f} (one-sided 95% lower bound "
               f"{result.lower_bound:+.4f}; t-test p {result.t_p_value:.3g}; sign test {result.sign_positive}+ / "

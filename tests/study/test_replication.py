@@ -70,6 +70,24 @@ def test_the_script_reads_the_makefile_run_directories(tmp_path):
         replication.main(["--runs", str(tmp_path / "runs"), "--studies", "rocket", "--out", str(tmp_path / "t.json")])
 
 
+def test_bad_studies_are_refused_before_any_endpoint_is_printed(tmp_path, capsys):
+    from benchmarks import replication
+
+    for i in range(8):
+        run = tmp_path / "runs" / f"rocket_seed{10 + i}"
+        run.mkdir(parents=True)
+        (run / "results.json").write_text(json.dumps({"summary": _summary(10 + i, 0.5, [0.52 + 0.001 * i])}))
+    for studies, message in [("rocket_landing,rocket", "--studies: study must be one of"),
+                             ("rocket_landing,dubins3d", "missing run summaries for dubins3d")]:
+        with pytest.raises(SystemExit, match=message):
+            replication.main(["--runs", str(tmp_path / "runs"), "--studies", studies,
+                              "--out", str(tmp_path / "r.json")])
+        assert capsys.readouterr().out == ""  # a valid study listed first is not computed and printed
+        assert not (tmp_path / "r.json").exists()
+    with pytest.raises(SystemExit, match="--studies: study must be one of"):
+        replication.main(["--table", str(tmp_path), "--studies", "rocket"])
+
+
 def test_the_table_rows_come_from_the_summaries_that_exist(tmp_path, capsys):
     from benchmarks import replication
 
