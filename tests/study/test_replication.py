@@ -52,13 +52,18 @@ def test_no_gain_is_reported_as_none_shown_and_bad_input_is_refused(tmp_path):
         read_summaries([path])
 
 
+def _write_rocket_runs(runs):
+    """Eight rocket summaries, seeds 10-17, in the Makefile's run folders under ``runs``."""
+    for i in range(8):
+        run = runs / f"rocket_seed{10 + i}"
+        run.mkdir(parents=True)
+        (run / "results.json").write_text(json.dumps({"summary": _summary(10 + i, 0.5, [0.52 + 0.001 * i])}))
+
+
 def test_the_script_reads_the_makefile_run_directories(tmp_path):
     from benchmarks import replication
 
-    for i in range(8):
-        run = tmp_path / "runs" / f"rocket_seed{10 + i}"
-        run.mkdir(parents=True)
-        (run / "results.json").write_text(json.dumps({"summary": _summary(10 + i, 0.5, [0.52 + 0.001 * i])}))
+    _write_rocket_runs(tmp_path / "runs")
     report = replication.main(["--runs", str(tmp_path / "runs"), "--studies", "rocket_landing",
                                "--out", str(tmp_path / "r.json")])
     assert report["endpoints"]["rocket_landing"]["gain_shown"] is True
@@ -73,10 +78,7 @@ def test_the_script_reads_the_makefile_run_directories(tmp_path):
 def test_bad_studies_are_refused_before_any_endpoint_is_printed(tmp_path, capsys):
     from benchmarks import replication
 
-    for i in range(8):
-        run = tmp_path / "runs" / f"rocket_seed{10 + i}"
-        run.mkdir(parents=True)
-        (run / "results.json").write_text(json.dumps({"summary": _summary(10 + i, 0.5, [0.52 + 0.001 * i])}))
+    _write_rocket_runs(tmp_path / "runs")
     for studies, message in [("rocket_landing,rocket", "--studies: study must be one of"),
                              ("rocket_landing,dubins3d", "missing run summaries for dubins3d")]:
         with pytest.raises(SystemExit, match=message):
