@@ -42,12 +42,17 @@ def _log_to_stdout() -> None:
         logger.setLevel(logging.INFO)
 
 
-def _command_line(build, argv) -> str:
-    """``python -m experiments.<study> <arguments>``: what ran, for the study's summary."""
-    module = build.__module__
-    if module == "__main__":  # run as ``python -m experiments.<study>``
-        spec = getattr(sys.modules["__main__"], "__spec__", None)
-        module = spec.name if spec is not None else module
+def _command_line(build, argv) -> str | None:
+    """``python -m experiments.<study> <arguments>``: what ran, for the study's summary (None if unknown)."""
+    spec = getattr(sys.modules["__main__"], "__spec__", None)
+    if argv is None and spec is not None:  # run as ``python -m experiments.<study>``: what ran
+        module = spec.name
+    elif argv is None and sys.argv[0].endswith(".py"):  # run as ``python experiments/<study>.py``
+        return shlex.join(["python", *sys.argv])
+    else:  # called from Python: the module that defines ``build`` (a partial has none of its own)
+        module = getattr(build, "__module__", None)
+        if not isinstance(module, str) or module in ("__main__", "functools"):  # no module of its own
+            return None
     return shlex.join(["python", "-m", module, *(sys.argv[1:] if argv is None else argv)])
 
 

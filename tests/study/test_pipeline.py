@@ -301,6 +301,28 @@ def test_a_study_script_records_its_command_line():
         "python -m experiments.dubins3d --seed 3 --out 'runs/a b'"
 
 
+def test_the_no_go_study_records_its_own_module_and_a_cli_run_records_what_ran(monkeypatch):
+    import functools
+    import sys
+    import types
+
+    from experiments import rocket_landing_nogo
+    from experiments.common import _command_line
+
+    assert _command_line(rocket_landing_nogo.build, ["--seed", "11"]) == \
+        "python -m experiments.rocket_landing_nogo --seed 11"
+    # a partial names no module of its own: nothing is recorded rather than "python -m functools"
+    assert _command_line(functools.partial(dubins3d.build), ["--seed", "1"]) is None
+    main = types.ModuleType("__main__")
+    main.__spec__ = types.SimpleNamespace(name="experiments.rocket_landing_nogo")
+    monkeypatch.setitem(sys.modules, "__main__", main)
+    monkeypatch.setattr(sys, "argv", ["/x/rocket_landing_nogo.py", "--preset", "quick"])
+    assert _command_line(functools.partial(dubins3d.build), None) == \
+        "python -m experiments.rocket_landing_nogo --preset quick"
+    main.__spec__ = None
+    assert _command_line(dubins3d.build, None) == "python /x/rocket_landing_nogo.py --preset quick"
+
+
 @pytest.mark.parametrize("given", ["1e9", "True", str(2 ** 31 + 1), "0", "2.5"])
 def test_refit_seeds_are_bounded(given, capsys):
     from experiments.common import study_main
