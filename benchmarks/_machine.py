@@ -4,20 +4,13 @@ from __future__ import annotations
 
 import os
 import platform
-import shlex
 import sys
 
 import jax
 
-from reachjax.util.provenance import cpu_model
+from reachjax.util.provenance import command_line, cpu_model
 
 __all__ = ["command_line", "cpu_model", "machine_facts", "write_report"]
-
-
-def command_line(module: str, argv: list[str] | None) -> str:
-    """``python -m <module> <arguments>``: what ran, for a report; ``argv`` None means the
-    process's own arguments (``sys.argv[1:]``), as ``argparse`` reads them."""
-    return shlex.join(["python", "-m", module, *(sys.argv[1:] if argv is None else argv)])
 
 
 def machine_facts(load_before: tuple[float, float, float] | None = None) -> dict:

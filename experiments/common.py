@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import logging
 import shlex
 import sys
@@ -16,6 +17,7 @@ from pathlib import Path
 from reachjax.cli import devices_arg, parse_count
 from reachjax.study.pipeline import SliceSpec, Study, run_study
 from reachjax.util.limits import check_refit_seeds
+from reachjax.util.provenance import command_line
 
 __all__ = ["SliceSpec", "Study", "study_main"]
 
@@ -46,14 +48,13 @@ def _command_line(build, argv) -> str | None:
     """``python -m experiments.<study> <arguments>``: what ran, for the study's summary (None if unknown)."""
     spec = getattr(sys.modules["__main__"], "__spec__", None)
     if argv is None and spec is not None:  # run as ``python -m experiments.<study>``: what ran
-        module = spec.name
-    elif argv is None and sys.argv[0].endswith(".py"):  # run as ``python experiments/<study>.py``
+        return command_line(spec.name, None)
+    if argv is None and sys.argv[0].endswith(".py"):  # run as ``python experiments/<study>.py``
         return shlex.join(["python", *sys.argv])
-    else:  # called from Python: the module that defines ``build`` (a partial has none of its own)
-        module = getattr(build, "__module__", None)
-        if not isinstance(module, str) or module in ("__main__", "functools"):  # no module of its own
-            return None
-    return shlex.join(["python", "-m", module, *(sys.argv[1:] if argv is None else argv)])
+    # called from Python: the module that defines ``build``; a partial or a callable object has none
+    if not inspect.isfunction(build) or build.__module__ == "__main__":
+        return None
+    return command_line(build.__module__, argv)
 
 
 def study_main(build, argv=None):

@@ -9,11 +9,19 @@ sums differs between CPU back ends), so a result records the machine it came fro
 from __future__ import annotations
 
 import platform
+import shlex
 import subprocess
+import sys
 from functools import lru_cache
 from pathlib import Path
 
-__all__ = ["cpu_model", "machine", "provenance_of", "source_revision"]
+__all__ = ["command_line", "cpu_model", "machine", "provenance_of", "source_revision"]
+
+
+def command_line(module: str, argv: list[str] | None) -> str:
+    """``python -m <module> <arguments>``: what ran, for a summary or report; ``argv`` None means
+    the process's own arguments (``sys.argv[1:]``), as ``argparse`` reads them."""
+    return shlex.join(["python", "-m", module, *(sys.argv[1:] if argv is None else argv)])
 
 
 @lru_cache(maxsize=1)
